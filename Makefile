@@ -1,0 +1,43 @@
+# Two commands for a newcomer: `make serve` and `make test`. Each creates .venv if missing.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+HOST ?= 127.0.0.1
+PORT ?= 8000
+
+.PHONY: serve test lint venv-serve venv-dev system-deps clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+# Stamp files record which extra is installed, so a re-run skips pip when pyproject is unchanged.
+$(VENV)/.serve-stamp: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e '.[serve]'
+	touch $@
+
+$(VENV)/.dev-stamp: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@ $(VENV)/.serve-stamp
+
+venv-serve: $(VENV)/.serve-stamp
+venv-dev: $(VENV)/.dev-stamp
+
+serve: venv-serve
+	$(BIN)/chorus serve --host $(HOST) --port $(PORT)
+
+lint: venv-dev
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy
+
+# Prometheus (for the live-scrape test) comes from Debian; the script is best-effort and skips
+# itself without root or apt, in which case that one test is skipped with its reason.
+system-deps:
+	@bash .ci/install-system-deps.sh || echo "system deps not installed; the live Prometheus test will skip"
+
+test: venv-dev system-deps
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,40 @@
+"""The `chorus` console script: one argparse tree, each part adds its own subcommands.
+
+The exporter package hosts the entry point because it is the one part allowed to import the other two
+(docs/design.md §1, §5.1). Nothing imported here pulls torch: training commands import it lazily.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from clients import drive_cli, simulate_cli
+from exporter import train_cli
+from service import cli as service_cli
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the full `chorus` parser with every subcommand registered."""
+    parser = argparse.ArgumentParser(
+        prog="chorus",
+        description="Serve, train and evaluate ensembles of RL home-battery controllers.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    service_cli.register(sub)
+    simulate_cli.register(sub)
+    drive_cli.register(sub)
+    train_cli.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Parse `argv` and run the chosen subcommand; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    code: int = args.func(args)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

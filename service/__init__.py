@@ -1,0 +1,1 @@
+"""Chorus service package."""
