@@ -1,0 +1,113 @@
+# Stateless inference replicas: every pod loads the same bundles at start and answers any request,
+# so the Service may send each request anywhere and the HPA may add or remove pods freely.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: chorus
+spec:
+  replicas: 2
+  revisionHistoryLimit: 5
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: chorus
+      app.kubernetes.io/component: server
+  strategy:
+    type: RollingUpdate
+    rollingUpdate:
+      # Start the new pod (and wait for /readyz) before taking an old one away.
+      maxSurge: 1
+      maxUnavailable: 0
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: chorus
+        app.kubernetes.io/component: server
+    spec:
+      automountServiceAccountToken: false
+      # Uvicorn finishes in-flight requests on SIGTERM; a forward pass takes milliseconds.
+      terminationGracePeriodSeconds: 30
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile:
+          type: RuntimeDefault
+      # One replica per node where possible, so losing a machine loses at most one replica.
+      topologySpreadConstraints:
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: chorus
+              app.kubernetes.io/component: server
+      containers:
+        - name: chorus
+          image: chorus:0.1.0
+          imagePullPolicy: IfNotPresent
+          # The image's CMD (`chorus serve --host 0.0.0.0 --port 8000`) is the one process here.
+          ports:
+            - name: http
+              containerPort: 8000
+              protocol: TCP
+          env:
+            # Models: the image's embedded repository by default; the models-volume component
+            # (components/models-volume/) mounts a volume and sets CHORUS_MODEL_DIR instead.
+            # Keys come from the Secret `chorus-keys` (see deploy/README.md); comma-separated.
+            - name: CHORUS_API_KEYS
+              valueFrom:
+                secretKeyRef:
+                  name: chorus-keys
+                  key: api-keys
+            - name: CHORUS_ADMIN_KEYS
+              valueFrom:
+                secretKeyRef:
+                  name: chorus-keys
+                  key: admin-keys
+            # ONNX Runtime sizes its thread pool from the node's cores, not the pod's CPU limit;
+            # pin it to the limit so replicas on one node do not fight over cores.
+            - name: OMP_NUM_THREADS
+              value: "1"
+          resources:
+            requests:
+              cpu: 250m
+              memory: 256Mi
+            limits:
+              cpu: "1"
+              memory: 512Mi
+          startupProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 2
+            failureThreshold: 30
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: http
+            periodSeconds: 10
+            timeoutSeconds: 2
+            failureThreshold: 3
+          # Ready only once every configured bundle is loaded and checked.
+          readinessProbe:
+            httpGet:
+              path: /readyz
+              port: http
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            runAsNonRoot: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            # The only writable path: Python's tempfile and ONNX Runtime may need scratch space.
+            - name: tmp
+              mountPath: /tmp
+      volumes:
+        - name: tmp
+          emptyDir:
+            sizeLimit: 64Mi
