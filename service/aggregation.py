@@ -1,0 +1,411 @@
+"""Combine the actions of ensemble members into one action, and measure how much they disagree.
+
+Pure numpy, vectorised over a batch, no web imports: the service, the trainer's evaluation and the
+clients' tests all call exactly this code (docs/design.md §5.3).
+
+Shapes used throughout (B = batch, N = members, D = action dimensions):
+
+* ``actions`` ``[B, N, D]`` — each member's deterministic action, already scaled, c_a·tanh(μ).
+* ``sigma`` ``[B, N, D]`` or ``None`` — each member's standard deviation σ(o) (pre-tanh); ``None``
+  for a bundle of deterministic members.
+* ``gating_weights`` ``[B, N]`` or ``None`` — the output of a bundle's ``gating.onnx``.
+
+Every strategy returns a convex combination of member actions (weights ``[B, N]``, non-negative,
+rows summing to 1), so the ensemble action always lies inside the members' action bounds, and the
+weights are returned so that a caller can see which members decided.
+
+**Multi-dimensional σ.** A member's uncertainty is one number per observation, the geometric mean
+of its σ over the action dimensions, σ̃ᵢ = (∏_d σᵢ,d)^(1/D) = exp(mean_d log σᵢ,d), which is
+(det Σᵢ)^(1/2D) for its diagonal covariance Σᵢ. With D = 1 this is σ itself, so the paper's 1-D
+formulas hold exactly; with D > 1 every member's whole action vector gets one weight, which keeps
+the combined action a mixture of coherent member actions and keeps the weights
+``[B, N]``. The diversity metrics, in contrast, are reported per action dimension.
+
+**Ties.** Strategies that select members (``min_sigma``, ``data_center``, ``density``,
+``majority_direction``) treat members whose scores agree to a relative ``TIE_RTOL`` as tied and
+share the weight among them, so that the result never depends on the order of the members.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from numbers import Real
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+STRATEGIES: tuple[str, ...] = (
+    "sigma_weighted",
+    "mean",
+    "min_sigma",
+    "data_center",
+    "density",
+    "weighted",
+    "majority_direction",
+    "gating",
+)
+"""Strategy names; they are the HTTP API's ``strategy`` values (design §3)."""
+
+NEEDS_SIGMA: frozenset[str] = frozenset({"sigma_weighted", "min_sigma"})
+"""Strategies that need stochastic members (a ``sigma`` output)."""
+
+NEEDS_GATING: frozenset[str] = frozenset({"gating"})
+"""Strategies that need a bundle's ``gating.onnx``."""
+
+DEFAULT_DENSITY_RADIUS = 0.025
+"""Density-kernel radius r of paper 001, chosen there empirically for actions in [-1, 1]."""
+
+DEFAULT_MAJORITY_DIMENSION = 0
+"""Action dimension whose sign is voted on by ``majority_direction`` (paper 002 uses a[0])."""
+
+TIE_RTOL = 1e-9
+"""Scores within this relative distance of the best are ties (order invariance, see module doc)."""
+
+PARAMS: dict[str, frozenset[str]] = {
+    "sigma_weighted": frozenset(),
+    "mean": frozenset(),
+    "min_sigma": frozenset(),
+    "data_center": frozenset(),
+    "density": frozenset({"radius"}),
+    "weighted": frozenset({"weights"}),
+    "majority_direction": frozenset({"dimension"}),
+    "gating": frozenset(),
+}
+"""The ``params`` keys each strategy accepts; any other key is refused."""
+
+
+class AggregationError(ValueError):
+    """A client asked for something the aggregation cannot do (the HTTP layer answers 422).
+
+    Attributes:
+        field: Dotted name of the offending request field (``"strategy"``, ``"params.weights"``).
+    """
+
+    def __init__(self, message: str, *, field: str = "params") -> None:
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """The ensemble's decision.
+
+    Attributes:
+        action: ``[B, D]`` combined action.
+        weights: ``[B, N]`` weight each member got (non-negative, rows sum to 1). Every built-in
+            strategy sets it; the type allows ``None`` as design §5.3 states it.
+    """
+
+    action: FloatArray
+    weights: FloatArray | None
+
+
+@dataclass(frozen=True)
+class Diversity:
+    """How much the members disagree, per observation and action dimension.
+
+    Attributes:
+        action_std: ``[B, D]`` D^a, the population standard deviation of member actions (paper 000,
+            eq. 5).
+        sigma_cv: ``[B, D]`` D^σ, the coefficient of variation of member σ (paper 000, eq. 7);
+            ``None`` for deterministic members.
+    """
+
+    action_std: FloatArray
+    sigma_cv: FloatArray | None
+
+
+def aggregate(
+    strategy: str,
+    actions: ArrayLike,
+    sigma: ArrayLike | None,
+    params: Mapping[str, Any] | None = None,
+    gating_weights: ArrayLike | None = None,
+) -> Aggregate:
+    """Combine member actions with a named strategy.
+
+    Args:
+        strategy: One of :data:`STRATEGIES`.
+        actions: ``[B, N, D]`` member actions.
+        sigma: ``[B, N, D]`` member standard deviations (all > 0), or ``None``.
+        params: Strategy parameters (see each strategy); keys it does not accept are refused.
+        gating_weights: ``[B, N]`` gating-network output, needed by ``gating`` only.
+
+    Returns:
+        The combined ``[B, D]`` action and the ``[B, N]`` member weights.
+
+    Raises:
+        AggregationError: Unknown strategy, a strategy this input cannot support (no σ, no gating
+            weights), or bad ``params``.
+        ValueError: Arrays of inconsistent shapes (a caller bug, not a client mistake).
+    """
+    if strategy not in PARAMS:
+        raise AggregationError(
+            f"unknown strategy {strategy!r}; expected one of {', '.join(STRATEGIES)}",
+            field="strategy",
+        )
+    a = _as_member_array(actions, "actions")
+    s = None if sigma is None else _as_member_array(sigma, "sigma")
+    if s is not None and s.shape != a.shape:
+        raise ValueError(f"sigma has shape {s.shape}, actions {a.shape}; they must match")
+    params = {} if params is None else params
+    unknown = sorted(set(params) - PARAMS[strategy])
+    if unknown:
+        accepted = ", ".join(sorted(PARAMS[strategy])) or "none"
+        raise AggregationError(
+            f"strategy {strategy!r} does not take params {unknown}; accepted: {accepted}",
+            field=f"params.{unknown[0]}",
+        )
+    if strategy in NEEDS_SIGMA and s is None:
+        raise AggregationError(
+            f"strategy {strategy!r} weighs members by their σ, but this bundle's members are "
+            "deterministic and report no σ",
+            field="strategy",
+        )
+    weights = _WEIGHERS[strategy](a, s, params, gating_weights)
+    return Aggregate(action=np.einsum("bn,bnd->bd", weights, a), weights=weights)
+
+
+def diversity(actions: ArrayLike, sigma: ArrayLike | None) -> Diversity:
+    """Action diversity D^a and uncertainty diversity D^σ, per action dimension.
+
+    D^a(o) = sqrt(Σᵢ (aᵢ(o) − ā(o))² / N), the population standard deviation of the member actions
+    (paper 000, eq. 5; ā is the plain mean, eq. 6). D^σ(o) = sqrt(Σᵢ (σᵢ(o) − σ̄(o))² / N) / σ̄(o),
+    the coefficient of variation of member σ (paper 000, eq. 7). Both are computed independently for
+    every action dimension d.
+
+    Args:
+        actions: ``[B, N, D]`` member actions.
+        sigma: ``[B, N, D]`` member standard deviations, or ``None``.
+
+    Returns:
+        ``action_std`` ``[B, D]`` and ``sigma_cv`` ``[B, D]`` (``None`` without σ).
+    """
+    a = _as_member_array(actions, "actions")
+    action_std = a.std(axis=1)
+    if sigma is None:
+        return Diversity(action_std=action_std, sigma_cv=None)
+    s = _as_member_array(sigma, "sigma")
+    return Diversity(action_std=action_std, sigma_cv=s.std(axis=1) / s.mean(axis=1))
+
+
+def member_uncertainty(sigma: FloatArray) -> FloatArray:
+    """One uncertainty per member: σ̃ = exp(mean_d log σ_d), the geometric mean over action dims.
+
+    Args:
+        sigma: ``[B, N, D]`` member standard deviations, all > 0.
+
+    Returns:
+        ``[B, N]`` σ̃; equals σ when D = 1.
+    """
+    result: FloatArray = np.exp(np.log(sigma).mean(axis=-1))
+    return result
+
+
+# --- strategies: each returns the [B, N] weights it gives the members ---------------------------
+
+
+def _sigma_weighted(
+    a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
+) -> FloatArray:
+    """σ-weighted average: a = Σᵢ wᵢ aᵢ / Σᵢ wᵢ with wᵢ = 1/σ̃ᵢ(o).
+
+    Source: paper 000 (Diverse σ-weighted ensemble), eq. 4, with w_i = 1/σ_i. Multi-dimensional σ
+    enters through σ̃ (module doc).
+    """
+    assert s is not None  # guarded by NEEDS_SIGMA in aggregate()
+    inverse = 1.0 / member_uncertainty(s)
+    return _normalise_rows(inverse)
+
+
+def _mean(
+    a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
+) -> FloatArray:
+    """Simple average: a = (1/N) Σᵢ aᵢ.
+
+    Source: paper 000, eq. 6 ("Simple-averaging"); paper 001, "Mean Aggregation".
+    """
+    batch, members, _ = a.shape
+    return np.full((batch, members), 1.0 / members)
+
+
+def _min_sigma(
+    a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
+) -> FloatArray:
+    """Least-uncertain member: a = a_k with k = argminᵢ σ̃ᵢ(o); exact ties share the weight.
+
+    Source: paper 000, section 5 ("Min-σ"). Multi-dimensional σ enters through σ̃ (module doc).
+    """
+    assert s is not None  # guarded by NEEDS_SIGMA in aggregate()
+    uncertainty = member_uncertainty(s)
+    best = uncertainty.min(axis=1, keepdims=True)
+    return _normalise_rows(uncertainty <= best * (1.0 + TIE_RTOL))
+
+
+def _data_center(
+    a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
+) -> FloatArray:
+    """Data-center: drop the member farthest (Euclidean, over all D) from the mean of those left,
+    until two remain; a = their mean.
+
+    Source: paper 001, Algorithm 1 (after Duell & Udluft 2013). Members tied for farthest are
+    dropped together; if that would leave fewer than two, the loop stops and the members left are
+    averaged (the paper leaves ties open; this rule keeps the result independent of member order).
+    """
+    batch, members, _ = a.shape
+    active = np.ones((batch, members), dtype=bool)
+    for _ in range(members - 2):
+        count = active.sum(axis=1)
+        centre = np.einsum("bn,bnd->bd", active.astype(np.float64), a) / count[:, None]
+        distance = np.linalg.norm(a - centre[:, None, :], axis=-1)
+        distance = np.where(active, distance, -np.inf)
+        farthest_distance = distance.max(axis=1, keepdims=True)
+        farthest = active & (distance >= farthest_distance * (1.0 - TIE_RTOL))
+        can_drop = (count > 2) & (count - farthest.sum(axis=1) >= 2)
+        active &= ~(farthest & can_drop[:, None])
+    return _normalise_rows(active)
+
+
+def _density(
+    a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
+) -> FloatArray:
+    """Density-based: a = a_k with k = argmaxᵢ dᵢ, dᵢ = Σⱼ exp(−Σ_l (aᵢ,l − aⱼ,l)² / r²).
+
+    Source: paper 001, eq. 6 (after Duell & Udluft 2013), a continuous form of majority voting;
+    ``params.radius`` is r (default 0.025, as in the paper, for actions in [-1, 1]). Distances are
+    in action units. Members tied for the highest density share the weight, so with no neighbours
+    within reach of r every member ties and the result is the mean.
+    """
+    radius = _positive_number(params.get("radius", DEFAULT_DENSITY_RADIUS), "params.radius")
+    gaps = a[:, :, None, :] - a[:, None, :, :]
+    density = np.exp(-np.square(gaps).sum(axis=-1) / radius**2).sum(axis=-1)
+    best = density.max(axis=1, keepdims=True)
+    return _normalise_rows(density >= best * (1.0 - TIE_RTOL))
+
+
+def _weighted(
+    a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
+) -> FloatArray:
+    """Fixed weights: a = Σᵢ wᵢ aᵢ / Σᵢ wᵢ with ``params.weights`` = (w₁ … w_N), wᵢ ≥ 0, Σ wᵢ > 0.
+
+    Source: paper 002, section 4.1 ("Naive Average with Weight"); weights are normalised to sum 1.
+    """
+    batch, members, _ = a.shape
+    if "weights" not in params:
+        raise AggregationError(
+            f"strategy 'weighted' needs params.weights, a list of {members} non-negative numbers",
+            field="params.weights",
+        )
+    raw = params["weights"]
+    if not isinstance(raw, list | tuple) or not all(_is_number(w) for w in raw):
+        raise AggregationError(
+            f"params.weights must be a list of {members} numbers", field="params.weights"
+        )
+    weights = np.asarray(raw, dtype=np.float64)
+    if weights.shape != (members,):
+        raise AggregationError(
+            f"params.weights has {weights.size} entries; this bundle has {members} members",
+            field="params.weights",
+        )
+    if not np.all(np.isfinite(weights)) or np.any(weights < 0) or weights.sum() <= 0:
+        raise AggregationError(
+            "params.weights must be finite, non-negative and not all zero", field="params.weights"
+        )
+    return np.broadcast_to(weights / weights.sum(), (batch, members)).copy()
+
+
+def _majority_direction(
+    a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
+) -> FloatArray:
+    """Majority vote on direction: k* = majorityᵢ sign(aᵢ[k]); a = mean of the members voting k*.
+
+    Source: paper 002, section 4.2. ``params.dimension`` is k (default 0). Zero counts as its own
+    direction; when two directions tie for most votes, the members of both are averaged.
+    """
+    dimensions = a.shape[2]
+    dimension = params.get("dimension", DEFAULT_MAJORITY_DIMENSION)
+    if not _is_integer(dimension) or not 0 <= dimension < dimensions:
+        raise AggregationError(
+            f"params.dimension must be an integer in [0, {dimensions - 1}], got {dimension!r}",
+            field="params.dimension",
+        )
+    direction = np.sign(a[:, :, int(dimension)])
+    votes = np.stack([(direction == d).sum(axis=1) for d in (-1.0, 0.0, 1.0)], axis=1)
+    winners = votes == votes.max(axis=1, keepdims=True)
+    member_votes_winner = np.take_along_axis(winners, (direction + 1).astype(np.intp), axis=1)
+    return _normalise_rows(member_votes_winner)
+
+
+def _gating(
+    a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
+) -> FloatArray:
+    """Learned gating: a = Σᵢ gᵢ(o) aᵢ with g(o) the output of the bundle's gating network.
+
+    Source: paper 002, section 4.3 (a selection model outputs the member weights). Rows are
+    renormalised to sum 1 to absorb float32 rounding.
+    """
+    if g is None:
+        raise AggregationError(
+            "strategy 'gating' needs a learned gating model (gating.onnx); this bundle has none",
+            field="strategy",
+        )
+    weights = np.asarray(g, dtype=np.float64)
+    if weights.shape != a.shape[:2]:
+        raise ValueError(f"gating weights have shape {weights.shape}, expected {a.shape[:2]}")
+    if not np.all(np.isfinite(weights)) or np.any(weights < 0) or np.any(weights.sum(1) <= 0):
+        raise ValueError("gating weights must be finite, non-negative and not all zero")
+    return _normalise_rows(weights)
+
+
+_WEIGHERS = {
+    "sigma_weighted": _sigma_weighted,
+    "mean": _mean,
+    "min_sigma": _min_sigma,
+    "data_center": _data_center,
+    "density": _density,
+    "weighted": _weighted,
+    "majority_direction": _majority_direction,
+    "gating": _gating,
+}
+
+
+# --- helpers -----------------------------------------------------------------------------------
+
+
+def _as_member_array(values: ArrayLike, name: str) -> FloatArray:
+    """``values`` as float64 ``[B, N, D]`` with N ≥ 1 and D ≥ 1, or a ValueError naming it."""
+    array = np.asarray(values, dtype=np.float64)
+    if array.ndim != 3 or array.shape[1] == 0 or array.shape[2] == 0:
+        raise ValueError(f"{name} must have shape [batch, members, action_dim], got {array.shape}")
+    return array
+
+
+def _normalise_rows(weights: NDArray[Any]) -> FloatArray:
+    """Scale each row of non-negative ``[B, N]`` weights to sum 1."""
+    w = weights.astype(np.float64)
+    result: FloatArray = w / w.sum(axis=1, keepdims=True)
+    return result
+
+
+def _is_number(value: object) -> bool:
+    """True for real numbers, excluding bools (JSON ``true`` is not a weight)."""
+    return isinstance(value, Real) and not isinstance(value, bool)
+
+
+def _is_integer(value: object) -> bool:
+    """True for ints and integral floats (``0`` or ``0.0``), excluding bools."""
+    if isinstance(value, bool) or not _is_number(value):
+        return False
+    return float(value).is_integer()  # type: ignore[arg-type]
+
+
+def _positive_number(value: object, field: str) -> float:
+    """``value`` as a finite float > 0, or an AggregationError naming ``field``."""
+    if not _is_number(value) or not math.isfinite(float(value)) or float(value) <= 0:  # type: ignore[arg-type]
+        raise AggregationError(f"{field} must be a finite number > 0, got {value!r}", field=field)
+    return float(value)  # type: ignore[arg-type]

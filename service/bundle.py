@@ -1,0 +1,240 @@
+"""The model bundle on disk: its manifest schema and the file checks made before loading graphs.
+
+A bundle is a directory holding ``manifest.json``, ``ensemble.onnx`` and optionally ``gating.onnx``
+(docs/design.md §2). This module knows nothing about onnxruntime; :mod:`service.runtime` checks the
+graphs themselves.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from pathlib import Path
+from typing import Any, Self
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from service.aggregation import NEEDS_GATING, NEEDS_SIGMA, STRATEGIES
+
+FORMAT_VERSION = 1
+"""The only manifest ``format_version`` this service reads."""
+
+MANIFEST_FILE = "manifest.json"
+ENSEMBLE_FILE = "ensemble.onnx"
+GATING_FILE = "gating.onnx"
+BUNDLE_FILES = frozenset({ENSEMBLE_FILE, GATING_FILE})
+"""Files a manifest may list; anything else (a path, a stray name) is refused."""
+
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+"""Bundle names: a directory name that cannot climb out of the model repository (no ``/``, no
+leading ``.``)."""
+
+_SHA256_PATTERN = r"^[0-9a-f]{64}$"
+_HASH_CHUNK_BYTES = 1 << 20
+
+
+class BundleError(Exception):
+    """A bundle failed a check; the message is the reason, fit to show an operator or a client."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ObservationSpec(_Strict):
+    """Names and units of the raw observation vector, in graph input order."""
+
+    names: list[str] = Field(min_length=1)
+    units: list[str]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        if len(self.units) != len(self.names):
+            raise ValueError(f"{len(self.names)} names but {len(self.units)} units")
+        if len(set(self.names)) != len(self.names):
+            raise ValueError("observation names must be unique")
+        return self
+
+
+class ActionSpec(_Strict):
+    """Names and bounds of each action dimension."""
+
+    names: list[str] = Field(min_length=1)
+    low: list[float]
+    high: list[float]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        if not len(self.names) == len(self.low) == len(self.high):
+            raise ValueError("action names, low and high must have the same length")
+        if any(lo >= hi for lo, hi in zip(self.low, self.high, strict=True)):
+            raise ValueError("every action low must be below its high")
+        return self
+
+
+class MemberSpec(_Strict):
+    """Where one ensemble member came from."""
+
+    algorithm: str
+    seed: int
+    stochastic: bool
+
+
+class Manifest(_Strict):
+    """``manifest.json``, format version 1 (design §2)."""
+
+    format_version: int
+    name: str
+    version: str = Field(min_length=1, max_length=128)
+    observation: ObservationSpec
+    action: ActionSpec
+    members: list[MemberSpec] = Field(min_length=1)
+    default_strategy: str
+    files: dict[str, str]
+    training: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("format_version")
+    @classmethod
+    def _known_format(cls, value: int) -> int:
+        if value != FORMAT_VERSION:
+            raise ValueError(
+                f"unsupported format_version {value}; this service reads {FORMAT_VERSION}"
+            )
+        return value
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, value: str) -> str:
+        if not NAME_PATTERN.match(value):
+            raise ValueError(f"bundle name {value!r} must match {NAME_PATTERN.pattern}")
+        return value
+
+    @field_validator("files")
+    @classmethod
+    def _known_files(cls, value: dict[str, str]) -> dict[str, str]:
+        if ENSEMBLE_FILE not in value:
+            raise ValueError(f"files must list {ENSEMBLE_FILE}")
+        for file_name, digest in value.items():
+            if file_name not in BUNDLE_FILES:
+                raise ValueError(f"unexpected file {file_name!r}; allowed: {sorted(BUNDLE_FILES)}")
+            if not re.match(_SHA256_PATTERN, digest):
+                raise ValueError(f"hash of {file_name} must be 64 lowercase hex digits (sha256)")
+        return value
+
+    @model_validator(mode="after")
+    def _coherent(self) -> Self:
+        if len({m.stochastic for m in self.members}) != 1:
+            raise ValueError("members must be all stochastic or all deterministic (one graph)")
+        if self.default_strategy not in self.strategies:
+            raise ValueError(
+                f"default_strategy {self.default_strategy!r} is not supported by this bundle; "
+                f"supported: {list(self.strategies)}"
+            )
+        return self
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of the observation vector."""
+        return len(self.observation.names)
+
+    @property
+    def action_dim(self) -> int:
+        """Number of action dimensions."""
+        return len(self.action.names)
+
+    @property
+    def n_members(self) -> int:
+        """Number of ensemble members."""
+        return len(self.members)
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether the members report σ (the graph has a ``sigma`` output)."""
+        return self.members[0].stochastic
+
+    @property
+    def has_gating(self) -> bool:
+        """Whether the bundle carries ``gating.onnx``."""
+        return GATING_FILE in self.files
+
+    @property
+    def strategies(self) -> tuple[str, ...]:
+        """Strategy names this bundle supports, in the order of :data:`STRATEGIES`."""
+        return tuple(
+            s
+            for s in STRATEGIES
+            if (self.stochastic or s not in NEEDS_SIGMA)
+            and (self.has_gating or s not in NEEDS_GATING)
+        )
+
+
+def unsupported_reason(manifest: Manifest, strategy: str) -> str | None:
+    """Why ``strategy`` cannot run on this bundle, or ``None`` when it can."""
+    if strategy in NEEDS_SIGMA and not manifest.stochastic:
+        return (
+            f"strategy {strategy!r} weighs members by their σ, but the members of bundle "
+            f"{manifest.name!r} are deterministic and report no σ"
+        )
+    if strategy in NEEDS_GATING and not manifest.has_gating:
+        return f"strategy {strategy!r} needs gating.onnx, which bundle {manifest.name!r} lacks"
+    return None
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file, read in chunks."""
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        while chunk := handle.read(_HASH_CHUNK_BYTES):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def read_manifest(bundle_dir: Path) -> Manifest:
+    """Parse and validate ``bundle_dir/manifest.json``.
+
+    Raises:
+        BundleError: Missing or unreadable manifest, invalid JSON, or a schema violation.
+    """
+    path = bundle_dir / MANIFEST_FILE
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise BundleError(f"{path} is missing") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{path} is not readable JSON: {exc}") from exc
+    try:
+        return Manifest.model_validate(raw)
+    except ValidationError as exc:
+        raise BundleError(f"{path} is invalid: {_describe(exc)}") from exc
+
+
+def verify_files(bundle_dir: Path, manifest: Manifest) -> None:
+    """Check that every listed file exists and matches its sha256, and nothing unlisted hides.
+
+    Raises:
+        BundleError: A file is missing, its hash differs, or ``gating.onnx`` is present unlisted.
+    """
+    for file_name, expected in manifest.files.items():
+        path = bundle_dir / file_name
+        if not path.is_file():
+            raise BundleError(
+                f"{file_name} is listed in the manifest but missing from {bundle_dir}"
+            )
+        actual = sha256_file(path)
+        if actual != expected:
+            raise BundleError(
+                f"{file_name} has sha256 {actual}, the manifest says {expected}; "
+                "the bundle is corrupt or half-written"
+            )
+    if (bundle_dir / GATING_FILE).exists() and not manifest.has_gating:
+        raise BundleError(f"{GATING_FILE} is present but not listed in the manifest's files")
+
+
+def _describe(exc: ValidationError) -> str:
+    """One line per pydantic error: ``field.path: message``."""
+    parts = []
+    for error in exc.errors():
+        location = ".".join(str(p) for p in error["loc"]) or "manifest"
+        parts.append(f"{location}: {error['msg']}")
+    return "; ".join(parts)
