@@ -17,6 +17,7 @@ services:
       - CHORUS_API_KEYS
       - CHORUS_ADMIN_KEYS
       - CHORUS_DEFAULT_STRATEGY
+      - CHORUS_LOG_LEVEL
     ports:
       - "127.0.0.1:8000:8000"
     # The same hardening as deploy/k8s/deployment.yaml: read-only root, scratch space in /tmp only.

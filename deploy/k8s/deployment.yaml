@@ -65,9 +65,9 @@ spec:
                 secretKeyRef:
                   name: chorus-keys
                   key: admin-keys
-            # ONNX Runtime sizes its thread pool from the node's cores, not the pod's CPU limit;
-            # pin it to the limit so replicas on one node do not fight over cores.
-            - name: OMP_NUM_THREADS
+            # One onnxruntime intra-op thread per CPU of the limit below: the runtime would
+            # otherwise size its pool from the node's cores and replicas would fight over them.
+            - name: CHORUS_INFERENCE_THREADS
               value: "1"
           resources:
             requests:

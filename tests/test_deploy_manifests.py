@@ -1,0 +1,440 @@
+"""deploy/: Kubernetes manifests, Prometheus config and rules, Grafana provisioning, compose stack.
+
+Everything is checked offline: Kubernetes objects against the schemas `kubernetes-validate` ships
+(strict: unknown fields are errors), the ServiceMonitor custom resource against the Prometheus
+Operator's own CRD schema as generated into `cloudcoil-models-prometheus-operator`, Prometheus files
+with `promtool`, and every metric name a dashboard panel or a rule queries against what a real
+running server (and the `chorus drive` exporter) actually exports on /metrics.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import kubernetes_validate
+import pytest
+import yaml
+from prometheus_client.parser import text_string_to_metric_families
+
+from tests.service_fixtures import free_port
+from tests.test_dockerfile import final_stage, flag_value
+
+pytest_plugins = ["tests.service_fixtures"]
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = REPO_ROOT / "deploy"
+K8S = DEPLOY / "k8s"
+PROMETHEUS = DEPLOY / "prometheus"
+GRAFANA = DEPLOY / "grafana"
+DASHBOARD = GRAFANA / "dashboards" / "chorus.json"
+
+KUBERNETES_VERSION = "1.31.0"
+"""A release kubernetes-validate ships schemas for, and one every maintained cluster serves."""
+
+PROMETHEUS_SYNTHETIC_METRICS = frozenset({"up"})
+"""Series Prometheus writes itself for each scrape target, not exported by any /metrics."""
+
+_PROMQL_KEYWORDS = frozenset(
+    {"by", "without", "on", "ignoring", "group_left", "group_right", "bool"}
+    | {"and", "or", "unless", "offset", "inf", "nan"}
+)
+# Not preceded by a digit or `$`: keeps the `m` of `5m` and Grafana variables out.
+_PROMQL_NAME = re.compile(r"(?<![A-Za-z0-9_:.$])[A-Za-z_:][A-Za-z0-9_:]*")
+_PROMQL_SELECTOR = re.compile(r"([A-Za-z_:][A-Za-z0-9_:]*)\s*\{([^}]*)\}")
+_PROMQL_GROUPING = re.compile(r"\b(?:by|without|on|ignoring|group_left|group_right)\s*\([^)]*\)")
+
+
+def _yaml(path: Path) -> Any:
+    return yaml.safe_load(path.read_text())
+
+
+# --- PromQL helpers -----------------------------------------------------------------------------
+
+
+def promql_metric_names(expr: str) -> set[str]:
+    """Metric (and recording-rule) names an expression selects, ignoring functions and keywords.
+
+    Label matchers, range/offset durations, grouping clauses and strings are removed first, so
+    what is left are selectors, function calls, operators and numbers.
+    """
+    text = re.sub(r'"(?:[^"\\]|\\.)*"', '""', expr)
+    text = re.sub(r"\{[^}]*\}", " ", text)
+    text = re.sub(r"\[[^\]]*\]", " ", text)
+    text = _PROMQL_GROUPING.sub(" ", text)
+    names = set()
+    for match in _PROMQL_NAME.finditer(text):
+        is_call = text[match.end() :].lstrip().startswith("(")
+        if not is_call and match.group(0).lower() not in _PROMQL_KEYWORDS:
+            names.add(match.group(0))
+    return names
+
+
+def promql_label_matchers(expr: str) -> set[tuple[str, str]]:
+    """(metric, label) pairs of every label matcher written next to a metric name."""
+    pairs = set()
+    for metric, matchers in _PROMQL_SELECTOR.findall(expr):
+        for matcher in filter(None, (m.strip() for m in matchers.split(","))):
+            pairs.add((metric, re.split(r"[=!~]", matcher, maxsplit=1)[0].strip()))
+    return pairs
+
+
+def test_promql_helpers_find_selectors_not_functions_labels_or_durations() -> None:
+    expr = (
+        'histogram_quantile(0.99, sum by (le, endpoint) (rate(foo_bucket{model=~"$m"}'
+        "[$__rate_interval]))) / ignoring(x) bar:ratio_5m > 0.1 and on() up offset 5m"
+    )
+    assert promql_metric_names(expr) == {"foo_bucket", "bar:ratio_5m", "up"}
+    assert promql_label_matchers(expr) == {("foo_bucket", "model")}
+
+
+def dashboard_expressions() -> list[str]:
+    dashboard = json.loads(DASHBOARD.read_text())
+    exprs = [t["expr"] for p in dashboard["panels"] for t in p.get("targets", [])]
+    for variable in dashboard["templating"]["list"]:
+        # `label_values(metric, label)` is Grafana's, not PromQL: keep just the selector.
+        query = variable["query"]["query"]
+        exprs.append(re.sub(r"label_values\((\w+)\s*,.*\)", r"\1", query))
+    return exprs
+
+
+def rule_groups() -> list[dict[str, Any]]:
+    groups: list[dict[str, Any]] = _yaml(PROMETHEUS / "alerts.yml")["groups"]
+    return groups
+
+
+def rule_expressions() -> list[str]:
+    return [rule["expr"] for group in rule_groups() for rule in group["rules"]]
+
+
+def recorded_names() -> set[str]:
+    return {
+        rule["record"] for group in rule_groups() for rule in group["rules"] if "record" in rule
+    }
+
+
+# --- Kubernetes ---------------------------------------------------------------------------------
+
+_NOT_OBJECTS = {"kustomization.yaml", "deployment-patch.yaml"}
+K8S_FILES = sorted(p for p in K8S.rglob("*.yaml") if p.name not in _NOT_OBJECTS)
+
+
+def _validate_servicemonitor(document: dict[str, Any]) -> None:
+    """Validate against the Prometheus Operator CRD schema, strictly (unknown fields fail too).
+
+    The pydantic models are generated from the CRD's openAPIV3Schema, so patterns, enums, types
+    and required fields are the operator's own. Pydantic drops fields it does not know, so a
+    lossless round trip is what proves there were none.
+    """
+    prometheus_operator = pytest.importorskip(
+        "cloudcoil.models.prometheus_operator.v1",
+        reason="ServiceMonitor schema ships in cloudcoil-models-prometheus-operator (dev extra)",
+    )
+    model = prometheus_operator.ServiceMonitor.model_validate(document)
+    assert model.model_dump(by_alias=True, exclude_unset=True) == document, "unknown fields"
+
+
+@pytest.mark.parametrize("path", K8S_FILES, ids=lambda p: str(p.relative_to(K8S)))
+def test_manifest_validates_against_its_schema(path: Path) -> None:
+    for document in yaml.safe_load_all(path.read_text()):
+        if document["apiVersion"].startswith("monitoring.coreos.com/"):
+            _validate_servicemonitor(document)
+        else:
+            kubernetes_validate.validate(document, KUBERNETES_VERSION, strict=True)
+
+
+def test_servicemonitor_check_rejects_a_bad_interval() -> None:
+    monitor = _yaml(K8S / "servicemonitor.yaml")
+    monitor["spec"]["endpoints"][0]["interval"] = "every now and then"
+    with pytest.raises(ValueError, match="interval"):
+        _validate_servicemonitor(monitor)
+
+
+def test_kustomizations_list_exactly_the_files_beside_them() -> None:
+    for kustomization in K8S.rglob("kustomization.yaml"):
+        spec = _yaml(kustomization)
+        listed = set(spec.get("resources", [])) | {p["path"] for p in spec.get("patches", [])}
+        present = {p.name for p in kustomization.parent.glob("*.yaml")} - {"kustomization.yaml"}
+        assert listed == present, f"{kustomization.relative_to(REPO_ROOT)}: {listed ^ present}"
+
+
+def _objects() -> dict[str, dict[str, Any]]:
+    return {
+        doc["kind"]: doc for p in K8S.glob("*.yaml") for doc in yaml.safe_load_all(p.read_text())
+    }
+
+
+def _container(deployment: dict[str, Any]) -> dict[str, Any]:
+    containers = deployment["spec"]["template"]["spec"]["containers"]
+    assert len(containers) == 1, "one process per pod: a single container"
+    container: dict[str, Any] = containers[0]
+    return container
+
+
+def test_selectors_and_references_line_up() -> None:
+    objs = _objects()
+    deployment, service = objs["Deployment"], objs["Service"]
+    pod_labels = deployment["spec"]["template"]["metadata"]["labels"]
+    selector = deployment["spec"]["selector"]["matchLabels"]
+    assert selector.items() <= pod_labels.items()
+    assert service["spec"]["selector"].items() <= pod_labels.items()
+    assert objs["PodDisruptionBudget"]["spec"]["selector"]["matchLabels"] == selector
+    target = objs["HorizontalPodAutoscaler"]["spec"]["scaleTargetRef"]
+    assert (target["kind"], target["name"]) == ("Deployment", deployment["metadata"]["name"])
+    monitor = objs["ServiceMonitor"]["spec"]
+    assert monitor["selector"]["matchLabels"].items() <= service["metadata"]["labels"].items()
+    service_ports = {p["name"] for p in service["spec"]["ports"]}
+    assert {e["port"] for e in monitor["endpoints"]} <= service_ports
+    container_ports = {p["name"]: p["containerPort"] for p in _container(deployment)["ports"]}
+    assert {p["targetPort"] for p in service["spec"]["ports"]} <= container_ports.keys()
+
+
+def test_deployment_probes_ports_and_user_match_the_image() -> None:
+    container = _container(_objects()["Deployment"])
+    image_cmd = final_stage().one("CMD").exec_form()
+    assert container["ports"][0]["containerPort"] == int(flag_value(image_cmd, "--port"))
+    assert container["readinessProbe"]["httpGet"]["path"] == "/readyz"
+    assert container["livenessProbe"]["httpGet"]["path"] == "/healthz"
+    named_ports = {p["name"] for p in container["ports"]}
+    for probe in ("startupProbe", "livenessProbe", "readinessProbe"):
+        assert container[probe]["httpGet"]["port"] in named_ports
+    image_uid = next(a.value for a in final_stage().all("ARG") if a.value.startswith("CHORUS_UID="))
+    pod_security = _objects()["Deployment"]["spec"]["template"]["spec"]["securityContext"]
+    assert pod_security["runAsUser"] == int(image_uid.split("=")[1])
+
+
+def test_deployment_is_hardened_and_bounded() -> None:
+    container = _container(_objects()["Deployment"])
+    pod_security = _objects()["Deployment"]["spec"]["template"]["spec"]["securityContext"]
+    assert pod_security["runAsNonRoot"] is True and pod_security["runAsUser"] > 0
+    security = container["securityContext"]
+    assert security["readOnlyRootFilesystem"] is True
+    assert security["allowPrivilegeEscalation"] is False
+    assert security["capabilities"]["drop"] == ["ALL"]
+    for kind in ("requests", "limits"):
+        assert {"cpu", "memory"} <= container["resources"][kind].keys()
+
+
+def test_keys_come_from_a_secret() -> None:
+    env = {e["name"]: e for e in _container(_objects()["Deployment"])["env"]}
+    for name in ("CHORUS_API_KEYS", "CHORUS_ADMIN_KEYS"):
+        assert "secretKeyRef" in env[name]["valueFrom"], f"{name} must not be a literal"
+
+
+def strategic_merge(base: Any, patch: Any) -> Any:
+    """The part of kustomize's strategic-merge patch that deployment-patch.yaml relies on.
+
+    Maps merge key by key; lists of objects that all carry `name` (containers, env, volumes,
+    volumeMounts) merge element-wise by name; anything else is replaced.
+    """
+    if isinstance(base, dict) and isinstance(patch, dict):
+        return {
+            **base,
+            **{k: strategic_merge(base[k], v) if k in base else v for k, v in patch.items()},
+        }
+    named = isinstance(base, list) and isinstance(patch, list)
+    if named and all(isinstance(x, dict) and "name" in x for x in [*base, *patch]):
+        merged = {x["name"]: x for x in base}
+        for item in patch:
+            old = merged.get(item["name"])
+            merged[item["name"]] = item if old is None else strategic_merge(old, item)
+        return list(merged.values())
+    return patch
+
+
+def test_models_volume_component_yields_a_valid_deployment_reading_the_volume() -> None:
+    component = K8S / "components" / "models-volume"
+    patched = strategic_merge(_objects()["Deployment"], _yaml(component / "deployment-patch.yaml"))
+    kubernetes_validate.validate(patched, KUBERNETES_VERSION, strict=True)
+    container = _container(patched)
+    env = {e["name"]: e.get("value") for e in container["env"]}
+    mounts = {m["name"]: m for m in container["volumeMounts"]}
+    assert env["CHORUS_MODEL_DIR"] == mounts["models"]["mountPath"]
+    assert mounts["models"]["readOnly"] is True
+    assert "CHORUS_API_KEYS" in env and "tmp" in mounts, "the patch must add, not replace"
+    volumes = {v["name"]: v for v in patched["spec"]["template"]["spec"]["volumes"]}
+    claim = volumes["models"]["persistentVolumeClaim"]["claimName"]
+    assert claim == _yaml(component / "pvc.yaml")["metadata"]["name"]
+
+
+def test_every_chorus_variable_deployed_is_a_setting() -> None:
+    from service.settings import Settings
+
+    prefix = Settings.model_config.get("env_prefix", "")
+    known = {f"{prefix}{name}".upper() for name in Settings.model_fields}
+    patch = _yaml(K8S / "components" / "models-volume" / "deployment-patch.yaml")
+    deployed = [e["name"] for e in _container(_objects()["Deployment"])["env"]]
+    deployed += [e["name"] for e in _container(patch)["env"]]
+    compose = _yaml(DEPLOY / "compose.yaml")["services"]["chorus"]["environment"]
+    deployed += [entry.split("=")[0] for entry in compose]
+    unknown = {n for n in deployed if n.startswith("CHORUS_")} - known
+    assert not unknown, f"not Settings fields: {sorted(unknown)}"
+
+
+# --- Prometheus ---------------------------------------------------------------------------------
+
+promtool = pytest.mark.skipif(
+    shutil.which("promtool") is None,
+    reason="promtool not installed (Debian package `prometheus`; run .ci/install-system-deps.sh)",
+)
+
+
+def _promtool(*args: str) -> None:
+    result = subprocess.run(
+        ["promtool", *args], cwd=PROMETHEUS, capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+@promtool
+def test_promtool_checks_config() -> None:
+    _promtool("check", "config", "prometheus.yml")
+
+
+@promtool
+def test_promtool_checks_rules() -> None:
+    _promtool("check", "rules", "alerts.yml")
+
+
+@promtool
+def test_alert_rules_fire_on_their_unit_test_series() -> None:
+    _promtool("test", "rules", "alerts_test.yml")
+
+
+def test_alerts_cover_error_rate_latency_and_diversity_drift() -> None:
+    alerts = {r["alert"]: r for g in rule_groups() for r in g["rules"] if "alert" in r}
+    required = {"ChorusHighErrorRate", "ChorusHighP99Latency", "ChorusActionDiversityDrift"}
+    assert required <= alerts.keys()
+    for alert in alerts.values():
+        assert alert["labels"]["severity"] in {"warning", "critical"}
+        assert alert["annotations"]["summary"]
+
+
+def test_compose_scrape_target_is_the_chorus_service_and_port() -> None:
+    jobs = {j["job_name"]: j for j in _yaml(PROMETHEUS / "prometheus.yml")["scrape_configs"]}
+    (target,) = jobs["chorus"]["static_configs"][0]["targets"]
+    host, port = target.split(":")
+    assert host in _yaml(DEPLOY / "compose.yaml")["services"]
+    assert port == flag_value(final_stage().one("CMD").exec_form(), "--port")
+
+
+# --- Grafana and compose ------------------------------------------------------------------------
+
+
+def test_dashboard_panels_use_the_provisioned_datasource() -> None:
+    dashboard = json.loads(DASHBOARD.read_text())
+    datasources = _yaml(GRAFANA / "provisioning" / "datasources" / "prometheus.yml")["datasources"]
+    uids = {d["uid"] for d in datasources}
+    ids = [p["id"] for p in dashboard["panels"]]
+    assert len(ids) == len(set(ids)), "panel ids must be unique"
+    for panel in dashboard["panels"]:
+        for target in panel.get("targets", []):
+            assert target["datasource"]["uid"] in uids, panel["title"]
+
+
+def test_dashboard_shows_traffic_latency_diversity_fallbacks_and_reloads() -> None:
+    queried = set().union(*(promql_metric_names(e) for e in dashboard_expressions()))
+    for metric in (
+        "chorus_requests_total",
+        "chorus_request_duration_seconds_bucket",
+        "chorus_action_std_sum",
+        "chorus_sigma_cv_sum",
+        "chorus_controller_fallbacks_total",
+        "chorus_reloads_total",
+    ):
+        assert metric in queried, f"no panel queries {metric}"
+
+
+def test_compose_mounts_what_grafana_and_prometheus_are_provisioned_with() -> None:
+    services = _yaml(DEPLOY / "compose.yaml")["services"]
+    provider = _yaml(GRAFANA / "provisioning" / "dashboards" / "chorus.yml")["providers"][0]
+    mounts = dict(v.split(":")[:2] for v in services["grafana"]["volumes"])
+    assert mounts["./grafana/dashboards"] == provider["options"]["path"]
+    assert mounts["./grafana/provisioning"] == "/etc/grafana/provisioning"
+    prometheus_mounts = dict(v.split(":")[:2] for v in services["prometheus"]["volumes"])
+    config = next(a for a in services["prometheus"]["command"] if a.startswith("--config.file="))
+    assert config.split("=")[1] == f"{prometheus_mounts['./prometheus']}/prometheus.yml"
+    for source in [*mounts, *prometheus_mounts]:
+        assert not source.startswith(".") or (DEPLOY / source).is_dir(), source
+    assert (DEPLOY / services["chorus"]["build"]["context"] / "Dockerfile").is_file()
+
+
+# --- metric names against a real server ---------------------------------------------------------
+
+
+def _exported(metrics_text: str) -> dict[str, set[str]]:
+    """Sample name → label names, for every sample of an exposition (histogram suffixes too)."""
+    samples: dict[str, set[str]] = {}
+    for family in text_string_to_metric_families(metrics_text):
+        for sample in family.samples:
+            samples.setdefault(sample.name, set()).update(sample.labels)
+    return samples
+
+
+@pytest.fixture(scope="module")
+def exported_metrics(server_url: str) -> dict[str, set[str]]:
+    """What a real server exports after real traffic, plus the `chorus drive` exporter's metrics."""
+    from clients import metrics as client_metrics
+
+    with httpx.Client(base_url=server_url, timeout=10) as http:
+        for _ in range(3):
+            assert http.post("/v1/models/default/act", json={"observation": [0.1] * 28}).is_success
+        batch = {"observations": [[0.0] * 28, [0.5] * 28]}
+        assert http.post("/v1/models/default/act/batch", json=batch).is_success
+        assert http.post("/v1/models/default/act", json={"observation": [1.0]}).status_code == 422
+        server_text = http.get("/metrics").text
+    # The drive exporter is the clients' real code; declaring its label sets makes every series
+    # appear (at zero) exactly as `chorus drive --metrics-port` shows them before the first hour.
+    client_metrics.declare_labels(sources=["server", "fallback"], reasons=["timeout"])
+    port = free_port()
+    client_metrics.serve_metrics(port)
+    client_text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
+    return _exported(server_text + "\n" + client_text)
+
+
+def _queried_names() -> Iterator[tuple[str, str]]:
+    for expr in dashboard_expressions() + rule_expressions():
+        for name in promql_metric_names(expr):
+            yield name, expr
+
+
+def test_every_queried_metric_is_exported(exported_metrics: dict[str, set[str]]) -> None:
+    recorded = recorded_names()
+    missing = {
+        name
+        for name, _ in _queried_names()
+        if name not in exported_metrics
+        and name not in recorded
+        and name not in PROMETHEUS_SYNTHETIC_METRICS
+    }
+    assert not missing, f"queried but not exported: {sorted(missing)}"
+
+
+def promql_grouping_labels(expr: str) -> set[str]:
+    """Label names of every `by (…)` / `without (…)` / `on (…)` … clause."""
+    labels = set()
+    for clause in _PROMQL_GROUPING.findall(expr):
+        inside = clause[clause.index("(") + 1 : -1]
+        labels.update(filter(None, (label.strip() for label in inside.split(","))))
+    return labels
+
+
+def test_every_label_matched_or_grouped_on_is_exported(
+    exported_metrics: dict[str, set[str]],
+) -> None:
+    for expr in dashboard_expressions() + rule_expressions():
+        for metric, label in promql_label_matchers(expr):
+            if metric in exported_metrics:
+                assert label in exported_metrics[metric], f"{metric} has no label {label!r}"
+        names = promql_metric_names(expr)
+        if names & recorded_names():
+            continue  # a recorded series carries only the labels its rule kept
+        available = set().union(*(exported_metrics.get(n, set()) for n in names))
+        missing = promql_grouping_labels(expr) - available
+        assert not missing, f"{expr!r} groups by labels no selected metric has: {missing}"
