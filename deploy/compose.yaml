@@ -64,11 +64,14 @@ services:
     restart: unless-stopped
 
   # Optional (`docker compose --profile drive up`): drive the simulated batteries of the test
-  # fold against the server and export the controller's fallback counters on :9100 for the
-  # `chorus-drive` scrape job and the dashboard's fallback panels.
+  # fold against the server, over and over (restart), exporting the controller's fallback and
+  # decision counters for the dashboard. `chorus drive --metrics-port` listens on loopback only,
+  # so the container joins Prometheus's network namespace, where the `chorus-drive` scrape job
+  # reads localhost:9100; `chorus` still resolves through the shared namespace's DNS.
   drive:
     profiles: ["drive"]
     image: chorus:0.1.0
+    network_mode: "service:prometheus"
     command:
       - chorus
       - drive
@@ -80,6 +83,7 @@ services:
       - test
       - --metrics-port
       - "9100"
+      - --no-progress
     environment:
       - CHORUS_API_KEY
     read_only: true
@@ -88,6 +92,9 @@ services:
     depends_on:
       chorus:
         condition: service_healthy
+      prometheus:
+        condition: service_started
+    restart: unless-stopped
 
 volumes:
   prometheus-data:

@@ -324,6 +324,15 @@ def test_compose_scrape_target_is_the_chorus_service_and_port() -> None:
     assert port == flag_value(final_stage().one("CMD").exec_form(), "--port")
 
 
+def test_optional_drive_job_scrapes_the_drive_services_metrics_port() -> None:
+    jobs = {j["job_name"]: j for j in _yaml(PROMETHEUS / "prometheus.yml")["scrape_configs"]}
+    (target,) = jobs["chorus-drive"]["static_configs"][0]["targets"]
+    drive = _yaml(DEPLOY / "compose.yaml")["services"]["drive"]
+    # drive listens on loopback only, so it must share Prometheus's network namespace.
+    assert drive["network_mode"] == "service:prometheus"
+    assert target == f"localhost:{flag_value(drive['command'], '--metrics-port')}"
+
+
 # --- Grafana and compose ------------------------------------------------------------------------
 
 

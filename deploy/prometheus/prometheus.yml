@@ -17,10 +17,11 @@ scrape_configs:
     static_configs:
       - targets: ["chorus:8000"]
 
-  # Optional: a `chorus drive` run started with --metrics-port 9100 (compose profile `drive`)
-  # exports the controller-side fallback and decision counters. Until one runs, this job's target
-  # is simply down (up == 0); no alert depends on it.
+  # Optional: a `chorus drive --metrics-port 9100` run (compose profile `drive`, which shares
+  # this container's network namespace because drive listens on loopback) exports the
+  # controller-side fallback and decision counters. Without one, this job's target is simply
+  # down (up == 0); no alert depends on it.
   - job_name: chorus-drive
     scrape_interval: 5s
     static_configs:
-      - targets: ["drive:9100"]
+      - targets: ["localhost:9100"]
