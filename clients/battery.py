@@ -1,0 +1,274 @@
+r"""Battery physics of CityLearn 2.1.2 for the 2022 schema, as pure vectorised numpy.
+
+Everything here works on arrays over E environments at once; `clients.vec_env.VecBatteryEnv` and
+`clients.env.BatteryEnv` both step through `step_battery`, so they compute the same numbers.
+
+Reproduced from `citylearn.building.Building.update_electrical_storage` and
+`citylearn.energy_model.Battery.charge` / `StorageDevice.charge` (CityLearn 2.1.2). Per hour,
+with nominal capacity C, degraded capacity C_deg, nominal power P, stored SoC s (a fraction of C),
+the previous hour's technical efficiency η_prev and the action a (fraction of C to charge; < 0
+discharges):
+
+    E₀      = max(0, s·C·(1 − loss))                          energy at the start of the hour [kWh]
+    request = a·C                                             (no power outages: flexibility is ∞)
+    P_max   = P·f_cap(E₀ / C)                                 capacity-power curve
+    e       = min(P_max, P, C_deg − E₀, request)              if request ≥ 0
+            = max(−P_max, −max(s − (1 − dod), 0)·C·√η_prev, request)   otherwise
+    η       = f_eff(|e| / P)                                  power-efficiency curve
+    E₁      = min(E₀ + e·√η, C)  if e ≥ 0,   max(0, E₀ + e/√η)  if e < 0
+    s'      = E₁ / C                                          stored as float32, as CityLearn does
+    b       = (E₁ − E₀)/√η  if E₁ ≥ E₀,   (E₁ − E₀)·√η  otherwise     energy balance [kWh], float32
+    C_deg'  = max(C_deg − κ·C·|b| / (2·C_deg), 0)             capacity degradation
+    net     = d − g + b                                       net electricity consumption [kWh]
+
+f_cap and f_eff are piecewise linear over their knots, with CityLearn's segment choice
+``idx = max(0, argmax(x <= xs) − 1)`` (a value beyond the last knot extrapolates the first
+segment). A zero action on a battery whose energy exceeds the freshly degraded capacity gives a
+small discharge (C_deg − E₀ < 0), exactly as in CityLearn. PV generation is
+g = nominal_power·(W/kW)/1000 (`clients.citylearn_data`). The 2022 schema sets C = 6.4 kWh,
+P = 5 kW, η₀ = 0.9, κ = 1e-5, loss = 0, and leaves dod = 1 and the initial SoC = 1 − dod = 0 at
+CityLearn's defaults.
+
+`rollout(building, split, actions)` replays an open-loop action sequence (docs/design.md §4).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from clients.citylearn_data import BatterySpec
+
+FloatArray = NDArray[np.float64]
+
+ZERO_DIVISION_PLACEHOLDER = 1e-6
+"""CityLearn's guard against division by a zero capacity or power (`citylearn.data`)."""
+
+
+@dataclass(frozen=True)
+class PiecewiseLinear:
+    """A curve through knots ``(xs[i], ys[i])``, evaluated with CityLearn's segment choice.
+
+    Within ``x <= xs[-1]`` CityLearn's rule is ordinary linear interpolation (extrapolating the
+    first segment below ``xs[0]``), computed here as a sum of hinges, ~3x faster than a search for
+    few knots. Values beyond the last knot take CityLearn's first-segment extrapolation.
+    """
+
+    xs: FloatArray
+    ys: FloatArray
+
+    @classmethod
+    def from_knots(cls, knots: Sequence[tuple[float, float]]) -> PiecewiseLinear:
+        """Build from ``[(x0, y0), (x1, y1), ...]``: at least two knots, strictly increasing x."""
+        array = np.asarray(knots, dtype=np.float64)
+        if array.ndim != 2 or array.shape[1] != 2 or array.shape[0] < 2:
+            raise ValueError(f"a curve needs at least two (x, y) knots, got {knots!r}")
+        if np.any(np.diff(array[:, 0]) <= 0.0):
+            raise ValueError(f"curve knots must have strictly increasing x, got {knots!r}")
+        return cls(xs=array[:, 0].copy(), ys=array[:, 1].copy())
+
+    @property
+    def slopes(self) -> FloatArray:
+        """Slope of each segment."""
+        result: FloatArray = np.diff(self.ys) / np.diff(self.xs)
+        return result
+
+    def __call__(self, x: FloatArray) -> FloatArray:
+        """Evaluate at `x` (any shape)."""
+        slopes = self.slopes
+        if np.any(x > self.xs[-1]):
+            return self._first_segment_beyond(x, slopes)
+        y: FloatArray = self.ys[0] + slopes[0] * (x - self.xs[0])
+        for knot, bend in zip(self.xs[1:-1], np.diff(slopes), strict=True):
+            y += bend * np.maximum(x - knot, 0.0)
+        return y
+
+    def _first_segment_beyond(self, x: FloatArray, slopes: FloatArray) -> FloatArray:
+        # CityLearn: idx = max(0, argmax(x <= xs) - 1); argmax is 0 when no knot is >= x.
+        first_at_or_above = np.searchsorted(self.xs, x, side="left")
+        idx = np.where(first_at_or_above >= self.xs.size, 0, np.maximum(first_at_or_above - 1, 0))
+        result: FloatArray = self.ys[idx] + (x - self.xs[idx]) * slopes[idx]
+        return result
+
+
+@dataclass(frozen=True)
+class BatteryParams:
+    """Battery constants for E environments (per-env arrays; the two curves are shared)."""
+
+    capacity_kwh: FloatArray
+    nominal_power_kw: FloatArray
+    loss_coefficient: FloatArray
+    capacity_loss_coefficient: FloatArray
+    depth_of_discharge: FloatArray
+    initial_soc: FloatArray
+    initial_efficiency: FloatArray
+    power_efficiency: PiecewiseLinear
+    """Efficiency as a function of |energy| / nominal power."""
+    capacity_power: PiecewiseLinear
+    """Maximum power / nominal power as a function of SoC."""
+
+    @classmethod
+    def from_specs(cls, specs: Sequence[BatterySpec]) -> BatteryParams:
+        """Stack one `BatterySpec` per environment.
+
+        Raises:
+            ValueError: if the environments do not share both curves.
+        """
+        if not specs:
+            raise ValueError("need at least one battery spec")
+        curves = {(s.power_efficiency_curve, s.capacity_power_curve) for s in specs}
+        if len(curves) != 1:
+            raise ValueError("all environments must share the efficiency and capacity-power curves")
+        efficiency_curve, power_curve = curves.pop()
+
+        def column(name: str) -> FloatArray:
+            return np.array([getattr(s, name) for s in specs], dtype=np.float64)
+
+        return cls(
+            capacity_kwh=column("capacity_kwh"),
+            nominal_power_kw=column("nominal_power_kw"),
+            loss_coefficient=column("loss_coefficient"),
+            capacity_loss_coefficient=column("capacity_loss_coefficient"),
+            depth_of_discharge=column("depth_of_discharge"),
+            initial_soc=column("initial_soc"),
+            initial_efficiency=column("efficiency"),
+            power_efficiency=PiecewiseLinear.from_knots(efficiency_curve),
+            capacity_power=PiecewiseLinear.from_knots(power_curve),
+        )
+
+
+class BatteryState(NamedTuple):
+    """What the battery carries from one hour to the next, per environment."""
+
+    soc: FloatArray
+    """State of charge as a fraction of the nominal capacity (float32-rounded, like CityLearn)."""
+    capacity_kwh: FloatArray
+    """Degraded capacity."""
+    efficiency: FloatArray
+    """Technical efficiency of the last hour (used by the next hour's discharge limit)."""
+
+
+def initial_state(params: BatteryParams) -> BatteryState:
+    """The state at the first (uncontrolled) row of every episode."""
+    return BatteryState(
+        soc=params.initial_soc.astype(np.float32).astype(np.float64),
+        capacity_kwh=params.capacity_kwh.copy(),
+        efficiency=params.initial_efficiency.copy(),
+    )
+
+
+def step_battery(
+    state: BatteryState, action: FloatArray, params: BatteryParams
+) -> tuple[BatteryState, FloatArray]:
+    """Charge (action > 0) or discharge (action < 0) every battery for one hour.
+
+    Args:
+        state: the state at the end of the previous row.
+        action: fraction of the nominal capacity to charge, shape [E], finite.
+        params: battery constants.
+
+    Returns:
+        The state at the end of this row and the energy balance b [kWh] (float32-rounded values):
+        what the battery adds to the building's net consumption (negative when it discharges).
+    """
+    capacity = np.maximum(params.capacity_kwh, ZERO_DIVISION_PLACEHOLDER)
+    energy_init = np.maximum(0.0, state.soc * params.capacity_kwh * (1.0 - params.loss_coefficient))
+    request = action * params.capacity_kwh
+    max_power = params.nominal_power_kw * params.capacity_power(energy_init / capacity)
+
+    charge_energy = np.minimum(
+        np.minimum(max_power, params.nominal_power_kw),
+        np.minimum(state.capacity_kwh - energy_init, request),
+    )
+    soc_above_limit = state.soc - (1.0 - params.depth_of_discharge)
+    discharge_limit = -np.maximum(
+        soc_above_limit * params.capacity_kwh * np.sqrt(state.efficiency), 0.0
+    )
+    discharge_energy = np.maximum(np.maximum(-max_power, discharge_limit), request)
+    energy = np.where(request >= 0.0, charge_energy, discharge_energy)
+
+    nominal_power = np.maximum(params.nominal_power_kw, ZERO_DIVISION_PLACEHOLDER)
+    efficiency = params.power_efficiency(np.abs(energy) / nominal_power)
+    root_efficiency = np.sqrt(efficiency)
+    energy_final = np.where(
+        energy >= 0.0,
+        np.minimum(energy_init + energy * root_efficiency, params.capacity_kwh),
+        np.maximum(0.0, energy_init + energy / root_efficiency),
+    )
+    soc = (energy_final / capacity).astype(np.float32).astype(np.float64)
+    delta = energy_final - energy_init
+    balance = np.where(delta >= 0.0, delta / root_efficiency, delta * root_efficiency)
+    balance = balance.astype(np.float32).astype(np.float64)
+
+    degradation = (
+        params.capacity_loss_coefficient
+        * params.capacity_kwh
+        * np.abs(balance)
+        / (2.0 * np.maximum(state.capacity_kwh, ZERO_DIVISION_PLACEHOLDER))
+    )
+    degraded = np.maximum(state.capacity_kwh - degradation, 0.0)
+    return BatteryState(soc=soc, capacity_kwh=degraded, efficiency=efficiency), balance
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    """An open-loop replay of one building over one split (docs/design.md §4)."""
+
+    soc: FloatArray
+    """SoC at the end of each row of the split."""
+    net_kwh: FloatArray
+    """Net electricity consumption of each row."""
+    price_cost: float
+    emission_cost: float
+    noop_price_cost: float
+    noop_emission_cost: float
+
+    @property
+    def score(self) -> float:
+        """½(C_price / C_price^noop + C_emission / C_emission^noop) — paper eq. 1."""
+        return 0.5 * (
+            self.price_cost / self.noop_price_cost + self.emission_cost / self.noop_emission_cost
+        )
+
+
+def rollout(building: int, split: str, actions: ArrayLike) -> RolloutResult:
+    """Replay `actions` on `building` over `split`, from the initial state.
+
+    Args:
+        building: building number 1..17.
+        split: "train", "test" or "full".
+        actions: one float per data row of the split; ``actions[t]`` acts on row t, and
+            ``actions[0]`` is ignored because the first row is uncontrolled.
+
+    Raises:
+        ValueError: if `actions` has the wrong length or a non-finite entry.
+    """
+    # vec_env composes these physics with the data; importing it at module level would be circular.
+    from clients.vec_env import VecBatteryEnv
+
+    env = VecBatteryEnv([building], split)
+    sequence = np.asarray(actions, dtype=np.float64)
+    if sequence.shape != (env.episode_length + 1,):
+        raise ValueError(
+            f"actions must have one entry per row of split {split!r} "
+            f"({env.episode_length + 1}), got shape {sequence.shape}"
+        )
+    env.reset()
+    soc, net_kwh = [env.soc[0]], [env.net_kwh[0]]
+    for action in sequence[1:]:
+        env.step(np.array([action]))
+        soc.append(env.soc[0])
+        net_kwh.append(env.net_kwh[0])
+    costs = env.costs()
+    return RolloutResult(
+        soc=np.array(soc),
+        net_kwh=np.array(net_kwh),
+        price_cost=float(costs.price_cost[0]),
+        emission_cost=float(costs.emission_cost[0]),
+        noop_price_cost=float(costs.noop_price_cost[0]),
+        noop_emission_cost=float(costs.noop_emission_cost[0]),
+    )

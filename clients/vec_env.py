@@ -1,0 +1,208 @@
+"""Many (building, copy) battery environments stepped at once — the training form of the simulator.
+
+Environment ``e`` runs building ``buildings[e // copies]``; all environments share the split and
+the clock, so they start and end together. The physics is `clients.battery.step_battery`, applied
+to arrays over all environments; per-building data are precomputed once as [rows, buildings, ...]
+arrays and broadcast to the copies with `np.repeat`, so a step costs a few dozen numpy calls
+whatever E is.
+
+Step order (CityLearn 2.1.2 `CityLearnEnv.step`): `reset()` returns the observation of the split's
+first row, which is uncontrolled (SoC = initial SoC, no battery energy). Each `step(action)`
+advances one row and applies the action to that row, so an episode of T rows has T − 1 decisions
+(`episode_length`) and the observation after step k describes row k.
+
+Observations are the 28 of `clients.citylearn_data.OBSERVATION_NAMES`, raw (un-normalised),
+float32: the row's calendar, weather, carbon, load, PV generation and pricing, plus the SoC and net
+electricity consumption at the end of the row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from clients.battery import BatteryParams, BatteryState, initial_state, step_battery
+from clients.citylearn_data import (
+    NUM_BUILDINGS,
+    OBSERVATION_NAMES,
+    OBSERVATION_UNITS,
+    STATE_OBSERVATIONS,
+    BuildingData,
+    load_building,
+)
+from clients.costs import Costs, hourly_costs
+from clients.splits import split_rows
+
+FloatArray = NDArray[np.float64]
+SOC_INDEX = OBSERVATION_NAMES.index("electrical_storage_soc")
+NET_INDEX = OBSERVATION_NAMES.index("net_electricity_consumption")
+
+# Columns of the per-row arrays that the step needs (stacked so that one np.repeat serves them all).
+_LOAD, _GENERATION, _PRICE, _CARBON, _NOOP_PRICE, _NOOP_EMISSION = range(6)
+
+
+@dataclass(frozen=True)
+class VecStep:
+    """What `VecBatteryEnv.step` returns."""
+
+    obs: NDArray[np.float32]
+    """[E, 28] observations of the row just simulated."""
+    reward_price: FloatArray
+    """[E] C^noop_price(t) − C_price(t), un-normalised [$]."""
+    reward_emission: FloatArray
+    """[E] C^noop_emission(t) − C_emission(t), un-normalised [kg_CO2]."""
+    done: bool
+    """True after the last row of the split; all environments end together."""
+
+
+def _exogenous_observations(data: BuildingData, rows: slice) -> NDArray[np.float32]:
+    """[T, 28] data-driven observations of one building (state columns left at 0)."""
+    columns = [
+        np.zeros(rows.stop - rows.start, np.float32)
+        if name in STATE_OBSERVATIONS
+        else data.series[name][rows].astype(np.float32)
+        for name in OBSERVATION_NAMES
+    ]
+    return np.stack(columns, axis=1)
+
+
+def _row_inputs(data: BuildingData, rows: slice) -> FloatArray:
+    """[T, 6] per-row inputs of one building: load, generation, price, carbon, no-battery costs."""
+    load = data.non_shiftable_load_kwh[rows].astype(np.float64)
+    generation = data.solar_generation_kwh[rows].astype(np.float64)
+    price = data.electricity_pricing[rows].astype(np.float64)
+    carbon = data.carbon_intensity[rows].astype(np.float64)
+    noop_price, noop_emission = hourly_costs(load - generation, price, carbon)
+    return np.stack([load, generation, price, carbon, noop_price, noop_emission], axis=1)
+
+
+class VecBatteryEnv:
+    """E = len(buildings) · copies battery environments over one split, stepped together.
+
+    Args:
+        buildings: building numbers (1..17); repeats are allowed.
+        split: "train", "test" or "full" (`clients.splits.SPLITS`).
+        copies: identical environments per building.
+
+    Raises:
+        ValueError: for an empty building list, an unknown building or split, or copies < 1.
+    """
+
+    observation_names: tuple[str, ...] = OBSERVATION_NAMES
+    observation_units: tuple[str, ...] = OBSERVATION_UNITS
+    obs_dim: int = len(OBSERVATION_NAMES)
+
+    def __init__(self, buildings: Sequence[int], split: str, copies: int = 1) -> None:
+        if len(buildings) == 0:
+            raise ValueError("need at least one building")
+        if isinstance(copies, bool) or not isinstance(copies, int) or copies < 1:
+            raise ValueError(f"copies must be a positive integer, got {copies!r}")
+        rows = split_rows(split)
+        for building in buildings:
+            if not isinstance(building, int | np.integer) or not 1 <= building <= NUM_BUILDINGS:
+                raise ValueError(f"unknown building {building!r}; buildings are 1..{NUM_BUILDINGS}")
+        data = [load_building(int(b)) for b in buildings]
+        self.buildings: tuple[int, ...] = tuple(int(b) for b in buildings)
+        self.split = split
+        self.copies = copies
+        self.num_envs = len(buildings) * copies
+        self.episode_length = rows.stop - rows.start - 1
+        """Decisions per episode: rows of the split minus the uncontrolled first one."""
+        self.data_rows = np.arange(rows.start, rows.stop)
+        """Data-year row of each episode row (row 0 of the episode is `data_rows[0]`)."""
+        self._exogenous = np.stack([_exogenous_observations(d, rows) for d in data], axis=1)
+        self._inputs = np.stack([_row_inputs(d, rows) for d in data], axis=1)  # [T, B, 6]
+        self._params = BatteryParams.from_specs([d.battery for d in data for _ in range(copies)])
+        self._t = -1  # episode row of the current observation; -1 before the first reset
+        self._state = initial_state(self._params)
+        self._net_kwh = np.zeros(self.num_envs)
+        self._totals = np.zeros((4, self.num_envs))  # price, emission, noop price, noop emission
+
+    @property
+    def t(self) -> int:
+        """Episode row of the latest observation (0 after `reset`, `episode_length` at the end)."""
+        return self._t
+
+    @property
+    def soc(self) -> FloatArray:
+        """[E] SoC at the end of the current row."""
+        return self._state.soc.copy()
+
+    @property
+    def capacity_kwh(self) -> FloatArray:
+        """[E] degraded battery capacity."""
+        return self._state.capacity_kwh.copy()
+
+    @property
+    def net_kwh(self) -> FloatArray:
+        """[E] net electricity consumption of the current row."""
+        return self._net_kwh.copy()
+
+    def _row(self, t: int) -> FloatArray:
+        """[E, 6] per-row inputs of episode row t, one line per environment."""
+        return np.repeat(self._inputs[t], self.copies, axis=0)
+
+    def _observe(self) -> NDArray[np.float32]:
+        obs = np.repeat(self._exogenous[self._t], self.copies, axis=0)
+        obs[:, SOC_INDEX] = self._state.soc
+        obs[:, NET_INDEX] = self._net_kwh
+        return obs
+
+    def reset(self) -> NDArray[np.float32]:
+        """Start a new episode at the split's first row; returns the [E, 28] observation."""
+        self._t = 0
+        self._state = initial_state(self._params)
+        row = self._row(0)
+        # The first row is uncontrolled: no battery energy, so it costs the same as with no battery.
+        self._net_kwh = row[:, _LOAD] - row[:, _GENERATION]
+        noop = [row[:, _NOOP_PRICE], row[:, _NOOP_EMISSION]]
+        self._totals = np.stack(noop + noop)
+        return self._observe()
+
+    def step(self, action: ArrayLike) -> VecStep:
+        """Apply `action` ([E] or [E, 1] fractions of capacity) to the next row.
+
+        Raises:
+            RuntimeError: before `reset` or after the episode has ended.
+            ValueError: for a wrong shape or a non-finite action.
+        """
+        if self._t < 0 or self._t >= self.episode_length:
+            raise RuntimeError("the episode is over or not started; call reset() first")
+        action_array = np.asarray(action, dtype=np.float64)
+        if action_array.shape not in ((self.num_envs,), (self.num_envs, 1)):
+            raise ValueError(
+                f"action must have shape ({self.num_envs},) or ({self.num_envs}, 1), "
+                f"got {action_array.shape}"
+            )
+        action_array = action_array.reshape(self.num_envs)
+        if not np.all(np.isfinite(action_array)):
+            raise ValueError("action contains NaN or infinite values")
+
+        self._t += 1
+        row = self._row(self._t)
+        self._state, balance_kwh = step_battery(self._state, action_array, self._params)
+        self._net_kwh = row[:, _LOAD] - row[:, _GENERATION] + balance_kwh
+        price_cost, emission_cost = hourly_costs(self._net_kwh, row[:, _PRICE], row[:, _CARBON])
+        self._totals[0] += price_cost
+        self._totals[1] += emission_cost
+        self._totals[2] += row[:, _NOOP_PRICE]
+        self._totals[3] += row[:, _NOOP_EMISSION]
+        return VecStep(
+            obs=self._observe(),
+            reward_price=row[:, _NOOP_PRICE] - price_cost,
+            reward_emission=row[:, _NOOP_EMISSION] - emission_cost,
+            done=self._t == self.episode_length,
+        )
+
+    def costs(self) -> Costs:
+        """Per-environment costs of the episode so far (rows 0..t)."""
+        price, emission, noop_price, noop_emission = self._totals.copy()
+        return Costs(price, emission, noop_price, noop_emission)
+
+    @property
+    def battery_state(self) -> BatteryState:
+        """The full battery state (copies of the arrays)."""
+        return BatteryState(*(a.copy() for a in self._state))
