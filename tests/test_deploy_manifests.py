@@ -68,7 +68,7 @@ def promql_metric_names(expr: str) -> set[str]:
     text = re.sub(r"\{[^}]*\}", " ", text)
     text = re.sub(r"\[[^\]]*\]", " ", text)
     text = _PROMQL_GROUPING.sub(" ", text)
-    names = set()
+    names: set[str] = set()
     for match in _PROMQL_NAME.finditer(text):
         is_call = text[match.end() :].lstrip().startswith("(")
         if not is_call and match.group(0).lower() not in _PROMQL_KEYWORDS:
@@ -78,7 +78,7 @@ def promql_metric_names(expr: str) -> set[str]:
 
 def promql_label_matchers(expr: str) -> set[tuple[str, str]]:
     """(metric, label) pairs of every label matcher written next to a metric name."""
-    pairs = set()
+    pairs: set[tuple[str, str]] = set()
     for metric, matchers in _PROMQL_SELECTOR.findall(expr):
         for matcher in filter(None, (m.strip() for m in matchers.split(","))):
             pairs.add((metric, re.split(r"[=!~]", matcher, maxsplit=1)[0].strip()))
@@ -427,7 +427,7 @@ def test_every_queried_metric_is_exported(exported_metrics: dict[str, set[str]])
 
 def promql_grouping_labels(expr: str) -> set[str]:
     """Label names of every `by (…)` / `without (…)` / `on (…)` … clause."""
-    labels = set()
+    labels: set[str] = set()
     for clause in _PROMQL_GROUPING.findall(expr):
         inside = clause[clause.index("(") + 1 : -1]
         labels.update(filter(None, (label.strip() for label in inside.split(","))))

@@ -9,7 +9,6 @@ swapped for loopback and a free port) and HEALTHCHECK must serve and pass agains
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import os
 import re
@@ -299,8 +298,7 @@ def _copy_into(source: Path, dest: Path, *, trailing_slash: bool) -> None:
         shutil.copytree(source, target, ignore=ignore, dirs_exist_ok=True)
     else:
         dest.mkdir(parents=True, exist_ok=True)
-        if not fnmatch.filter([source.name], "*.pyc"):
-            shutil.copy2(source, dest / source.name)
+        shutil.copy2(source, dest / source.name)
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,7 @@
 # Recording and alerting rules for Chorus (metric names: docs/design.md §5.5).
 # Loaded by deploy/prometheus/prometheus.yml; unit-tested by alerts_test.yml (`promtool test rules`).
 groups:
-  - name: chorus.recording
+  - name: chorus
     rules:
       # Share of requests answered with a server error (5xx); client mistakes (4xx) are not ours.
       - record: chorus:request_errors:ratio_rate5m
@@ -32,8 +32,9 @@ groups:
           sum by (model) (rate(chorus_sigma_cv_sum[1d]))
             / sum by (model) (rate(chorus_sigma_cv_count[1d]))
 
-  - name: chorus.alerts
-    rules:
+      # Alerts live in the recording rules' group on purpose: rules of one group run in order at
+      # the same timestamp, so each alert reads this evaluation's recorded values, not a
+      # previous one's (across groups the order, and so the value, would vary).
       - alert: ChorusDown
         expr: up{job="chorus"} == 0
         for: 2m

@@ -9,11 +9,11 @@ tests:
   # 2% of requests fail with a 500 (fires); 4xx client mistakes alone never fire.
   - interval: 1m
     input_series:
-      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="act",status="200"}'
+      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",status="200"}'
         values: '0+98x30'
-      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="act",status="500"}'
+      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",status="500"}'
         values: '0+2x30'
-      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="act",status="422"}'
+      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",status="422"}'
         values: '0+50x30'
     alert_rule_test:
       - eval_time: 4m
@@ -30,29 +30,29 @@ tests:
 
   - interval: 1m
     input_series:
-      - series: 'chorus_requests_total{model="default",strategy="mean",endpoint="act",status="422"}'
+      - series: 'chorus_requests_total{model="default",strategy="mean",endpoint="/v1/models/{name}/act",status="422"}'
         values: '0+100x30'
-      - series: 'chorus_requests_total{model="default",strategy="mean",endpoint="act",status="200"}'
+      - series: 'chorus_requests_total{model="default",strategy="mean",endpoint="/v1/models/{name}/act",status="200"}'
         values: '0+100x30'
     alert_rule_test:
       - eval_time: 20m
         alertname: ChorusHighErrorRate
         exp_alerts: []
 
-  # Every request of `act` takes 0.25-0.5 s (fires); fast traffic on `act_batch` does not.
+  # Every `act` request takes 0.25-0.5 s (fires); fast `act/batch` traffic does not.
   - interval: 1m
     input_series:
-      - series: 'chorus_request_duration_seconds_bucket{endpoint="act",le="0.1"}'
+      - series: 'chorus_request_duration_seconds_bucket{endpoint="/v1/models/{name}/act",le="0.1"}'
         values: '0x30'
-      - series: 'chorus_request_duration_seconds_bucket{endpoint="act",le="0.5"}'
+      - series: 'chorus_request_duration_seconds_bucket{endpoint="/v1/models/{name}/act",le="0.5"}'
         values: '0+60x30'
-      - series: 'chorus_request_duration_seconds_bucket{endpoint="act",le="+Inf"}'
+      - series: 'chorus_request_duration_seconds_bucket{endpoint="/v1/models/{name}/act",le="+Inf"}'
         values: '0+60x30'
-      - series: 'chorus_request_duration_seconds_bucket{endpoint="act_batch",le="0.001"}'
+      - series: 'chorus_request_duration_seconds_bucket{endpoint="/v1/models/{name}/act/batch",le="0.001"}'
         values: '0+60x30'
-      - series: 'chorus_request_duration_seconds_bucket{endpoint="act_batch",le="0.1"}'
+      - series: 'chorus_request_duration_seconds_bucket{endpoint="/v1/models/{name}/act/batch",le="0.1"}'
         values: '0+60x30'
-      - series: 'chorus_request_duration_seconds_bucket{endpoint="act_batch",le="+Inf"}'
+      - series: 'chorus_request_duration_seconds_bucket{endpoint="/v1/models/{name}/act/batch",le="+Inf"}'
         values: '0+60x30'
     alert_rule_test:
       - eval_time: 8m
@@ -63,9 +63,9 @@ tests:
         exp_alerts:
           - exp_labels:
               severity: warning
-              endpoint: act
+              endpoint: /v1/models/{name}/act
             exp_annotations:
-              summary: "p99 latency of act is 496ms"
+              summary: "p99 latency of /v1/models/{name}/act is 496ms"
               description: "The 99th percentile of request duration has stayed above 100 ms for 10 minutes. One ensemble forward pass takes well under a millisecond, so look for CPU throttling, oversized batches or too few replicas."
 
   # D^a is 0.1 per response for 6 h, then 0.5 (5x): fires once the jump has lasted 15 min + the
