@@ -77,6 +77,9 @@ class ScriptedServer:
 def _handler(server_state: ScriptedServer) -> type[BaseHTTPRequestHandler]:
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"  # keep-alive, as a real server does
+        # Headers and body go out in two writes; with Nagle on, the body would wait for the
+        # client's delayed ACK (~40 ms per request).
+        disable_nagle_algorithm = True
 
         def log_message(self, format: str, *args: Any) -> None:  # quiet test output
             return

@@ -1,0 +1,392 @@
+"""A battery controller that always answers: the server's action when it can, a rule when it cannot.
+
+`BatteryController.decide(observation)` is called once an hour per home. It asks the Chorus server
+within a deadline and uses the answer when it is usable. Otherwise it falls back to a configured
+rule-based policy (default RBC_ToU from `clients.baselines`) and records why:
+
+| reason             | when                                                                 |
+|--------------------|----------------------------------------------------------------------|
+| `timeout`          | no answer within `deadline_seconds` (attempts and backoffs together) |
+| `connection`       | the server could not be reached, or dropped the connection           |
+| `server_error`     | the server answered 5xx                                              |
+| `client_error`     | the server refused the request (4xx) — a configuration mistake       |
+| `invalid_response` | a 2xx answer that is malformed, non-finite or the wrong shape        |
+| `diversity`        | D^a or D^σ of the answer above the configured threshold              |
+| `circuit_open`     | recent calls failed, so the server is not asked until the next probe |
+
+A circuit breaker keeps a dead server from costing a deadline every hour: after
+`failure_threshold` consecutive failures (timeout, connection, server error, invalid response) it
+opens, and the controller stops asking. After `reprobe_initial_seconds` one probe goes out; success
+closes the breaker, failure re-opens it with the interval doubled, never beyond
+`reprobe_max_seconds`. So the controller returns to the server by itself, at most
+`reprobe_max_seconds` after the server does.
+
+Whatever happens, the returned action is finite and inside `[action_low, action_high]`.
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from clients import metrics
+from clients.baselines import POLICIES
+from clients.client import ActResult, BatchActResult, ChorusClient, ChorusError
+
+Policy = Callable[[np.ndarray], np.ndarray]
+"""A rule: observations `[E, obs_dim]` → actions `[E]` or `[E, D]` (`clients.baselines` form)."""
+
+DEFAULT_FALLBACK = "rbc_tou"
+
+
+class Source(enum.StrEnum):
+    """Where a decision's action came from."""
+
+    SERVER = "server"
+    FALLBACK = "fallback"
+
+
+class FallbackReason(enum.StrEnum):
+    """Why the controller did not use the server's answer (see the module table)."""
+
+    TIMEOUT = "timeout"
+    CONNECTION = "connection"
+    SERVER_ERROR = "server_error"
+    CLIENT_ERROR = "client_error"
+    INVALID_RESPONSE = "invalid_response"
+    DIVERSITY = "diversity"
+    CIRCUIT_OPEN = "circuit_open"
+
+
+# Reasons that say the server is unwell; only these move the circuit breaker.
+_SERVER_FAULTS = frozenset(
+    {
+        FallbackReason.TIMEOUT,
+        FallbackReason.CONNECTION,
+        FallbackReason.SERVER_ERROR,
+        FallbackReason.INVALID_RESPONSE,
+    }
+)
+metrics.declare_labels([s.value for s in Source], [r.value for r in FallbackReason])
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """How a `BatteryController` talks to the server and when it stops trusting it.
+
+    Attributes:
+        model: bundle name on the server.
+        strategy: aggregation strategy; None for the bundle's default.
+        params: strategy parameters (e.g. `{"radius": 0.025}` for `density`).
+        deadline_seconds: the most one decision may wait for the server, retries included.
+        max_action_std: fall back when D^a (mean over action dims) exceeds this; None: never.
+        max_sigma_cv: fall back when D^σ (mean over action dims) exceeds this; None: never.
+        failure_threshold: consecutive server faults that open the circuit breaker.
+        reprobe_initial_seconds: wait before the first probe of an open breaker.
+        reprobe_max_seconds: cap on the doubling wait between probes.
+        action_low: lower action bounds `[D]` (CityLearn's electrical_storage: -1).
+        action_high: upper action bounds `[D]`.
+        fallback: a `clients.baselines.POLICIES` name or a policy callable.
+    """
+
+    model: str = "default"
+    strategy: str | None = None
+    params: Mapping[str, Any] | None = None
+    deadline_seconds: float = 1.0
+    max_action_std: float | None = None
+    max_sigma_cv: float | None = None
+    failure_threshold: int = 3
+    reprobe_initial_seconds: float = 1.0
+    reprobe_max_seconds: float = 30.0
+    action_low: Sequence[float] = (-1.0,)
+    action_high: Sequence[float] = (1.0,)
+    fallback: str | Policy = DEFAULT_FALLBACK
+
+    def __post_init__(self) -> None:
+        if self.deadline_seconds <= 0:
+            raise ValueError(f"deadline_seconds must be > 0, got {self.deadline_seconds}")
+        if self.failure_threshold < 1:
+            raise ValueError(f"failure_threshold must be >= 1, got {self.failure_threshold}")
+        if not 0 < self.reprobe_initial_seconds <= self.reprobe_max_seconds:
+            raise ValueError("need 0 < reprobe_initial_seconds <= reprobe_max_seconds")
+        low, high = np.asarray(self.action_low), np.asarray(self.action_high)
+        if low.shape != high.shape or low.ndim != 1 or not np.all(low <= high):
+            raise ValueError(f"bad action bounds: low={self.action_low}, high={self.action_high}")
+        if isinstance(self.fallback, str) and self.fallback not in POLICIES:
+            known = ", ".join(sorted(POLICIES))
+            raise ValueError(f"unknown fallback policy {self.fallback!r}; known: {known}")
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One hour's decision.
+
+    Attributes:
+        action: the action to apply `[D]`, finite and inside the bounds.
+        source: `server` or `fallback`.
+        reason: why the controller fell back; None when the server's answer was used.
+        action_std: D^a of the server's answer `[D]`, when there was one.
+        sigma_cv: D^σ of the server's answer `[D]`, when there was one and members are stochastic.
+        detail: what went wrong, for logs (empty on success).
+    """
+
+    action: np.ndarray
+    source: Source
+    reason: FallbackReason | None = None
+    action_std: np.ndarray | None = None
+    sigma_cv: np.ndarray | None = None
+    detail: str = ""
+
+
+class CircuitBreaker:
+    """Closed → open after `failure_threshold` consecutive failures → one probe per interval.
+
+    Args:
+        failure_threshold: consecutive failures that open the breaker.
+        reprobe_initial_seconds: wait after opening before the first probe is allowed.
+        reprobe_max_seconds: the wait doubles after each failed probe, up to this.
+        clock: monotonic seconds (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        failure_threshold: int,
+        reprobe_initial_seconds: float,
+        reprobe_max_seconds: float,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._threshold = failure_threshold
+        self._initial = reprobe_initial_seconds
+        self._max = reprobe_max_seconds
+        self._clock = clock
+        self._failures = 0
+        self._interval = reprobe_initial_seconds
+        self._next_probe_at: float | None = None  # None: closed
+
+    @property
+    def is_open(self) -> bool:
+        """True while calls are being held back (between probes)."""
+        return self._next_probe_at is not None
+
+    @property
+    def reprobe_interval_seconds(self) -> float:
+        """The current wait between probes while open (doubles per failed probe, capped)."""
+        return self._interval
+
+    def allow(self) -> bool:
+        """True if a call may go out now: breaker closed, or an open breaker's probe is due."""
+        return self._next_probe_at is None or self._clock() >= self._next_probe_at
+
+    def record_success(self) -> None:
+        """A call succeeded: close the breaker and forget past failures."""
+        self._failures = 0
+        self._interval = self._initial
+        self._next_probe_at = None
+
+    def record_failure(self) -> None:
+        """A call failed: open (or keep open, with a longer wait) once the threshold is reached."""
+        self._failures += 1
+        if self._next_probe_at is not None:  # a failed probe: back off further
+            self._interval = min(self._interval * 2.0, self._max)
+        if self._failures >= self._threshold:
+            self._next_probe_at = self._clock() + self._interval
+
+
+def _reason_for(error: ChorusError) -> FallbackReason:
+    if error.code == "invalid_response":
+        return FallbackReason.INVALID_RESPONSE
+    if error.is_transport_error:
+        return FallbackReason.TIMEOUT if error.code == "timeout" else FallbackReason.CONNECTION
+    return FallbackReason.SERVER_ERROR if error.is_server_error else FallbackReason.CLIENT_ERROR
+
+
+class BatteryController:
+    """Hourly battery decisions from a Chorus server, with a rule-based fallback that never fails.
+
+    Not thread-safe: give each home (or each driving thread) its own controller; they may share one
+    `ChorusClient`.
+
+    Args:
+        client: the HTTP client (its retry policy applies, bounded by `config.deadline_seconds`).
+        config: model, strategy, deadline, diversity thresholds, breaker and fallback settings.
+        clock: monotonic seconds for the circuit breaker (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        client: ChorusClient,
+        config: ControllerConfig | None = None,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.client = client
+        self.config = config or ControllerConfig()
+        self._low = np.asarray(self.config.action_low, dtype=np.float64)
+        self._high = np.asarray(self.config.action_high, dtype=np.float64)
+        fallback = self.config.fallback
+        self._fallback: Policy = POLICIES[fallback] if isinstance(fallback, str) else fallback
+        self.breaker = CircuitBreaker(
+            self.config.failure_threshold,
+            self.config.reprobe_initial_seconds,
+            self.config.reprobe_max_seconds,
+            clock,
+        )
+        self.fallback_counts: Counter[FallbackReason] = Counter()
+        self.decision_counts: Counter[Source] = Counter()
+
+    @property
+    def action_dim(self) -> int:
+        """Number of action dimensions D."""
+        return int(self._low.shape[0])
+
+    def decide(self, observation: Sequence[float] | np.ndarray) -> Decision:
+        """Return this hour's decision for one observation `[obs_dim]`."""
+        return self.decide_batch(np.asarray(observation, dtype=np.float64)[None, :])[0]
+
+    def decide_batch(self, observations: np.ndarray) -> list[Decision]:
+        """Decide for several homes at once `[E, obs_dim]` with one batch call (one row each).
+
+        A failed call makes every row fall back; diversity thresholds are checked per row.
+        """
+        observations = np.asarray(observations, dtype=np.float64)
+        answer = self._ask(observations)
+        if isinstance(answer, tuple):
+            reason, detail = answer
+            decisions = self._fall_back(observations, [reason] * len(observations), detail)
+        else:
+            decisions = self._use(observations, answer)
+        for decision in decisions:
+            self._count(decision)
+        return decisions
+
+    def _ask(self, observations: np.ndarray) -> BatchActResult | tuple[FallbackReason, str]:
+        """Call the server (single or batch endpoint); a failure comes back as (reason, detail)."""
+        if not self.breaker.allow():
+            return FallbackReason.CIRCUIT_OPEN, "circuit breaker open"
+        try:
+            answer = self._call(observations)
+        except ChorusError as exc:
+            reason, detail = _reason_for(exc), str(exc)
+        else:
+            problem = self._check_shape(answer, len(observations))
+            if problem is None:
+                self.breaker.record_success()
+                return answer
+            reason, detail = FallbackReason.INVALID_RESPONSE, problem
+        if reason in _SERVER_FAULTS:
+            self.breaker.record_failure()
+        else:  # the server answered properly; a 4xx is our mistake, not a sign of a dead server
+            self.breaker.record_success()
+        return reason, detail
+
+    def _call(self, observations: np.ndarray) -> BatchActResult:
+        """One HTTP call: `act` for a single home, `act_batch` for several."""
+        cfg = self.config
+        if len(observations) == 1:
+            single = self.client.act(
+                cfg.model,
+                observations[0],
+                strategy=cfg.strategy,
+                params=cfg.params,
+                deadline_seconds=cfg.deadline_seconds,
+            )
+            return _as_batch(single)
+        return self.client.act_batch(
+            cfg.model,
+            observations,
+            strategy=cfg.strategy,
+            params=cfg.params,
+            deadline_seconds=cfg.deadline_seconds,
+        )
+
+    def _check_shape(self, answer: BatchActResult, rows: int) -> str | None:
+        expected = (rows, self.action_dim)
+        if answer.actions.shape != expected:
+            return f"server sent actions of shape {answer.actions.shape}, expected {expected}"
+        if not np.all(np.isfinite(answer.actions)):
+            return "server sent a non-finite action"
+        return None
+
+    def _use(self, observations: np.ndarray, answer: BatchActResult) -> list[Decision]:
+        """Turn a good answer into decisions, falling back on rows whose diversity is too high."""
+        decisions = []
+        for row in range(len(observations)):
+            result = answer.row(row)
+            too_diverse = self._diversity_problem(result)
+            if too_diverse is not None:
+                fallback = self._fall_back(
+                    observations[row : row + 1], [FallbackReason.DIVERSITY], too_diverse
+                )[0]
+                decisions.append(
+                    Decision(
+                        fallback.action,
+                        Source.FALLBACK,
+                        FallbackReason.DIVERSITY,
+                        result.action_std,
+                        result.sigma_cv,
+                        too_diverse,
+                    )
+                )
+            else:
+                action = np.clip(result.action, self._low, self._high)
+                decisions.append(
+                    Decision(action, Source.SERVER, None, result.action_std, result.sigma_cv)
+                )
+        return decisions
+
+    def _diversity_problem(self, result: ActResult) -> str | None:
+        cfg = self.config
+        action_std = float(np.mean(result.action_std))
+        if cfg.max_action_std is not None and not action_std <= cfg.max_action_std:
+            return f"D^a {action_std:.4g} above threshold {cfg.max_action_std:.4g}"
+        if cfg.max_sigma_cv is not None and result.sigma_cv is not None:
+            sigma_cv = float(np.mean(result.sigma_cv))
+            if not sigma_cv <= cfg.max_sigma_cv:
+                return f"D^σ {sigma_cv:.4g} above threshold {cfg.max_sigma_cv:.4g}"
+        return None
+
+    def _fall_back(
+        self, observations: np.ndarray, reasons: Sequence[FallbackReason], detail: str
+    ) -> list[Decision]:
+        actions = self._fallback_actions(observations)
+        return [
+            Decision(action, Source.FALLBACK, reason, detail=detail)
+            for action, reason in zip(actions, reasons, strict=True)
+        ]
+
+    def _fallback_actions(self, observations: np.ndarray) -> np.ndarray:
+        """The rule's actions `[E, D]`, made finite and clipped: the last line of defence."""
+        try:
+            raw = np.asarray(self._fallback(observations.astype(np.float32)), dtype=np.float64)
+            actions = raw.reshape(len(observations), self.action_dim)
+        except Exception:  # a broken rule must not stop the battery controller
+            actions = np.zeros((len(observations), self.action_dim))
+        # A rule that emits NaN gets "do nothing" (0, clipped into bounds) for that entry.
+        actions = np.where(np.isfinite(actions), actions, 0.0)
+        return np.clip(actions, self._low, self._high)
+
+    def _count(self, decision: Decision) -> None:
+        self.decision_counts[decision.source] += 1
+        if decision.reason is not None:
+            self.fallback_counts[decision.reason] += 1
+        metrics.record_decision(
+            decision.source.value, None if decision.reason is None else decision.reason.value
+        )
+
+
+def _as_batch(result: ActResult) -> BatchActResult:
+    """A single answer as a one-row batch, so one code path checks and uses both kinds."""
+    return BatchActResult(
+        actions=np.atleast_1d(result.action)[None, :],
+        strategy=result.strategy,
+        model=result.model,
+        action_std=np.atleast_1d(result.action_std)[None, :],
+        sigma_cv=None if result.sigma_cv is None else np.atleast_1d(result.sigma_cv)[None, :],
+        weights=None if result.weights is None else result.weights[None, :],
+    )

@@ -1,0 +1,421 @@
+"""Closed-loop driving: the simulated battery asks a Chorus server over HTTP for every decision.
+
+`drive(config)` runs `clients.vec_env.VecBatteryEnv` for the chosen buildings and split. Each hour
+every building's observation goes to the server — one `act` call per building-hour, issued
+concurrently across buildings, or with `batch=True` one `act/batch` call per hour for all of them —
+through a `BatteryController`, so a failing server costs fallback hours, never a stopped battery.
+
+The result holds, per building, the costs and score of docs/design.md §4 plus the fallback and
+request counts and the mean diversity D^a, D^σ of the answers, and an hourly `Trajectory`, which
+`write_trajectory_csv` and the plot functions turn into files. matplotlib is imported only inside
+the plot functions: it is in the `train` extra, and driving needs only `serve`.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from clients.baselines import POLICIES
+from clients.client import ChorusClient, ChorusError, RetryPolicy
+from clients.controller import BatteryController, ControllerConfig, Decision, FallbackReason
+from clients.costs import Costs, ratio_of_sums_score
+from clients.vec_env import VecBatteryEnv
+
+FloatArray = NDArray[np.float64]
+HOURS_PER_WEEK = 168
+MAX_THREADS = 16  # more threads than this only queue on the server's cores
+_LOAD_INDEX = VecBatteryEnv.observation_names.index("non_shiftable_load")
+_SOLAR_INDEX = VecBatteryEnv.observation_names.index("solar_generation")
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """What to drive and how to reach the server.
+
+    Attributes:
+        url: server base URL.
+        buildings: building numbers (1..17).
+        split: `train`, `test` or `full`.
+        model: bundle name.
+        strategy: aggregation strategy; None for the bundle's default.
+        params: strategy parameters.
+        batch: one `act/batch` call per hour for all buildings instead of one `act` per building.
+        api_key: bearer key, when the server requires one.
+        hours: stop after this many decisions (None: the whole split).
+        threads: concurrent requests in per-request mode (None: one per building, at most 16).
+        deadline_seconds: per-decision deadline of the controller.
+        max_action_std: controller's D^a threshold (None: no check).
+        max_sigma_cv: controller's D^σ threshold (None: no check).
+        fallback: fallback rule (a `clients.baselines.POLICIES` name).
+        reprobe_initial_seconds: the controller's first circuit-breaker probe interval.
+        reprobe_max_seconds: the controller's longest probe interval.
+    """
+
+    url: str
+    buildings: tuple[int, ...]
+    split: str = "test"
+    model: str = "default"
+    strategy: str | None = None
+    params: Mapping[str, Any] | None = None
+    batch: bool = False
+    api_key: str | None = None
+    hours: int | None = None
+    threads: int | None = None
+    deadline_seconds: float = 1.0
+    max_action_std: float | None = None
+    max_sigma_cv: float | None = None
+    fallback: str = "rbc_tou"
+    reprobe_initial_seconds: float = 1.0
+    reprobe_max_seconds: float = 30.0
+
+
+@dataclass(frozen=True)
+class BuildingResult:
+    """One building's outcome (a row of `chorus drive --json`)."""
+
+    building: int
+    price_cost: float
+    emission_cost: float
+    noop_price_cost: float
+    noop_emission_cost: float
+    score: float
+    fallbacks: int
+    requests: int
+    mean_action_std: float | None
+    mean_sigma_cv: float | None
+    fallback_reasons: dict[str, int] = field(default_factory=dict)
+
+    def as_json(self) -> dict[str, Any]:
+        """The row as a JSON-ready dict."""
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Hourly record of a drive, arrays `[T, E]` (T decisions, E buildings).
+
+    Row t is decision t: the observation of episode row t went to the server, and the action acted
+    on episode row t + 1, whose SoC and net consumption are recorded.
+    """
+
+    buildings: tuple[int, ...]
+    data_row: NDArray[np.int64]
+    """[T] data-year row the action acted on."""
+    action: FloatArray
+    from_server: NDArray[np.bool_]
+    reason: NDArray[np.str_]
+    """Fallback reason, "" when the server's action was used."""
+    action_std: FloatArray
+    """D^a of the answer (mean over action dims); NaN when there was no answer."""
+    sigma_cv: FloatArray
+    """D^σ of the answer; NaN when there was no answer or the members are deterministic."""
+    soc: FloatArray
+    net_kwh: FloatArray
+    noop_net_kwh: FloatArray
+    """Net consumption without a battery: load − PV of the same row."""
+
+
+@dataclass(frozen=True)
+class DriveResult:
+    """Everything a drive measured."""
+
+    config: DriveConfig
+    buildings: tuple[BuildingResult, ...]
+    score: float
+    """Ratio-of-sums score over the driven buildings (design §4)."""
+    requests: int
+    """HTTP calls made (circuit-open hours make none)."""
+    wall_seconds: float
+    trajectory: Trajectory
+
+    @property
+    def requests_per_second(self) -> float:
+        """HTTP calls per second of wall time."""
+        return self.requests / self.wall_seconds if self.wall_seconds > 0 else 0.0
+
+    @property
+    def decisions_per_second(self) -> float:
+        """Building-hours decided per second of wall time."""
+        return self.trajectory.action.size / self.wall_seconds if self.wall_seconds > 0 else 0.0
+
+
+class _Recorder:
+    """Collects decisions and env state hour by hour into `Trajectory` arrays."""
+
+    def __init__(self, hours: int, envs: int) -> None:
+        shape = (hours, envs)
+        self.action = np.zeros(shape)
+        self.from_server = np.zeros(shape, dtype=bool)
+        self.reason = np.full(shape, "", dtype=object)
+        self.action_std = np.full(shape, np.nan)
+        self.sigma_cv = np.full(shape, np.nan)
+        self.soc = np.zeros(shape)
+        self.net_kwh = np.zeros(shape)
+        self.noop_net_kwh = np.zeros(shape)
+        self.requests = np.zeros(envs, dtype=np.int64)
+
+    def decisions(self, t: int, decisions: Sequence[Decision]) -> None:
+        for e, d in enumerate(decisions):
+            self.action[t, e] = d.action[0]
+            self.from_server[t, e] = d.reason is None
+            self.reason[t, e] = "" if d.reason is None else d.reason.value
+            if d.action_std is not None:
+                self.action_std[t, e] = float(np.mean(d.action_std))
+            if d.sigma_cv is not None:
+                self.sigma_cv[t, e] = float(np.mean(d.sigma_cv))
+            self.requests[e] += d.reason is not FallbackReason.CIRCUIT_OPEN
+
+    def state(self, t: int, env: VecBatteryEnv, obs: NDArray[np.float32]) -> None:
+        self.soc[t] = env.soc
+        self.net_kwh[t] = env.net_kwh
+        self.noop_net_kwh[t] = obs[:, _LOAD_INDEX] - obs[:, _SOLAR_INDEX]
+
+    def trajectory(self, env: VecBatteryEnv, hours: int) -> Trajectory:
+        return Trajectory(
+            buildings=env.buildings,
+            data_row=env.data_rows[1 : hours + 1].astype(np.int64),
+            action=self.action,
+            from_server=self.from_server,
+            reason=self.reason.astype(str),
+            action_std=self.action_std,
+            sigma_cv=self.sigma_cv,
+            soc=self.soc,
+            net_kwh=self.net_kwh,
+            noop_net_kwh=self.noop_net_kwh,
+        )
+
+
+def controller_config(config: DriveConfig, client: ChorusClient) -> ControllerConfig:
+    """Controller settings for a drive; action bounds come from the server's manifest if it answers.
+
+    The server may be down when the drive starts (the controller copes with that), so a failure to
+    read the manifest keeps the controller's default bounds rather than stopping the drive.
+    """
+    bounds: dict[str, Any] = {}
+    try:
+        info = client.model(config.model)
+        bounds = {"action_low": tuple(info.action_low), "action_high": tuple(info.action_high)}
+    except ChorusError:
+        pass
+    return ControllerConfig(
+        model=config.model,
+        strategy=config.strategy,
+        params=config.params,
+        deadline_seconds=config.deadline_seconds,
+        max_action_std=config.max_action_std,
+        max_sigma_cv=config.max_sigma_cv,
+        reprobe_initial_seconds=config.reprobe_initial_seconds,
+        reprobe_max_seconds=config.reprobe_max_seconds,
+        fallback=config.fallback,
+        **bounds,
+    )
+
+
+def drive(
+    config: DriveConfig,
+    *,
+    on_hour: Callable[[int], None] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> DriveResult:
+    """Drive the simulated battery of `config.buildings` through `config.split` over HTTP.
+
+    Args:
+        config: what to drive and where the server is.
+        on_hour: called with the decision index before each hour's requests (tests use it to kill
+            and restart the server at chosen hours).
+        progress: called with the number of hours just completed (a progress bar's `update`).
+    """
+    env = VecBatteryEnv(list(config.buildings), config.split)
+    hours = env.episode_length if config.hours is None else min(config.hours, env.episode_length)
+    # Retries are short: the controller's deadline, not the retry policy, bounds each decision.
+    retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)
+    recorder = _Recorder(hours, env.num_envs)
+    threads = config.threads or min(env.num_envs, MAX_THREADS)
+    with (
+        ChorusClient(
+            config.url,
+            api_key=config.api_key,
+            connect_timeout_seconds=config.deadline_seconds,
+            read_timeout_seconds=config.deadline_seconds,
+            retry=retry,
+        ) as client,
+        ThreadPoolExecutor(max_workers=threads) as pool,
+    ):
+        settings = controller_config(config, client)
+        controllers = [
+            BatteryController(client, settings) for _ in range(1 if config.batch else env.num_envs)
+        ]
+        obs = env.reset()
+        started = time.perf_counter()
+        for t in range(hours):
+            if on_hour is not None:
+                on_hour(t)
+            if config.batch:
+                decisions = controllers[0].decide_batch(obs)
+            else:
+                decisions = list(pool.map(lambda c, o: c.decide(o), controllers, obs))
+            recorder.decisions(t, decisions)
+            obs = env.step(np.array([d.action[0] for d in decisions])).obs
+            recorder.state(t, env, obs)
+            if progress is not None:
+                progress(1)
+        wall_seconds = time.perf_counter() - started
+    trajectory = recorder.trajectory(env, hours)
+    if config.batch:  # one call per hour carried every building's row
+        requests = int(
+            np.count_nonzero(trajectory.reason[:, 0] != FallbackReason.CIRCUIT_OPEN.value)
+        )
+    else:
+        requests = int(recorder.requests.sum())
+    costs = env.costs()
+    return DriveResult(
+        config=config,
+        buildings=_building_results(env, costs, trajectory, recorder.requests),
+        score=ratio_of_sums_score(costs),
+        requests=requests,
+        wall_seconds=wall_seconds,
+        trajectory=trajectory,
+    )
+
+
+def _nanmean_or_none(values: FloatArray) -> float | None:
+    finite = values[np.isfinite(values)]
+    return float(np.mean(finite)) if finite.size else None
+
+
+def _building_results(
+    env: VecBatteryEnv, costs: Costs, trajectory: Trajectory, requests: NDArray[np.int64]
+) -> tuple[BuildingResult, ...]:
+    results = []
+    for e, building in enumerate(env.buildings):
+        reasons, counts = np.unique(trajectory.reason[:, e], return_counts=True)
+        by_reason = {str(r): int(c) for r, c in zip(reasons, counts, strict=True) if r}
+        results.append(
+            BuildingResult(
+                building=building,
+                price_cost=float(costs.price_cost[e]),
+                emission_cost=float(costs.emission_cost[e]),
+                noop_price_cost=float(costs.noop_price_cost[e]),
+                noop_emission_cost=float(costs.noop_emission_cost[e]),
+                score=float(costs.score[e]),
+                fallbacks=int(np.count_nonzero(~trajectory.from_server[:, e])),
+                requests=int(requests[e]),
+                mean_action_std=_nanmean_or_none(trajectory.action_std[:, e]),
+                mean_sigma_cv=_nanmean_or_none(trajectory.sigma_cv[:, e]),
+                fallback_reasons=by_reason,
+            )
+        )
+    return tuple(results)
+
+
+def simulate_policy(buildings: Sequence[int], split: str, policy: str, hours: int | None) -> Costs:
+    """Costs of a `clients.baselines` policy in-process (the reference beside a drive)."""
+    env = VecBatteryEnv(list(buildings), split)
+    steps = env.episode_length if hours is None else min(hours, env.episode_length)
+    obs = env.reset()
+    for _ in range(steps):
+        obs = env.step(POLICIES[policy](obs)).obs
+    return env.costs()
+
+
+def write_trajectory_csv(trajectory: Trajectory, path: Path) -> None:
+    """Write the hourly trajectory, one line per (hour, building)."""
+    columns = ("action", "action_std", "sigma_cv", "soc", "net_kwh", "noop_net_kwh")
+    with path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(("building", "data_row", "source", "reason", *columns))
+        for t, row in enumerate(trajectory.data_row):
+            for e, building in enumerate(trajectory.buildings):
+                source = "server" if trajectory.from_server[t, e] else "fallback"
+                values = (getattr(trajectory, c)[t, e] for c in columns)
+                writer.writerow(
+                    (building, int(row), source, trajectory.reason[t, e], *map(_fmt, values))
+                )
+
+
+def _fmt(value: float) -> str:
+    return "" if not np.isfinite(value) else repr(float(value))
+
+
+class PlotsUnavailableError(RuntimeError):
+    """matplotlib is missing; it comes with the `train` extra."""
+
+
+def _pyplot() -> Any:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")  # files only, no display
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise PlotsUnavailableError(
+            "plots need matplotlib: pip install 'chorus[train]' (the CSV was still written)"
+        ) from exc
+    return plt
+
+
+def plot_week(trajectory: Trajectory, building_index: int, week: int, path: Path) -> None:
+    """SoC, net load with and without the battery, and the action ± member spread over one week.
+
+    Args:
+        trajectory: a drive's trajectory.
+        building_index: which of `trajectory.buildings` to plot.
+        week: week number within the drive (0 = its first 168 hours).
+        path: PNG file to write.
+    """
+    plt = _pyplot()
+    hours = slice(week * HOURS_PER_WEEK, (week + 1) * HOURS_PER_WEEK)
+    e = building_index
+    x = np.arange(trajectory.action.shape[0])[hours]
+    if x.size == 0:
+        raise ValueError(f"week {week} is beyond the {trajectory.action.shape[0]} driven hours")
+    fallback = ~trajectory.from_server[hours, e]
+    fig, (ax_soc, ax_net, ax_act) = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    ax_soc.plot(x, trajectory.soc[hours, e], color="tab:green")
+    ax_soc.set_ylabel("SoC [-]")
+    ax_net.plot(x, trajectory.noop_net_kwh[hours, e], label="without battery", color="tab:gray")
+    ax_net.plot(x, trajectory.net_kwh[hours, e], label="with battery", color="tab:blue")
+    ax_net.set_ylabel("net load [kWh]")
+    ax_net.legend(loc="upper right")
+    action, spread = trajectory.action[hours, e], np.nan_to_num(trajectory.action_std[hours, e])
+    ax_act.plot(x, action, color="tab:purple", label="action")
+    ax_act.fill_between(x, action - spread, action + spread, alpha=0.3, label="± D^a (members)")
+    if fallback.any():
+        ax_act.scatter(x[fallback], action[fallback], color="tab:red", s=10, label="fallback")
+    ax_act.set_ylabel("action [fraction of capacity]")
+    ax_act.set_xlabel("hour of the drive")
+    ax_act.legend(loc="upper right")
+    fig.suptitle(f"building {trajectory.buildings[e]}, week {week}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_scores(
+    buildings: Sequence[int], scores: Mapping[str, Sequence[float]], path: Path, title: str
+) -> None:
+    """Grouped bars of the normalised score per building, one bar per label (e.g. vs RBC_ToU)."""
+    plt = _pyplot()
+    x = np.arange(len(buildings))
+    width = 0.8 / max(len(scores), 1)
+    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(buildings)), 4))
+    for i, (label, values) in enumerate(scores.items()):
+        ax.bar(x + (i - (len(scores) - 1) / 2) * width, values, width, label=label)
+    ax.axhline(1.0, color="black", linewidth=0.8, linestyle="--")  # no battery
+    ax.set_xticks(x, [str(b) for b in buildings])
+    ax.set_xlabel("building")
+    ax.set_ylabel("score (1 = no battery)")
+    ax.set_title(title)
+    ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

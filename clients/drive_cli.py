@@ -1,0 +1,275 @@
+"""`chorus drive`: the simulated battery driven by a Chorus server over HTTP (design §4, §5.1).
+
+Only the `serve` extra is needed. tqdm (progress bar) and matplotlib (plots) are used when
+installed; without matplotlib, `--out` still writes the CSVs and says how to get the plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from clients import metrics
+from clients.baselines import POLICIES
+from clients.costs import Costs, ratio_of_sums_score
+from clients.drive import (
+    DriveConfig,
+    DriveResult,
+    PlotsUnavailableError,
+    drive,
+    plot_scores,
+    plot_week,
+    simulate_policy,
+    write_trajectory_csv,
+)
+from clients.splits import SPLITS, parse_buildings
+
+REFERENCE_POLICY = "rbc_tou"
+DEFAULT_LABEL = "default"  # a run with the bundle's own default strategy
+
+
+def register(sub: Any) -> None:
+    """Add the `drive` subcommand to the `chorus` parser."""
+    parser = sub.add_parser(
+        "drive",
+        help="drive the simulated battery with a Chorus server over HTTP",
+        description=(
+            "Run the CityLearn 2022 battery simulator for the chosen buildings and split, asking "
+            "the server for every decision (one call per building-hour, or one batch call per "
+            "hour with --batch). A BatteryController falls back to a rule when the server fails, "
+            "so the drive always completes. Prints price, emission, score, fallbacks and mean "
+            "diversity per building."
+        ),
+    )
+    parser.add_argument("--url", default="http://127.0.0.1:8000", help="server base URL")
+    parser.add_argument("--model", default="default", help="bundle name on the server")
+    parser.add_argument(
+        "--strategy",
+        default=None,
+        help="aggregation strategy, or several separated by commas to compare them "
+        "(default: the bundle's default strategy)",
+    )
+    parser.add_argument(
+        "--params",
+        type=json.loads,
+        default=None,
+        help="strategy params as JSON, e.g. '{\"radius\": 0.05}'",
+    )
+    parser.add_argument(
+        "--api-key",
+        default=os.environ.get("CHORUS_API_KEY"),
+        help="bearer key for the server (default: $CHORUS_API_KEY)",
+    )
+    parser.add_argument("--buildings", default="6-10", help="building list, e.g. 6-11,13,14")
+    parser.add_argument("--split", default="test", choices=sorted(SPLITS), help="data split")
+    parser.add_argument("--batch", action="store_true", help="one act/batch call per hour")
+    parser.add_argument("--hours", type=int, default=None, help="stop after this many decisions")
+    parser.add_argument(
+        "--threads", type=int, default=None, help="concurrent requests (default: one per building)"
+    )
+    parser.add_argument(
+        "--deadline", type=float, default=1.0, help="seconds the controller waits per decision"
+    )
+    parser.add_argument(
+        "--max-action-std", type=float, default=None, help="fall back when D^a exceeds this"
+    )
+    parser.add_argument(
+        "--max-sigma-cv", type=float, default=None, help="fall back when D^σ exceeds this"
+    )
+    parser.add_argument(
+        "--fallback", default="rbc_tou", choices=sorted(POLICIES), help="fallback rule"
+    )
+    parser.add_argument("--out", type=Path, default=None, help="write CSV, plots and summary here")
+    parser.add_argument("--week", type=int, default=0, help="week of the drive to plot (0 = first)")
+    parser.add_argument(
+        "--plot-building",
+        type=int,
+        default=None,
+        help="building whose week is plotted (default: first)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the per-building rows as JSON")
+    parser.add_argument(
+        "--metrics-port", type=int, default=None, help="serve client metrics on 127.0.0.1:PORT"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run `chorus drive`; returns the exit code (2 for bad arguments)."""
+    try:
+        buildings = tuple(parse_buildings(args.buildings))
+        if args.hours is not None and args.hours < 1:
+            raise ValueError(f"--hours must be >= 1, got {args.hours}")
+        configs = [_config(args, buildings, s) for s in _strategies(args.strategy)]
+    except ValueError as exc:
+        print(f"chorus drive: {exc}", file=sys.stderr)
+        return 2
+    if args.metrics_port is not None:
+        metrics.serve_metrics(args.metrics_port)
+    results = [_drive_with_progress(c, show=not (args.no_progress or args.json)) for c in configs]
+    if args.json:
+        rows = [
+            dict(row.as_json(), strategy=_label(r.config)) for r in results for row in r.buildings
+        ]
+        print(json.dumps(rows, indent=2))
+    else:
+        for result in results:
+            print(format_result(result))
+    if args.out is not None:
+        _write_outputs(args, results)
+    return 0
+
+
+def _strategies(text: str | None) -> list[str | None]:
+    if text is None:
+        return [None]
+    names = [s.strip() for s in text.split(",")]
+    if not all(names):
+        raise ValueError(f"bad --strategy {text!r}: empty name")
+    return list(dict.fromkeys(names))  # keep order, drop repeats
+
+
+def _config(
+    args: argparse.Namespace, buildings: tuple[int, ...], strategy: str | None
+) -> DriveConfig:
+    return DriveConfig(
+        url=args.url,
+        buildings=buildings,
+        split=args.split,
+        model=args.model,
+        strategy=strategy,
+        params=args.params,
+        batch=args.batch,
+        api_key=args.api_key,
+        hours=args.hours,
+        threads=args.threads,
+        deadline_seconds=args.deadline,
+        max_action_std=args.max_action_std,
+        max_sigma_cv=args.max_sigma_cv,
+        fallback=args.fallback,
+    )
+
+
+def _label(config: DriveConfig) -> str:
+    return config.strategy or DEFAULT_LABEL
+
+
+def _drive_with_progress(config: DriveConfig, *, show: bool) -> DriveResult:
+    bar = _progress_bar(config) if show else None
+    try:
+        return drive(config, progress=None if bar is None else bar.update)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _progress_bar(config: DriveConfig) -> Any:
+    try:
+        from tqdm import tqdm
+    except ImportError:  # tqdm is optional (train extra): no bar, same drive
+        return None
+    rows = SPLITS[config.split]
+    total = rows.stop - rows.start - 1
+    if config.hours is not None:
+        total = min(total, config.hours)
+    return tqdm(total=total, desc=_label(config), unit="h", file=sys.stderr)
+
+
+def format_result(result: DriveResult) -> str:
+    """A human-readable table of one drive."""
+    lines = [
+        f"strategy {_label(result.config)} · split {result.config.split} · "
+        f"{'batch' if result.config.batch else 'per-request'}",
+        f"{'building':>8} {'price':>10} {'emission':>10} {'score':>7} {'fallbacks':>9} "
+        f"{'requests':>8} {'D^a':>7} {'D^σ':>7}",
+    ]
+    for row in result.buildings:
+        lines.append(
+            f"{row.building:>8} {row.price_cost:>10.2f} {row.emission_cost:>10.2f} "
+            f"{row.score:>7.4f} {row.fallbacks:>9} {row.requests:>8} "
+            f"{_num(row.mean_action_std):>7} {_num(row.mean_sigma_cv):>7}"
+        )
+    lines.append(
+        f"{'all':>8} score {result.score:.4f} (ratio of sums) · {result.requests} requests in "
+        f"{result.wall_seconds:.1f} s = {result.requests_per_second:.0f} requests/s, "
+        f"{result.decisions_per_second:.0f} building-hours/s"
+    )
+    return "\n".join(lines)
+
+
+def _num(value: float | None) -> str:
+    return "-" if value is None else f"{value:.4f}"
+
+
+def _write_outputs(args: argparse.Namespace, results: Sequence[DriveResult]) -> None:
+    """CSV and JSON per strategy, a markdown summary, and (with matplotlib) the plots."""
+    out: Path = args.out
+    config = results[0].config
+    reference = simulate_policy(config.buildings, config.split, REFERENCE_POLICY, config.hours)
+    for result in results:
+        folder = out / _label(result.config)
+        folder.mkdir(parents=True, exist_ok=True)
+        write_trajectory_csv(result.trajectory, folder / "trajectory.csv")
+        rows = [b.as_json() for b in result.buildings]
+        (folder / "buildings.json").write_text(json.dumps(rows, indent=2) + "\n")
+    (out / "summary.md").write_text(summary_markdown(results, reference))
+    plot_building = config.buildings[0] if args.plot_building is None else args.plot_building
+    if plot_building not in config.buildings:
+        print(f"chorus drive: --plot-building {plot_building} was not driven", file=sys.stderr)
+        return
+    reference_scores = [float(s) for s in reference.score]
+    try:
+        for result in results:
+            folder = out / _label(result.config)
+            index = config.buildings.index(plot_building)
+            name = f"week{args.week}_building{plot_building}.png"
+            plot_week(result.trajectory, index, args.week, folder / name)
+            own = {_label(result.config): [b.score for b in result.buildings]}
+            plot_scores(
+                config.buildings,
+                {**own, REFERENCE_POLICY: reference_scores},
+                folder / "scores.png",
+                f"{_label(result.config)} vs {REFERENCE_POLICY}, split {config.split}",
+            )
+        every = {_label(r.config): [b.score for b in r.buildings] for r in results}
+        plot_scores(
+            config.buildings,
+            {**every, REFERENCE_POLICY: reference_scores},
+            out / "scores.png",
+            f"score per building, split {config.split}",
+        )
+    except PlotsUnavailableError as exc:
+        print(f"chorus drive: {exc}", file=sys.stderr)
+
+
+def summary_markdown(results: Sequence[DriveResult], reference: Costs) -> str:
+    """Markdown table: score per building and overall for each strategy beside RBC_ToU."""
+    buildings = results[0].config.buildings
+    header = "| strategy | all (ratio of sums) | " + " | ".join(f"b{b}" for b in buildings)
+    header += " | fallbacks | requests | wall s | requests/s |"
+    rule = "|" + "---|" * (len(buildings) + 6)
+    lines = [header, rule]
+    for r in results:
+        cells = " | ".join(f"{b.score:.4f}" for b in r.buildings)
+        fallbacks = sum(b.fallbacks for b in r.buildings)
+        lines.append(
+            f"| {_label(r.config)} | {r.score:.4f} | {cells} | {fallbacks} | {r.requests} | "
+            f"{r.wall_seconds:.1f} | {r.requests_per_second:.0f} |"
+        )
+    cells = " | ".join(f"{s:.4f}" for s in reference.score)
+    lines.append(
+        f"| {REFERENCE_POLICY} (in-process) | {ratio_of_sums_score(reference):.4f} | {cells} "
+        "| - | - | - | - |"
+    )
+    mode = "batch (one act/batch call per hour)" if results[0].config.batch else "per-request"
+    return (
+        f"Split `{results[0].config.split}`, {mode}; score 1.0 = no battery, lower is better.\n\n"
+        + "\n".join(lines)
+        + "\n"
+    )
