@@ -12,6 +12,7 @@ rule-based policy (default RBC_ToU from `clients.baselines`) and records why:
 | `client_error`     | the server refused the request (4xx) — a configuration mistake       |
 | `invalid_response` | a 2xx answer that is malformed, non-finite or the wrong shape        |
 | `diversity`        | D^a or D^σ of the answer above the configured threshold              |
+| `bad_observation`  | the observation has NaN/inf or a wrong shape; nothing is sent        |
 | `circuit_open`     | recent calls failed, so the server is not asked until the next probe |
 
 A circuit breaker keeps a dead server from costing a deadline every hour: after
@@ -61,6 +62,7 @@ class FallbackReason(enum.StrEnum):
     CLIENT_ERROR = "client_error"
     INVALID_RESPONSE = "invalid_response"
     DIVERSITY = "diversity"
+    BAD_OBSERVATION = "bad_observation"
     CIRCUIT_OPEN = "circuit_open"
 
 
@@ -271,6 +273,10 @@ class BatteryController:
             return FallbackReason.CIRCUIT_OPEN, "circuit breaker open"
         try:
             answer = self._call(observations)
+        except (
+            ValueError
+        ) as exc:  # refused by the client before sending: the server is not at fault
+            return FallbackReason.BAD_OBSERVATION, str(exc)
         except ChorusError as exc:
             reason, detail = _reason_for(exc), str(exc)
         else:

@@ -1,0 +1,156 @@
+"""Tests for clients.drive and `chorus drive` against scripted HTTP servers.
+
+The scripted server answers with fixed actions, so the expected closed-loop result can be computed
+in-process with the simulator; the real server is exercised in tests/test_e2e.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients import drive_cli
+from clients.battery import rollout
+from clients.drive import DriveConfig, drive, simulate_policy
+from clients.vec_env import VecBatteryEnv
+
+pytest.register_assert_rewrite("tests.client_fixtures")
+from tests.client_fixtures import Reply, ScriptedServer, act_body  # noqa: E402
+
+pytest_plugins = ["tests.client_fixtures"]
+
+HOURS = 48
+
+
+def _constant_costs(buildings: list[int], actions: list[float], hours: int) -> np.ndarray:
+    env = VecBatteryEnv(buildings, "test")
+    env.reset()
+    for _ in range(hours):
+        env.step(np.array(actions))
+    costs = env.costs()
+    return np.stack([costs.price_cost, costs.emission_cost])
+
+
+def _costs(result_buildings: tuple) -> np.ndarray:  # type: ignore[type-arg]
+    return np.array(
+        [[b.price_cost for b in result_buildings], [b.emission_cost for b in result_buildings]]
+    )
+
+
+def test_per_request_drive_applies_the_server_actions(scripted_server: ScriptedServer) -> None:
+    scripted_server.script(default=Reply(200, act_body([0.1], action_std=0.02, sigma_cv=0.5)))
+    result = drive(DriveConfig(url=scripted_server.url, buildings=(6, 7), hours=HOURS))
+    assert len(scripted_server.received) == 2 * HOURS + 1  # + one GET of the manifest
+    assert result.requests == 2 * HOURS
+    assert result.trajectory.action.shape == (HOURS, 2)
+    assert np.all(result.trajectory.action == 0.1) and result.trajectory.from_server.all()
+    np.testing.assert_array_equal(
+        _costs(result.buildings), _constant_costs([6, 7], [0.1] * 2, HOURS)
+    )
+    assert [b.fallbacks for b in result.buildings] == [0, 0]
+    assert result.buildings[0].mean_action_std == pytest.approx(0.02)
+    assert result.buildings[1].mean_sigma_cv == pytest.approx(0.5)
+    assert result.requests_per_second > 0
+
+
+def test_batch_drive_sends_one_call_per_hour(scripted_server: ScriptedServer) -> None:
+    body = {
+        "actions": [[0.2], [-0.3]],
+        "strategy": "sigma_weighted",
+        "model": {"name": "default", "version": "v1"},
+        "diversity": {"action_std": [[0.0], [0.1]], "sigma_cv": None},
+        "weights": None,
+    }
+    scripted_server.script(default=Reply(200, body))
+    result = drive(DriveConfig(url=scripted_server.url, buildings=(8, 9), hours=HOURS, batch=True))
+    batch_calls = [r for r in scripted_server.received if r.path.endswith("/act/batch")]
+    assert len(batch_calls) == HOURS == result.requests
+    assert len(batch_calls[0].body["observations"]) == 2
+    np.testing.assert_array_equal(
+        _costs(result.buildings), _constant_costs([8, 9], [0.2, -0.3], HOURS)
+    )
+    assert result.buildings[0].mean_sigma_cv is None
+
+
+def test_trajectory_matches_an_open_loop_replay(scripted_server: ScriptedServer) -> None:
+    scripted_server.script(default=Reply(200, act_body([0.3])))
+    result = drive(DriveConfig(url=scripted_server.url, buildings=(6,), hours=HOURS))
+    env = VecBatteryEnv([6], "test")
+    actions = np.zeros(env.episode_length + 1)
+    actions[1 : HOURS + 1] = result.trajectory.action[:, 0]
+    replay = rollout(6, "test", actions)
+    np.testing.assert_array_equal(result.trajectory.soc[:, 0], replay.soc[1 : HOURS + 1])
+    np.testing.assert_array_equal(result.trajectory.net_kwh[:, 0], replay.net_kwh[1 : HOURS + 1])
+    assert result.trajectory.data_row[0] == env.data_rows[1]
+
+
+def test_a_dead_server_gives_exactly_the_fallback_rule(refused_url: str) -> None:
+    config = DriveConfig(
+        url=refused_url,
+        buildings=(6, 10),
+        hours=HOURS,
+        deadline_seconds=0.2,
+        reprobe_initial_seconds=60.0,  # no probe during this short drive
+        reprobe_max_seconds=60.0,
+    )
+    result = drive(config)
+    reference = simulate_policy((6, 10), "test", "rbc_tou", HOURS)
+    np.testing.assert_array_equal([b.price_cost for b in result.buildings], reference.price_cost)
+    np.testing.assert_array_equal([b.score for b in result.buildings], reference.score)
+    assert [b.fallbacks for b in result.buildings] == [HOURS, HOURS]
+    reasons = result.buildings[0].fallback_reasons
+    assert reasons["connection"] == 3 and reasons["circuit_open"] == HOURS - 3
+    assert result.requests == 2 * 3  # the breaker stops the calls after three failures
+
+
+def _run_cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="chorus")
+    drive_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["drive", *argv])
+    code: int = args.func(args)
+    return code
+
+
+def test_cli_json_rows(scripted_server: ScriptedServer, capsys: pytest.CaptureFixture[str]) -> None:
+    scripted_server.script(default=Reply(200, act_body([0.0])))
+    code = _run_cli(["--url", scripted_server.url, "--buildings", "6-7", "--hours", "24", "--json"])
+    assert code == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["building"] for r in rows] == [6, 7]
+    expected = {
+        "building", "price_cost", "emission_cost", "noop_price_cost", "noop_emission_cost",
+        "score", "fallbacks", "requests", "mean_action_std", "mean_sigma_cv",
+    }  # fmt: skip
+    assert expected <= set(rows[0]) and rows[0]["requests"] == 24
+
+
+def test_cli_table_and_outputs(
+    scripted_server: ScriptedServer, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scripted_server.script(default=Reply(200, act_body([0.05])))
+    out = tmp_path / "drive"
+    argv = ["--url", scripted_server.url, "--buildings", "6,7", "--hours", "200", "--out", str(out)]
+    code = _run_cli([*argv, "--strategy", "mean,min_sigma", "--week", "1", "--no-progress"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "strategy mean" in printed and "strategy min_sigma" in printed
+    for strategy in ("mean", "min_sigma"):
+        folder = out / strategy
+        with (folder / "trajectory.csv").open() as handle:
+            lines = list(csv.DictReader(handle))
+        assert len(lines) == 200 * 2 and lines[0]["source"] == "server"
+        assert (folder / "week1_building6.png").stat().st_size > 0
+        assert (folder / "scores.png").stat().st_size > 0
+    summary = (out / "summary.md").read_text()
+    assert "| mean |" in summary and "rbc_tou" in summary
+    assert (out / "scores.png").exists()
+
+
+def test_cli_refuses_bad_buildings(capsys: pytest.CaptureFixture[str]) -> None:
+    assert _run_cli(["--buildings", "6-99"]) == 2
+    assert "99" in capsys.readouterr().err
