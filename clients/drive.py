@@ -35,6 +35,8 @@ HOURS_PER_WEEK = 168
 MAX_THREADS = 16  # more threads than this only queue on the server's cores
 _LOAD_INDEX = VecBatteryEnv.observation_names.index("non_shiftable_load")
 _SOLAR_INDEX = VecBatteryEnv.observation_names.index("solar_generation")
+# Decisions that made no HTTP call (they do not count as requests).
+_UNSENT = frozenset({FallbackReason.CIRCUIT_OPEN.value, FallbackReason.BAD_OBSERVATION.value})
 
 
 @dataclass(frozen=True)
@@ -172,7 +174,7 @@ class _Recorder:
                 self.action_std[t, e] = float(np.mean(d.action_std))
             if d.sigma_cv is not None:
                 self.sigma_cv[t, e] = float(np.mean(d.sigma_cv))
-            self.requests[e] += d.reason is not FallbackReason.CIRCUIT_OPEN
+            self.requests[e] += self.reason[t, e] not in _UNSENT
 
     def state(self, t: int, env: VecBatteryEnv, obs: NDArray[np.float32]) -> None:
         self.soc[t] = env.soc
@@ -271,9 +273,7 @@ def drive(
         wall_seconds = time.perf_counter() - started
     trajectory = recorder.trajectory(env, hours)
     if config.batch:  # one call per hour carried every building's row
-        requests = int(
-            np.count_nonzero(trajectory.reason[:, 0] != FallbackReason.CIRCUIT_OPEN.value)
-        )
+        requests = sum(trajectory.reason[t, 0] not in _UNSENT for t in range(hours))
     else:
         requests = int(recorder.requests.sum())
     costs = env.costs()
