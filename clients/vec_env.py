@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 from clients.battery import BatteryParams, BatteryState, initial_state, step_battery
 from clients.citylearn_data import (
     NUM_BUILDINGS,
+    NUM_ROWS,
     OBSERVATION_NAMES,
     OBSERVATION_UNITS,
     STATE_OBSERVATIONS,
@@ -79,6 +80,22 @@ def _row_inputs(data: BuildingData, rows: slice) -> FloatArray:
     return np.stack([load, generation, price, carbon, noop_price, noop_emission], axis=1)
 
 
+def _observation_bounds(data: BuildingData) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Low and high of every observation over the whole data year of one building.
+
+    SoC lies in [0, 1]; the battery moves the net consumption by at most its nominal power
+    (|b| ≤ |e| ≤ P, see `clients.battery`), so net lies within min/max(d − g) ∓ P.
+    """
+    year = _exogenous_observations(data, slice(0, NUM_ROWS))
+    low, high = year.min(axis=0), year.max(axis=0)
+    no_battery_kwh = data.non_shiftable_load_kwh.astype(np.float64) - data.solar_generation_kwh
+    power_kw = data.battery.nominal_power_kw
+    low[SOC_INDEX], high[SOC_INDEX] = 0.0, 1.0
+    low[NET_INDEX] = np.float32(no_battery_kwh.min() - power_kw)
+    high[NET_INDEX] = np.float32(no_battery_kwh.max() + power_kw)
+    return low, high
+
+
 class VecBatteryEnv:
     """E = len(buildings) · copies battery environments over one split, stepped together.
 
@@ -113,6 +130,11 @@ class VecBatteryEnv:
         """Decisions per episode: rows of the split minus the uncontrolled first one."""
         self.data_rows = np.arange(rows.start, rows.stop)
         """Data-year row of each episode row (row 0 of the episode is `data_rows[0]`)."""
+        bounds = [_observation_bounds(d) for d in data]
+        self.observation_low = np.min([low for low, _ in bounds], axis=0)
+        """[28] float32 lower bound of each observation over the data year of these buildings."""
+        self.observation_high = np.max([high for _, high in bounds], axis=0)
+        """[28] float32 upper bound of each observation."""
         self._exogenous = np.stack([_exogenous_observations(d, rows) for d in data], axis=1)
         self._inputs = np.stack([_row_inputs(d, rows) for d in data], axis=1)  # [T, B, 6]
         self._params = BatteryParams.from_specs([d.battery for d in data for _ in range(copies)])
