@@ -35,7 +35,17 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 from onnx import TensorProto, helper, numpy_helper
 
-from service.bundle import ENSEMBLE_FILE, FORMAT_VERSION, GATING_FILE, MANIFEST_FILE, Manifest
+from service.bundle import (
+    ACTION_OUTPUT,
+    ENSEMBLE_FILE,
+    FORMAT_VERSION,
+    GATING_FILE,
+    GATING_OUTPUT,
+    INPUT_NAME,
+    MANIFEST_FILE,
+    SIGMA_OUTPUT,
+    Manifest,
+)
 
 LOG_STD_MIN = -5.0
 """Lower bound of a member's log σ (CleanRL's SAC actor)."""
@@ -47,10 +57,6 @@ OPSET = 17
 IR_VERSION = 8
 """ONNX IR version matching :data:`OPSET`."""
 
-INPUT_NAME = "observation"
-ACTION_OUTPUT = "action"
-SIGMA_OUTPUT = "sigma"
-GATING_OUTPUT = "weights"
 BATCH_AXIS = "batch"
 
 _CHECK_ROWS = 64

@@ -24,6 +24,15 @@ MANIFEST_FILE = "manifest.json"
 ENSEMBLE_FILE = "ensemble.onnx"
 GATING_FILE = "gating.onnx"
 BUNDLE_FILES = frozenset({ENSEMBLE_FILE, GATING_FILE})
+
+INPUT_NAME = "observation"
+"""Graph input of both graphs: float32 ``[batch, obs_dim]`` raw observations."""
+ACTION_OUTPUT = "action"
+"""``ensemble.onnx`` output: float32 ``[batch, members, action_dim]`` scaled member actions."""
+SIGMA_OUTPUT = "sigma"
+"""``ensemble.onnx`` output of stochastic bundles: float32 ``[batch, members, action_dim]`` σ."""
+GATING_OUTPUT = "weights"
+"""``gating.onnx`` output: float32 ``[batch, members]`` non-negative rows summing to 1."""
 """Files a manifest may list; anything else (a path, a stray name) is refused."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -31,7 +40,6 @@ NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 leading ``.``)."""
 
 _SHA256_PATTERN = r"^[0-9a-f]{64}$"
-_HASH_CHUNK_BYTES = 1 << 20
 
 
 class BundleError(Exception):
@@ -181,15 +189,6 @@ def unsupported_reason(manifest: Manifest, strategy: str) -> str | None:
     return None
 
 
-def sha256_file(path: Path) -> str:
-    """Hex sha256 of a file, read in chunks."""
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        while chunk := handle.read(_HASH_CHUNK_BYTES):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def read_manifest(bundle_dir: Path) -> Manifest:
     """Parse and validate ``bundle_dir/manifest.json``.
 
@@ -209,26 +208,37 @@ def read_manifest(bundle_dir: Path) -> Manifest:
         raise BundleError(f"{path} is invalid: {_describe(exc)}") from exc
 
 
-def verify_files(bundle_dir: Path, manifest: Manifest) -> None:
-    """Check that every listed file exists and matches its sha256, and nothing unlisted hides.
+def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
+    """Read every file the manifest lists and check it against its sha256.
+
+    The bytes returned are the bytes that were hashed, so a file replaced after the check cannot
+    slip an unchecked graph into onnxruntime.
+
+    Returns:
+        File name → contents, for every file in ``manifest.files``.
 
     Raises:
         BundleError: A file is missing, its hash differs, or ``gating.onnx`` is present unlisted.
     """
+    contents = {}
     for file_name, expected in manifest.files.items():
         path = bundle_dir / file_name
-        if not path.is_file():
-            raise BundleError(
-                f"{file_name} is listed in the manifest but missing from {bundle_dir}"
-            )
-        actual = sha256_file(path)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError as exc:
+            raise BundleError(f"{file_name} is listed in the manifest but missing") from exc
+        except OSError as exc:
+            raise BundleError(f"{file_name} is not readable: {exc}") from exc
+        actual = hashlib.sha256(data).hexdigest()
         if actual != expected:
             raise BundleError(
                 f"{file_name} has sha256 {actual}, the manifest says {expected}; "
                 "the bundle is corrupt or half-written"
             )
+        contents[file_name] = data
     if (bundle_dir / GATING_FILE).exists() and not manifest.has_gating:
         raise BundleError(f"{GATING_FILE} is present but not listed in the manifest's files")
+    return contents
 
 
 def _describe(exc: ValidationError) -> str:

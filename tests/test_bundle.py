@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -25,10 +26,9 @@ from exporter.bundle import (
 from service.bundle import (
     BundleError,
     Manifest,
+    read_files,
     read_manifest,
-    sha256_file,
     unsupported_reason,
-    verify_files,
 )
 from tests.service_fixtures import build_test_bundle, random_gating, random_weights
 
@@ -155,9 +155,10 @@ def test_inconsistent_weights_are_refused(change: dict[str, object], fragment: s
 def test_written_bundle_validates_and_hashes_match(tmp_path: Path) -> None:
     bundle = build_test_bundle(tmp_path, "alpha", members=3, obs_dim=5, gating=True)
     manifest = read_manifest(bundle)
-    verify_files(bundle, manifest)
+    contents = read_files(bundle, manifest)
     assert manifest.name == "alpha" and manifest.n_members == 3 and manifest.obs_dim == 5
-    assert manifest.files["ensemble.onnx"] == sha256_file(bundle / "ensemble.onnx")
+    assert contents["ensemble.onnx"] == (bundle / "ensemble.onnx").read_bytes()
+    assert manifest.files["ensemble.onnx"] == hashlib.sha256(contents["ensemble.onnx"]).hexdigest()
     assert manifest.has_gating and "gating" in manifest.strategies
     assert sorted(p.name for p in bundle.iterdir()) == [
         "ensemble.onnx",
@@ -169,7 +170,7 @@ def test_written_bundle_validates_and_hashes_match(tmp_path: Path) -> None:
 def test_rewriting_without_gating_removes_the_old_gating_file(tmp_path: Path) -> None:
     build_test_bundle(tmp_path, "alpha", members=2, obs_dim=4, gating=True)
     bundle = build_test_bundle(tmp_path, "alpha", members=2, obs_dim=4, gating=False)
-    verify_files(bundle, read_manifest(bundle))
+    read_files(bundle, read_manifest(bundle))
     assert not (bundle / "gating.onnx").exists()
 
 
@@ -281,14 +282,14 @@ def test_verify_files_catches_tampering(tmp_path: Path) -> None:
     with (bundle / "ensemble.onnx").open("ab") as handle:
         handle.write(b"\0")
     with pytest.raises(BundleError, match="sha256"):
-        verify_files(bundle, manifest)
+        read_files(bundle, manifest)
     (bundle / "ensemble.onnx").unlink()
     with pytest.raises(BundleError, match="missing"):
-        verify_files(bundle, manifest)
+        read_files(bundle, manifest)
 
 
 def test_unlisted_gating_file_is_refused(tmp_path: Path) -> None:
     bundle = build_test_bundle(tmp_path, "t", members=2, obs_dim=3)
     (bundle / "gating.onnx").write_bytes(b"stray")
     with pytest.raises(BundleError, match="not listed"):
-        verify_files(bundle, read_manifest(bundle))
+        read_files(bundle, read_manifest(bundle))

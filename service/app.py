@@ -1,0 +1,95 @@
+"""`create_app(settings)`: the FastAPI application, its routers, middleware and lifespan.
+
+The lifespan loads the model repository (off the event loop) and, with ``settings.watch``, polls it
+for changed bundles. Nothing is created at import time, so every test builds its own app.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service import metrics
+from service.auth import Authenticator
+from service.errors import install_error_handlers
+from service.log import configure_logging
+from service.middleware import RequestMiddleware
+from service.registry import Registry, RegistryEvents
+from service.routers import health, models, oip
+from service.settings import Settings
+
+logger = logging.getLogger(__name__)
+
+API_VERSION = "0.1.0"
+
+
+def create_app(settings: Settings) -> FastAPI:
+    """Build the Chorus service for ``settings``."""
+    registry = Registry(
+        settings.model_dir,
+        threads=settings.inference_threads,
+        events=RegistryEvents(loaded=metrics.model_loaded, reloaded=metrics.reload_finished),
+    )
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await asyncio.to_thread(registry.load_all)
+        problems = registry.readiness_problems()
+        if problems:
+            logger.error("not ready", extra={"problems": problems})
+        logger.info(
+            "serving",
+            extra={"model_dir": str(settings.model_dir), "models": registry.names()},
+        )
+        watcher = asyncio.create_task(_watch(registry, settings)) if settings.watch else None
+        try:
+            yield
+        finally:
+            if watcher is not None:
+                watcher.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await watcher
+
+    app = FastAPI(
+        title="Chorus",
+        version=API_VERSION,
+        summary="Serve ensembles of RL home-battery controllers.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.registry = registry
+    app.state.authenticator = Authenticator(settings.api_keys, settings.admin_keys)
+    install_error_handlers(app)
+    app.add_middleware(
+        RequestMiddleware, max_body_bytes=settings.max_body_bytes, access_log=settings.access_log
+    )
+    app.include_router(health.router)
+    app.include_router(models.router)
+    app.include_router(oip.router)
+    return app
+
+
+def app_from_environment() -> FastAPI:
+    """Uvicorn factory (``service.app:app_from_environment``): settings from ``CHORUS_*``.
+
+    ``chorus serve`` writes its options into the environment and points every worker here, so one
+    worker or many build the same app.
+    """
+    settings = Settings()
+    configure_logging(settings.log_level)
+    return create_app(settings)
+
+
+async def _watch(registry: Registry, settings: Settings) -> None:
+    """Poll the repository every ``watch_interval_s`` and hot-reload changed bundles."""
+    while True:
+        await asyncio.sleep(settings.watch_interval_s)
+        try:
+            await asyncio.to_thread(registry.poll)
+        except Exception:  # a failed poll must not end watching; the next one may succeed
+            logger.exception("watch poll failed")

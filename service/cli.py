@@ -1,0 +1,104 @@
+"""`chorus serve`: run the service under uvicorn (design §1, §5.1).
+
+Options override the matching ``CHORUS_*`` variables; everything else (keys, limits) is read from
+the environment by :class:`service.settings.Settings`. Each worker process builds its app from the
+environment, so ``--workers N`` serves the same configuration N times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from service.settings import embedded_model_dir
+
+DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT = 8000
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
+
+
+def register(sub: Any) -> None:
+    """Add the ``serve`` subcommand to the `chorus` parser's subparsers."""
+    parser = sub.add_parser(
+        "serve",
+        help="serve model bundles over HTTP",
+        description=(
+            "Serve every bundle of a model repository over HTTP (v1 API, KServe v2 subset, "
+            "/metrics). Other settings come from CHORUS_* environment variables: "
+            "CHORUS_API_KEYS, CHORUS_ADMIN_KEYS, CHORUS_DEFAULT_STRATEGY, CHORUS_MAX_BODY_BYTES, "
+            "CHORUS_MAX_BATCH, CHORUS_WATCH_INTERVAL_S, CHORUS_ACCESS_LOG."
+        ),
+    )
+    parser.add_argument(
+        "--host", default=DEFAULT_HOST, help=f"interface to bind (default {DEFAULT_HOST})"
+    )
+    parser.add_argument(
+        "--port", type=int, default=DEFAULT_PORT, help=f"TCP port (default {DEFAULT_PORT})"
+    )
+    parser.add_argument(
+        "--model-dir",
+        type=Path,
+        default=None,
+        help="model repository, one sub-directory per bundle "
+        "(default: CHORUS_MODEL_DIR, else the embedded repository)",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=1, help="uvicorn worker processes (default 1)"
+    )
+    parser.add_argument(
+        "--log-level",
+        choices=LOG_LEVELS,
+        default=None,
+        help="JSON log level on stderr (default: CHORUS_LOG_LEVEL, else info)",
+    )
+    parser.add_argument(
+        "--watch",
+        action="store_true",
+        help="poll the model repository and hot-reload bundles whose files change",
+    )
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start uvicorn with the options in ``args``; returns the exit code."""
+    if args.workers < 1:
+        print("chorus serve: --workers must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        import uvicorn
+    except ImportError:
+        print("chorus serve needs the serving extra: pip install 'chorus[serve]'", file=sys.stderr)
+        return 1
+    if args.model_dir is not None:
+        os.environ["CHORUS_MODEL_DIR"] = str(args.model_dir.resolve())
+    if args.log_level is not None:
+        os.environ["CHORUS_LOG_LEVEL"] = args.log_level
+    if args.watch:
+        os.environ["CHORUS_WATCH"] = "true"
+    _warn_if_no_default()
+    uvicorn.run(
+        "service.app:app_from_environment",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        log_config=None,  # service.log configures JSON logging in each worker
+        access_log=False,  # our middleware logs each request with its request id
+        server_header=False,
+    )
+    return 0
+
+
+def _warn_if_no_default() -> None:
+    """Say plainly, before the JSON logs start, that the embedded default bundle is absent."""
+    model_dir = Path(os.environ.get("CHORUS_MODEL_DIR", embedded_model_dir()))
+    if model_dir == embedded_model_dir() and not (model_dir / "default" / "manifest.json").exists():
+        print(
+            f"chorus serve: the embedded model repository {model_dir} has no 'default' bundle yet "
+            "(training produces it); serving starts, /readyz answers 503 until a bundle is there. "
+            "Use --model-dir DIR to serve other bundles.",
+            file=sys.stderr,
+        )

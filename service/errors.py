@@ -1,0 +1,97 @@
+"""The one HTTP error type and its handler: every error is ``{"error": {"code", "message"}}``.
+
+Routes raise :class:`ChorusError`; FastAPI's own validation errors, unknown paths (404) and wrong
+methods (405) are rendered in the same shape, and anything unexpected becomes a 500 whose message
+points at the request id in the logs (the exception itself is logged, never sent).
+"""
+
+from __future__ import annotations
+
+import json
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+
+from service.log import request_id_var
+
+# Machine-readable codes (the `code` field); the HTTP status says who is at fault.
+INVALID_JSON = "invalid_json"
+INVALID_REQUEST = "invalid_request"
+UNKNOWN_MODEL = "unknown_model"
+UNKNOWN_STRATEGY = "unknown_strategy"
+UNSUPPORTED_STRATEGY = "unsupported_strategy"
+INVALID_PARAMS = "invalid_params"
+BODY_TOO_LARGE = "body_too_large"
+BATCH_TOO_LARGE = "batch_too_large"
+UNAUTHORIZED = "unauthorized"
+FORBIDDEN = "forbidden"
+NOT_FOUND = "not_found"
+METHOD_NOT_ALLOWED = "method_not_allowed"
+BUNDLE_REFUSED = "bundle_refused"
+MODEL_NOT_READY = "model_not_ready"
+INTERNAL_ERROR = "internal_error"
+
+_FRAMEWORK_CODES = {404: NOT_FOUND, 405: METHOD_NOT_ALLOWED, 413: BODY_TOO_LARGE}
+
+
+class ChorusError(Exception):
+    """A request that cannot be served, with the status, code and message to answer it with."""
+
+    def __init__(
+        self, status: int, code: str, message: str, *, headers: dict[str, str] | None = None
+    ) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+        self.headers = headers or {}
+
+
+def error_response(
+    status: int, code: str, message: str, headers: dict[str, str] | None = None
+) -> Response:
+    """The JSON error answer."""
+    body = json.dumps({"error": {"code": code, "message": message}}, ensure_ascii=False).encode()
+    return Response(body, status_code=status, media_type="application/json", headers=headers)
+
+
+async def _chorus_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, ChorusError)
+    return error_response(exc.status, exc.code, exc.message, exc.headers)
+
+
+async def _validation_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    first = exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
+    where = ".".join(str(p) for p in first.get("loc", ()) if p != "body") or "request"
+    return error_response(422, INVALID_REQUEST, f"{where}: {first.get('msg', 'invalid')}")
+
+
+async def _http_error(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    code = _FRAMEWORK_CODES.get(exc.status_code, INVALID_REQUEST)
+    if exc.status_code == 404:
+        message = f"no route {request.method} {request.url.path}"
+    elif exc.status_code == 405:
+        message = f"method {request.method} is not allowed on {request.url.path}"
+    else:
+        message = str(exc.detail)
+    return error_response(exc.status_code, code, message, dict(exc.headers or {}))
+
+
+def internal_error_response() -> Response:
+    """The 500 answer for an unexpected exception (logged by the caller, never sent)."""
+    request_id = request_id_var.get() or "unknown"
+    return error_response(
+        500, INTERNAL_ERROR, f"internal error; the server log has details (request id {request_id})"
+    )
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Answer every error raised while serving ``app`` in the one JSON shape."""
+    app.add_exception_handler(ChorusError, _chorus_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    # Unexpected exceptions are answered by service.middleware, inside the request-id context.

@@ -1,0 +1,98 @@
+"""Prometheus metrics of the service, declared once (the names are a contract, design §5.5).
+
+Labels have bounded cardinality: ``model`` is a loaded bundle name (or ``""`` when the request named
+none that exists), ``strategy`` one of the known strategy names (or ``""``), ``endpoint`` a route
+template such as ``/v1/models/{name}/act``, ``status`` the HTTP status code.
+"""
+
+from __future__ import annotations
+
+from contextlib import suppress
+
+from prometheus_client import Counter, Gauge, Histogram
+
+from service.bundle import Manifest
+
+DURATION_BUCKETS_S = (
+    50e-6,
+    100e-6,
+    250e-6,
+    500e-6,
+    1e-3,
+    2.5e-3,
+    5e-3,
+    10e-3,
+    25e-3,
+    50e-3,
+    100e-3,
+    250e-3,
+    500e-3,
+    1.0,
+)
+"""Latency buckets from 50 µs to 1 s."""
+
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192)
+"""Observations per request, powers of two."""
+
+DIVERSITY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
+"""D^a is bounded by the action range (≤ 1 for actions in [-1, 1]); D^σ is a ratio near 0–1."""
+
+REQUESTS = Counter(
+    "chorus_requests",
+    "HTTP requests answered, by model, strategy, endpoint and status code.",
+    ["model", "strategy", "endpoint", "status"],
+)
+REQUEST_DURATION = Histogram(
+    "chorus_request_duration_seconds",
+    "Time from request start to response start, by endpoint.",
+    ["endpoint"],
+    buckets=DURATION_BUCKETS_S,
+)
+INFERENCE_DURATION = Histogram(
+    "chorus_inference_duration_seconds",
+    "Time in onnxruntime plus aggregation for one request's batch, by model.",
+    ["model"],
+    buckets=DURATION_BUCKETS_S,
+)
+BATCH_SIZE = Histogram(
+    "chorus_batch_size",
+    "Observations per inference request, by endpoint.",
+    ["endpoint"],
+    buckets=BATCH_BUCKETS,
+)
+ACTION_STD = Histogram(
+    "chorus_action_std",
+    "Action diversity D^a per response (mean over action dims and observations), by model.",
+    ["model"],
+    buckets=DIVERSITY_BUCKETS,
+)
+SIGMA_CV = Histogram(
+    "chorus_sigma_cv",
+    "Uncertainty diversity D^sigma per response (mean over action dims and observations).",
+    ["model"],
+    buckets=DIVERSITY_BUCKETS,
+)
+MODEL_INFO = Gauge(
+    "chorus_model_info",
+    "1 for each loaded bundle, labelled with its name, version and member count.",
+    ["model", "version", "members"],
+)
+RELOADS = Counter(
+    "chorus_reloads",
+    "Bundle reloads (HTTP or --watch), by model and outcome (success, failure).",
+    ["model", "outcome"],
+)
+
+
+def model_loaded(manifest: Manifest, previous: Manifest | None) -> None:
+    """Point ``chorus_model_info`` at the version now serving."""
+    if previous is not None:
+        # KeyError: those labels were never set in this process.
+        with suppress(KeyError):
+            MODEL_INFO.remove(previous.name, previous.version, str(previous.n_members))
+    MODEL_INFO.labels(manifest.name, manifest.version, str(manifest.n_members)).set(1)
+
+
+def reload_finished(model: str, outcome: str) -> None:
+    """Count one reload attempt."""
+    RELOADS.labels(model, outcome).inc()

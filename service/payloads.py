@@ -1,0 +1,305 @@
+"""Request bodies → validated numpy, and predictions → response bodies, for the v1 and v2 APIs.
+
+Plain code rather than pydantic models: this runs on every request, and checking a list of 28
+numbers with ``set(map(type, ...))`` costs a microsecond where a model costs tens. Every mistake
+raises :class:`ChorusError` (4xx) with a message that names the field and what was expected.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from itertools import chain
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.aggregation import STRATEGIES
+from service.bundle import Manifest, unsupported_reason
+from service.errors import (
+    BATCH_TOO_LARGE,
+    INVALID_JSON,
+    INVALID_REQUEST,
+    UNKNOWN_STRATEGY,
+    UNSUPPORTED_STRATEGY,
+    ChorusError,
+)
+from service.runtime import Prediction
+
+_NUMBER_TYPES = frozenset({int, float})
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_PREVIEW_NAMES = 6
+"""How many expected observation names an error message lists before eliding."""
+
+Float32Array = NDArray[np.float32]
+
+
+@dataclass(frozen=True, slots=True)
+class InferenceRequest:
+    """A validated inference call."""
+
+    observations: Float32Array
+    """``[B, F]`` finite float32 raw observations."""
+    strategy: str
+    params: Mapping[str, Any]
+    members: bool
+
+
+def parse_json_object(body: bytes) -> dict[str, Any]:
+    """Decode a request body that must be a JSON object."""
+    try:
+        payload = json.loads(body)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ChorusError(400, INVALID_JSON, f"request body is not valid JSON: {exc}") from exc
+    if not isinstance(payload, dict):
+        raise ChorusError(422, INVALID_REQUEST, "request body must be a JSON object")
+    return payload
+
+
+def parse_act(
+    payload: dict[str, Any],
+    manifest: Manifest,
+    default_strategy: str | None,
+    *,
+    batch: bool,
+    max_batch: int,
+) -> InferenceRequest:
+    """Validate a ``/v1/models/{name}/act`` (``batch=False``) or ``/act/batch`` body."""
+    field = "observations" if batch else "observation"
+    unknown = set(payload) - {field, "strategy", "params", "members"}
+    if unknown:
+        raise _invalid(
+            f"unknown field {sorted(unknown)[0]!r}; expected {field}, strategy, params, members"
+        )
+    if field not in payload:
+        raise _invalid(f"{field} is required")
+    if batch:
+        observations = parse_rows(payload[field], manifest, field, max_batch)
+    else:
+        observations = parse_observation(payload[field], manifest, field)[None, :]
+    members = payload.get("members", False)
+    if not isinstance(members, bool):
+        raise _invalid("members must be true or false")
+    return InferenceRequest(
+        observations=observations,
+        strategy=resolve_strategy(payload.get("strategy"), manifest, default_strategy),
+        params=parse_params(payload.get("params"), "params"),
+        members=members,
+    )
+
+
+def parse_observation(value: Any, manifest: Manifest, field: str) -> Float32Array:
+    """One observation, a list of numbers in graph order or an object keyed by name → ``[F]``."""
+    if isinstance(value, dict):
+        return _by_name(value, manifest, field)
+    if not isinstance(value, list):
+        raise _invalid(f"{field} must be a list of {manifest.obs_dim} numbers or an object by name")
+    if len(value) != manifest.obs_dim:
+        raise _invalid(f"{field} has {len(value)} values; expected {manifest.obs_dim}")
+    if not set(map(type, value)) <= _NUMBER_TYPES:
+        _raise_first_non_number(value, field)
+    return _finite_float32(_float64(value, field), value, field)
+
+
+def parse_rows(value: Any, manifest: Manifest, field: str, max_batch: int) -> Float32Array:
+    """A batch: a non-empty list of observations (lists or objects) → ``[B, F]``."""
+    if not isinstance(value, list) or not value:
+        raise _invalid(f"{field} must be a non-empty list of observations")
+    if len(value) > max_batch:
+        raise ChorusError(
+            413,
+            BATCH_TOO_LARGE,
+            f"{field} has {len(value)} observations; the limit is {max_batch} (CHORUS_MAX_BATCH)",
+        )
+    plain = set(map(type, value)) == {list} and set(map(len, value)) == {manifest.obs_dim}
+    if plain and set(map(type, chain.from_iterable(value))) <= _NUMBER_TYPES:
+        # Fast path: every row is a list of the right length holding only numbers.
+        rows = _float64(value, field)
+        if np.all(np.isfinite(rows)) and np.all(np.abs(rows) <= _FLOAT32_MAX):
+            return rows.astype(np.float32)
+    return np.stack(
+        [parse_observation(row, manifest, f"{field}[{i}]") for i, row in enumerate(value)]
+    )
+
+
+def parse_v2_tensor(
+    data: Any, shape: Any, datatype: Any, manifest: Manifest, max_batch: int
+) -> Float32Array:
+    """The v2 ``observation`` input (``data`` flat row-major or nested) → ``[B, F]``."""
+    where = "inputs[observation]"
+    if datatype not in ("FP32", "FP64"):
+        raise _invalid(f"{where}.datatype is {datatype!r}; expected 'FP32' (or 'FP64')")
+    if (
+        not isinstance(shape, list)
+        or len(shape) != 2
+        or not all(type(n) is int for n in shape)
+        or shape[1] != manifest.obs_dim
+        or shape[0] < 1
+    ):
+        raise _invalid(f"{where}.shape is {shape!r}; expected [batch, {manifest.obs_dim}]")
+    if shape[0] > max_batch:
+        raise ChorusError(
+            413,
+            BATCH_TOO_LARGE,
+            f"{where} has {shape[0]} observations; the limit is {max_batch} (CHORUS_MAX_BATCH)",
+        )
+    if not isinstance(data, list):
+        raise _invalid(f"{where}.data must be a list of numbers")
+    flat = list(chain.from_iterable(data)) if data and isinstance(data[0], list) else data
+    if len(flat) != shape[0] * shape[1]:
+        raise _invalid(
+            f"{where}.data has {len(flat)} values; shape {shape} needs {shape[0] * shape[1]}"
+        )
+    if not set(map(type, flat)) <= _NUMBER_TYPES:
+        _raise_first_non_number(flat, f"{where}.data")
+    values = _finite_float32(_float64(flat, f"{where}.data"), flat, f"{where}.data")
+    return values.reshape(shape[0], shape[1])
+
+
+def resolve_strategy(value: Any, manifest: Manifest, default_strategy: str | None) -> str:
+    """The requested strategy, else the server default if the bundle supports it, else its own."""
+    if value is None:
+        if default_strategy is not None and unsupported_reason(manifest, default_strategy) is None:
+            return default_strategy
+        return manifest.default_strategy
+    if value not in STRATEGIES:
+        raise ChorusError(
+            422,
+            UNKNOWN_STRATEGY,
+            f"strategy {value!r} is unknown; expected one of {', '.join(STRATEGIES)}",
+        )
+    reason = unsupported_reason(manifest, value)
+    if reason is not None:
+        raise ChorusError(422, UNSUPPORTED_STRATEGY, reason)
+    return str(value)
+
+
+def parse_params(value: Any, field: str) -> Mapping[str, Any]:
+    """Strategy parameters: an object, or absent / null for none."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise _invalid(f"{field} must be an object")
+    return value
+
+
+# --- responses ---------------------------------------------------------------------------------
+
+
+def render_act(prediction: Prediction, manifest: Manifest, members: bool) -> dict[str, Any]:
+    """Body of ``/act``: the first (only) row of a prediction."""
+    body = render_batch(prediction, manifest, members)
+    sigma_cv = body["diversity"]["sigma_cv"]
+    return {
+        "action": body["actions"][0],
+        "strategy": body["strategy"],
+        "model": body["model"],
+        "diversity": {
+            "action_std": body["diversity"]["action_std"][0],
+            "sigma_cv": None if sigma_cv is None else sigma_cv[0],
+        },
+        "weights": None if body["weights"] is None else body["weights"][0],
+        "members": None if body["members"] is None else body["members"][0],
+    }
+
+
+def render_batch(prediction: Prediction, manifest: Manifest, members: bool) -> dict[str, Any]:
+    """Body of ``/act/batch``: one row per observation in every per-observation field."""
+    spread = prediction.diversity
+    weights = prediction.aggregate.weights
+    return {
+        "actions": prediction.aggregate.action.tolist(),
+        "strategy": prediction.strategy,
+        "model": {"name": manifest.name, "version": manifest.version},
+        "diversity": {
+            "action_std": spread.action_std.tolist(),
+            "sigma_cv": None if spread.sigma_cv is None else spread.sigma_cv.tolist(),
+        },
+        "weights": None if weights is None else weights.tolist(),
+        "members": _members(prediction) if members else None,
+    }
+
+
+def _members(prediction: Prediction) -> list[list[dict[str, Any]]]:
+    actions = prediction.outputs.actions.tolist()
+    sigma = None if prediction.outputs.sigma is None else prediction.outputs.sigma.tolist()
+    return [
+        [
+            {"action": member, "sigma": None if sigma is None else sigma[row][index]}
+            for index, member in enumerate(row_actions)
+        ]
+        for row, row_actions in enumerate(actions)
+    ]
+
+
+def dumps(body: Any) -> bytes:
+    """Compact JSON bytes (no NaN: every float we send was checked or computed finite)."""
+    return json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+
+
+# --- helpers -------------------------------------------------------------------------------------
+
+
+def _invalid(message: str) -> ChorusError:
+    return ChorusError(422, INVALID_REQUEST, message)
+
+
+def _by_name(value: dict[str, Any], manifest: Manifest, field: str) -> Float32Array:
+    names = manifest.observation.names
+    unknown = [key for key in value if key not in set(names)]
+    if unknown:
+        preview = ", ".join(names[:_PREVIEW_NAMES]) + (", …" if len(names) > _PREVIEW_NAMES else "")
+        raise _invalid(f"{field} has unknown name {unknown[0]!r}; expected names: {preview}")
+    missing = [name for name in names if name not in value]
+    if missing:
+        raise _invalid(
+            f"{field} is missing {len(missing)} names: {', '.join(missing[:_PREVIEW_NAMES])}"
+        )
+    ordered = [value[name] for name in names]
+    for name, number in zip(names, ordered, strict=True):
+        if type(number) not in _NUMBER_TYPES:
+            raise _invalid(f"{field}.{name} must be a number, got {_describe(number)}")
+    return _finite_float32(_float64(ordered, field), ordered, field, names)
+
+
+def _float64(values: Sequence[Any], field: str) -> NDArray[np.float64]:
+    """Numbers (already type-checked) as float64; integers too large for a float are refused."""
+    try:
+        return np.array(values, dtype=np.float64)
+    except OverflowError as exc:
+        raise _invalid(f"{field} holds an integer too large for a float") from exc
+
+
+def _raise_first_non_number(values: Sequence[Any], field: str) -> None:
+    for index, number in enumerate(values):
+        if type(number) not in _NUMBER_TYPES:
+            raise _invalid(f"{field}[{index}] must be a number, got {_describe(number)}")
+
+
+def _finite_float32(
+    array: NDArray[np.float64],
+    values: Sequence[Any],
+    field: str,
+    names: Sequence[str] | None = None,
+) -> Float32Array:
+    """Refuse NaN, ±inf and magnitudes float32 cannot hold, naming the first bad entry."""
+    bad = ~np.isfinite(array) | (np.abs(array) > _FLOAT32_MAX)
+    if bad.any():
+        index = int(np.argmax(bad))
+        where = f"{field}.{names[index]}" if names else f"{field}[{index}]"
+        number = float(values[index])
+        problem = "is not finite" if not math.isfinite(number) else "is outside the float32 range"
+        raise _invalid(f"{where} = {number!r} {problem}; observations must be finite numbers")
+    return array.astype(np.float32)
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if value is None:
+        return "null"
+    text = json.dumps(value) if isinstance(value, str) else type(value).__name__
+    return text[:40]

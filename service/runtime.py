@@ -1,0 +1,249 @@
+"""One loaded bundle: its onnxruntime sessions, the load-time checks, and `predict`.
+
+Shaped like an MLServer runtime: construct with where the model lives, `load()` it (every check of
+docs/design.md §2, raising :class:`service.bundle.BundleError` with the reason), then `predict()`.
+A runtime is immutable once loaded, so a request that holds one finishes on that version even if
+the registry swaps in a new one meanwhile.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+from numpy.typing import NDArray
+
+from service.aggregation import (
+    Aggregate,
+    AggregationError,
+    Diversity,
+    aggregate,
+    diversity,
+)
+from service.bundle import (
+    ACTION_OUTPUT,
+    ENSEMBLE_FILE,
+    GATING_FILE,
+    GATING_OUTPUT,
+    INPUT_NAME,
+    SIGMA_OUTPUT,
+    BundleError,
+    Manifest,
+    read_files,
+    read_manifest,
+    unsupported_reason,
+)
+
+_PROBE_BATCH = 3
+"""Rows of the load-time test inference (more than one, to prove the batch axis is dynamic)."""
+_BOUNDS_ATOL = 1e-4
+"""Float32 slack allowed when checking test actions against the manifest's bounds."""
+
+Float32Array = NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class MemberOutputs:
+    """Raw graph outputs for a batch.
+
+    Attributes:
+        actions: ``[B, N, D]`` member actions.
+        sigma: ``[B, N, D]`` member σ, or ``None`` for deterministic members.
+        gating_weights: ``[B, N]`` gating-network weights, or ``None`` without ``gating.onnx``.
+    """
+
+    actions: Float32Array
+    sigma: Float32Array | None
+    gating_weights: Float32Array | None
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """A batch's ensemble decision with everything a response reports."""
+
+    strategy: str
+    aggregate: Aggregate
+    diversity: Diversity
+    outputs: MemberOutputs
+
+
+def session_options(threads: int) -> ort.SessionOptions:
+    """onnxruntime options for a web worker: few threads, sequential, no spinning."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # Idle threads must sleep, not spin: the worker shares its core with the event loop.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.log_severity_level = 3
+    return options
+
+
+class EnsembleRuntime:
+    """The serving form of one bundle directory."""
+
+    def __init__(self, bundle_dir: Path, *, threads: int = 1) -> None:
+        """Remember where the bundle is; nothing is read until :meth:`load`.
+
+        Args:
+            bundle_dir: The bundle directory (``<repository>/<name>``).
+            threads: onnxruntime intra-op threads per session.
+        """
+        self.bundle_dir = bundle_dir
+        self._threads = threads
+        self._manifest: Manifest | None = None
+        self._ensemble: ort.InferenceSession | None = None
+        self._gating: ort.InferenceSession | None = None
+        self._output_names: list[str] = []
+
+    @property
+    def ready(self) -> bool:
+        """Whether :meth:`load` succeeded."""
+        return self._manifest is not None
+
+    @property
+    def manifest(self) -> Manifest:
+        """The validated manifest (only after :meth:`load`)."""
+        if self._manifest is None:
+            raise RuntimeError(f"bundle {self.bundle_dir} is not loaded")
+        return self._manifest
+
+    def load(self) -> None:
+        """Read, check and open the bundle; afterwards :attr:`ready` is True.
+
+        Checks, in order: manifest schema, manifest name = directory name, file hashes, graph
+        inputs/outputs against the manifest, and a finite test inference inside the action bounds.
+
+        Raises:
+            BundleError: The first check that failed, with its reason.
+        """
+        manifest = read_manifest(self.bundle_dir)
+        if manifest.name != self.bundle_dir.name:
+            raise BundleError(
+                f"manifest name {manifest.name!r} differs from its directory "
+                f"{self.bundle_dir.name!r}"
+            )
+        contents = read_files(self.bundle_dir, manifest)
+        ensemble = self._open(contents[ENSEMBLE_FILE], ENSEMBLE_FILE)
+        outputs = [ACTION_OUTPUT, SIGMA_OUTPUT] if manifest.stochastic else [ACTION_OUTPUT]
+        member_shape = [manifest.n_members, manifest.action_dim]
+        _check_io(ensemble, ENSEMBLE_FILE, manifest.obs_dim, {o: member_shape for o in outputs})
+        gating = None
+        if manifest.has_gating:
+            gating = self._open(contents[GATING_FILE], GATING_FILE)
+            _check_io(gating, GATING_FILE, manifest.obs_dim, {GATING_OUTPUT: [manifest.n_members]})
+        self._ensemble, self._gating, self._output_names = ensemble, gating, outputs
+        try:
+            _check_probe(
+                self.infer(np.zeros((_PROBE_BATCH, manifest.obs_dim), np.float32)), manifest
+            )
+        except BundleError:
+            self._ensemble = self._gating = None
+            raise
+        self._manifest = manifest
+
+    def infer(self, observations: Float32Array) -> MemberOutputs:
+        """Run the graphs on a ``[B, F]`` float32 batch of raw observations."""
+        if self._ensemble is None:
+            raise RuntimeError(f"bundle {self.bundle_dir} is not loaded")
+        feed = {INPUT_NAME: observations}
+        results = self._ensemble.run(self._output_names, feed)
+        gating = None if self._gating is None else self._gating.run([GATING_OUTPUT], feed)[0]
+        return MemberOutputs(
+            actions=results[0],
+            sigma=results[1] if len(results) > 1 else None,
+            gating_weights=gating,
+        )
+
+    def predict(
+        self, observations: Float32Array, strategy: str, params: Mapping[str, Any] | None
+    ) -> Prediction:
+        """Infer and aggregate a batch.
+
+        Args:
+            observations: ``[B, F]`` float32 raw observations (already validated as finite).
+            strategy: Strategy name.
+            params: Strategy parameters.
+
+        Raises:
+            AggregationError: Unknown strategy, one this bundle cannot support, or bad params.
+        """
+        reason = unsupported_reason(self.manifest, strategy)
+        if reason is not None:
+            raise AggregationError(reason, field="strategy")
+        outputs = self.infer(observations)
+        combined = aggregate(
+            strategy, outputs.actions, outputs.sigma, params, outputs.gating_weights
+        )
+        return Prediction(
+            strategy=strategy,
+            aggregate=combined,
+            diversity=diversity(outputs.actions, outputs.sigma),
+            outputs=outputs,
+        )
+
+    def _open(self, model_bytes: bytes, file_name: str) -> ort.InferenceSession:
+        try:
+            return ort.InferenceSession(
+                model_bytes, session_options(self._threads), providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # onnxruntime raises several unrelated types for bad graphs
+            raise BundleError(f"{file_name} is not a loadable ONNX graph: {exc}") from exc
+
+
+def _check_io(
+    session: ort.InferenceSession, file_name: str, obs_dim: int, outputs: dict[str, list[int]]
+) -> None:
+    """Graph input ``observation [batch, F]`` and the named outputs ``[batch, *shape]``, float32."""
+    inputs = session.get_inputs()
+    if [i.name for i in inputs] != [INPUT_NAME]:
+        raise BundleError(
+            f"{file_name} inputs are {[i.name for i in inputs]}, expected ['observation']"
+        )
+    _check_tensor(file_name, inputs[0], [obs_dim])
+    found = {o.name: o for o in session.get_outputs()}
+    if sorted(found) != sorted(outputs):
+        raise BundleError(f"{file_name} outputs are {sorted(found)}, expected {sorted(outputs)}")
+    for name, shape in outputs.items():
+        _check_tensor(file_name, found[name], shape)
+
+
+def _check_tensor(file_name: str, tensor: Any, trailing: list[int]) -> None:
+    if tensor.type != "tensor(float)":
+        raise BundleError(f"{file_name} {tensor.name} is {tensor.type}, expected tensor(float)")
+    shape = list(tensor.shape)
+    if len(shape) != 1 + len(trailing) or isinstance(shape[0], int):
+        raise BundleError(
+            f"{file_name} {tensor.name} has shape {shape}, expected [batch, {trailing}] with a "
+            "dynamic batch axis"
+        )
+    if shape[1:] != trailing:
+        raise BundleError(
+            f"{file_name} {tensor.name} has shape {shape}; the manifest implies [batch, {trailing}]"
+        )
+
+
+def _check_probe(outputs: MemberOutputs, manifest: Manifest) -> None:
+    """The test inference must be finite, inside the action bounds, with valid σ and weights."""
+    if outputs.actions.shape != (_PROBE_BATCH, manifest.n_members, manifest.action_dim):
+        raise BundleError(f"test inference gave actions of shape {outputs.actions.shape}")
+    if not np.all(np.isfinite(outputs.actions)):
+        raise BundleError("test inference gave non-finite actions")
+    low, high = np.asarray(manifest.action.low), np.asarray(manifest.action.high)
+    if np.any(outputs.actions < low - _BOUNDS_ATOL) or np.any(
+        outputs.actions > high + _BOUNDS_ATOL
+    ):
+        raise BundleError("test inference gave actions outside the manifest's action bounds")
+    if outputs.sigma is not None and not np.all(np.isfinite(outputs.sigma) & (outputs.sigma > 0)):
+        raise BundleError("test inference gave σ that is not finite and positive")
+    weights = outputs.gating_weights
+    if weights is not None and not (
+        np.all(np.isfinite(weights) & (weights >= 0))
+        and np.allclose(weights.sum(axis=1), 1.0, atol=1e-4)
+    ):
+        raise BundleError("gating.onnx gave weights that are not non-negative rows summing to 1")

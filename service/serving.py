@@ -1,0 +1,60 @@
+"""The inference step shared by the v1 and v2 routes: look up, predict, measure.
+
+Kept out of the routers so that both APIs count, time and report diversity in exactly one way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import Request
+from starlette.concurrency import run_in_threadpool
+
+from service import metrics
+from service.aggregation import AggregationError
+from service.errors import INVALID_PARAMS, UNKNOWN_MODEL, UNSUPPORTED_STRATEGY, ChorusError
+from service.payloads import InferenceRequest
+from service.registry import Registry, UnknownModelError
+from service.runtime import EnsembleRuntime, Prediction
+
+INLINE_BATCH_MAX = 64
+"""Batches up to this size run on the event loop (tens of µs); bigger ones go to a thread so one
+large request does not stall every other connection."""
+
+
+def lookup(registry: Registry, name: str, request: Request) -> EnsembleRuntime:
+    """The runtime serving ``name`` (held for the whole request), or 404."""
+    try:
+        runtime = registry.get(name)
+    except UnknownModelError as exc:
+        raise ChorusError(404, UNKNOWN_MODEL, str(exc)) from exc
+    request.state.model = name
+    return runtime
+
+
+async def predict(
+    runtime: EnsembleRuntime, call: InferenceRequest, request: Request, endpoint: str
+) -> Prediction:
+    """Run one validated call and record its metrics.
+
+    Raises:
+        ChorusError: 422 for strategy parameters the aggregation refuses.
+    """
+    name = runtime.manifest.name
+    request.state.strategy = call.strategy
+    batch = call.observations.shape[0]
+    metrics.BATCH_SIZE.labels(endpoint).observe(batch)
+    try:
+        with metrics.INFERENCE_DURATION.labels(name).time():
+            if batch <= INLINE_BATCH_MAX:
+                prediction = runtime.predict(call.observations, call.strategy, call.params)
+            else:
+                prediction = await run_in_threadpool(
+                    runtime.predict, call.observations, call.strategy, call.params
+                )
+    except AggregationError as exc:
+        code = UNSUPPORTED_STRATEGY if exc.field == "strategy" else INVALID_PARAMS
+        raise ChorusError(422, code, str(exc)) from exc
+    metrics.ACTION_STD.labels(name).observe(float(np.mean(prediction.diversity.action_std)))
+    if prediction.diversity.sigma_cv is not None:
+        metrics.SIGMA_CV.labels(name).observe(float(np.mean(prediction.diversity.sigma_cv)))
+    return prediction

@@ -1,0 +1,78 @@
+"""Service configuration: one typed `Settings`, read from ``CHORUS_*`` environment variables.
+
+Nothing reads the environment at import time; `create_app(settings)` receives a `Settings` object,
+so tests and the CLI build their own.
+"""
+
+from __future__ import annotations
+
+from importlib.resources import files
+from pathlib import Path
+from typing import Annotated, Literal
+
+from pydantic import Field, SecretStr, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from service.aggregation import STRATEGIES
+
+LogLevel = Literal["critical", "error", "warning", "info", "debug"]
+
+
+def embedded_model_dir() -> Path:
+    """The model repository shipped inside the package (``service/models/``)."""
+    return Path(str(files("service") / "models"))
+
+
+class Settings(BaseSettings):
+    """Everything the service can be told; environment variables are ``CHORUS_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="CHORUS_", frozen=True, extra="ignore")
+
+    model_dir: Path = Field(default_factory=embedded_model_dir)
+    """Model repository: one sub-directory per bundle. Defaults to the embedded repository."""
+
+    api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = ()
+    """Comma-separated bearer keys for ``/v1`` and ``/v2`` inference calls; empty = open."""
+
+    admin_keys: Annotated[tuple[SecretStr, ...], NoDecode] = ()
+    """Comma-separated bearer keys for admin calls (reload); empty = admin calls refused."""
+
+    default_strategy: str | None = None
+    """Strategy used when a request names none and the bundle supports it; unset = the bundle's
+    own ``default_strategy``."""
+
+    max_body_bytes: int = Field(default=1_048_576, gt=0)
+    """Largest request body accepted; larger bodies get 413 before they are read."""
+
+    max_batch: int = Field(default=4096, gt=0)
+    """Most observations accepted in one batch or v2 inference request; more get 413."""
+
+    watch: bool = False
+    """Poll the model repository and hot-reload bundles whose files changed."""
+
+    watch_interval_s: float = Field(default=2.0, gt=0)
+    """Seconds between polls of the model repository when ``watch`` is on."""
+
+    log_level: LogLevel = "info"
+    """Level of the JSON logs on stderr."""
+
+    access_log: bool = True
+    """Log one JSON line per request (method, path, status, duration, request id)."""
+
+    inference_threads: int = Field(default=1, ge=1)
+    """onnxruntime intra-op threads per session; 1 suits one web worker per core."""
+
+    @field_validator("api_keys", "admin_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        # The environment gives "k1,k2"; Python callers may pass a list or tuple.
+        if isinstance(value, str):
+            return tuple(k.strip() for k in value.split(",") if k.strip())
+        return value
+
+    @field_validator("default_strategy")
+    @classmethod
+    def _known_strategy(cls, value: str | None) -> str | None:
+        if value is not None and value not in STRATEGIES:
+            raise ValueError(f"unknown strategy {value!r}; expected one of {', '.join(STRATEGIES)}")
+        return value
