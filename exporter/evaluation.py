@@ -1,0 +1,160 @@
+"""Zero-shot evaluation of an ensemble on a fold's target buildings (paper §4.1, §5).
+
+One vectorised simulator runs every target building once per aggregation strategy, so σ-weighted,
+mean and min-σ are evaluated in the same pass: env ``e`` runs building ``buildings[e // S]`` under
+strategy ``strategies[e % S]``. Members are queried once per hour for all rows, and the service's
+own aggregation code (``service.aggregation.aggregate``) combines their actions, so what is scored
+here is exactly what the server would answer.
+
+The ensemble is any function ``obs [B, F] → (actions [B, N, D], sigma [B, N, D] | None)``: the
+trainer passes its torch actors, :func:`bundle_members_fn` wraps an exported ``ensemble.onnx``.
+No torch is imported here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnxruntime as ort
+
+from clients.costs import Costs, ratio_of_sums_score
+from clients.splits import targets
+from clients.vec_env import VecBatteryEnv
+from service.aggregation import aggregate, diversity
+from service.bundle import ENSEMBLE_FILE
+
+EVALUATION_STRATEGIES: tuple[str, ...] = ("sigma_weighted", "mean", "min_sigma")
+"""The aggregations the paper compares (Tables 1–2)."""
+
+MembersFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]
+"""``obs [B, F] → (actions [B, N, D], sigma [B, N, D] | None)``."""
+
+
+@dataclass(frozen=True)
+class EnsembleEvaluation:
+    """Test costs of one ensemble on a set of buildings."""
+
+    buildings: tuple[int, ...]
+    scores: dict[str, float]
+    """Ratio-of-sums normalised cost over all buildings, per strategy (1.0 = no battery)."""
+    building_scores: dict[str, list[float]]
+    """Per-building normalised cost, per strategy, in ``buildings`` order."""
+    action_std: float
+    """D^a: members' action standard deviation, averaged over hours, buildings and action dims."""
+    sigma_cv: float | None
+    """D^σ: coefficient of variation of the members' σ, averaged likewise (None: deterministic)."""
+
+    def as_record(self) -> dict[str, Any]:
+        """Namespaced log keys (``charts/test_cost/<strategy>``, ``charts/action_std``…)."""
+        record: dict[str, Any] = {f"charts/test_cost/{s}": v for s, v in self.scores.items()}
+        record |= {f"charts/test_building_cost/{s}": v for s, v in self.building_scores.items()}
+        return record | {"charts/action_std": self.action_std, "charts/sigma_cv": self.sigma_cv}
+
+
+def target_buildings(fold: int) -> tuple[int, ...]:
+    """The 10 target buildings of ``fold`` (1-based, as the paper and the CLI number folds)."""
+    return targets(fold - 1)
+
+
+def evaluate_ensemble(
+    members_fn: MembersFn,
+    buildings: Sequence[int],
+    split: str = "test",
+    strategies: Sequence[str] = EVALUATION_STRATEGIES,
+    max_steps: int = 0,
+) -> EnsembleEvaluation:
+    """Run the ensemble closed-loop on every building once per strategy and score it.
+
+    Args:
+        members_fn: the ensemble (see :data:`MembersFn`).
+        buildings: target buildings.
+        split: data split to run (the paper tests on ``"test"``, Jan–Jul).
+        strategies: aggregation strategies (``service.aggregation`` names).
+        max_steps: if positive, stop after this many hours (tests); 0 runs the whole split.
+
+    Returns:
+        Scores per strategy and the members' average disagreement D^a, D^σ.
+    """
+    k = len(strategies)
+    env = VecBatteryEnv(list(buildings), split, copies=k)
+    obs = env.reset()
+    steps = env.episode_length if max_steps <= 0 else min(max_steps, env.episode_length)
+    action_std_sum, sigma_cv_sum, hours = 0.0, 0.0, 0
+    for _ in range(steps):
+        actions, sigma = members_fn(obs)
+        combined = np.empty((len(obs), actions.shape[2]), np.float64)
+        for s, strategy in enumerate(strategies):
+            rows = slice(s, None, k)
+            combined[rows] = aggregate(
+                strategy, actions[rows], None if sigma is None else sigma[rows]
+            ).action
+        # Members see the same observations under every strategy only at the first hour, so the
+        # disagreement is measured on the first strategy's own trajectory (σ-weighted by default).
+        spread = diversity(actions[0::k], None if sigma is None else sigma[0::k])
+        action_std_sum += float(np.mean(spread.action_std))
+        if spread.sigma_cv is not None:
+            sigma_cv_sum += float(np.mean(spread.sigma_cv))
+        hours += 1
+        step = env.step(combined)
+        obs = step.obs
+        if step.done:
+            break
+    costs = env.costs()
+    scores = {
+        s: ratio_of_sums_score(subset_costs(costs, slice(i, None, k)))
+        for i, s in enumerate(strategies)
+    }
+    per_building = {s: [float(v) for v in costs.score[i::k]] for i, s in enumerate(strategies)}
+    return EnsembleEvaluation(
+        tuple(buildings),
+        scores,
+        per_building,
+        action_std_sum / max(hours, 1),
+        None if sigma is None else sigma_cv_sum / max(hours, 1),
+    )
+
+
+def evaluate_policy(
+    policy: Callable[[np.ndarray], np.ndarray], buildings: Sequence[int], split: str = "test"
+) -> tuple[float, list[float]]:
+    """Score one policy ``obs [E, 28] → action [E]`` (e.g. a ``clients.baselines`` rule).
+
+    Returns:
+        The ratio-of-sums cost over ``buildings`` and the per-building costs.
+    """
+    env = VecBatteryEnv(list(buildings), split)
+    obs = env.reset()
+    while True:
+        step = env.step(policy(obs))
+        obs = step.obs
+        if step.done:
+            break
+    costs = env.costs()
+    return ratio_of_sums_score(costs), [float(v) for v in costs.score]
+
+
+def bundle_members_fn(bundle_dir: Path) -> MembersFn:
+    """Wrap a bundle's ``ensemble.onnx`` (run by onnxruntime, one thread) as a :data:`MembersFn`."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    session = ort.InferenceSession(
+        str(bundle_dir / ENSEMBLE_FILE), options, providers=["CPUExecutionProvider"]
+    )
+    outputs = [o.name for o in session.get_outputs()]
+
+    def members(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        result = session.run(outputs, {"observation": np.asarray(obs, np.float32)})
+        return result[0], result[1] if len(result) > 1 else None
+
+    return members
+
+
+def subset_costs(costs: Costs, rows: slice) -> Costs:
+    """The same cost record restricted to some environments (one strategy's, one member's)."""
+    return Costs(*(getattr(costs, f.name)[rows] for f in dataclasses.fields(costs)))

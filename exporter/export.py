@@ -1,0 +1,141 @@
+"""Torch actors → ``StackedActorWeights`` → checked ONNX bundle (Stable-Baselines3's export recipe).
+
+The stacked torch actor already has the bundle's layer layout, so the conversion is a copy of
+tensors, with one fold: observations the trainer ignores are masked after the z-score, which is the
+same as zeroing their rows in the first weight matrix, so the graph needs no extra node.
+
+Before anything is written, the graph passes ``onnx.checker`` and onnxruntime must reproduce the
+torch actors (``action`` and ``sigma``) to a max abs error of :data:`PARITY_ATOL` on observations
+drawn around the training distribution; ``exporter.bundle.write_bundle`` then repeats its own
+numpy-vs-onnxruntime check, hashes the files and validates the manifest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+
+from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
+from exporter.sac import SACConfig, StackedActor
+
+PARITY_ATOL = 1e-5
+"""Largest |onnxruntime − torch| accepted on any output element."""
+
+PARITY_ROWS = 256
+"""Observations compared in the parity check."""
+
+ACTION_SPEC: dict[str, Any] = {"names": ["electrical_storage"], "low": [-1.0], "high": [1.0]}
+"""CityLearn 2022's battery action: fraction of capacity charged (+) / discharged (−) per hour."""
+
+
+def stacked_weights(actor: StackedActor) -> StackedActorWeights:
+    """Copy the torch actors' parameters into the bundle builder's numpy layout."""
+
+    def numpy(t: torch.Tensor) -> np.ndarray:
+        return t.detach().cpu().numpy().astype(np.float32)
+
+    mask = numpy(actor.normalize.obs_mask)
+    hidden = [(numpy(layer.weight), numpy(layer.bias)) for layer in actor.hidden]
+    first_w, first_b = hidden[0]
+    hidden[0] = (first_w * mask[None, :, None], first_b)
+    return StackedActorWeights(
+        obs_mean=numpy(actor.normalize.obs_mean),
+        obs_std=numpy(actor.normalize.obs_std),
+        hidden=hidden,
+        mean_head=(numpy(actor.fc_mean.weight), numpy(actor.fc_mean.bias)),
+        log_std_head=(numpy(actor.fc_log_std.weight), numpy(actor.fc_log_std.bias)),
+        action_scale=numpy(actor.action_scale),
+        action_bias=numpy(actor.action_bias),
+    )
+
+
+def parity_error(actor: StackedActor, model: onnx.ModelProto, obs: np.ndarray) -> float:
+    """Max |onnxruntime − torch| over both outputs (``action``, ``sigma``) on ``obs``."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(
+        model.SerializeToString(), options, providers=["CPUExecutionProvider"]
+    )
+    onnx_action, onnx_sigma = session.run(["action", "sigma"], {INPUT_NAME: obs.astype(np.float32)})
+    with torch.no_grad():
+        action, sigma = actor.act(torch.as_tensor(obs, dtype=torch.float32))
+    torch_action, torch_sigma = action.transpose(0, 1).numpy(), sigma.transpose(0, 1).numpy()
+    return float(
+        max(np.abs(onnx_action - torch_action).max(), np.abs(onnx_sigma - torch_sigma).max())
+    )
+
+
+def probe_observations(actor: StackedActor, rows: int = PARITY_ROWS, seed: int = 0) -> np.ndarray:
+    """Observations within ±3 standard deviations of the training data (fixed seed)."""
+    rng = np.random.default_rng(seed)
+    mean = actor.normalize.obs_mean.numpy()
+    std = actor.normalize.obs_std.numpy()
+    return (mean + rng.uniform(-3.0, 3.0, (rows, len(mean))) * std).astype(np.float32)
+
+
+def export_bundle(
+    actor: StackedActor,
+    out_dir: Path,
+    *,
+    name: str,
+    version: str,
+    config: SACConfig,
+    observation_names: Sequence[str],
+    observation_units: Sequence[str],
+    training: Mapping[str, Any] | None = None,
+    default_strategy: str = "sigma_weighted",
+) -> Path:
+    """Check and write one bundle directory for ``actor``.
+
+    Args:
+        actor: the trained ensemble.
+        out_dir: bundle directory (``<model repository>/<name>``).
+        name: bundle name written into the manifest.
+        version: bundle version string.
+        config: the run's hyperparameters, recorded in the manifest's ``training``.
+        observation_names: the 28 CityLearn observation names, in graph input order.
+        observation_units: their units.
+        training: extra provenance (test costs reached…) merged into ``training``.
+        default_strategy: the manifest's default aggregation.
+
+    Returns:
+        The bundle directory.
+
+    Raises:
+        ValueError: onnxruntime and torch differ by more than :data:`PARITY_ATOL`.
+    """
+    weights = stacked_weights(actor)
+    model = build_ensemble_onnx(weights)
+    onnx.checker.check_model(model, full_check=True)
+    error = parity_error(actor, model, probe_observations(actor))
+    if not error <= PARITY_ATOL:
+        raise ValueError(
+            f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"
+        )
+    provenance = {
+        "algorithm": "sac_dvd",
+        "parity_max_abs_error": error,
+        **dataclasses.asdict(config),
+    }
+    provenance |= dict(training or {})
+    members = [
+        {"algorithm": "sac", "seed": config.seed, "stochastic": True} for _ in range(config.members)
+    ]
+    return write_bundle(
+        out_dir,
+        weights,
+        name=name,
+        version=version,
+        observation={"names": list(observation_names), "units": list(observation_units)},
+        action=ACTION_SPEC,
+        members=members,
+        default_strategy=default_strategy,
+        training=provenance,
+    )

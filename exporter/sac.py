@@ -1,0 +1,725 @@
+"""Soft Actor-Critic for an ensemble of N actors with one shared twin-Q critic and DvD diversity.
+
+Reads top to bottom like CleanRL's ``sac_continuous_action.py``: hyperparameters, networks, replay
+buffer, loss terms, the update, and the loop. Unlike CleanRL the loop is a function,
+``train(config) -> TrainResult``, so tests run it on a budget of a few hundred steps.
+
+The procedure is the σ-weighted ensemble paper's (seeds/000, §3–4.2):
+
+* N actors, each acting in its own copy of the fold's 5 source buildings (train split, Aug–Dec);
+  one shared replay buffer; one shared twin-Q critic with LayerNorm; fixed entropy temperature α.
+* 8 exploration episodes with uniform actions in [−c_a, c_a] for every N, then observation and
+  per-component reward z-scoring from that data; r = ½(r̂_price + r̂_emission), each r̂ scaled by c_r.
+* Episode counting: one pass of all N members through the training data counts as N episodes.
+* After every pass (from the end of exploration on) the ensemble is evaluated zero-shot on the
+  fold's 10 target buildings' test split with σ-weighted, mean and min-σ aggregation.
+
+The N actors are *stacked*: every layer holds a ``[N, in, out]`` weight, so one batched matmul runs
+all members, and the layout maps one-to-one onto ``exporter.bundle.StackedActorWeights``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from clients.costs import RewardNormalizer, ratio_of_sums_score
+from clients.splits import FOLDS
+from clients.vec_env import VecBatteryEnv
+from exporter import dvd
+from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
+from exporter.evaluation import (
+    EnsembleEvaluation,
+    evaluate_ensemble,
+    subset_costs,
+    target_buildings,
+)
+
+STD_FLOOR = 1e-5
+"""Added to every z-score std (as in the paper's code) so that constant features stay finite."""
+
+CHECKPOINT_NAME = "checkpoint.pt"
+"""File name of the per-pass checkpoint inside a run's checkpoint directory."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Hyperparameters
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SACConfig:
+    """Hyperparameters of one ensemble training run (the CLI options are generated from this)."""
+
+    seed: int = 0
+    """Seed of every random number generator (torch, numpy); members differ by initialisation."""
+    fold: int = 1
+    """Cross-validation fold, 1–3: trains on FOLDS[fold-1] and tests on the other 10 buildings."""
+    members: int = 4
+    """Ensemble size N (1 = the paper's Single Policy)."""
+    diversity_lambda: float = 0.4
+    """λ, weight of the DvD diversity loss in the actors' objective (0 = non-diverse ensemble)."""
+    episodes: int = 120
+    """Budget in the paper's episodes (a pass of N members = N episodes), exploration included."""
+    exploration_episodes: int = 8
+    """Episodes of uniform random actions before learning starts (the same for every N)."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Widths of each actor's hidden ReLU layers."""
+    critic_hidden_sizes: tuple[int, ...] = (256, 256)
+    """Widths of each Q network's hidden ReLU+LayerNorm layers."""
+    action_scale: float = 0.5
+    """c_a: actions are c_a·tanh(·), in [−c_a, c_a] of the battery's capacity per hour."""
+    gamma: float = 0.986
+    """Discount factor γ."""
+    tau: float = 0.005
+    """Polyak factor τ of the target critic's soft update."""
+    alpha: float = 0.2
+    """Fixed entropy temperature α (not tuned automatically, as in the paper's code)."""
+    learning_rate: float = 3e-4
+    """Initial Adam learning rate of actors and critic."""
+    final_learning_rate: float = 3e-5
+    """Learning rate reached at the last update by the cosine decay."""
+    batch_size: int = 256
+    """Transitions sampled per member per update; the critic sees N·batch_size."""
+    buffer_size: int = 262_144
+    """Replay buffer capacity in transitions (one transition per building per member per hour)."""
+    updates_per_step: float = 0.5
+    """Gradient updates per environment step (fractions accumulate: 0.5 = one every 2 hours)."""
+    reward_scale: float = 10.0
+    """c_r: each z-scored reward component is multiplied by this."""
+    dvd_states: int = 20
+    """Number of shared buffer observations on which actors are embedded for the DvD kernel."""
+    dvd_jitter: float = 1e-4
+    """ε added to the DvD kernel's diagonal: keeps log det finite while actors are alike."""
+    ignored_observations: tuple[str, ...] = ("month", "day_type")
+    """Observations the networks do not see: the training months (Aug–Dec) never overlap the test
+    months, so a z-scored month is pure extrapolation at test time; day_type is dropped as in the
+    paper's code."""
+    max_pass_steps: int = 0
+    """If positive, cut every training pass and evaluation to this many hours (for tests)."""
+    torch_threads: int = 1
+    """Threads torch may use; 1 because the training machines are shared."""
+
+    def __post_init__(self) -> None:
+        if self.fold not in range(1, len(FOLDS) + 1):
+            raise ValueError(f"fold must be 1..{len(FOLDS)}, got {self.fold}")
+        if self.members < 1:
+            raise ValueError(f"members must be >= 1, got {self.members}")
+        if self.exploration_episodes < self.members:
+            raise ValueError("exploration_episodes must be >= members (at least one random pass)")
+        if self.episodes <= self.exploration_episodes:
+            raise ValueError("episodes must exceed exploration_episodes")
+        if self.diversity_lambda < 0.0 or self.updates_per_step <= 0.0:
+            raise ValueError("diversity_lambda must be >= 0 and updates_per_step > 0")
+        if self.diversity_lambda > 0.0 and self.members < 2:
+            raise ValueError("DvD needs at least 2 members; use diversity_lambda=0 for N=1")
+
+    @property
+    def exploration_passes(self) -> int:
+        """Passes of uniform random actions: 8 exploration episodes are 8/N passes of N members."""
+        return self.exploration_episodes // self.members
+
+    @property
+    def total_passes(self) -> int:
+        """Passes until the episode budget is reached (exploration included)."""
+        learning_episodes = self.episodes - self.exploration_passes * self.members
+        return self.exploration_passes + math.ceil(learning_episodes / self.members)
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks
+# ---------------------------------------------------------------------------------------------
+class StackedLinear(nn.Module):
+    """``members`` independent linear layers as one batched matmul: ``[N, B, in] → [N, B, out]``.
+
+    Each member is initialised like ``nn.Linear`` (uniform ±1/√in for weight and bias).
+    """
+
+    def __init__(self, members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(
+            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
+        )
+        self.bias = nn.Parameter(torch.empty(members, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply member n's layer to ``x[n]``; a 2-D ``x [B, in]`` is shared by every member."""
+        if x.ndim == 2:
+            return torch.matmul(x, self.weight) + self.bias.unsqueeze(1)
+        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
+
+
+class ZScore(nn.Module):
+    """z-score of raw observations with the exploration data's statistics; ignored ones read 0."""
+
+    def __init__(self, obs_dim: int) -> None:
+        super().__init__()
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+        self.register_buffer("obs_mask", torch.ones(obs_dim))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Return ``(obs − mean) / std · mask``."""
+        return (obs - self.obs_mean) / self.obs_std * self.obs_mask
+
+
+class StackedActor(nn.Module):
+    """N tanh-squashed Gaussian actors with stacked weights (CleanRL's ``Actor``, batched).
+
+    Member n: ``h = relu(... relu(z(o) W₁ + b₁) ...)``, ``μ = h W_μ + b_μ``,
+    ``log σ = LOG_STD_MIN + ½(LOG_STD_MAX − LOG_STD_MIN)(tanh(h W_σ + b_σ) + 1)``,
+    action ``a = action_bias + action_scale · tanh(x)``, ``x ~ N(μ, σ)`` (training) or ``x = μ``.
+    """
+
+    def __init__(
+        self,
+        members: int,
+        obs_dim: int,
+        action_dim: int,
+        hidden_sizes: tuple[int, ...],
+        action_scale: float,
+    ) -> None:
+        super().__init__()
+        self.members = members
+        self.normalize = ZScore(obs_dim)
+        sizes = (obs_dim, *hidden_sizes)
+        self.hidden = nn.ModuleList(
+            StackedLinear(members, i, o) for i, o in itertools.pairwise(sizes)
+        )
+        self.fc_mean = StackedLinear(members, sizes[-1], action_dim)
+        self.fc_log_std = StackedLinear(members, sizes[-1], action_dim)
+        # Stored on the module so that exports carry the scaling (action_bias is 0 for [-1, 1]).
+        self.register_buffer("action_scale", torch.full((action_dim,), action_scale))
+        self.register_buffer("action_bias", torch.zeros(action_dim))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean, log_std)`` ``[N, B, D]`` for raw ``obs [N, B, F]`` or shared ``[B, F]``."""
+        x = self.normalize(obs)
+        for layer in self.hidden:
+            x = F.relu(layer(x))
+        log_std = torch.tanh(self.fc_log_std(x))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1.0)
+        return self.fc_mean(x), log_std
+
+    def get_action(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Reparameterised sample: ``(action, log_prob [N, B, 1], deterministic action)``."""
+        mean, log_std = self(obs)
+        std = log_std.exp()
+        x_t = mean + std * torch.randn_like(mean)
+        y_t = torch.tanh(x_t)
+        action = y_t * self.action_scale + self.action_bias
+        log_prob = -0.5 * ((x_t - mean) / std).pow(2) - log_std - 0.5 * math.log(2.0 * math.pi)
+        # Change of variables through a = bias + scale·tanh(x) (CleanRL's "enforcing action bound").
+        log_prob = log_prob - torch.log(self.action_scale * (1.0 - y_t.pow(2)) + 1e-6)
+        deterministic = torch.tanh(mean) * self.action_scale + self.action_bias
+        return action, log_prob.sum(-1, keepdim=True), deterministic
+
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Deterministic actions and σ ``[N, B, D]``: what the exported bundle computes."""
+        mean, log_std = self(obs)
+        return torch.tanh(mean) * self.action_scale + self.action_bias, log_std.exp()
+
+
+class TwinQCritic(nn.Module):
+    """Twin soft Q networks stacked as two members; each hidden layer relu, then LayerNorm.
+
+    The LayerNorm has no affine parameters: the next linear layer can absorb any per-feature scale
+    and shift, so the function class is the same, and on one CPU core the two extra elementwise
+    passes over ``[2, N·B, H]`` cost about as much as a matmul.
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden_sizes: tuple[int, ...]) -> None:
+        super().__init__()
+        self.normalize = ZScore(obs_dim)
+        sizes = (obs_dim + action_dim, *hidden_sizes)
+        self.hidden = nn.ModuleList(StackedLinear(2, i, o) for i, o in itertools.pairwise(sizes))
+        self.fc_q = StackedLinear(2, sizes[-1], 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Return Q₁, Q₂ as ``[2, M]`` for raw ``obs [M, F]`` and ``action [M, D]``."""
+        x = torch.cat([self.normalize(obs), action], dim=-1)
+        for layer in self.hidden:
+            x = F.layer_norm(F.relu(layer(x)), (layer.bias.shape[-1],))
+        return self.fc_q(x).squeeze(-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Replay buffer
+# ---------------------------------------------------------------------------------------------
+class ReplayBuffer:
+    """Fixed-capacity ring buffer of raw transitions, sampled uniformly; rewards kept per component.
+
+    There is no ``done`` flag: an episode ends because the split's data ends, which is a time limit,
+    not a terminal state of the battery, so every transition bootstraps from its next observation.
+    """
+
+    FIELDS = ("obs", "action", "reward_price", "reward_emission", "next_obs")
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int) -> None:
+        self.capacity = capacity
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros((capacity, action_dim), np.float32)
+        self.reward_price = np.zeros(capacity, np.float32)
+        self.reward_emission = np.zeros(capacity, np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.pos = 0
+        self.size = 0
+
+    def add(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward_price: np.ndarray,
+        reward_emission: np.ndarray,
+        next_obs: np.ndarray,
+    ) -> None:
+        """Append one row per environment (``obs [E, F]``, ``action [E, D]``, rewards ``[E]``)."""
+        rows = (self.pos + np.arange(len(obs))) % self.capacity
+        self.obs[rows], self.action[rows], self.next_obs[rows] = obs, action, next_obs
+        self.reward_price[rows], self.reward_emission[rows] = reward_price, reward_emission
+        self.pos = int((self.pos + len(obs)) % self.capacity)
+        self.size = min(self.size + len(obs), self.capacity)
+
+    def state_dict(self) -> dict[str, Any]:
+        """The filled part of the buffer as tensors, for checkpoints."""
+        state: dict[str, Any] = {
+            k: torch.from_numpy(getattr(self, k)[: self.size].copy()) for k in self.FIELDS
+        }
+        return state | {"pos": self.pos, "size": self.size}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what ``state_dict`` saved."""
+        self.pos, self.size = int(state["pos"]), int(state["size"])
+        for key in self.FIELDS:
+            getattr(self, key)[: self.size] = state[key].numpy()
+
+
+# ---------------------------------------------------------------------------------------------
+# Loss terms
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Batch:
+    """One batch per member, member-major.
+
+    ``obs``/``next_obs`` ``[N, B, F]``, ``action`` ``[N, B, D]``, normalised ``reward [N, B]``.
+    """
+
+    obs: torch.Tensor
+    action: torch.Tensor
+    reward: torch.Tensor
+    next_obs: torch.Tensor
+
+
+def critic_loss(
+    critic: TwinQCritic,
+    critic_target: TwinQCritic,
+    actor: StackedActor,
+    batch: Batch,
+    gamma: float,
+    alpha: float,
+) -> torch.Tensor:
+    """Soft Bellman error of both Q networks on all members' batches, MSE(Q₁) + MSE(Q₂).
+
+    Member i's next action comes from actor i on its own batch, so the shared critic learns the
+    soft value of every member's policy (the paper's code does the same).
+    """
+    n, b, f = batch.obs.shape
+    with torch.no_grad():
+        next_action, next_log_prob, _ = actor.get_action(batch.next_obs)
+        target_q = critic_target(batch.next_obs.reshape(n * b, f), next_action.reshape(n * b, -1))
+        next_value = target_q.min(0).values - alpha * next_log_prob.reshape(n * b)
+        target = batch.reward.reshape(n * b) + gamma * next_value
+    q = critic(batch.obs.reshape(n * b, f), batch.action.reshape(n * b, -1))
+    return (q - target).pow(2).mean(-1).sum()
+
+
+def actor_losses(
+    actor: StackedActor, critic: TwinQCritic, obs: torch.Tensor, alpha: float
+) -> torch.Tensor:
+    """Per-member SAC actor loss E[α·log π(a|o) − min Q(o, a)], shape ``[N]``."""
+    n, b, f = obs.shape
+    action, log_prob, _ = actor.get_action(obs)
+    q = critic(obs.reshape(n * b, f), action.reshape(n * b, -1)).min(0).values.reshape(n, b)
+    return (alpha * log_prob.squeeze(-1) - q).mean(-1)
+
+
+def diversity_embeddings(actor: StackedActor, states: torch.Tensor) -> torch.Tensor:
+    """Each member's deterministic actions on the shared ``states [M, F]``, as ``[N, M·D]``."""
+    action, _ = actor.act(states)
+    return action.reshape(actor.members, -1)
+
+
+def cosine_learning_rate(update: int, total_updates: int, initial: float, final: float) -> float:
+    """Cosine decay from ``initial`` to ``final`` over ``total_updates``, then held at ``final``."""
+    progress = min(update / max(total_updates, 1), 1.0)
+    return final + 0.5 * (initial - final) * (1.0 + math.cos(math.pi * progress))
+
+
+# ---------------------------------------------------------------------------------------------
+# One gradient update
+# ---------------------------------------------------------------------------------------------
+class Learner:
+    """Actors, shared critic, target critic and their optimisers; ``update`` is one SAC step."""
+
+    def __init__(self, config: SACConfig, obs_dim: int, action_dim: int) -> None:
+        self.config = config
+        self.actor = StackedActor(
+            config.members, obs_dim, action_dim, config.hidden_sizes, config.action_scale
+        )
+        self.critic = TwinQCritic(obs_dim, action_dim, config.critic_hidden_sizes)
+        self.critic_target = TwinQCritic(obs_dim, action_dim, config.critic_hidden_sizes)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        # One optimiser for all members, so Σ_i L_actor,i + λ·L_div is one step (paper's code).
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.learning_rate)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.learning_rate)
+
+    def set_normalization(
+        self, obs_mean: np.ndarray, obs_std: np.ndarray, obs_mask: np.ndarray
+    ) -> None:
+        """Install the exploration data's z-score (and the ignored-feature mask) in all networks."""
+        for net in (self.actor, self.critic, self.critic_target):
+            net.normalize.obs_mean.copy_(torch.as_tensor(obs_mean))
+            net.normalize.obs_std.copy_(torch.as_tensor(obs_std))
+            net.normalize.obs_mask.copy_(torch.as_tensor(obs_mask))
+
+    def update(
+        self, batch: Batch, dvd_states: torch.Tensor, learning_rate: float
+    ) -> dict[str, float]:
+        """One critic step, one actor step on Σ_i L_actor,i + λ·L_div, one Polyak update."""
+        cfg = self.config
+        for optimizer in (self.actor_optimizer, self.critic_optimizer):
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate
+
+        loss_q = critic_loss(
+            self.critic, self.critic_target, self.actor, batch, cfg.gamma, cfg.alpha
+        )
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        loss_q.backward()
+        self.critic_optimizer.step()
+
+        # The actor loss differentiates through the critic; freezing it skips its weight gradients.
+        self.critic.requires_grad_(False)
+        loss_pi = actor_losses(self.actor, self.critic, batch.obs, cfg.alpha).sum()
+        loss_div = torch.zeros(())
+        if cfg.diversity_lambda > 0.0:
+            loss_div = dvd.diversity_loss(
+                diversity_embeddings(self.actor, dvd_states), cfg.dvd_jitter
+            )
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        (loss_pi + cfg.diversity_lambda * loss_div).backward()
+        self.actor_optimizer.step()
+        self.critic.requires_grad_(True)
+
+        with torch.no_grad():
+            target_params = list(self.critic_target.parameters())
+            torch._foreach_lerp_(target_params, list(self.critic.parameters()), cfg.tau)
+        return {
+            "losses/critic": loss_q.item(),
+            "losses/actor": loss_pi.item() / cfg.members,
+            "losses/diversity": loss_div.item(),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue training identically."""
+        return {
+            name: getattr(self, name).state_dict()
+            for name in ("actor", "critic", "critic_target", "actor_optimizer", "critic_optimizer")
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what ``state_dict`` saved."""
+        for name, value in state.items():
+            getattr(self, name).load_state_dict(value)
+
+
+# ---------------------------------------------------------------------------------------------
+# The loop
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class TrainResult:
+    """What a finished (or resumed and finished) run returns."""
+
+    config: SACConfig
+    actor: StackedActor
+    history: list[dict[str, Any]]
+    """One record per pass, namespaced keys (``charts/test_cost/mean``, ``losses/critic``…)."""
+    observation_names: tuple[str, ...]
+    observation_units: tuple[str, ...]
+
+
+def ensemble_members_fn(
+    actor: StackedActor,
+) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Wrap ``actor`` as the evaluation's ``obs [B, F] → (actions, sigma) [B, N, D]`` function."""
+
+    def members(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with torch.no_grad():
+            action, sigma = actor.act(torch.as_tensor(obs, dtype=torch.float32))
+        return action.transpose(0, 1).numpy(), sigma.transpose(0, 1).numpy()
+
+    return members
+
+
+class Trainer:
+    """State of one run between passes; ``train`` drives it and checkpoints it after every pass."""
+
+    def __init__(self, config: SACConfig) -> None:
+        torch.set_num_threads(config.torch_threads)
+        torch.manual_seed(config.seed)
+        self.config = config
+        self.rng = np.random.default_rng(config.seed)
+        self.env = VecBatteryEnv(FOLDS[config.fold - 1], "train", copies=config.members)
+        self.steps_per_pass = self.env.episode_length
+        if config.max_pass_steps > 0:
+            self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)
+        self.obs_mask = self._observation_mask(tuple(self.env.observation_names))
+        self.learner = Learner(config, self.env.obs_dim, 1)
+        self.buffer = ReplayBuffer(config.buffer_size, self.env.obs_dim, 1)
+        self.rewards: RewardNormalizer | None = None  # fitted at the end of exploration
+        self.passes_done = 0
+        self.updates = 0
+        self.env_steps = 0
+        self.update_credit = 0.0
+        self.history: list[dict[str, Any]] = []
+        learning_passes = config.total_passes - config.exploration_passes
+        self.total_updates = int(learning_passes * self.steps_per_pass * config.updates_per_step)
+
+    def _observation_mask(self, names: tuple[str, ...]) -> np.ndarray:
+        unknown = sorted(set(self.config.ignored_observations) - set(names))
+        if unknown:
+            raise ValueError(
+                f"ignored_observations has unknown names {unknown}; known: {list(names)}"
+            )
+        return np.array(
+            [0.0 if n in self.config.ignored_observations else 1.0 for n in names], np.float32
+        )
+
+    @property
+    def episodes(self) -> int:
+        """Episodes completed, counted as the paper does (a pass of N members is N episodes)."""
+        return self.passes_done * self.config.members
+
+    def _member_major(self, rows: np.ndarray) -> torch.Tensor:
+        # Env e runs building e // N as member e % N; the actor wants [N, buildings, F].
+        n = self.config.members
+        return torch.as_tensor(rows).reshape(-1, n, rows.shape[-1]).transpose(0, 1)
+
+    def _sample_batch(self) -> tuple[Batch, torch.Tensor]:
+        cfg = self.config
+        idx = self.rng.integers(0, self.buffer.size, size=(cfg.members, cfg.batch_size))
+        buf = self.buffer
+        assert self.rewards is not None, (
+            "updates start only after exploration fitted the normaliser"
+        )
+        reward = self.rewards(buf.reward_price[idx], buf.reward_emission[idx]).astype(np.float32)
+        batch = Batch(
+            torch.from_numpy(buf.obs[idx]),
+            torch.from_numpy(buf.action[idx]),
+            torch.from_numpy(reward),
+            torch.from_numpy(buf.next_obs[idx]),
+        )
+        dvd_idx = self.rng.integers(0, buf.size, size=cfg.dvd_states)
+        return batch, torch.from_numpy(buf.obs[dvd_idx])
+
+    def _fit_normalization(self) -> None:
+        obs = self.buffer.obs[: self.buffer.size].astype(np.float64)
+        self.learner.set_normalization(obs.mean(0), obs.std(0) + STD_FLOOR, self.obs_mask)
+        size = self.buffer.size
+        self.rewards = RewardNormalizer.fit(
+            self.buffer.reward_price[:size],
+            self.buffer.reward_emission[:size],
+            scale=self.config.reward_scale,
+        )
+
+    def run_pass(self) -> dict[str, Any]:
+        """Run every member once through the training data (learning after exploration).
+
+        Returns:
+            The pass's log record.
+        """
+        cfg = self.config
+        start = time.perf_counter()
+        exploring = self.passes_done < cfg.exploration_passes
+        losses: dict[str, list[float]] = {}
+        obs = self.env.reset()
+        for _ in range(self.steps_per_pass):
+            if exploring:
+                action = self.rng.uniform(
+                    -cfg.action_scale, cfg.action_scale, (len(obs), 1)
+                ).astype(np.float32)
+            else:
+                with torch.no_grad():
+                    sampled, _, _ = self.learner.actor.get_action(self._member_major(obs))
+                action = sampled.transpose(0, 1).reshape(len(obs), 1).numpy()
+            step = self.env.step(action)
+            self.buffer.add(obs, action, step.reward_price, step.reward_emission, step.obs)
+            self.env_steps += 1
+            obs = step.obs
+            if not exploring:
+                self.update_credit += cfg.updates_per_step
+                while self.update_credit >= 1.0:
+                    self.update_credit -= 1.0
+                    self._update(losses)
+            if step.done:
+                break
+        self.passes_done += 1
+        if self.passes_done == cfg.exploration_passes:
+            self._fit_normalization()
+        record = self._record(losses, time.perf_counter() - start)
+        self.history.append(record)
+        return record
+
+    def _update(self, losses: dict[str, list[float]]) -> None:
+        cfg = self.config
+        lr = cosine_learning_rate(
+            self.updates, self.total_updates, cfg.learning_rate, cfg.final_learning_rate
+        )
+        batch, dvd_states = self._sample_batch()
+        for key, value in self.learner.update(batch, dvd_states, lr).items():
+            losses.setdefault(key, []).append(value)
+        losses.setdefault("charts/learning_rate", []).append(lr)
+        self.updates += 1
+
+    def _record(self, losses: dict[str, list[float]], seconds: float) -> dict[str, Any]:
+        costs = self.env.costs()
+        n = self.config.members
+        member_scores = [
+            ratio_of_sums_score(subset_costs(costs, slice(m, None, n))) for m in range(n)
+        ]
+        record: dict[str, Any] = {
+            "episodes": self.episodes,
+            "pass": self.passes_done,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "charts/train_cost": float(np.mean(member_scores)),
+            "charts/train_cost_members": member_scores,
+            "charts/pass_seconds": seconds,
+        }
+        record |= {key: float(np.mean(values)) for key, values in losses.items()}
+        if self.passes_done >= self.config.exploration_passes:
+            record |= self.evaluate().as_record()
+        return record
+
+    def evaluate(self) -> EnsembleEvaluation:
+        """Zero-shot test of the current ensemble on the fold's 10 target buildings."""
+        return evaluate_ensemble(
+            ensemble_members_fn(self.learner.actor),
+            target_buildings(self.config.fold),
+            split="test",
+            max_steps=self.config.max_pass_steps,
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        """The whole run: networks, optimisers, buffer, RNG states, counters and history."""
+        return {
+            "config": dataclasses.asdict(self.config),
+            "learner": self.learner.state_dict(),
+            "buffer": self.buffer.state_dict(),
+            "rewards": None if self.rewards is None else dataclasses.asdict(self.rewards),
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": self.rng.bit_generator.state,
+            "passes_done": self.passes_done,
+            "updates": self.updates,
+            "env_steps": self.env_steps,
+            "update_credit": self.update_credit,
+            "history": self.history,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a checkpoint written by a run with the same config."""
+        saved = config_from_dict(state["config"])
+        if saved != self.config:
+            raise ValueError(
+                f"checkpoint was written with a different config: {saved} != {self.config}"
+            )
+        self.learner.load_state_dict(state["learner"])
+        self.buffer.load_state_dict(state["buffer"])
+        self.rewards = None if state["rewards"] is None else RewardNormalizer(**state["rewards"])
+        torch.set_rng_state(state["torch_rng"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        self.passes_done, self.updates = int(state["passes_done"]), int(state["updates"])
+        self.env_steps, self.update_credit = int(state["env_steps"]), float(state["update_credit"])
+        self.history = list(state["history"])
+
+    def save(self, path: Path) -> None:
+        """Write the checkpoint atomically: a kill mid-write leaves the previous one intact."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, path)
+
+    def result(self) -> TrainResult:
+        """The run's actors and history."""
+        return TrainResult(
+            self.config,
+            self.learner.actor,
+            self.history,
+            tuple(self.env.observation_names),
+            tuple(self.env.observation_units),
+        )
+
+
+def config_from_dict(values: dict[str, Any]) -> SACConfig:
+    """Rebuild a config from ``dataclasses.asdict`` output (tuples come back from lists in JSON)."""
+    fields = {f.name: f for f in dataclasses.fields(SACConfig)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown SACConfig fields {unknown}")
+    return SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """Read a checkpoint written by ``Trainer.save``."""
+    state: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=False)
+    return state
+
+
+def actor_from_checkpoint(path: Path) -> tuple[SACConfig, StackedActor, list[dict[str, Any]]]:
+    """The config, actors and history stored in a checkpoint (what ``chorus export`` needs)."""
+    state = load_checkpoint(path)
+    config = config_from_dict(state["config"])
+    obs_dim = state["learner"]["actor"]["normalize.obs_mean"].shape[0]
+    actor = StackedActor(config.members, obs_dim, 1, config.hidden_sizes, config.action_scale)
+    actor.load_state_dict(state["learner"]["actor"])
+    return config, actor, list(state["history"])
+
+
+def train(
+    config: SACConfig,
+    checkpoint_dir: Path | None = None,
+    on_pass: Callable[[dict[str, Any]], None] | None = None,
+) -> TrainResult:
+    """Train an ensemble by the paper's procedure, resuming from ``checkpoint_dir`` if possible.
+
+    Args:
+        config: hyperparameters.
+        checkpoint_dir: where the checkpoint is written after every pass (None: no checkpoints).
+        on_pass: called with each pass's record (progress bars, logging).
+
+    Returns:
+        The trained actors and one record per pass.
+    """
+    trainer = Trainer(config)
+    path = checkpoint_dir / CHECKPOINT_NAME if checkpoint_dir is not None else None
+    if path is not None and path.exists():
+        trainer.load_state_dict(load_checkpoint(path))
+    while trainer.passes_done < config.total_passes:
+        record = trainer.run_pass()
+        if path is not None:
+            trainer.save(path)
+        if on_pass is not None:
+            on_pass(record)
+    return trainer.result()

@@ -1,0 +1,318 @@
+"""``chorus train``, ``chorus export`` and ``chorus evaluate`` (docs/design.md §5.1).
+
+Nothing here imports torch: ``register`` must work with only the ``serve`` extra installed. The
+training options are generated from ``exporter.sac.SACConfig`` by reading that module's *source*
+(field names, annotations, defaults and the docstring under each field), so ``chorus train --help``
+documents every hyperparameter without importing torch; ``run`` imports the training code and says
+which extra to install when it is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import datetime
+import importlib.util
+import json
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+TRAIN_EXTRA_HINT = "pip install 'chorus[train]'"
+"""What to install when a training command finds torch (or scipy, matplotlib, tqdm) missing."""
+
+DEFAULT_RUN_DIR = Path("runs/train")
+DEFAULT_PROTOCOL_DIR = Path("runs/protocol")
+DEFAULT_RESULTS_DIR = Path("docs/results/training")
+
+PROTOCOL_FIELDS = frozenset({"seed", "fold", "members", "diversity_lambda"})
+"""Config fields that ``chorus evaluate`` sets itself for each run."""
+
+_TYPES: dict[str, tuple[Callable[[str], Any], str | None]] = {
+    "int": (int, None),
+    "float": (float, None),
+    "str": (str, None),
+    "tuple[int, ...]": (int, "+"),
+    "tuple[str, ...]": (str, "*"),
+}
+
+
+@dataclass(frozen=True)
+class ConfigField:
+    """One ``SACConfig`` field as read from source."""
+
+    name: str
+    annotation: str
+    default: Any
+    doc: str
+
+
+def config_fields() -> list[ConfigField]:
+    """The fields of ``exporter.sac.SACConfig``, parsed from its source (torch is not imported)."""
+    spec = importlib.util.find_spec("exporter.sac")
+    if spec is None or spec.origin is None:
+        raise RuntimeError("cannot locate exporter/sac.py")
+    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "SACConfig")
+    fields = []
+    for node, following in zip(cls.body, [*cls.body[1:], None], strict=True):
+        if not (
+            isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and node.value
+        ):
+            continue
+        doc = ""
+        if isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
+            doc = " ".join(str(following.value.value).split())
+        fields.append(
+            ConfigField(
+                node.target.id, ast.unparse(node.annotation), ast.literal_eval(node.value), doc
+            )
+        )
+    return fields
+
+
+def add_config_options(
+    parser: argparse.ArgumentParser, exclude: frozenset[str] = frozenset()
+) -> None:
+    """Add one ``--option`` per config field (``--hidden-sizes 256 256``), help from its doc."""
+    group = parser.add_argument_group("training hyperparameters (exporter.sac.SACConfig)")
+    for field in config_fields():
+        if field.name in exclude:
+            continue
+        kind, nargs = _TYPES[field.annotation]
+        default = list(field.default) if isinstance(field.default, tuple) else field.default
+        group.add_argument(
+            f"--{field.name.replace('_', '-')}",
+            dest=field.name,
+            type=kind,
+            nargs=nargs,
+            default=default,
+            metavar=field.annotation.split("[")[-1].strip("]., ").upper(),
+            help=f"{field.doc} (default: {field.default})",
+        )
+
+
+def config_kwargs(
+    args: argparse.Namespace, exclude: frozenset[str] = frozenset()
+) -> dict[str, Any]:
+    """The parsed config options as ``SACConfig`` keyword arguments."""
+    values = {f.name: getattr(args, f.name) for f in config_fields() if f.name not in exclude}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``train``, ``export`` and ``evaluate`` to the ``chorus`` parser."""
+    fmt = argparse.RawDescriptionHelpFormatter
+    train = sub.add_parser(
+        "train",
+        formatter_class=fmt,
+        help="train a (diverse) SAC ensemble and export it",
+        description="Train N SAC actors with a shared critic and DvD diversity on a fold's "
+        "5 source buildings, checkpointing every pass (rerun to resume), "
+        "then export the bundle.",
+    )
+    add_config_options(train)
+    train.add_argument(
+        "--run-dir",
+        type=Path,
+        default=DEFAULT_RUN_DIR,
+        help=f"checkpoint and history directory; resumed if it holds a checkpoint "
+        f"(default: {DEFAULT_RUN_DIR})",
+    )
+    _add_bundle_options(train, required_out=False)
+    train.set_defaults(func=run_train)
+
+    export = sub.add_parser(
+        "export",
+        help="export a training checkpoint as a model bundle",
+        description="Convert a checkpoint's actors to one ONNX graph, check it "
+        "(onnx.checker, onnxruntime vs torch ≤ 1e-5) and write the bundle.",
+    )
+    export.add_argument(
+        "--checkpoint", type=Path, required=True, help="checkpoint.pt written by chorus train"
+    )
+    _add_bundle_options(export, required_out=True)
+    export.set_defaults(func=run_export)
+
+    evaluate = sub.add_parser(
+        "evaluate",
+        help="run the paper's protocol: folds × trials × methods",
+        description="Train and evaluate every (method, fold, trial) run in parallel "
+        "processes, resuming unfinished runs, then write the results table "
+        "(paper Tables 1–2, Mann–Whitney U p-values) and figures.",
+    )
+    evaluate.add_argument(
+        "--folds", type=int, nargs="+", default=[1, 2, 3], help="folds 1–3 (default: 1 2 3)"
+    )
+    evaluate.add_argument(
+        "--trials", type=int, default=5, help="seeds per fold and method (default: 5)"
+    )
+    evaluate.add_argument(
+        "--methods",
+        nargs="+",
+        default=None,
+        help="single, non_diverse, diverse_<λ> (default: single non_diverse "
+        "diverse_0.2 diverse_0.4 diverse_0.6 diverse_0.8)",
+    )
+    evaluate.add_argument(
+        "--jobs", type=int, default=1, help="runs trained at the same time (default: 1)"
+    )
+    evaluate.add_argument(
+        "--runs-dir",
+        type=Path,
+        default=DEFAULT_PROTOCOL_DIR,
+        help=f"per-run checkpoints and histories (default: {DEFAULT_PROTOCOL_DIR})",
+    )
+    evaluate.add_argument(
+        "--out",
+        type=Path,
+        default=DEFAULT_RESULTS_DIR,
+        help=f"where results.md, results.json and the figures go (default: {DEFAULT_RESULTS_DIR})",
+    )
+    evaluate.add_argument(
+        "--report-only",
+        action="store_true",
+        help="do not train; write the report from the finished runs in --runs-dir",
+    )
+    add_config_options(evaluate, exclude=PROTOCOL_FIELDS)
+    evaluate.set_defaults(func=run_evaluate)
+
+
+def _add_bundle_options(parser: argparse.ArgumentParser, required_out: bool) -> None:
+    parser.add_argument(
+        "--out",
+        type=Path,
+        required=required_out,
+        default=None,
+        help="bundle directory to write" + ("" if required_out else " (default: RUN_DIR/bundle)"),
+    )
+    parser.add_argument(
+        "--name", default="default", help="bundle name in the manifest (default: default)"
+    )
+    parser.add_argument(
+        "--version", default=None, help="bundle version (default: today's date, YYYY-MM-DD.1)"
+    )
+
+
+def _training_imports_missing() -> str | None:
+    for module in ("torch", "scipy", "matplotlib", "tqdm"):
+        if importlib.util.find_spec(module) is None:
+            return module
+    return None
+
+
+def _require_training_extra() -> bool:
+    missing = _training_imports_missing()
+    if missing is not None:
+        print(
+            f"chorus: this command needs {missing!r} (train extra): {TRAIN_EXTRA_HINT}",
+            file=sys.stderr,
+        )
+        return False
+    return True
+
+
+def _version(args: argparse.Namespace) -> str:
+    return args.version or f"{datetime.datetime.now(datetime.UTC).date().isoformat()}.1"
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """``chorus train``: train (resuming), then export the bundle."""
+    if not _require_training_extra():
+        return 2
+    from tqdm import tqdm
+
+    from exporter.export import export_bundle
+    from exporter.sac import CHECKPOINT_NAME, SACConfig, train
+
+    try:
+        config = SACConfig(**config_kwargs(args))
+    except ValueError as exc:
+        print(f"chorus train: {exc}", file=sys.stderr)
+        return 2
+    with tqdm(total=config.total_passes, desc="passes") as bar:
+
+        def on_pass(record: dict[str, Any]) -> None:
+            bar.update(1)
+            if "charts/test_cost/sigma_weighted" in record:
+                bar.set_postfix(
+                    episodes=record["episodes"],
+                    test=f"{record['charts/test_cost/sigma_weighted']:.4f}",
+                )
+
+        result = train(config, args.run_dir, on_pass=on_pass)
+    (args.run_dir / "history.json").write_text(json.dumps(result.history) + "\n")
+    out = args.out or args.run_dir / "bundle"
+    export_bundle(
+        result.actor,
+        out,
+        name=args.name,
+        version=_version(args),
+        config=config,
+        observation_names=result.observation_names,
+        observation_units=result.observation_units,
+        training=reached_costs(result.history),
+    )
+    print(f"checkpoint {args.run_dir / CHECKPOINT_NAME}; bundle written to {out}")
+    return 0
+
+
+def reached_costs(history: list[dict[str, Any]]) -> dict[str, Any]:
+    """Manifest provenance: the final pass's test and train costs."""
+    final = history[-1]
+    keys = [k for k in final if k.startswith("charts/test_cost/") or k == "charts/train_cost"]
+    return {
+        "episodes_completed": final["episodes"],
+        "test_split": "test",
+        **{k: final[k] for k in keys},
+    }
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """``chorus export``: checkpoint → bundle."""
+    if not _require_training_extra():
+        return 2
+    from clients.vec_env import VecBatteryEnv
+    from exporter.export import export_bundle
+    from exporter.sac import actor_from_checkpoint
+
+    if not args.checkpoint.is_file():
+        print(f"chorus export: no checkpoint at {args.checkpoint}", file=sys.stderr)
+        return 2
+    config, actor, history = actor_from_checkpoint(args.checkpoint)
+    training = reached_costs(history) if history else {}
+    export_bundle(
+        actor,
+        args.out,
+        name=args.name,
+        version=_version(args),
+        config=config,
+        observation_names=VecBatteryEnv.observation_names,
+        observation_units=VecBatteryEnv.observation_units,
+        training=training,
+    )
+    print(f"bundle written to {args.out}")
+    return 0
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    """``chorus evaluate``: the protocol, then the report."""
+    if not _require_training_extra():
+        return 2
+    from exporter import protocol
+    from exporter.sac import SACConfig
+
+    try:
+        methods = args.methods or list(protocol.DEFAULT_METHODS)
+        specs = protocol.run_specs(methods, args.folds, args.trials)
+        base = SACConfig(**config_kwargs(args, exclude=PROTOCOL_FIELDS))
+    except ValueError as exc:
+        print(f"chorus evaluate: {exc}", file=sys.stderr)
+        return 2
+    if not args.report_only:
+        protocol.run_protocol(specs, base, args.runs_dir, jobs=args.jobs)
+    written = protocol.write_report(args.runs_dir, args.out, args.folds)
+    print(f"report written to {written}")
+    return 0

@@ -1,0 +1,121 @@
+"""Protocol runner: methods, run layout, tables, p-values, figures, a tiny resumable run."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.stats import mannwhitneyu
+
+from exporter import protocol
+from exporter.protocol import RunResult
+from exporter.sac import SACConfig
+
+TINY = SACConfig(
+    episodes=8,
+    exploration_episodes=4,
+    hidden_sizes=(16,),
+    critic_hidden_sizes=(16,),
+    batch_size=16,
+    buffer_size=2048,
+    max_pass_steps=24,
+)
+
+
+def _run(method: str, trial: int, members: int, costs: list[float]) -> RunResult:
+    """A finished run evaluated at exploration end (cost 1.0) and then every N episodes."""
+    episodes = np.array([8] + [8 + members * (i + 1) for i in range(len(costs))])
+    cost = np.array([1.0, *costs])
+    return RunResult(
+        method,
+        1,
+        trial,
+        members,
+        episodes,
+        {"sigma_weighted": cost, "mean": cost + 0.01, "min_sigma": cost + 0.02},
+        cost + 0.05,
+        np.full(len(cost), 0.1 * members),
+        np.full(len(cost), 0.2),
+    )
+
+
+def test_methods_parse_and_reject_unknown_names() -> None:
+    assert protocol.method("single") == protocol.Method("single", "Single Policy (N=1)", 1, 0.0)
+    assert protocol.method("diverse_0.6").diversity_lambda == 0.6
+    assert protocol.method("non_diverse").members == 4
+    for bad in ("diverse_0", "diverse_x", "ensemble"):
+        with pytest.raises(ValueError, match="unknown method"):
+            protocol.method(bad)
+    assert len(protocol.run_specs(protocol.DEFAULT_METHODS, [1, 2, 3], 5)) == 90
+
+
+def test_run_spec_sets_members_lambda_fold_and_seed(tmp_path: Path) -> None:
+    spec = protocol.RunSpec(protocol.method("diverse_0.2"), fold=2, trial=3)
+    config = spec.config(dataclasses.replace(TINY, members=1, diversity_lambda=0.0))
+    assert (config.members, config.diversity_lambda, config.fold, config.seed) == (4, 0.2, 2, 3)
+    assert spec.directory(tmp_path) == tmp_path / "diverse_0.2" / "fold2" / "trial3"
+
+
+def test_table_columns_take_the_first_learning_pass_and_the_report_episodes() -> None:
+    single = [_run("single", t, 1, [0.9 - 0.001 * i for i in range(112)]) for t in range(2)]
+    assert protocol.column_values(single, None, "sigma_weighted") == pytest.approx([90.0, 90.0])
+    assert protocol.column_values(single, 40, "sigma_weighted") == pytest.approx(
+        [100 * (0.9 - 0.031)] * 2
+    )
+    assert protocol.columns_for(single) == [("8+N", None), ("40", 40), ("80", 80), ("120", 120)]
+
+
+def test_p_value_is_scipy_one_sided_mann_whitney() -> None:
+    better, worse = np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0])
+    assert protocol.p_value(better, worse) == pytest.approx(
+        mannwhitneyu(better, worse, alternative="less").pvalue
+    )
+    assert protocol.p_value(better, worse) == pytest.approx(0.05)  # 1 of 20 orderings
+    assert np.isnan(protocol.p_value(better, np.array([])))
+
+
+def test_markdown_report_holds_both_tables_with_hand_computed_means() -> None:
+    results = [_run("single", t, 1, [0.90] * 112) for t in range(2)]
+    results += [_run("non_diverse", t, 4, [0.85 + 0.01 * t] * 28) for t in range(2)]
+    results += [_run("diverse_0.4", t, 4, [0.83] * 28) for t in range(2)]
+    results += [_run("diverse_0.8", t, 4, [0.84] * 28) for t in range(2)]
+    assert protocol.best_diverse(results) == "diverse_0.4"
+    text = protocol.results_markdown(results, {"rbc_tou": 0.93})
+    assert "| Single Policy (N=1) | 2 | 90.00 ± 0.00 |" in text
+    assert "| Non-diverse (N=4) σ-weighted | 2 | 85.50 ± 0.50 |" in text
+    assert "| Diverse (N=4, λ=0.4) Simple-averaging | 2 | 84.00 ± 0.00 |" in text
+    assert "| Diverse (N=4, λ=0.8) |" in text  # every-λ table
+    assert "| rbc_tou | 93.00 |" in text
+    assert "Diverse < Non-diverse, σ-weighted" in text
+
+
+def test_figures_are_written(tmp_path: Path) -> None:
+    results = [
+        _run(m, t, n, [0.85 - 0.001 * i for i in range(112 // n)])
+        for m, n in (("single", 1), ("non_diverse", 4), ("diverse_0.4", 4))
+        for t in range(2)
+    ]
+    paths = protocol.write_figures(results, tmp_path)
+    assert sorted(p.name for p in paths) == [
+        "fig3_test_cost.png",
+        "fig4_train_cost.png",
+        "fig5_diversity.png",
+        "fig6_aggregation.png",
+    ]
+    assert all(p.stat().st_size > 5_000 for p in paths)
+
+
+def test_tiny_protocol_runs_resumes_and_reports(tmp_path: Path) -> None:
+    specs = protocol.run_specs(["single", "diverse_0.4"], [1], trials=1)
+    paths = protocol.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)
+    assert all(p.exists() for p in paths)
+    assert not list((tmp_path / "runs").rglob("checkpoint.pt"))  # finished runs drop their buffer
+    mtimes = [p.stat().st_mtime_ns for p in paths]
+    protocol.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)  # finished runs are skipped
+    assert [p.stat().st_mtime_ns for p in paths] == mtimes
+    report = protocol.write_report(tmp_path / "runs", tmp_path / "out", [1])
+    text = report.read_text()
+    assert "Table 1" in text and "rbc_tou" in text
+    assert (tmp_path / "out" / "results.json").exists()

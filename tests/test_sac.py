@@ -1,0 +1,205 @@
+"""SAC ensemble trainer: stacked networks, losses, buffer, a short real training run, and resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
+from exporter.sac import (
+    CHECKPOINT_NAME,
+    Batch,
+    Learner,
+    ReplayBuffer,
+    SACConfig,
+    StackedActor,
+    StackedLinear,
+    TwinQCritic,
+    config_from_dict,
+    cosine_learning_rate,
+    train,
+)
+
+TINY = SACConfig(
+    members=2,
+    diversity_lambda=0.4,
+    episodes=12,
+    exploration_episodes=4,
+    hidden_sizes=(32, 32),
+    critic_hidden_sizes=(32, 32),
+    batch_size=32,
+    buffer_size=4096,
+    updates_per_step=1.0,
+    max_pass_steps=60,
+)
+"""Two members, 2 exploration passes and 4 learning passes of 60 hours: 240 gradient updates."""
+
+
+def _random_batch(members: int, size: int, obs_dim: int = 28, seed: int = 0) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        torch.randn(members, size, obs_dim, generator=g),
+        torch.rand(members, size, 1, generator=g) - 0.5,
+        torch.randn(members, size, generator=g),
+        torch.randn(members, size, obs_dim, generator=g),
+    )
+
+
+def test_stacked_linear_equals_one_linear_per_member() -> None:
+    torch.manual_seed(0)
+    layer = StackedLinear(3, 5, 4)
+    x = torch.randn(3, 7, 5)
+    expected = torch.stack([x[n] @ layer.weight[n] + layer.bias[n] for n in range(3)])
+    torch.testing.assert_close(layer(x), expected)
+    shared = torch.randn(7, 5)  # a 2-D input is seen by every member
+    torch.testing.assert_close(layer(shared), layer(shared.expand(3, 7, 5)))
+
+
+def test_actor_shapes_bounds_and_log_prob() -> None:
+    torch.manual_seed(0)
+    actor = StackedActor(4, 28, 1, (16, 16), action_scale=0.5)
+    obs = torch.randn(4, 9, 28) * 3.0
+    mean, log_std = actor(obs)
+    assert mean.shape == log_std.shape == (4, 9, 1)
+    assert torch.all(log_std >= LOG_STD_MIN) and torch.all(log_std <= LOG_STD_MAX)
+    action, log_prob, deterministic = actor.get_action(obs)
+    assert action.abs().max() <= 0.5 and deterministic.abs().max() <= 0.5
+    assert log_prob.shape == (4, 9, 1)
+    # Recover the pre-tanh sample and compare with torch.distributions plus the change of variables.
+    x = torch.atanh((action / 0.5).clamp(-1 + 1e-6, 1 - 1e-6))
+    reference = torch.distributions.Normal(mean, log_std.exp()).log_prob(x) - torch.log(
+        0.5 * (1 - torch.tanh(x) ** 2) + 1e-6
+    )
+    torch.testing.assert_close(log_prob, reference.sum(-1, keepdim=True), rtol=1e-3, atol=1e-3)
+    act, sigma = actor.act(obs)
+    torch.testing.assert_close(act, deterministic)
+    torch.testing.assert_close(sigma, log_std.exp())
+
+
+def test_ignored_observations_do_not_reach_the_actor() -> None:
+    actor = StackedActor(2, 28, 1, (16,), 0.5)
+    actor.normalize.obs_mask[0] = 0.0
+    obs = torch.randn(5, 28)
+    changed = obs.clone()
+    changed[:, 0] += 100.0
+    torch.testing.assert_close(actor.act(obs)[0], actor.act(changed)[0])
+
+
+def test_critic_returns_twin_q_values() -> None:
+    critic = TwinQCritic(28, 1, (16, 16))
+    q = critic(torch.randn(10, 28), torch.rand(10, 1))
+    assert q.shape == (2, 10)
+    assert not torch.equal(q[0], q[1])  # independently initialised twins
+
+
+def test_updates_change_actors_and_lower_critic_loss_on_a_fixed_batch() -> None:
+    torch.manual_seed(0)
+    learner = Learner(dataclasses.replace(TINY, diversity_lambda=0.4), 28, 1)
+    batch = _random_batch(2, 64)
+    states = torch.randn(20, 28)
+    before = [p.detach().clone() for p in learner.actor.parameters()]
+    losses = [learner.update(batch, states, 1e-3)["losses/critic"] for _ in range(200)]
+    assert np.mean(losses[-20:]) < 0.5 * np.mean(losses[:20])
+    assert all(
+        not torch.equal(b, a) for b, a in zip(before, learner.actor.parameters(), strict=True)
+    )
+
+
+def test_lambda_zero_ignores_the_diversity_states() -> None:
+    def step(lam: float, states_seed: int) -> list[torch.Tensor]:
+        torch.manual_seed(0)
+        learner = Learner(dataclasses.replace(TINY, diversity_lambda=lam), 28, 1)
+        torch.manual_seed(1)
+        info = learner.update(
+            _random_batch(2, 16),
+            torch.randn(20, 28, generator=torch.Generator().manual_seed(states_seed)),
+            1e-3,
+        )
+        assert (info["losses/diversity"] == 0.0) == (lam == 0.0)
+        return [p.detach().clone() for p in learner.actor.parameters()]
+
+    for a, b in zip(step(0.0, 1), step(0.0, 2), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert any(not torch.equal(a, b) for a, b in zip(step(0.4, 1), step(0.4, 2), strict=True))
+
+
+def test_replay_buffer_wraps_around_and_round_trips() -> None:
+    buf = ReplayBuffer(5, 2, 1)
+    for i in range(3):
+        rows = np.full((2, 2), i, np.float32)
+        buf.add(rows, rows[:, :1], np.full(2, i), np.full(2, -i), rows + 1)
+    assert buf.size == 5 and buf.pos == 1
+    np.testing.assert_array_equal(buf.obs[:, 0], [2, 0, 1, 1, 2])  # rows 4, 0 took the third add
+    copy = ReplayBuffer(5, 2, 1)
+    copy.load_state_dict(buf.state_dict())
+    np.testing.assert_array_equal(copy.reward_emission, buf.reward_emission)
+    assert (copy.pos, copy.size) == (buf.pos, buf.size)
+
+
+def test_cosine_learning_rate_endpoints() -> None:
+    assert cosine_learning_rate(0, 100, 3e-4, 3e-5) == pytest.approx(3e-4)
+    assert cosine_learning_rate(50, 100, 3e-4, 3e-5) == pytest.approx(0.5 * (3e-4 + 3e-5))
+    assert cosine_learning_rate(100, 100, 3e-4, 3e-5) == pytest.approx(3e-5)
+    assert cosine_learning_rate(500, 100, 3e-4, 3e-5) == pytest.approx(3e-5)
+
+
+def test_config_counts_episodes_as_the_paper() -> None:
+    assert (SACConfig(members=4).exploration_passes, SACConfig(members=4).total_passes) == (2, 30)
+    assert (SACConfig(members=1, diversity_lambda=0.0).total_passes) == 120
+    with pytest.raises(ValueError, match="fold"):
+        SACConfig(fold=4)
+    with pytest.raises(ValueError, match="DvD"):
+        SACConfig(members=1, diversity_lambda=0.4)
+    assert config_from_dict(dataclasses.asdict(TINY) | {"hidden_sizes": [32, 32]}) == TINY
+
+
+def test_short_training_run_learns_and_logs_namespaced_keys() -> None:
+    result = train(TINY)
+    history = result.history
+    assert [r["episodes"] for r in history] == [2, 4, 6, 8, 10, 12]
+    assert history[-1]["updates"] == 4 * 60  # 4 learning passes of 60 decisions, 1 update each
+    assert "charts/test_cost/sigma_weighted" not in history[0]
+    for key in (
+        "charts/test_cost/sigma_weighted",
+        "charts/test_cost/mean",
+        "charts/test_cost/min_sigma",
+        "charts/train_cost",
+        "losses/critic",
+        "losses/actor",
+        "losses/diversity",
+        "charts/action_std",
+    ):
+        assert math.isfinite(history[-1][key]), key
+    assert history[-1]["losses/critic"] < history[2]["losses/critic"]
+
+
+def test_resume_from_checkpoint_continues_identically(tmp_path: Path) -> None:
+    reference = train(TINY)
+
+    class Killed(Exception):
+        pass
+
+    def kill_after_third_pass(record: dict) -> None:
+        if record["pass"] == 3:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(TINY, tmp_path, on_pass=kill_after_third_pass)
+    assert (tmp_path / CHECKPOINT_NAME).exists()
+    resumed = train(TINY, tmp_path)
+
+    def untimed(history: list[dict]) -> list[dict]:
+        return [{k: v for k, v in r.items() if k != "charts/pass_seconds"} for r in history]
+
+    assert untimed(resumed.history) == untimed(reference.history)
+    for a, b in zip(
+        reference.actor.state_dict().values(), resumed.actor.state_dict().values(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="different config"):
+        train(dataclasses.replace(TINY, seed=1), tmp_path)
