@@ -13,7 +13,6 @@ import json
 import re
 import shutil
 import subprocess
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,11 +21,10 @@ import kubernetes_validate
 import pytest
 import yaml
 from prometheus_client.parser import text_string_to_metric_families
+from pydantic import SecretStr
 
-from tests.service_fixtures import free_port
+from tests.service_fixtures import build_test_bundle, free_port, running_server
 from tests.test_dockerfile import final_stage, flag_value
-
-pytest_plugins = ["tests.service_fixtures"]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = REPO_ROOT / "deploy"
@@ -48,6 +46,7 @@ _PROMQL_KEYWORDS = frozenset(
 # Not preceded by a digit or `$`: keeps the `m` of `5m` and Grafana variables out.
 _PROMQL_NAME = re.compile(r"(?<![A-Za-z0-9_:.$])[A-Za-z_:][A-Za-z0-9_:]*")
 _PROMQL_SELECTOR = re.compile(r"([A-Za-z_:][A-Za-z0-9_:]*)\s*\{([^}]*)\}")
+_PROMQL_MATCHER = re.compile(r'(\w+)\s*(=~|!~|!=|=)\s*"((?:[^"\\]|\\.)*)"')
 _PROMQL_GROUPING = re.compile(r"\b(?:by|without|on|ignoring|group_left|group_right)\s*\([^)]*\)")
 
 
@@ -76,22 +75,35 @@ def promql_metric_names(expr: str) -> set[str]:
     return names
 
 
-def promql_label_matchers(expr: str) -> set[tuple[str, str]]:
-    """(metric, label) pairs of every label matcher written next to a metric name."""
-    pairs: set[tuple[str, str]] = set()
+def promql_label_matchers(expr: str) -> set[tuple[str, str, str, str]]:
+    """(metric, label, operator, value) of every label matcher written next to a metric name."""
+    found: set[tuple[str, str, str, str]] = set()
     for metric, matchers in _PROMQL_SELECTOR.findall(expr):
-        for matcher in filter(None, (m.strip() for m in matchers.split(","))):
-            pairs.add((metric, re.split(r"[=!~]", matcher, maxsplit=1)[0].strip()))
-    return pairs
+        for label, operator, value in _PROMQL_MATCHER.findall(matchers):
+            found.add((metric, label, operator, value))
+    return found
+
+
+def promql_grouping_labels(expr: str) -> set[str]:
+    """Label names of every `by (…)` / `without (…)` / `on (…)` … clause."""
+    labels: set[str] = set()
+    for clause in _PROMQL_GROUPING.findall(expr):
+        inside = clause[clause.index("(") + 1 : -1]
+        labels.update(filter(None, (label.strip() for label in inside.split(","))))
+    return labels
 
 
 def test_promql_helpers_find_selectors_not_functions_labels_or_durations() -> None:
     expr = (
-        'histogram_quantile(0.99, sum by (le, endpoint) (rate(foo_bucket{model=~"$m"}'
+        'histogram_quantile(0.99, sum by (le, endpoint) (rate(foo_bucket{model=~"$m",x="a,b"}'
         "[$__rate_interval]))) / ignoring(x) bar:ratio_5m > 0.1 and on() up offset 5m"
     )
     assert promql_metric_names(expr) == {"foo_bucket", "bar:ratio_5m", "up"}
-    assert promql_label_matchers(expr) == {("foo_bucket", "model")}
+    assert promql_label_matchers(expr) == {
+        ("foo_bucket", "model", "=~", "$m"),
+        ("foo_bucket", "x", "=", "a,b"),
+    }
+    assert promql_grouping_labels(expr) == {"le", "endpoint", "x"}
 
 
 def dashboard_expressions() -> list[str]:
@@ -376,27 +388,40 @@ def test_compose_mounts_what_grafana_and_prometheus_are_provisioned_with() -> No
 
 # --- metric names against a real server ---------------------------------------------------------
 
+ADMIN_KEY = "deploy-test-admin-key"
 
-def _exported(metrics_text: str) -> dict[str, set[str]]:
-    """Sample name → label names, for every sample of an exposition (histogram suffixes too)."""
-    samples: dict[str, set[str]] = {}
+Exported = dict[str, list[dict[str, str]]]
+"""Sample name (histogram suffixes included) → the label sets it was exported with."""
+
+
+def _exported(metrics_text: str) -> Exported:
+    samples: Exported = {}
     for family in text_string_to_metric_families(metrics_text):
         for sample in family.samples:
-            samples.setdefault(sample.name, set()).update(sample.labels)
+            samples.setdefault(sample.name, []).append(dict(sample.labels))
     return samples
 
 
 @pytest.fixture(scope="module")
-def exported_metrics(server_url: str) -> dict[str, set[str]]:
-    """What a real server exports after real traffic, plus the `chorus drive` exporter's metrics."""
+def exported_metrics(tmp_path_factory: pytest.TempPathFactory) -> Exported:
+    """What a real server exports after real traffic and reloads (one accepted, one refused),
+    plus what the `chorus drive` metrics exporter serves."""
     from clients import metrics as client_metrics
+    from service.settings import Settings
 
-    with httpx.Client(base_url=server_url, timeout=10) as http:
+    repo = tmp_path_factory.mktemp("deploy-models")
+    bundle = build_test_bundle(repo, "default", members=3)
+    settings = Settings(model_dir=repo, admin_keys=(SecretStr(ADMIN_KEY),))
+    admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
+    with running_server(settings) as url, httpx.Client(base_url=url, timeout=10) as http:
         for _ in range(3):
             assert http.post("/v1/models/default/act", json={"observation": [0.1] * 28}).is_success
         batch = {"observations": [[0.0] * 28, [0.5] * 28]}
         assert http.post("/v1/models/default/act/batch", json=batch).is_success
         assert http.post("/v1/models/default/act", json={"observation": [1.0]}).status_code == 422
+        assert http.post("/v1/models/default/reload", headers=admin).is_success
+        (bundle / "ensemble.onnx").write_bytes(b"not an onnx graph")
+        assert http.post("/v1/models/default/reload", headers=admin).is_client_error
         server_text = http.get("/metrics").text
     # The drive exporter is the clients' real code; declaring its label sets makes every series
     # appear (at zero) exactly as `chorus drive --metrics-port` shows them before the first hour.
@@ -407,43 +432,28 @@ def exported_metrics(server_url: str) -> dict[str, set[str]]:
     return _exported(server_text + "\n" + client_text)
 
 
-def _queried_names() -> Iterator[tuple[str, str]]:
-    for expr in dashboard_expressions() + rule_expressions():
-        for name in promql_metric_names(expr):
-            yield name, expr
+def _all_expressions() -> list[str]:
+    return dashboard_expressions() + rule_expressions()
 
 
-def test_every_queried_metric_is_exported(exported_metrics: dict[str, set[str]]) -> None:
-    recorded = recorded_names()
-    missing = {
-        name
-        for name, _ in _queried_names()
-        if name not in exported_metrics
-        and name not in recorded
-        and name not in PROMETHEUS_SYNTHETIC_METRICS
-    }
+def test_every_queried_metric_is_exported(exported_metrics: Exported) -> None:
+    queried = set().union(*(promql_metric_names(e) for e in _all_expressions()))
+    missing = queried - exported_metrics.keys() - recorded_names() - PROMETHEUS_SYNTHETIC_METRICS
     assert not missing, f"queried but not exported: {sorted(missing)}"
 
 
-def promql_grouping_labels(expr: str) -> set[str]:
-    """Label names of every `by (…)` / `without (…)` / `on (…)` … clause."""
-    labels: set[str] = set()
-    for clause in _PROMQL_GROUPING.findall(expr):
-        inside = clause[clause.index("(") + 1 : -1]
-        labels.update(filter(None, (label.strip() for label in inside.split(","))))
-    return labels
-
-
-def test_every_label_matched_or_grouped_on_is_exported(
-    exported_metrics: dict[str, set[str]],
-) -> None:
-    for expr in dashboard_expressions() + rule_expressions():
-        for metric, label in promql_label_matchers(expr):
-            if metric in exported_metrics:
-                assert label in exported_metrics[metric], f"{metric} has no label {label!r}"
+def test_every_label_matched_or_grouped_on_is_exported(exported_metrics: Exported) -> None:
+    for expr in _all_expressions():
+        for metric, label, operator, value in promql_label_matchers(expr):
+            if metric not in exported_metrics:
+                continue  # recorded or synthetic series, checked above
+            values = {labels.get(label) for labels in exported_metrics[metric]}
+            assert values != {None}, f"{metric} has no label {label!r}"
+            if operator == "=":
+                assert value in values, f"{metric}{{{label}={value!r}}} never exported: {values}"
         names = promql_metric_names(expr)
         if names & recorded_names():
             continue  # a recorded series carries only the labels its rule kept
-        available = set().union(*(exported_metrics.get(n, set()) for n in names))
+        available = {k for n in names for labels in exported_metrics.get(n, []) for k in labels}
         missing = promql_grouping_labels(expr) - available
         assert not missing, f"{expr!r} groups by labels no selected metric has: {missing}"

@@ -148,24 +148,32 @@ def _act_endpoint_label(metrics_text: str) -> str:
     return endpoint
 
 
+def _act(http: httpx.Client, i: int) -> httpx.Response:
+    return http.post("/v1/models/default/act", json={"observation": [0.01 * i] * OBS_DIM})
+
+
 def test_prometheus_scrapes_request_counter_and_latency_histogram(
     server_url: str, prometheus_url: str
 ) -> None:
-    # A first scrape before the traffic, so that rate() later sees the counters move.
-    _wait_until(
-        lambda: _scalar(prometheus_url, 'up{job="chorus"}') == 1.0,
-        SCRAPE_WAIT_TIMEOUT_S,
-        "Prometheus never scraped the server successfully",
-    )
     with httpx.Client(base_url=server_url, timeout=10) as http:
+        # One request first, so the labelled series exist, then a scrape of them: rate() later
+        # needs a sample from before the measured traffic to see the counters move.
+        assert _act(http, 0).status_code == 200
+        endpoint = _act_endpoint_label(http.get("/metrics").text)
+        _wait_until(
+            lambda: (
+                _scalar(prometheus_url, f'chorus_requests_total{{endpoint="{endpoint}"}}')
+                is not None
+            ),
+            SCRAPE_WAIT_TIMEOUT_S,
+            "Prometheus never scraped the server's request counter",
+        )
         before = http.get("/metrics").text
         for i in range(ACT_REQUESTS):
-            observation = [0.01 * i] * OBS_DIM
-            response = http.post("/v1/models/default/act", json={"observation": observation})
+            response = _act(http, i)
             assert response.status_code == 200, response.text
         after = http.get("/metrics").text
 
-    endpoint = _act_endpoint_label(after)
     ok = {"model": "default", "endpoint": endpoint, "status": "200"}
     served = _server_sample(after, "chorus_requests_total", **ok)
     assert served - _server_sample(before, "chorus_requests_total", **ok) == ACT_REQUESTS
@@ -187,7 +195,14 @@ def test_prometheus_scrapes_request_counter_and_latency_histogram(
     buckets = _query(
         prometheus_url, f'chorus_request_duration_seconds_bucket{{endpoint="{endpoint}"}}'
     )
-    assert {b["metric"]["le"] for b in buckets} >= {"+Inf"}
+    server_bounds = {
+        sample.labels["le"]
+        for family in text_string_to_metric_families(after)
+        for sample in family.samples
+        if sample.name == "chorus_request_duration_seconds_bucket"
+        and sample.labels["endpoint"] == endpoint
+    }
+    assert {b["metric"]["le"] for b in buckets} == server_bounds
     inf_bucket = next(float(b["value"][1]) for b in buckets if b["metric"]["le"] == "+Inf")
     assert inf_bucket == observed
 
