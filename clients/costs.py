@@ -51,16 +51,21 @@ class Costs:
         )
         return result
 
+    def subset(self, index: ArrayLike) -> Costs:
+        """The entries at `index` (e.g. the environments of a fold's target buildings)."""
+        chosen = np.asarray(index)
+        return Costs(*(getattr(self, name)[chosen] for name in _FIELDS))
+
     @classmethod
     def concatenate(cls, parts: Iterable[Costs]) -> Costs:
         """Join the entries of several `Costs` (e.g. one per building) into one."""
         items = list(parts)
         return cls(
-            *(
-                np.concatenate([np.atleast_1d(getattr(c, name)) for c in items])
-                for name in ("price_cost", "emission_cost", "noop_price_cost", "noop_emission_cost")
-            )
+            *(np.concatenate([np.atleast_1d(getattr(c, name)) for c in items]) for name in _FIELDS)
         )
+
+
+_FIELDS = ("price_cost", "emission_cost", "noop_price_cost", "noop_emission_cost")
 
 
 def ratio_of_sums_score(costs: Costs) -> float:

@@ -39,6 +39,7 @@ def test_concatenate_joins_entries() -> None:
     one = Costs(np.array([1.0]), np.array([2.0]), np.array([3.0]), np.array([4.0]))
     both = Costs.concatenate([one, one])
     np.testing.assert_array_equal(both.noop_emission_cost, [4.0, 4.0])
+    np.testing.assert_array_equal(both.subset([1]).price_cost, [1.0])
 
 
 @given(st.floats(0.1, 10.0), st.floats(0.1, 10.0))
