@@ -1,0 +1,180 @@
+"""`chorus simulate`: run a rule-based controller on the simulator and report its costs.
+
+    chorus simulate --buildings 6-10 --split test --policy rbc_tou          # table
+    chorus simulate --buildings 6-10 --split test --policy rbc_tou --json   # JSON list
+    chorus simulate --buildings 6 --policy rbc_chorus --csv trajectory.csv  # + hourly trajectory
+
+The table lists each building's costs and normalised score, then the ratio-of-sums score of the set
+(docs/design.md §4). Needs only numpy (the `serve` extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, TextIO
+
+import numpy as np
+
+from clients.baselines import POLICIES, Policy
+from clients.costs import Costs, ratio_of_sums_score
+from clients.splits import EXCLUDED_BUILDINGS, SPLITS, parse_buildings
+from clients.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
+
+if TYPE_CHECKING:
+    from _csv import Writer
+
+DEFAULT_BUILDINGS = ",".join(str(b) for b in range(1, 18) if b not in EXCLUDED_BUILDINGS)
+TRAJECTORY_COLUMNS = (
+    "building",
+    "row",
+    "month",
+    "day_type",
+    "hour",
+    "action",
+    "electrical_storage_soc",
+    "net_electricity_consumption_kwh",
+    "price_cost",
+    "emission_cost",
+)
+COST_FIELDS = ("price_cost", "emission_cost", "noop_price_cost", "noop_emission_cost")
+
+
+def _building_list(text: str) -> list[int]:
+    try:
+        return parse_buildings(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add the `simulate` subcommand to the `chorus` parser."""
+    parser = sub.add_parser(
+        "simulate",
+        help="run a rule-based controller on the CityLearn 2022 simulator",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
+    parser.add_argument(
+        "--buildings",
+        type=_building_list,
+        default=_building_list(DEFAULT_BUILDINGS),
+        help="buildings as a list of numbers and ranges, e.g. 6-10,13 (default: all but 12 and 15)",
+    )
+    parser.add_argument(
+        "--split", choices=sorted(SPLITS), default="test", help="data split (default: test)"
+    )
+    parser.add_argument(
+        "--policy",
+        choices=sorted(POLICIES),
+        default="rbc_tou",
+        help="controller (default: rbc_tou)",
+    )
+    parser.add_argument(
+        "--json", action="store_true", help="print a JSON list of per-building results instead"
+    )
+    parser.add_argument(
+        "--csv", metavar="PATH", help="also write the hourly trajectory of every building as CSV"
+    )
+    parser.set_defaults(func=run)
+
+
+def simulate(
+    buildings: Sequence[int], split: str, policy: Policy, trajectory: TextIO | None = None
+) -> Costs:
+    """Run `policy` closed-loop on every building over `split`; optionally write the trajectory.
+
+    Returns:
+        Per-building costs, in the order of `buildings`.
+    """
+    env = VecBatteryEnv(buildings, split)
+    writer = None if trajectory is None else csv.writer(trajectory)
+    if writer is not None:
+        writer.writerow(TRAJECTORY_COLUMNS)
+    obs = env.reset()
+    action = np.zeros(env.num_envs)  # the uncontrolled first row
+    while True:
+        if writer is not None:
+            _write_rows(writer, env, obs, action)
+        action = np.asarray(policy(obs), dtype=np.float64)
+        step = env.step(action)
+        obs = step.obs
+        if step.done:
+            break
+    if writer is not None:
+        _write_rows(writer, env, obs, action)
+    return env.costs()
+
+
+def _write_rows(writer: Writer, env: VecBatteryEnv, obs: np.ndarray, action: np.ndarray) -> None:
+    """One CSV line per building for the row just simulated; `action` is what acted on it."""
+    names = env.observation_names
+    row = int(env.data_rows[env.t])
+    net = env.net_kwh
+    price = np.maximum(net, 0.0) * obs[:, names.index("electricity_pricing")]
+    emission = np.maximum(net, 0.0) * obs[:, names.index("carbon_intensity")]
+    for e, building in enumerate(env.buildings):
+        writer.writerow(
+            [
+                building,
+                row,
+                int(obs[e, names.index("month")]),
+                int(obs[e, names.index("day_type")]),
+                int(obs[e, names.index("hour")]),
+                f"{action[e]:.6g}",
+                f"{obs[e, SOC_INDEX]:.6g}",
+                f"{obs[e, NET_INDEX]:.6g}",
+                f"{price[e]:.6g}",
+                f"{emission[e]:.6g}",
+            ]
+        )
+
+
+def results_table(buildings: Sequence[int], costs: Costs) -> str:
+    """Format per-building costs, scores and the set's ratio-of-sums score as a text table."""
+    header = f"{'building':>8}  {'price $':>10}  {'emission kg':>11}  "
+    header += f"{'noop price $':>12}  {'noop em. kg':>11}  {'score':>6}"
+    lines = [header]
+    for i, building in enumerate(buildings):
+        lines.append(
+            f"{building:>8}  {costs.price_cost[i]:>10.2f}  {costs.emission_cost[i]:>11.2f}  "
+            f"{costs.noop_price_cost[i]:>12.2f}  {costs.noop_emission_cost[i]:>11.2f}  "
+            f"{costs.score[i]:>6.4f}"
+        )
+    lines.append(
+        f"ratio-of-sums score of the {len(buildings)} buildings: {ratio_of_sums_score(costs):.4f}"
+    )
+    return "\n".join(lines)
+
+
+def results_json(buildings: Sequence[int], costs: Costs) -> list[dict[str, float | int]]:
+    """Per-building result objects, as `chorus simulate --json` prints them (design §4)."""
+    rows: list[dict[str, float | int]] = []
+    for i, building in enumerate(buildings):
+        row: dict[str, float | int] = {"building": building}
+        row.update({name: float(getattr(costs, name)[i]) for name in COST_FIELDS})
+        row["score"] = float(costs.score[i])
+        rows.append(row)
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of `chorus simulate`; returns the exit code."""
+    policy = POLICIES[args.policy]
+    if args.csv is None:
+        costs = simulate(args.buildings, args.split, policy)
+    else:
+        try:
+            with open(args.csv, "w", newline="", encoding="utf-8") as trajectory:
+                costs = simulate(args.buildings, args.split, policy, trajectory)
+        except OSError as error:
+            print(f"chorus simulate: cannot write --csv {args.csv!r}: {error}", file=sys.stderr)
+            return 1
+    if args.json:
+        print(json.dumps(results_json(args.buildings, costs), indent=2))
+    else:
+        print(f"policy {args.policy}, split {args.split}")
+        print(results_table(args.buildings, costs))
+    return 0
