@@ -1,6 +1,6 @@
 """The `chorus` console script: one argparse tree, each part adds its own subcommands.
 
-The exporter package hosts the entry point because it is the one part allowed to import the other two
+The exporter package hosts the entry point: it is the one part allowed to import the other two
 (docs/design.md §1, §5.1). Nothing imported here pulls torch: training commands import it lazily.
 """
 
