@@ -11,6 +11,7 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -94,7 +95,10 @@ def register(sub: Any) -> None:
     )
     parser.add_argument("--json", action="store_true", help="print the per-building rows as JSON")
     parser.add_argument(
-        "--metrics-port", type=int, default=None, help="serve client metrics on 127.0.0.1:PORT"
+        "--metrics-port",
+        type=int,
+        default=None,
+        help="serve the controller's Prometheus metrics on 127.0.0.1:PORT during the drive",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
@@ -110,9 +114,9 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"chorus drive: {exc}", file=sys.stderr)
         return 2
-    if args.metrics_port is not None:
-        metrics.serve_metrics(args.metrics_port)
-    results = [_drive_with_progress(c, show=not (args.no_progress or args.json)) for c in configs]
+    show = not (args.no_progress or args.json)
+    with metrics.serving_metrics(args.metrics_port) if args.metrics_port else nullcontext():
+        results = [_drive_with_progress(c, show=show) for c in configs]
     if args.json:
         rows = [
             dict(row.as_json(), strategy=_label(r.config)) for r in results for row in r.buildings

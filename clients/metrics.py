@@ -6,7 +6,8 @@ controller's fallback reasons and `source` is `server` or `fallback` — never a
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 
 from prometheus_client import Counter, start_http_server
 
@@ -37,6 +38,13 @@ def record_decision(source: str, reason: str | None) -> None:
         FALLBACKS.labels(reason=reason).inc()
 
 
-def serve_metrics(port: int, host: str = "127.0.0.1") -> None:
-    """Expose `/metrics` on `host:port` from a daemon thread (ends with the process)."""
-    start_http_server(port, addr=host)
+@contextmanager
+def serving_metrics(port: int, host: str = "127.0.0.1") -> Iterator[None]:
+    """Expose the default registry on `http://host:port/metrics` while the block runs."""
+    server, thread = start_http_server(port, addr=host)
+    try:
+        yield
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join()

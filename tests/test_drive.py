@@ -9,12 +9,14 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import socket
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 
-from clients import drive_cli
+from clients import drive_cli, metrics
 from clients.battery import rollout
 from clients.drive import DriveConfig, drive, simulate_policy
 from clients.vec_env import VecBatteryEnv
@@ -108,6 +110,13 @@ def test_a_dead_server_gives_exactly_the_fallback_rule(refused_url: str) -> None
     assert result.requests == 2 * 3  # the breaker stops the calls after three failures
 
 
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
 def _run_cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="chorus")
     drive_cli.register(parser.add_subparsers(dest="command", required=True))
@@ -154,3 +163,22 @@ def test_cli_table_and_outputs(
 def test_cli_refuses_bad_buildings(capsys: pytest.CaptureFixture[str]) -> None:
     assert _run_cli(["--buildings", "6-99"]) == 2
     assert "99" in capsys.readouterr().err
+
+
+def test_metrics_port_serves_the_controller_counters_during_the_drive(
+    refused_url: str,
+) -> None:
+    port = free_port()
+    scraped: list[str] = []
+
+    def scrape(hour: int) -> None:
+        if hour == 5:
+            scraped.append(httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5).text)
+
+    config = DriveConfig(url=refused_url, buildings=(6,), hours=10, deadline_seconds=0.2)
+    with metrics.serving_metrics(port):
+        drive(config, on_hour=scrape)
+    assert 'chorus_controller_fallbacks_total{reason="connection"}' in scraped[0]
+    assert 'chorus_controller_decisions_total{source="fallback"}' in scraped[0]
+    with pytest.raises(httpx.ConnectError):  # nothing listens once the block is left
+        httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5)
