@@ -126,8 +126,12 @@ def onnx_latency(trainer: Trainer, seconds: float) -> dict[str, float]:
         )
         result = {}
         for batch in (1, 256):
-            obs = np.tile(trainer.buffer.obs[:1], (batch, 1))
-            per_s = rate(lambda obs=obs: session.run(None, {"observation": obs}), seconds)
+            feed = {"observation": np.tile(trainer.buffer.obs[:1], (batch, 1))}
+
+            def infer(feed: dict[str, np.ndarray] = feed) -> None:
+                session.run(None, feed)
+
+            per_s = rate(infer, seconds)
             result[f"batch{batch}_us"] = 1e6 / per_s
         return result
 

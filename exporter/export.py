@@ -42,7 +42,7 @@ def stacked_weights(actor: StackedActor) -> StackedActorWeights:
         return t.detach().cpu().numpy().astype(np.float32)
 
     mask = numpy(actor.normalize.obs_mask)
-    hidden = [(numpy(layer.weight), numpy(layer.bias)) for layer in actor.hidden]
+    hidden = [(numpy(layer.weight), numpy(layer.bias)) for layer in actor.hidden_layers()]
     first_w, first_b = hidden[0]
     hidden[0] = (first_w * mask[None, :, None], first_b)
     return StackedActorWeights(

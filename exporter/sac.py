@@ -28,7 +28,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -73,9 +73,9 @@ class SACConfig:
     """Budget in the paper's episodes (a pass of N members = N episodes), exploration included."""
     exploration_episodes: int = 8
     """Episodes of uniform random actions before learning starts (the same for every N)."""
-    hidden_sizes: tuple[int, ...] = (256, 256)
-    """Widths of each actor's hidden ReLU layers."""
-    critic_hidden_sizes: tuple[int, ...] = (256, 256)
+    hidden_sizes: tuple[int, ...] = (128, 128)
+    """Widths of each actor's hidden ReLU layers (why 2×128: docs/results/training/README.md)."""
+    critic_hidden_sizes: tuple[int, ...] = (128, 128)
     """Widths of each Q network's hidden ReLU+LayerNorm layers."""
     action_scale: float = 0.5
     """c_a: actions are c_a·tanh(·), in [−c_a, c_a] of the battery's capacity per hour."""
@@ -163,6 +163,10 @@ class StackedLinear(nn.Module):
 class ZScore(nn.Module):
     """z-score of raw observations with the exploration data's statistics; ignored ones read 0."""
 
+    obs_mean: torch.Tensor
+    obs_std: torch.Tensor
+    obs_mask: torch.Tensor
+
     def __init__(self, obs_dim: int) -> None:
         super().__init__()
         self.register_buffer("obs_mean", torch.zeros(obs_dim))
@@ -173,6 +177,12 @@ class ZScore(nn.Module):
         """Return ``(obs − mean) / std · mask``."""
         return (obs - self.obs_mean) / self.obs_std * self.obs_mask
 
+    def load_statistics(self, mean: np.ndarray, std: np.ndarray, mask: np.ndarray) -> None:
+        """Install the statistics (and the mask of observations to ignore)."""
+        self.obs_mean.copy_(torch.as_tensor(mean))
+        self.obs_std.copy_(torch.as_tensor(std))
+        self.obs_mask.copy_(torch.as_tensor(mask))
+
 
 class StackedActor(nn.Module):
     """N tanh-squashed Gaussian actors with stacked weights (CleanRL's ``Actor``, batched).
@@ -181,6 +191,10 @@ class StackedActor(nn.Module):
     ``log σ = LOG_STD_MIN + ½(LOG_STD_MAX − LOG_STD_MIN)(tanh(h W_σ + b_σ) + 1)``,
     action ``a = action_bias + action_scale · tanh(x)``, ``x ~ N(μ, σ)`` (training) or ``x = μ``.
     """
+
+    normalize: ZScore
+    action_scale: torch.Tensor
+    action_bias: torch.Tensor
 
     def __init__(
         self,
@@ -202,6 +216,10 @@ class StackedActor(nn.Module):
         # Stored on the module so that exports carry the scaling (action_bias is 0 for [-1, 1]).
         self.register_buffer("action_scale", torch.full((action_dim,), action_scale))
         self.register_buffer("action_bias", torch.zeros(action_dim))
+
+    def hidden_layers(self) -> list[StackedLinear]:
+        """The hidden layers, typed (``nn.ModuleList`` iterates as plain modules)."""
+        return [cast(StackedLinear, layer) for layer in self.hidden]
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mean, log_std)`` ``[N, B, D]`` for raw ``obs [N, B, F]`` or shared ``[B, F]``."""
@@ -239,6 +257,8 @@ class TwinQCritic(nn.Module):
     passes over ``[2, N·B, H]`` cost about as much as a matmul.
     """
 
+    normalize: ZScore
+
     def __init__(self, obs_dim: int, action_dim: int, hidden_sizes: tuple[int, ...]) -> None:
         super().__init__()
         self.normalize = ZScore(obs_dim)
@@ -250,7 +270,8 @@ class TwinQCritic(nn.Module):
         """Return Q₁, Q₂ as ``[2, M]`` for raw ``obs [M, F]`` and ``action [M, D]``."""
         x = torch.cat([self.normalize(obs), action], dim=-1)
         for layer in self.hidden:
-            x = F.layer_norm(F.relu(layer(x)), (layer.bias.shape[-1],))
+            h = F.relu(layer(x))
+            x = F.layer_norm(h, h.shape[-1:])
         return self.fc_q(x).squeeze(-1)
 
 
@@ -390,9 +411,7 @@ class Learner:
     ) -> None:
         """Install the exploration data's z-score (and the ignored-feature mask) in all networks."""
         for net in (self.actor, self.critic, self.critic_target):
-            net.normalize.obs_mean.copy_(torch.as_tensor(obs_mean))
-            net.normalize.obs_std.copy_(torch.as_tensor(obs_std))
-            net.normalize.obs_mask.copy_(torch.as_tensor(obs_mask))
+            net.normalize.load_statistics(obs_mean, obs_std, obs_mask)
 
     def update(
         self, batch: Batch, dvd_states: torch.Tensor, learning_rate: float
@@ -424,8 +443,9 @@ class Learner:
         self.critic.requires_grad_(True)
 
         with torch.no_grad():
-            target_params = list(self.critic_target.parameters())
-            torch._foreach_lerp_(target_params, list(self.critic.parameters()), cfg.tau)
+            target: list[torch.Tensor] = list(self.critic_target.parameters())
+            online: list[torch.Tensor] = list(self.critic.parameters())
+            torch._foreach_lerp_(target, online, cfg.tau)
         return {
             "losses/critic": loss_q.item(),
             "losses/actor": loss_pi.item() / cfg.members,
@@ -678,7 +698,10 @@ def config_from_dict(values: dict[str, Any]) -> SACConfig:
     unknown = sorted(set(values) - set(fields))
     if unknown:
         raise ValueError(f"unknown SACConfig fields {unknown}")
-    return SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    converted: dict[str, Any] = {
+        k: tuple(v) if isinstance(v, list) else v for k, v in values.items()
+    }
+    return SACConfig(**converted)
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
