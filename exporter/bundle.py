@@ -97,6 +97,12 @@ class StackedActorWeights:
             raise ValueError("obs_mean and obs_std must both have shape [obs_dim]")
         if not np.all(np.asarray(self.obs_std) > 0):
             raise ValueError("obs_std must be > 0 everywhere (floor constant features)")
+        layers = [*self.hidden, self.mean_head, *([self.log_std_head] if self.log_std_head else [])]
+        arrays = [self.obs_mean, self.obs_std, self.action_scale, self.action_bias]
+        if not all(
+            np.all(np.isfinite(a)) for a in [*arrays, *(x for layer in layers for x in layer)]
+        ):
+            raise ValueError("every weight, bias, normaliser and action scale must be finite")
         width = features[0]
         for index, (w, b) in enumerate(self.hidden):
             _check_layer(w, b, self.members, width, f"hidden[{index}]")

@@ -11,7 +11,8 @@ Opt in from a test module with ``pytest_plugins = ["tests.service_fixtures"]``. 
 Fixtures:
 
 * ``model_repo`` — a temporary model repository holding ``default`` (4 stochastic members, 28
-  observations, 1 action) and ``det`` (3 deterministic members).
+  observations, 1 action, seed 0), ``det`` (3 deterministic members, seed 1) and ``gated``
+  (4 stochastic members with ``gating.onnx``, 2 actions, seed 2).
 * ``server_url`` — ``running_server`` over ``model_repo`` with no keys configured.
 
 Weights are random: these bundles test plumbing and maths, never control quality.
@@ -166,6 +167,7 @@ def running_server(settings: Any, *, port: int | None = None) -> Iterator[str]:
         The base URL, e.g. ``"http://127.0.0.1:54321"``, once ``/healthz`` answers.
     """
     import uvicorn
+
     from service.app import create_app
 
     port = port or free_port()
@@ -200,10 +202,11 @@ def _wait_until_up(base_url: str, thread: threading.Thread) -> None:
 
 @pytest.fixture(scope="module")
 def model_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A model repository with ``default`` (stochastic, N=4) and ``det`` (deterministic, N=3)."""
+    """A model repository with ``default``, ``det`` and ``gated`` (see the module docstring)."""
     repo = tmp_path_factory.mktemp("models")
     build_test_bundle(repo, "default", members=4, seed=0)
     build_test_bundle(repo, "det", members=3, stochastic=False, seed=1)
+    build_test_bundle(repo, "gated", members=4, action_dim=2, gating=True, seed=2)
     return repo
 
 

@@ -136,6 +136,7 @@ def test_gating_graph_matches_numpy_and_rows_sum_to_one() -> None:
     [
         ({"obs_std": np.array([1.0, 0.0, 1.0])}, "obs_std must be > 0"),
         ({"obs_std": np.ones(2)}, "shape [obs_dim]"),
+        ({"action_bias": np.array([np.nan])}, "finite"),
         ({"action_scale": np.ones(2)}, "action_scale"),
         ({"mean_head": (np.zeros((3, 8, 1)), np.zeros((3, 1)))}, "mean_head"),
         ({"log_std_head": (np.zeros((3, 16, 2)), np.zeros((3, 2)))}, "log_std_head"),
