@@ -17,6 +17,7 @@ from typing import Any
 
 from clients import metrics
 from clients.baselines import POLICIES
+from clients.client import NO_RETRY, ChorusClient, ChorusError
 from clients.costs import Costs, ratio_of_sums_score
 from clients.drive import (
     DriveConfig,
@@ -57,9 +58,9 @@ def register(sub: Any) -> None:
     )
     parser.add_argument(
         "--params",
-        type=json.loads,
+        type=_json_object,
         default=None,
-        help="strategy params as JSON, e.g. '{\"radius\": 0.05}'",
+        help="strategy params as a JSON object, e.g. '{\"radius\": 0.05}'",
     )
     parser.add_argument(
         "--api-key",
@@ -104,6 +105,17 @@ def register(sub: Any) -> None:
     parser.set_defaults(func=run)
 
 
+def _json_object(text: str) -> dict[str, Any]:
+    """argparse type for --params: a JSON object, with a message that says what is wrong."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc.msg}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object, got {text!r}")
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     """Run `chorus drive`; returns the exit code (2 for bad arguments)."""
     try:
@@ -111,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         if args.hours is not None and args.hours < 1:
             raise ValueError(f"--hours must be >= 1, got {args.hours}")
         configs = [_config(args, buildings, s) for s in _strategies(args.strategy)]
+        _preflight(args, configs)
     except ValueError as exc:
         print(f"chorus drive: {exc}", file=sys.stderr)
         return 2
@@ -128,6 +141,32 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None:
         _write_outputs(args, results)
     return 0
+
+
+def _preflight(args: argparse.Namespace, configs: Sequence[DriveConfig]) -> None:
+    """Refuse a model or strategy the server does not have, before hours of fallback driving.
+
+    Only a 4xx answer is fatal. An unreachable or failing server is a warning: the controller's
+    fallback covers it, and the drive shows the controller riding out the outage.
+
+    Raises:
+        ValueError: the server answered that the model is unknown or lacks a strategy.
+    """
+    with ChorusClient(args.url, api_key=args.api_key, retry=NO_RETRY) as client:
+        try:
+            info = client.model(args.model)
+        except ChorusError as exc:
+            if exc.status is not None and 400 <= exc.status < 500:
+                raise ValueError(f"model {args.model!r}: {exc}") from None
+            print(f"chorus drive: warning: cannot check the model ({exc})", file=sys.stderr)
+            return
+    for config in configs:
+        if config.strategy is not None and config.strategy not in info.strategies:
+            supported = ", ".join(info.strategies)
+            raise ValueError(
+                f"model {args.model!r} does not support strategy {config.strategy!r}; "
+                f"it supports: {supported}"
+            )
 
 
 def _strategies(text: str | None) -> list[str | None]:

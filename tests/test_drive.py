@@ -182,3 +182,21 @@ def test_metrics_port_serves_the_controller_counters_during_the_drive(
     assert 'chorus_controller_decisions_total{source="fallback"}' in scraped[0]
     with pytest.raises(httpx.ConnectError):  # nothing listens once the block is left
         httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5)
+
+
+def test_cli_refuses_a_strategy_the_server_lacks(
+    scripted_server: ScriptedServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    manifest = {
+        "name": "default",
+        "version": "v1",
+        "observation": {"names": [f"obs_{i}" for i in range(28)]},
+        "action": {"names": ["electrical_storage"], "low": [-1.0], "high": [1.0]},
+        "members": [{"algorithm": "sac", "seed": 0, "stochastic": False}],
+        "default_strategy": "mean",
+    }
+    scripted_server.script(Reply(200, {"manifest": manifest, "strategies": ["mean"]}))
+    code = _run_cli(["--url", scripted_server.url, "--strategy", "min_sigma", "--hours", "5"])
+    assert code == 2
+    assert "does not support strategy 'min_sigma'; it supports: mean" in capsys.readouterr().err
+    assert len(scripted_server.received) == 1  # nothing driven
