@@ -313,6 +313,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
         return 2
     if not args.report_only:
         protocol.run_protocol(specs, base, args.runs_dir, jobs=args.jobs)
-    written = protocol.write_report(args.runs_dir, args.out, args.folds)
+    try:
+        written = protocol.write_report(args.runs_dir, args.out, args.folds)
+    except ValueError as exc:
+        print(f"chorus evaluate: {exc}", file=sys.stderr)
+        return 2
     print(f"report written to {written}")
     return 0

@@ -138,3 +138,8 @@ def test_bad_values_are_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixtu
     args = _parser().parse_args(["evaluate", "--methods", "diverse_x", "--report-only"])
     assert args.func(args) == 2
     assert "unknown method" in capsys.readouterr().err
+    args = _parser().parse_args(
+        ["evaluate", "--report-only", "--runs-dir", str(tmp_path / "empty")]
+    )
+    assert args.func(args) == 2
+    assert "no finished runs" in capsys.readouterr().err
