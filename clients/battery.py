@@ -116,10 +116,15 @@ class BatteryParams:
         """Stack one `BatterySpec` per environment.
 
         Raises:
-            ValueError: if the environments do not share both curves.
+            ValueError: for a non-positive capacity or power, or if the environments do not share
+                both curves.
         """
         if not specs:
             raise ValueError("need at least one battery spec")
+        for spec in specs:
+            # Positive values make CityLearn's max(x, ZERO_DIVISION_PLACEHOLDER) guards no-ops.
+            if min(spec.capacity_kwh, spec.nominal_power_kw) <= ZERO_DIVISION_PLACEHOLDER:
+                raise ValueError(f"battery capacity and nominal power must be positive: {spec}")
         curves = {(s.power_efficiency_curve, s.capacity_power_curve) for s in specs}
         if len(curves) != 1:
             raise ValueError("all environments must share the efficiency and capacity-power curves")
@@ -175,9 +180,9 @@ def step_battery(
         The state at the end of this row and the energy balance b [kWh] (float32-rounded values):
         what the battery adds to the building's net consumption (negative when it discharges).
     """
-    capacity = np.maximum(params.capacity_kwh, ZERO_DIVISION_PLACEHOLDER)
-    energy_init = np.maximum(0.0, state.soc * params.capacity_kwh * (1.0 - params.loss_coefficient))
-    request = action * params.capacity_kwh
+    capacity = params.capacity_kwh
+    energy_init = np.maximum(0.0, state.soc * capacity * (1.0 - params.loss_coefficient))
+    request = action * capacity
     max_power = params.nominal_power_kw * params.capacity_power(energy_init / capacity)
 
     charge_energy = np.minimum(
@@ -185,18 +190,15 @@ def step_battery(
         np.minimum(state.capacity_kwh - energy_init, request),
     )
     soc_above_limit = state.soc - (1.0 - params.depth_of_discharge)
-    discharge_limit = -np.maximum(
-        soc_above_limit * params.capacity_kwh * np.sqrt(state.efficiency), 0.0
-    )
+    discharge_limit = -np.maximum(soc_above_limit * capacity * np.sqrt(state.efficiency), 0.0)
     discharge_energy = np.maximum(np.maximum(-max_power, discharge_limit), request)
     energy = np.where(request >= 0.0, charge_energy, discharge_energy)
 
-    nominal_power = np.maximum(params.nominal_power_kw, ZERO_DIVISION_PLACEHOLDER)
-    efficiency = params.power_efficiency(np.abs(energy) / nominal_power)
+    efficiency = params.power_efficiency(np.abs(energy) / params.nominal_power_kw)
     root_efficiency = np.sqrt(efficiency)
     energy_final = np.where(
         energy >= 0.0,
-        np.minimum(energy_init + energy * root_efficiency, params.capacity_kwh),
+        np.minimum(energy_init + energy * root_efficiency, capacity),
         np.maximum(0.0, energy_init + energy / root_efficiency),
     )
     soc = (energy_final / capacity).astype(np.float32).astype(np.float64)
@@ -206,7 +208,7 @@ def step_battery(
 
     degradation = (
         params.capacity_loss_coefficient
-        * params.capacity_kwh
+        * capacity
         * np.abs(balance)
         / (2.0 * np.maximum(state.capacity_kwh, ZERO_DIVISION_PLACEHOLDER))
     )

@@ -41,8 +41,8 @@ FloatArray = NDArray[np.float64]
 SOC_INDEX = OBSERVATION_NAMES.index("electrical_storage_soc")
 NET_INDEX = OBSERVATION_NAMES.index("net_electricity_consumption")
 
-# Columns of the per-row arrays that the step needs (stacked so that one np.repeat serves them all).
-_LOAD, _GENERATION, _PRICE, _CARBON, _NOOP_PRICE, _NOOP_EMISSION = range(6)
+# Per-row inputs that the step needs, stacked so that one np.repeat serves them all.
+_NOOP_NET, _PRICE, _CARBON, _NOOP_PRICE, _NOOP_EMISSION = range(5)
 
 
 @dataclass(frozen=True)
@@ -71,13 +71,13 @@ def _exogenous_observations(data: BuildingData, rows: slice) -> NDArray[np.float
 
 
 def _row_inputs(data: BuildingData, rows: slice) -> FloatArray:
-    """[T, 6] per-row inputs of one building: load, generation, price, carbon, no-battery costs."""
+    """[T, 5] per-row inputs of one building: d − g, price, carbon and the no-battery costs."""
     load = data.non_shiftable_load_kwh[rows].astype(np.float64)
-    generation = data.solar_generation_kwh[rows].astype(np.float64)
+    noop_net_kwh = load - data.solar_generation_kwh[rows].astype(np.float64)
     price = data.electricity_pricing[rows].astype(np.float64)
     carbon = data.carbon_intensity[rows].astype(np.float64)
-    noop_price, noop_emission = hourly_costs(load - generation, price, carbon)
-    return np.stack([load, generation, price, carbon, noop_price, noop_emission], axis=1)
+    noop_price, noop_emission = hourly_costs(noop_net_kwh, price, carbon)
+    return np.stack([noop_net_kwh, price, carbon, noop_price, noop_emission], axis=1)
 
 
 def _observation_bounds(data: BuildingData) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
@@ -136,7 +136,8 @@ class VecBatteryEnv:
         self.observation_high = np.max([high for _, high in bounds], axis=0)
         """[28] float32 upper bound of each observation."""
         self._exogenous = np.stack([_exogenous_observations(d, rows) for d in data], axis=1)
-        self._inputs = np.stack([_row_inputs(d, rows) for d in data], axis=1)  # [T, B, 6]
+        # [T, 5, B]: a row's inputs repeat into contiguous [5, E] lines, fast to compute with.
+        self._inputs = np.stack([_row_inputs(d, rows) for d in data], axis=2)
         self._params = BatteryParams.from_specs([d.battery for d in data for _ in range(copies)])
         self._t = -1  # episode row of the current observation; -1 before the first reset
         self._state = initial_state(self._params)
@@ -164,8 +165,8 @@ class VecBatteryEnv:
         return self._net_kwh.copy()
 
     def _row(self, t: int) -> FloatArray:
-        """[E, 6] per-row inputs of episode row t, one line per environment."""
-        return np.repeat(self._inputs[t], self.copies, axis=0)
+        """[5, E] per-row inputs of episode row t, one column per environment."""
+        return np.repeat(self._inputs[t], self.copies, axis=1)
 
     def _observe(self) -> NDArray[np.float32]:
         obs = np.repeat(self._exogenous[self._t], self.copies, axis=0)
@@ -179,9 +180,8 @@ class VecBatteryEnv:
         self._state = initial_state(self._params)
         row = self._row(0)
         # The first row is uncontrolled: no battery energy, so it costs the same as with no battery.
-        self._net_kwh = row[:, _LOAD] - row[:, _GENERATION]
-        noop = [row[:, _NOOP_PRICE], row[:, _NOOP_EMISSION]]
-        self._totals = np.stack(noop + noop)
+        self._net_kwh = row[_NOOP_NET].copy()
+        self._totals = row[[_NOOP_PRICE, _NOOP_EMISSION, _NOOP_PRICE, _NOOP_EMISSION]]
         return self._observe()
 
     def step(self, action: ArrayLike) -> VecStep:
@@ -206,16 +206,15 @@ class VecBatteryEnv:
         self._t += 1
         row = self._row(self._t)
         self._state, balance_kwh = step_battery(self._state, action_array, self._params)
-        self._net_kwh = row[:, _LOAD] - row[:, _GENERATION] + balance_kwh
-        price_cost, emission_cost = hourly_costs(self._net_kwh, row[:, _PRICE], row[:, _CARBON])
+        self._net_kwh = row[_NOOP_NET] + balance_kwh
+        price_cost, emission_cost = hourly_costs(self._net_kwh, row[_PRICE], row[_CARBON])
         self._totals[0] += price_cost
         self._totals[1] += emission_cost
-        self._totals[2] += row[:, _NOOP_PRICE]
-        self._totals[3] += row[:, _NOOP_EMISSION]
+        self._totals[2:] += row[_NOOP_PRICE : _NOOP_EMISSION + 1]
         return VecStep(
             obs=self._observe(),
-            reward_price=row[:, _NOOP_PRICE] - price_cost,
-            reward_emission=row[:, _NOOP_EMISSION] - emission_cost,
+            reward_price=row[_NOOP_PRICE] - price_cost,
+            reward_emission=row[_NOOP_EMISSION] - emission_cost,
             done=self._t == self.episode_length,
         )
 
