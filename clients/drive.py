@@ -411,11 +411,15 @@ def plot_scores(
     for i, (label, values) in enumerate(scores.items()):
         ax.bar(x + (i - (len(scores) - 1) / 2) * width, values, width, label=label)
     ax.axhline(1.0, color="black", linewidth=0.8, linestyle="--")  # no battery
+    every = [v for values in scores.values() for v in values]
+    if every:  # zoom on the range the scores span: the differences are a few percent
+        margin = 0.05 * max(max(every) - min(every), 0.1)
+        ax.set_ylim(min(min(every), 1.0) - margin, max(max(every), 1.0) + margin)
     ax.set_xticks(x, [str(b) for b in buildings])
     ax.set_xlabel("building")
     ax.set_ylabel("score (1 = no battery)")
     ax.set_title(title)
-    ax.legend(fontsize="small")
+    ax.legend(fontsize="small", loc="best")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -200,3 +200,17 @@ def test_cli_refuses_a_strategy_the_server_lacks(
     assert code == 2
     assert "does not support strategy 'min_sigma'; it supports: mean" in capsys.readouterr().err
     assert len(scripted_server.received) == 1  # nothing driven
+
+
+def test_rbc_tou_reference_equals_chorus_simulate(capsys: pytest.CaptureFixture[str]) -> None:
+    """The RBC_ToU column of the drive summary is what `chorus simulate` reports."""
+    from clients import simulate_cli
+
+    parser = argparse.ArgumentParser(prog="chorus")
+    simulate_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["simulate", "--buildings", "7,16", "--policy", "rbc_tou", "--json"])
+    assert args.func(args) == 0
+    rows = json.loads(capsys.readouterr().out)
+    reference = simulate_policy((7, 16), "test", "rbc_tou", None)
+    assert [r["score"] for r in rows] == reference.score.tolist()
+    assert [r["price_cost"] for r in rows] == reference.price_cost.tolist()
