@@ -249,14 +249,14 @@ class BatteryController:
 
     def decide(self, observation: Sequence[float] | np.ndarray) -> Decision:
         """Return this hour's decision for one observation `[obs_dim]`."""
-        return self.decide_batch(np.asarray(observation, dtype=np.float64)[None, :])[0]
+        return self.decide_batch(np.asarray(observation, dtype=np.float64).reshape(1, -1))[0]
 
     def decide_batch(self, observations: np.ndarray) -> list[Decision]:
         """Decide for several homes at once `[E, obs_dim]` with one batch call (one row each).
 
         A failed call makes every row fall back; diversity thresholds are checked per row.
         """
-        observations = np.asarray(observations, dtype=np.float64)
+        observations = np.atleast_2d(np.asarray(observations, dtype=np.float64))
         answer = self._ask(observations)
         if isinstance(answer, tuple):
             reason, detail = answer

@@ -134,6 +134,15 @@ def test_a_broken_sensor_reading_falls_back_without_a_call(
     assert scripted_server.received == []
 
 
+@pytest.mark.parametrize("observation", [np.float64(3.0), np.zeros(5), np.zeros((2, 28))])
+def test_a_wrongly_shaped_observation_still_gives_an_action(
+    refused_url: str, observation: np.ndarray
+) -> None:
+    decision = _controller(refused_url).decide(observation)
+    assert decision.source is Source.FALLBACK
+    assert decision.action.shape == (1,) and np.isfinite(decision.action).all()
+
+
 def test_diversity_thresholds(scripted_server: ScriptedServer, observations: np.ndarray) -> None:
     scripted_server.script(
         Reply(200, act_body([0.3], action_std=0.4, sigma_cv=0.1)),
