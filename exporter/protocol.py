@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing
+import os
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -29,6 +30,9 @@ from tqdm import tqdm
 from clients.baselines import POLICIES
 from exporter.evaluation import EVALUATION_STRATEGIES, evaluate_policy, target_buildings
 from exporter.sac import CHECKPOINT_NAME, SACConfig, config_from_dict, train
+
+LOCK_NAME = "run.lock"
+"""Per-run file holding the pid of the process training it."""
 
 HISTORY_NAME = "history.json"
 """Per-run file with the config and one record per pass; its presence marks a finished run."""
@@ -104,40 +108,86 @@ def run_specs(methods: Sequence[str], folds: Sequence[int], trials: int) -> list
     return [RunSpec(method(m), f, t) for f in folds for t in range(trials) for m in methods]
 
 
-def run_one(spec: RunSpec, base: dict[str, Any], runs_dir: str, position: int = 0) -> str:
-    """Train one run to completion (resuming from its checkpoint); returns its history path.
+def claim(directory: Path) -> bool:
+    """Take the run's lock file, so that several ``chorus evaluate`` processes can share a runs dir.
+
+    A lock whose process is gone (a killed session) is taken over; the run then resumes from its
+    checkpoint.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    lock = directory / LOCK_NAME
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if _alive(lock):
+                return False
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as handle:
+            handle.write(str(os.getpid()))
+        return True
+    return False
+
+
+def _alive(lock: Path) -> bool:
+    try:
+        pid = int(lock.read_text() or "0")
+        os.kill(pid, 0)
+    except (ValueError, ProcessLookupError, FileNotFoundError):
+        return False
+    except PermissionError:  # exists, owned by someone else
+        return True
+    return True
+
+
+def run_one(spec: RunSpec, base: dict[str, Any], runs_dir: str, position: int = 0) -> str | None:
+    """Train one run to completion (resuming from its checkpoint).
 
     Runs in a worker process: arguments are plain data so they pickle under ``spawn``.
+
+    Returns:
+        Its history path, or None when another process is training it right now.
     """
     config = spec.config(config_from_dict(base))
     directory = spec.directory(Path(runs_dir))
     history_path = directory / HISTORY_NAME
     if history_path.exists():
         return str(history_path)
-    label = f"{spec.method.name} f{spec.fold} t{spec.trial}"
-    with tqdm(total=config.total_passes, desc=label, position=position, leave=False) as bar:
-        result = train(config, directory, on_pass=lambda record: bar.update(1))
-    payload = {
-        "config": dataclasses.asdict(config),
-        "method": spec.method.name,
-        "history": result.history,
-    }
-    directory.mkdir(parents=True, exist_ok=True)
-    tmp = history_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(payload) + "\n")
-    tmp.replace(history_path)
-    # The checkpoint's buffer is tens of MB and only needed to resume; the history suffices now.
-    (directory / CHECKPOINT_NAME).unlink(missing_ok=True)
+    if not claim(directory):
+        return None
+    try:
+        label = f"{spec.method.name} f{spec.fold} t{spec.trial}"
+        with tqdm(total=config.total_passes, desc=label, position=position, leave=False) as bar:
+            result = train(config, directory, on_pass=lambda r: bar.update(r["pass"] - bar.n))
+        payload = {
+            "config": dataclasses.asdict(config),
+            "method": spec.method.name,
+            "history": result.history,
+        }
+        tmp = history_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(payload) + "\n")
+        tmp.replace(history_path)
+        # The checkpoint's buffer is tens of MB and only needed to resume; the history suffices.
+        (directory / CHECKPOINT_NAME).unlink(missing_ok=True)
+    finally:
+        (directory / LOCK_NAME).unlink(missing_ok=True)
     return str(history_path)
 
 
 def run_protocol(
     specs: Sequence[RunSpec], base: SACConfig, runs_dir: Path, jobs: int = 1
 ) -> list[Path]:
-    """Run every spec (``jobs`` at a time in separate processes) and return their history paths."""
+    """Run every spec (``jobs`` at a time in separate processes).
+
+    Returns:
+        The history paths of the runs that are finished (runs that another process holds are
+        skipped; rerun to collect them).
+    """
     base_dict = dataclasses.asdict(base)
     if jobs <= 1:
-        return [Path(run_one(s, base_dict, str(runs_dir), 1)) for s in tqdm(specs, desc="runs")]
+        done = [run_one(s, base_dict, str(runs_dir), 1) for s in tqdm(specs, desc="runs")]
+        return [Path(p) for p in done if p is not None]
     context = multiprocessing.get_context("spawn")
     paths: list[Path] = []
     with ProcessPoolExecutor(
@@ -148,7 +198,9 @@ def run_protocol(
             for i, s in enumerate(specs)
         ]
         for future in tqdm(as_completed(futures), total=len(futures), desc="runs"):
-            paths.append(Path(future.result()))
+            path = future.result()
+            if path is not None:
+                paths.append(Path(path))
     return paths
 
 

@@ -235,7 +235,7 @@ def run_train(args: argparse.Namespace) -> int:
     with tqdm(total=config.total_passes, desc="passes") as bar:
 
         def on_pass(record: dict[str, Any]) -> None:
-            bar.update(1)
+            bar.update(record["pass"] - bar.n)  # a resumed run starts past 0
             if "charts/test_cost/sigma_weighted" in record:
                 bar.set_postfix(
                     episodes=record["episodes"],

@@ -107,11 +107,27 @@ def test_figures_are_written(tmp_path: Path) -> None:
     assert all(p.stat().st_size > 5_000 for p in paths)
 
 
+def test_runs_held_by_a_live_process_are_skipped_and_stale_locks_taken_over(tmp_path: Path) -> None:
+    directory = tmp_path / "run"
+    directory.mkdir()
+    (directory / protocol.LOCK_NAME).write_text("1")  # pid 1 is always alive
+    assert not protocol.claim(directory)
+    spec = protocol.RunSpec(protocol.method("single"), 1, 0)
+    held = spec.directory(tmp_path / "runs")
+    held.mkdir(parents=True)
+    (held / protocol.LOCK_NAME).write_text("1")
+    assert protocol.run_protocol([spec], TINY, tmp_path / "runs") == []
+    (directory / protocol.LOCK_NAME).write_text("999999999")  # no such process
+    assert protocol.claim(directory)
+    assert (directory / protocol.LOCK_NAME).read_text() == str(__import__("os").getpid())
+
+
 def test_tiny_protocol_runs_resumes_and_reports(tmp_path: Path) -> None:
     specs = protocol.run_specs(["single", "diverse_0.4"], [1], trials=1)
     paths = protocol.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)
     assert all(p.exists() for p in paths)
     assert not list((tmp_path / "runs").rglob("checkpoint.pt"))  # finished runs drop their buffer
+    assert not list((tmp_path / "runs").rglob(protocol.LOCK_NAME))
     mtimes = [p.stat().st_mtime_ns for p in paths]
     protocol.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)  # finished runs are skipped
     assert [p.stat().st_mtime_ns for p in paths] == mtimes
