@@ -15,8 +15,10 @@ Retries are bounded and only where repeating the request cannot do harm:
 
 Backoff is exponential with full jitter (a uniform draw in [0, min(cap, base·2^attempt)]), so many
 homes that lost the server at the same moment do not come back in lockstep. An optional per-call
-`deadline_seconds` caps the whole call, attempts and backoffs together; the battery controller uses
-it to guarantee an answer within its decision deadline.
+`deadline_seconds` caps the whole call, attempts and backoffs together: no attempt or backoff starts
+past it, and each attempt's connect/read/write timeouts are trimmed to the time left. (httpx
+timeouts are per phase, so only a server that trickles its answer byte by byte could overrun it.)
+The battery controller uses it to bound each hourly decision.
 """
 
 from __future__ import annotations
