@@ -66,7 +66,7 @@ def env_step_rate(trainer: Trainer, seconds: float) -> float:
     def one_step() -> None:
         obs = state["obs"]
         with torch.no_grad():
-            sampled, _, _ = actor.get_action(trainer._member_major(obs))
+            sampled, _, _ = actor.get_action(trainer.member_major(obs))
         action = sampled.transpose(0, 1).reshape(len(obs), 1).numpy()
         step = env.step(action)
         trainer.buffer.add(obs, action, step.reward_price, step.reward_emission, step.obs)
@@ -77,7 +77,7 @@ def env_step_rate(trainer: Trainer, seconds: float) -> float:
 
 def update_rate(trainer: Trainer, seconds: float) -> float:
     """Gradient updates/s (critic + actors + DvD + Polyak) on buffer batches."""
-    return rate(lambda: trainer._update({}), seconds)
+    return rate(lambda: trainer.gradient_step({}), seconds)
 
 
 def stacked_vs_loop(members: int, hidden: tuple[int, ...], seconds: float) -> dict[str, float]:

@@ -532,8 +532,8 @@ class Trainer:
         """Episodes completed, counted as the paper does (a pass of N members is N episodes)."""
         return self.passes_done * self.config.members
 
-    def _member_major(self, rows: np.ndarray) -> torch.Tensor:
-        # Env e runs building e // N as member e % N; the actor wants [N, buildings, F].
+    def member_major(self, rows: np.ndarray) -> torch.Tensor:
+        """Env rows ``[E, F]`` as ``[N, buildings, F]`` (env e: building e // N, member e % N)."""
         n = self.config.members
         return torch.as_tensor(rows).reshape(-1, n, rows.shape[-1]).transpose(0, 1)
 
@@ -582,7 +582,7 @@ class Trainer:
                 ).astype(np.float32)
             else:
                 with torch.no_grad():
-                    sampled, _, _ = self.learner.actor.get_action(self._member_major(obs))
+                    sampled, _, _ = self.learner.actor.get_action(self.member_major(obs))
                 action = sampled.transpose(0, 1).reshape(len(obs), 1).numpy()
             step = self.env.step(action)
             self.buffer.add(obs, action, step.reward_price, step.reward_emission, step.obs)
@@ -592,7 +592,7 @@ class Trainer:
                 self.update_credit += cfg.updates_per_step
                 while self.update_credit >= 1.0:
                     self.update_credit -= 1.0
-                    self._update(losses)
+                    self.gradient_step(losses)
             if step.done:
                 break
         self.passes_done += 1
@@ -602,7 +602,8 @@ class Trainer:
         self.history.append(record)
         return record
 
-    def _update(self, losses: dict[str, list[float]]) -> None:
+    def gradient_step(self, losses: dict[str, list[float]]) -> None:
+        """One update on a fresh batch at the scheduled learning rate; appends to ``losses``."""
         cfg = self.config
         lr = cosine_learning_rate(
             self.updates, self.total_updates, cfg.learning_rate, cfg.final_learning_rate
