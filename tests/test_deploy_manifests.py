@@ -423,12 +423,13 @@ def exported_metrics(tmp_path_factory: pytest.TempPathFactory) -> Exported:
         (bundle / "ensemble.onnx").write_bytes(b"not an onnx graph")
         assert http.post("/v1/models/default/reload", headers=admin).is_client_error
         server_text = http.get("/metrics").text
-    # The drive exporter is the clients' real code; declaring its label sets makes every series
-    # appear (at zero) exactly as `chorus drive --metrics-port` shows them before the first hour.
-    client_metrics.declare_labels(sources=["server", "fallback"], reasons=["timeout"])
+    # What `chorus drive --metrics-port` serves: importing the controller declares every source
+    # and fallback reason it can count (so each series shows, at zero, before the first hour).
+    import clients.controller  # noqa: F401
+
     port = free_port()
-    client_metrics.serve_metrics(port)
-    client_text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
+    with client_metrics.serving_metrics(port):
+        client_text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
     return _exported(server_text + "\n" + client_text)
 
 

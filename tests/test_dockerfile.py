@@ -381,7 +381,7 @@ def test_serve_install_has_the_serving_stack_and_no_torch(
         [str(replayed_image.venv / "bin" / "python"), "-m", "pip", "list", "--format=json"],
         timeout_s=120,
     )
-    installed = {p["name"].lower() for p in json.loads(listed.stdout)}
+    installed = {p["name"].lower().replace("_", "-") for p in json.loads(listed.stdout)}
     assert "torch" not in installed
     assert not any(name.startswith("nvidia-") for name in installed), sorted(installed)
     assert {"chorus", "fastapi", "uvicorn", "onnxruntime", "prometheus-client"} <= installed
