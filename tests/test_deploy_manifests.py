@@ -345,6 +345,15 @@ def test_optional_drive_job_scrapes_the_drive_services_metrics_port() -> None:
     assert target == f"localhost:{flag_value(drive['command'], '--metrics-port')}"
 
 
+def test_compose_drive_command_is_accepted_by_the_chorus_cli() -> None:
+    from exporter.cli import build_parser
+
+    command = _yaml(DEPLOY / "compose.yaml")["services"]["drive"]["command"]
+    assert command[0] == "chorus"
+    args = build_parser().parse_args(command[1:])
+    assert (args.command, args.metrics_port) == ("drive", 9100)
+
+
 # --- Grafana and compose ------------------------------------------------------------------------
 
 

@@ -189,6 +189,14 @@ def test_cmd_is_exec_form_chorus_serve_on_all_interfaces() -> None:
     assert runtime.one("EXPOSE").value == port
 
 
+def test_cmd_is_accepted_by_the_chorus_cli() -> None:
+    from exporter.cli import build_parser
+
+    argv = final_stage().one("CMD").exec_form()
+    args = build_parser().parse_args(argv[1:])
+    assert (args.command, args.host, args.port, args.model_dir) == ("serve", "0.0.0.0", 8000, None)
+
+
 def test_healthcheck_probes_healthz_with_python_on_the_served_port() -> None:
     argv = _healthcheck_argv()
     assert argv[0] == "python", "slim images have no curl"
