@@ -168,7 +168,7 @@ def aggregate(
             field="strategy",
         )
     weights = _WEIGHERS[strategy](a, s, params, gating_weights)
-    return Aggregate(action=np.einsum("bn,bnd->bd", weights, a), weights=weights)
+    return Aggregate(action=_combine(weights, a), weights=weights)
 
 
 def diversity(actions: ArrayLike, sigma: ArrayLike | None) -> Diversity:
@@ -187,11 +187,12 @@ def diversity(actions: ArrayLike, sigma: ArrayLike | None) -> Diversity:
         ``action_std`` ``[B, D]`` and ``sigma_cv`` ``[B, D]`` (``None`` without σ).
     """
     a = _as_member_array(actions, "actions")
-    action_std = a.std(axis=1)
+    action_std = _population_std(a, _member_mean(a))
     if sigma is None:
         return Diversity(action_std=action_std, sigma_cv=None)
     s = _as_member_array(sigma, "sigma")
-    return Diversity(action_std=action_std, sigma_cv=s.std(axis=1) / s.mean(axis=1))
+    sigma_mean = _member_mean(s)
+    return Diversity(action_std=action_std, sigma_cv=_population_std(s, sigma_mean) / sigma_mean)
 
 
 def member_uncertainty(sigma: FloatArray) -> FloatArray:
@@ -203,7 +204,10 @@ def member_uncertainty(sigma: FloatArray) -> FloatArray:
     Returns:
         ``[B, N]`` σ̃; equals σ when D = 1.
     """
-    result: FloatArray = np.exp(np.log(sigma).mean(axis=-1))
+    dimensions = sigma.shape[-1]
+    if dimensions == 1:  # exact, and skips two transcendental passes on the hot 1-D path
+        return sigma[..., 0]
+    result: FloatArray = np.exp(np.log(sigma).sum(axis=-1) / dimensions)
     return result
 
 
@@ -261,7 +265,7 @@ def _data_center(
     active = np.ones((batch, members), dtype=bool)
     for _ in range(members - 2):
         count = active.sum(axis=1)
-        centre = np.einsum("bn,bnd->bd", active.astype(np.float64), a) / count[:, None]
+        centre = _combine(active.astype(np.float64), a) / count[:, None]
         distance = np.linalg.norm(a - centre[:, None, :], axis=-1)
         distance = np.where(active, distance, -np.inf)
         farthest_distance = distance.max(axis=1, keepdims=True)
@@ -375,6 +379,29 @@ _WEIGHERS = {
 
 
 # --- helpers -----------------------------------------------------------------------------------
+
+
+def _combine(weights: FloatArray, a: FloatArray) -> FloatArray:
+    """Σᵢ wᵢ aᵢ per row: ``[B, N]`` weights × ``[B, N, D]`` actions → ``[B, D]``."""
+    result: FloatArray = (weights[:, :, None] * a).sum(axis=1)
+    return result
+
+
+def _member_mean(x: FloatArray) -> FloatArray:
+    """Mean over the member axis, ``[B, N, D]`` → ``[B, D]``."""
+    result: FloatArray = x.sum(axis=1) / x.shape[1]
+    return result
+
+
+def _population_std(x: FloatArray, mean: FloatArray) -> FloatArray:
+    """sqrt(Σᵢ (xᵢ − x̄)² / N) over the member axis (ddof = 0, as eqs. 5 and 7 of paper 000).
+
+    Written out rather than ``np.std``, whose generic implementation costs more than the arithmetic
+    on the small per-request arrays of the service.
+    """
+    deviation = x - mean[:, None, :]
+    result: FloatArray = np.sqrt((deviation * deviation).sum(axis=1) / x.shape[1])
+    return result
 
 
 def _as_member_array(values: ArrayLike, name: str) -> FloatArray:

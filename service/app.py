@@ -16,6 +16,7 @@ from fastapi import FastAPI
 
 from service import metrics
 from service.auth import Authenticator
+from service.deps import Serving
 from service.errors import install_error_handlers
 from service.log import configure_logging
 from service.middleware import RequestMiddleware
@@ -61,9 +62,11 @@ def create_app(settings: Settings) -> FastAPI:
         summary="Serve ensembles of RL home-battery controllers.",
         lifespan=lifespan,
     )
+    authenticator = Authenticator(settings.api_keys, settings.admin_keys)
     app.state.settings = settings
     app.state.registry = registry
-    app.state.authenticator = Authenticator(settings.api_keys, settings.admin_keys)
+    app.state.authenticator = authenticator
+    app.state.serving = Serving(registry, settings, authenticator)
     install_error_handlers(app)
     app.add_middleware(
         RequestMiddleware, max_body_bytes=settings.max_body_bytes, access_log=settings.access_log

@@ -8,6 +8,7 @@ template such as ``/v1/models/{name}/act``, ``status`` the HTTP status code.
 from __future__ import annotations
 
 from contextlib import suppress
+from functools import lru_cache
 
 from prometheus_client import Counter, Gauge, Histogram
 
@@ -82,6 +83,34 @@ RELOADS = Counter(
     "Bundle reloads (HTTP or --watch), by model and outcome (success, failure).",
     ["model", "outcome"],
 )
+
+
+# Labelled children, cached: `.labels()` validates and locks on every call, which shows on the hot
+# path. The caches stay small because every label has bounded cardinality (module docstring).
+
+
+@lru_cache(maxsize=4096)
+def requests_counter(model: str, strategy: str, endpoint: str, status: str) -> Counter:
+    """The ``chorus_requests_total`` child for these labels."""
+    return REQUESTS.labels(model, strategy, endpoint, status)
+
+
+@lru_cache(maxsize=256)
+def request_duration(endpoint: str) -> Histogram:
+    """The ``chorus_request_duration_seconds`` child for an endpoint."""
+    return REQUEST_DURATION.labels(endpoint)
+
+
+@lru_cache(maxsize=256)
+def batch_size(endpoint: str) -> Histogram:
+    """The ``chorus_batch_size`` child for an endpoint."""
+    return BATCH_SIZE.labels(endpoint)
+
+
+@lru_cache(maxsize=1024)
+def model_metrics(model: str) -> tuple[Histogram, Histogram, Histogram]:
+    """(inference duration, D^a, D^σ) children for a model."""
+    return INFERENCE_DURATION.labels(model), ACTION_STD.labels(model), SIGMA_CV.labels(model)
 
 
 def model_loaded(manifest: Manifest, previous: Manifest | None) -> None:

@@ -113,10 +113,9 @@ class RequestMiddleware:
             route = scope.get("route")
             endpoint = getattr(route, "path", "unmatched")
             state = scope.get("state") or {}
-            metrics.REQUESTS.labels(
-                state.get("model", ""), state.get("strategy", ""), endpoint, str(status)
-            ).inc()
-            metrics.REQUEST_DURATION.labels(endpoint).observe(duration_s)
+            model, strategy = state.get("model", ""), state.get("strategy", "")
+            metrics.requests_counter(model, strategy, endpoint, str(status)).inc()
+            metrics.request_duration(endpoint).observe(duration_s)
         if self.access_log and logger.isEnabledFor(logging.INFO):
             logger.info(
                 "request",

@@ -101,7 +101,9 @@ def parse_observation(value: Any, manifest: Manifest, field: str) -> Float32Arra
         raise _invalid(f"{field} has {len(value)} values; expected {manifest.obs_dim}")
     if not set(map(type, value)) <= _NUMBER_TYPES:
         _raise_first_non_number(value, field)
-    return _finite_float32(_float64(value, field), value, field)
+    if all(map(_in_float32_range, value)):  # NaN and ±inf fail the comparison
+        return np.array(value, dtype=np.float32)
+    return _finite_float32(_float64(value, field), value, field)  # names the offending entry
 
 
 def parse_rows(value: Any, manifest: Manifest, field: str, max_batch: int) -> Float32Array:
@@ -263,6 +265,10 @@ def _by_name(value: dict[str, Any], manifest: Manifest, field: str) -> Float32Ar
         if type(number) not in _NUMBER_TYPES:
             raise _invalid(f"{field}.{name} must be a number, got {_describe(number)}")
     return _finite_float32(_float64(ordered, field), ordered, field, names)
+
+
+def _in_float32_range(number: float) -> bool:
+    return -_FLOAT32_MAX <= number <= _FLOAT32_MAX
 
 
 def _float64(values: Sequence[Any], field: str) -> NDArray[np.float64]:

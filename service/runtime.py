@@ -177,13 +177,13 @@ class EnsembleRuntime:
         if reason is not None:
             raise AggregationError(reason, field="strategy")
         outputs = self.infer(observations)
-        combined = aggregate(
-            strategy, outputs.actions, outputs.sigma, params, outputs.gating_weights
-        )
+        # One float64 copy shared by aggregation and diversity (they would each convert).
+        actions = outputs.actions.astype(np.float64)
+        sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
         return Prediction(
             strategy=strategy,
-            aggregate=combined,
-            diversity=diversity(outputs.actions, outputs.sigma),
+            aggregate=aggregate(strategy, actions, sigma, params, outputs.gating_weights),
+            diversity=diversity(actions, sigma),
             outputs=outputs,
         )
 

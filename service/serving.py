@@ -5,7 +5,6 @@ Kept out of the routers so that both APIs count, time and report diversity in ex
 
 from __future__ import annotations
 
-import numpy as np
 from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 
@@ -42,9 +41,10 @@ async def predict(
     name = runtime.manifest.name
     request.state.strategy = call.strategy
     batch = call.observations.shape[0]
-    metrics.BATCH_SIZE.labels(endpoint).observe(batch)
+    metrics.batch_size(endpoint).observe(batch)
+    inference_duration, action_std, sigma_cv = metrics.model_metrics(name)
     try:
-        with metrics.INFERENCE_DURATION.labels(name).time():
+        with inference_duration.time():
             if batch <= INLINE_BATCH_MAX:
                 prediction = runtime.predict(call.observations, call.strategy, call.params)
             else:
@@ -54,7 +54,8 @@ async def predict(
     except AggregationError as exc:
         code = UNSUPPORTED_STRATEGY if exc.field == "strategy" else INVALID_PARAMS
         raise ChorusError(422, code, str(exc)) from exc
-    metrics.ACTION_STD.labels(name).observe(float(np.mean(prediction.diversity.action_std)))
+    # One value per response: the mean over observations and action dimensions.
+    action_std.observe(float(prediction.diversity.action_std.mean()))
     if prediction.diversity.sigma_cv is not None:
-        metrics.SIGMA_CV.labels(name).observe(float(np.mean(prediction.diversity.sigma_cv)))
+        sigma_cv.observe(float(prediction.diversity.sigma_cv.mean()))
     return prediction

@@ -10,7 +10,7 @@ from starlette.responses import Response
 
 from service.auth import require_admin_key, require_inference_key
 from service.bundle import BundleError
-from service.deps import RegistryDep, SettingsDep
+from service.deps import InferenceDep, RegistryDep
 from service.errors import BUNDLE_REFUSED, UNKNOWN_MODEL, ChorusError
 from service.payloads import dumps, parse_act, parse_json_object, render_act, render_batch
 from service.registry import UnknownModelError
@@ -27,25 +27,23 @@ ACT = "/v1/models/{name}/act"
 ACT_BATCH = "/v1/models/{name}/act/batch"
 
 
-@router.post("/models/{name}/act", dependencies=INFERENCE)
-async def act(
-    name: str, request: Request, registry: RegistryDep, settings: SettingsDep
-) -> Response:
+@router.post("/models/{name}/act")
+async def act(name: str, request: Request, serving: InferenceDep) -> Response:
     """One observation → the ensemble action, its diversity and the member weights."""
-    runtime = lookup(registry, name, request)
+    runtime = lookup(serving.registry, name, request)
     payload = parse_json_object(await request.body())
-    call = parse_act(payload, runtime.manifest, settings.default_strategy, batch=False, max_batch=1)
+    default = serving.settings.default_strategy
+    call = parse_act(payload, runtime.manifest, default, batch=False, max_batch=1)
     prediction = await predict(runtime, call, request, ACT)
     return _json(render_act(prediction, runtime.manifest, call.members))
 
 
-@router.post("/models/{name}/act/batch", dependencies=INFERENCE)
-async def act_batch(
-    name: str, request: Request, registry: RegistryDep, settings: SettingsDep
-) -> Response:
+@router.post("/models/{name}/act/batch")
+async def act_batch(name: str, request: Request, serving: InferenceDep) -> Response:
     """A batch of observations → one action, diversity and weight row per observation."""
-    runtime = lookup(registry, name, request)
+    runtime = lookup(serving.registry, name, request)
     payload = parse_json_object(await request.body())
+    settings = serving.settings
     call = parse_act(
         payload,
         runtime.manifest,

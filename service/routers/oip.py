@@ -19,7 +19,7 @@ from starlette.responses import JSONResponse, Response
 
 from service.auth import require_inference_key
 from service.bundle import INPUT_NAME, Manifest
-from service.deps import RegistryDep, SettingsDep
+from service.deps import InferenceDep, RegistryDep
 from service.errors import INVALID_REQUEST, ChorusError
 from service.payloads import (
     InferenceRequest,
@@ -77,14 +77,13 @@ async def model_ready(name: str, request: Request, registry: RegistryDep) -> dic
     return {"name": name, "ready": runtime.ready}
 
 
-@router.post("/models/{name}/infer", dependencies=INFERENCE)
-async def infer(
-    name: str, request: Request, registry: RegistryDep, settings: SettingsDep
-) -> Response:
+@router.post("/models/{name}/infer")
+async def infer(name: str, request: Request, serving: InferenceDep) -> Response:
     """Run the ensemble on an ``observation`` tensor."""
-    runtime = lookup(registry, name, request)
+    runtime = lookup(serving.registry, name, request)
     manifest = runtime.manifest
     payload = parse_json_object(await request.body())
+    settings = serving.settings
     call, wanted = _parse_infer(payload, manifest, settings.default_strategy, settings.max_batch)
     prediction = await predict(runtime, call, request, INFER)
     outputs = _outputs(prediction)

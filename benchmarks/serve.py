@@ -1,0 +1,358 @@
+"""Serving benchmark: Chorus `/act` against a bare FastAPI echo of the same JSON, in one run.
+
+What it measures (issue 4, "Must show"):
+
+1. **Overhead vs. an echo.** Our server and a bare FastAPI app that parses and echoes the same JSON
+   body run under the same uvicorn settings (one worker each); the same client (wrk if installed,
+   else an async httpx loop) loads each in turn. Printed: rps, p50, p99 and ours/echo for
+   N = 1, 4, 8, 16 members (bundles built with `exporter.bundle`, 2×128 actors as trained).
+2. **Batch throughput.** Observations/s of `/act/batch` with 1024 observations vs. a raw
+   onnxruntime call on the same graph with the same thread settings, in this process.
+3. **Memory.** RSS of a one-worker server serving one N=4 bundle named `default` (the trained
+   default when it exists) before and after a sustained load.
+
+Run: ``.venv/bin/python benchmarks/serve.py`` (``--help`` for options). Servers bind 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+import onnxruntime as ort
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO_ROOT))
+
+from exporter.bundle import StackedActorWeights, write_bundle  # noqa: E402
+from service.runtime import session_options  # noqa: E402
+from service.settings import embedded_model_dir  # noqa: E402
+
+OBS_DIM = 28
+BATCH_OBSERVATIONS = 1024
+_START_TIMEOUT_S = 60.0
+
+
+@dataclass(frozen=True)
+class Load:
+    """One load run's result."""
+
+    rps: float
+    p50_ms: float
+    p99_ms: float
+    errors: int
+
+
+# --- the baseline: a bare FastAPI echo -----------------------------------------------------------
+
+
+def echo_app() -> FastAPI:
+    """Uvicorn factory for the baseline: parse the JSON body and send it back."""
+    app = FastAPI()
+
+    @app.post("/echo")
+    async def echo(request: Request) -> JSONResponse:
+        return JSONResponse(await request.json())
+
+    return app
+
+
+# --- bundles and servers -------------------------------------------------------------------------
+
+
+def stacked_weights(members: int, hidden: Sequence[int], seed: int = 0) -> StackedActorWeights:
+    """Random 28 → hidden → 1 SAC actors (benchmark only: timing does not depend on the values)."""
+    rng = np.random.default_rng(seed)
+    layers, width = [], OBS_DIM
+    for size in hidden:
+        layers.append(
+            (
+                rng.standard_normal((members, width, size)) / np.sqrt(width),
+                np.zeros((members, size)),
+            )
+        )
+        width = size
+
+    def head() -> tuple[np.ndarray, np.ndarray]:
+        return rng.standard_normal((members, width, 1)) / np.sqrt(width), np.zeros((members, 1))
+
+    return StackedActorWeights(
+        obs_mean=np.zeros(OBS_DIM),
+        obs_std=np.ones(OBS_DIM),
+        hidden=layers,
+        mean_head=head(),
+        log_std_head=head(),
+        action_scale=np.ones(1),
+        action_bias=np.zeros(1),
+    )
+
+
+def write_benchmark_bundle(repo: Path, name: str, members: int, hidden: Sequence[int]) -> Path:
+    """Write an N-member bundle called ``name`` into ``repo``."""
+    return write_bundle(
+        repo / name,
+        stacked_weights(members, hidden),
+        name=name,
+        version="bench",
+        observation={"names": [f"o{i}" for i in range(OBS_DIM)], "units": [""] * OBS_DIM},
+        action={"names": ["electrical_storage"], "low": [-1.0], "high": [1.0]},
+        members=[{"algorithm": "sac", "seed": i, "stochastic": True} for i in range(members)],
+        default_strategy="sigma_weighted",
+        training={"note": "benchmark weights"},
+    )
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+@contextmanager
+def uvicorn_process(target: str, env: dict[str, str]) -> Iterator[tuple[str, int]]:
+    """Run ``uvicorn --factory target`` (one worker) and yield (base URL, pid)."""
+    port = free_port()
+    command = [
+        sys.executable, "-m", "uvicorn", target, "--factory", "--host", "127.0.0.1",
+        "--port", str(port), "--log-level", "warning", "--no-access-log",
+        "--app-dir", str(REPO_ROOT),
+    ]  # fmt: skip
+    process = subprocess.Popen(
+        command,
+        env={**os.environ, "OMP_NUM_THREADS": "1", **env},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + _START_TIMEOUT_S
+        while True:
+            try:
+                if httpx.get(f"{url}/docs", timeout=1.0).status_code < 500:
+                    break
+            except httpx.TransportError:
+                pass
+            if process.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"{target} did not start")
+            time.sleep(0.1)
+        yield url, process.pid
+    finally:
+        process.terminate()
+        process.wait(timeout=30)
+
+
+# --- load generators -----------------------------------------------------------------------------
+
+_WRK_LATENCY = re.compile(r"^\s+(50|99)(?:\.000)?%\s+([\d.]+)(us|ms|s)\s*$", re.MULTILINE)
+_UNITS_MS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+
+
+def load_wrk(url: str, body: bytes, seconds: float, connections: int) -> Load:
+    """wrk with one thread, ``connections`` keep-alive connections, POSTing ``body``."""
+    with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as script:
+        script.write(
+            'wrk.method = "POST"\n'
+            'wrk.headers["Content-Type"] = "application/json"\n'
+            f"wrk.body = [==[{body.decode()}]==]\n"
+        )
+    duration = f"-d{max(1, round(seconds))}s"
+    command = ["wrk", "-t1", f"-c{connections}", duration, "--latency", "-s", script.name, url]
+    try:
+        result = subprocess.run(
+            command, capture_output=True, text=True, check=True, timeout=seconds + 60
+        )
+    finally:
+        os.unlink(script.name)
+    out = result.stdout
+    latency = {q: float(v) * _UNITS_MS[u] for q, v, u in _WRK_LATENCY.findall(out)}
+    errors = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
+    socket_errors = re.search(r"Socket errors: .*", out)
+    return Load(
+        rps=float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1)),  # type: ignore[union-attr]
+        p50_ms=latency["50"],
+        p99_ms=latency["99"],
+        errors=int(errors.group(1)) if errors else (1 if socket_errors else 0),
+    )
+
+
+def load_httpx(url: str, body: bytes, seconds: float, connections: int) -> Load:
+    """Fallback: ``connections`` concurrent httpx loops for ``seconds``."""
+
+    async def run() -> tuple[list[float], int]:
+        latencies: list[float] = []
+        errors = 0
+        limits = httpx.Limits(max_connections=connections)
+        async with httpx.AsyncClient(limits=limits, timeout=30.0) as client:
+            stop = time.perf_counter() + seconds
+
+            async def worker() -> None:
+                nonlocal errors
+                headers = {"Content-Type": "application/json"}
+                while time.perf_counter() < stop:
+                    start = time.perf_counter()
+                    response = await client.post(url, content=body, headers=headers)
+                    latencies.append(time.perf_counter() - start)
+                    errors += response.status_code != 200
+
+            await asyncio.gather(*(worker() for _ in range(connections)))
+        return latencies, errors
+
+    latencies, errors = asyncio.run(run())
+    quantiles = statistics.quantiles(latencies, n=100)
+    return Load(len(latencies) / seconds, quantiles[49] * 1e3, quantiles[98] * 1e3, errors)
+
+
+# --- measurements --------------------------------------------------------------------------------
+
+
+def act_body(seed: int = 0) -> bytes:
+    """A realistic /act body: 28 observations with float noise, the default strategy."""
+    observation = np.random.default_rng(seed).standard_normal(OBS_DIM).round(6).tolist()
+    return json.dumps({"observation": observation}).encode()
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS")
+
+
+def raw_onnxruntime_obs_per_s(bundle: Path, repeats: int) -> float:
+    """Observations/s of `session.run` alone on 1024 observations, same options as the service."""
+    session = ort.InferenceSession(
+        str(bundle / "ensemble.onnx"), session_options(1), providers=["CPUExecutionProvider"]
+    )
+    obs = np.random.default_rng(1).standard_normal((BATCH_OBSERVATIONS, OBS_DIM)).astype(np.float32)
+    session.run(None, {"observation": obs})
+    start = time.perf_counter()
+    for _ in range(repeats):
+        session.run(None, {"observation": obs})
+    return repeats * BATCH_OBSERVATIONS / (time.perf_counter() - start)
+
+
+def _row(label: str, result: Load, echo: Load) -> str:
+    errors = f"  errors={result.errors}" if result.errors else ""
+    ratio = result.rps / echo.rps
+    numbers = f"{result.rps:8.0f} {result.p50_ms:8.2f} {result.p99_ms:8.2f} {ratio:8.2f}"
+    return f"{label:34} {numbers}{errors}"
+
+
+def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namespace) -> None:
+    """Echo first, then /act for every N, same client and body."""
+    load = args.load
+    with uvicorn_process("benchmarks.serve:echo_app", {}) as (echo_url, _):
+        echo = load(f"{echo_url}/echo", body, args.seconds, args.connections)
+    print(f"\n{'endpoint':34} {'rps':>8} {'p50 ms':>8} {'p99 ms':>8} {'vs echo':>8}")
+    print(_row("echo (bare FastAPI)", echo, echo))
+    with uvicorn_process("service.app:app_from_environment", _server_env(repo, args)) as (url, _):
+        for n in members:
+            result = load(f"{url}/v1/models/n{n}/act", body, args.seconds, args.connections)
+            print(_row(f"/v1/models/n{n}/act  (N={n})", result, echo))
+
+
+def bench_batch(repo: Path, members: int, args: argparse.Namespace) -> None:
+    """Observations/s of /act/batch (1024 rows, one connection) vs raw onnxruntime."""
+    rows = np.random.default_rng(2).standard_normal((BATCH_OBSERVATIONS, OBS_DIM)).round(6)
+    body = json.dumps({"observations": rows.tolist()}).encode()
+    with uvicorn_process("service.app:app_from_environment", _server_env(repo, args)) as (url, _):
+        batch = args.load(f"{url}/v1/models/n{members}/act/batch", body, args.seconds, 1)
+    raw = raw_onnxruntime_obs_per_s(repo / f"n{members}", repeats=50)
+    served = batch.rps * BATCH_OBSERVATIONS
+    print(
+        f"\nbatch of {BATCH_OBSERVATIONS} (N={members}, 1 connection): {served:,.0f} obs/s served "
+        f"(p50 {batch.p50_ms:.1f} ms) vs raw onnxruntime {raw:,.0f} obs/s: {served / raw:.2f}x"
+    )
+
+
+def bench_memory(repo: Path, hidden: list[int], body: bytes, args: argparse.Namespace) -> None:
+    """RSS of one worker serving `default` (the trained one when shipped) around a long load."""
+    trained = embedded_model_dir() / "default"
+    if (trained / "manifest.json").exists():
+        shutil.copytree(trained, repo / "default")
+        which = "trained default bundle"
+    else:
+        write_benchmark_bundle(repo, "default", 4, hidden)
+        which = "N=4 benchmark bundle named default (no trained default shipped yet)"
+    with uvicorn_process("service.app:app_from_environment", _server_env(repo, args)) as (url, pid):
+        act = f"{url}/v1/models/default/act"
+        httpx.post(act, content=body, headers={"Content-Type": "application/json"})
+        before = rss_mb(pid)
+        loaded = args.load(act, body, args.rss_seconds, args.connections)
+        after = rss_mb(pid)
+    print(
+        f"\nRSS of one worker serving the {which}: {before:.1f} MB before, {after:.1f} MB after "
+        f"{args.rss_seconds:g} s at {loaded.rps:.0f} rps (change {after - before:+.1f} MB)"
+    )
+
+
+def _server_env(repo: Path, args: argparse.Namespace) -> dict[str, str]:
+    return {
+        "CHORUS_MODEL_DIR": str(repo),
+        "CHORUS_LOG_LEVEL": "warning",
+        "CHORUS_ACCESS_LOG": "true" if args.access_log else "false",
+    }
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--members", default="1,4,8,16", help="ensemble sizes N (default 1,4,8,16)")
+    parser.add_argument("--hidden", default="128,128", help="actor hidden widths (default 128,128)")
+    parser.add_argument("--seconds", type=int, default=5, help="seconds per load run (default 5)")
+    parser.add_argument("--connections", type=int, default=8, help="connections (default 8)")
+    parser.add_argument("--rss-seconds", type=int, default=60, help="memory load run (default 60)")
+    parser.add_argument("--client", choices=("auto", "wrk", "httpx"), default="auto", help="load")
+    parser.add_argument(
+        "--access-log", action="store_true", help="keep our JSON access log on (output discarded)"
+    )
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    members = [int(n) for n in args.members.split(",")]
+    hidden = [int(h) for h in args.hidden.split(",")]
+    use_wrk = args.client == "wrk" or (args.client == "auto" and shutil.which("wrk") is not None)
+    args.load = load_wrk if use_wrk else load_httpx
+    print(
+        f"client: {'wrk -t1' if use_wrk else 'httpx async loop'}, {args.connections} connections, "
+        f"{args.seconds} s per run; actors 28-{'-'.join(map(str, hidden))}-1; one uvicorn worker "
+        f"per server; access log {'on' if args.access_log else 'off'}; {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
+    body = act_body()
+    with tempfile.TemporaryDirectory() as tmp:
+        repo = Path(tmp)
+        for n in members:
+            write_benchmark_bundle(repo, f"n{n}", n, hidden)
+        bench_act(repo, members, body, args)
+        bench_batch(repo, 4 if 4 in members else members[0], args)
+        memory_repo = repo / "memory"
+        memory_repo.mkdir()
+        bench_memory(memory_repo, hidden, body, args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
