@@ -4,8 +4,8 @@
     chorus simulate --buildings 6-10 --split test --policy rbc_tou --json   # JSON list
     chorus simulate --buildings 6 --policy rbc_chorus --csv trajectory.csv  # + hourly trajectory
 
-The table lists each building's costs and normalised score, then the ratio-of-sums score of the set
-(docs/design.md §4). Needs only numpy (the `serve` extra).
+The table lists each building's costs and normalised score, the totals, then the ratio-of-sums
+score of the set (docs/design.md §4). Needs only numpy (the `serve` extra).
 """
 
 from __future__ import annotations
@@ -143,6 +143,11 @@ def results_table(buildings: Sequence[int], costs: Costs) -> str:
             f"{costs.noop_price_cost[i]:>12.2f}  {costs.noop_emission_cost[i]:>11.2f}  "
             f"{costs.score[i]:>6.4f}"
         )
+    totals = [float(np.sum(getattr(costs, name))) for name in COST_FIELDS]
+    lines.append(
+        f"{'total':>8}  {totals[0]:>10.2f}  {totals[1]:>11.2f}  {totals[2]:>12.2f}  "
+        f"{totals[3]:>11.2f}"
+    )
     lines.append(
         f"ratio-of-sums score of the {len(buildings)} buildings: {ratio_of_sums_score(costs):.4f}"
     )

@@ -30,7 +30,9 @@ def test_table_lists_buildings_and_the_ratio_of_sums(capsys: pytest.CaptureFixtu
     out = capsys.readouterr().out
     lines = out.splitlines()
     assert lines[0] == "policy rbc_tou, split train"
-    assert [line.split()[0] for line in lines[2:4]] == ["6", "7"]
+    assert [line.split()[0] for line in lines[2:5]] == ["6", "7", "total"]
+    price = [float(line.split()[1]) for line in lines[2:5]]
+    assert price[2] == pytest.approx(price[0] + price[1], abs=0.011)
     assert "ratio-of-sums score of the 2 buildings" in lines[-1]
 
 
