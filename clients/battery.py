@@ -29,6 +29,11 @@ g = nominal_power·(W/kW)/1000 (`clients.citylearn_data`). The 2022 schema sets 
 P = 5 kW, η₀ = 0.9, κ = 1e-5, loss = 0, and leaves dod = 1 and the initial SoC = 1 − dod = 0 at
 CityLearn's defaults.
 
+The reference is CityLearn 2.1.2 running on numpy 1.x, the numpy of its time (it pins
+pandas==1.3.5): against it, `tools/citylearn_parity.py` finds identical SoC trajectories. Under
+numpy ≥ 2 (NEP 50) CityLearn's own scalar arithmetic silently drops to float32 in places and its SoC
+drifts by up to ~1e-3 from its numpy-1 self over a year; we do not reproduce that artefact.
+
 `rollout(building, split, actions)` replays an open-loop action sequence (docs/design.md §4).
 """
 
