@@ -46,7 +46,11 @@ def register(sub: Any) -> None:
         "(default: CHORUS_MODEL_DIR, else the embedded repository)",
     )
     parser.add_argument(
-        "--workers", type=int, default=1, help="uvicorn worker processes (default 1)"
+        "--workers",
+        type=int,
+        default=1,
+        help="uvicorn worker processes (default 1); each loads every bundle, and a reload request "
+        "reaches only the worker that answers it, so combine several workers with --watch",
     )
     parser.add_argument(
         "--log-level",

@@ -31,6 +31,8 @@ from service.runtime import Prediction
 
 _NUMBER_TYPES = frozenset({int, float})
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
+RESPONSE_DECIMALS = 7
+"""Decimals of every number in a response (see :func:`to_json_numbers`)."""
 _PREVIEW_NAMES = 6
 """How many expected observation names an error message lists before eliding."""
 
@@ -213,21 +215,21 @@ def render_batch(prediction: Prediction, manifest: Manifest, members: bool) -> d
     spread = prediction.diversity
     weights = prediction.aggregate.weights
     return {
-        "actions": prediction.aggregate.action.tolist(),
+        "actions": to_json_numbers(prediction.aggregate.action),
         "strategy": prediction.strategy,
         "model": {"name": manifest.name, "version": manifest.version},
         "diversity": {
-            "action_std": spread.action_std.tolist(),
-            "sigma_cv": None if spread.sigma_cv is None else spread.sigma_cv.tolist(),
+            "action_std": to_json_numbers(spread.action_std),
+            "sigma_cv": None if spread.sigma_cv is None else to_json_numbers(spread.sigma_cv),
         },
-        "weights": None if weights is None else weights.tolist(),
+        "weights": None if weights is None else to_json_numbers(weights),
         "members": _members(prediction) if members else None,
     }
 
 
 def _members(prediction: Prediction) -> list[list[dict[str, Any]]]:
-    actions = prediction.outputs.actions.tolist()
-    sigma = None if prediction.outputs.sigma is None else prediction.outputs.sigma.tolist()
+    actions = to_json_numbers(prediction.outputs.actions)
+    sigma = None if prediction.outputs.sigma is None else to_json_numbers(prediction.outputs.sigma)
     return [
         [
             {"action": member, "sigma": None if sigma is None else sigma[row][index]}
@@ -235,6 +237,15 @@ def _members(prediction: Prediction) -> list[list[dict[str, Any]]]:
         ]
         for row, row_actions in enumerate(actions)
     ]
+
+
+def to_json_numbers(values: NDArray[Any]) -> Any:
+    """Nested lists of floats rounded to :data:`RESPONSE_DECIMALS` decimals.
+
+    The graphs compute in float32, whose resolution near 1 is about 1e-7, so further digits carry
+    no information; dropping them halves the JSON encoding time and size of batch responses.
+    """
+    return np.round(values, RESPONSE_DECIMALS).tolist()
 
 
 def dumps(body: Any) -> bytes:

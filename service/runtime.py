@@ -18,6 +18,7 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 
 from service.aggregation import (
+    NEEDS_GATING,
     Aggregate,
     AggregationError,
     Diversity,
@@ -147,17 +148,25 @@ class EnsembleRuntime:
             raise
         self._manifest = manifest
 
-    def infer(self, observations: Float32Array) -> MemberOutputs:
-        """Run the graphs on a ``[B, F]`` float32 batch of raw observations."""
+    def infer(self, observations: Float32Array, *, gating: bool = True) -> MemberOutputs:
+        """Run the graphs on a ``[B, F]`` float32 batch of raw observations.
+
+        Args:
+            observations: ``[B, F]`` raw observations.
+            gating: Also run ``gating.onnx`` when the bundle has one (only the ``gating``
+                strategy needs it, so `predict` skips it otherwise).
+        """
         if self._ensemble is None:
             raise RuntimeError(f"bundle {self.bundle_dir} is not loaded")
         feed = {INPUT_NAME: observations}
         results = self._ensemble.run(self._output_names, feed)
-        gating = None if self._gating is None else self._gating.run([GATING_OUTPUT], feed)[0]
+        weights = None
+        if gating and self._gating is not None:
+            weights = self._gating.run([GATING_OUTPUT], feed)[0]
         return MemberOutputs(
             actions=results[0],
             sigma=results[1] if len(results) > 1 else None,
-            gating_weights=gating,
+            gating_weights=weights,
         )
 
     def predict(
@@ -176,7 +185,7 @@ class EnsembleRuntime:
         reason = unsupported_reason(self.manifest, strategy)
         if reason is not None:
             raise AggregationError(reason, field="strategy")
-        outputs = self.infer(observations)
+        outputs = self.infer(observations, gating=strategy in NEEDS_GATING)
         # One float64 copy shared by aggregation and diversity (they would each convert).
         actions = outputs.actions.astype(np.float64)
         sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from collections.abc import Iterator
 from pathlib import Path
@@ -11,6 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from service.app import create_app
 from service.settings import Settings
 from tests.service_fixtures import observation_names, running_server
 
@@ -223,3 +225,22 @@ def test_no_input_ever_causes_a_5xx(
     assert response.status_code < 500, response.text
     if response.status_code >= 400:
         assert set(response.json()["error"]) == {"code", "message"}
+
+
+def test_an_unexpected_exception_is_a_json_500_with_the_request_id(model_repo: Path) -> None:
+    # A route added for this test raises; the middleware must answer it like every other error.
+    app = create_app(Settings(model_dir=model_repo, access_log=False))
+
+    @app.get("/boom")
+    async def boom() -> None:
+        raise RuntimeError("secret internal detail")
+
+    async def request() -> httpx.Response:
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
+            return await http.get("/boom", headers={"X-Request-ID": "trace-500"})
+
+    response = asyncio.run(request())
+    _error(response, 500, "internal_error", "request id trace-500")
+    assert "secret internal detail" not in response.text
+    assert response.headers["x-request-id"] == "trace-500"

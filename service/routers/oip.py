@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 from fastapi import APIRouter, Depends, Request
 from numpy.typing import NDArray
 from starlette.responses import JSONResponse, Response
@@ -28,6 +27,7 @@ from service.payloads import (
     parse_params,
     parse_v2_tensor,
     resolve_strategy,
+    to_json_numbers,
 )
 from service.runtime import Prediction
 from service.serving import lookup, predict
@@ -164,7 +164,7 @@ def _tensor(name: str, values: NDArray[Any] | None) -> dict[str, Any]:
         "name": name,
         "shape": list(values.shape),
         "datatype": "FP32",
-        "data": values.astype(np.float32).ravel().tolist(),
+        "data": to_json_numbers(values.ravel()),
     }
 
 
