@@ -40,7 +40,7 @@ drifts by up to ~1e-3 from its numpy-1 self over a year; we do not reproduce tha
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -85,9 +85,12 @@ class PiecewiseLinear:
     def __call__(self, x: FloatArray) -> FloatArray:
         """Evaluate at `x` (any shape)."""
         slopes = self.slopes
-        if np.any(x > self.xs[-1]):
+        if x.size and x.max() > self.xs[-1]:
             return self._first_segment_beyond(x, slopes)
-        y: FloatArray = self.ys[0] + slopes[0] * (x - self.xs[0])
+        if slopes[0] == 0.0:  # both 2022 curves start flat; x is finite, so 0·(x − x0) is 0
+            y: FloatArray = np.full_like(x, self.ys[0])
+        else:
+            y = self.ys[0] + slopes[0] * (x - self.xs[0])
         for knot, bend in zip(self.xs[1:-1], np.diff(slopes), strict=True):
             y += bend * np.maximum(x - knot, 0.0)
         return y
@@ -115,6 +118,20 @@ class BatteryParams:
     """Efficiency as a function of |energy| / nominal power."""
     capacity_power: PiecewiseLinear
     """Maximum power / nominal power as a function of SoC."""
+    # Per-step constants derived once (same evaluation order as CityLearn, so the same numbers).
+    retention: FloatArray = field(init=False)
+    """1 − loss_coefficient: fraction of the stored energy kept over an hour."""
+    soc_floor: FloatArray = field(init=False)
+    """1 − depth_of_discharge: the lowest SoC a discharge may reach."""
+    capacity_loss_kwh: FloatArray = field(init=False)
+    """capacity_loss_coefficient · capacity_kwh."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "retention", 1.0 - self.loss_coefficient)
+        object.__setattr__(self, "soc_floor", 1.0 - self.depth_of_discharge)
+        object.__setattr__(
+            self, "capacity_loss_kwh", self.capacity_loss_coefficient * self.capacity_kwh
+        )
 
     @classmethod
     def from_specs(cls, specs: Sequence[BatterySpec]) -> BatteryParams:
@@ -186,7 +203,7 @@ def step_battery(
         what the battery adds to the building's net consumption (negative when it discharges).
     """
     capacity = params.capacity_kwh
-    energy_init = np.maximum(0.0, state.soc * capacity * (1.0 - params.loss_coefficient))
+    energy_init = np.maximum(0.0, state.soc * capacity * params.retention)
     request = action * capacity
     max_power = params.nominal_power_kw * params.capacity_power(energy_init / capacity)
 
@@ -194,7 +211,7 @@ def step_battery(
         np.minimum(max_power, params.nominal_power_kw),
         np.minimum(state.capacity_kwh - energy_init, request),
     )
-    soc_above_limit = state.soc - (1.0 - params.depth_of_discharge)
+    soc_above_limit = state.soc - params.soc_floor
     discharge_limit = -np.maximum(soc_above_limit * capacity * np.sqrt(state.efficiency), 0.0)
     discharge_energy = np.maximum(np.maximum(-max_power, discharge_limit), request)
     energy = np.where(request >= 0.0, charge_energy, discharge_energy)
@@ -212,8 +229,7 @@ def step_battery(
     balance = balance.astype(np.float32).astype(np.float64)
 
     degradation = (
-        params.capacity_loss_coefficient
-        * capacity
+        params.capacity_loss_kwh
         * np.abs(balance)
         / (2.0 * np.maximum(state.capacity_kwh, ZERO_DIVISION_PLACEHOLDER))
     )
