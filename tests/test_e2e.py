@@ -29,6 +29,7 @@ from clients.client import ChorusClient
 from clients.drive import DriveConfig, DriveResult, drive
 from clients.vec_env import VecBatteryEnv
 from service.aggregation import aggregate
+from service.payloads import to_json_numbers
 
 pytest.register_assert_rewrite("tests.service_fixtures")
 from tests.service_fixtures import build_test_bundle, free_port, running_server  # noqa: E402
@@ -63,6 +64,8 @@ def _in_process_week(
 ) -> tuple[np.ndarray, np.ndarray]:
     """A week of `buildings` with the bundle in-process, all buildings in one onnxruntime batch.
 
+    Actions are rounded as the service writes numbers into its JSON answers
+    (`service.payloads.to_json_numbers`), so that they are the values a client receives.
     Returns the actions `[hours, buildings]` and the costs `[2, buildings]` (price, emission).
     """
     session = ort.InferenceSession(
@@ -73,7 +76,8 @@ def _in_process_week(
     actions = []
     for _ in range(WEEK_HOURS):
         member_actions, sigma = session.run(["action", "sigma"], {"observation": obs})
-        action = aggregate(strategy, member_actions, sigma).action[:, 0]
+        exact = aggregate(strategy, member_actions, sigma).action[:, 0]
+        action = np.asarray(to_json_numbers(exact))
         actions.append(action)
         obs = env.step(action).obs
     costs = env.costs()
@@ -128,7 +132,7 @@ def test_batch_drive_equals_in_process_batch(server_url: str, model_dir: Path) -
 
 
 def test_oip_v2_infer_equals_v1_act(server_url: str) -> None:
-    """v2 sends FP32 tensors: its action is v1's rounded to float32, for the same batch."""
+    """Same observations, same batch size: v2's `action` tensor holds exactly v1's numbers."""
     env = VecBatteryEnv([9, 14], "test")
     obs = env.reset()
     for _ in range(30):
@@ -138,12 +142,12 @@ def test_oip_v2_infer_equals_v1_act(server_url: str) -> None:
             for row in range(len(obs)):
                 v1 = client.act("default", obs[row], strategy=strategy)
                 v2 = client.infer("default", obs[row : row + 1], strategy=strategy)
-                np.testing.assert_array_equal(v2.action[0], v1.action.astype(np.float32))
+                np.testing.assert_array_equal(v2.action[0], v1.action)
                 assert v2.action_std is not None
-                np.testing.assert_array_equal(v2.action_std[0], v1.action_std.astype(np.float32))
+                np.testing.assert_array_equal(v2.action_std[0], v1.action_std)
             v1_batch = client.act_batch("default", obs, strategy=strategy)
             v2_batch = client.infer("default", obs, strategy=strategy)
-            np.testing.assert_array_equal(v2_batch.action, v1_batch.actions.astype(np.float32))
+            np.testing.assert_array_equal(v2_batch.action, v1_batch.actions)
 
 
 # The server's app under uvicorn in a child process, so that it can be killed like a crashed one.
