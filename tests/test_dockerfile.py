@@ -165,7 +165,7 @@ def test_multi_stage_slim_python_311_base() -> None:
     runtime = final_stage()
     copies = [c.value for c in runtime.all("COPY")]
     assert all(c.startswith("--from=") for c in copies), "the runtime stage copies only artefacts"
-    assert not runtime.all("RUN") or all("pip" not in r.value for r in runtime.all("RUN"))
+    assert all("pip" not in r.value for r in runtime.all("RUN")), "installs belong to the build"
 
 
 def test_runtime_runs_as_non_root_user() -> None:
