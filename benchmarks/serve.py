@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
 import os
 import re
 import shutil
@@ -30,7 +31,7 @@ import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import httpx
@@ -59,6 +60,9 @@ class Load:
     p50_ms: float
     p99_ms: float
     errors: int
+    requests: int
+    cpu_us_per_request: float = math.nan
+    """Server CPU time (user + system) per request: robust to other load on a shared machine."""
 
 
 # --- the baseline: a bare FastAPI echo -----------------------------------------------------------
@@ -191,6 +195,7 @@ def load_wrk(url: str, body: bytes, seconds: float, connections: int) -> Load:
         p50_ms=latency["50"],
         p99_ms=latency["99"],
         errors=int(errors.group(1)) if errors else (1 if socket_errors else 0),
+        requests=int(re.search(r"(\d+) requests in", out).group(1)),  # type: ignore[union-attr]
     )
 
 
@@ -218,7 +223,9 @@ def load_httpx(url: str, body: bytes, seconds: float, connections: int) -> Load:
 
     latencies, errors = asyncio.run(run())
     quantiles = statistics.quantiles(latencies, n=100)
-    return Load(len(latencies) / seconds, quantiles[49] * 1e3, quantiles[98] * 1e3, errors)
+    return Load(
+        len(latencies) / seconds, quantiles[49] * 1e3, quantiles[98] * 1e3, errors, len(latencies)
+    )
 
 
 # --- measurements --------------------------------------------------------------------------------
@@ -228,6 +235,20 @@ def act_body(seed: int = 0) -> bytes:
     """A realistic /act body: 28 observations with float noise, the default strategy."""
     observation = np.random.default_rng(seed).standard_normal(OBS_DIM).round(6).tolist()
     return json.dumps({"observation": observation}).encode()
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def measured(args: argparse.Namespace, pid: int, url: str, body: bytes, connections: int) -> Load:
+    """One load run against ``url`` plus the server's CPU time per request during it."""
+    before = cpu_seconds(pid)
+    result: Load = args.load(url, body, args.seconds, connections)
+    spent_s = cpu_seconds(pid) - before
+    return replace(result, cpu_us_per_request=spent_s / max(result.requests, 1) * 1e6)
 
 
 def rss_mb(pid: int) -> float:
@@ -254,20 +275,32 @@ def _row(label: str, result: Load, echo: Load) -> str:
     errors = f"  errors={result.errors}" if result.errors else ""
     ratio = result.rps / echo.rps
     numbers = f"{result.rps:8.0f} {result.p50_ms:8.2f} {result.p99_ms:8.2f} {ratio:8.2f}"
-    return f"{label:34} {numbers}{errors}"
+    return f"{label:32} {numbers} {result.cpu_us_per_request:10.0f}{errors}"
 
 
 def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namespace) -> None:
-    """Echo first, then /act for every N, same client and body."""
-    load = args.load
-    with uvicorn_process("benchmarks.serve:echo_app", {}) as (echo_url, _):
-        echo = load(f"{echo_url}/echo", body, args.seconds, args.connections)
-    print(f"\n{'endpoint':34} {'rps':>8} {'p50 ms':>8} {'p99 ms':>8} {'vs echo':>8}")
-    print(_row("echo (bare FastAPI)", echo, echo))
-    with uvicorn_process("service.app:app_from_environment", _server_env(repo, args)) as (url, _):
-        for n in members:
-            result = load(f"{url}/v1/models/n{n}/act", body, args.seconds, args.connections)
-            print(_row(f"/v1/models/n{n}/act  (N={n})", result, echo))
+    """Echo, then /act for every N, then echo again (same client and body); ratios use the mean
+    of the two echo runs, so drift in the machine's load shows instead of hiding in one ratio."""
+    chorus = uvicorn_process("service.app:app_from_environment", _server_env(repo, args))
+    echo_server = uvicorn_process("benchmarks.serve:echo_app", {})
+    with echo_server as (echo_url, echo_pid), chorus as (url, pid):
+        c = args.connections
+        first = measured(args, echo_pid, f"{echo_url}/echo", body, c)
+        results = {n: measured(args, pid, f"{url}/v1/models/n{n}/act", body, c) for n in members}
+        second = measured(args, echo_pid, f"{echo_url}/echo", body, c)
+    echo = Load(
+        rps=(first.rps + second.rps) / 2,
+        p50_ms=(first.p50_ms + second.p50_ms) / 2,
+        p99_ms=(first.p99_ms + second.p99_ms) / 2,
+        errors=first.errors + second.errors,
+        requests=first.requests + second.requests,
+    )
+    header = f"{'rps':>8} {'p50 ms':>8} {'p99 ms':>8} {'vs echo':>8} {'CPU us/req':>10}"
+    print(f"\n{'endpoint':32} {header}")
+    print(_row("echo (bare FastAPI), before", first, echo))
+    for n, result in results.items():
+        print(_row(f"/v1/models/n{n}/act (N={n})", result, echo))
+    print(_row("echo (bare FastAPI), after", second, echo))
 
 
 def bench_batch(repo: Path, members: int, args: argparse.Namespace) -> None:
