@@ -152,7 +152,10 @@ def parse_v2_tensor(
         )
     if not isinstance(data, list):
         raise _invalid(f"{where}.data must be a list of numbers")
-    flat = list(chain.from_iterable(data)) if data and isinstance(data[0], list) else data
+    nested = [type(row) is list for row in data]
+    if any(nested) and not all(nested):
+        raise _invalid(f"{where}.data must be flat (row-major) or one list per observation")
+    flat = list(chain.from_iterable(data)) if data and nested[0] else data
     if len(flat) != shape[0] * shape[1]:
         raise _invalid(
             f"{where}.data has {len(flat)} values; shape {shape} needs {shape[0] * shape[1]}"

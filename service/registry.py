@@ -3,7 +3,8 @@
 A reload builds and fully checks a new :class:`~service.runtime.EnsembleRuntime` first and only then
 swaps it in; a refused bundle leaves the old runtime serving. Requests hold the runtime object they
 started with, so an in-flight request finishes on its version. Readers never lock: the mapping of
-names to runtimes is replaced, never mutated.
+names to runtimes is replaced, never mutated. A bundle whose directory disappears keeps serving
+until restart (a half-done ``rm``/``cp`` must not take a model offline).
 """
 
 from __future__ import annotations

@@ -41,10 +41,16 @@ from service.bundle import (
 
 _PROBE_BATCH = 3
 """Rows of the load-time test inference (more than one, to prove the batch axis is dynamic)."""
+_REPORTED_ROWS = 5
+"""How many offending rows an error message lists."""
 _BOUNDS_ATOL = 1e-4
 """Float32 slack allowed when checking test actions against the manifest's bounds."""
 
 Float32Array = NDArray[np.float32]
+
+
+class NonFiniteOutputError(ValueError):
+    """The graphs gave NaN or ±inf for some observations (finite, but far outside training)."""
 
 
 @dataclass(frozen=True)
@@ -181,11 +187,13 @@ class EnsembleRuntime:
 
         Raises:
             AggregationError: Unknown strategy, one this bundle cannot support, or bad params.
+            NonFiniteOutputError: Some observation drove the graphs to NaN or ±inf.
         """
         reason = unsupported_reason(self.manifest, strategy)
         if reason is not None:
             raise AggregationError(reason, field="strategy")
         outputs = self.infer(observations, gating=strategy in NEEDS_GATING)
+        _check_finite(outputs)
         # One float64 copy shared by aggregation and diversity (they would each convert).
         actions = outputs.actions.astype(np.float64)
         sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
@@ -203,6 +211,21 @@ class EnsembleRuntime:
             )
         except Exception as exc:  # onnxruntime raises several unrelated types for bad graphs
             raise BundleError(f"{file_name} is not a loadable ONNX graph: {exc}") from exc
+
+
+def _check_finite(outputs: MemberOutputs) -> None:
+    """Refuse outputs that are not finite, naming the observation rows that caused them."""
+    bad = ~np.isfinite(outputs.actions).all(axis=(1, 2))
+    if outputs.sigma is not None:
+        bad |= ~np.isfinite(outputs.sigma).all(axis=(1, 2))
+    if outputs.gating_weights is not None:
+        bad |= ~np.isfinite(outputs.gating_weights).all(axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)[:_REPORTED_ROWS].tolist()
+        raise NonFiniteOutputError(
+            f"the ensemble gave non-finite outputs for observation rows {rows}: their values are "
+            "far outside the range the bundle was trained on"
+        )
 
 
 def _check_io(

@@ -10,10 +10,16 @@ from starlette.concurrency import run_in_threadpool
 
 from service import metrics
 from service.aggregation import AggregationError
-from service.errors import INVALID_PARAMS, UNKNOWN_MODEL, UNSUPPORTED_STRATEGY, ChorusError
+from service.errors import (
+    INVALID_PARAMS,
+    NON_FINITE_OUTPUT,
+    UNKNOWN_MODEL,
+    UNSUPPORTED_STRATEGY,
+    ChorusError,
+)
 from service.payloads import InferenceRequest
 from service.registry import Registry, UnknownModelError
-from service.runtime import EnsembleRuntime, Prediction
+from service.runtime import EnsembleRuntime, NonFiniteOutputError, Prediction
 
 INLINE_BATCH_MAX = 64
 """Batches up to this size run on the event loop (tens of µs); bigger ones go to a thread so one
@@ -36,7 +42,8 @@ async def predict(
     """Run one validated call and record its metrics.
 
     Raises:
-        ChorusError: 422 for strategy parameters the aggregation refuses.
+        ChorusError: 422 for strategies or parameters the aggregation refuses, and for
+            observations that drive the graphs to non-finite outputs.
     """
     name = runtime.manifest.name
     request.state.strategy = call.strategy
@@ -54,6 +61,8 @@ async def predict(
     except AggregationError as exc:
         code = UNSUPPORTED_STRATEGY if exc.field == "strategy" else INVALID_PARAMS
         raise ChorusError(422, code, str(exc)) from exc
+    except NonFiniteOutputError as exc:
+        raise ChorusError(422, NON_FINITE_OUTPUT, str(exc)) from exc
     # One value per response: the mean over observations and action dimensions.
     action_std.observe(float(prediction.diversity.action_std.mean()))
     if prediction.diversity.sigma_cv is not None:

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from service.aggregation import STRATEGIES
 from service.app import create_app
 from service.settings import Settings
 from tests.service_fixtures import observation_names, running_server
@@ -213,10 +214,23 @@ _json_values = st.recursive(
 )
 
 
-@settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+# Right-length vectors reach the graph, with any float32 value (±huge, NaN, inf) or integer.
+_vectors = st.lists(st.floats(width=32) | st.integers(), min_size=28, max_size=28)
+_strategies = st.none() | st.sampled_from(STRATEGIES) | st.text(max_size=12)
+_params = (
+    st.none()
+    | _json_values
+    | st.fixed_dictionaries(
+        {}, optional={"radius": _json_values, "weights": _json_values, "dimension": _json_values}
+    )
 )
-@given(observation=_json_values, strategy=st.none() | st.text(max_size=12), params=_json_values)
+_FUZZ = settings(
+    max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+
+
+@_FUZZ
+@given(observation=_vectors | _json_values, strategy=_strategies, params=_params)
 def test_no_input_ever_causes_a_5xx(
     client: httpx.Client, observation: object, strategy: object, params: object
 ) -> None:
@@ -244,3 +258,44 @@ def test_an_unexpected_exception_is_a_json_500_with_the_request_id(model_repo: P
     _error(response, 500, "internal_error", "request id trace-500")
     assert "secret internal detail" not in response.text
     assert response.headers["x-request-id"] == "trace-500"
+
+
+def test_observations_that_overflow_the_graph_are_422(client: httpx.Client) -> None:
+    # Finite float32 values, but z-scoring overflows them to ±inf and the graph to NaN.
+    extreme = [3e38, -3e38] * 14
+    response = _act(client, {"observation": extreme})
+    _error(response, 422, "non_finite_output", "rows [0]", "far outside the range")
+    batch = client.post("/v1/models/default/act/batch", json={"observations": [GOOD, extreme]})
+    _error(batch, 422, "non_finite_output", "rows [1]")
+
+
+def test_v2_data_mixing_flat_and_nested_is_422(client: httpx.Client) -> None:
+    tensor = {"name": "observation", "shape": [2, 28], "datatype": "FP32", "data": [GOOD, 0.5]}
+    response = client.post("/v2/models/default/infer", json={"inputs": [tensor]})
+    _error(response, 422, "invalid_request", "flat (row-major) or one list per observation")
+
+
+def _flatten(rows: object) -> object:
+    if isinstance(rows, list) and all(isinstance(r, list) for r in rows):
+        return [x for row in rows for x in row]
+    return rows
+
+
+@_FUZZ
+@given(
+    rows=st.lists(_vectors | _json_values, max_size=4) | _json_values,
+    shape=st.lists(st.integers(-2, 60), max_size=3) | _json_values,
+    datatype=st.sampled_from(["FP32", "FP64", "INT8"]) | _json_values,
+    parameters=st.none() | st.fixed_dictionaries({"strategy": _strategies}) | _json_values,
+)
+def test_no_batch_or_v2_input_causes_a_5xx(
+    client: httpx.Client, rows: object, shape: object, datatype: object, parameters: object
+) -> None:
+    # json.dumps writes NaN/Infinity literals (httpx's json= refuses them): the server must cope.
+    batch_body = json.dumps({"observations": rows}).encode()
+    batch = client.post("/v1/models/gated/act/batch", content=batch_body)
+    assert batch.status_code < 500, batch.text
+    tensor = {"name": "observation", "shape": shape, "datatype": datatype, "data": _flatten(rows)}
+    body = json.dumps({"inputs": [tensor], "parameters": parameters})
+    infer = client.post("/v2/models/gated/infer", content=body.encode())
+    assert infer.status_code < 500, infer.text
