@@ -395,6 +395,15 @@ def test_serve_install_has_the_serving_stack_and_no_torch(
     assert {"chorus", "fastapi", "uvicorn", "onnxruntime", "prometheus-client"} <= installed
 
 
+EMBEDDED_DEFAULT = REPO_ROOT / "service" / "models" / "default" / "manifest.json"
+needs_embedded_default = pytest.mark.skipif(
+    not EMBEDDED_DEFAULT.is_file(),
+    reason="no trained default bundle in this checkout (service/models/default/): nothing to "
+    "package yet (`chorus export` writes it)",
+)
+
+
+@needs_embedded_default
 @pytest.mark.timeout(PIP_INSTALL_TIMEOUT_S + 120)
 def test_serve_install_embeds_the_default_bundle(replayed_image: ReplayedImage) -> None:
     probe = (
@@ -428,6 +437,7 @@ def test_image_cmd_serves_a_repository_from_chorus_env(
     assert replayed_image.run(_healthcheck_on(port), timeout_s=30).returncode != 0
 
 
+@needs_embedded_default
 @pytest.mark.timeout(PIP_INSTALL_TIMEOUT_S + 120)
 def test_image_cmd_serves_the_embedded_default_bundle(replayed_image: ReplayedImage) -> None:
     port = free_port()
