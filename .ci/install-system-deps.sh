@@ -9,7 +9,18 @@ if command -v prometheus >/dev/null 2>&1 && command -v promtool >/dev/null 2>&1;
   exit 0
 fi
 
-if [ "$(id -u)" -eq 0 ]; then SUDO=(); else SUDO=(sudo); fi
+if ! command -v apt-get >/dev/null 2>&1; then
+  echo "install-system-deps: no apt-get here; install Prometheus (prometheus, promtool) by hand" >&2
+  exit 1
+fi
+if [ "$(id -u)" -eq 0 ]; then
+  SUDO=()
+elif command -v sudo >/dev/null 2>&1; then
+  SUDO=(sudo)
+else
+  echo "install-system-deps: not root and no sudo; cannot apt-get install prometheus" >&2
+  exit 1
+fi
 export DEBIAN_FRONTEND=noninteractive
 "${SUDO[@]}" apt-get update
 # --no-install-recommends keeps out the node exporter and friends; the tests need only the binaries.
