@@ -187,12 +187,18 @@ def diversity(actions: ArrayLike, sigma: ArrayLike | None) -> Diversity:
         ``action_std`` ``[B, D]`` and ``sigma_cv`` ``[B, D]`` (``None`` without σ).
     """
     a = _as_member_array(actions, "actions")
-    action_std = _population_std(a, _member_mean(a))
     if sigma is None:
-        return Diversity(action_std=action_std, sigma_cv=None)
+        return Diversity(action_std=_population_std(a, _member_mean(a)), sigma_cv=None)
     s = _as_member_array(sigma, "sigma")
-    sigma_mean = _member_mean(s)
-    return Diversity(action_std=action_std, sigma_cv=_population_std(s, sigma_mean) / sigma_mean)
+    if s.shape != a.shape:
+        raise ValueError(f"sigma has shape {s.shape}, actions {a.shape}; they must match")
+    # Actions and σ side by side on the last axis: one mean and one std pass instead of two each
+    # (the passes, not the arithmetic, dominate on the service's small per-request arrays).
+    both = np.concatenate((a, s), axis=2)
+    mean = _member_mean(both)
+    std = _population_std(both, mean)
+    width = a.shape[2]
+    return Diversity(action_std=std[:, :width], sigma_cv=std[:, width:] / mean[:, width:])
 
 
 def member_uncertainty(sigma: FloatArray) -> FloatArray:

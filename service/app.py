@@ -22,6 +22,8 @@ from service.log import configure_logging
 from service.middleware import RequestMiddleware
 from service.registry import Registry, RegistryEvents
 from service.routers import health, models, oip
+from service.routing import DirectRoutes
+from service.schemas import install_request_schemas
 from service.settings import Settings
 
 logger = logging.getLogger(__name__)
@@ -69,11 +71,18 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.serving = Serving(registry, settings, authenticator)
     install_error_handlers(app)
     app.add_middleware(
-        RequestMiddleware, max_body_bytes=settings.max_body_bytes, access_log=settings.access_log
+        RequestMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        access_log=settings.access_log,
+        direct=DirectRoutes([*models.inference.routes, *oip.inference.routes]),
     )
+    # The inference routes first: the router tries routes in order, and they carry the traffic.
+    app.include_router(models.inference)
+    app.include_router(oip.inference)
     app.include_router(health.router)
     app.include_router(models.router)
     app.include_router(oip.router)
+    install_request_schemas(app)
     return app
 
 

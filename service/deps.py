@@ -1,4 +1,5 @@
-"""FastAPI dependencies, as `Annotated` aliases so route signatures read as domain words."""
+"""FastAPI dependencies (`Annotated` aliases, so route signatures read as domain words) and the
+inference routes' own key check."""
 
 from __future__ import annotations
 
@@ -34,11 +35,11 @@ async def get_settings(request: Request) -> Settings:
     return settings
 
 
-async def authorised_serving(request: Request) -> Serving:
-    """Check the inference key and hand out the serving context, as one dependency.
+def authorised(request: Request) -> Serving:
+    """Check the inference key and hand out the serving context.
 
-    The hot routes take this single dependency instead of three (key check, registry, settings):
-    FastAPI's per-dependency resolution is a measurable share of a sub-millisecond request.
+    Called by the inference endpoints themselves (they are `service.routing.DirectRoute` s, which
+    resolve no dependencies): FastAPI's per-request dependency resolution costs more than the model.
     """
     serving: Serving = request.app.state.serving
     serving.authenticator.check_inference(request.headers.get("authorization"))
@@ -47,4 +48,3 @@ async def authorised_serving(request: Request) -> Serving:
 
 RegistryDep = Annotated[Registry, Depends(get_registry)]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
-InferenceDep = Annotated[Serving, Depends(authorised_serving)]

@@ -49,6 +49,10 @@ class ChorusError(Exception):
         self.message = message
         self.headers = headers or {}
 
+    def response(self) -> Response:
+        """The JSON answer to this error."""
+        return error_response(self.status, self.code, self.message, self.headers)
+
 
 def error_response(
     status: int, code: str, message: str, headers: dict[str, str] | None = None
@@ -60,7 +64,7 @@ def error_response(
 
 async def _chorus_error(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, ChorusError)
-    return error_response(exc.status, exc.code, exc.message, exc.headers)
+    return exc.response()
 
 
 async def _validation_error(request: Request, exc: Exception) -> Response:

@@ -10,20 +10,23 @@ a few counters without re-wrapping the request or the response.
 * **Metrics**: ``chorus_requests_total`` and ``chorus_request_duration_seconds``, skipping the
   health and metrics endpoints. Routes put the model and strategy they served in ``request.state``.
 * **Errors**: an exception no handler answered is logged with its traceback and becomes a JSON 500.
+* **Inference routes**: requests for a :class:`service.routing.DirectRoute` are served from here
+  (see :class:`service.routing.DirectRoutes`), everything else by the FastAPI router.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import re
 import time
-import uuid
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
 from service import metrics
 from service.errors import BODY_TOO_LARGE, ChorusError, error_response, internal_error_response
 from service.log import request_id_var
+from service.routing import DirectRoutes
 
 logger = logging.getLogger("service.access")
 
@@ -44,10 +47,26 @@ UNMETERED_PATHS = frozenset(
 class RequestMiddleware:
     """See the module docstring."""
 
-    def __init__(self, app: ASGIApp, *, max_body_bytes: int, access_log: bool) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        max_body_bytes: int,
+        access_log: bool,
+        direct: DirectRoutes | None = None,
+    ) -> None:
+        """Wrap ``app``.
+
+        Args:
+            app: The application (FastAPI's middleware stack below this one).
+            max_body_bytes: Largest request body accepted.
+            access_log: Log one line per request.
+            direct: Routes served from here rather than by ``app``'s router.
+        """
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.access_log = access_log
+        self.direct = direct or DirectRoutes(())
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -95,7 +114,11 @@ class RequestMiddleware:
             await send(message)
 
         try:
-            await self.app(scope, limited_receive, tracking_send)
+            route = self.direct.match(scope)
+            if route is not None:
+                await route.serve(scope, limited_receive, tracking_send)
+            else:
+                await self.app(scope, limited_receive, tracking_send)
         except Exception:
             logger.exception("unhandled error", extra={"path": scope.get("path")})
             if response_started:
@@ -132,7 +155,7 @@ def _request_id(scope: Scope) -> str:
     for name, value in scope.get("headers", ()):
         if name == REQUEST_ID_HEADER and _VALID_REQUEST_ID.match(value):
             return str(value.decode())
-    return uuid.uuid4().hex
+    return os.urandom(16).hex()  # 128 random bits, like uuid4().hex at a third of the cost
 
 
 def _content_length(scope: Scope) -> int | None:

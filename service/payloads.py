@@ -15,6 +15,7 @@ from itertools import chain
 from typing import Any
 
 import numpy as np
+import orjson
 from numpy.typing import NDArray
 
 from service.aggregation import STRATEGIES
@@ -51,11 +52,20 @@ class InferenceRequest:
 
 
 def parse_json_object(body: bytes) -> dict[str, Any]:
-    """Decode a request body that must be a JSON object."""
+    """Decode a request body that must be a JSON object.
+
+    orjson parses strict JSON several times faster than the standard library. What it refuses is
+    handed to :func:`json.loads`, which also reads the ``NaN``/``Infinity`` literals and integers
+    beyond 64 bits that ``json.dumps`` clients send: those bodies then reach the field checks and
+    get a 422 naming the entry (not a 400), exactly as before orjson.
+    """
     try:
-        payload = json.loads(body)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ChorusError(400, INVALID_JSON, f"request body is not valid JSON: {exc}") from exc
+        payload = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        try:
+            payload = json.loads(body)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ChorusError(400, INVALID_JSON, f"request body is not valid JSON: {exc}") from exc
     if not isinstance(payload, dict):
         raise ChorusError(422, INVALID_REQUEST, "request body must be a JSON object")
     return payload
@@ -130,9 +140,19 @@ def parse_rows(value: Any, manifest: Manifest, field: str, max_batch: int) -> Fl
 
 
 def parse_v2_tensor(
-    data: Any, shape: Any, datatype: Any, manifest: Manifest, max_batch: int
+    data: Any,
+    shape: Any,
+    datatype: Any,
+    manifest: Manifest,
+    max_batch: int,
+    *,
+    raw: bytes | None = None,
 ) -> Float32Array:
-    """The v2 ``observation`` input (``data`` flat row-major or nested) → ``[B, F]``."""
+    """The v2 ``observation`` input → ``[B, F]``.
+
+    Its values are ``data`` (flat row-major or nested), or with the binary tensor data extension
+    ``raw``: little-endian, row-major, in ``datatype``'s native size.
+    """
     where = "inputs[observation]"
     if datatype not in ("FP32", "FP64"):
         raise _invalid(f"{where}.datatype is {datatype!r}; expected 'FP32' (or 'FP64')")
@@ -150,6 +170,8 @@ def parse_v2_tensor(
             BATCH_TOO_LARGE,
             f"{where} has {shape[0]} observations; the limit is {max_batch} (CHORUS_MAX_BATCH)",
         )
+    if raw is not None:
+        return _binary_rows(raw, datatype, shape, where)
     if not isinstance(data, list):
         raise _invalid(f"{where}.data must be a list of numbers")
     nested = [type(row) is list for row in data]
@@ -197,7 +219,7 @@ def parse_params(value: Any, field: str) -> Mapping[str, Any]:
 
 
 def render_act(prediction: Prediction, manifest: Manifest, members: bool) -> dict[str, Any]:
-    """Body of ``/act``: the first (only) row of a prediction."""
+    """Body of ``/act``: the first (only) row of a prediction (values as for :func:`dumps`)."""
     body = render_batch(prediction, manifest, members)
     sigma_cv = body["diversity"]["sigma_cv"]
     return {
@@ -214,18 +236,22 @@ def render_act(prediction: Prediction, manifest: Manifest, members: bool) -> dic
 
 
 def render_batch(prediction: Prediction, manifest: Manifest, members: bool) -> dict[str, Any]:
-    """Body of ``/act/batch``: one row per observation in every per-observation field."""
+    """Body of ``/act/batch``: one row per observation in every per-observation field.
+
+    Numeric fields are rounded float64 arrays (see :func:`rounded`) that :func:`dumps` writes
+    directly; ``json.loads(dumps(body))`` gives the same numbers as :func:`to_json_numbers`.
+    """
     spread = prediction.diversity
     weights = prediction.aggregate.weights
     return {
-        "actions": to_json_numbers(prediction.aggregate.action),
+        "actions": rounded(prediction.aggregate.action),
         "strategy": prediction.strategy,
         "model": {"name": manifest.name, "version": manifest.version},
         "diversity": {
-            "action_std": to_json_numbers(spread.action_std),
-            "sigma_cv": None if spread.sigma_cv is None else to_json_numbers(spread.sigma_cv),
+            "action_std": rounded(spread.action_std),
+            "sigma_cv": None if spread.sigma_cv is None else rounded(spread.sigma_cv),
         },
-        "weights": None if weights is None else to_json_numbers(weights),
+        "weights": None if weights is None else rounded(weights),
         "members": _members(prediction) if members else None,
     }
 
@@ -242,18 +268,29 @@ def _members(prediction: Prediction) -> list[list[dict[str, Any]]]:
     ]
 
 
-def to_json_numbers(values: NDArray[Any]) -> Any:
-    """Nested lists of floats rounded to :data:`RESPONSE_DECIMALS` decimals.
+def rounded(values: NDArray[Any]) -> NDArray[np.float64]:
+    """``values`` as a C-contiguous float64 array rounded to :data:`RESPONSE_DECIMALS` decimals.
 
     The graphs compute in float32, whose resolution near 1 is about 1e-7, so further digits carry
-    no information; dropping them halves the JSON encoding time and size of batch responses.
+    no information; dropping them halves the size of batch responses. Float64 (not float32) so
+    that the shortest decimal form of each number is the rounded value itself.
     """
-    return np.round(values, RESPONSE_DECIMALS).tolist()
+    # `ndarray.round` rather than `np.round`: the same operation without the dispatch wrapper.
+    return np.ascontiguousarray(np.asarray(values, dtype=np.float64).round(RESPONSE_DECIMALS))
+
+
+def to_json_numbers(values: NDArray[Any]) -> Any:
+    """The nested lists of floats a client decodes from a response field holding ``values``."""
+    return rounded(values).tolist()
 
 
 def dumps(body: Any) -> bytes:
-    """Compact JSON bytes (no NaN: every float we send was checked or computed finite)."""
-    return json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+    """Compact JSON bytes of a response body; numpy arrays are written directly (orjson).
+
+    Every float we send was checked finite (inputs) or computed from finite graph outputs, so
+    orjson's writing of NaN as ``null`` never applies.
+    """
+    return orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 # --- helpers -------------------------------------------------------------------------------------
@@ -281,6 +318,22 @@ def _by_name(value: dict[str, Any], manifest: Manifest, field: str) -> Float32Ar
     return _finite_float32(_float64(ordered, field), ordered, field, names)
 
 
+def _binary_rows(raw: bytes, datatype: str, shape: list[int], where: str) -> Float32Array:
+    """Binary tensor data → finite float32 ``shape``, naming the first bad value."""
+    dtype = np.dtype("<f4" if datatype == "FP32" else "<f8")
+    expected = shape[0] * shape[1] * dtype.itemsize
+    if len(raw) != expected:
+        raise _invalid(
+            f"{where} has {len(raw)} bytes of binary data; "
+            f"{datatype} shape {shape} needs {expected}"
+        )
+    values = np.frombuffer(raw, dtype=dtype)
+    field = f"{where} binary data"
+    if dtype.itemsize == 4 and np.isfinite(values).all():  # float32 cannot exceed its own range
+        return values.astype(np.float32).reshape(shape)  # a native-order, writable copy
+    return _finite_float32(values.astype(np.float64), values, field).reshape(shape)
+
+
 def _in_float32_range(number: float) -> bool:
     return -_FLOAT32_MAX <= number <= _FLOAT32_MAX
 
@@ -301,7 +354,7 @@ def _raise_first_non_number(values: Sequence[Any], field: str) -> None:
 
 def _finite_float32(
     array: NDArray[np.float64],
-    values: Sequence[Any],
+    values: Sequence[Any] | NDArray[Any],
     field: str,
     names: Sequence[str] | None = None,
 ) -> Float32Array:

@@ -8,6 +8,7 @@ the registry swaps in a new one meanwhile.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,6 +216,8 @@ class EnsembleRuntime:
 
 def _check_finite(outputs: MemberOutputs) -> None:
     """Refuse outputs that are not finite, naming the observation rows that caused them."""
+    if all(_all_finite(x) for x in (outputs.actions, outputs.sigma, outputs.gating_weights)):
+        return
     bad = ~np.isfinite(outputs.actions).all(axis=(1, 2))
     if outputs.sigma is not None:
         bad |= ~np.isfinite(outputs.sigma).all(axis=(1, 2))
@@ -226,6 +229,15 @@ def _check_finite(outputs: MemberOutputs) -> None:
             f"the ensemble gave non-finite outputs for observation rows {rows}: their values are "
             "far outside the range the bundle was trained on"
         )
+
+
+def _all_finite(values: Float32Array | None) -> bool:
+    """Whether every value is finite, in one reduction (the common case on the hot path).
+
+    The float64 sum of float32 values is finite exactly when they all are: NaN and ±inf propagate
+    (inf − inf is NaN), and no float32 sum of fewer than ~10²⁷⁰ terms can overflow float64.
+    """
+    return values is None or math.isfinite(float(values.sum(dtype=np.float64)))
 
 
 def _check_io(

@@ -5,6 +5,8 @@ Kept out of the routers so that both APIs count, time and report diversity in ex
 
 from __future__ import annotations
 
+import time
+
 from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 
@@ -50,21 +52,24 @@ async def predict(
     batch = call.observations.shape[0]
     metrics.batch_size(endpoint).observe(batch)
     inference_duration, action_std, sigma_cv = metrics.model_metrics(name)
+    started = time.perf_counter()
     try:
-        with inference_duration.time():
-            if batch <= INLINE_BATCH_MAX:
-                prediction = runtime.predict(call.observations, call.strategy, call.params)
-            else:
-                prediction = await run_in_threadpool(
-                    runtime.predict, call.observations, call.strategy, call.params
-                )
+        if batch <= INLINE_BATCH_MAX:
+            prediction = runtime.predict(call.observations, call.strategy, call.params)
+        else:
+            prediction = await run_in_threadpool(
+                runtime.predict, call.observations, call.strategy, call.params
+            )
     except AggregationError as exc:
         code = UNSUPPORTED_STRATEGY if exc.field == "strategy" else INVALID_PARAMS
         raise ChorusError(422, code, str(exc)) from exc
     except NonFiniteOutputError as exc:
         raise ChorusError(422, NON_FINITE_OUTPUT, str(exc)) from exc
-    # One value per response: the mean over observations and action dimensions.
-    action_std.observe(float(prediction.diversity.action_std.mean()))
-    if prediction.diversity.sigma_cv is not None:
-        sigma_cv.observe(float(prediction.diversity.sigma_cv.mean()))
+    inference_duration.observe(time.perf_counter() - started)
+    # One value per response: the mean over observations and action dimensions (sum / size: the
+    # same number as `.mean()` without its generic machinery).
+    spread = prediction.diversity
+    action_std.observe(float(spread.action_std.sum()) / spread.action_std.size)
+    if spread.sigma_cv is not None:
+        sigma_cv.observe(float(spread.sigma_cv.sum()) / spread.sigma_cv.size)
     return prediction

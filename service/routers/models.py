@@ -10,13 +10,24 @@ from starlette.responses import Response
 
 from service.auth import require_admin_key, require_inference_key
 from service.bundle import BundleError
-from service.deps import InferenceDep, RegistryDep
+from service.deps import RegistryDep, authorised
 from service.errors import BUNDLE_REFUSED, UNKNOWN_MODEL, ChorusError
 from service.payloads import dumps, parse_act, parse_json_object, render_act, render_batch
 from service.registry import UnknownModelError
+from service.routing import DirectRoute
 from service.runtime import EnsembleRuntime
+from service.schemas import (
+    ActBatchRequest,
+    ActBatchResponse,
+    ActRequest,
+    ActResponse,
+    request_body,
+    responses,
+)
 from service.serving import lookup, predict
 
+inference = APIRouter(prefix="/v1", tags=["v1"], route_class=DirectRoute)
+"""The hot routes: they check the key and validate the body themselves (see `DirectRoute`)."""
 router = APIRouter(prefix="/v1", tags=["v1"])
 # Per-route dependencies rather than nested routers: nested routers lose their prefix in the
 # route template that labels the request metrics.
@@ -27,9 +38,15 @@ ACT = "/v1/models/{name}/act"
 ACT_BATCH = "/v1/models/{name}/act/batch"
 
 
-@router.post("/models/{name}/act")
-async def act(name: str, request: Request, serving: InferenceDep) -> Response:
+@inference.post(
+    "/models/{name}/act",
+    openapi_extra=request_body(ActRequest),
+    responses=responses(ActResponse),
+    response_class=Response,
+)
+async def act(request: Request, name: str) -> Response:
     """One observation → the ensemble action, its diversity and the member weights."""
+    serving = authorised(request)
     runtime = lookup(serving.registry, name, request)
     payload = parse_json_object(await request.body())
     default = serving.settings.default_strategy
@@ -38,9 +55,15 @@ async def act(name: str, request: Request, serving: InferenceDep) -> Response:
     return _json(render_act(prediction, runtime.manifest, call.members))
 
 
-@router.post("/models/{name}/act/batch")
-async def act_batch(name: str, request: Request, serving: InferenceDep) -> Response:
+@inference.post(
+    "/models/{name}/act/batch",
+    openapi_extra=request_body(ActBatchRequest),
+    responses=responses(ActBatchResponse),
+    response_class=Response,
+)
+async def act_batch(request: Request, name: str) -> Response:
     """A batch of observations → one action, diversity and weight row per observation."""
+    serving = authorised(request)
     runtime = lookup(serving.registry, name, request)
     payload = parse_json_object(await request.body())
     settings = serving.settings
