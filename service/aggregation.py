@@ -420,8 +420,8 @@ def _as_member_array(values: ArrayLike, name: str) -> FloatArray:
 
 def _normalise_rows(weights: NDArray[Any]) -> FloatArray:
     """Scale each row of non-negative ``[B, N]`` weights to sum 1."""
-    w = weights.astype(np.float64)
-    result: FloatArray = w / w.sum(axis=1, keepdims=True)
+    w = np.asarray(weights, dtype=np.float64)  # no copy when already float64
+    result: FloatArray = w / np.add.reduce(w, axis=1, keepdims=True)
     return result
 
 

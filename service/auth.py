@@ -52,6 +52,11 @@ class Authenticator:
         self.api_keys = KeyRing(api_keys)
         self.admin_keys = KeyRing(admin_keys)
 
+    @property
+    def inference_needs_key(self) -> bool:
+        """Whether inference calls must carry a key (``CHORUS_API_KEYS`` is set)."""
+        return bool(self.api_keys)
+
     def check_inference(self, authorization: str | None) -> None:
         """Allow an inference call, or raise 401."""
         if not self.api_keys:

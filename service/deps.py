@@ -42,7 +42,8 @@ def authorised(request: Request) -> Serving:
     resolve no dependencies): FastAPI's per-request dependency resolution costs more than the model.
     """
     serving: Serving = request.app.state.serving
-    serving.authenticator.check_inference(request.headers.get("authorization"))
+    if serving.authenticator.inference_needs_key:  # skip parsing the headers when open
+        serving.authenticator.check_inference(request.headers.get("authorization"))
     return serving
 
 

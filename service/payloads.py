@@ -113,9 +113,7 @@ def parse_observation(value: Any, manifest: Manifest, field: str) -> Float32Arra
         raise _invalid(f"{field} has {len(value)} values; expected {manifest.obs_dim}")
     if not set(map(type, value)) <= _NUMBER_TYPES:
         _raise_first_non_number(value, field)
-    if all(map(_in_float32_range, value)):  # NaN and ±inf fail the comparison
-        return np.array(value, dtype=np.float32)
-    return _finite_float32(_float64(value, field), value, field)  # names the offending entry
+    return _finite_float32(_float64(value, field), value, field)
 
 
 def parse_rows(value: Any, manifest: Manifest, field: str, max_batch: int) -> Float32Array:
@@ -219,19 +217,32 @@ def parse_params(value: Any, field: str) -> Mapping[str, Any]:
 
 
 def render_act(prediction: Prediction, manifest: Manifest, members: bool) -> dict[str, Any]:
-    """Body of ``/act``: the first (only) row of a prediction (values as for :func:`dumps`)."""
-    body = render_batch(prediction, manifest, members)
-    sigma_cv = body["diversity"]["sigma_cv"]
+    """Body of ``/act``: the first (only) row of a prediction (values as for :func:`dumps`).
+
+    The row's numeric fields are rounded in one pass over their concatenation: on a single
+    observation the number of numpy calls, not their arithmetic, is the cost.
+    """
+    spread = prediction.diversity
+    weights = prediction.aggregate.weights
+    fields = [prediction.aggregate.action[0], spread.action_std[0]]
+    if spread.sigma_cv is not None:
+        fields.append(spread.sigma_cv[0])
+    if weights is not None:
+        fields.append(weights[0])
+    numbers = rounded(np.concatenate(fields))
+    rows, start = [], 0
+    for values in fields:  # views of the rounded row, one per field
+        rows.append(numbers[start : start + len(values)])
+        start += len(values)
+    action, action_std = rows[0], rows[1]
+    sigma_cv = rows[2] if spread.sigma_cv is not None else None
     return {
-        "action": body["actions"][0],
-        "strategy": body["strategy"],
-        "model": body["model"],
-        "diversity": {
-            "action_std": body["diversity"]["action_std"][0],
-            "sigma_cv": None if sigma_cv is None else sigma_cv[0],
-        },
-        "weights": None if body["weights"] is None else body["weights"][0],
-        "members": None if body["members"] is None else body["members"][0],
+        "action": action,
+        "strategy": prediction.strategy,
+        "model": {"name": manifest.name, "version": manifest.version},
+        "diversity": {"action_std": action_std, "sigma_cv": sigma_cv},
+        "weights": rows[-1] if weights is not None else None,
+        "members": _members(prediction)[0] if members else None,
     }
 
 
@@ -334,10 +345,6 @@ def _binary_rows(raw: bytes, datatype: str, shape: list[int], where: str) -> Flo
     return _finite_float32(values.astype(np.float64), values, field).reshape(shape)
 
 
-def _in_float32_range(number: float) -> bool:
-    return -_FLOAT32_MAX <= number <= _FLOAT32_MAX
-
-
 def _float64(values: Sequence[Any], field: str) -> NDArray[np.float64]:
     """Numbers (already type-checked) as float64; integers too large for a float are refused."""
     try:
@@ -359,6 +366,8 @@ def _finite_float32(
     names: Sequence[str] | None = None,
 ) -> Float32Array:
     """Refuse NaN, ±inf and magnitudes float32 cannot hold, naming the first bad entry."""
+    if array.size and float(np.abs(array).max()) <= _FLOAT32_MAX:  # NaN fails the comparison
+        return array.astype(np.float32)
     bad = ~np.isfinite(array) | (np.abs(array) > _FLOAT32_MAX)
     if bad.any():
         index = int(np.argmax(bad))

@@ -216,7 +216,11 @@ class EnsembleRuntime:
 
 def _check_finite(outputs: MemberOutputs) -> None:
     """Refuse outputs that are not finite, naming the observation rows that caused them."""
-    if all(_all_finite(x) for x in (outputs.actions, outputs.sigma, outputs.gating_weights)):
+    if (
+        _all_finite(outputs.actions)
+        and _all_finite(outputs.sigma)
+        and _all_finite(outputs.gating_weights)
+    ):
         return
     bad = ~np.isfinite(outputs.actions).all(axis=(1, 2))
     if outputs.sigma is not None:
@@ -237,7 +241,7 @@ def _all_finite(values: Float32Array | None) -> bool:
     The float64 sum of float32 values is finite exactly when they all are: NaN and ±inf propagate
     (inf − inf is NaN), and no float32 sum of fewer than ~10²⁷⁰ terms can overflow float64.
     """
-    return values is None or math.isfinite(float(values.sum(dtype=np.float64)))
+    return values is None or math.isfinite(np.add.reduce(values, axis=None, dtype=np.float64))
 
 
 def _check_io(

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 
@@ -69,7 +70,7 @@ async def predict(
     # One value per response: the mean over observations and action dimensions (sum / size: the
     # same number as `.mean()` without its generic machinery).
     spread = prediction.diversity
-    action_std.observe(float(spread.action_std.sum()) / spread.action_std.size)
+    action_std.observe(float(np.add.reduce(spread.action_std, axis=None)) / spread.action_std.size)
     if spread.sigma_cv is not None:
-        sigma_cv.observe(float(spread.sigma_cv.sum()) / spread.sigma_cv.size)
+        sigma_cv.observe(float(np.add.reduce(spread.sigma_cv, axis=None)) / spread.sigma_cv.size)
     return prediction
