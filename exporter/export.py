@@ -22,8 +22,16 @@ import onnx
 import onnxruntime as ort
 import torch
 
+from clients.splits import FOLDS
 from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
+from exporter.evaluation import target_buildings
 from exporter.sac import SACConfig, StackedActor
+
+DATASET = "citylearn_challenge_2022"
+TRAIN_MONTHS = (8, 9, 10, 11, 12)
+"""Months of the ``train`` split (clients.splits: the opening July hour, then Aug–Dec)."""
+TEST_MONTHS = (1, 2, 3, 4, 5, 6, 7)
+"""Months of the ``test`` split."""
 
 PARITY_ATOL = 1e-5
 """Largest |onnxruntime − torch| accepted on any output element."""
@@ -120,6 +128,11 @@ def export_bundle(
             f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"
         )
     provenance = {
+        "dataset": DATASET,
+        "buildings": list(FOLDS[config.fold - 1]),
+        "months": list(TRAIN_MONTHS),
+        "test_buildings": list(target_buildings(config.fold)),
+        "test_months": list(TEST_MONTHS),
         "algorithm": "sac_dvd",
         "parity_max_abs_error": error,
         **dataclasses.asdict(config),

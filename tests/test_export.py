@@ -72,6 +72,8 @@ def test_exported_bundle_matches_torch_and_validates(tmp_path: Path) -> None:
         and manifest.default_strategy == "sigma_weighted"
     )
     assert manifest.training["members"] == 3 and manifest.training["note"] == "unit test"
+    assert manifest.training["buildings"] == [1, 2, 3, 4, 5]
+    assert manifest.training["months"] == [8, 9, 10, 11, 12]
     assert manifest.training["parity_max_abs_error"] <= PARITY_ATOL
     session = ort.InferenceSession(str(out / "ensemble.onnx"), providers=["CPUExecutionProvider"])
     obs = probe_observations(actor, rows=33, seed=5)
