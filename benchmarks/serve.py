@@ -6,8 +6,10 @@ What it measures (issue 4, "Must show"):
    body run under the same uvicorn settings (one worker each); the same client (wrk if installed,
    else an async httpx loop) loads each in turn. Printed: rps, p50, p99 and ours/echo for
    N = 1, 4, 8, 16 members (bundles built with `exporter.bundle`, 2×128 actors as trained).
-2. **Batch throughput.** Observations/s of `/act/batch` with 1024 observations vs. a raw
-   onnxruntime call on the same graph with the same thread settings, in this process.
+2. **Batch throughput.** Observations/s for 1024 observations per request, through
+   `/v1/models/{name}/act/batch` (JSON) and `/v2/models/{name}/infer` with the KServe binary
+   tensor data extension (raw float32 in and out), vs. a raw onnxruntime call on the same graph
+   with the same session options and the same observations, in this process.
 3. **Memory.** RSS of a one-worker server serving one N=4 bundle named `default` (the trained
    default when it exists) before and after a sustained load.
 
@@ -44,11 +46,14 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
 from exporter.bundle import StackedActorWeights, write_bundle  # noqa: E402
+from service.cli import EVENT_LOOP, HTTP_PROTOCOL  # noqa: E402
 from service.runtime import session_options  # noqa: E402
 from service.settings import embedded_model_dir  # noqa: E402
 
 OBS_DIM = 28
 BATCH_OBSERVATIONS = 1024
+TARGET_RATIO = 0.8
+"""Issue 4's targets: /act ≥ 0.8× the echo's rps, batch obs/s ≥ 0.8× raw onnxruntime."""
 _START_TIMEOUT_S = 60.0
 
 
@@ -133,12 +138,15 @@ def free_port() -> int:
 
 @contextmanager
 def uvicorn_process(target: str, env: dict[str, str]) -> Iterator[tuple[str, int]]:
-    """Run ``uvicorn --factory target`` (one worker) and yield (base URL, pid)."""
+    """Run ``uvicorn --factory target`` (one worker) and yield (base URL, pid).
+
+    Both servers get the HTTP parser and event loop that ``chorus serve`` uses.
+    """
     port = free_port()
     command = [
         sys.executable, "-m", "uvicorn", target, "--factory", "--host", "127.0.0.1",
         "--port", str(port), "--log-level", "warning", "--no-access-log",
-        "--app-dir", str(REPO_ROOT),
+        "--http", HTTP_PROTOCOL, "--loop", EVENT_LOOP, "--app-dir", str(REPO_ROOT),
     ]  # fmt: skip
     process = subprocess.Popen(
         command,
@@ -170,14 +178,20 @@ _WRK_LATENCY = re.compile(r"^\s+(50|99)(?:\.000)?%\s+([\d.]+)(us|ms|s)\s*$", re.
 _UNITS_MS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
 
 
-def load_wrk(url: str, body: bytes, seconds: float, connections: int) -> Load:
+JSON_HEADERS = {"Content-Type": "application/json"}
+
+
+def load_wrk(
+    url: str, body: bytes, seconds: float, connections: int, headers: dict[str, str] | None = None
+) -> Load:
     """wrk with one thread, ``connections`` keep-alive connections, POSTing ``body``."""
+    lines = ['wrk.method = "POST"']
+    for name, value in (headers or JSON_HEADERS).items():
+        lines.append(f'wrk.headers["{name}"] = "{value}"')
+    # Decimal escapes: any byte, binary tensor data included, survives as a Lua string.
+    lines.append('wrk.body = "' + "".join(f"\\{byte}" for byte in body) + '"')
     with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as script:
-        script.write(
-            'wrk.method = "POST"\n'
-            'wrk.headers["Content-Type"] = "application/json"\n'
-            f"wrk.body = [==[{body.decode()}]==]\n"
-        )
+        script.write("\n".join(lines) + "\n")
     duration = f"-d{max(1, round(seconds))}s"
     command = ["wrk", "-t1", f"-c{connections}", duration, "--latency", "-s", script.name, url]
     try:
@@ -199,7 +213,9 @@ def load_wrk(url: str, body: bytes, seconds: float, connections: int) -> Load:
     )
 
 
-def load_httpx(url: str, body: bytes, seconds: float, connections: int) -> Load:
+def load_httpx(
+    url: str, body: bytes, seconds: float, connections: int, headers: dict[str, str] | None = None
+) -> Load:
     """Fallback: ``connections`` concurrent httpx loops for ``seconds``."""
 
     async def run() -> tuple[list[float], int]:
@@ -211,10 +227,9 @@ def load_httpx(url: str, body: bytes, seconds: float, connections: int) -> Load:
 
             async def worker() -> None:
                 nonlocal errors
-                headers = {"Content-Type": "application/json"}
                 while time.perf_counter() < stop:
                     start = time.perf_counter()
-                    response = await client.post(url, content=body, headers=headers)
+                    response = await client.post(url, content=body, headers=headers or JSON_HEADERS)
                     latencies.append(time.perf_counter() - start)
                     errors += response.status_code != 200
 
@@ -243,10 +258,17 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def measured(args: argparse.Namespace, pid: int, url: str, body: bytes, connections: int) -> Load:
+def measured(
+    args: argparse.Namespace,
+    pid: int,
+    url: str,
+    body: bytes,
+    connections: int,
+    headers: dict[str, str] | None = None,
+) -> Load:
     """One load run against ``url`` plus the server's CPU time per request during it."""
     before = cpu_seconds(pid)
-    result: Load = args.load(url, body, args.seconds, connections)
+    result: Load = args.load(url, body, args.seconds, connections, headers)
     spent_s = cpu_seconds(pid) - before
     return replace(result, cpu_us_per_request=spent_s / max(result.requests, 1) * 1e6)
 
@@ -258,17 +280,18 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError("no VmRSS")
 
 
-def raw_onnxruntime_obs_per_s(bundle: Path, repeats: int) -> float:
-    """Observations/s of `session.run` alone on 1024 observations, same options as the service."""
+def raw_onnxruntime(bundle: Path, obs: np.ndarray, repeats: int) -> tuple[float, float]:
+    """`session.run` alone on ``obs`` with the service's session options: (obs/s, CPU µs/obs)."""
     session = ort.InferenceSession(
         str(bundle / "ensemble.onnx"), session_options(1), providers=["CPUExecutionProvider"]
     )
-    obs = np.random.default_rng(1).standard_normal((BATCH_OBSERVATIONS, OBS_DIM)).astype(np.float32)
     session.run(None, {"observation": obs})
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for _ in range(repeats):
         session.run(None, {"observation": obs})
-    return repeats * BATCH_OBSERVATIONS / (time.perf_counter() - start)
+    observations = repeats * len(obs)
+    cpu_us = (time.process_time() - cpu_start) / observations * 1e6
+    return observations / (time.perf_counter() - start), cpu_us
 
 
 def _row(label: str, result: Load, echo: Load) -> str:
@@ -303,18 +326,74 @@ def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namesp
     print(_row("echo (bare FastAPI), after", second, echo))
 
 
+def binary_infer_body(rows: np.ndarray) -> tuple[bytes, dict[str, str]]:
+    """A v2 infer request with the binary tensor data extension: JSON header, then raw float32.
+
+    All outputs are asked for as binary data too (``binary_data_output``).
+    """
+    data = np.ascontiguousarray(rows, dtype="<f4").tobytes()
+    tensor = {
+        "name": "observation",
+        "shape": list(rows.shape),
+        "datatype": "FP32",
+        "parameters": {"binary_data_size": len(data)},
+    }
+    header = json.dumps({"inputs": [tensor], "parameters": {"binary_data_output": True}}).encode()
+    headers = {
+        "Content-Type": "application/octet-stream",
+        "Inference-Header-Content-Length": str(len(header)),
+    }
+    return header + data, headers
+
+
 def bench_batch(repo: Path, members: int, args: argparse.Namespace) -> None:
-    """Observations/s of /act/batch (1024 rows, one connection) vs raw onnxruntime."""
+    """Observations/s for 1024 rows per request (one connection), JSON and binary, vs raw ORT.
+
+    Raw onnxruntime is timed before and after the served runs (the mean is the reference, as for
+    the echo); CPU time per observation (server process vs. this process for raw) is printed
+    beside, being less sensitive to the other load on a shared machine.
+    """
     rows = np.random.default_rng(2).standard_normal((BATCH_OBSERVATIONS, OBS_DIM)).round(6)
-    body = json.dumps({"observations": rows.tolist()}).encode()
-    with uvicorn_process("service.app:app_from_environment", _server_env(repo, args)) as (url, _):
-        batch = args.load(f"{url}/v1/models/n{members}/act/batch", body, args.seconds, 1)
-    raw = raw_onnxruntime_obs_per_s(repo / f"n{members}", repeats=50)
-    served = batch.rps * BATCH_OBSERVATIONS
+    json_body = json.dumps({"observations": rows.tolist()}).encode()
+    binary_body, binary_headers = binary_infer_body(rows)
+    name = f"n{members}"
+    obs = rows.astype(np.float32)
+    raw_before = raw_onnxruntime(repo / name, obs, repeats=100)
+    with uvicorn_process("service.app:app_from_environment", _server_env(repo, args)) as (
+        url,
+        pid,
+    ):
+        check = httpx.post(
+            f"{url}/v2/models/{name}/infer", content=binary_body, headers=binary_headers
+        )
+        check.raise_for_status()
+        served = {
+            "JSON /v1/models/{name}/act/batch": measured(
+                args, pid, f"{url}/v1/models/{name}/act/batch", json_body, 1
+            ),
+            "binary /v2/models/{name}/infer": measured(
+                args, pid, f"{url}/v2/models/{name}/infer", binary_body, 1, binary_headers
+            ),
+        }
+    raw_after = raw_onnxruntime(repo / name, obs, repeats=100)
+    raw = (raw_before[0] + raw_after[0]) / 2
+    raw_cpu = (raw_before[1] + raw_after[1]) / 2
     print(
-        f"\nbatch of {BATCH_OBSERVATIONS} (N={members}, 1 connection): {served:,.0f} obs/s served "
-        f"(p50 {batch.p50_ms:.1f} ms) vs raw onnxruntime {raw:,.0f} obs/s: {served / raw:.2f}x"
+        f"\nbatch of {BATCH_OBSERVATIONS} (N={members}, 1 connection); raw onnxruntime "
+        f"session.run on the same graph and rows: {raw_before[0]:,.0f} obs/s before, "
+        f"{raw_after[0]:,.0f} after; {raw_cpu * 1e3:.0f} ns CPU/obs"
     )
+    for label, result in served.items():
+        obs_per_s = result.rps * BATCH_OBSERVATIONS
+        cpu_ns = result.cpu_us_per_request / BATCH_OBSERVATIONS * 1e3
+        verdict = "meets" if obs_per_s >= TARGET_RATIO * raw else "misses"
+        errors = f", errors={result.errors}" if result.errors else ""
+        print(
+            f"  {label:34} {obs_per_s:10,.0f} obs/s  p50 {result.p50_ms:6.2f} ms  "
+            f"p99 {result.p99_ms:6.2f} ms  {obs_per_s / raw:5.2f}x raw ({verdict} "
+            f"{TARGET_RATIO}x); {cpu_ns:4.0f} ns CPU/obs = raw/{cpu_ns / (raw_cpu * 1e3):.2f}"
+            f"{errors}"
+        )
 
 
 def bench_memory(repo: Path, hidden: list[int], body: bytes, args: argparse.Namespace) -> None:
@@ -359,6 +438,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--access-log", action="store_true", help="keep our JSON access log on (output discarded)"
     )
+    parser.add_argument(
+        "--parts", default="act,batch,memory", help="which measurements (default act,batch,memory)"
+    )
     return parser.parse_args(argv)
 
 
@@ -371,7 +453,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
         f"client: {'wrk -t1' if use_wrk else 'httpx async loop'}, {args.connections} connections, "
         f"{args.seconds} s per run; actors 28-{'-'.join(map(str, hidden))}-1; one uvicorn worker "
-        f"per server; access log {'on' if args.access_log else 'off'}; {os.cpu_count()} CPUs, "
+        f"per server (--http {HTTP_PROTOCOL} --loop {EVENT_LOOP}); access log "
+        f"{'on' if args.access_log else 'off'}; {os.cpu_count()} CPUs, "
         f"load average {os.getloadavg()[0]:.1f}"
     )
     body = act_body()
@@ -379,11 +462,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         repo = Path(tmp)
         for n in members:
             write_benchmark_bundle(repo, f"n{n}", n, hidden)
-        bench_act(repo, members, body, args)
-        bench_batch(repo, 4 if 4 in members else members[0], args)
-        memory_repo = repo / "memory"
-        memory_repo.mkdir()
-        bench_memory(memory_repo, hidden, body, args)
+        parts = set(args.parts.split(","))
+        if "act" in parts:
+            bench_act(repo, members, body, args)
+        if "batch" in parts:
+            bench_batch(repo, 4 if 4 in members else members[0], args)
+        if "memory" in parts:
+            memory_repo = repo / "memory"
+            memory_repo.mkdir()
+            bench_memory(memory_repo, hidden, body, args)
     return 0
 
 

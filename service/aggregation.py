@@ -388,14 +388,18 @@ _WEIGHERS = {
 
 
 def _combine(weights: FloatArray, a: FloatArray) -> FloatArray:
-    """Σᵢ wᵢ aᵢ per row: ``[B, N]`` weights × ``[B, N, D]`` actions → ``[B, D]``."""
-    result: FloatArray = (weights[:, :, None] * a).sum(axis=1)
+    """Σᵢ wᵢ aᵢ per row: ``[B, N]`` weights × ``[B, N, D]`` actions → ``[B, D]``.
+
+    ``einsum`` rather than a broadcast product and ``sum(axis=1)``: numpy's reduction over the
+    middle axis of a ``[B, N, D]`` array with a small D is several times slower on large batches.
+    """
+    result: FloatArray = np.einsum("bn,bnd->bd", weights, a)
     return result
 
 
 def _member_mean(x: FloatArray) -> FloatArray:
-    """Mean over the member axis, ``[B, N, D]`` → ``[B, D]``."""
-    result: FloatArray = x.sum(axis=1) / x.shape[1]
+    """Mean over the member axis, ``[B, N, D]`` → ``[B, D]`` (``einsum``: see :func:`_combine`)."""
+    result: FloatArray = np.einsum("bnd->bd", x) / x.shape[1]
     return result
 
 
@@ -406,7 +410,7 @@ def _population_std(x: FloatArray, mean: FloatArray) -> FloatArray:
     on the small per-request arrays of the service.
     """
     deviation = x - mean[:, None, :]
-    result: FloatArray = np.sqrt((deviation * deviation).sum(axis=1) / x.shape[1])
+    result: FloatArray = np.sqrt(np.einsum("bnd,bnd->bd", deviation, deviation) / x.shape[1])
     return result
 
 

@@ -66,6 +66,11 @@ def register(sub: Any) -> None:
     parser.set_defaults(func=run)
 
 
+HTTP_PROTOCOL = "httptools"
+EVENT_LOOP = "uvloop"
+"""uvicorn's ``--http`` and ``--loop`` for ``chorus serve`` (and the serving benchmark)."""
+
+
 def run(args: argparse.Namespace) -> int:
     """Start uvicorn with the options in ``args``; returns the exit code."""
     if args.workers < 1:
@@ -92,6 +97,10 @@ def run(args: argparse.Namespace) -> int:
         log_config=None,  # service.log configures JSON logging in each worker
         access_log=False,  # our middleware logs each request with its request id
         server_header=False,
+        # Named, not "auto": the C HTTP parser and event loop of uvicorn[standard] are what
+        # benchmarks/serve.py measures, and a missing one should fail loudly, not slow down.
+        http=HTTP_PROTOCOL,
+        loop=EVENT_LOOP,
     )
     return 0
 
