@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 
 import httpx
@@ -120,4 +121,138 @@ def test_bad_infer_requests_are_4xx(client: httpx.Client, mutate: object, fragme
     mutate(body)  # type: ignore[operator]
     response = client.post("/v2/models/default/infer", json=body)
     assert 400 <= response.status_code < 500
+    assert fragment in response.json()["error"]["message"]
+
+
+# --- binary tensor data extension -------------------------------------------------------------
+
+HEADER_LENGTH = "Inference-Header-Content-Length"
+
+
+def _binary_request(
+    obs: np.ndarray, datatype: str = "FP32", **extra: object
+) -> tuple[bytes, dict[str, str]]:
+    """A binary-extension body: JSON header, then ``obs`` little-endian in ``datatype``."""
+    data = np.ascontiguousarray(obs, dtype="<f4" if datatype == "FP32" else "<f8").tobytes()
+    tensor = {
+        "name": "observation",
+        "shape": list(obs.shape),
+        "datatype": datatype,
+        "parameters": {"binary_data_size": len(data)},
+    }
+    header = json.dumps({"inputs": [tensor], **extra}).encode()
+    headers = {"Content-Type": "application/octet-stream", HEADER_LENGTH: str(len(header))}
+    return header + data, headers
+
+
+def _binary_outputs(response: httpx.Response) -> tuple[dict[str, object], dict[str, np.ndarray]]:
+    """Split a binary-extension answer into its JSON header and the decoded binary outputs."""
+    length = int(response.headers[HEADER_LENGTH])
+    header = json.loads(response.content[:length])
+    blobs, offset = {}, length
+    for output in header["outputs"]:
+        size = (output.get("parameters") or {}).get("binary_data_size")
+        if size is not None:
+            chunk = response.content[offset : offset + size]
+            blobs[output["name"]] = np.frombuffer(chunk, "<f4").reshape(output["shape"])
+            offset += size
+    assert offset == len(response.content)
+    return header, blobs
+
+
+def test_binary_input_and_outputs_round_trip(client: httpx.Client) -> None:
+    body, headers = _binary_request(OBS, parameters={"binary_data_output": True}, id="bin-1")
+    response = client.post("/v2/models/default/infer", content=body, headers=headers)
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"] == "application/octet-stream"
+    header, blobs = _binary_outputs(response)
+    assert header["id"] == "bin-1" and header["model_name"] == "default"
+    assert [o["name"] for o in header["outputs"]] == ["action", "action_std", "sigma_cv"]
+    assert all("data" not in o for o in header["outputs"])
+    # Exact float32 values, no JSON rounding: the in-process computation cast to float32.
+    actions, sigma = numpy_forward(random_weights(members=4, seed=0), OBS.astype(np.float32))
+    expected = {
+        "action": aggregate("sigma_weighted", actions, sigma).action,
+        "action_std": diversity(actions, sigma).action_std,
+        "sigma_cv": diversity(actions, sigma).sigma_cv,
+    }
+    for name, values in expected.items():
+        np.testing.assert_allclose(blobs[name], values, rtol=1e-4, atol=1e-6)
+    # The same request as JSON answers the same numbers, rounded to 7 decimals.
+    as_json = client.post("/v2/models/default/infer", json=_infer_body(OBS)).json()
+    for output in as_json["outputs"]:
+        np.testing.assert_allclose(
+            np.reshape(output["data"], output["shape"]), blobs[output["name"]], atol=1e-7
+        )
+
+
+def test_binary_input_with_json_outputs_equals_the_json_request(client: httpx.Client) -> None:
+    body, headers = _binary_request(OBS.astype(np.float32))
+    binary = client.post("/v2/models/default/infer", content=body, headers=headers)
+    assert binary.headers["content-type"] == "application/json"
+    as_json = client.post("/v2/models/default/infer", json=_infer_body(OBS.astype(np.float32)))
+    assert binary.json() == as_json.json()
+
+
+def test_binary_fp64_input_and_one_binary_output(client: httpx.Client) -> None:
+    body, headers = _binary_request(
+        OBS[:2],
+        datatype="FP64",
+        outputs=[{"name": "weights", "parameters": {"binary_data": True}}, {"name": "action"}],
+    )
+    response = client.post("/v2/models/default/infer", content=body, headers=headers)
+    assert response.status_code == 200, response.text
+    header, blobs = _binary_outputs(response)
+    weights_meta, action_meta = header["outputs"]
+    assert weights_meta["parameters"] == {"binary_data_size": 2 * 4 * 4}
+    assert "data" in action_meta and list(blobs) == ["weights"]
+    np.testing.assert_allclose(blobs["weights"].sum(axis=1), 1.0, rtol=1e-6)
+
+
+def _broken_binary(kind: str) -> tuple[bytes, dict[str, str]]:
+    body, headers = _binary_request(OBS)
+    header_length = int(headers[HEADER_LENGTH])
+    if kind == "short":
+        return body[:-4], headers
+    if kind == "no_header":  # binary_data_size declared, but the body is only JSON
+        return body[:header_length], {"Content-Type": "application/json"}
+    if kind == "header_too_long":
+        return body, {**headers, HEADER_LENGTH: str(len(body) + 1)}
+    if kind == "bad_size":
+        tensor = json.loads(body[:header_length])
+        tensor["inputs"][0]["parameters"]["binary_data_size"] = "many"
+        header = json.dumps(tensor).encode()
+        return header + body[header_length:], {**headers, HEADER_LENGTH: str(len(header))}
+    if kind == "data_too":
+        tensor = json.loads(body[:header_length])
+        tensor["inputs"][0]["data"] = OBS.ravel().tolist()
+        header = json.dumps(tensor).encode()
+        return header + body[header_length:], {**headers, HEADER_LENGTH: str(len(header))}
+    if kind == "stray_bytes":
+        header = json.dumps(_infer_body(OBS)).encode()
+        return header + b"\x00" * 8, {**headers, HEADER_LENGTH: str(len(header))}
+    if kind == "nan":
+        values = OBS.astype("<f4")
+        values[1, 2] = np.nan
+        return _binary_request(values)
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize(
+    ("kind", "fragment"),
+    [
+        ("short", "binary_data_size is 336 but 332 bytes follow"),
+        ("no_header", "needs the Inference-Header-Content-Length header"),
+        ("header_too_long", "Inference-Header-Content-Length is"),
+        ("bad_size", "binary_data_size must be a byte count"),
+        ("data_too", "has both data and parameters.binary_data_size"),
+        ("stray_bytes", "8 bytes after the JSON header"),
+        ("nan", "binary data[30] = nan is not finite"),
+    ],
+)
+def test_bad_binary_requests_are_4xx(client: httpx.Client, kind: str, fragment: str) -> None:
+    body, headers = _broken_binary(kind)
+    response = client.post("/v2/models/default/infer", content=body, headers=headers)
+    assert response.status_code == 422, response.text
+    assert response.json()["error"]["code"] == "invalid_request"
     assert fragment in response.json()["error"]["message"]
