@@ -6,12 +6,13 @@ serving a request (registry, runtime, routes) is tagged without passing it aroun
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 import time
 from contextvars import ContextVar
 from typing import Any
+
+import orjson
 
 request_id_var: ContextVar[str | None] = ContextVar("chorus_request_id", default=None)
 """Id of the request being served in this context, or None outside a request."""
@@ -44,11 +45,20 @@ class JsonFormatter(logging.Formatter):
                 entry[key] = value
         if record.exc_info:
             entry["exc_info"] = self.formatException(record.exc_info)
-        return json.dumps(entry, default=str)
+        return orjson.dumps(entry, default=str).decode()
 
 
 def configure_logging(level: str) -> None:
-    """Send `service.*` and uvicorn logs to stderr as JSON at `level` (idempotent)."""
+    """Send `service.*` and uvicorn logs to stderr as JSON at `level` (idempotent).
+
+    The records' source location, thread and process fields are not collected (the logging
+    HOWTO's "Optimization" switches): our lines do not print them, and looking them up is most of
+    the cost of the one access-log line per request.
+    """
+    logging._srcfile = None  # no sys._getframe walk per record
+    logging.logThreads = False
+    logging.logProcesses = False
+    logging.logMultiprocessing = False
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter())
     for name in ("service", "uvicorn", "uvicorn.error"):

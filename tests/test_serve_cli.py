@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -114,8 +115,12 @@ def test_serve_a_model_directory_with_json_logs(tmp_path: Path) -> None:
         assert response.status_code == 200
     finally:
         stderr = _stop(process)
-    assert '"request_id": "cli-test-42"' in stderr  # the access log line carries the request id
-    assert '"msg": "bundle loaded"' in stderr
+    lines = _json_lines(stderr)
+    access = [line for line in lines if line["logger"] == "service.access"]
+    assert {"method": "POST", "status": 200, "request_id": "cli-test-42"}.items() <= access[
+        -1
+    ].items()
+    assert any(line["msg"] == "bundle loaded" for line in lines)
 
 
 def test_missing_default_is_reported_not_fatal(tmp_path: Path) -> None:
@@ -129,7 +134,12 @@ def test_missing_default_is_reported_not_fatal(tmp_path: Path) -> None:
         assert httpx.get(f"{url}/healthz").status_code == 200
     finally:
         stderr = _stop(process)
-    assert '"msg": "not ready"' in stderr
+    assert any(line["msg"] == "not ready" for line in _json_lines(stderr))
+
+
+def _json_lines(stderr: str) -> list[dict[str, object]]:
+    """The JSON log lines of a server's stderr (every line must be one)."""
+    return [json.loads(line) for line in stderr.splitlines() if line.strip()]
 
 
 def test_no_arguments_serves_the_embedded_repository() -> None:
