@@ -75,26 +75,17 @@ class RequestMiddleware:
         started = time.perf_counter()
         request_id = _request_id(scope)
         token = request_id_var.set(request_id)
-        status = [500]
         header = (REQUEST_ID_HEADER, request_id.encode())
+        status = 0  # of the response once it started; 0 before
 
+        # One wrapper each around send and receive (they run twice per request).
         async def send_with_id(message: Message) -> None:
+            nonlocal status
             if message["type"] == "http.response.start":
-                status[0] = message["status"]
+                status = message["status"]
                 message["headers"] = [*message.get("headers", ()), header]
             await send(message)
 
-        try:
-            declared = _content_length(scope)
-            if declared is not None and declared > self.max_body_bytes:
-                await _reply(error_response(413, BODY_TOO_LARGE, self._too_large()), send_with_id)
-            else:
-                await self._serve(scope, receive, send_with_id, status)
-        finally:
-            self._record(scope, status[0], time.perf_counter() - started)
-            request_id_var.reset(token)
-
-    async def _serve(self, scope: Scope, receive: Receive, send: Send, status: list[int]) -> None:
         received = 0
 
         async def limited_receive() -> Message:
@@ -106,24 +97,24 @@ class RequestMiddleware:
                     raise ChorusError(413, BODY_TOO_LARGE, self._too_large())
             return message
 
-        response_started = False
-
-        async def tracking_send(message: Message) -> None:
-            nonlocal response_started
-            response_started = response_started or message["type"] == "http.response.start"
-            await send(message)
-
         try:
+            declared = _content_length(scope)
+            if declared is not None and declared > self.max_body_bytes:
+                await _reply(error_response(413, BODY_TOO_LARGE, self._too_large()), send_with_id)
+                return
             route = self.direct.match(scope)
             if route is not None:
-                await route.serve(scope, limited_receive, tracking_send)
+                await route.serve(scope, limited_receive, send_with_id)
             else:
-                await self.app(scope, limited_receive, tracking_send)
+                await self.app(scope, limited_receive, send_with_id)
         except Exception:
             logger.exception("unhandled error", extra={"path": scope.get("path")})
-            if response_started:
+            if status:
                 raise  # the client already has a status line; the server will drop the connection
-            await _reply(internal_error_response(), send)
+            await _reply(internal_error_response(), send_with_id)
+        finally:
+            self._record(scope, status or 500, time.perf_counter() - started)
+            request_id_var.reset(token)
 
     def _too_large(self) -> str:
         return (
