@@ -301,8 +301,10 @@ def _row(
     cells = []
     for _, column in columns:
         values = column_values(runs, column, strategy)
-        sem = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else float("nan")
-        cells.append(f"{values.mean():.2f} ± {sem:.2f}")
+        if len(values) > 1:
+            cells.append(f"{values.mean():.2f} ± {values.std(ddof=1) / np.sqrt(len(values)):.2f}")
+        else:
+            cells.append(f"{values.mean():.2f}")
     return f"| {label} | {len(runs)} | " + " | ".join(cells) + " |"
 
 
