@@ -5,7 +5,8 @@ What it measures (issue 4, "Must show"):
 1. **Overhead vs. an echo.** Our server and a bare FastAPI app that parses and echoes the same JSON
    body run under the same uvicorn settings (one worker each); the same client (wrk if installed,
    else an async httpx loop) loads each in turn. Printed: rps, p50, p99 and ours/echo for
-   N = 1, 4, 8, 16 members (bundles built with `exporter.bundle`, 2×128 actors as trained).
+   N = 1, 4, 8, 16 members (bundles built with `exporter.bundle`, 2×128 actors as trained), and
+   for a plain FastAPI route around onnxruntime on the N=4 graph (the model's own cost).
 2. **Batch throughput.** Observations/s for 1024 observations per request, through
    `/v1/models/{name}/act/batch` (JSON) and `/v2/models/{name}/infer` with the KServe binary
    tensor data extension (raw float32 in and out), vs. a raw onnxruntime call on the same graph
@@ -80,6 +81,27 @@ def echo_app() -> FastAPI:
     @app.post("/echo")
     async def echo(request: Request) -> JSONResponse:
         return JSONResponse(await request.json())
+
+    return app
+
+
+def onnx_app() -> FastAPI:
+    """Uvicorn factory for a second reference: a plain FastAPI route around onnxruntime.
+
+    Parses the same body, runs ``CHORUS_BENCH_GRAPH`` with the service's session options and
+    returns the members' mean action: the model's own cost with no aggregation strategies,
+    diversity, validation, metrics or request ids.
+    """
+    session = ort.InferenceSession(
+        os.environ["CHORUS_BENCH_GRAPH"], session_options(1), providers=["CPUExecutionProvider"]
+    )
+    app = FastAPI()
+
+    @app.post("/act")
+    async def act(request: Request) -> JSONResponse:
+        observation = np.asarray((await request.json())["observation"], dtype=np.float32)
+        actions = session.run(["action"], {"observation": observation[None, :]})[0]
+        return JSONResponse({"action": actions.mean(axis=1)[0].tolist()})
 
     return app
 
@@ -306,10 +328,14 @@ def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namesp
     of the two echo runs, so drift in the machine's load shows instead of hiding in one ratio."""
     chorus = uvicorn_process("service.app:app_from_environment", _server_env(repo, args))
     echo_server = uvicorn_process("benchmarks.serve:echo_app", {})
-    with echo_server as (echo_url, echo_pid), chorus as (url, pid):
+    reference = members[len(members) // 2 - 1] if len(members) > 1 else members[0]
+    graph = {"CHORUS_BENCH_GRAPH": str(repo / f"n{reference}" / "ensemble.onnx")}
+    onnx_server = uvicorn_process("benchmarks.serve:onnx_app", graph)
+    with echo_server as (echo_url, echo_pid), chorus as (url, pid), onnx_server as (onnx_url, opid):
         c = args.connections
         first = measured(args, echo_pid, f"{echo_url}/echo", body, c)
         results = {n: measured(args, pid, f"{url}/v1/models/n{n}/act", body, c) for n in members}
+        plain = measured(args, opid, f"{onnx_url}/act", body, c)
         second = measured(args, echo_pid, f"{echo_url}/echo", body, c)
     echo = Load(
         rps=(first.rps + second.rps) / 2,
@@ -323,6 +349,7 @@ def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namesp
     print(_row("echo (bare FastAPI), before", first, echo))
     for n, result in results.items():
         print(_row(f"/v1/models/n{n}/act (N={n})", result, echo))
+    print(_row(f"bare FastAPI + onnxruntime (N={reference})", plain, echo))
     print(_row("echo (bare FastAPI), after", second, echo))
 
 
