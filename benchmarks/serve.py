@@ -319,8 +319,9 @@ def raw_onnxruntime(bundle: Path, obs: np.ndarray, repeats: int) -> tuple[float,
 def _row(label: str, result: Load, echo: Load) -> str:
     errors = f"  errors={result.errors}" if result.errors else ""
     ratio = result.rps / echo.rps
+    cpu_ratio = echo.cpu_us_per_request / result.cpu_us_per_request
     numbers = f"{result.rps:8.0f} {result.p50_ms:8.2f} {result.p99_ms:8.2f} {ratio:8.2f}"
-    return f"{label:32} {numbers} {result.cpu_us_per_request:10.0f}{errors}"
+    return f"{label:32} {numbers} {result.cpu_us_per_request:10.0f} {cpu_ratio:9.2f}{errors}"
 
 
 def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namespace) -> None:
@@ -343,8 +344,14 @@ def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namesp
         p99_ms=(first.p99_ms + second.p99_ms) / 2,
         errors=first.errors + second.errors,
         requests=first.requests + second.requests,
+        cpu_us_per_request=(first.cpu_us_per_request + second.cpu_us_per_request) / 2,
     )
-    header = f"{'rps':>8} {'p50 ms':>8} {'p99 ms':>8} {'vs echo':>8} {'CPU us/req':>10}"
+    # "CPU vs echo" = echo's server CPU per request / this one's: the throughput ratio one core
+    # would give, less disturbed by the other load on a shared machine than the rps ratio.
+    header = (
+        f"{'rps':>8} {'p50 ms':>8} {'p99 ms':>8} {'vs echo':>8} {'CPU us/req':>10} "
+        f"{'CPU vs echo':>9}"
+    )
     print(f"\n{'endpoint':32} {header}")
     print(_row("echo (bare FastAPI), before", first, echo))
     for n, result in results.items():
