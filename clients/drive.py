@@ -32,6 +32,7 @@ from clients.vec_env import VecBatteryEnv
 
 FloatArray = NDArray[np.float64]
 HOURS_PER_WEEK = 168
+SECONDS_PER_HOUR = 3600.0
 MAX_THREADS = 16  # more threads than this only queue on the server's cores
 _LOAD_INDEX = VecBatteryEnv.observation_names.index("non_shiftable_load")
 _SOLAR_INDEX = VecBatteryEnv.observation_names.index("solar_generation")
@@ -196,6 +197,25 @@ class _Recorder:
         )
 
 
+class SimulatedClock:
+    """The controllers' clock during a drive: simulated time, one hour per decision.
+
+    A home calls once an hour, so after a failure each hourly call is the breaker's next probe
+    (its re-probe interval is far below an hour). Driving on the wall clock instead would let a
+    compressed year run past a short real outage without ever asking again.
+    """
+
+    def __init__(self) -> None:
+        self._seconds = 0.0
+
+    def __call__(self) -> float:
+        return self._seconds
+
+    def advance_hour(self) -> None:
+        """Move one simulated hour on."""
+        self._seconds += SECONDS_PER_HOUR
+
+
 def controller_config(config: DriveConfig, client: ChorusClient) -> ControllerConfig:
     """Controller settings for a drive; action bounds come from the server's manifest if it answers.
 
@@ -234,6 +254,8 @@ def drive(
         config: what to drive and where the server is.
         on_hour: called with the decision index before each hour's requests (tests use it to kill
             and restart the server at chosen hours).
+
+    The controllers' circuit breakers run on `SimulatedClock`: one simulated hour per decision.
         progress: called with the number of hours just completed (a progress bar's `update`).
     """
     env = VecBatteryEnv(list(config.buildings), config.split)
@@ -241,6 +263,7 @@ def drive(
     # Retries are short: the controller's deadline, not the retry policy, bounds each decision.
     retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)
     recorder = _Recorder(hours, env.num_envs)
+    clock = SimulatedClock()
     threads = config.threads or min(env.num_envs, MAX_THREADS)
     with (
         ChorusClient(
@@ -254,7 +277,8 @@ def drive(
     ):
         settings = controller_config(config, client)
         controllers = [
-            BatteryController(client, settings) for _ in range(1 if config.batch else env.num_envs)
+            BatteryController(client, settings, clock=clock)
+            for _ in range(1 if config.batch else env.num_envs)
         ]
         obs = env.reset()
         started = time.perf_counter()
@@ -268,6 +292,7 @@ def drive(
             recorder.decisions(t, decisions)
             obs = env.step(np.array([d.action[0] for d in decisions])).obs
             recorder.state(t, env, obs)
+            clock.advance_hour()
             if progress is not None:
                 progress(1)
         wall_seconds = time.perf_counter() - started

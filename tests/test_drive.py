@@ -18,7 +18,8 @@ import pytest
 
 from clients import drive_cli, metrics
 from clients.battery import rollout
-from clients.drive import DriveConfig, drive, simulate_policy
+from clients.controller import CircuitBreaker
+from clients.drive import DriveConfig, SimulatedClock, drive, simulate_policy
 from clients.vec_env import VecBatteryEnv
 
 pytest.register_assert_rewrite("tests.client_fixtures")
@@ -92,22 +93,24 @@ def test_trajectory_matches_an_open_loop_replay(scripted_server: ScriptedServer)
 
 
 def test_a_dead_server_gives_exactly_the_fallback_rule(refused_url: str) -> None:
-    config = DriveConfig(
-        url=refused_url,
-        buildings=(6, 10),
-        hours=HOURS,
-        deadline_seconds=0.2,
-        reprobe_initial_seconds=60.0,  # no probe during this short drive
-        reprobe_max_seconds=60.0,
-    )
+    config = DriveConfig(url=refused_url, buildings=(6, 10), hours=HOURS, deadline_seconds=0.2)
     result = drive(config)
     reference = simulate_policy((6, 10), "test", "rbc_tou", HOURS)
     np.testing.assert_array_equal([b.price_cost for b in result.buildings], reference.price_cost)
     np.testing.assert_array_equal([b.score for b in result.buildings], reference.score)
     assert [b.fallbacks for b in result.buildings] == [HOURS, HOURS]
-    reasons = result.buildings[0].fallback_reasons
-    assert reasons["connection"] == 3 and reasons["circuit_open"] == HOURS - 3
-    assert result.requests == 2 * 3  # the breaker stops the calls after three failures
+    # On the simulated clock an hour outlasts the breaker's re-probe interval: every hour asks.
+    assert result.buildings[0].fallback_reasons == {"connection": HOURS}
+    assert result.requests == 2 * HOURS
+
+
+def test_breaker_holds_calls_within_an_hour_and_probes_the_next() -> None:
+    clock = SimulatedClock()
+    breaker = CircuitBreaker(1, 1.0, 30.0, clock)
+    breaker.record_failure()
+    assert not breaker.allow()
+    clock.advance_hour()
+    assert breaker.allow()
 
 
 def free_port() -> int:
