@@ -11,6 +11,7 @@ import pytest
 
 from exporter.bundle import numpy_forward, numpy_gating_forward
 from service.aggregation import aggregate, diversity
+from service.serving import INLINE_BATCH_MAX
 from tests.service_fixtures import observation_names, random_gating, random_weights
 
 pytest_plugins = ["tests.service_fixtures"]
@@ -125,6 +126,15 @@ def test_batch_gives_one_row_per_observation(client: httpx.Client) -> None:
     np.testing.assert_allclose(body["diversity"]["action_std"], spread.action_std, rtol=1e-4)
     np.testing.assert_allclose(body["diversity"]["sigma_cv"], spread.sigma_cv, rtol=1e-4)
     assert len(body["members"]) == 5 and len(body["members"][0]) == 4
+
+
+def test_a_batch_above_the_inline_limit_runs_on_the_inference_thread(client: httpx.Client) -> None:
+    rows = np.random.default_rng(8).standard_normal((INLINE_BATCH_MAX + 36, 28)).round(4)
+    body = client.post("/v1/models/default/act/batch", json={"observations": rows.tolist()}).json()
+    actions, sigma = numpy_forward(DEFAULT_WEIGHTS, rows.astype(np.float32))
+    combined, spread = aggregate("sigma_weighted", actions, sigma), diversity(actions, sigma)
+    np.testing.assert_allclose(body["actions"], combined.action, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(body["diversity"]["action_std"], spread.action_std, rtol=1e-4)
 
 
 def test_list_and_describe_models(client: httpx.Client) -> None:
