@@ -23,6 +23,7 @@ PYTEST_DONT_REWRITE (test modules import helpers from here before pytest loads i
 from __future__ import annotations
 
 import socket
+import subprocess
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -153,6 +154,16 @@ def free_port() -> int:
         sock.bind(("127.0.0.1", 0))
         port: int = sock.getsockname()[1]
         return port
+
+
+def stop_process(proc: subprocess.Popen[str], timeout_seconds: float = 15.0) -> None:
+    """Stop a child process: SIGTERM, then SIGKILL if it has not exited within the timeout."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=timeout_seconds)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=timeout_seconds)
 
 
 @contextmanager

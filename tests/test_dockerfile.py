@@ -25,7 +25,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.service_fixtures import build_test_bundle, free_port
+from tests.service_fixtures import build_test_bundle, free_port, stop_process
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILE = REPO_ROOT / "Dockerfile"
@@ -343,12 +343,7 @@ def serving(image: ReplayedImage, argv: list[str], extra_env: dict[str, str]) ->
         _wait_for_healthz(url, proc)
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=15)
+        stop_process(proc)
 
 
 def _wait_for_healthz(url: str, proc: subprocess.Popen[str]) -> None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import socket
 from pathlib import Path
 
 import httpx
@@ -24,6 +23,7 @@ from clients.vec_env import VecBatteryEnv
 
 pytest.register_assert_rewrite("tests.client_fixtures")
 from tests.client_fixtures import Reply, ScriptedServer, act_body  # noqa: E402
+from tests.service_fixtures import free_port  # noqa: E402
 
 pytest_plugins = ["tests.client_fixtures"]
 
@@ -111,13 +111,6 @@ def test_breaker_holds_calls_within_an_hour_and_probes_the_next() -> None:
     assert not breaker.allow()
     clock.advance_hour()
     assert breaker.allow()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def _run_cli(argv: list[str]) -> int:

@@ -19,7 +19,7 @@ import pytest
 import yaml
 from prometheus_client.parser import text_string_to_metric_families
 
-from tests.service_fixtures import free_port
+from tests.service_fixtures import free_port, stop_process
 
 pytest_plugins = ["tests.service_fixtures"]
 
@@ -75,12 +75,7 @@ def prometheus_url(server_url: str, tmp_path_factory: pytest.TempPathFactory) ->
         )
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=15)
+        stop_process(proc)
         log.close()
 
 
