@@ -56,13 +56,7 @@ def run_citylearn(
     start = time.perf_counter()
     done = False
     while not done:
-        t = len(obs)
-        if sequence == "rbc_tou":
-            action = rbc_tou(obs[-1])
-        elif sequence == "random":
-            action = random_actions[:, t]
-        else:
-            action = np.zeros(len(buildings))
+        action = _sequence_action(sequence, obs[-1], random_actions, len(obs))
         observation, _, done, _ = env.step([[float(a)] for a in action])
         obs.append(np.array(observation, dtype=np.float64))
         actions.append(action)
@@ -92,6 +86,17 @@ def run_citylearn(
     return result
 
 
+def _sequence_action(
+    sequence: str, last_obs: np.ndarray, random_actions: np.ndarray, t: int
+) -> np.ndarray:
+    """The action of `sequence` at step `t` for every building, the same for both simulators."""
+    if sequence == "rbc_tou":
+        return rbc_tou(last_obs)
+    if sequence == "random":
+        return random_actions[:, t]
+    return np.zeros(len(last_obs))
+
+
 def run_chorus(
     buildings: list[int], split: str, sequence: str, random_actions: np.ndarray
 ) -> dict[str, Any]:
@@ -102,13 +107,7 @@ def run_chorus(
     soc, net = [env.soc], [env.net_kwh]
     done = False
     while not done:
-        t = len(obs)
-        if sequence == "rbc_tou":
-            action = rbc_tou(obs[-1])
-        elif sequence == "random":
-            action = random_actions[:, t]
-        else:
-            action = np.zeros(len(buildings))
+        action = _sequence_action(sequence, obs[-1], random_actions, len(obs))
         step = env.step(action)
         done = step.done
         obs.append(step.obs.astype(np.float64))
