@@ -37,7 +37,7 @@ from torch import nn
 
 from clients.costs import RewardNormalizer, ratio_of_sums_score
 from clients.splits import FOLDS
-from clients.vec_env import VecBatteryEnv
+from clients.vec_env import SOC_INDEX, VecBatteryEnv
 from exporter import dvd
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.evaluation import (
@@ -101,6 +101,11 @@ class SACConfig:
     """Number of shared buffer observations on which actors are embedded for the DvD kernel."""
     dvd_jitter: float = 1e-4
     """ε added to the DvD kernel's diagonal: keeps log det finite while actors are alike."""
+    dvd_feasible_only: bool = False
+    """Clip the DvD embeddings to the actions the battery can carry out at each state's SoC, so
+    that members are not pushed apart where their actions have the same effect (a full battery
+    cannot charge more), as the paper's code does. Off by default: on fold 1 at 40 episodes it
+    raised the training cost from 87.46 % to 91.86 % (docs/results/training/README.md)."""
     ignored_observations: tuple[str, ...] = ("month", "day_type")
     """Observations the networks do not see: the training months (Aug–Dec) never overlap the test
     months, so a z-scored month is pure extrapolation at test time; day_type is dropped as in the
@@ -375,9 +380,19 @@ def actor_losses(
     return (alpha * log_prob.squeeze(-1) - q).mean(-1)
 
 
-def diversity_embeddings(actor: StackedActor, states: torch.Tensor) -> torch.Tensor:
-    """Each member's deterministic actions on the shared ``states [M, F]``, as ``[N, M·D]``."""
+def diversity_embeddings(
+    actor: StackedActor, states: torch.Tensor, feasible_only: bool = False
+) -> torch.Tensor:
+    """Each member's deterministic actions on the shared raw ``states [M, F]``, as ``[N, M·D]``.
+
+    With ``feasible_only`` every action is clipped to ``[−SoC, 1 − SoC]``, the charge the battery
+    can still take or give at that state's SoC (losses ignored, so the interval is slightly wide):
+    beyond it two actions have the same effect and the clip's zero gradient leaves them alone.
+    """
     action, _ = actor.act(states)
+    if feasible_only:
+        soc = states[:, SOC_INDEX].reshape(1, -1, 1)
+        action = torch.clamp(action, min=-soc, max=1.0 - soc)
     return action.reshape(actor.members, -1)
 
 
@@ -435,7 +450,8 @@ class Learner:
         loss_div = torch.zeros(())
         if cfg.diversity_lambda > 0.0:
             loss_div = dvd.diversity_loss(
-                diversity_embeddings(self.actor, dvd_states), cfg.dvd_jitter
+                diversity_embeddings(self.actor, dvd_states, cfg.dvd_feasible_only),
+                cfg.dvd_jitter,
             )
         self.actor_optimizer.zero_grad(set_to_none=True)
         (loss_pi + cfg.diversity_lambda * loss_div).backward()
@@ -702,6 +718,7 @@ def config_from_dict(values: dict[str, Any]) -> SACConfig:
     converted: dict[str, Any] = {
         k: tuple(v) if isinstance(v, list) else v for k, v in values.items()
     }
+    # Checkpoints written before the field existed trained without the clip (its default).
     return SACConfig(**converted)
 
 

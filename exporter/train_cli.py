@@ -30,7 +30,19 @@ DEFAULT_RESULTS_DIR = Path("docs/results/training")
 PROTOCOL_FIELDS = frozenset({"seed", "fold", "members", "diversity_lambda"})
 """Config fields that ``chorus evaluate`` sets itself for each run."""
 
+
+def _parse_bool(text: str) -> bool:
+    """``true``/``false`` (also ``1``/``0``, ``yes``/``no``) for boolean config options."""
+    value = text.strip().lower()
+    if value in ("true", "1", "yes"):
+        return True
+    if value in ("false", "0", "no"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
 _TYPES: dict[str, tuple[Callable[[str], Any], str | None]] = {
+    "bool": (_parse_bool, None),
     "int": (int, None),
     "float": (float, None),
     "str": (str, None),
@@ -90,7 +102,8 @@ def add_config_options(
             nargs=nargs,
             default=default,
             metavar=field.annotation.split("[")[-1].strip("]., ").upper(),
-            help=f"{field.doc} (default: {field.default})",
+            # argparse %-formats help strings; a literal % in a docstring must be doubled.
+            help=f"{field.doc} (default: {field.default})".replace("%", "%%"),
         )
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from clients.vec_env import SOC_INDEX
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.sac import (
     CHECKPOINT_NAME,
@@ -22,6 +23,7 @@ from exporter.sac import (
     TwinQCritic,
     config_from_dict,
     cosine_learning_rate,
+    diversity_embeddings,
     train,
 )
 
@@ -88,6 +90,30 @@ def test_ignored_observations_do_not_reach_the_actor() -> None:
     changed = obs.clone()
     changed[:, 0] += 100.0
     torch.testing.assert_close(actor.act(obs)[0], actor.act(changed)[0])
+
+
+def test_feasible_only_embeddings_clip_to_what_the_battery_can_do() -> None:
+    torch.manual_seed(0)
+    actor = StackedActor(3, 28, 1, (16,), 0.5)
+    with torch.no_grad():
+        actor.fc_mean.bias.fill_(5.0)  # every member charges at the full 0.5
+    states = torch.randn(4, 28)
+    states[:, SOC_INDEX] = torch.tensor([0.0, 0.3, 0.6, 0.9])
+    plain = diversity_embeddings(actor, states)
+    clipped = diversity_embeddings(actor, states, feasible_only=True)
+    assert torch.all(plain > 0.49)
+    # Room left to charge is 1 − SoC: the last two states cannot take 0.5, so members look alike.
+    torch.testing.assert_close(clipped[:, 2:], torch.tensor([[0.4, 0.1]] * 3))
+    torch.testing.assert_close(clipped[:, :2], plain[:, :2])
+    clipped[:, 2:].sum().backward()  # no diversity gradient where the actions have the same effect
+    assert actor.fc_mean.weight.grad is not None
+    assert torch.count_nonzero(actor.fc_mean.weight.grad) == 0
+
+
+def test_config_from_old_checkpoints_has_no_clip() -> None:
+    values = dataclasses.asdict(TINY)
+    del values["dvd_feasible_only"]
+    assert config_from_dict(values).dvd_feasible_only is False
 
 
 def test_critic_returns_twin_q_values() -> None:
