@@ -1,15 +1,23 @@
 """One loaded bundle: its onnxruntime sessions, the load-time checks, and `predict`.
 
 Shaped like an MLServer runtime: construct with where the model lives, `load()` it (every check of
-docs/design.md §2, raising :class:`service.bundle.BundleError` with the reason), then `predict()`.
+docs/design.md §2, raising :class:`service.bundle.BundleError` with the reason), then `predict()`,
+or `predict_many()` for the micro-batch of several concurrent requests (one graph run for all).
 A runtime is immutable once loaded, so a request that holds one finishes on that version even if
 the registry swaps in a new one meanwhile.
+
+**Rows do not depend on the batch.** onnxruntime's matrix products take another code path for a
+single row than for several, which changes float32 results in the last bits. `infer` therefore
+runs a lone observation as two identical rows: with the graph layout of `exporter.bundle`, every
+row's outputs are then bit-identical whatever the batch size or its neighbours (checked in
+``tests/test_runtime_batching.py``), so an answer never depends on which requests shared its
+micro-batch, and ``/act`` equals the same row of ``/act/batch``.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,6 +76,14 @@ class MemberOutputs:
     sigma: Float32Array | None
     gating_weights: Float32Array | None
 
+    def rows(self, start: int, stop: int) -> MemberOutputs:
+        """The outputs of observations ``start:stop`` (views, no copy)."""
+        return MemberOutputs(
+            actions=self.actions[start:stop],
+            sigma=None if self.sigma is None else self.sigma[start:stop],
+            gating_weights=None if self.gating_weights is None else self.gating_weights[start:stop],
+        )
+
 
 @dataclass(frozen=True)
 class Prediction:
@@ -77,6 +93,20 @@ class Prediction:
     aggregate: Aggregate
     diversity: Diversity
     outputs: MemberOutputs
+
+
+@dataclass(frozen=True)
+class PredictCall:
+    """One request's share of a micro-batch: what :meth:`EnsembleRuntime.predict` takes."""
+
+    observations: Float32Array
+    """``[B, F]`` float32 raw observations (already validated as finite)."""
+    strategy: str
+    params: Mapping[str, Any] | None
+
+
+PredictError = AggregationError | NonFiniteOutputError
+"""What `predict` raises for a client's input, and `predict_many` returns in its place."""
 
 
 def session_options(threads: int) -> ort.SessionOptions:
@@ -165,16 +195,19 @@ class EnsembleRuntime:
         """
         if self._ensemble is None:
             raise RuntimeError(f"bundle {self.bundle_dir} is not loaded")
-        feed = {INPUT_NAME: observations}
+        lone = observations.shape[0] == 1
+        # A lone row runs as two (module docstring: rows must not depend on the batch size).
+        feed = {INPUT_NAME: np.concatenate((observations, observations)) if lone else observations}
         results = self._ensemble.run(self._output_names, feed)
         weights = None
         if gating and self._gating is not None:
             weights = self._gating.run([GATING_OUTPUT], feed)[0]
-        return MemberOutputs(
+        outputs = MemberOutputs(
             actions=results[0],
             sigma=results[1] if len(results) > 1 else None,
             gating_weights=weights,
         )
+        return outputs.rows(0, 1) if lone else outputs
 
     def predict(
         self, observations: Float32Array, strategy: str, params: Mapping[str, Any] | None
@@ -205,6 +238,122 @@ class EnsembleRuntime:
             outputs=outputs,
         )
 
+    def predict_many(self, calls: Sequence[PredictCall]) -> list[Prediction | PredictError]:
+        """Predict several independent calls with one graph run: a micro-batch.
+
+        Each result is what :meth:`predict` gives for that call alone (rows are independent in the
+        graphs, in aggregation and in diversity, and bit-identical whatever the batch: module
+        docstring), or the error it would raise, so one bad call does not fail its neighbours.
+        Calls with the same strategy and no params are aggregated together.
+        """
+        if len(calls) == 1:
+            call = calls[0]
+            try:
+                return [self.predict(call.observations, call.strategy, call.params)]
+            except (AggregationError, NonFiniteOutputError) as exc:
+                return [exc]
+        results: list[Prediction | PredictError | None] = [None] * len(calls)
+        runnable = []
+        for index, call in enumerate(calls):
+            reason = unsupported_reason(self.manifest, call.strategy)
+            if reason is None:
+                runnable.append(index)
+            else:
+                results[index] = AggregationError(reason, field="strategy")
+        if runnable:
+            self._predict_runnable(calls, runnable, results)
+        finished = [r for r in results if r is not None]
+        if len(finished) != len(calls):
+            raise RuntimeError("predict_many left a call without a result")  # a bug, not input
+        return finished
+
+    def _predict_runnable(
+        self,
+        calls: Sequence[PredictCall],
+        runnable: list[int],
+        results: list[Prediction | PredictError | None],
+    ) -> None:
+        sizes = [calls[i].observations.shape[0] for i in runnable]
+        starts = np.concatenate(([0], np.cumsum(sizes))).tolist()
+        needs_gating = any(calls[i].strategy in NEEDS_GATING for i in runnable)
+        outputs = self.infer(
+            np.concatenate([calls[i].observations for i in runnable]), gating=needs_gating
+        )
+        actions = outputs.actions.astype(np.float64)
+        sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
+        spread = diversity(actions, sigma)  # the same for every strategy
+        # Calls that share a strategy and take no params share one aggregation.
+        groups: dict[str, list[int]] = {}
+        for slot, index in enumerate(runnable):
+            call = calls[index]
+            start, stop = starts[slot], starts[slot + 1]
+            try:
+                _check_finite(outputs.rows(start, stop))
+            except NonFiniteOutputError as exc:
+                results[index] = exc
+                continue
+            if call.params:
+                results[index] = self._aggregated(
+                    call, slice(start, stop), actions, sigma, spread, outputs
+                )
+            else:
+                groups.setdefault(call.strategy, []).append(slot)
+        for strategy, slots in groups.items():
+            rows = np.concatenate([np.arange(starts[s], starts[s + 1]) for s in slots])
+            whole = len(rows) == len(actions)  # the common case: index nothing
+            picked = slice(None) if whole else rows
+            gating = outputs.gating_weights
+            try:
+                combined = aggregate(
+                    strategy,
+                    actions[picked],
+                    None if sigma is None else sigma[picked],
+                    None,
+                    None if gating is None else gating[picked],
+                )
+            except AggregationError as exc:
+                for slot in slots:
+                    results[runnable[slot]] = exc
+                continue
+            offset = 0
+            for slot in slots:
+                start, stop = starts[slot], starts[slot + 1]
+                width = stop - start
+                results[runnable[slot]] = Prediction(
+                    strategy=strategy,
+                    aggregate=_aggregate_rows(combined, offset, offset + width),
+                    diversity=_diversity_rows(spread, start, stop),
+                    outputs=outputs.rows(start, stop),
+                )
+                offset += width
+
+    def _aggregated(
+        self,
+        call: PredictCall,
+        rows: slice,
+        actions: NDArray[np.float64],
+        sigma: NDArray[np.float64] | None,
+        spread: Diversity,
+        outputs: MemberOutputs,
+    ) -> Prediction | AggregationError:
+        mine = outputs.rows(rows.start, rows.stop)
+        try:
+            combined = aggregate(
+                call.strategy,
+                actions[rows],
+                None if sigma is None else sigma[rows],
+                call.params,
+                mine.gating_weights,
+            )
+        except AggregationError as exc:
+            return exc
+        return Prediction(
+            strategy=call.strategy,
+            aggregate=combined,
+            diversity=_diversity_rows(spread, rows.start, rows.stop),
+            outputs=mine,
+        )
+
     def _open(self, model_bytes: bytes, file_name: str) -> ort.InferenceSession:
         try:
             return ort.InferenceSession(
@@ -233,6 +382,22 @@ def _check_finite(outputs: MemberOutputs) -> None:
             f"the ensemble gave non-finite outputs for observation rows {rows}: their values are "
             "far outside the range the bundle was trained on"
         )
+
+
+def _aggregate_rows(combined: Aggregate, start: int, stop: int) -> Aggregate:
+    weights = combined.weights
+    return Aggregate(
+        action=combined.action[start:stop],
+        weights=None if weights is None else weights[start:stop],
+    )
+
+
+def _diversity_rows(spread: Diversity, start: int, stop: int) -> Diversity:
+    cv = spread.sigma_cv
+    return Diversity(
+        action_std=spread.action_std[start:stop],
+        sigma_cv=None if cv is None else cv[start:stop],
+    )
 
 
 def _all_finite(values: Float32Array | None) -> bool:

@@ -16,6 +16,7 @@ from fastapi import Request
 
 from service import metrics
 from service.aggregation import AggregationError
+from service.batching import batcher
 from service.errors import (
     INVALID_PARAMS,
     NON_FINITE_OUTPUT,
@@ -25,11 +26,12 @@ from service.errors import (
 )
 from service.payloads import InferenceRequest
 from service.registry import Registry, UnknownModelError
-from service.runtime import EnsembleRuntime, NonFiniteOutputError, Prediction
+from service.runtime import EnsembleRuntime, NonFiniteOutputError, PredictCall, Prediction
 
 INLINE_BATCH_MAX = 64
-"""Batches up to this size run on the event loop (tens of µs); bigger ones go to the inference
-thread so one large request does not stall every other connection."""
+"""Batches up to this size run on the event loop (tens of µs), in a micro-batch with the other
+requests that arrived together (`service.batching`); bigger ones go to the inference thread so one
+large request does not stall every other connection."""
 
 _INFERENCE_THREAD = ThreadPoolExecutor(max_workers=1, thread_name_prefix="chorus-inference")
 """One thread (started on first use) for the large batches of this process: onnxruntime releases
@@ -65,7 +67,9 @@ async def predict(
     started = time.perf_counter()
     try:
         if batch <= INLINE_BATCH_MAX:
-            prediction = runtime.predict(call.observations, call.strategy, call.params)
+            prediction = await batcher(runtime).predict(
+                PredictCall(call.observations, call.strategy, call.params)
+            )
         else:
             context = contextvars.copy_context()  # the request id tags logs written there too
             job = partial(runtime.predict, call.observations, call.strategy, call.params)

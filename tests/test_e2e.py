@@ -75,7 +75,12 @@ def _in_process_week(
     obs = env.reset()
     actions = []
     for _ in range(WEEK_HOURS):
-        member_actions, sigma = session.run(["action", "sigma"], {"observation": obs})
+        # Twice the rows: a lone observation must not take onnxruntime's single-row path, which
+        # the service avoids too (service.runtime: rows do not depend on the batch size).
+        doubled = np.concatenate((obs, obs))
+        member_actions, sigma = (
+            out[: len(obs)] for out in session.run(["action", "sigma"], {"observation": doubled})
+        )
         exact = aggregate(strategy, member_actions, sigma).action[:, 0]
         action = np.asarray(to_json_numbers(exact))
         actions.append(action)
@@ -125,10 +130,10 @@ def test_batch_drive_equals_in_process_batch(server_url: str, model_dir: Path) -
     np.testing.assert_array_equal(batch.trajectory.action, expected_actions)
     costs = [[b.price_cost for b in batch.buildings], [b.emission_cost for b in batch.buildings]]
     np.testing.assert_array_equal(costs, expected_costs)
-    # Per-request driving runs batches of one; float32 matrix products of other batch sizes may
-    # differ in the last bits, so the two modes agree closely rather than bit for bit.
+    # A row's outputs do not depend on its batch (service.runtime), so per-request driving gives
+    # the same actions bit for bit.
     single = _drive(server_url, buildings, "mean")
-    np.testing.assert_allclose(batch.trajectory.action, single.trajectory.action, atol=1e-4)
+    np.testing.assert_array_equal(batch.trajectory.action, single.trajectory.action)
 
 
 def test_oip_v2_infer_equals_v1_act(server_url: str) -> None:

@@ -98,6 +98,7 @@ def test_bad_bundles_are_refused_with_their_reason(
     assert any(fragment in p for p in registry.readiness_problems())
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
 def test_non_finite_test_inference_is_refused(tmp_path: Path) -> None:
     bundle = build_test_bundle(tmp_path, "nan", members=2, obs_dim=3)
     weights = random_weights(members=2, obs_dim=3)

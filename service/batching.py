@@ -1,0 +1,98 @@
+"""Micro-batching: concurrent inference requests share one run of the graphs.
+
+Requests that reach the model in the same turn of the event loop join one micro-batch. The first
+schedules the flush with ``loop.call_soon``, which runs once the loop has handled every callback
+already queued, so all requests that were readable together are in it: there is no timer, and a
+request that arrives alone waits for nothing but one turn of the loop.
+
+Why: on a single observation the ensemble's cost is reading its weights (N·(F·H + H² + …) float32,
+330 kB for the default) from memory, and between two requests a web worker's caches have gone cold.
+A micro-batch of eight reads them once instead of eight times (``benchmarks/serve.py``). Answers do
+not change: every row's outputs are bit-identical whatever batch it runs in (`service.runtime`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextvars
+from dataclasses import dataclass
+from weakref import WeakKeyDictionary
+
+from service.runtime import EnsembleRuntime, PredictCall, Prediction
+
+MICROBATCH_MAX_ROWS = 256
+"""Observations per graph run; a flush with more pending splits them into several runs."""
+
+
+@dataclass
+class _Job:
+    call: PredictCall
+    future: asyncio.Future[Prediction]
+
+
+class MicroBatcher:
+    """Collects one runtime's pending calls and runs them together (module docstring)."""
+
+    def __init__(self, runtime: EnsembleRuntime, max_rows: int = MICROBATCH_MAX_ROWS) -> None:
+        self._runtime = runtime
+        self._max_rows = max_rows
+        self._pending: list[_Job] = []
+
+    async def predict(self, call: PredictCall) -> Prediction:
+        """What ``runtime.predict`` gives for ``call``, computed in the next micro-batch.
+
+        Raises:
+            AggregationError, NonFiniteOutputError: as ``runtime.predict`` would, for this call.
+        """
+        loop = asyncio.get_running_loop()
+        job = _Job(call, loop.create_future())
+        if not self._pending:
+            # An empty context: the flush serves several requests, it must not carry one's id.
+            loop.call_soon(self._flush, context=contextvars.Context())
+        self._pending.append(job)
+        return await job.future
+
+    def _flush(self) -> None:
+        jobs, self._pending = self._pending, []
+        for chunk in _chunks(jobs, self._max_rows):
+            try:
+                results = self._runtime.predict_many([job.call for job in chunk])
+            except Exception as exc:  # a bug: every request of the chunk gets it (a logged 500)
+                for job in chunk:
+                    if not job.future.done():
+                        job.future.set_exception(exc)
+                continue
+            for job, result in zip(chunk, results, strict=True):
+                if job.future.done():  # the request was cancelled (client gone)
+                    continue
+                if isinstance(result, Exception):
+                    job.future.set_exception(result)
+                else:
+                    job.future.set_result(result)
+
+
+def _chunks(jobs: list[_Job], max_rows: int) -> list[list[_Job]]:
+    """Consecutive runs of jobs with at most ``max_rows`` observations (a bigger job runs alone)."""
+    chunks: list[list[_Job]] = []
+    rows = 0
+    for job in jobs:
+        size = job.call.observations.shape[0]
+        if not chunks or rows + size > max_rows:
+            chunks.append([])
+            rows = 0
+        chunks[-1].append(job)
+        rows += size
+    return chunks
+
+
+_BATCHERS: WeakKeyDictionary[EnsembleRuntime, MicroBatcher] = WeakKeyDictionary()
+"""One batcher per loaded runtime: a reloaded bundle gets a new runtime, hence its own batches, so
+requests in flight finish on the version they started with."""
+
+
+def batcher(runtime: EnsembleRuntime) -> MicroBatcher:
+    """The micro-batcher of ``runtime`` (created on first use)."""
+    found = _BATCHERS.get(runtime)
+    if found is None:
+        found = _BATCHERS[runtime] = MicroBatcher(runtime)
+    return found
