@@ -273,12 +273,16 @@ class EnsembleRuntime:
         runnable: list[int],
         results: list[Prediction | PredictError | None],
     ) -> None:
-        sizes = [calls[i].observations.shape[0] for i in runnable]
-        starts = np.concatenate(([0], np.cumsum(sizes))).tolist()
+        starts = [0]
+        for index in runnable:
+            starts.append(starts[-1] + calls[index].observations.shape[0])
+        batch = [calls[i].observations for i in runnable]
         needs_gating = any(calls[i].strategy in NEEDS_GATING for i in runnable)
         outputs = self.infer(
-            np.concatenate([calls[i].observations for i in runnable]), gating=needs_gating
+            np.concatenate(batch) if len(batch) > 1 else batch[0], gating=needs_gating
         )
+        finite = _all_finite(outputs.actions) and _all_finite(outputs.sigma)
+        finite = finite and _all_finite(outputs.gating_weights)
         actions = outputs.actions.astype(np.float64)
         sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
         spread = diversity(actions, sigma)  # the same for every strategy
@@ -287,22 +291,23 @@ class EnsembleRuntime:
         for slot, index in enumerate(runnable):
             call = calls[index]
             start, stop = starts[slot], starts[slot + 1]
-            try:
-                _check_finite(outputs.rows(start, stop))
-            except NonFiniteOutputError as exc:
-                results[index] = exc
-                continue
+            if not finite:  # find the calls it concerns (the common case skips this)
+                try:
+                    _check_finite(outputs.rows(start, stop))
+                except NonFiniteOutputError as exc:
+                    results[index] = exc
+                    continue
             if call.params:
                 results[index] = self._aggregated(
                     call, slice(start, stop), actions, sigma, spread, outputs
                 )
             else:
                 groups.setdefault(call.strategy, []).append(slot)
+        gating = outputs.gating_weights
         for strategy, slots in groups.items():
-            rows = np.concatenate([np.arange(starts[s], starts[s + 1]) for s in slots])
-            whole = len(rows) == len(actions)  # the common case: index nothing
-            picked = slice(None) if whole else rows
-            gating = outputs.gating_weights
+            picked: slice | NDArray[np.intp] = slice(None)  # every row: index nothing
+            if len(slots) < len(runnable):
+                picked = np.concatenate([np.arange(starts[s], starts[s + 1]) for s in slots])
             try:
                 combined = aggregate(
                     strategy,
@@ -318,14 +323,14 @@ class EnsembleRuntime:
             offset = 0
             for slot in slots:
                 start, stop = starts[slot], starts[slot + 1]
-                width = stop - start
+                end = offset + stop - start
                 results[runnable[slot]] = Prediction(
                     strategy=strategy,
-                    aggregate=_aggregate_rows(combined, offset, offset + width),
+                    aggregate=_aggregate_rows(combined, offset, end),
                     diversity=_diversity_rows(spread, start, stop),
                     outputs=outputs.rows(start, stop),
                 )
-                offset += width
+                offset = end
 
     def _aggregated(
         self,
