@@ -6,7 +6,9 @@ What it measures (issue 4, "Must show"):
    body run under the same uvicorn settings (one worker each); the same client (wrk if installed,
    else an async httpx loop) loads each in turn. Printed: rps, p50, p99 and ours/echo for
    N = 1, 4, 8, 16 members (bundles built with `exporter.bundle`, 2×128 actors as trained), and
-   for a plain FastAPI route around onnxruntime on the N=4 graph (the model's own cost).
+   for a plain FastAPI route around onnxruntime on the N=4 graph (the model's own cost), once per
+   client concurrency (8 and 32 connections by default): concurrent requests share micro-batches
+   (`service/batching.py`), so our ratio grows with the number of clients.
 2. **Batch throughput.** Observations/s for 1024 observations per request, through
    `/v1/models/{name}/act/batch` (JSON) and `/v2/models/{name}/infer` with the KServe binary
    tensor data extension (raw float32 in and out), vs. a raw onnxruntime call on the same graph
@@ -325,19 +327,33 @@ def _row(label: str, result: Load, echo: Load) -> str:
 
 
 def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namespace) -> None:
-    """Echo, then /act for every N, then echo again (same client and body); ratios use the mean
-    of the two echo runs, so drift in the machine's load shows instead of hiding in one ratio."""
+    """For every client concurrency: echo, /act for every N, a plain FastAPI + onnxruntime route,
+    echo again (same client and body); ratios use the mean of the two echo runs, so drift in the
+    machine's load shows instead of hiding in one ratio."""
     chorus = uvicorn_process("service.app:app_from_environment", _server_env(repo, args))
     echo_server = uvicorn_process("benchmarks.serve:echo_app", {})
     reference = members[len(members) // 2 - 1] if len(members) > 1 else members[0]
     graph = {"CHORUS_BENCH_GRAPH": str(repo / f"n{reference}" / "ensemble.onnx")}
     onnx_server = uvicorn_process("benchmarks.serve:onnx_app", graph)
     with echo_server as (echo_url, echo_pid), chorus as (url, pid), onnx_server as (onnx_url, opid):
-        c = args.connections
-        first = measured(args, echo_pid, f"{echo_url}/echo", body, c)
-        results = {n: measured(args, pid, f"{url}/v1/models/n{n}/act", body, c) for n in members}
-        plain = measured(args, opid, f"{onnx_url}/act", body, c)
-        second = measured(args, echo_pid, f"{echo_url}/echo", body, c)
+        for c in args.connections:
+            first = measured(args, echo_pid, f"{echo_url}/echo", body, c)
+            results = {
+                n: measured(args, pid, f"{url}/v1/models/n{n}/act", body, c) for n in members
+            }
+            plain = measured(args, opid, f"{onnx_url}/act", body, c)
+            second = measured(args, echo_pid, f"{echo_url}/echo", body, c)
+            _print_act_table(c, first, second, results, plain, reference)
+
+
+def _print_act_table(
+    connections: int,
+    first: Load,
+    second: Load,
+    results: dict[int, Load],
+    plain: Load,
+    reference: int,
+) -> None:
     echo = Load(
         rps=(first.rps + second.rps) / 2,
         p50_ms=(first.p50_ms + second.p50_ms) / 2,
@@ -352,7 +368,8 @@ def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namesp
         f"{'rps':>8} {'p50 ms':>8} {'p99 ms':>8} {'vs echo':>8} {'CPU us/req':>10} "
         f"{'CPU vs echo':>9}"
     )
-    print(f"\n{'endpoint':32} {header}")
+    print(f"\n{connections} connections")
+    print(f"{'endpoint':32} {header}")
     print(_row("echo (bare FastAPI), before", first, echo))
     for n, result in results.items():
         print(_row(f"/v1/models/n{n}/act (N={n})", result, echo))
@@ -381,11 +398,13 @@ def binary_infer_body(rows: np.ndarray) -> tuple[bytes, dict[str, str]]:
 
 
 def bench_batch(repo: Path, members: int, args: argparse.Namespace) -> None:
-    """Observations/s for 1024 rows per request (one connection), JSON and binary, vs raw ORT.
+    """Observations/s for 1024 rows per request, JSON and binary, vs raw ORT, per concurrency.
 
-    Raw onnxruntime is timed before and after the served runs (the mean is the reference, as for
-    the echo); CPU time per observation (server process vs. this process for raw) is printed
-    beside, being less sensitive to the other load on a shared machine.
+    With one connection the server idles while the client builds and reads each 115 kB body; with
+    two, one request's transfer overlaps the other's inference (the throughput a busy server
+    sees). Raw onnxruntime is timed before and after the served runs (the mean is the reference,
+    as for the echo); CPU time per observation (server process vs. this process for raw) is
+    printed beside, being less sensitive to the other load on a shared machine.
     """
     rows = np.random.default_rng(2).standard_normal((BATCH_OBSERVATIONS, OBS_DIM)).round(6)
     json_body = json.dumps({"observations": rows.tolist()}).encode()
@@ -401,19 +420,19 @@ def bench_batch(repo: Path, members: int, args: argparse.Namespace) -> None:
             f"{url}/v2/models/{name}/infer", content=binary_body, headers=binary_headers
         )
         check.raise_for_status()
-        served = {
-            "JSON /v1/models/{name}/act/batch": measured(
-                args, pid, f"{url}/v1/models/{name}/act/batch", json_body, 1
-            ),
-            "binary /v2/models/{name}/infer": measured(
-                args, pid, f"{url}/v2/models/{name}/infer", binary_body, 1, binary_headers
-            ),
-        }
+        served = {}
+        for c in args.batch_connections:
+            served[f"JSON /v1/models/{{name}}/act/batch, {c} conn."] = measured(
+                args, pid, f"{url}/v1/models/{name}/act/batch", json_body, c
+            )
+            served[f"binary /v2/models/{{name}}/infer, {c} conn."] = measured(
+                args, pid, f"{url}/v2/models/{name}/infer", binary_body, c, binary_headers
+            )
     raw_after = raw_onnxruntime(repo / name, obs, repeats=100)
     raw = (raw_before[0] + raw_after[0]) / 2
     raw_cpu = (raw_before[1] + raw_after[1]) / 2
     print(
-        f"\nbatch of {BATCH_OBSERVATIONS} (N={members}, 1 connection); raw onnxruntime "
+        f"\nbatch of {BATCH_OBSERVATIONS} (N={members}); raw onnxruntime "
         f"session.run on the same graph and rows: {raw_before[0]:,.0f} obs/s before, "
         f"{raw_after[0]:,.0f} after; {raw_cpu * 1e3:.0f} ns CPU/obs"
     )
@@ -423,7 +442,7 @@ def bench_batch(repo: Path, members: int, args: argparse.Namespace) -> None:
         verdict = "meets" if obs_per_s >= TARGET_RATIO * raw else "misses"
         errors = f", errors={result.errors}" if result.errors else ""
         print(
-            f"  {label:34} {obs_per_s:10,.0f} obs/s  p50 {result.p50_ms:6.2f} ms  "
+            f"  {label:44} {obs_per_s:10,.0f} obs/s  p50 {result.p50_ms:6.2f} ms  "
             f"p99 {result.p99_ms:6.2f} ms  {obs_per_s / raw:5.2f}x raw ({verdict} "
             f"{TARGET_RATIO}x); {cpu_ns:4.0f} ns CPU/obs = raw/{cpu_ns / (raw_cpu * 1e3):.2f}"
             f"{errors}"
@@ -443,7 +462,7 @@ def bench_memory(repo: Path, hidden: list[int], body: bytes, args: argparse.Name
         act = f"{url}/v1/models/default/act"
         httpx.post(act, content=body, headers={"Content-Type": "application/json"})
         before = rss_mb(pid)
-        loaded = args.load(act, body, args.rss_seconds, args.connections)
+        loaded = args.load(act, body, args.rss_seconds, args.connections[0])
         after = rss_mb(pid)
     print(
         f"\nRSS of one worker serving the {which}: {before:.1f} MB before, {after:.1f} MB after "
@@ -466,7 +485,19 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--members", default="1,4,8,16", help="ensemble sizes N (default 1,4,8,16)")
     parser.add_argument("--hidden", default="128,128", help="actor hidden widths (default 128,128)")
     parser.add_argument("--seconds", type=int, default=5, help="seconds per load run (default 5)")
-    parser.add_argument("--connections", type=int, default=8, help="connections (default 8)")
+    parser.add_argument(
+        "--connections",
+        type=lambda text: [int(c) for c in text.split(",")],
+        default=[8, 32],
+        help="client connections, one /act table each (default 8,32; the memory run uses the "
+        "first): with more, more requests share a micro-batch (service/batching.py)",
+    )
+    parser.add_argument(
+        "--batch-connections",
+        type=lambda text: [int(c) for c in text.split(",")],
+        default=[1, 2],
+        help="client connections for the batch-of-1024 runs (default 1,2)",
+    )
     parser.add_argument("--rss-seconds", type=int, default=60, help="memory load run (default 60)")
     parser.add_argument("--client", choices=("auto", "wrk", "httpx"), default="auto", help="load")
     parser.add_argument(
@@ -485,7 +516,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     use_wrk = args.client == "wrk" or (args.client == "auto" and shutil.which("wrk") is not None)
     args.load = load_wrk if use_wrk else load_httpx
     print(
-        f"client: {'wrk -t1' if use_wrk else 'httpx async loop'}, {args.connections} connections, "
+        f"client: {'wrk -t1' if use_wrk else 'httpx async loop'}, "
+        f"{'/'.join(map(str, args.connections))} connections, "
         f"{args.seconds} s per run; actors 28-{'-'.join(map(str, hidden))}-1; one uvicorn worker "
         f"per server (--http {HTTP_PROTOCOL} --loop {EVENT_LOOP}); access log "
         f"{'on' if args.access_log else 'off'}; {os.cpu_count()} CPUs, "
