@@ -2,6 +2,12 @@
 
 The lifespan loads the model repository (off the event loop) and, with ``settings.watch``, polls it
 for changed bundles. Nothing is created at import time, so every test builds its own app.
+
+The app is a :class:`ChorusApp`: a FastAPI whose own request middleware (request id, body limit,
+metrics, JSON 500s) runs *outside* FastAPI's middleware stack rather than inside it, so that the
+inference routes it serves directly (`service.routing`) skip FastAPI's error, telemetry and
+body-limit wrappers, which duplicate what it does and cost about 10 µs a request. Every other
+request continues into FastAPI as usual.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ import contextlib
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 
@@ -19,7 +26,7 @@ from service.auth import Authenticator
 from service.deps import Serving
 from service.errors import install_error_handlers
 from service.log import configure_logging
-from service.middleware import RequestMiddleware
+from service.middleware import Receive, RequestMiddleware, Scope, Send
 from service.registry import Registry, RegistryEvents
 from service.routers import health, models, oip
 from service.routing import DirectRoutes
@@ -31,7 +38,30 @@ logger = logging.getLogger(__name__)
 API_VERSION = "0.1.0"
 
 
-def create_app(settings: Settings) -> FastAPI:
+class ChorusApp(FastAPI):
+    """FastAPI with :class:`service.middleware.RequestMiddleware` around its middleware stack."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.request_middleware: RequestMiddleware | None = None
+
+    def wrap_requests(self, **options: Any) -> None:
+        """Serve every HTTP request through a ``RequestMiddleware(**options)`` around FastAPI."""
+        self.request_middleware = RequestMiddleware(self._fastapi, **options)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        middleware = self.request_middleware
+        if middleware is None or scope["type"] != "http":
+            await super().__call__(scope, receive, send)
+            return
+        scope["app"] = self  # what Starlette sets, for the routes served before it runs
+        await middleware(scope, receive, send)
+
+    async def _fastapi(self, scope: Scope, receive: Receive, send: Send) -> None:
+        await super().__call__(scope, receive, send)
+
+
+def create_app(settings: Settings) -> ChorusApp:
     """Build the Chorus service for ``settings``."""
     registry = Registry(
         settings.model_dir,
@@ -58,7 +88,7 @@ def create_app(settings: Settings) -> FastAPI:
                 with contextlib.suppress(asyncio.CancelledError):
                     await watcher
 
-    app = FastAPI(
+    app = ChorusApp(
         title="Chorus",
         version=API_VERSION,
         summary="Serve ensembles of RL home-battery controllers.",
@@ -70,8 +100,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.state.authenticator = authenticator
     app.state.serving = Serving(registry, settings, authenticator)
     install_error_handlers(app)
-    app.add_middleware(
-        RequestMiddleware,
+    app.wrap_requests(
         max_body_bytes=settings.max_body_bytes,
         access_log=settings.access_log,
         direct=DirectRoutes([*models.inference.routes, *oip.inference.routes]),

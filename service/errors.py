@@ -99,4 +99,10 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ChorusError, _chorus_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
-    # Unexpected exceptions are answered by service.middleware, inside the request-id context.
+    # An unexpected exception inside FastAPI reaches its ServerErrorMiddleware, which sends this
+    # answer and re-raises to service.middleware (around FastAPI), which logs it.
+    app.add_exception_handler(Exception, _unexpected_error)
+
+
+async def _unexpected_error(request: Request, exc: Exception) -> Response:
+    return internal_error_response()

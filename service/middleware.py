@@ -1,5 +1,7 @@
 """One pure-ASGI middleware around every request: request id, body limit, metrics, access log, 500s.
 
+It wraps the whole FastAPI app, outside FastAPI's own middleware stack (`service.app.ChorusApp`).
+
 Pure ASGI rather than ``BaseHTTPMiddleware`` because it sits on the hot path: it adds a header and
 a few counters without re-wrapping the request or the response.
 
@@ -77,13 +79,16 @@ class RequestMiddleware:
         token = request_id_var.set(request_id)
         header = (REQUEST_ID_HEADER, request_id.encode())
         status = 0  # of the response once it started; 0 before
+        complete = False  # whether the whole response has been sent
 
         # One wrapper each around send and receive (they run twice per request).
         async def send_with_id(message: Message) -> None:
-            nonlocal status
+            nonlocal status, complete
             if message["type"] == "http.response.start":
                 status = message["status"]
                 message["headers"] = [*message.get("headers", ()), header]
+            else:
+                complete = not message.get("more_body", False)
             await send(message)
 
         received = 0
@@ -109,6 +114,8 @@ class RequestMiddleware:
                 await self.app(scope, limited_receive, send_with_id)
         except Exception:
             logger.exception("unhandled error", extra={"path": scope.get("path")})
+            if complete:
+                return  # FastAPI's error middleware already answered it (and re-raised to us)
             if status:
                 raise  # the client already has a status line; the server will drop the connection
             await _reply(internal_error_response(), send_with_id)

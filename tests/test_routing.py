@@ -15,7 +15,7 @@ import pytest
 from fastapi import APIRouter, Depends, FastAPI, Request
 from starlette.responses import Response
 
-from service.app import create_app
+from service.app import ChorusApp, create_app
 from service.middleware import RequestMiddleware
 from service.routing import DirectRoute, DirectRoutes
 from service.schemas import ActBatchResponse, ActResponse, InferResponse
@@ -45,11 +45,10 @@ CALLS: list[tuple[str, str, dict[str, Any]]] = [
 ]
 
 
-def _without_direct_routes(app: FastAPI) -> FastAPI:
-    """The same app with every request left to the FastAPI router."""
-    for middleware in app.user_middleware:
-        if middleware.cls is RequestMiddleware:
-            middleware.kwargs["direct"] = DirectRoutes(())
+def _without_direct_routes(app: ChorusApp) -> ChorusApp:
+    """The same app with every request left to FastAPI (its middleware stack and router)."""
+    assert isinstance(app.request_middleware, RequestMiddleware)
+    app.request_middleware.direct = DirectRoutes(())
     return app
 
 
