@@ -75,8 +75,9 @@ class SACConfig:
     """Episodes of uniform random actions before learning starts (the same for every N)."""
     hidden_sizes: tuple[int, ...] = (128, 128)
     """Widths of each actor's hidden ReLU layers (why 2×128: docs/results/training/README.md)."""
-    critic_hidden_sizes: tuple[int, ...] = (128, 128)
-    """Widths of each Q network's hidden ReLU+LayerNorm layers."""
+    critic_hidden_sizes: tuple[int, ...] = (256, 256)
+    """Widths of each Q network's hidden ReLU+LayerNorm layers (2×256 rather than 2×128: lower
+    training cost on fold 1, 86.05 % vs 87.46 % at 40 episodes; docs/results/training/README.md)."""
     action_scale: float = 0.5
     """c_a: actions are c_a·tanh(·), in [−c_a, c_a] of the battery's capacity per hour."""
     gamma: float = 0.986
