@@ -92,8 +92,11 @@ class SACConfig:
     """Learning rate reached at the last update by the cosine decay."""
     batch_size: int = 256
     """Transitions sampled per member per update; the critic sees N·batch_size."""
-    buffer_size: int = 262_144
-    """Replay buffer capacity in transitions (one transition per building per member per hour)."""
+    buffer_size: int = 4_194_304
+    """Replay buffer capacity in transitions (one transition per building per member per hour).
+    2^22 holds every transition of a 120-episode run (2.2 M), so the exploration data is never
+    evicted; with 2^18 the training cost rose again once it was (docs/results/training/README.md).
+    Memory is taken as the buffer fills: about 520 MB at the end of such a run."""
     updates_per_step: float = 0.5
     """Gradient updates per environment step (fractions accumulate: 0.5 = one every 2 hours)."""
     reward_scale: float = 10.0
