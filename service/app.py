@@ -6,8 +6,8 @@ for changed bundles. Nothing is created at import time, so every test builds its
 The app is a :class:`ChorusApp`: a FastAPI whose own request middleware (request id, body limit,
 metrics, JSON 500s) runs *outside* FastAPI's middleware stack rather than inside it, so that the
 inference routes it serves directly (`service.routing`) skip FastAPI's error, telemetry and
-body-limit wrappers, which duplicate what it does and cost about 10 µs a request. Every other
-request continues into FastAPI as usual.
+body-limit wrappers, which duplicate what it does (FastAPI 0.168's telemetry middleware looks up the
+OpenTelemetry providers on every request). Every other request continues into FastAPI as usual.
 """
 
 from __future__ import annotations
