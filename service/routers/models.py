@@ -12,10 +12,17 @@ from service.auth import require_admin_key, require_inference_key
 from service.bundle import BundleError
 from service.deps import RegistryDep, authorised
 from service.errors import BUNDLE_REFUSED, UNKNOWN_MODEL, ChorusError
-from service.payloads import dumps, parse_act, parse_json_object, render_act, render_batch
+from service.payloads import (
+    InferenceRequest,
+    dumps,
+    parse_act,
+    parse_json_object,
+    render_act,
+    render_batch,
+)
 from service.registry import UnknownModelError
 from service.routing import DirectRoute
-from service.runtime import EnsembleRuntime
+from service.runtime import EnsembleRuntime, Prediction
 from service.schemas import (
     ActBatchRequest,
     ActBatchResponse,
@@ -46,12 +53,7 @@ ACT_BATCH = "/v1/models/{name}/act/batch"
 )
 async def act(request: Request, name: str) -> Response:
     """One observation → the ensemble action, its diversity and the member weights."""
-    serving = authorised(request)
-    runtime = lookup(serving.registry, name, request)
-    payload = parse_json_object(await request.body())
-    default = serving.settings.default_strategy
-    call = parse_act(payload, runtime.manifest, default, batch=False, max_batch=1)
-    prediction = await predict(runtime, call, request, ACT)
+    runtime, call, prediction = await _predict_v1(request, name, batch=False)
     return _json(render_act(prediction, runtime.manifest, call.members))
 
 
@@ -63,6 +65,14 @@ async def act(request: Request, name: str) -> Response:
 )
 async def act_batch(request: Request, name: str) -> Response:
     """A batch of observations → one action, diversity and weight row per observation."""
+    runtime, call, prediction = await _predict_v1(request, name, batch=True)
+    return _json(render_batch(prediction, runtime.manifest, call.members))
+
+
+async def _predict_v1(
+    request: Request, name: str, *, batch: bool
+) -> tuple[EnsembleRuntime, InferenceRequest, Prediction]:
+    """Key check, model lookup, body validation and prediction: shared by both v1 act routes."""
     serving = authorised(request)
     runtime = lookup(serving.registry, name, request)
     payload = parse_json_object(await request.body())
@@ -71,11 +81,11 @@ async def act_batch(request: Request, name: str) -> Response:
         payload,
         runtime.manifest,
         settings.default_strategy,
-        batch=True,
-        max_batch=settings.max_batch,
+        batch=batch,
+        max_batch=settings.max_batch if batch else 1,
     )
-    prediction = await predict(runtime, call, request, ACT_BATCH)
-    return _json(render_batch(prediction, runtime.manifest, call.members))
+    prediction = await predict(runtime, call, request, ACT_BATCH if batch else ACT)
+    return runtime, call, prediction
 
 
 @router.get("/models", dependencies=INFERENCE)
