@@ -223,20 +223,10 @@ class EnsembleRuntime:
             AggregationError: Unknown strategy, one this bundle cannot support, or bad params.
             NonFiniteOutputError: Some observation drove the graphs to NaN or ±inf.
         """
-        reason = unsupported_reason(self.manifest, strategy)
-        if reason is not None:
-            raise AggregationError(reason, field="strategy")
-        outputs = self.infer(observations, gating=strategy in NEEDS_GATING)
-        _check_finite(outputs)
-        # One float64 copy shared by aggregation and diversity (they would each convert).
-        actions = outputs.actions.astype(np.float64)
-        sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
-        return Prediction(
-            strategy=strategy,
-            aggregate=aggregate(strategy, actions, sigma, params, outputs.gating_weights),
-            diversity=diversity(actions, sigma),
-            outputs=outputs,
-        )
+        (result,) = self.predict_many([PredictCall(observations, strategy, params)])
+        if isinstance(result, Exception):
+            raise result
+        return result
 
     def predict_many(self, calls: Sequence[PredictCall]) -> list[Prediction | PredictError]:
         """Predict several independent calls with one graph run: a micro-batch.
@@ -246,12 +236,6 @@ class EnsembleRuntime:
         docstring), or the error it would raise, so one bad call does not fail its neighbours.
         Calls with the same strategy and no params are aggregated together.
         """
-        if len(calls) == 1:
-            call = calls[0]
-            try:
-                return [self.predict(call.observations, call.strategy, call.params)]
-            except (AggregationError, NonFiniteOutputError) as exc:
-                return [exc]
         results: list[Prediction | PredictError | None] = [None] * len(calls)
         runnable = []
         for index, call in enumerate(calls):
@@ -283,6 +267,7 @@ class EnsembleRuntime:
         )
         finite = _all_finite(outputs.actions) and _all_finite(outputs.sigma)
         finite = finite and _all_finite(outputs.gating_weights)
+        # One float64 copy shared by aggregation and diversity (they would each convert).
         actions = outputs.actions.astype(np.float64)
         sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
         spread = diversity(actions, sigma)  # the same for every strategy
