@@ -247,10 +247,10 @@ def build_ensemble_onnx(weights: StackedActorWeights) -> onnx.ModelProto:
     squashed = g.node("Tanh", [x], "heads_tanh")
     scaled = g.node("Mul", [squashed, g.const(np.array(scale), "heads_scale")], "heads_scaled")
     outputs = [ACTION_OUTPUT]
-    if weights.log_std_head is None:
-        g.node("Add", [scaled, g.const(np.array(offset), "heads_offset")], ACTION_OUTPUT)
-    else:
-        both = g.node("Add", [scaled, g.const(np.array(offset), "heads_offset")], "heads_out")
+    # Deterministic members: the affine map's result is the action itself.
+    out = ACTION_OUTPUT if weights.log_std_head is None else "heads_out"
+    both = g.node("Add", [scaled, g.const(np.array(offset), "heads_offset")], out)
+    if weights.log_std_head is not None:
         split = g.int_const(np.array([d, d]), "heads_split_sizes")
         g.nodes.append(
             helper.make_node(
