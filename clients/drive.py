@@ -24,11 +24,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from clients.baselines import POLICIES
+from clients.sim.baselines import POLICIES
 from clients.client import ChorusClient, ChorusError, RetryPolicy
 from clients.controller import BatteryController, ControllerConfig, Decision, FallbackReason
-from clients.costs import Costs, ratio_of_sums_score
-from clients.vec_env import VecBatteryEnv
+from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.vec_env import VecBatteryEnv
 
 FloatArray = NDArray[np.float64]
 HOURS_PER_WEEK = 168
@@ -383,7 +383,8 @@ def _pyplot() -> Any:
         import matplotlib.pyplot as plt
     except ImportError as exc:
         raise PlotsUnavailableError(
-            "plots need matplotlib: pip install 'chorus[train]' (the CSV was still written)"
+            "plots need matplotlib: pip install 'chorus-ensembles[train]' "
+            "(the CSV was still written)"
         ) from exc
     return plt
 

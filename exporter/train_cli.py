@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-TRAIN_EXTRA_HINT = "pip install 'chorus[train]'"
+TRAIN_EXTRA_HINT = "pip install 'chorus-ensembles[train]'"
 """What to install when a training command finds torch (or scipy, matplotlib, tqdm) missing."""
 
 DEFAULT_RUN_DIR = Path("runs/train")
@@ -287,7 +287,7 @@ def run_export(args: argparse.Namespace) -> int:
     """``chorus export``: checkpoint → bundle."""
     if not _require_training_extra():
         return 2
-    from clients.vec_env import VecBatteryEnv
+    from clients.sim.vec_env import VecBatteryEnv
     from exporter.export import export_bundle
     from exporter.sac import actor_from_checkpoint
 

@@ -79,7 +79,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         import uvicorn
     except ImportError:
-        print("chorus serve needs the serving extra: pip install 'chorus[serve]'", file=sys.stderr)
+        print(
+            "chorus serve needs the serving extra: pip install 'chorus-ensembles[serve]'",
+            file=sys.stderr,
+        )
         return 1
     if args.model_dir is not None:
         os.environ["CHORUS_MODEL_DIR"] = str(args.model_dir.resolve())

@@ -75,7 +75,7 @@ def test_missing_training_extra_names_the_install_command(
     monkeypatch.setattr(train_cli, "_training_imports_missing", lambda: "torch")
     args = _parser().parse_args(["train"])
     assert args.func(args) == 2
-    assert "pip install 'chorus[train]'" in capsys.readouterr().err
+    assert "pip install 'chorus-ensembles[train]'" in capsys.readouterr().err
 
 
 def test_train_then_export_end_to_end(tmp_path: Path) -> None:
