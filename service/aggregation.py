@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from numbers import Real
+from numbers import Integral, Real
 from typing import Any
 
 import numpy as np
@@ -60,8 +60,22 @@ NEEDS_GATING: frozenset[str] = frozenset({"gating"})
 DEFAULT_DENSITY_RADIUS = 0.025
 """Density-kernel radius r of paper 001, chosen there empirically for actions in [-1, 1]."""
 
+MIN_DENSITY_RADIUS = float(np.finfo(np.float32).smallest_subnormal) / math.sqrt(
+    -math.log(float(np.finfo(np.float64).smallest_subnormal))
+)
+"""Smallest ``density`` radius accepted, ≈ 5.1e-47 (action units).
+
+Member actions come out of a float32 graph, so two different actions are at least the smallest
+float32 step, 2^-149, apart, and exp(−x) is 0 in float64 once x > −ln(2^-1074) ≈ 744.4. Below this
+radius every kernel between two different members underflows to 0, whatever the actions: the
+strategy would no longer measure density at all, so such a radius is refused rather than answered.
+"""
+
 DEFAULT_MAJORITY_DIMENSION = 0
 """Action dimension whose sign is voted on by ``majority_direction`` (paper 002 uses a[0])."""
+
+_SHOWN_CHARS = 40
+"""Longest parameter value quoted back in an error message."""
 
 TIE_RTOL = 1e-9
 """Scores within this relative distance of the best are ties (order invariance, see module doc)."""
@@ -287,13 +301,24 @@ def _density(
     """Density-based: a = a_k with k = argmaxᵢ dᵢ, dᵢ = Σⱼ exp(−Σ_l (aᵢ,l − aⱼ,l)² / r²).
 
     Source: paper 001, eq. 6 (after Duell & Udluft 2013), a continuous form of majority voting;
-    ``params.radius`` is r (default 0.025, as in the paper, for actions in [-1, 1]). Distances are
+    ``params.radius`` is r (default 0.025, as in the paper, for actions in [-1, 1]): finite and at
+    least ``MIN_DENSITY_RADIUS``; a huge r makes every member a neighbour (the mean). Distances are
     in action units. Members tied for the highest density share the weight, so with no neighbours
     within reach of r every member ties and the result is the mean.
     """
     radius = _positive_number(params.get("radius", DEFAULT_DENSITY_RADIUS), "params.radius")
-    gaps = a[:, :, None, :] - a[:, None, :, :]
-    density = np.exp(-np.square(gaps).sum(axis=-1) / radius**2).sum(axis=-1)
+    if radius < MIN_DENSITY_RADIUS:
+        raise AggregationError(
+            f"params.radius must be at least {MIN_DENSITY_RADIUS:.3g}: below it every kernel "
+            f"between different member actions underflows to 0, got {radius!r}",
+            field="params.radius",
+        )
+    # Gaps are scaled by r before squaring: r² overflows for r ≳ 1.3e154 and underflows to 0 for
+    # r ≲ 1.5e-154 (then 0/0 is NaN), while (gap/r)² only goes to 0 or +inf, whose kernels are
+    # exactly 1 (every member a neighbour: the mean) and 0 (no neighbours: the mean again).
+    scaled_gaps = (a[:, :, None, :] - a[:, None, :, :]) / radius
+    with np.errstate(over="ignore"):  # an infinite (gap/r)² is meant: its kernel is exactly 0
+        density = np.exp(-np.square(scaled_gaps).sum(axis=-1)).sum(axis=-1)
     best = density.max(axis=1, keepdims=True)
     return _normalise_rows(density >= best * (1.0 - TIE_RTOL))
 
@@ -303,7 +328,8 @@ def _weighted(
 ) -> FloatArray:
     """Fixed weights: a = Σᵢ wᵢ aᵢ / Σᵢ wᵢ with ``params.weights`` = (w₁ … w_N), wᵢ ≥ 0, Σ wᵢ > 0.
 
-    Source: paper 002, section 4.1 ("Naive Average with Weight"); weights are normalised to sum 1.
+    Source: paper 002, section 4.1 ("Naive Average with Weight"); weights are normalised to sum 1,
+    so any finite scale works (``[1e308] * 4`` is the mean); ints beyond float range are refused.
     """
     batch, members, _ = a.shape
     if "weights" not in params:
@@ -316,17 +342,21 @@ def _weighted(
         raise AggregationError(
             f"params.weights must be a list of {members} numbers", field="params.weights"
         )
-    weights = np.asarray(raw, dtype=np.float64)
+    weights = np.array([_as_float(w) for w in raw], dtype=np.float64)
     if weights.shape != (members,):
         raise AggregationError(
             f"params.weights has {weights.size} entries; this bundle has {members} members",
             field="params.weights",
         )
-    if not np.all(np.isfinite(weights)) or np.any(weights < 0) or weights.sum() <= 0:
+    if not np.all(np.isfinite(weights)) or np.any(weights < 0) or not np.any(weights > 0):
         raise AggregationError(
-            "params.weights must be finite, non-negative and not all zero", field="params.weights"
+            "params.weights must be finite (within ±1.8e308), non-negative and not all zero",
+            field="params.weights",
         )
-    return np.broadcast_to(weights / weights.sum(), (batch, members)).copy()
+    # Dividing by the largest weight first keeps the sum finite (four weights of 1e308 would sum
+    # to inf and normalise to 0) and is exact for equal weights.
+    scaled = weights / weights.max()
+    return np.broadcast_to(scaled / scaled.sum(), (batch, members)).copy()
 
 
 def _majority_direction(
@@ -341,7 +371,8 @@ def _majority_direction(
     dimension = params.get("dimension", DEFAULT_MAJORITY_DIMENSION)
     if not _is_integer(dimension) or not 0 <= dimension < dimensions:
         raise AggregationError(
-            f"params.dimension must be an integer in [0, {dimensions - 1}], got {dimension!r}",
+            f"params.dimension must be an integer in [0, {dimensions - 1}], "
+            f"got {_shown(dimension)}",
             field="params.dimension",
         )
     direction = np.sign(a[:, :, int(dimension)])
@@ -435,14 +466,40 @@ def _is_number(value: object) -> bool:
 
 
 def _is_integer(value: object) -> bool:
-    """True for ints and integral floats (``0`` or ``0.0``), excluding bools."""
+    """True for ints and integral floats (``0`` or ``0.0``), excluding bools.
+
+    Integers are taken as they are: ``float(10**400)`` would raise OverflowError.
+    """
     if isinstance(value, bool) or not _is_number(value):
         return False
-    return float(value).is_integer()  # type: ignore[arg-type]
+    return isinstance(value, Integral) or _as_float(value).is_integer()
+
+
+def _as_float(value: object) -> float:
+    """A real number as a float; NaN for anything else and ±inf for integers beyond float range.
+
+    JSON integers are unbounded (``10**400``), where ``float()`` raises OverflowError; mapping
+    them to ±inf lets the callers' finiteness checks refuse them with a 422 like any infinity.
+    """
+    if not _is_number(value):
+        return math.nan
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except OverflowError:  # only an int this large gets here; copysign would overflow too
+        return math.inf if value > 0 else -math.inf  # type: ignore[operator]
+
+
+def _shown(value: object) -> str:
+    """``repr(value)`` cut to a readable length for an error message (JSON ints are unbounded)."""
+    text = repr(value)
+    return text if len(text) <= _SHOWN_CHARS else f"{text[: _SHOWN_CHARS - 3]}..."
 
 
 def _positive_number(value: object, field: str) -> float:
     """``value`` as a finite float > 0, or an AggregationError naming ``field``."""
-    if not _is_number(value) or not math.isfinite(float(value)) or float(value) <= 0:  # type: ignore[arg-type]
-        raise AggregationError(f"{field} must be a finite number > 0, got {value!r}", field=field)
-    return float(value)  # type: ignore[arg-type]
+    number = _as_float(value)
+    if not math.isfinite(number) or number <= 0:
+        raise AggregationError(
+            f"{field} must be a finite number > 0, got {_shown(value)}", field=field
+        )
+    return number

@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from service.aggregation import (
+    MIN_DENSITY_RADIUS,
     STRATEGIES,
     AggregationError,
     aggregate,
@@ -164,6 +165,12 @@ def test_batch_rows_are_independent() -> None:
         ("majority_direction", {"dimension": 0.5}, "params.dimension", "integer"),
         ("majority_direction", {"dimension": True}, "params.dimension", "integer"),
         ("mean", {"radius": 1}, "params.radius", "does not take params ['radius']"),
+        # Issue #17: JSON integers are unbounded; float() of these raised OverflowError (a 500).
+        ("density", {"radius": 10**400}, "params.radius", "finite number > 0, got 1000"),
+        ("weighted", {"weights": [10**400, 1, 1]}, "params.weights", "finite"),
+        ("majority_direction", {"dimension": 10**400}, "params.dimension", "[0, 0], got 1000"),
+        # r² of 1e-200 underflowed to 0 and 0/0 gave the action NaN (a null in JSON).
+        ("density", {"radius": 1e-200}, "params.radius", "at least 5.14e-47"),
     ],
 )
 def test_bad_requests_raise_aggregation_error_naming_the_field(
@@ -173,6 +180,57 @@ def test_bad_requests_raise_aggregation_error_naming_the_field(
         aggregate(strategy, A1, S1, params, gating_weights=G1)
     assert info.value.field == field
     assert fragment in str(info.value)
+
+
+def test_error_messages_quote_huge_values_shortened() -> None:
+    with pytest.raises(AggregationError) as info:
+        aggregate("density", A1, S1, {"radius": 10**400})
+    assert str(info.value).endswith("got " + "1" + "0" * 36 + "...")
+
+
+A4 = np.array([[[-0.5], [0.1], [0.4], [-0.3]]])
+"""Four members; their mean is -0.075."""
+
+
+def test_huge_equal_weights_are_the_mean_not_zero() -> None:
+    # Σw of four 1e308 overflowed to inf, and w/inf made every weight 0 and the action 0.0.
+    result = aggregate("weighted", A4, None, {"weights": [1e308] * 4})
+    np.testing.assert_allclose(result.weights, [[0.25] * 4], rtol=0, atol=0)
+    np.testing.assert_allclose(result.action, [[-0.075]], atol=1e-15)
+
+
+def test_weights_at_both_ends_of_the_float_range() -> None:
+    # 1e308 : 5e-324 is beyond float precision, so the tiny member gets 0; a lone tiny weight is 1.
+    result = aggregate("weighted", A4, None, {"weights": [1e308, 5e-324, 0, 0]})
+    np.testing.assert_allclose(result.weights, [[1.0, 0.0, 0.0, 0.0]], atol=0)
+    lone = aggregate("weighted", A4, None, {"weights": [0, 5e-324, 0, 0]})
+    np.testing.assert_allclose(lone.action, [[0.1]], atol=0)
+
+
+@pytest.mark.parametrize("radius", [1e300, 1e200, float(np.finfo(np.float64).max)])
+def test_huge_radius_makes_every_member_a_neighbour_so_the_mean(radius: float) -> None:
+    # r**2 of 1e300 raised OverflowError (a 500); every kernel is exactly 1 in the limit.
+    result = aggregate("density", A4, None, {"radius": radius})
+    np.testing.assert_allclose(result.weights, [[0.25] * 4], atol=0)
+    np.testing.assert_allclose(result.action, [[-0.075]], atol=1e-15)
+
+
+def test_smallest_accepted_radius_still_gives_a_finite_answer() -> None:
+    # Two members one float32 ulp apart near 0.1 and two far away: no kernel survives at 1e-40,
+    # every density is 1 and every member ties, the mean; at 1e-7 the close pair are neighbours.
+    close = np.float64(np.nextafter(np.float32(0.1), np.float32(1.0)))
+    actions = np.array([[[0.1], [close], [-0.5], [0.4]]])
+    tiny = aggregate("density", actions, None, {"radius": MIN_DENSITY_RADIUS})
+    assert np.all(np.isfinite(tiny.action))
+    np.testing.assert_allclose(tiny.weights, [[0.25] * 4], atol=0)
+    pair = aggregate("density", actions, None, {"radius": 1e-7})
+    np.testing.assert_allclose(pair.weights, [[0.5, 0.5, 0, 0]], atol=0)
+
+
+@pytest.mark.parametrize("dimension", [1e300, -(10**400), 2**64])
+def test_out_of_range_dimensions_are_refused(dimension: float) -> None:
+    with pytest.raises(AggregationError, match=r"integer in \[0, 0\]"):
+        aggregate("majority_direction", A4, None, {"dimension": dimension})
 
 
 @pytest.mark.parametrize("strategy", ["sigma_weighted", "min_sigma"])
