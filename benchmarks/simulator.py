@@ -1,4 +1,4 @@
-"""Throughput of `clients.vec_env.VecBatteryEnv` in building-steps per second, beside CityLearn's.
+"""Throughput of `clients.sim.vec_env.VecBatteryEnv` in building-steps/s, beside CityLearn's.
 
     OMP_NUM_THREADS=1 python benchmarks/simulator.py                 # 1, 100 and 10 000 copies
     OMP_NUM_THREADS=1 python benchmarks/simulator.py --copies 1,1000 --seconds 5
@@ -26,8 +26,8 @@ sys.path.insert(
     0, str(Path(__file__).resolve().parents[1])
 )  # run from a checkout, installed or not
 
-from clients.splits import split_rows
-from clients.vec_env import VecBatteryEnv
+from clients.sim.splits import split_rows
+from clients.sim.vec_env import VecBatteryEnv
 
 ACTION_BLOCK = 64
 """Distinct random action rows, cycled, so 10 000 copies do not need a year of actions in memory."""

@@ -33,7 +33,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from clients.vec_env import VecBatteryEnv
+from clients.sim.vec_env import VecBatteryEnv
 from exporter.evaluation import evaluate_ensemble, target_buildings
 from exporter.export import export_bundle
 from exporter.sac import SACConfig, StackedActor, Trainer, ensemble_members_fn

@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 
 from clients import metrics
-from clients.baselines import POLICIES
 from clients.client import ActResult, BatchActResult, ChorusClient, ChorusError
+from clients.sim.baselines import POLICIES
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """A rule: observations `[E, obs_dim]` → actions `[E]` or `[E, D]` (`clients.baselines` form)."""

@@ -24,10 +24,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from clients.sim.baselines import POLICIES
 from clients.client import ChorusClient, ChorusError, RetryPolicy
 from clients.controller import BatteryController, ControllerConfig, Decision, FallbackReason
+from clients.sim.baselines import POLICIES
 from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
 
 FloatArray = NDArray[np.float64]
@@ -343,13 +344,8 @@ def _building_results(
 
 
 def simulate_policy(buildings: Sequence[int], split: str, policy: str, hours: int | None) -> Costs:
-    """Costs of a `clients.baselines` policy in-process (the reference beside a drive)."""
-    env = VecBatteryEnv(list(buildings), split)
-    steps = env.episode_length if hours is None else min(hours, env.episode_length)
-    obs = env.reset()
-    for _ in range(steps):
-        obs = env.step(POLICIES[policy](obs)).obs
-    return env.costs()
+    """Costs of a `clients.sim.baselines` policy in-process (the reference beside a drive)."""
+    return run_policy(VecBatteryEnv(list(buildings), split), POLICIES[policy], hours=hours)
 
 
 def write_trajectory_csv(trajectory: Trajectory, path: Path) -> None:

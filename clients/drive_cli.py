@@ -16,9 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from clients import metrics
-from clients.baselines import POLICIES
 from clients.client import NO_RETRY, ChorusClient, ChorusError
-from clients.costs import Costs, ratio_of_sums_score
 from clients.drive import (
     DriveConfig,
     DriveResult,
@@ -29,7 +27,9 @@ from clients.drive import (
     simulate_policy,
     write_trajectory_csv,
 )
-from clients.splits import SPLITS, parse_buildings
+from clients.sim.baselines import POLICIES
+from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.splits import SPLITS, parse_buildings
 
 REFERENCE_POLICY = "rbc_tou"
 DEFAULT_LABEL = "default"  # a run with the bundle's own default strategy

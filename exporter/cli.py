@@ -10,7 +10,8 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from clients import drive_cli, simulate_cli
+from clients import drive_cli
+from clients.sim import cli as simulate_cli
 from exporter import train_cli
 from service import cli as service_cli
 

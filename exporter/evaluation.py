@@ -22,9 +22,11 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from clients.costs import Costs, ratio_of_sums_score
-from clients.splits import targets
-from clients.vec_env import VecBatteryEnv
+from clients.sim.baselines import BatchPolicy
+from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.rollout import run_policy
+from clients.sim.splits import targets
+from clients.sim.vec_env import VecBatteryEnv
 from service.aggregation import aggregate, diversity
 from service.bundle import ENSEMBLE_FILE
 
@@ -120,21 +122,14 @@ def evaluate_ensemble(
 
 
 def evaluate_policy(
-    policy: Callable[[np.ndarray], np.ndarray], buildings: Sequence[int], split: str = "test"
+    policy: BatchPolicy, buildings: Sequence[int], split: str = "test"
 ) -> tuple[float, list[float]]:
-    """Score one policy ``obs [E, 28] → action [E]`` (e.g. a ``clients.baselines`` rule).
+    """Score one policy ``obs [E, 28] → action [E]`` (e.g. a ``clients.sim.baselines`` rule).
 
     Returns:
         The ratio-of-sums cost over ``buildings`` and the per-building costs.
     """
-    env = VecBatteryEnv(list(buildings), split)
-    obs = env.reset()
-    while True:
-        step = env.step(policy(obs))
-        obs = step.obs
-        if step.done:
-            break
-    costs = env.costs()
+    costs = run_policy(VecBatteryEnv(list(buildings), split), policy)
     return ratio_of_sums_score(costs), [float(v) for v in costs.score]
 
 

@@ -22,7 +22,7 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from clients.splits import FOLDS
+from clients.sim.splits import FOLDS
 from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
 from exporter.evaluation import target_buildings
 from exporter.sac import SACConfig, StackedActor

@@ -27,7 +27,7 @@ import numpy as np
 from scipy.stats import mannwhitneyu
 from tqdm import tqdm
 
-from clients.baselines import POLICIES
+from clients.sim.baselines import POLICIES
 from exporter.evaluation import EVALUATION_STRATEGIES, evaluate_policy, target_buildings
 from exporter.sac import CHECKPOINT_NAME, SACConfig, config_from_dict, train
 

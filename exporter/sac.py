@@ -35,9 +35,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clients.costs import RewardNormalizer, ratio_of_sums_score
-from clients.splits import FOLDS
-from clients.vec_env import SOC_INDEX, VecBatteryEnv
+from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
+from clients.sim.splits import FOLDS
+from clients.sim.vec_env import SOC_INDEX, VecBatteryEnv
 from exporter import dvd
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.evaluation import (

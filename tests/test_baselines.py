@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.baselines import (
+from clients.sim.baselines import (
     CAPACITY_KWH,
     POLICIES,
     TOU_POWER_FRACTION,
@@ -13,10 +13,10 @@ from clients.baselines import (
     rbc_chorus,
     rbc_tou,
 )
-from clients.citylearn_data import OBSERVATION_NAMES
-from clients.costs import Costs, ratio_of_sums_score
-from clients.splits import FOLDS, targets
-from clients.vec_env import VecBatteryEnv
+from clients.sim.citylearn_data import OBSERVATION_NAMES
+from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.splits import FOLDS, targets
+from clients.sim.vec_env import VecBatteryEnv
 
 HOUR = OBSERVATION_NAMES.index("hour")
 SOC = OBSERVATION_NAMES.index("electrical_storage_soc")

@@ -1,4 +1,4 @@
-"""Battery physics against hand-computed CityLearn 2.1.2 steps, plus invariants and `rollout`."""
+"""Battery physics against hand-computed CityLearn 2.1.2 steps, plus invariants."""
 
 from __future__ import annotations
 
@@ -11,16 +11,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from clients.battery import (
+from clients.sim.battery import (
     BatteryParams,
     BatteryState,
     PiecewiseLinear,
     initial_state,
-    rollout,
     step_battery,
 )
-from clients.citylearn_data import load_building
-from clients.splits import SPLITS
+from clients.sim.citylearn_data import load_building
 
 CAPACITY = 6.4
 POWER = 5.0
@@ -186,25 +184,3 @@ def test_step_invariants(
         assert after.soc[0] >= soc - 1e-7  # charging never loses energy
     if action < 0:
         assert after.soc[0] <= soc + 1e-7
-
-
-def test_rollout_noop_costs_equal_noop() -> None:
-    rows = SPLITS["test"]
-    result = rollout(6, "test", np.zeros(rows.stop - rows.start))
-    assert result.soc.shape == result.net_kwh.shape == (rows.stop - rows.start,)
-    assert np.all(result.soc == 0.0)
-    assert result.price_cost == pytest.approx(result.noop_price_cost)
-    assert result.score == pytest.approx(1.0)
-
-
-def test_rollout_ignores_first_action_and_checks_length() -> None:
-    rows = SPLITS["train"]
-    actions = np.random.default_rng(0).uniform(-1, 1, rows.stop - rows.start)
-    changed = actions.copy()
-    changed[0] = -actions[0]
-    a, b = rollout(3, "train", actions), rollout(3, "train", changed)
-    np.testing.assert_array_equal(a.soc, b.soc)
-    assert a.soc[0] == 0.0
-    assert a.price_cost != pytest.approx(a.noop_price_cost)
-    with pytest.raises(ValueError, match="one entry per row"):
-        rollout(3, "train", actions[:-1])

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.citylearn_data import (
+from clients.sim.citylearn_data import (
     NUM_BUILDINGS,
     NUM_ROWS,
     OBSERVATION_NAMES,

@@ -11,7 +11,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from prometheus_client import REGISTRY
 
-from clients.baselines import POLICIES
 from clients.client import ChorusClient, RetryPolicy
 from clients.controller import (
     BatteryController,
@@ -20,7 +19,8 @@ from clients.controller import (
     FallbackReason,
     Source,
 )
-from clients.vec_env import VecBatteryEnv
+from clients.sim.baselines import POLICIES
+from clients.sim.vec_env import VecBatteryEnv
 
 pytest.register_assert_rewrite("tests.client_fixtures")
 from tests.client_fixtures import Reply, ScriptedServer, act_body  # noqa: E402

@@ -1,4 +1,4 @@
-"""Costs, scores and the reward normaliser of `clients.costs`."""
+"""Costs, scores and the reward normaliser of `clients.sim.costs`."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from clients.costs import Costs, RewardNormalizer, hourly_costs, ratio_of_sums_score
+from clients.sim.costs import Costs, RewardNormalizer, hourly_costs, ratio_of_sums_score
 
 
 def test_hourly_costs_charge_imports_only() -> None:

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from clients import drive_cli, metrics
-from clients.battery import rollout
 from clients.controller import CircuitBreaker
 from clients.drive import DriveConfig, SimulatedClock, drive, simulate_policy
-from clients.vec_env import VecBatteryEnv
+from clients.sim.rollout import rollout
+from clients.sim.vec_env import VecBatteryEnv
 
 pytest.register_assert_rewrite("tests.client_fixtures")
 from tests.client_fixtures import Reply, ScriptedServer, act_body  # noqa: E402
@@ -200,7 +200,7 @@ def test_cli_refuses_a_strategy_the_server_lacks(
 
 def test_rbc_tou_reference_equals_chorus_simulate(capsys: pytest.CaptureFixture[str]) -> None:
     """The RBC_ToU column of the drive summary is what `chorus simulate` reports."""
-    from clients import simulate_cli
+    from clients.sim import cli as simulate_cli
 
     parser = argparse.ArgumentParser(prog="chorus")
     simulate_cli.register(parser.add_subparsers(dest="command", required=True))

@@ -27,7 +27,7 @@ import pytest
 
 from clients.client import ChorusClient
 from clients.drive import DriveConfig, DriveResult, drive
-from clients.vec_env import VecBatteryEnv
+from clients.sim.vec_env import VecBatteryEnv
 from service.aggregation import aggregate
 from service.payloads import to_json_numbers
 

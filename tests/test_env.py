@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from clients.costs import RewardNormalizer
-from clients.env import BatteryEnv
-from clients.vec_env import VecBatteryEnv
+from clients.sim.costs import RewardNormalizer
+from clients.sim.env import BatteryEnv
+from clients.sim.vec_env import VecBatteryEnv
 
 
 def test_passes_gymnasium_env_checker() -> None:

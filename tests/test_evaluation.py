@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from clients.baselines import POLICIES
-from clients.vec_env import VecBatteryEnv
+from clients.sim.baselines import POLICIES
+from clients.sim.vec_env import VecBatteryEnv
 from exporter.evaluation import (
     bundle_members_fn,
     evaluate_ensemble,

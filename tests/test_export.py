@@ -10,7 +10,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from clients.vec_env import VecBatteryEnv
+from clients.sim.vec_env import VecBatteryEnv
 from exporter.bundle import numpy_forward
 from exporter.export import (
     PARITY_ATOL,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from clients.vec_env import SOC_INDEX
+from clients.sim.vec_env import SOC_INDEX
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.sac import (
     CHECKPOINT_NAME,

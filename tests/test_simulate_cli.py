@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients import simulate_cli
-from clients.baselines import rbc_chorus
-from clients.costs import ratio_of_sums_score
-from clients.vec_env import VecBatteryEnv
+from clients.sim import cli as simulate_cli
+from clients.sim.baselines import rbc_chorus
+from clients.sim.costs import ratio_of_sums_score
+from clients.sim.vec_env import VecBatteryEnv
 
 
 def chorus(*argv: str) -> int:

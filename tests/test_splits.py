@@ -1,12 +1,12 @@
-"""Splits, folds and building lists of `clients.splits`."""
+"""Splits, folds and building lists of `clients.sim.splits`."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from clients.citylearn_data import NUM_ROWS, load_building
-from clients.splits import (
+from clients.sim.citylearn_data import NUM_ROWS, load_building
+from clients.sim.splits import (
     EXCLUDED_BUILDINGS,
     FOLDS,
     SPLITS,
@@ -89,7 +89,7 @@ def test_parse_buildings_rejects(text: str, message: str) -> None:
 
 
 def test_each_split_is_its_own_episode() -> None:
-    from clients.vec_env import VecBatteryEnv
+    from clients.sim.vec_env import VecBatteryEnv
 
     env = VecBatteryEnv([1], "test")
     obs = env.reset()

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.battery import BatteryParams, initial_state, rollout, step_battery
-from clients.citylearn_data import OBSERVATION_NAMES, OBSERVATION_UNITS, load_building
-from clients.costs import hourly_costs
-from clients.splits import SPLITS
-from clients.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
+from clients.sim.battery import BatteryParams, initial_state, step_battery
+from clients.sim.citylearn_data import OBSERVATION_NAMES, OBSERVATION_UNITS, load_building
+from clients.sim.costs import hourly_costs
+from clients.sim.rollout import rollout
+from clients.sim.splits import SPLITS
+from clients.sim.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
 
 
 def run(env: VecBatteryEnv, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,9 +1,10 @@
 """Check Chorus's simulator against CityLearn 2.1.2, step for step, over whole splits.
 
 For each action sequence (no-op, RBC_ToU closed loop, a fixed uniform-random sequence) it runs the
-chosen buildings in one `citylearn.citylearn.CityLearnEnv` and in `clients.vec_env.VecBatteryEnv`,
-then compares price and emission costs (with and without the battery), the SoC and net consumption
-trajectories and all 28 observations. Exit status 1 if a tolerance is exceeded.
+chosen buildings in one `citylearn.citylearn.CityLearnEnv` and in
+`clients.sim.vec_env.VecBatteryEnv`, then compares price and emission costs (with and without the
+battery), the SoC and net consumption trajectories and all 28 observations. Exit status 1 if a
+tolerance is exceeded.
 
 CityLearn is never a Chorus dependency; run this in a scratch venv. CityLearn 2.1.2 pins
 pandas==1.3.5 and so was written for numpy 1.x; under numpy ≥ 2 (NEP 50) its scalar arithmetic
@@ -29,9 +30,9 @@ import numpy as np
 # The scratch venv does not have Chorus installed; import it from this checkout.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from clients.baselines import rbc_tou
-from clients.splits import parse_buildings, split_rows
-from clients.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
+from clients.sim.baselines import rbc_tou
+from clients.sim.splits import parse_buildings, split_rows
+from clients.sim.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
 
 COST_RTOL = 1e-3
 SOC_ATOL = 1e-4

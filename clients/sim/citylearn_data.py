@@ -1,6 +1,6 @@
 """The vendored CityLearn 2022 challenge data set: typed, validated arrays per building.
 
-The files under `clients/data/citylearn_challenge_2022/` are the originals from the
+The files under `clients/sim/data/citylearn_challenge_2022/` are the originals from the
 `CityLearn==2.1.2` wheel, gzip-compressed (see `PROVENANCE.md` there). They are read through
 `importlib.resources`, so the loader works from a checkout and from an installed wheel alike.
 
@@ -191,8 +191,8 @@ class BuildingData:
 
 
 def data_root() -> Traversable:
-    """The directory of the vendored data inside the installed `clients` package."""
-    return resources.files("clients") / "data" / DATASET_NAME
+    """The directory of the vendored data inside the installed `clients.sim` package."""
+    return resources.files("clients.sim") / "data" / DATASET_NAME
 
 
 def _read_original(name: str, root: Traversable | None) -> bytes:

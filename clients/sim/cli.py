@@ -12,17 +12,20 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
+from numpy.typing import NDArray
 
-from clients.baselines import POLICIES, Policy
-from clients.costs import Costs, ratio_of_sums_score
-from clients.splits import EXCLUDED_BUILDINGS, SPLITS, parse_buildings
-from clients.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
+from clients.sim.baselines import POLICIES, BatchPolicy
+from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.rollout import run_policy
+from clients.sim.splits import EXCLUDED_BUILDINGS, SPLITS, parse_buildings
+from clients.sim.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
 
 if TYPE_CHECKING:
     from _csv import Writer
@@ -82,7 +85,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def simulate(
-    buildings: Sequence[int], split: str, policy: Policy, trajectory: TextIO | None = None
+    buildings: Sequence[int], split: str, policy: BatchPolicy, trajectory: TextIO | None = None
 ) -> Costs:
     """Run `policy` closed-loop on every building over `split`; optionally write the trajectory.
 
@@ -90,25 +93,16 @@ def simulate(
         Per-building costs, in the order of `buildings`.
     """
     env = VecBatteryEnv(buildings, split)
-    writer = None if trajectory is None else csv.writer(trajectory)
-    if writer is not None:
-        writer.writerow(TRAJECTORY_COLUMNS)
-    obs = env.reset()
-    action = np.zeros(env.num_envs)  # the uncontrolled first row
-    while True:
-        if writer is not None:
-            _write_rows(writer, env, obs, action)
-        action = np.asarray(policy(obs), dtype=np.float64)
-        step = env.step(action)
-        obs = step.obs
-        if step.done:
-            break
-    if writer is not None:
-        _write_rows(writer, env, obs, action)
-    return env.costs()
+    if trajectory is None:
+        return run_policy(env, policy)
+    writer = csv.writer(trajectory)
+    writer.writerow(TRAJECTORY_COLUMNS)
+    return run_policy(env, policy, observe=functools.partial(_write_rows, writer))
 
 
-def _write_rows(writer: Writer, env: VecBatteryEnv, obs: np.ndarray, action: np.ndarray) -> None:
+def _write_rows(
+    writer: Writer, env: VecBatteryEnv, obs: NDArray[np.float32], action: NDArray[np.float64]
+) -> None:
     """One CSV line per building for the row just simulated; `action` is what acted on it."""
     names = env.observation_names
     row = int(env.data_rows[env.t])

@@ -1,7 +1,7 @@
 r"""Battery physics of CityLearn 2.1.2 for the 2022 schema, as pure vectorised numpy.
 
-Everything here works on arrays over E environments at once; `clients.vec_env.VecBatteryEnv` and
-`clients.env.BatteryEnv` both step through `step_battery`, so they compute the same numbers.
+Everything here works on arrays over E environments at once; `clients.sim.vec_env.VecBatteryEnv` and
+`clients.sim.env.BatteryEnv` both step through `step_battery`, so they compute the same numbers.
 
 Reproduced from `citylearn.building.Building.update_electrical_storage` and
 `citylearn.energy_model.Battery.charge` / `StorageDevice.charge` (CityLearn 2.1.2). Per hour,
@@ -25,7 +25,7 @@ f_cap and f_eff are piecewise linear over their knots, with CityLearn's segment 
 ``idx = max(0, argmax(x <= xs) − 1)`` (a value beyond the last knot extrapolates the first
 segment). A zero action on a battery whose energy exceeds the freshly degraded capacity gives a
 small discharge (C_deg − E₀ < 0), exactly as in CityLearn. PV generation is
-g = nominal_power·(W/kW)/1000 (`clients.citylearn_data`). The 2022 schema sets C = 6.4 kWh,
+g = nominal_power·(W/kW)/1000 (`clients.sim.citylearn_data`). The 2022 schema sets C = 6.4 kWh,
 P = 5 kW, η₀ = 0.9, κ = 1e-5, loss = 0, and leaves dod = 1 and the initial SoC = 1 − dod = 0 at
 CityLearn's defaults.
 
@@ -34,7 +34,7 @@ pandas==1.3.5): against it, `tools/citylearn_parity.py` finds identical SoC traj
 numpy ≥ 2 (NEP 50) CityLearn's own scalar arithmetic silently drops to float32 in places and its SoC
 drifts by up to ~1e-3 from its numpy-1 self over a year; we do not reproduce that artefact.
 
-`rollout(building, split, actions)` replays an open-loop action sequence (docs/design.md §4).
+`clients.sim.rollout` runs these physics over the data, closed or open loop (docs/design.md §4).
 """
 
 from __future__ import annotations
@@ -44,9 +44,9 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from clients.citylearn_data import BatterySpec
+from clients.sim.citylearn_data import BatterySpec
 
 FloatArray = NDArray[np.float64]
 
@@ -235,63 +235,3 @@ def step_battery(
     )
     degraded = np.maximum(state.capacity_kwh - degradation, 0.0)
     return BatteryState(soc=soc, capacity_kwh=degraded, efficiency=efficiency), balance
-
-
-@dataclass(frozen=True)
-class RolloutResult:
-    """An open-loop replay of one building over one split (docs/design.md §4)."""
-
-    soc: FloatArray
-    """SoC at the end of each row of the split."""
-    net_kwh: FloatArray
-    """Net electricity consumption of each row."""
-    price_cost: float
-    emission_cost: float
-    noop_price_cost: float
-    noop_emission_cost: float
-
-    @property
-    def score(self) -> float:
-        """½(C_price / C_price^noop + C_emission / C_emission^noop) — paper eq. 1."""
-        return 0.5 * (
-            self.price_cost / self.noop_price_cost + self.emission_cost / self.noop_emission_cost
-        )
-
-
-def rollout(building: int, split: str, actions: ArrayLike) -> RolloutResult:
-    """Replay `actions` on `building` over `split`, from the initial state.
-
-    Args:
-        building: building number 1..17.
-        split: "train", "test" or "full".
-        actions: one float per data row of the split; ``actions[t]`` acts on row t, and
-            ``actions[0]`` is ignored because the first row is uncontrolled.
-
-    Raises:
-        ValueError: if `actions` has the wrong length or a non-finite entry.
-    """
-    # vec_env composes these physics with the data; importing it at module level would be circular.
-    from clients.vec_env import VecBatteryEnv
-
-    env = VecBatteryEnv([building], split)
-    sequence = np.asarray(actions, dtype=np.float64)
-    if sequence.shape != (env.episode_length + 1,):
-        raise ValueError(
-            f"actions must have one entry per row of split {split!r} "
-            f"({env.episode_length + 1}), got shape {sequence.shape}"
-        )
-    env.reset()
-    soc, net_kwh = [env.soc[0]], [env.net_kwh[0]]
-    for action in sequence[1:]:
-        env.step(np.array([action]))
-        soc.append(env.soc[0])
-        net_kwh.append(env.net_kwh[0])
-    costs = env.costs()
-    return RolloutResult(
-        soc=np.array(soc),
-        net_kwh=np.array(net_kwh),
-        price_cost=float(costs.price_cost[0]),
-        emission_cost=float(costs.emission_cost[0]),
-        noop_price_cost=float(costs.noop_price_cost[0]),
-        noop_emission_cost=float(costs.noop_emission_cost[0]),
-    )

@@ -1,17 +1,17 @@
 """Many (building, copy) battery environments stepped at once — the training form of the simulator.
 
 Environment ``e`` runs building ``buildings[e // copies]``; all environments share the split and
-the clock, so they start and end together. The physics is `clients.battery.step_battery`, applied
-to arrays over all environments; per-building data are precomputed once as [rows, buildings, ...]
-arrays and broadcast to the copies with `np.repeat`, so a step costs a few dozen numpy calls
-whatever E is.
+the clock, so they start and end together. The physics is `clients.sim.battery.step_battery`,
+applied to arrays over all environments; per-building data are precomputed once as
+[rows, buildings, ...] arrays and broadcast to the copies with `np.repeat`, so a step costs a few
+dozen numpy calls whatever E is.
 
 Step order (CityLearn 2.1.2 `CityLearnEnv.step`): `reset()` returns the observation of the split's
 first row, which is uncontrolled (SoC = initial SoC, no battery energy). Each `step(action)`
 advances one row and applies the action to that row, so an episode of T rows has T − 1 decisions
 (`episode_length`) and the observation after step k describes row k.
 
-Observations are the 28 of `clients.citylearn_data.OBSERVATION_NAMES`, raw (un-normalised),
+Observations are the 28 of `clients.sim.citylearn_data.OBSERVATION_NAMES`, raw (un-normalised),
 float32: the row's calendar, weather, carbon, load, PV generation and pricing, plus the SoC and net
 electricity consumption at the end of the row.
 """
@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from clients.battery import BatteryParams, BatteryState, initial_state, step_battery
-from clients.citylearn_data import (
+from clients.sim.battery import BatteryParams, BatteryState, initial_state, step_battery
+from clients.sim.citylearn_data import (
     NUM_BUILDINGS,
     NUM_ROWS,
     OBSERVATION_NAMES,
@@ -34,8 +34,8 @@ from clients.citylearn_data import (
     BuildingData,
     load_building,
 )
-from clients.costs import Costs, hourly_costs
-from clients.splits import split_rows
+from clients.sim.costs import Costs, hourly_costs
+from clients.sim.splits import split_rows
 
 FloatArray = NDArray[np.float64]
 SOC_INDEX = OBSERVATION_NAMES.index("electrical_storage_soc")
@@ -84,7 +84,7 @@ def _observation_bounds(data: BuildingData) -> tuple[NDArray[np.float32], NDArra
     """Low and high of every observation over the whole data year of one building.
 
     SoC lies in [0, 1]; the battery moves the net consumption by at most its nominal power
-    (|b| ≤ |e| ≤ P, see `clients.battery`), so net lies within min/max(d − g) ∓ P.
+    (|b| ≤ |e| ≤ P, see `clients.sim.battery`), so net lies within min/max(d − g) ∓ P.
     """
     year = _exogenous_observations(data, slice(0, NUM_ROWS))
     low, high = year.min(axis=0), year.max(axis=0)
@@ -101,7 +101,7 @@ class VecBatteryEnv:
 
     Args:
         buildings: building numbers (1..17); repeats are allowed.
-        split: "train", "test" or "full" (`clients.splits.SPLITS`).
+        split: "train", "test" or "full" (`clients.sim.splits.SPLITS`).
         copies: identical environments per building.
 
     Raises:

@@ -21,7 +21,7 @@ targets.
 
 from __future__ import annotations
 
-from clients.citylearn_data import NUM_BUILDINGS
+from clients.sim.citylearn_data import NUM_BUILDINGS
 
 SPLITS: dict[str, slice] = {
     "train": slice(0, 3673),

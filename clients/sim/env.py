@@ -1,7 +1,7 @@
 """Gymnasium form of the CityLearn 2022 battery task for one building and one split.
 
 Needs `gymnasium` (the `train` extra); nothing in the `serve` extra imports this module. The physics
-is `clients.vec_env.VecBatteryEnv` with one environment, so this env and the vectorised one give
+is `clients.sim.vec_env.VecBatteryEnv` with one environment, so this env and the vectorised one give
 identical trajectories.
 """
 
@@ -14,8 +14,8 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from clients.costs import RewardNormalizer
-from clients.vec_env import VecBatteryEnv
+from clients.sim.costs import RewardNormalizer
+from clients.sim.vec_env import VecBatteryEnv
 
 
 class BatteryEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
@@ -67,7 +67,7 @@ class BatteryEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     | 27  | electricity_pricing_predicted_24h           | $/kWh      |
 
     ## Rewards
-    With rₜ^price = C^noop_price(t) − C_price(t) and rₜ^emission likewise (`clients.costs`), the
+    With rₜ^price = C^noop_price(t) − C_price(t) and rₜ^emission likewise (`clients.sim.costs`), the
     reward is ½(r̂ₜ^price + r̂ₜ^emission), where r̂ is `reward_normalizer`'s z-score (the paper's
     reward) or, without a normalizer, the raw component. `info` carries both raw components.
 
@@ -82,7 +82,7 @@ class BatteryEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     ## Arguments
     * `building`: 1..17.
     * `split`: "train" (Aug–Dec), "test" (Jan–Jul) or "full".
-    * `reward_normalizer`: optional `clients.costs.RewardNormalizer`.
+    * `reward_normalizer`: optional `clients.sim.costs.RewardNormalizer`.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (Gymnasium's own convention)

@@ -20,9 +20,10 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from clients.citylearn_data import OBSERVATION_NAMES
+from clients.sim.citylearn_data import OBSERVATION_NAMES
 
-Policy = Callable[[NDArray[np.floating]], NDArray[np.float64]]
+BatchPolicy = Callable[[NDArray[np.floating]], NDArray[np.float64]]
+"""A rule over many environments at once: ``policy(obs [E, 28]) -> action [E]``."""
 
 CAPACITY_KWH = 6.4
 """Battery capacity of every 2022 building (schema.json), to turn kWh into action fractions."""
@@ -85,4 +86,4 @@ def rbc_chorus(obs: NDArray[np.floating]) -> NDArray[np.float64]:
     return result
 
 
-POLICIES: dict[str, Policy] = {"noop": noop, "rbc_tou": rbc_tou, "rbc_chorus": rbc_chorus}
+POLICIES: dict[str, BatchPolicy] = {"noop": noop, "rbc_tou": rbc_tou, "rbc_chorus": rbc_chorus}
