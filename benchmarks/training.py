@@ -33,8 +33,9 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
+from clients.sim.splits import targets
 from clients.sim.vec_env import VecBatteryEnv
-from exporter.evaluation import evaluate_ensemble, target_buildings
+from exporter.evaluation import evaluate_ensemble
 from exporter.export import export_bundle
 from exporter.sac import SACConfig, StackedActor, Trainer, ensemble_members_fn
 
@@ -144,7 +145,7 @@ def measure(members: int, base: SACConfig, seconds: float) -> dict[str, Any]:
     steps_per_s = env_step_rate(trainer, seconds)
     updates_per_s = update_rate(trainer, seconds)
     start = time.perf_counter()
-    evaluate_ensemble(ensemble_members_fn(trainer.learner.actor), target_buildings(config.fold))
+    evaluate_ensemble(ensemble_members_fn(trainer.learner.actor), targets(config.fold))
     eval_s = time.perf_counter() - start
     passes = config.total_passes
     learning = passes - config.exploration_passes

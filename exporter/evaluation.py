@@ -25,7 +25,6 @@ import onnxruntime as ort
 from clients.sim.baselines import BatchPolicy
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
-from clients.sim.splits import targets
 from clients.sim.vec_env import VecBatteryEnv
 from service.aggregation import aggregate, diversity
 from service.bundle import ENSEMBLE_FILE
@@ -56,11 +55,6 @@ class EnsembleEvaluation:
         record: dict[str, Any] = {f"charts/test_cost/{s}": v for s, v in self.scores.items()}
         record |= {f"charts/test_building_cost/{s}": v for s, v in self.building_scores.items()}
         return record | {"charts/action_std": self.action_std, "charts/sigma_cv": self.sigma_cv}
-
-
-def target_buildings(fold: int) -> tuple[int, ...]:
-    """The 10 target buildings of ``fold`` (1-based, as the paper and the CLI number folds)."""
-    return targets(fold - 1)
 
 
 def evaluate_ensemble(

@@ -22,9 +22,8 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from clients.sim.splits import FOLDS
+from clients.sim.splits import FOLDS, targets
 from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
-from exporter.evaluation import target_buildings
 from exporter.sac import SACConfig, StackedActor
 
 DATASET = "citylearn_challenge_2022"
@@ -131,7 +130,7 @@ def export_bundle(
         "dataset": DATASET,
         "buildings": list(FOLDS[config.fold - 1]),
         "months": list(TRAIN_MONTHS),
-        "test_buildings": list(target_buildings(config.fold)),
+        "test_buildings": list(targets(config.fold)),
         "test_months": list(TEST_MONTHS),
         "algorithm": "sac_dvd",
         "parity_max_abs_error": error,

@@ -28,7 +28,8 @@ from scipy.stats import mannwhitneyu
 from tqdm import tqdm
 
 from clients.sim.baselines import POLICIES
-from exporter.evaluation import EVALUATION_STRATEGIES, evaluate_policy, target_buildings
+from clients.sim.splits import targets
+from exporter.evaluation import EVALUATION_STRATEGIES, evaluate_policy
 from exporter.sac import CHECKPOINT_NAME, SACConfig, config_from_dict, train
 
 LOCK_NAME = "run.lock"
@@ -420,7 +421,7 @@ def baseline_costs(
     """Each baseline's test cost averaged over the folds' target sets (as the runs are)."""
     return {
         name: float(
-            np.mean([evaluate_policy(POLICIES[name], target_buildings(f))[0] for f in folds])
+            np.mean([evaluate_policy(POLICIES[name], targets(f))[0] for f in folds])
         )
         for name in names
     }

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
-from clients.sim.splits import FOLDS
+from clients.sim.splits import FOLDS, targets
 from clients.sim.vec_env import SOC_INDEX, VecBatteryEnv
 from exporter import dvd
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
@@ -44,7 +44,6 @@ from exporter.evaluation import (
     EnsembleEvaluation,
     evaluate_ensemble,
     subset_costs,
-    target_buildings,
 )
 
 STD_FLOOR = 1e-5
@@ -658,7 +657,7 @@ class Trainer:
         """Zero-shot test of the current ensemble on the fold's 10 target buildings."""
         return evaluate_ensemble(
             ensemble_members_fn(self.learner.actor),
-            target_buildings(self.config.fold),
+            targets(self.config.fold),
             split="test",
             max_steps=self.config.max_pass_steps,
         )

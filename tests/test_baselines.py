@@ -83,7 +83,7 @@ def test_split_costs() -> dict[str, Costs]:
     return results
 
 
-@pytest.mark.parametrize("fold", range(3))
+@pytest.mark.parametrize("fold", [1, 2, 3])
 def test_rbc_chorus_beats_rbc_tou_on_every_folds_targets(
     test_split_costs: dict[str, Costs], fold: int
 ) -> None:

@@ -14,7 +14,6 @@ from exporter.evaluation import (
     bundle_members_fn,
     evaluate_ensemble,
     evaluate_policy,
-    target_buildings,
 )
 from exporter.export import export_bundle
 from exporter.sac import SACConfig, StackedActor, ensemble_members_fn
@@ -30,11 +29,6 @@ def _copies_of(policy, members: int, sigma: np.ndarray | None = None):  # type: 
         return actions, spread
 
     return members_fn
-
-
-def test_target_buildings_are_the_other_two_folds() -> None:
-    assert target_buildings(1) == (6, 7, 8, 9, 10, 11, 13, 14, 16, 17)
-    assert target_buildings(3) == (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)
 
 
 def test_identical_members_score_like_the_single_policy_under_every_strategy() -> None:

@@ -47,19 +47,19 @@ def test_folds_partition_the_kept_buildings() -> None:
 @pytest.mark.parametrize(
     ("fold", "expected"),
     [
-        (0, (6, 7, 8, 9, 10, 11, 13, 14, 16, 17)),
-        (1, (1, 2, 3, 4, 5, 11, 13, 14, 16, 17)),
-        (2, (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)),
+        (1, (6, 7, 8, 9, 10, 11, 13, 14, 16, 17)),
+        (2, (1, 2, 3, 4, 5, 11, 13, 14, 16, 17)),
+        (3, (1, 2, 3, 4, 5, 6, 7, 8, 9, 10)),
     ],
 )
 def test_targets_are_the_other_two_folds(fold: int, expected: tuple[int, ...]) -> None:
     assert targets(fold) == expected
-    assert not set(targets(fold)) & set(FOLDS[fold])
+    assert not set(targets(fold)) & set(FOLDS[fold - 1])
 
 
-@pytest.mark.parametrize("bad", [-1, 3, True, 1.0])
+@pytest.mark.parametrize("bad", [0, -1, 4, True, 1.0, "1", None])
 def test_targets_rejects_bad_fold(bad: object) -> None:
-    with pytest.raises(ValueError, match="fold_index"):
+    with pytest.raises(ValueError, match="fold must be"):
         targets(bad)  # type: ignore[arg-type]
 
 

@@ -14,9 +14,9 @@ split     rows           period
 Each split is its own episode starting from the battery's initial state; its first row is the
 uncontrolled hour (CityLearn applies the first action to the second row).
 
-Folds (paper §4.1): buildings 12 and 15 are excluded, the other 15 form three groups of five;
-training on fold k uses its 5 buildings as sources and the 10 buildings of the other two folds as
-targets.
+Folds (paper §4.1): buildings 12 and 15 are excluded, the other 15 form three groups of five,
+numbered 1–3 everywhere (`FOLDS[k - 1]` is fold k); training on fold k uses its 5 buildings as
+sources and the 10 buildings of the other two folds as targets (`targets(k)`).
 """
 
 from __future__ import annotations
@@ -45,17 +45,19 @@ def split_rows(split: str) -> slice:
         raise ValueError(f"unknown split {split!r}; choose one of {sorted(SPLITS)}") from None
 
 
-def targets(fold_index: int) -> tuple[int, ...]:
-    """The 10 target buildings of fold `fold_index` (0, 1 or 2): those not in `FOLDS[fold_index]`.
+def targets(fold: int) -> tuple[int, ...]:
+    """The 10 target buildings of `fold` (1, 2 or 3, as the paper and the CLI number folds).
+
+    Training on fold k uses `FOLDS[k - 1]`; its targets are the buildings of the other two folds.
 
     Raises:
-        ValueError: for a fold index outside 0..2.
+        ValueError: for anything but an integer 1..3.
     """
-    if isinstance(fold_index, bool) or not isinstance(fold_index, int):
-        raise ValueError(f"fold_index must be an integer 0..{len(FOLDS) - 1}, got {fold_index!r}")
-    if not 0 <= fold_index < len(FOLDS):
-        raise ValueError(f"fold_index must be in 0..{len(FOLDS) - 1}, got {fold_index}")
-    return tuple(b for i, fold in enumerate(FOLDS) if i != fold_index for b in fold)
+    if isinstance(fold, bool) or not isinstance(fold, int):
+        raise ValueError(f"fold must be an integer 1..{len(FOLDS)}, got {fold!r}")
+    if not 1 <= fold <= len(FOLDS):
+        raise ValueError(f"fold must be in 1..{len(FOLDS)}, got {fold}")
+    return tuple(b for number, group in enumerate(FOLDS, start=1) if number != fold for b in group)
 
 
 def parse_buildings(text: str) -> list[int]:
