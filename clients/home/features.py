@@ -1,0 +1,284 @@
+"""A home's hourly readings → the 28 CityLearn observations Chorus models expect.
+
+This module is the one place where the conventions live. A *reading* describes the clock hour that
+ends at its ``timestamp`` (the home's local time; an aware datetime, on the hour): the energy
+columns are what the meters counted during that hour, the SoC is the battery's at its end, price
+and carbon are those of that hour. The action Chorus answers acts on the hour that starts then.
+
+Calendar (CityLearn 2022, checked against the vendored data year Aug 2022 – Jul 2023):
+
+* ``hour`` runs 1..24: the hour ending at 13:00 is 13, the one ending at midnight is 24.
+* ``month`` and ``day_type`` are those of the hour's *start*, so hour 24 still belongs to the day
+  that it closes. ``day_type`` is ISO weekday 1..7 (Monday..Sunday), or 8 on a holiday.
+
+Readings (JSON field names, as published to the bridge; `READINGS` holds the table):
+
+========================  ==========  ================================================  =========
+field                     unit        observation                                       range
+========================  ==========  ================================================  =========
+timestamp                 ISO 8601    month, day_type, hour                             aware, :00
+holiday                   bool        day_type = 8 (optional, default false)
+outdoor_temperature_c     °C          outdoor_dry_bulb_temperature                      −60..60
+outdoor_humidity_pct      %           outdoor_relative_humidity                         0..100
+diffuse_solar_w_m2        W/m²        diffuse_solar_irradiance                          0..1400
+direct_solar_w_m2         W/m²        direct_solar_irradiance                           0..1400
+carbon_kg_per_kwh         kg CO₂/kWh  carbon_intensity                                  0..5
+load_kwh                  kWh         non_shiftable_load (the house without battery/PV) ≥ 0
+pv_kwh                    kWh         solar_generation                                  ≥ 0
+soc                       fraction    electrical_storage_soc                            0..1
+net_kwh                   kWh         net_electricity_consumption (grid import − export) any
+price_per_kwh             $/kWh       electricity_pricing                               −10..10
+========================  ==========  ================================================  =========
+
+``net_kwh`` may be left out when ``battery_kwh`` (energy into the battery during the hour, negative
+when it discharged) is given: then net = load − pv + battery. Forecasts are the same field with
+``_6h``, ``_12h`` or ``_24h`` appended (``price_per_kwh_6h``: the price 6 hours ahead, as in
+CityLearn's ``electricity_pricing_predicted_6h``), for the four weather fields and the price. A
+home gets them from its tariff (prices are usually known a day ahead) and a weather service. Those
+it does not have are filled by ``forecasts="persistence"`` (the default): the forecast is the
+current value, which for the 24 h forecasts is daily persistence (same hour tomorrow = now);
+``forecasts="require"`` makes a missing forecast an error instead.
+
+Every missing, non-numeric, non-finite or out-of-range value raises `ReadingError` naming the field.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import UTC, date, datetime, timedelta, tzinfo
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from clients.sim.citylearn_data import OBSERVATION_NAMES
+
+ForecastFill = Literal["persistence", "require"]
+FORECAST_HORIZONS_H = (6, 12, 24)
+HOLIDAY_DAY_TYPE = 8
+HOURS_PER_DAY = 24
+ONE_HOUR = timedelta(hours=1)
+
+
+class ReadingError(ValueError):
+    """A reading is missing, malformed or out of range; `field` names it (None: the payload)."""
+
+    def __init__(self, field: str | None, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class Reading:
+    """One reading field: its JSON name, the observation it becomes, unit and allowed range."""
+
+    name: str
+    observation: str
+    unit: str
+    low: float
+    high: float
+    forecast: bool = False
+    """Whether the observation has 6/12/24 h forecasts (``<observation>_predicted_<h>h``)."""
+
+
+READINGS: tuple[Reading, ...] = (
+    Reading("outdoor_temperature_c", "outdoor_dry_bulb_temperature", "C", -60.0, 60.0, True),
+    Reading("outdoor_humidity_pct", "outdoor_relative_humidity", "%", 0.0, 100.0, True),
+    Reading("diffuse_solar_w_m2", "diffuse_solar_irradiance", "W/m2", 0.0, 1400.0, True),
+    Reading("direct_solar_w_m2", "direct_solar_irradiance", "W/m2", 0.0, 1400.0, True),
+    Reading("carbon_kg_per_kwh", "carbon_intensity", "kg_CO2/kWh", 0.0, 5.0),
+    Reading("load_kwh", "non_shiftable_load", "kWh", 0.0, math.inf),
+    Reading("pv_kwh", "solar_generation", "kWh", 0.0, math.inf),
+    Reading("soc", "electrical_storage_soc", "", 0.0, 1.0),
+    Reading("net_kwh", "net_electricity_consumption", "kWh", -math.inf, math.inf),
+    Reading("price_per_kwh", "electricity_pricing", "$/kWh", -10.0, 10.0, True),
+)
+BATTERY_KWH = "battery_kwh"
+"""Optional field: energy into the battery during the hour, used when `net_kwh` is absent."""
+
+
+def forecast_field(reading: Reading, horizon_h: int) -> str:
+    """The JSON name of a forecast, e.g. ``price_per_kwh_6h``."""
+    return f"{reading.name}_{horizon_h}h"
+
+
+def forecast_observation(reading: Reading, horizon_h: int) -> str:
+    """The CityLearn name of a forecast, e.g. ``electricity_pricing_predicted_6h``."""
+    return f"{reading.observation}_predicted_{horizon_h}h"
+
+
+def _fields() -> dict[str, tuple[Reading, str]]:
+    """Observation name → (reading, JSON field) for the 25 observations that readings carry."""
+    fields = {}
+    for reading in READINGS:
+        fields[reading.observation] = (reading, reading.name)
+        if reading.forecast:
+            for horizon in FORECAST_HORIZONS_H:
+                fields[forecast_observation(reading, horizon)] = (
+                    reading,
+                    forecast_field(reading, horizon),
+                )
+    return fields
+
+
+_OBSERVATION_FIELDS = _fields()
+_FIELD_READING = {field: reading for reading, field in _OBSERVATION_FIELDS.values()}
+assert set(_OBSERVATION_FIELDS) | {"month", "day_type", "hour"} == set(OBSERVATION_NAMES)
+
+
+def local_start(end: datetime, timezone: tzinfo | None = None) -> datetime:
+    """The local start of the hour that ends at the aware datetime `end`."""
+    # Subtract in UTC: Python's aware arithmetic is wall-clock, which names the wrong hour at DST.
+    return (end.astimezone(UTC) - ONE_HOUR).astimezone(timezone or end.tzinfo)
+
+
+def calendar(
+    timestamps: Sequence[datetime],
+    *,
+    holidays: Collection[date] = (),
+    timezone: tzinfo | None = None,
+) -> NDArray[np.int64]:
+    """[T, 3] month, day_type, hour of the hours ending at `timestamps` (see the module docstring).
+
+    Args:
+        timestamps: aware datetimes, each on the hour.
+        holidays: local dates whose hours get day_type 8.
+        timezone: the home's zone; None keeps each timestamp's own offset.
+
+    Raises:
+        ReadingError: for a naive timestamp or one not on the hour (field ``timestamp``).
+    """
+    rows = np.empty((len(timestamps), 3), dtype=np.int64)
+    for i, end in enumerate(timestamps):
+        if end.tzinfo is None or end.utcoffset() is None:
+            raise ReadingError("timestamp", f"timestamp {end.isoformat()} has no time zone")
+        if (end.minute, end.second, end.microsecond) != (0, 0, 0):
+            raise ReadingError(
+                "timestamp", f"timestamp {end.isoformat()} is not on the hour (hh:00:00)"
+            )
+        start = local_start(end, timezone)
+        day_type = HOLIDAY_DAY_TYPE if start.date() in holidays else start.isoweekday()
+        rows[i] = (start.month, day_type, start.hour + 1)
+    return rows
+
+
+def _column(readings: Mapping[str, ArrayLike], name: str, rows: int) -> NDArray[np.float64]:
+    """The float64 column of field `name`, checked to be numeric, finite and in range."""
+    values = readings[name]
+    try:
+        column = np.asarray(values, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ReadingError(name, f"reading {name!r} = {values!r} is not a number") from None
+    if column.shape != (rows,):
+        raise ReadingError(name, f"reading {name!r} has {column.size} values, expected {rows}")
+    reading = _FIELD_READING.get(name)  # None for battery_kwh: any finite value
+    bad = ~np.isfinite(column)
+    if reading is not None:
+        bad |= (column < reading.low) | (column > reading.high)
+    if np.any(bad):
+        row = int(np.argmax(bad))
+        where = "" if rows == 1 else f" (row {row})"
+        value = float(column[row])
+        if not math.isfinite(value):
+            raise ReadingError(name, f"reading {name!r} = {value}{where} is not a finite number")
+        assert reading is not None  # only ranged fields can fail with a finite value
+        allowed = f"{reading.low:g}..{reading.high:g} {reading.unit}".rstrip()
+        raise ReadingError(name, f"reading {name!r} = {value:g}{where} is outside {allowed}")
+    return column
+
+
+def build_observations(
+    readings: Mapping[str, ArrayLike],
+    timestamps: Sequence[datetime],
+    *,
+    holidays: Collection[date] = (),
+    timezone: tzinfo | None = None,
+    forecasts: ForecastFill = "persistence",
+) -> NDArray[np.float32]:
+    """[T, 28] observations in CityLearn's order from T hours of readings given as columns.
+
+    Args:
+        readings: field name → T values (the module table; `holiday` is given via `holidays`).
+        timestamps: T aware datetimes, the end of each hour.
+        holidays: local dates with day_type 8.
+        timezone: the home's zone; None keeps each timestamp's own offset.
+        forecasts: how missing forecasts are filled (see the module docstring).
+
+    Raises:
+        ReadingError: naming the first missing or bad field.
+    """
+    rows = len(timestamps)
+    columns = dict(readings)
+    if "net_kwh" not in columns and BATTERY_KWH in columns:
+        load, pv = (_column(columns, n, rows) for n in ("load_kwh", "pv_kwh"))
+        columns["net_kwh"] = load - pv + _column(columns, BATTERY_KWH, rows)
+    obs = np.empty((rows, len(OBSERVATION_NAMES)), dtype=np.float32)
+    obs[:, :3] = calendar(timestamps, holidays=holidays, timezone=timezone)
+    for index, name in enumerate(OBSERVATION_NAMES[3:], start=3):
+        reading, field = _OBSERVATION_FIELDS[name]
+        if field not in columns and field != reading.name and forecasts == "persistence":
+            field = reading.name  # a forecast the home lacks: persistence of the current value
+        if field not in columns:
+            hint = " (or battery_kwh)" if field == "net_kwh" else ""
+            raise ReadingError(field, f"reading {field!r}{hint} is missing")
+        obs[:, index] = _column(columns, field, rows)
+    return obs
+
+
+def _scalar(reading: Mapping[str, Any], name: str) -> float:
+    """A JSON value that must be a number (not a string, bool or null)."""
+    value = reading[name]
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ReadingError(name, f"reading {name!r} = {value!r} is not a number")
+    return float(value)
+
+
+def parse_timestamp(value: Any) -> datetime:
+    """An ISO 8601 timestamp with a UTC offset (``2023-01-01T13:00:00+01:00`` or ``...Z``)."""
+    if value is None:
+        raise ReadingError("timestamp", "reading 'timestamp' is missing")
+    if isinstance(value, datetime):
+        stamp = value
+    elif isinstance(value, str):
+        try:
+            stamp = datetime.fromisoformat(value)
+        except ValueError:
+            raise ReadingError("timestamp", f"timestamp {value!r} is not ISO 8601") from None
+    else:
+        raise ReadingError("timestamp", f"timestamp {value!r} is not an ISO 8601 string")
+    if stamp.tzinfo is None:
+        raise ReadingError("timestamp", f"timestamp {value!r} has no time zone offset")
+    return stamp
+
+
+def build_observation(
+    reading: Mapping[str, Any],
+    *,
+    holidays: Collection[date] = (),
+    timezone: tzinfo | None = None,
+    forecasts: ForecastFill = "persistence",
+) -> NDArray[np.float32]:
+    """[28] observation from one reading as decoded from JSON (see `build_observations`).
+
+    Raises:
+        ReadingError: naming the missing or bad field (a string where a number belongs included).
+    """
+    stamp = parse_timestamp(reading.get("timestamp"))
+    holiday = reading.get("holiday", False)
+    if not isinstance(holiday, bool):
+        raise ReadingError("holiday", f"reading 'holiday' = {holiday!r} is not true or false")
+    numeric = {k: _scalar(reading, k) for k in reading if k not in ("timestamp", "holiday")}
+    days = set(holidays) | ({local_start(stamp, timezone).date()} if holiday else set())
+    return build_observations(
+        numeric, [stamp], holidays=days, timezone=timezone, forecasts=forecasts
+    )[0]
+
+
+def observation_dict(observation: ArrayLike) -> dict[str, float]:
+    """The by-name form of a [28] observation (what `/act` accepts as an object)."""
+    values = np.asarray(observation, dtype=np.float64).reshape(-1)
+    if values.shape != (len(OBSERVATION_NAMES),):
+        raise ValueError(f"observation has {values.size} values; expected {len(OBSERVATION_NAMES)}")
+    return dict(zip(OBSERVATION_NAMES, values.tolist(), strict=True))
