@@ -11,6 +11,7 @@ import sys
 from collections.abc import Sequence
 
 from clients import drive_cli
+from clients.home import cli as bridge_cli
 from clients.sim import cli as simulate_cli
 from exporter import train_cli
 from service import cli as service_cli
@@ -26,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     service_cli.register(sub)
     simulate_cli.register(sub)
     drive_cli.register(sub)
+    bridge_cli.register(sub)
     train_cli.register(sub)
     return parser
 

@@ -124,6 +124,8 @@ def _fields() -> dict[str, tuple[Reading, str]]:
 
 
 _OBSERVATION_FIELDS = _fields()
+OBSERVATION_FIELDS: dict[str, str] = {obs: field for obs, (_, field) in _OBSERVATION_FIELDS.items()}
+"""Observation name → the reading field it is built from (all but the calendar)."""
 _FIELD_READING = {field: reading for reading, field in _OBSERVATION_FIELDS.values()}
 assert set(_OBSERVATION_FIELDS) | {"month", "day_type", "hour"} == set(OBSERVATION_NAMES)
 

@@ -1,0 +1,186 @@
+"""`chorus bridge mqtt`: answer a home's MQTT readings with Chorus setpoints (design §5.7).
+
+Importing this module imports neither paho-mqtt nor numpy: `chorus --help` works without the
+`bridge` extra, and `chorus bridge mqtt` says which extra to install when paho is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import sys
+from datetime import date
+from typing import Any
+
+BRIDGE_EXTRA = "pip install 'chorus-ensembles[bridge]'"
+
+
+def register(sub: Any) -> None:
+    """Add `bridge` (with its `mqtt` transport) to the `chorus` parser."""
+    bridge = sub.add_parser(
+        "bridge",
+        help="connect a home energy system to Chorus (MQTT)",
+        description="Bridges between home energy systems and a Chorus server.",
+    )
+    transports = bridge.add_subparsers(dest="transport", required=True, metavar="TRANSPORT")
+    parser = transports.add_parser(
+        "mqtt",
+        help="answer a home's readings topic with setpoints",
+        description=(
+            "Subscribe to a home's readings topic, ask the Chorus server for every hour through "
+            "a BatteryController (deadline, circuit breaker and rule fallback), publish the power "
+            "setpoint and the ensemble's diversity, and announce them to Home Assistant by MQTT "
+            "discovery. Bad readings get a message on the error topic and an idle setpoint (0 W). "
+            "Topics and payloads: docs/design.md §5.7."
+        ),
+    )
+    broker = parser.add_argument_group("broker")
+    broker.add_argument(
+        "--broker", required=True, help="mqtt://[USER:PASS@]HOST[:PORT], or mqtts:// for TLS"
+    )
+    broker.add_argument("--username", default=None, help="MQTT user (overrides the URL's)")
+    broker.add_argument(
+        "--password",
+        default=os.environ.get("CHORUS_MQTT_PASSWORD"),
+        help="MQTT password (default: $CHORUS_MQTT_PASSWORD)",
+    )
+    broker.add_argument("--tls", action="store_true", help="use TLS (implied by mqtts://)")
+    broker.add_argument("--ca-file", default=None, help="CA bundle for TLS (default: system's)")
+    broker.add_argument("--client-id", default="", help="MQTT client id (default: broker's)")
+    broker.add_argument("--qos", type=int, default=1, choices=(0, 1, 2), help="QoS of every topic")
+    broker.add_argument(
+        "--reconnect-max", type=int, default=30, help="longest wait between reconnects, seconds"
+    )
+    topics = parser.add_argument_group("topics")
+    topics.add_argument("--home", required=True, help="the home's id (topics and entity ids)")
+    topics.add_argument("--topic-prefix", default="chorus", help="topics are PREFIX/HOME/...")
+    topics.add_argument("--readings-topic", default=None, help="input topic (PREFIX/HOME/readings)")
+    topics.add_argument(
+        "--discovery-prefix", default="homeassistant", help="Home Assistant discovery prefix"
+    )
+    topics.add_argument("--no-discovery", action="store_true", help="send no discovery messages")
+    server = parser.add_argument_group("Chorus server")
+    server.add_argument("--url", default="http://127.0.0.1:8000", help="Chorus base URL")
+    server.add_argument(
+        "--api-key",
+        default=os.environ.get("CHORUS_API_KEY"),
+        help="bearer key for the server (default: $CHORUS_API_KEY)",
+    )
+    server.add_argument("--model", default="default", help="bundle name on the server")
+    server.add_argument("--strategy", default=None, help="aggregation strategy (bundle's default)")
+    server.add_argument("--deadline", type=float, default=1.0, help="seconds per decision")
+    server.add_argument("--max-action-std", type=float, default=None, help="fall back above D^a")
+    server.add_argument("--max-sigma-cv", type=float, default=None, help="fall back above D^σ")
+    server.add_argument(
+        "--fallback", default="rbc_tou", help="fallback rule (clients.sim.baselines)"
+    )
+    home = parser.add_argument_group("home")
+    home.add_argument("--capacity-kwh", type=float, default=6.4, help="battery capacity")
+    home.add_argument("--nominal-power-kw", type=float, default=5.0, help="inverter power limit")
+    home.add_argument(
+        "--timezone",
+        default=None,
+        help="IANA zone, e.g. Europe/Berlin (default: the timestamps' offsets)",
+    )
+    home.add_argument(
+        "--holiday",
+        action="append",
+        type=date.fromisoformat,
+        default=[],
+        help="YYYY-MM-DD, repeatable",
+    )
+    home.add_argument(
+        "--forecasts",
+        default="persistence",
+        choices=("persistence", "require"),
+        help="missing forecasts: the current value, or an error",
+    )
+    home.add_argument(
+        "--max-clock-skew",
+        type=float,
+        default=900.0,
+        help="seconds a timestamp may be off the clock",
+    )
+    home.add_argument(
+        "--no-clock-check", action="store_true", help="accept any timestamp (replays, simulations)"
+    )
+    parser.add_argument("--hours", type=int, default=None, help="exit after answering N hours")
+    parser.add_argument("--log-level", default="info", help="logging level on stderr")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the bridge until SIGINT/SIGTERM (or `--hours`); 2 for bad arguments, 1 without paho."""
+    try:
+        from clients.home import bridge as mqtt_bridge
+    except ImportError as exc:
+        print(f"chorus bridge mqtt needs paho-mqtt ({exc}): {BRIDGE_EXTRA}", file=sys.stderr)
+        return 1
+    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr)
+    try:
+        bridge, broker = _build(args, mqtt_bridge)
+    except ValueError as exc:
+        print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
+        return 2
+    prefix = None if args.no_discovery else args.discovery_prefix
+    runner = mqtt_bridge.MqttBridge(bridge, broker, prefix)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: runner.stop())
+    try:
+        runner.run(max_decisions=args.hours)
+    finally:
+        bridge.controller.client.close()
+    return 0
+
+
+def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
+    """The `HomeBridge` and `BrokerConfig` the arguments describe (ValueError if they are bad)."""
+    from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+    from clients.client import ChorusClient, RetryPolicy
+    from clients.controller import BatteryController, ControllerConfig
+    from clients.home.setpoints import HomeBattery
+
+    try:
+        zone = None if args.timezone is None else ZoneInfo(args.timezone)
+    except (ZoneInfoNotFoundError, ValueError):
+        raise ValueError(f"unknown --timezone {args.timezone!r}") from None
+    broker = mqtt_bridge.BrokerConfig.from_url(
+        args.broker,
+        tls=args.tls,
+        ca_file=args.ca_file,
+        username=args.username,
+        password=args.password,
+        client_id=args.client_id,
+        qos=args.qos,
+        reconnect_max_seconds=args.reconnect_max,
+    )
+    home = mqtt_bridge.HomeConfig(
+        home=args.home,
+        topics=mqtt_bridge.Topics.for_home(args.home, args.topic_prefix, args.readings_topic),
+        battery=HomeBattery(capacity_kwh=args.capacity_kwh, nominal_power_kw=args.nominal_power_kw),
+        timezone=zone,
+        holidays=frozenset(args.holiday),
+        forecasts=args.forecasts,
+        max_clock_skew_seconds=None if args.no_clock_check else args.max_clock_skew,
+    )
+    config = ControllerConfig(
+        model=args.model,
+        strategy=args.strategy,
+        deadline_seconds=args.deadline,
+        max_action_std=args.max_action_std,
+        max_sigma_cv=args.max_sigma_cv,
+        fallback=args.fallback,
+    )
+    # Short retries, as `chorus drive` uses: the controller's deadline bounds each decision.
+    retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)
+    client = ChorusClient(
+        args.url,
+        api_key=args.api_key,
+        connect_timeout_seconds=args.deadline,
+        read_timeout_seconds=args.deadline,
+        retry=retry,
+    )
+    return mqtt_bridge.HomeBridge(home, BatteryController(client, config)), broker
