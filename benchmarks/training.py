@@ -35,9 +35,10 @@ from torch import nn
 
 from clients.sim.splits import targets
 from clients.sim.vec_env import VecBatteryEnv
+from exporter.config import SACConfig
 from exporter.evaluation import evaluate_ensemble
 from exporter.export import export_bundle
-from exporter.sac import SACConfig, StackedActor, Trainer, ensemble_members_fn
+from exporter.sac import StackedActor, Trainer, ensemble_members_fn
 
 
 def rate(fn: Callable[[], Any], seconds: float) -> float:

@@ -29,8 +29,10 @@ from tqdm import tqdm
 
 from clients.sim.baselines import POLICIES
 from clients.sim.splits import targets
+from exporter.checkpoint import CHECKPOINT_NAME
+from exporter.config import SACConfig, config_from_dict
 from exporter.evaluation import EVALUATION_STRATEGIES, evaluate_policy
-from exporter.sac import CHECKPOINT_NAME, SACConfig, config_from_dict, train
+from exporter.sac import train
 
 LOCK_NAME = "run.lock"
 """Per-run file holding the pid of the process training it."""
@@ -150,7 +152,7 @@ def run_one(spec: RunSpec, base: dict[str, Any], runs_dir: str, position: int = 
     Returns:
         Its history path, or None when another process is training it right now.
     """
-    config = spec.config(config_from_dict(base))
+    config = spec.config(config_from_dict(SACConfig, base))
     directory = spec.directory(Path(runs_dir))
     history_path = directory / HISTORY_NAME
     if history_path.exists():
@@ -420,9 +422,7 @@ def baseline_costs(
 ) -> dict[str, float]:
     """Each baseline's test cost averaged over the folds' target sets (as the runs are)."""
     return {
-        name: float(
-            np.mean([evaluate_policy(POLICIES[name], targets(f))[0] for f in folds])
-        )
+        name: float(np.mean([evaluate_policy(POLICIES[name], targets(f))[0] for f in folds]))
         for name in names
     }
 

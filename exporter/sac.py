@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -40,6 +39,15 @@ from clients.sim.splits import FOLDS, targets
 from clients.sim.vec_env import SOC_INDEX, VecBatteryEnv
 from exporter import dvd
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
+from exporter.checkpoint import (
+    CHECKPOINT_NAME,
+    CheckpointError,
+    load_checkpoint,
+    numpy_rng_state,
+    restore_numpy_rng,
+    save_checkpoint,
+)
+from exporter.config import SACConfig, config_from_dict
 from exporter.evaluation import (
     EnsembleEvaluation,
     evaluate_ensemble,
@@ -48,100 +56,6 @@ from exporter.evaluation import (
 
 STD_FLOOR = 1e-5
 """Added to every z-score std (as in the paper's code) so that constant features stay finite."""
-
-CHECKPOINT_NAME = "checkpoint.pt"
-"""File name of the per-pass checkpoint inside a run's checkpoint directory."""
-
-
-# ---------------------------------------------------------------------------------------------
-# Hyperparameters
-# ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class SACConfig:
-    """Hyperparameters of one ensemble training run (the CLI options are generated from this)."""
-
-    seed: int = 0
-    """Seed of every random number generator (torch, numpy); members differ by initialisation."""
-    fold: int = 1
-    """Cross-validation fold, 1–3: trains on FOLDS[fold-1] and tests on the other 10 buildings."""
-    members: int = 4
-    """Ensemble size N (1 = the paper's Single Policy)."""
-    diversity_lambda: float = 0.4
-    """λ, weight of the DvD diversity loss in the actors' objective (0 = non-diverse ensemble)."""
-    episodes: int = 120
-    """Budget in the paper's episodes (a pass of N members = N episodes), exploration included."""
-    exploration_episodes: int = 8
-    """Episodes of uniform random actions before learning starts (the same for every N)."""
-    hidden_sizes: tuple[int, ...] = (128, 128)
-    """Widths of each actor's hidden ReLU layers (why 2×128: docs/results/training/README.md)."""
-    critic_hidden_sizes: tuple[int, ...] = (256, 256)
-    """Widths of each Q network's hidden ReLU+LayerNorm layers (2×256 rather than 2×128: lower
-    training cost on fold 1, 86.05 % vs 87.46 % at 40 episodes; docs/results/training/README.md)."""
-    action_scale: float = 0.5
-    """c_a: actions are c_a·tanh(·), in [−c_a, c_a] of the battery's capacity per hour."""
-    gamma: float = 0.986
-    """Discount factor γ."""
-    tau: float = 0.005
-    """Polyak factor τ of the target critic's soft update."""
-    alpha: float = 0.2
-    """Fixed entropy temperature α (not tuned automatically, as in the paper's code)."""
-    learning_rate: float = 3e-4
-    """Initial Adam learning rate of actors and critic."""
-    final_learning_rate: float = 3e-5
-    """Learning rate reached at the last update by the cosine decay."""
-    batch_size: int = 256
-    """Transitions sampled per member per update; the critic sees N·batch_size."""
-    buffer_size: int = 4_194_304
-    """Replay buffer capacity in transitions (one transition per building per member per hour).
-    2^22 holds every transition of a 120-episode run (2.2 M), so the exploration data is never
-    evicted; with 2^18 the training cost rose again once it was (docs/results/training/README.md).
-    Memory is taken as the buffer fills: about 520 MB at the end of such a run."""
-    updates_per_step: float = 0.5
-    """Gradient updates per environment step (fractions accumulate: 0.5 = one every 2 hours)."""
-    reward_scale: float = 10.0
-    """c_r: each z-scored reward component is multiplied by this."""
-    dvd_states: int = 20
-    """Number of shared buffer observations on which actors are embedded for the DvD kernel."""
-    dvd_jitter: float = 1e-4
-    """ε added to the DvD kernel's diagonal: keeps log det finite while actors are alike."""
-    dvd_feasible_only: bool = False
-    """Clip the DvD embeddings to the actions the battery can carry out at each state's SoC, so
-    that members are not pushed apart where their actions have the same effect (a full battery
-    cannot charge more), as the paper's code does. Off by default: on fold 1 at 40 episodes it
-    raised the training cost from 87.46 % to 91.86 % (docs/results/training/README.md)."""
-    ignored_observations: tuple[str, ...] = ("month", "day_type")
-    """Observations the networks do not see: the training months (Aug–Dec) never overlap the test
-    months, so a z-scored month is pure extrapolation at test time; day_type is dropped as in the
-    paper's code."""
-    max_pass_steps: int = 0
-    """If positive, cut every training pass and evaluation to this many hours (for tests)."""
-    torch_threads: int = 1
-    """Threads torch may use; 1 because the training machines are shared."""
-
-    def __post_init__(self) -> None:
-        if self.fold not in range(1, len(FOLDS) + 1):
-            raise ValueError(f"fold must be 1..{len(FOLDS)}, got {self.fold}")
-        if self.members < 1:
-            raise ValueError(f"members must be >= 1, got {self.members}")
-        if self.exploration_episodes < self.members:
-            raise ValueError("exploration_episodes must be >= members (at least one random pass)")
-        if self.episodes <= self.exploration_episodes:
-            raise ValueError("episodes must exceed exploration_episodes")
-        if self.diversity_lambda < 0.0 or self.updates_per_step <= 0.0:
-            raise ValueError("diversity_lambda must be >= 0 and updates_per_step > 0")
-        if self.diversity_lambda > 0.0 and self.members < 2:
-            raise ValueError("DvD needs at least 2 members; use diversity_lambda=0 for N=1")
-
-    @property
-    def exploration_passes(self) -> int:
-        """Passes of uniform random actions: 8 exploration episodes are 8/N passes of N members."""
-        return self.exploration_episodes // self.members
-
-    @property
-    def total_passes(self) -> int:
-        """Passes until the episode budget is reached (exploration included)."""
-        learning_episodes = self.episodes - self.exploration_passes * self.members
-        return self.exploration_passes + math.ceil(learning_episodes / self.members)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -670,7 +584,7 @@ class Trainer:
             "buffer": self.buffer.state_dict(),
             "rewards": None if self.rewards is None else dataclasses.asdict(self.rewards),
             "torch_rng": torch.get_rng_state(),
-            "numpy_rng": self.rng.bit_generator.state,
+            "numpy_rng": numpy_rng_state(self.rng),
             "passes_done": self.passes_done,
             "updates": self.updates,
             "env_steps": self.env_steps,
@@ -680,7 +594,7 @@ class Trainer:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a checkpoint written by a run with the same config."""
-        saved = config_from_dict(state["config"])
+        saved = config_from_dict(SACConfig, state["config"])
         if saved != self.config:
             raise ValueError(
                 f"checkpoint was written with a different config: {saved} != {self.config}"
@@ -689,17 +603,10 @@ class Trainer:
         self.buffer.load_state_dict(state["buffer"])
         self.rewards = None if state["rewards"] is None else RewardNormalizer(**state["rewards"])
         torch.set_rng_state(state["torch_rng"])
-        self.rng.bit_generator.state = state["numpy_rng"]
+        restore_numpy_rng(self.rng, state["numpy_rng"])
         self.passes_done, self.updates = int(state["passes_done"]), int(state["updates"])
         self.env_steps, self.update_credit = int(state["env_steps"]), float(state["update_credit"])
         self.history = list(state["history"])
-
-    def save(self, path: Path) -> None:
-        """Write the checkpoint atomically: a kill mid-write leaves the previous one intact."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, path)
 
     def result(self) -> TrainResult:
         """The run's actors and history."""
@@ -712,32 +619,33 @@ class Trainer:
         )
 
 
-def config_from_dict(values: dict[str, Any]) -> SACConfig:
-    """Rebuild a config from ``dataclasses.asdict`` output (tuples come back from lists in JSON)."""
-    fields = {f.name: f for f in dataclasses.fields(SACConfig)}
-    unknown = sorted(set(values) - set(fields))
-    if unknown:
-        raise ValueError(f"unknown SACConfig fields {unknown}")
-    converted: dict[str, Any] = {
-        k: tuple(v) if isinstance(v, list) else v for k, v in values.items()
-    }
-    # Checkpoints written before the field existed trained without the clip (its default).
-    return SACConfig(**converted)
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Read a checkpoint written by ``Trainer.save``."""
-    state: dict[str, Any] = torch.load(path, map_location="cpu", weights_only=False)
-    return state
+CHECKPOINT_ENTRIES = (
+    "config",
+    "learner",
+    "buffer",
+    "rewards",
+    "torch_rng",
+    "numpy_rng",
+    "passes_done",
+    "updates",
+    "env_steps",
+    "update_credit",
+    "history",
+)
+"""What ``Trainer.state_dict`` writes; a checkpoint missing one is not a training run's."""
 
 
 def actor_from_checkpoint(path: Path) -> tuple[SACConfig, StackedActor, list[dict[str, Any]]]:
     """The config, actors and history stored in a checkpoint (what ``chorus export`` needs)."""
-    state = load_checkpoint(path)
-    config = config_from_dict(state["config"])
-    obs_dim = state["learner"]["actor"]["normalize.obs_mean"].shape[0]
-    actor = StackedActor(config.members, obs_dim, 1, config.hidden_sizes, config.action_scale)
-    actor.load_state_dict(state["learner"]["actor"])
+    state = load_checkpoint(path, CHECKPOINT_ENTRIES)
+    try:
+        config = config_from_dict(SACConfig, state["config"])
+        weights = state["learner"]["actor"]
+        obs_dim = weights["normalize.obs_mean"].shape[0]
+        actor = StackedActor(config.members, obs_dim, 1, config.hidden_sizes, config.action_scale)
+        actor.load_state_dict(weights)
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        raise CheckpointError(f"checkpoint {path} holds no SAC actors: {exc}") from exc
     return config, actor, list(state["history"])
 
 
@@ -759,11 +667,11 @@ def train(
     trainer = Trainer(config)
     path = checkpoint_dir / CHECKPOINT_NAME if checkpoint_dir is not None else None
     if path is not None and path.exists():
-        trainer.load_state_dict(load_checkpoint(path))
+        trainer.load_state_dict(load_checkpoint(path, CHECKPOINT_ENTRIES))
     while trainer.passes_done < config.total_passes:
         record = trainer.run_pass()
         if path is not None:
-            trainer.save(path)
+            save_checkpoint(trainer.state_dict(), path)
         if on_pass is not None:
             on_pass(record)
     return trainer.result()

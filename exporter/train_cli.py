@@ -1,24 +1,26 @@
 """``chorus train``, ``chorus export`` and ``chorus evaluate`` (docs/design.md §5.1).
 
 Nothing here imports torch: ``register`` must work with only the ``serve`` extra installed. The
-training options are generated from ``exporter.sac.SACConfig`` by reading that module's *source*
-(field names, annotations, defaults and the docstring under each field), so ``chorus train --help``
-documents every hyperparameter without importing torch; ``run`` imports the training code and says
-which extra to install when it is missing.
+training options are generated from the torch-free ``exporter.config.SACConfig`` (one option per
+field, help from the docstring under it), so ``chorus train --help`` documents every
+hyperparameter; ``run_*`` import the training code and say which extra to install when it is
+missing.
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
+import dataclasses
 import datetime
 import importlib.util
 import json
 import sys
+import typing
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from exporter.config import SACConfig, field_docs
 
 TRAIN_EXTRA_HINT = "pip install 'chorus-ensembles[train]'"
 """What to install when a training command finds torch (or scipy, matplotlib, tqdm) missing."""
@@ -41,59 +43,37 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
-_TYPES: dict[str, tuple[Callable[[str], Any], str | None]] = {
-    "bool": (_parse_bool, None),
-    "int": (int, None),
-    "float": (float, None),
-    "str": (str, None),
-    "tuple[int, ...]": (int, "+"),
-    "tuple[str, ...]": (str, "*"),
-}
+def _option_type(annotation: Any) -> tuple[Callable[[str], Any], str | None]:
+    """The argparse ``type`` and ``nargs`` of a config field's type.
 
-
-@dataclass(frozen=True)
-class ConfigField:
-    """One ``SACConfig`` field as read from source."""
-
-    name: str
-    annotation: str
-    default: Any
-    doc: str
-
-
-def config_fields() -> list[ConfigField]:
-    """The fields of ``exporter.sac.SACConfig``, parsed from its source (torch is not imported)."""
-    spec = importlib.util.find_spec("exporter.sac")
-    if spec is None or spec.origin is None:
-        raise RuntimeError("cannot locate exporter/sac.py")
-    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
-    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "SACConfig")
-    fields = []
-    for node, following in zip(cls.body, [*cls.body[1:], None], strict=True):
-        if not (
-            isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and node.value
-        ):
-            continue
-        doc = ""
-        if isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
-            doc = " ".join(str(following.value.value).split())
-        fields.append(
-            ConfigField(
-                node.target.id, ast.unparse(node.annotation), ast.literal_eval(node.value), doc
-            )
-        )
-    return fields
+    ``tuple[int, ...]`` takes one or more values; ``tuple[str, ...]`` zero or more (an empty list
+    of ignored observations is meaningful).
+    """
+    if typing.get_origin(annotation) is tuple:
+        (item, _) = typing.get_args(annotation)
+        return item, "*" if item is str else "+"
+    if annotation is bool:
+        return _parse_bool, None
+    if annotation in (int, float, str):
+        return annotation, None
+    raise TypeError(f"no command-line option for a config field of type {annotation!r}")
 
 
 def add_config_options(
-    parser: argparse.ArgumentParser, exclude: frozenset[str] = frozenset()
+    parser: argparse.ArgumentParser,
+    config_cls: type = SACConfig,
+    exclude: frozenset[str] = frozenset(),
 ) -> None:
-    """Add one ``--option`` per config field (``--hidden-sizes 256 256``), help from its doc."""
-    group = parser.add_argument_group("training hyperparameters (exporter.sac.SACConfig)")
-    for field in config_fields():
+    """Add one ``--option`` per field of ``config_cls`` (``--hidden-sizes 256 256``)."""
+    group = parser.add_argument_group(
+        f"training hyperparameters ({config_cls.__module__}.{config_cls.__name__})"
+    )
+    types = typing.get_type_hints(config_cls)
+    docs = field_docs(config_cls)
+    for field in dataclasses.fields(config_cls):
         if field.name in exclude:
             continue
-        kind, nargs = _TYPES[field.annotation]
+        kind, nargs = _option_type(types[field.name])
         default = list(field.default) if isinstance(field.default, tuple) else field.default
         group.add_argument(
             f"--{field.name.replace('_', '-')}",
@@ -101,17 +81,23 @@ def add_config_options(
             type=kind,
             nargs=nargs,
             default=default,
-            metavar=field.annotation.split("[")[-1].strip("]., ").upper(),
+            metavar=getattr(kind, "__name__", "bool").removeprefix("_parse_").upper(),
             # argparse %-formats help strings; a literal % in a docstring must be doubled.
-            help=f"{field.doc} (default: {field.default})".replace("%", "%%"),
+            help=f"{docs[field.name]} (default: {field.default})".replace("%", "%%"),
         )
 
 
 def config_kwargs(
-    args: argparse.Namespace, exclude: frozenset[str] = frozenset()
+    args: argparse.Namespace,
+    config_cls: type = SACConfig,
+    exclude: frozenset[str] = frozenset(),
 ) -> dict[str, Any]:
-    """The parsed config options as ``SACConfig`` keyword arguments."""
-    values = {f.name: getattr(args, f.name) for f in config_fields() if f.name not in exclude}
+    """The parsed options of ``config_cls``'s fields as its keyword arguments."""
+    values = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(config_cls)
+        if f.name not in exclude
+    }
     return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
 
 
@@ -237,8 +223,9 @@ def run_train(args: argparse.Namespace) -> int:
         return 2
     from tqdm import tqdm
 
+    from exporter.checkpoint import CHECKPOINT_NAME, CheckpointError
     from exporter.export import export_bundle
-    from exporter.sac import CHECKPOINT_NAME, SACConfig, train
+    from exporter.sac import train
 
     try:
         config = SACConfig(**config_kwargs(args))
@@ -255,7 +242,11 @@ def run_train(args: argparse.Namespace) -> int:
                     test=f"{record['charts/test_cost/sigma_weighted']:.4f}",
                 )
 
-        result = train(config, args.run_dir, on_pass=on_pass)
+        try:
+            result = train(config, args.run_dir, on_pass=on_pass)
+        except CheckpointError as exc:  # the run dir's checkpoint is not one to resume from
+            print(f"chorus train: {exc}", file=sys.stderr)
+            return 2
     (args.run_dir / "history.json").write_text(json.dumps(result.history) + "\n")
     out = args.out or args.run_dir / "bundle"
     export_bundle(
@@ -288,13 +279,18 @@ def run_export(args: argparse.Namespace) -> int:
     if not _require_training_extra():
         return 2
     from clients.sim.vec_env import VecBatteryEnv
+    from exporter.checkpoint import CheckpointError
     from exporter.export import export_bundle
     from exporter.sac import actor_from_checkpoint
 
     if not args.checkpoint.is_file():
         print(f"chorus export: no checkpoint at {args.checkpoint}", file=sys.stderr)
         return 2
-    config, actor, history = actor_from_checkpoint(args.checkpoint)
+    try:
+        config, actor, history = actor_from_checkpoint(args.checkpoint)
+    except CheckpointError as exc:
+        print(f"chorus export: {exc}", file=sys.stderr)
+        return 2
     training = reached_costs(history) if history else {}
     export_bundle(
         actor,

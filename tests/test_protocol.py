@@ -10,8 +10,8 @@ import pytest
 from scipy.stats import mannwhitneyu
 
 from exporter import protocol
+from exporter.config import SACConfig
 from exporter.protocol import RunResult
-from exporter.sac import SACConfig
 
 TINY = SACConfig(
     episodes=8,

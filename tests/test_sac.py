@@ -12,16 +12,15 @@ import torch
 
 from clients.sim.vec_env import SOC_INDEX
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
+from exporter.checkpoint import CHECKPOINT_NAME
+from exporter.config import SACConfig, config_from_dict
 from exporter.sac import (
-    CHECKPOINT_NAME,
     Batch,
     Learner,
     ReplayBuffer,
-    SACConfig,
     StackedActor,
     StackedLinear,
     TwinQCritic,
-    config_from_dict,
     cosine_learning_rate,
     diversity_embeddings,
     train,
@@ -113,7 +112,7 @@ def test_feasible_only_embeddings_clip_to_what_the_battery_can_do() -> None:
 def test_config_from_old_checkpoints_has_no_clip() -> None:
     values = dataclasses.asdict(TINY)
     del values["dvd_feasible_only"]
-    assert config_from_dict(values).dvd_feasible_only is False
+    assert config_from_dict(SACConfig, values).dvd_feasible_only is False
 
 
 def test_critic_returns_twin_q_values() -> None:
@@ -181,7 +180,9 @@ def test_config_counts_episodes_as_the_paper() -> None:
         SACConfig(fold=4)
     with pytest.raises(ValueError, match="DvD"):
         SACConfig(members=1, diversity_lambda=0.4)
-    assert config_from_dict(dataclasses.asdict(TINY) | {"hidden_sizes": [32, 32]}) == TINY
+    assert (
+        config_from_dict(SACConfig, dataclasses.asdict(TINY) | {"hidden_sizes": [32, 32]}) == TINY
+    )
 
 
 def test_short_training_run_learns_and_logs_namespaced_keys() -> None:

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from exporter import train_cli
+from exporter.config import SACConfig, field_docs
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -33,12 +34,14 @@ def test_register_and_help_do_not_import_torch() -> None:
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
-def test_fields_read_from_source_match_the_dataclass() -> None:
-    from exporter.sac import SACConfig
-
-    parsed = {f.name: f.default for f in train_cli.config_fields()}
-    assert parsed == {f.name: f.default for f in dataclasses.fields(SACConfig)}
-    assert all(f.doc for f in train_cli.config_fields())
+def test_every_config_field_has_a_docstring() -> None:
+    docs = field_docs(SACConfig)
+    assert list(docs) == [f.name for f in dataclasses.fields(SACConfig)]
+    assert all(docs.values()), [name for name, doc in docs.items() if not doc]
+    assert (
+        docs["alpha"]
+        == "Fixed entropy temperature α (not tuned automatically, as in the paper's code)."
+    )
 
 
 def test_train_help_documents_every_hyperparameter(capsys: pytest.CaptureFixture[str]) -> None:
@@ -46,8 +49,9 @@ def test_train_help_documents_every_hyperparameter(capsys: pytest.CaptureFixture
         _parser().parse_args(["train", "--help"])
     assert exit_info.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
-    for field in train_cli.config_fields():
+    for field in dataclasses.fields(SACConfig):
         assert f"--{field.name.replace('_', '-')}" in text
+        assert field_docs(SACConfig)[field.name][:40] in text
     assert "Fixed entropy temperature α" in text
 
 
@@ -67,6 +71,9 @@ def test_options_become_config_values() -> None:
     assert kwargs["hidden_sizes"] == (64, 32)
     assert kwargs["diversity_lambda"] == 0.2
     assert kwargs["ignored_observations"] == ()
+    assert SACConfig(**kwargs) == SACConfig(
+        hidden_sizes=(64, 32), diversity_lambda=0.2, ignored_observations=()
+    )
 
 
 def test_missing_training_extra_names_the_install_command(

@@ -1,0 +1,150 @@
+"""Training hyperparameters, without torch: ``chorus train`` reads its options from here (§5.1).
+
+A trainer's config is a frozen dataclass with a docstring under every field (CleanRL's style). The
+CLI takes each field's name, type and default from :func:`dataclasses.fields` and its help text
+from :func:`field_docs`; :func:`config_from_dict` rebuilds a config from ``dataclasses.asdict``
+output (a checkpoint, a protocol run's JSON). Nothing here imports torch, so ``chorus train --help``
+works with only the ``serve`` extra installed; a new trainer adds its config class beside
+:class:`SACConfig` and reuses both helpers.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import math
+import textwrap
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from clients.sim.splits import FOLDS
+
+ConfigT = TypeVar("ConfigT")
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of dataclass ``cls``, whitespace collapsed, by field name.
+
+    Python keeps no attribute docstrings at run time, so they are read from the class's source;
+    a field without one maps to ``""``.
+    """
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = next(n for n in tree.body if isinstance(n, ast.ClassDef)).body
+    docs = {f.name: "" for f in dataclasses.fields(cls)}
+    for node, following in zip(body, [*body[1:], None], strict=True):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and node.target.id in docs
+            and isinstance(following, ast.Expr)
+            and isinstance(following.value, ast.Constant)
+        ):
+            docs[node.target.id] = " ".join(str(following.value.value).split())
+    return docs
+
+
+def config_from_dict(cls: type[ConfigT], values: dict[str, Any]) -> ConfigT:
+    """Rebuild a ``cls`` config from ``dataclasses.asdict`` output.
+
+    Lists become tuples (JSON has no tuples); a field missing from ``values`` takes its default,
+    which is how a run written before the field existed was trained.
+
+    Raises:
+        ValueError: ``values`` names a field ``cls`` does not have, or a value is invalid.
+    """
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields {unknown}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Hyperparameters of one SAC + DvD ensemble training run (``exporter.sac``)."""
+
+    seed: int = 0
+    """Seed of every random number generator (torch, numpy); members differ by initialisation."""
+    fold: int = 1
+    """Cross-validation fold, 1–3: trains on FOLDS[fold-1] and tests on the other 10 buildings."""
+    members: int = 4
+    """Ensemble size N (1 = the paper's Single Policy)."""
+    diversity_lambda: float = 0.4
+    """λ, weight of the DvD diversity loss in the actors' objective (0 = non-diverse ensemble)."""
+    episodes: int = 120
+    """Budget in the paper's episodes (a pass of N members = N episodes), exploration included."""
+    exploration_episodes: int = 8
+    """Episodes of uniform random actions before learning starts (the same for every N)."""
+    hidden_sizes: tuple[int, ...] = (128, 128)
+    """Widths of each actor's hidden ReLU layers (why 2×128: docs/results/training/README.md)."""
+    critic_hidden_sizes: tuple[int, ...] = (256, 256)
+    """Widths of each Q network's hidden ReLU+LayerNorm layers (2×256 rather than 2×128: lower
+    training cost on fold 1, 86.05 % vs 87.46 % at 40 episodes; docs/results/training/README.md)."""
+    action_scale: float = 0.5
+    """c_a: actions are c_a·tanh(·), in [−c_a, c_a] of the battery's capacity per hour."""
+    gamma: float = 0.986
+    """Discount factor γ."""
+    tau: float = 0.005
+    """Polyak factor τ of the target critic's soft update."""
+    alpha: float = 0.2
+    """Fixed entropy temperature α (not tuned automatically, as in the paper's code)."""
+    learning_rate: float = 3e-4
+    """Initial Adam learning rate of actors and critic."""
+    final_learning_rate: float = 3e-5
+    """Learning rate reached at the last update by the cosine decay."""
+    batch_size: int = 256
+    """Transitions sampled per member per update; the critic sees N·batch_size."""
+    buffer_size: int = 4_194_304
+    """Replay buffer capacity in transitions (one transition per building per member per hour).
+    2^22 holds every transition of a 120-episode run (2.2 M), so the exploration data is never
+    evicted; with 2^18 the training cost rose again once it was (docs/results/training/README.md).
+    Memory is taken as the buffer fills: about 520 MB at the end of such a run."""
+    updates_per_step: float = 0.5
+    """Gradient updates per environment step (fractions accumulate: 0.5 = one every 2 hours)."""
+    reward_scale: float = 10.0
+    """c_r: each z-scored reward component is multiplied by this."""
+    dvd_states: int = 20
+    """Number of shared buffer observations on which actors are embedded for the DvD kernel."""
+    dvd_jitter: float = 1e-4
+    """ε added to the DvD kernel's diagonal: keeps log det finite while actors are alike."""
+    dvd_feasible_only: bool = False
+    """Clip the DvD embeddings to the actions the battery can carry out at each state's SoC, so
+    that members are not pushed apart where their actions have the same effect (a full battery
+    cannot charge more), as the paper's code does. Off by default: on fold 1 at 40 episodes it
+    raised the training cost from 87.46 % to 91.86 % (docs/results/training/README.md)."""
+    ignored_observations: tuple[str, ...] = ("month", "day_type")
+    """Observations the networks do not see: the training months (Aug–Dec) never overlap the test
+    months, so a z-scored month is pure extrapolation at test time; day_type is dropped as in the
+    paper's code."""
+    max_pass_steps: int = 0
+    """If positive, cut every training pass and evaluation to this many hours (for tests)."""
+    torch_threads: int = 1
+    """Threads torch may use; 1 because the training machines are shared."""
+
+    def __post_init__(self) -> None:
+        if self.fold not in range(1, len(FOLDS) + 1):
+            raise ValueError(f"fold must be 1..{len(FOLDS)}, got {self.fold}")
+        if self.members < 1:
+            raise ValueError(f"members must be >= 1, got {self.members}")
+        if self.exploration_episodes < self.members:
+            raise ValueError("exploration_episodes must be >= members (at least one random pass)")
+        if self.episodes <= self.exploration_episodes:
+            raise ValueError("episodes must exceed exploration_episodes")
+        if self.diversity_lambda < 0.0 or self.updates_per_step <= 0.0:
+            raise ValueError("diversity_lambda must be >= 0 and updates_per_step > 0")
+        if self.diversity_lambda > 0.0 and self.members < 2:
+            raise ValueError("DvD needs at least 2 members; use diversity_lambda=0 for N=1")
+
+    @property
+    def exploration_passes(self) -> int:
+        """Passes of uniform random actions: 8 exploration episodes are 8/N passes of N members."""
+        return self.exploration_episodes // self.members
+
+    @property
+    def total_passes(self) -> int:
+        """Passes until the episode budget is reached (exploration included)."""
+        learning_episodes = self.episodes - self.exploration_passes * self.members
+        return self.exploration_passes + math.ceil(learning_episodes / self.members)
