@@ -287,6 +287,7 @@ def write_bundle(
     default_strategy: str,
     training: Mapping[str, Any],
     gating: GatingWeights | None = None,
+    ensemble: onnx.ModelProto | None = None,
 ) -> Path:
     """Export, check and write one bundle directory (``manifest.json`` + graphs).
 
@@ -308,6 +309,9 @@ def write_bundle(
         default_strategy: Strategy used when a request names none.
         training: Free-form training provenance.
         gating: Optional gating network, written as ``gating.onnx``.
+        ensemble: ``build_ensemble_onnx(weights)`` when the caller has already built (and checked)
+            it, so an export builds its graph once; it is still checked against the numpy forward
+            pass of ``weights`` here.
 
     Returns:
         The bundle directory.
@@ -316,7 +320,7 @@ def write_bundle(
         ValueError: The weights, graphs and manifest disagree, or onnxruntime differs from numpy.
     """
     out = Path(out_dir)
-    graphs = {ENSEMBLE_FILE: build_ensemble_onnx(weights)}
+    graphs = {ENSEMBLE_FILE: ensemble if ensemble is not None else build_ensemble_onnx(weights)}
     if gating is not None:
         if gating.members != weights.members:
             raise ValueError(

@@ -4,10 +4,11 @@ The stacked torch actor already has the bundle's layer layout, so the conversion
 tensors, with one fold: observations the trainer ignores are masked after the z-score, which is the
 same as zeroing their rows in the first weight matrix, so the graph needs no extra node.
 
-Before anything is written, the graph passes ``onnx.checker`` and onnxruntime must reproduce the
-torch actors (``action`` and ``sigma``) to a max abs error of :data:`PARITY_ATOL` on observations
-drawn around the training distribution; ``exporter.bundle.write_bundle`` then repeats its own
-numpy-vs-onnxruntime check, hashes the files and validates the manifest.
+The graph is built once (``exporter.bundle.build_ensemble_onnx``, which runs ``onnx.checker``), and
+before anything is written onnxruntime must reproduce the torch actors (``action`` and ``sigma``) to
+a max abs error of :data:`PARITY_ATOL` on observations drawn around the training distribution;
+``exporter.bundle.write_bundle`` then checks that same graph against the numpy forward pass, hashes
+the files and validates the manifest.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import torch
 
 from clients.sim.splits import FOLDS, targets
 from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
-from exporter.sac import SACConfig, StackedActor
+from exporter.config import SACConfig
+from exporter.sac import StackedActor
 
 DATASET = "citylearn_challenge_2022"
 TRAIN_MONTHS = (8, 9, 10, 11, 12)
@@ -120,7 +122,6 @@ def export_bundle(
     """
     weights = stacked_weights(actor)
     model = build_ensemble_onnx(weights)
-    onnx.checker.check_model(model, full_check=True)
     error = parity_error(actor, model, probe_observations(actor))
     if not error <= PARITY_ATOL:
         raise ValueError(
@@ -150,4 +151,5 @@ def export_bundle(
         members=members,
         default_strategy=default_strategy,
         training=provenance,
+        ensemble=model,
     )

@@ -3,15 +3,20 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
 import torch
 
 from clients.sim.vec_env import VecBatteryEnv
+from exporter import bundle, export
 from exporter.bundle import numpy_forward
+from exporter.config import SACConfig
 from exporter.export import (
     PARITY_ATOL,
     export_bundle,
@@ -19,7 +24,7 @@ from exporter.export import (
     probe_observations,
     stacked_weights,
 )
-from exporter.sac import SACConfig, StackedActor
+from exporter.sac import StackedActor
 from service.bundle import read_files, read_manifest
 
 CONFIG = SACConfig(members=3, hidden_sizes=(16, 8))
@@ -108,7 +113,7 @@ def test_export_refuses_to_write_when_parity_fails(tmp_path: Path) -> None:
     assert (
         parity_error(
             actor,
-            __import__("exporter.bundle").bundle.build_ensemble_onnx(stacked_weights(actor)),
+            bundle.build_ensemble_onnx(stacked_weights(actor)),
             probe_observations(actor),
         )
         > PARITY_ATOL
@@ -123,3 +128,23 @@ def test_manifest_json_is_plain_and_lists_every_observation(tmp_path: Path) -> N
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["observation"]["names"] == list(VecBatteryEnv.observation_names)
     assert manifest["action"] == {"names": ["electrical_storage"], "low": [-1.0], "high": [1.0]}
+
+
+def test_an_export_builds_and_checks_its_graph_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls = {"build": 0, "check": 0}
+
+    def counted(name: str, function: Callable[..., Any]) -> Callable[..., Any]:
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            calls[name] += 1
+            return function(*args, **kwargs)
+
+        return wrapper
+
+    build = counted("build", bundle.build_ensemble_onnx)
+    monkeypatch.setattr(bundle, "build_ensemble_onnx", build)
+    monkeypatch.setattr(export, "build_ensemble_onnx", build)
+    monkeypatch.setattr(onnx.checker, "check_model", counted("check", onnx.checker.check_model))
+    _export(_trained_looking_actor(), tmp_path / "test")
+    assert calls == {"build": 1, "check": 1}
