@@ -20,7 +20,7 @@ from collections.abc import Iterable
 from fastapi import Request
 from pydantic import SecretStr
 
-from service.errors import FORBIDDEN, UNAUTHORIZED, ChorusError
+from service.errors import FORBIDDEN, UNAUTHORIZED, ServiceError
 
 _BEARER_PREFIX = "bearer "
 _CHALLENGE = {"WWW-Authenticate": 'Bearer realm="chorus"'}
@@ -63,30 +63,32 @@ class Authenticator:
             return
         key = _bearer(authorization)
         if key not in self.api_keys and key not in self.admin_keys:
-            raise ChorusError(401, UNAUTHORIZED, "invalid API key", headers=_CHALLENGE)
+            raise ServiceError(401, UNAUTHORIZED, "invalid API key", headers=_CHALLENGE)
 
     def check_admin(self, authorization: str | None) -> None:
         """Allow an admin call, or raise 401 / 403."""
         key = _bearer(authorization)
         if not self.admin_keys:
-            raise ChorusError(
+            raise ServiceError(
                 403, FORBIDDEN, "admin calls are disabled: CHORUS_ADMIN_KEYS is empty"
             )
         if key in self.admin_keys:
             return
         if key in self.api_keys:
-            raise ChorusError(403, FORBIDDEN, "this key may call inference but not admin endpoints")
-        raise ChorusError(401, UNAUTHORIZED, "invalid admin key", headers=_CHALLENGE)
+            raise ServiceError(
+                403, FORBIDDEN, "this key may call inference but not admin endpoints"
+            )
+        raise ServiceError(401, UNAUTHORIZED, "invalid admin key", headers=_CHALLENGE)
 
 
 def _bearer(authorization: str | None) -> str:
     """The key of an ``Authorization: Bearer <key>`` header, or 401."""
     if authorization is None:
-        raise ChorusError(
+        raise ServiceError(
             401, UNAUTHORIZED, "missing Authorization: Bearer <key> header", headers=_CHALLENGE
         )
     if not authorization.lower().startswith(_BEARER_PREFIX) or not authorization[7:].strip():
-        raise ChorusError(
+        raise ServiceError(
             401, UNAUTHORIZED, "Authorization header must be 'Bearer <key>'", headers=_CHALLENGE
         )
     return authorization[len(_BEARER_PREFIX) :].strip()

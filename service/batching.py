@@ -17,7 +17,6 @@ from __future__ import annotations
 import asyncio
 import contextvars
 from dataclasses import dataclass
-from weakref import WeakKeyDictionary
 
 from service.runtime import EnsembleRuntime, PredictCall, Prediction
 
@@ -96,16 +95,3 @@ def _chunks(jobs: list[_Job], max_rows: int) -> list[list[_Job]]:
         chunks[-1].append(job)
         rows += size
     return chunks
-
-
-_BATCHERS: WeakKeyDictionary[EnsembleRuntime, MicroBatcher] = WeakKeyDictionary()
-"""One batcher per loaded runtime: a reloaded bundle gets a new runtime, hence its own batches, so
-requests in flight finish on the version they started with."""
-
-
-def batcher(runtime: EnsembleRuntime) -> MicroBatcher:
-    """The micro-batcher of ``runtime`` (created on first use)."""
-    found = _BATCHERS.get(runtime)
-    if found is None:
-        found = _BATCHERS[runtime] = MicroBatcher(runtime)
-    return found

@@ -1,5 +1,5 @@
-"""FastAPI dependencies (`Annotated` aliases, so route signatures read as domain words) and the
-inference routes' own key check."""
+"""What routes get from the app: the serving context, as FastAPI dependencies (`Annotated`
+aliases, so route signatures read as domain words) and as the inference routes' own key check."""
 
 from __future__ import annotations
 
@@ -9,30 +9,35 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from service.auth import Authenticator
+from service.dataplane import DataPlane
 from service.registry import Registry
 from service.settings import Settings
 
 
 @dataclass(frozen=True)
 class Serving:
-    """What an inference route needs: built once in `create_app`, handed out per request."""
+    """What a route needs: built in the app's lifespan, handed out per request."""
 
-    registry: Registry
+    dataplane: DataPlane
     settings: Settings
     authenticator: Authenticator
 
 
+def serving(request: Request) -> Serving:
+    """The serving context of the app answering ``request``."""
+    found: Serving = request.app.state.serving
+    return found
+
+
 # `async def`: FastAPI runs plain `def` dependencies in a worker thread, a costly hop per request.
 async def get_registry(request: Request) -> Registry:
-    """The app's model registry (created in `create_app`, loaded in the lifespan)."""
-    registry: Registry = request.app.state.registry
-    return registry
+    """The app's model registry (created and loaded in the lifespan)."""
+    return serving(request).dataplane.registry
 
 
-async def get_settings(request: Request) -> Settings:
-    """The settings the app was created with."""
-    settings: Settings = request.app.state.settings
-    return settings
+async def get_dataplane(request: Request) -> DataPlane:
+    """The app's data plane (created in the lifespan)."""
+    return serving(request).dataplane
 
 
 def authorised(request: Request) -> Serving:
@@ -41,11 +46,11 @@ def authorised(request: Request) -> Serving:
     Called by the inference endpoints themselves (they are `service.routing.DirectRoute` s, which
     resolve no dependencies): FastAPI's per-request dependency resolution costs more than the model.
     """
-    serving: Serving = request.app.state.serving
-    if serving.authenticator.inference_needs_key:  # skip parsing the headers when open
-        serving.authenticator.check_inference(request.headers.get("authorization"))
-    return serving
+    context = serving(request)
+    if context.authenticator.inference_needs_key:  # skip parsing the headers when open
+        context.authenticator.check_inference(request.headers.get("authorization"))
+    return context
 
 
 RegistryDep = Annotated[Registry, Depends(get_registry)]
-SettingsDep = Annotated[Settings, Depends(get_settings)]
+DataPlaneDep = Annotated[DataPlane, Depends(get_dataplane)]

@@ -1,6 +1,6 @@
 """The one HTTP error type and its handler: every error is ``{"error": {"code", "message"}}``.
 
-Routes raise :class:`ChorusError`; FastAPI's own validation errors, unknown paths (404) and wrong
+Routes raise :class:`ServiceError`; FastAPI's own validation errors, unknown paths (404) and wrong
 methods (405) are rendered in the same shape, and anything unexpected becomes a 500 whose message
 points at the request id in the logs (the exception itself is logged, never sent).
 """
@@ -31,13 +31,12 @@ FORBIDDEN = "forbidden"
 NOT_FOUND = "not_found"
 METHOD_NOT_ALLOWED = "method_not_allowed"
 BUNDLE_REFUSED = "bundle_refused"
-MODEL_NOT_READY = "model_not_ready"
 INTERNAL_ERROR = "internal_error"
 
 _FRAMEWORK_CODES = {404: NOT_FOUND, 405: METHOD_NOT_ALLOWED, 413: BODY_TOO_LARGE}
 
 
-class ChorusError(Exception):
+class ServiceError(Exception):
     """A request that cannot be served, with the status, code and message to answer it with."""
 
     def __init__(
@@ -63,7 +62,7 @@ def error_response(
 
 
 async def _chorus_error(request: Request, exc: Exception) -> Response:
-    assert isinstance(exc, ChorusError)
+    assert isinstance(exc, ServiceError)
     return exc.response()
 
 
@@ -96,7 +95,7 @@ def internal_error_response() -> Response:
 
 def install_error_handlers(app: FastAPI) -> None:
     """Answer every error raised while serving ``app`` in the one JSON shape."""
-    app.add_exception_handler(ChorusError, _chorus_error)
+    app.add_exception_handler(ServiceError, _chorus_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     # An unexpected exception inside FastAPI reaches its ServerErrorMiddleware, which sends this

@@ -1,6 +1,8 @@
 """One pure-ASGI middleware around every request: request id, body limit, metrics, access log, 500s.
 
-It wraps the whole FastAPI app, outside FastAPI's own middleware stack (`service.app.ChorusApp`).
+`service.app` adds it with ``app.add_middleware`` before anything else, so it is the innermost of
+the user middleware: it sees every route (the inference routes too) and what a deployment adds
+afterwards (CORS, GZip, tracing) wraps it.
 
 Pure ASGI rather than ``BaseHTTPMiddleware`` because it sits on the hot path: it adds a header and
 a few counters without re-wrapping the request or the response.
@@ -11,9 +13,8 @@ a few counters without re-wrapping the request or the response.
   chunked body is counted as it arrives and cut off at the limit.
 * **Metrics**: ``chorus_requests_total`` and ``chorus_request_duration_seconds``, skipping the
   health and metrics endpoints. Routes put the model and strategy they served in ``request.state``.
-* **Errors**: an exception no handler answered is logged with its traceback and becomes a JSON 500.
-* **Inference routes**: requests for a :class:`service.routing.DirectRoute` are served from here
-  (see :class:`service.routing.DirectRoutes`), everything else by the FastAPI router.
+* **Errors**: an exception no handler answered is logged with its traceback and becomes a JSON 500
+  carrying the request id (before FastAPI's outer ``ServerErrorMiddleware`` would see it).
 """
 
 from __future__ import annotations
@@ -26,9 +27,8 @@ from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
 from service import metrics
-from service.errors import BODY_TOO_LARGE, ChorusError, error_response, internal_error_response
+from service.errors import BODY_TOO_LARGE, ServiceError, error_response, internal_error_response
 from service.log import request_id_var
-from service.routing import DirectRoutes
 
 logger = logging.getLogger("service.access")
 
@@ -55,20 +55,17 @@ class RequestMiddleware:
         *,
         max_body_bytes: int,
         access_log: bool,
-        direct: DirectRoutes | None = None,
     ) -> None:
         """Wrap ``app``.
 
         Args:
-            app: The application (FastAPI's middleware stack below this one).
+            app: The application (the middleware stack below this one).
             max_body_bytes: Largest request body accepted.
             access_log: Log one line per request.
-            direct: Routes served from here rather than by ``app``'s router.
         """
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.access_log = access_log
-        self.direct = direct or DirectRoutes(())
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -99,7 +96,7 @@ class RequestMiddleware:
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_body_bytes:
-                    raise ChorusError(413, BODY_TOO_LARGE, self._too_large())
+                    raise ServiceError(413, BODY_TOO_LARGE, self._too_large())
             return message
 
         try:
@@ -107,15 +104,11 @@ class RequestMiddleware:
             if declared is not None and declared > self.max_body_bytes:
                 await _reply(error_response(413, BODY_TOO_LARGE, self._too_large()), send_with_id)
                 return
-            route = self.direct.match(scope)
-            if route is not None:
-                await route.serve(scope, limited_receive, send_with_id)
-            else:
-                await self.app(scope, limited_receive, send_with_id)
+            await self.app(scope, limited_receive, send_with_id)
         except Exception:
             logger.exception("unhandled error", extra={"path": scope.get("path")})
             if complete:
-                return  # FastAPI's error middleware already answered it (and re-raised to us)
+                return  # the client has its whole answer; failing afterwards is ours to log
             if status:
                 raise  # the client already has a status line; the server will drop the connection
             await _reply(internal_error_response(), send_with_id)

@@ -7,6 +7,7 @@ Opt in from a test module with ``pytest_plugins = ["tests.service_fixtures"]``. 
 * :func:`build_test_bundle` — write a small bundle with :func:`exporter.bundle.write_bundle`.
 * :func:`running_server` — a context manager running real uvicorn on 127.0.0.1 (free port) in a
   background thread; yields the base URL and shuts the server down on exit.
+  :func:`running_app` does the same for an app the test built (and perhaps added middleware to).
 
 Fixtures:
 
@@ -177,14 +178,19 @@ def running_server(settings: Any, *, port: int | None = None) -> Iterator[str]:
     Yields:
         The base URL, e.g. ``"http://127.0.0.1:54321"``, once ``/healthz`` answers.
     """
-    import uvicorn
-
     from service.app import create_app
 
+    with running_app(create_app(settings), port=port) as url:
+        yield url
+
+
+@contextmanager
+def running_app(app: Any, *, port: int | None = None) -> Iterator[str]:
+    """Run the ASGI ``app`` (a Chorus app) like :func:`running_server`, yielding its base URL."""
+    import uvicorn
+
     port = port or free_port()
-    config = uvicorn.Config(
-        create_app(settings), host="127.0.0.1", port=port, log_level="warning", lifespan="on"
-    )
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name=f"uvicorn-{port}", daemon=True)
     thread.start()

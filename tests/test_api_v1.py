@@ -11,7 +11,7 @@ import pytest
 
 from exporter.bundle import numpy_forward, numpy_gating_forward
 from service.aggregation import aggregate, diversity
-from service.serving import INLINE_BATCH_MAX
+from service.dataplane import INLINE_BATCH_MAX
 from tests.service_fixtures import observation_names, random_gating, random_weights
 
 pytest_plugins = ["tests.service_fixtures"]

@@ -1,10 +1,10 @@
-"""`service.routing` and `service.schemas`: inference routes served from the request middleware
-answer exactly as through the FastAPI router, stay documented, and refuse what they cannot
-honour."""
+"""`service.routing`, `service.openapi` and the middleware stack: inference routes stay documented,
+refuse what they cannot honour, and sit under every middleware a deployment adds."""
 
 from __future__ import annotations
 
 import asyncio
+import gzip
 import json
 from pathlib import Path
 from typing import Any
@@ -13,13 +13,16 @@ import httpx
 import numpy as np
 import pytest
 from fastapi import APIRouter, Depends, FastAPI, Request
+from starlette.middleware.cors import CORSMiddleware
+from starlette.middleware.gzip import GZipMiddleware
 from starlette.responses import Response
 
-from service.app import ChorusApp, create_app
-from service.middleware import RequestMiddleware
-from service.routing import DirectRoute, DirectRoutes
-from service.schemas import ActBatchResponse, ActResponse, InferResponse
+from service.app import create_app
+from service.protocols.v1 import ActBatchResponse, ActResponse
+from service.protocols.v2 import InferResponse
+from service.routing import DirectRoute
 from service.settings import Settings
+from tests.service_fixtures import running_app
 
 pytest_plugins = ["tests.service_fixtures"]
 
@@ -43,13 +46,7 @@ CALLS: list[tuple[str, str, dict[str, Any]]] = [
     ("/v1/models/default/act", "post", {"content": b"{not json"}),
     ("/v1/models/default/act", "get", {}),
 ]
-
-
-def _without_direct_routes(app: ChorusApp) -> ChorusApp:
-    """The same app with every request left to FastAPI (its middleware stack and router)."""
-    assert isinstance(app.request_middleware, RequestMiddleware)
-    app.request_middleware.direct = DirectRoutes(())
-    return app
+ORIGIN = "http://dashboard.test"
 
 
 async def _answers(app: FastAPI) -> list[httpx.Response]:
@@ -59,15 +56,13 @@ async def _answers(app: FastAPI) -> list[httpx.Response]:
             return [await http.request(method.upper(), path, **kw) for path, method, kw in CALLS]
 
 
-def test_direct_dispatch_answers_exactly_as_the_router(model_repo: Path) -> None:
-    settings = Settings(model_dir=model_repo, access_log=False)
-    direct = asyncio.run(_answers(create_app(settings)))
-    routed = asyncio.run(_answers(_without_direct_routes(create_app(settings))))
-    for (path, method, _), fast, slow in zip(CALLS, direct, routed, strict=True):
-        assert (fast.status_code, fast.content) == (slow.status_code, slow.content), (method, path)
-        assert fast.headers["content-type"] == slow.headers["content-type"]
-        assert len(fast.headers["x-request-id"]) == 32
-    assert [r.status_code for r in direct] == [200, 200, 200, 200, 404, 400, 405]
+def test_inference_routes_answer_through_the_router(model_repo: Path) -> None:
+    answers = asyncio.run(_answers(create_app(Settings(model_dir=model_repo, access_log=False))))
+    assert [r.status_code for r in answers] == [200, 200, 200, 200, 404, 400, 405]
+    for answer in answers:
+        assert answer.headers["content-type"] == "application/json"
+        assert len(answer.headers["x-request-id"]) == 32
+    assert answers[6].json()["error"]["code"] == "method_not_allowed"
 
 
 def test_responses_match_their_documented_schemas(model_repo: Path) -> None:
@@ -78,11 +73,37 @@ def test_responses_match_their_documented_schemas(model_repo: Path) -> None:
     InferResponse.model_validate(answers[3].json())
 
 
+def test_user_middleware_applies_to_the_inference_routes(model_repo: Path) -> None:
+    app = create_app(Settings(model_dir=model_repo, access_log=False))
+    app.add_middleware(CORSMiddleware, allow_origins=[ORIGIN], allow_methods=["*"])
+    app.add_middleware(GZipMiddleware, minimum_size=1)
+    headers = {"Origin": ORIGIN, "Accept-Encoding": "gzip"}
+    with running_app(app) as url, httpx.Client(base_url=url, timeout=10.0) as http:
+        for path, method, kw in CALLS[:5]:
+            response = http.request(method.upper(), path, headers=headers, **kw)
+            assert response.headers["access-control-allow-origin"] == ORIGIN, path
+            assert response.headers["content-encoding"] == "gzip", path
+            assert len(response.headers["x-request-id"]) == 32, path
+            assert response.json()  # httpx decompressed a JSON body
+        # The raw bytes really are gzip, and decode to the answer without the middleware.
+        with http.stream("POST", CALLS[0][0], headers=headers, **CALLS[0][2]) as streamed:
+            raw = b"".join(streamed.iter_raw())
+        assert json.loads(gzip.decompress(raw))["model"]["name"] == "default"
+        preflight = http.options(
+            "/v2/models/det/infer",
+            headers={"Origin": ORIGIN, "Access-Control-Request-Method": "POST"},
+        )
+        assert preflight.status_code == 200
+        assert preflight.headers["access-control-allow-origin"] == ORIGIN
+
+
 def test_openapi_documents_the_inference_bodies(model_repo: Path) -> None:
     document = create_app(Settings(model_dir=model_repo)).openapi()
     schemas = document["components"]["schemas"]
     for model in ("ActRequest", "ActBatchRequest", "InferRequest", "InferInput", "ActResponse"):
         assert model in schemas, model
+        if model.endswith("Request") or model == "InferInput":
+            assert schemas[model]["additionalProperties"] is False, model
     expected = {
         "/v1/models/{name}/act": "ActRequest",
         "/v1/models/{name}/act/batch": "ActBatchRequest",
@@ -120,22 +141,6 @@ def test_a_direct_route_refuses_dependencies() -> None:
         @router.post("/x/{name}", dependencies=[Depends(check)])
         async def endpoint(request: Request, name: str) -> Response:
             return Response(name)
-
-
-def test_direct_routes_match_method_and_path_and_fill_the_scope() -> None:
-    router = APIRouter(prefix="/v9", route_class=DirectRoute)
-
-    @router.post("/things/{name}/go")
-    async def go(request: Request, name: str) -> Response:
-        return Response(name)
-
-    routes = DirectRoutes([*router.routes, *APIRouter().routes])
-    scope: dict[str, Any] = {"type": "http", "method": "POST", "path": "/v9/things/a b/go"}
-    route = routes.match(scope)
-    assert route is router.routes[0]
-    assert scope["path_params"] == {"name": "a b"} and scope["route"] is route
-    assert routes.match({"type": "http", "method": "GET", "path": "/v9/things/a/go"}) is None
-    assert routes.match({"type": "http", "method": "POST", "path": "/v9/things/a"}) is None
 
 
 def test_orjson_fallback_keeps_nan_literals_a_422(model_repo: Path) -> None:

@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 
 from service.aggregation import AggregationError
-from service.batching import MicroBatcher, batcher
+from service.batching import MicroBatcher
+from service.dataplane import INLINE_BATCH_MAX, DataPlane
+from service.payloads import InferenceCall
+from service.registry import Registry
 from service.runtime import (
     EnsembleRuntime,
     NonFiniteOutputError,
@@ -180,8 +183,37 @@ def test_a_cancelled_request_does_not_disturb_its_batch() -> None:
     asyncio.run(run())
 
 
-def test_each_runtime_has_its_own_batcher() -> None:
+def test_each_runtime_has_its_own_batcher_in_each_data_plane() -> None:
     first = _runtime(embedded_model_dir() / "default")
     second = _runtime(embedded_model_dir() / "default")
-    assert batcher(first) is batcher(first)
-    assert batcher(first) is not batcher(second)
+    plane, other = (
+        DataPlane(Registry(embedded_model_dir())),
+        DataPlane(Registry(embedded_model_dir())),
+    )
+    try:
+        assert plane.batcher(first) is plane.batcher(first)
+        assert plane.batcher(first) is not plane.batcher(second)
+        assert other.batcher(first) is not plane.batcher(first)
+    finally:
+        plane.close()
+        other.close()
+
+
+def test_data_plane_answers_as_the_runtime_and_closes_its_thread(tmp_path: Path) -> None:
+    build_test_bundle(tmp_path, "m", members=3, seed=4)
+    registry = Registry(tmp_path)
+    registry.load_all()
+    plane = DataPlane(registry)
+    runtime = plane.model("m")
+    obs = np.random.default_rng(6).standard_normal((INLINE_BATCH_MAX + 1, 28)).astype(np.float32)
+    small, large = (InferenceCall(rows, "mean", {}, False) for rows in (obs[:2], obs))
+
+    async def run(call: InferenceCall) -> Prediction:
+        return await plane.infer(runtime, call, endpoint="test")
+
+    for call in (small, large):  # the micro-batcher, then the inference thread
+        expected = _solo(runtime, PredictCall(call.observations, "mean", None))
+        _assert_same(asyncio.run(run(call)), expected)
+    plane.close()
+    with pytest.raises(RuntimeError, match="shutdown"):
+        asyncio.run(run(large))

@@ -1,4 +1,8 @@
-"""The v1 API (design §3): act on one observation or a batch, list and describe models, reload."""
+"""The v1 API (design §3): act on one observation or a batch, list and describe models, reload.
+
+The act routes are thin: key check, model lookup, the v1 codec (`service.protocols.v1`) and the
+data plane (`service.dataplane`).
+"""
 
 from __future__ import annotations
 
@@ -10,28 +14,13 @@ from starlette.responses import Response
 
 from service.auth import require_admin_key, require_inference_key
 from service.bundle import BundleError
-from service.deps import RegistryDep, authorised
-from service.errors import BUNDLE_REFUSED, UNKNOWN_MODEL, ChorusError
-from service.payloads import (
-    InferenceRequest,
-    dumps,
-    parse_act,
-    parse_json_object,
-    render_act,
-    render_batch,
-)
+from service.deps import DataPlaneDep, RegistryDep, authorised
+from service.errors import BUNDLE_REFUSED, UNKNOWN_MODEL, ServiceError
+from service.openapi import request_body, responses
+from service.protocols import v1
 from service.registry import UnknownModelError
 from service.routing import DirectRoute
-from service.runtime import EnsembleRuntime, Prediction
-from service.schemas import (
-    ActBatchRequest,
-    ActBatchResponse,
-    ActRequest,
-    ActResponse,
-    request_body,
-    responses,
-)
-from service.serving import lookup, predict
+from service.runtime import EnsembleRuntime
 
 inference = APIRouter(prefix="/v1", tags=["v1"], route_class=DirectRoute)
 """The hot routes: they check the key and validate the body themselves (see `DirectRoute`)."""
@@ -43,49 +32,48 @@ ADMIN = [Depends(require_admin_key)]
 
 ACT = "/v1/models/{name}/act"
 ACT_BATCH = "/v1/models/{name}/act/batch"
+JSON = "application/json"
 
 
 @inference.post(
     "/models/{name}/act",
-    openapi_extra=request_body(ActRequest),
-    responses=responses(ActResponse),
+    openapi_extra=request_body(v1.ActRequest),
+    responses=responses(v1.ActResponse),
     response_class=Response,
 )
 async def act(request: Request, name: str) -> Response:
     """One observation → the ensemble action, its diversity and the member weights."""
-    runtime, call, prediction = await _predict_v1(request, name, batch=False)
-    return _json(render_act(prediction, runtime.manifest, call.members))
+    return await _act(request, name, batch=False)
 
 
 @inference.post(
     "/models/{name}/act/batch",
-    openapi_extra=request_body(ActBatchRequest),
-    responses=responses(ActBatchResponse),
+    openapi_extra=request_body(v1.ActBatchRequest),
+    responses=responses(v1.ActBatchResponse),
     response_class=Response,
 )
 async def act_batch(request: Request, name: str) -> Response:
     """A batch of observations → one action, diversity and weight row per observation."""
-    runtime, call, prediction = await _predict_v1(request, name, batch=True)
-    return _json(render_batch(prediction, runtime.manifest, call.members))
+    return await _act(request, name, batch=True)
 
 
-async def _predict_v1(
-    request: Request, name: str, *, batch: bool
-) -> tuple[EnsembleRuntime, InferenceRequest, Prediction]:
-    """Key check, model lookup, body validation and prediction: shared by both v1 act routes."""
+async def _act(request: Request, name: str, *, batch: bool) -> Response:
+    """Both act routes: key check, lookup, the v1 codec and the data plane."""
     serving = authorised(request)
-    runtime = lookup(serving.registry, name, request)
-    payload = parse_json_object(await request.body())
+    runtime = serving.dataplane.model(name)
+    request.state.model = name
     settings = serving.settings
-    call = parse_act(
-        payload,
+    call = v1.parse_act(
+        await request.body(),
         runtime.manifest,
         settings.default_strategy,
         batch=batch,
         max_batch=settings.max_batch if batch else 1,
     )
-    prediction = await predict(runtime, call, request, ACT_BATCH if batch else ACT)
-    return runtime, call, prediction
+    request.state.strategy = call.strategy
+    prediction = await serving.dataplane.infer(runtime, call, endpoint=ACT_BATCH if batch else ACT)
+    render = v1.render_batch if batch else v1.render_act
+    return Response(render(prediction, runtime.manifest, call.members), media_type=JSON)
 
 
 @router.get("/models", dependencies=INFERENCE)
@@ -95,9 +83,10 @@ async def list_models(registry: RegistryDep) -> dict[str, Any]:
 
 
 @router.get("/models/{name}", dependencies=INFERENCE)
-async def describe_model(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
+async def describe_model(name: str, request: Request, dataplane: DataPlaneDep) -> dict[str, Any]:
     """One bundle's manifest and the strategies it supports."""
-    runtime = lookup(registry, name, request)
+    runtime = dataplane.model(name)
+    request.state.model = name
     return {**_summary(runtime), "manifest": runtime.manifest.model_dump(mode="json")}
 
 
@@ -108,11 +97,11 @@ async def reload_model(name: str, request: Request, registry: RegistryDep) -> di
     try:
         manifest = await run_in_threadpool(registry.reload, name)
     except UnknownModelError as exc:
-        raise ChorusError(404, UNKNOWN_MODEL, f"no bundle directory named {name!r}") from exc
+        raise ServiceError(404, UNKNOWN_MODEL, f"no bundle directory named {name!r}") from exc
     except BundleError as exc:
         serving = registry.names()
         kept = "the previous version keeps serving" if name in serving else "nothing is serving it"
-        raise ChorusError(422, BUNDLE_REFUSED, f"bundle {name!r} refused: {exc}; {kept}") from exc
+        raise ServiceError(422, BUNDLE_REFUSED, f"bundle {name!r} refused: {exc}; {kept}") from exc
     request.state.model = name
     return {"model": {"name": manifest.name, "version": manifest.version}, "reloaded": True}
 
@@ -130,7 +119,3 @@ def _summary(runtime: EnsembleRuntime) -> dict[str, Any]:
         "strategies": list(manifest.strategies),
         "ready": runtime.ready,
     }
-
-
-def _json(body: dict[str, Any]) -> Response:
-    return Response(dumps(body), media_type="application/json")

@@ -1,0 +1,255 @@
+"""The v1 protocol (design §3): ``/act`` and ``/act/batch`` bodies in, their answers out.
+
+The request models validate first (``model_validate_json``: strict, no unknown fields, no NaN):
+measured faster than orjson plus the hand checks, both for one observation and for a batch of
+1024 (see ``docs/results/serving/README.md``). The hand checks in :mod:`service.payloads` still
+run on what the model accepted (observation length, float32 range, strategy support); a body the
+model refuses is parsed again by the hand path alone, whose message names the field, so every
+error answer is the one the hand path gives.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, Field, ValidationError
+
+from service.aggregation import STRATEGIES
+from service.bundle import Manifest
+from service.errors import ServiceError
+from service.payloads import (
+    STRICT_BODY,
+    InferenceCall,
+    dumps,
+    invalid,
+    parse_json_object,
+    parse_observation,
+    parse_params,
+    parse_rows,
+    resolve_strategy,
+    rounded,
+    to_json_numbers,
+)
+from service.runtime import Prediction
+
+_STRATEGY = Field(
+    default=None,
+    description="Aggregation strategy; absent: the server or bundle default.",
+    json_schema_extra={"enum": list(STRATEGIES)},
+)
+_PARAMS = Field(
+    default=None,
+    description="Strategy parameters: radius (density), weights (weighted), dimension "
+    "(majority_direction).",
+)
+_MEMBERS = Field(default=False, description="Also return every member's action and σ.")
+
+Observation = list[float] | dict[str, float]
+"""Raw observation values in graph order, or an object keyed by observation name."""
+
+
+class ActRequest(BaseModel):
+    """Body of ``POST /v1/models/{name}/act``."""
+
+    model_config = STRICT_BODY
+
+    observation: Observation
+    strategy: str | None = _STRATEGY
+    params: dict[str, Any] | None = _PARAMS
+    members: bool = _MEMBERS
+
+
+class ActBatchRequest(BaseModel):
+    """Body of ``POST /v1/models/{name}/act/batch``."""
+
+    model_config = STRICT_BODY
+
+    observations: list[Observation] = Field(min_length=1)
+    strategy: str | None = _STRATEGY
+    params: dict[str, Any] | None = _PARAMS
+    members: bool = _MEMBERS
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+
+
+class ActDiversity(BaseModel):
+    action_std: list[float] = Field(description="D^a per action dimension (paper 000, eq. 5).")
+    sigma_cv: list[float] | None = Field(
+        description="D^σ per action dimension (eq. 7); null for deterministic members."
+    )
+
+
+class MemberAction(BaseModel):
+    action: list[float]
+    sigma: list[float] | None
+
+
+class ActResponse(BaseModel):
+    """Answer of ``POST /v1/models/{name}/act``."""
+
+    action: list[float]
+    strategy: str
+    model: ModelRef
+    diversity: ActDiversity
+    weights: list[float] | None = Field(description="Weight each member got in the action.")
+    members: list[MemberAction] | None
+
+
+class BatchDiversity(BaseModel):
+    action_std: list[list[float]]
+    sigma_cv: list[list[float]] | None
+
+
+class ActBatchResponse(BaseModel):
+    """Answer of ``POST /v1/models/{name}/act/batch``: one row per observation."""
+
+    actions: list[list[float]]
+    strategy: str
+    model: ModelRef
+    diversity: BatchDiversity
+    weights: list[list[float]] | None
+    members: list[list[MemberAction]] | None
+
+
+# --- requests ------------------------------------------------------------------------------------
+
+
+def parse_act(
+    body: bytes,
+    manifest: Manifest,
+    default_strategy: str | None,
+    *,
+    batch: bool,
+    max_batch: int,
+) -> InferenceCall:
+    """Validate an ``/act`` (``batch=False``) or ``/act/batch`` body for ``manifest``.
+
+    Raises:
+        ServiceError: 400 for a body that is not JSON, 413 for too many observations, 422 for
+            every other mistake, with the hand path's message.
+    """
+    try:
+        if batch:
+            many = ActBatchRequest.model_validate_json(body)
+            observations = parse_rows(many.observations, manifest, "observations", max_batch)
+            request: ActRequest | ActBatchRequest = many
+        else:
+            one = ActRequest.model_validate_json(body)
+            observations = parse_observation(one.observation, manifest, "observation")[None, :]
+            request = one
+        return InferenceCall(
+            observations=observations,
+            strategy=resolve_strategy(request.strategy, manifest, default_strategy),
+            params=request.params or {},
+            members=request.members,
+        )
+    except (ValidationError, ServiceError):
+        pass  # the hand path finds the same mistake and names it
+    return _parse_payload(
+        parse_json_object(body), manifest, default_strategy, batch=batch, max_batch=max_batch
+    )
+
+
+def _parse_payload(
+    payload: dict[str, Any],
+    manifest: Manifest,
+    default_strategy: str | None,
+    *,
+    batch: bool,
+    max_batch: int,
+) -> InferenceCall:
+    """The hand path: every check in order, the first failure raised with its message."""
+    field = "observations" if batch else "observation"
+    unknown = set(payload) - {field, "strategy", "params", "members"}
+    if unknown:
+        raise invalid(
+            f"unknown field {sorted(unknown)[0]!r}; expected {field}, strategy, params, members"
+        )
+    if field not in payload:
+        raise invalid(f"{field} is required")
+    if batch:
+        observations = parse_rows(payload[field], manifest, field, max_batch)
+    else:
+        observations = parse_observation(payload[field], manifest, field)[None, :]
+    members = payload.get("members", False)
+    if not isinstance(members, bool):
+        raise invalid("members must be true or false")
+    return InferenceCall(
+        observations=observations,
+        strategy=resolve_strategy(payload.get("strategy"), manifest, default_strategy),
+        params=parse_params(payload.get("params"), "params"),
+        members=members,
+    )
+
+
+# --- responses -----------------------------------------------------------------------------------
+
+
+def render_act(prediction: Prediction, manifest: Manifest, members: bool) -> bytes:
+    """JSON of the ``/act`` answer: the first (only) row of a prediction.
+
+    The row's numeric fields are rounded in one pass over their concatenation: on a single
+    observation the number of numpy calls, not their arithmetic, is the cost.
+    """
+    spread = prediction.diversity
+    weights = prediction.aggregate.weights
+    fields = [prediction.aggregate.action[0], spread.action_std[0]]
+    if spread.sigma_cv is not None:
+        fields.append(spread.sigma_cv[0])
+    if weights is not None:
+        fields.append(weights[0])
+    numbers = rounded(np.concatenate(fields))
+    rows, start = [], 0
+    for values in fields:  # views of the rounded row, one per field
+        rows.append(numbers[start : start + len(values)])
+        start += len(values)
+    action, action_std = rows[0], rows[1]
+    sigma_cv = rows[2] if spread.sigma_cv is not None else None
+    return dumps(
+        {
+            "action": action,
+            "strategy": prediction.strategy,
+            "model": {"name": manifest.name, "version": manifest.version},
+            "diversity": {"action_std": action_std, "sigma_cv": sigma_cv},
+            "weights": rows[-1] if weights is not None else None,
+            "members": _members(prediction)[0] if members else None,
+        }
+    )
+
+
+def render_batch(prediction: Prediction, manifest: Manifest, members: bool) -> bytes:
+    """JSON of the ``/act/batch`` answer: one row per observation in every per-row field.
+
+    ``json.loads`` of it gives the same numbers as :func:`service.payloads.to_json_numbers`.
+    """
+    spread = prediction.diversity
+    weights = prediction.aggregate.weights
+    return dumps(
+        {
+            "actions": rounded(prediction.aggregate.action),
+            "strategy": prediction.strategy,
+            "model": {"name": manifest.name, "version": manifest.version},
+            "diversity": {
+                "action_std": rounded(spread.action_std),
+                "sigma_cv": None if spread.sigma_cv is None else rounded(spread.sigma_cv),
+            },
+            "weights": None if weights is None else rounded(weights),
+            "members": _members(prediction) if members else None,
+        }
+    )
+
+
+def _members(prediction: Prediction) -> list[list[dict[str, Any]]]:
+    actions = to_json_numbers(prediction.outputs.actions)
+    sigma = None if prediction.outputs.sigma is None else to_json_numbers(prediction.outputs.sigma)
+    return [
+        [
+            {"action": member, "sigma": None if sigma is None else sigma[row][index]}
+            for index, member in enumerate(row_actions)
+        ]
+        for row, row_actions in enumerate(actions)
+    ]

@@ -1,0 +1,420 @@
+"""The Open Inference Protocol (KServe v2) REST codec: infer bodies in, their answers out.
+
+One input tensor ``observation`` (FP32 ``[batch, obs_dim]``, ``data`` flat row-major or nested);
+``parameters.strategy`` picks the strategy and the other request ``parameters`` are its params
+(``radius``, ``dimension``, ``weights``). Outputs ``action``, ``action_std`` and (stochastic
+bundles) ``sigma_cv``, each FP32 ``[batch, action_dim]``; ``weights`` ``[batch, members]`` on
+request.
+
+Binary tensor data extension: with an ``Inference-Header-Content-Length`` header, the body is that
+many bytes of JSON followed by the input's raw little-endian, row-major values (its
+``parameters.binary_data_size`` bytes, no ``data``). Outputs are sent as raw float32 after the
+JSON header of the answer when the request's ``parameters.binary_data_output`` or an output's
+``parameters.binary_data`` is true.
+
+Validation is the hand path of :mod:`service.payloads` on the orjson-decoded header; the models
+below document the same rules (strict, no unknown fields) in OpenAPI.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import chain
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, Field
+from pydantic.json_schema import SkipJsonSchema
+
+from service.bundle import INPUT_NAME, Manifest
+from service.errors import BATCH_TOO_LARGE, INVALID_REQUEST, ServiceError
+from service.payloads import (
+    NUMBER_TYPES,
+    STRICT_BODY,
+    Float32Array,
+    InferenceCall,
+    dumps,
+    finite_float32,
+    float64,
+    invalid,
+    parse_json_object,
+    parse_params,
+    raise_first_non_number,
+    resolve_strategy,
+    rounded,
+)
+from service.runtime import Prediction
+
+PLATFORM = "onnxruntime_onnx"
+PROTOCOL_PARAMETERS = frozenset({"strategy", "content_type", "binary_data_output"})
+"""Request parameters that are not strategy params (the last two come from common v2 clients)."""
+HEADER_LENGTH = "Inference-Header-Content-Length"
+"""Binary tensor data extension: length of the JSON header that starts the body."""
+_HEADER_LENGTH_DIGITS = 18
+"""Most digits a header length may have: far above any body we accept, and well below the point
+where ``int()`` refuses a string (``sys.get_int_max_str_digits()``)."""
+_SHOWN_CHARS = 40
+"""How much of a malformed header value an error message quotes."""
+_WHERE = f"inputs[{INPUT_NAME}]"
+_INPUT_FIELDS = ("name", "shape", "datatype", "parameters", "data")
+_OUTPUT_FIELDS = ("name", "parameters")
+
+
+class InferInput(BaseModel):
+    """An Open Inference Protocol ``$request_input``."""
+
+    model_config = STRICT_BODY
+
+    name: str = Field(description="Always 'observation'.")
+    shape: list[int] = Field(description="[batch, obs_dim]")
+    datatype: str = Field(description="'FP32' (or 'FP64').")
+    parameters: dict[str, Any] | None = Field(
+        default=None,
+        description="binary_data_size: bytes of this tensor after the JSON header (binary "
+        "tensor data extension; then there is no data).",
+    )
+    data: list[float] | list[list[float]] | None = Field(
+        default=None, description="Row-major values, flat or one list per observation."
+    )
+
+
+class InferRequestedOutput(BaseModel):
+    """An Open Inference Protocol ``$request_output``."""
+
+    model_config = STRICT_BODY
+
+    name: str = Field(description="action, action_std, sigma_cv or weights.")
+    parameters: dict[str, Any] | None = Field(
+        default=None, description="binary_data: true to receive this output as raw bytes."
+    )
+
+
+class InferRequest(BaseModel):
+    """Body (or JSON header of the binary body) of ``POST /v2/models/{name}/infer``."""
+
+    model_config = STRICT_BODY
+
+    # Absent or a string: null is refused, so the schema does not offer it.
+    id: str | SkipJsonSchema[None] = Field(default=None, description="Echoed in the answer.")
+    parameters: dict[str, Any] | None = Field(
+        default=None,
+        description="strategy, the strategy's params, and binary_data_output (all outputs as "
+        "raw bytes).",
+    )
+    inputs: list[InferInput] = Field(min_length=1, max_length=1)
+    outputs: list[InferRequestedOutput] | None = None
+
+
+class InferOutput(BaseModel):
+    """An Open Inference Protocol ``$response_output``."""
+
+    name: str
+    shape: list[int]
+    datatype: str
+    parameters: dict[str, Any] | None = Field(
+        default=None, description="binary_data_size when the output follows as raw bytes."
+    )
+    data: list[float] | None = None
+
+
+class InferResponse(BaseModel):
+    """Answer of ``POST /v2/models/{name}/infer`` (or its JSON header, binary extension)."""
+
+    model_name: str
+    model_version: str | None = None
+    id: str | None = None
+    parameters: dict[str, Any] | None = None
+    outputs: list[InferOutput]
+
+
+@dataclass(frozen=True, slots=True)
+class V2Request:
+    """A validated infer request: the call, and what its answer must carry."""
+
+    call: InferenceCall
+    outputs: list[tuple[str, bool]]
+    """(name, as binary data) of each output to send, in order."""
+    id: str | None
+
+
+@dataclass(frozen=True, slots=True)
+class V2Answer:
+    """An encoded infer answer: JSON alone, or (``header_length`` set) JSON then raw outputs."""
+
+    body: bytes
+    header_length: int | None
+
+
+# --- requests ------------------------------------------------------------------------------------
+
+
+def parse_infer(
+    body: bytes,
+    header_length: str | None,
+    manifest: Manifest,
+    default_strategy: str | None,
+    max_batch: int,
+) -> V2Request:
+    """Validate an infer body (and its ``Inference-Header-Content-Length`` value) for ``manifest``.
+
+    Raises:
+        ServiceError: 400 for a malformed header length or a header that is not JSON, 413 for too
+            many observations, 422 for every other mistake, naming the field.
+    """
+    header, tensor_bytes = split_binary_body(body, header_length)
+    payload = parse_json_object(header)
+    _refuse_unknown(payload, ("id", "parameters", "inputs", "outputs"), "")
+    if "id" in payload and not isinstance(payload["id"], str):
+        raise invalid("id must be a string")
+    inputs = payload.get("inputs")
+    if not isinstance(inputs, list) or len(inputs) != 1 or not isinstance(inputs[0], dict):
+        raise invalid(f"inputs must be a list with one tensor named {INPUT_NAME!r}")
+    tensor = inputs[0]
+    if tensor.get("name") != INPUT_NAME:
+        raise invalid(f"inputs[0].name is {tensor.get('name')!r}; expected {INPUT_NAME!r}")
+    _refuse_unknown(tensor, _INPUT_FIELDS, f" in {_WHERE}")
+    observations = parse_tensor(
+        tensor.get("data"),
+        tensor.get("shape"),
+        tensor.get("datatype"),
+        manifest,
+        max_batch,
+        raw=_input_bytes(tensor, tensor_bytes),
+    )
+    parameters = parse_params(payload.get("parameters"), "parameters")
+    call = InferenceCall(
+        observations=observations,
+        strategy=resolve_strategy(parameters.get("strategy"), manifest, default_strategy),
+        params={k: v for k, v in parameters.items() if k not in PROTOCOL_PARAMETERS},
+        members=False,
+    )
+    binary_default = parameters.get("binary_data_output", False)
+    if not isinstance(binary_default, bool):
+        raise invalid("parameters.binary_data_output must be true or false")
+    outputs = _wanted_outputs(payload.get("outputs"), manifest, binary_default)
+    return V2Request(call, outputs, payload.get("id"))
+
+
+def split_binary_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes | None]:
+    """Split a body into its JSON header and the binary tensor bytes after it.
+
+    Without the ``Inference-Header-Content-Length`` header the whole body is JSON (``None`` bytes).
+
+    Raises:
+        ServiceError: 400 when the header is not a decimal byte count (ASCII digits only: ``'²'``
+            passes ``str.isdigit``), 422 when it counts more bytes than the body has.
+    """
+    if header_length is None:
+        return body, None
+    if (
+        not header_length.isascii()
+        or not header_length.isdigit()
+        or len(header_length) > _HEADER_LENGTH_DIGITS
+    ):
+        raise ServiceError(
+            400,
+            INVALID_REQUEST,
+            f"{HEADER_LENGTH} is {header_length[:_SHOWN_CHARS]!r}; expected the byte length of "
+            f"the JSON header in decimal digits (at most {_HEADER_LENGTH_DIGITS})",
+        )
+    length = int(header_length)
+    if length > len(body):
+        raise invalid(
+            f"{HEADER_LENGTH} is {header_length!r}; expected the byte length of the JSON header, "
+            f"at most the body's {len(body)} bytes"
+        )
+    return body[:length], body[length:]
+
+
+def parse_tensor(
+    data: Any,
+    shape: Any,
+    datatype: Any,
+    manifest: Manifest,
+    max_batch: int,
+    *,
+    raw: bytes | None = None,
+) -> Float32Array:
+    """The ``observation`` input → ``[B, F]``.
+
+    Its values are ``data`` (flat row-major or nested), or with the binary tensor data extension
+    ``raw``: little-endian, row-major, in ``datatype``'s native size.
+    """
+    if datatype not in ("FP32", "FP64"):
+        raise invalid(f"{_WHERE}.datatype is {datatype!r}; expected 'FP32' (or 'FP64')")
+    if (
+        not isinstance(shape, list)
+        or len(shape) != 2
+        or not all(type(n) is int for n in shape)
+        or shape[1] != manifest.obs_dim
+        or shape[0] < 1
+    ):
+        raise invalid(f"{_WHERE}.shape is {shape!r}; expected [batch, {manifest.obs_dim}]")
+    if shape[0] > max_batch:
+        raise ServiceError(
+            413,
+            BATCH_TOO_LARGE,
+            f"{_WHERE} has {shape[0]} observations; the limit is {max_batch} (CHORUS_MAX_BATCH)",
+        )
+    if raw is not None:
+        return _binary_rows(raw, datatype, shape)
+    if not isinstance(data, list):
+        raise invalid(f"{_WHERE}.data must be a list of numbers")
+    nested = [type(row) is list for row in data]
+    if any(nested) and not all(nested):
+        raise invalid(f"{_WHERE}.data must be flat (row-major) or one list per observation")
+    flat = list(chain.from_iterable(data)) if data and nested[0] else data
+    if len(flat) != shape[0] * shape[1]:
+        raise invalid(
+            f"{_WHERE}.data has {len(flat)} values; shape {shape} needs {shape[0] * shape[1]}"
+        )
+    if not set(map(type, flat)) <= NUMBER_TYPES:
+        raise_first_non_number(flat, f"{_WHERE}.data")
+    values = finite_float32(float64(flat, f"{_WHERE}.data"), flat, f"{_WHERE}.data")
+    return values.reshape(shape[0], shape[1])
+
+
+def _refuse_unknown(fields: dict[str, Any], known: tuple[str, ...], where: str) -> None:
+    unknown = set(fields) - set(known)
+    if unknown:
+        raise invalid(f"unknown field {sorted(unknown)[0]!r}{where}; expected {', '.join(known)}")
+
+
+def _input_bytes(tensor: dict[str, Any], tensor_bytes: bytes | None) -> bytes | None:
+    """The binary data of the (only) input, or ``None`` when it comes as JSON ``data``."""
+    parameters = parse_params(tensor.get("parameters"), f"{_WHERE}.parameters")
+    size = parameters.get("binary_data_size")
+    if size is None:
+        if tensor_bytes:
+            raise invalid(
+                f"the body has {len(tensor_bytes)} bytes after the JSON header but no input "
+                "declares parameters.binary_data_size"
+            )
+        return None
+    if type(size) is not int or size < 0:
+        raise invalid(f"{_WHERE}.parameters.binary_data_size must be a byte count, got {size!r}")
+    if tensor_bytes is None:
+        raise invalid(
+            f"{_WHERE}.parameters.binary_data_size needs the {HEADER_LENGTH} header giving the "
+            "JSON header's length"
+        )
+    if "data" in tensor:
+        raise invalid(f"{_WHERE} has both data and parameters.binary_data_size; send one")
+    if size != len(tensor_bytes):
+        raise invalid(
+            f"{_WHERE}.parameters.binary_data_size is {size} but {len(tensor_bytes)} bytes follow "
+            "the JSON header"
+        )
+    return tensor_bytes
+
+
+def _binary_rows(raw: bytes, datatype: str, shape: list[int]) -> Float32Array:
+    """Binary tensor data → finite float32 ``shape``, naming the first bad value."""
+    dtype = np.dtype("<f4" if datatype == "FP32" else "<f8")
+    expected = shape[0] * shape[1] * dtype.itemsize
+    if len(raw) != expected:
+        raise invalid(
+            f"{_WHERE} has {len(raw)} bytes of binary data; "
+            f"{datatype} shape {shape} needs {expected}"
+        )
+    values = np.frombuffer(raw, dtype=dtype)
+    if dtype.itemsize == 4 and np.isfinite(values).all():  # float32 cannot exceed its own range
+        return values.astype(np.float32).reshape(shape)  # a native-order, writable copy
+    field = f"{_WHERE} binary data"
+    return finite_float32(values.astype(np.float64), values, field).reshape(shape)
+
+
+def available_outputs(manifest: Manifest) -> dict[str, int]:
+    """Output name → its width (second dimension)."""
+    widths = {"action": manifest.action_dim, "action_std": manifest.action_dim}
+    if manifest.stochastic:
+        widths["sigma_cv"] = manifest.action_dim
+    widths["weights"] = manifest.n_members
+    return widths
+
+
+def _wanted_outputs(
+    requested: Any, manifest: Manifest, binary_default: bool
+) -> list[tuple[str, bool]]:
+    """(name, as binary) of each output to send; ``binary_default`` unless the output says."""
+    available = available_outputs(manifest)
+    if requested is None:
+        return [(name, binary_default) for name in available if name != "weights"]
+    if not isinstance(requested, list) or not all(
+        isinstance(o, dict) and isinstance(o.get("name"), str) for o in requested
+    ):
+        raise invalid("outputs must be a list of objects with a name")
+    wanted = []
+    for output in requested:
+        name = output["name"]
+        if name not in available:
+            raise invalid(f"output {name!r} does not exist; available: {', '.join(available)}")
+        _refuse_unknown(output, _OUTPUT_FIELDS, f" in outputs[{name}]")
+        parameters = parse_params(output.get("parameters"), f"outputs[{name}].parameters")
+        binary = parameters.get("binary_data", binary_default)
+        if not isinstance(binary, bool):
+            raise invalid(f"outputs[{name}].parameters.binary_data must be true or false")
+        wanted.append((name, binary))
+    return wanted
+
+
+# --- responses -----------------------------------------------------------------------------------
+
+
+def render_infer(prediction: Prediction, manifest: Manifest, request: V2Request) -> V2Answer:
+    """The infer answer: the JSON header, then the outputs asked for as binary data, if any."""
+    values = {
+        "action": prediction.aggregate.action,
+        "action_std": prediction.diversity.action_std,
+        "sigma_cv": prediction.diversity.sigma_cv,
+        "weights": prediction.aggregate.weights,
+    }
+    body: dict[str, Any] = {"model_name": manifest.name, "model_version": manifest.version}
+    if request.id is not None:
+        body["id"] = request.id
+    body["parameters"] = {"strategy": prediction.strategy}
+    tensors = [_tensor(name, values[name], binary) for name, binary in request.outputs]
+    body["outputs"] = [meta for meta, _ in tensors]
+    blobs = [blob for _, blob in tensors if blob is not None]
+    json_header = dumps(body)
+    if not blobs:
+        return V2Answer(json_header, None)
+    return V2Answer(b"".join([json_header, *blobs]), len(json_header))
+
+
+def _tensor(
+    name: str, values: NDArray[Any] | None, binary: bool
+) -> tuple[dict[str, Any], bytes | None]:
+    """An output's ``$response_output`` and, sent as binary data, its bytes.
+
+    JSON data is rounded like every response number (:func:`service.payloads.rounded`); binary
+    data is the float32 values themselves, little-endian and row-major.
+    """
+    assert values is not None  # available_outputs lists only outputs this bundle produces
+    meta: dict[str, Any] = {"name": name, "shape": list(values.shape), "datatype": "FP32"}
+    if not binary:
+        meta["data"] = rounded(values).ravel()
+        return meta, None
+    blob = np.ascontiguousarray(values, dtype="<f4").tobytes()
+    meta["parameters"] = {"binary_data_size": len(blob)}
+    return meta, blob
+
+
+def model_metadata(manifest: Manifest) -> dict[str, Any]:
+    """The ``$metadata_model_response`` of a bundle: name, versions, platform, tensors."""
+    batch_dim = -1  # v2 metadata marks a variable-size dimension with -1
+    return {
+        "name": manifest.name,
+        "versions": [manifest.version],
+        "platform": PLATFORM,
+        "inputs": [_tensor_meta(INPUT_NAME, [batch_dim, manifest.obs_dim])],
+        "outputs": [
+            _tensor_meta(output, [batch_dim, width])
+            for output, width in available_outputs(manifest).items()
+        ],
+    }
+
+
+def _tensor_meta(name: str, shape: list[int]) -> dict[str, Any]:
+    return {"name": name, "datatype": "FP32", "shape": shape}
