@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
-from service.settings import embedded_model_dir
+from service.settings import Settings, embedded_model_dir
 
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8000
@@ -66,9 +68,13 @@ def register(sub: Any) -> None:
     parser.set_defaults(func=run)
 
 
-HTTP_PROTOCOL = "httptools"
+HTTP_PROTOCOL = "service.http_limits:GuardedHttpToolsProtocol"
 EVENT_LOOP = "uvloop"
-"""uvicorn's ``--http`` and ``--loop`` for ``chorus serve`` (and the serving benchmark)."""
+"""uvicorn's ``--http`` and ``--loop`` for ``chorus serve`` (and the serving benchmark): httptools
+with bounded heads and request deadlines (`service.http_limits`), on uvloop."""
+
+APP_FACTORY = "service.cli:worker_app"
+"""What each uvicorn worker calls to build its app."""
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,21 +97,56 @@ def run(args: argparse.Namespace) -> int:
     if args.watch:
         os.environ["CHORUS_WATCH"] = "true"
     _warn_if_no_default()
-    uvicorn.run(
-        "service.app:app_from_environment",
-        factory=True,
-        host=args.host,
-        port=args.port,
-        workers=args.workers,
-        log_config=None,  # service.log configures JSON logging in each worker
-        access_log=False,  # our middleware logs each request with its request id
-        server_header=False,
-        # Named, not "auto": the C HTTP parser and event loop of uvicorn[standard] are what
-        # benchmarks/serve.py measures, and a missing one should fail loudly, not slow down.
-        http=HTTP_PROTOCOL,
-        loop=EVENT_LOOP,
-    )
+    settings = Settings()  # a bad CHORUS_* value fails here, once, not in every worker
+    own_metrics_dir = _prepare_metrics_dir(args.workers)
+    try:
+        uvicorn.run(
+            APP_FACTORY,
+            factory=True,
+            host=args.host,
+            port=args.port,
+            workers=args.workers,
+            log_config=None,  # service.log configures JSON logging in each worker
+            access_log=False,  # our middleware logs each request with its request id
+            server_header=False,
+            # Named, not "auto": the C HTTP parser and event loop of uvicorn[standard] are what
+            # benchmarks/serve.py measures, and a missing one should fail loudly, not slow down.
+            http=HTTP_PROTOCOL,
+            loop=EVENT_LOOP,
+            timeout_keep_alive=settings.keep_alive_timeout_s,
+        )
+    finally:
+        if own_metrics_dir is not None:
+            shutil.rmtree(own_metrics_dir, ignore_errors=True)
     return 0
+
+
+def worker_app() -> Any:
+    """Uvicorn factory of each worker: the app from ``CHORUS_*``, its metrics set up to merge."""
+    from service import metrics
+    from service.app import app_from_environment
+
+    metrics.worker_started()
+    return app_from_environment()
+
+
+def _prepare_metrics_dir(workers: int) -> Path | None:
+    """Give several workers one fresh multiprocess metrics directory (`service.metrics`).
+
+    Uses ``PROMETHEUS_MULTIPROC_DIR`` when set (emptied of an earlier server's files), else a new
+    temporary directory, which is returned so that it is removed when the server stops. One
+    worker without the variable keeps the in-memory registry; None then.
+    """
+    from service import metrics
+
+    configured = metrics.multiprocess_dir()
+    if configured is None and workers == 1:
+        return None
+    path = configured or Path(tempfile.mkdtemp(prefix="chorus-metrics-"))
+    metrics.prepare_multiprocess_dir(path)
+    # Set before uvicorn spawns the workers: prometheus-client reads it when they import it.
+    os.environ[metrics.MULTIPROCESS_DIR_ENV] = str(path)
+    return None if configured is not None else path
 
 
 def _warn_if_no_default() -> None:

@@ -3,14 +3,33 @@
 Labels have bounded cardinality: ``model`` is a loaded bundle name (or ``""`` when the request named
 none that exists), ``strategy`` one of the known strategy names (or ``""``), ``endpoint`` a route
 template such as ``/v1/models/{name}/act``, ``status`` the HTTP status code.
+
+With several worker processes (``chorus serve --workers N``) each worker counts its own requests,
+so a scrape answered by one worker would see only its share. `chorus serve` then runs
+prometheus-client's multiprocess mode: it points ``PROMETHEUS_MULTIPROC_DIR`` at a fresh directory
+before the workers start (:func:`prepare_multiprocess_dir`), every worker writes its values to
+files there, and :func:`exposition` merges the files of all workers, live and exited, on every
+scrape. One worker keeps the in-memory registry: nothing to merge, and no file write per increment.
 """
 
 from __future__ import annotations
 
+import atexit
+import os
 from contextlib import suppress
 from functools import lru_cache
+from pathlib import Path
 
-from prometheus_client import Counter, Gauge, Histogram
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    REGISTRY,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+    multiprocess,
+)
 
 from service.bundle import Manifest
 
@@ -77,6 +96,9 @@ MODEL_INFO = Gauge(
     "chorus_model_info",
     "1 for each loaded bundle, labelled with its name, version and member count.",
     ["model", "version", "members"],
+    # Multiprocess mode: 1 while any live worker serves that version (a reload reaches only the
+    # worker that answers it); an exited worker's values are dropped by `mark_process_dead`.
+    multiprocess_mode="livemax",
 )
 RELOADS = Counter(
     "chorus_reloads",
@@ -113,15 +135,67 @@ def model_metrics(model: str) -> tuple[Histogram, Histogram, Histogram]:
     return INFERENCE_DURATION.labels(model), ACTION_STD.labels(model), SIGMA_CV.labels(model)
 
 
+RELOAD_OUTCOMES = ("success", "failure")
+"""Values of the ``outcome`` label of ``chorus_reloads_total``."""
+
+
 def model_loaded(manifest: Manifest, previous: Manifest | None) -> None:
-    """Point ``chorus_model_info`` at the version now serving."""
+    """Point ``chorus_model_info`` at the version now serving; start its reload counters at 0.
+
+    The counters exist from the first load on, so the first refused reload is a step from 0 to 1
+    that ``increase()`` sees (a series born at 1 has no earlier sample, and its alert never fires).
+    """
     if previous is not None:
+        old = (previous.name, previous.version, str(previous.n_members))
+        # Zero first: in multiprocess mode `remove` forgets only this process's handle, while the
+        # value in the worker's file would keep reporting the old version.
+        MODEL_INFO.labels(*old).set(0)
         # KeyError: those labels were never set in this process.
         with suppress(KeyError):
-            MODEL_INFO.remove(previous.name, previous.version, str(previous.n_members))
+            MODEL_INFO.remove(*old)
     MODEL_INFO.labels(manifest.name, manifest.version, str(manifest.n_members)).set(1)
+    for outcome in RELOAD_OUTCOMES:
+        RELOADS.labels(manifest.name, outcome)
 
 
 def reload_finished(model: str, outcome: str) -> None:
     """Count one reload attempt."""
     RELOADS.labels(model, outcome).inc()
+
+
+# --- several worker processes ---------------------------------------------------------------------
+
+MULTIPROCESS_DIR_ENV = "PROMETHEUS_MULTIPROC_DIR"
+"""Where prometheus-client's multiprocess mode keeps each process's values (read at import)."""
+
+
+def multiprocess_dir() -> Path | None:
+    """The multiprocess directory this process writes to, or None in single-process mode."""
+    value = os.environ.get(MULTIPROCESS_DIR_ENV)
+    return Path(value) if value else None
+
+
+def prepare_multiprocess_dir(path: Path) -> None:
+    """Make ``path`` an empty multiprocess directory for a new server.
+
+    Files left by an earlier server would be merged into this one's counters, so every start
+    begins from none. Only prometheus-client's own ``*.db`` files are removed.
+    """
+    path.mkdir(parents=True, exist_ok=True)
+    for stale in path.glob("*.db"):
+        stale.unlink()
+
+
+def worker_started() -> None:
+    """Call once in each worker process: at its exit, drop its live gauges from the merge."""
+    if multiprocess_dir() is not None:
+        atexit.register(multiprocess.mark_process_dead, os.getpid())
+
+
+def exposition() -> tuple[bytes, str]:
+    """The /metrics body and content type: every worker's values merged, or this process's."""
+    if multiprocess_dir() is None:
+        return generate_latest(REGISTRY), CONTENT_TYPE_LATEST
+    merged = CollectorRegistry()
+    multiprocess.MultiProcessCollector(merged)
+    return generate_latest(merged), CONTENT_TYPE_LATEST

@@ -62,6 +62,22 @@ class Settings(BaseSettings):
     inference_threads: int = Field(default=1, ge=1)
     """onnxruntime intra-op threads per session; 1 suits one web worker per core."""
 
+    max_header_bytes: int = Field(default=65_536, gt=0)
+    """Largest request head (request line and headers) accepted; a longer one gets 431 and the
+    connection is closed, before the HTTP parser buffers it. API keys and request ids need well
+    under 1 KiB."""
+
+    max_headers: int = Field(default=100, gt=0)
+    """Most headers accepted in one request; more get 431."""
+
+    request_timeout_s: float = Field(default=10.0, gt=0)
+    """Seconds a client has to send a whole request, from the moment the server waits for it (the
+    connection opened, or the previous response was sent); then 408 and the connection is closed,
+    so idle or half-sent connections cannot hold the server's descriptors."""
+
+    keep_alive_timeout_s: int = Field(default=5, gt=0)
+    """Seconds an idle keep-alive connection stays open after a response."""
+
     @field_validator("api_keys", "admin_keys", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from fastapi import APIRouter
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.responses import JSONResponse, Response
 
+from service import metrics
 from service.deps import RegistryDep
 
 router = APIRouter(tags=["health"])
@@ -27,5 +27,6 @@ async def readyz(registry: RegistryDep) -> JSONResponse:
 
 @router.get("/metrics")
 async def prometheus_metrics() -> Response:
-    """Every metric of this process in the Prometheus text format."""
-    return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+    """Every metric of the server (all its workers) in the Prometheus text format."""
+    body, content_type = metrics.exposition()
+    return Response(body, media_type=content_type)
