@@ -256,3 +256,22 @@ def test_bad_binary_requests_are_4xx(client: httpx.Client, kind: str, fragment: 
     assert response.status_code == 422, response.text
     assert response.json()["error"]["code"] == "invalid_request"
     assert fragment in response.json()["error"]["message"]
+
+
+# Issue #17, item 7: `str.isdigit` passes '²' and any number of digits, then `int()` raised: a 500.
+@pytest.mark.parametrize(
+    "value", [b"\xb2", b"9" * 4_301, b"1" * 19, b"12a", b"-5", b"0x10"], ids=repr
+)
+def test_a_malformed_header_length_is_400_naming_the_header(
+    client: httpx.Client, value: bytes
+) -> None:
+    body, headers = _binary_request(OBS)
+    response = client.post(
+        "/v2/models/default/infer", content=body, headers={**headers, HEADER_LENGTH: value}
+    )
+    assert response.status_code == 400, response.text
+    error = response.json()["error"]
+    assert error["code"] == "invalid_request"
+    assert error["message"].startswith(f"{HEADER_LENGTH} is ")
+    assert "decimal digits" in error["message"]
+    assert len(error["message"]) < 200  # 4 301 nines are not quoted back whole

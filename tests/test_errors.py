@@ -299,3 +299,61 @@ def test_no_batch_or_v2_input_causes_a_5xx(
     body = json.dumps({"inputs": [tensor], "parameters": parameters})
     infer = client.post("/v2/models/gated/infer", content=body.encode())
     assert infer.status_code < 500, infer.text
+
+
+# Issue #17, item 3: what orjson refuses goes to `json.loads`, which raised RecursionError on deep
+# nesting and ValueError on integers of more than 4300 digits: 500s, wherever the value sat.
+TOO_DEEP = b"[" * 100_000 + b"]" * 100_000
+"""Far beyond every parser's depth."""
+JUST_TOO_DEEP = b"[" * 1_100 + b"]" * 1_100
+"""Past orjson's 1024 levels and Python's default recursion limit of 1000."""
+HUGE_INTEGER = b"9" * 4_301
+"""One digit past `sys.get_int_max_str_digits()`."""
+_OBSERVATION = json.dumps(GOOD).encode()
+_TENSOR = (
+    b'{"name": "observation", "shape": [1, 28], "datatype": "FP32", "data": %s}' % _OBSERVATION
+)
+_BODIES = {
+    "act": (b'{"observation": %s, "junk": JUNK}' % _OBSERVATION, b'{"observation": JUNK}'),
+    "act/batch": (
+        b'{"observations": [%s], "junk": JUNK}' % _OBSERVATION,
+        b'{"observations": [JUNK]}',
+    ),
+    "infer": (
+        b'{"inputs": [%s], "junk": JUNK}' % _TENSOR,
+        b'{"inputs": [%s], "parameters": {"radius": JUNK}}' % _TENSOR,
+    ),
+}
+_PATHS = {
+    "act": "/v1/models/default/act",
+    "act/batch": "/v1/models/default/act/batch",
+    "infer": "/v2/models/default/infer",
+}
+
+
+@pytest.mark.parametrize(
+    "junk", [TOO_DEEP, JUST_TOO_DEEP, HUGE_INTEGER], ids=["deep", "1100", "int"]
+)
+@pytest.mark.parametrize("endpoint", list(_BODIES))
+@pytest.mark.parametrize("where", ["unknown field", "known field"])
+def test_json_no_parser_can_read_is_400_not_500(
+    server_url: str, junk: bytes, endpoint: str, where: str
+) -> None:
+    body = _BODIES[endpoint][where == "known field"].replace(b"JUNK", junk)
+    response = httpx.post(f"{server_url}{_PATHS[endpoint]}", content=body, timeout=10.0)
+    _error(response, 400, "invalid_json", "request body is not valid JSON")
+
+
+@pytest.mark.parametrize("junk", [TOO_DEEP, HUGE_INTEGER], ids=["deep", "int"])
+def test_binary_infer_header_no_parser_can_read_is_400(server_url: str, junk: bytes) -> None:
+    data = bytes(4 * 28)
+    tensor = b'{"name": "observation", "shape": [1, 28], "datatype": "FP32", "parameters": '
+    header = tensor + b'{"binary_data_size": %d}}' % len(data)
+    header = b'{"inputs": [%s], "junk": %s}' % (header, junk)
+    response = httpx.post(
+        f"{server_url}/v2/models/default/infer",
+        content=header + data,
+        headers={"Inference-Header-Content-Length": str(len(header))},
+        timeout=10.0,
+    )
+    _error(response, 400, "invalid_json", "request body is not valid JSON")
