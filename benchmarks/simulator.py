@@ -99,9 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"numpy {np.__version__}; building {args.building}, split {args.split}")
     print(f"{'simulator':<10} {'copies':>7} {'building-steps/s':>17}")
     for key, rate in results.items():
-        name, copies = key.split("_")
+        name, count = key.split("_")
         text = "not installed" if rate is None else f"{rate:,.0f}"
-        print(f"{name:<10} {copies:>7} {text:>17}")
+        print(f"{name:<10} {count:>7} {text:>17}")
     return 0
 
 

@@ -5,19 +5,30 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from clients.sim.baselines import noop, rbc_tou
+from clients.sim.baselines import BatchPolicy, noop, rbc_tou
+from clients.sim.costs import Costs
 from clients.sim.rollout import rollout, run_policy
 from clients.sim.splits import SPLITS
-from clients.sim.vec_env import VecBatteryEnv
+from clients.sim.vec_env import SOC_INDEX, VecBatteryEnv
+
+
+def _by_hand(
+    env: VecBatteryEnv, policy: BatchPolicy, steps: int
+) -> tuple[Costs, list[tuple[np.ndarray, np.ndarray]]]:
+    """The reference: reset, then `steps` plain `env.step(policy(obs))` calls."""
+    obs = env.reset()
+    history = []
+    for _ in range(steps):
+        action = policy(obs)
+        obs = env.step(action).obs
+        history.append((action, obs))
+    return env.costs(), history
 
 
 def test_run_policy_is_the_plain_step_loop() -> None:
-    by_hand = VecBatteryEnv([6, 11], "test")
-    obs = by_hand.reset()
-    for _ in range(by_hand.episode_length):
-        obs = by_hand.step(rbc_tou(obs)).obs
+    reference = VecBatteryEnv([6, 11], "test")
+    expected, _ = _by_hand(reference, rbc_tou, reference.episode_length)
     costs = run_policy(VecBatteryEnv([6, 11], "test"), rbc_tou)
-    expected = by_hand.costs()
     np.testing.assert_array_equal(costs.price_cost, expected.price_cost)
     np.testing.assert_array_equal(costs.emission_cost, expected.emission_cost)
     np.testing.assert_array_equal(costs.noop_price_cost, expected.noop_price_cost)
@@ -35,11 +46,8 @@ def test_run_policy_stops_after_hours_and_resets_first() -> None:
     assert env.t == env.episode_length
     short = run_policy(env, rbc_tou, hours=24)
     assert env.t == 24
-    by_hand = VecBatteryEnv([3], "train")
-    obs = by_hand.reset()
-    for _ in range(24):
-        obs = by_hand.step(rbc_tou(obs)).obs
-    np.testing.assert_array_equal(short.price_cost, by_hand.costs().price_cost)
+    expected, _ = _by_hand(VecBatteryEnv([3], "train"), rbc_tou, 24)
+    np.testing.assert_array_equal(short.price_cost, expected.price_cost)
     # No decision at all leaves the uncontrolled first row, which costs what no battery costs.
     first_row = run_policy(env, rbc_tou, hours=0)
     np.testing.assert_array_equal(first_row.price_cost, first_row.noop_price_cost)
@@ -50,18 +58,15 @@ def test_run_policy_observes_every_row_with_the_action_that_acted_on_it() -> Non
     seen: list[tuple[int, float, float]] = []
 
     def observe(current: VecBatteryEnv, obs: np.ndarray, action: np.ndarray) -> None:
-        seen.append((current.t, float(action[0]), float(obs[0, 22])))
+        seen.append((current.t, float(action[0]), float(obs[0, SOC_INDEX])))
 
     run_policy(env, rbc_tou, hours=12, observe=observe)
     assert [t for t, _, _ in seen] == list(range(13))
     assert seen[0][1] == 0.0  # the first row is uncontrolled
-    replay = VecBatteryEnv([6], "train")
-    obs = replay.reset()
-    for t in range(1, 13):
-        action = rbc_tou(obs)
-        obs = replay.step(action).obs
-        assert seen[t][1] == float(action[0])
-        assert seen[t][2] == float(obs[0, 22])  # the SoC at the end of the row
+    _, history = _by_hand(VecBatteryEnv([6], "train"), rbc_tou, 12)
+    for (_, action, soc), (expected_action, obs) in zip(seen[1:], history, strict=True):
+        assert action == float(expected_action[0])
+        assert soc == float(obs[0, SOC_INDEX])  # the SoC at the end of the row
 
 
 def test_rollout_noop_costs_equal_noop() -> None:
