@@ -10,7 +10,8 @@ rule-based policy (default RBC_ToU from `clients.baselines`) and records why:
 | `connection`       | the server could not be reached, or dropped the connection           |
 | `server_error`     | the server answered 5xx                                              |
 | `client_error`     | the server refused the request (4xx) — a configuration mistake       |
-| `invalid_response` | a 2xx answer that is malformed, non-finite or the wrong shape        |
+| `invalid_response` | a 2xx answer that is malformed, non-numeric, non-finite, of the      |
+|                    | wrong shape, or with an action outside the bounds                    |
 | `diversity`        | D^a or D^σ of the answer above the configured threshold              |
 | `bad_observation`  | the observation has NaN/inf or a wrong shape; nothing is sent        |
 | `circuit_open`     | recent calls failed, so the server is not asked until the next probe |
@@ -22,12 +23,16 @@ closes the breaker, failure re-opens it with the interval doubled, never beyond
 `reprobe_max_seconds`. So the controller returns to the server by itself, at most
 `reprobe_max_seconds` after the server does.
 
-Whatever happens, the returned action is finite and inside `[action_low, action_high]`.
+Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
+`decide` returns within about `deadline_seconds`: the client abandons an answer still arriving at
+the deadline. The server's action is used as sent, never clipped into shape: an action outside the
+bounds (beyond float rounding) means the server is wrong, and the hour falls back.
 """
 
 from __future__ import annotations
 
 import enum
+import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -37,13 +42,24 @@ from typing import Any
 import numpy as np
 
 from clients import metrics
-from clients.client import ActResult, BatchActResult, ChorusClient, ChorusError
+from clients.client import ChorusClient
+from clients.errors import (
+    ChorusError,
+    ChorusTimeoutError,
+    InvalidResponseError,
+    UnavailableError,
+)
+from clients.results import ActResult, BatchActResult
 from clients.sim.baselines import POLICIES
 
-Policy = Callable[[np.ndarray], np.ndarray]
-"""A rule: observations `[E, obs_dim]` → actions `[E]` or `[E, D]` (`clients.baselines` form)."""
+logger = logging.getLogger(__name__)
+
+FallbackRule = Callable[[np.ndarray], np.ndarray]
+"""A rule: observations `[E, obs_dim]` → actions `[E]` or `[E, D]` (`clients.sim.baselines`)."""
 
 DEFAULT_FALLBACK = "rbc_tou"
+ACTION_BOUND_TOLERANCE = 1e-6
+"""How far past a bound (per unit of range) a server action may lie: JSON rounding, not error."""
 
 
 class Source(enum.StrEnum):
@@ -108,7 +124,7 @@ class ControllerConfig:
     reprobe_max_seconds: float = 30.0
     action_low: Sequence[float] = (-1.0,)
     action_high: Sequence[float] = (1.0,)
-    fallback: str | Policy = DEFAULT_FALLBACK
+    fallback: str | FallbackRule = DEFAULT_FALLBACK
 
     def __post_init__(self) -> None:
         if self.deadline_seconds <= 0:
@@ -201,11 +217,13 @@ class CircuitBreaker:
 
 
 def _reason_for(error: ChorusError) -> FallbackReason:
-    if error.code == "invalid_response":
+    if isinstance(error, InvalidResponseError):
         return FallbackReason.INVALID_RESPONSE
-    if error.is_transport_error:
-        return FallbackReason.TIMEOUT if error.code == "timeout" else FallbackReason.CONNECTION
-    return FallbackReason.SERVER_ERROR if error.is_server_error else FallbackReason.CLIENT_ERROR
+    if isinstance(error, ChorusTimeoutError):
+        return FallbackReason.TIMEOUT
+    if isinstance(error, UnavailableError):  # 429/5xx, or no answer at all
+        return FallbackReason.CONNECTION if error.status is None else FallbackReason.SERVER_ERROR
+    return FallbackReason.CLIENT_ERROR
 
 
 class BatteryController:
@@ -232,7 +250,7 @@ class BatteryController:
         self._low = np.asarray(self.config.action_low, dtype=np.float64)
         self._high = np.asarray(self.config.action_high, dtype=np.float64)
         fallback = self.config.fallback
-        self._fallback: Policy = POLICIES[fallback] if isinstance(fallback, str) else fallback
+        self._fallback: FallbackRule = POLICIES[fallback] if isinstance(fallback, str) else fallback
         self.breaker = CircuitBreaker(
             self.config.failure_threshold,
             self.config.reprobe_initial_seconds,
@@ -273,14 +291,15 @@ class BatteryController:
             return FallbackReason.CIRCUIT_OPEN, "circuit breaker open"
         try:
             answer = self._call(observations)
-        except (
-            ValueError
-        ) as exc:  # refused by the client before sending: the server is not at fault
-            return FallbackReason.BAD_OBSERVATION, str(exc)
         except ChorusError as exc:
             reason, detail = _reason_for(exc), str(exc)
+        except ValueError as exc:  # refused by the client before sending: not the server's fault
+            return FallbackReason.BAD_OBSERVATION, str(exc)
+        except Exception as exc:  # the controller's promise: an answer never stops the battery
+            logger.exception("unexpected failure reading the server's answer")
+            reason, detail = FallbackReason.INVALID_RESPONSE, f"{type(exc).__name__}: {exc}"
         else:
-            problem = self._check_shape(answer, len(observations))
+            problem = self._check_answer(answer, len(observations))
             if problem is None:
                 self.breaker.record_success()
                 return answer
@@ -311,12 +330,21 @@ class BatteryController:
             deadline_seconds=cfg.deadline_seconds,
         )
 
-    def _check_shape(self, answer: BatchActResult, rows: int) -> str | None:
+    def _check_answer(self, answer: BatchActResult, rows: int) -> str | None:
+        """What makes a well-formed answer unusable, or None (the client checked the types)."""
         expected = (rows, self.action_dim)
         if answer.actions.shape != expected:
             return f"server sent actions of shape {answer.actions.shape}, expected {expected}"
         if not np.all(np.isfinite(answer.actions)):
             return "server sent a non-finite action"
+        slack = ACTION_BOUND_TOLERANCE * (self._high - self._low + 1.0)
+        outside = (answer.actions < self._low - slack) | (answer.actions > self._high + slack)
+        if np.any(outside):
+            bounds = f"[{self._low.tolist()}, {self._high.tolist()}]"
+            return f"server sent action {answer.actions[outside][0]!r} outside the bounds {bounds}"
+        for name, spread in (("action_std", answer.action_std), ("sigma_cv", answer.sigma_cv)):
+            if spread is not None and not np.all(np.isfinite(spread) & (spread >= 0)):
+                return f"server sent a {name} that is negative or non-finite"
         return None
 
     def _use(self, observations: np.ndarray, answer: BatchActResult) -> list[Decision]:
@@ -389,10 +417,11 @@ class BatteryController:
 def _as_batch(result: ActResult) -> BatchActResult:
     """A single answer as a one-row batch, so one code path checks and uses both kinds."""
     return BatchActResult(
-        actions=np.atleast_1d(result.action)[None, :],
+        actions=result.action[None, :],
         strategy=result.strategy,
         model=result.model,
-        action_std=np.atleast_1d(result.action_std)[None, :],
-        sigma_cv=None if result.sigma_cv is None else np.atleast_1d(result.sigma_cv)[None, :],
+        action_std=result.action_std[None, :],
+        sigma_cv=None if result.sigma_cv is None else result.sigma_cv[None, :],
         weights=None if result.weights is None else result.weights[None, :],
+        request_id=result.request_id,
     )

@@ -24,8 +24,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from clients.client import ChorusClient, ChorusError, RetryPolicy
+from clients.client import ChorusClient
 from clients.controller import BatteryController, ControllerConfig, Decision, FallbackReason
+from clients.errors import ChorusError
+from clients.retry import RetryPolicy
 from clients.sim.baselines import POLICIES
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy

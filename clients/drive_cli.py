@@ -1,7 +1,8 @@
 """`chorus drive`: the simulated battery driven by a Chorus server over HTTP (design §4, §5.1).
 
-Only the `serve` extra is needed. tqdm (progress bar) and matplotlib (plots) are used when
-installed; without matplotlib, `--out` still writes the CSVs and says how to get the plots.
+The `client` extra is enough: the progress line is our own (no tqdm), `--metrics-port` needs
+prometheus-client and the plots need matplotlib (without it, `--out` still writes the CSVs and says
+how to get the plots). `--fail-on-fallback` makes it a CI check: exit 1 if any hour fell back.
 """
 
 from __future__ import annotations
@@ -10,13 +11,14 @@ import argparse
 import json
 import os
 import sys
+import time
 from collections.abc import Sequence
 from contextlib import nullcontext
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from clients import metrics
-from clients.client import NO_RETRY, ChorusClient, ChorusError
+from clients.client import URL_ENV, ChorusClient
 from clients.drive import (
     DriveConfig,
     DriveResult,
@@ -27,12 +29,29 @@ from clients.drive import (
     simulate_policy,
     write_trajectory_csv,
 )
+from clients.errors import AuthError, BadRequestError, ChorusError, NotFoundError
+from clients.metrics import MetricsUnavailableError
+from clients.retry import NO_RETRY
 from clients.sim.baselines import POLICIES
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.splits import SPLITS, parse_buildings
 
 REFERENCE_POLICY = "rbc_tou"
 DEFAULT_LABEL = "default"  # a run with the bundle's own default strategy
+DEFAULT_URL = "http://127.0.0.1:8000"
+PROGRESS_INTERVAL_SECONDS = 0.5
+EXIT_FELL_BACK = 1
+"""Exit status of a `--fail-on-fallback` drive in which some hour fell back."""
+EXIT_BAD_ARGUMENTS = 2
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each default; an option defaulting to None says in its help what None means."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or isinstance(action.default, bool):
+            return action.help
+        return super()._get_help_string(action)
 
 
 def register(sub: Any) -> None:
@@ -47,8 +66,11 @@ def register(sub: Any) -> None:
             "so the drive always completes. Prints price, emission, score, fallbacks and mean "
             "diversity per building."
         ),
+        formatter_class=_HelpFormatter,
     )
-    parser.add_argument("--url", default="http://127.0.0.1:8000", help="server base URL")
+    parser.add_argument(
+        "--url", default=None, help=f"server base URL (default: ${URL_ENV}, else {DEFAULT_URL})"
+    )
     parser.add_argument("--model", default="default", help="bundle name on the server")
     parser.add_argument(
         "--strategy",
@@ -64,7 +86,7 @@ def register(sub: Any) -> None:
     )
     parser.add_argument(
         "--api-key",
-        default=os.environ.get("CHORUS_API_KEY"),
+        default=None,
         help="bearer key for the server (default: $CHORUS_API_KEY)",
     )
     parser.add_argument("--buildings", default="6-10", help="building list, e.g. 6-11,13,14")
@@ -101,7 +123,12 @@ def register(sub: Any) -> None:
         default=None,
         help="serve the controller's Prometheus metrics on 127.0.0.1:PORT during the drive",
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    parser.add_argument(
+        "--fail-on-fallback",
+        action="store_true",
+        help=f"exit {EXIT_FELL_BACK} when any hour fell back (a CI check that the server answered)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -117,7 +144,9 @@ def _json_object(text: str) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run `chorus drive`; returns the exit code (2 for bad arguments)."""
+    """Run `chorus drive`; returns the exit code (2: bad arguments, 1: see --fail-on-fallback)."""
+    if args.url is None:
+        args.url = os.environ.get(URL_ENV) or DEFAULT_URL
     try:
         buildings = tuple(parse_buildings(args.buildings))
         if args.hours is not None and args.hours < 1:
@@ -126,10 +155,15 @@ def run(args: argparse.Namespace) -> int:
         _preflight(args, configs)
     except ValueError as exc:
         print(f"chorus drive: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_ARGUMENTS
     show = not (args.no_progress or args.json)
-    with metrics.serving_metrics(args.metrics_port) if args.metrics_port else nullcontext():
-        results = [_drive_with_progress(c, show=show) for c in configs]
+    try:
+        serving = metrics.serving_metrics(args.metrics_port) if args.metrics_port else nullcontext()
+        with serving:
+            results = [_drive_with_progress(c, show=show) for c in configs]
+    except MetricsUnavailableError as exc:
+        print(f"chorus drive: {exc}", file=sys.stderr)
+        return EXIT_BAD_ARGUMENTS
     if args.json:
         rows = [
             dict(row.as_json(), strategy=_label(r.config)) for r in results for row in r.buildings
@@ -140,14 +174,19 @@ def run(args: argparse.Namespace) -> int:
             print(format_result(result))
     if args.out is not None:
         _write_outputs(args, results)
+    fallbacks = sum(b.fallbacks for r in results for b in r.buildings)
+    if args.fail_on_fallback and fallbacks:
+        print(f"chorus drive: {fallbacks} building-hours fell back", file=sys.stderr)
+        return EXIT_FELL_BACK
     return 0
 
 
 def _preflight(args: argparse.Namespace, configs: Sequence[DriveConfig]) -> None:
     """Refuse a model or strategy the server does not have, before hours of fallback driving.
 
-    Only a 4xx answer is fatal. An unreachable or failing server is a warning: the controller's
-    fallback covers it, and the drive shows the controller riding out the outage.
+    Only a refusal (auth, unknown model, bad request) is fatal. An unreachable or failing server,
+    or a malformed answer, is a warning: the controller's fallback covers it, and the drive shows
+    the controller riding out the outage.
 
     Raises:
         ValueError: the server answered that the model is unknown or lacks a strategy.
@@ -155,9 +194,9 @@ def _preflight(args: argparse.Namespace, configs: Sequence[DriveConfig]) -> None
     with ChorusClient(args.url, api_key=args.api_key, retry=NO_RETRY) as client:
         try:
             info = client.model(args.model)
+        except (AuthError, NotFoundError, BadRequestError) as exc:
+            raise ValueError(f"model {args.model!r}: {exc}") from None
         except ChorusError as exc:
-            if exc.status is not None and 400 <= exc.status < 500:
-                raise ValueError(f"model {args.model!r}: {exc}") from None
             print(f"chorus drive: warning: cannot check the model ({exc})", file=sys.stderr)
             return
     for config in configs:
@@ -204,24 +243,45 @@ def _label(config: DriveConfig) -> str:
 
 
 def _drive_with_progress(config: DriveConfig, *, show: bool) -> DriveResult:
-    bar = _progress_bar(config) if show else None
-    try:
-        return drive(config, progress=None if bar is None else bar.update)
-    finally:
-        if bar is not None:
-            bar.close()
-
-
-def _progress_bar(config: DriveConfig) -> Any:
-    try:
-        from tqdm import tqdm
-    except ImportError:  # tqdm is optional (train extra): no bar, same drive
-        return None
+    if not show:
+        return drive(config)
     rows = SPLITS[config.split]
     total = rows.stop - rows.start - 1
     if config.hours is not None:
         total = min(total, config.hours)
-    return tqdm(total=total, desc=_label(config), unit="h", file=sys.stderr)
+    progress = Progress(_label(config), total, sys.stderr)
+    try:
+        return drive(config, progress=progress.update)
+    finally:
+        progress.close()
+
+
+class Progress:
+    """`label: done/total h` on one stderr line, rewritten at most every half second."""
+
+    def __init__(self, label: str, total_hours: int, stream: TextIO) -> None:
+        self.label = label
+        self.total_hours = total_hours
+        self.done_hours = 0
+        self._stream = stream
+        self._shown_at = -PROGRESS_INTERVAL_SECONDS
+
+    def update(self, hours: int) -> None:
+        """Count `hours` more decisions; redraw when the interval has passed."""
+        self.done_hours += hours
+        if time.monotonic() - self._shown_at >= PROGRESS_INTERVAL_SECONDS:
+            self._draw()
+
+    def close(self) -> None:
+        """Draw the final count and end the line."""
+        self._draw()
+        self._stream.write("\n")
+        self._stream.flush()
+
+    def _draw(self) -> None:
+        self._shown_at = time.monotonic()
+        self._stream.write(f"\r{self.label}: {self.done_hours}/{self.total_hours} h")
+        self._stream.flush()
 
 
 def format_result(result: DriveResult) -> str:

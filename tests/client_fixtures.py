@@ -1,9 +1,10 @@
 """Pytest plugin: a real HTTP server on 127.0.0.1 that misbehaves on purpose, for client tests.
 
 It is not a model of Chorus: it answers each request with the next step of a script (a JSON
-answer, a delay, or a dropped connection), records what it received, and lets the client and
-controller tests exercise timeouts, 5xx, retries and dropped connections over real sockets. The
-end-to-end tests use the real Chorus server instead.
+answer, a delay, an answer trickled byte by byte, or a dropped connection), records what it
+received, and lets the client and controller tests exercise timeouts, 5xx, retries, malformed
+answers and dropped connections over real sockets. The end-to-end tests use the real Chorus server
+instead.
 
 Use it with `pytest_plugins = ["tests.client_fixtures"]`.
 """
@@ -30,6 +31,8 @@ class Reply:
     body: Any = None
     delay_seconds: float = 0.0
     raw: bytes | None = None  # sent instead of `body` (for malformed answers)
+    headers: dict[str, str] = field(default_factory=dict)
+    seconds_per_byte: float = 0.0  # > 0: the body is trickled, one byte at a time
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,8 @@ class Received:
     path: str
     headers: dict[str, str]
     body: Any
+    """The body parsed as JSON; None when empty or not JSON (see `raw`)."""
+    raw: bytes = b""
 
 
 @dataclass
@@ -87,9 +92,12 @@ def _handler(server_state: ScriptedServer) -> type[BaseHTTPRequestHandler]:
         def _serve(self) -> None:
             length = int(self.headers.get("Content-Length") or 0)
             raw = self.rfile.read(length) if length else b""
-            body = json.loads(raw) if raw else None
+            try:
+                body = json.loads(raw) if raw else None
+            except ValueError:  # e.g. the binary tensor extension: JSON header + raw bytes
+                body = None
             step = server_state.next_step(
-                Received(self.command, self.path, dict(self.headers.items()), body)
+                Received(self.command, self.path, dict(self.headers.items()), body, raw)
             )
             if isinstance(step, Drop):
                 self.close_connection = True
@@ -101,8 +109,15 @@ def _handler(server_state: ScriptedServer) -> type[BaseHTTPRequestHandler]:
                 self.send_response(step.status)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(payload)))
+                for name, value in step.headers.items():
+                    self.send_header(name, value)
                 self.end_headers()
-                self.wfile.write(payload)
+                if step.seconds_per_byte > 0:
+                    for i in range(len(payload)):
+                        self.wfile.write(payload[i : i + 1])
+                        time.sleep(step.seconds_per_byte)
+                else:
+                    self.wfile.write(payload)
             except (BrokenPipeError, ConnectionResetError):  # the client gave up waiting
                 self.close_connection = True
 

@@ -11,7 +11,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from clients.client import AsyncChorusClient, ChorusClient, ChorusError, RetryPolicy
+from clients.client import AsyncChorusClient, ChorusClient
+from clients.errors import ChorusError
+from clients.retry import RetryPolicy
 
 pytest.register_assert_rewrite("tests.client_fixtures")
 from tests.client_fixtures import Drop, Reply, ScriptedServer, act_body  # noqa: E402
@@ -116,7 +118,7 @@ def test_models_and_model(scripted_server: ScriptedServer) -> None:
     assert info.action_low.tolist() == [-1.0] and info.strategies == ("sigma_weighted", "mean")
 
 
-def test_infer_speaks_open_inference_protocol(scripted_server: ScriptedServer) -> None:
+def test_infer_speaks_open_inference_protocol_as_json(scripted_server: ScriptedServer) -> None:
     scripted_server.script(
         Reply(
             200,
@@ -131,7 +133,9 @@ def test_infer_speaks_open_inference_protocol(scripted_server: ScriptedServer) -
         )
     )
     with _client(scripted_server.url) as client:
-        result = client.infer("default", [[1.0, 2.0], [3.0, 4.0]], strategy="mean")
+        result = client.infer(
+            "default", [[1.0, 2.0], [3.0, 4.0]], strategy="mean", binary=False
+        )
     sent = scripted_server.received[0]
     assert sent.path == "/v2/models/default/infer"
     assert sent.body == {

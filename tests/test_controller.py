@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from prometheus_client import REGISTRY
 
-from clients.client import ChorusClient, RetryPolicy
+from clients import metrics
+from clients.client import ChorusClient
+from clients.retry import RetryPolicy
 from clients.controller import (
     BatteryController,
     CircuitBreaker,
@@ -85,12 +86,22 @@ def test_uses_the_server_answer(scripted_server: ScriptedServer, observations: n
     assert controller.decision_counts == {Source.SERVER: 1}
 
 
-def test_out_of_bounds_server_action_is_clipped(
+def test_out_of_bounds_server_action_is_an_invalid_response(
     scripted_server: ScriptedServer, observations: np.ndarray
 ) -> None:
     scripted_server.script(Reply(200, act_body([1.7])))
     controller = _controller(scripted_server.url, action_low=(-0.5,), action_high=(0.5,))
-    assert controller.decide(observations[0]).action.tolist() == [0.5]
+    decision = controller.decide(observations[0])
+    assert (decision.source, decision.reason) == (Source.FALLBACK, "invalid_response")
+    assert -0.5 <= decision.action[0] <= 0.5 and "outside the bounds" in decision.detail
+
+
+def test_action_a_rounding_error_past_the_bound_is_the_bound(
+    scripted_server: ScriptedServer, observations: np.ndarray
+) -> None:
+    scripted_server.script(Reply(200, act_body([1.0000001])))
+    decision = _controller(scripted_server.url).decide(observations[0])
+    assert decision.source is Source.SERVER and decision.action.tolist() == [1.0]
 
 
 @pytest.mark.parametrize(
@@ -237,7 +248,7 @@ def test_breaker_interval_doubles_and_is_capped() -> None:
 
 def test_fallback_counts_reach_prometheus(refused_url: str, observations: np.ndarray) -> None:
     def value(name: str, labels: dict[str, str]) -> float:
-        return REGISTRY.get_sample_value(name, labels) or 0.0
+        return metrics.sample_value(name, labels) or 0.0
 
     before = value("chorus_controller_fallbacks_total", {"reason": "connection"})
     decided = value("chorus_controller_decisions_total", {"source": "fallback"})
