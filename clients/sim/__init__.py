@@ -11,6 +11,7 @@ module             what it holds
 `costs`            hourly costs, the normalised score and the paper's reward
 `splits`           the train/test splits, the folds 1–3 and building lists
 `baselines`        rule-based controllers (`noop`, `rbc_tou`, `rbc_chorus`)
+`oracle`           the hindsight-optimal schedule (an LP), a lower bound for every controller
 `cli`              `chorus simulate`
 =================  =====================================================================
 
