@@ -1,0 +1,366 @@
+"""What the DDPG, TD3 and PPO member trainers share: run state, z-scores, pass records, export.
+
+An N-member ensemble of one algorithm trains like the SAC trainer (``exporter.sac``): every
+member acts in its own copies of the fold's 5 source buildings (env ``e`` runs building ``e // N``
+for member ``e % N``), the reward is the SAC trainer's ½(r̂_price + r̂_emission) z-scored from random
+exploration and scaled by c_r, one pass of all N members counts as N episodes, and after every
+learning pass the ensemble is tested zero-shot on the fold's 10 target buildings. Unlike the SAC
+ensemble the members are independent: nothing (critic, transitions, loss) is shared.
+
+:class:`MemberTrainer` holds that common state; an algorithm subclasses it with its ``learner`` and
+``run_pass``. :func:`export_members` writes any such ensemble as bundle format 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from torch import nn
+
+from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
+from clients.sim.splits import FOLDS, targets
+from clients.sim.vec_env import VecBatteryEnv
+from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
+from exporter.checkpoint import (
+    CHECKPOINT_NAME,
+    load_checkpoint,
+    numpy_rng_state,
+    restore_numpy_rng,
+    save_checkpoint,
+)
+from exporter.config import config_from_dict
+from exporter.evaluation import (
+    EVALUATION_STRATEGIES,
+    EnsembleEvaluation,
+    MembersFn,
+    evaluate_ensemble,
+    subset_costs,
+)
+from exporter.export import (
+    ACTION_SPEC,
+    DATASET,
+    PARITY_ATOL,
+    PARITY_ROWS,
+    TEST_MONTHS,
+    TRAIN_MONTHS,
+)
+from exporter.sac import STD_FLOOR, ZScore
+
+DETERMINISTIC_STRATEGIES: tuple[str, ...] = ("mean", "data_center")
+"""Aggregations evaluated for members without σ (seed 001's mean and data center)."""
+
+
+class MemberConfig(Protocol):
+    """The fields every member trainer's config has (``exporter.member_config``)."""
+
+    algorithm: str
+    seed: int
+    fold: int
+    members: int
+    reward_scale: float
+    ignored_observations: tuple[str, ...]
+    max_pass_steps: int
+    torch_threads: int
+
+    @property
+    def total_passes(self) -> int:
+        """Passes until the episode budget is spent."""
+        ...
+
+
+class Learner(Protocol):
+    """An algorithm's networks and optimisers, checkpointed as tensors."""
+
+    def normalizers(self) -> Sequence[ZScore]:
+        """Every network's observation z-score."""
+        ...
+
+    def members_fn(self) -> MembersFn:
+        """The ensemble as the evaluation's ``obs [B, F] → (actions, sigma | None) [B, N, D]``."""
+        ...
+
+    def state_dict(self) -> dict[str, Any]:
+        """Networks and optimisers."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what ``state_dict`` saved."""
+        ...
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or resumed and finished) member run returns."""
+
+    config: MemberConfig
+    actor: nn.Module
+    """The stacked members (``deterministic.DeterministicActor`` or ``sac.StackedActor``)."""
+    history: list[dict[str, Any]]
+    """One record per pass, namespaced keys (``charts/test_cost/mean``, ``losses/critic``…)."""
+    observation_names: tuple[str, ...]
+    observation_units: tuple[str, ...]
+
+
+def observation_mask(names: Sequence[str], ignored: Sequence[str]) -> np.ndarray:
+    """1 for observations the networks see, 0 for the ``ignored`` ones (names must exist)."""
+    unknown = sorted(set(ignored) - set(names))
+    if unknown:
+        raise ValueError(f"ignored_observations has unknown names {unknown}; known: {list(names)}")
+    return np.array([0.0 if n in ignored else 1.0 for n in names], np.float32)
+
+
+class MemberTrainer:
+    """Run state between passes; ``train`` drives a subclass and checkpoints it after every pass.
+
+    Subclasses set ``self.learner`` and implement :meth:`run_pass`, calling
+    :meth:`fit_normalization` once exploration data is in and :meth:`finish_pass` at its end.
+    """
+
+    learner: Learner
+    stochastic: bool
+
+    def __init__(self, config: MemberConfig) -> None:
+        torch.set_num_threads(config.torch_threads)
+        torch.manual_seed(config.seed)
+        self.config = config
+        self.rng = np.random.default_rng(config.seed)
+        self.env = VecBatteryEnv(FOLDS[config.fold - 1], "train", copies=config.members)
+        self.steps_per_pass = self.env.episode_length
+        if config.max_pass_steps > 0:
+            self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)
+        self.obs_mask = observation_mask(self.env.observation_names, config.ignored_observations)
+        self.rewards: RewardNormalizer | None = None  # fitted once exploration data is in
+        self.passes_done = 0
+        self.updates = 0
+        self.env_steps = 0
+        self.history: list[dict[str, Any]] = []
+
+    def member_major(self, rows: np.ndarray) -> torch.Tensor:
+        """Env rows ``[E, F]`` as ``[N, buildings, F]`` (env e: building e // N, member e % N)."""
+        n = self.config.members
+        return torch.as_tensor(rows).reshape(-1, n, rows.shape[-1]).transpose(0, 1)
+
+    @staticmethod
+    def env_major(values: torch.Tensor) -> np.ndarray:
+        """Member-major ``[N, buildings, D]`` back to env rows ``[E, D]``."""
+        return values.transpose(0, 1).reshape(-1, values.shape[-1]).numpy()
+
+    def fit_normalization(
+        self, obs: np.ndarray, reward_price: np.ndarray, reward_emission: np.ndarray
+    ) -> None:
+        """z-score statistics of the exploration data for every network, and the reward's."""
+        obs64 = obs.astype(np.float64)
+        mean, std = obs64.mean(0), obs64.std(0) + STD_FLOOR
+        for net in self.learner.normalizers():
+            net.load_statistics(mean, std, self.obs_mask)
+        self.rewards = RewardNormalizer.fit(
+            reward_price, reward_emission, scale=self.config.reward_scale
+        )
+
+    def run_pass(self) -> dict[str, Any]:
+        """Run every member once through the training data; returns the pass's record."""
+        raise NotImplementedError
+
+    def finish_pass(self, losses: dict[str, list[float]], start_s: float) -> dict[str, Any]:
+        """Count the pass and log it: train costs per member, losses, and (once learning) test."""
+        self.passes_done += 1
+        costs = self.env.costs()
+        n = self.config.members
+        member_scores = [
+            ratio_of_sums_score(subset_costs(costs, slice(m, None, n))) for m in range(n)
+        ]
+        record: dict[str, Any] = {
+            "episodes": self.passes_done * n,
+            "pass": self.passes_done,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "charts/train_cost": float(np.mean(member_scores)),
+            "charts/train_cost_members": member_scores,
+            "charts/pass_seconds": time.perf_counter() - start_s,
+        }
+        record |= {key: float(np.mean(values)) for key, values in losses.items()}
+        if self.rewards is not None:
+            record |= self.evaluate().as_record()
+        self.history.append(record)
+        return record
+
+    def evaluate(self) -> EnsembleEvaluation:
+        """Zero-shot test of the current ensemble on the fold's 10 target buildings."""
+        return evaluate_ensemble(
+            self.learner.members_fn(),
+            targets(self.config.fold),
+            split="test",
+            strategies=evaluation_strategies(self.stochastic),
+            max_steps=self.config.max_pass_steps,
+        )
+
+    def extra_state(self) -> dict[str, Any]:
+        """Algorithm-specific counters to checkpoint (plain data or tensors)."""
+        return {}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`extra_state` saved."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """The whole run: networks, optimisers, RNG states, counters and history."""
+        return {
+            "config": dataclasses.asdict(self.config),  # type: ignore[call-overload]
+            "learner": self.learner.state_dict(),
+            "rewards": None if self.rewards is None else dataclasses.asdict(self.rewards),
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": numpy_rng_state(self.rng),
+            "passes_done": self.passes_done,
+            "updates": self.updates,
+            "env_steps": self.env_steps,
+            "history": self.history,
+            "extra": self.extra_state(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a checkpoint written by a run with the same config."""
+        saved = config_from_dict(type(self.config), state["config"])
+        if saved != self.config:
+            raise ValueError(
+                f"checkpoint was written with a different config: {saved} != {self.config}"
+            )
+        self.learner.load_state_dict(state["learner"])
+        self.rewards = None if state["rewards"] is None else RewardNormalizer(**state["rewards"])
+        torch.set_rng_state(state["torch_rng"])
+        restore_numpy_rng(self.rng, state["numpy_rng"])
+        self.passes_done, self.updates = int(state["passes_done"]), int(state["updates"])
+        self.env_steps = int(state["env_steps"])
+        self.history = list(state["history"])
+        self.load_extra_state(state["extra"])
+
+    def result(self, actor: nn.Module) -> TrainResult:
+        """The run's members and history."""
+        return TrainResult(
+            self.config,
+            actor,
+            self.history,
+            tuple(self.env.observation_names),
+            tuple(self.env.observation_units),
+        )
+
+
+def evaluation_strategies(stochastic: bool) -> tuple[str, ...]:
+    """σ-weighted, mean and min-σ for stochastic members; mean and data center otherwise."""
+    return EVALUATION_STRATEGIES if stochastic else DETERMINISTIC_STRATEGIES
+
+
+def run_training(
+    trainer: MemberTrainer,
+    checkpoint_dir: Path | None,
+    on_pass: Callable[[dict[str, Any]], None] | None,
+) -> None:
+    """Resume ``trainer`` from ``checkpoint_dir`` if it holds a checkpoint, then run every pass."""
+    path = checkpoint_dir / CHECKPOINT_NAME if checkpoint_dir is not None else None
+    if path is not None and path.exists():
+        trainer.load_state_dict(load_checkpoint(path, required=("config", "learner")))
+    while trainer.passes_done < trainer.config.total_passes:
+        record = trainer.run_pass()
+        if path is not None:
+            save_checkpoint(trainer.state_dict(), path)
+        if on_pass is not None:
+            on_pass(record)
+
+
+def probe_observations(
+    weights: StackedActorWeights, rows: int = PARITY_ROWS, seed: int = 0
+) -> np.ndarray:
+    """Observations within ±3 standard deviations of the training data (fixed seed)."""
+    rng = np.random.default_rng(seed)
+    mean, std = np.asarray(weights.obs_mean), np.asarray(weights.obs_std)
+    return (mean + rng.uniform(-3.0, 3.0, (rows, len(mean))) * std).astype(np.float32)
+
+
+def onnx_parity_error(model: onnx.ModelProto, members_fn: MembersFn, obs: np.ndarray) -> float:
+    """Max |onnxruntime − torch| over the graph's outputs (``action``, and ``sigma`` if any)."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    session = ort.InferenceSession(
+        model.SerializeToString(), options, providers=["CPUExecutionProvider"]
+    )
+    got = session.run(None, {INPUT_NAME: obs.astype(np.float32)})
+    action, sigma = members_fn(obs)
+    expected = [action] if sigma is None else [action, sigma]
+    if len(got) != len(expected):
+        raise ValueError(f"graph has {len(got)} outputs, torch members {len(expected)}")
+    return float(max(np.abs(g - e).max() for g, e in zip(got, expected, strict=True)))
+
+
+def export_members(
+    weights: StackedActorWeights,
+    members_fn: MembersFn,
+    out_dir: Path,
+    *,
+    name: str,
+    version: str,
+    config: MemberConfig,
+    observation_names: Sequence[str],
+    observation_units: Sequence[str],
+    training: Mapping[str, Any] | None = None,
+    default_strategy: str | None = None,
+) -> Path:
+    """Check ``weights`` against the torch members and write them as one bundle (format 1).
+
+    Args:
+        weights: the stacked members (``log_std_head=None`` for deterministic ones).
+        members_fn: the torch members the graph must reproduce.
+        out_dir: bundle directory (``<model repository>/<name>``).
+        name: bundle name written into the manifest.
+        version: bundle version string.
+        config: the run's hyperparameters, recorded in the manifest's ``training``.
+        observation_names: the 28 CityLearn observation names, in graph input order.
+        observation_units: their units.
+        training: extra provenance (test costs reached…) merged into ``training``.
+        default_strategy: the manifest's default aggregation (σ-weighted for stochastic
+            members, mean otherwise).
+
+    Returns:
+        The bundle directory.
+
+    Raises:
+        ValueError: onnxruntime and torch differ by more than ``PARITY_ATOL``; nothing written.
+    """
+    model = build_ensemble_onnx(weights)
+    onnx.checker.check_model(model, full_check=True)
+    error = onnx_parity_error(model, members_fn, probe_observations(weights))
+    if not error <= PARITY_ATOL:
+        raise ValueError(
+            f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"
+        )
+    provenance = {
+        "dataset": DATASET,
+        "buildings": list(FOLDS[config.fold - 1]),
+        "months": list(TRAIN_MONTHS),
+        "test_buildings": list(targets(config.fold)),
+        "test_months": list(TEST_MONTHS),
+        "algorithm": config.algorithm,
+        "parity_max_abs_error": error,
+        **dataclasses.asdict(config),  # type: ignore[call-overload]
+    }
+    provenance |= dict(training or {})
+    spec = {"algorithm": config.algorithm, "seed": config.seed, "stochastic": weights.stochastic}
+    if default_strategy is None:
+        default_strategy = "sigma_weighted" if weights.stochastic else "mean"
+    return write_bundle(
+        out_dir,
+        weights,
+        name=name,
+        version=version,
+        observation={"names": list(observation_names), "units": list(observation_units)},
+        action=ACTION_SPEC,
+        members=[dict(spec) for _ in range(weights.members)],
+        default_strategy=default_strategy,
+        training=provenance,
+    )
