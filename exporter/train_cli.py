@@ -310,20 +310,19 @@ def run_evaluate(args: argparse.Namespace) -> int:
     """``chorus evaluate``: the protocol, then the report."""
     if not _require_training_extra():
         return 2
-    from exporter import protocol
-    from exporter.sac import SACConfig
+    from exporter.protocol import report, runs
 
     try:
-        methods = args.methods or list(protocol.DEFAULT_METHODS)
-        specs = protocol.run_specs(methods, args.folds, args.trials)
+        methods = args.methods or list(runs.DEFAULT_METHODS)
+        specs = runs.run_specs(methods, args.folds, args.trials)
         base = SACConfig(**config_kwargs(args, exclude=PROTOCOL_FIELDS))
     except ValueError as exc:
         print(f"chorus evaluate: {exc}", file=sys.stderr)
         return 2
     if not args.report_only:
-        protocol.run_protocol(specs, base, args.runs_dir, jobs=args.jobs)
+        runs.run_protocol(specs, base, args.runs_dir, jobs=args.jobs)
     try:
-        written = protocol.write_report(args.runs_dir, args.out, args.folds)
+        written = report.write_report(args.runs_dir, args.out, args.folds)
     except ValueError as exc:
         print(f"chorus evaluate: {exc}", file=sys.stderr)
         return 2

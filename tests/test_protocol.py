@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.stats import mannwhitneyu
 
-from exporter import protocol
 from exporter.config import SACConfig
-from exporter.protocol import RunResult
+from exporter.protocol import figures, report, runs
+from exporter.protocol.results import RunResult, best_diverse
 
 TINY = SACConfig(
     episodes=8,
@@ -42,17 +42,17 @@ def _run(method: str, trial: int, members: int, costs: list[float]) -> RunResult
 
 
 def test_methods_parse_and_reject_unknown_names() -> None:
-    assert protocol.method("single") == protocol.Method("single", "Single Policy (N=1)", 1, 0.0)
-    assert protocol.method("diverse_0.6").diversity_lambda == 0.6
-    assert protocol.method("non_diverse").members == 4
+    assert runs.method("single") == runs.Method("single", "Single Policy (N=1)", 1, 0.0)
+    assert runs.method("diverse_0.6").diversity_lambda == 0.6
+    assert runs.method("non_diverse").members == 4
     for bad in ("diverse_0", "diverse_x", "ensemble"):
         with pytest.raises(ValueError, match="unknown method"):
-            protocol.method(bad)
-    assert len(protocol.run_specs(protocol.DEFAULT_METHODS, [1, 2, 3], 5)) == 90
+            runs.method(bad)
+    assert len(runs.run_specs(runs.DEFAULT_METHODS, [1, 2, 3], 5)) == 90
 
 
 def test_run_spec_sets_members_lambda_fold_and_seed(tmp_path: Path) -> None:
-    spec = protocol.RunSpec(protocol.method("diverse_0.2"), fold=2, trial=3)
+    spec = runs.RunSpec(runs.method("diverse_0.2"), fold=2, trial=3)
     config = spec.config(dataclasses.replace(TINY, members=1, diversity_lambda=0.0))
     assert (config.members, config.diversity_lambda, config.fold, config.seed) == (4, 0.2, 2, 3)
     assert spec.directory(tmp_path) == tmp_path / "diverse_0.2" / "fold2" / "trial3"
@@ -60,20 +60,20 @@ def test_run_spec_sets_members_lambda_fold_and_seed(tmp_path: Path) -> None:
 
 def test_table_columns_take_the_first_learning_pass_and_the_report_episodes() -> None:
     single = [_run("single", t, 1, [0.9 - 0.001 * i for i in range(112)]) for t in range(2)]
-    assert protocol.column_values(single, None, "sigma_weighted") == pytest.approx([90.0, 90.0])
-    assert protocol.column_values(single, 40, "sigma_weighted") == pytest.approx(
+    assert report.column_values(single, None, "sigma_weighted") == pytest.approx([90.0, 90.0])
+    assert report.column_values(single, 40, "sigma_weighted") == pytest.approx(
         [100 * (0.9 - 0.031)] * 2
     )
-    assert protocol.columns_for(single) == [("8+N", None), ("40", 40), ("80", 80), ("120", 120)]
+    assert report.columns_for(single) == [("8+N", None), ("40", 40), ("80", 80), ("120", 120)]
 
 
 def test_p_value_is_scipy_one_sided_mann_whitney() -> None:
     better, worse = np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0])
-    assert protocol.p_value(better, worse) == pytest.approx(
+    assert report.p_value(better, worse) == pytest.approx(
         mannwhitneyu(better, worse, alternative="less").pvalue
     )
-    assert protocol.p_value(better, worse) == pytest.approx(0.05)  # 1 of 20 orderings
-    assert np.isnan(protocol.p_value(better, np.array([])))
+    assert report.p_value(better, worse) == pytest.approx(0.05)  # 1 of 20 orderings
+    assert np.isnan(report.p_value(better, np.array([])))
 
 
 def test_markdown_report_holds_both_tables_with_hand_computed_means() -> None:
@@ -81,8 +81,8 @@ def test_markdown_report_holds_both_tables_with_hand_computed_means() -> None:
     results += [_run("non_diverse", t, 4, [0.85 + 0.01 * t] * 28) for t in range(2)]
     results += [_run("diverse_0.4", t, 4, [0.83] * 28) for t in range(2)]
     results += [_run("diverse_0.8", t, 4, [0.84] * 28) for t in range(2)]
-    assert protocol.best_diverse(results) == "diverse_0.4"
-    text = protocol.results_markdown(results, {"rbc_tou": 0.93})
+    assert best_diverse(results) == "diverse_0.4"
+    text = report.results_markdown(results, {"rbc_tou": 0.93})
     assert "| Single Policy (N=1) | 2 | 90.00 ± 0.00 |" in text
     assert "| Non-diverse (N=4) σ-weighted | 2 | 85.50 ± 0.50 |" in text
     assert "| Diverse (N=4, λ=0.4) Simple-averaging | 2 | 84.00 ± 0.00 |" in text
@@ -97,7 +97,7 @@ def test_figures_are_written(tmp_path: Path) -> None:
         for m, n in (("single", 1), ("non_diverse", 4), ("diverse_0.4", 4))
         for t in range(2)
     ]
-    paths = protocol.write_figures(results, tmp_path)
+    paths = figures.write_figures(results, tmp_path)
     assert sorted(p.name for p in paths) == [
         "fig3_test_cost.png",
         "fig4_train_cost.png",
@@ -110,28 +110,28 @@ def test_figures_are_written(tmp_path: Path) -> None:
 def test_runs_held_by_a_live_process_are_skipped_and_stale_locks_taken_over(tmp_path: Path) -> None:
     directory = tmp_path / "run"
     directory.mkdir()
-    (directory / protocol.LOCK_NAME).write_text("1")  # pid 1 is always alive
-    assert not protocol.claim(directory)
-    spec = protocol.RunSpec(protocol.method("single"), 1, 0)
+    (directory / runs.LOCK_NAME).write_text("1")  # pid 1 is always alive
+    assert not runs.claim(directory)
+    spec = runs.RunSpec(runs.method("single"), 1, 0)
     held = spec.directory(tmp_path / "runs")
     held.mkdir(parents=True)
-    (held / protocol.LOCK_NAME).write_text("1")
-    assert protocol.run_protocol([spec], TINY, tmp_path / "runs") == []
-    (directory / protocol.LOCK_NAME).write_text("999999999")  # no such process
-    assert protocol.claim(directory)
-    assert (directory / protocol.LOCK_NAME).read_text() == str(__import__("os").getpid())
+    (held / runs.LOCK_NAME).write_text("1")
+    assert runs.run_protocol([spec], TINY, tmp_path / "runs") == []
+    (directory / runs.LOCK_NAME).write_text("999999999")  # no such process
+    assert runs.claim(directory)
+    assert (directory / runs.LOCK_NAME).read_text() == str(__import__("os").getpid())
 
 
 def test_tiny_protocol_runs_resumes_and_reports(tmp_path: Path) -> None:
-    specs = protocol.run_specs(["single", "diverse_0.4"], [1], trials=1)
-    paths = protocol.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)
+    specs = runs.run_specs(["single", "diverse_0.4"], [1], trials=1)
+    paths = runs.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)
     assert all(p.exists() for p in paths)
     assert not list((tmp_path / "runs").rglob("checkpoint.pt"))  # finished runs drop their buffer
-    assert not list((tmp_path / "runs").rglob(protocol.LOCK_NAME))
+    assert not list((tmp_path / "runs").rglob(runs.LOCK_NAME))
     mtimes = [p.stat().st_mtime_ns for p in paths]
-    protocol.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)  # finished runs are skipped
+    runs.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)  # finished runs are skipped
     assert [p.stat().st_mtime_ns for p in paths] == mtimes
-    report = protocol.write_report(tmp_path / "runs", tmp_path / "out", [1])
-    text = report.read_text()
+    written = report.write_report(tmp_path / "runs", tmp_path / "out", [1])
+    text = written.read_text()
     assert "Table 1" in text and "rbc_tou" in text
     assert (tmp_path / "out" / "results.json").exists()

@@ -1,0 +1,90 @@
+"""The protocol's figures, shaped like the paper's Figures 3–6 (PNG, matplotlib's Agg backend)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from exporter.protocol.results import STRATEGY_LABELS, RunResult, best_diverse, by_method
+from exporter.protocol.runs import method
+
+
+def _curve(
+    runs: Sequence[RunResult], strategy: str, key: str = "test"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Episodes, mean and standard error (in %) over runs, from the first learning pass on."""
+    length = min(len(r.episodes) for r in runs)
+    episodes = runs[0].episodes[1:length]
+    values = np.array(
+        [(r.test_cost[strategy] if key == "test" else r.train_cost)[1:length] for r in runs]
+    )
+    sem = values.std(0, ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else np.zeros(values.shape[1])
+    return episodes, 100.0 * values.mean(0), 100.0 * sem
+
+
+def write_figures(results: Sequence[RunResult], out_dir: Path) -> list[Path]:
+    """Figures 3 (test cost), 4 (train cost), 5 (diversity D^a, D^σ), 6 (aggregations)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = by_method(results)
+    diverse = best_diverse(results)
+    lines = [m for m in ("single", "non_diverse", diverse) if m and m in groups]
+    written = []
+    for key, name, title in (
+        ("test", "fig3_test_cost.png", "Zero-shot test cost on target buildings"),
+        ("train", "fig4_train_cost.png", "Training cost on source buildings"),
+    ):
+        fig, ax = plt.subplots(figsize=(6.4, 4.0))
+        for m in lines:
+            x, mean, sem = _curve(groups[m], "sigma_weighted", key)
+            label = method(m).label + ("" if m == "single" else " σ-weighted")
+            ax.plot(x, mean, label=label)
+            ax.fill_between(x, mean - sem, mean + sem, alpha=0.25)
+        ax.set(xlabel="training episodes", ylabel="normalised cost (%)", title=title)
+        ax.legend()
+        written.append(_save(fig, out_dir / name))
+    if "non_diverse" in groups and diverse in groups:
+        fig, axes = plt.subplots(1, 2, figsize=(7.0, 3.4))
+        for ax, attr, title in (
+            (axes[0], "action_std", "(a) diversity in actions $D^a$"),
+            (axes[1], "sigma_cv", "(b) diversity in uncertainties $D^σ$"),
+        ):
+            names = ["non_diverse", diverse]
+            finals = [np.array([getattr(r, attr)[-1] for r in groups[m]]) for m in names]
+            sems = [v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0 for v in finals]
+            ax.bar(["Non-diverse", "Diverse"], [v.mean() for v in finals], yerr=sems, capsize=4)
+            ax.set_title(title)
+        fig.tight_layout()
+        written.append(_save(fig, out_dir / "fig5_diversity.png"))
+        fig, ax = plt.subplots(figsize=(6.4, 4.0))
+        for m, style in (("non_diverse", "--"), (diverse, "-")):
+            for strategy in ("sigma_weighted", "mean", "min_sigma"):
+                x, mean, _ = _curve(groups[m], strategy)
+                ax.plot(
+                    x,
+                    mean,
+                    style,
+                    label=f"{'Diverse' if m == diverse else 'Non-diverse'} "
+                    f"{STRATEGY_LABELS[strategy]}",
+                )
+        ax.set(
+            xlabel="training episodes",
+            ylabel="normalised test cost (%)",
+            title="σ-weighted vs Simple-averaging vs Min-σ",
+        )
+        ax.legend(fontsize=8)
+        written.append(_save(fig, out_dir / "fig6_aggregation.png"))
+    return written
+
+
+def _save(fig: Any, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    fig.clf()
+    return path
