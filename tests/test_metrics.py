@@ -79,6 +79,11 @@ def test_deterministic_bundles_report_no_sigma_cv(client: httpx.Client) -> None:
 
 def test_model_info_and_reload_outcomes(client: httpx.Client, repo: Path) -> None:
     assert _value("chorus_model_info", model="metered", version="m.1", members="4") == 1.0
+    # Both outcomes exist from the first load, so the first refusal is a step from 0 to 1
+    # (a series born at 1 never makes `increase()` and the ChorusReloadFailed alert move).
+    for outcome in ("success", "failure"):
+        labels = {"model": "metered_det", "outcome": outcome}
+        assert REGISTRY.get_sample_value("chorus_reloads_total", labels) == 0.0
     headers = {"Authorization": "Bearer metrics-admin"}
     success = _value("chorus_reloads_total", model="metered", outcome="success")
     build_test_bundle(repo, "metered", members=4, seed=3, version="m.2")
