@@ -6,7 +6,9 @@ The helpers here are shared with tests/test_td3.py, which runs the same core wit
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -84,7 +86,9 @@ def assert_export_parity(result: TrainResult, out: Path, algorithm: str) -> None
     assert np.abs(got).max() <= result.config.action_scale
 
 
-def assert_resume_is_bit_exact(config: DDPGConfig, tmp_path: Path) -> None:
+def assert_resume_is_bit_exact(
+    config: Any, tmp_path: Path, train: Callable[..., TrainResult] = train
+) -> None:
     """A run killed after pass 2 and resumed ends exactly as one that was never stopped."""
     reference = train(config)
 
