@@ -105,3 +105,15 @@ def test_numpy_rng_state_round_trips_through_a_checkpoint(tmp_path: Path) -> Non
     restored = np.random.default_rng(0)
     restore_numpy_rng(restored, load_checkpoint(path)["numpy_rng"])
     np.testing.assert_array_equal(restored.random(5), expected)
+
+
+def test_chorus_train_refuses_to_resume_from_a_crafted_checkpoint(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path, marker = _crafted_checkpoint(tmp_path)
+    parser = argparse.ArgumentParser(prog="chorus")
+    train_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["train", "--run-dir", str(path.parent), "--max-pass-steps", "4"])
+    assert args.func(args) == 2
+    assert "refusing checkpoint" in capsys.readouterr().err
+    assert not marker.exists() and not (tmp_path / "bundle").exists()
