@@ -35,14 +35,16 @@ groups:
       # Alerts live in the recording rules' group on purpose: rules of one group run in order at
       # the same timestamp, so each alert reads this evaluation's recorded values, not a
       # previous one's (across groups the order, and so the value, would vary).
+      # `absent`: a target that vanished from service discovery (every pod gone, a broken
+      # ServiceMonitor) leaves no `up` series at all, which `== 0` alone never sees.
       - alert: ChorusDown
-        expr: up{job="chorus"} == 0
+        expr: up{job="chorus"} == 0 or absent(up{job="chorus"})
         for: 2m
         labels:
           severity: critical
         annotations:
-          summary: "Chorus target {{ $labels.instance }} is not answering /metrics"
-          description: "Prometheus has failed to scrape {{ $labels.instance }} for 2 minutes."
+          summary: "{{ if $labels.instance }}Chorus target {{ $labels.instance }} is not answering /metrics{{ else }}Prometheus has no Chorus target to scrape{{ end }}"
+          description: "{{ if $labels.instance }}Prometheus has failed to scrape {{ $labels.instance }} for 2 minutes.{{ else }}No job=\"chorus\" target has existed for 2 minutes: no pod is running, or discovery lost them.{{ end }}"
 
       - alert: ChorusHighErrorRate
         expr: chorus:request_errors:ratio_rate5m > 0.01

@@ -98,12 +98,14 @@ tests:
         exp_alerts: []
 
   # A refused reload fires at once and clears 15 minutes later; successful reloads never fire.
+  # The series do not exist before the server starts (`_`): the server creates both at 0 when it
+  # loads the bundle (2m), so the process's very first refusal (5m) is a step 0 -> 1.
   - interval: 1m
     input_series:
       - series: 'chorus_reloads_total{model="default",outcome="success"}'
-        values: '0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24 25 26 27 28 29 30'
+        values: '_ _ 0 0 1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17 18 19 20 21 22 23 24 25 26 27'
       - series: 'chorus_reloads_total{model="default",outcome="failure"}'
-        values: '0 0 0 0 0 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1'
+        values: '_ _ 0 0 0 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1'
     alert_rule_test:
       - eval_time: 3m
         alertname: ChorusReloadFailed
@@ -121,6 +123,37 @@ tests:
       - eval_time: 30m
         alertname: ChorusReloadFailed
         exp_alerts: []
+
+  # Why the server creates the series at 0: one born at 1 (the first refusal of a process) has
+  # no earlier sample, so increase() sees no step and the alert stays silent.
+  - interval: 1m
+    input_series:
+      - series: 'chorus_reloads_total{model="default",outcome="failure"}'
+        values: '_ _ _ _ _ 1 1 1 1 1 1 1 1 1 1'
+    alert_rule_test:
+      - eval_time: 6m
+        alertname: ChorusReloadFailed
+        exp_alerts: []
+
+  # Every target gone (last `up` sample at 2m): `up` stays visible for Prometheus's 5-minute
+  # lookback, then `absent` holds, and the alert fires once that has lasted the 2m `for`.
+  - interval: 1m
+    input_series:
+      - series: 'up{job="chorus",instance="chorus:8000"}'
+        values: '1 1 1 _ _ _ _ _ _ _ _ _'
+    alert_rule_test:
+      - eval_time: 6m
+        alertname: ChorusDown
+        exp_alerts: []
+      - eval_time: 11m
+        alertname: ChorusDown
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              job: chorus
+            exp_annotations:
+              summary: "Prometheus has no Chorus target to scrape"
+              description: "No job=\"chorus\" target has existed for 2 minutes: no pod is running, or discovery lost them."
 
   - interval: 1m
     input_series:
