@@ -14,6 +14,11 @@ For N = 1 and N = 4 it measures, on one thread:
 * onnxruntime latency of the exported ``ensemble.onnx`` for batch 1 and 256.
 
 It then projects the wall time of a full run (``SACConfig`` defaults) from those rates.
+
+Beside SAC's, one row per member algorithm of ``exporter.member_config`` (TD3, DDPG, PPO at their
+defaults, N = 4): env steps/s of acting (noise or sampling, and PPO's value estimate) + env step +
+storing, and gradient updates/s (DDPG/TD3: ``DeterministicLearner.update`` on buffer batches; PPO:
+one minibatch step of ``PPOLearner.update``).
 """
 
 from __future__ import annotations
@@ -36,8 +41,11 @@ from torch import nn
 from clients.sim.splits import targets
 from clients.sim.vec_env import VecBatteryEnv
 from exporter.config import SACConfig
+from exporter.deterministic import DeterministicTrainer
 from exporter.evaluation import evaluate_ensemble
 from exporter.export import export_bundle
+from exporter.member_config import DDPGConfig, PPOConfig, TD3Config
+from exporter.ppo import PPOTrainer
 from exporter.sac import StackedActor, Trainer, ensemble_members_fn
 
 
@@ -169,6 +177,69 @@ def measure(members: int, base: SACConfig, seconds: float) -> dict[str, Any]:
     }
 
 
+def deterministic_rates(config: DDPGConfig, seconds: float) -> dict[str, float]:
+    """Env steps/s and updates/s of a DDPG/TD3 trainer after its observation steps."""
+    trainer = DeterministicTrainer(config)
+    state = {"obs": trainer.env.reset()}
+
+    def one_step() -> None:
+        obs = state["obs"]
+        action = trainer.act(obs)
+        step = trainer.env.step(action)
+        trainer.buffer.add(obs, action, step.reward_price, step.reward_emission, step.obs)
+        state["obs"] = trainer.env.reset() if step.done else step.obs
+
+    for _ in range(config.observation_steps):
+        one_step()
+    buf = trainer.buffer
+    trainer.fit_normalization(
+        buf.obs[: buf.size], buf.reward_price[: buf.size], buf.reward_emission[: buf.size]
+    )
+    return {
+        "env_steps_per_s": rate(one_step, seconds),
+        "updates_per_s": rate(lambda: trainer.gradient_step({}), seconds),
+    }
+
+
+def ppo_rates(config: PPOConfig, seconds: float) -> dict[str, float]:
+    """Env steps/s of collecting and minibatch updates/s of a PPO trainer after exploration."""
+    # Exploration only fits the z-scores; short passes make them cheap and change no rate.
+    trainer = PPOTrainer(dataclasses.replace(config, max_pass_steps=200, epochs=1))
+    for _ in range(trainer.config.exploration_passes):
+        trainer.run_pass()
+    state = {"obs": trainer.env.reset()}
+
+    def one_step() -> None:
+        obs, _, _, done = trainer.collect(state["obs"], 1)
+        state["obs"] = trainer.env.reset() if done else obs
+
+    steps_per_s = rate(one_step, seconds)
+    obs = trainer.env.reset()
+    _, steps, last_value, _ = trainer.collect(obs, trainer.steps_per_pass)
+    rollout = trainer.rollout(steps, last_value)
+    calls = {"updates": 0}
+
+    def one_update() -> None:
+        calls["updates"] += len(trainer.learner.update(rollout, trainer.rng))
+
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds or calls["updates"] == 0:
+        one_update()
+    return {
+        "env_steps_per_s": steps_per_s,
+        "updates_per_s": calls["updates"] / (time.perf_counter() - start),
+    }
+
+
+def member_rows(seconds: float) -> list[dict[str, Any]]:
+    """One row per member algorithm at its defaults with N = 4."""
+    rows = []
+    for name, config in (("td3", TD3Config()), ("ddpg", DDPGConfig())):
+        rows.append({"algorithm": name} | deterministic_rates(config, seconds))
+    rows.append({"algorithm": "ppo"} | ppo_rates(PPOConfig(), seconds))
+    return rows
+
+
 def main() -> None:
     """Print (and optionally save) the measurements for N = 1 and N = 4."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -178,6 +249,7 @@ def main() -> None:
     torch.set_num_threads(1)
     base = SACConfig()
     results = [measure(n, base, args.seconds) for n in (1, 4)]
+    members = member_rows(args.seconds)
     for r in results:
         print(
             f"N={r['members']}: {r['env_steps_per_s']:.0f} env steps/s "
@@ -189,10 +261,18 @@ def main() -> None:
             f"{r['onnx_latency']['batch1_us']:.0f} µs, "
             f"batch 256 {r['onnx_latency']['batch256_us']:.0f} µs"
         )
+    sac4 = next(r for r in results if r["members"] == 4)
+    print("algorithm (N=4, defaults) | env steps/s | updates/s")
+    print(f"sac  | {sac4['env_steps_per_s']:.0f} | {sac4['updates_per_s']:.1f}")
+    for row in members:
+        print(f"{row['algorithm']:<4} | {row['env_steps_per_s']:.0f} | {row['updates_per_s']:.1f}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
-            json.dumps({"config": dataclasses.asdict(base), "results": results}, indent=1)
+            json.dumps(
+                {"config": dataclasses.asdict(base), "results": results, "members": members},
+                indent=1,
+            )
         )
 
 

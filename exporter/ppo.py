@@ -272,9 +272,9 @@ class PPOTrainer(MemberTrainer):
         obs = self.env.reset()
         hours = 0
         while hours < self.steps_per_pass:
-            obs, steps, last_value, done = self._collect(obs, self.steps_per_pass - hours)
+            obs, steps, last_value, done = self.collect(obs, self.steps_per_pass - hours)
             hours += len(steps)
-            for log in self.learner.update(self._rollout(steps, last_value), self.rng):
+            for log in self.learner.update(self.rollout(steps, last_value), self.rng):
                 for key, value in log.items():
                     losses.setdefault(key, []).append(value)
                 self.updates += 1
@@ -282,7 +282,7 @@ class PPOTrainer(MemberTrainer):
                 break
         return losses
 
-    def _collect(
+    def collect(
         self, obs: np.ndarray, hours_left: int
     ) -> tuple[np.ndarray, list[dict[str, np.ndarray]], np.ndarray, bool]:
         """Act for up to ``rollout_hours``: the last obs, each hour's rows, V(s_T), pass done."""
@@ -315,7 +315,7 @@ class PPOTrainer(MemberTrainer):
             last_value = self.env_major(value(self.member_major(obs)).unsqueeze(-1))
         return obs, steps, last_value, done
 
-    def _rollout(self, steps: list[dict[str, np.ndarray]], last_value: np.ndarray) -> Rollout:
+    def rollout(self, steps: list[dict[str, np.ndarray]], last_value: np.ndarray) -> Rollout:
         """The collected hours as member-major tensors, with GAE advantages and returns."""
         cfg = self.config
         stacked = {k: np.stack([row[k] for row in steps]) for k in steps[0]}
