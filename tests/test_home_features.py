@@ -1,4 +1,4 @@
-"""clients.home.features: the vendored data rebuilt exactly, hand-checked calendars, named errors."""
+"""clients.home.features: the vendored data rebuilt exactly, calendars by hand, named errors."""
 
 from __future__ import annotations
 
