@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
 
 import numpy as np
 import pytest
 
+from clients.sim import cli as simulate_cli
 from clients.sim.baselines import POLICIES
 from clients.sim.citylearn_data import load_building
 from clients.sim.costs import Costs, ratio_of_sums_score
@@ -124,3 +127,24 @@ def test_missing_scipy_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "scipy.optimize", None)  # what `import` sees without scipy
     with pytest.raises(OracleUnavailable, match=r"chorus-ensembles\[train\]"):
         solve(_day(), price_weight=1.0, emission_weight=0.0)
+
+
+def _simulate(*argv: str) -> int:
+    parser = argparse.ArgumentParser(prog="chorus")
+    simulate_cli.register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["simulate", *argv])
+    code: int = args.func(args)
+    return code
+
+
+def test_simulate_oracle_and_bound_columns(capsys: pytest.CaptureFixture[str]) -> None:
+    assert _simulate("--buildings", "7", "--split", "train", "--policy", "oracle", "--json") == 0
+    (oracle_row,) = json.loads(capsys.readouterr().out)
+    assert oracle_row["score"] == pytest.approx(building_bounds([7], "train")[0], abs=1e-12)
+    assert _simulate("--buildings", "7", "--split", "train", "--bound", "--json") == 0
+    (tou,) = json.loads(capsys.readouterr().out)
+    assert tou["hindsight_bound"] == pytest.approx(oracle_row["score"], abs=1e-12)
+    expected = (1 - tou["score"]) / (1 - tou["hindsight_bound"])
+    assert tou["savings_share"] == pytest.approx(expected)
+    assert _simulate("--buildings", "7", "--policy", "oracle", "--csv", "x.csv") == 2
+    assert "--csv is not available" in capsys.readouterr().err

@@ -3,6 +3,8 @@
     chorus simulate --buildings 6-10 --split test --policy rbc_tou          # table
     chorus simulate --buildings 6-10 --split test --policy rbc_tou --json   # JSON list
     chorus simulate --buildings 6 --policy rbc_chorus --csv trajectory.csv  # + hourly trajectory
+    chorus simulate --buildings 6-10 --split test --policy oracle           # the hindsight bound
+    chorus simulate --buildings 6-10 --split test --bound                   # + share of savings
 
 The table lists each building's costs and normalised score, the totals, then the ratio-of-sums
 score of the set (docs/design.md §4). Needs only numpy (the `serve` extra).
@@ -21,6 +23,7 @@ from typing import TYPE_CHECKING, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
+from clients.sim import oracle
 from clients.sim.baselines import POLICIES, BatchPolicy
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
@@ -30,6 +33,8 @@ from clients.sim.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
 if TYPE_CHECKING:
     from _csv import Writer
 
+ORACLE = "oracle"
+"""The `--policy` that solves the hindsight-optimal LP instead of running a controller."""
 DEFAULT_BUILDINGS = ",".join(str(b) for b in range(1, 18) if b not in EXCLUDED_BUILDINGS)
 TRAJECTORY_COLUMNS = (
     "building",
@@ -71,9 +76,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     parser.add_argument(
         "--policy",
-        choices=sorted(POLICIES),
+        choices=sorted([*POLICIES, ORACLE]),
         default="rbc_tou",
-        help="controller (default: rbc_tou)",
+        help="controller (default: rbc_tou); 'oracle' is the hindsight-optimal LP, a lower bound "
+        "for every controller (clients/sim/oracle.py; needs scipy, the train extra)",
+    )
+    parser.add_argument(
+        "--bound",
+        action="store_true",
+        help="also report the hindsight bound and the share of achievable savings, (1 - score) / "
+        "(1 - bound), beside every score (2 LPs per building, seconds each; needs scipy)",
     )
     parser.add_argument(
         "--json", action="store_true", help="print a JSON list of per-building results instead"
@@ -126,54 +138,95 @@ def _write_rows(
         )
 
 
-def results_table(buildings: Sequence[int], costs: Costs) -> str:
-    """Format per-building costs, scores and the set's ratio-of-sums score as a text table."""
+def results_table(
+    buildings: Sequence[int], costs: Costs, bounds: oracle.Bounds | None = None
+) -> str:
+    """Format per-building costs, scores and the set's ratio-of-sums score as a text table.
+
+    With `bounds`, every score gets the hindsight bound and the share of achievable savings.
+    """
     header = f"{'building':>8}  {'price $':>10}  {'emission kg':>11}  "
     header += f"{'noop price $':>12}  {'noop em. kg':>11}  {'score':>6}"
+    header += "" if bounds is None else f"  {'bound':>6}  {'share':>6}"
     lines = [header]
     for i, building in enumerate(buildings):
-        lines.append(
+        line = (
             f"{building:>8}  {costs.price_cost[i]:>10.2f}  {costs.emission_cost[i]:>11.2f}  "
             f"{costs.noop_price_cost[i]:>12.2f}  {costs.noop_emission_cost[i]:>11.2f}  "
             f"{costs.score[i]:>6.4f}"
         )
+        if bounds is not None:
+            share = oracle.savings_share(float(costs.score[i]), float(bounds.per_building[i]))
+            line += f"  {bounds.per_building[i]:>6.4f}  {share:>6.1%}"
+        lines.append(line)
     totals = [float(np.sum(getattr(costs, name))) for name in COST_FIELDS]
     lines.append(
         f"{'total':>8}  {totals[0]:>10.2f}  {totals[1]:>11.2f}  {totals[2]:>12.2f}  "
         f"{totals[3]:>11.2f}"
     )
-    lines.append(
-        f"ratio-of-sums score of the {len(buildings)} buildings: {ratio_of_sums_score(costs):.4f}"
-    )
+    score = ratio_of_sums_score(costs)
+    lines.append(f"ratio-of-sums score of the {len(buildings)} buildings: {score:.4f}")
+    if bounds is not None:
+        share = oracle.savings_share(score, bounds.set_score)
+        lines.append(
+            f"hindsight bound of the set: {bounds.set_score:.4f}; "
+            f"share of achievable savings: {share:.1%}"
+        )
     return "\n".join(lines)
 
 
-def results_json(buildings: Sequence[int], costs: Costs) -> list[dict[str, float | int]]:
-    """Per-building result objects, as `chorus simulate --json` prints them (design §4)."""
+def results_json(
+    buildings: Sequence[int], costs: Costs, bounds: oracle.Bounds | None = None
+) -> list[dict[str, float | int]]:
+    """Per-building result objects, as `chorus simulate --json` prints them (design §4).
+
+    With `bounds`, each object also has `hindsight_bound` and `savings_share`.
+    """
     rows: list[dict[str, float | int]] = []
     for i, building in enumerate(buildings):
         row: dict[str, float | int] = {"building": building}
         row.update({name: float(getattr(costs, name)[i]) for name in COST_FIELDS})
         row["score"] = float(costs.score[i])
+        if bounds is not None:
+            row["hindsight_bound"] = float(bounds.per_building[i])
+            row["savings_share"] = oracle.savings_share(row["score"], row["hindsight_bound"])
         rows.append(row)
     return rows
 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `chorus simulate`; returns the exit code."""
-    policy = POLICIES[args.policy]
-    if args.csv is None:
-        costs = simulate(args.buildings, args.split, policy)
+    if args.policy == ORACLE:
+        if args.csv is not None:
+            print("chorus simulate: --csv is not available for --policy oracle", file=sys.stderr)
+            return 2
+        try:
+            costs = oracle.set_schedules(args.buildings, args.split).costs
+        except oracle.OracleUnavailable as error:
+            print(f"chorus simulate: {error}", file=sys.stderr)
+            return 1
+    elif args.csv is None:
+        costs = simulate(args.buildings, args.split, POLICIES[args.policy])
     else:
         try:
             with open(args.csv, "w", newline="", encoding="utf-8") as trajectory:
-                costs = simulate(args.buildings, args.split, policy, trajectory)
+                costs = simulate(args.buildings, args.split, POLICIES[args.policy], trajectory)
         except OSError as error:
             print(f"chorus simulate: cannot write --csv {args.csv!r}: {error}", file=sys.stderr)
             return 1
+    bounds = _bounds(args.buildings, args.split) if args.bound else None
     if args.json:
-        print(json.dumps(results_json(args.buildings, costs), indent=2))
+        print(json.dumps(results_json(args.buildings, costs, bounds), indent=2))
     else:
         print(f"policy {args.policy}, split {args.split}")
-        print(results_table(args.buildings, costs))
+        print(results_table(args.buildings, costs, bounds))
     return 0
+
+
+def _bounds(buildings: Sequence[int], split: str) -> oracle.Bounds | None:
+    """The hindsight bounds, or None (and a note on stderr) with only the `serve` extra."""
+    try:
+        return oracle.hindsight_bounds(buildings, split)
+    except oracle.OracleUnavailable as error:
+        print(f"chorus simulate: no share of achievable savings: {error}", file=sys.stderr)
+        return None

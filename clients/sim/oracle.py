@@ -270,6 +270,24 @@ def replay(result: OracleResult, split: str) -> Costs:
     return run_policy(env, planned)
 
 
+@dataclass(frozen=True)
+class Bounds:
+    """The hindsight optima a report compares a controller's scores with."""
+
+    per_building: FloatArray
+    """Each building's own optimal score (`building_bounds`), in the buildings' order."""
+    set_score: float
+    """The set's optimal ratio-of-sums score (`set_schedules`)."""
+
+
+def hindsight_bounds(buildings: Sequence[int], split: str) -> Bounds:
+    """Both bounds of `buildings` over `split`: 2 LPs per building (1 for a single building)."""
+    per_building = building_bounds(buildings, split)
+    if len(buildings) == 1:  # the set is the building: same weights, same LP
+        return Bounds(per_building, float(per_building[0]))
+    return Bounds(per_building, set_schedules(buildings, split).score)
+
+
 def building_bounds(buildings: Sequence[int], split: str) -> FloatArray:
     """Each building's own hindsight-optimal score (its own normalisation), in order."""
     return np.array([set_schedules([b], split).score for b in buildings])
