@@ -146,11 +146,12 @@ def attempts(
     def remaining_seconds() -> float:
         return math.inf if expires_at is None else expires_at - time.monotonic()
 
+    error: ChorusError | None = None
     for attempt in range(policy.max_attempts):
         remaining = remaining_seconds()
-        if remaining <= 0:
+        if remaining <= 0:  # the last failure, when there was one, says more than "no time"
             message = "call deadline passed before the request was sent"
-            raise ChorusTimeoutError(None, TIMEOUT, message, request_id=request_id)
+            raise error or ChorusTimeoutError(None, TIMEOUT, message, request_id=request_id)
         outcome = yield Send(_trimmed(timeout, remaining), expires_at)
         if isinstance(outcome, Reply) and outcome.is_success:
             return decode(outcome, request)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 from pathlib import Path
 
@@ -210,3 +211,29 @@ def test_rbc_tou_reference_equals_chorus_simulate(capsys: pytest.CaptureFixture[
     reference = simulate_policy((7, 16), "test", "rbc_tou", None)
     assert [r["score"] for r in rows] == reference.score.tolist()
     assert [r["price_cost"] for r in rows] == reference.price_cost.tolist()
+
+
+def test_drive_help_shows_the_defaults(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        _run_cli(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: 1.0)" in text and "(default: 6-10)" in text and "(default: rbc_tou)" in text
+    assert "$CHORUS_URL" in text and "(default: None)" not in text
+
+
+def test_progress_is_our_own_line_on_stderr(
+    scripted_server: ScriptedServer, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scripted_server.script(default=Reply(200, act_body([0.0])))
+    assert _run_cli(["--url", scripted_server.url, "--buildings", "6", "--hours", "5"]) == 0
+    assert capsys.readouterr().err.rstrip().endswith("default: 5/5 h")
+
+
+def test_progress_redraws_at_most_every_interval() -> None:
+    stream = io.StringIO()
+    progress = drive_cli.Progress("mean", 1000, stream)
+    for _ in range(1000):
+        progress.update(1)
+    progress.close()
+    draws = stream.getvalue().split("\r")[1:]
+    assert draws[-1] == "mean: 1000/1000 h\n" and len(draws) < 10
