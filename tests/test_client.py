@@ -133,9 +133,7 @@ def test_infer_speaks_open_inference_protocol_as_json(scripted_server: ScriptedS
         )
     )
     with _client(scripted_server.url) as client:
-        result = client.infer(
-            "default", [[1.0, 2.0], [3.0, 4.0]], strategy="mean", binary=False
-        )
+        result = client.infer("default", [[1.0, 2.0], [3.0, 4.0]], strategy="mean", binary=False)
     sent = scripted_server.received[0]
     assert sent.path == "/v2/models/default/infer"
     assert sent.body == {

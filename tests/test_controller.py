@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 
 from clients import metrics
 from clients.client import ChorusClient
-from clients.retry import RetryPolicy
 from clients.controller import (
     BatteryController,
     CircuitBreaker,
@@ -20,6 +19,7 @@ from clients.controller import (
     FallbackReason,
     Source,
 )
+from clients.retry import RetryPolicy
 from clients.sim.baselines import POLICIES
 from clients.sim.vec_env import VecBatteryEnv
 
