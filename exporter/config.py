@@ -17,7 +17,7 @@ import inspect
 import math
 import textwrap
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 from clients.sim.splits import FOLDS
 
@@ -137,6 +137,196 @@ class SACConfig:
             raise ValueError("diversity_lambda must be >= 0 and updates_per_step > 0")
         if self.diversity_lambda > 0.0 and self.members < 2:
             raise ValueError("DvD needs at least 2 members; use diversity_lambda=0 for N=1")
+
+    @property
+    def exploration_passes(self) -> int:
+        """Passes of uniform random actions: 8 exploration episodes are 8/N passes of N members."""
+        return self.exploration_episodes // self.members
+
+    @property
+    def total_passes(self) -> int:
+        """Passes until the episode budget is reached (exploration included)."""
+        learning_episodes = self.episodes - self.exploration_passes * self.members
+        return self.exploration_passes + math.ceil(learning_episodes / self.members)
+
+
+# Member trainers (exporter.ddpg, exporter.td3 — both exporter.deterministic — and exporter.ppo).
+# TD3Config subclasses DDPGConfig and changes only the defaults of its three switches.
+def _check_common(fold: int, members: int) -> None:
+    if fold not in range(1, len(FOLDS) + 1):
+        raise ValueError(f"fold must be 1..{len(FOLDS)}, got {fold}")
+    if members < 1:
+        raise ValueError(f"members must be >= 1, got {members}")
+
+
+@dataclass(frozen=True)
+class DDPGConfig:
+    """Hyperparameters of an N-member DDPG ensemble (``exporter.ddpg``), seed 001's Table 1.
+
+    Departures for CityLearn are said at each field: the discount, reward and critic are the SAC
+    trainer's, so that every algorithm learns the same task.
+    """
+
+    algorithm: ClassVar[str] = "ddpg"
+
+    seed: int = 0
+    """Seed of every random number generator (torch, numpy); members differ by initialisation."""
+    fold: int = 1
+    """Cross-validation fold, 1–3: trains on FOLDS[fold-1] and tests on the other 10 buildings."""
+    members: int = 4
+    """Ensemble size N: independent members (own actor, critic and transitions), one graph."""
+    episodes: int = 120
+    """Budget in the paper's episodes (a pass of N members = N episodes), as for SAC."""
+    observation_steps: int = 1000
+    """Hours of uniform random actions before learning (seed 001: 1000 observation steps); each
+    hour is one transition per building per member. The observation and reward z-scores are
+    fitted on these transitions."""
+    hidden_sizes: tuple[int, ...] = (400, 300)
+    """Widths of each actor's hidden ReLU layers (seed 001: 400, 300)."""
+    critic_hidden_sizes: tuple[int, ...] = (400, 300)
+    """Widths of each critic's hidden ReLU+LayerNorm layers (seed 001: 400, 300; the LayerNorm is
+    the SAC trainer's critic, a departure)."""
+    action_scale: float = 0.5
+    """c_a: actions are c_a·tanh(·), in [−c_a, c_a] of the battery's capacity per hour."""
+    gamma: float = 0.986
+    """Discount factor γ (the SAC trainer's hourly discount; seed 001 used 0.98–0.99)."""
+    tau: float = 0.01
+    """Polyak factor τ of the target networks' soft update (seed 001: 0.01)."""
+    actor_learning_rate: float = 1e-4
+    """Adam learning rate of the actors (seed 001: 1e-4)."""
+    critic_learning_rate: float = 1e-3
+    """Adam learning rate of the critics (seed 001: 1e-3)."""
+    batch_size: int = 256
+    """Transitions sampled per member per update, from that member's own transitions (seed 001:
+    32–512)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions, all members together (seed 001: 10^6); rounded down to a
+    multiple of the number of environments so that every member keeps its own rows."""
+    updates_per_step: float = 0.5
+    """Gradient updates per environment hour (fractions accumulate), the SAC trainer's rate."""
+    reward_scale: float = 10.0
+    """c_r: each z-scored reward component is multiplied by this (the SAC trainer's reward)."""
+    ou_theta: float = 0.15
+    """θ of the Ornstein–Uhlenbeck exploration noise, per hour (seed 001: 0.15)."""
+    ou_sigma: float = 0.2
+    """σ of the Ornstein–Uhlenbeck noise in units of c_a. Seed 001's 1.0 suits its pendulum-scale
+    actions; here its stationary std 1.9·c_a would pin every action at ±c_a. 0.2 gives 0.38·c_a."""
+    twin_critics: bool = False
+    """Two critics per member and the minimum of their targets (TD3's clipped double Q)."""
+    policy_delay: int = 1
+    """Critic updates per actor and target update (TD3: 2)."""
+    target_policy_noise: float = 0.0
+    """Std of the Gaussian noise on the target action, in units of c_a (TD3: 0.2)."""
+    target_noise_clip: float = 0.0
+    """The target noise is clipped to ±this·c_a (TD3: 0.5)."""
+    ignored_observations: tuple[str, ...] = ("month", "day_type")
+    """Observations the networks do not see (as for SAC: test months never occur in training)."""
+    max_pass_steps: int = 0
+    """If positive, cut every training pass and evaluation to this many hours (for tests)."""
+    torch_threads: int = 1
+    """Threads torch may use; 1 because the training machines are shared."""
+
+    def __post_init__(self) -> None:
+        _check_common(self.fold, self.members)
+        if self.observation_steps < 1 or self.policy_delay < 1 or self.updates_per_step <= 0.0:
+            raise ValueError("observation_steps, policy_delay must be >= 1, updates_per_step > 0")
+        if self.episodes < self.members:
+            raise ValueError("episodes must be >= members (at least one pass)")
+        if min(self.target_policy_noise, self.target_noise_clip, self.ou_sigma) < 0.0:
+            raise ValueError("noise scales must be >= 0")
+
+    @property
+    def total_passes(self) -> int:
+        """Passes of all N members through the training data until the episode budget is spent."""
+        return math.ceil(self.episodes / self.members)
+
+
+@dataclass(frozen=True)
+class TD3Config(DDPGConfig):
+    """DDPG's settings with TD3's three changes (Fujimoto et al. 2018), ``exporter.td3``."""
+
+    algorithm: ClassVar[str] = "td3"
+
+    twin_critics: bool = True
+    """Two critics per member; targets use the smaller (TD3's clipped double Q)."""
+    policy_delay: int = 2
+    """Critic updates per actor and target update (TD3's delayed policy updates)."""
+    target_policy_noise: float = 0.2
+    """Std of the target action's Gaussian smoothing noise, in units of c_a (TD3: 0.2)."""
+    target_noise_clip: float = 0.5
+    """The smoothing noise is clipped to ±this·c_a (TD3: 0.5)."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Hyperparameters of an N-member PPO ensemble (``exporter.ppo``).
+
+    Seed 002 trained its PPO members with RLlib and names no settings of its own, so these are
+    RLlib 2.1's PPO defaults (clip 0.3, adaptive KL penalty 0.2 → target 0.01, 30 SGD epochs of
+    128-sample minibatches over ~4000-sample batches, lr 5e-5, λ = 1, 256×256 networks, a policy
+    head that outputs log σ), except where a field says otherwise.
+    """
+
+    algorithm: ClassVar[str] = "ppo"
+
+    seed: int = 0
+    """Seed of every random number generator (torch, numpy); members differ by initialisation."""
+    fold: int = 1
+    """Cross-validation fold, 1–3: trains on FOLDS[fold-1] and tests on the other 10 buildings."""
+    members: int = 4
+    """Ensemble size N: independent members (own policy, value net and rollouts), one graph."""
+    episodes: int = 120
+    """Budget in the paper's episodes (a pass of N members = N episodes), exploration included."""
+    exploration_episodes: int = 8
+    """Episodes of uniform random actions whose data fits the observation and reward z-scores (as
+    for SAC, so every algorithm learns the same reward); PPO learns nothing from them."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Widths of each policy's hidden layers (RLlib: 256, 256 tanh; ReLU here, the only activation
+    of bundle format 1)."""
+    value_hidden_sizes: tuple[int, ...] = (256, 256)
+    """Widths of each value network's hidden ReLU layers (separate from the policy, as RLlib)."""
+    action_scale: float = 0.5
+    """c_a: actions are c_a·tanh(x), x ~ N(μ, σ), in [−c_a, c_a] of the capacity per hour."""
+    gamma: float = 0.986
+    """Discount factor γ (the SAC trainer's hourly discount; RLlib: 0.99)."""
+    gae_lambda: float = 1.0
+    """λ of generalised advantage estimation (RLlib: 1.0)."""
+    rollout_hours: int = 800
+    """Hours collected per member between updates; with 5 buildings, 4000 transitions per member
+    (RLlib's train batch). A pass's last rollout is shorter: rollouts end with the pass."""
+    epochs: int = 30
+    """SGD passes over each rollout (RLlib: 30)."""
+    minibatch_size: int = 128
+    """Transitions per member per gradient step (RLlib: 128)."""
+    learning_rate: float = 5e-5
+    """Adam learning rate of policies and value networks (RLlib: 5e-5)."""
+    clip_ratio: float = 0.3
+    """ε of the clipped surrogate: the probability ratio is clipped to [1−ε, 1+ε] (RLlib: 0.3)."""
+    kl_coeff: float = 0.2
+    """Initial weight of the KL(old ‖ new) penalty (RLlib: 0.2), adapted per member."""
+    kl_target: float = 0.01
+    """KL per rollout aimed at: the weight ×1.5 above 2× this, ×0.5 below ½× this (RLlib)."""
+    value_loss_coeff: float = 1.0
+    """Weight of the value MSE in the loss (RLlib: 1.0; RLlib's clip of that MSE at 10 is
+    dropped: with the SAC trainer's reward scale the returns are far larger, so it would stop the
+    value learning)."""
+    reward_scale: float = 10.0
+    """c_r: each z-scored reward component is multiplied by this (the SAC trainer's reward)."""
+    ignored_observations: tuple[str, ...] = ("month", "day_type")
+    """Observations the networks do not see (as for SAC: test months never occur in training)."""
+    max_pass_steps: int = 0
+    """If positive, cut every training pass and evaluation to this many hours (for tests)."""
+    torch_threads: int = 1
+    """Threads torch may use; 1 because the training machines are shared."""
+
+    def __post_init__(self) -> None:
+        _check_common(self.fold, self.members)
+        if self.exploration_episodes < self.members:
+            raise ValueError("exploration_episodes must be >= members (at least one random pass)")
+        if self.episodes <= self.exploration_episodes:
+            raise ValueError("episodes must exceed exploration_episodes")
+        if min(self.rollout_hours, self.epochs, self.minibatch_size) < 1:
+            raise ValueError("rollout_hours, epochs and minibatch_size must be >= 1")
 
     @property
     def exploration_passes(self) -> int:

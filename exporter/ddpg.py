@@ -3,7 +3,7 @@
 N independent deterministic members; a single critic per member, target actor and critic, and
 Ornstein–Uhlenbeck exploration after 1000 random observation hours. The algorithm lives in
 ``exporter.deterministic`` (shared with TD3); the hyperparameters and where they depart from seed
-001's Table 1 for CityLearn are documented on ``exporter.member_config.DDPGConfig``.
+001's Table 1 for CityLearn are documented on ``exporter.config.DDPGConfig``.
 
 Members export deterministic (``log_std_head=None``): a = action_bias + action_scale·tanh(mean).
 
@@ -13,7 +13,7 @@ Members export deterministic (``log_std_head=None``): a = action_bias + action_s
 
 from __future__ import annotations
 
+from exporter.config import DDPGConfig
 from exporter.deterministic import export, train
-from exporter.member_config import DDPGConfig
 
 __all__ = ["DDPGConfig", "export", "train"]

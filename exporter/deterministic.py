@@ -3,7 +3,7 @@
 Reads top to bottom like CleanRL's ``ddpg_continuous_action.py`` / ``td3_continuous_action.py``:
 exploration noise, networks, loss terms, the update, and the loop. ``exporter.ddpg`` and
 ``exporter.td3`` are this module run with ``DDPGConfig`` or ``TD3Config``
-(``exporter.member_config``); TD3 differs only in ``twin_critics``, ``target_policy_noise`` /
+(``exporter.config``); TD3 differs only in ``twin_critics``, ``target_policy_noise`` /
 ``target_noise_clip`` and ``policy_delay``.
 
 Seed 001's DDPG, on the vectorised CityLearn env of the SAC trainer (``exporter.members``):
@@ -36,8 +36,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from exporter.bundle import StackedActorWeights
+from exporter.config import DDPGConfig
 from exporter.evaluation import MembersFn
-from exporter.member_config import DDPGConfig
 from exporter.members import MemberTrainer, TrainResult, export_members, run_training
 from exporter.sac import Batch, ReplayBuffer, StackedLinear, ZScore
 

@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import onnx
@@ -60,17 +60,24 @@ DETERMINISTIC_STRATEGIES: tuple[str, ...] = ("mean", "data_center")
 
 
 class MemberConfig(Protocol):
-    """The fields every member trainer's config has (``exporter.member_config``)."""
+    """The fields every member trainer's config has (``exporter.config``), read-only."""
 
-    algorithm: str
-    seed: int
-    fold: int
-    members: int
-    reward_scale: float
-    ignored_observations: tuple[str, ...]
-    max_pass_steps: int
-    torch_threads: int
+    algorithm: ClassVar[str]
 
+    @property
+    def seed(self) -> int: ...
+    @property
+    def fold(self) -> int: ...
+    @property
+    def members(self) -> int: ...
+    @property
+    def reward_scale(self) -> float: ...
+    @property
+    def ignored_observations(self) -> tuple[str, ...]: ...
+    @property
+    def max_pass_steps(self) -> int: ...
+    @property
+    def torch_threads(self) -> int: ...
     @property
     def total_passes(self) -> int:
         """Passes until the episode budget is spent."""

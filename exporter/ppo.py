@@ -2,7 +2,7 @@
 
 Reads top to bottom like CleanRL's ``ppo_continuous_action.py``: networks, advantage estimate,
 loss terms, the update, and the loop. Settings are RLlib's PPO defaults, which seed 002 used (see
-``exporter.member_config.PPOConfig``, which also says where they depart for CityLearn).
+``exporter.config.PPOConfig``, which also says where they depart for CityLearn).
 
 * N independent members, stacked: member n has its own policy π_n and value network V_n, acts in
   its own copies of the 5 source buildings and learns only from its own rollouts.
@@ -38,9 +38,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from exporter.config import PPOConfig
 from exporter.evaluation import MembersFn
 from exporter.export import stacked_weights
-from exporter.member_config import PPOConfig
 from exporter.members import MemberTrainer, TrainResult, export_members, run_training
 from exporter.sac import StackedActor, StackedLinear, ZScore, ensemble_members_fn
 
@@ -257,10 +257,9 @@ class PPOTrainer(MemberTrainer):
         obs = self.env.reset()
         for _ in range(self.steps_per_pass):
             step = self.env.step(self.rng.uniform(-c_a, c_a, (len(obs), 1)).astype(np.float32))
-            for part, rows in zip(
-                self.exploration, (obs, step.reward_price, step.reward_emission), strict=True
-            ):
-                part.append(rows)
+            self.exploration[0].append(obs)
+            self.exploration[1].append(step.reward_price)
+            self.exploration[2].append(step.reward_emission)
             self.env_steps += 1
             obs = step.obs
             if step.done:

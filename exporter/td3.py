@@ -5,7 +5,7 @@ per member whose smaller target is bootstrapped, Gaussian noise (0.2·c_a, clipp
 the target action, and one actor and target update per two critic updates. Everything else —
 seed 001's 400/300 networks, learning rates 1e-4 / 1e-3, τ = 0.01, Ornstein–Uhlenbeck exploration
 (TD3's paper uses Gaussian exploration; the issue asks for seed 001's OU), 1000 observation hours,
-10^6 transitions — is ``DDPGConfig``'s (``exporter.member_config``).
+10^6 transitions — is ``DDPGConfig``'s (``exporter.config``).
 
 Members export deterministic (``log_std_head=None``): a = action_bias + action_scale·tanh(mean).
 
@@ -15,7 +15,7 @@ Members export deterministic (``log_std_head=None``): a = action_bias + action_s
 
 from __future__ import annotations
 
+from exporter.config import TD3Config
 from exporter.deterministic import export, train
-from exporter.member_config import TD3Config
 
 __all__ = ["TD3Config", "export", "train"]

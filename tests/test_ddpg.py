@@ -17,6 +17,7 @@ import torch
 
 from exporter import ddpg
 from exporter.checkpoint import CHECKPOINT_NAME
+from exporter.config import DDPGConfig
 from exporter.deterministic import (
     DeterministicLearner,
     DeterministicTrainer,
@@ -24,7 +25,6 @@ from exporter.deterministic import (
     train,
 )
 from exporter.export import PARITY_ATOL
-from exporter.member_config import DDPGConfig
 from exporter.members import TrainResult, probe_observations
 from exporter.sac import Batch
 from service.bundle import read_manifest

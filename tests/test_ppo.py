@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from exporter import ppo
+from exporter.config import PPOConfig
 from exporter.export import PARITY_ATOL, stacked_weights
-from exporter.member_config import PPOConfig
 from exporter.members import probe_observations
 from exporter.ppo import PPOLearner, Rollout, gae, gaussian_kl, gaussian_log_prob
 from service.bundle import read_manifest

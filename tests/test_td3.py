@@ -7,8 +7,8 @@ from pathlib import Path
 
 import torch
 
+from exporter.config import DDPGConfig, TD3Config
 from exporter.deterministic import DeterministicActor, DeterministicLearner, target_actions, train
-from exporter.member_config import DDPGConfig, TD3Config
 from tests.test_ddpg import (
     TINY,
     assert_export_parity,
