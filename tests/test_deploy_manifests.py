@@ -9,7 +9,9 @@ running server (and the `chorus drive` exporter) actually exports on /metrics.
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -29,6 +31,7 @@ from tests.test_dockerfile import final_stage, flag_value
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = REPO_ROOT / "deploy"
 K8S = DEPLOY / "k8s"
+MONITORING = K8S / "components" / "monitoring"
 PROMETHEUS = DEPLOY / "prometheus"
 GRAFANA = DEPLOY / "grafana"
 DASHBOARD = GRAFANA / "dashboards" / "chorus.json"
@@ -137,8 +140,9 @@ _NOT_OBJECTS = {"kustomization.yaml", "deployment-patch.yaml"}
 K8S_FILES = sorted(p for p in K8S.rglob("*.yaml") if p.name not in _NOT_OBJECTS)
 
 
-def _validate_servicemonitor(document: dict[str, Any]) -> None:
-    """Validate against the Prometheus Operator CRD schema, strictly (unknown fields fail too).
+def _validate_operator_resource(document: dict[str, Any]) -> None:
+    """Validate a Prometheus Operator resource (ServiceMonitor, PrometheusRule) against its CRD
+    schema, strictly (unknown fields fail too).
 
     The pydantic models are generated from the CRD's openAPIV3Schema, so patterns, enums, types
     and required fields are the operator's own. Pydantic drops fields it does not know, so a
@@ -148,24 +152,28 @@ def _validate_servicemonitor(document: dict[str, Any]) -> None:
         "cloudcoil.models.prometheus_operator.v1",
         reason="ServiceMonitor schema ships in cloudcoil-models-prometheus-operator (dev extra)",
     )
-    model = prometheus_operator.ServiceMonitor.model_validate(document)
+    model = getattr(prometheus_operator, document["kind"]).model_validate(document)
     assert model.model_dump(by_alias=True, exclude_unset=True) == document, "unknown fields"
 
 
 @pytest.mark.parametrize("path", K8S_FILES, ids=lambda p: str(p.relative_to(K8S)))
 def test_manifest_validates_against_its_schema(path: Path) -> None:
     for document in yaml.safe_load_all(path.read_text()):
-        if document["apiVersion"].startswith("monitoring.coreos.com/"):
-            _validate_servicemonitor(document)
-        else:
-            kubernetes_validate.validate(document, KUBERNETES_VERSION, strict=True)
+        _validate(document)
+
+
+def _validate(document: dict[str, Any]) -> None:
+    if document["apiVersion"].startswith("monitoring.coreos.com/"):
+        _validate_operator_resource(document)
+    else:
+        kubernetes_validate.validate(document, KUBERNETES_VERSION, strict=True)
 
 
 def test_servicemonitor_check_rejects_a_bad_interval() -> None:
-    monitor = _yaml(K8S / "servicemonitor.yaml")
+    monitor = _yaml(MONITORING / "servicemonitor.yaml")
     monitor["spec"]["endpoints"][0]["interval"] = "every now and then"
     with pytest.raises(ValueError, match="interval"):
-        _validate_servicemonitor(monitor)
+        _validate_operator_resource(monitor)
 
 
 def test_kustomizations_list_exactly_the_files_beside_them() -> None:
@@ -177,8 +185,13 @@ def test_kustomizations_list_exactly_the_files_beside_them() -> None:
 
 
 def _objects() -> dict[str, dict[str, Any]]:
+    """The base's objects and the monitoring component's, by kind."""
+    paths = [*K8S.glob("*.yaml"), *MONITORING.glob("*.yaml")]
     return {
-        doc["kind"]: doc for p in K8S.glob("*.yaml") for doc in yaml.safe_load_all(p.read_text())
+        doc["kind"]: doc
+        for p in paths
+        if p.name != "kustomization.yaml"
+        for doc in yaml.safe_load_all(p.read_text())
     }
 
 
@@ -237,6 +250,94 @@ def test_keys_come_from_a_secret() -> None:
     env = {e["name"]: e for e in _container(_objects()["Deployment"])["env"]}
     for name in ("CHORUS_API_KEYS", "CHORUS_ADMIN_KEYS"):
         assert "secretKeyRef" in env[name]["valueFrom"], f"{name} must not be a literal"
+        # Without the Secret the pod still starts (open inference, reloads refused).
+        assert env[name]["valueFrom"]["secretKeyRef"]["optional"] is True
+
+
+def test_pods_drain_before_they_stop_and_bound_slow_clients() -> None:
+    container = _container(_objects()["Deployment"])
+    assert container["lifecycle"]["preStop"]["exec"]["command"][0] == "python"
+    grace_s = _objects()["Deployment"]["spec"]["template"]["spec"]["terminationGracePeriodSeconds"]
+    assert grace_s > 5, "the preStop sleep must leave time for uvicorn's own drain"
+
+
+# --- kustomize's own rendering ------------------------------------------------------------------
+
+KUBECTL = shutil.which("kubectl")
+kustomize = pytest.mark.skipif(KUBECTL is None, reason="kubectl (with kustomize) not installed")
+
+
+def _kustomize(directory: Path) -> list[dict[str, Any]]:
+    result = subprocess.run(
+        [str(KUBECTL), "kustomize", str(directory)], capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    return [doc for doc in yaml.safe_load_all(result.stdout) if doc]
+
+
+def _overlay(tmp_path: Path, components: list[str]) -> Path:
+    """An overlay in ``tmp_path``: the base plus ``components``, by relative path."""
+    base = Path(os.path.relpath(K8S, tmp_path))
+    spec = {
+        "apiVersion": "kustomize.config.k8s.io/v1beta1",
+        "kind": "Kustomization",
+        "resources": [str(base)],
+        "components": [str(base / "components" / c) for c in components],
+    }
+    (tmp_path / "kustomization.yaml").write_text(yaml.safe_dump(spec))
+    return tmp_path
+
+
+@kustomize
+def test_the_base_renders_with_no_custom_resources_and_a_registry_qualified_image() -> None:
+    documents = _kustomize(K8S)
+    for document in documents:
+        assert not document["apiVersion"].startswith("monitoring.coreos.com/"), document["kind"]
+        kubernetes_validate.validate(document, KUBERNETES_VERSION, strict=True)
+    (deployment,) = [d for d in documents if d["kind"] == "Deployment"]
+    image = _container(deployment)["image"]
+    registry = image.split("/")[0]
+    # A first component with a dot or a port is a registry host; otherwise Docker Hub is implied.
+    assert "/" in image and ("." in registry or ":" in registry), image
+    assert {d["metadata"].get("namespace") for d in documents if d["kind"] != "Namespace"} == {
+        "chorus"
+    }
+
+
+@kustomize
+def test_the_optional_components_render_valid_objects(tmp_path: Path) -> None:
+    documents = _kustomize(_overlay(tmp_path, ["monitoring", "models-volume"]))
+    for document in documents:
+        _validate(document)
+    kinds = {d["kind"]: d for d in documents}
+    assert {
+        "ServiceMonitor",
+        "PrometheusRule",
+        "ConfigMap",
+        "PersistentVolumeClaim",
+    } <= kinds.keys()
+    dashboard = kinds["ConfigMap"]
+    assert dashboard["metadata"]["labels"]["grafana_dashboard"] == "1"
+    assert dashboard["data"]["chorus.json"] == DASHBOARD.read_text()
+    for kind in ("ServiceMonitor", "PrometheusRule"):
+        assert kinds[kind]["metadata"]["labels"]["release"] == "kube-prometheus-stack"
+    assert kinds["PrometheusRule"]["spec"]["groups"] == rule_groups()
+
+
+def test_the_monitoring_components_copies_agree_with_their_sources() -> None:
+    generate = _load_generator()
+    rule = _yaml(MONITORING / "prometheusrule.yaml")
+    assert rule == generate.prometheus_rule(), "run deploy/k8s/components/monitoring/generate.py"
+    copy = (MONITORING / "chorus-dashboard.json").read_bytes()
+    assert copy == DASHBOARD.read_bytes(), "run deploy/k8s/components/monitoring/generate.py"
+
+
+def _load_generator() -> Any:
+    spec = importlib.util.spec_from_file_location("generate", MONITORING / "generate.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def strategic_merge(base: Any, patch: Any) -> Any:

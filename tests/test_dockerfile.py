@@ -387,7 +387,14 @@ def test_serve_install_has_the_serving_stack_and_no_torch(
     installed = {p["name"].lower().replace("_", "-") for p in json.loads(listed.stdout)}
     assert "torch" not in installed
     assert not any(name.startswith("nvidia-") for name in installed), sorted(installed)
-    assert {"chorus", "fastapi", "uvicorn", "onnxruntime", "prometheus-client"} <= installed
+    assert {
+        "chorus-ensembles",
+        "fastapi",
+        "uvicorn",
+        "onnxruntime",
+        "prometheus-client",
+    } <= installed
+    assert "onnx" not in installed, "only the exporter writes ONNX graphs (train extra)"
 
 
 EMBEDDED_DEFAULT = REPO_ROOT / "service" / "models" / "default" / "manifest.json"

@@ -44,7 +44,7 @@ spec:
               app.kubernetes.io/component: server
       containers:
         - name: chorus
-          image: chorus:0.1.0
+          image: chorus  # registry and tag: `images` in kustomization.yaml
           imagePullPolicy: IfNotPresent
           # The image's CMD (`chorus serve --host 0.0.0.0 --port 8000`) is the one process here.
           ports:
@@ -55,20 +55,30 @@ spec:
             # Models: the image's embedded repository by default; the models-volume component
             # (components/models-volume/) mounts a volume and sets CHORUS_MODEL_DIR instead.
             # Keys come from the Secret `chorus-keys` (see deploy/README.md); comma-separated.
+            # Optional: without the Secret inference is open and reloads are refused.
             - name: CHORUS_API_KEYS
               valueFrom:
                 secretKeyRef:
                   name: chorus-keys
                   key: api-keys
+                  optional: true
             - name: CHORUS_ADMIN_KEYS
               valueFrom:
                 secretKeyRef:
                   name: chorus-keys
                   key: admin-keys
+                  optional: true
             # One onnxruntime intra-op thread per CPU of the limit below: the runtime would
             # otherwise size its pool from the node's cores and replicas would fight over them.
             - name: CHORUS_INFERENCE_THREADS
               value: "1"
+          # Stop taking new connections only after the endpoint has left every Service: kube-proxy
+          # and load balancers learn of the pod's termination a few seconds late, and connections
+          # they still send must be served. Then uvicorn drains in-flight requests on SIGTERM.
+          lifecycle:
+            preStop:
+              exec:
+                command: ["python", "-c", "import time; time.sleep(5)"]
           resources:
             requests:
               cpu: 250m
