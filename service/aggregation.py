@@ -85,7 +85,7 @@ PARAMS: dict[str, frozenset[str]] = {
     "mean": frozenset(),
     "min_sigma": frozenset(),
     "data_center": frozenset(),
-    "density": frozenset({"radius"}),
+    "density": frozenset({"radius", "radius_scaled"}),
     "weighted": frozenset({"weights"}),
     "majority_direction": frozenset({"dimension"}),
     "gating": frozenset(),
@@ -140,6 +140,8 @@ def aggregate(
     sigma: ArrayLike | None,
     params: Mapping[str, Any] | None = None,
     gating_weights: ArrayLike | None = None,
+    *,
+    action_bounds: tuple[ArrayLike, ArrayLike] | None = None,
 ) -> Aggregate:
     """Combine member actions with a named strategy.
 
@@ -149,6 +151,8 @@ def aggregate(
         sigma: ``[B, N, D]`` member standard deviations (all > 0), or ``None``.
         params: Strategy parameters (see each strategy); keys it does not accept are refused.
         gating_weights: ``[B, N]`` gating-network output, needed by ``gating`` only.
+        action_bounds: The bundle's ``(low [D], high [D])`` action bounds; ``density`` needs them
+            for ``params.radius_scaled`` (a radius on actions scaled to [-1, 1], as paper 001's).
 
     Returns:
         The combined ``[B, D]`` action and the ``[B, N]`` member weights.
@@ -181,7 +185,8 @@ def aggregate(
             "deterministic and report no σ",
             field="strategy",
         )
-    weights = _WEIGHERS[strategy](a, s, params, gating_weights)
+    weighed = _density_actions(a, params, action_bounds) if strategy == "density" else a
+    weights = _WEIGHERS[strategy](weighed, s, params, gating_weights)
     return Aggregate(action=_combine(weights, a), weights=weights)
 
 
@@ -300,27 +305,76 @@ def _density(
 ) -> FloatArray:
     """Density-based: a = a_k with k = argmaxᵢ dᵢ, dᵢ = Σⱼ exp(−Σ_l (aᵢ,l − aⱼ,l)² / r²).
 
-    Source: paper 001, eq. 6 (after Duell & Udluft 2013), a continuous form of majority voting;
-    ``params.radius`` is r (default 0.025, as in the paper, for actions in [-1, 1]): finite and at
-    least ``MIN_DENSITY_RADIUS``; a huge r makes every member a neighbour (the mean). Distances are
-    in action units. Members tied for the highest density share the weight, so with no neighbours
-    within reach of r every member ties and the result is the mean.
+    Source: paper 001, eq. 6 (after Duell & Udluft 2013), a continuous form of majority voting:
+    the action chosen is one member's, the one with the highest density. The radius is either
+    ``params.radius`` in raw action units (default 0.025) or ``params.radius_scaled``, paper 001's
+    r for actions scaled to [-1, 1] by the bundle's bounds (``aggregate`` then passes the scaled
+    actions here); either must be finite and at least ``MIN_DENSITY_RADIUS``.
+
+    Ties: members whose densities agree to ``TIE_RTOL`` tie. Among them the one nearest the mean
+    of all members wins: for r → ∞, dᵢ = N − Σⱼ |aᵢ − aⱼ|² / r² + O(r⁻⁴), and Σⱼ |aᵢ − aⱼ|² =
+    N |aᵢ − ā|² + const, so this is the density ranking's next term. It decides the case the
+    density cannot: every member isolated (no other within reach of r, every dᵢ = 1) or every
+    member everybody's neighbour (a huge r). Members still tied (equally near the mean, e.g. two
+    isolated members) share the weight, so the result never depends on the order of the members.
     """
-    radius = _positive_number(params.get("radius", DEFAULT_DENSITY_RADIUS), "params.radius")
-    if radius < MIN_DENSITY_RADIUS:
-        raise AggregationError(
-            f"params.radius must be at least {MIN_DENSITY_RADIUS:.3g}: below it every kernel "
-            f"between different member actions underflows to 0, got {radius!r}",
-            field="params.radius",
-        )
+    radius = _density_radius(params)
     # Gaps are scaled by r before squaring: r² overflows for r ≳ 1.3e154 and underflows to 0 for
     # r ≲ 1.5e-154 (then 0/0 is NaN), while (gap/r)² only goes to 0 or +inf, whose kernels are
-    # exactly 1 (every member a neighbour: the mean) and 0 (no neighbours: the mean again).
+    # exactly 1 (every member a neighbour) and 0 (no neighbours); the tie rule decides both.
     scaled_gaps = (a[:, :, None, :] - a[:, None, :, :]) / radius
     with np.errstate(over="ignore"):  # an infinite (gap/r)² is meant: its kernel is exactly 0
         density = np.exp(-np.square(scaled_gaps).sum(axis=-1)).sum(axis=-1)
     best = density.max(axis=1, keepdims=True)
-    return _normalise_rows(density >= best * (1.0 - TIE_RTOL))
+    tied = density >= best * (1.0 - TIE_RTOL)
+    centre_gap = np.square(a - _member_mean(a)[:, None, :]).sum(axis=-1)
+    centre_gap = np.where(tied, centre_gap, np.inf)
+    nearest = centre_gap.min(axis=1, keepdims=True)
+    return _normalise_rows(tied & (centre_gap <= nearest * (1.0 + TIE_RTOL)))
+
+
+def _density_radius(params: Mapping[str, Any]) -> float:
+    """The kernel radius r from ``params.radius`` or ``params.radius_scaled`` (not both)."""
+    if "radius" in params and "radius_scaled" in params:
+        raise AggregationError(
+            "give params.radius (action units) or params.radius_scaled (actions scaled to "
+            "[-1, 1]), not both",
+            field="params.radius_scaled",
+        )
+    field = "params.radius_scaled" if "radius_scaled" in params else "params.radius"
+    value = params.get(field.removeprefix("params."), DEFAULT_DENSITY_RADIUS)
+    radius = _positive_number(value, field)
+    if radius < MIN_DENSITY_RADIUS:
+        raise AggregationError(
+            f"{field} must be at least {MIN_DENSITY_RADIUS:.3g}: below it every kernel "
+            f"between different member actions underflows to 0, got {radius!r}",
+            field=field,
+        )
+    return radius
+
+
+def _density_actions(
+    a: FloatArray, params: Mapping[str, Any], bounds: tuple[ArrayLike, ArrayLike] | None
+) -> FloatArray:
+    """The actions ``density`` measures: raw, or scaled to [-1, 1] for ``params.radius_scaled``.
+
+    Scaling is per dimension, (a − (low + high)/2) / ((high − low)/2), so every dimension has the
+    same reach, as paper 001 normalises multi-dimensional actions before its r = 0.025.
+    """
+    if "radius_scaled" not in params:
+        return a
+    if bounds is None:
+        raise AggregationError(
+            "params.radius_scaled is a radius on actions scaled to [-1, 1] by the bundle's action "
+            "bounds, and this caller gave none; use params.radius (action units)",
+            field="params.radius_scaled",
+        )
+    low, high = (np.asarray(bound, dtype=np.float64) for bound in bounds)
+    if low.shape != (a.shape[2],) or high.shape != low.shape or not np.all(high > low):
+        raise ValueError(f"action bounds must be [D={a.shape[2]}] arrays with low < high")
+    half_range = (high - low) / 2.0
+    scaled: FloatArray = (a - (low + high) / 2.0) / half_range
+    return scaled
 
 
 def _weighted(

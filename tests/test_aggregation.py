@@ -55,9 +55,58 @@ def test_every_strategy_matches_hand_computed_1d(strategy: str) -> None:
     np.testing.assert_allclose(result.weights, [weights], atol=1e-12)
 
 
-def test_density_default_radius_isolates_members_so_all_tie() -> None:
-    # r = 0.025: every pair is ≥ 0.3 apart, exp(-0.09/0.000625) ≈ 0, all densities are 1 → mean.
-    np.testing.assert_allclose(aggregate("density", A1, S1).action, [[0.0]], atol=1e-12)
+def test_density_with_every_member_isolated_picks_the_member_nearest_the_mean() -> None:
+    # r = 0.025: every pair is ≥ 0.3 apart, exp(-0.09/0.000625) ≈ 0, all densities are 1 (a tie);
+    # the mean is 0 and member 1 (0.1) is nearest it: paper 001 answers one member's action,
+    # never the plain mean (0.0) that the old tie rule gave.
+    result = aggregate("density", A1, S1)
+    np.testing.assert_allclose(result.action, [[0.1]], atol=1e-12)
+    np.testing.assert_allclose(result.weights, [[0, 1, 0]], atol=0)
+
+
+def test_density_members_equally_near_the_mean_share_the_weight() -> None:
+    # Two isolated members are equally central: no order-free choice exists, so their mean.
+    result = aggregate("density", np.array([[[-0.5], [0.5]]]), None)
+    np.testing.assert_allclose(result.weights, [[0.5, 0.5]], atol=0)
+
+
+def test_density_radius_scaled_measures_actions_scaled_to_unit_bounds() -> None:
+    # Torque in [-2, 2] (Pendulum): a pair 0.04 apart and a triple 0.05 apart.
+    actions = np.array([[[0.0], [0.04], [1.0], [1.05], [1.10]]])
+    # raw r = 0.025: pair kernel e^-2.56 = 0.077, triple's e^-4 = 0.018: d = (1.077, 1.077,
+    # 1.018, 1.037, 1.018) → the pair ties; the mean is 0.638, member 1 is nearer.
+    raw = aggregate("density", actions, None, {"radius": 0.025})
+    np.testing.assert_allclose(raw.weights, [[0, 1, 0, 0, 0]], atol=0)
+    # scaled (gaps halved) r = 0.025: pair e^-0.64 = 0.527, triple e^-1 = 0.368 and e^-4:
+    # d = (1.527, 1.527, 1.386, 1.736, 1.386) → member 3.
+    scaled = aggregate(
+        "density", actions, None, {"radius_scaled": 0.025}, action_bounds=([-2.0], [2.0])
+    )
+    np.testing.assert_allclose(scaled.weights, [[0, 0, 0, 1, 0]], atol=0)
+    np.testing.assert_allclose(scaled.action, [[1.05]], atol=0)
+
+
+def test_density_radius_scaled_scales_each_dimension_by_its_own_range() -> None:
+    # dim 1 spans [0, 100]: members 0, 1 are 0.5 apart there, 0.01 scaled; members 2, 3 are 0.02
+    # apart in dim 0 (span [-1, 1], unchanged by scaling).
+    actions = np.array([[[0.0, 50.0], [0.0, 50.5], [0.5, 80.0], [0.52, 80.0]]])
+    bounds = ([-1.0, 0.0], [1.0, 100.0])
+    scaled = aggregate("density", actions, None, {"radius_scaled": 0.025}, action_bounds=bounds)
+    assert scaled.weights[0, 2:].sum() == 0.0  # 0, 1 are the densest pair (e^-0.16 > e^-0.64)
+    raw = aggregate("density", actions, None, {"radius": 0.025})
+    assert raw.weights[0, :2].sum() == 0.0  # raw, 0.5 / 0.025 = 20 radii isolates 0 and 1
+
+
+def test_density_radius_scaled_needs_bounds_and_excludes_radius() -> None:
+    with pytest.raises(AggregationError, match="gave none") as info:
+        aggregate("density", A1, None, {"radius_scaled": 0.025})
+    assert info.value.field == "params.radius_scaled"
+    with pytest.raises(AggregationError, match="not both"):
+        aggregate(
+            "density", A1, None, {"radius": 0.1, "radius_scaled": 0.1}, action_bounds=([-1], [1])
+        )
+    with pytest.raises(AggregationError, match=r"params\.radius_scaled must be a finite"):
+        aggregate("density", A1, None, {"radius_scaled": -1}, action_bounds=([-1], [1]))
 
 
 # --- 2-D: B=1, N=4 ------------------------------------------------------------------------------
@@ -208,23 +257,25 @@ def test_weights_at_both_ends_of_the_float_range() -> None:
 
 
 @pytest.mark.parametrize("radius", [1e300, 1e200, float(np.finfo(np.float64).max)])
-def test_huge_radius_makes_every_member_a_neighbour_so_the_mean(radius: float) -> None:
-    # r**2 of 1e300 raised OverflowError (a 500); every kernel is exactly 1 in the limit.
+def test_huge_radius_makes_every_member_a_neighbour_so_the_most_central(radius: float) -> None:
+    # r**2 of 1e300 raised OverflowError (a 500); every kernel is exactly 1, every density N, and
+    # the r → ∞ limit of the ranking is nearness to the mean (-0.075): member 1 (0.1, 0.175 off).
     result = aggregate("density", A4, None, {"radius": radius})
-    np.testing.assert_allclose(result.weights, [[0.25] * 4], atol=0)
-    np.testing.assert_allclose(result.action, [[-0.075]], atol=1e-15)
+    np.testing.assert_allclose(result.weights, [[0, 1, 0, 0]], atol=0)
+    np.testing.assert_allclose(result.action, [[0.1]], atol=1e-15)
 
 
 def test_smallest_accepted_radius_still_gives_a_finite_answer() -> None:
     # Two members one float32 ulp apart near 0.1 and two far away: no kernel survives at 1e-40,
-    # every density is 1 and every member ties, the mean; at 1e-7 the close pair are neighbours.
+    # every density is 1 and every member ties; the mean is 0.025 and member 0 (0.1) is nearest
+    # it; at 1e-7 the close pair are neighbours.
     close = np.float64(np.nextafter(np.float32(0.1), np.float32(1.0)))
     actions = np.array([[[0.1], [close], [-0.5], [0.4]]])
     tiny = aggregate("density", actions, None, {"radius": MIN_DENSITY_RADIUS})
     assert np.all(np.isfinite(tiny.action))
-    np.testing.assert_allclose(tiny.weights, [[0.25] * 4], atol=0)
-    pair = aggregate("density", actions, None, {"radius": 1e-7})
-    np.testing.assert_allclose(pair.weights, [[0.5, 0.5, 0, 0]], atol=0)
+    np.testing.assert_allclose(tiny.weights, [[1, 0, 0, 0]], atol=0)
+    pair = aggregate("density", actions, None, {"radius": 1e-7})  # the pair ties; 0 is central
+    np.testing.assert_allclose(pair.weights, [[1, 0, 0, 0]], atol=0)
 
 
 @pytest.mark.parametrize("dimension", [1e300, -(10**400), 2**64])
