@@ -7,9 +7,9 @@ creates the data plane, loads the model repository (off the event loop) and, wit
 ``settings.watch``, polls it for changed bundles; it closes the data plane on shutdown. Nothing is
 created at import time, so every test builds its own app.
 
-`service.middleware.RequestMiddleware` is added as ordinary middleware and the inference routes
-are ordinary routes of the router (`service.routing.DirectRoute`, which skips FastAPI's
-per-route wrappers only), so middleware a deployment adds with ``app.add_middleware`` applies to
+`service.middleware.RequestMiddleware` and `service.routing.DirectDispatch` (which serves the
+inference routes without FastAPI's router and per-route wrappers) are added as ordinary
+middleware, the innermost, so middleware a deployment adds with ``app.add_middleware`` applies to
 every route.
 """
 
@@ -33,6 +33,7 @@ from service.middleware import RequestMiddleware
 from service.openapi import install_request_schemas
 from service.registry import Registry, RegistryEvents
 from service.routers import health, models, oip
+from service.routing import DirectDispatch
 from service.settings import Settings
 
 logger = logging.getLogger(__name__)
@@ -75,7 +76,9 @@ def create_app(settings: Settings) -> FastAPI:
     )
     app.state.authenticator = authenticator
     install_error_handlers(app)
-    # Added first, so it is the innermost user middleware: what a deployment adds later wraps it.
+    # Added first, so they are the innermost user middleware (dispatch inside the request
+    # middleware): what a deployment adds later with `app.add_middleware` wraps both.
+    app.add_middleware(DirectDispatch, routes=[*models.inference.routes, *oip.inference.routes])
     app.add_middleware(
         RequestMiddleware, max_body_bytes=settings.max_body_bytes, access_log=settings.access_log
     )

@@ -3,23 +3,24 @@
 FastAPI resolves dependencies, parses parameters and validates the return value on every request,
 through per-route wrappers; for a sub-millisecond inference call that machinery costs more than
 the model (measured in ``benchmarks/serve.py``). A ``DirectRoute`` is still an ``APIRoute``, so
-FastAPI documents it in OpenAPI from its signature, ``openapi_extra`` and ``responses``, and the
-app's router matches it like any other route, under the whole middleware stack (what a user adds
-with ``app.add_middleware`` applies to it). But the ASGI app the router hands a matched request to
-is a plain one that awaits ``endpoint(request, **path_params)`` and sends the finished
-:class:`Response`: none of FastAPI's per-route wrappers run. This is FastAPI's documented
-extension point for custom route classes (``route_class``).
+FastAPI documents it in OpenAPI from its signature, ``openapi_extra`` and ``responses``; but it is
+served by awaiting ``endpoint(request, **path_params)`` and sending the finished
+:class:`Response`, with none of FastAPI's per-route wrappers. :class:`DirectDispatch`, the
+innermost user middleware, matches and serves these routes before FastAPI's router, so every
+middleware added with ``app.add_middleware`` still applies to them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Coroutine
+from collections.abc import Coroutine, Iterable
 from typing import Any, Protocol
 
 from fastapi import Request
 from fastapi.routing import APIRoute
+from starlette.exceptions import HTTPException
 from starlette.responses import Response
-from starlette.types import Receive, Scope, Send
+from starlette.routing import BaseRoute, get_route_path
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.errors import ServiceError
 
@@ -47,7 +48,14 @@ class DirectRoute(APIRoute):
                 f"DirectRoute {path} declares dependencies; they would never run. Call the check "
                 "from the endpoint instead."
             )
-        self.app = self.serve  # in place of APIRoute's request_response(handler) wrapper
+
+    async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """What the router calls on a match: :meth:`serve`, in place of ``APIRoute.handle``,
+        which would run the endpoint through FastAPI's request handler (the route context that
+        ``include_router`` records in the scope carries one)."""
+        if self.methods and scope["method"] not in self.methods:
+            raise HTTPException(status_code=405, headers={"Allow": ", ".join(self.methods)})
+        await self.serve(scope, receive, send)
 
     async def serve(self, scope: Scope, receive: Receive, send: Send) -> None:
         """Answer a request the router matched to this route.
@@ -62,3 +70,48 @@ class DirectRoute(APIRoute):
         except ServiceError as exc:
             response = exc.response()
         await response(scope, receive, send)
+
+
+class DirectDispatch:
+    """Pure-ASGI middleware serving the :class:`DirectRoute` s among ``routes`` itself.
+
+    `service.app` adds it first, so it is the innermost user middleware: everything a deployment
+    adds with ``app.add_middleware`` (and `service.middleware.RequestMiddleware`) wraps it, while
+    the requests it matches skip FastAPI's router and its exception middleware, whose per-request
+    telemetry bookkeeping (``fastapi.telemetry``: provider lookups on every routed request) cost
+    more than the whole endpoint (measured: 145 µs CPU per /act request with it skipped, 243
+    without). Requests it does not match continue to FastAPI as usual.
+    """
+
+    def __init__(self, app: ASGIApp, *, routes: Iterable[BaseRoute]) -> None:
+        self.app = app
+        self._routes = tuple(route for route in routes if isinstance(route, DirectRoute))
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        route = self.match(scope) if scope["type"] == "http" else None
+        if route is None:
+            await self.app(scope, receive, send)
+        else:
+            await route.serve(scope, receive, send)
+
+    def match(self, scope: Scope) -> DirectRoute | None:
+        """The route serving this HTTP request, or ``None`` to leave it to FastAPI.
+
+        On a match the scope gets what the router would have set: ``route``, ``endpoint`` and
+        ``path_params``.
+        """
+        path = get_route_path(scope)
+        method = scope["method"]
+        for route in self._routes:
+            if route.methods is not None and method not in route.methods:
+                continue
+            matched = route.path_regex.match(path)
+            if matched is not None:
+                scope["route"] = route
+                scope["endpoint"] = route.endpoint
+                scope["path_params"] = {
+                    key: route.param_convertors[key].convert(value)
+                    for key, value in matched.groupdict().items()
+                }
+                return route
+        return None
