@@ -112,7 +112,13 @@ class SimulatedHome:
     def run(
         self, hours: int | None = None, *, on_published: Callable[[int], None] | None = None
     ) -> HomeRun:
-        """Drive `hours` decisions (None: the whole split); `on_published(t)` after each send."""
+        """Drive `hours` decisions (None: the whole split).
+
+        Args:
+            hours: decisions to drive.
+            on_published: called with the hour index right after its reading is first sent
+                (tests restart the broker there, with the hour in flight).
+        """
         env = self.env
         steps = env.episode_length if hours is None else min(hours, env.episode_length)
         actions, power, sources, republished = np.zeros(steps), np.zeros(steps), [], 0
