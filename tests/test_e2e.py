@@ -146,12 +146,12 @@ def test_oip_v2_infer_equals_v1_act(server_url: str) -> None:
         for strategy in ("sigma_weighted", "min_sigma", "density"):
             for row in range(len(obs)):
                 v1 = client.act("default", obs[row], strategy=strategy)
-                v2 = client.infer("default", obs[row : row + 1], strategy=strategy)
+                v2 = client.infer("default", obs[row : row + 1], strategy=strategy, binary=False)
                 np.testing.assert_array_equal(v2.action[0], v1.action)
                 assert v2.action_std is not None
                 np.testing.assert_array_equal(v2.action_std[0], v1.action_std)
             v1_batch = client.act_batch("default", obs, strategy=strategy)
-            v2_batch = client.infer("default", obs, strategy=strategy)
+            v2_batch = client.infer("default", obs, strategy=strategy, binary=False)
             np.testing.assert_array_equal(v2_batch.action, v1_batch.actions)
 
 
