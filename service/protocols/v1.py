@@ -1,11 +1,10 @@
 """The v1 protocol (design §3): ``/act`` and ``/act/batch`` bodies in, their answers out.
 
-The request models validate first (``model_validate_json``: strict, no unknown fields, no NaN):
-measured faster than orjson plus the hand checks, both for one observation and for a batch of
-1024 (see ``docs/results/serving/README.md``). The hand checks in :mod:`service.payloads` still
-run on what the model accepted (observation length, float32 range, strategy support); a body the
-model refuses is parsed again by the hand path alone, whose message names the field, so every
-error answer is the one the hand path gives.
+The request models (strict, no unknown fields, no NaN) state what a body may hold, for OpenAPI.
+Bodies are validated by orjson and the hand checks of :mod:`service.payloads`: the model first,
+then the checks it cannot express (observation length against the bundle, float32 range,
+strategy support), measured slower than the hand checks alone, for one observation (8.5 vs
+6.9 µs) and for 1024 (2.76 vs 2.11 ms; ``docs/results/serving/README.md``).
 """
 
 from __future__ import annotations
@@ -13,11 +12,10 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, Field
 
 from service.aggregation import STRATEGIES
 from service.bundle import Manifest
-from service.errors import ServiceError
 from service.payloads import (
     STRICT_BODY,
     InferenceCall,
@@ -132,26 +130,8 @@ def parse_act(
         ServiceError: 400 for a body that is not JSON, 413 for too many observations, 422 for
             every other mistake, with the hand path's message.
     """
-    try:
-        if batch:
-            many = ActBatchRequest.model_validate_json(body)
-            observations = parse_rows(many.observations, manifest, "observations", max_batch)
-            request: ActRequest | ActBatchRequest = many
-        else:
-            one = ActRequest.model_validate_json(body)
-            observations = parse_observation(one.observation, manifest, "observation")[None, :]
-            request = one
-        return InferenceCall(
-            observations=observations,
-            strategy=resolve_strategy(request.strategy, manifest, default_strategy),
-            params=request.params or {},
-            members=request.members,
-        )
-    except (ValidationError, ServiceError):
-        pass  # the hand path finds the same mistake and names it
-    return _parse_payload(
-        parse_json_object(body), manifest, default_strategy, batch=batch, max_batch=max_batch
-    )
+    payload = parse_json_object(body)
+    return _parse_payload(payload, manifest, default_strategy, batch=batch, max_batch=max_batch)
 
 
 def _parse_payload(
