@@ -16,6 +16,12 @@ Seed 001's DDPG, on the vectorised CityLearn env of the SAC trainer (``exporter.
 * Critic: y = r + γ·min_k Q'_{n,k}(s', ã'), ã' = μ'_n(s') (+ clipped Gaussian noise for TD3);
   actor: maximise Q_{n,1}(s, μ_n(s)); both targets Polyak-averaged with τ after each actor step.
 
+Members may differ in their hyperparameters (``exporter.member_specs.MemberSpec``: discount, reward
+scale, target interval, learning rates, batch size, layer widths; seed 001's differently tuned
+members): narrower members are padded to the widest one with masked units that stay exactly 0, so
+the stacked batched matmuls still run all members at once and a format-1 bundle of the padded
+weights computes every member exactly.
+
 Members are deterministic: a = action_bias + action_scale·tanh(mean), and the bundle has no σ
 (``log_std_head=None``), so the service offers the aggregations that need no σ (mean, data center,
 density, …) and evaluation tests mean and data center.
@@ -25,10 +31,12 @@ from __future__ import annotations
 
 import copy
 import itertools
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Protocol, cast
 
 import numpy as np
 import torch
@@ -38,8 +46,12 @@ from torch import nn
 from exporter.bundle import StackedActorWeights
 from exporter.config import DDPGConfig
 from exporter.evaluation import MembersFn
+from exporter.member_specs import MemberSpec
 from exporter.members import MemberTrainer, TrainResult, export_members, run_training
 from exporter.sac import Batch, ReplayBuffer, StackedLinear, ZScore
+
+LAYER_NORM_EPS = 1e-5
+"""ε of the critics' LayerNorm (``F.layer_norm``'s default, also in the masked form)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -70,8 +82,33 @@ class OrnsteinUhlenbeck:
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
+def unit_masks(
+    members: int, widths: Sequence[tuple[int, ...]] | None, hidden_sizes: tuple[int, ...]
+) -> list[torch.Tensor] | None:
+    """``[N, width]`` masks of each member's real units per hidden layer (None: all alike)."""
+    if widths is None or all(tuple(w) == tuple(hidden_sizes) for w in widths):
+        return None
+    if len(widths) != members or any(len(w) != len(hidden_sizes) for w in widths):
+        raise ValueError(f"need {members} width tuples of depth {len(hidden_sizes)}, got {widths}")
+    return [
+        torch.tensor([[1.0] * w[layer] + [0.0] * (size - w[layer]) for w in widths])
+        for layer, size in enumerate(hidden_sizes)
+    ]
+
+
+def padded_sizes(widths: Sequence[tuple[int, ...]]) -> tuple[int, ...]:
+    """The widest member's width per layer (every member must have the same depth)."""
+    if len({len(w) for w in widths}) != 1:
+        raise ValueError(f"members must have the same number of hidden layers, got {widths}")
+    return tuple(max(layer) for layer in zip(*widths, strict=True))
+
+
 class DeterministicActor(nn.Module):
-    """N deterministic actors with stacked weights: ``a = action_bias + action_scale·tanh(μ)``."""
+    """N deterministic actors with stacked weights: ``a = action_bias + action_scale·tanh(μ)``.
+
+    ``widths`` gives each member its own hidden widths: layers are built at the widest, and a
+    member's extra units are multiplied by 0 after their ReLU, so they neither act nor learn.
+    """
 
     normalize: ZScore
     action_scale: torch.Tensor
@@ -83,7 +120,9 @@ class DeterministicActor(nn.Module):
         obs_dim: int,
         action_dim: int,
         hidden_sizes: tuple[int, ...],
-        action_scale: float,
+        action_scale: float | Sequence[float],
+        action_bias: float | Sequence[float] = 0.0,
+        widths: Sequence[tuple[int, ...]] | None = None,
     ) -> None:
         super().__init__()
         self.members = members
@@ -93,9 +132,11 @@ class DeterministicActor(nn.Module):
             StackedLinear(members, i, o) for i, o in itertools.pairwise(sizes)
         )
         self.fc_mean = StackedLinear(members, sizes[-1], action_dim)
+        self.masks = unit_masks(members, widths, hidden_sizes)
         # Stored on the module so that exports carry the scaling.
-        self.register_buffer("action_scale", torch.full((action_dim,), action_scale))
-        self.register_buffer("action_bias", torch.zeros(action_dim))
+        shape = (action_dim,)
+        self.register_buffer("action_scale", torch.broadcast_to(torch.tensor(action_scale), shape))
+        self.register_buffer("action_bias", torch.broadcast_to(torch.tensor(action_bias), shape))
 
     def hidden_layers(self) -> list[StackedLinear]:
         """The hidden layers, typed."""
@@ -104,17 +145,28 @@ class DeterministicActor(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Actions ``[N, B, D]`` for raw ``obs [N, B, F]`` or shared ``[B, F]``."""
         x = self.normalize(obs)
-        for layer in self.hidden:
+        for index, layer in enumerate(self.hidden):
             x = F.relu(layer(x))
+            if self.masks is not None:
+                x = x * self.masks[index].unsqueeze(1)
         return torch.tanh(self.fc_mean(x)) * self.action_scale + self.action_bias
 
     def weights(self) -> StackedActorWeights:
-        """The members in the bundle builder's numpy layout (ignored observations folded in)."""
+        """The members in the bundle builder's numpy layout (ignored observations folded in).
+
+        A padded unit's incoming weights and bias are written as 0: relu(0) = 0 is what the mask
+        gives, so the graph needs no mask.
+        """
 
         def numpy(t: torch.Tensor) -> np.ndarray:
             return t.detach().cpu().numpy().astype(np.float32)
 
         hidden = [(numpy(layer.weight), numpy(layer.bias)) for layer in self.hidden_layers()]
+        if self.masks is not None:
+            hidden = [
+                (w * numpy(mask)[:, None, :], b * numpy(mask))
+                for (w, b), mask in zip(hidden, self.masks, strict=True)
+            ]
         # Masking after the z-score equals zeroing the ignored rows of the first weights.
         hidden[0] = (hidden[0][0] * numpy(self.normalize.obs_mask)[None, :, None], hidden[0][1])
         return StackedActorWeights(
@@ -139,16 +191,35 @@ def members_fn(actor: DeterministicActor) -> MembersFn:
     return members
 
 
+def masked_layer_norm(h: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """LayerNorm without affine parameters over each member's real units (``mask [R, W]``)."""
+    if mask is None:
+        return F.layer_norm(h, h.shape[-1:], eps=LAYER_NORM_EPS)
+    mask = mask.unsqueeze(1)
+    count = mask.sum(-1, keepdim=True)
+    mean = (h * mask).sum(-1, keepdim=True) / count
+    centred = (h - mean) * mask
+    variance = centred.pow(2).sum(-1, keepdim=True) / count
+    return centred / torch.sqrt(variance + LAYER_NORM_EPS)
+
+
 class MemberCritics(nn.Module):
     """K Q networks for each of N members (K = 1: DDPG, 2: TD3), all N·K stacked.
 
-    Hidden layers are relu then LayerNorm without affine parameters, as the SAC trainer's critic.
+    Hidden layers are relu then LayerNorm without affine parameters, as the SAC trainer's critic;
+    with ``widths`` each member's LayerNorm and output see only its own units.
     """
 
     normalize: ZScore
 
     def __init__(
-        self, members: int, copies: int, obs_dim: int, action_dim: int, hidden: tuple[int, ...]
+        self,
+        members: int,
+        copies: int,
+        obs_dim: int,
+        action_dim: int,
+        hidden: tuple[int, ...],
+        widths: Sequence[tuple[int, ...]] | None = None,
     ) -> None:
         super().__init__()
         self.members, self.copies = members, copies
@@ -159,21 +230,136 @@ class MemberCritics(nn.Module):
             StackedLinear(stacked, i, o) for i, o in itertools.pairwise(sizes)
         )
         self.fc_q = StackedLinear(stacked, sizes[-1], 1)
+        masks = unit_masks(members, widths, hidden)
+        # Row k·N + n is copy k of member n (``repeat`` in forward).
+        self.masks = None if masks is None else [m.repeat(copies, 1) for m in masks]
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q ``[K, N, B]`` of each member's ``obs [N, B, F]`` and ``action [N, B, D]``."""
         x = torch.cat([self.normalize(obs), action], dim=-1).repeat(self.copies, 1, 1)
-        for layer in self.hidden:
-            h = F.relu(layer(x))
-            x = F.layer_norm(h, h.shape[-1:])
+        for index, layer in enumerate(self.hidden):
+            mask = None if self.masks is None else self.masks[index]
+            x = masked_layer_norm(F.relu(layer(x)), mask)
         return self.fc_q(x).reshape(self.copies, self.members, -1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-member Adam
+# ---------------------------------------------------------------------------------------------
+class StackedAdam:
+    """Adam (torch's defaults, bias-corrected) with one learning rate per stacked member row.
+
+    ``torch.optim.Adam`` has one rate per parameter, and a stacked parameter holds every member;
+    Adam is elementwise, so per-row rates keep members as independent as separate optimisers.
+    """
+
+    BETAS = (0.9, 0.999)
+    EPS = 1e-8
+
+    def __init__(self, params: Sequence[nn.Parameter], row_learning_rates: torch.Tensor) -> None:
+        self.params = list(params)
+        self.rates = row_learning_rates
+        self.steps = 0
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        """Forget the gradients."""
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        """One Adam step of every parameter that has a gradient."""
+        beta1, beta2 = self.BETAS
+        self.steps += 1
+        correction1 = 1.0 - beta1**self.steps
+        root_correction2 = math.sqrt(1.0 - beta2**self.steps)
+        for p, m, v in zip(self.params, self.exp_avg, self.exp_avg_sq, strict=True):
+            if p.grad is None:
+                continue
+            m.lerp_(p.grad, 1.0 - beta1)
+            v.mul_(beta2).addcmul_(p.grad, p.grad, value=1.0 - beta2)
+            rate = self.rates.view(-1, *([1] * (p.ndim - 1))) / correction1
+            p.sub_(rate * m / (v.sqrt() / root_correction2 + self.EPS))
+
+    def state_dict(self) -> dict[str, Any]:
+        """Moments and step count."""
+        return {"steps": self.steps, "exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` saved."""
+        self.steps = int(state["steps"])
+        for mine, saved in zip(
+            self.exp_avg + self.exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"], strict=True
+        ):
+            mine.copy_(saved)
 
 
 # ---------------------------------------------------------------------------------------------
 # Loss terms
 # ---------------------------------------------------------------------------------------------
+class CoreConfig(Protocol):
+    """What the core reads from a trainer's config (``DDPGConfig``, ``ActionEnsembleConfig``)."""
+
+    @property
+    def members(self) -> int: ...
+    @property
+    def tau(self) -> float: ...
+    @property
+    def twin_critics(self) -> bool: ...
+    @property
+    def policy_delay(self) -> int: ...
+    @property
+    def target_policy_noise(self) -> float: ...
+    @property
+    def target_noise_clip(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class MemberBatch(Batch):
+    """A :class:`Batch` that may end episodes: ``continues [N, B]`` is 1 − terminated."""
+
+    continues: torch.Tensor | None = None
+
+
+@dataclass(frozen=True)
+class MemberTerms:
+    """Each member's loss hyperparameters as tensors (from its :class:`MemberSpec`)."""
+
+    gamma: torch.Tensor
+    """``[N, 1]`` discount."""
+    reward_scale: torch.Tensor
+    """``[N, 1]`` factor on the batch's reward."""
+    row_weights: torch.Tensor | None
+    """``[N, B]`` 1/b_n on member n's first b_n rows, 0 after (None: every member uses all B)."""
+    target_interval: torch.Tensor
+    """``[N]`` actor updates between soft target updates."""
+
+    @classmethod
+    def of(cls, specs: Sequence[MemberSpec]) -> MemberTerms:
+        """Stack the specs; batches are drawn at the largest batch size."""
+        sizes = [s.batch_size for s in specs]
+        weights = None
+        if len(set(sizes)) > 1:
+            rows = torch.arange(max(sizes))
+            weights = torch.stack([(rows < b).float() / b for b in sizes])
+        return cls(
+            gamma=torch.tensor([[s.gamma] for s in specs]),
+            reward_scale=torch.tensor([[s.reward_scale] for s in specs]),
+            row_weights=weights,
+            target_interval=torch.tensor([s.target_interval for s in specs]),
+        )
+
+    def batch_mean(self, values: torch.Tensor) -> torch.Tensor:
+        """Each member's mean over its own rows: ``[..., N, B] → [..., N]``."""
+        if self.row_weights is None:
+            return values.mean(-1)
+        return (values * self.row_weights).sum(-1)
+
+
 def target_actions(
-    actor_target: DeterministicActor, next_obs: torch.Tensor, cfg: DDPGConfig
+    actor_target: DeterministicActor, next_obs: torch.Tensor, cfg: CoreConfig
 ) -> torch.Tensor:
     """μ'(s'), with TD3's clipped Gaussian smoothing when ``target_policy_noise`` > 0."""
     action = actor_target(next_obs)
@@ -193,45 +379,97 @@ def critic_loss(
     critic_target: MemberCritics,
     actor_target: DeterministicActor,
     batch: Batch,
-    cfg: DDPGConfig,
+    cfg: CoreConfig,
+    terms: MemberTerms,
 ) -> torch.Tensor:
-    """Σ over members and copies of the Bellman MSE against min_k Q'_k(s', ã')."""
+    """Σ over members and copies of the Bellman MSE against c_n·r + γ_n·min_k Q'_k(s', ã')."""
     with torch.no_grad():
         next_q = critic_target(batch.next_obs, target_actions(actor_target, batch.next_obs, cfg))
-        target = batch.reward + cfg.gamma * next_q.min(0).values
+        bootstrap = terms.gamma * next_q.min(0).values
+        if isinstance(batch, MemberBatch) and batch.continues is not None:
+            bootstrap = bootstrap * batch.continues
+        target = terms.reward_scale * batch.reward + bootstrap
     q = critic(batch.obs, batch.action)
-    return (q - target).pow(2).mean(-1).sum()
+    return terms.batch_mean((q - target).pow(2)).sum()
 
 
-def actor_loss(actor: DeterministicActor, critic: MemberCritics, obs: torch.Tensor) -> torch.Tensor:
+def actor_loss(
+    actor: DeterministicActor, critic: MemberCritics, obs: torch.Tensor, terms: MemberTerms
+) -> torch.Tensor:
     """Σ_n −E[Q_{n,1}(s, μ_n(s))] over each member's own batch."""
-    return -critic(obs, actor(obs))[0].mean(-1).sum()
+    return -terms.batch_mean(critic(obs, actor(obs))[0]).sum()
+
+
+def soft_update(target: nn.Module, online: nn.Module, row_tau: torch.Tensor) -> None:
+    """θ' ← θ' + τ_r·(θ − θ') with one τ per stacked row (0 leaves that member's target)."""
+    with torch.no_grad():
+        for t, o in zip(target.parameters(), online.parameters(), strict=True):
+            t.lerp_(o, row_tau.view(-1, *([1] * (t.ndim - 1))))
+
+
+def uniform_specs(config: DDPGConfig) -> list[MemberSpec]:
+    """N alike members of a ``DDPGConfig`` (its reward is scaled by the trainer, so c = 1)."""
+    spec = MemberSpec(
+        gamma=config.gamma,
+        reward_scale=1.0,
+        target_interval=1,
+        actor_learning_rate=config.actor_learning_rate,
+        critic_learning_rate=config.critic_learning_rate,
+        batch_size=config.batch_size,
+        hidden_sizes=config.hidden_sizes,
+    )
+    return [spec] * config.members
 
 
 # ---------------------------------------------------------------------------------------------
 # One gradient update
 # ---------------------------------------------------------------------------------------------
 class DeterministicLearner:
-    """Actors, critics, their targets and optimisers; ``update`` is one DDPG/TD3 step."""
+    """Actors, critics, their targets and optimisers; ``update`` is one DDPG/TD3 step.
 
-    def __init__(self, config: DDPGConfig, obs_dim: int, action_dim: int) -> None:
+    Without ``specs`` the N members are alike (``uniform_specs``) and the critics have the
+    config's ``critic_hidden_sizes``; with specs each member has its own widths (actor and
+    critic alike), discount, reward scale, learning rates, batch size and target interval.
+    """
+
+    def __init__(
+        self,
+        config: CoreConfig,
+        obs_dim: int,
+        action_dim: int,
+        specs: Sequence[MemberSpec] | None = None,
+        action_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+    ) -> None:
         self.config = config
-        self.actor = DeterministicActor(
-            config.members, obs_dim, action_dim, config.hidden_sizes, config.action_scale
-        )
+        if specs is None:
+            ddpg = cast(DDPGConfig, config)
+            specs = uniform_specs(ddpg)
+            actor_sizes, critic_sizes = ddpg.hidden_sizes, ddpg.critic_hidden_sizes
+            scale, bias = ddpg.action_scale, 0.0
+            widths = None
+        else:
+            widths = [s.hidden_sizes for s in specs]
+            actor_sizes = critic_sizes = padded_sizes(widths)
+            if action_bounds is None:
+                raise ValueError("members with specs need the env's action bounds")
+        if action_bounds is not None:
+            low, high = (np.asarray(b, np.float64) for b in action_bounds)
+            scale, bias = ((high - low) / 2.0).tolist(), ((high + low) / 2.0).tolist()
+        if len(specs) != config.members:
+            raise ValueError(f"{len(specs)} member specs for {config.members} members")
+        self.specs = list(specs)
+        self.terms = MemberTerms.of(self.specs)
+        n = config.members
+        self.actor = DeterministicActor(n, obs_dim, action_dim, actor_sizes, scale, bias, widths)
         copies = 2 if config.twin_critics else 1
-        self.critic = MemberCritics(
-            config.members, copies, obs_dim, action_dim, config.critic_hidden_sizes
-        )
+        self.critic = MemberCritics(n, copies, obs_dim, action_dim, critic_sizes, widths)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        # One optimiser per role for all members: Adam is elementwise, so members stay independent.
-        self.actor_optimizer = torch.optim.Adam(
-            self.actor.parameters(), lr=config.actor_learning_rate
-        )
-        self.critic_optimizer = torch.optim.Adam(
-            self.critic.parameters(), lr=config.critic_learning_rate
-        )
+        actor_rates = torch.tensor([s.actor_learning_rate for s in self.specs])
+        critic_rates = torch.tensor([s.critic_learning_rate for s in self.specs]).repeat(copies)
+        self.actor_optimizer = StackedAdam(list(self.actor.parameters()), actor_rates)
+        self.critic_optimizer = StackedAdam(list(self.critic.parameters()), critic_rates)
+        self.actor_updates = 0
 
     def normalizers(self) -> list[ZScore]:
         """Every network's z-score (targets included)."""
@@ -243,9 +481,10 @@ class DeterministicLearner:
         return members_fn(self.actor)
 
     def update(self, batch: Batch, update_index: int) -> dict[str, float]:
-        """One critic step; every ``policy_delay``-th call also an actor step and Polyak update."""
-        cfg = self.config
-        loss_q = critic_loss(self.critic, self.critic_target, self.actor_target, batch, cfg)
+        """One critic step; every ``policy_delay``-th call also an actor step and soft updates
+        of the targets of the members whose ``target_interval`` has come round."""
+        cfg, terms = self.config, self.terms
+        loss_q = critic_loss(self.critic, self.critic_target, self.actor_target, batch, cfg, terms)
         self.critic_optimizer.zero_grad(set_to_none=True)
         loss_q.backward()
         self.critic_optimizer.step()
@@ -254,31 +493,33 @@ class DeterministicLearner:
             return info
 
         self.critic.requires_grad_(False)  # the actor's gradient flows through Q, not into it
-        loss_pi = actor_loss(self.actor, self.critic, batch.obs)
+        loss_pi = actor_loss(self.actor, self.critic, batch.obs, terms)
         self.actor_optimizer.zero_grad(set_to_none=True)
         loss_pi.backward()
         self.actor_optimizer.step()
         self.critic.requires_grad_(True)
-        with torch.no_grad():
-            for target, online in (
-                (self.actor_target, self.actor),
-                (self.critic_target, self.critic),
-            ):
-                torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), cfg.tau)
+        due = (self.actor_updates % terms.target_interval == 0).float() * cfg.tau
+        self.actor_updates += 1
+        soft_update(self.actor_target, self.actor, due)
+        soft_update(self.critic_target, self.critic, due.repeat(self.critic.copies))
         return info | {"losses/actor": loss_pi.item() / cfg.members}
 
     def state_dict(self) -> dict[str, Any]:
-        """Networks and optimisers."""
+        """Networks, optimisers and the actor-update count."""
         names = ("actor", "critic", "actor_target", "critic_target")
-        return {
+        state = {
             n: getattr(self, n).state_dict()
             for n in (*names, "actor_optimizer", "critic_optimizer")
         }
+        return state | {"actor_updates": self.actor_updates}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore what ``state_dict`` saved."""
         for name, value in state.items():
-            getattr(self, name).load_state_dict(value)
+            if name == "actor_updates":
+                self.actor_updates = int(value)
+            else:
+                getattr(self, name).load_state_dict(value)
 
 
 # ---------------------------------------------------------------------------------------------
