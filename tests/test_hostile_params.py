@@ -47,13 +47,19 @@ def test_out_of_range_params_are_a_422_naming_the_parameter(
     assert fragment in response.json()["error"]["message"]
 
 
-def test_huge_radius_answers_the_mean(client: httpx.Client) -> None:
-    mean = _act(client, "mean", {}).json()
+def test_huge_radius_answers_the_member_nearest_the_mean(client: httpx.Client) -> None:
+    # Every member is everybody's neighbour, so every density ties; the tie rule (paper 001 picks
+    # one member) takes the member nearest the mean, never a null or an overflow.
+    detail = client.post(
+        ACT, json={"observation": OBSERVATION, "strategy": "mean", "members": True}
+    ).json()["members"]
+    actions = np.array([member["action"] for member in detail], dtype=np.float64)
+    nearest = int(np.argmin(np.square(actions - actions.mean(axis=0)).sum(axis=1)))
     response = _act(client, "density", {"radius": 1e300})
     assert response.status_code == 200, response.text
     body = response.json()
-    assert body["weights"] == [0.25] * 4
-    assert body["action"] == mean["action"]
+    assert body["weights"] == [1.0 if i == nearest else 0.0 for i in range(len(detail))]
+    assert body["action"] == detail[nearest]["action"]
 
 
 def test_huge_equal_weights_answer_the_mean(client: httpx.Client) -> None:
