@@ -4,7 +4,8 @@ A reload builds and fully checks a new :class:`~service.runtime.EnsembleRuntime`
 swaps it in; a refused bundle leaves the old runtime serving. Requests hold the runtime object they
 started with, so an in-flight request finishes on its version. Readers never lock: the mapping of
 names to runtimes is replaced, never mutated. A bundle whose directory disappears keeps serving
-until restart (a half-done ``rm``/``cp`` must not take a model offline).
+until restart (a half-done ``rm``/``cp`` must not take a model offline); a directory that serves
+nothing and disappears is forgotten, so its refusal stops holding readiness down.
 """
 
 from __future__ import annotations
@@ -27,6 +28,9 @@ from service.bundle import (
 from service.runtime import EnsembleRuntime
 
 logger = logging.getLogger(__name__)
+
+REPOSITORY = "<repository>"
+"""The failure key of the repository itself (its directory is missing), not of one bundle."""
 
 Fingerprint = tuple[tuple[str, int, int], ...]
 """(file name, size, mtime_ns) of each bundle file; a change means the bundle was rewritten."""
@@ -122,7 +126,7 @@ class Registry:
         """Load every bundle directory in the repository; failures are recorded, not raised."""
         if not self.model_dir.is_dir():
             with self._write_lock:
-                self._failed = {"<repository>": f"model directory {self.model_dir} does not exist"}
+                self._failed = {REPOSITORY: f"model directory {self.model_dir} does not exist"}
             logger.error("model directory missing", extra={"model_dir": str(self.model_dir)})
             return
         for name in self._discover():
@@ -144,6 +148,7 @@ class Registry:
             BundleError: The new bundle failed a check; whatever served before still serves.
         """
         if not NAME_PATTERN.match(name) or not (self.model_dir / name).is_dir():
+            self._forget_vanished()
             raise UnknownModelError(name, self.names())
         try:
             manifest = self._load_and_swap(name, reload=True)
@@ -160,6 +165,7 @@ class Registry:
         Returns:
             ``(name, "success" | "failure")`` for each bundle it tried to reload.
         """
+        self._forget_vanished()
         outcomes = []
         for name in self._discover():
             if self._fingerprint(name) == self._fingerprints.get(name):
@@ -170,6 +176,20 @@ class Registry:
             except (BundleError, UnknownModelError):
                 outcomes.append((name, "failure"))  # reload() logged the reason
         return outcomes
+
+    def _forget_vanished(self) -> None:
+        """Drop the refusals of bundle directories that are gone: nothing is missing any more.
+
+        Readiness describes the repository as it is now. A refused directory that was deleted (or
+        renamed away) would otherwise keep the server unready until restart, and a readiness probe
+        would keep the pod out of service for good. Serving bundles are never dropped here.
+        """
+        present = set(self._discover())
+        with self._write_lock:
+            for name in set(self._failed) - present - {REPOSITORY}:
+                del self._failed[name]
+                self._fingerprints.pop(name, None)
+                logger.info("refused bundle directory removed", extra={"model": name})
 
     def _discover(self) -> list[str]:
         """Sub-directories that may be bundles: safe names, not hidden, not ``__pycache__``."""
@@ -195,7 +215,7 @@ class Registry:
         with self._write_lock:
             # Fingerprint before reading, so a write racing this load triggers another poll.
             self._fingerprints[name] = self._fingerprint(name)
-            self._failed.pop("<repository>", None)
+            self._failed.pop(REPOSITORY, None)
             runtime = EnsembleRuntime(self.model_dir / name, threads=self._threads)
             try:
                 runtime.load()
