@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.stats import mannwhitneyu
 
 from exporter.config import SACConfig
 from exporter.protocol import figures, report, runs
@@ -67,13 +67,71 @@ def test_table_columns_take_the_first_learning_pass_and_the_report_episodes() ->
     assert report.columns_for(single) == [("8+N", None), ("40", 40), ("80", 80), ("120", 120)]
 
 
-def test_p_value_is_scipy_one_sided_mann_whitney() -> None:
-    better, worse = np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0])
-    assert report.p_value(better, worse) == pytest.approx(
-        mannwhitneyu(better, worse, alternative="less").pvalue
+def _marked_runs() -> list[RunResult]:
+    """3 trials per method; every run's cost is the same at every column but the first pass.
+
+    Single: 90, 91, 92 %. Non-diverse: 95-97 at 8+N, then 85-87. Diverse λ=0.4: 86-88 at 8+N,
+    then 80-82. Exact one-sided p of 3 against 3 completely separated trials: 1/C(6, 3) = 0.05.
+    """
+    results = [_run("single", t, 1, [0.90 + 0.01 * t] * 112) for t in range(3)]
+    results += [
+        _run("non_diverse", t, 4, [0.95 + 0.01 * t] + [0.85 + 0.01 * t] * 27) for t in range(3)
+    ]
+    results += [
+        _run("diverse_0.4", t, 4, [0.86 + 0.01 * t] + [0.80 + 0.01 * t] * 27) for t in range(3)
+    ]
+    return results
+
+
+def test_table1_marks_bold_and_star_as_the_paper_states_them() -> None:
+    text = report.results_markdown(_marked_runs(), {"rbc_tou": {1: 0.93}})
+    single = " | ".join(["91.00 ± 0.58 (n=3)"] * 4)
+    assert f"| Single Policy (N=1) | {single} |" in text
+    # 8+N: 95-97 is above Single; later columns lie below every Single column (p = 0.05).
+    bold = " | ".join(["**86.00** ± 0.58 (n=3)"] * 3)
+    assert f"| Non-diverse (N=4) σ-weighted | 96.00 ± 0.58 (n=3) | {bold} |" in text
+    # Diverse at 8+N (86-88) beats Single but not non-diverse's 85-87 columns: bold, no star.
+    starred = " | ".join(["**81.00*** ± 0.58 (n=3)"] * 3)
+    assert f"| Diverse (N=4, λ=0.4) σ-weighted | **87.00** ± 0.58 (n=3) | {starred} |" in text
+    p_row = (
+        "| Non-diverse (N=4) < every Single column | 1.000 | **0.050** | **0.050** | **0.050** |"
     )
-    assert report.p_value(better, worse) == pytest.approx(0.05)  # 1 of 20 orderings
-    assert np.isnan(report.p_value(better, np.array([])))
+    assert p_row in text
+    assert "| Diverse < every column of every other | " in text
+    assert text.count("| **0.050** | **0.050** | **0.050** |") >= 2
+    assert "no comparison can be significant" not in text
+
+
+def test_table2_bold_and_section_5_2_tests() -> None:
+    text = report.results_markdown(_marked_runs(), {"rbc_tou": {1: 0.93}})
+    # Diverse beats its non-diverse version in every column and every aggregation (mean = +1 %).
+    assert "| Diverse (N=4, λ=0.4) Simple-averaging | **88.00** ± 0.58 (n=3) | **82.00** ±" in text
+    assert "| Non-diverse (N=4) Min-σ | 98.00 ± 0.58 (n=3) | 88.00 ± 0.58 (n=3) |" in text
+    row = "| Diverse < Non-diverse, Min-σ | " + " | ".join(["**0.050**"] * 4) + " |"
+    assert row in text
+    # σ-weighted is 1 % below Simple-averaging in each run: overlapping, not significant.
+    line = next(x for x in text.splitlines() if "§5.2: Diverse σ-weighted < Diverse Simple" in x)
+    assert "**" not in line
+
+
+def test_every_cell_has_its_trial_count_and_missing_columns_count_zero() -> None:
+    values = np.array([80.0, np.nan, 82.0])
+    assert report.cell(values) == "81.00 ± 1.00 (n=2)"
+    assert report.cell(np.array([np.nan])) == "– (n=0)"
+    assert report.cell(np.array([83.0]), bold=True) == "**83.00** (n=1)"
+    assert report.smallest_p(2, 2) == pytest.approx(1 / 6)
+    assert report.smallest_p(5, 5) == pytest.approx(1 / 252)
+
+
+def test_savings_share_per_run_against_its_folds_bound() -> None:
+    text = report.results_markdown(_marked_runs(), {"rbc_tou": {1: 0.93}}, bounds={1: 0.6})
+    # (1 - 0.90)/(1 - 0.6) = 25 %, 22.5 %, 20 %: mean 22.5, s.e. 2.5/√3.
+    share = " | ".join(["22.50 ± 1.44 (n=3)"] * 4)
+    assert f"| Single Policy (N=1) | {share} |" in text
+    assert "fold 1 60.00 %" in text
+    assert "| rbc_tou | 93.00 | 17.5 | 1 |" in text  # 0.07 / 0.4
+    shares = report.share_matrix(_marked_runs()[:3], [("40", 40)], "sigma_weighted", {1: 0.6})
+    np.testing.assert_allclose(shares, [[25.0, 22.5, 20.0]])
 
 
 def test_markdown_report_holds_both_tables_with_hand_computed_means() -> None:
@@ -82,13 +140,16 @@ def test_markdown_report_holds_both_tables_with_hand_computed_means() -> None:
     results += [_run("diverse_0.4", t, 4, [0.83] * 28) for t in range(2)]
     results += [_run("diverse_0.8", t, 4, [0.84] * 28) for t in range(2)]
     assert best_diverse(results) == "diverse_0.4"
-    text = report.results_markdown(results, {"rbc_tou": 0.93})
-    assert "| Single Policy (N=1) | 2 | 90.00 ± 0.00 |" in text
-    assert "| Non-diverse (N=4) σ-weighted | 2 | 85.50 ± 0.50 |" in text
-    assert "| Diverse (N=4, λ=0.4) Simple-averaging | 2 | 84.00 ± 0.00 |" in text
+    text = report.results_markdown(results, {"rbc_tou": {1: 0.93, 2: 0.91}})
+    assert "| Single Policy (N=1) | 90.00 ± 0.00 (n=2) |" in text
+    assert "| Non-diverse (N=4) σ-weighted | 85.50 ± 0.50 (n=2) |" in text
+    assert "| Diverse (N=4, λ=0.4) Simple-averaging | 84.00 ± 0.00 (n=2) |" in text
     assert "| Diverse (N=4, λ=0.8) |" in text  # every-λ table
-    assert "| rbc_tou | 93.00 |" in text
+    assert "| rbc_tou | 92.00 | 1, 2 |" in text
     assert "Diverse < Non-diverse, σ-weighted" in text
+    # 2 against 2 trials: p ≥ 1/6, so nothing can be marked, and the report says so.
+    assert "smallest p an exact test can give is 0.167" in text
+    assert "**" not in text
 
 
 def test_figures_are_written(tmp_path: Path) -> None:
@@ -131,7 +192,11 @@ def test_tiny_protocol_runs_resumes_and_reports(tmp_path: Path) -> None:
     mtimes = [p.stat().st_mtime_ns for p in paths]
     runs.run_protocol(specs, TINY, tmp_path / "runs", jobs=1)  # finished runs are skipped
     assert [p.stat().st_mtime_ns for p in paths] == mtimes
-    written = report.write_report(tmp_path / "runs", tmp_path / "out", [1])
+    written = report.write_report(tmp_path / "runs", tmp_path / "out", [1], bound=True)
     text = written.read_text()
     assert "Table 1" in text and "rbc_tou" in text
-    assert (tmp_path / "out" / "results.json").exists()
+    assert "Share of the achievable savings" in text
+    saved = json.loads((tmp_path / "out" / "results.json").read_text())
+    # The fold-1 bound of docs/results/oracle/README.md, recomputed by the report.
+    assert saved["hindsight_bounds"]["1"] == pytest.approx(0.6655, abs=5e-5)
+    assert saved["baselines"]["rbc_tou"] == saved["baseline_folds"]["rbc_tou"]["1"]

@@ -1,19 +1,27 @@
-"""The protocol's report: the paper's Tables 1–2 with one-sided Mann–Whitney U p-values, baselines.
+"""The protocol's report: paper 000's Tables 1–2 with its significance marks, baselines, bounds.
 
 Table 1 compares the σ-weighted ensembles with the Single Policy, Table 2 σ-weighted vs mean vs
-min-σ, diverse vs non-diverse, each at 8+N, 40, 80 and 120 episodes; :func:`write_report` writes
-them as ``results.md`` with the per-run costs in ``results.json`` and the figures beside them.
+min-σ, diverse vs non-diverse, each at 8+N, 40, 80 and 120 episodes. The marks follow the paper's
+rules as :mod:`exporter.significance` states them (one-sided Mann–Whitney U, p ≤ 0.05): Table 1's
+bold (the ensemble beats every column of the Single Policy) and star (the diverse ensemble beats
+every column of every other method), Table 2's bold (diverse beats its non-diverse version in the
+same column), and §5.2's σ-weighted vs Simple-averaging and Min-σ tests. Every cell carries its
+trial count. With the hindsight bounds (:func:`fold_bounds`) the report adds the share of the
+achievable savings, (1 − cost)/(1 − bound of the run's fold), for every method and baseline.
+:func:`write_report` writes ``results.md``, the per-run costs in ``results.json`` and the figures.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import mannwhitneyu
+from numpy.typing import NDArray
 
+from clients.sim import oracle
 from clients.sim.baselines import POLICIES
 from clients.sim.splits import targets
 from exporter.evaluation import evaluate_policy
@@ -27,18 +35,39 @@ from exporter.protocol.results import (
     load_results,
 )
 from exporter.protocol.runs import method
+from exporter.significance import (
+    ALPHA,
+    mark,
+    outperforms_same_column,
+    p_values,
+    same_column_p_values,
+    significant,
+    table1_marks,
+)
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+Column = tuple[str, int | None]
+"""A table column: its header and the episode it reads (None: the first learning pass, 8+N)."""
 
 REPORT_EPISODES: tuple[int, ...] = (40, 80, 120)
 """Columns of the paper's tables after the first learning pass (8+N)."""
+AGGREGATIONS: tuple[str, ...] = ("mean", "min_sigma", "sigma_weighted")
+"""Table 2's rows per ensemble, in the paper's order."""
+PROTOCOL_SPLIT = "test"
+"""Where the runs' test costs (and so the bounds they are compared with) are measured."""
+
+BaselineCosts = Mapping[str, Mapping[int, float]]
+"""Policy name → fold → test cost on that fold's targets (a fraction, 1.0 = no battery)."""
 
 
-def columns_for(results: Sequence[RunResult]) -> list[tuple[str, int | None]]:
+def columns_for(results: Sequence[RunResult]) -> list[Column]:
     """Table columns: ("8+N", None) then the report episodes the runs reached."""
     reached = min(int(r.episodes.max()) for r in results)
     return [("8+N", None)] + [(str(e), e) for e in REPORT_EPISODES if e <= reached]
 
 
-def column_values(runs: Sequence[RunResult], column: int | None, strategy: str) -> np.ndarray:
+def column_values(runs: Sequence[RunResult], column: int | None, strategy: str) -> FloatArray:
     """One test cost (in %) per run for a table column (None: the first learning pass, 8+N)."""
     values = []
     for run in runs:
@@ -47,144 +76,282 @@ def column_values(runs: Sequence[RunResult], column: int | None, strategy: str) 
     return np.array(values)
 
 
-def p_value(better: np.ndarray, worse: np.ndarray) -> float:
-    """One-sided Mann–Whitney U p-value of ``better`` having lower costs than ``worse``."""
-    if len(better) == 0 or len(worse) == 0:
-        return float("nan")
-    return float(mannwhitneyu(better, worse, alternative="less").pvalue)
-
-
-def _row(
-    label: str, runs: Sequence[RunResult], columns: Sequence[tuple[str, int | None]], strategy: str
-) -> str:
-    cells = []
-    for _, column in columns:
-        values = column_values(runs, column, strategy)
-        if len(values) > 1:
-            cells.append(f"{values.mean():.2f} ± {values.std(ddof=1) / np.sqrt(len(values)):.2f}")
-        else:
-            cells.append(f"{values.mean():.2f}")
-    return f"| {label} | {len(runs)} | " + " | ".join(cells) + " |"
-
-
-def _p_row(
-    label: str,
-    better: Sequence[RunResult],
-    worse: Sequence[RunResult],
-    columns: Sequence[tuple[str, int | None]],
-    strategy_better: str,
-    strategy_worse: str,
-) -> str:
-    cells = [f"{_p(better, worse, c, strategy_better, strategy_worse):.3f}" for _, c in columns]
-    return f"| {label} | " + " | ".join(cells) + " |"
-
-
-def _p(
-    better: Sequence[RunResult],
-    worse: Sequence[RunResult],
-    column: int | None,
-    strategy_better: str,
-    strategy_worse: str,
-) -> float:
-    return p_value(
-        column_values(better, column, strategy_better), column_values(worse, column, strategy_worse)
+def cost_matrix(runs: Sequence[RunResult], columns: Sequence[Column], strategy: str) -> FloatArray:
+    """``[columns, runs]`` test costs in %: the input of :mod:`exporter.significance`."""
+    return np.array([column_values(runs, c, strategy) for _, c in columns]).reshape(
+        len(columns), -1
     )
 
 
-def results_markdown(results: Sequence[RunResult], baselines: dict[str, float]) -> str:
-    """The report: Tables 1 and 2 (mean ± s.e. over runs, in %), p-values and the baselines."""
+def share_matrix(
+    runs: Sequence[RunResult],
+    columns: Sequence[Column],
+    strategy: str,
+    bounds: Mapping[int, float],
+) -> FloatArray:
+    """``[columns, runs]`` shares of the achievable savings in %, each run against its fold's."""
+    fold_bound = np.array([bounds[r.fold] for r in runs])
+    costs = cost_matrix(runs, columns, strategy) / 100.0
+    return 100.0 * np.asarray(oracle.savings_share(costs, fold_bound[None, :]))
+
+
+def cell(values: FloatArray, bold: bool = False, star: bool = False) -> str:
+    """``mean ± s.e. (n=…)`` over the finite values, with the paper's marks on the mean."""
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return "– (n=0)"
+    text = mark(f"{finite.mean():.2f}", bold, star)
+    if finite.size == 1:
+        return f"{text} (n=1)"
+    return f"{text} ± {finite.std(ddof=1) / np.sqrt(finite.size):.2f} (n={finite.size})"
+
+
+def _p_cells(p: FloatArray) -> str:
+    """p-values to 3 places, bold where significant (p ≤ α)."""
+    marks = significant(p)
+    return " | ".join(mark(f"{v:.3f}", bool(s)) for v, s in zip(p, marks, strict=True))
+
+
+def smallest_p(n: int, m: int) -> float:
+    """The smallest one-sided p an exact Mann–Whitney test of n against m trials can give."""
+    return 1.0 / math.comb(n + m, n) if n and m else float("nan")
+
+
+def results_markdown(
+    results: Sequence[RunResult],
+    baselines: BaselineCosts,
+    bounds: Mapping[int, float] | None = None,
+) -> str:
+    """The report: Tables 1–2 with marks, p-values, λ sweep, baselines and (with bounds) shares.
+
+    Args:
+        results: finished runs.
+        baselines: rule-based policies' test costs per fold (:func:`baseline_costs`).
+        bounds: fold → hindsight-optimal score of its targets (:func:`fold_bounds`); adds the
+            share of the achievable savings.
+    """
     groups = by_method(results)
     columns = columns_for(results)
-    header = "| Method | runs | " + " | ".join(c for c, _ in columns) + " |"
-    rule = "|" + "---|" * (len(columns) + 2)
-    p_header = (
-        "| Comparison (one-sided Mann–Whitney U) | " + " | ".join(c for c, _ in columns) + " |"
-    )
-    p_rule = "|" + "---|" * (len(columns) + 1)
     diverse = best_diverse(results)
+    ensembles = [m for m in ("non_diverse", diverse) if m and m in groups]
+    costs = {
+        (name, s): cost_matrix(groups[name], columns, s) for name in groups for s in AGGREGATIONS
+    }
+    lines = _preamble(results, groups, columns)
+    lines += _table1(groups, columns, costs, ensembles, diverse)
+    lines += _table2(groups, columns, costs, ensembles, diverse)
+    lines += _every_lambda(groups, columns, costs)
+    if bounds is not None:
+        lines += _shares(groups, columns, ensembles, bounds)
+    lines += _baselines(baselines, bounds)
+    return "\n".join(lines) + "\n"
+
+
+def _header(columns: Sequence[Column], first: str) -> list[str]:
+    return [
+        f"| {first} | " + " | ".join(c for c, _ in columns) + " |",
+        "|" + "---|" * (len(columns) + 1),
+    ]
+
+
+def _preamble(
+    results: Sequence[RunResult], groups: Mapping[str, Sequence[RunResult]], columns: list[Column]
+) -> list[str]:
+    folds = ", ".join(str(f) for f in sorted({r.fold for r in results}))
+    sizes = [len(g) for g in groups.values()]
+    floor = smallest_p(min(sizes), min(sizes))
+    lines = [
+        f"Zero-shot test cost in % (1.0 = no battery, lower is better) on the target buildings of "
+        f"fold(s) {folds}. Each cell: mean ± standard error over n runs (folds × trials), the "
+        f"trial count beside it. Marks as paper 000 states them (one-sided Mann–Whitney U, "
+        f"p ≤ {ALPHA}; `exporter/significance.py`).",
+    ]
+    if floor > ALPHA:
+        lines.append(
+            f"With {min(sizes)} runs per method the smallest p an exact test can give is "
+            f"{floor:.3f} > {ALPHA}: no comparison can be significant, so no cell can be marked."
+        )
+    return [*lines, ""]
+
+
+def _table1(
+    groups: Mapping[str, Sequence[RunResult]],
+    columns: list[Column],
+    costs: Mapping[tuple[str, str], FloatArray],
+    ensembles: list[str],
+    diverse: str | None,
+) -> list[str]:
     lines = [
         "## Table 1 — σ-weighted ensembles vs Single Policy (zero-shot test cost, %)",
         "",
-        header,
-        rule,
-    ]
-    if "single" in groups:
-        lines.append(_row("Single Policy (N=1)", groups["single"], columns, "sigma_weighted"))
-    ensembles = [m for m in ("non_diverse", diverse) if m and m in groups]
-    for name in ensembles:
-        lines.append(
-            _row(f"{method(name).label} σ-weighted", groups[name], columns, "sigma_weighted")
-        )
-    if "single" in groups and ensembles:
-        lines += ["", p_header, p_rule]
-        for name in ensembles:
-            lines.append(
-                _p_row(
-                    f"{method(name).label} < Single",
-                    groups[name],
-                    groups["single"],
-                    columns,
-                    "sigma_weighted",
-                    "sigma_weighted",
-                )
-            )
-    lines += [
+        "Bold: the ensemble outperforms the Single Policy's every column (p ≤ 0.05); "
+        "*: the diverse ensemble outperforms every column of every other method.",
         "",
+        *_header(columns, "Method"),
+    ]
+    has_single = "single" in groups
+    if has_single:
+        lines.append(_row(method("single").label, costs["single", "sigma_weighted"]))
+    if not ensembles:
+        return [*lines, ""]
+    weighted = {name: costs[name, "sigma_weighted"] for name in ensembles}
+    if has_single and diverse in weighted:
+        marks = table1_marks(costs["single", "sigma_weighted"], weighted, diverse)
+        bold, star = marks.bold, marks.star
+    else:  # without a Single Policy (or a diverse row) the paper's marks are undefined
+        bold = {name: np.zeros(len(columns), bool) for name in ensembles}
+        star = np.zeros(len(columns), bool)
+    for name in ensembles:
+        stars = star if name == diverse else np.zeros(len(columns), bool)
+        lines.append(_row(f"{method(name).label} σ-weighted", weighted[name], bold[name], stars))
+    if has_single:
+        lines += ["", *_header(columns, "One-sided Mann–Whitney U (largest p of the rule)")]
+        single = costs["single", "sigma_weighted"]
+        for name in ensembles:
+            worst = p_values(weighted[name], single).max(axis=1)
+            lines.append(f"| {method(name).label} < every Single column | {_p_cells(worst)} |")
+        if diverse in weighted:
+            others = [single] + [weighted[n] for n in ensembles if n != diverse]
+            worst = np.max([p_values(weighted[diverse], o).max(axis=1) for o in others], axis=0)
+            lines.append(f"| Diverse < every column of every other | {_p_cells(worst)} |")
+    return [*lines, ""]
+
+
+def _table2(
+    groups: Mapping[str, Sequence[RunResult]],
+    columns: list[Column],
+    costs: Mapping[tuple[str, str], FloatArray],
+    ensembles: list[str],
+    diverse: str | None,
+) -> list[str]:
+    lines = [
         "## Table 2 — aggregation methods, with and without diversity (test cost, %)",
         "",
-        header,
-        rule,
+        "Bold: the diverse method outperforms its non-diverse version in the same column "
+        "(p ≤ 0.05).",
+        "",
+        *_header(columns, "Method"),
     ]
+    comparable = "non_diverse" in groups and diverse is not None
     for name in ensembles:
-        for strategy in ("mean", "min_sigma", "sigma_weighted"):
-            lines.append(
-                _row(
-                    f"{method(name).label} {STRATEGY_LABELS[strategy]}",
-                    groups[name],
-                    columns,
-                    strategy,
+        for strategy in AGGREGATIONS:
+            bold = None
+            if comparable and name == diverse:
+                bold = outperforms_same_column(
+                    costs[name, strategy], costs["non_diverse", strategy]
                 )
-            )
-    if "non_diverse" in groups and diverse in groups:
-        lines += ["", p_header, p_rule]
-        for strategy in ("mean", "min_sigma", "sigma_weighted"):
-            lines.append(
-                _p_row(
-                    f"Diverse < Non-diverse, {STRATEGY_LABELS[strategy]}",
-                    groups[diverse],
-                    groups["non_diverse"],
-                    columns,
-                    strategy,
-                    strategy,
-                )
-            )
-    if len([m for m in groups if m.startswith("diverse_")]) > 1:
-        lines += ["", "## Every λ (σ-weighted)", "", header, rule]
-        for name in sorted(m for m in groups if m.startswith("diverse_")):
-            lines.append(_row(method(name).label, groups[name], columns, "sigma_weighted"))
-    lines += [
+            label = f"{method(name).label} {STRATEGY_LABELS[strategy]}"
+            lines.append(_row(label, costs[name, strategy], bold))
+    p_rows = []
+    if diverse is None:
+        return [*lines, ""]
+    if comparable:
+        for strategy in AGGREGATIONS:
+            p = same_column_p_values(costs[diverse, strategy], costs["non_diverse", strategy])
+            p_rows.append(f"| Diverse < Non-diverse, {STRATEGY_LABELS[strategy]} | {_p_cells(p)} |")
+    for strategy in ("mean", "min_sigma"):  # §5.2: does weighting by σ beat the other two?
+        p = same_column_p_values(costs[diverse, "sigma_weighted"], costs[diverse, strategy])
+        label = f"§5.2: Diverse σ-weighted < Diverse {STRATEGY_LABELS[strategy]}"
+        p_rows.append(f"| {label} | {_p_cells(p)} |")
+    lines += ["", *_header(columns, "One-sided Mann–Whitney U, same column"), *p_rows]
+    return [*lines, ""]
+
+
+def _every_lambda(
+    groups: Mapping[str, Sequence[RunResult]],
+    columns: list[Column],
+    costs: Mapping[tuple[str, str], FloatArray],
+) -> list[str]:
+    lambdas = sorted(m for m in groups if m.startswith("diverse_"))
+    if len(lambdas) < 2:
+        return []
+    lines = ["## Every λ (σ-weighted)", "", *_header(columns, "Method")]
+    lines += [_row(method(name).label, costs[name, "sigma_weighted"]) for name in lambdas]
+    return [*lines, ""]
+
+
+def _shares(
+    groups: Mapping[str, Sequence[RunResult]],
+    columns: list[Column],
+    ensembles: list[str],
+    bounds: Mapping[int, float],
+) -> list[str]:
+    folds = sorted({r.fold for runs in groups.values() for r in runs})
+    per_fold = ", ".join(f"fold {f} {100.0 * bounds[f]:.2f} %" for f in folds)
+    lines = [
+        "## Share of the achievable savings (%)",
         "",
-        "## Baselines on the same target buildings (test cost, %)",
+        f"(1 − cost)/(1 − bound), each run against the hindsight-optimal score of its fold's "
+        f"targets (`clients/sim/oracle.py`; {per_fold}). 100 % is the optimum, 0 % no battery.",
         "",
-        "| Policy | cost |",
-        "|---|---|",
+        *_header(columns, "Method"),
     ]
-    lines += [f"| {name} | {100.0 * value:.2f} |" for name, value in baselines.items()]
-    return "\n".join(lines) + "\n"
+    if "single" in groups:
+        shares = share_matrix(groups["single"], columns, "sigma_weighted", bounds)
+        lines.append(_row(method("single").label, shares))
+    for name in ensembles:
+        for strategy in AGGREGATIONS:
+            shares = share_matrix(groups[name], columns, strategy, bounds)
+            lines.append(_row(f"{method(name).label} {STRATEGY_LABELS[strategy]}", shares))
+    return [*lines, ""]
+
+
+def _baselines(baselines: BaselineCosts, bounds: Mapping[int, float] | None) -> list[str]:
+    lines = ["## Baselines on the same target buildings (test cost, %)", ""]
+    if bounds is None:
+        lines += ["| Policy | cost | folds |", "|---|---|---|"]
+    else:
+        lines += ["| Policy | cost | share of achievable savings | folds |", "|---|---|---|---|"]
+    for name, per_fold in baselines.items():
+        folds = sorted(per_fold)
+        cost = np.array([per_fold[f] for f in folds])
+        share = "" if bounds is None else f" {100.0 * _mean_share(cost, folds, bounds):.1f} |"
+        listed = ", ".join(str(f) for f in folds)
+        lines.append(f"| {name} | {100.0 * cost.mean():.2f} |{share} {listed} |")
+    return lines
+
+
+def _mean_share(cost: FloatArray, folds: Sequence[int], bounds: Mapping[int, float]) -> float:
+    return float(np.mean(oracle.savings_share(cost, np.array([bounds[f] for f in folds]))))
+
+
+def _row(
+    label: str, values: FloatArray, bold: BoolArray | None = None, star: BoolArray | None = None
+) -> str:
+    k = values.shape[0]
+    bold = np.zeros(k, bool) if bold is None else bold
+    star = np.zeros(k, bool) if star is None else star
+    cells = [cell(values[i], bool(bold[i]), bool(star[i])) for i in range(k)]
+    return f"| {label} | " + " | ".join(cells) + " |"
 
 
 def baseline_costs(
     folds: Sequence[int], names: Sequence[str] = ("rbc_tou", "rbc_chorus")
-) -> dict[str, float]:
-    """Each baseline's test cost averaged over the folds' target sets (as the runs are)."""
+) -> dict[str, dict[int, float]]:
+    """Each baseline's test cost on every fold's target set (the table averages over folds)."""
     return {
-        name: float(np.mean([evaluate_policy(POLICIES[name], targets(f))[0] for f in folds]))
+        name: {f: evaluate_policy(POLICIES[name], targets(f), PROTOCOL_SPLIT)[0] for f in folds}
         for name in names
     }
 
 
-def write_report(runs_dir: Path, out_dir: Path, folds: Sequence[int]) -> Path:
+def fold_bounds(folds: Sequence[int]) -> dict[int, float]:
+    """The hindsight-optimal ratio-of-sums score of each fold's targets (10 LPs, ~5 s a fold).
+
+    Raises:
+        oracle.OracleUnavailable: without scipy.
+    """
+    return {f: oracle.set_schedules(targets(f), PROTOCOL_SPLIT).score for f in folds}
+
+
+def write_report(runs_dir: Path, out_dir: Path, folds: Sequence[int], bound: bool = False) -> Path:
     """Write ``results.md`` (tables), ``results.json`` (per-run costs) and the figures.
+
+    Args:
+        runs_dir: the protocol's run directories.
+        out_dir: where the report goes.
+        folds: folds whose baselines to report beside those of the runs.
+        bound: also compute the hindsight bounds and report the share of achievable savings.
 
     Returns:
         The path of ``results.md``.
@@ -193,8 +360,10 @@ def write_report(runs_dir: Path, out_dir: Path, folds: Sequence[int]) -> Path:
     if not results:
         raise ValueError(f"no finished runs under {runs_dir}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    baselines = baseline_costs(sorted({r.fold for r in results} | set(folds)))
-    markdown = results_markdown(results, baselines)
+    every_fold = sorted({r.fold for r in results} | set(folds))
+    baselines = baseline_costs(every_fold)
+    bounds = fold_bounds(every_fold) if bound else None
+    markdown = results_markdown(results, baselines, bounds)
     figures = write_figures(results, out_dir)
     markdown += "\n" + "\n".join(f"![{p.stem}]({p.name})" for p in figures) + "\n"
     report = out_dir / "results.md"
@@ -212,7 +381,12 @@ def write_report(runs_dir: Path, out_dir: Path, folds: Sequence[int]) -> Path:
         }
         for r in results
     ]
-    (out_dir / "results.json").write_text(
-        json.dumps({"runs": raw, "baselines": baselines}, indent=1) + "\n"
-    )
+    payload: dict[str, object] = {
+        "runs": raw,
+        "baselines": {n: float(np.mean(list(v.values()))) for n, v in baselines.items()},
+        "baseline_folds": {n: {str(f): c for f, c in v.items()} for n, v in baselines.items()},
+    }
+    if bounds is not None:
+        payload["hindsight_bounds"] = {str(f): b for f, b in bounds.items()}
+    (out_dir / "results.json").write_text(json.dumps(payload, indent=1) + "\n")
     return report
