@@ -175,6 +175,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="do not train; write the report from the finished runs in --runs-dir",
     )
+    evaluate.add_argument(
+        "--bound",
+        action="store_true",
+        help="also report the hindsight bound of each fold's targets and every method's share of "
+        "achievable savings, (1 - score) / (1 - bound) (10 LPs per fold, ~5 s each fold)",
+    )
     add_config_options(evaluate, exclude=PROTOCOL_FIELDS)
     evaluate.set_defaults(func=run_evaluate)
 
@@ -322,7 +328,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if not args.report_only:
         runs.run_protocol(specs, base, args.runs_dir, jobs=args.jobs)
     try:
-        written = report.write_report(args.runs_dir, args.out, args.folds)
+        written = report.write_report(args.runs_dir, args.out, args.folds, bound=args.bound)
     except ValueError as exc:
         print(f"chorus evaluate: {exc}", file=sys.stderr)
         return 2
