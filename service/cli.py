@@ -15,8 +15,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from service.settings import Settings, embedded_model_dir
-
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8000
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
@@ -82,11 +80,16 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         print("chorus serve: --workers must be at least 1", file=sys.stderr)
         return 2
+    # Imported here, not at the top: `chorus --help` and the client commands must work in a
+    # client-only install (httpx + numpy), which has neither uvicorn nor pydantic.
     try:
         import uvicorn
-    except ImportError:
+
+        from service.settings import Settings
+    except ImportError as exc:
         print(
-            "chorus serve needs the serving extra: pip install 'chorus-ensembles[serve]'",
+            f"chorus serve needs the serving extra ({exc.name} is missing): "
+            "pip install 'chorus-ensembles[serve]'",
             file=sys.stderr,
         )
         return 1
@@ -151,6 +154,8 @@ def _prepare_metrics_dir(workers: int) -> Path | None:
 
 def _warn_if_no_default() -> None:
     """Say plainly, before the JSON logs start, that the embedded default bundle is absent."""
+    from service.settings import embedded_model_dir
+
     model_dir = Path(os.environ.get("CHORUS_MODEL_DIR", embedded_model_dir()))
     if model_dir == embedded_model_dir() and not (model_dir / "default" / "manifest.json").exists():
         print(

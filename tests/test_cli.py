@@ -48,3 +48,57 @@ def test_cli_help_runs_without_importing_torch() -> None:
     )
     assert result.returncode == 0, result.stderr
     assert "serve" in result.stdout and "simulate" in result.stdout
+
+
+# What a client-only install (`pip install '.[client]'`: httpx and numpy) lacks: the serving and
+# training stacks. It has Chorus's own packages, so numpy-only service modules (aggregation) import;
+# service modules that need the serving stack (app, settings, runtime) fail on these.
+CLIENT_INSTALL_LACKS = (
+    "fastapi",
+    "pydantic",
+    "pydantic_settings",
+    "onnxruntime",
+    "uvicorn",
+    "prometheus_client",
+    "torch",
+    "scipy",
+    "onnx",
+    "matplotlib",
+)
+
+BLOCKER = f"""
+import importlib.abc, sys
+LACKS = {CLIENT_INSTALL_LACKS!r}
+class Missing(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.partition(".")[0] in LACKS:
+            raise ModuleNotFoundError(f"No module named {{name!r}} (blocked)", name=name)
+        return None
+sys.meta_path.insert(0, Missing())
+from exporter.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def _chorus_without_serving_stack(*argv: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-c", BLOCKER, *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["drive", "--help"], ["simulate", "--help"]])
+def test_client_commands_need_no_serving_or_training_stack(argv: list[str]) -> None:
+    result = _chorus_without_serving_stack(*argv)
+    assert result.returncode == 0, result.stderr
+    assert "usage: chorus" in result.stdout
+
+
+def test_serve_without_the_serving_extra_names_it() -> None:
+    result = _chorus_without_serving_stack("serve", "--port", "1")
+    assert result.returncode == 1, result.stderr
+    assert "pip install 'chorus-ensembles[serve]'" in result.stderr
+    assert "uvicorn is missing" in result.stderr
