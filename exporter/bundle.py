@@ -28,12 +28,15 @@ two or more rows (the service relies on it, see `service.runtime`):
   ``Split`` and an ``Exp``.
 
 The optional gating network (``gating.onnx``, input ``observation``, output ``weights``
-``[batch, members]``) is an MLP with a softmax head, built from :class:`GatingWeights`.
+``[batch, members]``) is an MLP of the z-scored observation built from :class:`GatingWeights`, with
+a softmax head (weights ≥ 0, rows sum to 1) or a raw one (``bound·tanh``, any sign; seed 002 §4.3).
+:func:`add_gating` writes a copy of any bundle with a gating network added, as a new version.
 """
 
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -46,6 +49,7 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 from onnx import TensorProto, helper, numpy_helper
 
+from service.aggregation import GATING_HEADS
 from service.bundle import (
     ACTION_OUTPUT,
     ENSEMBLE_FILE,
@@ -56,6 +60,8 @@ from service.bundle import (
     MANIFEST_FILE,
     SIGMA_OUTPUT,
     Manifest,
+    read_files,
+    read_manifest,
 )
 
 LOG_STD_MIN = -5.0
@@ -150,19 +156,29 @@ class StackedActorWeights:
 
 @dataclass(frozen=True)
 class GatingWeights:
-    """A learned gating network: ``weights = softmax(MLP(z-scored observation))`` over N members.
+    """A learned gating network over N members: ``weights = head(MLP(z-scored observation))``.
 
     Attributes:
         obs_mean: ``[F]`` observation mean.
         obs_std: ``[F]`` observation standard deviation (> 0).
         hidden: Hidden layers ``(W [in, out], b [out])``, each followed by ReLU.
-        logits: ``(W [h, N], b [N])``, the pre-softmax member scores.
+        logits: ``(W [h, N], b [N])``, the member scores x before the head.
+        head: ``softmax`` (softmax(x)) or ``raw`` (``raw_bound``·tanh(x)), ``GATING_HEADS``.
+        raw_bound: B, the largest |weight| of a raw head.
     """
 
     obs_mean: NDArray[Any]
     obs_std: NDArray[Any]
     hidden: list[Layer]
     logits: Layer
+    head: str = "softmax"
+    raw_bound: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.head not in GATING_HEADS:
+            raise ValueError(f"gating head must be one of {GATING_HEADS}, got {self.head!r}")
+        if not (math.isfinite(self.raw_bound) and self.raw_bound > 0.0):
+            raise ValueError(f"raw_bound must be finite and > 0, got {self.raw_bound}")
 
     @property
     def members(self) -> int:
@@ -200,6 +216,8 @@ def numpy_gating_forward(gating: GatingWeights, obs: NDArray[Any]) -> Float32Arr
     for w, b in gating.hidden:
         h = np.maximum(h @ _f32(w) + _f32(b), 0.0)
     logits = h @ _f32(gating.logits[0]) + _f32(gating.logits[1])
+    if gating.head == "raw":
+        return _f32(np.float32(gating.raw_bound) * np.tanh(logits))
     shifted = np.exp(logits - logits.max(axis=1, keepdims=True))
     return _f32(shifted / shifted.sum(axis=1, keepdims=True))
 
@@ -264,13 +282,18 @@ def build_ensemble_onnx(weights: StackedActorWeights) -> onnx.ModelProto:
 
 
 def build_gating_onnx(gating: GatingWeights) -> onnx.ModelProto:
-    """Build ``gating.onnx``: softmax over members of an MLP of the z-scored observation."""
+    """Build ``gating.onnx``: the softmax or raw head over an MLP of the z-scored observation."""
     g = _GraphBuilder()
     h = g.normalise(INPUT_NAME, gating.obs_mean, gating.obs_std)
     for index, (w, b) in enumerate(gating.hidden):
         h = g.node("Relu", [g.dense(h, w, b, f"hidden{index}")], f"relu{index}")
     logits = g.dense(h, *gating.logits, "logits")
-    g.nodes.append(helper.make_node("Softmax", [logits], [GATING_OUTPUT], axis=1))
+    if gating.head == "raw":
+        squashed = g.node("Tanh", [logits], "logits_tanh")
+        bound = g.const(np.array([gating.raw_bound]), "raw_bound")
+        g.node("Mul", [squashed, bound], GATING_OUTPUT)
+    else:
+        g.nodes.append(helper.make_node("Softmax", [logits], [GATING_OUTPUT], axis=1))
     shape = [BATCH_AXIS, gating.members]
     return g.model("chorus_gating", int(np.shape(gating.obs_mean)[0]), {GATING_OUTPUT: shape})
 
@@ -345,6 +368,7 @@ def write_bundle(
             "default_strategy": default_strategy,
             "files": {f: hashlib.sha256(data).hexdigest() for f, data in payloads.items()},
             "training": dict(training),
+            "gating": None if gating is None else {"head": gating.head},
         }
     )
     _check_manifest_matches(manifest, weights)
@@ -354,6 +378,75 @@ def write_bundle(
     if gating is None:
         (out / GATING_FILE).unlink(missing_ok=True)
     _write_atomically(out / MANIFEST_FILE, manifest.model_dump_json(indent=2).encode() + b"\n")
+    return out
+
+
+def add_gating(
+    source_dir: Path | str,
+    out_dir: Path | str,
+    gating: GatingWeights,
+    *,
+    name: str,
+    version: str,
+    training: Mapping[str, Any],
+    graph: onnx.ModelProto | None = None,
+) -> Path:
+    """Write a copy of the bundle in ``source_dir`` with ``gating`` as its ``gating.onnx``.
+
+    Any bundle the service reads works (its members are copied as bytes, whatever their graph):
+    the manifest keeps everything but the name, version, file hashes and the ``gating`` entry
+    (``{"head", "training"}``), and is validated by :class:`service.bundle.Manifest`. The gating
+    graph must reproduce :func:`numpy_gating_forward` on probe observations around the gating's own
+    z-score statistics. Files are written as :func:`write_bundle` writes them, manifest last.
+
+    Args:
+        source_dir: The bundle whose members the gating network weighs.
+        out_dir: The new bundle directory (may be ``source_dir`` itself).
+        gating: The gating network (as many members as the bundle).
+        name: The new bundle's name.
+        version: The new bundle's version.
+        training: Provenance of the gating run (config, costs), the manifest's ``gating.training``.
+        graph: ``build_gating_onnx(gating)`` when the caller has already built (and checked) it;
+            it is still checked against :func:`numpy_gating_forward` here.
+
+    Returns:
+        The new bundle directory.
+
+    Raises:
+        ValueError: The member counts or observation sizes disagree, or onnxruntime differs from
+            numpy.
+        service.bundle.BundleError: The source bundle is unreadable or corrupt.
+    """
+    source, out = Path(source_dir), Path(out_dir)
+    manifest = read_manifest(source)
+    contents = read_files(source, manifest)
+    if gating.members != manifest.n_members:
+        raise ValueError(
+            f"gating weighs {gating.members} members, bundle {manifest.name!r} has "
+            f"{manifest.n_members}"
+        )
+    if np.shape(gating.obs_mean) != (manifest.obs_dim,):
+        raise ValueError(
+            f"gating reads {np.shape(gating.obs_mean)} observations, the bundle {manifest.obs_dim}"
+        )
+    graph = graph if graph is not None else build_gating_onnx(gating)
+    rng = np.random.default_rng(0)
+    z = rng.standard_normal((_CHECK_ROWS, manifest.obs_dim)) * 2.0
+    probe = _f32(_f32(gating.obs_mean) + z * _f32(gating.obs_std))
+    _check_against_numpy(graph, probe, (numpy_gating_forward(gating, probe), None))
+    contents[GATING_FILE] = graph.SerializeToString()
+    fields = manifest.model_dump(mode="json")
+    fields |= {
+        "name": name,
+        "version": version,
+        "files": {f: hashlib.sha256(data).hexdigest() for f, data in contents.items()},
+        "gating": {"head": gating.head, "training": dict(training)},
+    }
+    new_manifest = Manifest.model_validate(fields)
+    out.mkdir(parents=True, exist_ok=True)
+    for file_name, data in contents.items():
+        _write_atomically(out / file_name, data)
+    _write_atomically(out / MANIFEST_FILE, new_manifest.model_dump_json(indent=2).encode() + b"\n")
     return out
 
 

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from clients import drive_cli
 from clients.home import cli as bridge_cli
 from clients.sim import cli as simulate_cli
-from exporter import train_cli
+from exporter import gating_cli, train_cli
 from service import cli as service_cli
 
 
@@ -29,6 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     drive_cli.register(sub)
     bridge_cli.register(sub)
     train_cli.register(sub)
+    gating_cli.register(sub)
     return parser
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
 from clients.sim.splits import FOLDS
+from service.aggregation import GATING_HEADS
 
 ConfigT = TypeVar("ConfigT")
 
@@ -28,21 +29,24 @@ ConfigT = TypeVar("ConfigT")
 def field_docs(cls: type) -> dict[str, str]:
     """The docstring under each field of dataclass ``cls``, whitespace collapsed, by field name.
 
-    Python keeps no attribute docstrings at run time, so they are read from the class's source;
-    a field without one maps to ``""``.
+    Python keeps no attribute docstrings at run time, so they are read from the source of the class
+    and of its dataclass bases (a field documented only in a base keeps that base's docstring); a
+    field without one maps to ``""``.
     """
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = next(n for n in tree.body if isinstance(n, ast.ClassDef)).body
     docs = {f.name: "" for f in dataclasses.fields(cls)}
-    for node, following in zip(body, [*body[1:], None], strict=True):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
-            and node.target.id in docs
-            and isinstance(following, ast.Expr)
-            and isinstance(following.value, ast.Constant)
-        ):
-            docs[node.target.id] = " ".join(str(following.value.value).split())
+    # Base classes first, so a subclass's docstring wins for a field it redefines.
+    for klass in reversed([k for k in cls.__mro__ if dataclasses.is_dataclass(k)]):
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        body = next(n for n in tree.body if isinstance(n, ast.ClassDef)).body
+        for node, following in zip(body, [*body[1:], None], strict=True):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and node.target.id in docs
+                and isinstance(following, ast.Expr)
+                and isinstance(following.value, ast.Constant)
+            ):
+                docs[node.target.id] = " ".join(str(following.value.value).split())
     return docs
 
 
@@ -338,3 +342,57 @@ class PPOConfig:
         """Passes until the episode budget is reached (exploration included)."""
         learning_episodes = self.episodes - self.exploration_passes * self.members
         return self.exploration_passes + math.ceil(learning_episodes / self.members)
+
+
+@dataclass(frozen=True)
+class GatingConfig(PPOConfig):
+    """Hyperparameters of a learned selection model (``exporter.gating``, seed 002 §4.3).
+
+    PPO (``exporter.ppo``) over a bundle's frozen members: the policy's observation is the env's,
+    its action is one weight per member, and the env is stepped with the weighted members' action.
+    One policy (``members`` = 1) learns on the bundle's source buildings (the fold is read from the
+    bundle's manifest); the PPO settings are ``PPOConfig``'s except where a field says otherwise.
+    """
+
+    algorithm: ClassVar[str] = "ppo_gating"
+
+    head: str = "softmax"
+    """How the policy's outputs x become member weights: ``softmax`` (w = softmax(x)) or ``raw``
+    (w = raw_weight_bound·tanh(x), any sign, as seed 002's main variant)."""
+    raw_weight_bound: float = 1.0
+    """B of the raw head: each raw weight lies in [−B, B]."""
+    fold: int = 0
+    """Fold of the bundle's source buildings, 1–3; 0 = the fold of the manifest's
+    training.buildings (resolved before the run starts)."""
+    members: int = 1
+    """Selection policies trained side by side; exactly 1 (one gating network per bundle)."""
+    episodes: int = 40
+    """Budget in episodes; an episode is one pass of the policy through the 5 source buildings."""
+    exploration_episodes: int = 1
+    """Passes of uniform random battery actions whose data fits the observation and reward
+    z-scores (PPOConfig: 8 member episodes, i.e. 2 passes of 4 members)."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Widths of the policy's hidden ReLU layers (smaller than a member's 256×256: it picks among
+    N actions rather than acting)."""
+    value_hidden_sizes: tuple[int, ...] = (64, 64)
+    """Widths of the value network's hidden ReLU layers."""
+    rollout_hours: int = 400
+    """Hours collected between updates; with 5 buildings, 2000 transitions."""
+    epochs: int = 10
+    """SGD passes over each rollout (RLlib: 30; 10 to fit a 25-minute run on one core)."""
+    learning_rate: float = 3e-4
+    """Adam learning rate (RLlib: 5e-5; larger for the short budget)."""
+
+    def __post_init__(self) -> None:
+        if self.fold == 0:  # the bundle's fold, resolved later: check the rest as for fold 1
+            dataclasses.replace(self, fold=1)
+        else:
+            super().__post_init__()
+        if self.members != 1:
+            raise ValueError(
+                f"a gating run trains one selection policy: members must be 1, got {self.members}"
+            )
+        if self.head not in GATING_HEADS:
+            raise ValueError(f"head must be one of {GATING_HEADS}, got {self.head!r}")
+        if self.raw_weight_bound <= 0.0:
+            raise ValueError("raw_weight_bound must be > 0")

@@ -8,7 +8,8 @@ here is exactly what the server would answer.
 
 The ensemble is any function ``obs [B, F] → (actions [B, N, D], sigma [B, N, D] | None)``: the
 trainer passes its torch actors, :func:`bundle_members_fn` wraps an exported ``ensemble.onnx``.
-No torch is imported here.
+The ``gating`` strategy also needs a selection model (:class:`Gating`: the gating trainer's torch
+policy, or :func:`bundle_gating` for a bundle's ``gating.onnx``). No torch is imported here.
 """
 
 from __future__ import annotations
@@ -27,13 +28,40 @@ from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
 from service.aggregation import aggregate, diversity
-from service.bundle import ENSEMBLE_FILE
+from service.bundle import ENSEMBLE_FILE, GATING_FILE, GATING_OUTPUT, INPUT_NAME, read_manifest
 
 EVALUATION_STRATEGIES: tuple[str, ...] = ("sigma_weighted", "mean", "min_sigma")
 """The aggregations the paper compares (Tables 1–2)."""
 
 MembersFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 """``obs [B, F] → (actions [B, N, D], sigma [B, N, D] | None)``."""
+
+GatingFn = Callable[[np.ndarray], np.ndarray]
+"""``obs [B, F] → member weights [B, N]`` (a selection model's deterministic output)."""
+
+
+@dataclass(frozen=True)
+class Gating:
+    """A selection model as the ``gating`` strategy reads it (``service.aggregation.aggregate``)."""
+
+    weights_fn: GatingFn
+    head: str = "softmax"
+    """``softmax`` (weights ≥ 0, rows sum to 1) or ``raw`` (any sign)."""
+    action_bounds: tuple[Sequence[float], Sequence[float]] = ((-1.0,), (1.0,))
+    """``(low [D], high [D])``: a raw head's weighted sum is clipped to them."""
+
+    def combine(
+        self, weights: np.ndarray, actions: np.ndarray, sigma: np.ndarray | None
+    ) -> np.ndarray:
+        """The ``gating`` strategy's ``[B, D]`` action for these weights and member outputs."""
+        return aggregate(
+            "gating",
+            actions,
+            sigma,
+            gating_weights=weights,
+            gating_head=self.head,
+            action_bounds=self.action_bounds,
+        ).action
 
 
 @dataclass(frozen=True)
@@ -63,6 +91,7 @@ def evaluate_ensemble(
     split: str = "test",
     strategies: Sequence[str] = EVALUATION_STRATEGIES,
     max_steps: int = 0,
+    gating: Gating | None = None,
 ) -> EnsembleEvaluation:
     """Run the ensemble closed-loop on every building once per strategy and score it.
 
@@ -72,6 +101,7 @@ def evaluate_ensemble(
         split: data split to run (the paper tests on ``"test"``, Jan–Jul).
         strategies: aggregation strategies (``service.aggregation`` names).
         max_steps: if positive, stop after this many hours (tests); 0 runs the whole split.
+        gating: the selection model, needed when ``strategies`` has ``"gating"``.
 
     Returns:
         Scores per strategy and the members' average disagreement D^a, D^σ.
@@ -86,9 +116,11 @@ def evaluate_ensemble(
         combined = np.empty((len(obs), actions.shape[2]), np.float64)
         for s, strategy in enumerate(strategies):
             rows = slice(s, None, k)
-            combined[rows] = aggregate(
-                strategy, actions[rows], None if sigma is None else sigma[rows]
-            ).action
+            part = None if sigma is None else sigma[rows]
+            if strategy == "gating" and gating is not None:
+                combined[rows] = gating.combine(gating.weights_fn(obs[rows]), actions[rows], part)
+            else:  # aggregate refuses "gating" without weights, naming what is missing
+                combined[rows] = aggregate(strategy, actions[rows], part).action
         # Members see the same observations under every strategy only at the first hour, so the
         # disagreement is measured on the first strategy's own trajectory (σ-weighted by default).
         spread = diversity(actions[0::k], None if sigma is None else sigma[0::k])
@@ -127,14 +159,17 @@ def evaluate_policy(
     return ratio_of_sums_score(costs), [float(v) for v in costs.score]
 
 
-def bundle_members_fn(bundle_dir: Path) -> MembersFn:
-    """Wrap a bundle's ``ensemble.onnx`` (run by onnxruntime, one thread) as a :data:`MembersFn`."""
+def _session(path: Path) -> ort.InferenceSession:
+    """An onnxruntime session of one graph file, one thread."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     options.inter_op_num_threads = 1
-    session = ort.InferenceSession(
-        str(bundle_dir / ENSEMBLE_FILE), options, providers=["CPUExecutionProvider"]
-    )
+    return ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def bundle_members_fn(bundle_dir: Path) -> MembersFn:
+    """Wrap a bundle's ``ensemble.onnx`` (run by onnxruntime, one thread) as a :data:`MembersFn`."""
+    session = _session(bundle_dir / ENSEMBLE_FILE)
     outputs = [o.name for o in session.get_outputs()]
 
     def members(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
@@ -142,6 +177,22 @@ def bundle_members_fn(bundle_dir: Path) -> MembersFn:
         return result[0], result[1] if len(result) > 1 else None
 
     return members
+
+
+def bundle_gating(bundle_dir: Path) -> Gating:
+    """A bundle's ``gating.onnx`` with its manifest's head kind and action bounds."""
+    manifest = read_manifest(bundle_dir)
+    if manifest.gating_head is None:
+        raise ValueError(f"bundle {bundle_dir} has no {GATING_FILE}")
+    session = _session(bundle_dir / GATING_FILE)
+
+    def weights(obs: np.ndarray) -> np.ndarray:
+        return np.asarray(
+            session.run([GATING_OUTPUT], {INPUT_NAME: np.asarray(obs, np.float32)})[0]
+        )
+
+    bounds = (tuple(manifest.action.low), tuple(manifest.action.high))
+    return Gating(weights, manifest.gating_head, bounds)
 
 
 def subset_costs(costs: Costs, rows: slice) -> Costs:

@@ -237,9 +237,21 @@ class PPOTrainer(MemberTrainer):
 
     def __init__(self, config: PPOConfig) -> None:
         super().__init__(config)
-        self.learner: PPOLearner = PPOLearner(config, self.env.obs_dim, 1)
+        self.learner: PPOLearner = PPOLearner(config, self.env.obs_dim, self.policy_action_dim())
         # Exploration transitions (obs, reward_price, reward_emission) until the z-scores are fit.
         self.exploration: list[list[np.ndarray]] = [[], [], []]
+
+    def policy_action_dim(self) -> int:
+        """D of the policy's Gaussian: one battery action (a selection model: one per member)."""
+        return 1
+
+    def env_action(self, obs: np.ndarray, x: torch.Tensor) -> np.ndarray:
+        """The env rows' actions ``[E, 1]`` for pre-tanh samples ``x [N, buildings, D]``.
+
+        A member acts c_a·tanh(x); ``exporter.gating`` overrides this to weigh frozen members.
+        """
+        actor = self.learner.actor
+        return self.env_major(torch.tanh(x) * actor.action_scale + actor.action_bias)
 
     def run_pass(self) -> dict[str, Any]:
         """Explore (uniform actions) or collect rollouts and update; returns the pass's record."""
@@ -293,7 +305,6 @@ class PPOTrainer(MemberTrainer):
                 member_obs = self.member_major(obs)
                 mean, log_std = actor(member_obs)
                 x = mean + log_std.exp() * torch.randn_like(mean)
-                action = torch.tanh(x) * actor.action_scale + actor.action_bias
                 row = {
                     "obs": obs,
                     "x": self.env_major(x),
@@ -302,7 +313,7 @@ class PPOTrainer(MemberTrainer):
                     "log_std": self.env_major(log_std),
                     "value": self.env_major(value(member_obs).unsqueeze(-1)),
                 }
-            step = self.env.step(self.env_major(action))
+            step = self.env.step(self.env_action(obs, x))
             row |= {"reward_price": step.reward_price, "reward_emission": step.reward_emission}
             steps.append(row)
             self.env_steps += 1

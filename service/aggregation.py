@@ -12,7 +12,9 @@ Shapes used throughout (B = batch, N = members, D = action dimensions):
 
 Every strategy returns a convex combination of member actions (weights ``[B, N]``, non-negative,
 rows summing to 1), so the ensemble action always lies inside the members' action bounds, and the
-weights are returned so that a caller can see which members decided.
+weights are returned so that a caller can see which members decided. The one exception is a
+``raw`` gating head (seed 002 §4.3's main variant): its weights have any sign and sum, so Σᵢ wᵢ aᵢ
+is clipped to the bundle's action bounds (see :func:`aggregate`).
 
 **Multi-dimensional σ.** A member's uncertainty is one number per observation, the geometric mean
 of its σ over the action dimensions, σ̃ᵢ = (∏_d σᵢ,d)^(1/D) = exp(mean_d log σᵢ,d), which is
@@ -56,6 +58,10 @@ NEEDS_SIGMA: frozenset[str] = frozenset({"sigma_weighted", "min_sigma"})
 
 NEEDS_GATING: frozenset[str] = frozenset({"gating"})
 """Strategies that need a bundle's ``gating.onnx``."""
+
+GATING_HEADS: tuple[str, ...] = ("softmax", "raw")
+"""What a ``gating.onnx`` outputs: ``softmax`` weights (≥ 0, rows sum to 1; a convex combination)
+or ``raw`` weights (any finite values; the weighted sum is clipped to the action bounds)."""
 
 DEFAULT_DENSITY_RADIUS = 0.025
 """Density-kernel radius r of paper 001, chosen there empirically for actions in [-1, 1]."""
@@ -111,8 +117,9 @@ class Aggregate:
 
     Attributes:
         action: ``[B, D]`` combined action.
-        weights: ``[B, N]`` weight each member got (non-negative, rows sum to 1). Every built-in
-            strategy sets it; the type allows ``None`` as design §5.3 states it.
+        weights: ``[B, N]`` weight each member got (non-negative, rows sum to 1; a raw gating
+            head's weights as the gating network gave them). Every built-in strategy sets it; the
+            type allows ``None`` as design §5.3 states it.
     """
 
     action: FloatArray
@@ -142,6 +149,7 @@ def aggregate(
     gating_weights: ArrayLike | None = None,
     *,
     action_bounds: tuple[ArrayLike, ArrayLike] | None = None,
+    gating_head: str = "softmax",
 ) -> Aggregate:
     """Combine member actions with a named strategy.
 
@@ -152,7 +160,12 @@ def aggregate(
         params: Strategy parameters (see each strategy); keys it does not accept are refused.
         gating_weights: ``[B, N]`` gating-network output, needed by ``gating`` only.
         action_bounds: The bundle's ``(low [D], high [D])`` action bounds; ``density`` needs them
-            for ``params.radius_scaled`` (a radius on actions scaled to [-1, 1], as paper 001's).
+            for ``params.radius_scaled`` (a radius on actions scaled to [-1, 1], as paper 001's),
+            ``gating`` with a raw head to clip Σᵢ wᵢ aᵢ to them.
+        gating_head: What ``gating_weights`` are (:data:`GATING_HEADS`): ``softmax`` weights are
+            renormalised rows; ``raw`` weights are used as given, and the weighted sum is clipped
+            to ``action_bounds`` per dimension, so the action stays inside the bounds whatever the
+            weights (Σ|wᵢ| may exceed 1, members may be subtracted).
 
     Returns:
         The combined ``[B, D]`` action and the ``[B, N]`` member weights.
@@ -185,6 +198,8 @@ def aggregate(
             "deterministic and report no σ",
             field="strategy",
         )
+    if strategy == "gating" and gating_head != "softmax":
+        return _raw_gating(a, gating_weights, gating_head, action_bounds)
     weighed = _density_actions(a, params, action_bounds) if strategy == "density" else a
     weights = _WEIGHERS[strategy](weighed, s, params, gating_weights)
     return Aggregate(action=_combine(weights, a), weights=weights)
@@ -436,6 +451,11 @@ def _majority_direction(
     return _normalise_rows(member_votes_winner)
 
 
+_NO_GATING_MESSAGE = (
+    "strategy 'gating' needs a learned gating model (gating.onnx); this bundle has none"
+)
+
+
 def _gating(
     a: FloatArray, s: FloatArray | None, params: Mapping[str, Any], g: ArrayLike | None
 ) -> FloatArray:
@@ -445,16 +465,40 @@ def _gating(
     renormalised to sum 1 to absorb float32 rounding.
     """
     if g is None:
-        raise AggregationError(
-            "strategy 'gating' needs a learned gating model (gating.onnx); this bundle has none",
-            field="strategy",
-        )
+        raise AggregationError(_NO_GATING_MESSAGE, field="strategy")
     weights = np.asarray(g, dtype=np.float64)
     if weights.shape != a.shape[:2]:
         raise ValueError(f"gating weights have shape {weights.shape}, expected {a.shape[:2]}")
     if not np.all(np.isfinite(weights)) or np.any(weights < 0) or np.any(weights.sum(1) <= 0):
         raise ValueError("gating weights must be finite, non-negative and not all zero")
     return _normalise_rows(weights)
+
+
+def _raw_gating(
+    a: FloatArray,
+    g: ArrayLike | None,
+    head: str,
+    bounds: tuple[ArrayLike, ArrayLike] | None,
+) -> Aggregate:
+    """A raw gating head: a = clip(Σᵢ wᵢ aᵢ, low, high) with the weights as the network gave them.
+
+    Source: paper 002, section 4.3 (the selection model's raw weights, its main variant). Clipping
+    rather than dividing by Σ|wᵢ| keeps what the model learned: the trainer steps the env with this
+    same clipped sum (``exporter.gating``), and the battery clips out-of-range actions likewise.
+    """
+    if head not in GATING_HEADS:
+        raise ValueError(f"gating head must be one of {GATING_HEADS}, got {head!r}")
+    if g is None:
+        raise AggregationError(_NO_GATING_MESSAGE, field="strategy")
+    if bounds is None:
+        raise ValueError("a raw gating head needs the bundle's action_bounds to clip to")
+    weights = np.asarray(g, dtype=np.float64)
+    if weights.shape != a.shape[:2]:
+        raise ValueError(f"gating weights have shape {weights.shape}, expected {a.shape[:2]}")
+    if not np.all(np.isfinite(weights)):
+        raise ValueError("gating weights must be finite")
+    low, high = (np.asarray(b, dtype=np.float64) for b in bounds)
+    return Aggregate(action=np.clip(_combine(weights, a), low, high), weights=weights)
 
 
 _WEIGHERS = {

@@ -15,7 +15,7 @@ from typing import Any, Self
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from service.aggregation import NEEDS_GATING, NEEDS_SIGMA, STRATEGIES
+from service.aggregation import GATING_HEADS, NEEDS_GATING, NEEDS_SIGMA, STRATEGIES
 
 FORMAT_VERSION = 1
 """The only manifest ``format_version`` this service reads."""
@@ -32,7 +32,8 @@ ACTION_OUTPUT = "action"
 SIGMA_OUTPUT = "sigma"
 """``ensemble.onnx`` output of stochastic bundles: float32 ``[batch, members, action_dim]`` σ."""
 GATING_OUTPUT = "weights"
-"""``gating.onnx`` output: float32 ``[batch, members]`` non-negative rows summing to 1."""
+"""``gating.onnx`` output: float32 ``[batch, members]``; for the ``softmax`` head (the default)
+non-negative rows summing to 1, for the ``raw`` head any finite weights (``gating.head``)."""
 """Files a manifest may list; anything else (a path, a stray name) is refused."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -89,6 +90,23 @@ class MemberSpec(_Strict):
     stochastic: bool
 
 
+class GatingSpec(_Strict):
+    """What the bundle's ``gating.onnx`` outputs, and the run that trained it."""
+
+    head: str
+    """``softmax``: weights ≥ 0, rows sum to 1; ``raw``: any finite weights, the weighted sum is
+    clipped to the action bounds (``service.aggregation.GATING_HEADS``)."""
+    training: dict[str, Any] = Field(default_factory=dict)
+    """Free-form provenance of the gating run (config, costs reached)."""
+
+    @field_validator("head")
+    @classmethod
+    def _known_head(cls, value: str) -> str:
+        if value not in GATING_HEADS:
+            raise ValueError(f"unknown gating head {value!r}; expected one of {list(GATING_HEADS)}")
+        return value
+
+
 class Manifest(_Strict):
     """``manifest.json``, format version 1 (design §2)."""
 
@@ -101,6 +119,8 @@ class Manifest(_Strict):
     default_strategy: str
     files: dict[str, str]
     training: dict[str, Any] = Field(default_factory=dict)
+    gating: GatingSpec | None = None
+    """The gating network's head; a bundle listing ``gating.onnx`` without it has a softmax head."""
 
     @field_validator("format_version")
     @classmethod
@@ -132,6 +152,8 @@ class Manifest(_Strict):
 
     @model_validator(mode="after")
     def _coherent(self) -> Self:
+        if self.gating is not None and GATING_FILE not in self.files:
+            raise ValueError(f"gating describes a gating network, but files lacks {GATING_FILE}")
         if len({m.stochastic for m in self.members}) != 1:
             raise ValueError("members must be all stochastic or all deterministic (one graph)")
         if self.default_strategy not in self.strategies:
@@ -165,6 +187,13 @@ class Manifest(_Strict):
     def has_gating(self) -> bool:
         """Whether the bundle carries ``gating.onnx``."""
         return GATING_FILE in self.files
+
+    @property
+    def gating_head(self) -> str | None:
+        """The gating network's head (``softmax`` unless the manifest says), None without one."""
+        if not self.has_gating:
+            return None
+        return "softmax" if self.gating is None else self.gating.head
 
     @property
     def strategies(self) -> tuple[str, ...]:

@@ -138,6 +138,9 @@ class EnsembleRuntime:
         self._ensemble: ort.InferenceSession | None = None
         self._gating: ort.InferenceSession | None = None
         self._output_names: list[str] = []
+        # What aggregate needs to know of the bundle: its bounds (raw gating clips to them,
+        # density's radius_scaled scales by them) and its gating head.
+        self._aggregate_options: dict[str, Any] = {}
 
     @property
     def ready(self) -> bool:
@@ -184,6 +187,10 @@ class EnsembleRuntime:
             self._ensemble = self._gating = None
             raise
         self._manifest = manifest
+        self._aggregate_options = {
+            "action_bounds": (np.asarray(manifest.action.low), np.asarray(manifest.action.high)),
+            "gating_head": manifest.gating_head or "softmax",
+        }
 
     def infer(self, observations: Float32Array, *, gating: bool = True) -> MemberOutputs:
         """Run the graphs on a ``[B, F]`` float32 batch of raw observations.
@@ -300,6 +307,7 @@ class EnsembleRuntime:
                     None if sigma is None else sigma[picked],
                     None,
                     None if gating is None else gating[picked],
+                    **self._aggregate_options,
                 )
             except AggregationError as exc:
                 for slot in slots:
@@ -334,6 +342,7 @@ class EnsembleRuntime:
                 None if sigma is None else sigma[rows],
                 call.params,
                 mine.gating_weights,
+                **self._aggregate_options,
             )
         except AggregationError as exc:
             return exc
@@ -445,7 +454,12 @@ def _check_probe(outputs: MemberOutputs, manifest: Manifest) -> None:
     if outputs.sigma is not None and not np.all(np.isfinite(outputs.sigma) & (outputs.sigma > 0)):
         raise BundleError("test inference gave σ that is not finite and positive")
     weights = outputs.gating_weights
-    if weights is not None and not (
+    if weights is None:
+        return
+    if manifest.gating_head == "raw":  # any sign and sum: the weighted action is clipped
+        if not np.all(np.isfinite(weights)):
+            raise BundleError("gating.onnx (raw head) gave non-finite weights")
+    elif not (
         np.all(np.isfinite(weights) & (weights >= 0))
         and np.allclose(weights.sum(axis=1), 1.0, atol=1e-4)
     ):
