@@ -220,6 +220,7 @@ class MemberTrainer:
     def state_dict(self) -> dict[str, Any]:
         """The whole run: networks, optimisers, RNG states, counters and history."""
         return {
+            "algorithm": self.config.algorithm,  # TD3's and DDPG's configs have the same fields
             "config": dataclasses.asdict(self.config),  # type: ignore[call-overload]
             "learner": self.learner.state_dict(),
             "rewards": None if self.rewards is None else dataclasses.asdict(self.rewards),
