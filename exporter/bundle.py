@@ -225,9 +225,35 @@ def numpy_gating_forward(gating: GatingWeights, obs: NDArray[Any]) -> Float32Arr
 def build_ensemble_onnx(weights: StackedActorWeights) -> onnx.ModelProto:
     """Build ``ensemble.onnx`` for stacked member weights (graph in the module docstring)."""
     g = _GraphBuilder()
+    outputs = [ACTION_OUTPUT, *([SIGMA_OUTPUT] if weights.stochastic else [])]
+    add_stacked_branch(g, weights, INPUT_NAME, "", ACTION_OUTPUT, SIGMA_OUTPUT)
+    shape_out = [BATCH_AXIS, weights.members, weights.action_dim]
+    return g.model("chorus_ensemble", weights.obs_dim, {name: shape_out for name in outputs})
+
+
+def add_stacked_branch(
+    g: _GraphBuilder,
+    weights: StackedActorWeights,
+    source: str,
+    prefix: str,
+    action_out: str,
+    sigma_out: str,
+) -> tuple[str, str | None]:
+    """Add the nodes computing ``weights``' members from the raw observations ``source``.
+
+    Node and initialiser names start with ``prefix`` (empty for a format 1 graph, which is this
+    one branch), so several branches can share a graph (format 2, ``exporter.heterogeneous``).
+
+    Returns:
+        The names of the branch's ``[B, N, D]`` action (``action_out``) and σ (``sigma_out``, or
+        ``None`` for deterministic members).
+    """
     n, d = weights.members, weights.action_dim
-    heads = [weights.mean_head, *([weights.log_std_head] if weights.log_std_head else [])]
-    # Both heads in one layer: [N, H, D] ⊕ [N, H, D] → [N, H, 2D].
+    # Both heads in one layer: [N, H, D] ⊕ [N, H, D] → [N, H, 2D]. Deterministic members repeat
+    # μ's head instead of the σ head: onnxruntime multiplies by a one-column matrix on a path
+    # whose rows depend on the batch size (every deterministic D = 1 graph broke §5.6 before), and
+    # the copy is dropped by the Split.
+    heads = [weights.mean_head, weights.log_std_head or weights.mean_head]
     head: Layer = (
         np.concatenate([np.asarray(w, np.float64) for w, _ in heads], axis=2),
         np.concatenate([np.asarray(b, np.float64) for _, b in heads], axis=1),
@@ -237,48 +263,54 @@ def build_ensemble_onnx(weights: StackedActorWeights) -> onnx.ModelProto:
     width = first_w.shape[2]
     # Every member reads the same observation: their first layers are one [F, N·out] Gemm.
     concatenated = first_w.transpose(1, 0, 2).reshape(weights.obs_dim, n * width)
-    z = g.normalise(INPUT_NAME, weights.obs_mean, weights.obs_std)
+    z = g.normalise(source, weights.obs_mean, weights.obs_std, prefix)
     x = g.node(
         "Gemm",
-        [z, g.const(concatenated, "layer0_W"), g.const(first_b.reshape(-1), "layer0_b")],
-        "layer0_out",
+        [
+            z,
+            g.const(concatenated, f"{prefix}layer0_W"),
+            g.const(first_b.reshape(-1), f"{prefix}layer0_b"),
+        ],
+        f"{prefix}layer0_out",
     )
     if weights.hidden:
-        x = g.node("Relu", [x], "relu0")
-    shape = g.int_const(np.array([-1, n, width]), "layer0_shape")
-    x = g.node("Reshape", [x, shape], "layer0_bnh")  # [B, N, out]
+        x = g.node("Relu", [x], f"{prefix}relu0")
+    shape = g.int_const(np.array([-1, n, width]), f"{prefix}layer0_shape")
+    x = g.node("Reshape", [x, shape], f"{prefix}layer0_bnh")  # [B, N, out]
     if weights.hidden:
-        x = g.node("Transpose", [x], "layer0_nbh", perm=[1, 0, 2])  # [N, B, H]
+        x = g.node("Transpose", [x], f"{prefix}layer0_nbh", perm=[1, 0, 2])  # [N, B, H]
         for index, (w, b) in enumerate(layers[1:], start=1):
-            x = g.dense(x, w, _member_bias(b), f"layer{index}")
+            x = g.dense(x, w, _member_bias(b), f"{prefix}layer{index}")
             if index < len(weights.hidden):
-                x = g.node("Relu", [x], f"relu{index}")
-        x = g.node("Transpose", [x], "heads_bnd", perm=[1, 0, 2])  # [B, N, 2D]
+                x = g.node("Relu", [x], f"{prefix}relu{index}")
+        x = g.node("Transpose", [x], f"{prefix}heads_bnd", perm=[1, 0, 2])  # [B, N, 2D]
     # μ and raw log σ both go through tanh, then one affine map: c_a·tanh + bias for the action,
     # log σ = (MIN + ½(MAX − MIN)) + ½(MAX − MIN)·tanh for σ.
     half_range = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
     scale = [*np.asarray(weights.action_scale, np.float64)]
     offset = [*np.asarray(weights.action_bias, np.float64)]
-    if weights.log_std_head is not None:
+    if weights.log_std_head is None:
+        scale, offset = scale * 2, offset * 2
+    else:
         scale += [half_range] * d
         offset += [LOG_STD_MIN + half_range] * d
-    squashed = g.node("Tanh", [x], "heads_tanh")
-    scaled = g.node("Mul", [squashed, g.const(np.array(scale), "heads_scale")], "heads_scaled")
-    outputs = [ACTION_OUTPUT]
-    # Deterministic members: the affine map's result is the action itself.
-    out = ACTION_OUTPUT if weights.log_std_head is None else "heads_out"
-    both = g.node("Add", [scaled, g.const(np.array(offset), "heads_offset")], out)
-    if weights.log_std_head is not None:
-        split = g.int_const(np.array([d, d]), "heads_split_sizes")
-        g.nodes.append(
-            helper.make_node(
-                "Split", [both, split], [ACTION_OUTPUT, "log_std"], name="heads_split", axis=2
-            )
+    squashed = g.node("Tanh", [x], f"{prefix}heads_tanh")
+    scaled = g.node(
+        "Mul", [squashed, g.const(np.array(scale), f"{prefix}heads_scale")], f"{prefix}heads_scaled"
+    )
+    offset_name = g.const(np.array(offset), f"{prefix}heads_offset")
+    both = g.node("Add", [scaled, offset_name], f"{prefix}heads_out")
+    split = g.int_const(np.array([d, d]), f"{prefix}heads_split_sizes")
+    log_std = f"{prefix}log_std" if weights.log_std_head is not None else f"{prefix}action_copy"
+    g.nodes.append(
+        helper.make_node(
+            "Split", [both, split], [action_out, log_std], name=f"{prefix}heads_split", axis=2
         )
-        g.node("Exp", ["log_std"], SIGMA_OUTPUT)
-        outputs.append(SIGMA_OUTPUT)
-    shape_out = [BATCH_AXIS, n, d]
-    return g.model("chorus_ensemble", weights.obs_dim, {name: shape_out for name in outputs})
+    )
+    if weights.log_std_head is None:
+        return action_out, None
+    g.node("Exp", [log_std], sigma_out)
+    return action_out, sigma_out
 
 
 def build_gating_onnx(gating: GatingWeights) -> onnx.ModelProto:
@@ -473,9 +505,13 @@ class _GraphBuilder:
         self.nodes.append(helper.make_node(op, inputs, [output], name=output, **attrs))
         return output
 
-    def normalise(self, source: str, mean: NDArray[Any], std: NDArray[Any]) -> str:
-        centred = self.node("Sub", [source, self.const(mean, "obs_mean")], "obs_centred")
-        return self.node("Div", [centred, self.const(std, "obs_std")], "obs_z")
+    def normalise(
+        self, source: str, mean: NDArray[Any], std: NDArray[Any], prefix: str = ""
+    ) -> str:
+        centred = self.node(
+            "Sub", [source, self.const(mean, f"{prefix}obs_mean")], f"{prefix}obs_centred"
+        )
+        return self.node("Div", [centred, self.const(std, f"{prefix}obs_std")], f"{prefix}obs_z")
 
     def dense(self, x: str, w: NDArray[Any], b: NDArray[Any], name: str) -> str:
         product = self.node("MatMul", [x, self.const(w, f"{name}_W")], f"{name}_matmul")

@@ -11,14 +11,26 @@ import hashlib
 import json
 import re
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from service.aggregation import GATING_HEADS, NEEDS_GATING, NEEDS_SIGMA, STRATEGIES
 
 FORMAT_VERSION = 1
-"""The only manifest ``format_version`` this service reads."""
+"""Manifest format 1: one stack of members sharing shape, preprocessing and stochasticity."""
+FORMAT_VERSION_2 = 2
+"""Manifest format 2: members of their own algorithm, shape and preprocessing (design §2)."""
+FORMAT_VERSIONS = (FORMAT_VERSION, FORMAT_VERSION_2)
+"""The manifest ``format_version`` values this service reads."""
 
 MANIFEST_FILE = "manifest.json"
 ENSEMBLE_FILE = "ensemble.onnx"
@@ -83,11 +95,41 @@ class ActionSpec(_Strict):
 
 
 class MemberSpec(_Strict):
-    """Where one ensemble member came from."""
+    """Where one ensemble member came from (format 1)."""
 
     algorithm: str
     seed: int
     stochastic: bool
+
+
+class MemberSpecV2(_Strict):
+    """One member of a format 2 bundle: its algorithm, shape and preprocessing (design §2)."""
+
+    algorithm: str = Field(min_length=1)
+    """What trained it (``sac``, ``td3``, ``ppo``, ``sb3_td3``…)."""
+    seed: int | None = None
+    stochastic: bool
+    """Whether the member has a σ (the graph reports σ only if every member does)."""
+    branch: int = Field(ge=0)
+    """The graph branch computing it; members of one branch are fused in one stack."""
+    architecture: Literal["mlp", "onnx"]
+    """``mlp``: a Chorus ReLU MLP of ``hidden_sizes``; ``onnx``: an embedded foreign graph."""
+    hidden_sizes: list[int] | None = None
+    """Hidden layer widths of an ``mlp`` member (``None`` for a foreign graph)."""
+    inputs: list[str] = Field(min_length=1)
+    """The observations it reads (the others are masked)."""
+    normalization: Literal["zscore", "none"]
+    """Preprocessing the graph applies before the member: its own z-score, or none."""
+    source: str = ""
+    """Where it was taken from (checkpoint, bundle or ONNX file)."""
+
+    @model_validator(mode="after")
+    def _shape(self) -> Self:
+        if self.architecture == "mlp" and (not self.hidden_sizes or min(self.hidden_sizes) < 1):
+            raise ValueError("an mlp member needs hidden_sizes, every width >= 1")
+        if len(set(self.inputs)) != len(self.inputs):
+            raise ValueError("a member's inputs must be unique")
+        return self
 
 
 class GatingSpec(_Strict):
@@ -108,14 +150,14 @@ class GatingSpec(_Strict):
 
 
 class Manifest(_Strict):
-    """``manifest.json``, format version 1 (design §2)."""
+    """``manifest.json``, format version 1 or 2 (design §2)."""
 
     format_version: int
     name: str
     version: str = Field(min_length=1, max_length=128)
     observation: ObservationSpec
     action: ActionSpec
-    members: list[MemberSpec] = Field(min_length=1)
+    members: list[MemberSpec | MemberSpecV2] = Field(min_length=1)
     default_strategy: str
     files: dict[str, str]
     training: dict[str, Any] = Field(default_factory=dict)
@@ -125,11 +167,26 @@ class Manifest(_Strict):
     @field_validator("format_version")
     @classmethod
     def _known_format(cls, value: int) -> int:
-        if value != FORMAT_VERSION:
+        if value not in FORMAT_VERSIONS:
             raise ValueError(
-                f"unsupported format_version {value}; this service reads {FORMAT_VERSION}"
+                f"unsupported format_version {value}; this service reads {list(FORMAT_VERSIONS)}"
             )
         return value
+
+    @field_validator("members", mode="before")
+    @classmethod
+    def _members_of_format(cls, value: Any, info: ValidationInfo) -> Any:
+        """Each format has its own member schema; name the first entry that breaks it."""
+        spec = MemberSpecV2 if info.data.get("format_version") == FORMAT_VERSION_2 else MemberSpec
+        if not isinstance(value, list):
+            return value
+        members = []
+        for index, entry in enumerate(value):
+            try:
+                members.append(spec.model_validate(entry))
+            except ValidationError as exc:
+                raise ValueError(f"member {index}: {_describe(exc)}") from None
+        return members
 
     @field_validator("name")
     @classmethod
@@ -154,14 +211,45 @@ class Manifest(_Strict):
     def _coherent(self) -> Self:
         if self.gating is not None and GATING_FILE not in self.files:
             raise ValueError(f"gating describes a gating network, but files lacks {GATING_FILE}")
-        if len({m.stochastic for m in self.members}) != 1:
+        if self.format_version == FORMAT_VERSION and len({m.stochastic for m in self.members}) != 1:
             raise ValueError("members must be all stochastic or all deterministic (one graph)")
+        if self.format_version == FORMAT_VERSION_2:
+            self._check_branches()
         if self.default_strategy not in self.strategies:
             raise ValueError(
                 f"default_strategy {self.default_strategy!r} is not supported by this bundle; "
                 f"supported: {list(self.strategies)}"
             )
         return self
+
+    def _check_branches(self) -> None:
+        """Format 2: inputs are observation names; each branch is a run of alike members."""
+        names = set(self.observation.names)
+        seen: list[int] = []
+        kinds: dict[int, tuple[bool, str]] = {}
+        for index, member in enumerate(self.members):
+            assert isinstance(member, MemberSpecV2)  # _members_of_format
+            unknown = sorted(set(member.inputs) - names)
+            if unknown:
+                raise ValueError(f"member {index} reads unknown observations {unknown}")
+            if not seen or seen[-1] != member.branch:
+                if member.branch != len(seen):
+                    raise ValueError(
+                        f"member {index} is in branch {member.branch}; branches must be numbered "
+                        f"0, 1, … in member order, each one run of members (expected {len(seen)})"
+                    )
+                seen.append(member.branch)
+            kind = (member.stochastic, member.architecture)
+            if kinds.setdefault(member.branch, kind) != kind:
+                raise ValueError(
+                    f"member {index} differs from its branch {member.branch} in stochastic or "
+                    "architecture"
+                )
+
+    @property
+    def deterministic_members(self) -> list[int]:
+        """Indices of the members without σ."""
+        return [index for index, m in enumerate(self.members) if not m.stochastic]
 
     @property
     def obs_dim(self) -> int:
@@ -180,8 +268,11 @@ class Manifest(_Strict):
 
     @property
     def stochastic(self) -> bool:
-        """Whether the members report σ (the graph has a ``sigma`` output)."""
-        return self.members[0].stochastic
+        """Whether the members report σ (the graph has a ``sigma`` output): all are stochastic.
+
+        A format 2 bundle that mixes stochastic and deterministic members has no ``sigma``.
+        """
+        return all(m.stochastic for m in self.members)
 
     @property
     def has_gating(self) -> bool:
@@ -208,6 +299,14 @@ class Manifest(_Strict):
 
 def unsupported_reason(manifest: Manifest, strategy: str) -> str | None:
     """Why ``strategy`` cannot run on this bundle, or ``None`` when it can."""
+    deterministic = manifest.deterministic_members
+    if strategy in NEEDS_SIGMA and 0 < len(deterministic) < manifest.n_members:
+        named = ", ".join(f"{i} ({manifest.members[i].algorithm})" for i in deterministic)
+        return (
+            f"strategy {strategy!r} weighs members by their σ, but bundle {manifest.name!r} mixes "
+            f"stochastic and deterministic members and reports no σ; deterministic members: "
+            f"{named}"
+        )
     if strategy in NEEDS_SIGMA and not manifest.stochastic:
         return (
             f"strategy {strategy!r} weighs members by their σ, but the members of bundle "

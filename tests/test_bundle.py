@@ -223,7 +223,7 @@ def _manifest_dict(tmp_path: Path) -> dict[str, object]:
 @pytest.mark.parametrize(
     ("change", "fragment"),
     [
-        ({"format_version": 2}, "unsupported format_version 2"),
+        ({"format_version": 3}, "unsupported format_version 3"),
         ({"name": "../../etc"}, "must match"),
         ({"name": ".hidden"}, "must match"),
         ({"files": {"ensemble.onnx": "0" * 64, "../x.onnx": "0" * 64}}, "unexpected file"),
