@@ -2,6 +2,7 @@
 
     python -m exporter.seed001 study --out docs/results/seed001      # grid, ranking, every run
     python -m exporter.seed001 report --out docs/results/seed001     # table.md and figures
+    python -m exporter.seed001 bundle --out docs/results/seed001     # mostly good, Online, DC
 
 ``study`` first trains the grid (``member_specs.pendulum_grid``) as independent members, ranks it by
 the seed's metric, builds the groups (``member_specs.seed_groups``) and then trains, seed by seed,
@@ -221,10 +222,47 @@ def figures(out: Path) -> None:
             plt.close(fig)
 
 
+BUNDLE_RUN = ("mostly_good", "data_center", 0)
+"""The run committed as a bundle: group, Online aggregation, seed."""
+
+
+def bundle(out: Path) -> Path:
+    """Retrain the study's *mostly good* Online data-center run of seed 0 and export it.
+
+    The study keeps no weights (one small JSON per run); with one torch thread the run is
+    reproducible, so the bundle's score is compared with the study's in its ``training``.
+    """
+    from exporter.action_ensemble import ActionEnsembleTrainer, export_bundle
+
+    group, strategy, seed = BUNDLE_RUN
+    order = json.loads((out / "ranking.json").read_text())["ranking"]
+    grid = pendulum_grid()
+    specs = [grid[i] for i in seed_groups(order)[group]]
+    trainer = ActionEnsembleTrainer(
+        study_config(mode="online", strategy=strategy, seed=seed), specs
+    )
+    history = trainer.train()
+    score = last_episodes_mean([r["test_return"][strategy] for r in history])
+    name = f"{group}_online_{strategy}_seed{seed}"
+    study_path = out / "runs" / f"{name}.json"
+    study = json.loads(study_path.read_text())["scores"][strategy] if study_path.exists() else None
+    training = {"score_last_10_test_returns": score, "study_run": name, "study_score": study}
+    path = export_bundle(
+        trainer,
+        out / "pendulum-mostly-good-online",
+        name="pendulum-mostly-good-online",
+        version="seed001.1",
+        default_strategy=strategy,
+        training=training,
+    )
+    print(f"{path}: score {score:.1f} (study run {study})", flush=True)
+    return path
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    """``study`` or ``report``."""
+    """``study``, ``report`` or ``bundle``."""
     parser = argparse.ArgumentParser(prog="python -m exporter.seed001")
-    parser.add_argument("command", choices=("study", "report"))
+    parser.add_argument("command", choices=("study", "report", "bundle"))
     parser.add_argument("--out", type=Path, default=Path("docs/results/seed001"))
     parser.add_argument("--seeds", type=int, default=5, help="runs per table cell")
     parser.add_argument("--grid-seeds", type=int, default=1, help="runs per grid configuration")
@@ -232,6 +270,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.command == "report":
         print(report(args.out))
+        return
+    if args.command == "bundle":
+        bundle(args.out)
         return
     order = ranking(args.out, args.grid_seeds)
     for name, config, specs in planned_runs(order, args.groups, args.seeds):

@@ -23,6 +23,7 @@ from exporter.member_specs import (
     rank_specs,
     seed_groups,
 )
+from exporter.seed001 import interval
 from service.aggregation import aggregate
 from service.bundle import read_manifest
 
@@ -177,3 +178,10 @@ def test_bundle_of_differently_sized_members_reproduces_them(tmp_path: Path) -> 
     (actions,) = session.run(None, {"observation": obs})
     np.testing.assert_allclose(actions, trainer.proposals(obs), atol=1e-5)
     assert manifest.training["member_specs"][1]["hidden_sizes"] == [8, 8]
+
+
+def test_study_interval_is_the_student_t_95_percent_half_width() -> None:
+    # mean 2, sample std 1, t(0.975, 2 df) = 4.303: 4.303 / √3 = 2.484
+    mean, half = interval([1.0, 2.0, 3.0])
+    assert mean == pytest.approx(2.0)
+    assert half == pytest.approx(4.303 / np.sqrt(3.0))
