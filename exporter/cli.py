@@ -17,8 +17,12 @@ from exporter import gating_cli, train_cli
 from service import cli as service_cli
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Return the full `chorus` parser with every subcommand registered."""
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """Return the full `chorus` parser with every subcommand registered.
+
+    `argv` (None: `sys.argv`) is the command line the parser is for: `chorus train`'s options
+    depend on its `--algorithm` (`exporter.train_cli.requested_algorithm`).
+    """
     parser = argparse.ArgumentParser(
         prog="chorus",
         description="Serve, train and evaluate ensembles of RL home-battery controllers.",
@@ -28,14 +32,14 @@ def build_parser() -> argparse.ArgumentParser:
     simulate_cli.register(sub)
     drive_cli.register(sub)
     bridge_cli.register(sub)
-    train_cli.register(sub)
+    train_cli.register(sub, train_cli.requested_algorithm(argv))
     gating_cli.register(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse `argv` and run the chosen subcommand; returns the process exit code."""
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     code: int = args.func(args)
     return code
 

@@ -1,10 +1,15 @@
 """``chorus train``, ``chorus export`` and ``chorus evaluate`` (docs/design.md §5.1).
 
 Nothing here imports torch: ``register`` must work with only the ``serve`` extra installed. The
-training options are generated from the torch-free ``exporter.config.SACConfig`` (one option per
-field, help from the docstring under it), so ``chorus train --help`` documents every
-hyperparameter; ``run_*`` import the training code and say which extra to install when it is
-missing.
+training options are generated from the torch-free config class of the chosen algorithm
+(``exporter.algorithms.CONFIGS``: one option per field, help from the docstring under it), so
+``chorus train [--algorithm NAME] --help`` documents every hyperparameter; ``run_*`` import the
+training code and say which extra to install when it is missing.
+
+argparse must know the algorithm before it can build ``train``'s options, so ``chorus`` reads
+``--algorithm`` from the command line first (:func:`requested_algorithm`) and ``register`` adds that
+algorithm's options only: ``--diversity-lambda`` with ``--algorithm td3`` is an unknown option,
+not a silently ignored one.
 """
 
 from __future__ import annotations
@@ -16,10 +21,11 @@ import importlib.util
 import json
 import sys
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from exporter.algorithms import CONFIGS, DEFAULT_ALGORITHM
 from exporter.config import SACConfig, field_docs
 
 TRAIN_EXTRA_HINT = "pip install 'chorus-ensembles[train]'"
@@ -101,18 +107,56 @@ def config_kwargs(
     return {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
 
 
-def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``train``, ``export`` and ``evaluate`` to the ``chorus`` parser."""
+ALGORITHM_HELP: dict[str, str] = {
+    "sac": "SAC actors with one shared critic and DvD diversity (paper 000)",
+    "td3": "independent TD3 members (seed 001's settings)",
+    "ddpg": "independent DDPG members (seed 001's settings)",
+    "ppo": "independent PPO members (RLlib's defaults, seed 002)",
+}
+
+
+def requested_algorithm(argv: Sequence[str] | None = None) -> str:
+    """The ``--algorithm`` of a ``chorus train`` command line (``argv`` None: ``sys.argv``).
+
+    The default for any other command line, or when the option is absent; an unknown name is
+    left for the real parser to refuse (it lists the choices).
+    """
+    args = list(sys.argv[1:] if argv is None else argv)
+    # The root parser takes no option with a value, so the first positional is the command.
+    command = next((i for i, a in enumerate(args) if not a.startswith("-")), None)
+    if command is None or args[command] != "train":
+        return DEFAULT_ALGORITHM
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--algorithm", default=DEFAULT_ALGORITHM)
+    known, _ = pre.parse_known_args(args[command + 1 :])
+    return known.algorithm if known.algorithm in CONFIGS else DEFAULT_ALGORITHM
+
+
+def register(
+    sub: argparse._SubParsersAction[argparse.ArgumentParser],
+    algorithm: str = DEFAULT_ALGORITHM,
+) -> None:
+    """Add ``train`` (with ``algorithm``'s options), ``export`` and ``evaluate`` to ``chorus``."""
     fmt = argparse.RawDescriptionHelpFormatter
+    choices = "\n".join(f"  {name:5} {text}" for name, text in ALGORITHM_HELP.items())
     train = sub.add_parser(
         "train",
         formatter_class=fmt,
-        help="train a (diverse) SAC ensemble and export it",
-        description="Train N SAC actors with a shared critic and DvD diversity on a fold's "
-        "5 source buildings, checkpointing every pass (rerun to resume), "
-        "then export the bundle.",
+        help="train an ensemble (SAC+DvD, TD3, DDPG or PPO) and export it",
+        description="Train an N-member ensemble on a fold's 5 source buildings, test it "
+        "zero-shot on the other 10\nafter every pass and checkpoint it (rerun to resume), "
+        f"then export the bundle.\n\n--algorithm picks the trainer:\n{choices}\n\n"
+        f"The hyperparameter options below are {algorithm}'s; each algorithm has its own\n"
+        "(`chorus train --algorithm td3 --help` lists TD3's).",
     )
-    add_config_options(train)
+    train.add_argument(
+        "--algorithm",
+        choices=sorted(CONFIGS),
+        default=DEFAULT_ALGORITHM,
+        help=f"the trainer; it decides which hyperparameter options exist "
+        f"(default: {DEFAULT_ALGORITHM})",
+    )
+    add_config_options(train, CONFIGS[algorithm])
     train.add_argument(
         "--run-dir",
         type=Path,
@@ -121,13 +165,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         f"(default: {DEFAULT_RUN_DIR})",
     )
     _add_bundle_options(train, required_out=False)
-    train.set_defaults(func=run_train)
+    train.set_defaults(func=run_train, options_of=algorithm)
 
     export = sub.add_parser(
         "export",
         help="export a training checkpoint as a model bundle",
-        description="Convert a checkpoint's actors to one ONNX graph, check it "
-        "(onnx.checker, onnxruntime vs torch ≤ 1e-5) and write the bundle.",
+        description="Convert a checkpoint's members (any --algorithm: the checkpoint names "
+        "its own) to one ONNX graph, check it (onnx.checker, onnxruntime vs torch ≤ 1e-5) "
+        "and write the bundle.",
     )
     export.add_argument(
         "--checkpoint", type=Path, required=True, help="checkpoint.pt written by chorus train"
@@ -229,44 +274,62 @@ def run_train(args: argparse.Namespace) -> int:
         return 2
     from tqdm import tqdm
 
+    from exporter import algorithms
     from exporter.checkpoint import CHECKPOINT_NAME, CheckpointError
-    from exporter.export import export_bundle
-    from exporter.sac import train
 
+    if args.algorithm != args.options_of:  # only if the pre-parse misread the command line
+        print(
+            f"chorus train: options were built for {args.options_of}, not {args.algorithm}; "
+            "spell --algorithm out in full",
+            file=sys.stderr,
+        )
+        return 2
+    config_cls = CONFIGS[args.algorithm]
     try:
-        config = SACConfig(**config_kwargs(args))
-    except ValueError as exc:
+        config = config_cls(**config_kwargs(args, config_cls))
+        _check_resumable(args.run_dir / CHECKPOINT_NAME, args.algorithm)
+    except (ValueError, CheckpointError) as exc:
         print(f"chorus train: {exc}", file=sys.stderr)
         return 2
-    with tqdm(total=config.total_passes, desc="passes") as bar:
+    with tqdm(total=config.total_passes, desc=f"{args.algorithm} passes") as bar:
 
         def on_pass(record: dict[str, Any]) -> None:
             bar.update(record["pass"] - bar.n)  # a resumed run starts past 0
-            if "charts/test_cost/sigma_weighted" in record:
-                bar.set_postfix(
-                    episodes=record["episodes"],
-                    test=f"{record['charts/test_cost/sigma_weighted']:.4f}",
-                )
+            tested = [k for k in record if k.startswith("charts/test_cost/")]
+            if tested:  # the first strategy: sigma_weighted, or mean for deterministic members
+                bar.set_postfix(episodes=record["episodes"], test=f"{record[tested[0]]:.4f}")
 
         try:
-            result = train(config, args.run_dir, on_pass=on_pass)
+            result = algorithms.train(config, args.run_dir, on_pass=on_pass)
         except CheckpointError as exc:  # the run dir's checkpoint is not one to resume from
             print(f"chorus train: {exc}", file=sys.stderr)
             return 2
     (args.run_dir / "history.json").write_text(json.dumps(result.history) + "\n")
     out = args.out or args.run_dir / "bundle"
-    export_bundle(
-        result.actor,
-        out,
-        name=args.name,
-        version=_version(args),
-        config=config,
-        observation_names=result.observation_names,
-        observation_units=result.observation_units,
-        training=reached_costs(result.history),
+    algorithms.export(
+        result, out, name=args.name, version=_version(args), training=reached_costs(result.history)
     )
     print(f"checkpoint {args.run_dir / CHECKPOINT_NAME}; bundle written to {out}")
     return 0
+
+
+def _check_resumable(checkpoint: Path, algorithm: str) -> None:
+    """Refuse to resume another algorithm's run, naming both (before any training starts).
+
+    Raises:
+        CheckpointError: ``checkpoint`` exists and was written by another algorithm's trainer.
+    """
+    if not checkpoint.exists():
+        return
+    from exporter.algorithms import checkpoint_algorithm
+    from exporter.checkpoint import CheckpointError, load_checkpoint
+
+    written_by = checkpoint_algorithm(load_checkpoint(checkpoint, required=("config",)), checkpoint)
+    if written_by != algorithm:
+        raise CheckpointError(
+            f"{checkpoint} is a {written_by} run; resume it with --algorithm {written_by} "
+            "or pass another --run-dir"
+        )
 
 
 def reached_costs(history: list[dict[str, Any]]) -> dict[str, Any]:
@@ -284,30 +347,19 @@ def run_export(args: argparse.Namespace) -> int:
     """``chorus export``: checkpoint → bundle."""
     if not _require_training_extra():
         return 2
-    from clients.sim.vec_env import VecBatteryEnv
+    from exporter import algorithms
     from exporter.checkpoint import CheckpointError
-    from exporter.export import export_bundle
-    from exporter.sac import actor_from_checkpoint
 
     if not args.checkpoint.is_file():
         print(f"chorus export: no checkpoint at {args.checkpoint}", file=sys.stderr)
         return 2
     try:
-        config, actor, history = actor_from_checkpoint(args.checkpoint)
+        result = algorithms.result_from_checkpoint(args.checkpoint)
     except CheckpointError as exc:
         print(f"chorus export: {exc}", file=sys.stderr)
         return 2
-    training = reached_costs(history) if history else {}
-    export_bundle(
-        actor,
-        args.out,
-        name=args.name,
-        version=_version(args),
-        config=config,
-        observation_names=VecBatteryEnv.observation_names,
-        observation_units=VecBatteryEnv.observation_units,
-        training=training,
-    )
+    training = reached_costs(result.history) if result.history else {}
+    algorithms.export(result, args.out, name=args.name, version=_version(args), training=training)
     print(f"bundle written to {args.out}")
     return 0
 

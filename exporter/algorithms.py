@@ -1,0 +1,169 @@
+"""Every ensemble trainer behind one table: its config class, training, export, checkpoints.
+
+``chorus train --algorithm NAME`` and ``chorus export --checkpoint`` go through here, so that a
+new trainer is one row of :data:`CONFIGS` and :data:`TRAINERS` rather than a branch in the CLI.
+Importing this module is torch-free (the CLI's ``--help`` needs only :data:`CONFIGS`); the trainer
+modules are imported when a function here runs.
+
+======  ===================================  ======================================
+name    config (``exporter.config``)         trainer
+======  ===================================  ======================================
+sac     ``SACConfig``: SAC + DvD, one critic ``exporter.sac``
+td3     ``TD3Config``: independent members   ``exporter.td3`` (``deterministic``)
+ddpg    ``DDPGConfig``: independent members  ``exporter.ddpg`` (``deterministic``)
+ppo     ``PPOConfig``: independent members   ``exporter.ppo``
+======  ===================================  ======================================
+
+Every checkpoint names its algorithm (``"algorithm"``; SAC checkpoints, written before there was a
+choice, lack it and are SAC's), so a checkpoint is exported without being told what trained it.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+from exporter.config import DDPGConfig, PPOConfig, SACConfig, TD3Config, config_from_dict
+
+CONFIGS: dict[str, type] = {
+    "sac": SACConfig,
+    "td3": TD3Config,
+    "ddpg": DDPGConfig,
+    "ppo": PPOConfig,
+}
+"""Each ``--algorithm``'s hyperparameter dataclass (the CLI's options come from its fields)."""
+
+DEFAULT_ALGORITHM = "sac"
+
+TRAINERS: dict[str, str] = {
+    "sac": "exporter.sac",
+    "td3": "exporter.td3",
+    "ddpg": "exporter.ddpg",
+    "ppo": "exporter.ppo",
+}
+"""The module with each algorithm's ``train(config, checkpoint_dir, on_pass)``."""
+
+MEMBER_TRAINER_CLASSES: dict[str, str] = {
+    "td3": "exporter.deterministic:DeterministicTrainer",
+    "ddpg": "exporter.deterministic:DeterministicTrainer",
+    "ppo": "exporter.ppo:PPOTrainer",
+}
+"""The ``exporter.members.MemberTrainer`` of each member algorithm: a checkpoint is read back by
+the very ``load_state_dict`` that resumes a run, so export and resume cannot disagree."""
+
+ALGORITHM_KEY = "algorithm"
+"""The checkpoint entry naming the algorithm (``exporter.members.MemberTrainer.state_dict``)."""
+
+
+class TrainResult(Protocol):
+    """What every trainer returns (``sac.TrainResult``, ``members.TrainResult``)."""
+
+    @property
+    def config(self) -> Any: ...
+    @property
+    def actor(self) -> Any: ...
+    @property
+    def history(self) -> list[dict[str, Any]]: ...
+    @property
+    def observation_names(self) -> tuple[str, ...]: ...
+    @property
+    def observation_units(self) -> tuple[str, ...]: ...
+
+
+def algorithm_of(config: object) -> str:
+    """The :data:`CONFIGS` name of a config instance (its exact class: TD3Config is not DDPG)."""
+    for name, cls in CONFIGS.items():
+        if type(config) is cls:
+            return name
+    raise ValueError(f"no trainer for a {type(config).__name__}; known: {sorted(CONFIGS)}")
+
+
+def train(
+    config: object,
+    checkpoint_dir: Path | None,
+    on_pass: Callable[[dict[str, Any]], None] | None = None,
+) -> TrainResult:
+    """Train (resuming from ``checkpoint_dir``'s checkpoint) with the algorithm of ``config``."""
+    module = importlib.import_module(TRAINERS[algorithm_of(config)])
+    result: TrainResult = module.train(config, checkpoint_dir, on_pass=on_pass)
+    return result
+
+
+def export(
+    result: TrainResult,
+    out_dir: Path,
+    *,
+    name: str,
+    version: str,
+    training: Mapping[str, Any] | None = None,
+) -> Path:
+    """Check and write ``result``'s members as a bundle (its trainer's own export)."""
+    algorithm = algorithm_of(result.config)
+    if algorithm == "sac":
+        from exporter.export import export_bundle
+
+        return export_bundle(
+            result.actor,
+            out_dir,
+            name=name,
+            version=version,
+            config=result.config,
+            observation_names=result.observation_names,
+            observation_units=result.observation_units,
+            training=training,
+        )
+    module = importlib.import_module(TRAINERS[algorithm])
+    path: Path = module.export(result, out_dir, name=name, version=version, training=training)
+    return path
+
+
+def checkpoint_algorithm(state: Mapping[str, Any], path: Path) -> str:
+    """The algorithm a loaded checkpoint names (``sac`` when it names none).
+
+    Raises:
+        CheckpointError: the checkpoint names an algorithm this version has no trainer for.
+    """
+    from exporter.checkpoint import CheckpointError
+
+    algorithm = state.get(ALGORITHM_KEY, DEFAULT_ALGORITHM)
+    if algorithm not in CONFIGS:
+        raise CheckpointError(
+            f"checkpoint {path} was written by algorithm {algorithm!r}; known: {sorted(CONFIGS)}"
+        )
+    return str(algorithm)
+
+
+def result_from_checkpoint(path: Path) -> TrainResult:
+    """The members, config and history of any trainer's checkpoint (``chorus export``).
+
+    Raises:
+        CheckpointError: not a checkpoint of ours, or its contents do not fit its algorithm.
+    """
+    from exporter.checkpoint import CheckpointError, load_checkpoint
+
+    state = load_checkpoint(path, required=("config", "learner", "history"))
+    algorithm = checkpoint_algorithm(state, path)
+    if algorithm == "sac":
+        return _sac_result(path)
+    module_name, _, class_name = MEMBER_TRAINER_CLASSES[algorithm].partition(":")
+    trainer_cls = getattr(importlib.import_module(module_name), class_name)
+    try:
+        trainer = trainer_cls(config_from_dict(CONFIGS[algorithm], state["config"]))
+        trainer.load_state_dict(state)
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+        raise CheckpointError(f"checkpoint {path} holds no {algorithm} members: {exc}") from exc
+    result: TrainResult = trainer.result(trainer.learner.actor)
+    return result
+
+
+def _sac_result(path: Path) -> TrainResult:
+    from clients.sim.vec_env import VecBatteryEnv
+    from exporter.sac import TrainResult as SACResult
+    from exporter.sac import actor_from_checkpoint
+
+    config, actor, history = actor_from_checkpoint(path)
+    names: Sequence[str] = VecBatteryEnv.observation_names
+    units: Sequence[str] = VecBatteryEnv.observation_units
+    return SACResult(config, actor, history, tuple(names), tuple(units))
