@@ -23,7 +23,7 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from clients.sim.splits import FOLDS, targets
+from clients.sim.splits import sources, targets
 from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
 from exporter.config import SACConfig
 from exporter.sac import StackedActor
@@ -129,7 +129,7 @@ def export_bundle(
         )
     provenance = {
         "dataset": DATASET,
-        "buildings": list(FOLDS[config.fold - 1]),
+        "buildings": list(sources(config.fold)),
         "months": list(TRAIN_MONTHS),
         "test_buildings": list(targets(config.fold)),
         "test_months": list(TEST_MONTHS),

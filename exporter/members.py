@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
-from clients.sim.splits import FOLDS, targets
+from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
 from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
 from exporter.checkpoint import (
@@ -140,7 +140,7 @@ class MemberTrainer:
         torch.manual_seed(config.seed)
         self.config = config
         self.rng = np.random.default_rng(config.seed)
-        self.env = VecBatteryEnv(FOLDS[config.fold - 1], "train", copies=config.members)
+        self.env = VecBatteryEnv(sources(config.fold), "train", copies=config.members)
         self.steps_per_pass = self.env.episode_length
         if config.max_pass_steps > 0:
             self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)
@@ -349,7 +349,7 @@ def export_members(
         )
     provenance = {
         "dataset": DATASET,
-        "buildings": list(FOLDS[config.fold - 1]),
+        "buildings": list(sources(config.fold)),
         "months": list(TRAIN_MONTHS),
         "test_buildings": list(targets(config.fold)),
         "test_months": list(TEST_MONTHS),

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
-from clients.sim.splits import FOLDS, targets
+from clients.sim.splits import sources, targets
 from clients.sim.vec_env import SOC_INDEX, VecBatteryEnv
 from exporter import dvd
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
@@ -434,7 +434,7 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.config = config
         self.rng = np.random.default_rng(config.seed)
-        self.env = VecBatteryEnv(FOLDS[config.fold - 1], "train", copies=config.members)
+        self.env = VecBatteryEnv(sources(config.fold), "train", copies=config.members)
         self.steps_per_pass = self.env.episode_length
         if config.max_pass_steps > 0:
             self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)

@@ -11,6 +11,7 @@ from clients.sim.splits import (
     FOLDS,
     SPLITS,
     parse_buildings,
+    sources,
     split_rows,
     targets,
 )
@@ -57,10 +58,20 @@ def test_targets_are_the_other_two_folds(fold: int, expected: tuple[int, ...]) -
     assert not set(targets(fold)) & set(FOLDS[fold - 1])
 
 
+@pytest.mark.parametrize(
+    ("fold", "expected"), [(1, (1, 2, 3, 4, 5)), (2, (6, 7, 8, 9, 10)), (3, (11, 13, 14, 16, 17))]
+)
+def test_sources_are_the_folds_own_buildings(fold: int, expected: tuple[int, ...]) -> None:
+    assert sources(fold) == expected
+    assert sorted(sources(fold) + targets(fold)) == sorted(b for f in FOLDS for b in f)
+
+
 @pytest.mark.parametrize("bad", [0, -1, 4, True, 1.0, "1", None])
-def test_targets_rejects_bad_fold(bad: object) -> None:
+def test_targets_and_sources_reject_bad_fold(bad: object) -> None:
     with pytest.raises(ValueError, match="fold must be"):
         targets(bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="fold must be"):
+        sources(bad)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize(

@@ -15,8 +15,9 @@ Each split is its own episode starting from the battery's initial state; its fir
 uncontrolled hour (CityLearn applies the first action to the second row).
 
 Folds (paper §4.1): buildings 12 and 15 are excluded, the other 15 form three groups of five,
-numbered 1–3 everywhere (`FOLDS[k - 1]` is fold k); training on fold k uses its 5 buildings as
-sources and the 10 buildings of the other two folds as targets (`targets(k)`).
+numbered 1–3 everywhere; training on fold k uses its 5 buildings as sources (`sources(k)`) and the
+10 buildings of the other two folds as targets (`targets(k)`). Use those two rather than indexing
+`FOLDS`, so that the numbering is checked in one place.
 """
 
 from __future__ import annotations
@@ -45,10 +46,8 @@ def split_rows(split: str) -> slice:
         raise ValueError(f"unknown split {split!r}; choose one of {sorted(SPLITS)}") from None
 
 
-def targets(fold: int) -> tuple[int, ...]:
-    """The 10 target buildings of `fold` (1, 2 or 3, as the paper and the CLI number folds).
-
-    Training on fold k uses `FOLDS[k - 1]`; its targets are the buildings of the other two folds.
+def sources(fold: int) -> tuple[int, ...]:
+    """The 5 source (training) buildings of `fold`: 1, 2 or 3, as the paper and the CLI number them.
 
     Raises:
         ValueError: for anything but an integer 1..3.
@@ -57,7 +56,17 @@ def targets(fold: int) -> tuple[int, ...]:
         raise ValueError(f"fold must be an integer 1..{len(FOLDS)}, got {fold!r}")
     if not 1 <= fold <= len(FOLDS):
         raise ValueError(f"fold must be in 1..{len(FOLDS)}, got {fold}")
-    return tuple(b for number, group in enumerate(FOLDS, start=1) if number != fold for b in group)
+    return FOLDS[fold - 1]
+
+
+def targets(fold: int) -> tuple[int, ...]:
+    """The 10 target buildings of `fold`: those of the other two folds, in building order.
+
+    Raises:
+        ValueError: for anything but an integer 1..3.
+    """
+    own = sources(fold)
+    return tuple(b for group in FOLDS if group != own for b in group)
 
 
 def parse_buildings(text: str) -> list[int]:
