@@ -107,44 +107,60 @@ def evaluate_ensemble(
         Scores per strategy and the members' average disagreement D^a, D^σ.
     """
     k = len(strategies)
+    policy = _EnsemblePolicy(members_fn, tuple(strategies), gating)
     env = VecBatteryEnv(list(buildings), split, copies=k)
-    obs = env.reset()
-    steps = env.episode_length if max_steps <= 0 else min(max_steps, env.episode_length)
-    action_std_sum, sigma_cv_sum, hours = 0.0, 0.0, 0
-    for _ in range(steps):
-        actions, sigma = members_fn(obs)
-        combined = np.empty((len(obs), actions.shape[2]), np.float64)
-        for s, strategy in enumerate(strategies):
-            rows = slice(s, None, k)
-            part = None if sigma is None else sigma[rows]
-            if strategy == "gating" and gating is not None:
-                combined[rows] = gating.combine(gating.weights_fn(obs[rows]), actions[rows], part)
-            else:  # aggregate refuses "gating" without weights, naming what is missing
-                combined[rows] = aggregate(strategy, actions[rows], part).action
-        # Members see the same observations under every strategy only at the first hour, so the
-        # disagreement is measured on the first strategy's own trajectory (σ-weighted by default).
-        spread = diversity(actions[0::k], None if sigma is None else sigma[0::k])
-        action_std_sum += float(np.mean(spread.action_std))
-        if spread.sigma_cv is not None:
-            sigma_cv_sum += float(np.mean(spread.sigma_cv))
-        hours += 1
-        step = env.step(combined)
-        obs = step.obs
-        if step.done:
-            break
-    costs = env.costs()
+    costs = run_policy(env, policy, hours=max_steps if max_steps > 0 else None)
     scores = {
         s: ratio_of_sums_score(subset_costs(costs, slice(i, None, k)))
         for i, s in enumerate(strategies)
     }
     per_building = {s: [float(v) for v in costs.score[i::k]] for i, s in enumerate(strategies)}
+    hours = max(policy.hours, 1)
     return EnsembleEvaluation(
         tuple(buildings),
         scores,
         per_building,
-        action_std_sum / max(hours, 1),
-        None if sigma is None else sigma_cv_sum / max(hours, 1),
+        policy.action_std_sum / hours,
+        None if not policy.stochastic else policy.sigma_cv_sum / hours,
     )
+
+
+@dataclass
+class _EnsemblePolicy:
+    """The ensemble as a ``clients.sim.rollout.run_policy`` policy, summing D^a and D^σ per hour.
+
+    Env row ``e`` is acted on by strategy ``strategies[e % S]`` (``evaluate_ensemble``'s layout).
+    """
+
+    members_fn: MembersFn
+    strategies: tuple[str, ...]
+    gating: Gating | None
+    action_std_sum: float = 0.0
+    sigma_cv_sum: float = 0.0
+    hours: int = 0
+    stochastic: bool = False
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        k = len(self.strategies)
+        actions, sigma = self.members_fn(obs)
+        combined = np.empty((len(obs), actions.shape[2]), np.float64)
+        for s, strategy in enumerate(self.strategies):
+            rows = slice(s, None, k)
+            part = None if sigma is None else sigma[rows]
+            if strategy == "gating" and self.gating is not None:
+                weights = self.gating.weights_fn(obs[rows])
+                combined[rows] = self.gating.combine(weights, actions[rows], part)
+            else:  # aggregate refuses "gating" without weights, naming what is missing
+                combined[rows] = aggregate(strategy, actions[rows], part).action
+        # Members see the same observations under every strategy only at the first hour, so the
+        # disagreement is measured on the first strategy's own trajectory (σ-weighted by default).
+        spread = diversity(actions[0::k], None if sigma is None else sigma[0::k])
+        self.action_std_sum += float(np.mean(spread.action_std))
+        if spread.sigma_cv is not None:
+            self.sigma_cv_sum += float(np.mean(spread.sigma_cv))
+        self.stochastic = sigma is not None
+        self.hours += 1
+        return combined
 
 
 def evaluate_policy(
