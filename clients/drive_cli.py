@@ -32,6 +32,7 @@ from clients.drive import (
 from clients.errors import AuthError, BadRequestError, ChorusError, NotFoundError
 from clients.metrics import MetricsUnavailableError
 from clients.retry import NO_RETRY
+from clients.sim import oracle
 from clients.sim.baselines import POLICIES
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.splits import SPLITS, parse_buildings
@@ -118,6 +119,13 @@ def register(sub: Any) -> None:
     )
     parser.add_argument("--json", action="store_true", help="print the per-building rows as JSON")
     parser.add_argument(
+        "--bound",
+        action="store_true",
+        help="also report the hindsight bound and the share of achievable savings, (1 - score) / "
+        "(1 - bound), beside every score, as chorus simulate --bound (2 LPs per building, seconds "
+        "each; needs scipy, the train extra; not with --hours)",
+    )
+    parser.add_argument(
         "--metrics-port",
         type=int,
         default=None,
@@ -151,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
         buildings = tuple(parse_buildings(args.buildings))
         if args.hours is not None and args.hours < 1:
             raise ValueError(f"--hours must be >= 1, got {args.hours}")
+        if args.bound and args.hours is not None:
+            raise ValueError("--bound is the optimum of the whole split; drop --hours")
         configs = [_config(args, buildings, s) for s in _strategies(args.strategy)]
         _preflight(args, configs)
     except ValueError as exc:
@@ -164,14 +174,17 @@ def run(args: argparse.Namespace) -> int:
     except MetricsUnavailableError as exc:
         print(f"chorus drive: {exc}", file=sys.stderr)
         return EXIT_BAD_ARGUMENTS
+    bounds = _bounds(buildings, args.split) if args.bound else None
     if args.json:
         rows = [
-            dict(row.as_json(), strategy=_label(r.config)) for r in results for row in r.buildings
+            dict(row.as_json(), strategy=_label(r.config), **_bound_fields(bounds, i, row.score))
+            for r in results
+            for i, row in enumerate(r.buildings)
         ]
         print(json.dumps(rows, indent=2))
     else:
         for result in results:
-            print(format_result(result))
+            print(format_result(result, bounds))
     if args.out is not None:
         _write_outputs(args, results)
     fallbacks = sum(b.fallbacks for r in results for b in r.buildings)
@@ -284,25 +297,55 @@ class Progress:
         self._stream.flush()
 
 
-def format_result(result: DriveResult) -> str:
-    """A human-readable table of one drive."""
+def _bounds(buildings: Sequence[int], split: str) -> oracle.Bounds | None:
+    """The hindsight bounds, or None (and a note on stderr) without scipy."""
+    try:
+        return oracle.hindsight_bounds(buildings, split)
+    except oracle.OracleUnavailable as exc:
+        print(f"chorus drive: no share of achievable savings: {exc}", file=sys.stderr)
+        return None
+
+
+def _bound_fields(bounds: oracle.Bounds | None, index: int, score: float) -> dict[str, float]:
+    """`hindsight_bound` and `savings_share` of one building's JSON row (as chorus simulate)."""
+    if bounds is None:
+        return {}
+    bound = float(bounds.per_building[index])
+    return {"hindsight_bound": bound, "savings_share": oracle.savings_share(score, bound)}
+
+
+def format_result(result: DriveResult, bounds: oracle.Bounds | None = None) -> str:
+    """A human-readable table of one drive; with `bounds`, bound and share beside every score."""
+    header = (
+        f"{'building':>8} {'price':>10} {'emission':>10} {'score':>7} {'fallbacks':>9} "
+        f"{'requests':>8} {'D^a':>7} {'D^σ':>7}"
+    )
     lines = [
         f"strategy {_label(result.config)} · split {result.config.split} · "
         f"{'batch' if result.config.batch else 'per-request'}",
-        f"{'building':>8} {'price':>10} {'emission':>10} {'score':>7} {'fallbacks':>9} "
-        f"{'requests':>8} {'D^a':>7} {'D^σ':>7}",
+        header + ("" if bounds is None else f" {'bound':>6} {'share':>6}"),
     ]
-    for row in result.buildings:
-        lines.append(
+    for i, row in enumerate(result.buildings):
+        line = (
             f"{row.building:>8} {row.price_cost:>10.2f} {row.emission_cost:>10.2f} "
             f"{row.score:>7.4f} {row.fallbacks:>9} {row.requests:>8} "
             f"{_num(row.mean_action_std):>7} {_num(row.mean_sigma_cv):>7}"
         )
+        if bounds is not None:
+            share = oracle.savings_share(row.score, float(bounds.per_building[i]))
+            line += f" {bounds.per_building[i]:>6.4f} {share:>6.1%}"
+        lines.append(line)
     lines.append(
         f"{'all':>8} score {result.score:.4f} (ratio of sums) · {result.requests} requests in "
         f"{result.wall_seconds:.1f} s = {result.requests_per_second:.0f} requests/s, "
         f"{result.decisions_per_second:.0f} building-hours/s"
     )
+    if bounds is not None:
+        share = oracle.savings_share(result.score, bounds.set_score)
+        lines.append(
+            f"hindsight bound of the set: {bounds.set_score:.4f}; "
+            f"share of achievable savings: {share:.1%}"
+        )
     return "\n".join(lines)
 
 

@@ -237,3 +237,30 @@ def test_progress_redraws_at_most_every_interval() -> None:
     progress.close()
     draws = stream.getvalue().split("\r")[1:]
     assert draws[-1] == "mean: 1000/1000 h\n" and len(draws) < 10
+
+
+def test_bound_adds_the_hindsight_bound_and_share_of_savings(
+    scripted_server: ScriptedServer,
+) -> None:
+    """Bound and share columns beside every score (a short drive; the share is the formula's)."""
+    from clients.sim import oracle
+
+    scripted_server.script(default=Reply(200, act_body([0.25])))
+    result = drive(DriveConfig(url=scripted_server.url, buildings=(7,), hours=HOURS))
+    bounds = oracle.hindsight_bounds([7], "test")
+    assert bounds.set_score == pytest.approx(0.5136, abs=5e-5)  # docs/results/oracle/README.md
+    score = result.buildings[0].score
+    share = (1.0 - score) / (1.0 - bounds.set_score)
+    text = drive_cli.format_result(result, bounds)
+    assert text.splitlines()[1].endswith(" bound  share")
+    assert text.splitlines()[2].endswith(f" 0.5136 {share:>6.1%}")
+    assert f"hindsight bound of the set: 0.5136; share of achievable savings: {share:.1%}" in text
+    fields = drive_cli._bound_fields(bounds, 0, score)
+    assert fields == {"hindsight_bound": bounds.set_score, "savings_share": pytest.approx(share)}
+    assert drive_cli._bound_fields(None, 0, score) == {}
+    assert "bound" not in drive_cli.format_result(result)
+
+
+def test_bound_refuses_a_partial_split(capsys: pytest.CaptureFixture[str]) -> None:
+    assert _run_cli(["--buildings", "7", "--bound", "--hours", "5"]) == 2
+    assert "--bound is the optimum of the whole split" in capsys.readouterr().err
