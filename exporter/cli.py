@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from clients import drive_cli
 from clients.home import cli as bridge_cli
 from clients.sim import cli as simulate_cli
-from exporter import gating_cli, train_cli
+from exporter import compose_cli, gating_cli, train_cli
 from service import cli as service_cli
 
 
@@ -34,6 +34,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     bridge_cli.register(sub)
     train_cli.register(sub, train_cli.requested_algorithm(argv))
     gating_cli.register(sub)
+    compose_cli.register(sub)
     return parser
 
 

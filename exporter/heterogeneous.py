@@ -349,7 +349,8 @@ def _add_graph_branch(
 ) -> tuple[str, str | None]:
     """Embed ``part.model`` (names prefixed) behind its preprocessing; outputs ``[B, n, D]``."""
     model = _at_opset(part.model)
-    embedded = compose.add_prefix(model, prefix)
+    # The graph's own names get one more prefix, so they cannot meet the nodes added around it.
+    embedded = compose.add_prefix(model, f"{prefix}graph_")
     graph = embedded.graph
     initialised = {t.name for t in graph.initializer}
     (graph_input,) = [i.name for i in graph.input if i.name not in initialised]
