@@ -33,7 +33,7 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from clients.sim.splits import FOLDS, targets
+from clients.sim.splits import FOLDS, sources, targets
 from exporter.bundle import INPUT_NAME, GatingWeights, add_gating, build_gating_onnx
 from exporter.config import GatingConfig
 from exporter.evaluation import (
@@ -251,7 +251,7 @@ def export(
         "algorithm": config.algorithm,
         **dataclasses.asdict(config),
         "members_of": {"name": source.name, "version": source.version},
-        "buildings": list(FOLDS[config.fold - 1]),
+        "buildings": list(sources(config.fold)),
         "test_buildings": list(targets(config.fold)),
         "parity_max_abs_error": error,
         "episodes_completed": len(result.history),
