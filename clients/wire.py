@@ -37,6 +37,8 @@ Observation = Sequence[float] | np.ndarray | Mapping[str, float]
 Observations = Sequence[Sequence[float]] | np.ndarray
 
 REQUEST_ID_HEADER = "x-request-id"
+ERROR_CODE_HEADER = "chorus-error-code"
+"""The server's machine-readable error code, on every error answer (v1 and v2)."""
 RETRY_AFTER_HEADER = "retry-after"
 HEADER_LENGTH = "Inference-Header-Content-Length"
 """OIP binary tensor data extension: byte length of the JSON header that starts the body."""
@@ -159,7 +161,14 @@ def infer_request(
 ) -> Request[InferResult]:
     """OIP v2 `POST /v2/models/{model}/infer`; `binary` uses the binary tensor data extension."""
     matrix = _finite_matrix(observations, "observations", 2)
-    parameters: dict[str, Any] = dict(params or {})
+    # OIP parameter values are strings, numbers or booleans: a list (params.weights) goes as the
+    # JSON array string the server reads.
+    parameters: dict[str, Any] = {
+        name: json.dumps(np.asarray(value).tolist())
+        if isinstance(value, list | tuple | np.ndarray)
+        else value
+        for name, value in (params or {}).items()
+    }
     if strategy is not None:
         parameters["strategy"] = strategy
     tensor: dict[str, Any] = {"name": INPUT_NAME, "shape": list(matrix.shape), "datatype": "FP32"}
@@ -445,16 +454,22 @@ def retry_after_seconds(headers: Mapping[str, str]) -> float | None:
 
 
 def error_from_reply(reply: Reply) -> ChorusError:
-    """The typed error of a non-2xx answer, with the code and message of its `{"error": ...}`."""
+    """The typed error of a non-2xx answer, with the code and message of its `{"error": ...}`.
+
+    v1 errors are `{"error": {"code", "message"}}`; under `/v2` they are the Open Inference
+    Protocol's `{"error": "<message>"}`, with the code in the `Chorus-Error-Code` header.
+    """
     try:
         body = json.loads(reply.content)
     except ValueError:
         body = None
-    code, message = f"http_{reply.status}", reply.content.decode(errors="replace")
-    message = message[:_ERROR_BODY_PREVIEW_CHARS]
+    code = reply.headers.get(ERROR_CODE_HEADER, f"http_{reply.status}")
+    message = reply.content.decode(errors="replace")[:_ERROR_BODY_PREVIEW_CHARS]
     if isinstance(body, dict) and isinstance(body.get("error"), dict):
         code = str(body["error"].get("code", code))
         message = str(body["error"].get("message", ""))
+    elif isinstance(body, dict) and isinstance(body.get("error"), str):
+        message = body["error"]
     elif isinstance(body, dict) and "detail" in body:  # a framework default, should one slip by
         message = str(body["detail"])
     return error_for_status(reply.status)(

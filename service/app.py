@@ -30,15 +30,14 @@ from service.deps import Serving
 from service.errors import install_error_handlers
 from service.log import configure_logging
 from service.middleware import RequestMiddleware
-from service.openapi import install_request_schemas
+from service.openapi import install_openapi, operation_id
 from service.registry import Registry, RegistryEvents
 from service.routers import health, models, oip
 from service.routing import DirectDispatch
 from service.settings import Settings
+from service.version import version
 
 logger = logging.getLogger(__name__)
-
-API_VERSION = "0.1.0"
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -70,9 +69,10 @@ def create_app(settings: Settings) -> FastAPI:
 
     app = FastAPI(
         title="Chorus",
-        version=API_VERSION,
+        version=version(),
         summary="Serve ensembles of RL home-battery controllers.",
         lifespan=lifespan,
+        generate_unique_id_function=operation_id,
     )
     app.state.authenticator = authenticator
     install_error_handlers(app)
@@ -83,12 +83,10 @@ def create_app(settings: Settings) -> FastAPI:
         RequestMiddleware, max_body_bytes=settings.max_body_bytes, access_log=settings.access_log
     )
     # The inference routes first: the router tries routes in order, and they carry the traffic.
-    app.include_router(models.inference)
-    app.include_router(oip.inference)
-    app.include_router(health.router)
-    app.include_router(models.router)
-    app.include_router(oip.router)
-    install_request_schemas(app)
+    routers = [models.inference, oip.inference, health.router, models.router, oip.router]
+    for router in routers:
+        app.include_router(router)
+    install_openapi(app, routers, inference_needs_key=authenticator.inference_needs_key)
     return app
 
 

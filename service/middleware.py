@@ -102,7 +102,8 @@ class RequestMiddleware:
         try:
             declared = _content_length(scope)
             if declared is not None and declared > self.max_body_bytes:
-                await _reply(error_response(413, BODY_TOO_LARGE, self._too_large()), send_with_id)
+                refusal = error_response(413, BODY_TOO_LARGE, self._too_large(), path=scope["path"])
+                await _reply(refusal, send_with_id)
                 return
             await self.app(scope, limited_receive, send_with_id)
         except Exception:
@@ -111,7 +112,7 @@ class RequestMiddleware:
                 return  # the client has its whole answer; failing afterwards is ours to log
             if status:
                 raise  # the client already has a status line; the server will drop the connection
-            await _reply(internal_error_response(), send_with_id)
+            await _reply(internal_error_response(scope["path"]), send_with_id)
         finally:
             self._record(scope, status or 500, time.perf_counter() - started)
             request_id_var.reset(token)

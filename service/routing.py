@@ -68,7 +68,7 @@ class DirectRoute(APIRoute):
         try:
             response = await endpoint(Request(scope, receive, send), **scope["path_params"])
         except ServiceError as exc:
-            response = exc.response()
+            response = exc.response(scope["path"])
         await response(scope, receive, send)
 
 

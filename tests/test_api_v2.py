@@ -61,7 +61,8 @@ def test_model_metadata_follows_the_spec(client: httpx.Client) -> None:
 def test_model_ready(client: httpx.Client) -> None:
     assert client.get("/v2/models/det/ready").json() == {"name": "det", "ready": True}
     missing = client.get("/v2/models/nope/ready")
-    assert missing.status_code == 404 and missing.json()["error"]["code"] == "unknown_model"
+    assert missing.status_code == 404 and missing.headers["chorus-error-code"] == "unknown_model"
+    assert missing.json() == {"error": "no model named 'nope'; loaded models: default, det, gated"}
 
 
 def test_infer_matches_numpy(client: httpx.Client) -> None:
@@ -72,7 +73,8 @@ def test_infer_matches_numpy(client: httpx.Client) -> None:
     assert answer["model_name"] == "default" and answer["model_version"] == "test.1"
     assert answer["id"] == "req-1" and answer["parameters"] == {"strategy": "density"}
     outputs = {o["name"]: o for o in answer["outputs"]}
-    assert list(outputs) == ["action", "action_std", "sigma_cv"]
+    # No `outputs` in the request: every output the model has (the specification's rule).
+    assert list(outputs) == ["action", "action_std", "sigma_cv", "weights"]
     actions, sigma = numpy_forward(random_weights(members=4, seed=0), OBS.astype(np.float32))
     combined = aggregate("density", actions, sigma, {"radius": 0.5})
     spread = diversity(actions, sigma)
@@ -80,9 +82,10 @@ def test_infer_matches_numpy(client: httpx.Client) -> None:
         ("action", combined.action),
         ("action_std", spread.action_std),
         ("sigma_cv", spread.sigma_cv),
+        ("weights", combined.weights),
     ]:
         tensor = outputs[name]
-        assert tensor["shape"] == [3, 1] and tensor["datatype"] == "FP32"
+        assert tensor["shape"] == list(expected.shape) and tensor["datatype"] == "FP32"
         np.testing.assert_allclose(
             np.reshape(tensor["data"], tensor["shape"]), expected, rtol=1e-4, atol=1e-6
         )
@@ -120,8 +123,8 @@ def test_bad_infer_requests_are_4xx(client: httpx.Client, mutate: object, fragme
     body = _infer_body(OBS)
     mutate(body)  # type: ignore[operator]
     response = client.post("/v2/models/default/infer", json=body)
-    assert 400 <= response.status_code < 500
-    assert fragment in response.json()["error"]["message"]
+    assert response.status_code == 400, response.text
+    assert fragment in response.json()["error"]
 
 
 # --- binary tensor data extension -------------------------------------------------------------
@@ -167,12 +170,15 @@ def test_binary_input_and_outputs_round_trip(client: httpx.Client) -> None:
     assert response.headers["content-type"] == "application/octet-stream"
     header, blobs = _binary_outputs(response)
     assert header["id"] == "bin-1" and header["model_name"] == "default"
-    assert [o["name"] for o in header["outputs"]] == ["action", "action_std", "sigma_cv"]
+    names = ["action", "action_std", "sigma_cv", "weights"]
+    assert [o["name"] for o in header["outputs"]] == names
     assert all("data" not in o for o in header["outputs"])
     # Exact float32 values, no JSON rounding: the in-process computation cast to float32.
     actions, sigma = numpy_forward(random_weights(members=4, seed=0), OBS.astype(np.float32))
+    combined = aggregate("sigma_weighted", actions, sigma)
     expected = {
-        "action": aggregate("sigma_weighted", actions, sigma).action,
+        "action": combined.action,
+        "weights": combined.weights,
         "action_std": diversity(actions, sigma).action_std,
         "sigma_cv": diversity(actions, sigma).sigma_cv,
     }
@@ -253,9 +259,9 @@ def _broken_binary(kind: str) -> tuple[bytes, dict[str, str]]:
 def test_bad_binary_requests_are_4xx(client: httpx.Client, kind: str, fragment: str) -> None:
     body, headers = _broken_binary(kind)
     response = client.post("/v2/models/default/infer", content=body, headers=headers)
-    assert response.status_code == 422, response.text
-    assert response.json()["error"]["code"] == "invalid_request"
-    assert fragment in response.json()["error"]["message"]
+    assert response.status_code == 400, response.text
+    assert response.headers["chorus-error-code"] == "invalid_request"
+    assert fragment in response.json()["error"]
 
 
 # Issue #17, item 7: `str.isdigit` passes '²' and any number of digits, then `int()` raised: a 500.
@@ -270,8 +276,8 @@ def test_a_malformed_header_length_is_400_naming_the_header(
         "/v2/models/default/infer", content=body, headers={**headers, HEADER_LENGTH: value}
     )
     assert response.status_code == 400, response.text
-    error = response.json()["error"]
-    assert error["code"] == "invalid_request"
-    assert error["message"].startswith(f"{HEADER_LENGTH} is ")
-    assert "decimal digits" in error["message"]
-    assert len(error["message"]) < 200  # 4 301 nines are not quoted back whole
+    message = response.json()["error"]
+    assert response.headers["chorus-error-code"] == "invalid_request"
+    assert message.startswith(f"{HEADER_LENGTH} is ")
+    assert "decimal digits" in message
+    assert len(message) < 200  # 4 301 nines are not quoted back whole

@@ -42,8 +42,16 @@ def _bearer(key: str) -> dict[str, str]:
 
 
 def _code(response: httpx.Response) -> str:
-    code: str = response.json()["error"]["code"]
+    """The error code, from the header every error carries (v1 and v2 bodies differ)."""
+    code: str = response.headers["chorus-error-code"]
     return code
+
+
+def _message(response: httpx.Response) -> str:
+    """The error message: ``error.message`` in v1, the OIP's ``error`` string under /v2."""
+    error = response.json()["error"]
+    message: str = error if isinstance(error, str) else error["message"]
+    return message
 
 
 def test_settings_split_comma_separated_keys() -> None:
@@ -93,7 +101,7 @@ def test_inference_needs_a_known_key(
     wrong = secured.request(method, path, json=body, headers=_bearer("guess"))
     assert wrong.status_code == 401
     malformed = secured.request(method, path, json=body, headers={"Authorization": API_KEY})
-    assert malformed.status_code == 401 and "Bearer <key>" in malformed.json()["error"]["message"]
+    assert malformed.status_code == 401 and "Bearer <key>" in _message(malformed)
     for key in (API_KEY, "other-key", ADMIN_KEY):
         assert secured.request(method, path, json=body, headers=_bearer(key)).status_code == 200
 

@@ -1,4 +1,5 @@
-"""Every client mistake is a 4xx with ``{"error": {"code", "message"}}`` naming what is wrong."""
+"""Every client mistake is a 4xx naming what is wrong: ``{"error": {"code", "message"}}``, and
+under ``/v2`` the Open Inference Protocol's ``{"error": "<message>"}`` (400 for a bad request)."""
 
 from __future__ import annotations
 
@@ -32,13 +33,22 @@ def client(model_repo: Path) -> Iterator[httpx.Client]:
 
 
 def _error(response: httpx.Response, status: int, code: str, *fragments: str) -> None:
-    assert response.status_code == status, response.text
-    assert response.headers["content-type"].startswith("application/json")
+    """The error answer, in its protocol's shape: under /v2 the OIP's ``{"error": "<message>"}``
+    with 400 where v1 says 422; the code is in the ``Chorus-Error-Code`` header for both."""
     body = response.json()
-    assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}
-    assert body["error"]["code"] == code, body
+    if response.request.url.path.startswith("/v2/"):
+        assert response.status_code == (400 if status == 422 else status), response.text
+        assert set(body) == {"error"} and isinstance(body["error"], str), body
+        message = body["error"]
+    else:
+        assert response.status_code == status, response.text
+        assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}
+        assert body["error"]["code"] == code, body
+        message = body["error"]["message"]
+    assert response.headers["content-type"].startswith("application/json")
+    assert response.headers["chorus-error-code"] == code, response.headers
     for fragment in fragments:
-        assert fragment in body["error"]["message"], body
+        assert fragment in message, body
 
 
 def _act(client: httpx.Client, body: object, model: str = "default") -> httpx.Response:
@@ -269,7 +279,7 @@ def test_observations_that_overflow_the_graph_are_422(client: httpx.Client) -> N
     _error(batch, 422, "non_finite_output", "rows [1]")
 
 
-def test_v2_data_mixing_flat_and_nested_is_422(client: httpx.Client) -> None:
+def test_v2_data_mixing_flat_and_nested_is_400(client: httpx.Client) -> None:
     tensor = {"name": "observation", "shape": [2, 28], "datatype": "FP32", "data": [GOOD, 0.5]}
     response = client.post("/v2/models/default/infer", json={"inputs": [tensor]})
     _error(response, 422, "invalid_request", "flat (row-major) or one list per observation")

@@ -113,6 +113,39 @@ class ActBatchResponse(BaseModel):
     members: list[list[MemberAction]] | None
 
 
+class ModelSummary(BaseModel):
+    """One loaded bundle, as ``GET /v1/models`` lists it."""
+
+    name: str
+    version: str
+    members: int = Field(description="Ensemble size N.")
+    stochastic: bool = Field(description="Whether the members output σ.")
+    obs_dim: int
+    action_dim: int
+    default_strategy: str
+    strategies: list[str] = Field(description="The strategies this bundle supports.")
+    ready: bool
+
+
+class ModelList(BaseModel):
+    """Answer of ``GET /v1/models``."""
+
+    models: list[ModelSummary]
+
+
+class ModelDescription(ModelSummary):
+    """Answer of ``GET /v1/models/{name}``: the summary and the bundle's manifest."""
+
+    manifest: dict[str, Any] = Field(description="The bundle's manifest.json (design §2).")
+
+
+class ReloadResponse(BaseModel):
+    """Answer of ``POST /v1/models/{name}/reload``."""
+
+    model: ModelRef = Field(description="The version now serving.")
+    reloaded: bool
+
+
 # --- requests ------------------------------------------------------------------------------------
 
 

@@ -2,9 +2,16 @@
 
 One input tensor ``observation`` (FP32 ``[batch, obs_dim]``, ``data`` flat row-major or nested);
 ``parameters.strategy`` picks the strategy and the other request ``parameters`` are its params
-(``radius``, ``dimension``, ``weights``). Outputs ``action``, ``action_std`` and (stochastic
-bundles) ``sigma_cv``, each FP32 ``[batch, action_dim]``; ``weights`` ``[batch, members]`` on
-request.
+(``radius``, ``dimension``, ``weights``). The protocol allows only strings, numbers and booleans as
+parameter values, so ``weights`` is a string: comma-separated numbers (``"0.4,0.3,0.2,0.1"``) or a
+JSON array (``"[0.4, 0.3, 0.2, 0.1]"``); a JSON list is still read. The parameters standard
+clients send for themselves (:data:`CLIENT_PARAMETERS`) are accepted and are not strategy params.
+Outputs ``action``, ``action_std`` and (stochastic bundles) ``sigma_cv``, each FP32
+``[batch, action_dim]``, and ``weights`` ``[batch, members]``: all of them unless the request's
+``outputs`` names some.
+
+A model is addressed by name, or by name and version (``/versions/{version}``); the one version a
+bundle serves is its manifest's, and any other is a 404.
 
 Binary tensor data extension: with an ``Inference-Header-Content-Length`` header, the body is that
 many bytes of JSON followed by the input's raw little-endian, row-major values (its
@@ -18,17 +25,19 @@ below document the same rules (strict, no unknown fields) in OpenAPI.
 
 from __future__ import annotations
 
+import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from itertools import chain
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, StrictBool, StrictFloat, StrictInt, StrictStr
 from pydantic.json_schema import SkipJsonSchema
 
 from service.bundle import INPUT_NAME, Manifest
-from service.errors import BATCH_TOO_LARGE, INVALID_REQUEST, ServiceError
+from service.errors import BATCH_TOO_LARGE, INVALID_REQUEST, UNKNOWN_VERSION, ServiceError
 from service.payloads import (
     NUMBER_TYPES,
     STRICT_BODY,
@@ -45,10 +54,22 @@ from service.payloads import (
     rounded,
 )
 from service.runtime import Prediction
+from service.version import SERVER_NAME, version
 
 PLATFORM = "onnxruntime_onnx"
-PROTOCOL_PARAMETERS = frozenset({"strategy", "content_type", "binary_data_output"})
-"""Request parameters that are not strategy params (the last two come from common v2 clients)."""
+EXTENSIONS = ("binary_tensor_data",)
+"""Protocol extensions listed in the server metadata (Triton's name for the binary extension)."""
+CLIENT_PARAMETERS = frozenset(
+    {"content_type", "headers", "binary_data_output", "priority", "timeout"}
+)
+"""Request parameters standard clients send for themselves (KServe's ``content_type`` and
+``headers``; Triton's ``binary_data_output``, ``priority`` and ``timeout``). Accepted and not
+strategy params; ``priority`` and ``timeout`` change nothing (one queue, millisecond answers)."""
+SEQUENCE_PARAMETERS = ("sequence_id", "sequence_start", "sequence_end")
+"""Triton's stateful-sequence parameters: accepted only as "no sequence" (id 0 or empty)."""
+PROTOCOL_PARAMETERS = frozenset({"strategy", *CLIENT_PARAMETERS, *SEQUENCE_PARAMETERS})
+"""Request parameters that are not strategy params."""
+WEIGHTS_PARAMETER = "weights"
 HEADER_LENGTH = "Inference-Header-Content-Length"
 """Binary tensor data extension: length of the JSON header that starts the body."""
 _HEADER_LENGTH_DIGITS = 18
@@ -79,6 +100,11 @@ class InferInput(BaseModel):
     )
 
 
+ParameterValue = StrictStr | StrictInt | StrictFloat | StrictBool
+"""An OIP ``$parameter`` value: a string, number or boolean."""
+Parameters = dict[str, ParameterValue]
+
+
 class InferRequestedOutput(BaseModel):
     """An Open Inference Protocol ``$request_output``."""
 
@@ -97,13 +123,16 @@ class InferRequest(BaseModel):
 
     # Absent or a string: null is refused, so the schema does not offer it.
     id: str | SkipJsonSchema[None] = Field(default=None, description="Echoed in the answer.")
-    parameters: dict[str, Any] | None = Field(
+    parameters: Parameters | None = Field(
         default=None,
-        description="strategy, the strategy's params, and binary_data_output (all outputs as "
-        "raw bytes).",
+        description="strategy; the strategy's params (radius, dimension, weights as "
+        "'0.4,0.3,0.2,0.1' or '[0.4, 0.3, 0.2, 0.1]'); binary_data_output (all outputs as raw "
+        "bytes); priority, timeout, content_type and headers are accepted and ignored.",
     )
     inputs: list[InferInput] = Field(min_length=1, max_length=1)
-    outputs: list[InferRequestedOutput] | None = None
+    outputs: list[InferRequestedOutput] | None = Field(
+        default=None, description="Outputs to send; all of them when absent."
+    )
 
 
 class InferOutput(BaseModel):
@@ -126,6 +155,57 @@ class InferResponse(BaseModel):
     id: str | None = None
     parameters: dict[str, Any] | None = None
     outputs: list[InferOutput]
+
+
+class ServerMetadata(BaseModel):
+    """``$metadata_server_response`` (``GET /v2``)."""
+
+    name: str
+    version: str
+    extensions: list[str] = Field(description="binary_tensor_data: the binary tensor extension.")
+
+
+class ServerLive(BaseModel):
+    """``GET /v2/health/live``."""
+
+    live: bool
+
+
+class ServerReady(BaseModel):
+    """``GET /v2/health/ready``: 200 with true, or 503 with false."""
+
+    ready: bool
+
+
+class MetadataTensor(BaseModel):
+    """``$metadata_tensor``: a tensor's name, datatype and shape (-1: any batch size)."""
+
+    name: str
+    datatype: str
+    shape: list[int]
+
+
+class ModelMetadata(BaseModel):
+    """``$metadata_model_response`` (``GET /v2/models/{name}[/versions/{version}]``)."""
+
+    name: str
+    versions: list[str] = Field(description="The one version served: the manifest's.")
+    platform: str
+    inputs: list[MetadataTensor]
+    outputs: list[MetadataTensor]
+
+
+class ModelReady(BaseModel):
+    """``$ready_model_response`` (``GET /v2/models/{name}[/versions/{version}]/ready``)."""
+
+    name: str
+    ready: bool
+
+
+class OipError(BaseModel):
+    """Every error under ``/v2`` (``$inference_error_response`` and the metadata errors)."""
+
+    error: str = Field(description="What was wrong, naming the field and what was expected.")
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,7 +240,8 @@ def parse_infer(
 
     Raises:
         ServiceError: 400 for a malformed header length or a header that is not JSON, 413 for too
-            many observations, 422 for every other mistake, naming the field.
+            many observations, 422 for every other mistake, naming the field (a 422 is answered
+            as 400 on ``/v2``, see :func:`service.errors.error_response`).
     """
     header, tensor_bytes = split_binary_body(body, header_length)
     payload = parse_json_object(header)
@@ -186,7 +267,7 @@ def parse_infer(
     call = InferenceCall(
         observations=observations,
         strategy=resolve_strategy(parameters.get("strategy"), manifest, default_strategy),
-        params={k: v for k, v in parameters.items() if k not in PROTOCOL_PARAMETERS},
+        params=_strategy_params(parameters),
         members=False,
     )
     binary_default = parameters.get("binary_data_output", False)
@@ -194,6 +275,51 @@ def parse_infer(
         raise invalid("parameters.binary_data_output must be true or false")
     outputs = _wanted_outputs(payload.get("outputs"), manifest, binary_default)
     return V2Request(call, outputs, payload.get("id"))
+
+
+def _strategy_params(parameters: Mapping[str, Any]) -> dict[str, Any]:
+    """The strategy's params among the request ``parameters`` (``weights`` read from its string)."""
+    sequence_id = parameters.get("sequence_id", 0)
+    if sequence_id not in (0, ""):
+        raise invalid(
+            f"parameters.sequence_id is {sequence_id!r}; Chorus models are stateless, so "
+            "sequences are not supported (send 0 or leave it out)"
+        )
+    params = {k: v for k, v in parameters.items() if k not in PROTOCOL_PARAMETERS}
+    weights = params.get(WEIGHTS_PARAMETER)
+    if isinstance(weights, str):
+        params[WEIGHTS_PARAMETER] = parse_weights(weights)
+    return params
+
+
+def parse_weights(text: str) -> list[float]:
+    """``parameters.weights`` as numbers: ``"0.4,0.3,0.2,0.1"`` or ``"[0.4, 0.3, 0.2, 0.1]"``.
+
+    Their count and range are the strategy's to check (:mod:`service.aggregation`).
+    """
+    try:
+        if text.lstrip().startswith("["):
+            values = json.loads(text)
+            if isinstance(values, list) and set(map(type, values)) <= NUMBER_TYPES:
+                return [float(v) for v in values]
+        else:
+            return [float(item) for item in text.split(",")]
+    except (ValueError, OverflowError, RecursionError):  # not numbers, or beyond a float
+        pass
+    raise invalid(
+        f"parameters.{WEIGHTS_PARAMETER} is {text[:_SHOWN_CHARS]!r}; expected numbers separated "
+        "by commas ('0.4,0.3,0.2,0.1') or a JSON array of numbers ('[0.4, 0.3, 0.2, 0.1]')"
+    )
+
+
+def check_version(manifest: Manifest, version: str) -> None:
+    """Refuse a ``/versions/{version}`` path naming a version the bundle does not serve (404)."""
+    if version != manifest.version:
+        raise ServiceError(
+            404,
+            UNKNOWN_VERSION,
+            f"model {manifest.name!r} has no version {version!r}; it serves {manifest.version!r}",
+        )
 
 
 def split_binary_body(body: bytes, header_length: str | None) -> tuple[bytes, bytes | None]:
@@ -340,7 +466,7 @@ def _wanted_outputs(
     """(name, as binary) of each output to send; ``binary_default`` unless the output says."""
     available = available_outputs(manifest)
     if requested is None:
-        return [(name, binary_default) for name in available if name != "weights"]
+        return [(name, binary_default) for name in available]
     if not isinstance(requested, list) or not all(
         isinstance(o, dict) and isinstance(o.get("name"), str) for o in requested
     ):
@@ -414,6 +540,11 @@ def model_metadata(manifest: Manifest) -> dict[str, Any]:
             for output, width in available_outputs(manifest).items()
         ],
     }
+
+
+def server_metadata() -> dict[str, Any]:
+    """The ``$metadata_server_response``: name, version and extensions of the server."""
+    return {"name": SERVER_NAME, "version": version(), "extensions": list(EXTENSIONS)}
 
 
 def _tensor_meta(name: str, shape: list[int]) -> dict[str, Any]:

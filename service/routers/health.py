@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter
+from pydantic import BaseModel, Field
 from starlette.responses import JSONResponse, Response
 
 from service import metrics
@@ -11,21 +14,46 @@ from service.deps import RegistryDep
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz")
+class Liveness(BaseModel):
+    """Answer of ``GET /healthz``."""
+
+    status: str = Field(description="Always 'alive'.")
+
+
+class Readiness(BaseModel):
+    """Answer of ``GET /readyz`` (200 when ready, 503 when not; docs/design.md §3)."""
+
+    ready: bool
+    models: list[str] = Field(description="The bundles serving now.")
+    problems: list[str] = Field(
+        description="Why not ready: each bundle directory that serves nothing, and its reason."
+    )
+
+
+_PROMETHEUS_TEXT: dict[int | str, dict[str, Any]] = {
+    200: {"description": "The Prometheus text format.", "content": {"text/plain": {}}}
+}
+_NOT_READY: dict[int | str, dict[str, Any]] = {
+    503: {"model": Readiness, "description": "Some bundle directory serves nothing."}
+}
+
+
+@router.get("/healthz", response_model=Liveness)
 async def healthz() -> dict[str, str]:
     """The process is up and answering."""
     return {"status": "alive"}
 
 
-@router.get("/readyz")
+@router.get("/readyz", response_model=Readiness, responses=_NOT_READY)
 async def readyz(registry: RegistryDep) -> JSONResponse:
-    """200 when every bundle in the repository is loaded; 503 naming what is missing otherwise."""
+    """200 when every bundle directory of the repository serves a version; 503 naming those
+    that serve nothing otherwise. A refused update of a serving bundle keeps it ready."""
     problems = registry.readiness_problems()
     body = {"ready": not problems, "models": registry.names(), "problems": problems}
     return JSONResponse(body, status_code=200 if not problems else 503)
 
 
-@router.get("/metrics")
+@router.get("/metrics", response_class=Response, responses=_PROMETHEUS_TEXT)
 async def prometheus_metrics() -> Response:
     """Every metric of the server (all its workers) in the Prometheus text format."""
     body, content_type = metrics.exposition()

@@ -76,13 +76,13 @@ async def _act(request: Request, name: str, *, batch: bool) -> Response:
     return Response(render(prediction, runtime.manifest, call.members), media_type=JSON)
 
 
-@router.get("/models", dependencies=INFERENCE)
+@router.get("/models", dependencies=INFERENCE, response_model=v1.ModelList)
 async def list_models(registry: RegistryDep) -> dict[str, Any]:
     """Every loaded bundle, with its version, members and strategies."""
     return {"models": [_summary(runtime) for runtime in registry.runtimes()]}
 
 
-@router.get("/models/{name}", dependencies=INFERENCE)
+@router.get("/models/{name}", dependencies=INFERENCE, response_model=v1.ModelDescription)
 async def describe_model(name: str, request: Request, dataplane: DataPlaneDep) -> dict[str, Any]:
     """One bundle's manifest and the strategies it supports."""
     runtime = dataplane.model(name)
@@ -90,7 +90,7 @@ async def describe_model(name: str, request: Request, dataplane: DataPlaneDep) -
     return {**_summary(runtime), "manifest": runtime.manifest.model_dump(mode="json")}
 
 
-@router.post("/models/{name}/reload", dependencies=ADMIN)
+@router.post("/models/{name}/reload", dependencies=ADMIN, response_model=v1.ReloadResponse)
 async def reload_model(name: str, request: Request, registry: RegistryDep) -> dict[str, Any]:
     """Load the bundle afresh from disk and swap it in; a refused bundle leaves the old serving."""
     request.state.model = name if name in registry.names() else ""
