@@ -146,6 +146,8 @@ class ActionEnsembleConfig:
     trained; ``independent`` tests every member on its own)."""
     episodes: int = 40
     """Training episodes, the observation steps included."""
+    max_episode_steps: int = 0
+    """If positive, the env's time limit in steps (``gym.make``'s ``max_episode_steps``; tests)."""
     observation_steps: int = 1000
     """Steps of uniform random actions before learning (seed 001: 1000); the observation z-score
     is fitted on them."""

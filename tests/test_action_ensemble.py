@@ -27,8 +27,8 @@ from exporter.seed001 import interval
 from service.aggregation import aggregate
 from service.bundle import read_manifest
 
-EPISODE_STEPS = 200
-"""Pendulum-v1's time limit."""
+EPISODE_STEPS = 50
+"""The tests' time limit (Pendulum-v1's own is 200)."""
 
 FROZEN = MemberSpec(actor_learning_rate=1e-12, batch_size=16, hidden_sizes=(16, 16))
 """An actor that practically does not move, so the actions it took can be recomputed."""
@@ -48,6 +48,7 @@ def tiny(mode: str, **changes: object) -> ActionEnsembleConfig:
         "observation_steps": EPISODE_STEPS,
         "ou_sigma": 0.0,
         "buffer_size": 4 * EPISODE_STEPS,
+        "max_episode_steps": EPISODE_STEPS,
     }
     return ActionEnsembleConfig(**(base | changes))  # type: ignore[arg-type]
 
