@@ -23,6 +23,7 @@ invariance check and the manifest with hashes.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -71,6 +72,8 @@ class Source:
     part: Part
     members: list[dict[str, Any]]
     forward: SourceFn
+    provenance: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    """What the manifest's ``training.composed_from`` records about it besides its label."""
 
 
 def compose(spec_path: Path | str, out_dir: Path | str) -> Path:
@@ -102,6 +105,7 @@ def compose_spec(spec: Mapping[str, Any], out_dir: Path | str, *, base_dir: Path
         **dict(spec.get("training", {})),
         "composed_from": [
             {"source": s.label, "members": len(s.members), "parity_max_abs_error": e}
+            | dict(s.provenance)
             for s, e in zip(sources, parity, strict=True)
         ],
     }
@@ -236,7 +240,10 @@ def checkpoint_source(path: Path, members: Sequence[int] | None) -> Source:
             action, sigma = members_fn(obs)
         return action[:, picked], None if sigma is None else sigma[:, picked]
 
-    return Source(str(path), select_members(weights, picked), entries, forward)
+    from exporter.members import training_buildings
+
+    provenance = {"buildings": list(training_buildings(result.config)), "fold": result.config.fold}
+    return Source(str(path), select_members(weights, picked), entries, forward, provenance)
 
 
 # --- format 1 graphs read back --------------------------------------------------------------------

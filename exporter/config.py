@@ -156,6 +156,12 @@ class SACConfig:
 
 # Member trainers (exporter.ddpg, exporter.td3 — both exporter.deterministic — and exporter.ppo).
 # TD3Config subclasses DDPGConfig and changes only the defaults of its three switches.
+def _check_buildings(fold: int, buildings: tuple[int, ...]) -> None:
+    allowed = FOLDS[fold - 1]
+    if len(set(buildings)) != len(buildings) or not set(buildings) <= set(allowed):
+        raise ValueError(f"buildings must be distinct source buildings of fold {fold} {allowed}")
+
+
 def _check_common(fold: int, members: int) -> None:
     if fold not in range(1, len(FOLDS) + 1):
         raise ValueError(f"fold must be 1..{len(FOLDS)}, got {fold}")
@@ -177,6 +183,9 @@ class DDPGConfig:
     """Seed of every random number generator (torch, numpy); members differ by initialisation."""
     fold: int = 1
     """Cross-validation fold, 1–3: trains on FOLDS[fold-1] and tests on the other 10 buildings."""
+    buildings: tuple[int, ...] = ()
+    """Source buildings to train on, some of the fold's 5 (seed 002 §4.3.3's specialised
+    members: one building each, then composed with ``chorus compose``); empty: all 5."""
     members: int = 4
     """Ensemble size N: independent members (own actor, critic and transitions), one graph."""
     episodes: int = 120
@@ -232,6 +241,7 @@ class DDPGConfig:
 
     def __post_init__(self) -> None:
         _check_common(self.fold, self.members)
+        _check_buildings(self.fold, self.buildings)
         if self.observation_steps < 1 or self.policy_delay < 1 or self.updates_per_step <= 0.0:
             raise ValueError("observation_steps, policy_delay must be >= 1, updates_per_step > 0")
         if self.episodes < self.members:

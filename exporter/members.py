@@ -117,6 +117,14 @@ class TrainResult:
     observation_units: tuple[str, ...]
 
 
+def training_buildings(config: MemberConfig) -> tuple[int, ...]:
+    """The buildings a run trains on: the config's ``buildings`` subset, else the fold's 5.
+
+    Only DDPG/TD3 configs have ``buildings`` (specialised members) so far; PPO's train on all 5.
+    """
+    return tuple(getattr(config, "buildings", ())) or sources(config.fold)
+
+
 def observation_mask(names: Sequence[str], ignored: Sequence[str]) -> np.ndarray:
     """1 for observations the networks see, 0 for the ``ignored`` ones (names must exist)."""
     unknown = sorted(set(ignored) - set(names))
@@ -140,7 +148,7 @@ class MemberTrainer:
         torch.manual_seed(config.seed)
         self.config = config
         self.rng = np.random.default_rng(config.seed)
-        self.env = VecBatteryEnv(sources(config.fold), "train", copies=config.members)
+        self.env = VecBatteryEnv(training_buildings(config), "train", copies=config.members)
         self.steps_per_pass = self.env.episode_length
         if config.max_pass_steps > 0:
             self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)
@@ -349,7 +357,7 @@ def export_members(
         )
     provenance = {
         "dataset": DATASET,
-        "buildings": list(sources(config.fold)),
+        "buildings": list(training_buildings(config)),
         "months": list(TRAIN_MONTHS),
         "test_buildings": list(targets(config.fold)),
         "test_months": list(TEST_MONTHS),

@@ -428,3 +428,48 @@ def test_graph_members_validation() -> None:
         GraphMembers(model=model, inputs=(0,), kind="action", action_dim=1)
     with pytest.raises(ValueError, match="distinct"):
         GraphMembers(model=model, inputs=(0, 0), kind="ensemble", action_dim=1)
+
+
+def test_specialised_members_from_checkpoints(tmp_path: Path) -> None:
+    """Seed 002 §4.3.3: one TD3 member per source building, composed with a default member."""
+    from exporter import deterministic
+    from exporter.config import TD3Config
+
+    for building in (1, 2):
+        config = TD3Config(
+            members=1,
+            episodes=1,
+            buildings=(building,),
+            observation_steps=40,
+            max_pass_steps=120,
+            hidden_sizes=(16, 16),
+            critic_hidden_sizes=(16, 16),
+            batch_size=16,
+        )
+        result = deterministic.train(config, tmp_path / f"building{building}")
+        assert result.history[-1]["updates"] > 0
+    spec = {
+        "version": "1",
+        "sources": [
+            {"checkpoint": "building1"},
+            {"checkpoint": "building2/checkpoint.pt"},
+            {"bundle": str(DEFAULT), "members": [3]},
+        ],
+    }
+    out = compose_spec(spec, tmp_path / "specialised", base_dir=tmp_path)
+    manifest = read_manifest(out)
+    assert [m.algorithm for m in manifest.members] == ["td3", "td3", "sac"]
+    composed_from = manifest.training["composed_from"]
+    assert [c.get("buildings") for c in composed_from] == [[1], [2], None]
+    assert all(c["parity_max_abs_error"] <= 1e-5 for c in composed_from)
+    runtime = EnsembleRuntime(out)
+    runtime.load()
+    spread = runtime.predict(default_observations(8), "mean", None).diversity.action_std
+    assert np.all(spread > 0)  # the specialists act differently
+
+
+def test_buildings_must_be_sources_of_the_fold() -> None:
+    from exporter.config import TD3Config
+
+    with pytest.raises(ValueError, match="source buildings of fold 1"):
+        TD3Config(buildings=(6,))
