@@ -23,6 +23,13 @@ closes the breaker, failure re-opens it with the interval doubled, never beyond
 `reprobe_max_seconds`. So the controller returns to the server by itself, at most
 `reprobe_max_seconds` after the server does.
 
+**Smoothed gating weights** (`smooth_gating_weights`, seed 002 §4.3): a learned gating network's
+weights jump from hour to hour, so the controller can keep an exponential moving average of them
+over a home's consecutive answered hours, w̄ₜ = α·wₜ + (1 − α)·w̄ₜ₋₁ (w̄ = w at the first hour;
+α = `gating_ema_alpha`, 1/8 as in the seed), and combine the members' actions itself,
+clip(Σᵢ w̄ᵢ aᵢ, low, high), from `members: true` answers. The state lives here, one row per home of
+`decide_batch`, never in the stateless server; `reset_smoothing()` forgets it (a new episode).
+
 Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
 `decide` returns within about `deadline_seconds`: the client abandons an answer still arriving at
 the deadline. The server's action is used as sent, never clipped into shape: an action outside the
@@ -58,6 +65,8 @@ FallbackRule = Callable[[np.ndarray], np.ndarray]
 """A rule: observations `[E, obs_dim]` → actions `[E]` or `[E, D]` (`clients.sim.baselines`)."""
 
 DEFAULT_FALLBACK = "rbc_tou"
+GATING_EMA_ALPHA = 1.0 / 8.0
+"""α of the gating weights' moving average (seed 002 §4.3 smooths its jittery weights with 1/8)."""
 ACTION_BOUND_TOLERANCE = 1e-6
 """How far past a bound (per unit of range) a server action may lie: JSON rounding, not error."""
 
@@ -111,6 +120,9 @@ class ControllerConfig:
         action_low: lower action bounds `[D]` (CityLearn's electrical_storage: -1).
         action_high: upper action bounds `[D]`.
         fallback: a `clients.baselines.POLICIES` name or a policy callable.
+        smooth_gating_weights: combine the members' actions with an EMA of the gating weights
+            (needs `strategy="gating"`; see the module docstring).
+        gating_ema_alpha: α of that EMA, in (0, 1]; 1 reproduces the server's weights.
     """
 
     model: str = "default"
@@ -125,6 +137,8 @@ class ControllerConfig:
     action_low: Sequence[float] = (-1.0,)
     action_high: Sequence[float] = (1.0,)
     fallback: str | FallbackRule = DEFAULT_FALLBACK
+    smooth_gating_weights: bool = False
+    gating_ema_alpha: float = GATING_EMA_ALPHA
 
     def __post_init__(self) -> None:
         if self.deadline_seconds <= 0:
@@ -136,6 +150,10 @@ class ControllerConfig:
         low, high = np.asarray(self.action_low), np.asarray(self.action_high)
         if low.shape != high.shape or low.ndim != 1 or not np.all(low <= high):
             raise ValueError(f"bad action bounds: low={self.action_low}, high={self.action_high}")
+        if not 0.0 < self.gating_ema_alpha <= 1.0:
+            raise ValueError(f"gating_ema_alpha must be in (0, 1], got {self.gating_ema_alpha}")
+        if self.smooth_gating_weights and self.strategy != "gating":
+            raise ValueError("smooth_gating_weights needs strategy='gating'")
         if isinstance(self.fallback, str) and self.fallback not in POLICIES:
             known = ", ".join(sorted(POLICIES))
             raise ValueError(f"unknown fallback policy {self.fallback!r}; known: {known}")
@@ -152,6 +170,8 @@ class Decision:
         action_std: D^a of the server's answer `[D]`, when there was one.
         sigma_cv: D^σ of the server's answer `[D]`, when there was one and members are stochastic.
         detail: what went wrong, for logs (empty on success).
+        weights: the member weights the action was combined with `[N]` (the smoothed ones when
+            smoothing), when the server's answer was used and had weights.
     """
 
     action: np.ndarray
@@ -160,6 +180,7 @@ class Decision:
     action_std: np.ndarray | None = None
     sigma_cv: np.ndarray | None = None
     detail: str = ""
+    weights: np.ndarray | None = None
 
 
 class CircuitBreaker:
@@ -259,6 +280,11 @@ class BatteryController:
         )
         self.fallback_counts: Counter[FallbackReason] = Counter()
         self.decision_counts: Counter[Source] = Counter()
+        self._smoothed: np.ndarray | None = None  # [homes, N] EMA of the gating weights
+
+    def reset_smoothing(self) -> None:
+        """Forget the gating weights' moving average (the next answer starts it afresh)."""
+        self._smoothed = None
 
     @property
     def action_dim(self) -> int:
@@ -319,6 +345,7 @@ class BatteryController:
                 observations[0],
                 strategy=cfg.strategy,
                 params=cfg.params,
+                members=cfg.smooth_gating_weights,
                 deadline_seconds=cfg.deadline_seconds,
             )
             return _as_batch(single)
@@ -327,6 +354,7 @@ class BatteryController:
             observations,
             strategy=cfg.strategy,
             params=cfg.params,
+            members=cfg.smooth_gating_weights,
             deadline_seconds=cfg.deadline_seconds,
         )
 
@@ -345,11 +373,27 @@ class BatteryController:
         for name, spread in (("action_std", answer.action_std), ("sigma_cv", answer.sigma_cv)):
             if spread is not None and not np.all(np.isfinite(spread) & (spread >= 0)):
                 return f"server sent a {name} that is negative or non-finite"
+        if self.config.smooth_gating_weights:
+            if answer.weights is None or answer.members is None:
+                return "server sent no gating weights or member actions to smooth"
+            if not np.all(np.isfinite(answer.weights)) or answer.weights.shape[0] != rows:
+                return f"server sent gating weights of shape {answer.weights.shape}"
         return None
+
+    def _smooth(self, answer: BatchActResult) -> np.ndarray:
+        """Fold this hour's weights into the EMA (rows: homes) and return the action combined
+        with it, clip(Σᵢ w̄ᵢ aᵢ) ``[E, D]``."""
+        assert answer.weights is not None and answer.members is not None  # _check_answer
+        weights = np.asarray(answer.weights, dtype=np.float64)
+        self._smoothed = ema(self._smoothed, weights, self.config.gating_ema_alpha)
+        actions = np.array([[m.action for m in row] for row in answer.members], dtype=np.float64)
+        combined = np.einsum("en,end->ed", self._smoothed, actions)
+        return np.clip(combined, self._low, self._high)
 
     def _use(self, observations: np.ndarray, answer: BatchActResult) -> list[Decision]:
         """Turn a good answer into decisions, falling back on rows whose diversity is too high."""
         decisions = []
+        smoothed = self._smooth(answer) if self.config.smooth_gating_weights else None
         for row in range(len(observations)):
             result = answer.row(row)
             too_diverse = self._diversity_problem(result)
@@ -369,8 +413,18 @@ class BatteryController:
                 )
             else:
                 action = np.clip(result.action, self._low, self._high)
+                weights = result.weights
+                if smoothed is not None and self._smoothed is not None:
+                    action, weights = smoothed[row], self._smoothed[row]
                 decisions.append(
-                    Decision(action, Source.SERVER, None, result.action_std, result.sigma_cv)
+                    Decision(
+                        action,
+                        Source.SERVER,
+                        None,
+                        result.action_std,
+                        result.sigma_cv,
+                        weights=weights,
+                    )
                 )
         return decisions
 
@@ -423,5 +477,14 @@ def _as_batch(result: ActResult) -> BatchActResult:
         action_std=result.action_std[None, :],
         sigma_cv=None if result.sigma_cv is None else result.sigma_cv[None, :],
         weights=None if result.weights is None else result.weights[None, :],
+        members=None if result.members is None else (result.members,),
         request_id=result.request_id,
     )
+
+
+def ema(previous: np.ndarray | None, current: np.ndarray, alpha: float) -> np.ndarray:
+    """α·current + (1 − α)·previous, rows independent; ``current`` itself when there is no
+    ``previous`` of the same shape (a first hour, or another set of homes)."""
+    if previous is None or previous.shape != current.shape:
+        return np.array(current, dtype=np.float64)
+    return alpha * current + (1.0 - alpha) * previous

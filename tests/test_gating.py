@@ -17,6 +17,8 @@ import onnx
 import onnxruntime as ort
 import pytest
 
+from clients.client import ChorusClient
+from clients.controller import BatteryController, ControllerConfig, ema
 from clients.sim.citylearn_data import OBSERVATION_NAMES, OBSERVATION_UNITS, load_building
 from clients.sim.splits import FOLDS, SPLITS
 from exporter import gating
@@ -203,3 +205,41 @@ def test_both_heads_over_http(gated_repo: tuple[str, Path], head: str) -> None:
     described = httpx.get(f"{url}/v1/models/{head}", timeout=10.0).json()
     assert described["manifest"]["gating"]["head"] == head
     assert "gating" in described["strategies"]
+
+
+def test_ema_by_hand() -> None:
+    first = ema(None, np.array([[1.0, 0.0]]), 0.125)
+    np.testing.assert_array_equal(first, [[1.0, 0.0]])
+    second = ema(first, np.array([[0.0, 1.0]]), 0.125)
+    np.testing.assert_allclose(second, [[0.875, 0.125]])
+    np.testing.assert_allclose(ema(second, np.array([[0.0, 1.0]]), 0.125), [[0.765625, 0.234375]])
+    # Another set of homes starts afresh.
+    np.testing.assert_array_equal(ema(second, np.ones((2, 2)), 0.125), np.ones((2, 2)))
+
+
+@pytest.mark.parametrize("head", ["softmax", "raw"])
+def test_controller_smooths_the_gating_weights(gated_repo: tuple[str, Path], head: str) -> None:
+    url, repo = gated_repo
+    obs = _obs(6)
+    server = bundle_gating(repo / head).weights_fn(obs).astype(np.float64)
+    actions, _ = bundle_members_fn(repo / head)(obs)
+    config = ControllerConfig(model=head, strategy="gating", smooth_gating_weights=True)
+    with ChorusClient(url) as client:
+        controller = BatteryController(client, config)
+        decisions = [controller.decide(row) for row in obs]
+    expected = server[0]
+    for hour, decision in enumerate(decisions):
+        if hour:
+            expected = 0.125 * server[hour] + 0.875 * expected
+        assert decision.source.value == "server", decision.detail
+        assert decision.weights is not None
+        np.testing.assert_allclose(decision.weights, expected, rtol=1e-5, atol=1e-6)
+        combined = np.clip(expected @ actions[hour].astype(np.float64), -1.0, 1.0)
+        np.testing.assert_allclose(decision.action, combined, atol=1e-5)
+
+
+def test_smoothing_needs_the_gating_strategy() -> None:
+    with pytest.raises(ValueError, match="strategy='gating'"):
+        ControllerConfig(smooth_gating_weights=True)
+    with pytest.raises(ValueError, match="gating_ema_alpha"):
+        ControllerConfig(strategy="gating", smooth_gating_weights=True, gating_ema_alpha=0.0)
