@@ -126,9 +126,11 @@ class ActionEnsembleTrainer:
         self.rng = np.random.default_rng(config.seed)
         self.members = len(specs)
         env_count = self.members if config.mode == "independent" else 1
-        limit = {"max_episode_steps": config.max_episode_steps} if config.max_episode_steps else {}
-        self.envs = [gym.make(config.env_id, **limit) for _ in range(env_count)]
-        self.test_envs = [gym.make(config.env_id, **limit) for _ in range(env_count)]
+        limit = config.max_episode_steps or None  # None: the env's registered time limit
+        self.envs = [gym.make(config.env_id, max_episode_steps=limit) for _ in range(env_count)]
+        self.test_envs = [
+            gym.make(config.env_id, max_episode_steps=limit) for _ in range(env_count)
+        ]
         space = self.envs[0].action_space
         if not isinstance(space, gym.spaces.Box):
             raise ValueError(f"{config.env_id} has no continuous (Box) action space")
