@@ -62,20 +62,20 @@ def request_body(model: type[BaseModel], *, binary: bool = False) -> dict[str, A
 
     Args:
         model: One of :data:`REQUEST_MODELS`.
-        binary: Also document the binary tensor data extension body (JSON header + raw bytes).
+        binary: Also describe the binary tensor data extension. In words only, as the protocol's
+            own OpenAPI file does: a second request content type makes generated clients fail
+            (openapi-python-client writes an ``infer`` that cannot be imported).
     """
     schema = {"$ref": _REF.format(model=model.__name__)}
-    content: dict[str, Any] = {"application/json": {"schema": schema}}
+    body: dict[str, Any] = {"required": True, "content": {"application/json": {"schema": schema}}}
     if binary:
-        content["application/octet-stream"] = {
-            "schema": {
-                "type": "string",
-                "format": "binary",
-                "description": f"{model.__name__} JSON of Inference-Header-Content-Length bytes, "
-                "then each binary input tensor, little-endian, row-major.",
-            }
-        }
-    return {"requestBody": {"required": True, "content": content}}
+        body["description"] = (
+            f"{model.__name__} as JSON; or, with the binary tensor data extension, an "
+            "Inference-Header-Content-Length header giving the length of that JSON, which then "
+            "declares each binary input's parameters.binary_data_size, and the input tensors' "
+            "raw bytes after it (little-endian, row-major)."
+        )
+    return {"requestBody": body}
 
 
 def responses(model: type[BaseModel]) -> dict[int | str, dict[str, Any]]:

@@ -115,8 +115,11 @@ def test_openapi_documents_the_inference_bodies(model_repo: Path) -> None:
         assert body == {"$ref": f"#/components/schemas/{model}"}
         assert [p["name"] for p in operation["parameters"]] == ["name"]
         assert "200" in operation["responses"] and "4XX" in operation["responses"]
-    infer_body = document["paths"]["/v2/models/{name}/infer"]["post"]["requestBody"]["content"]
-    assert "application/octet-stream" in infer_body
+    # The binary tensor data extension is described in words, not as a second content type
+    # (generated clients break on it; tests/test_openapi.py generates one).
+    infer_body = document["paths"]["/v2/models/{name}/infer"]["post"]["requestBody"]
+    assert list(infer_body["content"]) == ["application/json"]
+    assert "Inference-Header-Content-Length" in infer_body["description"]
     # Every $ref resolves: the document is self-contained.
     refs = {r for r in _refs(document)}
     assert {r.rsplit("/", 1)[1] for r in refs} <= set(schemas)
