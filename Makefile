@@ -30,6 +30,7 @@ lint: venv-dev
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy
+	$(BIN)/lint-imports
 
 # Prometheus (for the live-scrape test) comes from Debian; the script is best-effort and skips
 # itself without root or apt, in which case that one test is skipped with its reason.
