@@ -3,6 +3,7 @@
     python -m exporter.seed001 study --out docs/results/seed001      # grid, ranking, every run
     python -m exporter.seed001 report --out docs/results/seed001     # table.md and figures
     python -m exporter.seed001 bundle --out docs/results/seed001     # mostly good, Online, DC
+    python -m exporter.seed001 play --out docs/results/seed001       # that bundle on Pendulum-v1
 
 ``study`` first trains the grid (``member_specs.pendulum_grid``) as independent members, ranks it by
 the seed's metric, builds the groups (``member_specs.seed_groups``) and then trains, seed by seed,
@@ -259,10 +260,44 @@ def bundle(out: Path) -> Path:
     return path
 
 
+def play(bundle_dir: Path, episodes: int = 5) -> dict[str, float]:
+    """Mean return of ``episodes`` Pendulum-v1 episodes per aggregation, through the service's
+    own runtime (``service.runtime.EnsembleRuntime``: the bundle's checks, inference, aggregate)."""
+    import gymnasium as gym
+
+    from service.runtime import EnsembleRuntime
+
+    runtime = EnsembleRuntime(bundle_dir)
+    runtime.load()
+    params = {"mean": None, "data_center": None, "density": {"radius_scaled": 0.025}}
+    means = {}
+    for strategy, strategy_params in params.items():
+        env, returns = gym.make("Pendulum-v1"), []
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=episode)
+            total, done = 0.0, False
+            while not done:
+                prediction = runtime.predict(
+                    obs[None].astype(np.float32), strategy, strategy_params
+                )
+                obs, reward, terminated, truncated, _ = env.step(
+                    prediction.aggregate.action[0].astype(np.float32)
+                )
+                total, done = total + float(reward), terminated or truncated
+            returns.append(total)
+        means[strategy] = float(np.mean(returns))
+        print(
+            f"{strategy}: mean return {means[strategy]:.1f} over {episodes} episodes "
+            f"(seeds 0..{episodes - 1}): {[round(r) for r in returns]}",
+            flush=True,
+        )
+    return means
+
+
 def main(argv: Sequence[str] | None = None) -> None:
-    """``study``, ``report`` or ``bundle``."""
+    """``study``, ``report``, ``bundle`` or ``play``."""
     parser = argparse.ArgumentParser(prog="python -m exporter.seed001")
-    parser.add_argument("command", choices=("study", "report", "bundle"))
+    parser.add_argument("command", choices=("study", "report", "bundle", "play"))
     parser.add_argument("--out", type=Path, default=Path("docs/results/seed001"))
     parser.add_argument("--seeds", type=int, default=5, help="runs per table cell")
     parser.add_argument("--grid-seeds", type=int, default=1, help="runs per grid configuration")
@@ -273,6 +308,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     if args.command == "bundle":
         bundle(args.out)
+        return
+    if args.command == "play":
+        play(args.out / "pendulum-mostly-good-online")
         return
     order = ranking(args.out, args.grid_seeds)
     for name, config, specs in planned_runs(order, args.groups, args.seeds):
