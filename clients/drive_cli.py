@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -18,7 +17,8 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from clients import metrics
-from clients.client import URL_ENV, ChorusClient
+from clients.cli_options import add_deprecated_alias, add_url_option, server_url
+from clients.client import ChorusClient
 from clients.drive import (
     DriveConfig,
     DriveResult,
@@ -35,11 +35,10 @@ from clients.retry import NO_RETRY
 from clients.sim import oracle
 from clients.sim.baselines import POLICIES
 from clients.sim.costs import Costs, ratio_of_sums_score
-from clients.sim.splits import SPLITS, parse_buildings
+from clients.sim.splits import DEFAULT_BUILDINGS, SPLITS, parse_buildings
 
 REFERENCE_POLICY = "rbc_tou"
 DEFAULT_LABEL = "default"  # a run with the bundle's own default strategy
-DEFAULT_URL = "http://127.0.0.1:8000"
 PROGRESS_INTERVAL_SECONDS = 0.5
 EXIT_FELL_BACK = 1
 """Exit status of a `--fail-on-fallback` drive in which some hour fell back."""
@@ -69,9 +68,7 @@ def register(sub: Any) -> None:
         ),
         formatter_class=_HelpFormatter,
     )
-    parser.add_argument(
-        "--url", default=None, help=f"server base URL (default: ${URL_ENV}, else {DEFAULT_URL})"
-    )
+    add_url_option(parser)
     parser.add_argument("--model", default="default", help="bundle name on the server")
     parser.add_argument(
         "--strategy",
@@ -90,13 +87,18 @@ def register(sub: Any) -> None:
         default=None,
         help="bearer key for the server (default: $CHORUS_API_KEY)",
     )
-    parser.add_argument("--buildings", default="6-10", help="building list, e.g. 6-11,13,14")
+    parser.add_argument(
+        "--buildings",
+        default=DEFAULT_BUILDINGS,
+        help="buildings as numbers and ranges; by default the held-out set",
+    )
     parser.add_argument("--split", default="test", choices=sorted(SPLITS), help="data split")
     parser.add_argument("--batch", action="store_true", help="one act/batch call per hour")
     parser.add_argument("--hours", type=int, default=None, help="stop after this many decisions")
     parser.add_argument(
-        "--threads", type=int, default=None, help="concurrent requests (default: one per building)"
+        "--jobs", type=int, default=None, help="concurrent requests (default: one per building)"
     )
+    add_deprecated_alias(parser, "--threads", "jobs", type=int)
     parser.add_argument(
         "--deadline", type=float, default=1.0, help="seconds the controller waits per decision"
     )
@@ -153,8 +155,7 @@ def _json_object(text: str) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     """Run `chorus drive`; returns the exit code (2: bad arguments, 1: see --fail-on-fallback)."""
-    if args.url is None:
-        args.url = os.environ.get(URL_ENV) or DEFAULT_URL
+    args.url = server_url(args.url)
     try:
         buildings = tuple(parse_buildings(args.buildings))
         if args.hours is not None and args.hours < 1:
@@ -243,7 +244,7 @@ def _config(
         batch=args.batch,
         api_key=args.api_key,
         hours=args.hours,
-        threads=args.threads,
+        threads=args.jobs,
         deadline_seconds=args.deadline,
         max_action_std=args.max_action_std,
         max_sigma_cv=args.max_sigma_cv,

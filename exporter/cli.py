@@ -15,6 +15,7 @@ from clients.home import cli as bridge_cli
 from clients.sim import cli as simulate_cli
 from exporter import compose_cli, gating_cli, train_cli
 from service import cli as service_cli
+from service.version import DISTRIBUTION, version
 
 
 def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
@@ -26,6 +27,9 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="chorus",
         description="Serve, train and evaluate ensembles of RL home-battery controllers.",
+    )
+    parser.add_argument(
+        "--version", action="version", version=f"%(prog)s {version()} ({DISTRIBUTION})"
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     service_cli.register(sub)

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from clients.cli_options import add_deprecated_alias
 from exporter.config import GatingConfig
 from exporter.train_cli import _require_training_extra, add_config_options, config_kwargs
 
@@ -43,13 +44,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--out", type=Path, default=None, help="bundle directory to write (default: RUN_DIR/bundle)"
     )
     parser.add_argument(
-        "--name", default=None, help="new bundle's name (default: the bundle's name + '-gated')"
+        "--model",
+        dest="name",
+        default=None,
+        help="new bundle's name (default: the bundle's name + '-gated')",
     )
     parser.add_argument(
-        "--version",
+        "--model-version",
+        dest="version",
         default=None,
         help="new bundle's version (default: the bundle's version + '.gating-<head>')",
     )
+    add_deprecated_alias(parser, "--name", "name")
+    add_deprecated_alias(parser, "--version", "version")
     add_config_options(parser, GatingConfig)
     parser.set_defaults(func=run)
 

@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from clients.cli_options import add_deprecated_alias
 from exporter.algorithms import CONFIGS, DEFAULT_ALGORITHM
 from exporter.config import SACConfig, field_docs
 
@@ -239,11 +240,20 @@ def _add_bundle_options(parser: argparse.ArgumentParser, required_out: bool) -> 
         help="bundle directory to write" + ("" if required_out else " (default: RUN_DIR/bundle)"),
     )
     parser.add_argument(
-        "--name", default="default", help="bundle name in the manifest (default: default)"
+        "--model",
+        dest="name",
+        default="default",
+        help="model (bundle) name in the manifest, as the server and `chorus drive --model` "
+        "call it (default: default)",
     )
     parser.add_argument(
-        "--version", default=None, help="bundle version (default: today's date, YYYY-MM-DD.1)"
+        "--model-version",
+        dest="version",
+        default=None,
+        help="model (bundle) version (default: today's date, YYYY-MM-DD.1)",
     )
+    add_deprecated_alias(parser, "--name", "name")
+    add_deprecated_alias(parser, "--version", "version")
 
 
 def _training_imports_missing() -> str | None:

@@ -146,5 +146,5 @@ def test_simulate_oracle_and_bound_columns(capsys: pytest.CaptureFixture[str]) -
     assert tou["hindsight_bound"] == pytest.approx(oracle_row["score"], abs=1e-12)
     expected = (1 - tou["score"]) / (1 - tou["hindsight_bound"])
     assert tou["savings_share"] == pytest.approx(expected)
-    assert _simulate("--buildings", "7", "--policy", "oracle", "--csv", "x.csv") == 2
-    assert "--csv is not available" in capsys.readouterr().err
+    assert _simulate("--buildings", "7", "--policy", "oracle", "--out", "runs/x") == 2
+    assert "--out is not available" in capsys.readouterr().err

@@ -58,11 +58,13 @@ def test_json_matches_the_simulator(capsys: pytest.CaptureFixture[str]) -> None:
     assert ratio_of_sums_score(costs) < 1.0
 
 
-def test_csv_writes_one_line_per_row_and_building(
+def test_out_writes_one_line_per_row_and_building(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = tmp_path / "trajectory.csv"
-    assert chorus("--buildings", "2,5", "--split", "train", "--csv", str(path), "--json") == 0
+    path = tmp_path / "run" / "trajectory.csv"  # the folder is created, as `chorus drive --out`
+    assert (
+        chorus("--buildings", "2,5", "--split", "train", "--out", str(path.parent), "--json") == 0
+    )
     summary = json.loads(capsys.readouterr().out)
     with path.open(newline="") as handle:
         rows = list(csv.DictReader(handle))
@@ -75,10 +77,11 @@ def test_csv_writes_one_line_per_row_and_building(
         )
 
 
-def test_unwritable_csv_is_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    code = chorus("--buildings", "2", "--split", "train", "--csv", str(tmp_path / "no" / "x.csv"))
+def test_unwritable_out_is_reported(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "file").write_text("")
+    code = chorus("--buildings", "2", "--split", "train", "--out", str(tmp_path / "file"))
     assert code == 1
-    assert "cannot write --csv" in capsys.readouterr().err
+    assert "cannot write" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(

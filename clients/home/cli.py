@@ -14,6 +14,8 @@ import sys
 from datetime import date
 from typing import Any
 
+from clients.cli_options import add_url_option, server_url
+
 BRIDGE_EXTRA = "pip install 'chorus-ensembles[bridge]'"
 
 
@@ -62,7 +64,7 @@ def register(sub: Any) -> None:
     )
     topics.add_argument("--no-discovery", action="store_true", help="send no discovery messages")
     server = parser.add_argument_group("Chorus server")
-    server.add_argument("--url", default="http://127.0.0.1:8000", help="Chorus base URL")
+    add_url_option(server)
     server.add_argument(
         "--api-key",
         default=os.environ.get("CHORUS_API_KEY"),
@@ -177,7 +179,7 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
     # Short retries, as `chorus drive` uses: the controller's deadline bounds each decision.
     retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)
     client = ChorusClient(
-        args.url,
+        server_url(args.url),
         api_key=args.api_key,
         connect_timeout_seconds=args.deadline,
         read_timeout_seconds=args.deadline,

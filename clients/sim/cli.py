@@ -2,7 +2,7 @@
 
     chorus simulate --buildings 6-10 --split test --policy rbc_tou          # table
     chorus simulate --buildings 6-10 --split test --policy rbc_tou --json   # JSON list
-    chorus simulate --buildings 6 --policy rbc_chorus --csv trajectory.csv  # + hourly trajectory
+    chorus simulate --buildings 6 --policy rbc_chorus --out runs/sim        # + trajectory.csv
     chorus simulate --buildings 6-10 --split test --policy oracle           # the hindsight bound
     chorus simulate --buildings 6-10 --split test --bound                   # + share of savings
 
@@ -18,6 +18,7 @@ import functools
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
@@ -27,7 +28,7 @@ from clients.sim import oracle
 from clients.sim.baselines import POLICIES, BatchPolicy
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
-from clients.sim.splits import EXCLUDED_BUILDINGS, SPLITS, parse_buildings
+from clients.sim.splits import DEFAULT_BUILDINGS, SPLITS, parse_buildings
 from clients.sim.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
 
 if TYPE_CHECKING:
@@ -35,7 +36,8 @@ if TYPE_CHECKING:
 
 ORACLE = "oracle"
 """The `--policy` that solves the hindsight-optimal LP instead of running a controller."""
-DEFAULT_BUILDINGS = ",".join(str(b) for b in range(1, 18) if b not in EXCLUDED_BUILDINGS)
+TRAJECTORY_FILE = "trajectory.csv"
+"""What `--out DIR` holds, as `chorus drive --out` names its trajectory."""
 TRAJECTORY_COLUMNS = (
     "building",
     "row",
@@ -69,7 +71,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--buildings",
         type=_building_list,
         default=_building_list(DEFAULT_BUILDINGS),
-        help="buildings as a list of numbers and ranges, e.g. 6-10,13 (default: all but 12 and 15)",
+        help=f"buildings as a list of numbers and ranges (default: {DEFAULT_BUILDINGS}, the "
+        "held-out set)",
     )
     parser.add_argument(
         "--split", choices=sorted(SPLITS), default="test", help="data split (default: test)"
@@ -91,7 +94,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--json", action="store_true", help="print a JSON list of per-building results instead"
     )
     parser.add_argument(
-        "--csv", metavar="PATH", help="also write the hourly trajectory of every building as CSV"
+        "--out",
+        type=Path,
+        metavar="DIR",
+        help=f"also write the hourly trajectory of every building to DIR/{TRAJECTORY_FILE}",
     )
     parser.set_defaults(func=run)
 
@@ -197,22 +203,24 @@ def results_json(
 def run(args: argparse.Namespace) -> int:
     """Entry point of `chorus simulate`; returns the exit code."""
     if args.policy == ORACLE:
-        if args.csv is not None:
-            print("chorus simulate: --csv is not available for --policy oracle", file=sys.stderr)
+        if args.out is not None:
+            print("chorus simulate: --out is not available for --policy oracle", file=sys.stderr)
             return 2
         try:
             costs = oracle.set_schedules(args.buildings, args.split).costs
         except oracle.OracleUnavailable as error:
             print(f"chorus simulate: {error}", file=sys.stderr)
             return 1
-    elif args.csv is None:
+    elif args.out is None:
         costs = simulate(args.buildings, args.split, POLICIES[args.policy])
     else:
+        path = args.out / TRAJECTORY_FILE
         try:
-            with open(args.csv, "w", newline="", encoding="utf-8") as trajectory:
+            args.out.mkdir(parents=True, exist_ok=True)
+            with path.open("w", newline="", encoding="utf-8") as trajectory:
                 costs = simulate(args.buildings, args.split, POLICIES[args.policy], trajectory)
         except OSError as error:
-            print(f"chorus simulate: cannot write --csv {args.csv!r}: {error}", file=sys.stderr)
+            print(f"chorus simulate: cannot write {path}: {error}", file=sys.stderr)
             return 1
     bounds = _bounds(args.buildings, args.split) if args.bound else None
     if args.json:

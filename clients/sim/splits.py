@@ -32,6 +32,9 @@ SPLITS: dict[str, slice] = {
 FOLDS: tuple[tuple[int, ...], ...] = ((1, 2, 3, 4, 5), (6, 7, 8, 9, 10), (11, 13, 14, 16, 17))
 EXCLUDED_BUILDINGS: tuple[int, ...] = (12, 15)
 """Buildings the paper omits for their abnormal consumption profiles."""
+DEFAULT_BUILDINGS = "6-11,13,14,16,17"
+"""`--buildings` of `chorus simulate` and `chorus drive`: the targets of folds 2 and 3, the held-out
+buildings on which the README reports the embedded default (trained on fold 1)."""
 
 
 def split_rows(split: str) -> slice:
