@@ -48,3 +48,14 @@ def add_url_option(parser: Any) -> None:
 def server_url(value: str | None) -> str:
     """The server a ``--url`` value names: itself, else ``$CHORUS_URL``, else the default."""
     return value or os.environ.get(URL_ENV) or DEFAULT_URL
+
+
+def add_model_options(
+    parser: argparse.ArgumentParser, *, default: str | None, name_help: str, version_help: str
+) -> None:
+    """``--model`` and ``--model-version`` of a command that writes a bundle (stored as ``name``
+    and ``version``), accepting the old ``--name`` and ``--version``."""
+    parser.add_argument("--model", dest="name", default=default, help=name_help)
+    parser.add_argument("--model-version", dest="version", default=None, help=version_help)
+    add_deprecated_alias(parser, "--name", "name")
+    add_deprecated_alias(parser, "--version", "version")

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from clients.cli_options import add_deprecated_alias
+from clients.cli_options import add_model_options
 from exporter.config import GatingConfig
 from exporter.train_cli import _require_training_extra, add_config_options, config_kwargs
 
@@ -43,20 +43,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     parser.add_argument(
         "--out", type=Path, default=None, help="bundle directory to write (default: RUN_DIR/bundle)"
     )
-    parser.add_argument(
-        "--model",
-        dest="name",
+    add_model_options(
+        parser,
         default=None,
-        help="new bundle's name (default: the bundle's name + '-gated')",
+        name_help="new bundle's name (default: the bundle's name + '-gated')",
+        version_help="new bundle's version (default: the bundle's version + '.gating-<head>')",
     )
-    parser.add_argument(
-        "--model-version",
-        dest="version",
-        default=None,
-        help="new bundle's version (default: the bundle's version + '.gating-<head>')",
-    )
-    add_deprecated_alias(parser, "--name", "name")
-    add_deprecated_alias(parser, "--version", "version")
     add_config_options(parser, GatingConfig)
     parser.set_defaults(func=run)
 

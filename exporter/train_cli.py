@@ -25,7 +25,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from clients.cli_options import add_deprecated_alias
+from clients.cli_options import add_model_options
 from exporter.algorithms import CONFIGS, DEFAULT_ALGORITHM
 from exporter.config import SACConfig, field_docs
 
@@ -239,21 +239,13 @@ def _add_bundle_options(parser: argparse.ArgumentParser, required_out: bool) -> 
         default=None,
         help="bundle directory to write" + ("" if required_out else " (default: RUN_DIR/bundle)"),
     )
-    parser.add_argument(
-        "--model",
-        dest="name",
+    add_model_options(
+        parser,
         default="default",
-        help="model (bundle) name in the manifest, as the server and `chorus drive --model` "
+        name_help="model (bundle) name in the manifest, as the server and `chorus drive --model` "
         "call it (default: default)",
+        version_help="model (bundle) version (default: today's date, YYYY-MM-DD.1)",
     )
-    parser.add_argument(
-        "--model-version",
-        dest="version",
-        default=None,
-        help="model (bundle) version (default: today's date, YYYY-MM-DD.1)",
-    )
-    add_deprecated_alias(parser, "--name", "name")
-    add_deprecated_alias(parser, "--version", "version")
 
 
 def _training_imports_missing() -> str | None:
