@@ -30,6 +30,14 @@ over a home's consecutive answered hours, w̄ₜ = α·wₜ + (1 − α)·w̄ₜ
 clip(Σᵢ w̄ᵢ aᵢ, low, high), from `members: true` answers. The state lives here, one row per home of
 `decide_batch`, never in the stateless server; `reset_smoothing()` forgets it (a new episode).
 
+**Discharge guard** (`discharge_guard`, issue #14.3): with a share set, every returned action,
+the server's and the fallback rule's alike, is bounded by `clients.guard.discharge_guard`, a
+discharge never beyond that share of the observed hour's shortfall max(load − PV, 0). It guards the
+home, not a source: stored energy pushed into the grid is lost whichever side chose the action
+(the fallback rules discharge by the clock). The guard reads the CityLearn observation by name,
+so with it on a row that is not the 28-value CityLearn observation falls back as
+`bad_observation`; the guarded action is clipped to the bounds again.
+
 Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
 `decide` returns within about `deadline_seconds`: the client abandons an answer still arriving at
 the deadline. The server's action is used as sent, never clipped into shape: an action outside the
@@ -43,7 +51,7 @@ import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -56,8 +64,10 @@ from clients.errors import (
     InvalidResponseError,
     UnavailableError,
 )
+from clients.guard import discharge_guard
 from clients.results import ActResult, BatchActResult
-from clients.sim.baselines import POLICIES
+from clients.sim.baselines import CAPACITY_KWH, POLICIES
+from clients.sim.citylearn_data import OBSERVATION_NAMES
 
 logger = logging.getLogger(__name__)
 
@@ -123,6 +133,10 @@ class ControllerConfig:
         smooth_gating_weights: combine the members' actions with an EMA of the gating weights
             (needs `strategy="gating"`; see the module docstring).
         gating_ema_alpha: α of that EMA, in (0, 1]; 1 reproduces the server's weights.
+        discharge_guard: discharge at most this fraction (≥ 0) of the observed hour's shortfall
+            max(load − PV, 0); None: no guard (see the module docstring and `clients.guard`).
+        battery_capacity_kwh: the capacity C the guard turns kWh into action fractions with
+            (the simulator's 6.4 kWh by default; a real home's own).
     """
 
     model: str = "default"
@@ -139,6 +153,8 @@ class ControllerConfig:
     fallback: str | FallbackRule = DEFAULT_FALLBACK
     smooth_gating_weights: bool = False
     gating_ema_alpha: float = GATING_EMA_ALPHA
+    discharge_guard: float | None = None
+    battery_capacity_kwh: float = CAPACITY_KWH
 
     def __post_init__(self) -> None:
         if self.deadline_seconds <= 0:
@@ -154,6 +170,16 @@ class ControllerConfig:
             raise ValueError(f"gating_ema_alpha must be in (0, 1], got {self.gating_ema_alpha}")
         if self.smooth_gating_weights and self.strategy != "gating":
             raise ValueError("smooth_gating_weights needs strategy='gating'")
+        if self.discharge_guard is not None:
+            if not 0.0 <= self.discharge_guard < np.inf:
+                raise ValueError(
+                    f"discharge_guard must be a finite share >= 0 (None: no guard), got "
+                    f"{self.discharge_guard}"
+                )
+            if low.shape != (1,):
+                raise ValueError("discharge_guard bounds a single battery action")
+        if not self.battery_capacity_kwh > 0.0:
+            raise ValueError(f"battery_capacity_kwh must be > 0, got {self.battery_capacity_kwh}")
         if isinstance(self.fallback, str) and self.fallback not in POLICIES:
             known = ", ".join(sorted(POLICIES))
             raise ValueError(f"unknown fallback policy {self.fallback!r}; known: {known}")
@@ -172,6 +198,7 @@ class Decision:
         detail: what went wrong, for logs (empty on success).
         weights: the member weights the action was combined with `[N]` (the smoothed ones when
             smoothing), when the server's answer was used and had weights.
+        guarded: the discharge guard made this action a smaller discharge.
     """
 
     action: np.ndarray
@@ -181,6 +208,7 @@ class Decision:
     sigma_cv: np.ndarray | None = None
     detail: str = ""
     weights: np.ndarray | None = None
+    guarded: bool = False
 
 
 class CircuitBreaker:
@@ -301,15 +329,43 @@ class BatteryController:
         A failed call makes every row fall back; diversity thresholds are checked per row.
         """
         observations = np.atleast_2d(np.asarray(observations, dtype=np.float64))
-        answer = self._ask(observations)
+        unreadable = self._guard_problem(observations)
+        answer = (
+            (FallbackReason.BAD_OBSERVATION, unreadable) if unreadable else self._ask(observations)
+        )
         if isinstance(answer, tuple):
             reason, detail = answer
             decisions = self._fall_back(observations, [reason] * len(observations), detail)
         else:
             decisions = self._use(observations, answer)
+        if self.config.discharge_guard is not None and not unreadable:
+            decisions = self._guard(observations, decisions, self.config.discharge_guard)
         for decision in decisions:
             self._count(decision)
         return decisions
+
+    def _guard_problem(self, observations: np.ndarray) -> str:
+        """Why the discharge guard cannot read these rows ("" when it can, or is off)."""
+        if self.config.discharge_guard is None or observations.shape[1] == len(OBSERVATION_NAMES):
+            return ""
+        return (
+            f"the discharge guard reads the {len(OBSERVATION_NAMES)}-value CityLearn observation, "
+            f"got {observations.shape[1]} values"
+        )
+
+    def _guard(
+        self, observations: np.ndarray, decisions: list[Decision], share: float
+    ) -> list[Decision]:
+        """Every decision with its discharge bounded by the guard, clipped to the bounds."""
+        actions = np.stack([d.action for d in decisions])
+        guarded = discharge_guard(
+            actions, observations, share, capacity_kwh=self.config.battery_capacity_kwh
+        )
+        guarded = np.clip(guarded, self._low, self._high)
+        return [
+            replace(d, action=a, guarded=bool(np.any(a != d.action)))
+            for d, a in zip(decisions, guarded, strict=True)
+        ]
 
     def _ask(self, observations: np.ndarray) -> BatchActResult | tuple[FallbackReason, str]:
         """Call the server (single or batch endpoint); a failure comes back as (reason, detail)."""

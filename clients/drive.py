@@ -62,6 +62,8 @@ class DriveConfig:
         max_action_std: controller's D^a threshold (None: no check).
         max_sigma_cv: controller's D^σ threshold (None: no check).
         fallback: fallback rule (a `clients.baselines.POLICIES` name).
+        discharge_guard: the controller's discharge guard, the allowed fraction of the observed
+            shortfall (None: no guard; `clients.guard`).
         reprobe_initial_seconds: the controller's first circuit-breaker probe interval.
         reprobe_max_seconds: the controller's longest probe interval.
     """
@@ -80,6 +82,7 @@ class DriveConfig:
     max_action_std: float | None = None
     max_sigma_cv: float | None = None
     fallback: str = "rbc_tou"
+    discharge_guard: float | None = None
     reprobe_initial_seconds: float = 1.0
     reprobe_max_seconds: float = 30.0
 
@@ -241,6 +244,7 @@ def controller_config(config: DriveConfig, client: ChorusClient) -> ControllerCo
         reprobe_initial_seconds=config.reprobe_initial_seconds,
         reprobe_max_seconds=config.reprobe_max_seconds,
         fallback=config.fallback,
+        discharge_guard=config.discharge_guard,
         **bounds,
     )
 

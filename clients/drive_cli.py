@@ -111,6 +111,15 @@ def register(sub: Any) -> None:
     parser.add_argument(
         "--fallback", default="rbc_tou", choices=sorted(POLICIES), help="fallback rule"
     )
+    parser.add_argument(
+        "--discharge-guard",
+        type=_guard_share,
+        default=None,
+        metavar="FRACTION",
+        help="discharge at most FRACTION of the observed hour's shortfall max(load - PV, 0), so "
+        "stored energy is not exported; applied to the server's and the fallback's actions "
+        "(clients.guard; 1.0 was chosen on fold 1's sources' train split; default: no guard)",
+    )
     parser.add_argument("--out", type=Path, default=None, help="write CSV, plots and summary here")
     parser.add_argument("--week", type=int, default=0, help="week of the drive to plot (0 = first)")
     parser.add_argument(
@@ -153,6 +162,17 @@ def _json_object(text: str) -> dict[str, Any]:
     return value
 
 
+def _guard_share(text: str) -> float:
+    """argparse type for --discharge-guard: a finite fraction >= 0."""
+    try:
+        share = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= share < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite fraction >= 0, got {text!r}")
+    return share
+
+
 def run(args: argparse.Namespace) -> int:
     """Run `chorus drive`; returns the exit code (2: bad arguments, 1: see --fail-on-fallback)."""
     args.url = server_url(args.url)
@@ -178,7 +198,12 @@ def run(args: argparse.Namespace) -> int:
     bounds = _bounds(buildings, args.split) if args.bound else None
     if args.json:
         rows = [
-            dict(row.as_json(), strategy=_label(r.config), **_bound_fields(bounds, i, row.score))
+            dict(
+                row.as_json(),
+                strategy=_label(r.config),
+                discharge_guard=r.config.discharge_guard,
+                **_bound_fields(bounds, i, row.score),
+            )
             for r in results
             for i, row in enumerate(r.buildings)
         ]
@@ -249,6 +274,7 @@ def _config(
         max_action_std=args.max_action_std,
         max_sigma_cv=args.max_sigma_cv,
         fallback=args.fallback,
+        discharge_guard=args.discharge_guard,
     )
 
 
@@ -323,7 +349,8 @@ def format_result(result: DriveResult, bounds: oracle.Bounds | None = None) -> s
     )
     lines = [
         f"strategy {_label(result.config)} · split {result.config.split} · "
-        f"{'batch' if result.config.batch else 'per-request'}",
+        f"{'batch' if result.config.batch else 'per-request'}"
+        + _guard_label(result.config.discharge_guard),
         header + ("" if bounds is None else f" {'bound':>6} {'share':>6}"),
     ]
     for i, row in enumerate(result.buildings):
@@ -348,6 +375,10 @@ def format_result(result: DriveResult, bounds: oracle.Bounds | None = None) -> s
             f"share of achievable savings: {share:.1%}"
         )
     return "\n".join(lines)
+
+
+def _guard_label(share: float | None) -> str:
+    return "" if share is None else f" · discharge guard {share:g} × shortfall"
 
 
 def _num(value: float | None) -> str:

@@ -29,8 +29,9 @@ import onnx
 from numpy.typing import NDArray
 from onnx import numpy_helper
 
+from clients.guard import discharge_guard
 from clients.sim import oracle
-from clients.sim.baselines import CAPACITY_KWH, POLICIES, BatchPolicy
+from clients.sim.baselines import POLICIES, BatchPolicy
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
@@ -50,9 +51,9 @@ HOUR = OBSERVATION_NAMES.index("hour")
 PEAK_PRICE_PER_KWH = 0.3
 """The 2022 tariff is 0.21–0.22 $/kWh off-peak and 0.40–0.54 in the rows of hours 16–20."""
 FALLBACK_QUANTILES = (0.5, 0.75, 0.9, 0.95, 0.99)
+"""Candidate D^a thresholds: these quantiles of D^a on the sources' train split."""
 DISCHARGE_SHARES = (0.8, 0.9, 1.0, 1.25, 1.5, np.inf)
 """Candidate discharge guards (share of the observed deficit; inf: no guard)."""
-"""Candidate D^a thresholds: these quantiles of D^a on the sources' train split."""
 DEFAULT_BUNDLE = Path("service/models/default")
 
 
@@ -112,7 +113,8 @@ class EnsemblePolicy:
     clip: tuple[FloatArray, FloatArray] | None = None
     max_action_std: FloatArray | None = None
     discharge_share: FloatArray | None = None
-    """Discharge at most this share of the observed row's deficit max(d − g, 0) (persistence)."""
+    """Discharge at most this share of the observed row's deficit max(d − g, 0) (persistence),
+    one per environment (inf: no guard), with `clients.guard.discharge_guard`."""
     fallback: BatchPolicy = POLICIES["rbc_chorus"]
     action_std: list[FloatArray] = field(default_factory=list)
     sigma: list[FloatArray] = field(default_factory=list)
@@ -130,11 +132,8 @@ class EnsemblePolicy:
             away = ~(spread.action_std[:, 0] <= self.max_action_std)
             self.fell_back.append(away)
             action = np.where(away, self.fallback(obs), action)
-        if self.discharge_share is not None:
-            deficit_kwh = np.maximum(obs[:, LOAD] - obs[:, SOLAR], 0.0).astype(np.float64)
-            with np.errstate(invalid="ignore"):  # an infinite share (no guard) times 0 is NaN
-                limit = -self.discharge_share * deficit_kwh / CAPACITY_KWH
-            action = np.maximum(action, np.where(np.isnan(limit), -np.inf, limit))
+        if self.discharge_share is not None:  # the controller's guard (clients.guard)
+            action = discharge_guard(action, obs, self.discharge_share)
         return action
 
 

@@ -78,6 +78,14 @@ def register(sub: Any) -> None:
     server.add_argument(
         "--fallback", default="rbc_tou", help="fallback rule (clients.sim.baselines)"
     )
+    server.add_argument(
+        "--discharge-guard",
+        type=float,
+        default=None,
+        metavar="FRACTION",
+        help="discharge at most FRACTION of the observed hour's shortfall max(load - PV, 0), so "
+        "stored energy is not exported (clients.guard; default: no guard)",
+    )
     home = parser.add_argument_group("home")
     home.add_argument("--capacity-kwh", type=float, default=6.4, help="battery capacity")
     home.add_argument("--nominal-power-kw", type=float, default=5.0, help="inverter power limit")
@@ -175,6 +183,8 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         max_action_std=args.max_action_std,
         max_sigma_cv=args.max_sigma_cv,
         fallback=args.fallback,
+        discharge_guard=args.discharge_guard,
+        battery_capacity_kwh=args.capacity_kwh,
     )
     # Short retries, as `chorus drive` uses: the controller's deadline bounds each decision.
     retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)
