@@ -33,14 +33,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import onnx
 import torch
 
-from exporter.bundle import build_ensemble_onnx, write_bundle
+from exporter.bundle import numpy_forward
 from exporter.deterministic import DeterministicLearner, MemberBatch, OrnsteinUhlenbeck
 from exporter.export import PARITY_ATOL
+from exporter.heterogeneous import write_bundle_v2
 from exporter.member_specs import ActionEnsembleConfig, MemberSpec
-from exporter.members import onnx_parity_error, probe_observations
+from exporter.members import probe_observations
 from exporter.sac import STD_FLOOR
 from service.aggregation import aggregate
 
@@ -311,18 +311,24 @@ def export_bundle(
     default_strategy: str = "data_center",
     training: dict[str, Any] | None = None,
 ) -> Path:
-    """Write the members as one bundle; narrower members are zero-padded, which is exact.
+    """Write the members as one format 2 bundle (``exporter.heterogeneous.write_bundle_v2``).
+
+    The members are one stacked part padded to the widest member (a padded unit's incoming
+    weights and bias are 0, so it outputs exactly 0); each member's manifest entry carries its
+    true ``hidden_sizes``. The numpy reference the graph is checked against must first equal the
+    torch members.
 
     Raises:
-        ValueError: onnxruntime and torch differ by more than ``PARITY_ATOL``; nothing written.
+        ValueError: numpy and torch differ by more than ``PARITY_ATOL``, or a format 2 check
+            failed; nothing written.
     """
     weights = trainer.learner.actor.weights()
-    model = build_ensemble_onnx(weights)
-    onnx.checker.check_model(model, full_check=True)
-    members_fn = trainer.learner.members_fn()
-    error = onnx_parity_error(model, members_fn, probe_observations(weights))
+    probe = probe_observations(weights)
+    reference, _ = numpy_forward(weights, probe)
+    torch_actions, _ = trainer.learner.members_fn()(probe)
+    error = float(np.abs(reference - torch_actions).max())
     if not error <= PARITY_ATOL:
-        raise ValueError(f"onnxruntime differs from torch by {error:.3g}; nothing written")
+        raise ValueError(f"the exported weights differ from torch by {error:.3g}; nothing written")
     names = env_names(trainer.config.env_id, trainer.obs_dim, trainer.action_dim)
     action = {
         "names": names["action"]["names"],
@@ -338,16 +344,19 @@ def export_bundle(
         "member_specs": [s.as_dict() for s in trainer.specs],
         "parity_max_abs_error": error,
     } | dict(training or {})
-    spec = {"algorithm": "ddpg", "seed": trainer.config.seed, "stochastic": False}
-    return write_bundle(
+    members = [
+        {"algorithm": "ddpg", "seed": trainer.config.seed, "hidden_sizes": list(s.hidden_sizes)}
+        for s in trainer.specs
+    ]
+    return write_bundle_v2(
         out_dir,
-        weights,
+        [weights],
         name=name,
         version=version,
         observation=names["observation"],
         action=action,
-        members=[dict(spec) for _ in trainer.specs],
+        members=members,
         default_strategy=default_strategy,
         training=provenance,
-        ensemble=model,
+        probe=probe,
     )

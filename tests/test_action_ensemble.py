@@ -172,6 +172,8 @@ def test_bundle_of_differently_sized_members_reproduces_them(tmp_path: Path) -> 
     assert manifest.observation.names == ["cos_theta", "sin_theta", "angular_velocity"]
     assert (manifest.action.low, manifest.action.high) == ([-2.0], [2.0])
     assert len(manifest.members) == len(SPECS) and manifest.default_strategy == "data_center"
+    assert manifest.format_version == 2
+    assert [m.hidden_sizes for m in manifest.members] == [[16, 16], [8, 8], [12, 16]]
     session = ort.InferenceSession(
         str(bundle / "ensemble.onnx"), providers=["CPUExecutionProvider"]
     )
