@@ -426,10 +426,10 @@ def add_gating(
     """Write a copy of the bundle in ``source_dir`` with ``gating`` as its ``gating.onnx``.
 
     Any bundle the service reads works (its members are copied as bytes, whatever their graph):
-    the manifest keeps everything but the name, version, file hashes and the ``gating`` entry
-    (``{"head", "training"}``), and is validated by :class:`service.bundle.Manifest`. The gating
-    graph must reproduce :func:`numpy_gating_forward` on probe observations around the gating's own
-    z-score statistics. Files are written as :func:`write_bundle` writes them, manifest last.
+    the manifest keeps everything but the name, version, file hashes, the ``gating`` entry
+    (``{"head", "training"}``) and the default strategy (``gating``), and is validated by
+    :class:`service.bundle.Manifest`. The gating graph must reproduce :func:`numpy_gating_forward`
+    on probe observations around the gating's own z-score statistics. Files are written as :func:`write_bundle` writes them, manifest last.
 
     Args:
         source_dir: The bundle whose members the gating network weighs.
@@ -473,6 +473,8 @@ def add_gating(
         "version": version,
         "files": {f: hashlib.sha256(data).hexdigest() for f, data in contents.items()},
         "gating": {"head": gating.head, "training": dict(training)},
+        # The gating network is what this bundle adds, so a request naming no strategy uses it.
+        "default_strategy": "gating",
     }
     new_manifest = Manifest.model_validate(fields)
     out.mkdir(parents=True, exist_ok=True)
