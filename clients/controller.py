@@ -34,9 +34,9 @@ clip(Σᵢ w̄ᵢ aᵢ, low, high), from `members: true` answers. The state live
 the server's and the fallback rule's alike, is bounded by `clients.guard.discharge_guard`, a
 discharge never beyond that share of the observed hour's shortfall max(load − PV, 0). It guards the
 home, not a source: stored energy pushed into the grid is lost whichever side chose the action
-(the fallback rules discharge by the clock). The guard reads the CityLearn observation by name,
-so with it on a row that is not the 28-value CityLearn observation falls back as
-`bad_observation`; the guarded action is clipped to the bounds again.
+(RBC_ToU, the default fallback, discharges by the clock). The guard reads the CityLearn
+observation's fields by name, so with it on, a row that is not the 28-value CityLearn observation
+falls back as `bad_observation`, unsent; the guarded action is clipped to the bounds again.
 
 Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
 `decide` returns within about `deadline_seconds`: the client abandons an answer still arriving at
