@@ -356,6 +356,8 @@ def export_members(
             f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"
         )
     provenance = {
+        # The config first: its ``buildings`` (a subset, () = all) must not hide the list used.
+        **dataclasses.asdict(config),  # type: ignore[call-overload]
         "dataset": DATASET,
         "buildings": list(training_buildings(config)),
         "months": list(TRAIN_MONTHS),
@@ -363,7 +365,6 @@ def export_members(
         "test_months": list(TEST_MONTHS),
         "algorithm": config.algorithm,
         "parity_max_abs_error": error,
-        **dataclasses.asdict(config),  # type: ignore[call-overload]
     }
     provenance |= dict(training or {})
     spec = {"algorithm": config.algorithm, "seed": config.seed, "stochastic": weights.stochastic}
