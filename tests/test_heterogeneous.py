@@ -473,3 +473,33 @@ def test_buildings_must_be_sources_of_the_fold() -> None:
 
     with pytest.raises(ValueError, match="source buildings of fold 1"):
         TD3Config(buildings=(6,))
+
+
+def test_embedded_repository_serves_heterogeneous_next_to_default() -> None:
+    """The shipped bundle: diverse SAC + TD3 + PPO + an external actor, σ strategies refused."""
+    from service.settings import Settings, embedded_model_dir
+
+    repo = embedded_model_dir()
+    if not (repo / "heterogeneous" / "manifest.json").exists():
+        pytest.skip("no heterogeneous bundle in this checkout's embedded repository")
+    with running_server(Settings(model_dir=repo)) as url:
+        listed = {m["name"] for m in httpx.get(f"{url}/v1/models").json()["models"]}
+        assert {"default", "heterogeneous"} <= listed
+        info = httpx.get(f"{url}/v1/models/heterogeneous").json()
+        algorithms = [m["algorithm"] for m in info["manifest"]["members"]]
+        assert {"sac", "td3", "ppo"} <= set(algorithms)
+        assert any(m["architecture"] == "onnx" for m in info["manifest"]["members"])
+        obs = default_observations(4, seed=12).tolist()
+        for strategy in ("mean", "data_center", "density", "majority_direction", "weighted"):
+            params = {"weights": [1.0] * len(algorithms)} if strategy == "weighted" else None
+            answer = httpx.post(
+                f"{url}/v1/models/heterogeneous/act/batch",
+                json={"observations": obs, "strategy": strategy, "params": params},
+            )
+            assert answer.status_code == 200, answer.text
+            assert answer.json()["diversity"]["sigma_cv"] is None
+        refused = httpx.post(
+            f"{url}/v1/models/heterogeneous/act",
+            json={"observation": obs[0], "strategy": "sigma_weighted"},
+        )
+        assert refused.status_code == 422 and "(td3)" in refused.json()["error"]["message"]

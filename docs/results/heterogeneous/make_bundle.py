@@ -1,0 +1,181 @@
+"""Compose the embedded ``heterogeneous`` bundle and score it on fold 1's targets (README.md here).
+
+Members: the default bundle's 4 diverse SAC members, a short TD3 run's 4 and a short PPO run's 4
+(fold 1, trained by ``train_short.py``), and one external ONNX actor: an MLP fitted outside our
+trainers (supervised, to imitate the hand rule ``rbc_chorus`` on fold 1's train split) and exported
+the way Stable-Baselines3's docs export actors (``torch.onnx.export``, obs → action in [−1, 1]),
+its z-score declared in the file's ``chorus.*`` metadata.
+
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python docs/results/heterogeneous/make_bundle.py \
+        --td3 /tmp/het-runs/td3/bundle --ppo /tmp/het-runs/ppo/bundle
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+from torch import nn
+
+from clients.sim.baselines import POLICIES
+from clients.sim.costs import ratio_of_sums_score
+from clients.sim.rollout import run_policy
+from clients.sim.splits import sources, targets
+from clients.sim.vec_env import VecBatteryEnv
+from exporter.compose import compose
+from exporter.evaluation import evaluate_ensemble
+from exporter.external import external_members, write_metadata
+from exporter.heterogeneous import parts_forward
+from service.runtime import EnsembleRuntime
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[2]
+DEFAULT = ROOT / "service" / "models" / "default"
+FOLD = 1
+EXTERNAL_INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
+STRATEGIES = ("mean", "data_center", "density", "majority_direction")
+FIT_STEPS = 3000
+VERSION = "2026-12-16.1"
+
+
+def fit_external_actor(path: Path) -> dict[str, Any]:
+    """Fit an MLP to ``rbc_chorus`` on fold 1's train split and export it SB3-style."""
+    env = VecBatteryEnv(sources(FOLD), "train")
+    rows: list[np.ndarray] = []
+    run_policy(env, POLICIES["rbc_chorus"], observe=lambda _env, obs, _a: rows.append(obs.copy()))
+    obs = np.concatenate(rows)
+    names = list(env.observation_names)
+    x = obs[:, [names.index(n) for n in EXTERNAL_INPUTS]].astype(np.float64)
+    target = np.clip(POLICIES["rbc_chorus"](obs), -1.0, 1.0)
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    torch.manual_seed(0)
+    actor = nn.Sequential(
+        nn.Linear(4, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 1), nn.Tanh()
+    )
+    optimiser = torch.optim.Adam(actor.parameters(), lr=3e-3)
+    inputs = torch.as_tensor((x - mean) / std, dtype=torch.float32)
+    labels = torch.as_tensor(target[:, None], dtype=torch.float32)
+    rng = np.random.default_rng(0)
+    for _ in range(FIT_STEPS):
+        batch = torch.as_tensor(rng.integers(0, len(inputs), 512))
+        loss = (actor(inputs[batch]) - labels[batch]).pow(2).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    with torch.no_grad():
+        mse = float((actor(inputs) - labels).pow(2).mean())
+    torch.onnx.export(
+        actor.eval(),
+        (inputs[:1],),
+        str(path),
+        input_names=["input"],
+        output_names=["action"],
+        dynamic_axes={"input": {0: "batch"}, "action": {0: "batch"}},
+        opset_version=17,
+        dynamo=False,
+    )
+    model = onnx.load(str(path))
+    write_metadata(
+        model,
+        {
+            "observation_names": list(EXTERNAL_INPUTS),
+            "obs_mean": mean.tolist(),
+            "obs_std": std.tolist(),
+            "output": "action",
+            "action_low": [-1.0],
+            "action_high": [1.0],
+            "algorithm": "bc_rbc_chorus",
+        },
+    )
+    onnx.save(model, str(path))
+    return {"fit_steps": FIT_STEPS, "train_mse": mse, "rows": len(inputs)}
+
+
+def runtime_members(bundle: Path) -> Any:
+    runtime = EnsembleRuntime(bundle)
+    runtime.load()
+
+    def members(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        out = runtime.infer(np.ascontiguousarray(obs, np.float32), gating=False)
+        return out.actions, out.sigma
+
+    return members
+
+
+def score(members: Any, strategies: tuple[str, ...]) -> dict[str, Any]:
+    """Test cost (ratio of sums over fold 1's 10 targets) per strategy, and D^a."""
+    result = evaluate_ensemble(members, targets(FOLD), split="test", strategies=strategies)
+    return {**{s: result.scores[s] for s in strategies}, "action_std": result.action_std}
+
+
+def external_members_fn(path: Path) -> Any:
+    """The external actor alone, through its declared preprocessing (exporter.external)."""
+    part = external_members(
+        path,
+        {},
+        observation_names=VecBatteryEnv.observation_names,
+        action_low=[-1.0],
+        action_high=[1.0],
+    ).part
+    return lambda obs: parts_forward([part], np.asarray(obs, np.float32))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--td3", type=Path, required=True)
+    parser.add_argument("--ppo", type=Path, required=True)
+    parser.add_argument("--out", type=Path, default=ROOT / "service" / "models" / "heterogeneous")
+    parser.add_argument("--work", type=Path, default=Path("/tmp/het-compose"))
+    args = parser.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    actor_path = args.work / "bc_rbc_chorus.onnx"
+    fit = fit_external_actor(actor_path)
+    spec = {
+        "name": "heterogeneous",
+        "version": VERSION,
+        "default_strategy": "mean",
+        "sources": [
+            {"bundle": str(DEFAULT)},
+            {"bundle": str(args.td3.resolve())},
+            {"bundle": str(args.ppo.resolve())},
+            {"onnx": str(actor_path)},
+        ],
+        "training": {
+            "dataset": "citylearn_challenge_2022",
+            "fold": FOLD,
+            "buildings": list(sources(FOLD)),
+            "note": "short TD3 and PPO runs (docs/results/heterogeneous/README.md)",
+            "external_actor": fit,
+        },
+    }
+    spec_path = args.work / "heterogeneous.json"
+    spec_path.write_text(json.dumps(spec, indent=2))
+    bundle = compose(spec_path, args.out)
+    rows: dict[str, dict[str, float]] = {
+        "heterogeneous (13 members)": score(runtime_members(bundle), STRATEGIES),
+        "default, diverse SAC (4)": score(
+            runtime_members(DEFAULT), ("sigma_weighted", *STRATEGIES)
+        ),
+        "TD3 short run (4)": score(runtime_members(args.td3), ("mean", "data_center")),
+        "PPO short run (4)": score(runtime_members(args.ppo), ("sigma_weighted", "mean")),
+        "external bc_rbc_chorus (1)": score(external_members_fn(actor_path), ("mean",)),
+    }
+    env = VecBatteryEnv(targets(FOLD), "test")
+    baselines = {
+        name: ratio_of_sums_score(run_policy(env, POLICIES[name]))
+        for name in ("rbc_tou", "rbc_chorus")
+    }
+    (HERE / "results.json").write_text(
+        json.dumps({"rows": rows, "baselines": baselines, "spec": spec}, indent=2) + "\n"
+    )
+    (args.work / "spec_used.json").write_text(json.dumps(spec, indent=2))
+    print(json.dumps({"rows": rows, "baselines": baselines}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
