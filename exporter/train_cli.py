@@ -39,6 +39,16 @@ DEFAULT_RESULTS_DIR = Path("docs/results/training")
 PROTOCOL_FIELDS = frozenset({"seed", "fold", "members", "diversity_lambda"})
 """Config fields that ``chorus evaluate`` sets itself for each run."""
 
+CITYLEARN_ENV = "citylearn"
+"""``--env``'s default: the CityLearn battery task of every ``--algorithm``."""
+
+GYM_OPTIONS = "action_ensemble"
+"""What :func:`requested_algorithm` returns for ``--env <Gymnasium id>``: ``train`` then takes
+seed 001's action-ensemble options (``exporter.member_specs.ActionEnsembleConfig``)."""
+
+GYM_EXCLUDED = frozenset({"env_id"})
+"""ActionEnsembleConfig fields set from other options (``--env``)."""
+
 
 def _parse_bool(text: str) -> bool:
     """``true``/``false`` (also ``1``/``0``, ``yes``/``no``) for boolean config options."""
@@ -129,7 +139,10 @@ def requested_algorithm(argv: Sequence[str] | None = None) -> str:
         return DEFAULT_ALGORITHM
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--algorithm", default=DEFAULT_ALGORITHM)
+    pre.add_argument("--env", default=CITYLEARN_ENV)
     known, _ = pre.parse_known_args(args[command + 1 :])
+    if known.env != CITYLEARN_ENV:
+        return GYM_OPTIONS
     return known.algorithm if known.algorithm in CONFIGS else DEFAULT_ALGORITHM
 
 
@@ -157,7 +170,29 @@ def register(
         help=f"the trainer; it decides which hyperparameter options exist "
         f"(default: {DEFAULT_ALGORITHM})",
     )
-    add_config_options(train, CONFIGS[algorithm])
+    train.add_argument(
+        "--env",
+        default=CITYLEARN_ENV,
+        help="citylearn, or a Gymnasium env id with a continuous action space (Pendulum-v1): "
+        "then DDPG members of seed 001 (exporter.action_ensemble) in --mode independent, "
+        "alternately_persistent or online, and these options are that trainer's "
+        f"(default: {CITYLEARN_ENV})",
+    )
+    if algorithm == GYM_OPTIONS:
+        from exporter.member_specs import ActionEnsembleConfig
+
+        add_config_options(train, ActionEnsembleConfig, exclude=GYM_EXCLUDED)
+        train.set_defaults(algorithm="ddpg")  # the only members seed 001 ensembles
+        train.add_argument("--members", type=int, default=4, help="N alike members (default: 4)")
+        train.add_argument(
+            "--specs",
+            type=Path,
+            default=None,
+            help="JSON list of member specs (exporter.member_specs.MemberSpec fields), or an "
+            'object with a "specs" list (a docs/results/seed001 run); overrides --members',
+        )
+    else:
+        add_config_options(train, CONFIGS[algorithm])
     train.add_argument(
         "--run-dir",
         type=Path,
@@ -279,6 +314,8 @@ def run_train(args: argparse.Namespace) -> int:
     from exporter import algorithms
     from exporter.checkpoint import CHECKPOINT_NAME, CheckpointError
 
+    if args.options_of == GYM_OPTIONS:
+        return run_train_gym(args)
     if args.algorithm != args.options_of:  # only if the pre-parse misread the command line
         print(
             f"chorus train: options were built for {args.options_of}, not {args.algorithm}; "
@@ -312,6 +349,41 @@ def run_train(args: argparse.Namespace) -> int:
         result, out, name=args.name, version=_version(args), training=reached_costs(result.history)
     )
     print(f"checkpoint {args.run_dir / CHECKPOINT_NAME}; bundle written to {out}")
+    return 0
+
+
+def run_train_gym(args: argparse.Namespace) -> int:
+    """``chorus train --env <Gymnasium id>``: seed 001's DDPG action ensemble, then its bundle."""
+    from exporter.action_ensemble import ActionEnsembleTrainer, export_bundle
+    from exporter.member_specs import ActionEnsembleConfig, MemberSpec
+
+    if args.algorithm != "ddpg":
+        print(f"chorus train: --env {args.env} trains DDPG members only", file=sys.stderr)
+        return 2
+    try:
+        config = ActionEnsembleConfig(
+            env_id=args.env, **config_kwargs(args, ActionEnsembleConfig, GYM_EXCLUDED)
+        )
+        if args.specs is None:
+            specs = [MemberSpec()] * args.members
+        else:
+            data = json.loads(args.specs.read_text())
+            entries = data["specs"] if isinstance(data, dict) else data
+            specs = [MemberSpec.from_dict(entry) for entry in entries]
+        trainer = ActionEnsembleTrainer(config, specs)
+    except (ValueError, TypeError, KeyError, OSError) as exc:
+        print(f"chorus train: {exc}", file=sys.stderr)
+        return 2
+    history = trainer.train(
+        on_episode=lambda r: print(f"episode {r['episode']}: {r['test_return']}")
+    )
+    args.run_dir.mkdir(parents=True, exist_ok=True)
+    (args.run_dir / "history.json").write_text(json.dumps(history) + "\n")
+    out = args.out or args.run_dir / "bundle"
+    export_bundle(
+        trainer, out, name=args.name, version=_version(args), default_strategy="data_center"
+    )
+    print(f"history {args.run_dir / 'history.json'}; bundle written to {out}")
     return 0
 
 

@@ -5,6 +5,7 @@ and a bundle of padded members that onnxruntime and the service read back."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from exporter import cli
 from exporter.action_ensemble import ActionEnsembleTrainer, export_bundle
 from exporter.deterministic import DeterministicActor, StackedAdam, masked_layer_norm
 from exporter.member_specs import (
@@ -173,7 +175,11 @@ def test_bundle_of_differently_sized_members_reproduces_them(tmp_path: Path) -> 
     assert (manifest.action.low, manifest.action.high) == ([-2.0], [2.0])
     assert len(manifest.members) == len(SPECS) and manifest.default_strategy == "data_center"
     assert manifest.format_version == 2
-    assert [m.hidden_sizes for m in manifest.members] == [[16, 16], [8, 8], [12, 16]]
+    assert [getattr(m, "hidden_sizes", None) for m in manifest.members] == [
+        [16, 16],
+        [8, 8],
+        [12, 16],
+    ]
     session = ort.InferenceSession(
         str(bundle / "ensemble.onnx"), providers=["CPUExecutionProvider"]
     )
@@ -188,3 +194,44 @@ def test_study_interval_is_the_student_t_95_percent_half_width() -> None:
     mean, half = interval([1.0, 2.0, 3.0])
     assert mean == pytest.approx(2.0)
     assert half == pytest.approx(4.303 / np.sqrt(3.0))
+
+
+def test_chorus_train_env_pendulum_trains_and_writes_a_bundle(tmp_path: Path) -> None:
+    specs = tmp_path / "specs.json"
+    specs.write_text(json.dumps({"specs": [s.as_dict() for s in SPECS[:2]]}))
+    argv = [
+        "train",
+        "--env",
+        "Pendulum-v1",
+        "--mode",
+        "alternately_persistent",
+        "--episodes",
+        "2",
+        "--observation-steps",
+        "20",
+        "--max-episode-steps",
+        "20",
+        "--specs",
+        str(specs),
+        "--run-dir",
+        str(tmp_path / "run"),
+        "--model",
+        "pendulum",
+    ]
+    assert cli.main(argv) == 0
+    manifest = read_manifest(tmp_path / "run" / "bundle")
+    assert manifest.name == "pendulum" and len(manifest.members) == 2
+    assert manifest.training["mode"] == "alternately_persistent"
+    assert len(json.loads((tmp_path / "run" / "history.json").read_text())) == 2
+
+
+def test_chorus_train_env_refuses_bad_options(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["train", "--env", "Pendulum-v1", "--mode", "sometimes", "--run-dir", str(tmp_path)]
+    assert cli.main(argv) == 2
+    assert "mode must be one of" in capsys.readouterr().err
+    assert cli.main(["train", "--env", "Pendulum-v1", "--algorithm", "sac"]) == 2
+    assert "DDPG members only" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a CityLearn-only option does not exist for --env
+        cli.main(["train", "--env", "Pendulum-v1", "--fold", "2"])
