@@ -78,6 +78,7 @@ class GraphMembers:
     Attributes:
         model: The graph: one float32 input ``[batch, len(inputs)]``; outputs per ``kind``.
         inputs: Indices of the bundle's observation columns the graph reads, in its input order.
+        action_dim: D, the bundle's action dimensions.
         kind: ``action``: the first output is ``[B, D]``, taken to lie in [−1, 1] (clipped there,
             as Stable-Baselines3 clips before unscaling), and the member's action is
             ``action_bias + action_scale·y``. ``mean_log_std``: the first two outputs are the
@@ -241,7 +242,9 @@ def write_bundle_v2(
     """Build, check and write a format 2 bundle (``manifest.json`` + ``ensemble.onnx``).
 
     Checks before anything is written: ``onnx.checker``; onnxruntime on the composed graph
-    reproduces :func:`parts_forward` (each part on its own) to 1e-5 on probe observations; every
+    reproduces :func:`parts_forward` (each part on its own) within 1e-5 + 1e-4·|x| on probe
+    observations, the format 1 writer's tolerance (``chorus compose`` adds a strict ≤ 1e-5
+    max-abs check against every source itself); every
     row is bit-identical across batch sizes ≥ 2; the manifest validates as format 2
     (:class:`service.bundle.Manifest`). Files are renamed into place, the manifest last.
 
