@@ -429,7 +429,8 @@ def add_gating(
     the manifest keeps everything but the name, version, file hashes, the ``gating`` entry
     (``{"head", "training"}``) and the default strategy (``gating``), and is validated by
     :class:`service.bundle.Manifest`. The gating graph must reproduce :func:`numpy_gating_forward`
-    on probe observations around the gating's own z-score statistics. Files are written as :func:`write_bundle` writes them, manifest last.
+    on probe observations around the gating's own z-score statistics. Files are written as
+    :func:`write_bundle` writes them, manifest last.
 
     Args:
         source_dir: The bundle whose members the gating network weighs.

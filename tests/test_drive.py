@@ -217,7 +217,8 @@ def test_drive_help_shows_the_defaults(capsys: pytest.CaptureFixture[str]) -> No
     with pytest.raises(SystemExit):
         _run_cli(["--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "(default: 1.0)" in text and "(default: 6-11,13,14,16,17)" in text and "(default: rbc_tou)" in text
+    for default in ("1.0", "6-11,13,14,16,17", "rbc_tou"):
+        assert f"(default: {default})" in text
     assert "$CHORUS_URL" in text and "(default: None)" not in text
 
 
