@@ -167,7 +167,10 @@ def report(out: Path) -> str:
             mean, half = interval(values)
             mode = "single" if name == "best" else ("AP" if "_ap" in name else "Online")
             group = name.split("_ap")[0].split("_online")[0]
-            lines.append(f"| {group} | {mode} | {key} | {len(values)} | {mean:.0f} ± {half:.0f} |")
+            shown = "—" if name == "best" else key  # a single member is not aggregated
+            lines.append(
+                f"| {group} | {mode} | {shown} | {len(values)} | {mean:.0f} ± {half:.0f} |"
+            )
     table = "\n".join(lines) + "\n"
     (out / "table.md").write_text(table)
     figures(out)
