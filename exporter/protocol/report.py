@@ -44,6 +44,7 @@ from exporter.significance import (
     significant,
     table1_marks,
 )
+from service.aggregation import STRATEGIES
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -130,21 +131,62 @@ def results_markdown(
         bounds: fold → hindsight-optimal score of its targets (:func:`fold_bounds`); adds the
             share of the achievable savings.
     """
-    groups = by_method(results)
-    columns = columns_for(results)
-    diverse = best_diverse(results)
-    ensembles = [m for m in ("non_diverse", diverse) if m and m in groups]
-    costs = {
-        (name, s): cost_matrix(groups[name], columns, s) for name in groups for s in AGGREGATIONS
-    }
-    lines = _preamble(results, groups, columns)
-    lines += _table1(groups, columns, costs, ensembles, diverse)
-    lines += _table2(groups, columns, costs, ensembles, diverse)
-    lines += _every_lambda(groups, columns, costs)
-    if bounds is not None:
-        lines += _shares(groups, columns, ensembles, bounds)
+    lines = _preamble(results, by_method(results))
+    sac = [r for r in results if method(r.method).kind == "sac"]
+    if sac:  # Tables 1–2 are the SAC ensembles' (paper 000), pass by pass
+        groups = by_method(sac)
+        columns = columns_for(sac)
+        diverse = best_diverse(sac)
+        ensembles = [m for m in ("non_diverse", diverse) if m and m in groups]
+        costs = {
+            (name, s): cost_matrix(groups[name], columns, s)
+            for name in groups
+            for s in AGGREGATIONS
+        }
+        lines += _table1(groups, columns, costs, ensembles, diverse)
+        lines += _table2(groups, columns, costs, ensembles, diverse)
+        lines += _every_lambda(groups, columns, costs)
+        if bounds is not None:
+            lines += _shares(groups, columns, ensembles, bounds)
+    lines += every_method_table(results)
     lines += _baselines(baselines, bounds)
     return "\n".join(lines) + "\n"
+
+
+NOT_APPLICABLE = "—"
+"""A cell whose strategy does not apply to the row's method (never a number)."""
+
+
+def every_method_table(results: Sequence[RunResult]) -> list[str]:
+    """Every method under each strategy that applies to it, at the end of its runs' budgets.
+
+    A column is a strategy some method declares (:attr:`runs.Method.strategies`); a method's
+    cell under a strategy it does not declare is :data:`NOT_APPLICABLE`.
+    """
+    groups = by_method(results)
+    declared = {name: method(name).strategies for name in groups}
+    strategies = [s for s in STRATEGIES if any(s in d for d in declared.values())]
+    lines = [
+        "## Every method, every strategy that applies (test cost at the end of the budget, %)",
+        "",
+        "Each run's last test under each strategy its method declares (the σ strategies only "
+        f"where every member is stochastic; {NOT_APPLICABLE}: does not apply). Episodes: those "
+        "of the run's last test (for gated runs, passes of the selection model).",
+        "",
+        "| Method | episodes | " + " | ".join(STRATEGY_LABELS[s] for s in strategies) + " |",
+        "|" + "---|" * (len(strategies) + 2),
+    ]
+    for name, runs in groups.items():
+        episodes = sorted({int(r.episodes.max()) for r in runs if r.episodes.size})
+        cells = [
+            cell(100.0 * np.array([r.final(s) for r in runs]))
+            if s in declared[name]
+            else NOT_APPLICABLE
+            for s in strategies
+        ]
+        listed = ", ".join(str(e) for e in episodes)
+        lines.append(f"| {method(name).label} | {listed} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def _header(columns: Sequence[Column], first: str) -> list[str]:
@@ -154,9 +196,7 @@ def _header(columns: Sequence[Column], first: str) -> list[str]:
     ]
 
 
-def _preamble(
-    results: Sequence[RunResult], groups: Mapping[str, Sequence[RunResult]], columns: list[Column]
-) -> list[str]:
+def _preamble(results: Sequence[RunResult], groups: Mapping[str, Sequence[RunResult]]) -> list[str]:
     folds = ", ".join(str(f) for f in sorted({r.fold for r in results}))
     sizes = [len(g) for g in groups.values()]
     floor = smallest_p(min(sizes), min(sizes))
@@ -374,10 +414,11 @@ def write_report(runs_dir: Path, out_dir: Path, folds: Sequence[int], bound: boo
             "fold": r.fold,
             "trial": r.trial,
             "episodes": r.episodes.tolist(),
-            "test_cost": {s: v.tolist() for s, v in r.test_cost.items()},
-            "train_cost": r.train_cost.tolist(),
-            "action_std": r.action_std.tolist(),
-            "sigma_cv": r.sigma_cv.tolist(),
+            "test_cost": {s: _json_floats(v) for s, v in r.test_cost.items()},
+            "final_cost": {s: _json_float(r.final(s)) for s in r.test_cost},
+            "train_cost": _json_floats(r.train_cost),
+            "action_std": _json_floats(r.action_std),
+            "sigma_cv": _json_floats(r.sigma_cv),
         }
         for r in results
     ]
@@ -390,3 +431,12 @@ def write_report(runs_dir: Path, out_dir: Path, folds: Sequence[int], bound: boo
         payload["hindsight_bounds"] = {str(f): b for f, b in bounds.items()}
     (out_dir / "results.json").write_text(json.dumps(payload, indent=1) + "\n")
     return report
+
+
+def _json_float(value: float) -> float | None:
+    """JSON has no NaN: an untested value is null."""
+    return float(value) if np.isfinite(value) else None
+
+
+def _json_floats(values: FloatArray) -> list[float | None]:
+    return [_json_float(float(v)) for v in values]

@@ -3,17 +3,26 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from exporter.evaluation import EVALUATION_STRATEGIES
-from exporter.protocol.runs import HISTORY_NAME
+from exporter.protocol.runs import HISTORY_NAME, TEST_COST_PREFIX
 
-STRATEGY_LABELS = {"sigma_weighted": "σ-weighted", "mean": "Simple-averaging", "min_sigma": "Min-σ"}
-"""The paper's names of the aggregations, for tables and legends."""
+STRATEGY_LABELS = {
+    "sigma_weighted": "σ-weighted",
+    "mean": "Simple-averaging",
+    "min_sigma": "Min-σ",
+    "data_center": "Data center",
+    "density": "Density",
+    "majority_direction": "Majority direction",
+    "gating": "Gating",
+}
+"""The papers' names of the aggregations, for tables and legends."""
 
 
 @dataclass(frozen=True)
@@ -25,38 +34,59 @@ class RunResult:
     trial: int
     members: int
     episodes: np.ndarray
-    """Episodes completed at each evaluation (exploration end first)."""
+    """Episodes completed at each evaluation after a training pass (exploration end first)."""
     test_cost: dict[str, np.ndarray]
-    """Normalised test cost per strategy at each evaluation."""
+    """Normalised test cost per strategy at each evaluation (NaN where it was not tested)."""
     train_cost: np.ndarray
     action_std: np.ndarray
     sigma_cv: np.ndarray
+    final_cost: Mapping[str, float] | None = None
+    """Each of the method's strategies' last test cost, the finished bundle's test included
+    (None: the method's strategies are those of ``test_cost``)."""
+
+    def final(self, strategy: str) -> float:
+        """The run's last test cost under ``strategy`` (NaN if it never was tested)."""
+        if self.final_cost is not None:
+            return float(self.final_cost.get(strategy, float("nan")))
+        values = self.test_cost.get(strategy, np.array([]))
+        values = values[np.isfinite(values)]
+        return float(values[-1]) if values.size else float("nan")
+
+
+def _series(records: Sequence[Mapping[str, Any]], key: str) -> np.ndarray:
+    """One float per record, NaN where a record lacks ``key`` or holds null."""
+    return np.array([np.nan if r.get(key) is None else float(r[key]) for r in records])
+
+
+def run_result(payload: Mapping[str, Any]) -> RunResult:
+    """One ``history.json`` payload (runs written before the multi-method protocol too)."""
+    config = payload["config"]
+    strategies = list(payload.get("strategies", EVALUATION_STRATEGIES))
+    tested = [r for r in payload["history"] if any(k.startswith(TEST_COST_PREFIX) for k in r)]
+    passes = [r for r in tested if not r.get("final")]
+    final = {}
+    for strategy in strategies:
+        values = _series(tested, TEST_COST_PREFIX + strategy)
+        values = values[np.isfinite(values)]
+        final[strategy] = float(values[-1]) if values.size else float("nan")
+    return RunResult(
+        method=payload["method"],
+        fold=int(payload.get("fold", config.get("fold", 0))),
+        trial=int(payload.get("trial", config.get("seed", 0))),
+        members=int(payload.get("members", config.get("members", 0))),
+        episodes=np.array([r["episodes"] for r in passes]),
+        test_cost={s: _series(passes, TEST_COST_PREFIX + s) for s in strategies},
+        train_cost=_series(passes, "charts/train_cost"),
+        action_std=_series(passes, "charts/action_std"),
+        sigma_cv=_series(passes, "charts/sigma_cv"),
+        final_cost=final,
+    )
 
 
 def load_results(runs_dir: Path) -> list[RunResult]:
     """Every finished run under ``runs_dir``."""
-    results = []
-    for path in sorted(runs_dir.glob(f"*/fold*/trial*/{HISTORY_NAME}")):
-        payload = json.loads(path.read_text())
-        config = payload["config"]
-        evaluated = [r for r in payload["history"] if "charts/test_cost/sigma_weighted" in r]
-        results.append(
-            RunResult(
-                method=payload["method"],
-                fold=int(config["fold"]),
-                trial=int(config["seed"]),
-                members=int(config["members"]),
-                episodes=np.array([r["episodes"] for r in evaluated]),
-                test_cost={
-                    s: np.array([r[f"charts/test_cost/{s}"] for r in evaluated])
-                    for s in EVALUATION_STRATEGIES
-                },
-                train_cost=np.array([r["charts/train_cost"] for r in evaluated]),
-                action_std=np.array([r["charts/action_std"] for r in evaluated]),
-                sigma_cv=np.array([r["charts/sigma_cv"] for r in evaluated]),
-            )
-        )
-    return results
+    paths = sorted(runs_dir.glob(f"*/fold*/trial*/{HISTORY_NAME}"))
+    return [run_result(json.loads(p.read_text())) for p in paths]
 
 
 def cost_at(run: RunResult, episode: int, strategy: str) -> float:

@@ -3,10 +3,28 @@
 A *run* is one training of one method on one fold with one seed (trial). Runs are independent, so
 they go to separate processes (``jobs``); each checkpoints after every pass under
 ``runs_dir/<method>/fold<k>/trial<t>/`` and a rerun of the protocol resumes unfinished runs and
-skips finished ones (their ``history.json`` holds every pass's record).
+skips finished ones (their ``history.json`` holds every pass's record). A finished run keeps its
+exported ``bundle/`` (small: the ONNX members) and drops its checkpoint (the replay buffer).
 
-Methods (paper §5): ``single`` (N=1), ``non_diverse`` (N=4, λ=0) and ``diverse_<λ>`` (N=4) for
-λ ∈ {0.2, 0.4, 0.6, 0.8}.
+Methods (paper §5 and issues #11, #13), :data:`METHODS`:
+
+=================  ===========================================================================
+``single``         SAC, N=1
+``non_diverse``    SAC, N=4, λ=0
+``diverse_<λ>``    SAC + DvD, N=4, λ > 0 (the paper's λ ∈ {0.2, 0.4, 0.6, 0.8})
+``td3``, ``ddpg``  N=4 independent deterministic members (``exporter.td3``, ``exporter.ddpg``)
+``ppo``            N=4 independent stochastic PPO members (``exporter.ppo``)
+``specialised``    one TD3 member per source building of the fold (seed 002 §4.3.3), composed
+``heterogeneous``  the same fold and trial's ``diverse_0.4`` + ``td3`` + ``ppo`` members, composed
+``gated``          a softmax selection model (``exporter.gating``) over ``diverse_0.4``'s bundle
+=================  ===========================================================================
+
+Each method declares the aggregation strategies that apply to it (:attr:`Method.strategies`):
+the σ strategies only when every member is stochastic, the fixed rules that need no σ for every
+fixed-member ensemble, ``gating`` for the gated one. Strategies the trainer does not test after
+each pass are tested once on the finished run's bundle (a record marked ``"final"``).
+``heterogeneous`` and ``gated`` are built from other runs of the same fold and trial: those are
+reused when finished and trained first otherwise.
 """
 
 from __future__ import annotations
@@ -15,7 +33,8 @@ import dataclasses
 import json
 import multiprocessing
 import os
-from collections.abc import Sequence
+import shutil
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,9 +42,16 @@ from typing import Any
 
 from tqdm import tqdm
 
+from clients.sim.splits import sources, targets
 from exporter.checkpoint import CHECKPOINT_NAME
-from exporter.config import SACConfig, config_from_dict
-from exporter.sac import train
+from exporter.config import (
+    DDPGConfig,
+    GatingConfig,
+    PPOConfig,
+    SACConfig,
+    TD3Config,
+    config_from_dict,
+)
 
 LOCK_NAME = "run.lock"
 """Per-run file holding the pid of the process training it."""
@@ -33,26 +59,88 @@ LOCK_NAME = "run.lock"
 HISTORY_NAME = "history.json"
 """Per-run file with the config and one record per pass; its presence marks a finished run."""
 
+BUNDLE_NAME = "bundle"
+"""Per-run directory of the finished run's exported bundle (what dependent methods build on)."""
+
 DIVERSE_LAMBDAS: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8)
 """The paper's search space for λ."""
+
+SIGMA_STRATEGIES: tuple[str, ...] = ("sigma_weighted", "min_sigma")
+"""Strategies that need every member's σ (``service.aggregation.NEEDS_SIGMA``)."""
+FIXED_STRATEGIES: tuple[str, ...] = ("mean", "data_center", "density", "majority_direction")
+"""Fixed rules that need no σ: every fixed-member ensemble is tested under them."""
+STOCHASTIC_STRATEGIES: tuple[str, ...] = (
+    "sigma_weighted",
+    "mean",
+    "min_sigma",
+    *FIXED_STRATEGIES[1:],
+)
+"""σ-weighted, mean and min-σ (Tables 1–2's, tested after every pass) and the other fixed rules."""
+GATED_STRATEGIES: tuple[str, ...] = ("gating",)
+
+COMPOSED_FROM_SAC = "diverse_0.4"
+"""The SAC run that ``heterogeneous`` and ``gated`` build on (the shipped default bundle's λ)."""
+
+TRAINED_KINDS: tuple[str, ...] = ("sac", "td3", "ddpg", "ppo")
+"""Kinds whose run is one training of one ``exporter.algorithms`` trainer."""
+GATING_KEY = "gating"
+"""Key of the selection model's ``GatingConfig`` in :func:`default_bases`."""
 
 
 @dataclass(frozen=True)
 class Method:
-    """One row family of the paper's tables."""
+    """One row family of the report's tables."""
 
     name: str
     label: str
     members: int
-    diversity_lambda: float
+    diversity_lambda: float = 0.0
+    kind: str = "sac"
+    """How a run is made: one trainer (:data:`TRAINED_KINDS`), ``specialised``,
+    ``heterogeneous`` or ``gated``."""
+    strategies: tuple[str, ...] = STOCHASTIC_STRATEGIES
+    """The aggregations its runs are tested under (the report shows "—" for the others)."""
+    requires: tuple[str, ...] = ()
+    """Methods whose runs of the same fold and trial it is built from."""
+
+
+METHODS: dict[str, Method] = {
+    "single": Method("single", "Single Policy (N=1)", 1),
+    "non_diverse": Method("non_diverse", "Non-diverse (N=4)", 4),
+    "td3": Method("td3", "TD3 (N=4)", 4, kind="td3", strategies=FIXED_STRATEGIES),
+    "ddpg": Method("ddpg", "DDPG (N=4)", 4, kind="ddpg", strategies=FIXED_STRATEGIES),
+    "ppo": Method("ppo", "PPO (N=4)", 4, kind="ppo"),
+    "specialised": Method(
+        "specialised",
+        "Specialised TD3 (one member per source building, N=5)",
+        5,
+        kind="specialised",
+        strategies=FIXED_STRATEGIES,
+    ),
+    "heterogeneous": Method(
+        "heterogeneous",
+        "Heterogeneous (diverse SAC λ=0.4 + TD3 + PPO, N=12)",
+        12,
+        kind="heterogeneous",
+        strategies=FIXED_STRATEGIES,
+        requires=(COMPOSED_FROM_SAC, "td3", "ppo"),
+    ),
+    "gated": Method(
+        "gated",
+        "Gated (softmax selection over diverse SAC λ=0.4, N=4)",
+        4,
+        kind="gated",
+        strategies=GATED_STRATEGIES,
+        requires=(COMPOSED_FROM_SAC,),
+    ),
+}
+"""Every method but ``diverse_<λ>`` (:func:`method` parses those)."""
 
 
 def method(name: str) -> Method:
-    """Parse ``single``, ``non_diverse`` or ``diverse_<λ>``."""
-    if name == "single":
-        return Method(name, "Single Policy (N=1)", 1, 0.0)
-    if name == "non_diverse":
-        return Method(name, "Non-diverse (N=4)", 4, 0.0)
+    """A name of :data:`METHODS` or ``diverse_<λ>``."""
+    if name in METHODS:
+        return METHODS[name]
     prefix = "diverse_"
     if name.startswith(prefix):
         try:
@@ -61,7 +149,7 @@ def method(name: str) -> Method:
             lam = -1.0
         if lam > 0.0:
             return Method(name, f"Diverse (N=4, λ={lam:g})", 4, lam)
-    raise ValueError(f"unknown method {name!r}; use single, non_diverse or diverse_<λ> (λ > 0)")
+    raise ValueError(f"unknown method {name!r}; use {', '.join(METHODS)} or diverse_<λ> (λ > 0)")
 
 
 DEFAULT_METHODS: tuple[str, ...] = (
@@ -69,6 +157,61 @@ DEFAULT_METHODS: tuple[str, ...] = (
     "non_diverse",
     *(f"diverse_{lam:g}" for lam in DIVERSE_LAMBDAS),
 )
+
+
+def default_bases(base: SACConfig, keys: Iterable[str] = ()) -> dict[str, Any]:
+    """The base config of ``sac`` and of each of ``keys`` (:data:`CONFIG_CLASSES`' names).
+
+    SAC's is ``base``; the others are their trainers' defaults with ``base``'s budget:
+    ``episodes``, ``max_pass_steps`` and ``torch_threads`` apply to the TD3, DDPG and PPO members
+    too (and PPO's ``exploration_episodes``); the selection model keeps its own episode budget
+    (passes over its frozen members) and takes the other two. Only the configs asked for are
+    built, so that a budget too small for one trainer does not stop the others' runs.
+    """
+    steps, threads = base.max_pass_steps, base.torch_threads
+    make: dict[str, Callable[[], Any]] = {
+        "td3": lambda: TD3Config(
+            episodes=base.episodes, max_pass_steps=steps, torch_threads=threads
+        ),
+        "ddpg": lambda: DDPGConfig(
+            episodes=base.episodes, max_pass_steps=steps, torch_threads=threads
+        ),
+        "ppo": lambda: PPOConfig(
+            episodes=base.episodes,
+            exploration_episodes=base.exploration_episodes,
+            max_pass_steps=steps,
+            torch_threads=threads,
+        ),
+        GATING_KEY: lambda: GatingConfig(max_pass_steps=steps, torch_threads=threads),
+    }
+    return {"sac": base} | {key: make[key]() for key in keys if key in make}
+
+
+def config_keys(specs: Iterable[RunSpec]) -> set[str]:
+    """The :func:`default_bases` keys that ``specs`` and the runs they need are built with."""
+    keys = {"sac"}
+    for spec in specs:
+        for m in (spec.method, *(r.method for r in spec.requirements())):
+            keys |= set(KIND_CONFIGS.get(m.kind, (m.kind,)))
+    return keys
+
+
+KIND_CONFIGS: dict[str, tuple[str, ...]] = {
+    "specialised": ("td3",),
+    "heterogeneous": ("sac",),
+    "gated": (GATING_KEY,),
+}
+"""The base configs a composed kind's runs read (a trained kind reads its own)."""
+
+
+CONFIG_CLASSES: dict[str, type] = {
+    "sac": SACConfig,
+    "td3": TD3Config,
+    "ddpg": DDPGConfig,
+    "ppo": PPOConfig,
+    GATING_KEY: GatingConfig,
+}
+"""The config class of each :func:`default_bases` key (to rebuild them in a worker)."""
 
 
 @dataclass(frozen=True)
@@ -79,19 +222,22 @@ class RunSpec:
     fold: int
     trial: int
 
-    def config(self, base: SACConfig) -> SACConfig:
-        """``base`` with this run's ensemble size, λ, fold and seed (seed = trial)."""
-        return dataclasses.replace(
-            base,
-            members=self.method.members,
-            fold=self.fold,
-            seed=self.trial,
-            diversity_lambda=self.method.diversity_lambda,
-        )
+    def config(self, base: Any) -> Any:
+        """``base`` with this run's fold and seed (seed = trial), ensemble size and λ (SAC)."""
+        changes: dict[str, Any] = {"fold": self.fold, "seed": self.trial}
+        if isinstance(base, SACConfig):
+            changes["diversity_lambda"] = self.method.diversity_lambda
+        if not isinstance(base, GatingConfig):
+            changes["members"] = self.method.members
+        return dataclasses.replace(base, **changes)
 
     def directory(self, runs_dir: Path) -> Path:
         """Where this run keeps its checkpoint and history."""
         return runs_dir / self.method.name / f"fold{self.fold}" / f"trial{self.trial}"
+
+    def requirements(self) -> list[RunSpec]:
+        """The runs (same fold and trial) this one is built from."""
+        return [RunSpec(method(m), self.fold, self.trial) for m in self.method.requires]
 
 
 def run_specs(methods: Sequence[str], folds: Sequence[int], trials: int) -> list[RunSpec]:
@@ -132,33 +278,66 @@ def _alive(lock: Path) -> bool:
     return True
 
 
-def run_one(spec: RunSpec, base: dict[str, Any], runs_dir: str, position: int = 0) -> str | None:
-    """Train one run to completion (resuming from its checkpoint).
+@dataclass(frozen=True)
+class Built:
+    """What building one run produced: its config, evaluated records and bundle."""
+
+    config: dict[str, Any]
+    history: list[dict[str, Any]]
+    max_steps: int
+    """Hours of each test rollout (the config's ``max_pass_steps``; 0 = the whole split)."""
+    extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """Further payload entries (a composed run's member runs)."""
+
+
+Builder = Callable[[RunSpec, Mapping[str, Any], Path, list[Path], int], Built]
+"""``(spec, bases, run directory, required runs' bundles, bar position) → Built``."""
+
+
+def run_one(
+    spec: RunSpec, bases: Mapping[str, dict[str, Any]], runs_dir: str, position: int = 0
+) -> str | None:
+    """Train one run to completion (resuming from its checkpoint), its requirements first.
 
     Runs in a worker process: arguments are plain data so they pickle under ``spawn``.
 
+    Args:
+        spec: the run.
+        bases: :func:`default_bases` as ``dataclasses.asdict`` dictionaries.
+        runs_dir: the protocol's run directories.
+        position: the progress bar's line.
+
     Returns:
-        Its history path, or None when another process is training it right now.
+        Its history path, or None when another process is training it (or a run it needs).
     """
-    config = spec.config(config_from_dict(SACConfig, base))
     directory = spec.directory(Path(runs_dir))
     history_path = directory / HISTORY_NAME
     if history_path.exists():
         return str(history_path)
+    bundles = []
+    for required in spec.requirements():
+        if run_one(required, bases, runs_dir, position) is None:
+            return None
+        bundles.append(required.directory(Path(runs_dir)) / BUNDLE_NAME)
     if not claim(directory):
         return None
     try:
-        label = f"{spec.method.name} f{spec.fold} t{spec.trial}"
-        with tqdm(total=config.total_passes, desc=label, position=position, leave=False) as bar:
-            result = train(config, directory, on_pass=lambda r: bar.update(r["pass"] - bar.n))
-        payload = {
-            "config": dataclasses.asdict(config),
-            "method": spec.method.name,
-            "history": result.history,
+        configs: dict[str, Any] = {
+            k: config_from_dict(CONFIG_CLASSES[k], v) for k, v in bases.items()
         }
-        tmp = history_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(payload) + "\n")
-        tmp.replace(history_path)
+        built = BUILDERS[spec.method.kind](spec, configs, directory, bundles, position)
+        history = built.history + _final_record(spec, built, directory / BUNDLE_NAME)
+        payload = {
+            "method": spec.method.name,
+            "fold": spec.fold,
+            "trial": spec.trial,
+            "members": spec.method.members,
+            "strategies": list(spec.method.strategies),
+            "config": built.config,
+            "history": history,
+            **built.extra,
+        }
+        _write_json(history_path, payload)
         # The checkpoint's buffer is tens of MB and only needed to resume; the history suffices.
         (directory / CHECKPOINT_NAME).unlink(missing_ok=True)
     finally:
@@ -166,18 +345,213 @@ def run_one(spec: RunSpec, base: dict[str, Any], runs_dir: str, position: int = 
     return str(history_path)
 
 
+def _write_json(path: Path, payload: Mapping[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(payload) + "\n")
+    tmp.replace(path)
+
+
+def _bar(label: str, total: int, position: int) -> tqdm:
+    return tqdm(total=total, desc=label, position=position, leave=False)
+
+
+def _train_and_export(config: Any, directory: Path, label: str, position: int) -> Any:
+    """One trainer run (resumed from ``directory``), exported to ``directory/bundle``."""
+    from exporter import algorithms
+
+    with _bar(label, config.total_passes, position) as bar:
+        result = algorithms.train(
+            config, directory, on_pass=lambda r: bar.update(r["pass"] - bar.n)
+        )
+    _fresh(directory / BUNDLE_NAME)
+    algorithms.export(
+        result, directory / BUNDLE_NAME, name=label.split()[0], version=_version(label)
+    )
+    return result
+
+
+def _fresh(path: Path) -> None:
+    """Remove a bundle left half-written by a killed run (it is rewritten from the checkpoint)."""
+    if path.exists():
+        shutil.rmtree(path)
+
+
+def _version(label: str) -> str:
+    return label.replace(" ", "-")
+
+
+def _label(spec: RunSpec) -> str:
+    return f"{spec.method.name} f{spec.fold} t{spec.trial}"
+
+
+def _build_trained(
+    spec: RunSpec, bases: Mapping[str, Any], directory: Path, _: list[Path], position: int
+) -> Built:
+    config = spec.config(bases[spec.method.kind])
+    result = _train_and_export(config, directory, _label(spec), position)
+    return Built(dataclasses.asdict(config), list(result.history), config.max_pass_steps)
+
+
+def _build_specialised(
+    spec: RunSpec, bases: Mapping[str, Any], directory: Path, _: list[Path], position: int
+) -> Built:
+    """One single-member TD3 run per source building (each resumable), then composed."""
+    base = bases["td3"]
+    members = []
+    for building in sources(spec.fold):
+        config = dataclasses.replace(
+            base, fold=spec.fold, seed=spec.trial, members=1, buildings=(building,)
+        )
+        sub = directory / f"building{building}"
+        history_path = sub / HISTORY_NAME
+        if not history_path.exists():
+            label = f"specialised f{spec.fold} t{spec.trial} b{building}"
+            result = _train_and_export(config, sub, label, position)
+            _write_json(
+                history_path, {"config": dataclasses.asdict(config), "history": result.history}
+            )
+            (sub / CHECKPOINT_NAME).unlink(missing_ok=True)
+        members.append({"building": building, **json.loads(history_path.read_text())})
+    bundles = [directory / f"building{m['building']}" / BUNDLE_NAME for m in members]
+    episodes = max(m["history"][-1]["episodes"] for m in members)
+    record = _compose_and_test(spec, bundles, directory, episodes, base.max_pass_steps)
+    config = {"td3": dataclasses.asdict(base), "buildings": list(sources(spec.fold))}
+    return Built(config, [record], base.max_pass_steps, {"member_runs": members})
+
+
+def _build_heterogeneous(
+    spec: RunSpec, bases: Mapping[str, Any], directory: Path, bundles: list[Path], _: int
+) -> Built:
+    """The required runs' bundles composed into one format 2 bundle and tested."""
+    runs = [b.parent / HISTORY_NAME for b in bundles]
+    episodes = max(json.loads(p.read_text())["history"][-1]["episodes"] for p in runs)
+    max_steps = bases["sac"].max_pass_steps
+    record = _compose_and_test(spec, bundles, directory, episodes, max_steps)
+    config = {"composed_from": [str(p.parent.relative_to(directory.parents[2])) for p in runs]}
+    return Built(config, [record], max_steps)
+
+
+def _compose_and_test(
+    spec: RunSpec, bundles: list[Path], directory: Path, episodes: int, max_steps: int
+) -> dict[str, Any]:
+    """Compose ``bundles`` into ``directory/bundle`` and test it under the method's strategies."""
+    from exporter.compose import compose_spec
+    from exporter.evaluation import bundle_members_fn, evaluate_ensemble
+
+    out = directory / BUNDLE_NAME
+    _fresh(out)
+    compose_spec(
+        {
+            "name": spec.method.name,
+            "version": _version(_label(spec)),
+            "default_strategy": "mean",
+            "sources": [{"bundle": str(b)} for b in bundles],
+        },
+        out,
+        base_dir=directory,
+    )
+    evaluation = evaluate_ensemble(
+        bundle_members_fn(out),
+        targets(spec.fold),
+        split="test",
+        strategies=spec.method.strategies,
+        max_steps=max_steps,
+    )
+    return {"episodes": episodes, **evaluation.as_record()}
+
+
+def _build_gated(
+    spec: RunSpec, bases: Mapping[str, Any], directory: Path, bundles: list[Path], position: int
+) -> Built:
+    """A selection model trained over the required SAC run's frozen bundle, then exported."""
+    from exporter import gating
+
+    config = spec.config(bases[GATING_KEY])
+    (members,) = bundles
+    with _bar(_label(spec), config.total_passes, position) as bar:
+        result = gating.train(config, members, directory, lambda r: bar.update(r["pass"] - bar.n))
+    out = directory / BUNDLE_NAME
+    _fresh(out)
+    gating.export(result, members, out, name=spec.method.name, version=_version(_label(spec)))
+    return Built(dataclasses.asdict(config), list(result.history), config.max_pass_steps)
+
+
+BUILDERS: dict[str, Builder] = {
+    **{kind: _build_trained for kind in TRAINED_KINDS},
+    "specialised": _build_specialised,
+    "heterogeneous": _build_heterogeneous,
+    "gated": _build_gated,
+}
+"""How each :attr:`Method.kind` makes a run."""
+
+
+def _final_record(spec: RunSpec, built: Built, bundle: Path) -> list[dict[str, Any]]:
+    """The method's strategies the last test left out, tested once on the run's bundle."""
+    from exporter.evaluation import bundle_members_fn, evaluate_ensemble
+
+    tested = [r for r in built.history if any(k.startswith(TEST_COST_PREFIX) for k in r)]
+    last = tested[-1] if tested else {}
+    missing = [s for s in spec.method.strategies if TEST_COST_PREFIX + s not in last]
+    if not missing:
+        return []
+    evaluation = evaluate_ensemble(
+        bundle_members_fn(bundle),
+        targets(spec.fold),
+        split="test",
+        strategies=missing,
+        max_steps=built.max_steps,
+    )
+    return [{"episodes": last.get("episodes", 0), "final": True, **evaluation.as_record()}]
+
+
+TEST_COST_PREFIX = "charts/test_cost/"
+"""Key prefix of a record's test cost per strategy (``EnsembleEvaluation.as_record``)."""
+
+
+def with_requirements(specs: Sequence[RunSpec]) -> tuple[list[RunSpec], list[RunSpec]]:
+    """``specs`` as two waves: runs built from nothing (the requirements added), then the rest."""
+    first: list[RunSpec] = []
+    for spec in [*specs, *(r for s in specs for r in s.requirements())]:
+        if not spec.method.requires and spec not in first:
+            first.append(spec)
+    return first, [s for s in specs if s.method.requires]
+
+
 def run_protocol(
-    specs: Sequence[RunSpec], base: SACConfig, runs_dir: Path, jobs: int = 1
+    specs: Sequence[RunSpec],
+    base: SACConfig,
+    runs_dir: Path,
+    jobs: int = 1,
+    bases: Mapping[str, Any] | None = None,
 ) -> list[Path]:
-    """Run every spec (``jobs`` at a time in separate processes).
+    """Run every spec (``jobs`` at a time in separate processes), the runs they need first.
+
+    Args:
+        specs: the runs.
+        base: the SAC runs' config (its budget sets the other trainers', :func:`default_bases`).
+        runs_dir: where the runs live.
+        jobs: runs trained at the same time.
+        bases: configs to use instead of :func:`default_bases`' (by its keys; tests shrink them).
 
     Returns:
-        The history paths of the runs that are finished (runs that another process holds are
-        skipped; rerun to collect them).
+        The history paths of the runs that are finished, required runs included (runs that another
+        process holds are skipped; rerun to collect them).
     """
-    base_dict = dataclasses.asdict(base)
+    configs = default_bases(base, config_keys(specs)) | dict(bases or {})
+    plain = {k: dataclasses.asdict(v) for k, v in configs.items()}
+    paths: list[Path] = []
+    for wave in with_requirements(specs):
+        paths += _run_wave(wave, plain, runs_dir, jobs)
+    return paths
+
+
+def _run_wave(
+    specs: Sequence[RunSpec], bases: dict[str, dict[str, Any]], runs_dir: Path, jobs: int
+) -> list[Path]:
+    if not specs:
+        return []
     if jobs <= 1:
-        done = [run_one(s, base_dict, str(runs_dir), 1) for s in tqdm(specs, desc="runs")]
+        done = [run_one(s, bases, str(runs_dir), 1) for s in tqdm(specs, desc="runs")]
         return [Path(p) for p in done if p is not None]
     context = multiprocessing.get_context("spawn")
     paths: list[Path] = []
@@ -185,8 +559,7 @@ def run_protocol(
         jobs, mp_context=context, initializer=tqdm.set_lock, initargs=(context.RLock(),)
     ) as pool:
         futures = [
-            pool.submit(run_one, s, base_dict, str(runs_dir), 1 + i % jobs)
-            for i, s in enumerate(specs)
+            pool.submit(run_one, s, bases, str(runs_dir), 1 + i % jobs) for i, s in enumerate(specs)
         ]
         for future in tqdm(as_completed(futures), total=len(futures), desc="runs"):
             path = future.result()
