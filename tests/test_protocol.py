@@ -9,9 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from exporter.config import SACConfig
+from clients.sim.splits import sources
+from exporter.config import DDPGConfig, GatingConfig, PPOConfig, SACConfig, TD3Config
 from exporter.protocol import figures, report, runs
-from exporter.protocol.results import RunResult, best_diverse
+from exporter.protocol.results import RunResult, best_diverse, load_results
+from service.bundle import read_manifest
 
 TINY = SACConfig(
     episodes=8,
@@ -42,7 +44,7 @@ def _run(method: str, trial: int, members: int, costs: list[float]) -> RunResult
 
 
 def test_methods_parse_and_reject_unknown_names() -> None:
-    assert runs.method("single") == runs.Method("single", "Single Policy (N=1)", 1, 0.0)
+    assert runs.method("single") == runs.Method("single", "Single Policy (N=1)", 1, 0.0, "sac")
     assert runs.method("diverse_0.6").diversity_lambda == 0.6
     assert runs.method("non_diverse").members == 4
     for bad in ("diverse_0", "diverse_x", "ensemble"):
@@ -200,3 +202,132 @@ def test_tiny_protocol_runs_resumes_and_reports(tmp_path: Path) -> None:
     # The fold-1 bound of docs/results/oracle/README.md, recomputed by the report.
     assert saved["hindsight_bounds"]["1"] == pytest.approx(0.6655, abs=5e-5)
     assert saved["baselines"]["rbc_tou"] == saved["baseline_folds"]["rbc_tou"]["1"]
+
+
+TINY_DETERMINISTIC = {
+    "episodes": 8,
+    "observation_steps": 24,
+    "hidden_sizes": (16,),
+    "critic_hidden_sizes": (16,),
+    "batch_size": 16,
+    "buffer_size": 4096,
+    "max_pass_steps": 24,
+}
+TINY_MEMBERS = {
+    "td3": TD3Config(**TINY_DETERMINISTIC),  # type: ignore[arg-type]
+    "ddpg": DDPGConfig(**TINY_DETERMINISTIC),  # type: ignore[arg-type]
+    "ppo": PPOConfig(
+        episodes=8,
+        exploration_episodes=4,
+        hidden_sizes=(16,),
+        value_hidden_sizes=(16,),
+        rollout_hours=12,
+        epochs=2,
+        minibatch_size=30,
+        max_pass_steps=24,
+    ),
+    runs.GATING_KEY: GatingConfig(
+        episodes=2,
+        hidden_sizes=(16,),
+        value_hidden_sizes=(16,),
+        rollout_hours=12,
+        epochs=2,
+        minibatch_size=30,
+        max_pass_steps=24,
+    ),
+}
+"""Budgets of seconds: 24-hour passes, 24 random observation hours for TD3 (not 1 000)."""
+
+
+def test_methods_declare_the_strategies_that_apply_to_their_members() -> None:
+    sigma = set(runs.SIGMA_STRATEGIES)
+    for name in ("single", "non_diverse", "diverse_0.4", "ppo"):  # every member stochastic
+        assert sigma <= set(runs.method(name).strategies)
+    for name in ("td3", "ddpg", "specialised", "heterogeneous"):  # some member deterministic
+        assert not sigma & set(runs.method(name).strategies)
+        assert runs.method(name).strategies == runs.FIXED_STRATEGIES
+    assert runs.method("gated").strategies == ("gating",)
+    assert runs.method("heterogeneous").requires == ("diverse_0.4", "td3", "ppo")
+
+
+def test_dependent_methods_run_after_the_runs_they_need() -> None:
+    specs = runs.run_specs(["gated", "td3", "heterogeneous"], [2], trials=1)
+    first, second = runs.with_requirements(specs)
+    assert [s.method.name for s in first] == ["td3", "diverse_0.4", "ppo"]
+    assert [s.method.name for s in second] == ["gated", "heterogeneous"]
+    assert {s.fold for s in first + second} == {2}
+    assert runs.config_keys(specs) == {"sac", "td3", "ppo", runs.GATING_KEY}
+    with pytest.raises(ValueError, match=r"unknown method 'sac'.*td3, ddpg, ppo"):
+        runs.method("sac")
+
+
+def test_every_method_table_marks_strategies_that_do_not_apply() -> None:
+    sac = _run("diverse_0.4", 0, 4, [0.85])
+    td3 = RunResult(
+        "td3",
+        1,
+        0,
+        4,
+        np.array([8]),
+        {s: np.array([0.9]) for s in ("mean", "data_center")},
+        np.array([0.95]),
+        np.array([0.1]),
+        np.array([np.nan]),
+        {"mean": 0.90, "data_center": 0.91, "density": 0.92, "majority_direction": 0.93},
+    )
+    lines = report.every_method_table([sac, td3])
+    header = next(x for x in lines if x.startswith("| Method"))
+    assert header.split(" | ")[2:5] == ["σ-weighted", "Simple-averaging", "Min-σ"]
+    assert "Gating" not in header  # no method declares it
+    row = next(x for x in lines if x.startswith("| TD3 (N=4)"))
+    assert row == (
+        "| TD3 (N=4) | 8 | — | 90.00 (n=1) | — | 91.00 (n=1) | 92.00 (n=1) | 93.00 (n=1) |"
+    )
+    # The SAC run (written before its final test) was never tested under data center.
+    diverse = next(x for x in lines if x.startswith("| Diverse"))
+    assert diverse == (
+        "| Diverse (N=4, λ=0.4) | 12 | 85.00 (n=1) | 86.00 (n=1) | 87.00 (n=1) | – (n=0) "
+        "| – (n=0) | – (n=0) |"
+    )
+
+
+def test_new_methods_run_end_to_end_resume_and_report_their_own_columns(tmp_path: Path) -> None:
+    methods = ["td3", "ddpg", "ppo", "specialised", "heterogeneous", "gated"]
+    specs = runs.run_specs(methods, [1], trials=1)
+    paths = runs.run_protocol(specs, TINY, tmp_path / "runs", jobs=1, bases=TINY_MEMBERS)
+    done = sorted(p.parent.parent.parent.name for p in paths)
+    assert done == sorted([*methods, "diverse_0.4"])  # the runs they need were trained first
+    assert not list((tmp_path / "runs").rglob("checkpoint.pt"))
+    assert not list((tmp_path / "runs").rglob(runs.LOCK_NAME))
+    mtimes = [p.stat().st_mtime_ns for p in paths]
+    assert runs.run_protocol(specs, TINY, tmp_path / "runs", bases=TINY_MEMBERS) == paths  # reused
+    assert [p.stat().st_mtime_ns for p in paths] == mtimes
+
+    def bundle(name: str) -> Path:
+        return tmp_path / "runs" / name / "fold1" / "trial0" / runs.BUNDLE_NAME
+
+    hetero = read_manifest(bundle("heterogeneous"))
+    assert [m.algorithm for m in hetero.members] == ["sac"] * 4 + ["td3"] * 4 + ["ppo"] * 4
+    specialised = json.loads((bundle("specialised").parent / runs.HISTORY_NAME).read_text())
+    assert [m["building"] for m in specialised["member_runs"]] == list(sources(1))
+    assert [m.algorithm for m in read_manifest(bundle("specialised")).members] == ["td3"] * 5
+    gated = read_manifest(bundle("gated"))
+    assert gated.gating_head == "softmax"
+    assert gated.gating is not None
+    assert gated.gating.training["members_of"]["version"] == "diverse_0.4-f1-t0"
+
+    results = {r.method: r for r in load_results(tmp_path / "runs")}
+    for name in [*methods, "diverse_0.4"]:
+        declared = runs.method(name).strategies
+        assert results[name].final_cost is not None
+        assert sorted(results[name].final_cost) == sorted(declared)
+        assert all(np.isfinite(results[name].final(s)) for s in declared), name
+    text = report.write_report(tmp_path / "runs", tmp_path / "out", [1]).read_text()
+    for name in methods:
+        row = next(x for x in text.splitlines() if x.startswith(f"| {runs.method(name).label} |"))
+        cells = row.split(" | ")[2:]
+        assert len(cells) == 7  # σ-weighted … majority direction, gating
+        applies = [not c.startswith("—") for c in cells]
+        columns = (*runs.STOCHASTIC_STRATEGIES, "gating")
+        assert applies == [s in runs.method(name).strategies for s in columns], name
+    assert "Table 1" in text  # the SAC run they need has its tables
