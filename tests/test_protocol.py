@@ -319,8 +319,9 @@ def test_new_methods_run_end_to_end_resume_and_report_their_own_columns(tmp_path
     results = {r.method: r for r in load_results(tmp_path / "runs")}
     for name in [*methods, "diverse_0.4"]:
         declared = runs.method(name).strategies
-        assert results[name].final_cost is not None
-        assert sorted(results[name].final_cost) == sorted(declared)
+        final_cost = results[name].final_cost
+        assert final_cost is not None
+        assert sorted(final_cost) == sorted(declared)
         assert all(np.isfinite(results[name].final(s)) for s in declared), name
     text = report.write_report(tmp_path / "runs", tmp_path / "out", [1]).read_text()
     for name in methods:
