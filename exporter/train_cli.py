@@ -233,8 +233,11 @@ def register(
         "--methods",
         nargs="+",
         default=None,
-        help="single, non_diverse, diverse_<λ> (default: single non_diverse "
-        "diverse_0.2 diverse_0.4 diverse_0.6 diverse_0.8)",
+        help="single, non_diverse, diverse_<λ> (SAC), td3, ddpg, ppo (N=4 each), specialised "
+        "(one TD3 member per source building), heterogeneous (diverse_0.4 + td3 + ppo "
+        "composed), gated (a selection model over diverse_0.4); the runs a method is built "
+        "from are trained first (default: single non_diverse diverse_0.2 diverse_0.4 "
+        "diverse_0.6 diverse_0.8)",
     )
     evaluate.add_argument(
         "--jobs", type=int, default=1, help="runs trained at the same time (default: 1)"
