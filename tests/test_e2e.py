@@ -89,7 +89,13 @@ def _in_process_week(
     return np.array(actions), np.stack([costs.price_cost, costs.emission_cost])
 
 
+# These tests compare answers, not deadlines: on a loaded machine a 1 s deadline can turn a late answer
+# into a fallback, which would fail an equality for a reason the test is not about.
+EQUALITY_DEADLINE_SECONDS = 10.0
+
+
 def _drive(url: str, buildings: tuple[int, ...], strategy: str, **kwargs: object) -> DriveResult:
+    kwargs.setdefault("deadline_seconds", EQUALITY_DEADLINE_SECONDS)
     config = DriveConfig(
         url=url,
         buildings=buildings,

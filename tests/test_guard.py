@@ -243,6 +243,8 @@ def _chorus_drive(url: str, *options: str) -> list[dict[str, object]]:
     hour; its per-building rows."""
     argv = [*CHORUS, "drive", "--url", url, "--split", "test", "--batch", "--json"]
     argv += ["--buildings", ",".join(map(str, DRIVEN_BUILDINGS)), "--fail-on-fallback", *options]
+    # The comparison is of answers: a generous deadline keeps a loaded machine from a fallback.
+    argv += ["--deadline", "10"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     done = subprocess.run(argv, capture_output=True, text=True, timeout=600, check=False, env=env)
     assert done.returncode == 0, done.stderr
