@@ -89,8 +89,8 @@ def _in_process_week(
     return np.array(actions), np.stack([costs.price_cost, costs.emission_cost])
 
 
-# These tests compare answers, not deadlines: on a loaded machine a 1 s deadline can turn a late answer
-# into a fallback, which would fail an equality for a reason the test is not about.
+# These tests compare answers, not deadlines: on a loaded machine a 1 s deadline can turn a late
+# answer into a fallback, which would fail an equality for a reason the test is not about.
 EQUALITY_DEADLINE_SECONDS = 10.0
 
 
