@@ -44,8 +44,9 @@ from exporter.config import DDPGConfig, PPOConfig, SACConfig, TD3Config
 from exporter.deterministic import DeterministicTrainer
 from exporter.evaluation import evaluate_ensemble
 from exporter.export import export_bundle
+from exporter.networks import StackedActor, ensemble_members_fn
 from exporter.ppo import PPOTrainer
-from exporter.sac import StackedActor, Trainer, ensemble_members_fn
+from exporter.sac import Trainer
 
 
 def rate(fn: Callable[[], Any], seconds: float) -> float:

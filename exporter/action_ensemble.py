@@ -41,7 +41,7 @@ from exporter.export import PARITY_ATOL
 from exporter.heterogeneous import write_bundle_v2
 from exporter.member_specs import ActionEnsembleConfig, MemberSpec
 from exporter.members import probe_observations
-from exporter.sac import STD_FLOOR
+from exporter.networks import STD_FLOOR
 from service.aggregation import aggregate
 
 ENV_NAMES: dict[str, dict[str, Any]] = {

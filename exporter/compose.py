@@ -220,7 +220,7 @@ def checkpoint_source(path: Path, members: Sequence[int] | None) -> Source:
     from exporter import deterministic
     from exporter.algorithms import algorithm_of, result_from_checkpoint
     from exporter.export import stacked_weights
-    from exporter.sac import StackedActor, ensemble_members_fn
+    from exporter.networks import StackedActor, ensemble_members_fn
 
     checkpoint = path / "checkpoint.pt" if path.is_dir() else path
     result = result_from_checkpoint(checkpoint)

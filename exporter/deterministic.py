@@ -48,7 +48,8 @@ from exporter.config import DDPGConfig
 from exporter.evaluation import MembersFn
 from exporter.member_specs import MemberSpec
 from exporter.members import MemberTrainer, TrainResult, export_members, run_training
-from exporter.sac import Batch, ReplayBuffer, StackedLinear, ZScore
+from exporter.networks import StackedLinear, ZScore
+from exporter.replay import Batch, ReplayBuffer
 
 LAYER_NORM_EPS = 1e-5
 """ε of the critics' LayerNorm (``F.layer_norm``'s default, also in the masked form)."""

@@ -26,7 +26,7 @@ import torch
 from clients.sim.splits import sources, targets
 from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
 from exporter.config import SACConfig
-from exporter.sac import StackedActor
+from exporter.networks import StackedActor
 
 DATASET = "citylearn_challenge_2022"
 TRAIN_MONTHS = (8, 9, 10, 11, 12)

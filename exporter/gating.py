@@ -8,7 +8,7 @@ buildings and train split, clipped surrogate with adaptive KL, GAE, checkpoints 
 
 * The members run as the service runs them: the bundle's ``ensemble.onnx`` in onnxruntime, on the
   whole batch of env observations each hour. Any bundle works (format, algorithms, σ or not).
-* The policy is a tanh-squashed-Gaussian actor's body (``exporter.sac.StackedActor``, one member,
+* The policy is a tanh-squashed-Gaussian actor's body (``networks.StackedActor``, one member,
   D = N): x ~ N(μ(s), σ(s)²) over N member scores. The ``softmax`` head weighs members by
   softmax(x); the ``raw`` head, the seed's main variant, by B·tanh(x) (any sign; the service clips
   the weighted sum to the action bounds). The exported ``gating.onnx`` is the deterministic head
@@ -44,8 +44,8 @@ from exporter.evaluation import (
 )
 from exporter.export import PARITY_ATOL, PARITY_ROWS
 from exporter.members import TrainResult, run_training
+from exporter.networks import StackedActor
 from exporter.ppo import PPOTrainer
-from exporter.sac import StackedActor
 from service.bundle import ENSEMBLE_FILE, GATING_OUTPUT, Manifest, read_manifest
 
 HEAD_INIT_SCALE = 0.01
@@ -181,7 +181,7 @@ def train(
         on_pass: called with each pass's record.
 
     Returns:
-        The policy (``sac.StackedActor``, one member, N outputs) and one record per pass.
+        The policy (``networks.StackedActor``, one member, N outputs) and one record per pass.
     """
     trainer = GatingTrainer(resolve_config(config, bundle_dir), bundle_dir)
     run_training(trainer, checkpoint_dir, on_pass)

@@ -53,7 +53,7 @@ from exporter.export import (
     TEST_MONTHS,
     TRAIN_MONTHS,
 )
-from exporter.sac import STD_FLOOR, ZScore
+from exporter.networks import STD_FLOOR, ZScore
 
 DETERMINISTIC_STRATEGIES: tuple[str, ...] = ("mean", "data_center")
 """Aggregations evaluated for members without σ (seed 001's mean and data center)."""
@@ -110,7 +110,7 @@ class TrainResult:
 
     config: MemberConfig
     actor: nn.Module
-    """The stacked members (``deterministic.DeterministicActor`` or ``sac.StackedActor``)."""
+    """The stacked members (``deterministic.DeterministicActor`` or ``networks.StackedActor``)."""
     history: list[dict[str, Any]]
     """One record per pass, namespaced keys (``charts/test_cost/mean``, ``losses/critic``…)."""
     observation_names: tuple[str, ...]

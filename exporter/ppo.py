@@ -13,7 +13,7 @@ loss terms, the update, and the loop. Settings are RLlib's PPO defaults, which s
   ρ = π(x|s)/π_old(x|s), Â and R from GAE(γ, λ), β_n adapted after every rollout.
 
 **What σ means for a PPO member.** The policy is a tanh-squashed Gaussian, exactly the SAC
-member's form (``exporter.sac.StackedActor``): x ~ N(μ(s), σ(s)²) and the battery gets
+member's form (``exporter.networks.StackedActor``): x ~ N(μ(s), σ(s)²) and the battery gets
 a = action_bias + action_scale·tanh(x). σ(s) is the standard deviation of that pre-tanh Gaussian,
 state-dependent, from the policy's own log-σ head bounded to [LOG_STD_MIN, LOG_STD_MAX] as in the
 bundle (RLlib's ``free_log_std=False``: the network outputs log σ). The exported ``action`` is the
@@ -42,7 +42,7 @@ from exporter.config import PPOConfig
 from exporter.evaluation import MembersFn
 from exporter.export import stacked_weights
 from exporter.members import MemberTrainer, TrainResult, export_members, run_training
-from exporter.sac import StackedActor, StackedLinear, ZScore, ensemble_members_fn
+from exporter.networks import StackedActor, StackedLinear, ZScore, ensemble_members_fn
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
@@ -377,7 +377,7 @@ def train(
         on_pass: called with each pass's record (progress bars, logging).
 
     Returns:
-        The trained policies (``sac.StackedActor``) and one record per pass.
+        The trained policies (``networks.StackedActor``) and one record per pass.
     """
     trainer = PPOTrainer(config)
     run_training(trainer, checkpoint_dir, on_pass)

@@ -14,8 +14,8 @@ The procedure is the σ-weighted ensemble paper's (seeds/000, §3–4.2):
 * After every pass (from the end of exploration on) the ensemble is evaluated zero-shot on the
   fold's 10 target buildings' test split with σ-weighted, mean and min-σ aggregation.
 
-The N actors are *stacked*: every layer holds a ``[N, in, out]`` weight, so one batched matmul runs
-all members, and the layout maps one-to-one onto ``exporter.bundle.StackedActorWeights``.
+The N actors are *stacked* (``exporter.networks.StackedActor``): every layer holds a
+``[N, in, out]`` weight, so one batched matmul runs all members. The buffer is ``exporter.replay``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
@@ -38,7 +38,6 @@ from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import SOC_INDEX, VecBatteryEnv
 from exporter import dvd
-from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.checkpoint import (
     CHECKPOINT_NAME,
     CheckpointError,
@@ -53,124 +52,13 @@ from exporter.evaluation import (
     evaluate_ensemble,
     subset_costs,
 )
-
-STD_FLOOR = 1e-5
-"""Added to every z-score std (as in the paper's code) so that constant features stay finite."""
+from exporter.networks import STD_FLOOR, StackedActor, StackedLinear, ZScore, ensemble_members_fn
+from exporter.replay import Batch, ReplayBuffer
 
 
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
-class StackedLinear(nn.Module):
-    """``members`` independent linear layers as one batched matmul: ``[N, B, in] → [N, B, out]``.
-
-    Each member is initialised like ``nn.Linear`` (uniform ±1/√in for weight and bias).
-    """
-
-    def __init__(self, members: int, in_features: int, out_features: int) -> None:
-        super().__init__()
-        bound = 1.0 / math.sqrt(in_features)
-        self.weight = nn.Parameter(
-            torch.empty(members, in_features, out_features).uniform_(-bound, bound)
-        )
-        self.bias = nn.Parameter(torch.empty(members, out_features).uniform_(-bound, bound))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Apply member n's layer to ``x[n]``; a 2-D ``x [B, in]`` is shared by every member."""
-        if x.ndim == 2:
-            return torch.matmul(x, self.weight) + self.bias.unsqueeze(1)
-        return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
-
-
-class ZScore(nn.Module):
-    """z-score of raw observations with the exploration data's statistics; ignored ones read 0."""
-
-    obs_mean: torch.Tensor
-    obs_std: torch.Tensor
-    obs_mask: torch.Tensor
-
-    def __init__(self, obs_dim: int) -> None:
-        super().__init__()
-        self.register_buffer("obs_mean", torch.zeros(obs_dim))
-        self.register_buffer("obs_std", torch.ones(obs_dim))
-        self.register_buffer("obs_mask", torch.ones(obs_dim))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """Return ``(obs − mean) / std · mask``."""
-        return (obs - self.obs_mean) / self.obs_std * self.obs_mask
-
-    def load_statistics(self, mean: np.ndarray, std: np.ndarray, mask: np.ndarray) -> None:
-        """Install the statistics (and the mask of observations to ignore)."""
-        self.obs_mean.copy_(torch.as_tensor(mean))
-        self.obs_std.copy_(torch.as_tensor(std))
-        self.obs_mask.copy_(torch.as_tensor(mask))
-
-
-class StackedActor(nn.Module):
-    """N tanh-squashed Gaussian actors with stacked weights (CleanRL's ``Actor``, batched).
-
-    Member n: ``h = relu(... relu(z(o) W₁ + b₁) ...)``, ``μ = h W_μ + b_μ``,
-    ``log σ = LOG_STD_MIN + ½(LOG_STD_MAX − LOG_STD_MIN)(tanh(h W_σ + b_σ) + 1)``,
-    action ``a = action_bias + action_scale · tanh(x)``, ``x ~ N(μ, σ)`` (training) or ``x = μ``.
-    """
-
-    normalize: ZScore
-    action_scale: torch.Tensor
-    action_bias: torch.Tensor
-
-    def __init__(
-        self,
-        members: int,
-        obs_dim: int,
-        action_dim: int,
-        hidden_sizes: tuple[int, ...],
-        action_scale: float,
-    ) -> None:
-        super().__init__()
-        self.members = members
-        self.normalize = ZScore(obs_dim)
-        sizes = (obs_dim, *hidden_sizes)
-        self.hidden = nn.ModuleList(
-            StackedLinear(members, i, o) for i, o in itertools.pairwise(sizes)
-        )
-        self.fc_mean = StackedLinear(members, sizes[-1], action_dim)
-        self.fc_log_std = StackedLinear(members, sizes[-1], action_dim)
-        # Stored on the module so that exports carry the scaling (action_bias is 0 for [-1, 1]).
-        self.register_buffer("action_scale", torch.full((action_dim,), action_scale))
-        self.register_buffer("action_bias", torch.zeros(action_dim))
-
-    def hidden_layers(self) -> list[StackedLinear]:
-        """The hidden layers, typed (``nn.ModuleList`` iterates as plain modules)."""
-        return [cast(StackedLinear, layer) for layer in self.hidden]
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(mean, log_std)`` ``[N, B, D]`` for raw ``obs [N, B, F]`` or shared ``[B, F]``."""
-        x = self.normalize(obs)
-        for layer in self.hidden:
-            x = F.relu(layer(x))
-        log_std = torch.tanh(self.fc_log_std(x))
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1.0)
-        return self.fc_mean(x), log_std
-
-    def get_action(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Reparameterised sample: ``(action, log_prob [N, B, 1], deterministic action)``."""
-        mean, log_std = self(obs)
-        std = log_std.exp()
-        x_t = mean + std * torch.randn_like(mean)
-        y_t = torch.tanh(x_t)
-        action = y_t * self.action_scale + self.action_bias
-        log_prob = -0.5 * ((x_t - mean) / std).pow(2) - log_std - 0.5 * math.log(2.0 * math.pi)
-        # Change of variables through a = bias + scale·tanh(x) (CleanRL's "enforcing action bound").
-        log_prob = log_prob - torch.log(self.action_scale * (1.0 - y_t.pow(2)) + 1e-6)
-        deterministic = torch.tanh(mean) * self.action_scale + self.action_bias
-        return action, log_prob.sum(-1, keepdim=True), deterministic
-
-    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Deterministic actions and σ ``[N, B, D]``: what the exported bundle computes."""
-        mean, log_std = self(obs)
-        return torch.tanh(mean) * self.action_scale + self.action_bias, log_std.exp()
-
-
 class TwinQCritic(nn.Module):
     """Twin soft Q networks stacked as two members; each hidden layer relu, then LayerNorm.
 
@@ -198,72 +86,8 @@ class TwinQCritic(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-# Replay buffer
-# ---------------------------------------------------------------------------------------------
-class ReplayBuffer:
-    """Fixed-capacity ring buffer of raw transitions, sampled uniformly; rewards kept per component.
-
-    There is no ``done`` flag: an episode ends because the split's data ends, which is a time limit,
-    not a terminal state of the battery, so every transition bootstraps from its next observation.
-    """
-
-    FIELDS = ("obs", "action", "reward_price", "reward_emission", "next_obs")
-
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int) -> None:
-        self.capacity = capacity
-        self.obs = np.zeros((capacity, obs_dim), np.float32)
-        self.action = np.zeros((capacity, action_dim), np.float32)
-        self.reward_price = np.zeros(capacity, np.float32)
-        self.reward_emission = np.zeros(capacity, np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
-        self.pos = 0
-        self.size = 0
-
-    def add(
-        self,
-        obs: np.ndarray,
-        action: np.ndarray,
-        reward_price: np.ndarray,
-        reward_emission: np.ndarray,
-        next_obs: np.ndarray,
-    ) -> None:
-        """Append one row per environment (``obs [E, F]``, ``action [E, D]``, rewards ``[E]``)."""
-        rows = (self.pos + np.arange(len(obs))) % self.capacity
-        self.obs[rows], self.action[rows], self.next_obs[rows] = obs, action, next_obs
-        self.reward_price[rows], self.reward_emission[rows] = reward_price, reward_emission
-        self.pos = int((self.pos + len(obs)) % self.capacity)
-        self.size = min(self.size + len(obs), self.capacity)
-
-    def state_dict(self) -> dict[str, Any]:
-        """The filled part of the buffer as tensors, for checkpoints."""
-        state: dict[str, Any] = {
-            k: torch.from_numpy(getattr(self, k)[: self.size].copy()) for k in self.FIELDS
-        }
-        return state | {"pos": self.pos, "size": self.size}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore what ``state_dict`` saved."""
-        self.pos, self.size = int(state["pos"]), int(state["size"])
-        for key in self.FIELDS:
-            getattr(self, key)[: self.size] = state[key].numpy()
-
-
-# ---------------------------------------------------------------------------------------------
 # Loss terms
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Batch:
-    """One batch per member, member-major.
-
-    ``obs``/``next_obs`` ``[N, B, F]``, ``action`` ``[N, B, D]``, normalised ``reward [N, B]``.
-    """
-
-    obs: torch.Tensor
-    action: torch.Tensor
-    reward: torch.Tensor
-    next_obs: torch.Tensor
-
-
 def critic_loss(
     critic: TwinQCritic,
     critic_target: TwinQCritic,
@@ -411,19 +235,6 @@ class TrainResult:
     """One record per pass, namespaced keys (``charts/test_cost/mean``, ``losses/critic``…)."""
     observation_names: tuple[str, ...]
     observation_units: tuple[str, ...]
-
-
-def ensemble_members_fn(
-    actor: StackedActor,
-) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """Wrap ``actor`` as the evaluation's ``obs [B, F] → (actions, sigma) [B, N, D]`` function."""
-
-    def members(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        with torch.no_grad():
-            action, sigma = actor.act(torch.as_tensor(obs, dtype=torch.float32))
-        return action.transpose(0, 1).numpy(), sigma.transpose(0, 1).numpy()
-
-    return members
 
 
 class Trainer:

@@ -26,7 +26,7 @@ from exporter.deterministic import (
 )
 from exporter.export import PARITY_ATOL
 from exporter.members import TrainResult, probe_observations
-from exporter.sac import Batch
+from exporter.replay import Batch
 from service.bundle import read_manifest
 
 TINY = DDPGConfig(

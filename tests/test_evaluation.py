@@ -10,13 +10,14 @@ import torch
 
 from clients.sim.baselines import POLICIES
 from clients.sim.vec_env import VecBatteryEnv
+from exporter.config import SACConfig
 from exporter.evaluation import (
     bundle_members_fn,
     evaluate_ensemble,
     evaluate_policy,
 )
 from exporter.export import export_bundle
-from exporter.sac import SACConfig, StackedActor, ensemble_members_fn
+from exporter.networks import StackedActor, ensemble_members_fn
 
 
 def _copies_of(policy, members: int, sigma: np.ndarray | None = None):  # type: ignore[no-untyped-def]

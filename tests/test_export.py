@@ -24,7 +24,7 @@ from exporter.export import (
     probe_observations,
     stacked_weights,
 )
-from exporter.sac import StackedActor
+from exporter.networks import StackedActor
 from service.bundle import read_files, read_manifest
 
 CONFIG = SACConfig(members=3, hidden_sizes=(16, 8))

@@ -14,12 +14,10 @@ from clients.sim.vec_env import SOC_INDEX
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.checkpoint import CHECKPOINT_NAME
 from exporter.config import SACConfig, config_from_dict
+from exporter.networks import StackedActor, StackedLinear
+from exporter.replay import Batch, ReplayBuffer
 from exporter.sac import (
-    Batch,
     Learner,
-    ReplayBuffer,
-    StackedActor,
-    StackedLinear,
     TwinQCritic,
     cosine_learning_rate,
     diversity_embeddings,
