@@ -39,8 +39,9 @@ observation's fields by name, so with it on, a row that is not the 28-value City
 falls back as `bad_observation`, unsent; the guarded action is clipped to the bounds again.
 
 Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
-`decide` returns within about `deadline_seconds`: the client abandons an answer still arriving at
-the deadline. The server's action is used as sent, never clipped into shape: an action outside the
+`decide` returns within `deadline_seconds` (+ `DEADLINE_GRACE_SECONDS`): the call runs on a worker
+thread that is given up at the deadline, however slowly the server sends its status line, headers
+or body. The server's action is used as sent, never clipped into shape: an action outside the
 bounds (beyond float rounding) means the server is wrong, and the hour falls back.
 """
 
@@ -48,6 +49,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -86,6 +88,11 @@ class Source(enum.StrEnum):
 
     SERVER = "server"
     FALLBACK = "fallback"
+
+
+DEADLINE_GRACE_SECONDS = 0.05
+"""How long past its deadline a decision waits for the client to give up by itself (it usually does:
+the client checks the deadline too), before the controller abandons the call."""
 
 
 class FallbackReason(enum.StrEnum):
@@ -372,7 +379,7 @@ class BatteryController:
         if not self.breaker.allow():
             return FallbackReason.CIRCUIT_OPEN, "circuit breaker open"
         try:
-            answer = self._call(observations)
+            answer = self._call_within_deadline(observations)
         except ChorusError as exc:
             reason, detail = _reason_for(exc), str(exc)
         except ValueError as exc:  # refused by the client before sending: not the server's fault
@@ -391,6 +398,36 @@ class BatteryController:
         else:  # the server answered properly; a 4xx is our mistake, not a sign of a dead server
             self.breaker.record_success()
         return reason, detail
+
+    def _call_within_deadline(self, observations: np.ndarray) -> BatchActResult:
+        """`_call` on a worker thread, given up at the deadline.
+
+        The client checks the deadline between the chunks of a body, but httpx has only per-read
+        timeouts, so a server that trickles its status line and headers a byte at a time would hold
+        the call past it. Waiting on a thread bounds the whole call; an abandoned call ends by
+        itself (its answer is complete, or a per-read timeout fires) and its result is dropped.
+        """
+        outcome: list[BatchActResult | BaseException] = []
+
+        def work() -> None:
+            try:
+                outcome.append(self._call(observations))
+            except BaseException as exc:  # handed to the caller's thread, which sorts it out
+                outcome.append(exc)
+
+        worker = threading.Thread(target=work, name="chorus-decision", daemon=True)
+        worker.start()
+        worker.join(self.config.deadline_seconds + DEADLINE_GRACE_SECONDS)
+        if not outcome:
+            raise ChorusTimeoutError(
+                None,
+                "deadline",
+                f"no complete answer within the {self.config.deadline_seconds:g} s deadline",
+            )
+        result = outcome[0]
+        if isinstance(result, BaseException):
+            raise result
+        return result
 
     def _call(self, observations: np.ndarray) -> BatchActResult:
         """One HTTP call: `act` for a single home, `act_batch` for several."""

@@ -11,6 +11,8 @@ import argparse
 import asyncio
 import json
 import math
+import socket
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -159,3 +161,46 @@ def test_controller_counters_never_reach_the_server_metrics(server_url: str) -> 
     exported = httpx.get(f"{server_url}/metrics", timeout=10).text
     assert "chorus_requests_total" in exported
     assert "chorus_controller" not in exported
+
+
+def test_a_trickled_status_line_and_headers_are_cut_off_at_the_deadline() -> None:
+    # httpx only has per-read timeouts, and a byte every 50 ms never trips them: the client's own
+    # deadline check covers the body, so the controller must bound the whole call itself.
+    answer = json.dumps(act_body([0.25])).encode()
+    response = (
+        b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\n"
+        + f"content-length: {len(answer)}\r\n\r\n".encode()
+        + answer
+    )
+    assert len(response) * TRICKLE_SECONDS_PER_BYTE > 5 * DEADLINE_SECONDS
+    stop = threading.Event()
+    listener = socket.create_server(("127.0.0.1", 0))
+    listener.settimeout(5.0)
+
+    def trickle_everything() -> None:
+        connection, _ = listener.accept()
+        with connection:
+            connection.recv(65536)
+            for byte in response:
+                if stop.is_set():
+                    return
+                connection.sendall(bytes([byte]))
+                time.sleep(TRICKLE_SECONDS_PER_BYTE)
+
+    server = threading.Thread(target=trickle_everything, daemon=True)
+    server.start()
+    url = f"http://127.0.0.1:{listener.getsockname()[1]}"
+    try:
+        with ChorusClient(url, retry=NO_RETRY) as client:
+            controller = BatteryController(
+                client, ControllerConfig(deadline_seconds=DEADLINE_SECONDS)
+            )
+            started = time.monotonic()
+            decision = controller.decide(OBSERVATION)
+            elapsed = time.monotonic() - started
+    finally:
+        stop.set()
+        server.join(timeout=5.0)
+        listener.close()
+    assert (decision.source, decision.reason) == (Source.FALLBACK, "timeout")
+    assert elapsed < DEADLINE_SECONDS + DEADLINE_SLACK_SECONDS
