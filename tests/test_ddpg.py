@@ -6,9 +6,7 @@ The helpers here are shared with tests/test_td3.py, which runs the same core wit
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -16,7 +14,6 @@ import pytest
 import torch
 
 from exporter import ddpg
-from exporter.checkpoint import CHECKPOINT_NAME
 from exporter.config import DDPGConfig
 from exporter.deterministic import (
     DeterministicLearner,
@@ -28,6 +25,7 @@ from exporter.export import PARITY_ATOL
 from exporter.members import TrainResult, probe_observations
 from exporter.replay import Batch
 from service.bundle import read_manifest
+from tests.resume import assert_resume_is_bit_exact
 
 TINY = DDPGConfig(
     members=2,
@@ -84,36 +82,6 @@ def assert_export_parity(result: TrainResult, out: Path, algorithm: str) -> None
     assert got.shape == (41, result.config.members, 1)
     assert np.abs(got - expected).max() <= PARITY_ATOL
     assert np.abs(got).max() <= result.config.action_scale
-
-
-def assert_resume_is_bit_exact(
-    config: Any, tmp_path: Path, train: Callable[..., TrainResult] = train
-) -> None:
-    """A run killed after pass 2 and resumed ends exactly as one that was never stopped."""
-    reference = train(config)
-
-    class Killed(Exception):
-        pass
-
-    def kill_after_second_pass(record: dict) -> None:
-        if record["pass"] == 2:
-            raise Killed
-
-    with pytest.raises(Killed):
-        train(config, tmp_path, on_pass=kill_after_second_pass)
-    assert (tmp_path / CHECKPOINT_NAME).exists()
-    resumed = train(config, tmp_path)
-
-    def untimed(history: list[dict]) -> list[dict]:
-        return [{k: v for k, v in r.items() if k != "charts/pass_seconds"} for r in history]
-
-    assert untimed(resumed.history) == untimed(reference.history)
-    for a, b in zip(
-        reference.actor.state_dict().values(), resumed.actor.state_dict().values(), strict=True
-    ):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
-    with pytest.raises(ValueError, match="different config"):
-        train(dataclasses.replace(config, seed=1), tmp_path)
 
 
 def test_ornstein_uhlenbeck_steps_by_hand() -> None:
@@ -173,4 +141,4 @@ def test_ddpg_export_matches_onnxruntime(tmp_path: Path) -> None:
 
 
 def test_ddpg_resume_is_bit_exact(tmp_path: Path) -> None:
-    assert_resume_is_bit_exact(TINY, tmp_path)
+    assert_resume_is_bit_exact(TINY, tmp_path, train)

@@ -16,7 +16,7 @@ from exporter.export import PARITY_ATOL, stacked_weights
 from exporter.members import probe_observations
 from exporter.ppo import PPOLearner, Rollout, gae, gaussian_kl, gaussian_log_prob
 from service.bundle import read_manifest
-from tests.test_ddpg import assert_resume_is_bit_exact
+from tests.resume import assert_resume_is_bit_exact
 
 TINY = PPOConfig(
     members=2,

@@ -12,7 +12,6 @@ import torch
 
 from clients.sim.vec_env import SOC_INDEX
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
-from exporter.checkpoint import CHECKPOINT_NAME
 from exporter.config import SACConfig, config_from_dict
 from exporter.networks import StackedActor, StackedLinear
 from exporter.replay import Batch, ReplayBuffer
@@ -23,6 +22,7 @@ from exporter.sac import (
     diversity_embeddings,
     train,
 )
+from tests.resume import assert_resume_is_bit_exact
 
 TINY = SACConfig(
     members=2,
@@ -204,27 +204,4 @@ def test_short_training_run_learns_and_logs_namespaced_keys() -> None:
 
 
 def test_resume_from_checkpoint_continues_identically(tmp_path: Path) -> None:
-    reference = train(TINY)
-
-    class Killed(Exception):
-        pass
-
-    def kill_after_third_pass(record: dict) -> None:
-        if record["pass"] == 3:
-            raise Killed
-
-    with pytest.raises(Killed):
-        train(TINY, tmp_path, on_pass=kill_after_third_pass)
-    assert (tmp_path / CHECKPOINT_NAME).exists()
-    resumed = train(TINY, tmp_path)
-
-    def untimed(history: list[dict]) -> list[dict]:
-        return [{k: v for k, v in r.items() if k != "charts/pass_seconds"} for r in history]
-
-    assert untimed(resumed.history) == untimed(reference.history)
-    for a, b in zip(
-        reference.actor.state_dict().values(), resumed.actor.state_dict().values(), strict=True
-    ):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
-    with pytest.raises(ValueError, match="different config"):
-        train(dataclasses.replace(TINY, seed=1), tmp_path)
+    assert_resume_is_bit_exact(TINY, tmp_path, train, kill_after_pass=3)

@@ -9,10 +9,10 @@ import torch
 
 from exporter.config import DDPGConfig, TD3Config
 from exporter.deterministic import DeterministicActor, DeterministicLearner, target_actions, train
+from tests.resume import assert_resume_is_bit_exact
 from tests.test_ddpg import (
     TINY,
     assert_export_parity,
-    assert_resume_is_bit_exact,
     assert_updates_learn,
     random_batch,
 )
@@ -64,4 +64,4 @@ def test_td3_export_matches_onnxruntime(tmp_path: Path) -> None:
 
 
 def test_td3_resume_is_bit_exact(tmp_path: Path) -> None:
-    assert_resume_is_bit_exact(TD3_TINY, tmp_path)
+    assert_resume_is_bit_exact(TD3_TINY, tmp_path, train)

@@ -1,0 +1,58 @@
+"""The resume check every trainer's tests run: a killed and resumed run ends bit for bit as one
+that was never stopped, and a checkpoint refuses a different config."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Protocol
+
+import pytest
+import torch
+from torch import nn
+
+from exporter.checkpoint import CHECKPOINT_NAME
+
+
+class Finished(Protocol):
+    """What the trainers' ``train`` returns (``sac.TrainResult``, ``members.TrainResult``)."""
+
+    @property
+    def actor(self) -> nn.Module: ...
+
+    @property
+    def history(self) -> list[dict[str, Any]]: ...
+
+
+def assert_resume_is_bit_exact(
+    config: Any,
+    tmp_path: Path,
+    train: Callable[..., Finished],
+    kill_after_pass: int = 2,
+) -> None:
+    """Kill ``train(config, tmp_path)`` after pass ``kill_after_pass``, resume, compare exactly."""
+    reference = train(config)
+
+    class Killed(Exception):
+        pass
+
+    def kill(record: dict[str, Any]) -> None:
+        if record["pass"] == kill_after_pass:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(config, tmp_path, on_pass=kill)
+    assert (tmp_path / CHECKPOINT_NAME).exists()
+    resumed = train(config, tmp_path)
+
+    def untimed(history: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        return [{k: v for k, v in r.items() if k != "charts/pass_seconds"} for r in history]
+
+    assert untimed(resumed.history) == untimed(reference.history)
+    for a, b in zip(
+        reference.actor.state_dict().values(), resumed.actor.state_dict().values(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="different config"):
+        train(dataclasses.replace(config, seed=1), tmp_path)
