@@ -37,10 +37,9 @@ import torch
 
 from exporter.bundle import numpy_forward
 from exporter.deterministic import DeterministicLearner, MemberBatch, OrnsteinUhlenbeck
-from exporter.export import PARITY_ATOL
+from exporter.export import PARITY_ATOL, probe_observations
 from exporter.heterogeneous import write_bundle_v2
 from exporter.member_specs import ActionEnsembleConfig, MemberSpec
-from exporter.members import probe_observations
 from exporter.networks import STD_FLOOR
 from service.aggregation import aggregate
 

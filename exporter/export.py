@@ -26,7 +26,8 @@ import torch
 from clients.sim.splits import sources, targets
 from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
 from exporter.config import SACConfig
-from exporter.networks import StackedActor
+from exporter.evaluation import MembersFn
+from exporter.networks import StackedActor, ensemble_members_fn
 
 DATASET = "citylearn_challenge_2022"
 TRAIN_MONTHS = (8, 9, 10, 11, 12)
@@ -65,28 +66,28 @@ def stacked_weights(actor: StackedActor) -> StackedActorWeights:
     )
 
 
-def parity_error(actor: StackedActor, model: onnx.ModelProto, obs: np.ndarray) -> float:
-    """Max |onnxruntime − torch| over both outputs (``action``, ``sigma``) on ``obs``."""
+def probe_observations(
+    weights: StackedActorWeights, rows: int = PARITY_ROWS, seed: int = 0
+) -> np.ndarray:
+    """Observations within ±3 standard deviations of the training data (fixed seed)."""
+    rng = np.random.default_rng(seed)
+    mean, std = np.asarray(weights.obs_mean), np.asarray(weights.obs_std)
+    return (mean + rng.uniform(-3.0, 3.0, (rows, len(mean))) * std).astype(np.float32)
+
+
+def parity_error(model: onnx.ModelProto, members_fn: MembersFn, obs: np.ndarray) -> float:
+    """Max |onnxruntime − torch| over the graph's outputs (``action``, and ``sigma`` if any)."""
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     session = ort.InferenceSession(
         model.SerializeToString(), options, providers=["CPUExecutionProvider"]
     )
-    onnx_action, onnx_sigma = session.run(["action", "sigma"], {INPUT_NAME: obs.astype(np.float32)})
-    with torch.no_grad():
-        action, sigma = actor.act(torch.as_tensor(obs, dtype=torch.float32))
-    torch_action, torch_sigma = action.transpose(0, 1).numpy(), sigma.transpose(0, 1).numpy()
-    return float(
-        max(np.abs(onnx_action - torch_action).max(), np.abs(onnx_sigma - torch_sigma).max())
-    )
-
-
-def probe_observations(actor: StackedActor, rows: int = PARITY_ROWS, seed: int = 0) -> np.ndarray:
-    """Observations within ±3 standard deviations of the training data (fixed seed)."""
-    rng = np.random.default_rng(seed)
-    mean = actor.normalize.obs_mean.numpy()
-    std = actor.normalize.obs_std.numpy()
-    return (mean + rng.uniform(-3.0, 3.0, (rows, len(mean))) * std).astype(np.float32)
+    got = session.run(None, {INPUT_NAME: obs.astype(np.float32)})
+    action, sigma = members_fn(obs)
+    expected = [action] if sigma is None else [action, sigma]
+    if len(got) != len(expected):
+        raise ValueError(f"graph has {len(got)} outputs, torch members {len(expected)}")
+    return float(max(np.abs(g - e).max() for g, e in zip(got, expected, strict=True)))
 
 
 def export_bundle(
@@ -122,7 +123,7 @@ def export_bundle(
     """
     weights = stacked_weights(actor)
     model = build_ensemble_onnx(weights)
-    error = parity_error(actor, model, probe_observations(actor))
+    error = parity_error(model, ensemble_members_fn(actor), probe_observations(weights))
     if not error <= PARITY_ATOL:
         raise ValueError(
             f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"

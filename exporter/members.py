@@ -22,14 +22,13 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import torch
 from torch import nn
 
 from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
-from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
+from exporter.bundle import StackedActorWeights, build_ensemble_onnx, write_bundle
 from exporter.checkpoint import (
     CHECKPOINT_NAME,
     load_checkpoint,
@@ -49,9 +48,10 @@ from exporter.export import (
     ACTION_SPEC,
     DATASET,
     PARITY_ATOL,
-    PARITY_ROWS,
     TEST_MONTHS,
     TRAIN_MONTHS,
+    parity_error,
+    probe_observations,
 )
 from exporter.networks import STD_FLOOR, ZScore
 
@@ -290,30 +290,6 @@ def run_training(
             on_pass(record)
 
 
-def probe_observations(
-    weights: StackedActorWeights, rows: int = PARITY_ROWS, seed: int = 0
-) -> np.ndarray:
-    """Observations within ±3 standard deviations of the training data (fixed seed)."""
-    rng = np.random.default_rng(seed)
-    mean, std = np.asarray(weights.obs_mean), np.asarray(weights.obs_std)
-    return (mean + rng.uniform(-3.0, 3.0, (rows, len(mean))) * std).astype(np.float32)
-
-
-def onnx_parity_error(model: onnx.ModelProto, members_fn: MembersFn, obs: np.ndarray) -> float:
-    """Max |onnxruntime − torch| over the graph's outputs (``action``, and ``sigma`` if any)."""
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    session = ort.InferenceSession(
-        model.SerializeToString(), options, providers=["CPUExecutionProvider"]
-    )
-    got = session.run(None, {INPUT_NAME: obs.astype(np.float32)})
-    action, sigma = members_fn(obs)
-    expected = [action] if sigma is None else [action, sigma]
-    if len(got) != len(expected):
-        raise ValueError(f"graph has {len(got)} outputs, torch members {len(expected)}")
-    return float(max(np.abs(g - e).max() for g, e in zip(got, expected, strict=True)))
-
-
 def export_members(
     weights: StackedActorWeights,
     members_fn: MembersFn,
@@ -350,7 +326,7 @@ def export_members(
     """
     model = build_ensemble_onnx(weights)
     onnx.checker.check_model(model, full_check=True)
-    error = onnx_parity_error(model, members_fn, probe_observations(weights))
+    error = parity_error(model, members_fn, probe_observations(weights))
     if not error <= PARITY_ATOL:
         raise ValueError(
             f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"

@@ -21,8 +21,8 @@ from exporter.deterministic import (
     OrnsteinUhlenbeck,
     train,
 )
-from exporter.export import PARITY_ATOL
-from exporter.members import TrainResult, probe_observations
+from exporter.export import PARITY_ATOL, probe_observations
+from exporter.members import TrainResult
 from exporter.replay import Batch
 from service.bundle import read_manifest
 from tests.resume import assert_resume_is_bit_exact

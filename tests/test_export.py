@@ -24,7 +24,7 @@ from exporter.export import (
     probe_observations,
     stacked_weights,
 )
-from exporter.networks import StackedActor
+from exporter.networks import StackedActor, ensemble_members_fn
 from service.bundle import read_files, read_manifest
 
 CONFIG = SACConfig(members=3, hidden_sizes=(16, 8))
@@ -58,7 +58,7 @@ def _export(actor: StackedActor, out: Path) -> Path:
 
 def test_stacked_weights_reproduce_torch_in_numpy() -> None:
     actor = _trained_looking_actor()
-    obs = probe_observations(actor)
+    obs = probe_observations(stacked_weights(actor))
     action, sigma = numpy_forward(stacked_weights(actor), obs)
     with torch.no_grad():
         t_action, t_sigma = actor.act(torch.from_numpy(obs))
@@ -81,7 +81,7 @@ def test_exported_bundle_matches_torch_and_validates(tmp_path: Path) -> None:
     assert manifest.training["months"] == [8, 9, 10, 11, 12]
     assert manifest.training["parity_max_abs_error"] <= PARITY_ATOL
     session = ort.InferenceSession(str(out / "ensemble.onnx"), providers=["CPUExecutionProvider"])
-    obs = probe_observations(actor, rows=33, seed=5)
+    obs = probe_observations(stacked_weights(actor), rows=33, seed=5)
     got_action, got_sigma = session.run(["action", "sigma"], {"observation": obs})
     assert got_action.shape == got_sigma.shape == (33, 3, 1)
     with torch.no_grad():
@@ -112,9 +112,9 @@ def test_export_refuses_to_write_when_parity_fails(tmp_path: Path) -> None:
     actor = Drifting(3, 28, 1, (16, 8), 0.5)
     assert (
         parity_error(
-            actor,
             bundle.build_ensemble_onnx(stacked_weights(actor)),
-            probe_observations(actor),
+            ensemble_members_fn(actor),
+            probe_observations(stacked_weights(actor)),
         )
         > PARITY_ATOL
     )

@@ -12,8 +12,7 @@ import torch
 
 from exporter import ppo
 from exporter.config import PPOConfig
-from exporter.export import PARITY_ATOL, stacked_weights
-from exporter.members import probe_observations
+from exporter.export import PARITY_ATOL, probe_observations, stacked_weights
 from exporter.ppo import PPOLearner, Rollout, gae, gaussian_kl, gaussian_log_prob
 from service.bundle import read_manifest
 from tests.resume import assert_resume_is_bit_exact
