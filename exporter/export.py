@@ -24,7 +24,13 @@ import onnxruntime as ort
 import torch
 
 from clients.sim.splits import sources, targets
-from exporter.bundle import INPUT_NAME, StackedActorWeights, build_ensemble_onnx, write_bundle
+from exporter.bundle import (
+    INPUT_NAME,
+    GatingWeights,
+    StackedActorWeights,
+    build_ensemble_onnx,
+    write_bundle,
+)
 from exporter.config import SACConfig
 from exporter.evaluation import MembersFn
 from exporter.networks import StackedActor, ensemble_members_fn
@@ -43,6 +49,18 @@ PARITY_ROWS = 256
 
 ACTION_SPEC: dict[str, Any] = {"names": ["electrical_storage"], "low": [-1.0], "high": [1.0]}
 """CityLearn 2022's battery action: fraction of capacity charged (+) / discharged (−) per hour."""
+
+
+def data_provenance(buildings: Sequence[int], fold: int) -> dict[str, Any]:
+    """The manifest ``training`` entries naming the data: trained on ``buildings``' train split,
+    tested on ``fold``'s target buildings' test split."""
+    return {
+        "dataset": DATASET,
+        "buildings": list(buildings),
+        "months": list(TRAIN_MONTHS),
+        "test_buildings": list(targets(fold)),
+        "test_months": list(TEST_MONTHS),
+    }
 
 
 def stacked_weights(actor: StackedActor) -> StackedActorWeights:
@@ -67,7 +85,7 @@ def stacked_weights(actor: StackedActor) -> StackedActorWeights:
 
 
 def probe_observations(
-    weights: StackedActorWeights, rows: int = PARITY_ROWS, seed: int = 0
+    weights: StackedActorWeights | GatingWeights, rows: int = PARITY_ROWS, seed: int = 0
 ) -> np.ndarray:
     """Observations within ±3 standard deviations of the training data (fixed seed)."""
     rng = np.random.default_rng(seed)
@@ -129,11 +147,7 @@ def export_bundle(
             f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"
         )
     provenance = {
-        "dataset": DATASET,
-        "buildings": list(sources(config.fold)),
-        "months": list(TRAIN_MONTHS),
-        "test_buildings": list(targets(config.fold)),
-        "test_months": list(TEST_MONTHS),
+        **data_provenance(sources(config.fold), config.fold),
         "algorithm": "sac_dvd",
         "parity_max_abs_error": error,
         **dataclasses.asdict(config),

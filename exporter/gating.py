@@ -42,7 +42,7 @@ from exporter.evaluation import (
     bundle_members_fn,
     evaluate_ensemble,
 )
-from exporter.export import PARITY_ATOL, PARITY_ROWS
+from exporter.export import PARITY_ATOL, probe_observations
 from exporter.members import TrainResult, run_training
 from exporter.networks import StackedActor
 from exporter.ppo import PPOTrainer
@@ -237,10 +237,7 @@ def export(
     weights = gating_weights(actor, config)
     model = build_gating_onnx(weights)
     onnx.checker.check_model(model, full_check=True)
-    rng = np.random.default_rng(0)
-    mean, std = weights.obs_mean, weights.obs_std
-    probe = (mean + rng.uniform(-3.0, 3.0, (PARITY_ROWS, len(mean))) * std).astype(np.float32)
-    error = gating_parity_error(model, actor, config, probe)
+    error = gating_parity_error(model, actor, config, probe_observations(weights))
     if not error <= PARITY_ATOL:
         raise ValueError(
             f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"

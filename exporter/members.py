@@ -46,10 +46,8 @@ from exporter.evaluation import (
 )
 from exporter.export import (
     ACTION_SPEC,
-    DATASET,
     PARITY_ATOL,
-    TEST_MONTHS,
-    TRAIN_MONTHS,
+    data_provenance,
     parity_error,
     probe_observations,
 )
@@ -334,11 +332,7 @@ def export_members(
     provenance = {
         # The config first: its ``buildings`` (a subset, () = all) must not hide the list used.
         **dataclasses.asdict(config),  # type: ignore[call-overload]
-        "dataset": DATASET,
-        "buildings": list(training_buildings(config)),
-        "months": list(TRAIN_MONTHS),
-        "test_buildings": list(targets(config.fold)),
-        "test_months": list(TEST_MONTHS),
+        **data_provenance(training_buildings(config), config.fold),
         "algorithm": config.algorithm,
         "parity_max_abs_error": error,
     }
