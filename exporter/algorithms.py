@@ -154,7 +154,7 @@ def result_from_checkpoint(path: Path) -> TrainResult:
         trainer.load_state_dict(state)
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
         raise CheckpointError(f"checkpoint {path} holds no {algorithm} members: {exc}") from exc
-    result: TrainResult = trainer.result(trainer.learner.actor)
+    result: TrainResult = trainer.result()
     return result
 
 

@@ -630,8 +630,7 @@ def train(
         The trained actors (``DeterministicActor``) and one record per pass.
     """
     trainer = DeterministicTrainer(config)
-    run_training(trainer, checkpoint_dir, on_pass)
-    return trainer.result(trainer.learner.actor)
+    return run_training(trainer, checkpoint_dir, on_pass)
 
 
 def export(result: TrainResult, out_dir: Path, *, name: str, version: str, **kwargs: Any) -> Path:

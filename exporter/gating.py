@@ -184,8 +184,7 @@ def train(
         The policy (``networks.StackedActor``, one member, N outputs) and one record per pass.
     """
     trainer = GatingTrainer(resolve_config(config, bundle_dir), bundle_dir)
-    run_training(trainer, checkpoint_dir, on_pass)
-    return trainer.result(trainer.learner.actor)
+    return run_training(trainer, checkpoint_dir, on_pass)
 
 
 def gating_weights(actor: StackedActor, config: GatingConfig) -> GatingWeights:

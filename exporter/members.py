@@ -85,6 +85,11 @@ class MemberConfig(Protocol):
 class Learner(Protocol):
     """An algorithm's networks and optimisers, checkpointed as tensors."""
 
+    @property
+    def actor(self) -> nn.Module:
+        """The stacked members a finished run returns."""
+        ...
+
     def normalizers(self) -> Sequence[ZScore]:
         """Every network's observation z-score."""
         ...
@@ -255,11 +260,11 @@ class MemberTrainer:
         self.history = list(state["history"])
         self.load_extra_state(state["extra"])
 
-    def result(self, actor: nn.Module) -> TrainResult:
+    def result(self) -> TrainResult:
         """The run's members and history."""
         return TrainResult(
             self.config,
-            actor,
+            self.learner.actor,
             self.history,
             tuple(self.env.observation_names),
             tuple(self.env.observation_units),
@@ -275,8 +280,9 @@ def run_training(
     trainer: MemberTrainer,
     checkpoint_dir: Path | None,
     on_pass: Callable[[dict[str, Any]], None] | None,
-) -> None:
-    """Resume ``trainer`` from ``checkpoint_dir`` if it holds a checkpoint, then run every pass."""
+) -> TrainResult:
+    """Resume ``trainer`` from ``checkpoint_dir`` if it holds a checkpoint, run every pass, and
+    return its result."""
     path = checkpoint_dir / CHECKPOINT_NAME if checkpoint_dir is not None else None
     if path is not None and path.exists():
         trainer.load_state_dict(load_checkpoint(path, required=("config", "learner")))
@@ -286,6 +292,7 @@ def run_training(
             save_checkpoint(trainer.state_dict(), path)
         if on_pass is not None:
             on_pass(record)
+    return trainer.result()
 
 
 def export_members(

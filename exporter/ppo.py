@@ -380,8 +380,7 @@ def train(
         The trained policies (``networks.StackedActor``) and one record per pass.
     """
     trainer = PPOTrainer(config)
-    run_training(trainer, checkpoint_dir, on_pass)
-    return trainer.result(trainer.learner.actor)
+    return run_training(trainer, checkpoint_dir, on_pass)
 
 
 def export(result: TrainResult, out_dir: Path, *, name: str, version: str, **kwargs: Any) -> Path:

@@ -11,7 +11,7 @@ run_dir = Path("/tmp/het-runs/td3")
 state = load_checkpoint(run_dir / "checkpoint.pt", required=("config", "learner"))
 trainer = deterministic.DeterministicTrainer(config_from_dict(TD3Config, state["config"]))
 trainer.load_state_dict(state)
-result = trainer.result(trainer.learner.actor)
+result = trainer.result()
 (run_dir / "history.json").write_text(json.dumps(result.history) + "\n")
 deterministic.export(
     result,
