@@ -40,7 +40,7 @@ from exporter.deterministic import DeterministicLearner, MemberBatch, OrnsteinUh
 from exporter.export import PARITY_ATOL, probe_observations
 from exporter.heterogeneous import write_bundle_v2
 from exporter.member_specs import ActionEnsembleConfig, MemberSpec
-from exporter.networks import STD_FLOOR
+from exporter.networks import zscore_statistics
 from service.aggregation import aggregate
 
 ENV_NAMES: dict[str, dict[str, Any]] = {
@@ -226,10 +226,11 @@ class ActionEnsembleTrainer:
 
     def fit_normalization(self) -> None:
         """z-score every network's observations with the observation steps' statistics."""
-        observed = np.concatenate(
-            [self.replay.obs[: self.replay.size[c], c] for c in range(len(self.envs))]
-        ).astype(np.float64)
-        mean, std = observed.mean(0), observed.std(0) + STD_FLOOR
+        mean, std = zscore_statistics(
+            np.concatenate(
+                [self.replay.obs[: self.replay.size[c], c] for c in range(len(self.envs))]
+            )
+        )
         for net in self.learner.normalizers():
             net.load_statistics(mean, std, np.ones(self.obs_dim, np.float32))
         self.fitted = True

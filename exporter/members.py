@@ -51,7 +51,7 @@ from exporter.export import (
     parity_error,
     probe_observations,
 )
-from exporter.networks import STD_FLOOR, ZScore
+from exporter.networks import ZScore, observation_mask, zscore_statistics
 
 DETERMINISTIC_STRATEGIES: tuple[str, ...] = ("mean", "data_center")
 """Aggregations evaluated for members without σ (seed 001's mean and data center)."""
@@ -128,14 +128,6 @@ def training_buildings(config: MemberConfig) -> tuple[int, ...]:
     return tuple(getattr(config, "buildings", ())) or sources(config.fold)
 
 
-def observation_mask(names: Sequence[str], ignored: Sequence[str]) -> np.ndarray:
-    """1 for observations the networks see, 0 for the ``ignored`` ones (names must exist)."""
-    unknown = sorted(set(ignored) - set(names))
-    if unknown:
-        raise ValueError(f"ignored_observations has unknown names {unknown}; known: {list(names)}")
-    return np.array([0.0 if n in ignored else 1.0 for n in names], np.float32)
-
-
 class MemberTrainer:
     """Run state between passes; ``train`` drives a subclass and checkpoints it after every pass.
 
@@ -176,8 +168,7 @@ class MemberTrainer:
         self, obs: np.ndarray, reward_price: np.ndarray, reward_emission: np.ndarray
     ) -> None:
         """z-score statistics of the exploration data for every network, and the reward's."""
-        obs64 = obs.astype(np.float64)
-        mean, std = obs64.mean(0), obs64.std(0) + STD_FLOOR
+        mean, std = zscore_statistics(obs)
         for net in self.learner.normalizers():
             net.load_statistics(mean, std, self.obs_mask)
         self.rewards = RewardNormalizer.fit(

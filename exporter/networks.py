@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import cast
 
 import numpy as np
@@ -22,6 +22,20 @@ from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 
 STD_FLOOR = 1e-5
 """Added to every z-score std (as in the paper's code) so that constant features stay finite."""
+
+
+def zscore_statistics(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-feature mean and std (+ ``STD_FLOOR``) of ``obs [M, F]``, in float64."""
+    obs64 = obs.astype(np.float64)
+    return obs64.mean(0), obs64.std(0) + STD_FLOOR
+
+
+def observation_mask(names: Sequence[str], ignored: Sequence[str]) -> np.ndarray:
+    """1 for observations the networks see, 0 for the ``ignored`` ones (names must exist)."""
+    unknown = sorted(set(ignored) - set(names))
+    if unknown:
+        raise ValueError(f"ignored_observations has unknown names {unknown}; known: {list(names)}")
+    return np.array([0.0 if n in ignored else 1.0 for n in names], np.float32)
 
 
 class StackedLinear(nn.Module):

@@ -52,7 +52,14 @@ from exporter.evaluation import (
     evaluate_ensemble,
     subset_costs,
 )
-from exporter.networks import STD_FLOOR, StackedActor, StackedLinear, ZScore, ensemble_members_fn
+from exporter.networks import (
+    StackedActor,
+    StackedLinear,
+    ZScore,
+    ensemble_members_fn,
+    observation_mask,
+    zscore_statistics,
+)
 from exporter.replay import Batch, ReplayBuffer
 
 
@@ -249,7 +256,7 @@ class Trainer:
         self.steps_per_pass = self.env.episode_length
         if config.max_pass_steps > 0:
             self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)
-        self.obs_mask = self._observation_mask(tuple(self.env.observation_names))
+        self.obs_mask = observation_mask(self.env.observation_names, config.ignored_observations)
         self.learner = Learner(config, self.env.obs_dim, 1)
         self.buffer = ReplayBuffer(config.buffer_size, self.env.obs_dim, 1)
         self.rewards: RewardNormalizer | None = None  # fitted at the end of exploration
@@ -260,16 +267,6 @@ class Trainer:
         self.history: list[dict[str, Any]] = []
         learning_passes = config.total_passes - config.exploration_passes
         self.total_updates = int(learning_passes * self.steps_per_pass * config.updates_per_step)
-
-    def _observation_mask(self, names: tuple[str, ...]) -> np.ndarray:
-        unknown = sorted(set(self.config.ignored_observations) - set(names))
-        if unknown:
-            raise ValueError(
-                f"ignored_observations has unknown names {unknown}; known: {list(names)}"
-            )
-        return np.array(
-            [0.0 if n in self.config.ignored_observations else 1.0 for n in names], np.float32
-        )
 
     @property
     def episodes(self) -> int:
@@ -299,8 +296,8 @@ class Trainer:
         return batch, torch.from_numpy(buf.obs[dvd_idx])
 
     def _fit_normalization(self) -> None:
-        obs = self.buffer.obs[: self.buffer.size].astype(np.float64)
-        self.learner.set_normalization(obs.mean(0), obs.std(0) + STD_FLOOR, self.obs_mask)
+        mean, std = zscore_statistics(self.buffer.obs[: self.buffer.size])
+        self.learner.set_normalization(mean, std, self.obs_mask)
         size = self.buffer.size
         self.rewards = RewardNormalizer.fit(
             self.buffer.reward_price[:size],
