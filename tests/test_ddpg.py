@@ -23,9 +23,8 @@ from exporter.deterministic import (
 )
 from exporter.export import PARITY_ATOL, probe_observations
 from exporter.members import TrainResult
-from exporter.replay import Batch
 from service.bundle import read_manifest
-from tests.resume import assert_resume_is_bit_exact
+from tests.trainer_checks import assert_resume_is_bit_exact, random_batch
 
 TINY = DDPGConfig(
     members=2,
@@ -39,17 +38,6 @@ TINY = DDPGConfig(
     max_pass_steps=60,
 )
 """Two members, 3 passes of 60 hours, 30 random hours first: 150 gradient updates."""
-
-
-def random_batch(members: int, size: int, obs_dim: int = 28, seed: int = 0) -> Batch:
-    """A fixed batch of random transitions, member-major."""
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        torch.randn(members, size, obs_dim, generator=g),
-        torch.rand(members, size, 1, generator=g) - 0.5,
-        torch.randn(members, size, generator=g),
-        torch.randn(members, size, obs_dim, generator=g),
-    )
 
 
 def assert_updates_learn(config: DDPGConfig) -> None:

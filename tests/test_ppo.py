@@ -15,7 +15,7 @@ from exporter.config import PPOConfig
 from exporter.export import PARITY_ATOL, probe_observations, stacked_weights
 from exporter.ppo import PPOLearner, Rollout, gae, gaussian_kl, gaussian_log_prob
 from service.bundle import read_manifest
-from tests.resume import assert_resume_is_bit_exact
+from tests.trainer_checks import assert_resume_is_bit_exact
 
 TINY = PPOConfig(
     members=2,

@@ -14,7 +14,7 @@ from clients.sim.vec_env import SOC_INDEX
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.config import SACConfig, config_from_dict
 from exporter.networks import StackedActor, StackedLinear
-from exporter.replay import Batch, ReplayBuffer
+from exporter.replay import ReplayBuffer
 from exporter.sac import (
     Learner,
     TwinQCritic,
@@ -22,7 +22,7 @@ from exporter.sac import (
     diversity_embeddings,
     train,
 )
-from tests.resume import assert_resume_is_bit_exact
+from tests.trainer_checks import assert_resume_is_bit_exact, random_batch
 
 TINY = SACConfig(
     members=2,
@@ -37,16 +37,6 @@ TINY = SACConfig(
     max_pass_steps=60,
 )
 """Two members, 2 exploration passes and 4 learning passes of 60 hours: 240 gradient updates."""
-
-
-def _random_batch(members: int, size: int, obs_dim: int = 28, seed: int = 0) -> Batch:
-    g = torch.Generator().manual_seed(seed)
-    return Batch(
-        torch.randn(members, size, obs_dim, generator=g),
-        torch.rand(members, size, 1, generator=g) - 0.5,
-        torch.randn(members, size, generator=g),
-        torch.randn(members, size, obs_dim, generator=g),
-    )
 
 
 def test_stacked_linear_equals_one_linear_per_member() -> None:
@@ -123,7 +113,7 @@ def test_critic_returns_twin_q_values() -> None:
 def test_updates_change_actors_and_lower_critic_loss_on_a_fixed_batch() -> None:
     torch.manual_seed(0)
     learner = Learner(dataclasses.replace(TINY, diversity_lambda=0.4), 28, 1)
-    batch = _random_batch(2, 64)
+    batch = random_batch(2, 64)
     states = torch.randn(20, 28)
     before = [p.detach().clone() for p in learner.actor.parameters()]
     losses = [learner.update(batch, states, 1e-3)["losses/critic"] for _ in range(200)]
@@ -139,7 +129,7 @@ def test_lambda_zero_ignores_the_diversity_states() -> None:
         learner = Learner(dataclasses.replace(TINY, diversity_lambda=lam), 28, 1)
         torch.manual_seed(1)
         info = learner.update(
-            _random_batch(2, 16),
+            random_batch(2, 16),
             torch.randn(20, 28, generator=torch.Generator().manual_seed(states_seed)),
             1e-3,
         )

@@ -9,13 +9,12 @@ import torch
 
 from exporter.config import DDPGConfig, TD3Config
 from exporter.deterministic import DeterministicActor, DeterministicLearner, target_actions, train
-from tests.resume import assert_resume_is_bit_exact
 from tests.test_ddpg import (
     TINY,
     assert_export_parity,
     assert_updates_learn,
-    random_batch,
 )
+from tests.trainer_checks import assert_resume_is_bit_exact, random_batch
 
 TD3_CHANGES = frozenset(
     {"twin_critics", "policy_delay", "target_policy_noise", "target_noise_clip"}

@@ -1,5 +1,5 @@
-"""The resume check every trainer's tests run: a killed and resumed run ends bit for bit as one
-that was never stopped, and a checkpoint refuses a different config."""
+"""What every trainer's tests share: a fixed random batch, and the resume check (a killed and
+resumed run ends bit for bit as one that was never stopped; a checkpoint refuses another config)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,18 @@ import torch
 from torch import nn
 
 from exporter.checkpoint import CHECKPOINT_NAME
+from exporter.replay import Batch
+
+
+def random_batch(members: int, size: int, obs_dim: int = 28, seed: int = 0) -> Batch:
+    """A fixed batch of random transitions, member-major."""
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        torch.randn(members, size, obs_dim, generator=g),
+        torch.rand(members, size, 1, generator=g) - 0.5,
+        torch.randn(members, size, generator=g),
+        torch.randn(members, size, obs_dim, generator=g),
+    )
 
 
 class Finished(Protocol):
