@@ -1,6 +1,7 @@
 """The stacked networks every trainer builds on: N members' layers as one batched matmul.
 
-``StackedLinear`` is the layer, ``ZScore`` the observation normaliser every network starts with,
+``StackedLinear`` is the layer, ``ZScore`` the observation normaliser every network starts with
+(its statistics from ``zscore_statistics``, its mask from ``observation_mask``),
 ``StackedActor`` the tanh-squashed Gaussian actor (SAC's members, PPO's policies, the gate's body)
 whose layout maps one-to-one onto ``exporter.bundle.StackedActorWeights``, and
 ``ensemble_members_fn`` wraps such an actor as ``exporter.evaluation``'s members function.
