@@ -3,8 +3,10 @@
 No Docker engine runs here, so the build stage's own COPY and RUN lines are parsed out of the
 Dockerfile and executed on this machine in a fresh directory tree that stands in for the image's
 root: the same files copied, the same `python -m venv` and `pip install '.[serve]'` command lines
-run. The install that results must hold no torch, and the image's own CMD (with only host and port
-swapped for loopback and a free port) and HEALTHCHECK must serve and pass against it.
+run; then the target's own `COPY --from=build` lines. The serving image (the default, last target)
+must hold no torch and no simulator data, and its own CMD (with only host and port swapped for
+loopback and a free port) and HEALTHCHECK must serve its embedded bundles and pass against it. The
+`drive` target must hold the data, and its `chorus drive` must drive the served bundles.
 """
 
 from __future__ import annotations
@@ -127,7 +129,26 @@ def _stage(name: str) -> Stage:
 
 
 def final_stage() -> Stage:
+    """The serving image: `docker build .` builds the last stage."""
     return _dockerfile()[1][-1]
+
+
+DRIVE_TARGET = "drive"
+
+
+def stage_chain(target: Stage) -> list[Stage]:
+    """`target` and the stages it is built FROM, base first (a FROM that names a stage)."""
+    _, stages = _dockerfile()
+    by_name = {s.name: s for s in stages}
+    chain = [target]
+    while chain[0].base in by_name:
+        chain.insert(0, by_name[chain[0].base])
+    return chain
+
+
+def inherited(target: Stage, keyword: str) -> list[Instruction]:
+    """Every `keyword` instruction that holds in `target`, its parents' first."""
+    return [i for stage in stage_chain(target) for i in stage.all(keyword)]
 
 
 def flag_value(argv: list[str], flag: str) -> str:
@@ -159,20 +180,41 @@ def test_hadolint_passes() -> None:
 def test_multi_stage_slim_python_311_base() -> None:
     global_args, stages = _dockerfile()
     assert len(stages) >= 2, "build and runtime must be separate stages"
+    earlier: set[str] = set()
     for stage in stages:
         base = expand(stage.base, global_args)
-        assert re.fullmatch(r"python:3\.11-slim(-\w+)?", base), f"stage {stage.name}: {base}"
-    runtime = final_stage()
-    copies = [c.value for c in runtime.all("COPY")]
-    assert all(c.startswith("--from=") for c in copies), "the runtime stage copies only artefacts"
-    assert all("pip" not in r.value for r in runtime.all("RUN")), "installs belong to the build"
+        assert base in earlier or re.fullmatch(r"python:3\.11-slim(-\w+)?", base), stage.name
+        earlier.add(stage.name)
+    for target in (final_stage(), _stage(DRIVE_TARGET)):
+        for stage in stage_chain(target):
+            copies = [c.value for c in stage.all("COPY")]
+            assert all(c.startswith("--from=build ") for c in copies), f"{stage.name}: artefacts"
+            assert all("pip" not in r.value for r in stage.all("RUN")), f"{stage.name}: no installs"
 
 
-def test_runtime_runs_as_non_root_user() -> None:
-    runtime = final_stage()
-    user = expand(runtime.one("USER").value, _arg_defaults(runtime))
+@pytest.mark.parametrize("target", ["runtime", DRIVE_TARGET])
+def test_images_run_as_non_root_user(target: str) -> None:
+    chain = stage_chain(_stage(target))
+    (user_line,) = inherited(chain[-1], "USER")
+    defining = next(s for s in chain if user_line in s.instructions)
+    user = expand(user_line.value, _arg_defaults(defining))
     uid = user.split(":")[0]
     assert uid.isdigit() and int(uid) > 0, f"USER must be a numeric non-root uid, got {user!r}"
+
+
+def test_runtime_is_the_default_target() -> None:
+    assert final_stage().name == "runtime"
+    assert final_stage().one("CMD").exec_form()[:2] == ["chorus", "serve"]
+
+
+def test_drive_target_runs_chorus_drive_and_claims_no_health_endpoint() -> None:
+    from exporter.cli import build_parser
+
+    drive = _stage(DRIVE_TARGET)
+    argv = drive.one("CMD").exec_form()
+    assert build_parser().parse_args(argv[1:]).command == "drive"
+    # `chorus drive` is no server: a HEALTHCHECK or EXPOSE would report a port nothing listens on.
+    assert not inherited(drive, "HEALTHCHECK") and not inherited(drive, "EXPOSE")
 
 
 def _arg_defaults(stage: Stage) -> dict[str, str]:
@@ -218,13 +260,30 @@ def test_every_copy_source_is_allowed_by_dockerignore() -> None:
             assert (REPO_ROOT / source).exists(), f"COPY source {source} missing from the checkout"
 
 
-def test_runtime_copies_the_build_venv_onto_its_path() -> None:
+def _build_env() -> dict[str, str]:
     build_env = expand(_stage("build").all("ENV")[0].value, {})
-    venv = dict(pair.split("=", 1) for pair in shlex.split(build_env))["VIRTUAL_ENV"]
+    return dict(pair.split("=", 1) for pair in shlex.split(build_env))
+
+
+def test_runtime_copies_the_build_venv_onto_its_path() -> None:
+    venv = _build_env()["VIRTUAL_ENV"]
     runtime = final_stage()
     assert runtime.one("COPY").value == f"--from=build {venv} {venv}"
-    env_text = " ".join(e.value for e in runtime.all("ENV"))
+    env_text = " ".join(e.value for e in inherited(runtime, "ENV"))
     assert f"{venv}/bin" in env_text, "the venv's bin/ must lead PATH so `chorus` resolves"
+
+
+def test_drive_copies_the_same_venv_and_the_moved_data_back() -> None:
+    venv, sim_data = _build_env()["VIRTUAL_ENV"], _build_env()["SIM_DATA"]
+    copies = [c.value for c in _stage(DRIVE_TARGET).all("COPY")]
+    assert copies[0] == final_stage().one("COPY").value, "one venv layer, shared by both images"
+    (data_copy,) = copies[1:]
+    _, source, dest = shlex.split(data_copy)
+    assert source == sim_data
+    # The build stage's RUN checks the package sits here before it moves the data out.
+    assert dest == f"{venv}/lib/python3.11/site-packages/clients/sim/data"
+    expected = dest.replace(venv, "$VIRTUAL_ENV")
+    assert any(f'expected="{expected}"' in r.value for r in _stage("build").all("RUN"))
 
 
 # --- the build stage, replayed ------------------------------------------------------------------
@@ -242,8 +301,13 @@ class ReplayedImage:
         return Path(self.env["VIRTUAL_ENV"])
 
     def run(self, argv: list[str], *, timeout_s: float = 60) -> subprocess.CompletedProcess[str]:
-        """Run `argv` with the image's environment (its PATH leads with the venv's bin/)."""
-        return subprocess.run(argv, env=self.env, capture_output=True, text=True, timeout=timeout_s)
+        """Run `argv` with the image's environment (its PATH leads with the venv's bin/).
+
+        From the image's root, so `python -c` cannot import the checkout's sources from the cwd.
+        """
+        return subprocess.run(
+            argv, env=self.env, cwd=self.root, capture_output=True, text=True, timeout=timeout_s
+        )
 
 
 def replay_build_stage(stage: Stage, root: Path) -> dict[str, str]:
@@ -309,18 +373,41 @@ def _copy_into(source: Path, dest: Path, *, trailing_slash: bool) -> None:
         shutil.copy2(source, dest / source.name)
 
 
+def replay_image(target: Stage, root: Path) -> ReplayedImage:
+    """The build stage replayed under `root`, then `target`'s chain of stages on top of it.
+
+    The venv holds absolute paths (scripts' shebangs), so the target's filesystem is the build's
+    own tree: a `COPY --from=build` onto the same path is already in place, any other copies
+    the build's file or directory to its destination. Each target gets its own `root`.
+    """
+    env = replay_build_stage(_stage("build"), root)
+    for stage in stage_chain(target):
+        for ins in stage.all("COPY"):
+            origin, source, dest = shlex.split(ins.value)
+            assert origin == "--from=build", f"line {ins.line}: only build artefacts are copied"
+            if source != dest:
+                built = Path(_reroot(source, root))
+                assert built.exists(), f"line {ins.line}: the build stage left no {source}"
+                shutil.copytree(built, _reroot(dest, root))
+        # The stage's own environment on top (PYTHONDONTWRITEBYTECODE, …), paths re-rooted.
+        for ins in stage.all("ENV"):
+            for pair in shlex.split(ins.value):
+                key, _, value = pair.partition("=")
+                if key not in ("PATH", "VIRTUAL_ENV"):
+                    env[key] = _reroot(expand(value, env), root)
+    return ReplayedImage(root=root, env=env)
+
+
 @pytest.fixture(scope="session")
 def replayed_image(tmp_path_factory: pytest.TempPathFactory) -> ReplayedImage:
-    """The build stage run once per session (it is the slow part: a full pip install)."""
-    root = tmp_path_factory.mktemp("image-root")
-    env = replay_build_stage(_stage("build"), root)
-    # The runtime stage's own environment on top (PYTHONDONTWRITEBYTECODE, …), paths re-rooted.
-    for ins in final_stage().all("ENV"):
-        for pair in shlex.split(ins.value):
-            key, _, value = pair.partition("=")
-            if key not in ("PATH", "VIRTUAL_ENV"):
-                env[key] = _reroot(expand(value, env), root)
-    return ReplayedImage(root=root, env=env)
+    """The serving image, replayed once per session (the slow part: a full pip install)."""
+    return replay_image(final_stage(), tmp_path_factory.mktemp("image-root"))
+
+
+@pytest.fixture(scope="session")
+def replayed_drive_image(tmp_path_factory: pytest.TempPathFactory) -> ReplayedImage:
+    """The `drive` target, replayed into a root of its own (a second pip install)."""
+    return replay_image(_stage(DRIVE_TARGET), tmp_path_factory.mktemp("drive-image-root"))
 
 
 @contextmanager
@@ -439,12 +526,69 @@ def test_image_cmd_serves_a_repository_from_chorus_env(
     assert replayed_image.run(_healthcheck_on(port), timeout_s=30).returncode != 0
 
 
+EMBEDDED_BUNDLES = sorted(
+    m.parent.name for m in EMBEDDED_DEFAULT.parents[1].glob("*/manifest.json")
+)
+"""Every bundle the checkout embeds (service/models/<name>/manifest.json): the image serves all."""
+
+
 @needs_embedded_default
 @pytest.mark.timeout(PIP_INSTALL_TIMEOUT_S + 120)
-def test_image_cmd_serves_the_embedded_default_bundle(replayed_image: ReplayedImage) -> None:
+def test_image_cmd_serves_every_embedded_bundle(replayed_image: ReplayedImage) -> None:
     port = free_port()
     with serving(replayed_image, _image_cmd_on_loopback(port), {}):
         base = f"http://127.0.0.1:{port}"
         assert httpx.get(f"{base}/readyz", timeout=5).status_code == 200
-        model = httpx.get(f"{base}/v1/models/default", timeout=5)
-        assert model.status_code == 200, model.text
+        for name in EMBEDDED_BUNDLES:
+            model = httpx.get(f"{base}/v1/models/{name}", timeout=5)
+            assert model.status_code == 200, f"{name}: {model.text}"
+
+
+_SIM_DATA_PROBE = (
+    "import importlib.resources as r; print(r.files('clients.sim').joinpath('data').is_dir())"
+)
+_LOAD_BUILDING_PROBE = (
+    "from clients.sim import citylearn_data as d; d.verify_checksums(); "
+    "print(len(d.load_building(6).non_shiftable_load_kwh))"
+)
+
+
+@pytest.mark.timeout(PIP_INSTALL_TIMEOUT_S + 120)
+def test_serving_image_leaves_the_simulator_data_out(replayed_image: ReplayedImage) -> None:
+    python = str(replayed_image.venv / "bin" / "python")
+    # The package still imports (the CLI imports it for `chorus simulate`); only its data is gone.
+    absent = replayed_image.run([python, "-c", f"import clients.sim; {_SIM_DATA_PROBE}"])
+    assert absent.stdout.strip() == "False", absent.stderr
+    leftovers = list(replayed_image.venv.rglob("*.csv.gz"))
+    assert not leftovers, leftovers[:3]
+    loading = replayed_image.run([python, "-c", _LOAD_BUILDING_PROBE])
+    assert loading.returncode != 0 and "DataError" in loading.stderr, loading.stderr[-2000:]
+
+
+@pytest.mark.timeout(2 * PIP_INSTALL_TIMEOUT_S + 120)
+def test_drive_image_holds_the_verified_simulator_data(
+    replayed_drive_image: ReplayedImage,
+) -> None:
+    python = str(replayed_drive_image.venv / "bin" / "python")
+    present = replayed_drive_image.run([python, "-c", _SIM_DATA_PROBE])
+    assert present.stdout.strip() == "True", present.stderr
+    loaded = replayed_drive_image.run([python, "-c", _LOAD_BUILDING_PROBE], timeout_s=120)
+    assert loaded.returncode == 0, loaded.stderr[-2000:]
+    assert loaded.stdout.strip() == "8760", "one year of hourly rows"
+
+
+@needs_embedded_default
+@pytest.mark.timeout(2 * PIP_INSTALL_TIMEOUT_S + 180)
+def test_drive_image_cmd_drives_the_serving_images_default_bundle(
+    replayed_image: ReplayedImage, replayed_drive_image: ReplayedImage
+) -> None:
+    """What compose's `drive` service does: the drive target's CMD against the serving image."""
+    port = free_port()
+    drive_argv = _stage(DRIVE_TARGET).one("CMD").exec_form()
+    drive_argv += ["--url", f"http://127.0.0.1:{port}", "--buildings", "6,7", "--hours", "24"]
+    drive_argv += ["--json", "--fail-on-fallback"]
+    with serving(replayed_image, _image_cmd_on_loopback(port), {}):
+        drove = replayed_drive_image.run(drive_argv, timeout_s=120)
+    assert drove.returncode == 0, drove.stderr[-2000:]
+    rows = json.loads(drove.stdout)
+    assert [(row["building"], row["fallbacks"]) for row in rows] == [(6, 0), (7, 0)], rows
