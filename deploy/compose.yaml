@@ -68,9 +68,14 @@ services:
   # decision counters for the dashboard. `chorus drive --metrics-port` listens on loopback only,
   # so the container joins Prometheus's network namespace, where the `chorus-drive` scrape job
   # reads localhost:9100; `chorus` still resolves through the shared namespace's DNS.
+  # Its image is the Dockerfile's `drive` target: the serving image leaves the simulator data out.
   drive:
     profiles: ["drive"]
-    image: chorus:0.1.0
+    build:
+      context: ..
+      dockerfile: Dockerfile
+      target: drive
+    image: chorus-drive:0.1.0
     network_mode: "service:prometheus"
     command:
       - chorus

@@ -26,7 +26,13 @@ from prometheus_client.parser import text_string_to_metric_families
 from pydantic import SecretStr
 
 from tests.service_fixtures import build_test_bundle, free_port, running_server
-from tests.test_dockerfile import final_stage, flag_value
+from tests.test_dockerfile import (
+    DRIVE_TARGET,
+    dockerfile_stage,
+    final_stage,
+    flag_value,
+    inherited,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = REPO_ROOT / "deploy"
@@ -229,7 +235,8 @@ def test_deployment_probes_ports_and_user_match_the_image() -> None:
     named_ports = {p["name"] for p in container["ports"]}
     for probe in ("startupProbe", "livenessProbe", "readinessProbe"):
         assert container[probe]["httpGet"]["port"] in named_ports
-    image_uid = next(a.value for a in final_stage().all("ARG") if a.value.startswith("CHORUS_UID="))
+    image_args = inherited(final_stage(), "ARG")
+    image_uid = next(a.value for a in image_args if a.value.startswith("CHORUS_UID="))
     pod_security = _objects()["Deployment"]["spec"]["template"]["spec"]["securityContext"]
     assert pod_security["runAsUser"] == int(image_uid.split("=")[1])
 
@@ -494,6 +501,18 @@ def test_compose_mounts_what_grafana_and_prometheus_are_provisioned_with() -> No
     for source in [*mounts, *prometheus_mounts]:
         assert not source.startswith(".") or (DEPLOY / source).is_dir(), source
     assert (DEPLOY / services["chorus"]["build"]["context"] / "Dockerfile").is_file()
+
+
+def test_compose_builds_the_serving_image_and_the_drive_target_apart() -> None:
+    services = _yaml(DEPLOY / "compose.yaml")["services"]
+    chorus, drive = services["chorus"], services["drive"]
+    # No target: the Dockerfile's last stage, the serving image without the simulator data.
+    assert "target" not in chorus["build"] and final_stage().name != DRIVE_TARGET
+    assert drive["build"] == {**chorus["build"], "target": DRIVE_TARGET}
+    assert dockerfile_stage(DRIVE_TARGET).one("CMD").exec_form()[:2] == drive["command"][:2]
+    # One tag per image, or building one would overwrite the other's.
+    assert drive["image"].split(":")[0] != chorus["image"].split(":")[0]
+    assert drive["image"].split(":")[1] == chorus["image"].split(":")[1]
 
 
 # --- metric names against a real server ---------------------------------------------------------

@@ -123,7 +123,7 @@ def _dockerfile() -> tuple[dict[str, str], list[Stage]]:
     return split_stages(parse_dockerfile(DOCKERFILE.read_text()))
 
 
-def _stage(name: str) -> Stage:
+def dockerfile_stage(name: str) -> Stage:
     _, stages = _dockerfile()
     return next(s for s in stages if s.name == name)
 
@@ -185,7 +185,7 @@ def test_multi_stage_slim_python_311_base() -> None:
         base = expand(stage.base, global_args)
         assert base in earlier or re.fullmatch(r"python:3\.11-slim(-\w+)?", base), stage.name
         earlier.add(stage.name)
-    for target in (final_stage(), _stage(DRIVE_TARGET)):
+    for target in (final_stage(), dockerfile_stage(DRIVE_TARGET)):
         for stage in stage_chain(target):
             copies = [c.value for c in stage.all("COPY")]
             assert all(c.startswith("--from=build ") for c in copies), f"{stage.name}: artefacts"
@@ -194,7 +194,7 @@ def test_multi_stage_slim_python_311_base() -> None:
 
 @pytest.mark.parametrize("target", ["runtime", DRIVE_TARGET])
 def test_images_run_as_non_root_user(target: str) -> None:
-    chain = stage_chain(_stage(target))
+    chain = stage_chain(dockerfile_stage(target))
     (user_line,) = inherited(chain[-1], "USER")
     defining = next(s for s in chain if user_line in s.instructions)
     user = expand(user_line.value, _arg_defaults(defining))
@@ -210,7 +210,7 @@ def test_runtime_is_the_default_target() -> None:
 def test_drive_target_runs_chorus_drive_and_claims_no_health_endpoint() -> None:
     from exporter.cli import build_parser
 
-    drive = _stage(DRIVE_TARGET)
+    drive = dockerfile_stage(DRIVE_TARGET)
     argv = drive.one("CMD").exec_form()
     assert build_parser().parse_args(argv[1:]).command == "drive"
     # `chorus drive` is no server: a HEALTHCHECK or EXPOSE would report a port nothing listens on.
@@ -253,7 +253,7 @@ def test_every_copy_source_is_allowed_by_dockerignore() -> None:
         if line.strip().startswith("!")
     }
     assert "*" in DOCKERIGNORE.read_text().splitlines(), ".dockerignore must be an allow-list"
-    for copy in _stage("build").all("COPY"):
+    for copy in dockerfile_stage("build").all("COPY"):
         *sources, _ = shlex.split(copy.value)
         for source in sources:
             assert source.rstrip("/") in allowed, f"COPY {source} is excluded by .dockerignore"
@@ -261,7 +261,7 @@ def test_every_copy_source_is_allowed_by_dockerignore() -> None:
 
 
 def _build_env() -> dict[str, str]:
-    build_env = expand(_stage("build").all("ENV")[0].value, {})
+    build_env = expand(dockerfile_stage("build").all("ENV")[0].value, {})
     return dict(pair.split("=", 1) for pair in shlex.split(build_env))
 
 
@@ -275,7 +275,7 @@ def test_runtime_copies_the_build_venv_onto_its_path() -> None:
 
 def test_drive_copies_the_same_venv_and_the_moved_data_back() -> None:
     venv, sim_data = _build_env()["VIRTUAL_ENV"], _build_env()["SIM_DATA"]
-    copies = [c.value for c in _stage(DRIVE_TARGET).all("COPY")]
+    copies = [c.value for c in dockerfile_stage(DRIVE_TARGET).all("COPY")]
     assert copies[0] == final_stage().one("COPY").value, "one venv layer, shared by both images"
     (data_copy,) = copies[1:]
     _, source, dest = shlex.split(data_copy)
@@ -283,7 +283,7 @@ def test_drive_copies_the_same_venv_and_the_moved_data_back() -> None:
     # The build stage's RUN checks the package sits here before it moves the data out.
     assert dest == f"{venv}/lib/python3.11/site-packages/clients/sim/data"
     expected = dest.replace(venv, "$VIRTUAL_ENV")
-    assert any(f'expected="{expected}"' in r.value for r in _stage("build").all("RUN"))
+    assert any(f'expected="{expected}"' in r.value for r in dockerfile_stage("build").all("RUN"))
 
 
 # --- the build stage, replayed ------------------------------------------------------------------
@@ -380,7 +380,7 @@ def replay_image(target: Stage, root: Path) -> ReplayedImage:
     own tree: a `COPY --from=build` onto the same path is already in place, any other copies
     the build's file or directory to its destination. Each target gets its own `root`.
     """
-    env = replay_build_stage(_stage("build"), root)
+    env = replay_build_stage(dockerfile_stage("build"), root)
     for stage in stage_chain(target):
         for ins in stage.all("COPY"):
             origin, source, dest = shlex.split(ins.value)
@@ -407,7 +407,7 @@ def replayed_image(tmp_path_factory: pytest.TempPathFactory) -> ReplayedImage:
 @pytest.fixture(scope="session")
 def replayed_drive_image(tmp_path_factory: pytest.TempPathFactory) -> ReplayedImage:
     """The `drive` target, replayed into a root of its own (a second pip install)."""
-    return replay_image(_stage(DRIVE_TARGET), tmp_path_factory.mktemp("drive-image-root"))
+    return replay_image(dockerfile_stage(DRIVE_TARGET), tmp_path_factory.mktemp("drive-image-root"))
 
 
 @contextmanager
@@ -584,7 +584,7 @@ def test_drive_image_cmd_drives_the_serving_images_default_bundle(
 ) -> None:
     """What compose's `drive` service does: the drive target's CMD against the serving image."""
     port = free_port()
-    drive_argv = _stage(DRIVE_TARGET).one("CMD").exec_form()
+    drive_argv = dockerfile_stage(DRIVE_TARGET).one("CMD").exec_form()
     drive_argv += ["--url", f"http://127.0.0.1:{port}", "--buildings", "6,7", "--hours", "24"]
     drive_argv += ["--json", "--fail-on-fallback"]
     with serving(replayed_image, _image_cmd_on_loopback(port), {}):
