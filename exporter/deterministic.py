@@ -637,13 +637,11 @@ def export(result: TrainResult, out_dir: Path, *, name: str, version: str, **kwa
     """Write a trained DDPG/TD3 ensemble as a bundle (``exporter.members.export_members``)."""
     actor = cast(DeterministicActor, result.actor)
     return export_members(
+        result,
         actor.weights(),
         members_fn(actor),
         out_dir,
         name=name,
         version=version,
-        config=result.config,
-        observation_names=result.observation_names,
-        observation_units=result.observation_units,
         **kwargs,
     )

@@ -287,29 +287,26 @@ def run_training(
 
 
 def export_members(
+    result: TrainResult,
     weights: StackedActorWeights,
     members_fn: MembersFn,
     out_dir: Path,
     *,
     name: str,
     version: str,
-    config: MemberConfig,
-    observation_names: Sequence[str],
-    observation_units: Sequence[str],
     training: Mapping[str, Any] | None = None,
     default_strategy: str | None = None,
 ) -> Path:
     """Check ``weights`` against the torch members and write them as one bundle (format 1).
 
     Args:
+        result: the finished run; its config is recorded in the manifest's ``training``, its
+            observation names and units (graph input order) in ``observation``.
         weights: the stacked members (``log_std_head=None`` for deterministic ones).
         members_fn: the torch members the graph must reproduce.
         out_dir: bundle directory (``<model repository>/<name>``).
         name: bundle name written into the manifest.
         version: bundle version string.
-        config: the run's hyperparameters, recorded in the manifest's ``training``.
-        observation_names: the 28 CityLearn observation names, in graph input order.
-        observation_units: their units.
         training: extra provenance (test costs reached…) merged into ``training``.
         default_strategy: the manifest's default aggregation (σ-weighted for stochastic
             members, mean otherwise).
@@ -327,6 +324,7 @@ def export_members(
         raise ValueError(
             f"onnxruntime differs from torch by {error:.3g} > {PARITY_ATOL}; nothing written"
         )
+    config = result.config
     provenance = {
         # The config first: its ``buildings`` (a subset, () = all) must not hide the list used.
         **dataclasses.asdict(config),  # type: ignore[call-overload]
@@ -343,7 +341,10 @@ def export_members(
         weights,
         name=name,
         version=version,
-        observation={"names": list(observation_names), "units": list(observation_units)},
+        observation={
+            "names": list(result.observation_names),
+            "units": list(result.observation_units),
+        },
         action=ACTION_SPEC,
         members=[dict(spec) for _ in range(weights.members)],
         default_strategy=default_strategy,

@@ -387,13 +387,11 @@ def export(result: TrainResult, out_dir: Path, *, name: str, version: str, **kwa
     """Write a trained PPO ensemble as a stochastic bundle (``exporter.members.export_members``)."""
     actor = cast(StackedActor, result.actor)
     return export_members(
+        result,
         stacked_weights(actor),
         ensemble_members_fn(actor),
         out_dir,
         name=name,
         version=version,
-        config=result.config,
-        observation_names=result.observation_names,
-        observation_units=result.observation_units,
         **kwargs,
     )
