@@ -20,8 +20,10 @@ import contextlib
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
+from starlette.types import ASGIApp
 
 from service import metrics
 from service.auth import Authenticator
@@ -38,6 +40,52 @@ from service.settings import Settings
 from service.version import version
 
 logger = logging.getLogger(__name__)
+
+try:  # FastAPI 0.16x puts layers of its own in front of every route; older versions have neither
+    from fastapi._body_limit import AppBodyLimitMiddleware
+    from fastapi.telemetry._asgi import ExceptionTelemetryMiddleware
+except ImportError:  # pragma: no cover - depends on the installed FastAPI
+    AppBodyLimitMiddleware = ExceptionTelemetryMiddleware = None  # type: ignore[assignment,misc]
+
+TELEMETRY_OFF: Any = {"tracing": False, "metrics": False, "logs": False}
+"""FastAPI's native telemetry switched off (``Settings.native_telemetry`` false)."""
+
+
+class ChorusAPI(FastAPI):
+    """FastAPI without the framework layers that only forward requests in Chorus's configuration.
+
+    FastAPI wraps every request in an exception-telemetry layer and an app-wide body-limit layer,
+    outside the user middleware. With native telemetry off the first only re-raises, and with no
+    ``max_body_size`` the second only forwards (``RequestMiddleware`` enforces
+    ``CHORUS_MAX_BODY_BYTES``), yet both cost a call per request on the inference hot path; they
+    are unlinked from the built stack. Middleware added with ``app.add_middleware`` is untouched
+    and still wraps every route.
+    """
+
+    native_telemetry: bool = False
+
+    def build_middleware_stack(self) -> ASGIApp:
+        stack = super().build_middleware_stack()
+        idle = tuple(
+            layer
+            for layer, needed in (
+                (ExceptionTelemetryMiddleware, self.native_telemetry),
+                (AppBodyLimitMiddleware, self.max_body_size is not None),
+            )
+            if layer is not None and not needed
+        )
+        parent: Any = None
+        node: Any = stack
+        while node is not self.router and hasattr(node, "app"):
+            if isinstance(node, idle):
+                if parent is None:
+                    stack = node.app
+                else:
+                    parent.app = node.app
+            else:
+                parent = node
+            node = node.app
+        return stack
 
 
 def create_app(settings: Settings) -> FastAPI:
@@ -67,13 +115,15 @@ def create_app(settings: Settings) -> FastAPI:
         finally:
             dataplane.close()
 
-    app = FastAPI(
+    app = ChorusAPI(
+        telemetry=None if settings.native_telemetry else TELEMETRY_OFF,
         title="Chorus",
         version=version(),
         summary="Serve ensembles of RL home-battery controllers.",
         lifespan=lifespan,
         generate_unique_id_function=operation_id,
     )
+    app.native_telemetry = settings.native_telemetry
     app.state.authenticator = authenticator
     install_error_handlers(app)
     # Added first, so they are the innermost user middleware (dispatch inside the request

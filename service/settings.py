@@ -62,6 +62,12 @@ class Settings(BaseSettings):
     inference_threads: int = Field(default=1, ge=1)
     """onnxruntime intra-op threads per session; 1 suits one web worker per core."""
 
+    native_telemetry: bool = False
+    """FastAPI's built-in OpenTelemetry (traces, metrics and logs through the global providers).
+    Off by default: it adds a layer and a provider check to every request (about 15 µs of CPU per
+    `/act`, docs/results/serving). OpenTelemetry middleware added with `app.add_middleware` works
+    either way."""
+
     max_header_bytes: int = Field(default=65_536, gt=0)
     """Largest request head (request line and headers) accepted; a longer one gets 431 and the
     connection is closed, before the HTTP parser buffers it. API keys and request ids need well

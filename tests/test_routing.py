@@ -160,3 +160,28 @@ def test_orjson_fallback_keeps_nan_literals_a_422(model_repo: Path) -> None:
     response = asyncio.run(post())
     assert response.status_code == 422
     assert "observation[0] = nan is not finite" in response.json()["error"]["message"]
+
+
+def _layers(app: FastAPI) -> list[str]:
+    """The built middleware stack, outermost first, down to the router."""
+    names, node = [], app.build_middleware_stack()
+    while node is not app.router and hasattr(node, "app"):
+        names.append(type(node).__name__)
+        node = node.app
+    return names
+
+
+def test_idle_framework_layers_are_unlinked_and_user_middleware_kept(tmp_path: Path) -> None:
+    # FastAPI's exception-telemetry and app-wide body-limit layers only forward requests when native
+    # telemetry is off and no max_body_size is set (RequestMiddleware enforces the body limit);
+    # every request used to pay for both on the inference hot path.
+    app = create_app(Settings(model_dir=tmp_path))
+    app.add_middleware(GZipMiddleware)
+    layers = _layers(app)
+    assert "ExceptionTelemetryMiddleware" not in layers
+    assert "AppBodyLimitMiddleware" not in layers
+    assert layers.index("GZipMiddleware") < layers.index("RequestMiddleware")
+    assert layers.index("RequestMiddleware") < layers.index("DirectDispatch")
+    # With native telemetry on, its layer stays.
+    traced = create_app(Settings(model_dir=tmp_path, native_telemetry=True))
+    assert "ExceptionTelemetryMiddleware" in _layers(traced)
