@@ -1,5 +1,7 @@
 """Fold-1 protocol trials 2-4 (the 3rd-5th), diverse first; resumable through the runs dir."""
+
 import dataclasses
+
 from exporter.config import SACConfig
 from exporter.protocol.runs import RunSpec, method, run_one
 
