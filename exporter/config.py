@@ -66,8 +66,36 @@ def config_from_dict(cls: type[ConfigT], values: dict[str, Any]) -> ConfigT:
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
+class _PassBudget:
+    """The episode budget of a trainer whose every pass runs all N members (SAC, PPO).
+
+    Its first ``exploration_episodes // N`` passes take uniform random actions; the rest learn.
+    """
+
+    members: int
+    episodes: int
+    exploration_episodes: int
+
+    def _check_episode_budget(self) -> None:
+        if self.exploration_episodes < self.members:
+            raise ValueError("exploration_episodes must be >= members (at least one random pass)")
+        if self.episodes <= self.exploration_episodes:
+            raise ValueError("episodes must exceed exploration_episodes")
+
+    @property
+    def exploration_passes(self) -> int:
+        """Passes of uniform random actions: 8 exploration episodes are 8/N passes of N members."""
+        return self.exploration_episodes // self.members
+
+    @property
+    def total_passes(self) -> int:
+        """Passes until the episode budget is reached (exploration included)."""
+        learning_episodes = self.episodes - self.exploration_passes * self.members
+        return self.exploration_passes + math.ceil(learning_episodes / self.members)
+
+
 @dataclass(frozen=True)
-class SACConfig:
+class SACConfig(_PassBudget):
     """Hyperparameters of one SAC + DvD ensemble training run (``exporter.sac``)."""
 
     seed: int = 0
@@ -133,25 +161,11 @@ class SACConfig:
             raise ValueError(f"fold must be 1..{len(FOLDS)}, got {self.fold}")
         if self.members < 1:
             raise ValueError(f"members must be >= 1, got {self.members}")
-        if self.exploration_episodes < self.members:
-            raise ValueError("exploration_episodes must be >= members (at least one random pass)")
-        if self.episodes <= self.exploration_episodes:
-            raise ValueError("episodes must exceed exploration_episodes")
+        self._check_episode_budget()
         if self.diversity_lambda < 0.0 or self.updates_per_step <= 0.0:
             raise ValueError("diversity_lambda must be >= 0 and updates_per_step > 0")
         if self.diversity_lambda > 0.0 and self.members < 2:
             raise ValueError("DvD needs at least 2 members; use diversity_lambda=0 for N=1")
-
-    @property
-    def exploration_passes(self) -> int:
-        """Passes of uniform random actions: 8 exploration episodes are 8/N passes of N members."""
-        return self.exploration_episodes // self.members
-
-    @property
-    def total_passes(self) -> int:
-        """Passes until the episode budget is reached (exploration included)."""
-        learning_episodes = self.episodes - self.exploration_passes * self.members
-        return self.exploration_passes + math.ceil(learning_episodes / self.members)
 
 
 # Member trainers (exporter.ddpg, exporter.td3 — both exporter.deterministic — and exporter.ppo).
@@ -272,7 +286,7 @@ class TD3Config(DDPGConfig):
 
 
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(_PassBudget):
     """Hyperparameters of an N-member PPO ensemble (``exporter.ppo``).
 
     Seed 002 trained its PPO members with RLlib and names no settings of its own, so these are
@@ -335,23 +349,9 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         _check_common(self.fold, self.members)
-        if self.exploration_episodes < self.members:
-            raise ValueError("exploration_episodes must be >= members (at least one random pass)")
-        if self.episodes <= self.exploration_episodes:
-            raise ValueError("episodes must exceed exploration_episodes")
+        self._check_episode_budget()
         if min(self.rollout_hours, self.epochs, self.minibatch_size) < 1:
             raise ValueError("rollout_hours, epochs and minibatch_size must be >= 1")
-
-    @property
-    def exploration_passes(self) -> int:
-        """Passes of uniform random actions: 8 exploration episodes are 8/N passes of N members."""
-        return self.exploration_episodes // self.members
-
-    @property
-    def total_passes(self) -> int:
-        """Passes until the episode budget is reached (exploration included)."""
-        learning_episodes = self.episodes - self.exploration_passes * self.members
-        return self.exploration_passes + math.ceil(learning_episodes / self.members)
 
 
 @dataclass(frozen=True)
