@@ -27,6 +27,7 @@ last 10 such returns (``member_specs.last_episodes_mean``).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -65,6 +66,47 @@ class CoreSettings:
     policy_delay: int
     target_policy_noise: float
     target_noise_clip: float
+
+
+def aggregate_actions(
+    proposals: np.ndarray,
+    strategy: str,
+    bounds: tuple[np.ndarray, np.ndarray],
+    radius_scaled: float,
+) -> np.ndarray:
+    """The ensemble's ``[E, D]`` action from every member's ``proposals [E, N, D]``.
+
+    ``bounds`` are the actions' ``(low [D], high [D])``: the service's ``aggregate`` clips to
+    them, and density's kernel radius ``radius_scaled`` is on actions scaled to [−1, 1] by them
+    (seed 001's r = 0.025).
+    """
+    params = {"radius_scaled": radius_scaled} if strategy == "density" else None
+    return aggregate(strategy, proposals, None, params, action_bounds=bounds).action
+
+
+def shared_action(
+    proposals: np.ndarray,
+    mode: str,
+    episode: int,
+    combine: Callable[[np.ndarray], np.ndarray],
+) -> np.ndarray:
+    """The noise-free action ``[E, D]`` of seed 001's acting policy in a shared-memory mode.
+
+    Args:
+        proposals: every member's action in every env, ``[E, N, D]``.
+        mode: ``alternately_persistent`` (member k = ``episode`` mod N acts in every env for the
+            whole episode) or ``online`` (the aggregate of all members acts).
+        episode: the training episode (pass) being run, from 0.
+        combine: the online aggregation, ``proposals → [E, D]`` (e.g. :func:`aggregate_actions`).
+
+    Both the Gymnasium trainer (:class:`ActionEnsembleTrainer`) and the CityLearn one
+    (``exporter.citylearn_ensemble``) act through this function, so the modes mean one thing.
+    """
+    if mode == "alternately_persistent":
+        return proposals[:, episode % proposals.shape[1]]
+    if mode == "online":
+        return combine(proposals)
+    raise ValueError(f"{mode!r} is not a shared-memory mode (alternately_persistent, online)")
 
 
 class ColumnReplay:
@@ -168,22 +210,20 @@ class ActionEnsembleTrainer:
 
     def combine(self, proposals: np.ndarray, strategy: str) -> np.ndarray:
         """The ensemble's ``[E, D]`` action; density's radius is on actions scaled to [−1, 1]."""
-        params = (
-            {"radius_scaled": self.config.density_radius_scaled} if strategy == "density" else None
-        )
-        return aggregate(
-            strategy, proposals, None, params, action_bounds=(self.low, self.high)
-        ).action
+        bounds = (self.low, self.high)
+        return aggregate_actions(proposals, strategy, bounds, self.config.density_radius_scaled)
 
     def policy_action(self, obs: np.ndarray, episode: int, columns: np.ndarray) -> np.ndarray:
         """The noise-free action of the mode's acting policy in envs ``columns``, ``[E, D]``."""
         proposals = self.proposals(obs)
-        mode = self.config.mode
-        if mode == "independent":  # env c is member c's
+        if self.config.mode == "independent":  # env c is member c's
             return proposals[np.arange(len(columns)), columns]
-        if mode == "alternately_persistent":
-            return proposals[:, episode % self.members]
-        return self.combine(proposals, self.config.strategy)
+        return shared_action(
+            proposals,
+            self.config.mode,
+            episode,
+            lambda p: self.combine(p, self.config.strategy),
+        )
 
     def act(self, obs: np.ndarray, columns: np.ndarray) -> np.ndarray:
         """Uniform during the observation steps, then the acting policy plus OU noise, clipped."""

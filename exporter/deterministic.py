@@ -527,14 +527,30 @@ class DeterministicLearner:
 # The loop
 # ---------------------------------------------------------------------------------------------
 class DeterministicTrainer(MemberTrainer):
-    """A DDPG or TD3 run between passes (``exporter.members.MemberTrainer``)."""
+    """A DDPG or TD3 run between passes (``exporter.members.MemberTrainer``).
+
+    With ``specs`` (seed 001's differently tuned members) each member's discount, learning rates,
+    batch size, widths and reward factor (applied on top of the config's c_r) come from its spec,
+    not from the config; ``copies`` of the buildings default to one per member.
+    """
 
     stochastic = False
     config: DDPGConfig
 
-    def __init__(self, config: DDPGConfig) -> None:
-        super().__init__(config)
-        self.learner: DeterministicLearner = DeterministicLearner(config, self.env.obs_dim, 1)
+    def __init__(
+        self,
+        config: DDPGConfig,
+        specs: Sequence[MemberSpec] | None = None,
+        copies: int | None = None,
+    ) -> None:
+        super().__init__(config, copies)
+        c_a = config.action_scale
+        bounds = None if specs is None else ([-c_a], [c_a])
+        self.learner: DeterministicLearner = DeterministicLearner(
+            config, self.env.obs_dim, 1, specs, bounds
+        )
+        self.batch_size = max(s.batch_size for s in self.learner.specs)
+        """Rows drawn per member; a spec with a smaller batch uses its first ``batch_size``."""
         # A multiple of the env count keeps member n on rows ≡ n (mod N) through every wrap.
         capacity = config.buffer_size - config.buffer_size % self.env.num_envs
         if capacity == 0:
@@ -583,12 +599,15 @@ class DeterministicTrainer(MemberTrainer):
                 break
         return self.finish_pass(losses, start)
 
+    def sample_rows(self) -> np.ndarray:
+        """``[N, batch]`` buffer rows, each member's from its own rows (≡ n mod N)."""
+        n = self.config.members
+        rows = self.rng.integers(0, self.buffer.size // n, size=(n, self.batch_size))
+        return np.asarray(rows * n + np.arange(n)[:, None])
+
     def sample_batch(self) -> Batch:
-        """``batch_size`` transitions per member, each from that member's own rows."""
-        cfg, buf = self.config, self.buffer
-        n = cfg.members
-        rows = self.rng.integers(0, buf.size // n, size=(n, cfg.batch_size))
-        idx = rows * n + np.arange(n)[:, None]
+        """One batch per member from the rows :meth:`sample_rows` draws, rewards normalised."""
+        buf, idx = self.buffer, self.sample_rows()
         assert self.rewards is not None, "updates start only after the observation steps"
         reward = self.rewards(buf.reward_price[idx], buf.reward_emission[idx]).astype(np.float32)
         return Batch(

@@ -138,12 +138,16 @@ class MemberTrainer:
     learner: Learner
     stochastic: bool
 
-    def __init__(self, config: MemberConfig) -> None:
+    def __init__(self, config: MemberConfig, copies: int | None = None) -> None:
         torch.set_num_threads(config.torch_threads)
         torch.manual_seed(config.seed)
         self.config = config
         self.rng = np.random.default_rng(config.seed)
-        self.env = VecBatteryEnv(training_buildings(config), "train", copies=config.members)
+        # One copy of the buildings per member; seed 001's shared modes run one acting policy.
+        copies = config.members if copies is None else copies
+        self.env = VecBatteryEnv(training_buildings(config), "train", copies=copies)
+        self.test_strategies = evaluation_strategies(self.stochastic)
+        """The aggregations tested after every learning pass (none: no test)."""
         self.steps_per_pass = self.env.episode_length
         if config.max_pass_steps > 0:
             self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)
@@ -183,12 +187,12 @@ class MemberTrainer:
         """Count the pass and log it: train costs per member, losses, and (once learning) test."""
         self.passes_done += 1
         costs = self.env.costs()
-        n = self.config.members
+        copies = self.env.copies  # one per member, or one for a shared acting policy
         member_scores = [
-            ratio_of_sums_score(subset_costs(costs, slice(m, None, n))) for m in range(n)
+            ratio_of_sums_score(subset_costs(costs, slice(m, None, copies))) for m in range(copies)
         ]
         record: dict[str, Any] = {
-            "episodes": self.passes_done * n,
+            "episodes": self.passes_done * self.config.members,
             "pass": self.passes_done,
             "env_steps": self.env_steps,
             "updates": self.updates,
@@ -197,7 +201,7 @@ class MemberTrainer:
             "charts/pass_seconds": time.perf_counter() - start_s,
         }
         record |= {key: float(np.mean(values)) for key, values in losses.items()}
-        if self.rewards is not None:
+        if self.rewards is not None and self.test_strategies:
             record |= self.evaluate().as_record()
         self.history.append(record)
         return record
@@ -208,7 +212,7 @@ class MemberTrainer:
             self.learner.members_fn(),
             targets(self.config.fold),
             split="test",
-            strategies=evaluation_strategies(self.stochastic),
+            strategies=self.test_strategies,
             max_steps=self.config.max_pass_steps,
         )
 
