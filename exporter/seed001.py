@@ -145,32 +145,43 @@ def interval(values: Sequence[float]) -> tuple[float, float]:
     return float(x.mean()), float(t * x.std(ddof=1) / math.sqrt(len(x)))
 
 
-def collect(out: Path) -> dict[str, dict[str, list[float]]]:
-    """Scores by row (``best``, ``<group>_ap``, ``<group>_online_<s>``) and aggregation."""
+def collect(out: Path, field: str = "scores") -> dict[str, dict[str, list[float]]]:
+    """Scores by row (``best``, ``<group>_ap``, ``<group>_online_<s>``) and aggregation.
+
+    ``field`` is the runs' JSON entry holding ``{aggregation: score}`` of each run.
+    """
     rows: dict[str, dict[str, list[float]]] = {}
     for path in sorted((out / "runs").glob("*.json")):
         name = path.stem.rsplit("_seed", 1)[0]
-        for key, score in json.loads(path.read_text())["scores"].items():
+        for key, score in json.loads(path.read_text())[field].items():
             rows.setdefault(name, {}).setdefault(key, []).append(score)
     return rows
 
 
-def report(out: Path) -> str:
-    """Table 6 as markdown (``table.md``) and the learning-curve figures."""
-    rows = collect(out)
-    lines = [
-        "| Row | Mode | Aggregation | Runs | Score (mean ± 95 % CI) |",
-        "|---|---|---|---|---|",
-    ]
+def table_lines(rows: dict[str, dict[str, list[float]]], digits: int = 0) -> list[str]:
+    """One markdown row per row and aggregation: group, mode, aggregation, runs, mean ± 95 %
+    (the interval left out for a single run)."""
+    lines = []
     for name, by_key in sorted(rows.items()):
         for key, values in sorted(by_key.items()):
             mean, half = interval(values)
             mode = "single" if name == "best" else ("AP" if "_ap" in name else "Online")
             group = name.split("_ap")[0].split("_online")[0]
             shown = "—" if name == "best" else key  # a single member is not aggregated
+            spread = "" if math.isnan(half) else f" ± {half:.{digits}f}"
             lines.append(
-                f"| {group} | {mode} | {shown} | {len(values)} | {mean:.0f} ± {half:.0f} |"
+                f"| {group} | {mode} | {shown} | {len(values)} | {mean:.{digits}f}{spread} |"
             )
+    return lines
+
+
+def report(out: Path) -> str:
+    """Table 6 as markdown (``table.md``) and the learning-curve figures."""
+    lines = [
+        "| Row | Mode | Aggregation | Runs | Score (mean ± 95 % CI) |",
+        "|---|---|---|---|---|",
+        *table_lines(collect(out)),
+    ]
     table = "\n".join(lines) + "\n"
     (out / "table.md").write_text(table)
     figures(out)

@@ -30,7 +30,7 @@ from clients.sim.baselines import rbc_chorus, rbc_tou
 from clients.sim.splits import targets
 from exporter.config import DDPGConfig
 from exporter.member_specs import MemberSpec, pendulum_grid, rank_specs, seed_groups
-from exporter.seed001 import STRATEGIES, interval, write_json
+from exporter.seed001 import STRATEGIES, collect, table_lines, write_json
 
 FOLD = 1
 PASSES = 10
@@ -172,22 +172,15 @@ def planned_runs(
 
 def report(out: Path) -> str:
     """``table.md``: test cost (%) per row and aggregation, beside the baselines; figures."""
-    rows: dict[tuple[str, str], list[float]] = {}
-    for path in sorted((out / "runs").glob("*.json")):
-        name = path.stem.rsplit("_seed", 1)[0]
-        for strategy, cost in json.loads(path.read_text())["test_cost"].items():
-            rows.setdefault((name, strategy), []).append(100.0 * cost)
+    rows = {
+        name: {s: [100.0 * v for v in values] for s, values in by_strategy.items()}
+        for name, by_strategy in collect(out, "test_cost").items()
+    }
     lines = [
         "| Row | Mode | Aggregation | Runs | Test cost % (mean ± 95 % CI) |",
         "|---|---|---|---|---|",
+        *table_lines(rows, digits=2),
     ]
-    for (name, strategy), values in sorted(rows.items()):
-        mean, half = interval(values)
-        mode = "single" if name == "best" else ("AP" if "_ap" in name else "Online")
-        group = name.split("_ap")[0].split("_online")[0]
-        shown = "—" if name == "best" else strategy
-        spread = "" if len(values) < 2 else f" ± {half:.2f}"
-        lines.append(f"| {group} | {mode} | {shown} | {len(values)} | {mean:.2f}{spread} |")
     for name, cost in baselines(out).items():
         lines.append(f"| {name} | baseline | — | 1 | {100.0 * cost:.2f} |")
     table = "\n".join(lines) + "\n"
