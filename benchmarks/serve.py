@@ -327,9 +327,11 @@ def _row(label: str, result: Load, echo: Load) -> str:
 
 
 def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namespace) -> None:
-    """For every client concurrency: echo, /act for every N, a plain FastAPI + onnxruntime route,
-    echo again (same client and body); ratios use the mean of the two echo runs, so drift in the
-    machine's load shows instead of hiding in one ratio."""
+    """For every client concurrency, ``args.rounds`` times: echo, /act for every N, a plain FastAPI
+    + onnxruntime route, echo again (same client and body). Each round's ratios use the mean of its
+    two echo runs, so drift in the machine's load shows instead of hiding in one ratio; with several
+    rounds a summary gives each endpoint's median ratio and range, which a burst of other load on a
+    shared machine moves less than any single round."""
     chorus = uvicorn_process("service.app:app_from_environment", _server_env(repo, args))
     echo_server = uvicorn_process("benchmarks.serve:echo_app", {})
     reference = members[len(members) // 2 - 1] if len(members) > 1 else members[0]
@@ -337,23 +339,46 @@ def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namesp
     onnx_server = uvicorn_process("benchmarks.serve:onnx_app", graph)
     with echo_server as (echo_url, echo_pid), chorus as (url, pid), onnx_server as (onnx_url, opid):
         for c in args.connections:
-            first = measured(args, echo_pid, f"{echo_url}/echo", body, c)
-            results = {
-                n: measured(args, pid, f"{url}/v1/models/n{n}/act", body, c) for n in members
-            }
-            plain = measured(args, opid, f"{onnx_url}/act", body, c)
-            second = measured(args, echo_pid, f"{echo_url}/echo", body, c)
-            _print_act_table(c, first, second, results, plain, reference)
+            ratios: dict[str, list[tuple[float, float]]] = {}
+            for round_index in range(args.rounds):
+                first = measured(args, echo_pid, f"{echo_url}/echo", body, c)
+                results = {
+                    f"/v1/models/n{n}/act (N={n})": measured(
+                        args, pid, f"{url}/v1/models/n{n}/act", body, c
+                    )
+                    for n in members
+                }
+                results[f"bare FastAPI + onnxruntime (N={reference})"] = measured(
+                    args, opid, f"{onnx_url}/act", body, c
+                )
+                second = measured(args, echo_pid, f"{echo_url}/echo", body, c)
+                title = f"{c} connections" + (
+                    f", round {round_index + 1} of {args.rounds}" if args.rounds > 1 else ""
+                )
+                echo = _print_act_table(title, first, second, results)
+                for label, result in results.items():
+                    ratios.setdefault(label, []).append(
+                        (result.rps / echo.rps, echo.cpu_us_per_request / result.cpu_us_per_request)
+                    )
+            if args.rounds > 1:
+                _print_ratio_summary(c, ratios)
 
 
-def _print_act_table(
-    connections: int,
-    first: Load,
-    second: Load,
-    results: dict[int, Load],
-    plain: Load,
-    reference: int,
-) -> None:
+def _print_ratio_summary(connections: int, ratios: dict[str, list[tuple[float, float]]]) -> None:
+    """Median and range over rounds of each endpoint's rps and CPU ratios to the echo."""
+    print(f"\n{connections} connections, {len(next(iter(ratios.values())))} rounds: ratio to echo")
+    print(f"{'endpoint':32} {'vs echo: median':>16} {'min-max':>11} {'CPU vs echo: median':>20}")
+    for label, values in ratios.items():
+        rps = [v[0] for v in values]
+        cpu = [v[1] for v in values]
+        spread = f"{min(rps):.2f}-{max(rps):.2f}"
+        print(
+            f"{label:32} {statistics.median(rps):16.2f} {spread:>11} {statistics.median(cpu):20.2f}"
+        )
+
+
+def _print_act_table(title: str, first: Load, second: Load, results: dict[str, Load]) -> Load:
+    """One round's table; returns the mean of its two echo runs, the ratios' denominator."""
     echo = Load(
         rps=(first.rps + second.rps) / 2,
         p50_ms=(first.p50_ms + second.p50_ms) / 2,
@@ -368,13 +393,13 @@ def _print_act_table(
         f"{'rps':>8} {'p50 ms':>8} {'p99 ms':>8} {'vs echo':>8} {'CPU us/req':>10} "
         f"{'CPU vs echo':>9}"
     )
-    print(f"\n{connections} connections")
+    print(f"\n{title}")
     print(f"{'endpoint':32} {header}")
     print(_row("echo (bare FastAPI), before", first, echo))
-    for n, result in results.items():
-        print(_row(f"/v1/models/n{n}/act (N={n})", result, echo))
-    print(_row(f"bare FastAPI + onnxruntime (N={reference})", plain, echo))
+    for label, result in results.items():
+        print(_row(label, result, echo))
     print(_row("echo (bare FastAPI), after", second, echo))
+    return echo
 
 
 def binary_infer_body(rows: np.ndarray) -> tuple[bytes, dict[str, str]]:
@@ -497,6 +522,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         type=lambda text: [int(c) for c in text.split(",")],
         default=[1, 2],
         help="client connections for the batch-of-1024 runs (default 1,2)",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="repeat each /act table this many times and print the median ratios (default 1)",
     )
     parser.add_argument("--rss-seconds", type=int, default=60, help="memory load run (default 60)")
     parser.add_argument("--client", choices=("auto", "wrk", "httpx"), default="auto", help="load")
