@@ -91,6 +91,8 @@ class ChorusAPI(FastAPI):
 def create_app(settings: Settings) -> FastAPI:
     """Build the Chorus service for ``settings``."""
     authenticator = Authenticator(settings.api_keys, settings.admin_keys)
+    # The request metrics of this app, shared by the request middleware and the data plane.
+    metric_buffer = metrics.MetricBuffer()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -99,7 +101,7 @@ def create_app(settings: Settings) -> FastAPI:
             threads=settings.inference_threads,
             events=RegistryEvents(loaded=metrics.model_loaded, reloaded=metrics.reload_finished),
         )
-        dataplane = DataPlane(registry)
+        dataplane = DataPlane(registry, metric_buffer)
         app.state.serving = Serving(dataplane, settings, authenticator)
         try:
             await asyncio.to_thread(registry.load_all)
@@ -125,12 +127,16 @@ def create_app(settings: Settings) -> FastAPI:
     )
     app.native_telemetry = settings.native_telemetry
     app.state.authenticator = authenticator
+    app.state.metric_buffer = metric_buffer
     install_error_handlers(app)
     # Added first, so they are the innermost user middleware (dispatch inside the request
     # middleware): what a deployment adds later with `app.add_middleware` wraps both.
     app.add_middleware(DirectDispatch, routes=[*models.inference.routes, *oip.inference.routes])
     app.add_middleware(
-        RequestMiddleware, max_body_bytes=settings.max_body_bytes, access_log=settings.access_log
+        RequestMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        access_log=settings.access_log,
+        metric_buffer=metric_buffer,
     )
     # The inference routes first: the router tries routes in order, and they carry the traffic.
     routers = [models.inference, oip.inference, health.router, models.router, oip.router]

@@ -41,8 +41,12 @@ large request does not stall every other connection."""
 class DataPlane:
     """The registry, its batchers and the inference thread of one app (module docstring)."""
 
-    def __init__(self, registry: Registry) -> None:
+    def __init__(
+        self, registry: Registry, metric_buffer: metrics.MetricBuffer | None = None
+    ) -> None:
         self.registry = registry
+        # The app's (shared with its request middleware), or one of its own.
+        self.metric_buffer = metrics.MetricBuffer() if metric_buffer is None else metric_buffer
         # One batcher per loaded runtime: a reloaded bundle gets a new runtime, hence its own
         # batches, so requests in flight finish on the version they started with.
         self._batchers: WeakKeyDictionary[EnsembleRuntime, MicroBatcher] = WeakKeyDictionary()
@@ -53,8 +57,10 @@ class DataPlane:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="chorus-inference")
 
     def close(self) -> None:
-        """Stop the inference thread once the batch it may be running is done."""
+        """Stop the inference thread once the batch it may be running is done; record every
+        pending metric."""
         self._executor.shutdown(wait=True)
+        self.metric_buffer.flush()
 
     def model(self, name: str) -> EnsembleRuntime:
         """The runtime serving ``name`` now; hold it for the whole request.
@@ -92,7 +98,8 @@ class DataPlane:
                 observations that drive the graphs to non-finite outputs.
         """
         batch = call.observations.shape[0]
-        metrics.batch_size(endpoint).observe(batch)
+        buffer = self.metric_buffer
+        buffer.observe(metrics.batch_size(endpoint), batch)
         inference_duration, action_std, sigma_cv = metrics.model_metrics(runtime.manifest.name)
         started = time.perf_counter()
         try:
@@ -111,15 +118,15 @@ class DataPlane:
             raise ServiceError(422, code, str(exc)) from exc
         except NonFiniteOutputError as exc:
             raise ServiceError(422, NON_FINITE_OUTPUT, str(exc)) from exc
-        inference_duration.observe(time.perf_counter() - started)
+        buffer.observe(inference_duration, time.perf_counter() - started)
         # One value per response: the mean over observations and action dimensions (sum / size:
         # the same number as `.mean()` without its generic machinery).
         spread = prediction.diversity
-        action_std.observe(
-            float(np.add.reduce(spread.action_std, axis=None)) / spread.action_std.size
+        buffer.observe(
+            action_std, float(np.add.reduce(spread.action_std, axis=None)) / spread.action_std.size
         )
         if spread.sigma_cv is not None:
-            sigma_cv.observe(
-                float(np.add.reduce(spread.sigma_cv, axis=None)) / spread.sigma_cv.size
+            buffer.observe(
+                sigma_cv, float(np.add.reduce(spread.sigma_cv, axis=None)) / spread.sigma_cv.size
             )
         return prediction

@@ -14,12 +14,15 @@ scrape. One worker keeps the in-memory registry: nothing to merge, and no file w
 
 from __future__ import annotations
 
+import asyncio
 import atexit
 import os
+from collections.abc import Sequence
 from contextlib import suppress
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
     REGISTRY,
@@ -133,6 +136,105 @@ def batch_size(endpoint: str) -> Histogram:
 def model_metrics(model: str) -> tuple[Histogram, Histogram, Histogram]:
     """(inference duration, D^a, D^σ) children for a model."""
     return INFERENCE_DURATION.labels(model), ACTION_STD.labels(model), SIGMA_CV.labels(model)
+
+
+# --- the hot path's updates, recorded in bulk ---------------------------------------------------
+
+
+BUFFER_INTERVAL_S = 0.05
+"""Longest delay of a buffered request metric in a one-worker server (`MetricBuffer`)."""
+
+
+class MetricBuffer:
+    """The request metrics of one app, recorded in bulk at most ``interval_s`` after the fact.
+
+    prometheus-client takes a lock per value and walks the buckets on every observation; the six
+    updates of one ``/act`` request (a counter and five histograms) cost about 15 µs of CPU,
+    measured in-process with 8 concurrent requests (103 µs per request with them, 89 without),
+    more than parsing the request. Requests append here instead (a list append each), and a
+    flush applies each histogram child's pending values with one update per bucket they fall in
+    and each counter child's with one increment: the same counts, and the same sums up to the
+    order of float additions. A flush runs ``interval_s`` after the first pending update (an
+    event-loop timer), before every ``/metrics`` exposition (`service.routers.health`) and when
+    the app shuts down, so a scrape is exact. With several workers (multiprocess mode) the
+    worker answering a scrape cannot flush the others, so there every update is applied at once
+    (``interval_s`` 0, the default then): a scrape still counts every answered request. Used from
+    the event loop only: no lock.
+    """
+
+    def __init__(self, interval_s: float | None = None) -> None:
+        if interval_s is None:
+            interval_s = 0.0 if multiprocess_dir() is not None else BUFFER_INTERVAL_S
+        self.interval_s = interval_s
+        self._observations: dict[Histogram, list[float]] = {}
+        self._increments: dict[Counter, int] = {}
+        self._timer: asyncio.TimerHandle | None = None
+
+    def observe(self, histogram: Histogram, value: float) -> None:
+        """``histogram.observe(value)``, applied at the next flush."""
+        if not self.interval_s:
+            histogram.observe(value)
+            return
+        pending = self._observations.get(histogram)
+        if pending is None:
+            self._observations[histogram] = [value]
+            self._schedule()
+        else:
+            pending.append(value)
+
+    def inc(self, counter: Counter) -> None:
+        """``counter.inc()``, applied at the next flush."""
+        if not self.interval_s:
+            counter.inc()
+            return
+        self._increments[counter] = self._increments.get(counter, 0) + 1
+        self._schedule()
+
+    def _schedule(self) -> None:
+        if self._timer is not None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # no event loop to wait in: nothing to gain by waiting
+            self.flush()
+            return
+        self._timer = loop.call_later(self.interval_s, self.flush)
+
+    def flush(self) -> None:
+        """Apply every pending update now."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        observations, self._observations = self._observations, {}
+        increments, self._increments = self._increments, {}
+        for histogram, values in observations.items():
+            observe_many(histogram, values)
+        for counter, count in increments.items():
+            counter.inc(count)
+
+
+def observe_many(histogram: Histogram, values: Sequence[float]) -> None:
+    """``histogram.observe(v)`` for every ``v`` in ``values``, one update per bucket touched.
+
+    Reads prometheus-client's per-child ``_upper_bounds``, ``_buckets`` and ``_sum`` (the same in
+    its in-memory and multiprocess values); should a release rename them, it falls back to one
+    ``observe`` per value, and ``tests/test_metrics.py`` compares both ways' expositions.
+    """
+    bounds = getattr(histogram, "_upper_bounds", None)
+    buckets = getattr(histogram, "_buckets", None)
+    total = getattr(histogram, "_sum", None)
+    if bounds is None or buckets is None or total is None or len(bounds) != len(buckets):
+        for value in values:
+            histogram.observe(value)
+        return
+    array = np.asarray(values, dtype=np.float64)
+    total.inc(float(array.sum()))
+    # `observe` counts a value in the first bucket whose bound is >= it: searchsorted's "left".
+    # NaN sorts past every bound, into no bucket, as `observe` leaves it.
+    index = np.searchsorted(np.asarray(bounds, dtype=np.float64), array, side="left")
+    counts = np.bincount(index[index < len(bounds)], minlength=len(bounds))
+    for i in np.flatnonzero(counts):
+        buckets[i].inc(int(counts[i]))
 
 
 RELOAD_OUTCOMES = ("success", "failure")

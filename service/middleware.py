@@ -55,6 +55,7 @@ class RequestMiddleware:
         *,
         max_body_bytes: int,
         access_log: bool,
+        metric_buffer: metrics.MetricBuffer,
     ) -> None:
         """Wrap ``app``.
 
@@ -62,10 +63,12 @@ class RequestMiddleware:
             app: The application (the middleware stack below this one).
             max_body_bytes: Largest request body accepted.
             access_log: Log one line per request.
+            metric_buffer: Where the request metrics are recorded (the app's).
         """
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.access_log = access_log
+        self.metric_buffer = metric_buffer
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -129,8 +132,9 @@ class RequestMiddleware:
             endpoint = getattr(route, "path", "unmatched")
             state = scope.get("state") or {}
             model, strategy = state.get("model", ""), state.get("strategy", "")
-            metrics.requests_counter(model, strategy, endpoint, str(status)).inc()
-            metrics.request_duration(endpoint).observe(duration_s)
+            buffer = self.metric_buffer
+            buffer.inc(metrics.requests_counter(model, strategy, endpoint, str(status)))
+            buffer.observe(metrics.request_duration(endpoint), duration_s)
         if self.access_log and logger.isEnabledFor(logging.INFO):
             logger.info(
                 "request",

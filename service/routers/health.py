@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 from starlette.responses import JSONResponse, Response
 
@@ -54,7 +54,8 @@ async def readyz(registry: RegistryDep) -> JSONResponse:
 
 
 @router.get("/metrics", response_class=Response, responses=_PROMETHEUS_TEXT)
-async def prometheus_metrics() -> Response:
+async def prometheus_metrics(request: Request) -> Response:
     """Every metric of the server (all its workers) in the Prometheus text format."""
+    request.app.state.metric_buffer.flush()  # this worker's last requests (`metrics.MetricBuffer`)
     body, content_type = metrics.exposition()
     return Response(body, media_type=content_type)
