@@ -28,6 +28,7 @@ from typing import Any
 from clients.cli_options import add_model_options
 from exporter.algorithms import CONFIGS, DEFAULT_ALGORITHM
 from exporter.config import SACConfig, field_docs
+from exporter.protocol.engines import CLUSTER_EXTRA_HINT, ENGINES, EngineError
 
 TRAIN_EXTRA_HINT = "pip install 'chorus-ensembles[train]'"
 """What to install when a training command finds torch (or scipy, matplotlib, tqdm) missing."""
@@ -240,7 +241,27 @@ def register(
         "diverse_0.6 diverse_0.8)",
     )
     evaluate.add_argument(
-        "--jobs", type=int, default=1, help="runs trained at the same time (default: 1)"
+        "--jobs",
+        type=int,
+        default=1,
+        help="runs trained at the same time (default: 1); with --engine ray and no "
+        "--ray-address, the local Ray instance's CPUs (a cluster's own CPUs decide there)",
+    )
+    evaluate.add_argument(
+        "--engine",
+        choices=ENGINES,
+        default="local",
+        help="local: processes on this machine; ray: one Ray task per run (its torch_threads "
+        f"CPUs), for clusters ({CLUSTER_EXTRA_HINT}; --runs-dir must then be on a filesystem "
+        "every Ray node sees, at the same path, and every node needs the same chorus install) "
+        "(default: local)",
+    )
+    evaluate.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="with --engine ray: 'auto' (this machine is a node of a running cluster) or "
+        "ray://HEAD:10001 (Ray client) to use a cluster (default: start a local Ray instance)",
     )
     evaluate.add_argument(
         "--runs-dir",
@@ -454,8 +475,22 @@ def run_evaluate(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"chorus evaluate: {exc}", file=sys.stderr)
         return 2
+    if args.ray_address is not None and args.engine != "ray":
+        print("chorus evaluate: --ray-address needs --engine ray", file=sys.stderr)
+        return 2
     if not args.report_only:
-        runs.run_protocol(specs, base, args.runs_dir, jobs=args.jobs)
+        try:
+            runs.run_protocol(
+                specs,
+                base,
+                args.runs_dir,
+                jobs=args.jobs,
+                engine=args.engine,
+                ray_address=args.ray_address,
+            )
+        except EngineError as exc:
+            print(f"chorus evaluate: {exc}", file=sys.stderr)
+            return 2
     try:
         written = report.write_report(args.runs_dir, args.out, args.folds, bound=args.bound)
     except ValueError as exc:

@@ -182,7 +182,7 @@ def test_runs_held_by_a_live_process_are_skipped_and_stale_locks_taken_over(tmp_
     assert runs.run_protocol([spec], TINY, tmp_path / "runs") == []
     (directory / runs.LOCK_NAME).write_text("999999999")  # no such process
     assert runs.claim(directory)
-    assert (directory / runs.LOCK_NAME).read_text() == str(__import__("os").getpid())
+    assert (directory / runs.LOCK_NAME).read_text().split()[0] == str(__import__("os").getpid())
 
 
 def test_tiny_protocol_runs_resumes_and_reports(tmp_path: Path) -> None:

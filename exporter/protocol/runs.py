@@ -1,10 +1,13 @@
 """The paper's protocol runs (§4.1, §5): folds × trials × methods, trained in parallel, resumable.
 
 A *run* is one training of one method on one fold with one seed (trial). Runs are independent, so
-they go to separate processes (``jobs``); each checkpoints after every pass under
+they go to separate processes (``jobs``) or, with ``engine="ray"``, to Ray tasks on a cluster
+(``exporter.protocol.engines``); each checkpoints after every pass under
 ``runs_dir/<method>/fold<k>/trial<t>/`` and a rerun of the protocol resumes unfinished runs and
 skips finished ones (their ``history.json`` holds every pass's record). A finished run keeps its
-exported ``bundle/`` (small: the ONNX members) and drops its checkpoint (the replay buffer).
+exported ``bundle/`` (small: the ONNX members) and drops its checkpoint (the replay buffer). A run
+being trained holds its lock file (:func:`claim`), so several protocols, on one machine or on the
+nodes of a cluster, can share a runs directory.
 
 Methods (paper §5 and issues #11, #13), :data:`METHODS`:
 
@@ -31,11 +34,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing
 import os
 import shutil
+import socket
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,9 +55,10 @@ from exporter.config import (
     TD3Config,
     config_from_dict,
 )
+from exporter.protocol.engines import Submit, open_engine
 
 LOCK_NAME = "run.lock"
-"""Per-run file holding the pid of the process training it."""
+"""Per-run file holding the pid and host name of the process training it."""
 
 HISTORY_NAME = "history.json"
 """Per-run file with the config and one record per pass; its presence marks a finished run."""
@@ -249,7 +253,8 @@ def claim(directory: Path) -> bool:
     """Take the run's lock file, so that several ``chorus evaluate`` processes can share a runs dir.
 
     A lock whose process is gone (a killed session) is taken over; the run then resumes from its
-    checkpoint.
+    checkpoint. A lock taken on another host (a cluster node) is respected while it exists: this
+    host cannot tell whether that process lives, so a dead node's locks are removed by hand.
     """
     directory.mkdir(parents=True, exist_ok=True)
     lock = directory / LOCK_NAME
@@ -262,15 +267,17 @@ def claim(directory: Path) -> bool:
             lock.unlink(missing_ok=True)
             continue
         with os.fdopen(fd, "w") as handle:
-            handle.write(str(os.getpid()))
+            handle.write(f"{os.getpid()} {socket.gethostname()}")
         return True
     return False
 
 
 def _alive(lock: Path) -> bool:
     try:
-        pid = int(lock.read_text() or "0")
-        os.kill(pid, 0)
+        pid, *host = lock.read_text().split() or ["0"]
+        if host and host[0] != socket.gethostname():
+            return True
+        os.kill(int(pid), 0)
     except (ValueError, ProcessLookupError, FileNotFoundError):
         return False
     except PermissionError:  # exists, owned by someone else
@@ -523,46 +530,65 @@ def run_protocol(
     runs_dir: Path,
     jobs: int = 1,
     bases: Mapping[str, Any] | None = None,
+    engine: str = "local",
+    ray_address: str | None = None,
 ) -> list[Path]:
-    """Run every spec (``jobs`` at a time in separate processes), the runs they need first.
+    """Run every spec on ``engine`` (``jobs`` processes at a time by default), needed runs first.
 
     Args:
         specs: the runs.
         base: the SAC runs' config (its budget sets the other trainers', :func:`default_bases`).
-        runs_dir: where the runs live.
-        jobs: runs trained at the same time.
+        runs_dir: where the runs live (with ``ray``: a path every node sees).
+        jobs: runs trained at the same time (with ``ray``: a new local instance's CPUs).
         bases: configs to use instead of :func:`default_bases`' (by its keys; tests shrink them).
+        engine: ``local`` (processes on this machine) or ``ray`` (one Ray task per run),
+            ``exporter.protocol.engines``.
+        ray_address: ``ray`` only: None starts a local Ray instance, ``"auto"`` or
+            ``"ray://<head>:10001"`` connects to a cluster.
 
     Returns:
         The history paths of the runs that are finished, required runs included (runs that another
         process holds are skipped; rerun to collect them).
+
+    Raises:
+        exporter.protocol.engines.EngineError: ``ray`` chosen and not installed.
     """
     configs = default_bases(base, config_keys(specs)) | dict(bases or {})
     plain = {k: dataclasses.asdict(v) for k, v in configs.items()}
+    if engine == "ray":  # a Ray worker's working directory is not ours
+        runs_dir = runs_dir.resolve()
+    cpus = max(c.get("torch_threads", 1) for c in plain.values())
     paths: list[Path] = []
-    for wave in with_requirements(specs):
-        paths += _run_wave(wave, plain, runs_dir, jobs)
+    with open_engine(engine, jobs, ray_address, cpus) as submit:
+        for wave in with_requirements(specs):
+            paths += _run_wave(wave, plain, runs_dir, jobs, submit)
     return paths
 
 
 def _run_wave(
-    specs: Sequence[RunSpec], bases: dict[str, dict[str, Any]], runs_dir: Path, jobs: int
+    specs: Sequence[RunSpec],
+    bases: dict[str, dict[str, Any]],
+    runs_dir: Path,
+    jobs: int,
+    submit: Submit,
 ) -> list[Path]:
     if not specs:
         return []
-    if jobs <= 1:
-        done = [run_one(s, bases, str(runs_dir), 1) for s in tqdm(specs, desc="runs")]
-        return [Path(p) for p in done if p is not None]
-    context = multiprocessing.get_context("spawn")
-    paths: list[Path] = []
-    with ProcessPoolExecutor(
-        jobs, mp_context=context, initializer=tqdm.set_lock, initargs=(context.RLock(),)
-    ) as pool:
-        futures = [
-            pool.submit(run_one, s, bases, str(runs_dir), 1 + i % jobs) for i, s in enumerate(specs)
-        ]
-        for future in tqdm(as_completed(futures), total=len(futures), desc="runs"):
-            path = future.result()
-            if path is not None:
-                paths.append(Path(path))
-    return paths
+    with tqdm(total=len(specs), desc="runs") as bar:
+        futures = []
+        for i, spec in enumerate(specs):
+            future = submit(
+                _cpus(spec, bases), run_one, spec, bases, str(runs_dir), 1 + i % max(jobs, 1)
+            )
+            future.add_done_callback(lambda _: bar.update())
+            futures.append(future)
+        for future in as_completed(futures):
+            future.result()  # the first failure stops the protocol
+    done = [future.result() for future in futures]
+    return [Path(p) for p in done if p is not None]
+
+
+def _cpus(spec: RunSpec, bases: Mapping[str, Mapping[str, Any]]) -> int:
+    """The CPUs one run asks of its engine: its configs' ``torch_threads``."""
+    keys = KIND_CONFIGS.get(spec.method.kind, (spec.method.kind,))
+    return max((int(bases[k].get("torch_threads", 1)) for k in keys if k in bases), default=1)
