@@ -46,7 +46,7 @@ from exporter.evaluation import evaluate_ensemble
 from exporter.export import export_bundle
 from exporter.networks import StackedActor, ensemble_members_fn
 from exporter.ppo import PPOTrainer
-from exporter.sac import Trainer
+from exporter.sac import SACTrainer
 
 
 def rate(fn: Callable[[], Any], seconds: float) -> float:
@@ -60,15 +60,15 @@ def rate(fn: Callable[[], Any], seconds: float) -> float:
     return calls / (time.perf_counter() - start)
 
 
-def filled_trainer(config: SACConfig) -> Trainer:
+def filled_trainer(config: SACConfig) -> SACTrainer:
     """A trainer whose exploration passes are done (buffer filled, normalisation fitted)."""
-    trainer = Trainer(config)
+    trainer = SACTrainer(config)
     for _ in range(config.exploration_passes):
         trainer.run_pass()
     return trainer
 
 
-def env_step_rate(trainer: Trainer, seconds: float) -> float:
+def env_step_rate(trainer: SACTrainer, seconds: float) -> float:
     """Steps/s of acting (actor sampling) + env step + buffer insert, as in a learning pass."""
     env, actor = trainer.env, trainer.learner.actor
     state = {"obs": env.reset()}
@@ -77,7 +77,7 @@ def env_step_rate(trainer: Trainer, seconds: float) -> float:
         obs = state["obs"]
         with torch.no_grad():
             sampled, _, _ = actor.get_action(trainer.member_major(obs))
-        action = sampled.transpose(0, 1).reshape(len(obs), 1).numpy()
+        action = trainer.env_major(sampled)
         step = env.step(action)
         trainer.buffer.add(obs, action, step.reward_price, step.reward_emission, step.obs)
         state["obs"] = env.reset() if step.done else step.obs
@@ -85,7 +85,7 @@ def env_step_rate(trainer: Trainer, seconds: float) -> float:
     return rate(one_step, seconds)
 
 
-def update_rate(trainer: Trainer, seconds: float) -> float:
+def update_rate(trainer: SACTrainer, seconds: float) -> float:
     """Gradient updates/s (critic + actors + DvD + Polyak) on buffer batches."""
     return rate(lambda: trainer.gradient_step({}), seconds)
 
@@ -116,7 +116,7 @@ def stacked_vs_loop(members: int, hidden: tuple[int, ...], seconds: float) -> di
     }
 
 
-def onnx_latency(trainer: Trainer, seconds: float) -> dict[str, float]:
+def onnx_latency(trainer: SACTrainer, seconds: float) -> dict[str, float]:
     """Mean latency (µs) of the exported graph, batch 1 and 256, one thread."""
     with tempfile.TemporaryDirectory() as tmp:
         out = export_bundle(

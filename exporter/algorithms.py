@@ -14,8 +14,9 @@ ddpg    ``DDPGConfig``: independent members  ``exporter.ddpg`` (``deterministic`
 ppo     ``PPOConfig``: independent members   ``exporter.ppo``
 ======  ===================================  ======================================
 
-Every checkpoint names its algorithm (``"algorithm"``; SAC checkpoints, written before there was a
-choice, lack it and are SAC's), so a checkpoint is exported without being told what trained it.
+Every checkpoint names its algorithm (``"algorithm"``; SAC checkpoints written before SAC's trainer
+was a ``MemberTrainer`` lack it and are SAC's), so a checkpoint is exported without being told what
+trained it.
 """
 
 from __future__ import annotations
@@ -23,9 +24,12 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 from exporter.config import DDPGConfig, PPOConfig, SACConfig, TD3Config, config_from_dict
+
+if TYPE_CHECKING:  # the one result type of every trainer; members imports torch
+    from exporter.members import TrainResult
 
 CONFIGS: dict[str, type] = {
     "sac": SACConfig,
@@ -43,7 +47,8 @@ TRAINERS: dict[str, str] = {
     "ddpg": "exporter.ddpg",
     "ppo": "exporter.ppo",
 }
-"""The module with each algorithm's ``train(config, checkpoint_dir, on_pass)``."""
+"""The module with each algorithm's ``train(config, checkpoint_dir, on_pass)`` and
+``export(result, out_dir, name=, version=, training=)``."""
 
 MEMBER_TRAINER_CLASSES: dict[str, str] = {
     "td3": "exporter.deterministic:DeterministicTrainer",
@@ -51,25 +56,12 @@ MEMBER_TRAINER_CLASSES: dict[str, str] = {
     "ppo": "exporter.ppo:PPOTrainer",
 }
 """The ``exporter.members.MemberTrainer`` of each member algorithm: a checkpoint is read back by
-the very ``load_state_dict`` that resumes a run, so export and resume cannot disagree."""
+the very ``load_state_dict`` that resumes a run, so export and resume cannot disagree. SAC's
+export needs only its actors: ``exporter.sac.actor_from_checkpoint`` reads them without the
+replay buffer, from checkpoints of either layout."""
 
 ALGORITHM_KEY = "algorithm"
 """The checkpoint entry naming the algorithm (``exporter.members.MemberTrainer.state_dict``)."""
-
-
-class TrainResult(Protocol):
-    """What every trainer returns (``sac.TrainResult``, ``members.TrainResult``)."""
-
-    @property
-    def config(self) -> Any: ...
-    @property
-    def actor(self) -> Any: ...
-    @property
-    def history(self) -> list[dict[str, Any]]: ...
-    @property
-    def observation_names(self) -> tuple[str, ...]: ...
-    @property
-    def observation_units(self) -> tuple[str, ...]: ...
 
 
 def algorithm_of(config: object) -> str:
@@ -100,21 +92,7 @@ def export(
     training: Mapping[str, Any] | None = None,
 ) -> Path:
     """Check and write ``result``'s members as a bundle (its trainer's own export)."""
-    algorithm = algorithm_of(result.config)
-    if algorithm == "sac":
-        from exporter.export import export_bundle
-
-        return export_bundle(
-            result.actor,
-            out_dir,
-            name=name,
-            version=version,
-            config=result.config,
-            observation_names=result.observation_names,
-            observation_units=result.observation_units,
-            training=training,
-        )
-    module = importlib.import_module(TRAINERS[algorithm])
+    module = importlib.import_module(TRAINERS[algorithm_of(result.config)])
     path: Path = module.export(result, out_dir, name=name, version=version, training=training)
     return path
 
@@ -160,10 +138,10 @@ def result_from_checkpoint(path: Path) -> TrainResult:
 
 def _sac_result(path: Path) -> TrainResult:
     from clients.sim.vec_env import VecBatteryEnv
-    from exporter.sac import TrainResult as SACResult
+    from exporter import members
     from exporter.sac import actor_from_checkpoint
 
     config, actor, history = actor_from_checkpoint(path)
     names: Sequence[str] = VecBatteryEnv.observation_names
     units: Sequence[str] = VecBatteryEnv.observation_units
-    return SACResult(config, actor, history, tuple(names), tuple(units))
+    return members.TrainResult(config, actor, history, tuple(names), tuple(units))

@@ -98,6 +98,8 @@ class _PassBudget:
 class SACConfig(_PassBudget):
     """Hyperparameters of one SAC + DvD ensemble training run (``exporter.sac``)."""
 
+    algorithm: ClassVar[str] = "sac"
+
     seed: int = 0
     """Seed of every random number generator (torch, numpy); members differ by initialisation."""
     fold: int = 1

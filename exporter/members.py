@@ -1,14 +1,16 @@
-"""What the DDPG, TD3 and PPO member trainers share: run state, z-scores, pass records, export.
+"""What every ensemble trainer (SAC, DDPG, TD3, PPO) shares: run state, z-scores, pass records.
 
-An N-member ensemble of one algorithm trains like the SAC trainer (``exporter.sac``): every
-member acts in its own copies of the fold's 5 source buildings (env ``e`` runs building ``e // N``
-for member ``e % N``), the reward is the SAC trainer's ½(r̂_price + r̂_emission) z-scored from random
-exploration and scaled by c_r, one pass of all N members counts as N episodes, and after every
-learning pass the ensemble is tested zero-shot on the fold's 10 target buildings. Unlike the SAC
-ensemble the members are independent: nothing (critic, transitions, loss) is shared.
+An N-member ensemble of one algorithm trains like this: every member acts in its own copies of
+the fold's 5 source buildings (env ``e`` runs building ``e // N`` for member ``e % N``), the reward
+is ½(r̂_price + r̂_emission) z-scored from random exploration and scaled by c_r, one pass of all N
+members counts as N episodes, and after every learning pass the ensemble is tested zero-shot on
+the fold's 10 target buildings. SAC's members share a critic and a replay buffer
+(``exporter.sac``); DDPG's, TD3's and PPO's are independent: nothing (critic, transitions, loss) is
+shared.
 
 :class:`MemberTrainer` holds that common state; an algorithm subclasses it with its ``learner`` and
-``run_pass``. :func:`export_members` writes any such ensemble as bundle format 1.
+``run_pass`` (and its own checkpointed ``extra_state``); :func:`run_training` drives any of them,
+resuming from its checkpoint. :func:`export_members` writes a member ensemble as bundle format 1.
 """
 
 from __future__ import annotations
@@ -109,7 +111,7 @@ class Learner(Protocol):
 
 @dataclass
 class TrainResult:
-    """What a finished (or resumed and finished) member run returns."""
+    """What a finished (or resumed and finished) run of any trainer returns."""
 
     config: MemberConfig
     actor: nn.Module
@@ -123,7 +125,8 @@ class TrainResult:
 def training_buildings(config: MemberConfig) -> tuple[int, ...]:
     """The buildings a run trains on: the config's ``buildings`` subset, else the fold's 5.
 
-    Only DDPG/TD3 configs have ``buildings`` (specialised members) so far; PPO's train on all 5.
+    Only DDPG/TD3 configs have ``buildings`` (specialised members) so far; SAC's and PPO's train on
+    all 5.
     """
     return tuple(getattr(config, "buildings", ())) or sources(config.fold)
 

@@ -16,50 +16,33 @@ The procedure is the σ-weighted ensemble paper's (seeds/000, §3–4.2):
 
 The N actors are *stacked* (``exporter.networks.StackedActor``): every layer holds a
 ``[N, in, out]`` weight, so one batched matmul runs all members. The buffer is ``exporter.replay``.
+What every ensemble trainer shares (RNGs, env, z-score fit, pass records, the zero-shot test,
+checkpoints, ``TrainResult``, the resuming driver) is ``exporter.members``'; :class:`SACTrainer`
+adds the shared buffer and the update schedule, checkpointed as its ``extra`` state.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
-from clients.sim.splits import sources, targets
-from clients.sim.vec_env import SOC_INDEX, VecBatteryEnv
+from clients.sim.vec_env import SOC_INDEX
 from exporter import dvd
-from exporter.checkpoint import (
-    CHECKPOINT_NAME,
-    CheckpointError,
-    load_checkpoint,
-    numpy_rng_state,
-    restore_numpy_rng,
-    save_checkpoint,
-)
+from exporter.checkpoint import CheckpointError, load_checkpoint
 from exporter.config import SACConfig, config_from_dict
-from exporter.evaluation import (
-    EnsembleEvaluation,
-    evaluate_ensemble,
-    subset_costs,
-)
-from exporter.networks import (
-    StackedActor,
-    StackedLinear,
-    ZScore,
-    ensemble_members_fn,
-    observation_mask,
-    zscore_statistics,
-)
+from exporter.evaluation import MembersFn
+from exporter.export import export_bundle
+from exporter.members import MemberTrainer, TrainResult, run_training
+from exporter.networks import StackedActor, StackedLinear, ZScore, ensemble_members_fn
 from exporter.replay import Batch, ReplayBuffer
 
 
@@ -153,7 +136,7 @@ def cosine_learning_rate(update: int, total_updates: int, initial: float, final:
 # ---------------------------------------------------------------------------------------------
 # One gradient update
 # ---------------------------------------------------------------------------------------------
-class Learner:
+class SACLearner:
     """Actors, shared critic, target critic and their optimisers; ``update`` is one SAC step."""
 
     def __init__(self, config: SACConfig, obs_dim: int, action_dim: int) -> None:
@@ -169,12 +152,13 @@ class Learner:
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=config.learning_rate)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=config.learning_rate)
 
-    def set_normalization(
-        self, obs_mean: np.ndarray, obs_std: np.ndarray, obs_mask: np.ndarray
-    ) -> None:
-        """Install the exploration data's z-score (and the ignored-feature mask) in all networks."""
-        for net in (self.actor, self.critic, self.critic_target):
-            net.normalize.load_statistics(obs_mean, obs_std, obs_mask)
+    def normalizers(self) -> list[ZScore]:
+        """The z-scores of actors, critic and target critic (the exploration data's statistics)."""
+        return [net.normalize for net in (self.actor, self.critic, self.critic_target)]
+
+    def members_fn(self) -> MembersFn:
+        """The actors as the evaluation's members function (deterministic action, σ)."""
+        return ensemble_members_fn(self.actor)
 
     def update(
         self, batch: Batch, dvd_states: torch.Tensor, learning_rate: float
@@ -232,53 +216,23 @@ class Learner:
 # ---------------------------------------------------------------------------------------------
 # The loop
 # ---------------------------------------------------------------------------------------------
-@dataclass
-class TrainResult:
-    """What a finished (or resumed and finished) run returns."""
+class SACTrainer(MemberTrainer):
+    """A SAC run between passes (``exporter.members.MemberTrainer``): one shared replay buffer,
+    uniform exploration passes, then ``updates_per_step`` gradient updates per hour."""
 
+    stochastic = True
     config: SACConfig
-    actor: StackedActor
-    history: list[dict[str, Any]]
-    """One record per pass, namespaced keys (``charts/test_cost/mean``, ``losses/critic``…)."""
-    observation_names: tuple[str, ...]
-    observation_units: tuple[str, ...]
-
-
-class Trainer:
-    """State of one run between passes; ``train`` drives it and checkpoints it after every pass."""
 
     def __init__(self, config: SACConfig) -> None:
-        torch.set_num_threads(config.torch_threads)
-        torch.manual_seed(config.seed)
-        self.config = config
-        self.rng = np.random.default_rng(config.seed)
-        self.env = VecBatteryEnv(sources(config.fold), "train", copies=config.members)
-        self.steps_per_pass = self.env.episode_length
-        if config.max_pass_steps > 0:
-            self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)
-        self.obs_mask = observation_mask(self.env.observation_names, config.ignored_observations)
-        self.learner = Learner(config, self.env.obs_dim, 1)
+        super().__init__(config)
+        self.learner: SACLearner = SACLearner(config, self.env.obs_dim, 1)
         self.buffer = ReplayBuffer(config.buffer_size, self.env.obs_dim, 1)
-        self.rewards: RewardNormalizer | None = None  # fitted at the end of exploration
-        self.passes_done = 0
-        self.updates = 0
-        self.env_steps = 0
         self.update_credit = 0.0
-        self.history: list[dict[str, Any]] = []
         learning_passes = config.total_passes - config.exploration_passes
         self.total_updates = int(learning_passes * self.steps_per_pass * config.updates_per_step)
 
-    @property
-    def episodes(self) -> int:
-        """Episodes completed, counted as the paper does (a pass of N members is N episodes)."""
-        return self.passes_done * self.config.members
-
-    def member_major(self, rows: np.ndarray) -> torch.Tensor:
-        """Env rows ``[E, F]`` as ``[N, buildings, F]`` (env e: building e // N, member e % N)."""
-        n = self.config.members
-        return torch.as_tensor(rows).reshape(-1, n, rows.shape[-1]).transpose(0, 1)
-
-    def _sample_batch(self) -> tuple[Batch, torch.Tensor]:
+    def sample_batch(self) -> tuple[Batch, torch.Tensor]:
+        """Every member's batch from the shared buffer (rewards normalised), and the DvD states."""
         cfg = self.config
         idx = self.rng.integers(0, self.buffer.size, size=(cfg.members, cfg.batch_size))
         buf = self.buffer
@@ -294,16 +248,6 @@ class Trainer:
         )
         dvd_idx = self.rng.integers(0, buf.size, size=cfg.dvd_states)
         return batch, torch.from_numpy(buf.obs[dvd_idx])
-
-    def _fit_normalization(self) -> None:
-        mean, std = zscore_statistics(self.buffer.obs[: self.buffer.size])
-        self.learner.set_normalization(mean, std, self.obs_mask)
-        size = self.buffer.size
-        self.rewards = RewardNormalizer.fit(
-            self.buffer.reward_price[:size],
-            self.buffer.reward_emission[:size],
-            scale=self.config.reward_scale,
-        )
 
     def run_pass(self) -> dict[str, Any]:
         """Run every member once through the training data (learning after exploration).
@@ -324,7 +268,7 @@ class Trainer:
             else:
                 with torch.no_grad():
                     sampled, _, _ = self.learner.actor.get_action(self.member_major(obs))
-                action = sampled.transpose(0, 1).reshape(len(obs), 1).numpy()
+                action = self.env_major(sampled)
             step = self.env.step(action)
             self.buffer.add(obs, action, step.reward_price, step.reward_emission, step.obs)
             self.env_steps += 1
@@ -336,12 +280,14 @@ class Trainer:
                     self.gradient_step(losses)
             if step.done:
                 break
-        self.passes_done += 1
-        if self.passes_done == cfg.exploration_passes:
-            self._fit_normalization()
-        record = self._record(losses, time.perf_counter() - start)
-        self.history.append(record)
-        return record
+        if exploring and self.passes_done + 1 == cfg.exploration_passes:
+            size = self.buffer.size
+            self.fit_normalization(
+                self.buffer.obs[:size],
+                self.buffer.reward_price[:size],
+                self.buffer.reward_emission[:size],
+            )
+        return self.finish_pass(losses, start)
 
     def gradient_step(self, losses: dict[str, list[float]]) -> None:
         """One update on a fresh batch at the scheduled learning rate; appends to ``losses``."""
@@ -349,103 +295,42 @@ class Trainer:
         lr = cosine_learning_rate(
             self.updates, self.total_updates, cfg.learning_rate, cfg.final_learning_rate
         )
-        batch, dvd_states = self._sample_batch()
+        batch, dvd_states = self.sample_batch()
         for key, value in self.learner.update(batch, dvd_states, lr).items():
             losses.setdefault(key, []).append(value)
         losses.setdefault("charts/learning_rate", []).append(lr)
         self.updates += 1
 
-    def _record(self, losses: dict[str, list[float]], seconds: float) -> dict[str, Any]:
-        costs = self.env.costs()
-        n = self.config.members
-        member_scores = [
-            ratio_of_sums_score(subset_costs(costs, slice(m, None, n))) for m in range(n)
-        ]
-        record: dict[str, Any] = {
-            "episodes": self.episodes,
-            "pass": self.passes_done,
-            "env_steps": self.env_steps,
-            "updates": self.updates,
-            "charts/train_cost": float(np.mean(member_scores)),
-            "charts/train_cost_members": member_scores,
-            "charts/pass_seconds": seconds,
-        }
-        record |= {key: float(np.mean(values)) for key, values in losses.items()}
-        if self.passes_done >= self.config.exploration_passes:
-            record |= self.evaluate().as_record()
-        return record
+    def extra_state(self) -> dict[str, Any]:
+        """The replay buffer and the fractional update credit."""
+        return {"buffer": self.buffer.state_dict(), "update_credit": self.update_credit}
 
-    def evaluate(self) -> EnsembleEvaluation:
-        """Zero-shot test of the current ensemble on the fold's 10 target buildings."""
-        return evaluate_ensemble(
-            ensemble_members_fn(self.learner.actor),
-            targets(self.config.fold),
-            split="test",
-            max_steps=self.config.max_pass_steps,
-        )
-
-    def state_dict(self) -> dict[str, Any]:
-        """The whole run: networks, optimisers, buffer, RNG states, counters and history."""
-        return {
-            "config": dataclasses.asdict(self.config),
-            "learner": self.learner.state_dict(),
-            "buffer": self.buffer.state_dict(),
-            "rewards": None if self.rewards is None else dataclasses.asdict(self.rewards),
-            "torch_rng": torch.get_rng_state(),
-            "numpy_rng": numpy_rng_state(self.rng),
-            "passes_done": self.passes_done,
-            "updates": self.updates,
-            "env_steps": self.env_steps,
-            "update_credit": self.update_credit,
-            "history": self.history,
-        }
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`extra_state` saved."""
+        self.buffer.load_state_dict(state["buffer"])
+        self.update_credit = float(state["update_credit"])
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a checkpoint written by a run with the same config."""
-        saved = config_from_dict(SACConfig, state["config"])
-        if saved != self.config:
-            raise ValueError(
-                f"checkpoint was written with a different config: {saved} != {self.config}"
-            )
-        self.learner.load_state_dict(state["learner"])
-        self.buffer.load_state_dict(state["buffer"])
-        self.rewards = None if state["rewards"] is None else RewardNormalizer(**state["rewards"])
-        torch.set_rng_state(state["torch_rng"])
-        restore_numpy_rng(self.rng, state["numpy_rng"])
-        self.passes_done, self.updates = int(state["passes_done"]), int(state["updates"])
-        self.env_steps, self.update_credit = int(state["env_steps"]), float(state["update_credit"])
-        self.history = list(state["history"])
+        """Restore a checkpoint written by a run with the same config, in either layout.
 
-    def result(self) -> TrainResult:
-        """The run's actors and history."""
-        return TrainResult(
-            self.config,
-            self.learner.actor,
-            self.history,
-            tuple(self.env.observation_names),
-            tuple(self.env.observation_units),
-        )
+        Migration: checkpoints written before SAC was a ``MemberTrainer`` keep ``buffer`` and
+        ``update_credit`` at the top level and have no ``extra`` (nor ``algorithm``); they are
+        moved into ``extra`` here, so such a run resumes exactly where it stopped.
+        """
+        if "extra" not in state:
+            extra = {key: state[key] for key in LEGACY_EXTRA_ENTRIES}
+            state = {k: v for k, v in state.items() if k not in LEGACY_EXTRA_ENTRIES}
+            state["extra"] = extra
+        super().load_state_dict(state)
 
 
-CHECKPOINT_ENTRIES = (
-    "config",
-    "learner",
-    "buffer",
-    "rewards",
-    "torch_rng",
-    "numpy_rng",
-    "passes_done",
-    "updates",
-    "env_steps",
-    "update_credit",
-    "history",
-)
-"""What ``Trainer.state_dict`` writes; a checkpoint missing one is not a training run's."""
+LEGACY_EXTRA_ENTRIES = ("buffer", "update_credit")
+"""Top-level entries of the SAC checkpoints written before ``SACTrainer.extra_state`` held them."""
 
 
 def actor_from_checkpoint(path: Path) -> tuple[SACConfig, StackedActor, list[dict[str, Any]]]:
-    """The config, actors and history stored in a checkpoint (what ``chorus export`` needs)."""
-    state = load_checkpoint(path, CHECKPOINT_ENTRIES)
+    """The config, actors and history in a checkpoint of either layout (``chorus export``)."""
+    state = load_checkpoint(path, required=("config", "learner", "history"))
     try:
         config = config_from_dict(SACConfig, state["config"])
         weights = state["learner"]["actor"]
@@ -470,16 +355,20 @@ def train(
         on_pass: called with each pass's record (progress bars, logging).
 
     Returns:
-        The trained actors and one record per pass.
+        The trained actors (``networks.StackedActor``) and one record per pass.
     """
-    trainer = Trainer(config)
-    path = checkpoint_dir / CHECKPOINT_NAME if checkpoint_dir is not None else None
-    if path is not None and path.exists():
-        trainer.load_state_dict(load_checkpoint(path, CHECKPOINT_ENTRIES))
-    while trainer.passes_done < config.total_passes:
-        record = trainer.run_pass()
-        if path is not None:
-            save_checkpoint(trainer.state_dict(), path)
-        if on_pass is not None:
-            on_pass(record)
-    return trainer.result()
+    return run_training(SACTrainer(config), checkpoint_dir, on_pass)
+
+
+def export(result: TrainResult, out_dir: Path, *, name: str, version: str, **kwargs: Any) -> Path:
+    """Write a trained SAC ensemble as a stochastic bundle (``exporter.export.export_bundle``)."""
+    return export_bundle(
+        cast(StackedActor, result.actor),
+        out_dir,
+        name=name,
+        version=version,
+        config=cast(SACConfig, result.config),
+        observation_names=result.observation_names,
+        observation_units=result.observation_units,
+        **kwargs,
+    )

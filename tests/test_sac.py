@@ -12,17 +12,25 @@ import torch
 
 from clients.sim.vec_env import SOC_INDEX
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
+from exporter.checkpoint import CHECKPOINT_NAME, save_checkpoint
 from exporter.config import SACConfig, config_from_dict
 from exporter.networks import StackedActor, StackedLinear
 from exporter.replay import ReplayBuffer
 from exporter.sac import (
-    Learner,
+    SACLearner,
+    SACTrainer,
     TwinQCritic,
+    actor_from_checkpoint,
     cosine_learning_rate,
     diversity_embeddings,
     train,
 )
-from tests.trainer_checks import assert_resume_is_bit_exact, random_batch
+from tests.trainer_checks import (
+    assert_resume_is_bit_exact,
+    assert_same_weights,
+    random_batch,
+    untimed,
+)
 
 TINY = SACConfig(
     members=2,
@@ -112,7 +120,7 @@ def test_critic_returns_twin_q_values() -> None:
 
 def test_updates_change_actors_and_lower_critic_loss_on_a_fixed_batch() -> None:
     torch.manual_seed(0)
-    learner = Learner(dataclasses.replace(TINY, diversity_lambda=0.4), 28, 1)
+    learner = SACLearner(dataclasses.replace(TINY, diversity_lambda=0.4), 28, 1)
     batch = random_batch(2, 64)
     states = torch.randn(20, 28)
     before = [p.detach().clone() for p in learner.actor.parameters()]
@@ -126,7 +134,7 @@ def test_updates_change_actors_and_lower_critic_loss_on_a_fixed_batch() -> None:
 def test_lambda_zero_ignores_the_diversity_states() -> None:
     def step(lam: float, states_seed: int) -> list[torch.Tensor]:
         torch.manual_seed(0)
-        learner = Learner(dataclasses.replace(TINY, diversity_lambda=lam), 28, 1)
+        learner = SACLearner(dataclasses.replace(TINY, diversity_lambda=lam), 28, 1)
         torch.manual_seed(1)
         info = learner.update(
             random_batch(2, 16),
@@ -195,3 +203,42 @@ def test_short_training_run_learns_and_logs_namespaced_keys() -> None:
 
 def test_resume_from_checkpoint_continues_identically(tmp_path: Path) -> None:
     assert_resume_is_bit_exact(TINY, tmp_path, train, kill_after_pass=3)
+
+
+OLD_LAYOUT = {
+    "config",
+    "learner",
+    "buffer",
+    "rewards",
+    "torch_rng",
+    "numpy_rng",
+    "passes_done",
+    "updates",
+    "env_steps",
+    "update_credit",
+    "history",
+}
+"""The entries of a SAC checkpoint written before ``SACTrainer`` was a ``MemberTrainer``."""
+
+
+def test_a_checkpoint_of_the_old_layout_resumes_identically(tmp_path: Path) -> None:
+    # 0.3 updates an hour leave a fractional update credit in the checkpoint after a pass.
+    config = dataclasses.replace(TINY, episodes=8, max_pass_steps=24, updates_per_step=0.3)
+    reference = train(config)
+    trainer = SACTrainer(config)
+    for _ in range(3):  # 2 exploration passes, 1 learning pass
+        trainer.run_pass()
+    state = trainer.state_dict()
+    assert state["algorithm"] == "sac" and 0.0 < state["extra"]["update_credit"] < 1.0
+    old = {k: v for k, v in state.items() if k not in ("algorithm", "extra")} | state["extra"]
+    assert set(old) == OLD_LAYOUT
+    save_checkpoint(old, tmp_path / CHECKPOINT_NAME)
+
+    _, actor, history = actor_from_checkpoint(tmp_path / CHECKPOINT_NAME)  # chorus export
+    assert len(history) == 3
+    assert_same_weights(actor, trainer.learner.actor)
+
+    resumed = train(config, tmp_path)
+    assert untimed(resumed.history) == untimed(reference.history)
+    assert resumed.history[-1]["updates"] == reference.history[-1]["updates"] > 0
+    assert_same_weights(resumed.actor, reference.actor)

@@ -27,8 +27,19 @@ def random_batch(members: int, size: int, obs_dim: int = 28, seed: int = 0) -> B
     )
 
 
+def untimed(history: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The records without their wall-clock ``charts/pass_seconds`` (all else is reproducible)."""
+    return [{k: v for k, v in r.items() if k != "charts/pass_seconds"} for r in history]
+
+
+def assert_same_weights(a: nn.Module, b: nn.Module) -> None:
+    """Every tensor of ``a``'s state dict equals ``b``'s, bit for bit."""
+    for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+
+
 class Finished(Protocol):
-    """What the trainers' ``train`` returns (``sac.TrainResult``, ``members.TrainResult``)."""
+    """What the trainers' ``train`` returns (``members.TrainResult``)."""
 
     @property
     def actor(self) -> nn.Module: ...
@@ -57,14 +68,7 @@ def assert_resume_is_bit_exact(
         train(config, tmp_path, on_pass=kill)
     assert (tmp_path / CHECKPOINT_NAME).exists()
     resumed = train(config, tmp_path)
-
-    def untimed(history: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        return [{k: v for k, v in r.items() if k != "charts/pass_seconds"} for r in history]
-
     assert untimed(resumed.history) == untimed(reference.history)
-    for a, b in zip(
-        reference.actor.state_dict().values(), resumed.actor.state_dict().values(), strict=True
-    ):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert_same_weights(resumed.actor, reference.actor)
     with pytest.raises(ValueError, match="different config"):
         train(dataclasses.replace(config, seed=1), tmp_path)
