@@ -47,7 +47,7 @@ from exporter.bundle import StackedActorWeights
 from exporter.config import DDPGConfig
 from exporter.evaluation import MembersFn
 from exporter.member_specs import MemberSpec
-from exporter.members import MemberTrainer, TrainResult, export_members, run_training
+from exporter.members import OffPolicyTrainer, TrainResult, export_members, run_training
 from exporter.networks import StackedLinear, ZScore
 from exporter.replay import Batch, ReplayBuffer
 
@@ -526,8 +526,8 @@ class DeterministicLearner:
 # ---------------------------------------------------------------------------------------------
 # The loop
 # ---------------------------------------------------------------------------------------------
-class DeterministicTrainer(MemberTrainer):
-    """A DDPG or TD3 run between passes (``exporter.members.MemberTrainer``).
+class DeterministicTrainer(OffPolicyTrainer):
+    """A DDPG or TD3 run between passes (``exporter.members.OffPolicyTrainer``).
 
     With ``specs`` (seed 001's differently tuned members) each member's discount, learning rates,
     batch size, widths and reward factor (applied on top of the config's c_r) come from its spec,
@@ -559,7 +559,6 @@ class DeterministicTrainer(MemberTrainer):
         self.noise = OrnsteinUhlenbeck(
             (self.env.num_envs, 1), config.ou_theta, config.ou_sigma * config.action_scale
         )
-        self.update_credit = 0.0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Uniform during the observation steps, then μ(s) + c_a·OU clipped to ±c_a."""
@@ -584,17 +583,9 @@ class DeterministicTrainer(MemberTrainer):
             self.env_steps += 1
             obs = step.obs
             if self.rewards is None and self.env_steps >= cfg.observation_steps:
-                size = self.buffer.size
-                self.fit_normalization(
-                    self.buffer.obs[:size],
-                    self.buffer.reward_price[:size],
-                    self.buffer.reward_emission[:size],
-                )
+                self.fit_normalization_from_buffer()
             elif self.rewards is not None:
-                self.update_credit += cfg.updates_per_step
-                while self.update_credit >= 1.0:
-                    self.update_credit -= 1.0
-                    self.gradient_step(losses)
+                self.learn(losses)
             if step.done:
                 break
         return self.finish_pass(losses, start)
@@ -622,15 +613,6 @@ class DeterministicTrainer(MemberTrainer):
         for key, value in self.learner.update(self.sample_batch(), self.updates).items():
             losses.setdefault(key, []).append(value)
         self.updates += 1
-
-    def extra_state(self) -> dict[str, Any]:
-        """The replay buffer and the fractional update credit."""
-        return {"buffer": self.buffer.state_dict(), "update_credit": self.update_credit}
-
-    def load_extra_state(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`extra_state` saved."""
-        self.buffer.load_state_dict(state["buffer"])
-        self.update_credit = float(state["update_credit"])
 
 
 def train(

@@ -54,6 +54,7 @@ from exporter.export import (
     probe_observations,
 )
 from exporter.networks import ZScore, observation_mask, zscore_statistics
+from exporter.replay import ReplayBuffer
 
 DETERMINISTIC_STRATEGIES: tuple[str, ...] = ("mean", "data_center")
 """Aggregations evaluated for members without σ (seed 001's mean and data center)."""
@@ -267,6 +268,51 @@ class MemberTrainer:
             tuple(self.env.observation_names),
             tuple(self.env.observation_units),
         )
+
+
+class OffPolicyTrainer(MemberTrainer):
+    """A member trainer that learns from a replay buffer (SAC, DDPG, TD3): the buffer, the
+    fractional update credit and the normalisation fitted on the buffer's first transitions.
+
+    Subclasses create ``self.buffer`` and implement :meth:`gradient_step`; their ``run_pass``
+    calls :meth:`learn` after every learning hour.
+    """
+
+    buffer: ReplayBuffer
+
+    def __init__(self, config: MemberConfig, copies: int | None = None) -> None:
+        super().__init__(config, copies)
+        self.update_credit = 0.0
+        """Updates owed but not yet run: ``updates_per_step`` accrues every hour, fractions too."""
+
+    def learn(self, losses: dict[str, list[float]]) -> None:
+        """The whole gradient updates this hour's credit buys (``config.updates_per_step``)."""
+        self.update_credit += self.config.updates_per_step  # type: ignore[attr-defined]
+        while self.update_credit >= 1.0:
+            self.update_credit -= 1.0
+            self.gradient_step(losses)
+
+    def gradient_step(self, losses: dict[str, list[float]]) -> None:
+        """One update on a fresh batch; appends its losses to ``losses``."""
+        raise NotImplementedError
+
+    def fit_normalization_from_buffer(self) -> None:
+        """:meth:`fit_normalization` on every transition in the buffer (the exploration data)."""
+        size = self.buffer.size
+        self.fit_normalization(
+            self.buffer.obs[:size],
+            self.buffer.reward_price[:size],
+            self.buffer.reward_emission[:size],
+        )
+
+    def extra_state(self) -> dict[str, Any]:
+        """The replay buffer and the fractional update credit."""
+        return {"buffer": self.buffer.state_dict(), "update_credit": self.update_credit}
+
+    def load_extra_state(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`extra_state` saved."""
+        self.buffer.load_state_dict(state["buffer"])
+        self.update_credit = float(state["update_credit"])
 
 
 def evaluation_strategies(stochastic: bool) -> tuple[str, ...]:

@@ -41,7 +41,7 @@ from exporter.checkpoint import CheckpointError, load_checkpoint
 from exporter.config import SACConfig, config_from_dict
 from exporter.evaluation import MembersFn
 from exporter.export import export_bundle
-from exporter.members import MemberTrainer, TrainResult, run_training
+from exporter.members import OffPolicyTrainer, TrainResult, run_training
 from exporter.networks import StackedActor, StackedLinear, ZScore, ensemble_members_fn
 from exporter.replay import Batch, ReplayBuffer
 
@@ -216,8 +216,8 @@ class SACLearner:
 # ---------------------------------------------------------------------------------------------
 # The loop
 # ---------------------------------------------------------------------------------------------
-class SACTrainer(MemberTrainer):
-    """A SAC run between passes (``exporter.members.MemberTrainer``): one shared replay buffer,
+class SACTrainer(OffPolicyTrainer):
+    """A SAC run between passes (``exporter.members.OffPolicyTrainer``): one shared replay buffer,
     uniform exploration passes, then ``updates_per_step`` gradient updates per hour."""
 
     stochastic = True
@@ -227,7 +227,6 @@ class SACTrainer(MemberTrainer):
         super().__init__(config)
         self.learner: SACLearner = SACLearner(config, self.env.obs_dim, 1)
         self.buffer = ReplayBuffer(config.buffer_size, self.env.obs_dim, 1)
-        self.update_credit = 0.0
         learning_passes = config.total_passes - config.exploration_passes
         self.total_updates = int(learning_passes * self.steps_per_pass * config.updates_per_step)
 
@@ -274,19 +273,11 @@ class SACTrainer(MemberTrainer):
             self.env_steps += 1
             obs = step.obs
             if not exploring:
-                self.update_credit += cfg.updates_per_step
-                while self.update_credit >= 1.0:
-                    self.update_credit -= 1.0
-                    self.gradient_step(losses)
+                self.learn(losses)
             if step.done:
                 break
         if exploring and self.passes_done + 1 == cfg.exploration_passes:
-            size = self.buffer.size
-            self.fit_normalization(
-                self.buffer.obs[:size],
-                self.buffer.reward_price[:size],
-                self.buffer.reward_emission[:size],
-            )
+            self.fit_normalization_from_buffer()
         return self.finish_pass(losses, start)
 
     def gradient_step(self, losses: dict[str, list[float]]) -> None:
@@ -300,15 +291,6 @@ class SACTrainer(MemberTrainer):
             losses.setdefault(key, []).append(value)
         losses.setdefault("charts/learning_rate", []).append(lr)
         self.updates += 1
-
-    def extra_state(self) -> dict[str, Any]:
-        """The replay buffer and the fractional update credit."""
-        return {"buffer": self.buffer.state_dict(), "update_credit": self.update_credit}
-
-    def load_extra_state(self, state: dict[str, Any]) -> None:
-        """Restore what :meth:`extra_state` saved."""
-        self.buffer.load_state_dict(state["buffer"])
-        self.update_credit = float(state["update_credit"])
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a checkpoint written by a run with the same config, in either layout.
