@@ -1,7 +1,11 @@
-"""The protocol's `gated` method on fold 1 trial 4 (a softmax gate over that trial's 40-episode diverse bundle)."""
+"""The protocol's `gated` method on fold 1 trial 4: a softmax gate over its diverse bundle."""
+
 import dataclasses
+
 from exporter.config import SACConfig
 from exporter.protocol.runs import RunSpec, config_keys, default_bases, method, run_one
+
 spec = RunSpec(method("gated"), 1, 4)
-bases = {k: dataclasses.asdict(v) for k, v in default_bases(SACConfig(episodes=40), config_keys([spec])).items()}
+configs = default_bases(SACConfig(episodes=40), config_keys([spec]))
+bases = {k: dataclasses.asdict(v) for k, v in configs.items()}
 print(run_one(spec, bases, "/work/main/runs/s4_fold1"), flush=True)
