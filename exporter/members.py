@@ -85,6 +85,13 @@ class MemberConfig(Protocol):
         ...
 
 
+class OffPolicyConfig(MemberConfig, Protocol):
+    """A replay-buffer trainer's config (SAC, DDPG, TD3): also its update rate."""
+
+    @property
+    def updates_per_step(self) -> float: ...
+
+
 class Learner(Protocol):
     """An algorithm's networks and optimisers, checkpointed as tensors."""
 
@@ -272,22 +279,23 @@ class MemberTrainer:
 
 class OffPolicyTrainer(MemberTrainer):
     """A member trainer that learns from a replay buffer (SAC, DDPG, TD3): the buffer, the
-    fractional update credit and the normalisation fitted on the buffer's first transitions.
+    fractional update credit and the normalisation fitted on the exploration transitions in it.
 
     Subclasses create ``self.buffer`` and implement :meth:`gradient_step`; their ``run_pass``
     calls :meth:`learn` after every learning hour.
     """
 
     buffer: ReplayBuffer
+    config: OffPolicyConfig
 
-    def __init__(self, config: MemberConfig, copies: int | None = None) -> None:
+    def __init__(self, config: OffPolicyConfig, copies: int | None = None) -> None:
         super().__init__(config, copies)
         self.update_credit = 0.0
         """Updates owed but not yet run: ``updates_per_step`` accrues every hour, fractions too."""
 
     def learn(self, losses: dict[str, list[float]]) -> None:
         """The whole gradient updates this hour's credit buys (``config.updates_per_step``)."""
-        self.update_credit += self.config.updates_per_step  # type: ignore[attr-defined]
+        self.update_credit += self.config.updates_per_step
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
             self.gradient_step(losses)
