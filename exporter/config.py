@@ -95,7 +95,34 @@ class _PassBudget:
 
 
 @dataclass(frozen=True)
-class SACConfig(_PassBudget):
+class _DomainRandomization:
+    """Per-pass load and PV factors of the training environments (every member trainer's)."""
+
+    load_scale_range: tuple[float, float] = (1.0, 1.0)
+    """Domain randomisation: at every pass, each training environment's non-shiftable load is
+    multiplied by its own factor, drawn log-uniformly from [low, high] (a home of another size);
+    (1, 1), the default, trains on the data as recorded."""
+    pv_scale_range: tuple[float, float] = (1.0, 1.0)
+    """The same for its PV generation (another array size), drawn independently of the load's."""
+
+    @property
+    def randomizes_domain(self) -> bool:
+        """Whether any factor range is wider than the single value 1."""
+        return (self.load_scale_range, self.pv_scale_range) != ((1.0, 1.0), (1.0, 1.0))
+
+    def _check_domain_ranges(self) -> None:
+        for name in ("load_scale_range", "pv_scale_range"):
+            value = getattr(self, name)
+            if (
+                len(value) != 2
+                or not all(math.isfinite(v) and v > 0 for v in value)
+                or value[0] > value[1]
+            ):
+                raise ValueError(f"{name} must be (low, high) with 0 < low <= high, got {value}")
+
+
+@dataclass(frozen=True)
+class SACConfig(_DomainRandomization, _PassBudget):
     """Hyperparameters of one SAC + DvD ensemble training run (``exporter.sac``)."""
 
     algorithm: ClassVar[str] = "sac"
@@ -164,6 +191,7 @@ class SACConfig(_PassBudget):
         if self.members < 1:
             raise ValueError(f"members must be >= 1, got {self.members}")
         self._check_episode_budget()
+        self._check_domain_ranges()
         if self.diversity_lambda < 0.0 or self.updates_per_step <= 0.0:
             raise ValueError("diversity_lambda must be >= 0 and updates_per_step > 0")
         if self.diversity_lambda > 0.0 and self.members < 2:
@@ -186,7 +214,7 @@ def _check_common(fold: int, members: int) -> None:
 
 
 @dataclass(frozen=True)
-class DDPGConfig:
+class DDPGConfig(_DomainRandomization):
     """Hyperparameters of an N-member DDPG ensemble (``exporter.ddpg``), seed 001's Table 1.
 
     Departures for CityLearn are said at each field: the discount, reward and critic are the SAC
@@ -258,6 +286,7 @@ class DDPGConfig:
     def __post_init__(self) -> None:
         _check_common(self.fold, self.members)
         _check_buildings(self.fold, self.buildings)
+        self._check_domain_ranges()
         if self.observation_steps < 1 or self.policy_delay < 1 or self.updates_per_step <= 0.0:
             raise ValueError("observation_steps, policy_delay must be >= 1, updates_per_step > 0")
         if self.episodes < self.members:
@@ -288,7 +317,7 @@ class TD3Config(DDPGConfig):
 
 
 @dataclass(frozen=True)
-class PPOConfig(_PassBudget):
+class PPOConfig(_DomainRandomization, _PassBudget):
     """Hyperparameters of an N-member PPO ensemble (``exporter.ppo``).
 
     Seed 002 trained its PPO members with RLlib and names no settings of its own, so these are
@@ -352,6 +381,7 @@ class PPOConfig(_PassBudget):
     def __post_init__(self) -> None:
         _check_common(self.fold, self.members)
         self._check_episode_budget()
+        self._check_domain_ranges()
         if min(self.rollout_hours, self.epochs, self.minibatch_size) < 1:
             raise ValueError("rollout_hours, epochs and minibatch_size must be >= 1")
 

@@ -574,7 +574,7 @@ class DeterministicTrainer(OffPolicyTrainer):
         cfg = self.config
         start = time.perf_counter()
         losses: dict[str, list[float]] = {}
-        obs = self.env.reset()
+        obs = self.reset_env()
         self.noise.reset()
         for _ in range(self.steps_per_pass):
             action = self.act(obs)

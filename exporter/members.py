@@ -60,6 +60,9 @@ DETERMINISTIC_STRATEGIES: tuple[str, ...] = ("mean", "data_center")
 """Aggregations evaluated for members without σ (seed 001's mean and data center)."""
 
 
+_DOMAIN_STREAM = 0xD0  # second seed word of the domain-randomisation RNG
+
+
 class MemberConfig(Protocol):
     """The fields every member trainer's config has (``exporter.config``), read-only."""
 
@@ -79,6 +82,12 @@ class MemberConfig(Protocol):
     def max_pass_steps(self) -> int: ...
     @property
     def torch_threads(self) -> int: ...
+    @property
+    def load_scale_range(self) -> tuple[float, float]: ...
+    @property
+    def pv_scale_range(self) -> tuple[float, float]: ...
+    @property
+    def randomizes_domain(self) -> bool: ...
     @property
     def total_passes(self) -> int:
         """Passes until the episode budget is spent."""
@@ -164,10 +173,24 @@ class MemberTrainer:
             self.steps_per_pass = min(self.steps_per_pass, config.max_pass_steps)
         self.obs_mask = observation_mask(self.env.observation_names, config.ignored_observations)
         self.rewards: RewardNormalizer | None = None  # fitted once exploration data is in
+        # Its own stream, so that runs without domain randomisation draw exactly as before.
+        self.domain_rng = np.random.default_rng([config.seed, _DOMAIN_STREAM])
         self.passes_done = 0
         self.updates = 0
         self.env_steps = 0
         self.history: list[dict[str, Any]] = []
+
+    def reset_env(self) -> np.ndarray:
+        """Start a training pass: the env's reset, with this pass's load and PV factors drawn
+        log-uniformly per environment when the config randomises the domain."""
+        if not self.config.randomizes_domain:
+            return self.env.reset()
+        n = self.env.num_envs
+        load, pv = (
+            np.exp(self.domain_rng.uniform(np.log(low), np.log(high), size=n))
+            for low, high in (self.config.load_scale_range, self.config.pv_scale_range)
+        )
+        return self.env.reset(load_scale=load, pv_scale=pv)
 
     def member_major(self, rows: np.ndarray) -> torch.Tensor:
         """Env rows ``[E, F]`` as ``[N, buildings, F]`` (env e: building e // N, member e % N)."""
@@ -243,6 +266,7 @@ class MemberTrainer:
             "rewards": None if self.rewards is None else dataclasses.asdict(self.rewards),
             "torch_rng": torch.get_rng_state(),
             "numpy_rng": numpy_rng_state(self.rng),
+            "domain_rng": numpy_rng_state(self.domain_rng),
             "passes_done": self.passes_done,
             "updates": self.updates,
             "env_steps": self.env_steps,
@@ -261,6 +285,8 @@ class MemberTrainer:
         self.rewards = None if state["rewards"] is None else RewardNormalizer(**state["rewards"])
         torch.set_rng_state(state["torch_rng"])
         restore_numpy_rng(self.rng, state["numpy_rng"])
+        if "domain_rng" in state:  # checkpoints from before domain randomisation have none
+            restore_numpy_rng(self.domain_rng, state["domain_rng"])
         self.passes_done, self.updates = int(state["passes_done"]), int(state["updates"])
         self.env_steps = int(state["env_steps"])
         self.history = list(state["history"])

@@ -266,7 +266,7 @@ class PPOTrainer(MemberTrainer):
 
     def _explore(self) -> dict[str, list[float]]:
         c_a = self.config.action_scale
-        obs = self.env.reset()
+        obs = self.reset_env()
         for _ in range(self.steps_per_pass):
             step = self.env.step(self.rng.uniform(-c_a, c_a, (len(obs), 1)).astype(np.float32))
             self.exploration[0].append(obs)
@@ -280,7 +280,7 @@ class PPOTrainer(MemberTrainer):
 
     def _learn(self) -> dict[str, list[float]]:
         losses: dict[str, list[float]] = {}
-        obs = self.env.reset()
+        obs = self.reset_env()
         hours = 0
         while hours < self.steps_per_pass:
             obs, steps, last_value, done = self.collect(obs, self.steps_per_pass - hours)

@@ -258,7 +258,7 @@ class SACTrainer(OffPolicyTrainer):
         start = time.perf_counter()
         exploring = self.passes_done < cfg.exploration_passes
         losses: dict[str, list[float]] = {}
-        obs = self.env.reset()
+        obs = self.reset_env()
         for _ in range(self.steps_per_pass):
             if exploring:
                 action = self.rng.uniform(

@@ -61,15 +61,18 @@ def _parse_bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
-def _option_type(annotation: Any) -> tuple[Callable[[str], Any], str | None]:
+def _option_type(annotation: Any) -> tuple[Callable[[str], Any], str | int | None]:
     """The argparse ``type`` and ``nargs`` of a config field's type.
 
     ``tuple[int, ...]`` takes one or more values; ``tuple[str, ...]`` zero or more (an empty list
-    of ignored observations is meaningful).
+    of ignored observations is meaningful); a fixed-length ``tuple[float, float]`` exactly two.
     """
     if typing.get_origin(annotation) is tuple:
-        (item, _) = typing.get_args(annotation)
-        return item, "*" if item is str else "+"
+        args = typing.get_args(annotation)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return args[0], "*" if args[0] is str else "+"
+        if len(set(args)) == 1:
+            return args[0], len(args)
     if annotation is bool:
         return _parse_bool, None
     if annotation in (int, float, str):

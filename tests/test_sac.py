@@ -230,7 +230,9 @@ def test_a_checkpoint_of_the_old_layout_resumes_identically(tmp_path: Path) -> N
         trainer.run_pass()
     state = trainer.state_dict()
     assert state["algorithm"] == "sac" and 0.0 < state["extra"]["update_credit"] < 1.0
-    old = {k: v for k, v in state.items() if k not in ("algorithm", "extra")} | state["extra"]
+    # Nor had it the domain-randomisation RNG (unused when, as here, the domain is not randomised).
+    new_entries = ("algorithm", "extra", "domain_rng")
+    old = {k: v for k, v in state.items() if k not in new_entries} | state["extra"]
     assert set(old) == OLD_LAYOUT
     save_checkpoint(old, tmp_path / CHECKPOINT_NAME)
 

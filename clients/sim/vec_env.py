@@ -14,6 +14,11 @@ advances one row and applies the action to that row, so an episode of T rows has
 Observations are the 28 of `clients.sim.citylearn_data.OBSERVATION_NAMES`, raw (un-normalised),
 float32: the row's calendar, weather, carbon, load, PV generation and pricing, plus the SoC and net
 electricity consumption at the end of the row.
+
+Domain randomisation: `reset(load_scale=..., pv_scale=...)` multiplies each environment's
+non-shiftable load and PV generation by its own factor for that episode, in the observations and in
+the physics and costs alike (the no-battery net d − g and its costs are recomputed from the scaled
+series). Without factors an episode is the data as recorded, bit for bit.
 """
 
 from __future__ import annotations
@@ -40,6 +45,8 @@ from clients.sim.splits import split_rows
 FloatArray = NDArray[np.float64]
 SOC_INDEX = OBSERVATION_NAMES.index("electrical_storage_soc")
 NET_INDEX = OBSERVATION_NAMES.index("net_electricity_consumption")
+LOAD_INDEX = OBSERVATION_NAMES.index("non_shiftable_load")
+PV_INDEX = OBSERVATION_NAMES.index("solar_generation")
 
 # Per-row inputs that the step needs, stacked so that one np.repeat serves them all.
 _NOOP_NET, _PRICE, _CARBON, _NOOP_PRICE, _NOOP_EMISSION = range(5)
@@ -138,6 +145,15 @@ class VecBatteryEnv:
         self._exogenous = np.stack([_exogenous_observations(d, rows) for d in data], axis=1)
         # [T, 5, B]: a row's inputs repeat into contiguous [5, E] lines, fast to compute with.
         self._inputs = np.stack([_row_inputs(d, rows) for d in data], axis=2)
+        # [T, 2, B] load and PV [kWh], to rebuild d − g and its costs under domain randomisation.
+        self._load_pv_kwh = np.stack(
+            [
+                np.stack([d.non_shiftable_load_kwh[rows], d.solar_generation_kwh[rows]], axis=1)
+                for d in data
+            ],
+            axis=2,
+        ).astype(np.float64)
+        self._scales: FloatArray | None = None  # [2, E] load and PV factors of this episode
         self._params = BatteryParams.from_specs([d.battery for d in data for _ in range(copies)])
         self._t = -1  # episode row of the current observation; -1 before the first reset
         self._state = initial_state(self._params)
@@ -155,6 +171,11 @@ class VecBatteryEnv:
         return self._state.soc.copy()
 
     @property
+    def domain_scales(self) -> FloatArray | None:
+        """[2, E] load and PV factors of the current episode; None: the data as recorded."""
+        return None if self._scales is None else self._scales.copy()
+
+    @property
     def capacity_kwh(self) -> FloatArray:
         """[E] degraded battery capacity."""
         return self._state.capacity_kwh.copy()
@@ -166,16 +187,44 @@ class VecBatteryEnv:
 
     def _row(self, t: int) -> FloatArray:
         """[5, E] per-row inputs of episode row t, one column per environment."""
-        return np.repeat(self._inputs[t], self.copies, axis=1)
+        row = np.repeat(self._inputs[t], self.copies, axis=1)
+        if self._scales is not None:
+            load_kwh, pv_kwh = np.repeat(self._load_pv_kwh[t], self.copies, axis=1) * self._scales
+            row[_NOOP_NET] = load_kwh - pv_kwh
+            row[_NOOP_PRICE], row[_NOOP_EMISSION] = hourly_costs(
+                row[_NOOP_NET], row[_PRICE], row[_CARBON]
+            )
+        return row
 
     def _observe(self) -> NDArray[np.float32]:
         obs = np.repeat(self._exogenous[self._t], self.copies, axis=0)
+        if self._scales is not None:
+            obs[:, LOAD_INDEX] *= self._scales[0].astype(np.float32)
+            obs[:, PV_INDEX] *= self._scales[1].astype(np.float32)
         obs[:, SOC_INDEX] = self._state.soc
         obs[:, NET_INDEX] = self._net_kwh
         return obs
 
-    def reset(self) -> NDArray[np.float32]:
-        """Start a new episode at the split's first row; returns the [E, 28] observation."""
+    def reset(
+        self, load_scale: ArrayLike | None = None, pv_scale: ArrayLike | None = None
+    ) -> NDArray[np.float32]:
+        """Start a new episode at the split's first row; returns the [E, 28] observation.
+
+        Args:
+            load_scale: [E] factors (≥ 0) on each environment's non-shiftable load for this
+                episode; None: 1.
+            pv_scale: [E] factors (≥ 0) on each environment's PV generation; None: 1.
+
+        Raises:
+            ValueError: a factor array of the wrong shape, or a factor that is negative or not
+                finite.
+        """
+        if load_scale is None and pv_scale is None:
+            self._scales = None
+        else:
+            self._scales = np.stack(
+                [self._factors(load_scale, "load_scale"), self._factors(pv_scale, "pv_scale")]
+            )
         self._t = 0
         self._state = initial_state(self._params)
         row = self._row(0)
@@ -183,6 +232,16 @@ class VecBatteryEnv:
         self._net_kwh = row[_NOOP_NET].copy()
         self._totals = row[[_NOOP_PRICE, _NOOP_EMISSION, _NOOP_PRICE, _NOOP_EMISSION]]
         return self._observe()
+
+    def _factors(self, values: ArrayLike | None, name: str) -> FloatArray:
+        if values is None:
+            return np.ones(self.num_envs)
+        factors = np.asarray(values, dtype=np.float64)
+        if factors.shape != (self.num_envs,):
+            raise ValueError(f"{name} must have shape ({self.num_envs},), got {factors.shape}")
+        if not np.all(np.isfinite(factors)) or np.any(factors < 0):
+            raise ValueError(f"{name} factors must be finite and >= 0")
+        return factors
 
     def step(self, action: ArrayLike) -> VecStep:
         """Apply `action` ([E] or [E, 1] fractions of capacity) to the next row.
