@@ -47,7 +47,20 @@ def test_methods_parse_and_reject_unknown_names() -> None:
     assert runs.method("single") == runs.Method("single", "Single Policy (N=1)", 1, 0.0, "sac")
     assert runs.method("diverse_0.6").diversity_lambda == 0.6
     assert runs.method("non_diverse").members == 4
-    for bad in ("diverse_0", "diverse_x", "ensemble"):
+    eight = runs.method("diverse_0.4_n8")
+    assert (eight.members, eight.diversity_lambda, eight.label) == (8, 0.4, "Diverse (N=8, λ=0.4)")
+    assert runs.method("diverse_0.2").label == "Diverse (N=4, λ=0.2)"
+    base = dataclasses.replace(TINY, episodes=16, exploration_episodes=8)  # one random pass of 8
+    config = runs.RunSpec(eight, fold=1, trial=0).config(base)
+    assert (config.members, config.diversity_lambda) == (8, 0.4)
+    for bad in (
+        "diverse_0",
+        "diverse_x",
+        "ensemble",
+        "diverse_0.4_n1",
+        "diverse_0.4_n",
+        "diverse_inf",
+    ):
         with pytest.raises(ValueError, match="unknown method"):
             runs.method(bad)
     assert len(runs.run_specs(runs.DEFAULT_METHODS, [1, 2, 3], 5)) == 90
@@ -152,6 +165,24 @@ def test_markdown_report_holds_both_tables_with_hand_computed_means() -> None:
     # 2 against 2 trials: p ≥ 1/6, so nothing can be marked, and the report says so.
     assert "smallest p an exact test can give is 0.167" in text
     assert "**" not in text
+
+
+def test_the_n_sweep_has_its_own_table_and_never_stands_in_for_the_n4_ensemble() -> None:
+    results = [_run("single", t, 1, [0.90] * 112) for t in range(2)]
+    results += [_run("diverse_0.4", t, 4, [0.84] * 28) for t in range(2)]
+    results += [_run("diverse_0.4_n2", t, 2, [0.86] * 56) for t in range(2)]
+    results += [_run("diverse_0.4_n8", t, 8, [0.80] * 14) for t in range(2)]  # the best, N=8
+    assert best_diverse(results) == "diverse_0.4"
+    text = report.results_markdown(results, {"rbc_tou": {1: 0.93}})
+    table = text[text.index("## Every N at λ = 0.4") :].split("\n\n")[1].splitlines()
+    assert [row.split(" | ")[0] for row in table[2:]] == [
+        "| Single Policy (N=1)",
+        "| Diverse (N=2, λ=0.4)",
+        "| Diverse (N=4, λ=0.4)",
+        "| Diverse (N=8, λ=0.4)",
+    ]
+    assert table[-1].endswith("| 80.00 ± 0.00 (n=2) |")
+    assert "## Every λ" not in text  # one λ at N=4
 
 
 def test_figures_are_written(tmp_path: Path) -> None:

@@ -146,6 +146,7 @@ def results_markdown(
         lines += _table1(groups, columns, costs, ensembles, diverse)
         lines += _table2(groups, columns, costs, ensembles, diverse)
         lines += _every_lambda(groups, columns, costs)
+        lines += _every_size(groups, columns, costs)
         if bounds is not None:
             lines += _shares(groups, columns, ensembles, bounds)
     lines += every_method_table(results)
@@ -302,12 +303,38 @@ def _every_lambda(
     columns: list[Column],
     costs: Mapping[tuple[str, str], FloatArray],
 ) -> list[str]:
-    lambdas = sorted(m for m in groups if m.startswith("diverse_"))
+    lambdas = sorted(m for m in groups if m.startswith("diverse_") and method(m).members == 4)
     if len(lambdas) < 2:
         return []
     lines = ["## Every λ (σ-weighted)", "", *_header(columns, "Method")]
     lines += [_row(method(name).label, costs[name, "sigma_weighted"]) for name in lambdas]
     return [*lines, ""]
+
+
+def _every_size(
+    groups: Mapping[str, Sequence[RunResult]],
+    columns: list[Column],
+    costs: Mapping[tuple[str, str], FloatArray],
+) -> list[str]:
+    """Appendix A: the diverse ensemble by size N at each λ run with more than one size."""
+    sizes: dict[float, list[tuple[int, str]]] = {}
+    for name in groups:
+        if name.startswith("diverse_"):
+            m = method(name)
+            sizes.setdefault(m.diversity_lambda, []).append((m.members, name))
+    lines: list[str] = []
+    for lam, named in sorted(sizes.items()):
+        if len(named) < 2:
+            continue
+        rows = [(1, "single")] * ("single" in groups) + sorted(named)
+        lines += [
+            f"## Every N at λ = {lam:g} (σ-weighted; N = 1 is the Single Policy)",
+            "",
+            *_header(columns, "Method"),
+            *(_row(method(name).label, costs[name, "sigma_weighted"]) for _, name in rows),
+            "",
+        ]
+    return lines
 
 
 def _shares(

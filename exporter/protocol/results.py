@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from exporter.evaluation import EVALUATION_STRATEGIES
-from exporter.protocol.runs import HISTORY_NAME, TEST_COST_PREFIX
+from exporter.protocol.runs import HISTORY_NAME, TEST_COST_PREFIX, method
 
 STRATEGY_LABELS = {
     "sigma_weighted": "σ-weighted",
@@ -96,10 +96,13 @@ def cost_at(run: RunResult, episode: int, strategy: str) -> float:
 
 
 def best_diverse(results: Sequence[RunResult]) -> str | None:
-    """The diverse method (λ) with the lowest mean final σ-weighted test cost (paper's choice)."""
+    """The diverse method (λ, N=4) with the lowest mean final σ-weighted test cost (paper's choice).
+
+    Other sizes (``diverse_<λ>_n<N>``, the N sweep) are not candidates: Tables 1–2 compare N=4.
+    """
     finals: dict[str, list[float]] = {}
     for run in results:
-        if run.method.startswith("diverse_"):
+        if run.method.startswith("diverse_") and method(run.method).members == 4:
             finals.setdefault(run.method, []).append(float(run.test_cost["sigma_weighted"][-1]))
     return min(finals, key=lambda m: float(np.mean(finals[m]))) if finals else None
 

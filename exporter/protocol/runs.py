@@ -14,7 +14,8 @@ Methods (paper §5 and issues #11, #13), :data:`METHODS`:
 =================  ===========================================================================
 ``single``         SAC, N=1
 ``non_diverse``    SAC, N=4, λ=0
-``diverse_<λ>``    SAC + DvD, N=4, λ > 0 (the paper's λ ∈ {0.2, 0.4, 0.6, 0.8})
+``diverse_<λ>``    SAC + DvD, N=4, λ > 0 (the paper's λ ∈ {0.2, 0.4, 0.6, 0.8});
+                   ``diverse_<λ>_n<N>`` the same with N ≥ 2 members (its Appendix A: N ∈ {2, 4, 8})
 ``td3``, ``ddpg``  N=4 independent deterministic members (``exporter.td3``, ``exporter.ddpg``)
 ``ppo``            N=4 independent stochastic PPO members (``exporter.ppo``)
 ``specialised``    one TD3 member per source building of the fold (seed 002 §4.3.3), composed
@@ -35,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import socket
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -142,18 +144,19 @@ METHODS: dict[str, Method] = {
 
 
 def method(name: str) -> Method:
-    """A name of :data:`METHODS` or ``diverse_<λ>``."""
+    """A name of :data:`METHODS`, ``diverse_<λ>`` (N=4) or ``diverse_<λ>_n<N>`` (N ≥ 2)."""
     if name in METHODS:
         return METHODS[name]
-    prefix = "diverse_"
-    if name.startswith(prefix):
-        try:
-            lam = float(name.removeprefix(prefix))
-        except ValueError:
-            lam = -1.0
-        if lam > 0.0:
-            return Method(name, f"Diverse (N=4, λ={lam:g})", 4, lam)
-    raise ValueError(f"unknown method {name!r}; use {', '.join(METHODS)} or diverse_<λ> (λ > 0)")
+    match = re.fullmatch(r"diverse_(\d+(?:\.\d*)?|\.\d+)(?:_n(\d+))?", name)
+    if match:
+        lam, members = float(match[1]), 4 if match[2] is None else int(match[2])
+        # DvD's determinant needs two members; a one-member run is ``single``.
+        if lam > 0.0 and members >= 2:
+            return Method(name, f"Diverse (N={members}, λ={lam:g})", members, lam)
+    raise ValueError(
+        f"unknown method {name!r}; use {', '.join(METHODS)}, diverse_<λ> (λ > 0) "
+        "or diverse_<λ>_n<N> (N >= 2)"
+    )
 
 
 DEFAULT_METHODS: tuple[str, ...] = (
