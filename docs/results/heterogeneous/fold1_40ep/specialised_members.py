@@ -1,11 +1,13 @@
 """The specialised run's single-building TD3 members, shared between processes (issue #11).
 
     python specialised_members.py 5   # trial 5: train every member no other process is training
+    python specialised_members.py 5 --no-wait   # the same, but return without waiting for others
 
 Each member is claimed with its own lock and trained exactly as the ``specialised`` builder of
 ``exporter.protocol.runs`` trains it (same config, same directory, same history file), so a later
 ``trials.py`` finds every member finished and only composes and tests the bundle. Returns once every
-member has its history, waiting (bounded) for those another process is training.
+member has its history, waiting (bounded) for those another process is training (unless
+``--no-wait``: a process with other work to go on to).
 """
 
 import dataclasses
@@ -24,6 +26,7 @@ FOLD = 1
 WAIT_S = 4 * 3600
 
 trial = int(sys.argv[1])
+wait = "--no-wait" not in sys.argv[2:]
 spec = RunSpec(method("specialised"), FOLD, trial)
 base = default_bases(SACConfig(episodes=40), config_keys([spec]))["td3"]
 directory = RUNS_DIR / "specialised" / f"fold{FOLD}" / f"trial{trial}"
@@ -49,8 +52,9 @@ for building, sub in subs.items():
         (sub / runs.LOCK_NAME).unlink(missing_ok=True)
 
 deadline = time.monotonic() + WAIT_S
-while not all((s / runs.HISTORY_NAME).exists() for s in subs.values()):
+while wait and not all((s / runs.HISTORY_NAME).exists() for s in subs.values()):
     if time.monotonic() > deadline:
         sys.exit(f"members still in training after {WAIT_S} s")
     time.sleep(30)
-print("specialised", trial, "members", json.dumps(sorted(subs)), flush=True)
+finished = [b for b, s in subs.items() if (s / runs.HISTORY_NAME).exists()]
+print("specialised", trial, "members finished", json.dumps(finished), flush=True)
