@@ -40,6 +40,13 @@ GatingFn = Callable[[np.ndarray], np.ndarray]
 """``obs [B, F] → member weights [B, N]`` (a selection model's deterministic output)."""
 
 
+TEST_COST_PREFIX = "charts/test_cost/"
+"""Log key prefix of the zero-shot test cost per strategy (:meth:`EnsembleEvaluation.as_record`)."""
+SOURCE_COST_PREFIX = "charts/source_cost/"
+"""Log key prefix of the ensemble's noise-free cost per strategy on its own training buildings'
+training split (paper 000's Figure 4), logged after every learning pass beside the test."""
+
+
 @dataclass(frozen=True)
 class Gating:
     """A selection model as the ``gating`` strategy reads it (``service.aggregation.aggregate``)."""
@@ -80,7 +87,7 @@ class EnsembleEvaluation:
 
     def as_record(self) -> dict[str, Any]:
         """Namespaced log keys (``charts/test_cost/<strategy>``, ``charts/action_std``…)."""
-        record: dict[str, Any] = {f"charts/test_cost/{s}": v for s, v in self.scores.items()}
+        record: dict[str, Any] = {f"{TEST_COST_PREFIX}{s}": v for s, v in self.scores.items()}
         record |= {f"charts/test_building_cost/{s}": v for s, v in self.building_scores.items()}
         return record | {"charts/action_std": self.action_std, "charts/sigma_cv": self.sigma_cv}
 

@@ -43,7 +43,7 @@ from exporter.evaluation import (
     evaluate_ensemble,
 )
 from exporter.export import PARITY_ATOL, probe_observations
-from exporter.members import TrainResult, run_training
+from exporter.members import TrainResult, run_training, training_buildings
 from exporter.networks import StackedActor
 from exporter.ppo import PPOTrainer
 from service.bundle import ENSEMBLE_FILE, GATING_OUTPUT, Manifest, read_manifest
@@ -128,12 +128,13 @@ class GatingTrainer(PPOTrainer):
         actions, sigma = self.members_fn(obs)
         return self.gating.combine(weights, actions, sigma)
 
-    def evaluate(self) -> EnsembleEvaluation:
-        """Zero-shot test of the gated ensemble on the fold's target buildings."""
+    def evaluate(self, split: str = "test") -> EnsembleEvaluation:
+        """The gated ensemble on the fold's target buildings (``"test"``) or on its sources'
+        training data (``"train"``)."""
         return evaluate_ensemble(
             self.members_fn,
-            targets(self.config.fold),
-            split="test",
+            targets(self.config.fold) if split == "test" else training_buildings(self.config),
+            split=split,
             strategies=("gating",),
             max_steps=self.config.max_pass_steps,
             gating=self.gating,

@@ -41,6 +41,7 @@ from exporter.checkpoint import (
 from exporter.config import config_from_dict
 from exporter.evaluation import (
     EVALUATION_STRATEGIES,
+    SOURCE_COST_PREFIX,
     EnsembleEvaluation,
     MembersFn,
     evaluate_ensemble,
@@ -237,15 +238,19 @@ class MemberTrainer:
         record |= {key: float(np.mean(values)) for key, values in losses.items()}
         if self.rewards is not None and self.test_strategies:
             record |= self.evaluate().as_record()
+            # Paper 000's Figure 4: the same ensemble on the data it trains on, noise-free.
+            sources_ = self.evaluate(split="train").scores
+            record |= {f"{SOURCE_COST_PREFIX}{s}": v for s, v in sources_.items()}
         self.history.append(record)
         return record
 
-    def evaluate(self) -> EnsembleEvaluation:
-        """Zero-shot test of the current ensemble on the fold's 10 target buildings."""
+    def evaluate(self, split: str = "test") -> EnsembleEvaluation:
+        """The current ensemble, noise-free: the zero-shot test on the fold's 10 target buildings
+        (``split="test"``), or on its own training buildings' training data (``"train"``)."""
         return evaluate_ensemble(
             self.learner.members_fn(),
-            targets(self.config.fold),
-            split="test",
+            targets(self.config.fold) if split == "test" else training_buildings(self.config),
+            split=split,
             strategies=self.test_strategies,
             max_steps=self.config.max_pass_steps,
         )

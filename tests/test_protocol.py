@@ -185,6 +185,26 @@ def test_the_n_sweep_has_its_own_table_and_never_stands_in_for_the_n4_ensemble()
     assert "## Every λ" not in text  # one λ at N=4
 
 
+def test_figure_4_and_its_table_use_the_evaluation_on_the_training_data() -> None:
+    runs_ = [
+        dataclasses.replace(
+            _run("single", t, 1, [0.90] * 4),
+            source_cost={"sigma_weighted": np.array([1.0, 0.80, 0.78, 0.76, 0.70 + 0.02 * t])},
+        )
+        for t in range(2)
+    ]
+    _, mean, _ = figures._curve(runs_, "sigma_weighted", "source")
+    np.testing.assert_allclose(mean, [80.0, 78.0, 76.0, 71.0])
+    assert all(figures._evaluated_on_sources(r) for r in runs_)
+    assert not figures._evaluated_on_sources(_run("single", 0, 1, [0.9]))
+    text = report.results_markdown(runs_, {"rbc_tou": {1: 0.93}})
+    assert "| Single Policy (N=1) | 71.00 ± 1.00 (n=2) |" in text
+    # Runs logged before the evaluation existed have no such table (nor a source curve).
+    assert "training data (Figure 4" not in report.results_markdown(
+        [_run("single", 0, 1, [0.9])], {"rbc_tou": {1: 0.93}}
+    )
+
+
 def test_figures_are_written(tmp_path: Path) -> None:
     results = [
         _run(m, t, n, [0.85 - 0.001 * i for i in range(112 // n)])

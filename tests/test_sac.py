@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from clients.sim.splits import sources
 from clients.sim.vec_env import SOC_INDEX
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.checkpoint import CHECKPOINT_NAME, save_checkpoint
@@ -199,6 +200,35 @@ def test_short_training_run_learns_and_logs_namespaced_keys() -> None:
     ):
         assert math.isfinite(history[-1][key]), key
     assert history[-1]["losses/critic"] < history[2]["losses/critic"]
+
+
+def test_every_evaluation_also_scores_the_ensemble_on_its_own_training_data(
+    tmp_path: Path,
+) -> None:
+    """Paper 000's Figure 4: the exported ensemble, run noise-free on the 5 source buildings'
+    training split, scores what the history logged for that pass."""
+    from exporter import algorithms
+    from exporter.evaluation import SOURCE_COST_PREFIX, bundle_members_fn, evaluate_ensemble
+
+    result = train(TINY)
+    tested = [r for r in result.history if "charts/test_cost/mean" in r]
+    assert tested and all(SOURCE_COST_PREFIX + "sigma_weighted" in r for r in tested)
+    assert not any(k.startswith(SOURCE_COST_PREFIX) for k in result.history[0])  # exploring
+    algorithms.export(result, tmp_path / "bundle", name="tiny", version="1")
+    again = evaluate_ensemble(
+        bundle_members_fn(tmp_path / "bundle"),
+        sources(TINY.fold),
+        split="train",
+        strategies=("sigma_weighted", "mean", "min_sigma"),
+        max_steps=TINY.max_pass_steps,
+    )
+    for strategy, score in again.scores.items():
+        assert result.history[-1][SOURCE_COST_PREFIX + strategy] == pytest.approx(score, abs=1e-6)
+    # The training data are not the test: the two costs differ.
+    assert (
+        result.history[-1][SOURCE_COST_PREFIX + "mean"]
+        != result.history[-1]["charts/test_cost/mean"]
+    )
 
 
 def test_resume_from_checkpoint_continues_identically(tmp_path: Path) -> None:

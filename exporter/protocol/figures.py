@@ -15,14 +15,27 @@ from exporter.protocol.runs import method
 def _curve(
     runs: Sequence[RunResult], strategy: str, key: str = "test"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Episodes, mean and standard error (in %) over runs, from the first learning pass on."""
+    """Episodes, mean and standard error (in %) over runs, from the first learning pass on.
+
+    ``key``: ``test`` (zero-shot test cost), ``source`` (noise-free cost on the source buildings'
+    training data) or ``train`` (the training passes' own cost, exploration noise included).
+    """
     length = min(len(r.episodes) for r in runs)
     episodes = runs[0].episodes[1:length]
-    values = np.array(
-        [(r.test_cost[strategy] if key == "test" else r.train_cost)[1:length] for r in runs]
-    )
+    series = {
+        "test": lambda r: r.test_cost[strategy],
+        "source": lambda r: r.source_cost[strategy],
+        "train": lambda r: r.train_cost,
+    }[key]
+    values = np.array([series(r)[1:length] for r in runs])
     sem = values.std(0, ddof=1) / np.sqrt(len(runs)) if len(runs) > 1 else np.zeros(values.shape[1])
     return episodes, 100.0 * values.mean(0), 100.0 * sem
+
+
+def _evaluated_on_sources(run: RunResult) -> bool:
+    """Whether every learning pass of ``run`` logged its noise-free cost on the training data."""
+    values = run.source_cost.get("sigma_weighted")
+    return values is not None and len(values) > 1 and bool(np.isfinite(values[1:]).all())
 
 
 def write_figures(results: Sequence[RunResult], out_dir: Path) -> list[Path]:
@@ -36,9 +49,17 @@ def write_figures(results: Sequence[RunResult], out_dir: Path) -> list[Path]:
     diverse = best_diverse(results)
     lines = [m for m in ("single", "non_diverse", diverse) if m and m in groups]
     written = []
+    # Figure 4 evaluates the ensembles on their training data, noise-free, as the paper does;
+    # runs logged before that evaluation existed only have their training passes' cost.
+    evaluated = all(_evaluated_on_sources(r) for m in lines for r in groups[m])
+    fig4 = (
+        ("source", "Training cost on source buildings (evaluated on the training data)")
+        if evaluated
+        else ("train", "Cost of the training passes on source buildings (with exploration)")
+    )
     for key, name, title in (
         ("test", "fig3_test_cost.png", "Zero-shot test cost on target buildings"),
-        ("train", "fig4_train_cost.png", "Training cost on source buildings"),
+        (fig4[0], "fig4_train_cost.png", fig4[1]),
     ):
         fig, ax = plt.subplots(figsize=(6.4, 4.0))
         for m in lines:

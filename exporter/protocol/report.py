@@ -147,6 +147,7 @@ def results_markdown(
         lines += _table2(groups, columns, costs, ensembles, diverse)
         lines += _every_lambda(groups, columns, costs)
         lines += _every_size(groups, columns, costs)
+        lines += _source_costs(groups)
         if bounds is not None:
             lines += _shares(groups, columns, ensembles, bounds)
     lines += every_method_table(results)
@@ -335,6 +336,30 @@ def _every_size(
             "",
         ]
     return lines
+
+
+def _source_costs(groups: Mapping[str, Sequence[RunResult]]) -> list[str]:
+    """Figure 4's numbers: each method's last noise-free cost on its own training data."""
+    rows = []
+    for name, runs in groups.items():
+        last = np.array([_last_finite(r.source_cost.get("sigma_weighted")) for r in runs])
+        if np.isfinite(last).any():
+            rows.append(f"| {method(name).label} | {cell(100.0 * last)} |")
+    if not rows:
+        return []
+    return [
+        "## Cost on the source buildings' training data (Figure 4, σ-weighted, last evaluation)",
+        "",
+        "| Method | cost % |",
+        "|---|---|",
+        *rows,
+        "",
+    ]
+
+
+def _last_finite(values: FloatArray | None) -> float:
+    finite = np.array([]) if values is None else values[np.isfinite(values)]
+    return float(finite[-1]) if finite.size else float("nan")
 
 
 def _shares(

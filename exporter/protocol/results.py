@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -10,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from exporter.evaluation import EVALUATION_STRATEGIES
-from exporter.protocol.runs import HISTORY_NAME, TEST_COST_PREFIX, method
+from exporter.evaluation import EVALUATION_STRATEGIES, SOURCE_COST_PREFIX, TEST_COST_PREFIX
+from exporter.protocol.runs import HISTORY_NAME, method
 
 STRATEGY_LABELS = {
     "sigma_weighted": "σ-weighted",
@@ -43,6 +44,9 @@ class RunResult:
     final_cost: Mapping[str, float] | None = None
     """Each of the method's strategies' last test cost, the finished bundle's test included
     (None: the method's strategies are those of ``test_cost``)."""
+    source_cost: Mapping[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    """Noise-free cost per strategy on the run's own training buildings' training split at each
+    evaluation (paper 000's Figure 4; NaN for passes of runs logged before it was)."""
 
     def final(self, strategy: str) -> float:
         """The run's last test cost under ``strategy`` (NaN if it never was tested)."""
@@ -80,6 +84,7 @@ def run_result(payload: Mapping[str, Any]) -> RunResult:
         action_std=_series(passes, "charts/action_std"),
         sigma_cv=_series(passes, "charts/sigma_cv"),
         final_cost=final,
+        source_cost={s: _series(passes, SOURCE_COST_PREFIX + s) for s in strategies},
     )
 
 

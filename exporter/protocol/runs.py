@@ -57,6 +57,7 @@ from exporter.config import (
     TD3Config,
     config_from_dict,
 )
+from exporter.evaluation import TEST_COST_PREFIX
 from exporter.protocol.engines import Submit, open_engine
 
 LOCK_NAME = "run.lock"
@@ -512,10 +513,6 @@ def _final_record(spec: RunSpec, built: Built, bundle: Path) -> list[dict[str, A
         max_steps=built.max_steps,
     )
     return [{"episodes": last.get("episodes", 0), "final": True, **evaluation.as_record()}]
-
-
-TEST_COST_PREFIX = "charts/test_cost/"
-"""Key prefix of a record's test cost per strategy (``EnsembleEvaluation.as_record``)."""
 
 
 def with_requirements(specs: Sequence[RunSpec]) -> tuple[list[RunSpec], list[RunSpec]]:
