@@ -1,0 +1,42 @@
+"""The rest of paper 000's 40-episode protocol (issue #14), one run at a time, in priority order.
+
+1. folds 2 and 3 × trials 0–4 × (diverse_0.4, single, non_diverse), into
+   ``runs/protocol40_5trials``;
+2. fold 1's λ sweep, λ ∈ {0.2, 0.6, 0.8} × trials 0–4, into ``runs/protocol40_lambda``;
+3. fold 1's N sweep, N ∈ {2, 8} at λ = 0.4 × trials 0–4, into ``runs/protocol40_nsweep``
+   (N = 1 is ``single``, N = 4 ``diverse_0.4``).
+
+Every run is ``SACConfig(episodes=40)`` with its method's N, λ, fold and seed, as in the rest of
+this directory. Resumable (finished runs are skipped, checkpoints resumed) and shareable: start it
+once per idle core and each process takes the next run no other is training (run locks)::
+
+    OMP_NUM_THREADS=1 nice -n 19 python rest_driver.py [--runs-root /work/main/runs]
+"""
+
+import dataclasses
+import sys
+from pathlib import Path
+
+from exporter.config import SACConfig
+from exporter.protocol.runs import RunSpec, method, run_one
+
+ROOT = Path(sys.argv[sys.argv.index("--runs-root") + 1] if "--runs-root" in sys.argv else "runs")
+BASES = {"sac": dataclasses.asdict(SACConfig(episodes=40))}
+QUEUE = [
+    *(
+        ("protocol40_5trials", name, fold, trial)
+        for fold in (2, 3)
+        for trial in range(5)
+        for name in ("diverse_0.4", "single", "non_diverse")
+    ),
+    *(
+        ("protocol40_lambda", f"diverse_{lam}", 1, trial)
+        for trial in range(5)
+        for lam in ("0.2", "0.6", "0.8")
+    ),
+    *(("protocol40_nsweep", f"diverse_0.4_n{n}", 1, trial) for trial in range(5) for n in (2, 8)),
+]
+
+for directory, name, fold, trial in QUEUE:
+    path = run_one(RunSpec(method(name), fold, trial), BASES, str(ROOT / directory))
+    print(directory, name, fold, trial, path or "(another process is training it)", flush=True)
