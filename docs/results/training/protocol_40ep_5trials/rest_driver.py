@@ -2,13 +2,16 @@
 
 1. folds 2 and 3 × trials 0–4 × (diverse_0.4, single, non_diverse), into
    ``runs/protocol40_5trials``;
-2. fold 1's λ sweep, λ ∈ {0.2, 0.6, 0.8} × trials 0–4, into ``runs/protocol40_lambda``;
-3. fold 1's N sweep, N ∈ {2, 8} at λ = 0.4 × trials 0–4, into ``runs/protocol40_nsweep``
+2. the 80/120-episode columns: diverse_0.4 at 120 episodes on folds 2 and 3, trial 0, into
+   ``runs/protocol120`` (fold 1's is the default's run, ``../histories/``);
+3. fold 1's λ sweep, λ ∈ {0.2, 0.6, 0.8} × trials 0–4, into ``runs/protocol40_lambda``;
+4. fold 1's N sweep, N ∈ {2, 8} at λ = 0.4 × trials 0–4, into ``runs/protocol40_nsweep``
    (N = 1 is ``single``, N = 4 ``diverse_0.4``).
 
-Every run is ``SACConfig(episodes=40)`` with its method's N, λ, fold and seed, as in the rest of
-this directory. Resumable (finished runs are skipped, checkpoints resumed) and shareable: start it
-once per idle core and each process takes the next run no other is training (run locks)::
+Every run is ``SACConfig(episodes=40)`` (120 for step 2) with its method's N, λ, fold and seed, as
+in the rest of this directory. Resumable (finished runs are skipped, checkpoints resumed) and
+shareable: start it once per idle core and each process takes the next run no other is training
+(run locks)::
 
     OMP_NUM_THREADS=1 nice -n 19 python rest_driver.py [--runs-root /work/main/runs]
 """
@@ -21,22 +24,27 @@ from exporter.config import SACConfig
 from exporter.protocol.runs import RunSpec, method, run_one
 
 ROOT = Path(sys.argv[sys.argv.index("--runs-root") + 1] if "--runs-root" in sys.argv else "runs")
-BASES = {"sac": dataclasses.asdict(SACConfig(episodes=40))}
 QUEUE = [
     *(
-        ("protocol40_5trials", name, fold, trial)
+        ("protocol40_5trials", name, fold, trial, 40)
         for fold in (2, 3)
         for trial in range(5)
         for name in ("diverse_0.4", "single", "non_diverse")
     ),
+    *(("protocol120", "diverse_0.4", fold, 0, 120) for fold in (2, 3)),
     *(
-        ("protocol40_lambda", f"diverse_{lam}", 1, trial)
+        ("protocol40_lambda", f"diverse_{lam}", 1, trial, 40)
         for trial in range(5)
         for lam in ("0.2", "0.6", "0.8")
     ),
-    *(("protocol40_nsweep", f"diverse_0.4_n{n}", 1, trial) for trial in range(5) for n in (2, 8)),
+    *(
+        ("protocol40_nsweep", f"diverse_0.4_n{n}", 1, trial, 40)
+        for trial in range(5)
+        for n in (2, 8)
+    ),
 ]
 
-for directory, name, fold, trial in QUEUE:
-    path = run_one(RunSpec(method(name), fold, trial), BASES, str(ROOT / directory))
+for directory, name, fold, trial, episodes in QUEUE:
+    bases = {"sac": dataclasses.asdict(SACConfig(episodes=episodes))}
+    path = run_one(RunSpec(method(name), fold, trial), bases, str(ROOT / directory))
     print(directory, name, fold, trial, path or "(another process is training it)", flush=True)
