@@ -103,7 +103,8 @@ def run_traced(env: VecBatteryEnv, policy: BatchPolicy) -> Trace:
 
 @dataclass
 class EnsemblePolicy:
-    """The bundle's members, σ-weighted, optionally with clipped inputs or a D^a fallback.
+    """The bundle's members, σ-weighted (or ``strategy``), optionally with clipped inputs or a D^a
+    fallback.
 
     ``max_action_std`` may be one threshold per environment (several thresholds in one run);
     where D^a exceeds it the ``fallback`` rule acts, as `clients.controller` falls back.
@@ -116,6 +117,8 @@ class EnsemblePolicy:
     """Discharge at most this share of the observed row's deficit max(d − g, 0) (persistence),
     one per environment (inf: no guard), with `clients.guard.discharge_guard`."""
     fallback: BatchPolicy = POLICIES["rbc_chorus"]
+    strategy: str = "sigma_weighted"
+    """The aggregation (`service.aggregation`) that combines the members."""
     action_std: list[FloatArray] = field(default_factory=list)
     sigma: list[FloatArray] = field(default_factory=list)
     fell_back: list[NDArray[np.bool_]] = field(default_factory=list)
@@ -123,7 +126,7 @@ class EnsemblePolicy:
     def __call__(self, obs: NDArray[np.floating]) -> FloatArray:
         seen = obs if self.clip is None else np.clip(obs, *self.clip).astype(np.float32)
         actions, sigma = self.members(np.asarray(seen, np.float32))
-        action: FloatArray = aggregate("sigma_weighted", actions, sigma).action[:, 0]
+        action: FloatArray = aggregate(self.strategy, actions, sigma).action[:, 0]
         spread = diversity(actions, sigma)
         self.action_std.append(spread.action_std[:, 0])
         if sigma is not None:
@@ -269,13 +272,18 @@ def fallback_scores(
 
 
 def guarded_scores(
-    bundle: Path, buildings: Sequence[int], split: str, shares: FloatArray
+    bundle: Path,
+    buildings: Sequence[int],
+    split: str,
+    shares: FloatArray,
+    strategy: str = "sigma_weighted",
 ) -> tuple[FloatArray, FloatArray]:
     """Ratio-of-sums score ``[k]`` and per-building scores ``[k, B]`` per discharge guard."""
     k = len(shares)
     env = VecBatteryEnv(buildings, split, copies=k)
     guard = np.tile(shares, len(buildings))
-    costs = run_policy(env, EnsemblePolicy(bundle_members_fn(bundle), discharge_share=guard))
+    policy = EnsemblePolicy(bundle_members_fn(bundle), discharge_share=guard, strategy=strategy)
+    costs = run_policy(env, policy)
     per_guard = [costs.subset(np.arange(i, env.num_envs, k)) for i in range(k)]
     return np.array([ratio_of_sums_score(c) for c in per_guard]), np.stack(
         [c.score for c in per_guard]
