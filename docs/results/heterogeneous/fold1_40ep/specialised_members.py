@@ -2,6 +2,7 @@
 
     python specialised_members.py 5   # trial 5: train every member no other process is training
     python specialised_members.py 5 --no-wait   # the same, but return without waiting for others
+    python specialised_members.py 4 --buildings 5 --no-wait   # only these members
 
 Each member is claimed with its own lock and trained exactly as the ``specialised`` builder of
 ``exporter.protocol.runs`` trains it (same config, same directory, same history file), so a later
@@ -27,10 +28,15 @@ WAIT_S = 4 * 3600
 
 trial = int(sys.argv[1])
 wait = "--no-wait" not in sys.argv[2:]
+only = (
+    {int(b) for b in sys.argv[sys.argv.index("--buildings") + 1].split(",")}
+    if "--buildings" in sys.argv
+    else set(sources(FOLD))
+)
 spec = RunSpec(method("specialised"), FOLD, trial)
 base = default_bases(SACConfig(episodes=40), config_keys([spec]))["td3"]
 directory = RUNS_DIR / "specialised" / f"fold{FOLD}" / f"trial{trial}"
-subs = {b: directory / f"building{b}" for b in sources(FOLD)}
+subs = {b: directory / f"building{b}" for b in sources(FOLD) if b in only}
 
 for building, sub in subs.items():
     history_path = sub / runs.HISTORY_NAME
