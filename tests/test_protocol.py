@@ -219,6 +219,12 @@ def test_figures_are_written(tmp_path: Path) -> None:
         "fig6_aggregation.png",
     ]
     assert all(p.stat().st_size > 5_000 for p in paths)
+    # A second λ at N=4 adds Figure 7 (an N=8 run is no λ of it).
+    more = [_run("diverse_0.8", t, 4, [0.84] * 28) for t in range(2)]
+    more += [_run("diverse_0.4_n8", t, 8, [0.84] * 14) for t in range(2)]
+    paths = figures.write_figures(results + more, tmp_path)
+    assert "fig7_lambda.png" in [p.name for p in paths]
+    assert not figures.write_figures(results + more[2:], tmp_path)[4:]
 
 
 def test_runs_held_by_a_live_process_are_skipped_and_stale_locks_taken_over(tmp_path: Path) -> None:

@@ -39,7 +39,8 @@ def _evaluated_on_sources(run: RunResult) -> bool:
 
 
 def write_figures(results: Sequence[RunResult], out_dir: Path) -> list[Path]:
-    """Figures 3 (test cost), 4 (train cost), 5 (diversity D^a, D^σ), 6 (aggregations)."""
+    """Figures 3 (test cost), 4 (train cost), 5 (diversity D^a, D^σ), 6 (aggregations) and, with
+    two or more λ at N=4, 7 (σ-weighted vs Min-σ under each λ)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -101,6 +102,24 @@ def write_figures(results: Sequence[RunResult], out_dir: Path) -> list[Path]:
         )
         ax.legend(fontsize=8)
         written.append(_save(fig, out_dir / "fig6_aggregation.png"))
+    lambdas = sorted(
+        (method(m).diversity_lambda, m)
+        for m in groups
+        if m.startswith("diverse_") and method(m).members == 4
+    )
+    if len(lambdas) >= 2:  # Figure 7: σ-weighted vs Min-σ under each λ
+        fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), sharey=True)
+        for ax, strategy in zip(axes, ("sigma_weighted", "min_sigma"), strict=True):
+            for lam, m in lambdas:
+                x, mean, sem = _curve(groups[m], strategy)
+                ax.plot(x, mean, label=f"λ={lam:g} (n={len(groups[m])})")
+                ax.fill_between(x, mean - sem, mean + sem, alpha=0.2)
+            ax.set(xlabel="training episodes", title=STRATEGY_LABELS[strategy])
+            ax.legend(fontsize=8)
+        axes[0].set_ylabel("normalised test cost (%)")
+        fig.suptitle("Diverse ensembles (N=4) under each diversity weight λ")
+        fig.tight_layout()
+        written.append(_save(fig, out_dir / "fig7_lambda.png"))
     return written
 
 
