@@ -1,7 +1,9 @@
 """The rest of paper 000's 40-episode protocol (issue #14), one run at a time, in priority order.
 
-1. folds 2 and 3 × trials 0–4 × (diverse_0.4, single, non_diverse), into
-   ``runs/protocol40_5trials``;
+0. fold 1's domain-randomised diverse_0.4 (load and PV × log-uniform [0.5, 2], see
+   ``../domain_randomization/``), trials 1–4, into ``runs/protocol40_dr``;
+1. folds 2 and 3 × trials 0–4 × (diverse_0.4, single, non_diverse, and the randomised
+   diverse_0.4 into ``runs/protocol40_dr``), into ``runs/protocol40_5trials``;
 2. the 80/120-episode columns: diverse_0.4 at 120 episodes on folds 2 and 3, trial 0, into
    ``runs/protocol120`` (fold 1's is the default's run, ``../histories/``);
 3. fold 1's λ sweep, λ ∈ {0.2, 0.6, 0.8} × trials 0–4, into ``runs/protocol40_lambda``;
@@ -24,12 +26,19 @@ from exporter.config import SACConfig
 from exporter.protocol.runs import RunSpec, method, run_one
 
 ROOT = Path(sys.argv[sys.argv.index("--runs-root") + 1] if "--runs-root" in sys.argv else "runs")
+RANDOMISED = {"load_scale_range": (0.5, 2.0), "pv_scale_range": (0.5, 2.0)}
 QUEUE = [
+    *(("protocol40_dr", "diverse_0.4", 1, trial, 40) for trial in range(1, 5)),
     *(
-        ("protocol40_5trials", name, fold, trial, 40)
+        (directory, name, fold, trial, 40)
         for fold in (2, 3)
         for trial in range(5)
-        for name in ("diverse_0.4", "single", "non_diverse")
+        for directory, name in (
+            ("protocol40_5trials", "diverse_0.4"),
+            ("protocol40_5trials", "single"),
+            ("protocol40_5trials", "non_diverse"),
+            ("protocol40_dr", "diverse_0.4"),
+        )
     ),
     *(("protocol120", "diverse_0.4", fold, 0, 120) for fold in (2, 3)),
     *(
@@ -45,6 +54,7 @@ QUEUE = [
 ]
 
 for directory, name, fold, trial, episodes in QUEUE:
-    bases = {"sac": dataclasses.asdict(SACConfig(episodes=episodes))}
+    extra = RANDOMISED if directory == "protocol40_dr" else {}
+    bases = {"sac": dataclasses.asdict(SACConfig(episodes=episodes, **extra))}
     path = run_one(RunSpec(method(name), fold, trial), bases, str(ROOT / directory))
     print(directory, name, fold, trial, path or "(another process is training it)", flush=True)
