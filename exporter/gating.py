@@ -43,7 +43,7 @@ from exporter.evaluation import (
     evaluate_ensemble,
 )
 from exporter.export import PARITY_ATOL, probe_observations
-from exporter.members import TrainResult, run_training, training_buildings
+from exporter.members import TrainResult, run_training
 from exporter.networks import StackedActor
 from exporter.ppo import PPOTrainer
 from service.bundle import ENSEMBLE_FILE, GATING_OUTPUT, Manifest, read_manifest
@@ -133,7 +133,7 @@ class GatingTrainer(PPOTrainer):
         training data (``"train"``)."""
         return evaluate_ensemble(
             self.members_fn,
-            targets(self.config.fold) if split == "test" else training_buildings(self.config),
+            self.evaluation_buildings(split),
             split=split,
             strategies=("gating",),
             max_steps=self.config.max_pass_steps,

@@ -244,12 +244,16 @@ class MemberTrainer:
         self.history.append(record)
         return record
 
+    def evaluation_buildings(self, split: str) -> tuple[int, ...]:
+        """Where :meth:`evaluate` runs: the fold's 10 targets for the zero-shot ``"test"``, the
+        run's own training buildings for ``"train"``."""
+        return targets(self.config.fold) if split == "test" else training_buildings(self.config)
+
     def evaluate(self, split: str = "test") -> EnsembleEvaluation:
-        """The current ensemble, noise-free: the zero-shot test on the fold's 10 target buildings
-        (``split="test"``), or on its own training buildings' training data (``"train"``)."""
+        """The current ensemble, noise-free, on :meth:`evaluation_buildings` over ``split``."""
         return evaluate_ensemble(
             self.learner.members_fn(),
-            targets(self.config.fold) if split == "test" else training_buildings(self.config),
+            self.evaluation_buildings(split),
             split=split,
             strategies=self.test_strategies,
             max_steps=self.config.max_pass_steps,

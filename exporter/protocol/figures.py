@@ -8,7 +8,13 @@ from typing import Any
 
 import numpy as np
 
-from exporter.protocol.results import STRATEGY_LABELS, RunResult, best_diverse, by_method
+from exporter.protocol.results import (
+    STRATEGY_LABELS,
+    RunResult,
+    best_diverse,
+    by_method,
+    is_lambda_method,
+)
 from exporter.protocol.runs import method
 
 
@@ -102,11 +108,7 @@ def write_figures(results: Sequence[RunResult], out_dir: Path) -> list[Path]:
         )
         ax.legend(fontsize=8)
         written.append(_save(fig, out_dir / "fig6_aggregation.png"))
-    lambdas = sorted(
-        (method(m).diversity_lambda, m)
-        for m in groups
-        if m.startswith("diverse_") and method(m).members == 4
-    )
+    lambdas = sorted((method(m).diversity_lambda, m) for m in groups if is_lambda_method(m))
     if len(lambdas) >= 2:  # Figure 7: σ-weighted vs Min-σ under each λ
         fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6), sharey=True)
         for ax, strategy in zip(axes, ("sigma_weighted", "min_sigma"), strict=True):

@@ -32,6 +32,8 @@ from exporter.protocol.results import (
     best_diverse,
     by_method,
     cost_at,
+    is_lambda_method,
+    last_finite,
     load_results,
 )
 from exporter.protocol.runs import method
@@ -304,7 +306,7 @@ def _every_lambda(
     columns: list[Column],
     costs: Mapping[tuple[str, str], FloatArray],
 ) -> list[str]:
-    lambdas = sorted(m for m in groups if m.startswith("diverse_") and method(m).members == 4)
+    lambdas = sorted(m for m in groups if is_lambda_method(m))
     if len(lambdas) < 2:
         return []
     lines = ["## Every λ (σ-weighted)", "", *_header(columns, "Method")]
@@ -342,7 +344,7 @@ def _source_costs(groups: Mapping[str, Sequence[RunResult]]) -> list[str]:
     """Figure 4's numbers: each method's last noise-free cost on its own training data."""
     rows = []
     for name, runs in groups.items():
-        last = np.array([_last_finite(r.source_cost.get("sigma_weighted")) for r in runs])
+        last = np.array([last_finite(r.source_cost.get("sigma_weighted")) for r in runs])
         if np.isfinite(last).any():
             rows.append(f"| {method(name).label} | {cell(100.0 * last)} |")
     if not rows:
@@ -355,11 +357,6 @@ def _source_costs(groups: Mapping[str, Sequence[RunResult]]) -> list[str]:
         *rows,
         "",
     ]
-
-
-def _last_finite(values: FloatArray | None) -> float:
-    finite = np.array([]) if values is None else values[np.isfinite(values)]
-    return float(finite[-1]) if finite.size else float("nan")
 
 
 def _shares(

@@ -52,9 +52,19 @@ class RunResult:
         """The run's last test cost under ``strategy`` (NaN if it never was tested)."""
         if self.final_cost is not None:
             return float(self.final_cost.get(strategy, float("nan")))
-        values = self.test_cost.get(strategy, np.array([]))
-        values = values[np.isfinite(values)]
-        return float(values[-1]) if values.size else float("nan")
+        return last_finite(self.test_cost.get(strategy))
+
+
+def last_finite(values: np.ndarray | None) -> float:
+    """The last finite entry of ``values`` (NaN if there is none, or no series at all)."""
+    finite = np.array([]) if values is None else values[np.isfinite(values)]
+    return float(finite[-1]) if finite.size else float("nan")
+
+
+def is_lambda_method(name: str) -> bool:
+    """Whether ``name`` is a diverse N=4 method, one λ of Tables 1–2 and Figure 7 (the N sweep's
+    other sizes are not)."""
+    return name.startswith("diverse_") and method(name).members == 4
 
 
 def _series(records: Sequence[Mapping[str, Any]], key: str) -> np.ndarray:
@@ -70,9 +80,7 @@ def run_result(payload: Mapping[str, Any]) -> RunResult:
     passes = [r for r in tested if not r.get("final")]
     final = {}
     for strategy in strategies:
-        values = _series(tested, TEST_COST_PREFIX + strategy)
-        values = values[np.isfinite(values)]
-        final[strategy] = float(values[-1]) if values.size else float("nan")
+        final[strategy] = last_finite(_series(tested, TEST_COST_PREFIX + strategy))
     return RunResult(
         method=payload["method"],
         fold=int(payload.get("fold", config.get("fold", 0))),
@@ -107,7 +115,7 @@ def best_diverse(results: Sequence[RunResult]) -> str | None:
     """
     finals: dict[str, list[float]] = {}
     for run in results:
-        if run.method.startswith("diverse_") and method(run.method).members == 4:
+        if is_lambda_method(run.method):
             finals.setdefault(run.method, []).append(float(run.test_cost["sigma_weighted"][-1]))
     return min(finals, key=lambda m: float(np.mean(finals[m]))) if finals else None
 
