@@ -95,8 +95,9 @@ class _PassBudget:
 
 
 @dataclass(frozen=True)
-class _DomainRandomization:
-    """Per-pass load and PV factors of the training environments (every member trainer's)."""
+class _TrainingEnvironment:
+    """How every member trainer's environments differ from the recorded data: per-pass load and
+    PV factors (domain randomisation) and the discharge guard as part of the battery."""
 
     load_scale_range: tuple[float, float] = (1.0, 1.0)
     """Domain randomisation: at every pass, each training environment's non-shiftable load is
@@ -104,13 +105,21 @@ class _DomainRandomization:
     (1, 1), the default, trains on the data as recorded."""
     pv_scale_range: tuple[float, float] = (1.0, 1.0)
     """The same for its PV generation (another array size), drawn independently of the load's."""
+    discharge_guard: float | None = None
+    """Train (and test) behind the controller's discharge guard: every action the members send to
+    the battery is first bounded by ``clients.guard.discharge_guard`` with this share of the
+    observed hour's shortfall max(load − PV, 0), as ``chorus drive --discharge-guard`` serves it,
+    so the policies learn with the guard they will be served behind; None: no guard."""
 
     @property
     def randomizes_domain(self) -> bool:
         """Whether any factor range is wider than the single value 1."""
         return (self.load_scale_range, self.pv_scale_range) != ((1.0, 1.0), (1.0, 1.0))
 
-    def _check_domain_ranges(self) -> None:
+    def _check_environment(self) -> None:
+        guard = self.discharge_guard
+        if guard is not None and not (math.isfinite(guard) and guard >= 0.0):
+            raise ValueError(f"discharge_guard must be a finite share >= 0 or None, got {guard}")
         for name in ("load_scale_range", "pv_scale_range"):
             value = getattr(self, name)
             if (
@@ -122,7 +131,7 @@ class _DomainRandomization:
 
 
 @dataclass(frozen=True)
-class SACConfig(_DomainRandomization, _PassBudget):
+class SACConfig(_TrainingEnvironment, _PassBudget):
     """Hyperparameters of one SAC + DvD ensemble training run (``exporter.sac``)."""
 
     algorithm: ClassVar[str] = "sac"
@@ -191,7 +200,7 @@ class SACConfig(_DomainRandomization, _PassBudget):
         if self.members < 1:
             raise ValueError(f"members must be >= 1, got {self.members}")
         self._check_episode_budget()
-        self._check_domain_ranges()
+        self._check_environment()
         if self.diversity_lambda < 0.0 or self.updates_per_step <= 0.0:
             raise ValueError("diversity_lambda must be >= 0 and updates_per_step > 0")
         if self.diversity_lambda > 0.0 and self.members < 2:
@@ -214,7 +223,7 @@ def _check_common(fold: int, members: int) -> None:
 
 
 @dataclass(frozen=True)
-class DDPGConfig(_DomainRandomization):
+class DDPGConfig(_TrainingEnvironment):
     """Hyperparameters of an N-member DDPG ensemble (``exporter.ddpg``), seed 001's Table 1.
 
     Departures for CityLearn are said at each field: the discount, reward and critic are the SAC
@@ -286,7 +295,7 @@ class DDPGConfig(_DomainRandomization):
     def __post_init__(self) -> None:
         _check_common(self.fold, self.members)
         _check_buildings(self.fold, self.buildings)
-        self._check_domain_ranges()
+        self._check_environment()
         if self.observation_steps < 1 or self.policy_delay < 1 or self.updates_per_step <= 0.0:
             raise ValueError("observation_steps, policy_delay must be >= 1, updates_per_step > 0")
         if self.episodes < self.members:
@@ -317,7 +326,7 @@ class TD3Config(DDPGConfig):
 
 
 @dataclass(frozen=True)
-class PPOConfig(_DomainRandomization, _PassBudget):
+class PPOConfig(_TrainingEnvironment, _PassBudget):
     """Hyperparameters of an N-member PPO ensemble (``exporter.ppo``).
 
     Seed 002 trained its PPO members with RLlib and names no settings of its own, so these are
@@ -381,7 +390,7 @@ class PPOConfig(_DomainRandomization, _PassBudget):
     def __post_init__(self) -> None:
         _check_common(self.fold, self.members)
         self._check_episode_budget()
-        self._check_domain_ranges()
+        self._check_environment()
         if min(self.rollout_hours, self.epochs, self.minibatch_size) < 1:
             raise ValueError("rollout_hours, epochs and minibatch_size must be >= 1")
 

@@ -578,7 +578,7 @@ class DeterministicTrainer(OffPolicyTrainer):
         self.noise.reset()
         for _ in range(self.steps_per_pass):
             action = self.act(obs)
-            step = self.env.step(action)
+            step = self.step_env(obs, action)
             self.buffer.add(obs, action, step.reward_price, step.reward_emission, step.obs)
             self.env_steps += 1
             obs = step.obs

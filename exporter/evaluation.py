@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
+from clients.guard import discharge_guard
 from clients.sim.baselines import BatchPolicy
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
@@ -99,6 +100,7 @@ def evaluate_ensemble(
     strategies: Sequence[str] = EVALUATION_STRATEGIES,
     max_steps: int = 0,
     gating: Gating | None = None,
+    discharge_guard: float | None = None,
 ) -> EnsembleEvaluation:
     """Run the ensemble closed-loop on every building once per strategy and score it.
 
@@ -109,12 +111,14 @@ def evaluate_ensemble(
         strategies: aggregation strategies (``service.aggregation`` names).
         max_steps: if positive, stop after this many hours (tests); 0 runs the whole split.
         gating: the selection model, needed when ``strategies`` has ``"gating"``.
+        discharge_guard: bound every aggregated action by ``clients.guard.discharge_guard`` with
+            this share, as a guarded controller serves it; None: no guard.
 
     Returns:
         Scores per strategy and the members' average disagreement D^a, D^σ.
     """
     k = len(strategies)
-    policy = _EnsemblePolicy(members_fn, tuple(strategies), gating)
+    policy = _EnsemblePolicy(members_fn, tuple(strategies), gating, discharge_guard)
     env = VecBatteryEnv(list(buildings), split, copies=k)
     costs = run_policy(env, policy, hours=max_steps if max_steps > 0 else None)
     scores = {
@@ -142,6 +146,7 @@ class _EnsemblePolicy:
     members_fn: MembersFn
     strategies: tuple[str, ...]
     gating: Gating | None
+    discharge_guard: float | None = None
     action_std_sum: float = 0.0
     sigma_cv_sum: float = 0.0
     hours: int = 0
@@ -167,6 +172,8 @@ class _EnsemblePolicy:
             self.sigma_cv_sum += float(np.mean(spread.sigma_cv))
         self.stochastic = sigma is not None
         self.hours += 1
+        if self.discharge_guard is not None:
+            return discharge_guard(combined, obs, self.discharge_guard)
         return combined
 
 

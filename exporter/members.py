@@ -27,9 +27,10 @@ import onnx
 import torch
 from torch import nn
 
+from clients.guard import discharge_guard
 from clients.sim.costs import RewardNormalizer, ratio_of_sums_score
 from clients.sim.splits import sources, targets
-from clients.sim.vec_env import VecBatteryEnv
+from clients.sim.vec_env import VecBatteryEnv, VecStep
 from exporter.bundle import StackedActorWeights, build_ensemble_onnx, write_bundle
 from exporter.checkpoint import (
     CHECKPOINT_NAME,
@@ -89,6 +90,8 @@ class MemberConfig(Protocol):
     def pv_scale_range(self) -> tuple[float, float]: ...
     @property
     def randomizes_domain(self) -> bool: ...
+    @property
+    def discharge_guard(self) -> float | None: ...
     @property
     def total_passes(self) -> int:
         """Passes until the episode budget is spent."""
@@ -193,6 +196,15 @@ class MemberTrainer:
         )
         return self.env.reset(load_scale=load, pv_scale=pv)
 
+    def step_env(self, obs: np.ndarray, action: np.ndarray) -> VecStep:
+        """Send ``action [E, 1]``, the answer to ``obs [E, F]``, to the battery: through the
+        discharge guard first when the config trains behind it (the guard is part of the
+        environment, so the replay keeps the members' own actions)."""
+        share = self.config.discharge_guard
+        if share is not None:
+            action = discharge_guard(action, obs, share)
+        return self.env.step(action)
+
     def member_major(self, rows: np.ndarray) -> torch.Tensor:
         """Env rows ``[E, F]`` as ``[N, buildings, F]`` (env e: building e // N, member e % N)."""
         n = self.config.members
@@ -257,6 +269,7 @@ class MemberTrainer:
             split=split,
             strategies=self.test_strategies,
             max_steps=self.config.max_pass_steps,
+            discharge_guard=self.config.discharge_guard,
         )
 
     def extra_state(self) -> dict[str, Any]:

@@ -268,7 +268,7 @@ class PPOTrainer(MemberTrainer):
         c_a = self.config.action_scale
         obs = self.reset_env()
         for _ in range(self.steps_per_pass):
-            step = self.env.step(self.rng.uniform(-c_a, c_a, (len(obs), 1)).astype(np.float32))
+            step = self.step_env(obs, self.rng.uniform(-c_a, c_a, (len(obs), 1)).astype(np.float32))
             self.exploration[0].append(obs)
             self.exploration[1].append(step.reward_price)
             self.exploration[2].append(step.reward_emission)
@@ -313,7 +313,7 @@ class PPOTrainer(MemberTrainer):
                     "log_std": self.env_major(log_std),
                     "value": self.env_major(value(member_obs).unsqueeze(-1)),
                 }
-            step = self.env.step(self.env_action(obs, x))
+            step = self.step_env(obs, self.env_action(obs, x))
             row |= {"reward_price": step.reward_price, "reward_emission": step.reward_emission}
             steps.append(row)
             self.env_steps += 1

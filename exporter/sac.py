@@ -268,7 +268,7 @@ class SACTrainer(OffPolicyTrainer):
                 with torch.no_grad():
                     sampled, _, _ = self.learner.actor.get_action(self.member_major(obs))
                 action = self.env_major(sampled)
-            step = self.env.step(action)
+            step = self.step_env(obs, action)
             self.buffer.add(obs, action, step.reward_price, step.reward_emission, step.obs)
             self.env_steps += 1
             obs = step.obs

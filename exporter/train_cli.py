@@ -20,6 +20,7 @@ import datetime
 import importlib.util
 import json
 import sys
+import types
 import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -66,7 +67,11 @@ def _option_type(annotation: Any) -> tuple[Callable[[str], Any], str | int | Non
 
     ``tuple[int, ...]`` takes one or more values; ``tuple[str, ...]`` zero or more (an empty list
     of ignored observations is meaningful); a fixed-length ``tuple[float, float]`` exactly two.
+    An optional ``float | None`` takes one value and stays None when the option is not given.
     """
+    optional = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and len(optional) == 1:
+        return _option_type(optional[0])
     if typing.get_origin(annotation) is tuple:
         args = typing.get_args(annotation)
         if len(args) == 2 and args[1] is Ellipsis:
@@ -89,12 +94,12 @@ def add_config_options(
     group = parser.add_argument_group(
         f"training hyperparameters ({config_cls.__module__}.{config_cls.__name__})"
     )
-    types = typing.get_type_hints(config_cls)
+    hints = typing.get_type_hints(config_cls)
     docs = field_docs(config_cls)
     for field in dataclasses.fields(config_cls):
         if field.name in exclude:
             continue
-        kind, nargs = _option_type(types[field.name])
+        kind, nargs = _option_type(hints[field.name])
         default = list(field.default) if isinstance(field.default, tuple) else field.default
         group.add_argument(
             f"--{field.name.replace('_', '-')}",

@@ -16,9 +16,10 @@ from clients.sim.citylearn_data import load_building
 from clients.sim.costs import hourly_costs
 from clients.sim.splits import SPLITS
 from clients.sim.vec_env import LOAD_INDEX, PV_INDEX, VecBatteryEnv
-from exporter import ppo, sac, td3
+from exporter import sac
 from exporter.config import DDPGConfig, PPOConfig, SACConfig
 from exporter.train_cli import add_config_options, config_kwargs
+from tests import trainer_checks
 from tests.trainer_checks import assert_resume_is_bit_exact
 
 STEPS = 30
@@ -105,17 +106,8 @@ def test_the_cli_takes_a_range_as_two_numbers() -> None:
         parser.parse_args(["--load-scale-range", "0.5"])
 
 
-TINY_SAC = SACConfig(
-    members=2,
-    episodes=8,
-    exploration_episodes=4,
-    hidden_sizes=(16, 16),
-    critic_hidden_sizes=(16, 16),
-    batch_size=16,
-    buffer_size=2048,
-    max_pass_steps=24,
-    load_scale_range=(0.5, 2.0),
-    pv_scale_range=(0.25, 4.0),
+TINY_SAC = dataclasses.replace(
+    trainer_checks.TINY_SAC, load_scale_range=(0.5, 2.0), pv_scale_range=(0.25, 4.0)
 )
 
 
@@ -145,35 +137,16 @@ def test_default_configs_train_on_the_data_as_recorded() -> None:
 @pytest.mark.parametrize(
     ("train", "config"),
     [
-        (sac.train, TINY_SAC),
-        (
-            td3.train,
-            td3.TD3Config(
-                members=2,
-                episodes=3,
-                observation_steps=10,
-                hidden_sizes=(16, 16),
-                critic_hidden_sizes=(16, 16),
-                batch_size=16,
-                max_pass_steps=24,
-                load_scale_range=(0.5, 2.0),
+        (train, dataclasses.replace(config, **ranges))
+        for (train, config), ranges in zip(
+            trainer_checks.TINY_MEMBER_RUNS,
+            (
+                {"load_scale_range": (0.5, 2.0), "pv_scale_range": (0.25, 4.0)},
+                {"load_scale_range": (0.5, 2.0)},
+                {"pv_scale_range": (0.5, 2.0)},
             ),
-        ),
-        (
-            ppo.train,
-            PPOConfig(
-                members=2,
-                episodes=6,
-                exploration_episodes=2,
-                hidden_sizes=(16, 16),
-                value_hidden_sizes=(16, 16),
-                rollout_hours=12,
-                epochs=2,
-                minibatch_size=8,
-                max_pass_steps=24,
-                pv_scale_range=(0.5, 2.0),
-            ),
-        ),
+            strict=True,
+        )
     ],
 )
 def test_every_member_trainer_trains_on_the_drawn_homes_and_resumes(

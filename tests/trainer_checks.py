@@ -12,7 +12,9 @@ import pytest
 import torch
 from torch import nn
 
+from exporter import ppo, sac, td3
 from exporter.checkpoint import CHECKPOINT_NAME
+from exporter.config import PPOConfig, SACConfig, TD3Config
 from exporter.replay import Batch
 
 
@@ -72,3 +74,49 @@ def assert_resume_is_bit_exact(
     assert_same_weights(resumed.actor, reference.actor)
     with pytest.raises(ValueError, match="different config"):
         train(dataclasses.replace(config, seed=1), tmp_path)
+
+
+TINY_SAC = SACConfig(
+    members=2,
+    episodes=8,
+    exploration_episodes=4,
+    hidden_sizes=(16, 16),
+    critic_hidden_sizes=(16, 16),
+    batch_size=16,
+    buffer_size=2048,
+    max_pass_steps=24,
+)
+"""A SAC run of four 24-hour passes, two of them learning (seconds on one core)."""
+
+TINY_MEMBER_RUNS: tuple[tuple[Callable[..., Finished], Any], ...] = (
+    (sac.train, TINY_SAC),
+    (
+        td3.train,
+        TD3Config(
+            members=2,
+            episodes=3,
+            observation_steps=10,
+            hidden_sizes=(16, 16),
+            critic_hidden_sizes=(16, 16),
+            batch_size=16,
+            max_pass_steps=24,
+        ),
+    ),
+    (
+        ppo.train,
+        PPOConfig(
+            members=2,
+            episodes=6,
+            exploration_episodes=2,
+            hidden_sizes=(16, 16),
+            value_hidden_sizes=(16, 16),
+            rollout_hours=12,
+            epochs=2,
+            minibatch_size=8,
+            max_pass_steps=24,
+        ),
+    ),
+)
+"""One tiny run of each member trainer family (SAC, DDPG/TD3, PPO) as ``(train, config)``: the
+options that change their environments (domain randomisation, the discharge guard) are tested on
+all three."""
