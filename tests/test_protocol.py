@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.sim.splits import sources
+from clients.sim.splits import sources, targets
 from exporter.config import DDPGConfig, GatingConfig, PPOConfig, SACConfig, TD3Config
+from exporter.evaluation import bundle_members_fn, evaluate_ensemble
 from exporter.protocol import figures, report, runs
 from exporter.protocol.results import RunResult, best_diverse, load_results
 from service.bundle import read_manifest
@@ -389,3 +390,25 @@ def test_new_methods_run_end_to_end_resume_and_report_their_own_columns(tmp_path
         columns = (*runs.STOCHASTIC_STRATEGIES, "gating")
         assert applies == [s in runs.method(name).strategies for s in columns], name
     assert "Table 1" in text  # the SAC run they need has its tables
+
+
+def test_a_run_trained_behind_the_guard_is_tested_behind_it_to_the_end(tmp_path: Path) -> None:
+    guarded = dataclasses.replace(TINY, discharge_guard=1.0)
+    spec = runs.RunSpec(runs.method("diverse_0.4"), 1, 0)
+    (path,) = runs.run_protocol([spec], guarded, tmp_path / "runs", jobs=1)
+    payload = json.loads(path.read_text())
+    assert payload["config"]["discharge_guard"] == 1.0
+    final = payload["history"][-1]
+    assert final["final"] is True  # data center, density and majority, tested on the bundle
+    bundle = path.parent / runs.BUNDLE_NAME
+    assert read_manifest(bundle).training["discharge_guard"] == 1.0
+    for guard in (1.0, None):
+        again = evaluate_ensemble(
+            bundle_members_fn(bundle),
+            targets(1),
+            strategies=["data_center"],
+            max_steps=TINY.max_pass_steps,
+            discharge_guard=guard,
+        )
+        same = again.scores["data_center"] == final["charts/test_cost/data_center"]
+        assert same == (guard is not None)

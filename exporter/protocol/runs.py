@@ -497,7 +497,8 @@ BUILDERS: dict[str, Builder] = {
 
 
 def _final_record(spec: RunSpec, built: Built, bundle: Path) -> list[dict[str, Any]]:
-    """The method's strategies the last test left out, tested once on the run's bundle."""
+    """The method's strategies the last test left out, tested once on the run's bundle (behind
+    the discharge guard its members trained behind, as the trainer's own tests ran)."""
     from exporter.evaluation import bundle_members_fn, evaluate_ensemble
 
     tested = [r for r in built.history if any(k.startswith(TEST_COST_PREFIX) for k in r)]
@@ -511,6 +512,7 @@ def _final_record(spec: RunSpec, built: Built, bundle: Path) -> list[dict[str, A
         split="test",
         strategies=missing,
         max_steps=built.max_steps,
+        discharge_guard=built.config.get("discharge_guard"),
     )
     return [{"episodes": last.get("episodes", 0), "final": True, **evaluation.as_record()}]
 
