@@ -7,8 +7,8 @@ Guard-trained: the final test and source-train costs logged in ``runs/…/histor
 trainer scores behind its guard). Served behind it only: the randomised bundles of
 ``../domain_randomization/bundle_trial<k>/``, rescored here behind the guard on the same buildings
 and splits (``tools.diagnose_buildings.guarded_scores``, the controller's guard function). Prints
-each trial, the means and paper 000's one-sided Mann-Whitney U p-value that training behind the
-guard is lower (``exporter.significance``), over the trials both sides have.
+each trial, the means and paper 000's one-sided Mann-Whitney U p-values (``exporter.significance``)
+that training behind the guard is lower, and that it is higher, over the trials both sides have.
 """
 
 from __future__ import annotations
@@ -56,16 +56,19 @@ def served_behind_guard(trial: int) -> dict[str, float]:
 def main() -> None:
     ours = guard_trained()
     theirs = {t: served_behind_guard(t) for t in ours}
-    print("| split / strategy | trained behind the guard | served behind it only | p |")
-    print("|---|---|---|---|")
+    print(
+        "| split / strategy | trained behind the guard | served behind it only "
+        "| p (lower) | p (higher) |"
+    )
+    print("|---|---|---|---|---|")
     for key in (f"{split}/{s}" for split in ("test", "train") for s in STRATEGIES):
         a = np.array([ours[t][key] for t in sorted(ours)]) * 100
         b = np.array([theirs[t][key] for t in sorted(ours)]) * 100
-        p = p_values(a, b)[0, 0]
+        lower, higher = p_values(a, b)[0, 0], p_values(b, a)[0, 0]
         cells = [
             f"{v.mean():.2f} (n={len(v)}: " + ", ".join(f"{x:.2f}" for x in v) + ")" for v in (a, b)
         ]
-        print(f"| {key} | {cells[0]} | {cells[1]} | {p:.4f} |", flush=True)
+        print(f"| {key} | {cells[0]} | {cells[1]} | {lower:.4f} | {higher:.4f} |", flush=True)
 
 
 if __name__ == "__main__":
