@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from clients.guard import discharge_guard
+from clients.guard import discharge_guard as guard_actions
 from clients.sim.baselines import BatchPolicy
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
@@ -173,7 +173,7 @@ class _EnsemblePolicy:
         self.stochastic = sigma is not None
         self.hours += 1
         if self.discharge_guard is not None:
-            return discharge_guard(combined, obs, self.discharge_guard)
+            return guard_actions(combined, obs, self.discharge_guard)
         return combined
 
 

@@ -1,13 +1,14 @@
 """Compose the embedded ``heterogeneous`` bundle and score it on fold 1's targets (README.md here).
 
-Members: the default bundle's 4 diverse SAC members, a short TD3 run's 4 and a short PPO run's 4
-(fold 1, trained by ``train_short.py``), and one external ONNX actor: an MLP fitted outside our
-trainers (supervised, to imitate the hand rule ``rbc_chorus`` on fold 1's train split) and exported
-the way Stable-Baselines3's docs export actors (``torch.onnx.export``, obs → action in [−1, 1]),
-its z-score declared in the file's ``chorus.*`` metadata.
+Members: the default bundle's 4 diverse SAC members, a TD3 run's 4 and a PPO run's 4 (fold 1
+bundles given on the command line), and one external ONNX actor: an MLP fitted outside our trainers
+(supervised, to imitate the hand rule ``rbc_chorus`` on fold 1's train split) and exported the way
+Stable-Baselines3's docs export actors (``torch.onnx.export``, obs → action in [−1, 1]), its z-score
+declared in the file's ``chorus.*`` metadata. The bundle's default strategy is the one of
+:data:`STRATEGIES` with the lowest cost on the source buildings' train split (never the targets).
 
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python docs/results/heterogeneous/make_bundle.py \
-        --td3 /tmp/het-runs/td3/bundle --ppo /tmp/het-runs/ppo/bundle
+        --td3 TD3_BUNDLE --ppo PPO_BUNDLE [--note TEXT] [--version V]
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ FOLD = 1
 EXTERNAL_INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
 STRATEGIES = ("mean", "data_center", "density", "majority_direction")
 FIT_STEPS = 3000
-VERSION = "2026-12-16.1"
+VERSION = "2026-12-18.1"
 
 
 def fit_external_actor(path: Path) -> dict[str, Any]:
@@ -107,9 +108,11 @@ def runtime_members(bundle: Path) -> Any:
     return members
 
 
-def score(members: Any, strategies: tuple[str, ...]) -> dict[str, Any]:
-    """Test cost (ratio of sums over fold 1's 10 targets) per strategy, and D^a."""
-    result = evaluate_ensemble(members, targets(FOLD), split="test", strategies=strategies)
+def score(members: Any, strategies: tuple[str, ...], split: str = "test") -> dict[str, Any]:
+    """Cost (ratio of sums) per strategy and D^a: on fold 1's 10 targets over the test split, or
+    on its 5 source buildings over the train split."""
+    buildings = targets(FOLD) if split == "test" else sources(FOLD)
+    result = evaluate_ensemble(members, buildings, split=split, strategies=strategies)
     return {**{s: result.scores[s] for s in strategies}, "action_std": result.action_std}
 
 
@@ -131,13 +134,18 @@ def main() -> None:
     parser.add_argument("--ppo", type=Path, required=True)
     parser.add_argument("--out", type=Path, default=ROOT / "service" / "models" / "heterogeneous")
     parser.add_argument("--work", type=Path, default=Path("/tmp/het-compose"))
+    parser.add_argument("--version", default=VERSION)
+    parser.add_argument(
+        "--note",
+        default="TD3 and PPO members of 40-episode runs (docs/results/heterogeneous/README.md)",
+    )
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     actor_path = args.work / "bc_rbc_chorus.onnx"
     fit = fit_external_actor(actor_path)
     spec = {
         "name": "heterogeneous",
-        "version": VERSION,
+        "version": args.version,
         "default_strategy": "mean",
         "sources": [
             {"bundle": str(DEFAULT)},
@@ -149,20 +157,27 @@ def main() -> None:
             "dataset": "citylearn_challenge_2022",
             "fold": FOLD,
             "buildings": list(sources(FOLD)),
-            "note": "short TD3 and PPO runs (docs/results/heterogeneous/README.md)",
+            "note": args.note,
             "external_actor": fit,
         },
     }
     spec_path = args.work / "heterogeneous.json"
     spec_path.write_text(json.dumps(spec, indent=2))
     bundle = compose(spec_path, args.out)
+    # The default strategy is chosen on the sources' train split; recomposed if it is not mean.
+    source_train = score(runtime_members(bundle), STRATEGIES, split="train")
+    chosen = min(STRATEGIES, key=lambda s: source_train[s])
+    if chosen != spec["default_strategy"]:
+        spec["default_strategy"] = chosen
+        spec_path.write_text(json.dumps(spec, indent=2))
+        bundle = compose(spec_path, args.out)
     rows: dict[str, dict[str, float]] = {
         "heterogeneous (13 members)": score(runtime_members(bundle), STRATEGIES),
         "default, diverse SAC (4)": score(
             runtime_members(DEFAULT), ("sigma_weighted", *STRATEGIES)
         ),
-        "TD3 short run (4)": score(runtime_members(args.td3), ("mean", "data_center")),
-        "PPO short run (4)": score(runtime_members(args.ppo), ("sigma_weighted", "mean")),
+        "TD3 members (4)": score(runtime_members(args.td3), ("mean", "data_center")),
+        "PPO members (4)": score(runtime_members(args.ppo), ("sigma_weighted", "mean")),
         "external bc_rbc_chorus (1)": score(external_members_fn(actor_path), ("mean",)),
     }
     env = VecBatteryEnv(targets(FOLD), "test")
@@ -171,10 +186,22 @@ def main() -> None:
         for name in ("rbc_tou", "rbc_chorus")
     }
     (HERE / "results.json").write_text(
-        json.dumps({"rows": rows, "baselines": baselines, "spec": spec}, indent=2) + "\n"
+        json.dumps(
+            {
+                "rows": rows,
+                "baselines": baselines,
+                "source_train": source_train,
+                "default_strategy": chosen,
+                "spec": spec,
+            },
+            indent=2,
+        )
+        + "\n"
     )
     (args.work / "spec_used.json").write_text(json.dumps(spec, indent=2))
-    print(json.dumps({"rows": rows, "baselines": baselines}, indent=2))
+    print(
+        json.dumps({"rows": rows, "baselines": baselines, "source_train": source_train}, indent=2)
+    )
 
 
 if __name__ == "__main__":
