@@ -7,11 +7,14 @@ A compose spec (JSON) lists the sources in member order::
        {"bundle": "service/models/default"},                      # every member
        {"bundle": "runs/td3/bundle", "members": [0, 2]},          # format 1 or 2
        {"checkpoint": "runs/ppo/checkpoint.pt", "members": [1]},  # any trainer's checkpoint
-       {"onnx": "sb3_actor.onnx", "algorithm": "sb3_td3", "obs_mean": [...], ...}
+       {"onnx": "sb3_actor.onnx", "algorithm": "sb3_td3", "obs_mean": [...], ...},
+       {"bundle": "/tmp/run7/bundle", "label": "td3 run 7, fold 1"}   # named so in the manifest
      ],
      "training": {"...": "free-form provenance"}}
 
-Relative paths are relative to the spec file. A format 1 bundle's graph is read back into its
+Relative paths are relative to the spec file. A source's optional ``label`` replaces its path in
+the manifest (``training.composed_from`` and each member's ``source``), for sources whose path
+means nothing to the bundle's users. A format 1 bundle's graph is read back into its
 stacked weights (so its members stay fused, and a subset can be taken); a format 2 bundle's graph is
 embedded whole and its members picked; a checkpoint's members come from its trainer
 (``exporter.algorithms``); an ONNX actor comes with its declarations (``exporter.external``).
@@ -166,13 +169,32 @@ def _source(
     if len(kinds) != 1:
         raise ValueError(f"a source names exactly one of bundle, checkpoint, onnx: {dict(entry)}")
     path = base_dir / entry[kinds[0]]
-    if kinds[0] == "bundle":
+    source = _read_source(kinds[0], path, entry, observation, action)
+    if "label" not in entry:
+        return source
+    label = entry["label"]
+    if not isinstance(label, str) or not label.strip():
+        raise ValueError(f"{path}: a source's label must be a non-empty string, got {label!r}")
+    members = [
+        m | {"source": str(m["source"]).replace(str(path), label, 1)} for m in source.members
+    ]
+    return dataclasses.replace(source, label=label, members=members)
+
+
+def _read_source(
+    kind: str,
+    path: Path,
+    entry: Mapping[str, Any],
+    observation: Mapping[str, Any],
+    action: Mapping[str, Any],
+) -> Source:
+    if kind == "bundle":
         return bundle_source(path, entry.get("members"))
-    if kinds[0] == "checkpoint":
+    if kind == "checkpoint":
         return checkpoint_source(path, entry.get("members"))
     actor = external_members(
         path,
-        {k: v for k, v in entry.items() if k != "onnx"},
+        {k: v for k, v in entry.items() if k not in ("onnx", "label")},
         observation_names=observation["names"],
         action_low=action["low"],
         action_high=action["high"],

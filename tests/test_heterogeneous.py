@@ -328,6 +328,25 @@ def test_compose_declarations_override_metadata(tmp_path: Path) -> None:
     assert float(np.abs(runtime.infer(default_observations(40)).actions).max()) <= 0.5
 
 
+def test_a_labelled_source_is_named_by_its_label_in_the_manifest(tmp_path: Path) -> None:
+    export_sb3_actor(tmp_path / "actor.onnx", metadata={"observation_names": list(SB3_INPUTS)})
+    spec = {
+        "version": "1",
+        "sources": [
+            {"bundle": str(DEFAULT), "members": [1, 3], "label": "the default, fold 1"},
+            {"onnx": "actor.onnx", "label": "an SB3 actor"},
+        ],
+    }
+    manifest = read_manifest(compose_spec(spec, tmp_path / "out", base_dir=tmp_path))
+    sources = [entry["source"] for entry in manifest.training["composed_from"]]
+    assert sources == ["the default, fold 1", "an SB3 actor"]
+    assert [m.source for m in manifest.members] == [
+        "the default, fold 1#1",
+        "the default, fold 1#3",
+        "an SB3 actor",
+    ]
+
+
 @pytest.mark.parametrize(
     ("source", "fragment"),
     [
@@ -337,6 +356,7 @@ def test_compose_declarations_override_metadata(tmp_path: Path) -> None:
         ({"onnx": "actor.onnx", "flavour": 1}, "unknown declarations ['flavour']"),
         ({"bundle": str(DEFAULT), "members": [4]}, "distinct indices below 4"),
         ({"bundle": str(DEFAULT), "onnx": "actor.onnx"}, "exactly one of"),
+        ({"bundle": str(DEFAULT), "label": " "}, "label must be a non-empty string"),
     ],
 )
 def test_compose_refusals(source: dict[str, Any], fragment: str, tmp_path: Path) -> None:

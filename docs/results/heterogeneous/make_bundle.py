@@ -8,7 +8,7 @@ declared in the file's ``chorus.*`` metadata. The bundle's default strategy is t
 :data:`STRATEGIES` with the lowest cost on the source buildings' train split (never the targets).
 
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python docs/results/heterogeneous/make_bundle.py \
-        --td3 TD3_BUNDLE --ppo PPO_BUNDLE [--note TEXT] [--version V]
+        --td3 TD3_BUNDLE --ppo PPO_BUNDLE [--td3-label TEXT] [--ppo-label TEXT] [--note TEXT]
 """
 
 from __future__ import annotations
@@ -135,6 +135,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "service" / "models" / "heterogeneous")
     parser.add_argument("--work", type=Path, default=Path("/tmp/het-compose"))
     parser.add_argument("--version", default=VERSION)
+    parser.add_argument("--td3-label", default=None, help="the TD3 source's name in the manifest")
+    parser.add_argument("--ppo-label", default=None, help="the PPO source's name in the manifest")
     parser.add_argument(
         "--note",
         default="TD3 and PPO members of 40-episode runs (docs/results/heterogeneous/README.md)",
@@ -148,10 +150,13 @@ def main() -> None:
         "version": args.version,
         "default_strategy": "mean",
         "sources": [
-            {"bundle": str(DEFAULT)},
-            {"bundle": str(args.td3.resolve())},
-            {"bundle": str(args.ppo.resolve())},
-            {"onnx": str(actor_path)},
+            {"bundle": str(DEFAULT), "label": "service/models/default"},
+            {"bundle": str(args.td3.resolve()), "label": args.td3_label or str(args.td3)},
+            {"bundle": str(args.ppo.resolve()), "label": args.ppo_label or str(args.ppo)},
+            {
+                "onnx": str(actor_path),
+                "label": "bc_rbc_chorus.onnx, docs/results/heterogeneous/make_bundle.py",
+            },
         ],
         "training": {
             "dataset": "citylearn_challenge_2022",
