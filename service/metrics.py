@@ -228,13 +228,19 @@ def observe_many(histogram: Histogram, values: Sequence[float]) -> None:
             histogram.observe(value)
         return
     array = np.asarray(values, dtype=np.float64)
-    total.inc(float(array.sum()))
-    # `observe` counts a value in the first bucket whose bound is >= it: searchsorted's "left".
-    # NaN sorts past every bound, into no bucket, as `observe` leaves it.
-    index = np.searchsorted(np.asarray(bounds, dtype=np.float64), array, side="left")
-    counts = np.bincount(index[index < len(bounds)], minlength=len(bounds))
+    nan = np.isnan(array)
+    numbers = array[~nan]
+    total.inc(float(numbers.sum()))
+    # `observe` counts a value in the first bucket whose bound is >= it: searchsorted's "left"
+    # (the last bound is +Inf, so every number has one).
+    index = np.searchsorted(np.asarray(bounds, dtype=np.float64), numbers, side="left")
+    counts = np.bincount(index, minlength=len(bounds))
     for i in np.flatnonzero(counts):
         buckets[i].inc(int(counts[i]))
+    # Releases differ on NaN (0.27 counts it in +Inf, earlier ones in no bucket): `observe` itself
+    # decides for the rare NaN.
+    for value in array[nan]:
+        histogram.observe(float(value))
 
 
 RELOAD_OUTCOMES = ("success", "failure")

@@ -184,10 +184,11 @@ def test_observe_many_counts_as_one_observe_per_value(values: list[float]) -> No
             assert got[key] == value, key
 
 
-def test_observe_many_leaves_nan_out_of_every_bucket_as_observe_does() -> None:
+def test_observe_many_counts_nan_as_observe_does() -> None:
     sequential, bulk, one, many = _histograms()
-    sequential.observe(math.nan)
-    observe_many(bulk, [math.nan])
+    for value in (0.2, math.nan, 2.0):
+        sequential.observe(value)
+    observe_many(bulk, [0.2, math.nan, 2.0])
     expected, got = _samples(one), _samples(many)
     assert {k: v for k, v in got.items() if not k[0].endswith("_sum")} == {
         k: v for k, v in expected.items() if not k[0].endswith("_sum")
