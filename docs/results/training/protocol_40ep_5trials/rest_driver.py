@@ -3,7 +3,8 @@
 0. fold 1's domain-randomised diverse_0.4 (load and PV × log-uniform [0.5, 2], see
    ``../domain_randomization/``), trials 1–4, into ``runs/protocol40_dr``;
 1. folds 2 and 3 × trials 0–4 × (diverse_0.4, single, non_diverse, and the randomised
-   diverse_0.4 into ``runs/protocol40_dr``), into ``runs/protocol40_5trials``;
+   diverse_0.4 into ``runs/protocol40_dr``), into ``runs/protocol40_5trials``, trial by trial
+   (``TRIAL_ORDER``);
 2. the 80/120-episode columns: diverse_0.4 at 120 episodes on folds 2 and 3, trial 0, into
    ``runs/protocol120`` (fold 1's is the default's run, ``../histories/``);
 3. fold 1's λ sweep, λ ∈ {0.2, 0.6, 0.8} × trials 0–4, into ``runs/protocol40_lambda``;
@@ -16,6 +17,9 @@ shareable: start it once per idle core and each process takes the next run no ot
 (run locks)::
 
     OMP_NUM_THREADS=1 nice -n 19 python rest_driver.py [--runs-root /work/main/runs]
+
+Every run so far was trained with the exporter of commit 31e435e (``PYTHONPATH`` at a worktree
+of it); later commits only added options that default to the old behaviour.
 """
 
 import dataclasses
@@ -27,12 +31,14 @@ from exporter.protocol.runs import RunSpec, method, run_one
 
 ROOT = Path(sys.argv[sys.argv.index("--runs-root") + 1] if "--runs-root" in sys.argv else "runs")
 RANDOMISED = {"load_scale_range": (0.5, 2.0), "pv_scale_range": (0.5, 2.0)}
+# Trials before folds, so every fold has some trials before any fold has all five: fold 2
+# trials 0-1 were done first (session 6), so the order goes on with fold 2 trial 2, then fold 3.
+TRIAL_ORDER = [(0, 2), (1, 2), (2, 2), (0, 3), (1, 3), (2, 3), (3, 2), (3, 3), (4, 2), (4, 3)]
 QUEUE = [
     *(("protocol40_dr", "diverse_0.4", 1, trial, 40) for trial in range(1, 5)),
     *(
         (directory, name, fold, trial, 40)
-        for fold in (2, 3)
-        for trial in range(5)
+        for trial, fold in TRIAL_ORDER
         for directory, name in (
             ("protocol40_5trials", "diverse_0.4"),
             ("protocol40_5trials", "single"),
