@@ -40,10 +40,11 @@ QUEUE = [
         (directory, name, fold, trial, 40)
         for trial, fold in TRIAL_ORDER
         for directory, name in (
+            # The two candidates for the best method first (session 7), the baselines after.
             ("protocol40_5trials", "diverse_0.4"),
+            ("protocol40_dr", "diverse_0.4"),
             ("protocol40_5trials", "single"),
             ("protocol40_5trials", "non_diverse"),
-            ("protocol40_dr", "diverse_0.4"),
         )
     ),
     *(("protocol120", "diverse_0.4", fold, 0, 120) for fold in (2, 3)),
