@@ -242,7 +242,8 @@ def register(
         "--methods",
         nargs="+",
         default=None,
-        help="single, non_diverse, diverse_<λ> (SAC), td3, ddpg, ppo (N=4 each), specialised "
+        help="single, non_diverse, diverse_<λ>, randomised (diverse_0.4 with randomised load "
+        "and PV) (SAC), td3, ddpg, ppo (N=4 each), specialised "
         "(one TD3 member per source building), heterogeneous (diverse_0.4 + td3 + ppo "
         "composed), gated (a selection model over diverse_0.4); the runs a method is built "
         "from are trained first (default: single non_diverse diverse_0.2 diverse_0.4 "

@@ -13,7 +13,7 @@ from clients.sim.splits import sources, targets
 from exporter.config import DDPGConfig, GatingConfig, PPOConfig, SACConfig, TD3Config
 from exporter.evaluation import bundle_members_fn, evaluate_ensemble
 from exporter.protocol import figures, report, runs
-from exporter.protocol.results import RunResult, best_diverse, load_results
+from exporter.protocol.results import RunResult, best_diverse, is_lambda_method, load_results
 from service.bundle import read_manifest
 
 TINY = SACConfig(
@@ -412,3 +412,27 @@ def test_a_run_trained_behind_the_guard_is_tested_behind_it_to_the_end(tmp_path:
         )
         same = again.scores["data_center"] == final["charts/test_cost/data_center"]
         assert same == (guard is not None)
+
+
+def test_the_randomised_method_is_diverse_0_4_with_its_ranges_and_no_lambda_of_its_own(
+    tmp_path: Path,
+) -> None:
+    randomised = runs.method("randomised")
+    config = runs.RunSpec(randomised, fold=2, trial=1).config(TINY)
+    plain = runs.RunSpec(runs.method("diverse_0.4"), fold=2, trial=1).config(TINY)
+    assert config == dataclasses.replace(
+        plain, load_scale_range=(0.5, 2.0), pv_scale_range=(0.5, 2.0)
+    )
+    assert config.randomizes_domain and not plain.randomizes_domain
+    assert hash(randomised)  # a method stays usable as a key
+    # Not a λ of Tables 1–2 or Figure 7: the paper's diverse row stays diverse_0.4.
+    assert not is_lambda_method("randomised")
+    assert best_diverse([_run("randomised", 0, 4, [0.5]), _run("diverse_0.4", 0, 4, [0.9])]) == (
+        "diverse_0.4"
+    )
+    (path,) = runs.run_protocol([runs.RunSpec(randomised, 1, 0)], TINY, tmp_path, jobs=1)
+    payload = json.loads(path.read_text())
+    assert payload["method"] == "randomised"
+    assert payload["config"]["load_scale_range"] == [0.5, 2.0]
+    assert payload["config"]["pv_scale_range"] == [0.5, 2.0]
+    assert payload["config"]["diversity_lambda"] == 0.4

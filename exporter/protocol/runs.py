@@ -16,6 +16,9 @@ Methods (paper §5 and issues #11, #13), :data:`METHODS`:
 ``non_diverse``    SAC, N=4, λ=0
 ``diverse_<λ>``    SAC + DvD, N=4, λ > 0 (the paper's λ ∈ {0.2, 0.4, 0.6, 0.8});
                    ``diverse_<λ>_n<N>`` the same with N ≥ 2 members (its Appendix A: N ∈ {2, 4, 8})
+``randomised``     ``diverse_0.4`` trained with domain randomisation: every pass scales each
+                   training building's load and PV by factors drawn log-uniformly from [0.5, 2]
+                   (:data:`RANDOMISED_RANGES`, issue #14.3)
 ``td3``, ``ddpg``  N=4 independent deterministic members (``exporter.td3``, ``exporter.ddpg``)
 ``ppo``            N=4 independent stochastic PPO members (``exporter.ppo``)
 ``specialised``    one TD3 member per source building of the fold (seed 002 §4.3.3), composed
@@ -109,11 +112,28 @@ class Method:
     """The aggregations its runs are tested under (the report shows "—" for the others)."""
     requires: tuple[str, ...] = ()
     """Methods whose runs of the same fold and trial it is built from."""
+    config: tuple[tuple[str, Any], ...] = ()
+    """Its trainer's config fields beyond fold, seed, N and λ, as (field, value) pairs (a tuple,
+    so a method stays hashable): what makes ``randomised`` differ from ``diverse_0.4``."""
 
+
+RANDOMISED_RANGES: tuple[tuple[str, Any], ...] = (
+    ("load_scale_range", (0.5, 2.0)),
+    ("pv_scale_range", (0.5, 2.0)),
+)
+"""``randomised``'s factor ranges, "a factor of 2 either way", set before any run and never tuned
+(``docs/results/training/domain_randomization/``)."""
 
 METHODS: dict[str, Method] = {
     "single": Method("single", "Single Policy (N=1)", 1),
     "non_diverse": Method("non_diverse", "Non-diverse (N=4)", 4),
+    "randomised": Method(
+        "randomised",
+        "Diverse (N=4, λ=0.4), randomised load and PV",
+        4,
+        0.4,
+        config=RANDOMISED_RANGES,
+    ),
     "td3": Method("td3", "TD3 (N=4)", 4, kind="td3", strategies=FIXED_STRATEGIES),
     "ddpg": Method("ddpg", "DDPG (N=4)", 4, kind="ddpg", strategies=FIXED_STRATEGIES),
     "ppo": Method("ppo", "PPO (N=4)", 4, kind="ppo"),
@@ -231,12 +251,14 @@ class RunSpec:
     trial: int
 
     def config(self, base: Any) -> Any:
-        """``base`` with this run's fold and seed (seed = trial), ensemble size and λ (SAC)."""
+        """``base`` with this run's fold and seed (seed = trial), ensemble size and λ (SAC), and
+        its method's own fields (:attr:`Method.config`)."""
         changes: dict[str, Any] = {"fold": self.fold, "seed": self.trial}
         if isinstance(base, SACConfig):
             changes["diversity_lambda"] = self.method.diversity_lambda
         if not isinstance(base, GatingConfig):
             changes["members"] = self.method.members
+            changes.update(self.method.config)
         return dataclasses.replace(base, **changes)
 
     def directory(self, runs_dir: Path) -> Path:
