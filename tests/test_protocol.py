@@ -13,7 +13,13 @@ from clients.sim.splits import sources, targets
 from exporter.config import DDPGConfig, GatingConfig, PPOConfig, SACConfig, TD3Config
 from exporter.evaluation import bundle_members_fn, evaluate_ensemble
 from exporter.protocol import figures, report, runs
-from exporter.protocol.results import RunResult, best_diverse, is_lambda_method, load_results
+from exporter.protocol.results import (
+    RunResult,
+    best_diverse,
+    is_lambda_method,
+    load_results,
+    run_from_report,
+)
 from service.bundle import read_manifest
 
 TINY = SACConfig(
@@ -436,3 +442,45 @@ def test_the_randomised_method_is_diverse_0_4_with_its_ranges_and_no_lambda_of_i
     assert payload["config"]["load_scale_range"] == [0.5, 2.0]
     assert payload["config"]["pv_scale_range"] == [0.5, 2.0]
     assert payload["config"]["diversity_lambda"] == 0.4
+
+
+def test_per_fold_table_weighs_each_fold_once_and_a_report_reads_back(tmp_path: Path) -> None:
+    fold1 = [_run("diverse_0.4", t, 4, [0.80 + 0.02 * t]) for t in range(3)]  # 80, 82, 84
+    fold2 = [dataclasses.replace(_run("diverse_0.4", 0, 4, [0.90]), fold=2)]
+    baselines = {"rbc_tou": {1: 0.92, 2: 0.90, 3: 0.97}}
+    text = "\n".join(report.per_fold_table(fold1 + fold2, {1: 0.6, 2: 0.7}, baselines))
+    assert "| rbc_tou (baseline) | — | 92.00 | 90.00 | 91.00 |" in text  # the runs' folds only
+    assert "fold 1 (bound 60.00) | fold 2 (bound 70.00)" in text
+    # Fold means 82 and 90: the last column is their mean, 86, not the runs' mean, 84.
+    row = "| Diverse (N=4, λ=0.4) | σ-weighted | 82.00 ± 1.15 (n=3) | 90.00 (n=1) | 86.00 |"
+    assert row in text
+    assert "| Min-σ | 84.00 ± 1.15 (n=3) | 92.00 (n=1) | 88.00 |" in text
+    assert report.per_fold_table(fold1) == []  # one fold: the pooled tables say it all
+    # The report's results.json holds every run, and reads back to the same finals.
+    source = {"sigma_weighted": np.array([1.0, 0.7])}
+    runs_ = [dataclasses.replace(r, source_cost=source) for r in fold1 + fold2]
+    report.write_results(runs_, tmp_path, folds=[1, 2])
+    entries = json.loads((tmp_path / "results.json").read_text())["runs"]
+    back = [run_from_report(e) for e in entries]
+    for before, after in zip(runs_, back, strict=True):
+        assert (after.method, after.fold, after.trial) == (before.method, before.fold, before.trial)
+        for strategy in ("sigma_weighted", "mean", "min_sigma"):
+            assert after.final(strategy) == before.final(strategy)
+        np.testing.assert_array_equal(after.source_cost["sigma_weighted"], [1.0, 0.7])
+
+
+def test_ensembles_beyond_the_paper_are_tested_against_its_diverse_ensemble() -> None:
+    results = [_run("single", t, 1, [0.90] * 32) for t in range(5)]
+    results += [_run("diverse_0.4", t, 4, [0.84 + 0.001 * t] * 8) for t in range(5)]
+    results += [_run("randomised", t, 4, [0.83 + 0.001 * t] * 8) for t in range(5)]
+    text = report.results_markdown(results, {"rbc_tou": {1: 0.93}}, bounds={1: 0.6})
+    table = text[text.index("## Beyond the paper") :]
+    label = "Diverse (N=4, λ=0.4), randomised load and PV"
+    # Each of its 5 runs below each of the diverse's 5: p = 1/252, bold in both columns.
+    cells = "**83.20** ± 0.07 (n=5) | **83.20** ± 0.07 (n=5)"
+    assert f"| {label} σ-weighted | {cells} |" in table
+    assert f"| {label} σ-weighted < Diverse σ-weighted | **0.004** | **0.004** |" in table
+    assert f"| {label} Min-σ |" in text[text.index("## Share of the achievable") :]
+    # It is no λ of the paper's tables: Table 1 still has the diverse ensemble as its diverse row.
+    table1 = text[: text.index("## Table 2")]
+    assert label not in table1 and "Diverse (N=4, λ=0.4) σ-weighted" in table1

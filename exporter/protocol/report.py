@@ -150,9 +150,13 @@ def results_markdown(
         lines += _every_lambda(groups, columns, costs)
         lines += _every_size(groups, columns, costs)
         lines += _source_costs(groups)
+        extras = [m for m in groups if _beyond_the_paper(m)]
+        if diverse is not None and extras:
+            lines += _beyond(groups, columns, costs, extras, diverse)
         if bounds is not None:
-            lines += _shares(groups, columns, ensembles, bounds)
+            lines += _shares(groups, columns, [*ensembles, *extras], bounds)
     lines += every_method_table(results)
+    lines += per_fold_table(results, bounds, baselines)
     lines += _baselines(baselines, bounds)
     return "\n".join(lines) + "\n"
 
@@ -190,6 +194,91 @@ def every_method_table(results: Sequence[RunResult]) -> list[str]:
         ]
         listed = ", ".join(str(e) for e in episodes)
         lines.append(f"| {method(name).label} | {listed} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def _beyond_the_paper(name: str) -> bool:
+    """A SAC ensemble of N=4 that is none of paper 000's rows (``randomised``)."""
+    m = method(name)
+    return (
+        m.kind == "sac"
+        and m.members == 4
+        and name != "non_diverse"
+        and not name.startswith("diverse_")
+    )
+
+
+def _beyond(
+    groups: Mapping[str, Sequence[RunResult]],
+    columns: list[Column],
+    costs: Mapping[tuple[str, str], FloatArray],
+    extras: list[str],
+    diverse: str,
+) -> list[str]:
+    """Ensembles beyond the paper's rows against its diverse ensemble, same strategy and column."""
+    lines = [
+        "## Beyond the paper: other SAC ensembles against the diverse ensemble (test cost, %)",
+        "",
+        f"Bold: lower than {method(diverse).label} under the same strategy in the same column "
+        "(one-sided Mann–Whitney U, p ≤ 0.05).",
+        "",
+        *_header(columns, "Method"),
+    ]
+    p_rows = []
+    for name in extras:
+        for strategy in AGGREGATIONS:
+            ours, theirs = costs[name, strategy], costs[diverse, strategy]
+            label = f"{method(name).label} {STRATEGY_LABELS[strategy]}"
+            lines.append(_row(label, ours, outperforms_same_column(ours, theirs)))
+            p = same_column_p_values(ours, theirs)
+            p_rows.append(f"| {label} < Diverse {STRATEGY_LABELS[strategy]} | {_p_cells(p)} |")
+    lines += ["", *_header(columns, "One-sided Mann–Whitney U, same column"), *p_rows]
+    return [*lines, ""]
+
+
+def per_fold_table(
+    results: Sequence[RunResult],
+    bounds: Mapping[int, float] | None = None,
+    baselines: BaselineCosts | None = None,
+) -> list[str]:
+    """Each method's final test cost per fold under its σ-weighted (else mean) strategy and
+    its min-σ where it applies, and each baseline's: the pooled tables' means weigh folds by their
+    run counts, so a fold with fewer trials shows here what it contributes. Empty for one fold."""
+    folds = sorted({r.fold for r in results})
+    if len(folds) < 2:
+        return []
+    bound_note = "" if bounds is None else " (with the fold's hindsight bound in the header)"
+    header = [
+        f"fold {f}" + ("" if bounds is None else f" (bound {100.0 * bounds[f]:.2f})") for f in folds
+    ]
+    lines = [
+        "## Per fold (test cost at the end of the budget, %)",
+        "",
+        f"Mean ± s.e. (n = trials) of each fold's runs{bound_note}; the last column weighs every "
+        "fold equally (the mean of the fold means, over the folds that have runs).",
+        "",
+        "| Method | strategy | " + " | ".join(header) + " | mean of folds |",
+        "|" + "---|" * (len(folds) + 3),
+    ]
+    for name, runs in by_method(results).items():
+        declared = method(name).strategies
+        shown = [s for s in ("sigma_weighted", "min_sigma") if s in declared] or ["mean"]
+        if method(name).members == 1:  # one member: every strategy returns its action
+            shown = shown[:1]
+        for strategy in shown:
+            by_fold = [
+                100.0 * np.array([r.final(strategy) for r in runs if r.fold == f]) for f in folds
+            ]
+            means = [float(np.mean(v)) for v in by_fold if v.size]
+            cells = [cell(v) for v in by_fold]
+            label = f"| {method(name).label} | {STRATEGY_LABELS[strategy]} | "
+            lines.append(label + " | ".join(cells) + f" | {np.mean(means):.2f} |")
+    for name, per_fold in (baselines or {}).items():
+        costs = [100.0 * per_fold[f] for f in folds if f in per_fold]
+        cells = [f"{100.0 * per_fold[f]:.2f}" if f in per_fold else "" for f in folds]
+        lines.append(
+            f"| {name} (baseline) | — | " + " | ".join(cells) + f" | {np.mean(costs):.2f} |"
+        )
     return [*lines, ""]
 
 
@@ -448,6 +537,13 @@ def write_report(runs_dir: Path, out_dir: Path, folds: Sequence[int], bound: boo
     results = load_results(runs_dir)
     if not results:
         raise ValueError(f"no finished runs under {runs_dir}")
+    return write_results(results, out_dir, folds, bound)
+
+
+def write_results(
+    results: Sequence[RunResult], out_dir: Path, folds: Sequence[int], bound: bool = False
+) -> Path:
+    """:func:`write_report` of runs already read (gathered from several runs directories)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     every_fold = sorted({r.fold for r in results} | set(folds))
     baselines = baseline_costs(every_fold)
@@ -468,6 +564,7 @@ def write_report(runs_dir: Path, out_dir: Path, folds: Sequence[int], bound: boo
             "train_cost": _json_floats(r.train_cost),
             "action_std": _json_floats(r.action_std),
             "sigma_cv": _json_floats(r.sigma_cv),
+            "source_cost": {s: _json_floats(v) for s, v in r.source_cost.items()},
         }
         for r in results
     ]

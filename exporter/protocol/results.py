@@ -96,6 +96,37 @@ def run_result(payload: Mapping[str, Any]) -> RunResult:
     )
 
 
+def run_from_report(entry: Mapping[str, Any]) -> RunResult:
+    """One run of a report's ``results.json`` (``report.write_results``), null read as NaN.
+
+    Reports written before ``final_cost`` or ``source_cost`` were recorded read as runs whose
+    last pass is their final test and that have no source evaluation.
+    """
+    test_cost = {s: _floats(v) for s, v in entry["test_cost"].items()}
+    final = entry.get("final_cost")
+    return RunResult(
+        method=entry["method"],
+        fold=int(entry["fold"]),
+        trial=int(entry["trial"]),
+        members=method(entry["method"]).members,
+        episodes=np.array(entry["episodes"]),
+        test_cost=test_cost,
+        train_cost=_floats(entry["train_cost"]),
+        action_std=_floats(entry["action_std"]),
+        sigma_cv=_floats(entry["sigma_cv"]),
+        final_cost=None if final is None else {s: _float(v) for s, v in final.items()},
+        source_cost={s: _floats(v) for s, v in entry.get("source_cost", {}).items()},
+    )
+
+
+def _float(value: float | None) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def _floats(values: Sequence[float | None]) -> np.ndarray:
+    return np.array([_float(v) for v in values], dtype=np.float64)
+
+
 def load_results(runs_dir: Path) -> list[RunResult]:
     """Every finished run under ``runs_dir``."""
     paths = sorted(runs_dir.glob(f"*/fold*/trial*/{HISTORY_NAME}"))
