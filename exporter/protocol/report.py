@@ -262,7 +262,8 @@ def per_fold_table(
     ]
     for name, runs in by_method(results).items():
         declared = method(name).strategies
-        shown = [s for s in ("sigma_weighted", "min_sigma") if s in declared] or ["mean"]
+        shown: list[str] = [s for s in ("sigma_weighted", "min_sigma") if s in declared]
+        shown = shown or ["mean"]
         if method(name).members == 1:  # one member: every strategy returns its action
             shown = shown[:1]
         for strategy in shown:
