@@ -253,17 +253,20 @@ def _chorus_drive(url: str, *options: str) -> list[dict[str, object]]:
 
 
 def _in_process(share: float) -> np.ndarray:
-    """The default bundle σ-weighted in-process (onnxruntime and `service.aggregation`, actions
-    rounded as the server writes them into JSON), guarded with `share`: scores ``[B]``."""
+    """The default bundle under its default strategy in-process (onnxruntime and
+    `service.aggregation`, actions rounded as the server writes them into JSON), guarded with
+    `share`: scores ``[B]``."""
     from exporter.evaluation import bundle_members_fn
     from service.aggregation import aggregate
+    from service.bundle import read_manifest
     from service.payloads import to_json_numbers
 
     members = bundle_members_fn(DEFAULT_REPO / "default")
+    strategy = read_manifest(DEFAULT_REPO / "default").default_strategy  # what the server uses
 
     def policy(obs: np.ndarray) -> np.ndarray:
         actions, sigma = members(obs)
-        served = np.asarray(to_json_numbers(aggregate("sigma_weighted", actions, sigma).action))
+        served = np.asarray(to_json_numbers(aggregate(strategy, actions, sigma).action))
         return discharge_guard(served[:, 0], obs, share)
 
     return run_policy(VecBatteryEnv(list(DRIVEN_BUILDINGS), "test"), policy).score
