@@ -4,9 +4,9 @@
 
 1. **Method and strategy**: among the protocol's SAC ensembles (``assemble.gather()``: every
    committed 40-episode run of every fold) that have runs on every fold reached so far, under
-   σ-weighted and min-σ, the lowest mean test cost
-   over all their runs, with its trial count per fold and the one-sided Mann–Whitney p that it is
-   lower than the runner-up and than the paper's diverse σ-weighted ensemble.
+   σ-weighted and min-σ, the lowest mean of the fold means of the final test cost (each fold
+   weighed once), with its trial count per fold and the one-sided Mann–Whitney p over every run
+   that it is lower than each rival.
 2. **Which trial ships**: the default has always been a fold-1 model (trained on buildings 1–5),
    so the candidates are that method's fold-1 bundles; the one with the lowest cost on the
    *sources'* train split under the chosen strategy ships. No target score chooses it.
@@ -57,34 +57,48 @@ def _assemble() -> ModuleType:
 
 
 def choose_method() -> tuple[str, str]:
-    """The (method, strategy) with the lowest pooled final test cost, printed with its rivals."""
+    """The (method, strategy) with the lowest mean of its fold means, printed with its rivals.
+
+    The mean of the fold means weighs every fold once: until every fold has its five trials, the
+    mean over all runs would weigh fold 1 (5 trials) above a fold with one. The p-values pool
+    every run, as the paper's tests do (its folds all have five).
+    """
     gathered = _assemble().gather()
-    folds = {r.fold for r in gathered}
+    folds = sorted({r.fold for r in gathered})
     # Candidates run on every fold the protocol has reached: the λ sweep's other λ (fold 1, one
     # trial each) cannot be chosen by statistics that have none of the other folds.
     covering = {
         m
         for m in {r.method for r in gathered}
-        if {r.fold for r in gathered if r.method == m} == folds
+        if sorted({r.fold for r in gathered if r.method == m}) == folds
     }
     results = [r for r in gathered if r.method in covering and method(r.method).members > 1]
-    costs: dict[tuple[str, str], np.ndarray] = {}
+    pooled: dict[tuple[str, str], np.ndarray] = {}
+    by_fold: dict[tuple[str, str], list[float]] = {}
     for name in sorted({r.method for r in results}):
         for strategy in STRATEGIES:
-            costs[name, strategy] = np.array(
-                [r.final(strategy) for r in results if r.method == name]
-            )
-    ranked = sorted(costs, key=lambda k: float(costs[k].mean()))
-    print("| method | strategy | runs (fold 1/2/3) | mean test cost % |")
-    print("|---|---|---|---|")
+            runs = [r for r in results if r.method == name]
+            pooled[name, strategy] = np.array([r.final(strategy) for r in runs])
+            by_fold[name, strategy] = [
+                float(np.mean([r.final(strategy) for r in runs if r.fold == f])) for f in folds
+            ]
+    ranked = sorted(by_fold, key=lambda k: float(np.mean(by_fold[k])))
+    columns = " | ".join(f"fold {f}" for f in folds)
+    print(f"| method | strategy | runs per fold | {columns} | mean of folds | mean of runs |")
+    print("|---|---|---|" + "---|" * len(folds) + "---|---|")
     for key in ranked:
-        folds = [sum(r.method == key[0] and r.fold == f for r in results) for f in (1, 2, 3)]
-        counts = "/".join(map(str, folds))
-        print(f"| {key[0]} | {key[1]} | {counts} | {100 * costs[key].mean():.2f} |")
-    best, runner_up = ranked[0], ranked[1]
-    for other in (runner_up, ("diverse_0.4", "sigma_weighted")):
-        p = float(p_values(costs[best], costs[other])[0, 0])
-        print(f"one-sided Mann-Whitney U, {best} < {other}: p = {p:.4f}")
+        counts = "/".join(
+            str(sum(r.method == key[0] and r.fold == f for r in results)) for f in folds
+        )
+        cells = " | ".join(f"{100 * c:.2f}" for c in by_fold[key])
+        print(
+            f"| {key[0]} | {key[1]} | {counts} | {cells} | {100 * np.mean(by_fold[key]):.2f} | "
+            f"{100 * pooled[key].mean():.2f} |"
+        )
+    best = ranked[0]
+    for other in ranked[1:]:
+        p = float(p_values(pooled[best], pooled[other])[0, 0])
+        print(f"one-sided Mann-Whitney U over every run, {best} < {other}: p = {p:.4f}")
     return best
 
 
