@@ -36,7 +36,10 @@ from service.runtime import EnsembleRuntime
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[2]
-DEFAULT = ROOT / "service" / "models" / "default"
+# The embedded default of 2026-12-13.3, whose SAC members this bundle takes (it was
+# ``service/models/default`` when the bundle was made, and its source label still says so); the
+# default changed on 2026-12-18 (docs/results/training/protocol_3folds/), so a copy is kept.
+DEFAULT = ROOT / "docs" / "results" / "training" / "histories" / "bundle_2026-12-13.3"
 FOLD = 1
 EXTERNAL_INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
 STRATEGIES = ("mean", "data_center", "density", "majority_direction")
