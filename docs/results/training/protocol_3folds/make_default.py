@@ -21,12 +21,10 @@ reproduce), without and behind the controller's discharge guard (share 1.0, fixe
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 import sys
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 
@@ -35,6 +33,9 @@ from exporter.evaluation import bundle_members_fn, evaluate_ensemble
 from exporter.protocol.runs import method
 from exporter.significance import p_values
 from service.bundle import read_manifest
+
+# assemble.py sits beside this script, whose directory Python puts first on sys.path.
+from assemble import gather  # isort: skip
 
 HERE = Path(__file__).parent
 ROOT = HERE.parents[3]
@@ -48,14 +49,6 @@ CANDIDATE_BUNDLES = {
 were not kept but for two trials of issue #11's table, so that method could not ship one)."""
 
 
-def _assemble() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("assemble", HERE / "assemble.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def choose_method() -> tuple[str, str]:
     """The (method, strategy) with the lowest mean of its fold means, printed with its rivals.
 
@@ -63,7 +56,7 @@ def choose_method() -> tuple[str, str]:
     mean over all runs would weigh fold 1 (5 trials) above a fold with one. The p-values pool
     every run, as the paper's tests do (its folds all have five).
     """
-    gathered = _assemble().gather()
+    gathered = gather()
     folds = sorted({r.fold for r in gathered})
     # Candidates run on every fold the protocol has reached: the λ sweep's other λ (fold 1, one
     # trial each) cannot be chosen by statistics that have none of the other folds.
@@ -76,8 +69,8 @@ def choose_method() -> tuple[str, str]:
     pooled: dict[tuple[str, str], np.ndarray] = {}
     by_fold: dict[tuple[str, str], list[float]] = {}
     for name in sorted({r.method for r in results}):
+        runs = [r for r in results if r.method == name]
         for strategy in STRATEGIES:
-            runs = [r for r in results if r.method == name]
             pooled[name, strategy] = np.array([r.final(strategy) for r in runs])
             by_fold[name, strategy] = [
                 float(np.mean([r.final(strategy) for r in runs if r.fold == f])) for f in folds
