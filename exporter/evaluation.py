@@ -30,6 +30,7 @@ from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
 from service.aggregation import aggregate, diversity
 from service.bundle import ENSEMBLE_FILE, GATING_FILE, GATING_OUTPUT, INPUT_NAME, read_manifest
+from service.payloads import to_json_numbers
 
 EVALUATION_STRATEGIES: tuple[str, ...] = ("sigma_weighted", "mean", "min_sigma")
 """The aggregations the paper compares (Tables 1–2)."""
@@ -207,6 +208,40 @@ def bundle_members_fn(bundle_dir: Path) -> MembersFn:
         return result[0], result[1] if len(result) > 1 else None
 
     return members
+
+
+def served_policy(
+    bundle_dir: Path, discharge_guard: float | None = None
+) -> tuple[str, BatchPolicy]:
+    """A bundle as a client of the server acts with it: the reference for ``chorus drive``.
+
+    Its members (onnxruntime) are combined under the manifest's default strategy by
+    ``service.aggregation``, each action is rounded as the server writes it into JSON
+    (``service.payloads.to_json_numbers``) and, if ``discharge_guard`` is a share, bounded by
+    ``clients.guard`` as a guarded controller does. Driving this policy in-process gives the
+    same scores as ``chorus drive`` over HTTP, bit for bit (``tests/test_guard.py``).
+
+    Returns:
+        The default strategy's name and the policy ``obs [E, 28] → action [E]``.
+    """
+    manifest = read_manifest(bundle_dir)
+    strategy = manifest.default_strategy
+    members = bundle_members_fn(bundle_dir)
+    gating = bundle_gating(bundle_dir) if strategy == "gating" else None
+    bounds = (tuple(manifest.action.low), tuple(manifest.action.high))
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        actions, sigma = members(obs)
+        if gating is not None:
+            combined = gating.combine(gating.weights_fn(obs), actions, sigma)
+        else:
+            combined = aggregate(strategy, actions, sigma, action_bounds=bounds).action
+        action = np.asarray(to_json_numbers(np.asarray(combined)))
+        if discharge_guard is None:
+            return action[:, 0]
+        return guard_actions(action[:, 0], obs, discharge_guard)
+
+    return strategy, policy
 
 
 def bundle_gating(bundle_dir: Path) -> Gating:

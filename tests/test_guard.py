@@ -252,23 +252,12 @@ def _chorus_drive(url: str, *options: str) -> list[dict[str, object]]:
     return rows
 
 
-def _in_process(share: float) -> np.ndarray:
-    """The default bundle under its default strategy in-process (onnxruntime and
-    `service.aggregation`, actions rounded as the server writes them into JSON), guarded with
-    `share`: scores ``[B]``."""
-    from exporter.evaluation import bundle_members_fn
-    from service.aggregation import aggregate
-    from service.bundle import read_manifest
-    from service.payloads import to_json_numbers
+def _in_process(share: float | None) -> np.ndarray:
+    """The default bundle as the server and a guarded controller serve it, in-process
+    (`exporter.evaluation.served_policy`), guarded with `share`: scores ``[B]``."""
+    from exporter.evaluation import served_policy
 
-    members = bundle_members_fn(DEFAULT_REPO / "default")
-    strategy = read_manifest(DEFAULT_REPO / "default").default_strategy  # what the server uses
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        actions, sigma = members(obs)
-        served = np.asarray(to_json_numbers(aggregate(strategy, actions, sigma).action))
-        return discharge_guard(served[:, 0], obs, share)
-
+    _, policy = served_policy(DEFAULT_REPO / "default", share)
     return run_policy(VecBatteryEnv(list(DRIVEN_BUILDINGS), "test"), policy).score
 
 
@@ -280,7 +269,7 @@ def test_chorus_drive_discharge_guard_equals_in_process(chorus_serve: str) -> No
     np.testing.assert_array_equal([r["score"] for r in guarded], expected)
     plain = _chorus_drive(chorus_serve)
     assert all(r["discharge_guard"] is None for r in plain)
-    np.testing.assert_array_equal([r["score"] for r in plain], _in_process(np.inf))
+    np.testing.assert_array_equal([r["score"] for r in plain], _in_process(None))
     assert all(g["score"] != p["score"] for g, p in zip(guarded, plain, strict=True))
 
 
