@@ -77,7 +77,8 @@ class MemberSpec:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> MemberSpec:
         """Inverse of :meth:`as_dict`."""
-        return cls(**(dict(data) | {"hidden_sizes": tuple(data["hidden_sizes"])}))
+        fields: dict[str, Any] = dict(data) | {"hidden_sizes": tuple(data["hidden_sizes"])}
+        return cls(**fields)
 
 
 def pendulum_grid() -> list[MemberSpec]:

@@ -54,7 +54,7 @@ T_975 = {
 
 def study_config(**changes: Any) -> ActionEnsembleConfig:
     """The study's budget (README: what was cut and why)."""
-    base = {"episodes": 20, "observation_steps": 600, "buffer_size": 100_000}
+    base: dict[str, Any] = {"episodes": 20, "observation_steps": 600, "buffer_size": 100_000}
     return ActionEnsembleConfig(**(base | changes))
 
 
