@@ -38,6 +38,12 @@ home, not a source: stored energy pushed into the grid is lost whichever side ch
 observation's fields by name, so with it on, a row that is not the 28-value CityLearn observation
 falls back as `bad_observation`, unsent; the guarded action is clipped to the bounds again.
 
+**Rule blend** (`rule_blend`, issue #14.3): with a weight α set, every action the server answered
+becomes (1 − α)·server + α·`rbc_chorus`(observation), our hand rule (`clients.sim.baselines`), then
+clipped to the bounds; the fallback's actions are left as the rule made them. The guard, if on,
+bounds the blended action. Like the guard, the rule reads the 28-value CityLearn observation by
+its fields, so with a blend set any other row falls back as `bad_observation`, unsent.
+
 Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
 `decide` returns within `deadline_seconds` (+ `DEADLINE_GRACE_SECONDS`): the call runs on a worker
 thread that is given up at the deadline, however slowly the server sends its status line, headers
@@ -68,7 +74,7 @@ from clients.errors import (
 )
 from clients.guard import discharge_guard
 from clients.results import ActResult, BatchActResult
-from clients.sim.baselines import CAPACITY_KWH, POLICIES
+from clients.sim.baselines import CAPACITY_KWH, POLICIES, rbc_chorus
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
 logger = logging.getLogger(__name__)
@@ -77,6 +83,8 @@ FallbackRule = Callable[[np.ndarray], np.ndarray]
 """A rule: observations `[E, obs_dim]` → actions `[E]` or `[E, D]` (`clients.sim.baselines`)."""
 
 DEFAULT_FALLBACK = "rbc_tou"
+BLEND_RULE: FallbackRule = rbc_chorus
+"""The hand rule `rule_blend` mixes into the server's actions."""
 GATING_EMA_ALPHA = 1.0 / 8.0
 """α of the gating weights' moving average (seed 002 §4.3 smooths its jittery weights with 1/8)."""
 ACTION_BOUND_TOLERANCE = 1e-6
@@ -144,6 +152,8 @@ class ControllerConfig:
             max(load − PV, 0); None: no guard (see the module docstring and `clients.guard`).
         battery_capacity_kwh: the capacity C the guard turns kWh into action fractions with
             (the simulator's 6.4 kWh by default; a real home's own).
+        rule_blend: α in [0, 1], the hand rule's weight in each server-answered action
+            (1 − α)·server + α·rbc_chorus; None: the server's action as answered.
     """
 
     model: str = "default"
@@ -162,6 +172,7 @@ class ControllerConfig:
     gating_ema_alpha: float = GATING_EMA_ALPHA
     discharge_guard: float | None = None
     battery_capacity_kwh: float = CAPACITY_KWH
+    rule_blend: float | None = None
 
     def __post_init__(self) -> None:
         if self.deadline_seconds <= 0:
@@ -185,6 +196,13 @@ class ControllerConfig:
                 )
             if low.shape != (1,):
                 raise ValueError("discharge_guard bounds a single battery action")
+        if self.rule_blend is not None:
+            if not 0.0 <= self.rule_blend <= 1.0:
+                raise ValueError(
+                    f"rule_blend must be a weight in [0, 1] (None: no blend), got {self.rule_blend}"
+                )
+            if low.shape != (1,):
+                raise ValueError("rule_blend blends a single battery action")
         if not self.battery_capacity_kwh > 0.0:
             raise ValueError(f"battery_capacity_kwh must be > 0, got {self.battery_capacity_kwh}")
         if isinstance(self.fallback, str) and self.fallback not in POLICIES:
@@ -345,6 +363,8 @@ class BatteryController:
             decisions = self._fall_back(observations, [reason] * len(observations), detail)
         else:
             decisions = self._use(observations, answer)
+            if self.config.rule_blend is not None:
+                decisions = self._blend(observations, decisions, self.config.rule_blend)
         if self.config.discharge_guard is not None and not unreadable:
             decisions = self._guard(observations, decisions, self.config.discharge_guard)
         for decision in decisions:
@@ -352,13 +372,36 @@ class BatteryController:
         return decisions
 
     def _guard_problem(self, observations: np.ndarray) -> str:
-        """Why the discharge guard cannot read these rows ("" when it can, or is off)."""
-        if self.config.discharge_guard is None or observations.shape[1] == len(OBSERVATION_NAMES):
+        """Why the discharge guard or the rule blend cannot read these rows ("" when they can,
+        or both are off)."""
+        readers = [
+            name
+            for name, value in (
+                ("discharge guard", self.config.discharge_guard),
+                ("rule blend", self.config.rule_blend),
+            )
+            if value is not None
+        ]
+        if not readers or observations.shape[1] == len(OBSERVATION_NAMES):
             return ""
         return (
-            f"the discharge guard reads the {len(OBSERVATION_NAMES)}-value CityLearn observation, "
-            f"got {observations.shape[1]} values"
+            f"the {' and the '.join(readers)} read the {len(OBSERVATION_NAMES)}-value CityLearn "
+            f"observation, got {observations.shape[1]} values"
         )
+
+    def _blend(
+        self, observations: np.ndarray, decisions: list[Decision], weight: float
+    ) -> list[Decision]:
+        """Every server decision's action blended with the hand rule's, clipped to the bounds."""
+        rule = self._rule_actions(BLEND_RULE, observations)
+        return [
+            replace(
+                d, action=np.clip((1.0 - weight) * d.action + weight * r, self._low, self._high)
+            )
+            if d.source is Source.SERVER
+            else d
+            for d, r in zip(decisions, rule, strict=True)
+        ]
 
     def _guard(
         self, observations: np.ndarray, decisions: list[Decision], share: float
@@ -542,9 +585,13 @@ class BatteryController:
         ]
 
     def _fallback_actions(self, observations: np.ndarray) -> np.ndarray:
-        """The rule's actions `[E, D]`, made finite and clipped: the last line of defence."""
+        """The fallback rule's actions `[E, D]`, made finite and clipped."""
+        return self._rule_actions(self._fallback, observations)
+
+    def _rule_actions(self, rule: FallbackRule, observations: np.ndarray) -> np.ndarray:
+        """A rule's actions `[E, D]`, made finite and clipped: the last line of defence."""
         try:
-            raw = np.asarray(self._fallback(observations.astype(np.float32)), dtype=np.float64)
+            raw = np.asarray(rule(observations.astype(np.float32)), dtype=np.float64)
             actions = raw.reshape(len(observations), self.action_dim)
         except Exception:  # a broken rule must not stop the battery controller
             actions = np.zeros((len(observations), self.action_dim))

@@ -64,6 +64,8 @@ class DriveConfig:
         fallback: fallback rule (a `clients.baselines.POLICIES` name).
         discharge_guard: the controller's discharge guard, the allowed fraction of the observed
             shortfall (None: no guard; `clients.guard`).
+        rule_blend: the controller's rule blend, the hand rule's weight α in each server action
+            (None: no blend; `clients.controller`).
         reprobe_initial_seconds: the controller's first circuit-breaker probe interval.
         reprobe_max_seconds: the controller's longest probe interval.
     """
@@ -83,6 +85,7 @@ class DriveConfig:
     max_sigma_cv: float | None = None
     fallback: str = "rbc_tou"
     discharge_guard: float | None = None
+    rule_blend: float | None = None
     reprobe_initial_seconds: float = 1.0
     reprobe_max_seconds: float = 30.0
 
@@ -245,6 +248,7 @@ def controller_config(config: DriveConfig, client: ChorusClient) -> ControllerCo
         reprobe_max_seconds=config.reprobe_max_seconds,
         fallback=config.fallback,
         discharge_guard=config.discharge_guard,
+        rule_blend=config.rule_blend,
         **bounds,
     )
 

@@ -120,6 +120,15 @@ def register(sub: Any) -> None:
         "stored energy is not exported; applied to the server's and the fallback's actions "
         "(clients.guard; 1.0 was chosen on fold 1's sources' train split; default: no guard)",
     )
+    parser.add_argument(
+        "--rule-blend",
+        type=_blend_weight,
+        default=None,
+        metavar="ALPHA",
+        help="act with (1 - ALPHA) x the server's action + ALPHA x the hand rule rbc_chorus's "
+        "(clients.controller; 0.4 was chosen on each fold's sources' train split; default: the "
+        "server's action); the discharge guard, if set, bounds the blend",
+    )
     parser.add_argument("--out", type=Path, default=None, help="write CSV, plots and summary here")
     parser.add_argument("--week", type=int, default=0, help="week of the drive to plot (0 = first)")
     parser.add_argument(
@@ -173,6 +182,17 @@ def _guard_share(text: str) -> float:
     return share
 
 
+def _blend_weight(text: str) -> float:
+    """argparse type for --rule-blend: a weight in [0, 1]."""
+    try:
+        weight = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= weight <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a weight in [0, 1], got {text!r}")
+    return weight
+
+
 def run(args: argparse.Namespace) -> int:
     """Run `chorus drive`; returns the exit code (2: bad arguments, 1: see --fail-on-fallback)."""
     args.url = server_url(args.url)
@@ -202,6 +222,7 @@ def run(args: argparse.Namespace) -> int:
                 row.as_json(),
                 strategy=_label(r.config),
                 discharge_guard=r.config.discharge_guard,
+                rule_blend=r.config.rule_blend,
                 **_bound_fields(bounds, i, row.score),
             )
             for r in results
@@ -275,6 +296,7 @@ def _config(
         max_sigma_cv=args.max_sigma_cv,
         fallback=args.fallback,
         discharge_guard=args.discharge_guard,
+        rule_blend=args.rule_blend,
     )
 
 
@@ -350,7 +372,12 @@ def format_result(result: DriveResult, bounds: oracle.Bounds | None = None) -> s
     lines = [
         f"strategy {_label(result.config)} · split {result.config.split} · "
         f"{'batch' if result.config.batch else 'per-request'}"
-        + _guard_label(result.config.discharge_guard),
+        + _guard_label(result.config.discharge_guard)
+        + (
+            ""
+            if result.config.rule_blend is None
+            else f" · rule blend {result.config.rule_blend:g}"
+        ),
         header + ("" if bounds is None else f" {'bound':>6} {'share':>6}"),
     ]
     for i, row in enumerate(result.buildings):

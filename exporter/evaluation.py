@@ -24,7 +24,7 @@ import numpy as np
 import onnxruntime as ort
 
 from clients.guard import discharge_guard as guard_actions
-from clients.sim.baselines import BatchPolicy
+from clients.sim.baselines import BatchPolicy, rbc_chorus
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
@@ -211,15 +211,17 @@ def bundle_members_fn(bundle_dir: Path) -> MembersFn:
 
 
 def served_policy(
-    bundle_dir: Path, discharge_guard: float | None = None
+    bundle_dir: Path, discharge_guard: float | None = None, rule_blend: float | None = None
 ) -> tuple[str, BatchPolicy]:
     """A bundle as a client of the server acts with it: the reference for ``chorus drive``.
 
     Its members (onnxruntime) are combined under the manifest's default strategy by
     ``service.aggregation``, each action is rounded as the server writes it into JSON
-    (``service.payloads.to_json_numbers``) and, if ``discharge_guard`` is a share, bounded by
-    ``clients.guard`` as a guarded controller does. Driving this policy in-process gives the
-    same scores as ``chorus drive`` over HTTP, bit for bit (``tests/test_guard.py``).
+    (``service.payloads.to_json_numbers``); then, as ``clients.controller`` does, blended with
+    the hand rule if ``rule_blend`` is a weight α, ``(1 − α)·action + α·rbc_chorus``, and bounded
+    by ``clients.guard`` if ``discharge_guard`` is a share, each step clipped to the bounds.
+    Driving this policy in-process gives the same scores as ``chorus drive`` over HTTP, bit for
+    bit (``tests/test_guard.py``).
 
     Returns:
         The default strategy's name and the policy ``obs [E, 28] → action [E]``.
@@ -228,6 +230,7 @@ def served_policy(
     strategy = manifest.default_strategy
     members = bundle_members_fn(bundle_dir)
     gating = bundle_gating(bundle_dir) if strategy == "gating" else None
+    low, high = manifest.action.low[0], manifest.action.high[0]
     bounds = (tuple(manifest.action.low), tuple(manifest.action.high))
 
     def policy(obs: np.ndarray) -> np.ndarray:
@@ -236,10 +239,14 @@ def served_policy(
             combined = gating.combine(gating.weights_fn(obs), actions, sigma)
         else:
             combined = aggregate(strategy, actions, sigma, action_bounds=bounds).action
-        action = np.asarray(to_json_numbers(np.asarray(combined)))
+        action = np.clip(np.asarray(to_json_numbers(np.asarray(combined)))[:, 0], low, high)
+        if rule_blend is not None:
+            rule = np.asarray(rbc_chorus(np.asarray(obs, np.float32)), np.float64)
+            rule = np.clip(np.where(np.isfinite(rule), rule, 0.0), low, high)
+            action = np.clip((1.0 - rule_blend) * action + rule_blend * rule, low, high)
         if discharge_guard is None:
-            return action[:, 0]
-        return guard_actions(action[:, 0], obs, discharge_guard)
+            return action
+        return np.clip(guard_actions(action, obs, discharge_guard), low, high)
 
     return strategy, policy
 

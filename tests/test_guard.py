@@ -182,6 +182,41 @@ def test_controller_guards_the_servers_actions(
     assert not any(d.guarded for d in before)
 
 
+def test_config_refuses_a_bad_blend() -> None:
+    for weight in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="rule_blend"):
+            ControllerConfig(rule_blend=weight)
+    with pytest.raises(ValueError, match="single battery action"):
+        ControllerConfig(rule_blend=0.4, action_low=(-1, -1), action_high=(1, 1))
+
+
+def test_controller_blends_the_servers_actions_with_the_rule(
+    server: str, observations: np.ndarray
+) -> None:
+    plain = _controller(server).decide_batch(observations)
+    blended = _controller(server, rule_blend=0.4).decide_batch(observations)
+    assert all(d.source is Source.SERVER for d in plain + blended)
+    raw = np.array([d.action[0] for d in plain])
+    rule = np.clip(POLICIES["rbc_chorus"](observations.astype(np.float32)), -1.0, 1.0)
+    np.testing.assert_array_equal([d.action[0] for d in blended], 0.6 * raw + 0.4 * rule)
+    assert np.any(raw != 0.6 * raw + 0.4 * rule)
+    # Blend, then guard: the guard bounds the blended action.
+    both = _controller(server, rule_blend=0.4, discharge_guard=1.0).decide_batch(observations)
+    expected = discharge_guard(0.6 * raw + 0.4 * rule, observations, 1.0)
+    np.testing.assert_array_equal([d.action[0] for d in both], expected)
+
+
+def test_controller_leaves_the_fallbacks_action_unblended(refused_url: str) -> None:
+    obs = _rows([1.0], [0.2])[0]
+    obs[HOUR], obs[SOC] = 20.0, 0.5
+    decision = _controller(refused_url, rule_blend=0.4).decide(obs)
+    assert (decision.source, decision.reason) == (Source.FALLBACK, FallbackReason.CONNECTION)
+    assert decision.action[0] == pytest.approx(-0.3125)  # rbc_tou's, as without a blend
+    unreadable = _controller(refused_url, rule_blend=0.4).decide(np.zeros(3))
+    assert unreadable.reason is FallbackReason.BAD_OBSERVATION
+    assert "rule blend" in unreadable.detail and "28-value" in unreadable.detail
+
+
 def test_controller_guards_the_fallbacks_action(refused_url: str) -> None:
     # Observed hour 20 with SoC 0.5: rbc_tou discharges 2 kW = 0.3125 of 6.4 kWh; the house is
     # short of 1.0 − 0.2 = 0.8 kWh, so the guard allows 0.8/6.4 = 0.125.
@@ -252,12 +287,13 @@ def _chorus_drive(url: str, *options: str) -> list[dict[str, object]]:
     return rows
 
 
-def _in_process(share: float | None) -> np.ndarray:
-    """The default bundle as the server and a guarded controller serve it, in-process
-    (`exporter.evaluation.served_policy`), guarded with `share`: scores ``[B]``."""
+def _in_process(share: float | None, blend: float | None = None) -> np.ndarray:
+    """The default bundle as the server and the controller serve it, in-process
+    (`exporter.evaluation.served_policy`), guarded with `share`, blended with the hand rule
+    by `blend`: scores ``[B]``."""
     from exporter.evaluation import served_policy
 
-    _, policy = served_policy(DEFAULT_REPO / "default", share)
+    _, policy = served_policy(DEFAULT_REPO / "default", share, blend)
     return run_policy(VecBatteryEnv(list(DRIVEN_BUILDINGS), "test"), policy).score
 
 
@@ -271,6 +307,10 @@ def test_chorus_drive_discharge_guard_equals_in_process(chorus_serve: str) -> No
     assert all(r["discharge_guard"] is None for r in plain)
     np.testing.assert_array_equal([r["score"] for r in plain], _in_process(None))
     assert all(g["score"] != p["score"] for g, p in zip(guarded, plain, strict=True))
+    both = _chorus_drive(chorus_serve, "--discharge-guard", "1.0", "--rule-blend", "0.4")
+    assert all(r["rule_blend"] == 0.4 for r in both) and all(r["rule_blend"] is None for r in plain)
+    np.testing.assert_array_equal([r["score"] for r in both], _in_process(1.0, 0.4))
+    assert all(b["score"] != g["score"] for b, g in zip(both, guarded, strict=True))
 
 
 def test_chorus_drive_refuses_a_bad_share() -> None:
@@ -283,3 +323,12 @@ def test_chorus_drive_refuses_a_bad_share() -> None:
     )
     assert done.returncode == 2
     assert "--discharge-guard" in done.stderr and "finite fraction >= 0" in done.stderr
+    done = subprocess.run(
+        [*CHORUS, "drive", "--rule-blend", "1.5"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert done.returncode == 2
+    assert "--rule-blend" in done.stderr and "weight in [0, 1]" in done.stderr

@@ -86,6 +86,14 @@ def register(sub: Any) -> None:
         help="discharge at most FRACTION of the observed hour's shortfall max(load - PV, 0), so "
         "stored energy is not exported (clients.guard; default: no guard)",
     )
+    server.add_argument(
+        "--rule-blend",
+        type=float,
+        default=None,
+        metavar="ALPHA",
+        help="act with (1 - ALPHA) x the server's action + ALPHA x the hand rule rbc_chorus's "
+        "(clients.controller; default: the server's action)",
+    )
     home = parser.add_argument_group("home")
     home.add_argument("--capacity-kwh", type=float, default=6.4, help="battery capacity")
     home.add_argument("--nominal-power-kw", type=float, default=5.0, help="inverter power limit")
@@ -184,6 +192,7 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         max_sigma_cv=args.max_sigma_cv,
         fallback=args.fallback,
         discharge_guard=args.discharge_guard,
+        rule_blend=args.rule_blend,
         battery_capacity_kwh=args.capacity_kwh,
     )
     # Short retries, as `chorus drive` uses: the controller's deadline bounds each decision.

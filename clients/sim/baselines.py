@@ -62,7 +62,12 @@ def rbc_tou(obs: NDArray[np.floating]) -> NDArray[np.float64]:
     return np.where(charge, TOU_POWER_FRACTION, np.where(discharge, -TOU_POWER_FRACTION, 0.0))
 
 
-def rbc_chorus(obs: NDArray[np.floating]) -> NDArray[np.float64]:
+def rbc_chorus(
+    obs: NDArray[np.floating],
+    peak_start_hour: int = PEAK_START_HOUR,
+    morning_hour: int = MORNING_HOUR,
+    discharge_share: float = DISCHARGE_SHARE,
+) -> NDArray[np.float64]:
     """Store the PV surplus, spend it on the evening peak first, then on the night load.
 
     Using the observed row's load d and PV generation g as the forecast of the next row:
@@ -74,13 +79,16 @@ def rbc_chorus(obs: NDArray[np.floating]) -> NDArray[np.float64]:
        unknown, holding back 10 % avoids exporting stored energy for nothing.
     3. Between 7:00 and 15:00, when PV does not cover the load, hold the charge for the peak.
 
-    The three constants were chosen on the train split (Aug–Dec) only; grid charging at night
-    (cheap and low-carbon) made the score worse there and is not used.
+    The three constants (the keyword arguments' defaults: 15:00, 7:00, 90 %) were chosen on the
+    train split (Aug–Dec) only; grid charging at night (cheap and low-carbon) made the score worse
+    there and is not used. Re-chosen from a grid on each fold's sources' train split alone, other
+    constants win by ≤ 0.1 points there and change the fold's test cost by ≤ 0.05 points
+    (``docs/results/training/rule_blend/rule_constants.py``).
     """
     hour = _clock_hour(obs)
     surplus_kwh = obs[:, _SOLAR].astype(np.float64) - obs[:, _LOAD].astype(np.float64)
-    spend = (hour >= PEAK_START_HOUR) | (hour < MORNING_HOUR)
-    discharge_kwh = np.where(spend, DISCHARGE_SHARE * surplus_kwh, 0.0)
+    spend = (hour >= peak_start_hour) | (hour < morning_hour)
+    discharge_kwh = np.where(spend, discharge_share * surplus_kwh, 0.0)
     action = np.where(surplus_kwh > 0.0, surplus_kwh, discharge_kwh)
     result: NDArray[np.float64] = action / CAPACITY_KWH
     return result

@@ -1,0 +1,91 @@
+"""The ensemble's action blended with our hand rule's, α chosen on the sources (issue #14.3).
+
+    PYTHONPATH=. .venv/bin/python docs/results/training/rule_blend/blend.py > blend.txt
+
+Every kept bundle of the ``randomised`` method (``../protocol_3folds/guard.py``'s list) acts with
+``a = (1 − α)·ensemble + α·rbc_chorus`` (``clients.sim.baselines.rbc_chorus``, the rule of
+``chorus simulate --policy rbc_chorus``), the ensemble under σ-weighted or min-σ, then with or
+without the discharge guard at share 1.0 (``clients.guard``, the share fixed before). α = 0 is
+the ensemble, α = 1 the rule (guarded or not).
+
+**What chooses α**: the mean over a fold's bundles of the cost on that fold's *sources'* train
+split (the buildings and months the bundles were trained on), per strategy and guard setting.
+Then every α is scored on the fold's targets, test split, and printed, so the chosen α's test
+cost can be read beside the others — they choose nothing.
+
+One rollout per bundle and split: every (strategy, guard, α) variant is a copy of each building
+(``VecBatteryEnv(copies=...)``), the members are queried once per hour for all of them.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from clients.guard import discharge_guard
+from clients.sim.baselines import rbc_chorus
+from clients.sim.costs import ratio_of_sums_score
+from clients.sim.rollout import run_policy
+from clients.sim.splits import sources, targets
+from clients.sim.vec_env import VecBatteryEnv
+from exporter.evaluation import bundle_members_fn, subset_costs
+from service.aggregation import aggregate
+
+sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
+from guard import bundles  # a sibling results script: the same bundle list
+
+ALPHAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+STRATEGIES = ("sigma_weighted", "min_sigma")
+GUARDS = (np.inf, 1.0)
+VARIANTS = list(itertools.product(STRATEGIES, GUARDS, ALPHAS))
+"""Env row ``e`` runs variant ``VARIANTS[e % len(VARIANTS)]``."""
+
+
+def costs_by_variant(bundle: Path, buildings: tuple[int, ...], split: str) -> np.ndarray:
+    """Ratio-of-sums cost of every variant on ``buildings`` over ``split``, ``[len(VARIANTS)]``."""
+    members = bundle_members_fn(bundle)
+    k = len(VARIANTS)
+    strategy = np.array([v[0] for v in VARIANTS] * len(buildings))
+    share = np.array([v[1] for v in VARIANTS] * len(buildings))
+    alpha = np.array([v[2] for v in VARIANTS] * len(buildings))
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        actions, sigma = members(obs)
+        ensemble = np.empty(len(obs))
+        for name in STRATEGIES:
+            rows = strategy == name
+            part = None if sigma is None else sigma[rows]
+            ensemble[rows] = aggregate(name, actions[rows], part).action[:, 0]
+        blended = (1.0 - alpha) * ensemble + alpha * rbc_chorus(obs)
+        return discharge_guard(blended, obs, share)
+
+    costs = run_policy(VecBatteryEnv(list(buildings), split, copies=k), policy)
+    return np.array([ratio_of_sums_score(subset_costs(costs, slice(v, None, k))) for v in range(k)])
+
+
+def main() -> None:
+    found = [(fold, trial, path) for name, fold, trial, path in bundles() if name == "randomised"]
+    for fold in (1, 2, 3):
+        mine = [(trial, path) for f, trial, path in found if f == fold]
+        train = np.array([costs_by_variant(p, sources(fold), "train") for _, p in mine])
+        test = np.array([costs_by_variant(p, targets(fold), "test") for _, p in mine])
+        print(f"\n## fold {fold}: {len(mine)} randomised bundles (trials {[t for t, _ in mine]})")
+        print("\n| strategy | guard | α | sources' train split | targets' test split |")
+        print("|---|---|---|---|---|")
+        for strategy, share in itertools.product(STRATEGIES, GUARDS):
+            rows = [i for i, v in enumerate(VARIANTS) if v[:2] == (strategy, share)]
+            chosen = rows[int(np.argmin(train[:, rows].mean(axis=0)))]
+            for i in rows:
+                mark = " ← chosen" if i == chosen else ""
+                print(
+                    f"| {strategy} | {share} | {VARIANTS[i][2]:.1f} | "
+                    f"{100 * train[:, i].mean():.2f} | {100 * test[:, i].mean():.2f}{mark} |",
+                    flush=True,
+                )
+
+
+if __name__ == "__main__":
+    main()
