@@ -211,7 +211,10 @@ def bundle_members_fn(bundle_dir: Path) -> MembersFn:
 
 
 def served_policy(
-    bundle_dir: Path, discharge_guard: float | None = None, rule_blend: float | None = None
+    bundle_dir: Path,
+    discharge_guard: float | None = None,
+    rule_blend: float | None = None,
+    strategy: str | None = None,
 ) -> tuple[str, BatchPolicy]:
     """A bundle as a client of the server acts with it: the reference for ``chorus drive``.
 
@@ -221,13 +224,14 @@ def served_policy(
     the hand rule if ``rule_blend`` is a weight α, ``(1 − α)·action + α·rbc_chorus``, and bounded
     by ``clients.guard`` if ``discharge_guard`` is a share, each step clipped to the bounds.
     Driving this policy in-process gives the same scores as ``chorus drive`` over HTTP, bit for
-    bit (``tests/test_guard.py``).
+    bit (``tests/test_guard.py``). ``strategy`` overrides the manifest's default, as a request's
+    ``strategy`` does (strategies with parameters are served with their defaults).
 
     Returns:
-        The default strategy's name and the policy ``obs [E, 28] → action [E]``.
+        The strategy's name and the policy ``obs [E, 28] → action [E]``.
     """
     manifest = read_manifest(bundle_dir)
-    strategy = manifest.default_strategy
+    strategy = strategy or manifest.default_strategy
     members = bundle_members_fn(bundle_dir)
     gating = bundle_gating(bundle_dir) if strategy == "gating" else None
     low, high = manifest.action.low[0], manifest.action.high[0]

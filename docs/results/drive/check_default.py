@@ -1,19 +1,21 @@
 """Does ``chorus drive`` over HTTP reproduce the default bundle's in-process score bit for bit?
 
-    PYTHONPATH=. .venv/bin/python docs/results/drive/check_default.py DRIVE.json [SHARE]
+    PYTHONPATH=. .venv/bin/python docs/results/drive/check_default.py DRIVE.json \
+        [--guard SHARE] [--blend ALPHA] [--strategy NAME]
 
 ``DRIVE.json`` is ``chorus drive --json`` of the embedded default over fold 1's 10 targets, test
-split, under its default strategy (``--discharge-guard SHARE`` if given). The in-process reference
-is ``exporter.evaluation.served_policy``: the same bundle by onnxruntime and
-``service.aggregation``, each action rounded as the server writes it into JSON, ``clients.guard``
-applied as the controller does; ``exporter.evaluation.evaluate_ensemble`` (no JSON rounding) is
-printed beside it.
+split, under its default strategy (or ``--strategy NAME``), with ``--discharge-guard SHARE`` and
+``--rule-blend ALPHA`` if given. The in-process reference is
+``exporter.evaluation.served_policy``: the same bundle by onnxruntime and
+``service.aggregation``, each action rounded as the server writes it into JSON, blended with the
+hand rule and guarded as the controller does; ``exporter.evaluation.evaluate_ensemble`` (no JSON
+rounding) is printed beside it when there is no blend.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,22 +28,29 @@ from exporter.evaluation import bundle_members_fn, evaluate_ensemble, served_pol
 
 DEFAULT = Path("service/models/default")
 
-rows = json.loads(Path(sys.argv[1]).read_text())
-share = float(sys.argv[2]) if len(sys.argv) > 2 else None
-strategy, served = served_policy(DEFAULT, share)
+parser = argparse.ArgumentParser()
+parser.add_argument("drive_json", type=Path)
+parser.add_argument("--guard", type=float, default=None)
+parser.add_argument("--blend", type=float, default=None)
+parser.add_argument("--strategy", default=None)
+args = parser.parse_args()
+rows = json.loads(args.drive_json.read_text())
+share = args.guard
+strategy, served = served_policy(DEFAULT, share, args.blend, args.strategy)
 
 buildings = list(targets(1))
 assert [r["building"] for r in rows] == buildings, "drive the fold-1 targets in order"
 costs = run_policy(VecBatteryEnv(buildings, "test"), served)
 http = np.array([r["score"] for r in rows])
-exact = evaluate_ensemble(
-    bundle_members_fn(DEFAULT), buildings, "test", [strategy], discharge_guard=share
-)
-print(f"strategy {strategy}, guard share {share}")
+print(f"strategy {strategy}, guard share {share}, rule blend {args.blend}")
 same = bool((http == costs.score).all())
 print(f"per-building scores over HTTP == in-process (JSON-rounded): {same}")
 print(f"ratio of sums: in-process {ratio_of_sums_score(costs)!r}")
-print(
-    f"exporter.evaluation (unrounded): {exact.scores[strategy]!r}, per-building max |diff| "
-    f"{np.abs(http - np.array(exact.building_scores[strategy])).max():.1e}"
-)
+if args.blend is None:
+    exact = evaluate_ensemble(
+        bundle_members_fn(DEFAULT), buildings, "test", [strategy], discharge_guard=share
+    )
+    print(
+        f"exporter.evaluation (unrounded): {exact.scores[strategy]!r}, per-building max |diff| "
+        f"{np.abs(http - np.array(exact.building_scores[strategy])).max():.1e}"
+    )
