@@ -171,26 +171,25 @@ def _json_object(text: str) -> dict[str, Any]:
     return value
 
 
-def _guard_share(text: str) -> float:
-    """argparse type for --discharge-guard: a finite fraction >= 0."""
+def _number_in(text: str, low: float, high: float, closed: bool, what: str) -> float:
+    """A float in [low, high] (``closed``) or [low, high), else argparse's error naming ``what``."""
     try:
-        share = float(text)
+        value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= share < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite fraction >= 0, got {text!r}")
-    return share
+    if not (low <= value <= high if closed else low <= value < high):
+        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+    return value
+
+
+def _guard_share(text: str) -> float:
+    """argparse type for --discharge-guard: a finite fraction >= 0."""
+    return _number_in(text, 0.0, float("inf"), False, "a finite fraction >= 0")
 
 
 def _blend_weight(text: str) -> float:
     """argparse type for --rule-blend: a weight in [0, 1]."""
-    try:
-        weight = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= weight <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a weight in [0, 1], got {text!r}")
-    return weight
+    return _number_in(text, 0.0, 1.0, True, "a weight in [0, 1]")
 
 
 def run(args: argparse.Namespace) -> int:

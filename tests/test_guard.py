@@ -313,22 +313,20 @@ def test_chorus_drive_discharge_guard_equals_in_process(chorus_serve: str) -> No
     assert all(b["score"] != g["score"] for b, g in zip(both, guarded, strict=True))
 
 
-def test_chorus_drive_refuses_a_bad_share() -> None:
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        ("--discharge-guard", "-1", "finite fraction >= 0"),
+        ("--rule-blend", "1.5", "weight in [0, 1]"),
+    ],
+)
+def test_chorus_drive_refuses_a_bad_share_or_blend(option: str, value: str, message: str) -> None:
     done = subprocess.run(
-        [*CHORUS, "drive", "--discharge-guard", "-1"],
+        [*CHORUS, "drive", option, value],
         capture_output=True,
         text=True,
         timeout=120,
         check=False,
     )
     assert done.returncode == 2
-    assert "--discharge-guard" in done.stderr and "finite fraction >= 0" in done.stderr
-    done = subprocess.run(
-        [*CHORUS, "drive", "--rule-blend", "1.5"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    assert done.returncode == 2
-    assert "--rule-blend" in done.stderr and "weight in [0, 1]" in done.stderr
+    assert option in done.stderr and message in done.stderr

@@ -22,8 +22,8 @@ import numpy as np
 from clients.sim.baselines import POLICIES
 from clients.sim.oracle import hindsight_bounds, savings_share
 from clients.sim.splits import targets
-from exporter.evaluation import TEST_COST_PREFIX, evaluate_policy
-from exporter.protocol.results import last_finite
+from exporter.evaluation import evaluate_policy
+from exporter.protocol.results import run_result
 
 HERE = Path(__file__).parent
 TRAINING = HERE.parent
@@ -38,12 +38,8 @@ def histories(method: str) -> list[dict]:
     else:
         paths = sorted((TRAINING / "protocol_40ep_5trials/runs" / method).glob("fold*/trial*"))
     payloads = [json.loads((p / "history.json").read_text()) for p in paths]
-    for payload in payloads:  # each run's last ratio-of-sums test cost per strategy
-        tested = [r for r in payload["history"] if any(k.startswith(TEST_COST_PREFIX) for k in r)]
-        payload["final_test_cost"] = {
-            s: last_finite(np.array([r.get(TEST_COST_PREFIX + s, np.nan) for r in tested]))
-            for s in STRATEGIES
-        }
+    for payload in payloads:  # each run's last ratio-of-sums test cost, as the report reads it
+        payload["final_test_cost"] = {s: run_result(payload).final(s) for s in STRATEGIES}
     return payloads
 
 
