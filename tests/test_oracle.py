@@ -58,6 +58,20 @@ def test_hand_solved_day() -> None:
     assert schedule.charge_kwh[0] == schedule.discharge_kwh[0] == 0.0  # the uncontrolled row
 
 
+def test_without_grid_charging_only_the_surplus_is_stored() -> None:
+    # By hand: the 0.1 $ hour can no longer fill the battery; only hour 12's 1 kWh surplus is
+    # stored and √0.9·√0.9 of it, 0.9 kWh, reaches the expensive load after it.
+    # Cost: 0.5·1 (row 0) + 0.1·1 + 0.5·(22 − 0.9) = 11.15 $ (with grid charging 9.4 $).
+    day = _day()
+    schedule = solve(day, price_weight=1.0, emission_weight=0.0, grid_charging=False)
+    cost = float(np.sum(day.price_per_kwh * np.maximum(schedule.net_kwh, 0.0)))
+    assert cost == pytest.approx(11.15, abs=1e-7)
+    surplus = np.maximum(-day.noop_net_kwh, 0.0)
+    assert np.all(schedule.charge_kwh <= surplus + 1e-9)
+    assert schedule.charge_kwh[12] == pytest.approx(1.0, abs=1e-7)
+    assert schedule.discharge_kwh.sum() == pytest.approx(0.9, abs=1e-7)
+
+
 def test_schedule_obeys_the_relaxed_physics_it_claims() -> None:
     day = _day()
     s = solve(day, price_weight=1.0, emission_weight=0.0)
@@ -99,6 +113,18 @@ def test_replayed_schedule_is_feasible_and_no_better_than_the_bound(
     assert ratio_of_sums_score(replayed) >= oracle_6_7.score - 1e-6
     assert np.all(replayed.score >= oracle_6_7.costs.score - 1e-6)
     assert ratio_of_sums_score(replayed) < 0.8
+
+
+def test_self_consumption_optimum_is_a_tighter_feasible_set(oracle_6_7: OracleResult) -> None:
+    pv_only = set_schedules([6, 7], "test", grid_charging=False)
+    # A subset of the unrestricted plans: never better than the full optimum, and still ahead of
+    # the rule, which itself stores only surplus (with a persistence forecast instead of foresight).
+    assert pv_only.score >= oracle_6_7.score - 1e-9
+    rule = ratio_of_sums_score(run_policy(VecBatteryEnv([6, 7], "test"), POLICIES["rbc_chorus"]))
+    assert pv_only.score < rule
+    for building, schedule in zip(pv_only.buildings, pv_only.schedules, strict=True):
+        surplus = np.maximum(-HourlyData.load(building, "test").noop_net_kwh, 0.0)
+        assert np.all(schedule.charge_kwh <= surplus + 1e-9)
 
 
 def test_set_optimum_uses_the_sets_weights(oracle_6_7: OracleResult) -> None:

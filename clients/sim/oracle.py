@@ -168,13 +168,23 @@ def _linprog() -> Any:
     return linprog
 
 
-def solve(hours: HourlyData, price_weight: float, emission_weight: float) -> Schedule:
+def solve(
+    hours: HourlyData,
+    price_weight: float,
+    emission_weight: float,
+    *,
+    grid_charging: bool = True,
+) -> Schedule:
     """The schedule minimising Σₜ (price_weight·pₜ + emission_weight·cₜ)·max(netₜ, 0).
 
     Args:
         hours: one building's data over a split; row 0 is the uncontrolled hour.
         price_weight: weight of a dollar of import cost (e.g. ½ / ΣC^noop_price of the set).
         emission_weight: weight of a kg of CO2 (e.g. ½ / ΣC^noop_em of the set).
+        grid_charging: False adds cₜ ≤ max(gₜ − dₜ, 0): the battery stores only the hour's PV
+            surplus, never grid energy. The optimum of that LP is the best a controller can do
+            by self-consumption alone, so its distance to the unrestricted one is what buying
+            cheap hours to sell back at dear ones (arbitrage) is worth at most.
 
     Raises:
         OracleUnavailable: without scipy.
@@ -199,8 +209,14 @@ def solve(hours: HourlyData, price_weight: float, emission_weight: float) -> Sch
     # a price) would leave the optimum ~1e-6 loose in the score, so the objective is scaled to O(1).
     scale = weights.max() if weights.max() > 0.0 else 1.0  # all-zero weights: any plan is optimal
     objective = np.concatenate([np.zeros(3 * n), weights / scale])
+    charge_limit = np.full(n, battery.power_kw)
+    if not grid_charging:
+        charge_limit = np.minimum(charge_limit, np.maximum(-hours.noop_net_kwh[1:], 0.0))
     bounds = np.array(
-        [(0.0, battery.power_kw)] * (2 * n) + [(0.0, battery.capacity_kwh)] * n + [(0.0, None)] * n,
+        [(0.0, limit) for limit in charge_limit]
+        + [(0.0, battery.power_kw)] * n
+        + [(0.0, battery.capacity_kwh)] * n
+        + [(0.0, None)] * n,
         dtype=object,
     )
     result = linprog(
@@ -243,12 +259,19 @@ class OracleResult:
         return ratio_of_sums_score(self.costs)
 
 
-def set_schedules(buildings: Sequence[int], split: str) -> OracleResult:
-    """The schedules minimising the ratio-of-sums score of `buildings` together (module doc)."""
+def set_schedules(
+    buildings: Sequence[int], split: str, *, grid_charging: bool = True
+) -> OracleResult:
+    """The schedules minimising the ratio-of-sums score of `buildings` together (module doc).
+
+    ``grid_charging=False``: the self-consumption optimum (see `solve`).
+    """
     hours = [HourlyData.load(b, split) for b in buildings]
     noop = np.array([h.noop_costs() for h in hours])
     price_weight, emission_weight = 0.5 / noop.sum(axis=0)
-    schedules = tuple(solve(h, price_weight, emission_weight) for h in hours)
+    schedules = tuple(
+        solve(h, price_weight, emission_weight, grid_charging=grid_charging) for h in hours
+    )
     costs = Costs.concatenate(h.costs_of(s.net_kwh) for h, s in zip(hours, schedules, strict=True))
     return OracleResult(tuple(buildings), schedules, costs)
 
