@@ -13,6 +13,11 @@ split (the buildings and months the bundles were trained on), per strategy and g
 Then every α is scored on the fold's targets, test split, and printed, so the chosen α's test
 cost can be read beside the others — they choose nothing.
 
+**Is the chosen blend better than the ensemble alone?** The same bundle is scored with and
+without the blend, so the comparison is paired: per (strategy, guard) the last table counts the
+bundles whose test cost the chosen α lowers, and gives the one-sided Wilcoxon signed-rank p-value
+(exact, ``scipy.stats.wilcoxon``) that it lowers them, per fold and over every fold's bundles.
+
 One rollout per bundle and split: every (strategy, guard, α) variant is a copy of each building
 (``VecBatteryEnv(copies=...)``), the members are queried once per hour for all of them.
 """
@@ -24,6 +29,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import wilcoxon
 
 from clients.guard import discharge_guard
 from clients.sim.baselines import rbc_chorus
@@ -66,8 +72,18 @@ def costs_by_variant(bundle: Path, buildings: tuple[int, ...], split: str) -> np
     return np.array([ratio_of_sums_score(subset_costs(costs, slice(v, None, k))) for v in range(k)])
 
 
+def paired_line(label: str, chosen: np.ndarray, alone: np.ndarray) -> str:
+    """A Markdown row: how many bundles the blend lowers, mean change, one-sided Wilcoxon p."""
+    change = 100 * (chosen - alone)
+    p = wilcoxon(chosen, alone, alternative="less").pvalue if np.any(change) else 1.0
+    return (
+        f"| {label} | {int(np.sum(change < 0))} / {len(change)} | {change.mean():+.2f} | {p:.3g} |"
+    )
+
+
 def main() -> None:
     found = [(fold, trial, path) for name, fold, trial, path in bundles() if name == "randomised"]
+    pairs: dict[tuple[str, float], list[tuple[int, np.ndarray, np.ndarray]]] = {}
     for fold in (1, 2, 3):
         mine = [(trial, path) for f, trial, path in found if f == fold]
         train = np.array([costs_by_variant(p, sources(fold), "train") for _, p in mine])
@@ -78,6 +94,8 @@ def main() -> None:
         for strategy, share in itertools.product(STRATEGIES, GUARDS):
             rows = [i for i, v in enumerate(VARIANTS) if v[:2] == (strategy, share)]
             chosen = rows[int(np.argmin(train[:, rows].mean(axis=0)))]
+            alone = rows[0]  # α = 0
+            pairs.setdefault((strategy, share), []).append((fold, test[:, chosen], test[:, alone]))
             for i in rows:
                 mark = " ← chosen" if i == chosen else ""
                 print(
@@ -85,6 +103,15 @@ def main() -> None:
                     f"{100 * train[:, i].mean():.2f} | {100 * test[:, i].mean():.2f}{mark} |",
                     flush=True,
                 )
+    print("\n## The chosen α against α = 0, bundle by bundle (test split; paired)")
+    print("\n| strategy, guard, fold | bundles lowered | mean change (points) | Wilcoxon p |")
+    print("|---|---|---|---|")
+    for (strategy, share), by_fold in pairs.items():
+        for fold, with_blend, without in by_fold:
+            print(paired_line(f"{strategy}, {share}, fold {fold}", with_blend, without))
+        blended = np.concatenate([c for _, c, _ in by_fold])
+        unblended = np.concatenate([a for _, _, a in by_fold])
+        print(paired_line(f"{strategy}, {share}, every fold", blended, unblended))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,96 @@
+"""Every trial's members in one ensemble: a fold's randomised bundles pooled (issue #14.3).
+
+    PYTHONPATH=. .venv/bin/python docs/results/training/pooled/pooled.py > pooled.txt
+
+A fold's kept ``randomised`` bundles (``../protocol_3folds/guard.py``'s list; 5 / 4 / 5 on folds
+1 / 2 / 3), each 4 members trained by its own trial, act as one ensemble of all their members:
+every hour each bundle's ``ensemble.onnx`` is run and the member actions and σ are concatenated
+before ``service.aggregation.aggregate``. Independent trials differ in seed and so in what their
+members learned, which one trial's DvD term can only partly buy. Served with the blend of
+``../rule_blend`` (``a = (1 − α)·ensemble + α·rbc_chorus``, α = 0 is the pooled ensemble alone).
+
+**What chooses**: per fold and strategy, α is the one with the lowest cost on the fold's
+*sources'* train split (the buildings and months every pooled bundle was trained on). Every
+variant's test cost on the fold's targets is printed beside it and chose nothing.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from clients.sim.baselines import rbc_chorus
+from clients.sim.costs import ratio_of_sums_score
+from clients.sim.rollout import run_policy
+from clients.sim.splits import sources, targets
+from clients.sim.vec_env import VecBatteryEnv
+from exporter.evaluation import MembersFn, bundle_members_fn, subset_costs
+from service.aggregation import aggregate
+
+sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
+from guard import bundles  # a sibling results script: the same bundle list
+
+ALPHAS = (0.0, 0.2, 0.4, 0.6)
+STRATEGIES = ("sigma_weighted", "min_sigma", "mean")
+VARIANTS = list(itertools.product(STRATEGIES, ALPHAS))
+"""Env row ``e`` runs variant ``VARIANTS[e % len(VARIANTS)]``."""
+
+
+def pooled_members(paths: list[Path]) -> MembersFn:
+    """The members of every bundle in ``paths`` as one :data:`MembersFn` (actions and σ joined)."""
+    parts = [bundle_members_fn(path) for path in paths]
+
+    def members(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        outputs = [part(obs) for part in parts]
+        sigmas = [sigma for _, sigma in outputs]
+        joined = None if any(s is None for s in sigmas) else np.concatenate(sigmas, axis=1)
+        return np.concatenate([actions for actions, _ in outputs], axis=1), joined
+
+    return members
+
+
+def costs_by_variant(members: MembersFn, buildings: tuple[int, ...], split: str) -> np.ndarray:
+    """Ratio-of-sums cost of every variant on ``buildings`` over ``split``, ``[len(VARIANTS)]``."""
+    k = len(VARIANTS)
+    strategy = np.array([v[0] for v in VARIANTS] * len(buildings))
+    alpha = np.array([v[1] for v in VARIANTS] * len(buildings))
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        actions, sigma = members(obs)
+        ensemble = np.empty(len(obs))
+        for name in STRATEGIES:
+            rows = strategy == name
+            part = None if sigma is None else sigma[rows]
+            ensemble[rows] = aggregate(name, actions[rows], part).action[:, 0]
+        return np.clip((1.0 - alpha) * ensemble + alpha * rbc_chorus(obs), -1.0, 1.0)
+
+    costs = run_policy(VecBatteryEnv(list(buildings), split, copies=k), policy)
+    return np.array([ratio_of_sums_score(subset_costs(costs, slice(v, None, k))) for v in range(k)])
+
+
+def main() -> None:
+    found = [(fold, path) for name, fold, _, path in bundles() if name == "randomised"]
+    for fold in (1, 2, 3):
+        members = pooled_members([path for f, path in found if f == fold])
+        train = costs_by_variant(members, sources(fold), "train")
+        test = costs_by_variant(members, targets(fold), "test")
+        print(f"\n## fold {fold}: {sum(f == fold for f, _ in found)} randomised bundles pooled")
+        print("\n| strategy | α | sources' train split | targets' test split |")
+        print("|---|---|---|---|")
+        for strategy in STRATEGIES:
+            rows = [i for i, v in enumerate(VARIANTS) if v[0] == strategy]
+            chosen = rows[int(np.argmin(train[rows]))]
+            for i in rows:
+                mark = " ← chosen" if i == chosen else ""
+                print(
+                    f"| {strategy} | {VARIANTS[i][1]:.1f} | {100 * train[i]:.2f} | "
+                    f"{100 * test[i]:.2f}{mark} |",
+                    flush=True,
+                )
+
+
+if __name__ == "__main__":
+    main()
