@@ -5,15 +5,20 @@
 1. folds 2 and 3 × trials 0–4 × (diverse_0.4, single, non_diverse, and the randomised
    diverse_0.4 into ``runs/protocol40_dr``), into ``runs/protocol40_5trials``, trial by trial
    (``TRIAL_ORDER``);
-2. fold 1's λ sweep, λ ∈ {0.2, 0.6, 0.8} × trials 0–4, into ``runs/protocol40_lambda``;
+2. fold 1's λ sweep, λ ∈ {0.2, 0.6, 0.8} × trials 0–1 (trial 1 of 0.2 and 0.6 first), into
+   ``runs/protocol40_lambda``;
 3. the 80/120-episode columns: diverse_0.4 at 120 episodes on folds 2 and 3, trial 0, into
    ``runs/protocol120`` (fold 1's is the default's run, ``../histories/``);
-4. fold 1's N sweep, N ∈ {2, 8} at λ = 0.4 × trials 0–4, into ``runs/protocol40_nsweep``
-   (N = 1 is ``single``, N = 4 ``diverse_0.4``).
+4. fold 1's N sweep, N ∈ {2, 8} at λ = 0.4, trial 0, into ``runs/protocol40_nsweep``
+   (N = 1 is ``single``, N = 4 ``diverse_0.4``);
+5. the λ sweep's trials 2–4 (and 0.8's trial 1), then the N sweep's trials 1–4.
 
 Session 8 moved the λ sweep before the 120-episode runs: a 40-episode run fits in what is left
 of a session after the folds' trials, a 120-episode one (about an hour on one core) does not,
 and a session's unfinished checkpoints are lost when the next starts on a fresh machine.
+Session 9 had most of a session on the same machine, so it moved the 120-episode runs and the
+N sweep's first trial ahead of the λ sweep's later trials: every column the issue asks for gets
+a run before any gets its third.
 
 Every run is ``SACConfig(episodes=40)`` (120 for step 2) with its method's N, λ, fold and seed, as
 in the rest of this directory. Resumable (finished runs are skipped, checkpoints resumed) and
@@ -53,13 +58,19 @@ QUEUE = [
     ),
     *(
         ("protocol40_lambda", f"diverse_{lam}", 1, trial, 40)
-        for trial in range(5)
-        for lam in ("0.2", "0.6", "0.8")
+        for trial, lam in ((0, "0.2"), (0, "0.6"), (0, "0.8"), (1, "0.2"), (1, "0.6"))
     ),
     *(("protocol120", "diverse_0.4", fold, 0, 120) for fold in (2, 3)),
+    *(("protocol40_nsweep", f"diverse_0.4_n{n}", 1, 0, 40) for n in (2, 8)),
+    ("protocol40_lambda", "diverse_0.8", 1, 1, 40),
+    *(
+        ("protocol40_lambda", f"diverse_{lam}", 1, trial, 40)
+        for trial in range(2, 5)
+        for lam in ("0.2", "0.6", "0.8")
+    ),
     *(
         ("protocol40_nsweep", f"diverse_0.4_n{n}", 1, trial, 40)
-        for trial in range(5)
+        for trial in range(1, 5)
         for n in (2, 8)
     ),
 ]
