@@ -45,8 +45,8 @@ def pooled_members(paths: list[Path]) -> MembersFn:
 
     def members(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         outputs = [part(obs) for part in parts]
-        sigmas = [sigma for _, sigma in outputs]
-        joined = None if any(s is None for s in sigmas) else np.concatenate(sigmas, axis=1)
+        sigmas = [sigma for _, sigma in outputs if sigma is not None]
+        joined = np.concatenate(sigmas, axis=1) if len(sigmas) == len(outputs) else None
         return np.concatenate([actions for actions, _ in outputs], axis=1), joined
 
     return members
