@@ -174,3 +174,19 @@ def test_simulate_oracle_and_bound_columns(capsys: pytest.CaptureFixture[str]) -
     assert tou["savings_share"] == pytest.approx(expected)
     assert _simulate("--buildings", "7", "--policy", "oracle", "--out", "runs/x") == 2
     assert "--out is not available" in capsys.readouterr().err
+
+
+def test_simulate_self_consumption_oracle(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ("--buildings", "7", "--split", "train", "--policy", "oracle", "--json")
+    assert _simulate(*argv, "--no-grid-charging") == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    pv_only = set_schedules([7], "train", grid_charging=False).score
+    assert row["score"] == pytest.approx(pv_only, abs=1e-12)
+    assert row["score"] >= building_bounds([7], "train")[0] - 1e-9
+    assert _simulate("--buildings", "7", "--policy", "oracle", "--no-grid-charging") == 0
+    assert "policy oracle (no grid charging)" in capsys.readouterr().out
+
+
+def test_simulate_refuses_no_grid_charging_for_a_rule(capsys: pytest.CaptureFixture[str]) -> None:
+    assert _simulate("--buildings", "7", "--policy", "rbc_chorus", "--no-grid-charging") == 2
+    assert "--no-grid-charging applies to --policy oracle only" in capsys.readouterr().err

@@ -4,6 +4,7 @@
     chorus simulate --buildings 6-10 --split test --policy rbc_tou --json   # JSON list
     chorus simulate --buildings 6 --policy rbc_chorus --out runs/sim        # + trajectory.csv
     chorus simulate --buildings 6-10 --split test --policy oracle           # the hindsight bound
+    chorus simulate --buildings 6-10 --policy oracle --no-grid-charging     # self-consumption only
     chorus simulate --buildings 6-10 --split test --bound                   # + share of savings
 
 The table lists each building's costs and normalised score, the totals, then the ratio-of-sums
@@ -83,6 +84,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default="rbc_tou",
         help="controller (default: rbc_tou); 'oracle' is the hindsight-optimal LP, a lower bound "
         "for every controller (clients/sim/oracle.py; needs scipy, the train extra)",
+    )
+    parser.add_argument(
+        "--no-grid-charging",
+        action="store_true",
+        help="with --policy oracle: the LP may store only each hour's PV surplus, never grid "
+        "energy; its optimum is the best self-consumption alone can do, and its distance to the "
+        "unrestricted bound what grid arbitrage is worth at most",
     )
     parser.add_argument(
         "--bound",
@@ -202,12 +210,20 @@ def results_json(
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `chorus simulate`; returns the exit code."""
+    if args.no_grid_charging and args.policy != ORACLE:
+        print(
+            "chorus simulate: --no-grid-charging applies to --policy oracle only", file=sys.stderr
+        )
+        return 2
     if args.policy == ORACLE:
         if args.out is not None:
             print("chorus simulate: --out is not available for --policy oracle", file=sys.stderr)
             return 2
         try:
-            costs = oracle.set_schedules(args.buildings, args.split).costs
+            grid_charging = not args.no_grid_charging
+            costs = oracle.set_schedules(
+                args.buildings, args.split, grid_charging=grid_charging
+            ).costs
         except oracle.OracleUnavailable as error:
             print(f"chorus simulate: {error}", file=sys.stderr)
             return 1
@@ -226,7 +242,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(results_json(args.buildings, costs, bounds), indent=2))
     else:
-        print(f"policy {args.policy}, split {args.split}")
+        storage = " (no grid charging)" if args.no_grid_charging else ""
+        print(f"policy {args.policy}{storage}, split {args.split}")
         print(results_table(args.buildings, costs, bounds))
     return 0
 
