@@ -1,10 +1,11 @@
 """Does ``chorus drive`` over HTTP reproduce the default bundle's in-process score bit for bit?
 
     PYTHONPATH=. .venv/bin/python docs/results/drive/check_default.py DRIVE.json \
-        [--guard SHARE] [--blend ALPHA] [--strategy NAME]
+        [--guard SHARE] [--blend ALPHA] [--strategy NAME] [--bundle DIR]
 
-``DRIVE.json`` is ``chorus drive --json`` of the embedded default over fold 1's 10 targets, test
-split, under its default strategy (or ``--strategy NAME``), with ``--discharge-guard SHARE`` and
+``DRIVE.json`` is ``chorus drive --json`` of the embedded default (or of the bundle at
+``--bundle DIR``, driven with ``--model`` its name) over fold 1's 10 targets, test split, under
+its default strategy (or ``--strategy NAME``), with ``--discharge-guard SHARE`` and
 ``--rule-blend ALPHA`` if given. The in-process reference is
 ``exporter.evaluation.served_policy``: the same bundle by onnxruntime and
 ``service.aggregation``, each action rounded as the server writes it into JSON, blended with the
@@ -33,10 +34,11 @@ parser.add_argument("drive_json", type=Path)
 parser.add_argument("--guard", type=float, default=None)
 parser.add_argument("--blend", type=float, default=None)
 parser.add_argument("--strategy", default=None)
+parser.add_argument("--bundle", type=Path, default=DEFAULT)
 args = parser.parse_args()
 rows = json.loads(args.drive_json.read_text())
 share = args.guard
-strategy, served = served_policy(DEFAULT, share, args.blend, args.strategy)
+strategy, served = served_policy(args.bundle, share, args.blend, args.strategy)
 
 buildings = list(targets(1))
 assert [r["building"] for r in rows] == buildings, "drive the fold-1 targets in order"
@@ -48,7 +50,7 @@ print(f"per-building scores over HTTP == in-process (JSON-rounded): {same}")
 print(f"ratio of sums: in-process {ratio_of_sums_score(costs)!r}")
 if args.blend is None:
     exact = evaluate_ensemble(
-        bundle_members_fn(DEFAULT), buildings, "test", [strategy], discharge_guard=share
+        bundle_members_fn(args.bundle), buildings, "test", [strategy], discharge_guard=share
     )
     print(
         f"exporter.evaluation (unrounded): {exact.scores[strategy]!r}, per-building max |diff| "
