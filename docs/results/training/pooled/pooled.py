@@ -11,7 +11,9 @@ members learned, which one trial's DvD term can only partly buy. Served with the
 
 **What chooses**: per fold and strategy, α is the one with the lowest cost on the fold's
 *sources'* train split (the buildings and months every pooled bundle was trained on). Every
-variant's test cost on the fold's targets is printed beside it and chose nothing.
+variant's test cost on the fold's targets is printed beside it and chose nothing. Last, per
+building, the test cost of min-σ with its chosen α beside the rule and the building's own
+hindsight bound (``clients.sim.oracle.building_bounds``) and the share of the savings it allows.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from clients.sim.baselines import rbc_chorus
-from clients.sim.costs import ratio_of_sums_score
+from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.oracle import building_bounds, savings_share
 from clients.sim.rollout import run_policy
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
@@ -52,8 +55,8 @@ def pooled_members(paths: list[Path]) -> MembersFn:
     return members
 
 
-def costs_by_variant(members: MembersFn, buildings: tuple[int, ...], split: str) -> np.ndarray:
-    """Ratio-of-sums cost of every variant on ``buildings`` over ``split``, ``[len(VARIANTS)]``."""
+def costs_by_variant(members: MembersFn, buildings: tuple[int, ...], split: str) -> list[Costs]:
+    """Per-building costs of every variant on ``buildings`` over ``split``, in VARIANTS order."""
     k = len(VARIANTS)
     strategy = np.array([v[0] for v in VARIANTS] * len(buildings))
     alpha = np.array([v[1] for v in VARIANTS] * len(buildings))
@@ -68,21 +71,38 @@ def costs_by_variant(members: MembersFn, buildings: tuple[int, ...], split: str)
         return np.clip((1.0 - alpha) * ensemble + alpha * rbc_chorus(obs), -1.0, 1.0)
 
     costs = run_policy(VecBatteryEnv(list(buildings), split, copies=k), policy)
-    return np.array([ratio_of_sums_score(subset_costs(costs, slice(v, None, k))) for v in range(k)])
+    return [subset_costs(costs, slice(v, None, k)) for v in range(k)]
+
+
+def per_building(fold: int, costs: Costs, rule: Costs) -> None:
+    """Print the chosen variant's per-building test costs beside the rule and the bounds."""
+    bounds = building_bounds(targets(fold), "test")
+    print("\n| building | pooled min-σ, chosen α | rbc_chorus | own bound | share of savings |")
+    print("|---|---|---|---|---|")
+    for i, building in enumerate(targets(fold)):
+        score = float(costs.score[i])
+        share = savings_share(score, float(bounds[i]))
+        print(
+            f"| {building} | {100 * score:.2f} | {100 * rule.score[i]:.2f} | "
+            f"{100 * bounds[i]:.2f} | {100 * share:.1f} |"
+        )
 
 
 def main() -> None:
     found = [(fold, path) for name, fold, _, path in bundles() if name == "randomised"]
     for fold in (1, 2, 3):
         members = pooled_members([path for f, path in found if f == fold])
-        train = costs_by_variant(members, sources(fold), "train")
-        test = costs_by_variant(members, targets(fold), "test")
+        train_costs = costs_by_variant(members, sources(fold), "train")
+        test_costs = costs_by_variant(members, targets(fold), "test")
+        train = np.array([ratio_of_sums_score(c) for c in train_costs])
+        test = np.array([ratio_of_sums_score(c) for c in test_costs])
         print(f"\n## fold {fold}: {sum(f == fold for f, _ in found)} randomised bundles pooled")
         print("\n| strategy | α | sources' train split | targets' test split |")
         print("|---|---|---|---|")
+        chosen_by: dict[str, int] = {}
         for strategy in STRATEGIES:
             rows = [i for i, v in enumerate(VARIANTS) if v[0] == strategy]
-            chosen = rows[int(np.argmin(train[rows]))]
+            chosen = chosen_by[strategy] = rows[int(np.argmin(train[rows]))]
             for i in rows:
                 mark = " ← chosen" if i == chosen else ""
                 print(
@@ -90,6 +110,8 @@ def main() -> None:
                     f"{100 * test[i]:.2f}{mark} |",
                     flush=True,
                 )
+        rule = run_policy(VecBatteryEnv(list(targets(fold)), "test"), rbc_chorus)
+        per_building(fold, test_costs[chosen_by["min_sigma"]], rule)
 
 
 if __name__ == "__main__":
