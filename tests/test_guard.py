@@ -287,13 +287,15 @@ def _chorus_drive(url: str, *options: str) -> list[dict[str, object]]:
     return rows
 
 
-def _in_process(share: float | None, blend: float | None = None) -> np.ndarray:
-    """The default bundle as the server and the controller serve it, in-process
+def _in_process(
+    share: float | None, blend: float | None = None, model: str = "default"
+) -> np.ndarray:
+    """An embedded bundle as the server and the controller serve it, in-process
     (`exporter.evaluation.served_policy`), guarded with `share`, blended with the hand rule
     by `blend`: scores ``[B]``."""
     from exporter.evaluation import served_policy
 
-    _, policy = served_policy(DEFAULT_REPO / "default", share, blend)
+    _, policy = served_policy(DEFAULT_REPO / model, share, blend)
     return run_policy(VecBatteryEnv(list(DRIVEN_BUILDINGS), "test"), policy).score
 
 
@@ -311,6 +313,24 @@ def test_chorus_drive_discharge_guard_equals_in_process(chorus_serve: str) -> No
     assert all(r["rule_blend"] == 0.4 for r in both) and all(r["rule_blend"] is None for r in plain)
     np.testing.assert_array_equal([r["score"] for r in both], _in_process(1.0, 0.4))
     assert all(b["score"] != g["score"] for b, g in zip(both, guarded, strict=True))
+
+
+def test_pooled_bundle_holds_the_default_and_drives_as_in_process(chorus_serve: str) -> None:
+    # The embedded `pooled` bundle is the default's method's five fold-1 trials; trial 0, the
+    # default, comes first, so its first four members must answer as the default's four.
+    from exporter.evaluation import bundle_members_fn
+
+    if not (DEFAULT_REPO / "pooled" / "manifest.json").exists():
+        pytest.skip("the embedded pooled bundle is not in this checkout")
+    obs = VecBatteryEnv(list(DRIVEN_BUILDINGS), "test").reset()
+    pooled_actions, pooled_sigma = bundle_members_fn(DEFAULT_REPO / "pooled")(obs)
+    default_actions, default_sigma = bundle_members_fn(DEFAULT_REPO / "default")(obs)
+    assert pooled_actions.shape[1] == 20 and pooled_sigma is not None and default_sigma is not None
+    np.testing.assert_allclose(pooled_actions[:, :4], default_actions, atol=1e-5)
+    np.testing.assert_allclose(pooled_sigma[:, :4], default_sigma, atol=1e-5)
+    rows = _chorus_drive(chorus_serve, "--model", "pooled", "--rule-blend", "0.4")
+    assert all(r["rule_blend"] == 0.4 for r in rows)
+    np.testing.assert_array_equal([r["score"] for r in rows], _in_process(None, 0.4, "pooled"))
 
 
 @pytest.mark.parametrize(
