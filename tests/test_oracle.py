@@ -117,8 +117,9 @@ def test_replayed_schedule_is_feasible_and_no_better_than_the_bound(
 
 def test_self_consumption_optimum_is_a_tighter_feasible_set(oracle_6_7: OracleResult) -> None:
     pv_only = set_schedules([6, 7], "test", grid_charging=False)
-    # A subset of the unrestricted plans: never better than the full optimum, and still ahead of
-    # the rule, which itself stores only surplus (with a persistence forecast instead of foresight).
+    # A subset of the unrestricted plans, so never better than the full optimum. Ahead of the rule
+    # is measured, not implied: the rule means to store only surplus but sizes it by the observed
+    # hour's, so it may draw a little from the grid, outside this LP's plans.
     assert pv_only.score >= oracle_6_7.score - 1e-9
     rule = ratio_of_sums_score(run_policy(VecBatteryEnv([6, 7], "test"), POLICIES["rbc_chorus"]))
     assert pv_only.score < rule

@@ -183,8 +183,8 @@ def solve(
         emission_weight: weight of a kg of CO2 (e.g. ½ / ΣC^noop_em of the set).
         grid_charging: False adds cₜ ≤ max(gₜ − dₜ, 0): the battery stores only the hour's PV
             surplus, never grid energy. The optimum of that LP is the best a controller can do
-            by self-consumption alone, so its distance to the unrestricted one is what buying
-            cheap hours to sell back at dear ones (arbitrage) is worth at most.
+            by self-consumption alone, so its distance to the unrestricted one is the most that
+            charging from the grid in cheap hours to cover dear ones (arbitrage) is worth.
 
     Raises:
         OracleUnavailable: without scipy.
