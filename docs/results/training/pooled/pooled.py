@@ -31,9 +31,10 @@ from clients.sim.rollout import run_policy
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
 from exporter.evaluation import MembersFn, bundle_members_fn, subset_costs
-from service.aggregation import aggregate
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
+sys.path.insert(0, str(Path(__file__).parent.parent / "rule_blend"))
+from blend import variant_policy  # a sibling results script: the same blended policy
 from guard import bundles  # a sibling results script: the same bundle list
 
 ALPHAS = (0.0, 0.2, 0.4, 0.6)
@@ -60,16 +61,8 @@ def costs_by_variant(members: MembersFn, buildings: tuple[int, ...], split: str)
     k = len(VARIANTS)
     strategy = np.array([v[0] for v in VARIANTS] * len(buildings))
     alpha = np.array([v[1] for v in VARIANTS] * len(buildings))
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        actions, sigma = members(obs)
-        ensemble = np.empty(len(obs))
-        for name in STRATEGIES:
-            rows = strategy == name
-            part = None if sigma is None else sigma[rows]
-            ensemble[rows] = aggregate(name, actions[rows], part).action[:, 0]
-        return np.clip((1.0 - alpha) * ensemble + alpha * rbc_chorus(obs), -1.0, 1.0)
-
+    no_guard = np.full(len(strategy), np.inf)
+    policy = variant_policy(members, strategy, alpha, no_guard)
     costs = run_policy(VecBatteryEnv(list(buildings), split, copies=k), policy)
     return [subset_costs(costs, slice(v, None, k)) for v in range(k)]
 

@@ -32,12 +32,12 @@ import numpy as np
 from scipy.stats import wilcoxon
 
 from clients.guard import discharge_guard
-from clients.sim.baselines import rbc_chorus
+from clients.sim.baselines import BatchPolicy, rbc_chorus
 from clients.sim.costs import ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
-from exporter.evaluation import bundle_members_fn, subset_costs
+from exporter.evaluation import MembersFn, bundle_members_fn, subset_costs
 from service.aggregation import aggregate
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
@@ -50,24 +50,35 @@ VARIANTS = list(itertools.product(STRATEGIES, GUARDS, ALPHAS))
 """Env row ``e`` runs variant ``VARIANTS[e % len(VARIANTS)]``."""
 
 
-def costs_by_variant(bundle: Path, buildings: tuple[int, ...], split: str) -> np.ndarray:
-    """Ratio-of-sums cost of every variant on ``buildings`` over ``split``, ``[len(VARIANTS)]``."""
-    members = bundle_members_fn(bundle)
-    k = len(VARIANTS)
-    strategy = np.array([v[0] for v in VARIANTS] * len(buildings))
-    share = np.array([v[1] for v in VARIANTS] * len(buildings))
-    alpha = np.array([v[2] for v in VARIANTS] * len(buildings))
+def variant_policy(
+    members: MembersFn, strategy: np.ndarray, alpha: np.ndarray, share: np.ndarray
+) -> BatchPolicy:
+    """Env row e: ``members`` under ``strategy[e]``, blended with the rule by ``alpha[e]``,
+    clipped to [-1, 1] and guarded with ``share[e]`` (inf: no guard), as the controller does.
+
+    The members are queried once per hour for every row (``../pooled/pooled.py`` uses it too).
+    """
 
     def policy(obs: np.ndarray) -> np.ndarray:
         actions, sigma = members(obs)
         ensemble = np.empty(len(obs))
-        for name in STRATEGIES:
+        for name in np.unique(strategy):
             rows = strategy == name
             part = None if sigma is None else sigma[rows]
-            ensemble[rows] = aggregate(name, actions[rows], part).action[:, 0]
-        blended = (1.0 - alpha) * ensemble + alpha * rbc_chorus(obs)
+            ensemble[rows] = aggregate(str(name), actions[rows], part).action[:, 0]
+        blended = np.clip((1.0 - alpha) * ensemble + alpha * rbc_chorus(obs), -1.0, 1.0)
         return discharge_guard(blended, obs, share)
 
+    return policy
+
+
+def costs_by_variant(bundle: Path, buildings: tuple[int, ...], split: str) -> np.ndarray:
+    """Ratio-of-sums cost of every variant on ``buildings`` over ``split``, ``[len(VARIANTS)]``."""
+    k = len(VARIANTS)
+    strategy = np.array([v[0] for v in VARIANTS] * len(buildings))
+    share = np.array([v[1] for v in VARIANTS] * len(buildings))
+    alpha = np.array([v[2] for v in VARIANTS] * len(buildings))
+    policy = variant_policy(bundle_members_fn(bundle), strategy, alpha, share)
     costs = run_policy(VecBatteryEnv(list(buildings), split, copies=k), policy)
     return np.array([ratio_of_sums_score(subset_costs(costs, slice(v, None, k))) for v in range(k)])
 
