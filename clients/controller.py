@@ -39,10 +39,13 @@ observation's fields by name, so with it on, a row that is not the 28-value City
 falls back as `bad_observation`, unsent; the guarded action is clipped to the bounds again.
 
 **Rule blend** (`rule_blend`, issue #14.3): with a weight α set, every action the server answered
-becomes (1 − α)·server + α·`rbc_chorus`(observation), our hand rule (`clients.sim.baselines`), then
-clipped to the bounds; the fallback's actions are left as the rule made them. The guard, if on,
-bounds the blended action. Like the guard, the rule reads the 28-value CityLearn observation by
-its fields, so with a blend set any other row falls back as `bad_observation`, unsent.
+becomes (1 − α)·server + α·rule(observation), then clipped to the bounds. The rule
+(`blend_rule`) is `rbc_chorus`, our hand rule (`clients.sim.baselines`), or `sdp`, the
+stochastic dynamic program fitted on fold 1's sources (`clients.sim.sdp.default_policy`, fitted
+when the controller is made, seconds, once per process). The fallback's actions are left as
+their rule made them. The guard, if on, bounds the blended action. Like the guard, the rule
+reads the 28-value CityLearn observation by its fields, so with a blend set any other row falls
+back as `bad_observation`, unsent.
 
 Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
 `decide` returns within `deadline_seconds` (+ `DEADLINE_GRACE_SECONDS`): the call runs on a worker
@@ -74,7 +77,7 @@ from clients.errors import (
 )
 from clients.guard import discharge_guard
 from clients.results import ActResult, BatchActResult
-from clients.sim.baselines import CAPACITY_KWH, POLICIES, rbc_chorus
+from clients.sim.baselines import BLEND_RULES, CAPACITY_KWH, POLICIES, blend_rule
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
 logger = logging.getLogger(__name__)
@@ -83,8 +86,6 @@ FallbackRule = Callable[[np.ndarray], np.ndarray]
 """A rule: observations `[E, obs_dim]` → actions `[E]` or `[E, D]` (`clients.sim.baselines`)."""
 
 DEFAULT_FALLBACK = "rbc_tou"
-BLEND_RULE: FallbackRule = rbc_chorus
-"""The hand rule `rule_blend` mixes into the server's actions."""
 GATING_EMA_ALPHA = 1.0 / 8.0
 """α of the gating weights' moving average (seed 002 §4.3 smooths its jittery weights with 1/8)."""
 ACTION_BOUND_TOLERANCE = 1e-6
@@ -153,7 +154,9 @@ class ControllerConfig:
         battery_capacity_kwh: the capacity C the guard turns kWh into action fractions with
             (the simulator's 6.4 kWh by default; a real home's own).
         rule_blend: α in [0, 1], the hand rule's weight in each server-answered action
-            (1 − α)·server + α·rbc_chorus; None: the server's action as answered.
+            (1 − α)·server + α·rule; None: the server's action as answered.
+        blend_rule: that rule, a `clients.sim.baselines.BLEND_RULES` name: "rbc_chorus" (the
+            default) or "sdp".
     """
 
     model: str = "default"
@@ -173,6 +176,7 @@ class ControllerConfig:
     discharge_guard: float | None = None
     battery_capacity_kwh: float = CAPACITY_KWH
     rule_blend: float | None = None
+    blend_rule: str = "rbc_chorus"
 
     def __post_init__(self) -> None:
         if self.deadline_seconds <= 0:
@@ -203,6 +207,9 @@ class ControllerConfig:
                 )
             if low.shape != (1,):
                 raise ValueError("rule_blend blends a single battery action")
+        if self.blend_rule not in BLEND_RULES:
+            known = ", ".join(sorted(BLEND_RULES))
+            raise ValueError(f"unknown blend_rule {self.blend_rule!r}; known: {known}")
         if not self.battery_capacity_kwh > 0.0:
             raise ValueError(f"battery_capacity_kwh must be > 0, got {self.battery_capacity_kwh}")
         if isinstance(self.fallback, str) and self.fallback not in POLICIES:
@@ -325,6 +332,9 @@ class BatteryController:
         self._high = np.asarray(self.config.action_high, dtype=np.float64)
         fallback = self.config.fallback
         self._fallback: FallbackRule = POLICIES[fallback] if isinstance(fallback, str) else fallback
+        self._blend_rule: FallbackRule | None = (
+            None if self.config.rule_blend is None else blend_rule(self.config.blend_rule)
+        )
         self.breaker = CircuitBreaker(
             self.config.failure_threshold,
             self.config.reprobe_initial_seconds,
@@ -393,7 +403,8 @@ class BatteryController:
         self, observations: np.ndarray, decisions: list[Decision], weight: float
     ) -> list[Decision]:
         """Every server decision's action blended with the hand rule's, clipped to the bounds."""
-        rule = self._rule_actions(BLEND_RULE, observations)
+        assert self._blend_rule is not None  # made in __init__ whenever rule_blend is set
+        rule = self._rule_actions(self._blend_rule, observations)
         return [
             replace(
                 d, action=np.clip((1.0 - weight) * d.action + weight * r, self._low, self._high)

@@ -64,8 +64,9 @@ class DriveConfig:
         fallback: fallback rule (a `clients.baselines.POLICIES` name).
         discharge_guard: the controller's discharge guard, the allowed fraction of the observed
             shortfall (None: no guard; `clients.guard`).
-        rule_blend: the controller's rule blend, the hand rule's weight α in each server action
+        rule_blend: the controller's rule blend, the rule's weight α in each server action
             (None: no blend; `clients.controller`).
+        blend_rule: the rule blended in, a `clients.controller.BLEND_RULES` name.
         reprobe_initial_seconds: the controller's first circuit-breaker probe interval.
         reprobe_max_seconds: the controller's longest probe interval.
     """
@@ -86,6 +87,7 @@ class DriveConfig:
     fallback: str = "rbc_tou"
     discharge_guard: float | None = None
     rule_blend: float | None = None
+    blend_rule: str = "rbc_chorus"
     reprobe_initial_seconds: float = 1.0
     reprobe_max_seconds: float = 30.0
 
@@ -249,6 +251,7 @@ def controller_config(config: DriveConfig, client: ChorusClient) -> ControllerCo
         fallback=config.fallback,
         discharge_guard=config.discharge_guard,
         rule_blend=config.rule_blend,
+        blend_rule=config.blend_rule,
         **bounds,
     )
 

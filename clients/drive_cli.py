@@ -33,7 +33,7 @@ from clients.errors import AuthError, BadRequestError, ChorusError, NotFoundErro
 from clients.metrics import MetricsUnavailableError
 from clients.retry import NO_RETRY
 from clients.sim import oracle
-from clients.sim.baselines import POLICIES
+from clients.sim.baselines import BLEND_RULES, POLICIES
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.splits import DEFAULT_BUILDINGS, SPLITS, parse_buildings
 
@@ -125,9 +125,17 @@ def register(sub: Any) -> None:
         type=_blend_weight,
         default=None,
         metavar="ALPHA",
-        help="act with (1 - ALPHA) x the server's action + ALPHA x the hand rule rbc_chorus's "
-        "(clients.controller; 0.4 was chosen on each fold's sources' train split; default: the "
-        "server's action); the discharge guard, if set, bounds the blend",
+        help="act with (1 - ALPHA) x the server's action + ALPHA x the --blend-rule's "
+        "(clients.controller; for rbc_chorus 0.4 and for sdp 0.9 were chosen on each fold's "
+        "sources' train split; default: the server's action); the discharge guard, if set, "
+        "bounds the blend",
+    )
+    parser.add_argument(
+        "--blend-rule",
+        choices=sorted(BLEND_RULES),
+        default=None,
+        help="the rule --rule-blend mixes in: rbc_chorus, the hand rule (the default), or sdp, "
+        "the stochastic dynamic program fitted on fold 1's sources (clients/sim/sdp.py)",
     )
     parser.add_argument("--out", type=Path, default=None, help="write CSV, plots and summary here")
     parser.add_argument("--week", type=int, default=0, help="week of the drive to plot (0 = first)")
@@ -199,6 +207,8 @@ def run(args: argparse.Namespace) -> int:
         buildings = tuple(parse_buildings(args.buildings))
         if args.hours is not None and args.hours < 1:
             raise ValueError(f"--hours must be >= 1, got {args.hours}")
+        if args.blend_rule is not None and args.rule_blend is None:
+            raise ValueError("--blend-rule needs --rule-blend ALPHA, the rule's weight")
         if args.bound and args.hours is not None:
             raise ValueError("--bound is the optimum of the whole split; drop --hours")
         configs = [_config(args, buildings, s) for s in _strategies(args.strategy)]
@@ -222,6 +232,7 @@ def run(args: argparse.Namespace) -> int:
                 strategy=_label(r.config),
                 discharge_guard=r.config.discharge_guard,
                 rule_blend=r.config.rule_blend,
+                blend_rule=None if r.config.rule_blend is None else r.config.blend_rule,
                 **_bound_fields(bounds, i, row.score),
             )
             for r in results
@@ -296,6 +307,7 @@ def _config(
         fallback=args.fallback,
         discharge_guard=args.discharge_guard,
         rule_blend=args.rule_blend,
+        blend_rule=args.blend_rule or "rbc_chorus",
     )
 
 
@@ -375,7 +387,7 @@ def format_result(result: DriveResult, bounds: oracle.Bounds | None = None) -> s
         + (
             ""
             if result.config.rule_blend is None
-            else f" · rule blend {result.config.rule_blend:g}"
+            else f" · rule blend {result.config.rule_blend:g} ({result.config.blend_rule})"
         ),
         header + ("" if bounds is None else f" {'bound':>6} {'share':>6}"),
     ]

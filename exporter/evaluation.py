@@ -24,7 +24,8 @@ import numpy as np
 import onnxruntime as ort
 
 from clients.guard import discharge_guard as guard_actions
-from clients.sim.baselines import BatchPolicy, rbc_chorus
+from clients.sim.baselines import BatchPolicy
+from clients.sim.baselines import blend_rule as blend_rule_named
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
@@ -215,13 +216,15 @@ def served_policy(
     discharge_guard: float | None = None,
     rule_blend: float | None = None,
     strategy: str | None = None,
+    blend_rule: str = "rbc_chorus",
 ) -> tuple[str, BatchPolicy]:
     """A bundle as a client of the server acts with it: the reference for ``chorus drive``.
 
     Its members (onnxruntime) are combined under the manifest's default strategy by
     ``service.aggregation``, each action is rounded as the server writes it into JSON
     (``service.payloads.to_json_numbers``); then, as ``clients.controller`` does, blended with
-    the hand rule if ``rule_blend`` is a weight α, ``(1 − α)·action + α·rbc_chorus``, and bounded
+    a rule if ``rule_blend`` is a weight α, ``(1 − α)·action + α·rule`` (``blend_rule``, a
+    ``clients.sim.baselines.BLEND_RULES`` name: the hand rule or the stochastic DP), and bounded
     by ``clients.guard`` if ``discharge_guard`` is a share, each step clipped to the bounds.
     Driving this policy in-process gives the same scores as ``chorus drive`` over HTTP, bit for
     bit (``tests/test_guard.py``). ``strategy`` overrides the manifest's default, as a request's
@@ -236,6 +239,7 @@ def served_policy(
     gating = bundle_gating(bundle_dir) if strategy == "gating" else None
     low, high = manifest.action.low[0], manifest.action.high[0]
     bounds = (tuple(manifest.action.low), tuple(manifest.action.high))
+    mixed_in = None if rule_blend is None else blend_rule_named(blend_rule)
 
     def policy(obs: np.ndarray) -> np.ndarray:
         actions, sigma = members(obs)
@@ -244,8 +248,8 @@ def served_policy(
         else:
             combined = aggregate(strategy, actions, sigma, action_bounds=bounds).action
         action = np.clip(np.asarray(to_json_numbers(np.asarray(combined)))[:, 0], low, high)
-        if rule_blend is not None:
-            rule = np.asarray(rbc_chorus(np.asarray(obs, np.float32)), np.float64)
+        if rule_blend is not None and mixed_in is not None:
+            rule = np.asarray(mixed_in(np.asarray(obs, np.float32)), np.float64)
             rule = np.clip(np.where(np.isfinite(rule), rule, 0.0), low, high)
             action = np.clip((1.0 - rule_blend) * action + rule_blend * rule, low, high)
         if discharge_guard is None:

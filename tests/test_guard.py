@@ -188,6 +188,8 @@ def test_config_refuses_a_bad_blend() -> None:
             ControllerConfig(rule_blend=weight)
     with pytest.raises(ValueError, match="single battery action"):
         ControllerConfig(rule_blend=0.4, action_low=(-1, -1), action_high=(1, 1))
+    with pytest.raises(ValueError, match="unknown blend_rule 'mpc'; known: rbc_chorus, sdp"):
+        ControllerConfig(rule_blend=0.4, blend_rule="mpc")
 
 
 def test_controller_blends_the_servers_actions_with_the_rule(
@@ -204,6 +206,21 @@ def test_controller_blends_the_servers_actions_with_the_rule(
     both = _controller(server, rule_blend=0.4, discharge_guard=1.0).decide_batch(observations)
     expected = discharge_guard(0.6 * raw + 0.4 * rule, observations, 1.0)
     np.testing.assert_array_equal([d.action[0] for d in both], expected)
+
+
+def test_controller_blends_the_servers_actions_with_the_sdp(
+    server: str, observations: np.ndarray
+) -> None:
+    from clients.sim.sdp import default_policy
+
+    plain = _controller(server).decide_batch(observations)
+    blended = _controller(server, rule_blend=0.9, blend_rule="sdp").decide_batch(observations)
+    raw = np.array([d.action[0] for d in plain])
+    sdp = np.clip(default_policy()(observations.astype(np.float32)), -1.0, 1.0)
+    expected = (1.0 - 0.9) * raw + 0.9 * sdp  # the controller's arithmetic, bit for bit
+    np.testing.assert_array_equal([d.action[0] for d in blended], expected)
+    rule = np.clip(POLICIES["rbc_chorus"](observations.astype(np.float32)), -1.0, 1.0)
+    assert np.any(sdp != rule)
 
 
 def test_controller_leaves_the_fallbacks_action_unblended(refused_url: str) -> None:
@@ -288,14 +305,17 @@ def _chorus_drive(url: str, *options: str) -> list[dict[str, object]]:
 
 
 def _in_process(
-    share: float | None, blend: float | None = None, model: str = "default"
+    share: float | None,
+    blend: float | None = None,
+    model: str = "default",
+    blend_rule: str = "rbc_chorus",
 ) -> np.ndarray:
     """An embedded bundle as the server and the controller serve it, in-process
-    (`exporter.evaluation.served_policy`), guarded with `share`, blended with the hand rule
+    (`exporter.evaluation.served_policy`), guarded with `share`, blended with `blend_rule`
     by `blend`: scores ``[B]``."""
     from exporter.evaluation import served_policy
 
-    _, policy = served_policy(DEFAULT_REPO / model, share, blend)
+    _, policy = served_policy(DEFAULT_REPO / model, share, blend, blend_rule=blend_rule)
     return run_policy(VecBatteryEnv(list(DRIVEN_BUILDINGS), "test"), policy).score
 
 
@@ -329,8 +349,21 @@ def test_pooled_bundle_holds_the_default_and_drives_as_in_process(chorus_serve: 
     np.testing.assert_allclose(pooled_actions[:, :4], default_actions, atol=1e-5)
     np.testing.assert_allclose(pooled_sigma[:, :4], default_sigma, atol=1e-5)
     rows = _chorus_drive(chorus_serve, "--model", "pooled", "--rule-blend", "0.4")
-    assert all(r["rule_blend"] == 0.4 for r in rows)
+    assert all(r["rule_blend"] == 0.4 and r["blend_rule"] == "rbc_chorus" for r in rows)
     np.testing.assert_array_equal([r["score"] for r in rows], _in_process(None, 0.4, "pooled"))
+
+
+def test_the_sdp_blend_drives_as_in_process(chorus_serve: str) -> None:
+    # The lowest-cost way of serving measured (docs/results/training/sdp/): the pooled bundle
+    # blended with the stochastic DP fitted on fold 1's sources, α = 0.9.
+    if not (DEFAULT_REPO / "pooled" / "manifest.json").exists():
+        pytest.skip("the embedded pooled bundle is not in this checkout")
+    options = ("--model", "pooled", "--rule-blend", "0.9", "--blend-rule", "sdp")
+    rows = _chorus_drive(chorus_serve, *options)
+    assert all(r["rule_blend"] == 0.9 and r["blend_rule"] == "sdp" for r in rows)
+    expected = _in_process(None, 0.9, "pooled", blend_rule="sdp")
+    np.testing.assert_array_equal([r["score"] for r in rows], expected)
+    assert not np.array_equal(expected, _in_process(None, 0.9, "pooled"))  # not the hand rule
 
 
 @pytest.mark.parametrize(
@@ -338,6 +371,7 @@ def test_pooled_bundle_holds_the_default_and_drives_as_in_process(chorus_serve: 
     [
         ("--discharge-guard", "-1", "finite fraction >= 0"),
         ("--rule-blend", "1.5", "weight in [0, 1]"),
+        ("--blend-rule", "sdp", "needs --rule-blend"),
     ],
 )
 def test_chorus_drive_refuses_a_bad_share_or_blend(option: str, value: str, message: str) -> None:

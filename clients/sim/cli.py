@@ -6,6 +6,7 @@
     chorus simulate --buildings 6-10 --split test --policy oracle           # the hindsight bound
     chorus simulate --buildings 6-10 --policy oracle --no-grid-charging     # self-consumption only
     chorus simulate --buildings 6-10 --split test --bound                   # + share of savings
+    chorus simulate --buildings 6-17 --policy sdp --fit-buildings 1-5       # the stochastic DP
 
 The table lists each building's costs and normalised score, the totals, then the ratio-of-sums
 score of the set (docs/design.md §4). Needs only numpy (the `serve` extra).
@@ -25,8 +26,8 @@ from typing import TYPE_CHECKING, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
-from clients.sim import oracle
-from clients.sim.baselines import POLICIES, BatchPolicy
+from clients.sim import oracle, sdp
+from clients.sim.baselines import POLICIES, BatchPolicy, noop
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.splits import DEFAULT_BUILDINGS, SPLITS, parse_buildings
@@ -37,6 +38,8 @@ if TYPE_CHECKING:
 
 ORACLE = "oracle"
 """The `--policy` that solves the hindsight-optimal LP instead of running a controller."""
+SDP = "sdp"
+"""The `--policy` fitted first: the stochastic-DP controller of `clients.sim.sdp`."""
 TRAJECTORY_FILE = "trajectory.csv"
 """What `--out DIR` holds, as `chorus drive --out` names its trajectory."""
 TRAJECTORY_COLUMNS = (
@@ -80,10 +83,18 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     parser.add_argument(
         "--policy",
-        choices=sorted([*POLICIES, ORACLE]),
+        choices=sorted([*POLICIES, ORACLE, SDP]),
         default="rbc_tou",
         help="controller (default: rbc_tou); 'oracle' is the hindsight-optimal LP, a lower bound "
-        "for every controller (clients/sim/oracle.py; needs scipy, the train extra)",
+        "for every controller (clients/sim/oracle.py; needs scipy, the train extra); 'sdp' the "
+        "stochastic dynamic program fitted on --fit-buildings (clients/sim/sdp.py)",
+    )
+    parser.add_argument(
+        "--fit-buildings",
+        type=_building_list,
+        metavar="LIST",
+        help="with --policy sdp: the buildings whose train split (Aug-Dec) it is fitted on "
+        "(default: 1-5, fold 1's sources, the embedded default's; a few seconds)",
     )
     parser.add_argument(
         "--no-grid-charging",
@@ -215,6 +226,16 @@ def run(args: argparse.Namespace) -> int:
             "chorus simulate: --no-grid-charging applies to --policy oracle only", file=sys.stderr
         )
         return 2
+    if args.fit_buildings is not None and args.policy != SDP:
+        print("chorus simulate: --fit-buildings applies to --policy sdp only", file=sys.stderr)
+        return 2
+    fit_buildings: Sequence[int] = args.fit_buildings or sdp.DEFAULT_FIT_BUILDINGS
+    if args.policy != SDP:
+        policy: BatchPolicy = POLICIES.get(args.policy, noop)  # the oracle runs no policy
+    elif args.fit_buildings is None:
+        policy = sdp.default_policy()
+    else:
+        policy = sdp.fit_on(fit_buildings, "train")
     if args.policy == ORACLE:
         if args.out is not None:
             print("chorus simulate: --out is not available for --policy oracle", file=sys.stderr)
@@ -228,13 +249,13 @@ def run(args: argparse.Namespace) -> int:
             print(f"chorus simulate: {error}", file=sys.stderr)
             return 1
     elif args.out is None:
-        costs = simulate(args.buildings, args.split, POLICIES[args.policy])
+        costs = simulate(args.buildings, args.split, policy)
     else:
         path = args.out / TRAJECTORY_FILE
         try:
             args.out.mkdir(parents=True, exist_ok=True)
             with path.open("w", newline="", encoding="utf-8") as trajectory:
-                costs = simulate(args.buildings, args.split, POLICIES[args.policy], trajectory)
+                costs = simulate(args.buildings, args.split, policy, trajectory)
         except OSError as error:
             print(f"chorus simulate: cannot write {path}: {error}", file=sys.stderr)
             return 1
@@ -243,6 +264,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(results_json(args.buildings, costs, bounds), indent=2))
     else:
         storage = " (no grid charging)" if args.no_grid_charging else ""
+        if args.policy == SDP:
+            storage = f" (fitted on buildings {','.join(map(str, fit_buildings))}, train split)"
         print(f"policy {args.policy}{storage}, split {args.split}")
         print(results_table(args.buildings, costs, bounds))
     return 0

@@ -1,0 +1,345 @@
+r"""A stochastic dynamic-programming controller: the value of stored energy, learned from data.
+
+Our rule (`clients.sim.baselines.rbc_chorus`) and the learned ensembles both size the next hour's
+charge from the observed hour, and the next hour's load is what they get wrong
+(``docs/results/diagnosis/``). This controller keeps the rule's information — the observed row
+only, no memory — but acts on the *distribution* of the next hour instead of one guess, and on
+what a kWh left in the battery is worth later.
+
+**Model**, fitted on observations of some buildings over one split (the protocol fits each fold's
+sources on their train split, never the targets or the test months):
+
+* state at an observation: the clock hour h (0–23) the action acts on, the observed deficit
+  Dₜ = dₜ − gₜ (load minus PV, kWh) in one of ``len(DEFICIT_EDGES_KWH) + 1`` bins, and the stored
+  energy s (kWh);
+* the next row's deficit y given (h, bin) is a Markov chain: ``QUANTILES`` equally weighted
+  mid-quantiles of the y seen after that (hour, bin) (pooled over hours for a bin with fewer
+  than ``MIN_SAMPLES`` rows, then over bins), whose own bin is the next state's;
+* the cost of a row is wₕ·max(y + b, 0), with b the battery's energy balance and wₕ the mean over
+  the fitted rows of clock hour h of ½(p/ΣC^noop_price + c/ΣC^noop_em) (the score's weight of an
+  imported kWh, `clients.sim.costs`), scaled to mean 1: exports are worth nothing;
+* the battery is `clients.sim.battery`'s without degradation and float32 rounding: a grid-side
+  request e stores e·√η (charging) or e/√η (discharging), η the power-efficiency curve at |e|/P,
+  within ±P·f_cap(s/C) and [0, C].
+
+**Policy**: V_h(bin, s), the expected cost to go, comes from backward value iteration over
+``DAYS`` days on a stored-energy grid (renormalised once a day; the daily cycle makes it
+converge); the action minimises the expected cost of the next row plus V at the next state, over
+``len(ACTION_GRID_KWH)`` requests from −P to P, and is returned as a fraction of the capacity.
+So it discharges less than a deficit that may not recur, more when the battery will refill
+before the energy is needed, and charges from the grid when that pays.
+
+Pure numpy; `fit_on` rolls the vendored data out through `clients.sim.vec_env` to collect the
+observations, `SdpPolicy.save` / `load` keep a fitted policy as ``.npz``.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from clients.sim.battery import PiecewiseLinear
+from clients.sim.citylearn_data import OBSERVATION_NAMES, BatterySpec, load_building
+from clients.sim.rollout import run_policy
+from clients.sim.vec_env import VecBatteryEnv
+
+FloatArray = NDArray[np.float64]
+
+DEFICIT_EDGES_KWH = np.array(
+    [-3.0, -2.0, -1.5, -1.0, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0]
+)
+"""Bin edges of the observed deficit d − g; bin i holds edges[i−1] ≤ D < edges[i]."""
+QUANTILES = 24
+"""Equally weighted mid-quantiles (levels (k + ½)/24) describing each cell's next deficit."""
+MIN_SAMPLES = 20
+"""Fewest rows a cell's quantiles are taken from before it falls back to a wider pool."""
+STORED_GRID_POINTS = 33
+"""Points of the stored-energy grid, 0 … C (0.2 kWh apart for 6.4 kWh)."""
+ACTION_GRID_POINTS = 51
+"""Grid-side requests considered, −P … P (0.2 kWh apart for 5 kW)."""
+DAYS = 30
+"""Days of backward value iteration (the policy no longer changes after 10 on the 2022 data)."""
+DEFAULT_FIT_BUILDINGS = (1, 2, 3, 4, 5)
+"""`default_policy`'s buildings: fold 1's sources, the data of the embedded default bundle."""
+TIE_TOLERANCE = 1e-9
+"""Relative cost difference below which two requests count as equally good."""
+
+_HOUR = OBSERVATION_NAMES.index("hour")
+_LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
+_SOLAR = OBSERVATION_NAMES.index("solar_generation")
+_SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
+_PRICE = OBSERVATION_NAMES.index("electricity_pricing")
+_CARBON = OBSERVATION_NAMES.index("carbon_intensity")
+
+
+def _clock_hour(obs: NDArray[np.floating]) -> NDArray[np.int64]:
+    """The clock hour (0–23) of the row the action acts on (`clients.sim.baselines`' convention)."""
+    hours: NDArray[np.int64] = np.rint(obs[..., _HOUR]).astype(np.int64) % 24
+    return hours
+
+
+def _deficit_kwh(obs: NDArray[np.floating]) -> FloatArray:
+    result: FloatArray = obs[..., _LOAD].astype(np.float64) - obs[..., _SOLAR].astype(np.float64)
+    return result
+
+
+def _bin(deficit_kwh: NDArray[np.floating]) -> NDArray[np.int64]:
+    result: NDArray[np.int64] = np.digitize(deficit_kwh, DEFICIT_EDGES_KWH)
+    return result
+
+
+@dataclass(frozen=True)
+class BatteryModel:
+    """The DP's battery: `clients.sim.battery.step_battery`'s hour from a fresh battery.
+
+    Left out: capacity degradation, float32 rounding, and the discharge limit's dependence on the
+    previous hour's efficiency (the initial efficiency stands in for it).
+    """
+
+    capacity_kwh: float
+    power_kw: float
+    efficiency: float
+    """The initial efficiency η₀, in the discharge limit s·√η₀."""
+    efficiency_knots: FloatArray
+    """[K, 2]: the power-efficiency curve, efficiency against |e| / P."""
+    power_knots: FloatArray
+    """[K, 2]: the capacity-power curve, the power limit / P against s / C."""
+
+    @classmethod
+    def from_spec(cls, spec: BatterySpec) -> BatteryModel:
+        return cls(
+            spec.capacity_kwh,
+            spec.nominal_power_kw,
+            spec.efficiency,
+            np.array(spec.power_efficiency_curve, dtype=np.float64),
+            np.array(spec.capacity_power_curve, dtype=np.float64),
+        )
+
+    def deliverable(self, stored_kwh: FloatArray, request_kwh: FloatArray) -> FloatArray:
+        """The grid-side energy e the battery accepts of a request: within its power limit,
+        its room when charging and its floor when discharging (broadcast)."""
+        power_curve = PiecewiseLinear(self.power_knots[:, 0], self.power_knots[:, 1])
+        limit_kwh = self.power_kw * power_curve(stored_kwh / self.capacity_kwh)
+        charge = np.minimum(np.minimum(limit_kwh, self.capacity_kwh - stored_kwh), request_kwh)
+        floor = -np.minimum(limit_kwh, stored_kwh * np.sqrt(self.efficiency))
+        energy: FloatArray = np.where(request_kwh >= 0.0, charge, np.maximum(floor, request_kwh))
+        return energy
+
+    def step(
+        self, stored_kwh: FloatArray, request_kwh: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """(stored energy after the hour, grid-side balance b), for requests e (broadcast)."""
+        energy = self.deliverable(stored_kwh, request_kwh)
+        efficiency_curve = PiecewiseLinear(self.efficiency_knots[:, 0], self.efficiency_knots[:, 1])
+        root = np.sqrt(efficiency_curve(np.abs(energy) / self.power_kw))
+        after = np.where(
+            energy >= 0.0,
+            np.minimum(stored_kwh + energy * root, self.capacity_kwh),
+            np.maximum(stored_kwh + energy / root, 0.0),
+        )
+        delta = after - stored_kwh
+        balance: FloatArray = np.where(delta >= 0.0, delta / root, delta * root)
+        return after, balance
+
+
+def _interp_on_grid(values: FloatArray, stored_kwh: FloatArray, step_kwh: float) -> FloatArray:
+    """Linear interpolation of ``values[..., S]`` (a uniform grid from 0) at ``stored_kwh``.
+
+    ``values`` and ``stored_kwh`` share their leading axes; ``stored_kwh`` may add one trailing
+    axis of points (``values [E, S]``, ``stored_kwh [E, A]`` → ``[E, A]``).
+    """
+    points = values.shape[-1]
+    position = np.clip(stored_kwh / step_kwh, 0.0, points - 1.0)
+    low = np.minimum(np.floor(position).astype(np.int64), points - 2)
+    frac = position - low
+    below = np.take_along_axis(values, low, axis=-1)
+    above = np.take_along_axis(values, low + 1, axis=-1)
+    result: FloatArray = below * (1.0 - frac) + above * frac
+    return result
+
+
+@dataclass(frozen=True)
+class SdpPolicy:
+    """A fitted controller: ``policy(obs [E, 28]) -> action [E]`` (fractions of capacity)."""
+
+    next_deficit_kwh: FloatArray
+    """[24, bins, QUANTILES]: the next row's deficit quantiles per (clock hour, observed bin)."""
+    hour_weight: FloatArray
+    """[24]: the weight of an imported kWh in the row of each clock hour (mean 1)."""
+    value: FloatArray
+    """[24, bins, STORED_GRID_POINTS]: the expected cost to go, V_h(bin, s)."""
+    battery: BatteryModel
+
+    @property
+    def stored_grid_kwh(self) -> FloatArray:
+        return np.linspace(0.0, self.battery.capacity_kwh, self.value.shape[-1])
+
+    @property
+    def action_grid_kwh(self) -> FloatArray:
+        return np.linspace(-self.battery.power_kw, self.battery.power_kw, ACTION_GRID_POINTS)
+
+    def expected_costs(
+        self, hour: NDArray[np.int64], deficit_bin: NDArray[np.int64], stored_kwh: FloatArray
+    ) -> FloatArray:
+        """[E, actions]: the next row's expected weighted import plus V at the next state."""
+        after, balance = self.battery.step(stored_kwh[:, None], self.action_grid_kwh[None, :])
+        following = self.next_deficit_kwh[hour, deficit_bin]  # [E, M]
+        imported = np.maximum(following[:, :, None] + balance[:, None, :], 0.0).mean(axis=1)
+        next_value = self.value[(hour + 1) % 24][  # [E, M, S], averaged over the M outcomes
+            np.arange(len(hour))[:, None], _bin(following)
+        ].mean(axis=1)
+        step_kwh = self.battery.capacity_kwh / (self.value.shape[-1] - 1)
+        result: FloatArray = self.hour_weight[hour][:, None] * imported + _interp_on_grid(
+            next_value, after, step_kwh
+        )
+        return result
+
+    def __call__(self, obs: NDArray[np.floating]) -> FloatArray:
+        stored_kwh = np.clip(obs[:, _SOC].astype(np.float64), 0.0, 1.0) * self.battery.capacity_kwh
+        costs = self.expected_costs(_clock_hour(obs), _bin(_deficit_kwh(obs)), stored_kwh)
+        # Of the requests as good as the best (an empty battery answers every discharge alike),
+        # the smallest: a blend or a log should not read "discharge 5 kWh" from an empty battery.
+        best = costs.min(axis=1, keepdims=True)
+        tied = costs <= best + TIE_TOLERANCE * (1.0 + np.abs(best))
+        grid = self.action_grid_kwh
+        chosen = grid[np.argmin(np.where(tied, np.abs(grid), np.inf), axis=1)]
+        action: FloatArray = (
+            self.battery.deliverable(stored_kwh, chosen) / self.battery.capacity_kwh
+        )
+        return action
+
+    def save(self, path: Path) -> None:
+        """Write the policy as ``.npz`` (arrays only; `load` reads it back)."""
+        np.savez(
+            path,
+            next_deficit_kwh=self.next_deficit_kwh,
+            hour_weight=self.hour_weight,
+            value=self.value,
+            battery_capacity_kwh=self.battery.capacity_kwh,
+            battery_power_kw=self.battery.power_kw,
+            battery_efficiency=self.battery.efficiency,
+            battery_efficiency_knots=self.battery.efficiency_knots,
+            battery_power_knots=self.battery.power_knots,
+        )
+
+    @classmethod
+    def load(cls, path: Path) -> SdpPolicy:
+        with np.load(path) as data:
+            battery = BatteryModel(
+                float(data["battery_capacity_kwh"]),
+                float(data["battery_power_kw"]),
+                float(data["battery_efficiency"]),
+                np.array(data["battery_efficiency_knots"]),
+                np.array(data["battery_power_knots"]),
+            )
+            return cls(
+                np.array(data["next_deficit_kwh"]),
+                np.array(data["hour_weight"]),
+                np.array(data["value"]),
+                battery,
+            )
+
+
+def fit(
+    now_obs: NDArray[np.floating],
+    next_obs: NDArray[np.floating],
+    spec: BatterySpec,
+    days: int = DAYS,
+) -> SdpPolicy:
+    """Fit the policy on observation pairs (``now_obs[i]`` followed by ``next_obs[i]``, [N, 28]).
+
+    Raises:
+        ValueError: for pairs that do not cover every clock hour ``MIN_SAMPLES`` times, or a set
+            with no import to weigh.
+    """
+    hour = _clock_hour(now_obs)
+    deficit_bin = _bin(_deficit_kwh(now_obs))
+    following = _deficit_kwh(next_obs)
+    counts = np.bincount(hour, minlength=24)
+    if counts.min() < MIN_SAMPLES:
+        raise ValueError(
+            f"every clock hour needs {MIN_SAMPLES} observation pairs; the fewest is {counts.min()}"
+        )
+    imported = np.maximum(following, 0.0)
+    price = next_obs[:, _PRICE].astype(np.float64)
+    carbon = next_obs[:, _CARBON].astype(np.float64)
+    price_total, carbon_total = float(np.sum(price * imported)), float(np.sum(carbon * imported))
+    if price_total <= 0.0 or carbon_total <= 0.0:
+        raise ValueError("the observations import nothing: there is no cost to weigh")
+    row_weight = 0.5 * (price / price_total + carbon / carbon_total)
+    hour_weight = np.array([row_weight[hour == h].mean() for h in range(24)])
+    hour_weight /= hour_weight.mean()
+
+    bins = len(DEFICIT_EDGES_KWH) + 1
+    levels = (np.arange(QUANTILES) + 0.5) / QUANTILES
+    next_deficit = np.empty((24, bins, QUANTILES))
+    for h in range(24):
+        for b in range(bins):
+            for cell in ((hour == h) & (deficit_bin == b), deficit_bin == b, hour == h):
+                if np.count_nonzero(cell) >= MIN_SAMPLES:
+                    break
+            next_deficit[h, b] = np.quantile(following[cell], levels)
+
+    battery = BatteryModel.from_spec(spec)
+    policy = SdpPolicy(next_deficit, hour_weight, np.zeros((24, bins, STORED_GRID_POINTS)), battery)
+    return SdpPolicy(next_deficit, hour_weight, _value_iteration(policy, days), battery)
+
+
+def _value_iteration(policy: SdpPolicy, days: int) -> FloatArray:
+    """V_h(bin, s) after ``days`` days of backward induction from V = 0 (module docstring)."""
+    stored = policy.stored_grid_kwh
+    step_kwh = stored[1] - stored[0]
+    after, balance = policy.battery.step(stored[:, None], policy.action_grid_kwh[None, :])  # [S, A]
+    bins = policy.next_deficit_kwh.shape[1]
+    value = np.zeros_like(policy.value)
+    for _ in range(days):
+        for h in reversed(range(24)):
+            following = policy.next_deficit_kwh[h]  # [bins, M]
+            imported = np.maximum(following[:, :, None, None] + balance, 0.0).mean(axis=1)
+            next_value = value[(h + 1) % 24][_bin(following)].mean(axis=1)  # [bins, S]
+            future = _interp_on_grid(
+                np.broadcast_to(next_value[:, None, :], (bins, len(stored), len(stored))),
+                np.broadcast_to(after, (bins, *after.shape)),
+                step_kwh,
+            )
+            value[h] = (policy.hour_weight[h] * imported + future).min(axis=-1)
+        value -= value[0].min()  # only differences matter; keep the numbers bounded
+    return value
+
+
+def observation_pairs(
+    buildings: Sequence[int], split: str
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Every (observation, next observation) of ``buildings`` over ``split``, without a battery.
+
+    Load, PV, price and carbon do not depend on the actions, so a no-battery rollout shows them.
+    """
+    env = VecBatteryEnv(list(buildings), split)
+    seen: list[NDArray[np.float64]] = []
+
+    def record(obs: NDArray[np.floating]) -> FloatArray:
+        seen.append(np.array(obs, dtype=np.float64))
+        return np.zeros(len(obs))
+
+    run_policy(env, record)
+    rows = np.stack(seen)  # [T, E, 28]
+    return rows[:-1].reshape(-1, rows.shape[-1]), rows[1:].reshape(-1, rows.shape[-1])
+
+
+def fit_on(buildings: Sequence[int], split: str = "train", days: int = DAYS) -> SdpPolicy:
+    """`fit` on the observations of ``buildings`` over ``split`` (their shared 2022 battery)."""
+    now_obs, next_obs = observation_pairs(buildings, split)
+    return fit(now_obs, next_obs, load_building(buildings[0]).battery, days)
+
+
+@functools.cache
+def default_policy() -> SdpPolicy:
+    """The policy fitted on ``DEFAULT_FIT_BUILDINGS`` over the train split, once per process
+    (seconds): what ``chorus simulate --policy sdp`` and the controller's ``blend_rule="sdp"`` use.
+    """
+    return fit_on(DEFAULT_FIT_BUILDINGS, "train")

@@ -1,0 +1,174 @@
+"""clients.sim.sdp: the stochastic-DP controller on hand-solved days and on the real data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from clients.sim.baselines import rbc_chorus
+from clients.sim.battery import BatteryParams, initial_state, step_battery
+from clients.sim.citylearn_data import OBSERVATION_NAMES, load_building
+from clients.sim.costs import ratio_of_sums_score
+from clients.sim.rollout import run_policy
+from clients.sim.sdp import BatteryModel, SdpPolicy, fit, fit_on
+from clients.sim.splits import sources
+from clients.sim.vec_env import VecBatteryEnv
+
+SPEC = load_building(1).battery
+COLUMN = {name: i for i, name in enumerate(OBSERVATION_NAMES)}
+
+
+def day_rows(
+    deficit_kwh: np.ndarray, price: np.ndarray, days: int = 30, soc: float = 0.0
+) -> np.ndarray:
+    """Observation rows of ``days`` identical days: row k of a day covers clock hour k.
+
+    CityLearn's ``hour`` of a row covering clock hour k is k + 1 (`clients.sim.baselines`).
+    """
+    rows = np.zeros((days * 24, len(OBSERVATION_NAMES)))
+    clock = np.tile(np.arange(24), days)
+    rows[:, COLUMN["hour"]] = clock + 1
+    rows[:, COLUMN["non_shiftable_load"]] = np.maximum(deficit_kwh[clock], 0.0)
+    rows[:, COLUMN["solar_generation"]] = np.maximum(-deficit_kwh[clock], 0.0)
+    rows[:, COLUMN["electricity_pricing"]] = price[clock]
+    rows[:, COLUMN["carbon_intensity"]] = price[clock]
+    rows[:, COLUMN["electrical_storage_soc"]] = soc
+    return rows
+
+
+def fitted(deficit_kwh: np.ndarray, price: np.ndarray) -> SdpPolicy:
+    rows = day_rows(deficit_kwh, price)
+    return fit(rows[:-1], rows[1:], SPEC, days=10)
+
+
+def observation(clock_hour_of_next_row: int, deficit_kwh: float, soc: float) -> np.ndarray:
+    row = np.zeros((1, len(OBSERVATION_NAMES)))
+    row[0, COLUMN["hour"]] = clock_hour_of_next_row  # the observed row covers the hour before
+    row[0, COLUMN["non_shiftable_load"]] = max(deficit_kwh, 0.0)
+    row[0, COLUMN["solar_generation"]] = max(-deficit_kwh, 0.0)
+    row[0, COLUMN["electrical_storage_soc"]] = soc
+    return row
+
+
+def test_it_stores_exactly_the_surplus_when_every_stored_kwh_is_needed() -> None:
+    """Flat prices, 0.6 kWh of PV surplus in hours 8–11, a 1 kWh deficit in hours 18–20.
+
+    The day's surplus is less than its deficit, so a kWh not stored is lost, and a kWh charged
+    from the grid only loses energy (no price spread): store exactly the surplus.
+    """
+    deficit = np.zeros(24)
+    deficit[8:12] = -0.6
+    deficit[18:21] = 1.0
+    policy = fitted(deficit, np.ones(24))
+    # Observing hour 8's surplus (the row before 9:00), empty battery.
+    assert policy(observation(9, -0.6, 0.0))[0] * SPEC.capacity_kwh == pytest.approx(0.6)
+
+
+def test_it_discharges_exactly_the_deficit_of_the_dearest_hours() -> None:
+    """1.2 kWh of surplus in hours 8–11; a 1 kWh deficit in hours 18–20 at price 2 and 21–23 at
+    price 1.5. The battery cannot cover all six, so a kWh exported is a kWh imported later at 1.5,
+    and a kWh kept from an hour at 2 saves only 1.5 later: discharge exactly the deficit.
+    """
+    deficit = np.zeros(24)
+    deficit[8:12] = -1.2
+    deficit[18:24] = 1.0
+    price = np.ones(24)
+    price[18:21] = 2.0
+    price[21:24] = 1.5
+    policy = fitted(deficit, price)
+    # Observing hour 18's deficit (the row before 19:00), half full.
+    assert policy(observation(19, 1.0, 0.5))[0] * SPEC.capacity_kwh == pytest.approx(-1.0)
+
+
+def test_a_price_spread_makes_it_charge_from_the_grid() -> None:
+    """A flat 1 kWh load, price 1 in hours 0–11 and 4 after: charging at 1 to save 4 pays."""
+    price = np.where(np.arange(24) < 12, 1.0, 4.0)
+    policy = fitted(np.ones(24), price)
+    assert policy(observation(3, 1.0, 0.0))[0] > 0.0
+    # The last dear hour (23:00–24:00), nearly full: cover it, export nothing.
+    assert policy(observation(23, 1.0, 0.9))[0] * SPEC.capacity_kwh == pytest.approx(-1.0)
+
+
+def test_no_spread_no_grid_charging() -> None:
+    policy = fitted(np.ones(24), np.ones(24))
+    assert policy(observation(3, 1.0, 0.0))[0] == 0.0
+
+
+def test_the_battery_model_is_the_simulators_first_hour() -> None:
+    """Against `step_battery` from a fresh battery at the same stored energy (no wear yet)."""
+    model = BatteryModel.from_spec(SPEC)
+    params = BatteryParams.from_specs([SPEC])
+    for soc in (0.0, 0.3, 0.85, 1.0):
+        for request_kwh in (-5.0, -1.3, 0.0, 0.7, 2.5, 5.0):
+            state = initial_state(params)._replace(soc=np.array([soc]))
+            after_state, balance = step_battery(state, np.array([request_kwh / 6.4]), params)
+            after, model_balance = model.step(np.array([soc * 6.4]), np.array([request_kwh]))
+            assert model_balance[0] == pytest.approx(balance[0], abs=1e-5)
+            assert after[0] == pytest.approx(after_state.soc[0] * 6.4, abs=1e-5)
+
+
+def test_too_few_pairs_are_refused() -> None:
+    rows = day_rows(np.ones(24), np.ones(24), days=5)
+    with pytest.raises(ValueError, match="every clock hour needs 20"):
+        fit(rows[:-1], rows[1:], SPEC)
+
+
+def test_no_import_is_refused() -> None:
+    rows = day_rows(-np.ones(24), np.ones(24))
+    with pytest.raises(ValueError, match="import nothing"):
+        fit(rows[:-1], rows[1:], SPEC)
+
+
+@pytest.fixture(scope="module")
+def fold1() -> SdpPolicy:
+    return fit_on(sources(1), "train", days=10)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.lists(
+        st.tuples(
+            st.integers(1, 24),
+            st.floats(0.0, 12.0),
+            st.floats(0.0, 12.0),
+            st.floats(-0.5, 1.5),
+        ),
+        min_size=1,
+        max_size=8,
+    )
+)
+def test_actions_are_finite_and_within_the_battery(
+    fold1: SdpPolicy, rows: list[tuple[int, float, float, float]]
+) -> None:
+    obs = np.zeros((len(rows), len(OBSERVATION_NAMES)))
+    for i, (hour, load, pv, soc) in enumerate(rows):
+        obs[i, [COLUMN["hour"], COLUMN["non_shiftable_load"], COLUMN["solar_generation"]]] = (
+            hour,
+            load,
+            pv,
+        )
+        obs[i, COLUMN["electrical_storage_soc"]] = soc
+    action = fold1(obs)
+    assert np.all(np.isfinite(action))
+    assert np.all(np.abs(action) <= SPEC.nominal_power_kw / SPEC.capacity_kwh + 1e-12)
+
+
+def test_save_and_load_answer_the_same(fold1: SdpPolicy, tmp_path: Path) -> None:
+    fold1.save(tmp_path / "sdp.npz")
+    loaded = SdpPolicy.load(tmp_path / "sdp.npz")
+    original = run_policy(VecBatteryEnv([6, 7], "test"), fold1)
+    again = run_policy(VecBatteryEnv([6, 7], "test"), loaded)
+    assert np.array_equal(original.price_cost, again.price_cost)
+    assert np.array_equal(original.emission_cost, again.emission_cost)
+
+
+def test_fitted_on_fold_1_sources_it_beats_the_rule_on_a_target(fold1: SdpPolicy) -> None:
+    """Building 7 (a fold-1 target, never fitted on), test months: spiky load, where the rule's
+    persistence guess loses most (docs/results/training/sdp/)."""
+    sdp = ratio_of_sums_score(run_policy(VecBatteryEnv([7], "test"), fold1))
+    rule = ratio_of_sums_score(run_policy(VecBatteryEnv([7], "test"), rbc_chorus))
+    assert sdp < rule - 0.01
