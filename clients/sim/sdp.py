@@ -183,11 +183,24 @@ class SdpPolicy:
     def action_grid_kwh(self) -> FloatArray:
         return np.linspace(-self.battery.power_kw, self.battery.power_kw, ACTION_GRID_POINTS)
 
+    def candidates_kwh(self, following_kwh: FloatArray) -> FloatArray:
+        """[E, actions]: the requests weighed for each row: the grid, and −y for each of the next
+        deficit's quantiles y — the kinks of the expected import, where a newsvendor's optimum
+        lies, which the grid alone would round."""
+        power = self.battery.power_kw
+        grid = np.broadcast_to(self.action_grid_kwh, (len(following_kwh), ACTION_GRID_POINTS))
+        return np.concatenate([grid, np.clip(-following_kwh, -power, power)], axis=1)
+
     def expected_costs(
-        self, hour: NDArray[np.int64], deficit_bin: NDArray[np.int64], stored_kwh: FloatArray
+        self,
+        hour: NDArray[np.int64],
+        deficit_bin: NDArray[np.int64],
+        stored_kwh: FloatArray,
+        request_kwh: FloatArray,
     ) -> FloatArray:
-        """[E, actions]: the next row's expected weighted import plus V at the next state."""
-        after, balance = self.battery.step(stored_kwh[:, None], self.action_grid_kwh[None, :])
+        """[E, A]: each request's expected weighted import in the next row plus V at the next
+        state (``request_kwh [E, A]``)."""
+        after, balance = self.battery.step(stored_kwh[:, None], request_kwh)
         following = self.next_deficit_kwh[hour, deficit_bin]  # [E, M]
         imported = np.maximum(following[:, :, None] + balance[:, None, :], 0.0).mean(axis=1)
         next_value = self.value[(hour + 1) % 24][  # [E, M, S], averaged over the M outcomes
@@ -201,13 +214,15 @@ class SdpPolicy:
 
     def __call__(self, obs: NDArray[np.floating]) -> FloatArray:
         stored_kwh = np.clip(obs[:, _SOC].astype(np.float64), 0.0, 1.0) * self.battery.capacity_kwh
-        costs = self.expected_costs(_clock_hour(obs), _bin(_deficit_kwh(obs)), stored_kwh)
+        hour, deficit_bin = _clock_hour(obs), _bin(_deficit_kwh(obs))
+        requests = self.candidates_kwh(self.next_deficit_kwh[hour, deficit_bin])
+        costs = self.expected_costs(hour, deficit_bin, stored_kwh, requests)
         # Of the requests as good as the best (an empty battery answers every discharge alike),
         # the smallest: a blend or a log should not read "discharge 5 kWh" from an empty battery.
         best = costs.min(axis=1, keepdims=True)
         tied = costs <= best + TIE_TOLERANCE * (1.0 + np.abs(best))
-        grid = self.action_grid_kwh
-        chosen = grid[np.argmin(np.where(tied, np.abs(grid), np.inf), axis=1)]
+        smallest = np.argmin(np.where(tied, np.abs(requests), np.inf), axis=1)
+        chosen = requests[np.arange(len(requests)), smallest]
         action: FloatArray = (
             self.battery.deliverable(stored_kwh, chosen) / self.battery.capacity_kwh
         )
@@ -291,23 +306,33 @@ def fit(
 
 
 def _value_iteration(policy: SdpPolicy, days: int) -> FloatArray:
-    """V_h(bin, s) after ``days`` days of backward induction from V = 0 (module docstring)."""
+    """V_h(bin, s) after ``days`` days of backward induction from V = 0 (module docstring).
+
+    Each state weighs the requests the policy weighs (`SdpPolicy.candidates_kwh`). The next
+    row's expected import does not depend on V, so it is computed once per hour.
+    """
     stored = policy.stored_grid_kwh
     step_kwh = stored[1] - stored[0]
-    after, balance = policy.battery.step(stored[:, None], policy.action_grid_kwh[None, :])  # [S, A]
-    bins = policy.next_deficit_kwh.shape[1]
+    immediate, following_bins, after = [], [], []
+    for h in range(24):
+        following = policy.next_deficit_kwh[h]  # [bins, M]
+        requests = policy.candidates_kwh(following)[:, None, :]  # [bins, 1, A]
+        stored_after, balance = policy.battery.step(stored[None, :, None], requests)  # [bins, S, A]
+        imported = np.maximum(following[:, :, None, None] + balance[:, None], 0.0).mean(axis=1)
+        immediate.append(policy.hour_weight[h] * imported)
+        following_bins.append(_bin(following))
+        after.append(stored_after)
     value = np.zeros_like(policy.value)
     for _ in range(days):
         for h in reversed(range(24)):
-            following = policy.next_deficit_kwh[h]  # [bins, M]
-            imported = np.maximum(following[:, :, None, None] + balance, 0.0).mean(axis=1)
-            next_value = value[(h + 1) % 24][_bin(following)].mean(axis=1)  # [bins, S]
+            next_value = value[(h + 1) % 24][following_bins[h]].mean(axis=1)  # [bins, S]
+            shape = after[h].shape
             future = _interp_on_grid(
-                np.broadcast_to(next_value[:, None, :], (bins, len(stored), len(stored))),
-                np.broadcast_to(after, (bins, *after.shape)),
+                np.broadcast_to(next_value[:, None, :], (shape[0], shape[1], len(stored))),
+                after[h],
                 step_kwh,
             )
-            value[h] = (policy.hour_weight[h] * imported + future).min(axis=-1)
+            value[h] = (immediate[h] + future).min(axis=-1)
         value -= value[0].min()  # only differences matter; keep the numbers bounded
     return value
 

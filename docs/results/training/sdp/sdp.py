@@ -1,0 +1,200 @@
+"""The stochastic-DP controller alone and blended with the pooled ensemble (issue #14.3).
+
+    PYTHONPATH=. .venv/bin/python docs/results/training/sdp/sdp.py > sdp.md
+
+Per fold, ``clients.sim.sdp.fit_on(sources(fold), "train")`` fits the controller on the fold's
+5 sources over the train split (Aug–Dec) — the data the fold's ensembles were trained on — and
+it acts on the fold's 10 targets over the test split (Jan–Jul), which it has never seen.
+
+Then it is blended with the fold's pooled ensemble (``../pooled/pooled.py``: every kept
+``randomised`` bundle's members as one ensemble): ``a = (1 − α)·ensemble + α·sdp``, clipped to
+[−1, 1], the ensemble under σ-weighted or min-σ. α = 0 is the pooled ensemble, α = 1 the
+controller alone.
+
+**What chooses**: per fold and strategy, α is the one with the lowest cost on the fold's
+*sources'* train split. Every variant's test cost on the targets is printed beside it and chose
+nothing. Last, per building, the test cost of the chosen min-σ blend and of the controller alone
+beside the rule, the building's own hindsight bound (``clients.sim.oracle.building_bounds``) and
+the share of the savings the blend captures.
+
+**Is it significant?** There is one pool per fold, so the last section blends each kept bundle
+on its own (14 over the folds), α chosen per fold and strategy by the mean over the fold's
+bundles of the sources' train cost, and compares bundle by bundle, paired, on the test split:
+the chosen blend against the bundle alone (α = 0) and against the controller alone (α = 1),
+with the one-sided Wilcoxon signed-rank p-value (exact, ``scipy.stats.wilcoxon``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from clients.sim.baselines import rbc_chorus
+from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.oracle import building_bounds, hindsight_bounds, savings_share
+from clients.sim.rollout import run_policy
+from clients.sim.sdp import SdpPolicy, fit_on
+from clients.sim.splits import sources, targets
+from clients.sim.vec_env import VecBatteryEnv
+from exporter.evaluation import MembersFn, bundle_members_fn, subset_costs
+from service.aggregation import aggregate
+
+sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
+sys.path.insert(0, str(Path(__file__).parent.parent / "pooled"))
+sys.path.insert(0, str(Path(__file__).parent.parent / "rule_blend"))
+from blend import paired_line  # a sibling results script: the same paired test
+from guard import bundles  # a sibling results script: the same bundle list
+from pooled import pooled_members  # a sibling results script: the same pooled ensemble
+
+ALPHAS = (0.0, 0.2, 0.4, 0.6, 0.7, 0.8, 0.9, 1.0)
+STRATEGIES = ("sigma_weighted", "min_sigma")
+VARIANTS = list(itertools.product(STRATEGIES, ALPHAS))
+"""Env row ``e`` runs variant ``VARIANTS[e % len(VARIANTS)]``."""
+
+
+def blended_policy(
+    members: MembersFn, sdp: SdpPolicy, strategy: np.ndarray, alpha: np.ndarray
+) -> object:
+    """Env row e: ``members`` under ``strategy[e]`` blended with ``sdp`` by ``alpha[e]``."""
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        actions, sigma = members(obs)
+        ensemble = np.empty(len(obs))
+        for name in np.unique(strategy):
+            rows = strategy == name
+            part = None if sigma is None else sigma[rows]
+            ensemble[rows] = aggregate(str(name), actions[rows], part).action[:, 0]
+        result: np.ndarray = np.clip((1.0 - alpha) * ensemble + alpha * sdp(obs), -1.0, 1.0)
+        return result
+
+    return policy
+
+
+def costs_by_variant(
+    members: MembersFn, sdp: SdpPolicy, buildings: tuple[int, ...], split: str
+) -> list[Costs]:
+    """Per-building costs of every variant on ``buildings`` over ``split``, in VARIANTS order."""
+    k = len(VARIANTS)
+    strategy = np.array([v[0] for v in VARIANTS] * len(buildings))
+    alpha = np.array([v[1] for v in VARIANTS] * len(buildings))
+    policy = blended_policy(members, sdp, strategy, alpha)
+    costs = run_policy(VecBatteryEnv(list(buildings), split, copies=k), policy)  # type: ignore[arg-type]
+    return [subset_costs(costs, slice(v, None, k)) for v in range(k)]
+
+
+def scores(costs: list[Costs]) -> list[float]:
+    return [ratio_of_sums_score(c) for c in costs]
+
+
+def bundle_by_bundle(found: list[tuple[int, int, Path]], fits: dict[int, SdpPolicy]) -> None:
+    """The last section: each bundle blended on its own, paired tests over the bundles."""
+    pairs: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {s: [] for s in STRATEGIES}
+    print("\n## Bundle by bundle: the chosen blend against each part alone (test split; paired)")
+    for fold in (1, 2, 3):
+        mine = [path for f, _, path in found if f == fold]
+        train = np.array(
+            [
+                scores(costs_by_variant(bundle_members_fn(p), fits[fold], sources(fold), "train"))
+                for p in mine
+            ]
+        )
+        test = np.array(
+            [
+                scores(costs_by_variant(bundle_members_fn(p), fits[fold], targets(fold), "test"))
+                for p in mine
+            ]
+        )
+        for strategy in STRATEGIES:
+            rows = [i for i, v in enumerate(VARIANTS) if v[0] == strategy]
+            chosen = rows[int(np.argmin(train[:, rows].mean(axis=0)))]
+            print(
+                f"\nfold {fold}, {strategy}: α = {VARIANTS[chosen][1]:.1f} chosen; test "
+                f"{100 * test[:, chosen].mean():.2f} (bundles alone "
+                f"{100 * test[:, rows[0]].mean():.2f}, sdp alone {100 * test[0, rows[-1]]:.2f})"
+            )
+            pairs[strategy].append((test[:, chosen], test[:, rows[0]], test[:, rows[-1]]))
+    print("\n| blend against | strategy | bundles lowered | mean change (points) | Wilcoxon p |")
+    print("|---|---|---|---|---|")
+    for strategy, by_fold in pairs.items():
+        blended = np.concatenate([b for b, _, _ in by_fold])
+        for label, k in (("the bundle alone", 1), ("sdp alone", 2)):
+            other = np.concatenate([part[k] for part in by_fold])
+            print(paired_line(f"{label} | {strategy}", blended, other))
+
+
+def main() -> None:
+    found = [(fold, path) for name, fold, _, path in bundles() if name == "randomised"]
+    fits: dict[int, SdpPolicy] = {}
+    summary: list[tuple[int, float, float, float, float, float]] = []
+    print("# The stochastic-DP controller, alone and blended (`sdp.py`)")
+    print("\nTest costs in % (1.0 = no battery), each fold's 10 targets over Jan–Jul.")
+    for fold in (1, 2, 3):
+        sdp = fits[fold] = fit_on(sources(fold), "train")
+        members = pooled_members([path for f, path in found if f == fold])
+        train_costs = costs_by_variant(members, sdp, sources(fold), "train")
+        test_costs = costs_by_variant(members, sdp, targets(fold), "test")
+        train = np.array([ratio_of_sums_score(c) for c in train_costs])
+        test = np.array([ratio_of_sums_score(c) for c in test_costs])
+        print(f"\n## fold {fold}: sdp fitted on sources {sources(fold)}, train split")
+        print(f"\n{sum(f == fold for f, _ in found)} randomised bundles pooled.")
+        print("\n| strategy | α | sources' train split | targets' test split |")
+        print("|---|---|---|---|")
+        chosen_by: dict[str, int] = {}
+        for strategy in STRATEGIES:
+            rows = [i for i, v in enumerate(VARIANTS) if v[0] == strategy]
+            chosen = chosen_by[strategy] = rows[int(np.argmin(train[rows]))]
+            for i in rows:
+                mark = " ← chosen" if i == chosen else ""
+                print(
+                    f"| {strategy} | {VARIANTS[i][1]:.1f} | {100 * train[i]:.2f} | "
+                    f"{100 * test[i]:.2f}{mark} |",
+                    flush=True,
+                )
+        rule = run_policy(VecBatteryEnv(list(targets(fold)), "test"), rbc_chorus)
+        alone = len(ALPHAS) - 1  # sigma_weighted, α = 1: the controller alone
+        bounds = building_bounds(targets(fold), "test")
+        blend = test_costs[chosen_by["min_sigma"]]
+        print(
+            "\n| building | min-σ blend, chosen α | sdp alone | rbc_chorus | own bound | "
+            "blend's share of savings |"
+        )
+        print("|---|---|---|---|---|---|")
+        for i, building in enumerate(targets(fold)):
+            score = float(blend.score[i])
+            print(
+                f"| {building} | {100 * score:.2f} | {100 * test_costs[alone].score[i]:.2f} | "
+                f"{100 * rule.score[i]:.2f} | {100 * bounds[i]:.2f} | "
+                f"{100 * savings_share(score, float(bounds[i])):.1f} |"
+            )
+        summary.append(
+            (
+                fold,
+                test[alone],
+                test[chosen_by["sigma_weighted"]],
+                test[chosen_by["min_sigma"]],
+                ratio_of_sums_score(rule),
+                hindsight_bounds(targets(fold), "test").set_score,
+            )
+        )
+    print("\n## Over the folds (test split, targets)")
+    print(
+        "\n| fold | sdp alone | σ-weighted blend | min-σ blend | rbc_chorus | bound | "
+        "min-σ blend's share of savings |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for fold, *scores, bound in summary:
+        cells = " | ".join(f"{100 * s:.2f}" for s in (*scores, bound))
+        print(f"| {fold} | {cells} | {100 * savings_share(scores[2], bound):.1f} |")
+    means = np.mean([row[1:] for row in summary], axis=0)
+    print("| mean | " + " | ".join(f"{100 * m:.2f}" for m in means) + " | |")
+    by_trial = [
+        (fold, trial, path) for name, fold, trial, path in bundles() if name == "randomised"
+    ]
+    bundle_by_bundle(by_trial, fits)
+
+
+if __name__ == "__main__":
+    main()
