@@ -210,6 +210,12 @@ class ControllerConfig:
         if self.blend_rule not in BLEND_RULES:
             known = ", ".join(sorted(BLEND_RULES))
             raise ValueError(f"unknown blend_rule {self.blend_rule!r}; known: {known}")
+        if self.blend_rule == "sdp" and self.battery_capacity_kwh != CAPACITY_KWH:
+            # Its value function is of the 2022 battery; another battery needs its own fit.
+            raise ValueError(
+                f"blend_rule 'sdp' was fitted for the {CAPACITY_KWH} kWh CityLearn battery, "
+                f"not battery_capacity_kwh={self.battery_capacity_kwh}"
+            )
         if not self.battery_capacity_kwh > 0.0:
             raise ValueError(f"battery_capacity_kwh must be > 0, got {self.battery_capacity_kwh}")
         if isinstance(self.fallback, str) and self.fallback not in POLICIES:

@@ -108,3 +108,15 @@ def test_the_server_url_comes_from_the_option_the_environment_or_the_default(
         ["bridge", "mqtt", "--broker", "mqtt://127.0.0.1", "--home", "h"]
     )
     assert args.url is None and server_url(args.url) == "http://127.0.0.1:9"
+
+
+def test_drive_and_the_bridge_offer_the_same_blend_rules() -> None:
+    from clients.sim.baselines import BLEND_RULES
+
+    parser = build_parser()
+    bridge = ["bridge", "mqtt", "--home", "h", "--broker", "mqtt://127.0.0.1:1883"]
+    for command in (["drive"], bridge):
+        for rule in BLEND_RULES:
+            assert parser.parse_args([*command, "--rule-blend", "0.5", "--blend-rule", rule])
+    with pytest.raises(SystemExit):
+        parser.parse_args([*bridge, "--blend-rule", "mpc"])

@@ -91,8 +91,16 @@ def register(sub: Any) -> None:
         type=float,
         default=None,
         metavar="ALPHA",
-        help="act with (1 - ALPHA) x the server's action + ALPHA x the hand rule rbc_chorus's "
+        help="act with (1 - ALPHA) x the server's action + ALPHA x the --blend-rule's "
         "(clients.controller; default: the server's action)",
+    )
+    server.add_argument(
+        "--blend-rule",
+        choices=("rbc_chorus", "sdp"),  # clients.sim.baselines.BLEND_RULES, without numpy
+        default="rbc_chorus",
+        help="the rule --rule-blend mixes in: rbc_chorus, the hand rule (default), or sdp, the "
+        "stochastic dynamic program fitted on fold 1's sources (clients/sim/sdp.py; for the "
+        "6.4 kWh battery only)",
     )
     home = parser.add_argument_group("home")
     home.add_argument("--capacity-kwh", type=float, default=6.4, help="battery capacity")
@@ -193,6 +201,7 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         fallback=args.fallback,
         discharge_guard=args.discharge_guard,
         rule_blend=args.rule_blend,
+        blend_rule=args.blend_rule,
         battery_capacity_kwh=args.capacity_kwh,
     )
     # Short retries, as `chorus drive` uses: the controller's deadline bounds each decision.

@@ -1,16 +1,17 @@
 """Does ``chorus drive`` over HTTP reproduce the default bundle's in-process score bit for bit?
 
     PYTHONPATH=. .venv/bin/python docs/results/drive/check_default.py DRIVE.json \
-        [--guard SHARE] [--blend ALPHA] [--strategy NAME] [--bundle DIR]
+        [--guard SHARE] [--blend ALPHA] [--blend-rule NAME] [--strategy NAME] [--bundle DIR]
 
 ``DRIVE.json`` is ``chorus drive --json`` of the embedded default (or of the bundle at
 ``--bundle DIR``, driven with ``--model`` its name) over fold 1's 10 targets, test split, under
 its default strategy (or ``--strategy NAME``), with ``--discharge-guard SHARE`` and
-``--rule-blend ALPHA`` if given. The in-process reference is
+``--rule-blend ALPHA`` (and ``--blend-rule NAME``) if given. The in-process reference is
 ``exporter.evaluation.served_policy``: the same bundle by onnxruntime and
 ``service.aggregation``, each action rounded as the server writes it into JSON, blended with the
-hand rule and guarded as the controller does; ``exporter.evaluation.evaluate_ensemble`` (no JSON
-rounding) is printed beside it when there is no blend.
+rule (``--blend-rule``: ``rbc_chorus`` by default, or ``sdp``) and guarded as the controller
+does; ``exporter.evaluation.evaluate_ensemble`` (no JSON rounding) is printed beside it when
+there is no blend.
 """
 
 from __future__ import annotations
@@ -33,18 +34,22 @@ parser = argparse.ArgumentParser()
 parser.add_argument("drive_json", type=Path)
 parser.add_argument("--guard", type=float, default=None)
 parser.add_argument("--blend", type=float, default=None)
+parser.add_argument("--blend-rule", default="rbc_chorus")
 parser.add_argument("--strategy", default=None)
 parser.add_argument("--bundle", type=Path, default=DEFAULT)
 args = parser.parse_args()
 rows = json.loads(args.drive_json.read_text())
 share = args.guard
-strategy, served = served_policy(args.bundle, share, args.blend, args.strategy)
+strategy, served = served_policy(
+    args.bundle, share, args.blend, args.strategy, blend_rule=args.blend_rule
+)
 
 buildings = list(targets(1))
 assert [r["building"] for r in rows] == buildings, "drive the fold-1 targets in order"
 costs = run_policy(VecBatteryEnv(buildings, "test"), served)
 http = np.array([r["score"] for r in rows])
-print(f"strategy {strategy}, guard share {share}, rule blend {args.blend}")
+rule = "" if args.blend is None else f" ({args.blend_rule})"
+print(f"strategy {strategy}, guard share {share}, rule blend {args.blend}{rule}")
 same = bool((http == costs.score).all())
 print(f"per-building scores over HTTP == in-process (JSON-rounded): {same}")
 print(f"ratio of sums: in-process {ratio_of_sums_score(costs)!r}")
