@@ -14,7 +14,7 @@ from clients.sim.battery import BatteryParams, initial_state, step_battery
 from clients.sim.citylearn_data import OBSERVATION_NAMES, load_building
 from clients.sim.costs import ratio_of_sums_score
 from clients.sim.rollout import run_policy
-from clients.sim.sdp import BatteryModel, SdpPolicy, fit, fit_on
+from clients.sim.sdp import BatteryModel, SdpPolicy, default_policy, fit, fit_on
 from clients.sim.splits import sources
 from clients.sim.vec_env import VecBatteryEnv
 
@@ -172,3 +172,55 @@ def test_fitted_on_fold_1_sources_it_beats_the_rule_on_a_target(fold1: SdpPolicy
     sdp = ratio_of_sums_score(run_policy(VecBatteryEnv([7], "test"), fold1))
     rule = ratio_of_sums_score(run_policy(VecBatteryEnv([7], "test"), rbc_chorus))
     assert sdp < rule - 0.01
+
+
+def _real_observations() -> np.ndarray:
+    """Two weeks of fold 1's targets under the fold-1 SDP, ``[3360, 28]`` float32."""
+    policy = default_policy()
+    env = VecBatteryEnv([6, 7, 8, 9, 10, 11, 13, 14, 16, 17], "test")
+    rows = [env.reset()]
+    for _ in range(335):
+        rows.append(env.step(policy(rows[-1])).obs)
+    return np.concatenate(rows).astype(np.float32)
+
+
+def test_the_onnx_actor_answers_as_the_numpy_policy(tmp_path: Path) -> None:
+    pytest.importorskip("torch")
+    import onnxruntime
+
+    from exporter.external import external_members
+    from exporter.sdp_actor import INPUTS, export
+
+    path = tmp_path / "sdp.onnx"
+    export(default_policy(), path)
+    obs = _real_observations()
+    rng = np.random.default_rng(0)
+    odd = obs[rng.integers(0, len(obs), 500)].copy()
+    odd[:, [COLUMN["non_shiftable_load"], COLUMN["solar_generation"]]] = rng.uniform(0, 9, (500, 2))
+    odd[:, COLUMN["electrical_storage_soc"]] = rng.uniform(-0.2, 1.2, 500)
+    rows = np.concatenate([obs, odd])
+    session = onnxruntime.InferenceSession(str(path))
+    inputs = rows[:, [COLUMN[name] for name in INPUTS]]
+    served = session.run(None, {session.get_inputs()[0].name: inputs})[0][:, 0]
+    np.testing.assert_array_equal(served, default_policy()(rows).astype(np.float32))
+    # Its declarations let `chorus compose` place it in any bundle with these observations.
+    actor = external_members(
+        path, {}, observation_names=OBSERVATION_NAMES, action_low=[-1.0], action_high=[1.0]
+    )
+    assert actor.algorithm == "sdp"
+    assert actor.part.inputs == tuple(COLUMN[name] for name in INPUTS)
+
+
+def test_the_embedded_sdp_bundle_is_the_current_policy() -> None:
+    """`service/models/sdp` must be re-composed whenever `clients.sim.sdp` changes its answers
+    (docs/results/training/sdp/README.md says how)."""
+    pytest.importorskip("onnxruntime")
+    from exporter.evaluation import bundle_members_fn
+
+    bundle = Path(__file__).parent.parent / "service" / "models" / "sdp"
+    if not (bundle / "manifest.json").exists():
+        pytest.skip("the embedded sdp bundle is not in this checkout")
+    obs = _real_observations()
+    actions, sigma = bundle_members_fn(bundle)(obs)
+    assert actions.shape == (len(obs), 1, 1) and sigma is None
+    np.testing.assert_array_equal(actions[:, 0, 0], default_policy()(obs).astype(np.float32))
