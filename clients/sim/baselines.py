@@ -43,9 +43,12 @@ _LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
 _SOLAR = OBSERVATION_NAMES.index("solar_generation")
 
 
-def _clock_hour(obs: NDArray[np.floating]) -> NDArray[np.int64]:
-    """The clock hour (0..23) at which the next row starts: observed hour 24 is midnight, 0."""
-    hours: NDArray[np.int64] = np.rint(obs[:, _HOUR]).astype(np.int64) % 24
+def clock_hour(obs: NDArray[np.floating]) -> NDArray[np.int64]:
+    """The clock hour (0..23) at which the next row starts: observed hour 24 is midnight, 0.
+
+    That is the hour the action chosen on ``obs`` (``[..., 28]``) acts on.
+    """
+    hours: NDArray[np.int64] = np.rint(obs[..., _HOUR]).astype(np.int64) % 24
     return hours
 
 
@@ -56,7 +59,7 @@ def noop(obs: NDArray[np.floating]) -> NDArray[np.float64]:
 
 def rbc_tou(obs: NDArray[np.floating]) -> NDArray[np.float64]:
     """The paper's time-of-use rule (see the module docstring for the hour convention)."""
-    hour = _clock_hour(obs)
+    hour = clock_hour(obs)
     charge = (hour >= 9) & (hour < 12)
     discharge = ((hour >= 18) | (hour < 9)) & (obs[:, _SOC] >= TOU_MIN_DISCHARGE_SOC)
     return np.where(charge, TOU_POWER_FRACTION, np.where(discharge, -TOU_POWER_FRACTION, 0.0))
@@ -85,7 +88,7 @@ def rbc_chorus(
     constants win by ≤ 0.1 points there and change the fold's test cost by ≤ 0.05 points
     (``docs/results/training/rule_blend/rule_constants.py``).
     """
-    hour = _clock_hour(obs)
+    hour = clock_hour(obs)
     surplus_kwh = obs[:, _SOLAR].astype(np.float64) - obs[:, _LOAD].astype(np.float64)
     spend = (hour >= peak_start_hour) | (hour < morning_hour)
     discharge_kwh = np.where(spend, discharge_share * surplus_kwh, 0.0)

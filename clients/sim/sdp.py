@@ -18,14 +18,17 @@ sources on their train split, never the targets or the test months):
 * the cost of a row is wₕ·max(y + b, 0), with b the battery's energy balance and wₕ the mean over
   the fitted rows of clock hour h of ½(p/ΣC^noop_price + c/ΣC^noop_em) (the score's weight of an
   imported kWh, `clients.sim.costs`), scaled to mean 1: exports are worth nothing;
-* the battery is `clients.sim.battery`'s without degradation and float32 rounding: a grid-side
-  request e stores e·√η (charging) or e/√η (discharging), η the power-efficiency curve at |e|/P,
-  within ±P·f_cap(s/C) and [0, C].
+* the battery is `clients.sim.battery`'s without degradation and float32 rounding
+  (`BatteryModel`): a grid-side request e, within ±P·f_cap(s/C), the room C − s when charging
+  and the floor −s·√η₀ when discharging, stores e·√η (charging) or e/√η (discharging), η the
+  power-efficiency curve at |e|/P.
 
 **Policy**: V_h(bin, s), the expected cost to go, comes from backward value iteration over
 ``DAYS`` days on a stored-energy grid (renormalised once a day; the daily cycle makes it
 converge); the action minimises the expected cost of the next row plus V at the next state, over
-``len(ACTION_GRID_KWH)`` requests from −P to P, and is returned as a fraction of the capacity.
+``ACTION_GRID_POINTS`` requests from −P to P and −y for each quantile y of the next deficit (the
+kinks of the expected import), the smallest of equally good ones; it is returned as the energy
+the battery accepts, a fraction of the capacity.
 So it discharges less than a deficit that may not recur, more when the battery will refill
 before the energy is needed, and charges from the grid when that pays.
 
@@ -43,6 +46,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from clients.sim.baselines import clock_hour
 from clients.sim.battery import PiecewiseLinear
 from clients.sim.citylearn_data import OBSERVATION_NAMES, BatterySpec, load_building
 from clients.sim.rollout import run_policy
@@ -69,18 +73,11 @@ DEFAULT_FIT_BUILDINGS = (1, 2, 3, 4, 5)
 TIE_TOLERANCE = 1e-9
 """Relative cost difference below which two requests count as equally good."""
 
-_HOUR = OBSERVATION_NAMES.index("hour")
 _LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
 _SOLAR = OBSERVATION_NAMES.index("solar_generation")
 _SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
 _PRICE = OBSERVATION_NAMES.index("electricity_pricing")
 _CARBON = OBSERVATION_NAMES.index("carbon_intensity")
-
-
-def _clock_hour(obs: NDArray[np.floating]) -> NDArray[np.int64]:
-    """The clock hour (0–23) of the row the action acts on (`clients.sim.baselines`' convention)."""
-    hours: NDArray[np.int64] = np.rint(obs[..., _HOUR]).astype(np.int64) % 24
-    return hours
 
 
 def _deficit_kwh(obs: NDArray[np.floating]) -> FloatArray:
@@ -214,7 +211,7 @@ class SdpPolicy:
 
     def __call__(self, obs: NDArray[np.floating]) -> FloatArray:
         stored_kwh = np.clip(obs[:, _SOC].astype(np.float64), 0.0, 1.0) * self.battery.capacity_kwh
-        hour, deficit_bin = _clock_hour(obs), _bin(_deficit_kwh(obs))
+        hour, deficit_bin = clock_hour(obs), _bin(_deficit_kwh(obs))
         requests = self.candidates_kwh(self.next_deficit_kwh[hour, deficit_bin])
         costs = self.expected_costs(hour, deficit_bin, stored_kwh, requests)
         # Of the requests as good as the best (an empty battery answers every discharge alike),
@@ -272,7 +269,7 @@ def fit(
         ValueError: for pairs that do not cover every clock hour ``MIN_SAMPLES`` times, or a set
             with no import to weigh.
     """
-    hour = _clock_hour(now_obs)
+    hour = clock_hour(now_obs)
     deficit_bin = _bin(_deficit_kwh(now_obs))
     following = _deficit_kwh(next_obs)
     counts = np.bincount(hour, minlength=24)
