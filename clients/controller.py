@@ -77,7 +77,8 @@ from clients.errors import (
 )
 from clients.guard import discharge_guard
 from clients.results import ActResult, BatchActResult
-from clients.sim.baselines import BLEND_RULES, CAPACITY_KWH, POLICIES, blend_rule
+from clients.sim.baselines import CAPACITY_KWH, POLICIES
+from clients.sim.blend import BLEND_RULES, blend_rule
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
 logger = logging.getLogger(__name__)
@@ -155,7 +156,7 @@ class ControllerConfig:
             (the simulator's 6.4 kWh by default; a real home's own).
         rule_blend: α in [0, 1], the hand rule's weight in each server-answered action
             (1 − α)·server + α·rule; None: the server's action as answered.
-        blend_rule: that rule, a `clients.sim.baselines.BLEND_RULES` name: "rbc_chorus" (the
+        blend_rule: that rule, a `clients.sim.blend.BLEND_RULES` name: "rbc_chorus" (the
             default) or "sdp".
     """
 

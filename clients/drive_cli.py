@@ -33,7 +33,8 @@ from clients.errors import AuthError, BadRequestError, ChorusError, NotFoundErro
 from clients.metrics import MetricsUnavailableError
 from clients.retry import NO_RETRY
 from clients.sim import oracle
-from clients.sim.baselines import BLEND_RULES, POLICIES
+from clients.sim.baselines import POLICIES
+from clients.sim.blend import BLEND_RULES
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.splits import DEFAULT_BUILDINGS, SPLITS, parse_buildings
 

@@ -25,7 +25,7 @@ import onnxruntime as ort
 
 from clients.guard import discharge_guard as guard_actions
 from clients.sim.baselines import BatchPolicy
-from clients.sim.baselines import blend_rule as blend_rule_named
+from clients.sim.blend import blend_rule as blend_rule_named
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
@@ -224,7 +224,7 @@ def served_policy(
     ``service.aggregation``, each action is rounded as the server writes it into JSON
     (``service.payloads.to_json_numbers``); then, as ``clients.controller`` does, blended with
     a rule if ``rule_blend`` is a weight α, ``(1 − α)·action + α·rule`` (``blend_rule``, a
-    ``clients.sim.baselines.BLEND_RULES`` name: the hand rule or the stochastic DP), and bounded
+    ``clients.sim.blend.BLEND_RULES`` name: the hand rule or the stochastic DP), and bounded
     by ``clients.guard`` if ``discharge_guard`` is a share, each step clipped to the bounds.
     Driving this policy in-process gives the same scores as ``chorus drive`` over HTTP, bit for
     bit (``tests/test_guard.py``). ``strategy`` overrides the manifest's default, as a request's

@@ -111,7 +111,7 @@ def test_the_server_url_comes_from_the_option_the_environment_or_the_default(
 
 
 def test_drive_and_the_bridge_offer_the_same_blend_rules() -> None:
-    from clients.sim.baselines import BLEND_RULES
+    from clients.sim.blend import BLEND_RULES
 
     parser = build_parser()
     bridge = ["bridge", "mqtt", "--home", "h", "--broker", "mqtt://127.0.0.1:1883"]

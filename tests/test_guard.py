@@ -190,7 +190,7 @@ def test_config_refuses_a_bad_blend() -> None:
         ControllerConfig(rule_blend=0.4, action_low=(-1, -1), action_high=(1, 1))
     with pytest.raises(ValueError, match="unknown blend_rule 'mpc'; known: rbc_chorus, sdp"):
         ControllerConfig(rule_blend=0.4, blend_rule="mpc")
-    with pytest.raises(ValueError, match="fitted for the 6.4 kWh CityLearn battery"):
+    with pytest.raises(ValueError, match=r"fitted for the 6\.4 kWh CityLearn battery"):
         ControllerConfig(rule_blend=0.4, blend_rule="sdp", battery_capacity_kwh=10.0)
 
 

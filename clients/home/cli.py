@@ -96,7 +96,7 @@ def register(sub: Any) -> None:
     )
     server.add_argument(
         "--blend-rule",
-        choices=("rbc_chorus", "sdp"),  # clients.sim.baselines.BLEND_RULES, without numpy
+        choices=("rbc_chorus", "sdp"),  # clients.sim.blend.BLEND_RULES, without numpy
         default="rbc_chorus",
         help="the rule --rule-blend mixes in: rbc_chorus, the hand rule (default), or sdp, the "
         "stochastic dynamic program fitted on fold 1's sources (clients/sim/sdp.py; for the "

@@ -98,22 +98,3 @@ def rbc_chorus(
 
 
 POLICIES: dict[str, BatchPolicy] = {"noop": noop, "rbc_tou": rbc_tou, "rbc_chorus": rbc_chorus}
-
-BLEND_RULES = ("rbc_chorus", "sdp")
-"""The rules a client may blend into the server's actions (`clients.controller`'s rule blend)."""
-
-
-def blend_rule(name: str) -> BatchPolicy:
-    """The `BLEND_RULES` rule called ``name``; "sdp" is `clients.sim.sdp.default_policy`, fitted
-    on first use (seconds, once per process).
-
-    Raises:
-        ValueError: for a name not in `BLEND_RULES`.
-    """
-    if name == "rbc_chorus":
-        return rbc_chorus
-    if name == "sdp":
-        from clients.sim.sdp import default_policy  # sdp runs the rollout, which imports us
-
-        return default_policy()
-    raise ValueError(f"unknown blend rule {name!r}; known: {', '.join(BLEND_RULES)}")
