@@ -24,7 +24,7 @@ import onnx
 import torch
 from torch import Tensor, nn
 
-from clients.sim.sdp import DEFICIT_EDGES_KWH, TIE_TOLERANCE, SdpPolicy, default_policy, fit_on
+from clients.sim.sdp import TIE_TOLERANCE, SdpPolicy, default_policy, fit_on
 from exporter.external import write_metadata
 
 INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
@@ -78,7 +78,7 @@ class SdpActor(nn.Module):
         self.capacity, self.power = battery.capacity_kwh, battery.power_kw
         self.root_initial = float(np.sqrt(battery.efficiency))
         self.step_kwh = battery.capacity_kwh / (self.points - 1)
-        self.register_buffer("edges", _buffer(DEFICIT_EDGES_KWH))
+        self.register_buffer("edges", _buffer(policy.deficit_edges_kwh))
         self.register_buffer("following", _buffer(policy.next_deficit_kwh.reshape(-1, quantiles)))
         self.register_buffer("hour_weight", _buffer(policy.hour_weight))
         self.register_buffer("value", _buffer(policy.value.reshape(hours * bins, -1)))

@@ -10,8 +10,8 @@ what a kWh left in the battery is worth later.
 sources on their train split, never the targets or the test months):
 
 * state at an observation: the clock hour h (0–23) the action acts on, the observed deficit
-  Dₜ = dₜ − gₜ (load minus PV, kWh) in one of ``len(DEFICIT_EDGES_KWH) + 1`` bins, and the stored
-  energy s (kWh);
+  Dₜ = dₜ − gₜ (load minus PV, kWh) in one of ``len(DEFICIT_EDGES_KWH) + 1`` bins (by
+  default), and the stored energy s (kWh);
 * the next row's deficit y given (h, bin) is a Markov chain: ``QUANTILES`` equally weighted
   mid-quantiles of the y seen after that (hour, bin) (pooled over hours for a bin with fewer
   than ``MIN_SAMPLES`` rows, then over bins), whose own bin is the next state's;
@@ -85,8 +85,8 @@ def _deficit_kwh(obs: NDArray[np.floating]) -> FloatArray:
     return result
 
 
-def _bin(deficit_kwh: NDArray[np.floating]) -> NDArray[np.int64]:
-    result: NDArray[np.int64] = np.digitize(deficit_kwh, DEFICIT_EDGES_KWH)
+def _bin(deficit_kwh: NDArray[np.floating], edges_kwh: FloatArray) -> NDArray[np.int64]:
+    result: NDArray[np.int64] = np.digitize(deficit_kwh, edges_kwh)
     return result
 
 
@@ -165,12 +165,14 @@ class SdpPolicy:
     """A fitted controller: ``policy(obs [E, 28]) -> action [E]`` (fractions of capacity)."""
 
     next_deficit_kwh: FloatArray
-    """[24, bins, QUANTILES]: the next row's deficit quantiles per (clock hour, observed bin)."""
+    """[24, bins, M]: the next row's deficit quantiles per (clock hour, observed bin)."""
     hour_weight: FloatArray
     """[24]: the weight of an imported kWh in the row of each clock hour (mean 1)."""
     value: FloatArray
     """[24, bins, STORED_GRID_POINTS]: the expected cost to go, V_h(bin, s)."""
     battery: BatteryModel
+    deficit_edges_kwh: FloatArray
+    """[bins − 1]: the bin edges of the observed deficit (`DEFICIT_EDGES_KWH` by default)."""
 
     @property
     def stored_grid_kwh(self) -> FloatArray:
@@ -201,7 +203,7 @@ class SdpPolicy:
         following = self.next_deficit_kwh[hour, deficit_bin]  # [E, M]
         imported = np.maximum(following[:, :, None] + balance[:, None, :], 0.0).mean(axis=1)
         next_value = self.value[(hour + 1) % 24][  # [E, M, S], averaged over the M outcomes
-            np.arange(len(hour))[:, None], _bin(following)
+            np.arange(len(hour))[:, None], _bin(following, self.deficit_edges_kwh)
         ].mean(axis=1)
         step_kwh = self.battery.capacity_kwh / (self.value.shape[-1] - 1)
         result: FloatArray = self.hour_weight[hour][:, None] * imported + _interp_on_grid(
@@ -211,7 +213,7 @@ class SdpPolicy:
 
     def __call__(self, obs: NDArray[np.floating]) -> FloatArray:
         stored_kwh = np.clip(obs[:, _SOC].astype(np.float64), 0.0, 1.0) * self.battery.capacity_kwh
-        hour, deficit_bin = clock_hour(obs), _bin(_deficit_kwh(obs))
+        hour, deficit_bin = clock_hour(obs), _bin(_deficit_kwh(obs), self.deficit_edges_kwh)
         requests = self.candidates_kwh(self.next_deficit_kwh[hour, deficit_bin])
         costs = self.expected_costs(hour, deficit_bin, stored_kwh, requests)
         # Of the requests as good as the best (an empty battery answers every discharge alike),
@@ -237,6 +239,7 @@ class SdpPolicy:
             battery_efficiency=self.battery.efficiency,
             battery_efficiency_knots=self.battery.efficiency_knots,
             battery_power_knots=self.battery.power_knots,
+            deficit_edges_kwh=self.deficit_edges_kwh,
         )
 
     @classmethod
@@ -254,6 +257,7 @@ class SdpPolicy:
                 np.array(data["hour_weight"]),
                 np.array(data["value"]),
                 battery,
+                np.array(data["deficit_edges_kwh"]),
             )
 
 
@@ -262,15 +266,24 @@ def fit(
     next_obs: NDArray[np.floating],
     spec: BatterySpec,
     days: int = DAYS,
+    *,
+    deficit_edges_kwh: FloatArray = DEFICIT_EDGES_KWH,
+    quantiles: int = QUANTILES,
 ) -> SdpPolicy:
     """Fit the policy on observation pairs (``now_obs[i]`` followed by ``next_obs[i]``, [N, 28]).
+
+    ``deficit_edges_kwh`` and ``quantiles`` describe the chain (module docstring); the defaults
+    are the ones `docs/results/training/sdp/` measured.
 
     Raises:
         ValueError: for pairs that do not cover every clock hour ``MIN_SAMPLES`` times, or a set
             with no import to weigh.
     """
     hour = clock_hour(now_obs)
-    deficit_bin = _bin(_deficit_kwh(now_obs))
+    edges = np.asarray(deficit_edges_kwh, dtype=np.float64)
+    if edges.ndim != 1 or np.any(np.diff(edges) <= 0.0) or quantiles < 1:
+        raise ValueError("deficit_edges_kwh must increase strictly and quantiles be >= 1")
+    deficit_bin = _bin(_deficit_kwh(now_obs), edges)
     following = _deficit_kwh(next_obs)
     counts = np.bincount(hour, minlength=24)
     if counts.min() < MIN_SAMPLES:
@@ -287,9 +300,9 @@ def fit(
     hour_weight = np.array([row_weight[hour == h].mean() for h in range(24)])
     hour_weight /= hour_weight.mean()
 
-    bins = len(DEFICIT_EDGES_KWH) + 1
-    levels = (np.arange(QUANTILES) + 0.5) / QUANTILES
-    next_deficit = np.empty((24, bins, QUANTILES))
+    bins = len(edges) + 1
+    levels = (np.arange(quantiles) + 0.5) / quantiles
+    next_deficit = np.empty((24, bins, quantiles))
     for h in range(24):
         for b in range(bins):
             for cell in ((hour == h) & (deficit_bin == b), deficit_bin == b, hour == h):
@@ -298,8 +311,9 @@ def fit(
             next_deficit[h, b] = np.quantile(following[cell], levels)
 
     battery = BatteryModel.from_spec(spec)
-    policy = SdpPolicy(next_deficit, hour_weight, np.zeros((24, bins, STORED_GRID_POINTS)), battery)
-    return SdpPolicy(next_deficit, hour_weight, _value_iteration(policy, days), battery)
+    unsolved = np.zeros((24, bins, STORED_GRID_POINTS))
+    policy = SdpPolicy(next_deficit, hour_weight, unsolved, battery, edges)
+    return SdpPolicy(next_deficit, hour_weight, _value_iteration(policy, days), battery, edges)
 
 
 def _value_iteration(policy: SdpPolicy, days: int) -> FloatArray:
@@ -317,7 +331,7 @@ def _value_iteration(policy: SdpPolicy, days: int) -> FloatArray:
         stored_after, balance = policy.battery.step(stored[None, :, None], requests)  # [bins, S, A]
         imported = np.maximum(following[:, :, None, None] + balance[:, None], 0.0).mean(axis=1)
         immediate.append(policy.hour_weight[h] * imported)
-        following_bins.append(_bin(following))
+        following_bins.append(_bin(following, policy.deficit_edges_kwh))
         after.append(stored_after)
     value = np.zeros_like(policy.value)
     for _ in range(days):
@@ -353,10 +367,20 @@ def observation_pairs(
     return rows[:-1].reshape(-1, rows.shape[-1]), rows[1:].reshape(-1, rows.shape[-1])
 
 
-def fit_on(buildings: Sequence[int], split: str = "train", days: int = DAYS) -> SdpPolicy:
+def fit_on(
+    buildings: Sequence[int],
+    split: str = "train",
+    days: int = DAYS,
+    *,
+    deficit_edges_kwh: FloatArray = DEFICIT_EDGES_KWH,
+    quantiles: int = QUANTILES,
+) -> SdpPolicy:
     """`fit` on the observations of ``buildings`` over ``split`` (their shared 2022 battery)."""
     now_obs, next_obs = observation_pairs(buildings, split)
-    return fit(now_obs, next_obs, load_building(buildings[0]).battery, days)
+    spec = load_building(buildings[0]).battery
+    return fit(
+        now_obs, next_obs, spec, days, deficit_edges_kwh=deficit_edges_kwh, quantiles=quantiles
+    )
 
 
 @functools.cache
