@@ -77,7 +77,7 @@ from clients.errors import (
 )
 from clients.guard import discharge_guard
 from clients.results import ActResult, BatchActResult
-from clients.sim.baselines import CAPACITY_KWH, POLICIES
+from clients.sim.baselines import CAPACITY_KWH, POLICIES, for_capacity
 from clients.sim.blend import BLEND_RULES, blend_rule
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
@@ -152,12 +152,15 @@ class ControllerConfig:
         gating_ema_alpha: α of that EMA, in (0, 1]; 1 reproduces the server's weights.
         discharge_guard: discharge at most this fraction (≥ 0) of the observed hour's shortfall
             max(load − PV, 0); None: no guard (see the module docstring and `clients.guard`).
-        battery_capacity_kwh: the capacity C the guard turns kWh into action fractions with
-            (the simulator's 6.4 kWh by default; a real home's own).
+        battery_capacity_kwh: the capacity C the guard, a named fallback and the blend's rule
+            turn kWh into action fractions with (the simulator's 6.4 kWh by default; a real
+            home's own).
+        battery_power_kw: the power limit the blend's "sdp" plans with (None: the
+            simulator's 5 kW).
         rule_blend: α in [0, 1], the hand rule's weight in each server-answered action
             (1 − α)·server + α·rule; None: the server's action as answered.
         blend_rule: that rule, a `clients.sim.blend.BLEND_RULES` name: "rbc_chorus" (the
-            default) or "sdp".
+            default) or "sdp", for the battery above (`clients.sim.blend.blend_rule`).
     """
 
     model: str = "default"
@@ -176,6 +179,7 @@ class ControllerConfig:
     gating_ema_alpha: float = GATING_EMA_ALPHA
     discharge_guard: float | None = None
     battery_capacity_kwh: float = CAPACITY_KWH
+    battery_power_kw: float | None = None
     rule_blend: float | None = None
     blend_rule: str = "rbc_chorus"
 
@@ -211,12 +215,8 @@ class ControllerConfig:
         if self.blend_rule not in BLEND_RULES:
             known = ", ".join(sorted(BLEND_RULES))
             raise ValueError(f"unknown blend_rule {self.blend_rule!r}; known: {known}")
-        if self.blend_rule == "sdp" and self.battery_capacity_kwh != CAPACITY_KWH:
-            # Its value function is of the 2022 battery; another battery needs its own fit.
-            raise ValueError(
-                f"blend_rule 'sdp' was fitted for the {CAPACITY_KWH} kWh CityLearn battery, "
-                f"not battery_capacity_kwh={self.battery_capacity_kwh}"
-            )
+        if self.battery_power_kw is not None and not self.battery_power_kw > 0.0:
+            raise ValueError(f"battery_power_kw must be > 0, got {self.battery_power_kw}")
         if not self.battery_capacity_kwh > 0.0:
             raise ValueError(f"battery_capacity_kwh must be > 0, got {self.battery_capacity_kwh}")
         if isinstance(self.fallback, str) and self.fallback not in POLICIES:
@@ -338,9 +338,19 @@ class BatteryController:
         self._low = np.asarray(self.config.action_low, dtype=np.float64)
         self._high = np.asarray(self.config.action_high, dtype=np.float64)
         fallback = self.config.fallback
-        self._fallback: FallbackRule = POLICIES[fallback] if isinstance(fallback, str) else fallback
+        self._fallback: FallbackRule = (
+            for_capacity(POLICIES[fallback], self.config.battery_capacity_kwh)
+            if isinstance(fallback, str)
+            else fallback
+        )
         self._blend_rule: FallbackRule | None = (
-            None if self.config.rule_blend is None else blend_rule(self.config.blend_rule)
+            None
+            if self.config.rule_blend is None
+            else blend_rule(
+                self.config.blend_rule,
+                self.config.battery_capacity_kwh,
+                self.config.battery_power_kw,
+            )
         )
         self.breaker = CircuitBreaker(
             self.config.failure_threshold,

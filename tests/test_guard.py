@@ -190,8 +190,8 @@ def test_config_refuses_a_bad_blend() -> None:
         ControllerConfig(rule_blend=0.4, action_low=(-1, -1), action_high=(1, 1))
     with pytest.raises(ValueError, match="unknown blend_rule 'mpc'; known: rbc_chorus, sdp"):
         ControllerConfig(rule_blend=0.4, blend_rule="mpc")
-    with pytest.raises(ValueError, match=r"fitted for the 6\.4 kWh CityLearn battery"):
-        ControllerConfig(rule_blend=0.4, blend_rule="sdp", battery_capacity_kwh=10.0)
+    with pytest.raises(ValueError, match="battery_power_kw must be > 0"):
+        ControllerConfig(rule_blend=0.4, blend_rule="sdp", battery_power_kw=0.0)
 
 
 def test_controller_blends_the_servers_actions_with_the_rule(
@@ -223,6 +223,35 @@ def test_controller_blends_the_servers_actions_with_the_sdp(
     np.testing.assert_array_equal([d.action[0] for d in blended], expected)
     rule = np.clip(POLICIES["rbc_chorus"](observations.astype(np.float32)), -1.0, 1.0)
     assert np.any(sdp != rule)
+
+
+def test_a_bigger_battery_gets_the_rules_kwh_not_their_fractions(
+    server: str, refused_url: str, observations: np.ndarray
+) -> None:
+    # The rules size their actions in kWh (or kW) for the 6.4 kWh battery; a 12.8 kWh home must
+    # get the same energy, half the fraction, and the DP is planned for its own battery.
+    from clients.sim.sdp import default_policy
+
+    obs = _rows([1.0], [0.2])[0]
+    obs[HOUR], obs[SOC] = 20.0, 0.5
+    big = _controller(refused_url, battery_capacity_kwh=12.8).decide(obs)
+    assert big.action[0] == pytest.approx(-0.3125 / 2)  # rbc_tou's 2 kW of 12.8 kWh
+    plain = _controller(server, battery_capacity_kwh=12.8).decide_batch(observations)
+    raw = np.array([d.action[0] for d in plain])
+    blended = _controller(server, rule_blend=0.4, battery_capacity_kwh=12.8)
+    rule = POLICIES["rbc_chorus"](observations.astype(np.float32)) * (6.4 / 12.8)
+    expected = np.clip((1.0 - 0.4) * raw + 0.4 * rule, -1.0, 1.0)
+    np.testing.assert_allclose(
+        [d.action[0] for d in blended.decide_batch(observations)], expected, atol=1e-12
+    )
+    sdp_home = _controller(
+        server, rule_blend=1.0, blend_rule="sdp", battery_capacity_kwh=12.8, battery_power_kw=7.0
+    )
+    planned = default_policy(12.8, 7.0)(observations.astype(np.float32))
+    actions = np.array([d.action[0] for d in sdp_home.decide_batch(observations)])
+    np.testing.assert_array_equal(actions, np.clip(planned, -1.0, 1.0))
+    assert np.all(np.abs(actions) <= 7.0 / 12.8 + 1e-12)
+    assert np.any(actions != np.clip(default_policy()(observations.astype(np.float32)), -1, 1))
 
 
 def test_controller_leaves_the_fallbacks_action_unblended(refused_url: str) -> None:

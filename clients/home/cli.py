@@ -99,8 +99,8 @@ def register(sub: Any) -> None:
         choices=("rbc_chorus", "sdp"),  # clients.sim.blend.BLEND_RULES, without numpy
         default="rbc_chorus",
         help="the rule --rule-blend mixes in: rbc_chorus, the hand rule (default), or sdp, the "
-        "stochastic dynamic program fitted on fold 1's sources (clients/sim/sdp.py; for the "
-        "6.4 kWh battery only)",
+        "stochastic dynamic program fitted on fold 1's sources for this battery "
+        "(clients/sim/sdp.py; seconds at start)",
     )
     home = parser.add_argument_group("home")
     home.add_argument("--capacity-kwh", type=float, default=6.4, help="battery capacity")
@@ -203,6 +203,7 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         rule_blend=args.rule_blend,
         blend_rule=args.blend_rule,
         battery_capacity_kwh=args.capacity_kwh,
+        battery_power_kw=args.nominal_power_kw,
     )
     # Short retries, as `chorus drive` uses: the controller's deadline bounds each decision.
     retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)

@@ -98,3 +98,17 @@ def rbc_chorus(
 
 
 POLICIES: dict[str, BatchPolicy] = {"noop": noop, "rbc_tou": rbc_tou, "rbc_chorus": rbc_chorus}
+
+
+def for_capacity(policy: BatchPolicy, capacity_kwh: float) -> BatchPolicy:
+    """One of `POLICIES`, its actions fractions of a ``capacity_kwh`` battery instead of the
+    2022 one's `CAPACITY_KWH`: the same kWh and kW (2 kW stays 2 kW, a 1 kWh surplus 1 kWh)."""
+    if capacity_kwh == CAPACITY_KWH:
+        return policy
+    scale = CAPACITY_KWH / capacity_kwh
+
+    def rescaled(obs: NDArray[np.floating]) -> NDArray[np.float64]:
+        result: NDArray[np.float64] = policy(obs) * scale
+        return result
+
+    return rescaled

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -374,18 +374,30 @@ def fit_on(
     *,
     deficit_edges_kwh: FloatArray = DEFICIT_EDGES_KWH,
     quantiles: int = QUANTILES,
+    spec: BatterySpec | None = None,
 ) -> SdpPolicy:
-    """`fit` on the observations of ``buildings`` over ``split`` (their shared 2022 battery)."""
+    """`fit` on the observations of ``buildings`` over ``split``, for ``spec`` (default: their
+    shared 2022 battery)."""
     now_obs, next_obs = observation_pairs(buildings, split)
-    spec = load_building(buildings[0]).battery
+    spec = spec or load_building(buildings[0]).battery
     return fit(
         now_obs, next_obs, spec, days, deficit_edges_kwh=deficit_edges_kwh, quantiles=quantiles
     )
 
 
 @functools.cache
-def default_policy() -> SdpPolicy:
-    """The policy fitted on ``DEFAULT_FIT_BUILDINGS`` over the train split, once per process
-    (seconds): what ``chorus simulate --policy sdp`` and the controller's ``blend_rule="sdp"`` use.
+def default_policy(capacity_kwh: float | None = None, power_kw: float | None = None) -> SdpPolicy:
+    """The policy fitted on ``DEFAULT_FIT_BUILDINGS`` over the train split, once per process and
+    battery (seconds): what ``chorus simulate --policy sdp`` and the controller's
+    ``blend_rule="sdp"`` use.
+
+    ``capacity_kwh`` / ``power_kw`` plan for another battery than the 2022 one (6.4 kWh, 5 kW;
+    its curves are kept): the homes' loads and PV stay those of the fitted buildings.
     """
-    return fit_on(DEFAULT_FIT_BUILDINGS, "train")
+    spec = load_building(DEFAULT_FIT_BUILDINGS[0]).battery
+    spec = replace(
+        spec,
+        capacity_kwh=spec.capacity_kwh if capacity_kwh is None else capacity_kwh,
+        nominal_power_kw=spec.nominal_power_kw if power_kw is None else power_kw,
+    )
+    return fit_on(DEFAULT_FIT_BUILDINGS, "train", spec=spec)
