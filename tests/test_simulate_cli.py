@@ -99,3 +99,27 @@ def test_bad_arguments_exit_with_a_message(
         chorus(*argv)
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_sdp_is_fitted_on_the_fit_buildings(capsys: pytest.CaptureFixture[str]) -> None:
+    from clients.sim.rollout import run_policy
+    from clients.sim.sdp import default_policy, fit_on
+
+    assert chorus("--buildings", "7", "--policy", "sdp", "--json") == 0
+    default = json.loads(capsys.readouterr().out)[0]["score"]
+    expected = run_policy(VecBatteryEnv([7], "test"), default_policy()).score[0]
+    assert default == pytest.approx(expected, abs=1e-12)
+    assert chorus("--buildings", "7", "--policy", "sdp", "--fit-buildings", "11,13", "--json") == 0
+    other = json.loads(capsys.readouterr().out)[0]["score"]
+    fitted = fit_on([11, 13], "train")
+    assert other == pytest.approx(run_policy(VecBatteryEnv([7], "test"), fitted).score[0])
+    assert other != default
+    assert chorus("--buildings", "7", "--policy", "sdp") == 0
+    assert capsys.readouterr().out.startswith(
+        "policy sdp (fitted on buildings 1,2,3,4,5, train split), split test"
+    )
+
+
+def test_fit_buildings_needs_the_sdp(capsys: pytest.CaptureFixture[str]) -> None:
+    assert chorus("--policy", "rbc_chorus", "--fit-buildings", "1-5") == 2
+    assert "--fit-buildings applies to --policy sdp only" in capsys.readouterr().err
