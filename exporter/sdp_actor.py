@@ -6,6 +6,8 @@
 The graph computes what `clients.sim.sdp.SdpPolicy.__call__` computes, in float64 from the
 float32 observation: the same tables, candidates, battery model, tie rule and clip, so the
 served action equals the numpy policy's to float rounding (`tests/test_sdp.py` compares them).
+Non-finite rows, which the numpy policy answers with 0, never reach it: the service refuses
+them with a 4xx.
 Its one input is ``[batch, 4]``: ``hour``, ``non_shiftable_load``, ``solar_generation`` and
 ``electrical_storage_soc``, declared in the file's ``chorus.*`` metadata
 (`exporter.external`) with ``output = "action"``, so ``chorus compose`` maps it into any bundle

@@ -157,6 +157,16 @@ def test_actions_are_finite_and_within_the_battery(
     assert np.all(np.abs(action) <= SPEC.nominal_power_kw / SPEC.capacity_kwh + 1e-12)
 
 
+def test_an_unreadable_row_gets_nothing_and_leaves_the_others(fold1: SdpPolicy) -> None:
+    rows = np.repeat(observation(20, 1.0, 0.5), 5, axis=0)
+    for i, name in enumerate(("hour", "non_shiftable_load", "solar_generation")):
+        rows[i, COLUMN[name]] = (np.nan, np.inf, -np.inf)[i]
+    rows[3, COLUMN["electrical_storage_soc"]] = np.nan
+    actions = fold1(rows)
+    assert actions[:4].tolist() == [0.0] * 4
+    assert actions[4] == fold1(rows[4:])[0] < 0.0  # the readable row: a discharge at 20:00
+
+
 def test_save_and_load_answer_the_same(fold1: SdpPolicy, tmp_path: Path) -> None:
     fold1.save(tmp_path / "sdp.npz")
     loaded = SdpPolicy.load(tmp_path / "sdp.npz")

@@ -73,6 +73,7 @@ DEFAULT_FIT_BUILDINGS = (1, 2, 3, 4, 5)
 TIE_TOLERANCE = 1e-9
 """Relative cost difference below which two requests count as equally good."""
 
+_HOUR = OBSERVATION_NAMES.index("hour")
 _LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
 _SOLAR = OBSERVATION_NAMES.index("solar_generation")
 _SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
@@ -212,6 +213,9 @@ class SdpPolicy:
         return result
 
     def __call__(self, obs: NDArray[np.floating]) -> FloatArray:
+        """Actions for ``obs [E, 28]``; a row whose hour, load, PV or SoC is not finite gets 0."""
+        readable = np.isfinite(obs[:, [_HOUR, _LOAD, _SOLAR, _SOC]]).all(axis=1)
+        obs = np.where(readable[:, None], obs, 0.0)
         stored_kwh = np.clip(obs[:, _SOC].astype(np.float64), 0.0, 1.0) * self.battery.capacity_kwh
         hour, deficit_bin = clock_hour(obs), _bin(_deficit_kwh(obs), self.deficit_edges_kwh)
         requests = self.candidates_kwh(self.next_deficit_kwh[hour, deficit_bin])
@@ -222,8 +226,8 @@ class SdpPolicy:
         tied = costs <= best + TIE_TOLERANCE * (1.0 + np.abs(best))
         smallest = np.argmin(np.where(tied, np.abs(requests), np.inf), axis=1)
         chosen = requests[np.arange(len(requests)), smallest]
-        action: FloatArray = (
-            self.battery.deliverable(stored_kwh, chosen) / self.battery.capacity_kwh
+        action: FloatArray = np.where(
+            readable, self.battery.deliverable(stored_kwh, chosen) / self.battery.capacity_kwh, 0.0
         )
         return action
 
