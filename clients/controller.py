@@ -41,11 +41,13 @@ falls back as `bad_observation`, unsent; the guarded action is clipped to the bo
 **Rule blend** (`rule_blend`, issue #14.3): with a weight α set, every action the server answered
 becomes (1 − α)·server + α·rule(observation), then clipped to the bounds. The rule
 (`blend_rule`) is `rbc_chorus`, our hand rule (`clients.sim.baselines`), or `sdp`, the
-stochastic dynamic program fitted on fold 1's sources (`clients.sim.sdp.default_policy`, fitted
-when the controller is made, seconds, once per process). The fallback's actions are left as
-their rule made them. The guard, if on, bounds the blended action. Like the guard, the rule
-reads the 28-value CityLearn observation by its fields, so with a blend set any other row falls
-back as `bad_observation`, unsent.
+stochastic dynamic program fitted on fold 1's sources (`clients.sim.sdp.default_policy`, planned
+for `battery_capacity_kwh` / `battery_power_kw` when the controller is made: seconds, once per
+process and battery). The hand rule keeps its kWh on a battery of another capacity
+(`clients.sim.baselines.for_capacity`), as a named fallback does. The fallback's actions are
+left as their rule made them. The guard, if on, bounds the blended action. Like the guard, the
+rule reads the 28-value CityLearn observation by its fields, so with a blend set any other row
+falls back as `bad_observation`, unsent.
 
 Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
 `decide` returns within `deadline_seconds` (+ `DEADLINE_GRACE_SECONDS`): the call runs on a worker
@@ -157,7 +159,7 @@ class ControllerConfig:
             home's own).
         battery_power_kw: the power limit the blend's "sdp" plans with (None: the
             simulator's 5 kW).
-        rule_blend: α in [0, 1], the hand rule's weight in each server-answered action
+        rule_blend: α in [0, 1], the blend rule's weight in each server-answered action
             (1 − α)·server + α·rule; None: the server's action as answered.
         blend_rule: that rule, a `clients.sim.blend.BLEND_RULES` name: "rbc_chorus" (the
             default) or "sdp", for the battery above (`clients.sim.blend.blend_rule`).
@@ -419,7 +421,7 @@ class BatteryController:
     def _blend(
         self, observations: np.ndarray, decisions: list[Decision], weight: float
     ) -> list[Decision]:
-        """Every server decision's action blended with the hand rule's, clipped to the bounds."""
+        """Every server decision's action blended with the blend rule's, clipped to the bounds."""
         assert self._blend_rule is not None  # made in __init__ whenever rule_blend is set
         rule = self._rule_actions(self._blend_rule, observations)
         return [

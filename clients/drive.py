@@ -66,7 +66,7 @@ class DriveConfig:
             shortfall (None: no guard; `clients.guard`).
         rule_blend: the controller's rule blend, the rule's weight α in each server action
             (None: no blend; `clients.controller`).
-        blend_rule: the rule blended in, a `clients.controller.BLEND_RULES` name.
+        blend_rule: the rule blended in, a `clients.sim.blend.BLEND_RULES` name.
         reprobe_initial_seconds: the controller's first circuit-breaker probe interval.
         reprobe_max_seconds: the controller's longest probe interval.
     """
