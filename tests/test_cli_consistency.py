@@ -120,3 +120,13 @@ def test_drive_and_the_bridge_offer_the_same_blend_rules() -> None:
             assert parser.parse_args([*command, "--rule-blend", "0.5", "--blend-rule", rule])
     with pytest.raises(SystemExit):
         parser.parse_args([*bridge, "--blend-rule", "mpc"])
+
+
+def test_a_blend_rule_without_a_blend_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("paho.mqtt")
+    parser = build_parser()
+    bridge = ["bridge", "mqtt", "--home", "h", "--broker", "mqtt://127.0.0.1:1883"]
+    for command in (["drive"], bridge):
+        args = parser.parse_args([*command, "--blend-rule", "sdp"])
+        assert args.func(args) == 2
+        assert "--blend-rule needs --rule-blend" in capsys.readouterr().err

@@ -97,7 +97,7 @@ def register(sub: Any) -> None:
     server.add_argument(
         "--blend-rule",
         choices=("rbc_chorus", "sdp"),  # clients.sim.blend.BLEND_RULES, without numpy
-        default="rbc_chorus",
+        default=None,
         help="the rule --rule-blend mixes in: rbc_chorus, the hand rule (default), or sdp, the "
         "stochastic dynamic program fitted on fold 1's sources for this battery "
         "(clients/sim/sdp.py; seconds at start)",
@@ -169,6 +169,8 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
     from clients.controller import BatteryController, ControllerConfig
     from clients.home.setpoints import HomeBattery
 
+    if args.blend_rule is not None and args.rule_blend is None:
+        raise ValueError("--blend-rule needs --rule-blend ALPHA, the rule's weight")
     try:
         zone = None if args.timezone is None else ZoneInfo(args.timezone)
     except (ZoneInfoNotFoundError, ValueError):
@@ -201,7 +203,7 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         fallback=args.fallback,
         discharge_guard=args.discharge_guard,
         rule_blend=args.rule_blend,
-        blend_rule=args.blend_rule,
+        blend_rule=args.blend_rule or "rbc_chorus",
         battery_capacity_kwh=args.capacity_kwh,
         battery_power_kw=args.nominal_power_kw,
     )
