@@ -1,6 +1,7 @@
 """The stochastic-DP controller (`clients.sim.sdp`) as an ONNX actor a bundle can hold.
 
     python -m exporter.sdp_actor --out sdp.onnx          # fitted on fold 1's sources, train split
+    python -m exporter.sdp_actor --out big.onnx --capacity-kwh 13.5 --power-kw 5  # another battery
     chorus compose spec.json --out service/models/sdp    # spec: {"onnx": "sdp.onnx"}
 
 The graph computes what `clients.sim.sdp.SdpPolicy.__call__` computes, in float64 from the
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +28,9 @@ import onnx
 import torch
 from torch import Tensor, nn
 
-from clients.sim.sdp import TIE_TOLERANCE, SdpPolicy, default_policy, fit_on
+from clients.sim.citylearn_data import load_building
+from clients.sim.sdp import TIE_TOLERANCE, SdpPolicy, fit_on
+from clients.sim.splits import parse_buildings
 from exporter.external import write_metadata
 
 INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
@@ -158,20 +162,37 @@ def export(policy: SdpPolicy, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m exporter.sdp_actor --out FILE [--fit-buildings 1,2,3,4,5]``."""
+    """``python -m exporter.sdp_actor --out FILE [--fit-buildings 1-5] [--capacity-kwh C]
+    [--power-kw P]``: fit the policy and write it as an actor (exit 2 for bad arguments)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--out", type=Path, required=True, help="the ONNX file to write")
     parser.add_argument(
         "--fit-buildings",
-        default=None,
-        help="comma-separated buildings whose train split it is fitted on (default: 1-5)",
+        default="1-5",
+        help="buildings whose train split it is fitted on, e.g. 1-5 or 6,7 (default: 1-5)",
+    )
+    parser.add_argument(
+        "--capacity-kwh", type=float, default=None, help="plan for this capacity (default: 6.4)"
+    )
+    parser.add_argument(
+        "--power-kw", type=float, default=None, help="plan for this power limit (default: 5)"
     )
     args = parser.parse_args(argv)
-    if args.fit_buildings is None:
-        policy = default_policy()
-    else:
-        policy = fit_on([int(b) for b in args.fit_buildings.split(",")], "train")
-    export(policy, args.out)
+    try:
+        buildings = parse_buildings(args.fit_buildings)
+        for name in ("capacity_kwh", "power_kw"):
+            value = getattr(args, name)
+            if value is not None and not 0.0 < value < float("inf"):
+                raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    except ValueError as exc:
+        parser.error(str(exc))
+    spec = load_building(buildings[0]).battery
+    spec = replace(
+        spec,
+        capacity_kwh=args.capacity_kwh or spec.capacity_kwh,
+        nominal_power_kw=args.power_kw or spec.nominal_power_kw,
+    )
+    export(fit_on(buildings, "train", spec=spec), args.out)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -234,3 +234,23 @@ def test_the_embedded_sdp_bundle_is_the_current_policy() -> None:
     actions, sigma = bundle_members_fn(bundle)(obs)
     assert actions.shape == (len(obs), 1, 1) and sigma is None
     np.testing.assert_array_equal(actions[:, 0, 0], default_policy()(obs).astype(np.float32))
+
+
+def test_the_actor_command_plans_for_the_battery_it_is_given(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("torch")
+    import onnxruntime
+
+    from exporter.sdp_actor import INPUTS, main
+
+    assert main(["--out", str(tmp_path / "big.onnx"), "--capacity-kwh", "12.8"]) == 0
+    session = onnxruntime.InferenceSession(str(tmp_path / "big.onnx"))
+    obs = _real_observations()[:500]
+    served = session.run(None, {"observation": obs[:, [COLUMN[n] for n in INPUTS]]})[0][:, 0]
+    np.testing.assert_array_equal(served, default_policy(12.8)(obs).astype(np.float32))
+    for bad in (["--capacity-kwh", "0"], ["--fit-buildings", "1-99"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["--out", str(tmp_path / "x.onnx"), *bad])
+        assert exit_info.value.code == 2
+    assert "--capacity-kwh must be > 0" in capsys.readouterr().err
