@@ -117,6 +117,13 @@ def test_too_few_pairs_are_refused() -> None:
         fit(rows[:-1], rows[1:], SPEC)
 
 
+def test_a_non_finite_observation_is_refused() -> None:
+    rows = day_rows(np.ones(24), np.ones(24))
+    rows[5, COLUMN["non_shiftable_load"]] = np.nan
+    with pytest.raises(ValueError, match="must be finite"):
+        fit(rows[:-1], rows[1:], SPEC)
+
+
 def test_no_import_is_refused() -> None:
     rows = day_rows(-np.ones(24), np.ones(24))
     with pytest.raises(ValueError, match="import nothing"):

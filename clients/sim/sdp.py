@@ -280,9 +280,12 @@ def fit(
     are the ones `docs/results/training/sdp/` measured.
 
     Raises:
-        ValueError: for pairs that do not cover every clock hour ``MIN_SAMPLES`` times, or a set
-            with no import to weigh.
+        ValueError: for pairs that do not cover every clock hour ``MIN_SAMPLES`` times, a set
+            with no import to weigh, or a value it reads that is not finite.
     """
+    read = [_HOUR, _LOAD, _SOLAR, _PRICE, _CARBON]
+    if not (np.isfinite(now_obs[:, read]).all() and np.isfinite(next_obs[:, read]).all()):
+        raise ValueError("the observations' hour, load, PV, price and carbon must be finite")
     hour = clock_hour(now_obs)
     edges = np.asarray(deficit_edges_kwh, dtype=np.float64)
     if edges.ndim != 1 or np.any(np.diff(edges) <= 0.0) or quantiles < 1:
