@@ -51,12 +51,17 @@ VARIANTS = list(itertools.product(STRATEGIES, GUARDS, ALPHAS))
 
 
 def variant_policy(
-    members: MembersFn, strategy: np.ndarray, alpha: np.ndarray, share: np.ndarray
+    members: MembersFn,
+    strategy: np.ndarray,
+    alpha: np.ndarray,
+    share: np.ndarray,
+    rule: BatchPolicy = rbc_chorus,
 ) -> BatchPolicy:
-    """Env row e: ``members`` under ``strategy[e]``, blended with the rule by ``alpha[e]``,
+    """Env row e: ``members`` under ``strategy[e]``, blended with ``rule`` by ``alpha[e]``,
     clipped to [-1, 1] and guarded with ``share[e]`` (inf: no guard), as the controller does.
 
-    The members are queried once per hour for every row (``../pooled/pooled.py`` uses it too).
+    The members are queried once per hour for every row (``../pooled/pooled.py`` and
+    ``../sdp/sdp.py`` use it too).
     """
 
     def policy(obs: np.ndarray) -> np.ndarray:
@@ -66,7 +71,7 @@ def variant_policy(
             rows = strategy == name
             part = None if sigma is None else sigma[rows]
             ensemble[rows] = aggregate(str(name), actions[rows], part).action[:, 0]
-        blended = np.clip((1.0 - alpha) * ensemble + alpha * rbc_chorus(obs), -1.0, 1.0)
+        blended = np.clip((1.0 - alpha) * ensemble + alpha * rule(obs), -1.0, 1.0)
         return discharge_guard(blended, obs, share)
 
     return policy

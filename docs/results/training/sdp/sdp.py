@@ -40,12 +40,11 @@ from clients.sim.sdp import SdpPolicy, fit_on
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
 from exporter.evaluation import MembersFn, bundle_members_fn, subset_costs
-from service.aggregation import aggregate
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
 sys.path.insert(0, str(Path(__file__).parent.parent / "pooled"))
 sys.path.insert(0, str(Path(__file__).parent.parent / "rule_blend"))
-from blend import paired_line  # a sibling results script: the same paired test
+from blend import paired_line, variant_policy  # a sibling results script: the same test, policy
 from guard import bundles  # a sibling results script: the same bundle list
 from pooled import pooled_members  # a sibling results script: the same pooled ensemble
 
@@ -55,24 +54,6 @@ VARIANTS = list(itertools.product(STRATEGIES, ALPHAS))
 """Env row ``e`` runs variant ``VARIANTS[e % len(VARIANTS)]``."""
 
 
-def blended_policy(
-    members: MembersFn, sdp: SdpPolicy, strategy: np.ndarray, alpha: np.ndarray
-) -> object:
-    """Env row e: ``members`` under ``strategy[e]`` blended with ``sdp`` by ``alpha[e]``."""
-
-    def policy(obs: np.ndarray) -> np.ndarray:
-        actions, sigma = members(obs)
-        ensemble = np.empty(len(obs))
-        for name in np.unique(strategy):
-            rows = strategy == name
-            part = None if sigma is None else sigma[rows]
-            ensemble[rows] = aggregate(str(name), actions[rows], part).action[:, 0]
-        result: np.ndarray = np.clip((1.0 - alpha) * ensemble + alpha * sdp(obs), -1.0, 1.0)
-        return result
-
-    return policy
-
-
 def costs_by_variant(
     members: MembersFn, sdp: SdpPolicy, buildings: tuple[int, ...], split: str
 ) -> list[Costs]:
@@ -80,8 +61,9 @@ def costs_by_variant(
     k = len(VARIANTS)
     strategy = np.array([v[0] for v in VARIANTS] * len(buildings))
     alpha = np.array([v[1] for v in VARIANTS] * len(buildings))
-    policy = blended_policy(members, sdp, strategy, alpha)
-    costs = run_policy(VecBatteryEnv(list(buildings), split, copies=k), policy)  # type: ignore[arg-type]
+    no_guard = np.full(len(strategy), np.inf)
+    policy = variant_policy(members, strategy, alpha, no_guard, rule=sdp)
+    costs = run_policy(VecBatteryEnv(list(buildings), split, copies=k), policy)
     return [subset_costs(costs, slice(v, None, k)) for v in range(k)]
 
 
