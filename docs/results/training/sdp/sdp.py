@@ -8,8 +8,10 @@ it acts on the fold's 10 targets over the test split (Jan–Jul), which it has n
 
 Then it is blended with the fold's pooled ensemble (``../pooled/pooled.py``: every kept
 ``randomised`` bundle's members as one ensemble): ``a = (1 − α)·ensemble + α·sdp``, clipped to
-[−1, 1], the ensemble under σ-weighted or min-σ. α = 0 is the pooled ensemble, α = 1 the
-controller alone.
+[−1, 1], the ensemble under σ-weighted, min-σ or the mean. α = 0 is the pooled ensemble, α = 1
+the controller alone. The mean blend is the one a bundle can serve itself: the pooled members and
+the controller's ONNX actor composed into one bundle under ``weighted`` with weights
+(1 − α)/N for each of the N members and α for the controller (``service/models/default``).
 
 **What chooses**: per fold and strategy, α is the one with the lowest cost on the fold's
 *sources'* train split. Every variant's test cost on the targets is printed beside it and chose
@@ -49,7 +51,7 @@ from guard import bundles  # a sibling results script: the same bundle list
 from pooled import pooled_members  # a sibling results script: the same pooled ensemble
 
 ALPHAS = (0.0, 0.2, 0.4, 0.6, 0.7, 0.8, 0.9, 1.0)
-STRATEGIES = ("sigma_weighted", "min_sigma")
+STRATEGIES = ("sigma_weighted", "min_sigma", "mean")
 VARIANTS = list(itertools.product(STRATEGIES, ALPHAS))
 """Env row ``e`` runs variant ``VARIANTS[e % len(VARIANTS)]``."""
 
@@ -110,7 +112,7 @@ def bundle_by_bundle(found: list[tuple[int, int, Path]], fits: dict[int, SdpPoli
 def main() -> None:
     found = [(fold, path) for name, fold, _, path in bundles() if name == "randomised"]
     fits: dict[int, SdpPolicy] = {}
-    summary: list[tuple[int, float, float, float, float, float]] = []
+    summary: list[tuple[int, float, float, float, float, float, float]] = []
     print("# The stochastic-DP controller, alone and blended (`sdp.py`)")
     print("\nTest costs in % (1.0 = no battery), each fold's 10 targets over Jan–Jul.")
     for fold in (1, 2, 3):
@@ -157,16 +159,17 @@ def main() -> None:
                 test[alone],
                 test[chosen_by["sigma_weighted"]],
                 test[chosen_by["min_sigma"]],
+                test[chosen_by["mean"]],
                 ratio_of_sums_score(rule),
                 hindsight_bounds(targets(fold), "test").set_score,
             )
         )
     print("\n## Over the folds (test split, targets)")
     print(
-        "\n| fold | sdp alone | σ-weighted blend | min-σ blend | rbc_chorus | bound | "
+        "\n| fold | sdp alone | σ-weighted blend | min-σ blend | mean blend | rbc_chorus | bound | "
         "min-σ blend's share of savings |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for fold, *scores, bound in summary:
         cells = " | ".join(f"{100 * s:.2f}" for s in (*scores, bound))
         print(f"| {fold} | {cells} | {100 * savings_share(scores[2], bound):.1f} |")
