@@ -10,6 +10,7 @@ A compose spec (JSON) lists the sources in member order::
        {"onnx": "sb3_actor.onnx", "algorithm": "sb3_td3", "obs_mean": [...], ...},
        {"bundle": "/tmp/run7/bundle", "label": "td3 run 7, fold 1"}   # named so in the manifest
      ],
+     "planner": {"bundle": "service/models/sdp", "blend": 0.9, "label": "..."},   # optional
      "training": {"...": "free-form provenance"}}
 
 Relative paths are relative to the spec file. A source's optional ``label`` replaces its path in
@@ -18,6 +19,9 @@ means nothing to the bundle's users. A format 1 bundle's graph is read back into
 stacked weights (so its members stay fused, and a subset can be taken); a format 2 bundle's graph is
 embedded whole and its members picked; a checkpoint's members come from its trainer
 (``exporter.algorithms``); an ONNX actor comes with its declarations (``exporter.external``).
+The optional ``planner`` is a bundle of one deterministic member (e.g. ``service/models/sdp``)
+whose graph becomes ``planner.onnx``: every action of the composed bundle is then
+``(1 − blend)·strategy + blend·planner`` (design §2); its hashes are checked as it is read.
 Every source's members in the composed graph must reproduce the source itself (its own graph,
 its torch actors, or the actor file with its declared preprocessing) to 1e-5 on probe
 observations; ``exporter.heterogeneous.write_bundle_v2`` adds ``onnx.checker``, the batch
@@ -43,6 +47,7 @@ from exporter.external import external_members
 from exporter.heterogeneous import (
     GraphMembers,
     Part,
+    Planner,
     build_heterogeneous_onnx,
     parts_forward,
     write_bundle_v2,
@@ -53,6 +58,7 @@ from service.bundle import (
     FORMAT_VERSION,
     INPUT_NAME,
     SIGMA_OUTPUT,
+    BundleError,
     Manifest,
     read_files,
     read_manifest,
@@ -96,7 +102,8 @@ def compose(spec_path: Path | str, out_dir: Path | str) -> Path:
 
 def compose_spec(spec: Mapping[str, Any], out_dir: Path | str, *, base_dir: Path) -> Path:
     """:func:`compose` for a spec already parsed; relative paths resolve against ``base_dir``."""
-    unknown = sorted(set(spec) - {"name", "version", "default_strategy", "sources", "training"})
+    keys = {"name", "version", "default_strategy", "sources", "training", "planner"}
+    unknown = sorted(set(spec) - keys)
     if unknown or not spec.get("sources"):
         raise ValueError(f"a compose spec needs sources; unknown keys {unknown}")
     observation, action = _specs(spec["sources"], base_dir)
@@ -123,7 +130,57 @@ def compose_spec(spec: Mapping[str, Any], out_dir: Path | str, *, base_dir: Path
         default_strategy=str(spec.get("default_strategy", "mean")),
         training=training,
         probe=probe,
+        planner=(
+            None
+            if "planner" not in spec
+            else planner_source(spec["planner"], base_dir, observation, action)
+        ),
     )
+
+
+def planner_source(
+    entry: Any, base_dir: Path, observation: Mapping[str, Any], action: Mapping[str, Any]
+) -> Planner:
+    """A spec's ``planner`` entry: ``{"bundle": path, "blend": share, "label": optional}``.
+
+    Raises:
+        ValueError: A bad entry, a bundle that is not one deterministic member, or one whose
+            observation or action specs differ from the composed bundle's.
+    """
+    if not isinstance(entry, Mapping) or sorted(set(entry) - {"label"}) != ["blend", "bundle"]:
+        raise ValueError('planner must be {"bundle": path, "blend": number, "label": optional}')
+    blend = entry["blend"]
+    if isinstance(blend, bool) or not isinstance(blend, int | float) or not 0 <= blend <= 1:
+        raise ValueError(f"planner blend must be a number in [0, 1], got {blend!r}")
+    path = base_dir / str(entry["bundle"])
+    try:
+        manifest = read_manifest(path)
+        contents = read_files(path, manifest)
+    except BundleError as exc:
+        raise ValueError(f"planner bundle {path}: {exc}") from exc
+    if manifest.n_members != 1 or manifest.stochastic or manifest.has_planner:
+        raise ValueError(
+            f"planner bundle {path} must hold one deterministic member and no planner; it has "
+            f"{manifest.n_members} member(s), stochastic={manifest.stochastic}"
+        )
+    if (manifest.observation.model_dump(), manifest.action.model_dump()) != (
+        dict(observation),
+        dict(action),
+    ):
+        raise ValueError(
+            f"planner bundle {path} reads other observations or acts otherwise than the sources"
+        )
+    label = str(entry.get("label", entry["bundle"]))
+    spec = {
+        "blend": float(blend),
+        "algorithm": manifest.members[0].algorithm,
+        "source": label,
+        "training": {
+            "bundle": {"name": manifest.name, "version": manifest.version},
+            **manifest.training,
+        },
+    }
+    return Planner(onnx.load_from_string(contents[ENSEMBLE_FILE]), spec)
 
 
 def check_parity(sources: Sequence[Source], probe: NDArray[np.float32]) -> list[float]:

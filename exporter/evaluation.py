@@ -29,8 +29,16 @@ from clients.sim.blend import blend_rule as blend_rule_named
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
-from service.aggregation import aggregate, diversity
-from service.bundle import ENSEMBLE_FILE, GATING_FILE, GATING_OUTPUT, INPUT_NAME, read_manifest
+from service.aggregation import Aggregate, aggregate, blend_planner, diversity
+from service.bundle import (
+    ACTION_OUTPUT,
+    ENSEMBLE_FILE,
+    GATING_FILE,
+    GATING_OUTPUT,
+    INPUT_NAME,
+    PLANNER_FILE,
+    read_manifest,
+)
 from service.payloads import to_json_numbers
 
 EVALUATION_STRATEGIES: tuple[str, ...] = ("sigma_weighted", "mean", "min_sigma")
@@ -221,8 +229,9 @@ def served_policy(
     """A bundle as a client of the server acts with it: the reference for ``chorus drive``.
 
     Its members (onnxruntime) are combined under the manifest's default strategy by
-    ``service.aggregation``, each action is rounded as the server writes it into JSON
-    (``service.payloads.to_json_numbers``); then, as ``clients.controller`` does, blended with
+    ``service.aggregation``, blended with the bundle's ``planner.onnx`` if it has one
+    (``service.aggregation.blend_planner``), each action is rounded as the server writes it into
+    JSON (``service.payloads.to_json_numbers``); then, as ``clients.controller`` does, blended with
     a rule if ``rule_blend`` is a weight α, ``(1 − α)·action + α·rule`` (``blend_rule``, a
     ``clients.sim.blend.BLEND_RULES`` name: the hand rule or the stochastic DP), and bounded
     by ``clients.guard`` if ``discharge_guard`` is a share, each step clipped to the bounds.
@@ -240,6 +249,8 @@ def served_policy(
     low, high = manifest.action.low[0], manifest.action.high[0]
     bounds = (tuple(manifest.action.low), tuple(manifest.action.high))
     mixed_in = None if rule_blend is None else blend_rule_named(blend_rule)
+    planner = None if manifest.planner is None else _session(bundle_dir / PLANNER_FILE)
+    planner_blend = None if manifest.planner is None else manifest.planner.blend
 
     def policy(obs: np.ndarray) -> np.ndarray:
         actions, sigma = members(obs)
@@ -247,6 +258,11 @@ def served_policy(
             combined = gating.combine(gating.weights_fn(obs), actions, sigma)
         else:
             combined = aggregate(strategy, actions, sigma, action_bounds=bounds).action
+        if planner is not None and planner_blend is not None:
+            feed = {INPUT_NAME: np.asarray(obs, np.float32)}
+            planned = planner.run([ACTION_OUTPUT], feed)[0][:, 0, :]
+            mixed = blend_planner(Aggregate(combined, None), planned, planner_blend, bounds)
+            combined = mixed.action
         action = np.clip(np.asarray(to_json_numbers(np.asarray(combined)))[:, 0], low, high)
         if rule_blend is not None and mixed_in is not None:
             rule = np.asarray(mixed_in(np.asarray(obs, np.float32)), np.float64)

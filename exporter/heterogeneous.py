@@ -58,6 +58,7 @@ from service.bundle import (
     GATING_FILE,
     INPUT_NAME,
     MANIFEST_FILE,
+    PLANNER_FILE,
     SIGMA_OUTPUT,
     Manifest,
 )
@@ -69,6 +70,21 @@ _PROBE_ROWS = 64
 """Observations of the parity and batch-invariance checks."""
 _INVARIANCE_BATCHES = (2, 3, 17, 64)
 """Batch sizes whose rows must equal the same rows of the full probe batch, bit for bit."""
+
+
+@dataclass(frozen=True)
+class Planner:
+    """A bundle's ``planner.onnx`` and its manifest entry (design §2, ``planner``).
+
+    Attributes:
+        model: The graph of a one-member deterministic bundle (input ``observation``, output
+            ``action`` ``[batch, 1, action_dim]``).
+        spec: The manifest's ``planner`` entry: ``blend``, ``algorithm``, ``source``,
+            ``training``.
+    """
+
+    model: onnx.ModelProto
+    spec: Mapping[str, Any]
 
 
 @dataclass(frozen=True)
@@ -238,6 +254,7 @@ def write_bundle_v2(
     default_strategy: str,
     training: Mapping[str, Any],
     probe: NDArray[Any] | None = None,
+    planner: Planner | None = None,
 ) -> Path:
     """Build, check and write a format 2 bundle (``manifest.json`` + ``ensemble.onnx``).
 
@@ -264,6 +281,9 @@ def write_bundle_v2(
         training: Free-form provenance.
         probe: ``[B, F]`` observations for the checks (default: around the first stacked
             part's z-score, or standard normal).
+        planner: A planner every action is blended with (``planner.onnx``); its graph must be
+            row-wise (the same batch invariance check) and give finite actions inside the bounds
+            on the probe, which the service checks again on load.
 
     Returns:
         The bundle directory.
@@ -278,6 +298,13 @@ def write_bundle_v2(
     check_batch_invariance(model, probe)
     entries = member_entries(parts, members, obs_names)
     payload = model.SerializeToString()
+    files = {ENSEMBLE_FILE: hashlib.sha256(payload).hexdigest()}
+    planner_payload = None
+    if planner is not None:
+        _check_planner(planner.model, probe, action)
+        check_batch_invariance(planner.model, probe)
+        planner_payload = planner.model.SerializeToString()
+        files[PLANNER_FILE] = hashlib.sha256(planner_payload).hexdigest()
     manifest = Manifest.model_validate(
         {
             "format_version": FORMAT_VERSION_2,
@@ -287,8 +314,9 @@ def write_bundle_v2(
             "action": dict(action),
             "members": entries,
             "default_strategy": default_strategy,
-            "files": {ENSEMBLE_FILE: hashlib.sha256(payload).hexdigest()},
+            "files": files,
             "training": dict(training),
+            "planner": None if planner is None else dict(planner.spec),
         }
     )
     _check_action_bounds(parts, manifest)
@@ -296,8 +324,34 @@ def write_bundle_v2(
     out.mkdir(parents=True, exist_ok=True)
     _write_atomically(out / ENSEMBLE_FILE, payload)
     (out / GATING_FILE).unlink(missing_ok=True)
+    if planner_payload is None:
+        (out / PLANNER_FILE).unlink(missing_ok=True)
+    else:
+        _write_atomically(out / PLANNER_FILE, planner_payload)
     _write_atomically(out / MANIFEST_FILE, manifest.model_dump_json(indent=2).encode() + b"\n")
     return out
+
+
+def _check_planner(model: onnx.ModelProto, probe: NDArray[Any], action: Mapping[str, Any]) -> None:
+    """The planner reads ``observation``, gives ``[B, 1, D]`` finite actions inside the bounds."""
+    session = _session(model)
+    inputs = [i.name for i in session.get_inputs()]
+    outputs = [o.name for o in session.get_outputs()]
+    if inputs != [INPUT_NAME] or outputs != [ACTION_OUTPUT]:
+        raise ValueError(
+            f"a planner graph reads {INPUT_NAME!r} and outputs {ACTION_OUTPUT!r}; "
+            f"this one reads {inputs} and outputs {outputs}"
+        )
+    (actions,) = session.run([ACTION_OUTPUT], {INPUT_NAME: probe})
+    dim = len(action["names"])
+    if actions.shape != (probe.shape[0], 1, dim):
+        raise ValueError(
+            f"the planner gave actions of shape {actions.shape}; expected "
+            f"[batch, 1, {dim}] (one deterministic member)"
+        )
+    low, high = np.asarray(action["low"]), np.asarray(action["high"])
+    if not (np.all(np.isfinite(actions)) and np.all(actions >= low) and np.all(actions <= high)):
+        raise ValueError("the planner gave non-finite actions or actions outside the bounds")
 
 
 def member_entries(

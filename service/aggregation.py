@@ -205,6 +205,36 @@ def aggregate(
     return Aggregate(action=_combine(weights, a), weights=weights)
 
 
+def blend_planner(
+    combined: Aggregate,
+    planner_action: ArrayLike,
+    blend: float,
+    action_bounds: tuple[ArrayLike, ArrayLike],
+) -> Aggregate:
+    """A bundle's planner mixed into the ensemble's decision (design §2, ``planner``).
+
+    ``action = clip((1 − blend)·a + blend·p, low, high)`` with a the strategy's action and p the
+    planner's, as ``clients.controller`` blends a rule into the server's answer; the members'
+    weights are scaled by ``1 − blend`` (the planner holds the rest), so they still say how much
+    each member moved the action.
+
+    Args:
+        combined: The strategy's :class:`Aggregate`, ``[B, D]``.
+        planner_action: ``[B, D]`` the planner's actions (finite, inside the bounds).
+        blend: The planner's share, in [0, 1].
+        action_bounds: The bundle's ``(low [D], high [D])``.
+    """
+    if not 0.0 <= blend <= 1.0:
+        raise ValueError(f"planner blend must be in [0, 1], got {blend!r}")
+    p = np.asarray(planner_action, dtype=np.float64)
+    if p.shape != combined.action.shape:
+        raise ValueError(f"planner actions have shape {p.shape}, expected {combined.action.shape}")
+    low, high = (np.asarray(b, dtype=np.float64) for b in action_bounds)
+    action = np.clip((1.0 - blend) * combined.action + blend * p, low, high)
+    weights = None if combined.weights is None else (1.0 - blend) * combined.weights
+    return Aggregate(action=action, weights=weights)
+
+
 def diversity(actions: ArrayLike, sigma: ArrayLike | None) -> Diversity:
     """Action diversity D^a and uncertainty diversity D^σ, per action dimension.
 

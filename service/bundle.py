@@ -1,8 +1,8 @@
 """The model bundle on disk: its manifest schema and the file checks made before loading graphs.
 
 A bundle is a directory holding ``manifest.json``, ``ensemble.onnx`` and optionally ``gating.onnx``
-(docs/design.md §2). This module knows nothing about onnxruntime; :mod:`service.runtime` checks the
-graphs themselves.
+and ``planner.onnx`` (docs/design.md §2). This module knows nothing about onnxruntime;
+:mod:`service.runtime` checks the graphs themselves.
 """
 
 from __future__ import annotations
@@ -35,7 +35,9 @@ FORMAT_VERSIONS = (FORMAT_VERSION, FORMAT_VERSION_2)
 MANIFEST_FILE = "manifest.json"
 ENSEMBLE_FILE = "ensemble.onnx"
 GATING_FILE = "gating.onnx"
-BUNDLE_FILES = frozenset({ENSEMBLE_FILE, GATING_FILE})
+PLANNER_FILE = "planner.onnx"
+BUNDLE_FILES = frozenset({ENSEMBLE_FILE, GATING_FILE, PLANNER_FILE})
+"""Files a manifest may list; anything else (a path, a stray name) is refused."""
 
 INPUT_NAME = "observation"
 """Graph input of both graphs: float32 ``[batch, obs_dim]`` raw observations."""
@@ -45,8 +47,9 @@ SIGMA_OUTPUT = "sigma"
 """``ensemble.onnx`` output of stochastic bundles: float32 ``[batch, members, action_dim]`` σ."""
 GATING_OUTPUT = "weights"
 """``gating.onnx`` output: float32 ``[batch, members]``; for the ``softmax`` head (the default)
-non-negative rows summing to 1, for the ``raw`` head any finite weights (``gating.head``)."""
-"""Files a manifest may list; anything else (a path, a stray name) is refused."""
+non-negative rows summing to 1, for the ``raw`` head any finite weights (``gating.head``).
+``planner.onnx`` has the graph of a one-member deterministic bundle: input ``observation``, output
+``action`` float32 ``[batch, 1, action_dim]`` (``planner.blend``)."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Bundle names: a directory name that cannot climb out of the model repository (no ``/``, no
@@ -149,6 +152,24 @@ class GatingSpec(_Strict):
         return value
 
 
+class PlannerSpec(_Strict):
+    """The bundle's ``planner.onnx``: a controller every decision is blended with.
+
+    Every strategy's action a becomes ``clip((1 − blend)·a + blend·p, low, high)``, p the
+    planner's action for the same observation (``service.aggregation.blend_planner``): what
+    ``chorus drive --rule-blend`` does in the client, served by the bundle itself.
+    """
+
+    blend: float = Field(ge=0.0, le=1.0, allow_inf_nan=False)
+    """The planner's share of every action, in [0, 1]."""
+    algorithm: str = Field(min_length=1)
+    """What it is (``sdp``: the stochastic dynamic program of ``clients.sim.sdp``)."""
+    source: str = ""
+    """Where ``chorus compose`` took it from."""
+    training: dict[str, Any] = Field(default_factory=dict)
+    """Free-form provenance (what it was fitted on, how the blend was chosen)."""
+
+
 class Manifest(_Strict):
     """``manifest.json``, format version 1 or 2 (design §2)."""
 
@@ -163,6 +184,9 @@ class Manifest(_Strict):
     training: dict[str, Any] = Field(default_factory=dict)
     gating: GatingSpec | None = None
     """The gating network's head; a bundle listing ``gating.onnx`` without it has a softmax head."""
+    planner: PlannerSpec | None = None
+    """The planner every action is blended with; required exactly when ``planner.onnx`` is
+    listed."""
 
     @field_validator("format_version")
     @classmethod
@@ -211,6 +235,10 @@ class Manifest(_Strict):
     def _coherent(self) -> Self:
         if self.gating is not None and GATING_FILE not in self.files:
             raise ValueError(f"gating describes a gating network, but files lacks {GATING_FILE}")
+        if (self.planner is None) != (PLANNER_FILE not in self.files):
+            raise ValueError(
+                f"planner and files' {PLANNER_FILE} go together: a bundle lists both or neither"
+            )
         if self.format_version == FORMAT_VERSION and len({m.stochastic for m in self.members}) != 1:
             raise ValueError("members must be all stochastic or all deterministic (one graph)")
         if self.format_version == FORMAT_VERSION_2:
@@ -280,6 +308,11 @@ class Manifest(_Strict):
         return GATING_FILE in self.files
 
     @property
+    def has_planner(self) -> bool:
+        """Whether the bundle carries ``planner.onnx`` (every action is blended with it)."""
+        return self.planner is not None
+
+    @property
     def gating_head(self) -> str | None:
         """The gating network's head (``softmax`` unless the manifest says), None without one."""
         if not self.has_gating:
@@ -346,7 +379,8 @@ def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
         File name → contents, for every file in ``manifest.files``.
 
     Raises:
-        BundleError: A file is missing, its hash differs, or ``gating.onnx`` is present unlisted.
+        BundleError: A file is missing, its hash differs, or ``gating.onnx`` or ``planner.onnx``
+            is present unlisted (a half-written bundle, or one whose manifest forgot it).
     """
     contents = {}
     for file_name, expected in manifest.files.items():
@@ -364,8 +398,9 @@ def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
                 "the bundle is corrupt or half-written"
             )
         contents[file_name] = data
-    if (bundle_dir / GATING_FILE).exists() and not manifest.has_gating:
-        raise BundleError(f"{GATING_FILE} is present but not listed in the manifest's files")
+    for optional in (GATING_FILE, PLANNER_FILE):
+        if (bundle_dir / optional).exists() and optional not in manifest.files:
+            raise BundleError(f"{optional} is present but not listed in the manifest's files")
     return contents
 
 

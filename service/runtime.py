@@ -32,6 +32,7 @@ from service.aggregation import (
     AggregationError,
     Diversity,
     aggregate,
+    blend_planner,
     diversity,
 )
 from service.bundle import (
@@ -40,6 +41,7 @@ from service.bundle import (
     GATING_FILE,
     GATING_OUTPUT,
     INPUT_NAME,
+    PLANNER_FILE,
     SIGMA_OUTPUT,
     BundleError,
     Manifest,
@@ -70,18 +72,22 @@ class MemberOutputs:
         actions: ``[B, N, D]`` member actions.
         sigma: ``[B, N, D]`` member σ, or ``None`` for deterministic members.
         gating_weights: ``[B, N]`` gating-network weights, or ``None`` without ``gating.onnx``.
+        planner_actions: ``[B, D]`` the planner's actions, or ``None`` without ``planner.onnx``.
     """
 
     actions: Float32Array
     sigma: Float32Array | None
     gating_weights: Float32Array | None
+    planner_actions: Float32Array | None = None
 
     def rows(self, start: int, stop: int) -> MemberOutputs:
         """The outputs of observations ``start:stop`` (views, no copy)."""
+        planner = self.planner_actions
         return MemberOutputs(
             actions=self.actions[start:stop],
             sigma=None if self.sigma is None else self.sigma[start:stop],
             gating_weights=None if self.gating_weights is None else self.gating_weights[start:stop],
+            planner_actions=None if planner is None else planner[start:stop],
         )
 
 
@@ -137,10 +143,12 @@ class EnsembleRuntime:
         self._manifest: Manifest | None = None
         self._ensemble: ort.InferenceSession | None = None
         self._gating: ort.InferenceSession | None = None
+        self._planner: ort.InferenceSession | None = None
         self._output_names: list[str] = []
         # What aggregate needs to know of the bundle: its bounds (raw gating clips to them,
         # density's radius_scaled scales by them) and its gating head.
         self._aggregate_options: dict[str, Any] = {}
+        self._planner_blend: float | None = None
 
     @property
     def ready(self) -> bool:
@@ -158,7 +166,8 @@ class EnsembleRuntime:
         """Read, check and open the bundle; afterwards :attr:`ready` is True.
 
         Checks, in order: manifest schema, manifest name = directory name, file hashes, graph
-        inputs/outputs against the manifest, and a finite test inference inside the action bounds.
+        inputs/outputs against the manifest (``planner.onnx``: one deterministic member's
+        ``action``), and a finite test inference inside the action bounds.
 
         Raises:
             BundleError: The first check that failed, with its reason.
@@ -178,19 +187,27 @@ class EnsembleRuntime:
         if manifest.has_gating:
             gating = self._open(contents[GATING_FILE], GATING_FILE)
             _check_io(gating, GATING_FILE, manifest.obs_dim, {GATING_OUTPUT: [manifest.n_members]})
+        planner = None
+        if manifest.has_planner:
+            planner = self._open(contents[PLANNER_FILE], PLANNER_FILE)
+            _check_io(
+                planner, PLANNER_FILE, manifest.obs_dim, {ACTION_OUTPUT: [1, manifest.action_dim]}
+            )
         self._ensemble, self._gating, self._output_names = ensemble, gating, outputs
+        self._planner = planner
         try:
             _check_probe(
                 self.infer(np.zeros((_PROBE_BATCH, manifest.obs_dim), np.float32)), manifest
             )
         except BundleError:
-            self._ensemble = self._gating = None
+            self._ensemble = self._gating = self._planner = None
             raise
         self._manifest = manifest
         self._aggregate_options = {
             "action_bounds": (np.asarray(manifest.action.low), np.asarray(manifest.action.high)),
             "gating_head": manifest.gating_head or "softmax",
         }
+        self._planner_blend = None if manifest.planner is None else manifest.planner.blend
 
     def infer(self, observations: Float32Array, *, gating: bool = True) -> MemberOutputs:
         """Run the graphs on a ``[B, F]`` float32 batch of raw observations.
@@ -209,10 +226,14 @@ class EnsembleRuntime:
         weights = None
         if gating and self._gating is not None:
             weights = self._gating.run([GATING_OUTPUT], feed)[0]
+        planner = None
+        if self._planner is not None:
+            planner = self._planner.run([ACTION_OUTPUT], feed)[0][:, 0, :]
         outputs = MemberOutputs(
             actions=results[0],
             sigma=results[1] if len(results) > 1 else None,
             gating_weights=weights,
+            planner_actions=planner,
         )
         return outputs.rows(0, 1) if lone else outputs
 
@@ -274,6 +295,7 @@ class EnsembleRuntime:
         )
         finite = _all_finite(outputs.actions) and _all_finite(outputs.sigma)
         finite = finite and _all_finite(outputs.gating_weights)
+        finite = finite and _all_finite(outputs.planner_actions)
         # One float64 copy shared by aggregation and diversity (they would each convert).
         actions = outputs.actions.astype(np.float64)
         sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
@@ -319,7 +341,9 @@ class EnsembleRuntime:
                 end = offset + stop - start
                 results[runnable[slot]] = Prediction(
                     strategy=strategy,
-                    aggregate=_aggregate_rows(combined, offset, end),
+                    aggregate=self._planned(
+                        _aggregate_rows(combined, offset, end), outputs.planner_actions, start, stop
+                    ),
                     diversity=_diversity_rows(spread, start, stop),
                     outputs=outputs.rows(start, stop),
                 )
@@ -348,10 +372,19 @@ class EnsembleRuntime:
             return exc
         return Prediction(
             strategy=call.strategy,
-            aggregate=combined,
+            aggregate=self._planned(combined, outputs.planner_actions, rows.start, rows.stop),
             diversity=_diversity_rows(spread, rows.start, rows.stop),
             outputs=mine,
         )
+
+    def _planned(
+        self, combined: Aggregate, planner: Float32Array | None, start: int, stop: int
+    ) -> Aggregate:
+        """The strategy's decision for rows ``start:stop``, blended with the bundle's planner."""
+        if planner is None or self._planner_blend is None:
+            return combined
+        bounds = self._aggregate_options["action_bounds"]
+        return blend_planner(combined, planner[start:stop], self._planner_blend, bounds)
 
     def _open(self, model_bytes: bytes, file_name: str) -> ort.InferenceSession:
         try:
@@ -368,6 +401,7 @@ def _check_finite(outputs: MemberOutputs) -> None:
         _all_finite(outputs.actions)
         and _all_finite(outputs.sigma)
         and _all_finite(outputs.gating_weights)
+        and _all_finite(outputs.planner_actions)
     ):
         return
     bad = ~np.isfinite(outputs.actions).all(axis=(1, 2))
@@ -375,6 +409,8 @@ def _check_finite(outputs: MemberOutputs) -> None:
         bad |= ~np.isfinite(outputs.sigma).all(axis=(1, 2))
     if outputs.gating_weights is not None:
         bad |= ~np.isfinite(outputs.gating_weights).all(axis=1)
+    if outputs.planner_actions is not None:
+        bad |= ~np.isfinite(outputs.planner_actions).all(axis=1)
     if bad.any():
         rows = np.flatnonzero(bad)[:_REPORTED_ROWS].tolist()
         raise NonFiniteOutputError(
@@ -453,6 +489,16 @@ def _check_probe(outputs: MemberOutputs, manifest: Manifest) -> None:
         raise BundleError("test inference gave actions outside the manifest's action bounds")
     if outputs.sigma is not None and not np.all(np.isfinite(outputs.sigma) & (outputs.sigma > 0)):
         raise BundleError("test inference gave σ that is not finite and positive")
+    planner = outputs.planner_actions
+    if planner is not None and not (
+        np.all(np.isfinite(planner))
+        and np.all(planner >= low - _BOUNDS_ATOL)
+        and np.all(planner <= high + _BOUNDS_ATOL)
+    ):
+        raise BundleError(
+            "planner.onnx's test inference gave actions that are not finite or outside the "
+            "manifest's action bounds"
+        )
     weights = outputs.gating_weights
     if weights is None:
         return

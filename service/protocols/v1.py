@@ -86,6 +86,13 @@ class MemberAction(BaseModel):
     sigma: list[float] | None
 
 
+class PlannerAction(BaseModel):
+    """What a bundle's planner proposed and its share of the action (design §2, ``planner``)."""
+
+    action: list[float]
+    blend: float
+
+
 class ActResponse(BaseModel):
     """Answer of ``POST /v1/models/{name}/act``."""
 
@@ -93,8 +100,14 @@ class ActResponse(BaseModel):
     strategy: str
     model: ModelRef
     diversity: ActDiversity
-    weights: list[float] | None = Field(description="Weight each member got in the action.")
+    weights: list[float] | None = Field(
+        description="Weight each member got in the action (scaled by 1 − the planner's blend "
+        "when the bundle has a planner)."
+    )
     members: list[MemberAction] | None
+    planner: PlannerAction | None = Field(
+        default=None, description="With members: true on a bundle with a planner, its action."
+    )
 
 
 class BatchDiversity(BaseModel):
@@ -111,6 +124,9 @@ class ActBatchResponse(BaseModel):
     diversity: BatchDiversity
     weights: list[list[float]] | None
     members: list[list[MemberAction]] | None
+    planner: list[PlannerAction] | None = Field(
+        default=None, description="With members: true on a bundle with a planner, its actions."
+    )
 
 
 class ModelSummary(BaseModel):
@@ -230,6 +246,7 @@ def render_act(prediction: Prediction, manifest: Manifest, members: bool) -> byt
             "diversity": {"action_std": action_std, "sigma_cv": sigma_cv},
             "weights": rows[-1] if weights is not None else None,
             "members": _members(prediction)[0] if members else None,
+            "planner": _first(_planner(prediction, manifest)) if members else None,
         }
     )
 
@@ -252,8 +269,22 @@ def render_batch(prediction: Prediction, manifest: Manifest, members: bool) -> b
             },
             "weights": None if weights is None else rounded(weights),
             "members": _members(prediction) if members else None,
+            "planner": _planner(prediction, manifest) if members else None,
         }
     )
+
+
+def _planner(prediction: Prediction, manifest: Manifest) -> list[dict[str, Any]] | None:
+    """Each row's planner action and blend; ``None`` for a bundle without a planner."""
+    planner = prediction.outputs.planner_actions
+    if planner is None or manifest.planner is None:
+        return None
+    blend = manifest.planner.blend
+    return [{"action": row, "blend": blend} for row in to_json_numbers(planner)]
+
+
+def _first(rows: list[dict[str, Any]] | None) -> dict[str, Any] | None:
+    return None if rows is None else rows[0]
 
 
 def _members(prediction: Prediction) -> list[list[dict[str, Any]]]:

@@ -7,8 +7,8 @@ parameter values, so ``weights`` is a string: comma-separated numbers (``"0.4,0.
 JSON array (``"[0.4, 0.3, 0.2, 0.1]"``); a JSON list is still read. The parameters standard
 clients send for themselves (:data:`CLIENT_PARAMETERS`) are accepted and are not strategy params.
 Outputs ``action``, ``action_std`` and (stochastic bundles) ``sigma_cv``, each FP32
-``[batch, action_dim]``, and ``weights`` ``[batch, members]``: all of them unless the request's
-``outputs`` names some.
+``[batch, action_dim]``, ``weights`` ``[batch, members]`` and (bundles with a planner)
+``planner_action`` ``[batch, action_dim]``: all of them unless the request's ``outputs`` names some.
 
 A model is addressed by name, or by name and version (``/versions/{version}``); the one version a
 bundle serves is its manifest's, and any other is a 404.
@@ -457,6 +457,8 @@ def available_outputs(manifest: Manifest) -> dict[str, int]:
     if manifest.stochastic:
         widths["sigma_cv"] = manifest.action_dim
     widths["weights"] = manifest.n_members
+    if manifest.has_planner:
+        widths["planner_action"] = manifest.action_dim
     return widths
 
 
@@ -495,6 +497,7 @@ def render_infer(prediction: Prediction, manifest: Manifest, request: V2Request)
         "action_std": prediction.diversity.action_std,
         "sigma_cv": prediction.diversity.sigma_cv,
         "weights": prediction.aggregate.weights,
+        "planner_action": prediction.outputs.planner_actions,
     }
     body: dict[str, Any] = {"model_name": manifest.name, "model_version": manifest.version}
     if request.id is not None:
