@@ -28,7 +28,8 @@ import pytest
 from clients.client import ChorusClient
 from clients.drive import DriveConfig, DriveResult, drive
 from clients.sim.vec_env import VecBatteryEnv
-from service.aggregation import aggregate
+from service.aggregation import aggregate, blend_planner
+from service.bundle import PLANNER_FILE, read_manifest
 from service.payloads import to_json_numbers
 
 pytest.register_assert_rewrite("tests.service_fixtures")
@@ -64,13 +65,21 @@ def _in_process_week(
 ) -> tuple[np.ndarray, np.ndarray]:
     """A week of `buildings` with the bundle in-process, all buildings in one onnxruntime batch.
 
-    Actions are rounded as the service writes numbers into its JSON answers
-    (`service.payloads.to_json_numbers`), so that they are the values a client receives.
+    Actions are blended with the bundle's planner when it has one (the embedded default does:
+    `service.aggregation.blend_planner`) and rounded as the service writes numbers into its JSON
+    answers (`service.payloads.to_json_numbers`), so that they are the values a client receives.
     Returns the actions `[hours, buildings]` and the costs `[2, buildings]` (price, emission).
     """
     session = ort.InferenceSession(
         str(bundle / "ensemble.onnx"), providers=["CPUExecutionProvider"]
     )
+    manifest = read_manifest(bundle)
+    planner = None
+    if manifest.planner is not None:
+        planner = ort.InferenceSession(
+            str(bundle / PLANNER_FILE), providers=["CPUExecutionProvider"]
+        )
+    bounds = (np.array(manifest.action.low), np.array(manifest.action.high))
     env = VecBatteryEnv(list(buildings), "test")
     obs = env.reset()
     actions = []
@@ -81,8 +90,11 @@ def _in_process_week(
         member_actions, sigma = (
             out[: len(obs)] for out in session.run(["action", "sigma"], {"observation": doubled})
         )
-        exact = aggregate(strategy, member_actions, sigma).action[:, 0]
-        action = np.asarray(to_json_numbers(exact))
+        combined = aggregate(strategy, member_actions, sigma)
+        if planner is not None and manifest.planner is not None:
+            planned = planner.run(["action"], {"observation": doubled})[0][: len(obs), 0, :]
+            combined = blend_planner(combined, planned, manifest.planner.blend, bounds)
+        action = np.asarray(to_json_numbers(combined.action[:, 0]))
         actions.append(action)
         obs = env.step(action).obs
     costs = env.costs()

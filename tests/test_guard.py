@@ -366,22 +366,33 @@ def test_chorus_drive_discharge_guard_equals_in_process(chorus_serve: str) -> No
     assert all(b["score"] != g["score"] for b, g in zip(both, guarded, strict=True))
 
 
-def test_pooled_bundle_holds_the_default_and_drives_as_in_process(chorus_serve: str) -> None:
-    # The embedded `pooled` bundle is the default's method's five fold-1 trials; trial 0, the
-    # default, comes first, so its first four members must answer as the default's four.
-    from exporter.evaluation import bundle_members_fn
-
+def test_pooled_bundle_drives_as_in_process(chorus_serve: str) -> None:
     if not (DEFAULT_REPO / "pooled" / "manifest.json").exists():
         pytest.skip("the embedded pooled bundle is not in this checkout")
-    obs = VecBatteryEnv(list(DRIVEN_BUILDINGS), "test").reset()
-    pooled_actions, pooled_sigma = bundle_members_fn(DEFAULT_REPO / "pooled")(obs)
-    default_actions, default_sigma = bundle_members_fn(DEFAULT_REPO / "default")(obs)
-    assert pooled_actions.shape[1] == 20 and pooled_sigma is not None and default_sigma is not None
-    np.testing.assert_allclose(pooled_actions[:, :4], default_actions, atol=1e-5)
-    np.testing.assert_allclose(pooled_sigma[:, :4], default_sigma, atol=1e-5)
     rows = _chorus_drive(chorus_serve, "--model", "pooled", "--rule-blend", "0.4")
     assert all(r["rule_blend"] == 0.4 and r["blend_rule"] == "rbc_chorus" for r in rows)
     np.testing.assert_array_equal([r["score"] for r in rows], _in_process(None, 0.4, "pooled"))
+
+
+def test_the_default_is_pooled_with_the_sdp_as_planner() -> None:
+    """The embedded default (2026-12-24.2) is the pooled bundle's 20 members, min-σ, with the
+    `sdp` bundle's graph as its planner at blend 0.9 (docs/results/training/sdp/)."""
+    from service.bundle import PLANNER_FILE, read_manifest
+
+    for name in ("default", "pooled", "sdp"):
+        if not (DEFAULT_REPO / name / "manifest.json").exists():
+            pytest.skip(f"the embedded {name} bundle is not in this checkout")
+    default = read_manifest(DEFAULT_REPO / "default")
+    assert default.planner is not None and default.planner.blend == 0.9
+    assert default.planner.algorithm == "sdp" and default.default_strategy == "min_sigma"
+    assert default.n_members == 20 and default.stochastic
+    pooled, sdp = DEFAULT_REPO / "pooled", DEFAULT_REPO / "sdp"
+    assert (DEFAULT_REPO / "default" / "ensemble.onnx").read_bytes() == (
+        pooled / "ensemble.onnx"
+    ).read_bytes()
+    assert (DEFAULT_REPO / "default" / PLANNER_FILE).read_bytes() == (
+        sdp / "ensemble.onnx"
+    ).read_bytes()
 
 
 def test_the_sdp_blend_drives_as_in_process(chorus_serve: str) -> None:
@@ -395,6 +406,9 @@ def test_the_sdp_blend_drives_as_in_process(chorus_serve: str) -> None:
     expected = _in_process(None, 0.9, "pooled", blend_rule="sdp")
     np.testing.assert_array_equal([r["score"] for r in rows], expected)
     assert not np.array_equal(expected, _in_process(None, 0.9, "pooled"))  # not the hand rule
+    # The default serves the same blend itself (its planner); the rounding differs, as the
+    # client blends a JSON-rounded answer with the float64 numpy plan.
+    np.testing.assert_allclose(_in_process(None), expected, rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize(

@@ -37,7 +37,11 @@ from service.bundle import BundleError, Manifest, read_files, read_manifest, uns
 from service.runtime import EnsembleRuntime
 from tests.service_fixtures import random_weights, running_server
 
-DEFAULT = Path(__file__).resolve().parents[1] / "service" / "models" / "default"
+DEFAULT = (
+    Path(__file__).resolve().parents[1] / "docs/results/training/domain_randomization/bundle_trial0"
+)
+"""A trained format 1 bundle (diverse SAC, N = 4): the randomised method's fold-1 trial 0, which
+was the embedded default (2026-12-18.2) until that became the pooled bundle with a planner."""
 OBS_DIM = 28
 SB3_INPUTS = ("hour", "solar_generation", "electrical_storage_soc", "electricity_pricing")
 
@@ -99,6 +103,8 @@ def composed(tmp_path_factory: pytest.TempPathFactory, sb3_actor_file: Path) -> 
     """models/het: default members 0 and 2, a deterministic format 1 bundle, the SB3 actor."""
     repo = tmp_path_factory.mktemp("models")
     shutil.copytree(DEFAULT, repo / "default")
+    manifest = json.loads((repo / "default" / "manifest.json").read_text())
+    (repo / "default" / "manifest.json").write_text(json.dumps(manifest | {"name": "default"}))
     det = random_weights(members=3, hidden=(24, 12), stochastic=False, seed=5)
     det = StackedActorWeights(**{**det.__dict__, "action_scale": np.array([0.5])})
     det_dir = write_bundle_v2(

@@ -1,6 +1,13 @@
-"""The embedded default bundle, chosen by the protocol's statistics (issue #14.3).
+"""The learned ensemble the protocol's statistics choose (issue #14.3).
 
-    PYTHONPATH=. .venv/bin/python docs/results/training/protocol_3folds/make_default.py [--write]
+    PYTHONPATH=. .venv/bin/python docs/results/training/protocol_3folds/make_default.py
+
+Until 2026-12-24 this script also wrote the embedded default (``--write``: version 2026-12-18.2,
+the chosen ``randomised`` fold-1 bundle under σ-weighted). Since then the default is the
+protocol's best method, that method's five fold-1 bundles pooled, min-σ, blended with the
+stochastic DP as the bundle's planner (``chorus compose docs/results/training/sdp/
+default_bundle.json --out service/models/default``; ``../sdp/README.md``), so this script only
+reports the choice among the learned ensembles, on which that bundle's members rest.
 
 1. **Method and strategy**: among the protocol's SAC ensembles (``assemble.gather()``: every
    committed 40-episode run of every fold) that have runs on every fold reached so far, under
@@ -10,20 +17,13 @@
 2. **Which trial ships**: the default has always been a fold-1 model (trained on buildings 1–5),
    so the candidates are that method's fold-1 bundles; the one with the lowest cost on the
    *sources'* train split under the chosen strategy ships. No target score chooses it.
-3. ``--write``: copy it to ``service/models/default`` as bundle ``default``, version
-   :data:`VERSION`, default strategy the chosen one. Only ``name``, ``version`` and
-   ``default_strategy`` of its manifest change (``ensemble.onnx`` and its hash do not), and the
-   result is read back by the service's own manifest reader.
 
-It then prints the shipped bundle's fold-1 test cost (the number ``chorus drive`` over HTTP must
-reproduce), without and behind the controller's discharge guard (share 1.0, fixed before).
+It then prints the chosen bundle's fold-1 test cost, without and behind the controller's
+discharge guard (share 1.0, fixed before).
 """
 
 from __future__ import annotations
 
-import json
-import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -32,15 +32,12 @@ from clients.sim.splits import sources, targets
 from exporter.evaluation import bundle_members_fn, evaluate_ensemble
 from exporter.protocol.runs import method
 from exporter.significance import p_values
-from service.bundle import read_manifest
 
 # assemble.py sits beside this script, whose directory Python puts first on sys.path.
 from assemble import gather  # isort: skip
 
 HERE = Path(__file__).parent
 ROOT = HERE.parents[3]
-DEFAULT = ROOT / "service" / "models" / "default"
-VERSION = "2026-12-18.2"
 STRATEGIES = ("sigma_weighted", "min_sigma")
 CANDIDATE_BUNDLES = {
     "randomised": sorted((HERE.parent / "domain_randomization").glob("bundle_trial*")),
@@ -105,30 +102,10 @@ def choose_trial(name: str, strategy: str) -> Path:
     return min(train, key=lambda b: train[b])
 
 
-def write_default(bundle: Path, strategy: str) -> None:
-    """``bundle`` as the embedded default (name, version and default strategy changed only)."""
-    manifest = json.loads((bundle / "manifest.json").read_text())
-    manifest |= {"name": "default", "version": VERSION, "default_strategy": strategy}
-    if DEFAULT.exists():
-        shutil.rmtree(DEFAULT)
-    shutil.copytree(bundle, DEFAULT)
-    (DEFAULT / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
-    written = read_manifest(DEFAULT)
-    assert (written.name, written.version, written.default_strategy) == (
-        "default",
-        VERSION,
-        strategy,
-    )
-
-
 def main() -> None:
     name, strategy = choose_method()
     chosen = choose_trial(name, strategy)
     print(f"chosen: {name} {strategy}, {chosen.relative_to(ROOT)}")
-    if "--write" in sys.argv:
-        write_default(chosen, strategy)
-        chosen = DEFAULT
-        print(f"written: {DEFAULT.relative_to(ROOT)} ({VERSION})")
     for guard in (None, 1.0):
         evaluation = evaluate_ensemble(
             bundle_members_fn(chosen), targets(1), "test", list(STRATEGIES), discharge_guard=guard

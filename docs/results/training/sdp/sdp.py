@@ -9,9 +9,10 @@ it acts on the fold's 10 targets over the test split (Jan–Jul), which it has n
 Then it is blended with the fold's pooled ensemble (``../pooled/pooled.py``: every kept
 ``randomised`` bundle's members as one ensemble): ``a = (1 − α)·ensemble + α·sdp``, clipped to
 [−1, 1], the ensemble under σ-weighted, min-σ or the mean. α = 0 is the pooled ensemble, α = 1
-the controller alone. The mean blend is the one a bundle can serve itself: the pooled members and
-the controller's ONNX actor composed into one bundle under ``weighted`` with weights
-(1 − α)/N for each of the N members and α for the controller (``service/models/default``).
+the controller alone. The mean blend is the one a plain bundle could serve (the pooled members
+and the controller's ONNX actor as members under ``weighted``, (1 − α)/N each and α for the
+controller); the σ blends need the controller as the bundle's planner instead
+(``service/models/default``, ``default_bundle.json``).
 
 **What chooses**: per fold and strategy, α is the one with the lowest cost on the fold's
 *sources'* train split. Every variant's test cost on the targets is printed beside it and chose
