@@ -11,7 +11,8 @@ its default strategy (or ``--strategy NAME``), with ``--discharge-guard SHARE`` 
 ``service.aggregation``, each action rounded as the server writes it into JSON, blended with the
 rule (``--blend-rule``: ``rbc_chorus`` by default, or ``sdp``) and guarded as the controller
 does; ``exporter.evaluation.evaluate_ensemble`` (no JSON rounding) is printed beside it when
-there is no blend.
+there is no blend, neither the controller's nor a planner's (``served_policy`` applies a bundle's
+``planner.onnx``; ``evaluate_ensemble`` scores the members alone).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from clients.sim.rollout import run_policy
 from clients.sim.splits import targets
 from clients.sim.vec_env import VecBatteryEnv
 from exporter.evaluation import bundle_members_fn, evaluate_ensemble, served_policy
+from service.bundle import read_manifest
 
 DEFAULT = Path("service/models/default")
 
@@ -53,7 +55,7 @@ print(f"strategy {strategy}, guard share {share}, rule blend {args.blend}{rule}"
 same = bool((http == costs.score).all())
 print(f"per-building scores over HTTP == in-process (JSON-rounded): {same}")
 print(f"ratio of sums: in-process {ratio_of_sums_score(costs)!r}")
-if args.blend is None:
+if args.blend is None and read_manifest(args.bundle).planner is None:
     exact = evaluate_ensemble(
         bundle_members_fn(args.bundle), buildings, "test", [strategy], discharge_guard=share
     )
