@@ -11,7 +11,9 @@
    ``runs/protocol120`` (fold 1's is the default's run, ``../histories/``);
 4. fold 1's N sweep, N ∈ {2, 8} at λ = 0.4, trial 0, into ``runs/protocol40_nsweep``
    (N = 1 is ``single``, N = 4 ``diverse_0.4``);
-5. the λ sweep's trials 2–4 (and 0.8's trial 1), then the N sweep's trials 1–4.
+5. the λ sweep's trials 2–4 (and 0.8's trial 1), then the N sweep's trials 1–4;
+6. more 120-episode diverse_0.4 runs into ``runs/protocol120``: fold 1 trial 0 (the old default's
+   run kept no history, so fold 1 had no 8+N / 40 / 80 columns), then trial 1 of every fold.
 
 Session 8 moved the λ sweep before the 120-episode runs: a 40-episode run fits in what is left
 of a session after the folds' trials, a 120-episode one (about an hour on one core) does not,
@@ -72,6 +74,10 @@ QUEUE = [
         ("protocol40_nsweep", f"diverse_0.4_n{n}", 1, trial, 40)
         for trial in range(1, 5)
         for n in (2, 8)
+    ),
+    *(
+        ("protocol120", "diverse_0.4", fold, trial, 120)
+        for fold, trial in ((1, 0), (1, 1), (2, 1), (3, 1))
     ),
 ]
 
