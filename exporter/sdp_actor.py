@@ -2,6 +2,7 @@
 
     python -m exporter.sdp_actor --out sdp.onnx          # fitted on fold 1's sources, train split
     python -m exporter.sdp_actor --out big.onnx --capacity-kwh 13.5 --power-kw 5  # another battery
+    python -m exporter.sdp_actor --out mine.onnx --history home.csv --capacity-kwh 10  # own data
     chorus compose spec.json --out service/models/sdp    # spec: {"onnx": "sdp.onnx"}
 
 The graph computes what `clients.sim.sdp.SdpPolicy.__call__` computes, in float64 from the
@@ -9,6 +10,14 @@ float32 observation: the same tables, candidates, battery model, tie rule and cl
 served action equals the numpy policy's to float rounding (`tests/test_sdp.py` compares them).
 Non-finite rows, which the numpy policy answers with 0, never reach it: the service refuses
 them with a 4xx.
+``--history FILE`` (repeatable: one file per home, or per stretch of one) fits it on a home's own
+hourly record instead of fold 1's sources: a CSV whose header names at least
+``clients.sim.sdp.HISTORY_FIELDS`` — ``hour`` (1–24, CityLearn's), ``non_shiftable_load`` and
+``solar_generation`` (kWh in the hour), ``electricity_pricing`` ($/kWh) and ``carbon_intensity``
+(kg/kWh) — one row per hour in time order; other columns are ignored, an empty cell is a gap.
+Pairs across a gap or a skipped hour are dropped (`clients.sim.sdp.history_pairs`), and every
+clock hour needs ``MIN_SAMPLES`` pairs, so about three weeks of record at the least.
+
 Its one input is ``[batch, 4]``: ``hour``, ``non_shiftable_load``, ``solar_generation`` and
 ``electrical_storage_soc``, declared in the file's ``chorus.*`` metadata
 (`exporter.external`) with ``output = "action"``, so ``chorus compose`` maps it into any bundle
@@ -19,6 +28,7 @@ already within the bundle's [−1, 1].
 from __future__ import annotations
 
 import argparse
+import csv
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -28,8 +38,8 @@ import onnx
 import torch
 from torch import Tensor, nn
 
-from clients.sim.citylearn_data import load_building
-from clients.sim.sdp import TIE_TOLERANCE, SdpPolicy, fit_on
+from clients.sim.citylearn_data import OBSERVATION_NAMES, BatterySpec, load_building
+from clients.sim.sdp import HISTORY_FIELDS, TIE_TOLERANCE, SdpPolicy, fit, fit_on, history_pairs
 from clients.sim.splits import parse_buildings
 from exporter.external import write_metadata
 
@@ -161,15 +171,68 @@ def export(policy: SdpPolicy, path: Path) -> None:
     onnx.save(model, str(path))
 
 
+def read_history(path: Path) -> np.ndarray:
+    """A home's hourly record (module docstring) as ``[hours, 28]`` observations, NaN where the
+    file records nothing (the columns ``fit`` does not read, and empty cells).
+
+    Raises:
+        ValueError: an unreadable file, a header without one of ``HISTORY_FIELDS``, or a cell
+            that is not a number (named by line and column).
+    """
+    try:
+        with path.open(newline="", encoding="utf-8") as handle:
+            reader = csv.DictReader(handle)
+            missing = [name for name in HISTORY_FIELDS if name not in (reader.fieldnames or [])]
+            if missing:
+                raise ValueError(f"{path}: the header lacks {', '.join(missing)}")
+            rows = []
+            for line, record in enumerate(reader, start=2):
+                row = np.full(len(OBSERVATION_NAMES), np.nan)
+                for name in HISTORY_FIELDS:
+                    text = (record[name] or "").strip()
+                    try:
+                        row[OBSERVATION_NAMES.index(name)] = float(text) if text else np.nan
+                    except ValueError:
+                        raise ValueError(
+                            f"{path}, line {line}: {name} is {text!r}, not a number"
+                        ) from None
+                rows.append(row)
+    except OSError as exc:
+        raise ValueError(f"{path}: {exc.strerror or exc}") from None
+    if not rows:
+        raise ValueError(f"{path}: no rows after the header")
+    return np.stack(rows)
+
+
+def fit_history(paths: list[Path], spec: BatterySpec) -> tuple[SdpPolicy, int, int]:
+    """`clients.sim.sdp.fit` on the pairs of every history file: (policy, pairs, dropped)."""
+    now, following, dropped = [], [], 0
+    for path in paths:
+        pairs = history_pairs(read_history(path))
+        now.append(pairs[0])
+        following.append(pairs[1])
+        dropped += pairs[2]
+    now_obs, next_obs = np.concatenate(now), np.concatenate(following)
+    return fit(now_obs, next_obs, spec), len(now_obs), dropped
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m exporter.sdp_actor --out FILE [--fit-buildings 1-5] [--capacity-kwh C]
-    [--power-kw P]``: fit the policy and write it as an actor (exit 2 for bad arguments)."""
+    """``python -m exporter.sdp_actor --out FILE [--fit-buildings 1-5 | --history CSV ...]
+    [--capacity-kwh C] [--power-kw P]``: fit the policy and write it as an actor (exit 2 for
+    bad arguments or a history it cannot fit on)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--out", type=Path, required=True, help="the ONNX file to write")
     parser.add_argument(
         "--fit-buildings",
-        default="1-5",
+        default=None,
         help="buildings whose train split it is fitted on, e.g. 1-5 or 6,7 (default: 1-5)",
+    )
+    parser.add_argument(
+        "--history",
+        type=Path,
+        action="append",
+        default=None,
+        help="fit on a home's own hourly CSV instead (repeatable; see the module docstring)",
     )
     parser.add_argument(
         "--capacity-kwh", type=float, default=None, help="plan for this capacity (default: 6.4)"
@@ -179,7 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        buildings = parse_buildings(args.fit_buildings)
+        if args.history and args.fit_buildings is not None:
+            raise ValueError("--history and --fit-buildings are alternatives: give one")
+        buildings = parse_buildings(args.fit_buildings or "1-5")
         for name in ("capacity_kwh", "power_kw"):
             value = getattr(args, name)
             if value is not None and not 0.0 < value < float("inf"):
@@ -192,7 +257,15 @@ def main(argv: list[str] | None = None) -> int:
         capacity_kwh=args.capacity_kwh or spec.capacity_kwh,
         nominal_power_kw=args.power_kw or spec.nominal_power_kw,
     )
-    export(fit_on(buildings, "train", spec=spec), args.out)
+    if args.history:
+        try:
+            policy, pairs, dropped = fit_history(args.history, spec)
+        except ValueError as exc:
+            parser.error(f"--history: {exc}")
+        print(f"fitted on {pairs} hour pairs ({dropped} dropped at gaps)", file=sys.stderr)
+    else:
+        policy = fit_on(buildings, "train", spec=spec)
+    export(policy, args.out)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

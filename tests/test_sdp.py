@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import csv
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,7 +17,16 @@ from clients.sim.battery import BatteryParams, initial_state, step_battery
 from clients.sim.citylearn_data import OBSERVATION_NAMES, load_building
 from clients.sim.costs import ratio_of_sums_score
 from clients.sim.rollout import run_policy
-from clients.sim.sdp import BatteryModel, SdpPolicy, default_policy, fit, fit_on
+from clients.sim.sdp import (
+    HISTORY_FIELDS,
+    BatteryModel,
+    SdpPolicy,
+    default_policy,
+    fit,
+    fit_on,
+    history_pairs,
+    observation_pairs,
+)
 from clients.sim.splits import sources
 from clients.sim.vec_env import VecBatteryEnv
 
@@ -261,3 +273,110 @@ def test_the_actor_command_plans_for_the_battery_it_is_given(
             main(["--out", str(tmp_path / "x.onnx"), *bad])
         assert exit_info.value.code == 2
     assert "--capacity-kwh must be > 0" in capsys.readouterr().err
+
+
+# --- fitting on a home's own history -----------------------------------------------------------
+
+
+def _home_history(building: int, split: str) -> np.ndarray:
+    """A home's hourly record as a monitoring system would keep it: ``[hours, 28]``."""
+    now, following = observation_pairs([building], split)
+    return np.concatenate([now, following[-1:]])
+
+
+def _write_history(path: Path, rows: np.ndarray, fields: tuple[str, ...] = HISTORY_FIELDS) -> None:
+    with path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["timestamp", *fields])
+        for i, row in enumerate(rows):
+            cells = [
+                "" if np.isnan(row[COLUMN[f]]) else repr(float(row[COLUMN[f]])) for f in fields
+            ]
+            writer.writerow([f"t{i}", *cells])
+
+
+def test_history_pairs_drop_gaps_and_outages() -> None:
+    rows = _home_history(6, "train")[:100].copy()
+    now, following, dropped = history_pairs(rows)
+    assert dropped == 0 and len(now) == 99
+    np.testing.assert_array_equal(following[:-1], now[1:])
+    rows[10, COLUMN["non_shiftable_load"]] = np.nan  # a meter outage: pairs 9→10 and 10→11 go
+    gap = np.delete(rows, 50, axis=0)  # a lost hour: 49→51 is no pair
+    now, following, dropped = history_pairs(gap)
+    assert dropped == 3 and len(now) == len(gap) - 1 - 3
+    assert np.all(following[:, COLUMN["hour"]] == now[:, COLUMN["hour"]] % 24 + 1)
+    with pytest.raises(ValueError, match="a history is"):
+        history_pairs(rows[:, :5])
+
+
+def test_the_actor_command_fits_a_homes_own_history(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A CSV of building 6's train split gives exactly the policy `fit` makes of its pairs."""
+    pytest.importorskip("torch")
+    import onnxruntime
+
+    from exporter.sdp_actor import INPUTS, main
+
+    history = tmp_path / "home.csv"
+    _write_history(history, _home_history(6, "train"))
+    out = tmp_path / "mine.onnx"
+    assert main(["--out", str(out), "--history", str(history), "--capacity-kwh", "10"]) == 0
+    assert "fitted on 3671 hour pairs (0 dropped at gaps)" in capsys.readouterr().err
+    spec = replace(load_building(1).battery, capacity_kwh=10.0)
+    expected = fit(*observation_pairs([6], "train"), spec)
+    obs = _real_observations()[:500]
+    session = onnxruntime.InferenceSession(str(out))
+    served = session.run(None, {"observation": obs[:, [COLUMN[n] for n in INPUTS]]})[0][:, 0]
+    np.testing.assert_array_equal(served, expected(obs).astype(np.float32))
+    assert not np.array_equal(served, default_policy(10.0)(obs).astype(np.float32))
+
+
+@pytest.mark.parametrize(
+    ("write", "message"),
+    [
+        (
+            lambda p: _write_history(p, _home_history(6, "train"), HISTORY_FIELDS[:3]),
+            "the header lacks electricity_pricing, carbon_intensity",
+        ),
+        (
+            lambda p: p.write_text(
+                "hour,non_shiftable_load,solar_generation,electricity_pricing,"
+                "carbon_intensity\n1,0.5,0,abc,0.2\n"
+            ),
+            "line 2: electricity_pricing",
+        ),
+        (lambda p: _write_history(p, _home_history(6, "train")[:200]), "every clock hour needs"),
+        (
+            lambda p: p.write_text(
+                "hour,non_shiftable_load,solar_generation,electricity_pricing,carbon_intensity\n"
+            ),
+            "no rows after the header",
+        ),
+    ],
+)
+def test_the_actor_command_refuses_a_history_it_cannot_fit(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], write: Any, message: str
+) -> None:
+    from exporter.sdp_actor import main
+
+    history = tmp_path / "home.csv"
+    write(history)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--out", str(tmp_path / "x.onnx"), "--history", str(history)])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x.onnx").exists()
+
+
+def test_history_and_fit_buildings_are_alternatives(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from exporter.sdp_actor import main
+
+    with pytest.raises(SystemExit):
+        main(["--out", "x.onnx", "--history", "a.csv", "--fit-buildings", "1-5"])
+    assert "alternatives" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--out", "x.onnx", "--history", str(tmp_path / "missing.csv")])
+    assert "missing.csv" in capsys.readouterr().err

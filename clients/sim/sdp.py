@@ -374,6 +374,41 @@ def observation_pairs(
     return rows[:-1].reshape(-1, rows.shape[-1]), rows[1:].reshape(-1, rows.shape[-1])
 
 
+HISTORY_FIELDS = (
+    "hour",
+    "non_shiftable_load",
+    "solar_generation",
+    "electricity_pricing",
+    "carbon_intensity",
+)
+"""The observations `fit` reads: what a home's own history must record, hour by hour."""
+
+
+def history_pairs(
+    observations: NDArray[np.floating],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
+    """The (observation, next observation) pairs of one home's hourly history ``[T, 28]``.
+
+    Row i pairs with row i + 1 only when the latter is the next clock hour (CityLearn's hour
+    1–24: ``hour % 24 + 1``) and both rows' :data:`HISTORY_FIELDS` are finite, so a gap in the
+    record (a missing hour, a meter outage written as NaN) drops the pairs across it instead of
+    teaching the chain a transition that never happened.
+
+    Returns:
+        ``now``, ``next`` (``[P, 28]`` float64) and the number of pairs dropped.
+    """
+    rows = np.asarray(observations, dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[1] != len(OBSERVATION_NAMES):
+        raise ValueError(f"a history is [hours, {len(OBSERVATION_NAMES)}], got {rows.shape}")
+    read = [OBSERVATION_NAMES.index(name) for name in HISTORY_FIELDS]
+    finite = np.all(np.isfinite(rows[:, read]), axis=1)
+    hour = rows[:, _HOUR]
+    with np.errstate(invalid="ignore"):
+        follows: NDArray[np.bool_] = np.equal(rows[1:, _HOUR], np.mod(hour[:-1], 24.0) + 1.0)
+    keep = follows & finite[:-1] & finite[1:]
+    return rows[:-1][keep], rows[1:][keep], int(len(keep) - keep.sum())
+
+
 def fit_on(
     buildings: Sequence[int],
     split: str = "train",
