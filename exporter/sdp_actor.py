@@ -16,7 +16,10 @@ hourly record instead of fold 1's sources: a CSV whose header names at least
 ``solar_generation`` (kWh in the hour), ``electricity_pricing`` ($/kWh) and ``carbon_intensity``
 (kg/kWh) — one row per hour in time order; other columns are ignored, an empty cell is a gap.
 Pairs across a gap or a skipped hour are dropped (`clients.sim.sdp.history_pairs`), and every
-clock hour needs ``MIN_SAMPLES`` pairs, so about three weeks of record at the least.
+clock hour needs ``MIN_SAMPLES`` pairs, so about three weeks of record at the least. With
+``--fit-buildings`` too, the home's pairs are pooled with those buildings' train split:
+``docs/results/training/sdp/own_history.md`` measured that pooled fit below both the home's own
+and the sources' alone.
 
 Its one input is ``[batch, 4]``: ``hour``, ``non_shiftable_load``, ``solar_generation`` and
 ``electrical_storage_soc``, declared in the file's ``chorus.*`` metadata
@@ -30,6 +33,7 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -39,7 +43,15 @@ import torch
 from torch import Tensor, nn
 
 from clients.sim.citylearn_data import OBSERVATION_NAMES, BatterySpec, load_building
-from clients.sim.sdp import HISTORY_FIELDS, TIE_TOLERANCE, SdpPolicy, fit, fit_on, history_pairs
+from clients.sim.sdp import (
+    HISTORY_FIELDS,
+    TIE_TOLERANCE,
+    SdpPolicy,
+    fit,
+    fit_on,
+    history_pairs,
+    observation_pairs,
+)
 from clients.sim.splits import parse_buildings
 from exporter.external import write_metadata
 
@@ -204,16 +216,23 @@ def read_history(path: Path) -> np.ndarray:
     return np.stack(rows)
 
 
-def fit_history(paths: list[Path], spec: BatterySpec) -> tuple[SdpPolicy, int, int]:
-    """`clients.sim.sdp.fit` on the pairs of every history file: (policy, pairs, dropped)."""
+def fit_history(
+    paths: list[Path], spec: BatterySpec, buildings: Sequence[int] = ()
+) -> tuple[SdpPolicy, int, int]:
+    """`clients.sim.sdp.fit` on the pairs of every history file and of ``buildings``' train
+    split: (policy, the files' pairs, pairs dropped at their gaps)."""
     now, following, dropped = [], [], 0
     for path in paths:
         pairs = history_pairs(read_history(path))
         now.append(pairs[0])
         following.append(pairs[1])
         dropped += pairs[2]
-    now_obs, next_obs = np.concatenate(now), np.concatenate(following)
-    return fit(now_obs, next_obs, spec), len(now_obs), dropped
+    own = sum(len(part) for part in now)
+    if buildings:
+        theirs = observation_pairs(list(buildings), "train")
+        now.append(theirs[0])
+        following.append(theirs[1])
+    return fit(np.concatenate(now), np.concatenate(following), spec), own, dropped
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -232,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
         type=Path,
         action="append",
         default=None,
-        help="fit on a home's own hourly CSV instead (repeatable; see the module docstring)",
+        help="fit on a home's own hourly CSV (repeatable; with --fit-buildings, pooled with "
+        "their train split; see the module docstring)",
     )
     parser.add_argument(
         "--capacity-kwh", type=float, default=None, help="plan for this capacity (default: 6.4)"
@@ -242,8 +262,6 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        if args.history and args.fit_buildings is not None:
-            raise ValueError("--history and --fit-buildings are alternatives: give one")
         buildings = parse_buildings(args.fit_buildings or "1-5")
         for name in ("capacity_kwh", "power_kw"):
             value = getattr(args, name)
@@ -259,10 +277,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     if args.history:
         try:
-            policy, pairs, dropped = fit_history(args.history, spec)
+            pooled = buildings if args.fit_buildings is not None else ()
+            policy, pairs, dropped = fit_history(args.history, spec, pooled)
         except ValueError as exc:
             parser.error(f"--history: {exc}")
-        print(f"fitted on {pairs} hour pairs ({dropped} dropped at gaps)", file=sys.stderr)
+        beside = f", with buildings {list(pooled)}' train split" if pooled else ""
+        print(
+            f"fitted on {pairs} hour pairs of the history ({dropped} dropped at gaps){beside}",
+            file=sys.stderr,
+        )
     else:
         policy = fit_on(buildings, "train", spec=spec)
     export(policy, args.out)

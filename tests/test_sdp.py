@@ -322,7 +322,7 @@ def test_the_actor_command_fits_a_homes_own_history(
     _write_history(history, _home_history(6, "train"))
     out = tmp_path / "mine.onnx"
     assert main(["--out", str(out), "--history", str(history), "--capacity-kwh", "10"]) == 0
-    assert "fitted on 3671 hour pairs (0 dropped at gaps)" in capsys.readouterr().err
+    assert "fitted on 3671 hour pairs of the history (0 dropped at gaps)" in capsys.readouterr().err
     spec = replace(load_building(1).battery, capacity_kwh=10.0)
     expected = fit(*observation_pairs([6], "train"), spec)
     obs = _real_observations()[:500]
@@ -369,14 +369,29 @@ def test_the_actor_command_refuses_a_history_it_cannot_fit(
     assert not (tmp_path / "x.onnx").exists()
 
 
-def test_history_and_fit_buildings_are_alternatives(
+def test_a_history_pools_with_the_fit_buildings(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from exporter.sdp_actor import main
+    pytest.importorskip("torch")
+    import onnxruntime
 
-    with pytest.raises(SystemExit):
-        main(["--out", "x.onnx", "--history", "a.csv", "--fit-buildings", "1-5"])
-    assert "alternatives" in capsys.readouterr().err
+    from exporter.sdp_actor import INPUTS, main
+
+    history = tmp_path / "home.csv"
+    _write_history(history, _home_history(6, "train"))
+    out = tmp_path / "both.onnx"
+    assert main(["--out", str(out), "--history", str(history), "--fit-buildings", "1,2"]) == 0
+    assert "with buildings [1, 2]' train split" in capsys.readouterr().err
+    own, theirs = observation_pairs([6], "train"), observation_pairs([1, 2], "train")
+    expected = fit(
+        np.concatenate([own[0], theirs[0]]),
+        np.concatenate([own[1], theirs[1]]),
+        load_building(1).battery,
+    )
+    obs = _real_observations()[:500]
+    session = onnxruntime.InferenceSession(str(out))
+    served = session.run(None, {"observation": obs[:, [COLUMN[n] for n in INPUTS]]})[0][:, 0]
+    np.testing.assert_array_equal(served, expected(obs).astype(np.float32))
     with pytest.raises(SystemExit):
         main(["--out", "x.onnx", "--history", str(tmp_path / "missing.csv")])
     assert "missing.csv" in capsys.readouterr().err
