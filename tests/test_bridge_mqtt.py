@@ -190,6 +190,7 @@ def test_a_week_over_mqtt_equals_the_http_drive_through_a_broker_restart(
         probe.close()
     log = (tmp_path / "bridge.log").read_text()
     assert "lost the broker" in log, log[-3000:]
+    assert "planner made for" not in log  # the default's planner is for this 6.4 kWh battery
 
     reference = drive(
         DriveConfig(url=chorus_url, buildings=(6,), hours=WEEK_H, deadline_seconds=DEADLINE_S)

@@ -320,3 +320,25 @@ def test_served_answers_carry_the_planner(planned: Path, planned_server: str) ->
     outputs = {o["name"]: o["data"] for o in infer["outputs"]}
     assert outputs["action"] == [a[0] for a in batch["actions"]]
     assert outputs["planner_action"] == [p["action"][0] for p in batch["planner"]]
+
+
+# --- the bridge's check of a planner against the home's battery -----------------------------------
+
+
+def test_the_bridge_warns_when_the_planner_is_for_another_battery() -> None:
+    from clients.home.cli import planner_battery_warning
+    from service.settings import embedded_model_dir
+
+    bundle = embedded_model_dir() / "default"
+    if not (bundle / "manifest.json").exists():
+        pytest.skip("the embedded default bundle is not in this checkout")
+    manifest = read_manifest(bundle).model_dump(mode="json")
+    assert planner_battery_warning(manifest, 6.4, 5.0) is None
+    warning = planner_battery_warning(manifest, 12.8, 5.0)
+    assert warning is not None
+    assert "6.4 kWh / 5 kW battery" in warning and "12.8 kWh / 5 kW" in warning
+    assert "--blend-rule sdp" in warning
+    assert planner_battery_warning(manifest, 6.4, 7.0) is not None
+    assert planner_battery_warning({**manifest, "planner": None}, 12.8, 5.0) is None
+    unknown = {**manifest, "planner": {**manifest["planner"], "training": {}}}
+    assert planner_battery_warning(unknown, 12.8, 5.0) is None

@@ -11,6 +11,7 @@ import logging
 import os
 import signal
 import sys
+from collections.abc import Mapping
 from datetime import date
 from typing import Any
 
@@ -150,6 +151,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
         return 2
+    _warn_on_planner_battery(bridge, args)
     prefix = None if args.no_discovery else args.discovery_prefix
     runner = mqtt_bridge.MqttBridge(bridge, broker, prefix)
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -159,6 +161,54 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bridge.controller.client.close()
     return 0
+
+
+def planner_battery_warning(
+    manifest: Mapping[str, Any], capacity_kwh: float, power_kw: float
+) -> str | None:
+    """Why a bundle's planner may not fit this home's battery, or None.
+
+    A planner (design §2; the embedded default's is the stochastic DP) answers a fraction of the
+    capacity it planned for: on a battery of another capacity or power the same fraction is
+    another amount of energy, so its plan no longer means what it meant. The manifest says which
+    battery in ``planner.training.battery`` (``capacity_kwh``, ``nominal_power_kw``).
+    """
+    planner = manifest.get("planner")
+    if not isinstance(planner, Mapping):
+        return None
+    training = planner.get("training")
+    battery = training.get("battery") if isinstance(training, Mapping) else None
+    if not isinstance(battery, Mapping):
+        return None
+    values = (battery.get("capacity_kwh"), battery.get("nominal_power_kw"))
+    if not all(isinstance(v, int | float) for v in values):
+        return None
+    planned = [float(v) for v in values]  # type: ignore[arg-type]  # numbers, checked above
+    if abs(planned[0] - capacity_kwh) <= 1e-9 and abs(planned[1] - power_kw) <= 1e-9:
+        return None
+    return (
+        f"model {manifest.get('name')!r} blends every action with a planner made for a "
+        f"{planned[0]:g} kWh / {planned[1]:g} kW battery, and this home's is "
+        f"{capacity_kwh:g} kWh / {power_kw:g} kW: its plan is a fraction of the other "
+        "battery. Serve a bundle composed with a planner for this battery (python -m "
+        "exporter.sdp_actor --capacity-kwh C --power-kw P, then chorus compose), or use "
+        "--model pooled --rule-blend 0.9 --blend-rule sdp, which plans for "
+        "--capacity-kwh / --nominal-power-kw"
+    )
+
+
+def _warn_on_planner_battery(bridge: Any, args: argparse.Namespace) -> None:
+    """Print `planner_battery_warning` for the served model, if the server can say (best effort:
+    the controller's fallback covers a server that is not up yet)."""
+    from clients.errors import ChorusError
+
+    try:
+        info = bridge.controller.client.model(args.model)
+    except ChorusError:
+        return
+    warning = planner_battery_warning(info.manifest, args.capacity_kwh, args.nominal_power_kw)
+    if warning is not None:
+        print(f"chorus bridge mqtt: warning: {warning}", file=sys.stderr)
 
 
 def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
