@@ -375,7 +375,7 @@ def test_pooled_bundle_drives_as_in_process(chorus_serve: str) -> None:
 
 
 def test_the_default_is_pooled_with_the_sdp_as_planner() -> None:
-    """The embedded default (2026-12-24.2) is the pooled bundle's 20 members, min-σ, with the
+    """The embedded default (2026-12-24.3) is the pooled bundle's 20 members, min-σ, with the
     `sdp` bundle's graph as its planner at blend 0.9 (docs/results/training/sdp/)."""
     from service.bundle import PLANNER_FILE, read_manifest
 

@@ -19,6 +19,7 @@ from clients.sim.costs import ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.sdp import (
     HISTORY_FIELDS,
+    SIZE_SCALES,
     BatteryModel,
     SdpPolicy,
     default_policy,
@@ -26,6 +27,7 @@ from clients.sim.sdp import (
     fit_on,
     history_pairs,
     observation_pairs,
+    scaled_pairs,
 )
 from clients.sim.splits import sources
 from clients.sim.vec_env import VecBatteryEnv
@@ -395,3 +397,37 @@ def test_a_history_pools_with_the_fit_buildings(
     with pytest.raises(SystemExit):
         main(["--out", "x.onnx", "--history", str(tmp_path / "missing.csv")])
     assert "missing.csv" in capsys.readouterr().err
+
+
+# --- size copies --------------------------------------------------------------------------------
+
+
+def test_scaled_pairs_by_hand() -> None:
+    now = np.zeros((1, len(OBSERVATION_NAMES)))
+    now[0, COLUMN["non_shiftable_load"]], now[0, COLUMN["solar_generation"]] = 2.0, 1.0
+    now[0, COLUMN["electricity_pricing"]] = 0.3
+    following = now + 1.0
+    a, b = scaled_pairs(now, following, (0.5, 2.0))
+    assert a.shape == b.shape == (4, len(OBSERVATION_NAMES))
+    # Load factor outer, PV factor inner: (0.5, 0.5), (0.5, 2), (2, 0.5), (2, 2).
+    np.testing.assert_array_equal(a[:, COLUMN["non_shiftable_load"]], [1.0, 1.0, 4.0, 4.0])
+    np.testing.assert_array_equal(a[:, COLUMN["solar_generation"]], [0.5, 2.0, 0.5, 2.0])
+    np.testing.assert_array_equal(b[:, COLUMN["non_shiftable_load"]], [1.5, 1.5, 6.0, 6.0])
+    np.testing.assert_array_equal(a[:, COLUMN["electricity_pricing"]], [0.3] * 4)  # unscaled
+    same = scaled_pairs(now, following, (1.0,))
+    assert np.array_equal(same[0], now) and np.array_equal(same[1], following)
+    for bad in ((), (0.0, 1.0), (float("inf"),), (-1.0,)):
+        with pytest.raises(ValueError, match="scales"):
+            scaled_pairs(now, following, bad)
+
+
+def test_fit_on_fits_the_size_copies() -> None:
+    now, following = observation_pairs([1, 2], "train")
+    copies = fit(*scaled_pairs(now, following, SIZE_SCALES), load_building(1).battery, days=10)
+    plain = fit(now, following, load_building(1).battery, days=10)
+    obs = _real_observations()[:400]
+    np.testing.assert_array_equal(fit_on([1, 2], "train", days=10)(obs), copies(obs))
+    np.testing.assert_array_equal(
+        fit_on([1, 2], "train", days=10, size_scales=(1.0,))(obs), plain(obs)
+    )
+    assert not np.array_equal(copies(obs), plain(obs))

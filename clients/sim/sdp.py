@@ -32,6 +32,9 @@ the battery accepts, a fraction of the capacity.
 So it discharges less than a deficit that may not recur, more when the battery will refill
 before the energy is needed, and charges from the grid when that pays.
 
+**Size copies**: `fit_on` fits on the buildings' pairs with load and PV scaled by every pair of
+``SIZE_SCALES`` (`scaled_pairs`), so the chain is not only that of the few homes it saw.
+
 Pure numpy; `fit_on` rolls the vendored data out through `clients.sim.vec_env` to collect the
 observations, `SdpPolicy.save` / `load` keep a fitted policy as ``.npz``.
 """
@@ -68,6 +71,11 @@ ACTION_GRID_POINTS = 51
 """Grid-side requests considered, −P … P (0.2 kWh apart for 5 kW)."""
 DAYS = 30
 """Days of backward value iteration (the policy no longer changes after 10 on the 2022 data)."""
+SIZE_SCALES = (0.75, 1.0, 4.0 / 3.0)
+"""`fit_on`'s copies of the fitted homes: every load factor × every PV factor (9 copies), so the
+chain also knows homes a third larger or a quarter smaller in each (the trainers' domain
+randomisation, for the chain). Chosen by cross-validation over the sources' train split
+(``docs/results/training/sdp/variants.md``)."""
 DEFAULT_FIT_BUILDINGS = (1, 2, 3, 4, 5)
 """`default_policy`'s buildings: fold 1's sources, the data of the embedded default bundle."""
 TIE_TOLERANCE = 1e-9
@@ -409,6 +417,28 @@ def history_pairs(
     return rows[:-1][keep], rows[1:][keep], int(len(keep) - keep.sum())
 
 
+def scaled_pairs(
+    now_obs: NDArray[np.floating],
+    next_obs: NDArray[np.floating],
+    scales: Sequence[float] = SIZE_SCALES,
+) -> tuple[FloatArray, FloatArray]:
+    """The pairs again for every (load factor, PV factor) in ``scales`` × ``scales``: the same
+    hours in a home whose load and PV are that many times larger (price, carbon and the clock
+    unchanged). ``(1.0,)`` gives the pairs themselves."""
+    if not scales or not all(0.0 < s < float("inf") for s in scales):
+        raise ValueError(f"scales must be finite and > 0, got {scales!r}")
+    now_parts: list[FloatArray] = []
+    next_parts: list[FloatArray] = []
+    for load_scale in scales:
+        for pv_scale in scales:
+            for rows, parts in ((now_obs, now_parts), (next_obs, next_parts)):
+                copy = np.array(rows, dtype=np.float64)
+                copy[:, _LOAD] *= load_scale
+                copy[:, _SOLAR] *= pv_scale
+                parts.append(copy)
+    return np.concatenate(now_parts), np.concatenate(next_parts)
+
+
 def fit_on(
     buildings: Sequence[int],
     split: str = "train",
@@ -417,10 +447,12 @@ def fit_on(
     deficit_edges_kwh: FloatArray = DEFICIT_EDGES_KWH,
     quantiles: int = QUANTILES,
     spec: BatterySpec | None = None,
+    size_scales: Sequence[float] = SIZE_SCALES,
 ) -> SdpPolicy:
-    """`fit` on the observations of ``buildings`` over ``split``, for ``spec`` (default: their
-    shared 2022 battery)."""
-    now_obs, next_obs = observation_pairs(buildings, split)
+    """`fit` on the observations of ``buildings`` over ``split`` and their size copies
+    (`scaled_pairs`; ``size_scales=(1.0,)`` for none), for ``spec`` (default: their shared 2022
+    battery)."""
+    now_obs, next_obs = scaled_pairs(*observation_pairs(buildings, split), size_scales)
     spec = spec or load_building(buildings[0]).battery
     return fit(
         now_obs, next_obs, spec, days, deficit_edges_kwh=deficit_edges_kwh, quantiles=quantiles

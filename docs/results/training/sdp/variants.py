@@ -2,8 +2,8 @@
 
     PYTHONPATH=. .venv/bin/python docs/results/training/sdp/variants.py > variants.md  # 6 min
 
-For each variant of the chain (``clients.sim.sdp.fit``'s ``deficit_edges_kwh`` and
-``quantiles``) and fold, three costs in %, ratio of sums:
+For each variant of the chain (``clients.sim.sdp.fit_on``'s ``deficit_edges_kwh``,
+``quantiles`` and ``size_scales``) and fold, three costs in %, ratio of sums:
 
 * **in-sample**: fitted on the fold's 5 sources' train split, scored on the same rows. A richer
   chain always fits its own data better, so this cannot choose a chain's size;
@@ -20,7 +20,7 @@ import numpy as np
 
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
-from clients.sim.sdp import DEFICIT_EDGES_KWH, QUANTILES, fit_on
+from clients.sim.sdp import DEFICIT_EDGES_KWH, QUANTILES, SIZE_SCALES, fit_on
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
 
@@ -55,18 +55,31 @@ FINE_EDGES_KWH = np.array(
     dtype=np.float64,
 )
 COARSE_EDGES_KWH = np.array([-2, -1, -0.5, 0, 0.5, 1, 2], dtype=np.float64)
-VARIANTS: dict[str, tuple[np.ndarray, int]] = {
-    "as committed (15 bins, 24 quantiles)": (DEFICIT_EDGES_KWH, QUANTILES),
-    "12 quantiles": (DEFICIT_EDGES_KWH, 12),
-    "48 quantiles": (DEFICIT_EDGES_KWH, 48),
-    "26 finer bins": (FINE_EDGES_KWH, QUANTILES),
-    "8 coarser bins": (COARSE_EDGES_KWH, QUANTILES),
+VARIANTS: dict[str, tuple[np.ndarray, int, tuple[float, ...]]] = {
+    "as committed (15 bins, 24 quantiles, size copies × {0.75, 1, 4/3})": (
+        DEFICIT_EDGES_KWH,
+        QUANTILES,
+        SIZE_SCALES,
+    ),
+    "no size copies (the chain until session 11)": (DEFICIT_EDGES_KWH, QUANTILES, (1.0,)),
+    "size copies × {0.5, 1, 2}": (DEFICIT_EDGES_KWH, QUANTILES, (0.5, 1.0, 2.0)),
+    "size copies × {0.5, 0.75, 1, 4/3, 2}": (
+        DEFICIT_EDGES_KWH,
+        QUANTILES,
+        (0.5, 0.75, 1.0, 4.0 / 3.0, 2.0),
+    ),
+    "12 quantiles": (DEFICIT_EDGES_KWH, 12, SIZE_SCALES),
+    "48 quantiles": (DEFICIT_EDGES_KWH, 48, SIZE_SCALES),
+    "26 finer bins": (FINE_EDGES_KWH, QUANTILES, SIZE_SCALES),
+    "8 coarser bins": (COARSE_EDGES_KWH, QUANTILES, SIZE_SCALES),
 }
 
 
 def costs(fit_buildings: list[int], buildings: list[int], split: str, variant: str) -> Costs:
-    edges, quantiles = VARIANTS[variant]
-    policy = fit_on(fit_buildings, "train", deficit_edges_kwh=edges, quantiles=quantiles)
+    edges, quantiles, scales = VARIANTS[variant]
+    policy = fit_on(
+        fit_buildings, "train", deficit_edges_kwh=edges, quantiles=quantiles, size_scales=scales
+    )
     return run_policy(VecBatteryEnv(buildings, split), policy)
 
 
