@@ -21,7 +21,9 @@ embedded whole and its members picked; a checkpoint's members come from its trai
 (``exporter.algorithms``); an ONNX actor comes with its declarations (``exporter.external``).
 The optional ``planner`` is a bundle of one deterministic member (e.g. ``service/models/sdp``)
 whose graph becomes ``planner.onnx``: every action of the composed bundle is then
-``(1 − blend)·strategy + blend·planner`` (design §2); its hashes are checked as it is read.
+``(1 − blend)·strategy + blend·planner`` (design §2); its hashes are checked as it is read. A
+source bundle's own planner is not a member, so a source gives its members only: name a planner
+in the spec to keep one.
 Every source's members in the composed graph must reproduce the source itself (its own graph,
 its torch actors, or the actor file with its declared preprocessing) to 1e-5 on probe
 observations; ``exporter.heterogeneous.write_bundle_v2`` adds ``onnx.checker``, the batch
