@@ -9,7 +9,9 @@ with its test cost (fold's 10 targets, Jan–Jul, ratio of sums) at each of the 
 min-σ and the mean, and its share of the fold's achievable savings at 120 episodes. Fold 1's run
 is the previous default's (2026-12-13.3, the same config and seed 0); its history was not kept,
 only the final costs in its manifest (``../histories/bundle_2026-12-13.3/manifest.json``), and
-``../README.md`` has its σ-weighted costs at 24 / 40 / 80 / 120 episodes.
+``../README.md`` has its σ-weighted costs at 24 / 40 / 80 / 120 episodes. Session 11 trained
+fold 1 trial 0 again (``runs/diverse_0.4/fold1/trial0``, the training code of 31e435e) for its
+full row, and trial 1 of the folds it reached.
 """
 
 from __future__ import annotations
@@ -37,7 +39,10 @@ def main() -> None:
     for strategy in STRATEGIES:
         cost = 100 * training[f"charts/test_cost/{strategy}"]
         share = 100 * savings_share(cost / 100, bounds[1])
-        print(f"| diverse_0.4 | 1 | 0 | {strategy} | | | | {cost:.2f} | {share:.1f} |")
+        print(
+            f"| diverse_0.4 | 1 | 0, the 2026-12-13.3 bundle | {strategy} | | | | {cost:.2f} | "
+            f"{share:.1f} |"
+        )
     for path in sorted(HERE.glob("runs/*/fold*/trial*/history.json")):
         run = run_result(json.loads(path.read_text()))
         columns = columns_for([run])
