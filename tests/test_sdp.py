@@ -215,9 +215,19 @@ def _real_observations() -> np.ndarray:
     return np.concatenate(rows).astype(np.float32)
 
 
+def _actor_actions(path: Path, obs: np.ndarray) -> np.ndarray:
+    """The ONNX actor file at ``path`` on observations ``[B, 28]``: its ``[B]`` actions."""
+    import onnxruntime
+
+    from exporter.sdp_actor import INPUTS
+
+    session = onnxruntime.InferenceSession(str(path))
+    served: np.ndarray = session.run(None, {"observation": obs[:, [COLUMN[n] for n in INPUTS]]})[0]
+    return served[:, 0]
+
+
 def test_the_onnx_actor_answers_as_the_numpy_policy(tmp_path: Path) -> None:
     pytest.importorskip("torch")
-    import onnxruntime
 
     from exporter.external import external_members
     from exporter.sdp_actor import INPUTS, export
@@ -230,9 +240,7 @@ def test_the_onnx_actor_answers_as_the_numpy_policy(tmp_path: Path) -> None:
     odd[:, [COLUMN["non_shiftable_load"], COLUMN["solar_generation"]]] = rng.uniform(0, 9, (500, 2))
     odd[:, COLUMN["electrical_storage_soc"]] = rng.uniform(-0.2, 1.2, 500)
     rows = np.concatenate([obs, odd])
-    session = onnxruntime.InferenceSession(str(path))
-    inputs = rows[:, [COLUMN[name] for name in INPUTS]]
-    served = session.run(None, {session.get_inputs()[0].name: inputs})[0][:, 0]
+    served = _actor_actions(path, rows)
     np.testing.assert_array_equal(served, default_policy()(rows).astype(np.float32))
     # Its declarations let `chorus compose` place it in any bundle with these observations.
     actor = external_members(
@@ -261,14 +269,12 @@ def test_the_actor_command_plans_for_the_battery_it_is_given(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     pytest.importorskip("torch")
-    import onnxruntime
 
-    from exporter.sdp_actor import INPUTS, main
+    from exporter.sdp_actor import main
 
     assert main(["--out", str(tmp_path / "big.onnx"), "--capacity-kwh", "12.8"]) == 0
-    session = onnxruntime.InferenceSession(str(tmp_path / "big.onnx"))
     obs = _real_observations()[:500]
-    served = session.run(None, {"observation": obs[:, [COLUMN[n] for n in INPUTS]]})[0][:, 0]
+    served = _actor_actions(tmp_path / "big.onnx", obs)
     np.testing.assert_array_equal(served, default_policy(12.8)(obs).astype(np.float32))
     for bad in (["--capacity-kwh", "0"], ["--fit-buildings", "1-99"]):
         with pytest.raises(SystemExit) as exit_info:
@@ -316,9 +322,8 @@ def test_the_actor_command_fits_a_homes_own_history(
 ) -> None:
     """A CSV of building 6's train split gives exactly the policy `fit` makes of its pairs."""
     pytest.importorskip("torch")
-    import onnxruntime
 
-    from exporter.sdp_actor import INPUTS, main
+    from exporter.sdp_actor import main
 
     history = tmp_path / "home.csv"
     _write_history(history, _home_history(6, "train"))
@@ -328,8 +333,7 @@ def test_the_actor_command_fits_a_homes_own_history(
     spec = replace(load_building(1).battery, capacity_kwh=10.0)
     expected = fit(*observation_pairs([6], "train"), spec)
     obs = _real_observations()[:500]
-    session = onnxruntime.InferenceSession(str(out))
-    served = session.run(None, {"observation": obs[:, [COLUMN[n] for n in INPUTS]]})[0][:, 0]
+    served = _actor_actions(out, obs)
     np.testing.assert_array_equal(served, expected(obs).astype(np.float32))
     assert not np.array_equal(served, default_policy(10.0)(obs).astype(np.float32))
 
@@ -375,9 +379,8 @@ def test_a_history_pools_with_the_fit_buildings(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     pytest.importorskip("torch")
-    import onnxruntime
 
-    from exporter.sdp_actor import INPUTS, main
+    from exporter.sdp_actor import main
 
     history = tmp_path / "home.csv"
     _write_history(history, _home_history(6, "train"))
@@ -391,8 +394,7 @@ def test_a_history_pools_with_the_fit_buildings(
         load_building(1).battery,
     )
     obs = _real_observations()[:500]
-    session = onnxruntime.InferenceSession(str(out))
-    served = session.run(None, {"observation": obs[:, [COLUMN[n] for n in INPUTS]]})[0][:, 0]
+    served = _actor_actions(out, obs)
     np.testing.assert_array_equal(served, expected(obs).astype(np.float32))
     with pytest.raises(SystemExit):
         main(["--out", "x.onnx", "--history", str(tmp_path / "missing.csv")])
