@@ -67,6 +67,27 @@ def costs_by_variant(members: MembersFn, buildings: tuple[int, ...], split: str)
     return [subset_costs(costs, slice(v, None, k)) for v in range(k)]
 
 
+def alpha_table(
+    variants: list[tuple[str, float]], train: np.ndarray, test: np.ndarray
+) -> dict[str, int]:
+    """Print each (strategy, α) variant's train and test cost, mark the α with the lowest train
+    cost per strategy and return those variants' indices by strategy (``../sdp/sdp.py`` too)."""
+    print("\n| strategy | α | sources' train split | targets' test split |")
+    print("|---|---|---|---|")
+    chosen_by: dict[str, int] = {}
+    for strategy in dict.fromkeys(v[0] for v in variants):
+        rows = [i for i, v in enumerate(variants) if v[0] == strategy]
+        chosen = chosen_by[strategy] = rows[int(np.argmin(train[rows]))]
+        for i in rows:
+            mark = " ← chosen" if i == chosen else ""
+            print(
+                f"| {strategy} | {variants[i][1]:.1f} | {100 * train[i]:.2f} | "
+                f"{100 * test[i]:.2f}{mark} |",
+                flush=True,
+            )
+    return chosen_by
+
+
 def per_building(fold: int, costs: Costs, rule: Costs) -> None:
     """Print the chosen variant's per-building test costs beside the rule and the bounds."""
     bounds = building_bounds(targets(fold), "test")
@@ -90,19 +111,7 @@ def main() -> None:
         train = np.array([ratio_of_sums_score(c) for c in train_costs])
         test = np.array([ratio_of_sums_score(c) for c in test_costs])
         print(f"\n## fold {fold}: {sum(f == fold for f, _ in found)} randomised bundles pooled")
-        print("\n| strategy | α | sources' train split | targets' test split |")
-        print("|---|---|---|---|")
-        chosen_by: dict[str, int] = {}
-        for strategy in STRATEGIES:
-            rows = [i for i, v in enumerate(VARIANTS) if v[0] == strategy]
-            chosen = chosen_by[strategy] = rows[int(np.argmin(train[rows]))]
-            for i in rows:
-                mark = " ← chosen" if i == chosen else ""
-                print(
-                    f"| {strategy} | {VARIANTS[i][1]:.1f} | {100 * train[i]:.2f} | "
-                    f"{100 * test[i]:.2f}{mark} |",
-                    flush=True,
-                )
+        chosen_by = alpha_table(VARIANTS, train, test)
         rule = run_policy(VecBatteryEnv(list(targets(fold)), "test"), rbc_chorus)
         per_building(fold, test_costs[chosen_by["min_sigma"]], rule)
 

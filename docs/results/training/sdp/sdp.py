@@ -49,7 +49,7 @@ sys.path.insert(0, str(Path(__file__).parent.parent / "pooled"))
 sys.path.insert(0, str(Path(__file__).parent.parent / "rule_blend"))
 from blend import paired_line, variant_policy  # a sibling results script: the same test, policy
 from guard import bundles  # a sibling results script: the same bundle list
-from pooled import pooled_members  # a sibling results script: the same pooled ensemble
+from pooled import alpha_table, pooled_members  # a sibling results script: the same pool, table
 
 ALPHAS = (0.0, 0.2, 0.4, 0.6, 0.7, 0.8, 0.9, 1.0)
 STRATEGIES = ("sigma_weighted", "min_sigma", "mean")
@@ -125,19 +125,7 @@ def main() -> None:
         test = np.array([ratio_of_sums_score(c) for c in test_costs])
         print(f"\n## fold {fold}: sdp fitted on sources {sources(fold)}, train split")
         print(f"\n{sum(f == fold for f, _ in found)} randomised bundles pooled.")
-        print("\n| strategy | α | sources' train split | targets' test split |")
-        print("|---|---|---|---|")
-        chosen_by: dict[str, int] = {}
-        for strategy in STRATEGIES:
-            rows = [i for i, v in enumerate(VARIANTS) if v[0] == strategy]
-            chosen = chosen_by[strategy] = rows[int(np.argmin(train[rows]))]
-            for i in rows:
-                mark = " ← chosen" if i == chosen else ""
-                print(
-                    f"| {strategy} | {VARIANTS[i][1]:.1f} | {100 * train[i]:.2f} | "
-                    f"{100 * test[i]:.2f}{mark} |",
-                    flush=True,
-                )
+        chosen_by = alpha_table(VARIANTS, train, test)
         rule = run_policy(VecBatteryEnv(list(targets(fold)), "test"), rbc_chorus)
         alone = len(ALPHAS) - 1  # sigma_weighted, α = 1: the controller alone
         bounds = building_bounds(targets(fold), "test")
