@@ -3,7 +3,7 @@
 The three ways members meet the environment during training (seed 001, §3.1):
 
 * ``independent``: member n acts in its own copy of the env and learns only from its own
-  transitions (what ``exporter.ddpg`` does on CityLearn).
+  transitions (what ``exporter.deterministic``'s DDPG does on CityLearn).
 * ``alternately_persistent``: one env; member k = episode mod N acts for the whole episode (plus
   exploration noise); every member learns from the one shared replay memory. At test time the
   aggregate of all members acts (seed: "in the testing phase, at each step, the action

@@ -1,7 +1,7 @@
 """Every ensemble trainer behind one table: its config class, training, export, checkpoints.
 
 ``chorus train --algorithm NAME`` and ``chorus export --checkpoint`` go through here, so that a
-new trainer is one row of :data:`CONFIGS` and :data:`TRAINERS` rather than a branch in the CLI.
+new trainer is one :class:`Algorithm` record of :data:`ALGORITHMS` rather than a branch in the CLI.
 Importing this module is torch-free (the CLI's ``--help`` needs only :data:`CONFIGS`); the trainer
 modules are imported when a function here runs.
 
@@ -9,8 +9,8 @@ modules are imported when a function here runs.
 name    config (``exporter.config``)         trainer
 ======  ===================================  ======================================
 sac     ``SACConfig``: SAC + DvD, one critic ``exporter.sac``
-td3     ``TD3Config``: independent members   ``exporter.td3`` (``deterministic``)
-ddpg    ``DDPGConfig``: independent members  ``exporter.ddpg`` (``deterministic``)
+td3     ``TD3Config``: independent members   ``exporter.deterministic``
+ddpg    ``DDPGConfig``: independent members  ``exporter.deterministic``
 ppo     ``PPOConfig``: independent members   ``exporter.ppo``
 ======  ===================================  ======================================
 
@@ -22,7 +22,8 @@ trained it.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -31,55 +32,87 @@ from exporter.config import DDPGConfig, PPOConfig, SACConfig, TD3Config, config_
 if TYPE_CHECKING:  # the one result type of every trainer; members imports torch
     from exporter.members import TrainResult
 
-CONFIGS: dict[str, type] = {
-    "sac": SACConfig,
-    "td3": TD3Config,
-    "ddpg": DDPGConfig,
-    "ppo": PPOConfig,
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One ensemble trainer, registered once: everything the CLI and the protocol need of it."""
+
+    name: str
+    """``--algorithm`` and the checkpoint's ``"algorithm"`` entry."""
+    config: type
+    """Its hyperparameter dataclass (``exporter.config``: the CLI reads its options from it)."""
+    trainer: str
+    """``module:Class`` of its ``exporter.members.MemberTrainer``: training runs it, and a
+    checkpoint is read back by the very ``load_state_dict`` that resumes a run, so export and
+    resume cannot disagree. Imported when used (torch)."""
+    export: str
+    """``module:function`` writing a ``TrainResult`` as a bundle,
+    ``(result, out_dir, *, name, version, training=None) -> Path``."""
+    read_checkpoint: str | None = None
+    """``module:function`` reading a checkpoint's result without the trainer (SAC reads its actors
+    without the replay buffer, from checkpoints of either layout); None: through ``trainer``."""
+
+
+_DETERMINISTIC = "exporter.deterministic:DeterministicTrainer"
+
+ALGORITHMS: dict[str, Algorithm] = {
+    a.name: a
+    for a in (
+        Algorithm(
+            "sac",
+            SACConfig,
+            "exporter.sac:SACTrainer",
+            "exporter.sac:export",
+            read_checkpoint="exporter.sac:result_from_checkpoint",
+        ),
+        Algorithm("td3", TD3Config, _DETERMINISTIC, "exporter.deterministic:export"),
+        Algorithm("ddpg", DDPGConfig, _DETERMINISTIC, "exporter.deterministic:export"),
+        Algorithm("ppo", PPOConfig, "exporter.ppo:PPOTrainer", "exporter.ppo:export"),
+    )
 }
-"""Each ``--algorithm``'s hyperparameter dataclass (the CLI's options come from its fields)."""
+"""Every ``--algorithm``, in the order ``--help`` lists them."""
+
+CONFIGS: dict[str, type] = {name: a.config for name, a in ALGORITHMS.items()}
+"""Each ``--algorithm``'s hyperparameter dataclass (a view of :data:`ALGORITHMS`)."""
 
 DEFAULT_ALGORITHM = "sac"
-
-TRAINERS: dict[str, str] = {
-    "sac": "exporter.sac",
-    "td3": "exporter.td3",
-    "ddpg": "exporter.ddpg",
-    "ppo": "exporter.ppo",
-}
-"""The module with each algorithm's ``train(config, checkpoint_dir, on_pass)`` and
-``export(result, out_dir, name=, version=, training=)``."""
-
-MEMBER_TRAINER_CLASSES: dict[str, str] = {
-    "td3": "exporter.deterministic:DeterministicTrainer",
-    "ddpg": "exporter.deterministic:DeterministicTrainer",
-    "ppo": "exporter.ppo:PPOTrainer",
-}
-"""The ``exporter.members.MemberTrainer`` of each member algorithm: a checkpoint is read back by
-the very ``load_state_dict`` that resumes a run, so export and resume cannot disagree. SAC's
-export needs only its actors: ``exporter.sac.actor_from_checkpoint`` reads them without the
-replay buffer, from checkpoints of either layout."""
 
 ALGORITHM_KEY = "algorithm"
 """The checkpoint entry naming the algorithm (``exporter.members.MemberTrainer.state_dict``)."""
 
 
-def algorithm_of(config: object) -> str:
-    """The :data:`CONFIGS` name of a config instance (its exact class: TD3Config is not DDPG)."""
-    for name, cls in CONFIGS.items():
-        if type(config) is cls:
-            return name
-    raise ValueError(f"no trainer for a {type(config).__name__}; known: {sorted(CONFIGS)}")
+def _load(target: str) -> Any:
+    module_name, _, attribute = target.partition(":")
+    return getattr(importlib.import_module(module_name), attribute)
+
+
+def algorithm_of(config: object) -> Algorithm:
+    """The algorithm of a config instance (its exact class: TD3Config is not DDPG)."""
+    for algorithm in ALGORITHMS.values():
+        if type(config) is algorithm.config:
+            return algorithm
+    raise ValueError(f"no trainer for a {type(config).__name__}; known: {sorted(ALGORITHMS)}")
 
 
 def train(
     config: object,
-    checkpoint_dir: Path | None,
+    checkpoint_dir: Path | None = None,
     on_pass: Callable[[dict[str, Any]], None] | None = None,
 ) -> TrainResult:
-    """Train (resuming from ``checkpoint_dir``'s checkpoint) with the algorithm of ``config``."""
-    module = importlib.import_module(TRAINERS[algorithm_of(config)])
-    result: TrainResult = module.train(config, checkpoint_dir, on_pass=on_pass)
+    """Train an ensemble with the algorithm of ``config``, resuming from ``checkpoint_dir``.
+
+    Args:
+        config: hyperparameters; their class picks the algorithm.
+        checkpoint_dir: where the checkpoint is written after every pass (None: no checkpoints).
+        on_pass: called with each pass's record (progress bars, logging).
+
+    Returns:
+        The trained members and one record per pass.
+    """
+    from exporter.members import run_training
+
+    trainer = _load(algorithm_of(config).trainer)(config)
+    result: TrainResult = run_training(trainer, checkpoint_dir, on_pass)
     return result
 
 
@@ -91,9 +124,10 @@ def export(
     version: str,
     training: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Check and write ``result``'s members as a bundle (its trainer's own export)."""
-    module = importlib.import_module(TRAINERS[algorithm_of(result.config)])
-    path: Path = module.export(result, out_dir, name=name, version=version, training=training)
+    """Check and write ``result``'s members as a bundle (its algorithm's own export)."""
+    path: Path = _load(algorithm_of(result.config).export)(
+        result, out_dir, name=name, version=version, training=training
+    )
     return path
 
 
@@ -106,9 +140,9 @@ def checkpoint_algorithm(state: Mapping[str, Any], path: Path) -> str:
     from exporter.checkpoint import CheckpointError
 
     algorithm = state.get(ALGORITHM_KEY, DEFAULT_ALGORITHM)
-    if algorithm not in CONFIGS:
+    if algorithm not in ALGORITHMS:
         raise CheckpointError(
-            f"checkpoint {path} was written by algorithm {algorithm!r}; known: {sorted(CONFIGS)}"
+            f"checkpoint {path} was written by algorithm {algorithm!r}; known: {sorted(ALGORITHMS)}"
         )
     return str(algorithm)
 
@@ -122,26 +156,16 @@ def result_from_checkpoint(path: Path) -> TrainResult:
     from exporter.checkpoint import CheckpointError, load_checkpoint
 
     state = load_checkpoint(path, required=("config", "learner", "history"))
-    algorithm = checkpoint_algorithm(state, path)
-    if algorithm == "sac":
-        return _sac_result(path)
-    module_name, _, class_name = MEMBER_TRAINER_CLASSES[algorithm].partition(":")
-    trainer_cls = getattr(importlib.import_module(module_name), class_name)
+    algorithm = ALGORITHMS[checkpoint_algorithm(state, path)]
+    if algorithm.read_checkpoint is not None:
+        read: TrainResult = _load(algorithm.read_checkpoint)(path)
+        return read
     try:
-        trainer = trainer_cls(config_from_dict(CONFIGS[algorithm], state["config"]))
+        trainer = _load(algorithm.trainer)(config_from_dict(algorithm.config, state["config"]))
         trainer.load_state_dict(state)
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
-        raise CheckpointError(f"checkpoint {path} holds no {algorithm} members: {exc}") from exc
+        raise CheckpointError(
+            f"checkpoint {path} holds no {algorithm.name} members: {exc}"
+        ) from exc
     result: TrainResult = trainer.result()
     return result
-
-
-def _sac_result(path: Path) -> TrainResult:
-    from clients.sim.vec_env import VecBatteryEnv
-    from exporter import members
-    from exporter.sac import actor_from_checkpoint
-
-    config, actor, history = actor_from_checkpoint(path)
-    names: Sequence[str] = VecBatteryEnv.observation_names
-    units: Sequence[str] = VecBatteryEnv.observation_units
-    return members.TrainResult(config, actor, history, tuple(names), tuple(units))

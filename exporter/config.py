@@ -207,7 +207,7 @@ class SACConfig(_TrainingEnvironment, _PassBudget):
             raise ValueError("DvD needs at least 2 members; use diversity_lambda=0 for N=1")
 
 
-# Member trainers (exporter.ddpg, exporter.td3 — both exporter.deterministic — and exporter.ppo).
+# Member trainers (DDPG and TD3 in exporter.deterministic, PPO in exporter.ppo).
 # TD3Config subclasses DDPGConfig and changes only the defaults of its three switches.
 def _check_buildings(fold: int, buildings: tuple[int, ...]) -> None:
     allowed = FOLDS[fold - 1]
@@ -224,7 +224,8 @@ def _check_common(fold: int, members: int) -> None:
 
 @dataclass(frozen=True)
 class DDPGConfig(_TrainingEnvironment):
-    """Hyperparameters of an N-member DDPG ensemble (``exporter.ddpg``), seed 001's Table 1.
+    """Hyperparameters of an N-member DDPG ensemble (``exporter.deterministic``), seed 001's
+    Table 1.
 
     Departures for CityLearn are said at each field: the discount, reward and critic are the SAC
     trainer's, so that every algorithm learns the same task.
@@ -311,7 +312,7 @@ class DDPGConfig(_TrainingEnvironment):
 
 @dataclass(frozen=True)
 class TD3Config(DDPGConfig):
-    """DDPG's settings with TD3's three changes (Fujimoto et al. 2018), ``exporter.td3``."""
+    """DDPG's settings with TD3's three changes (Fujimoto et al. 2018)."""
 
     algorithm: ClassVar[str] = "td3"
 

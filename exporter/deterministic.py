@@ -1,10 +1,10 @@
 """DDPG and TD3 members: one deterministic actor-critic core, the differences as config.
 
 Reads top to bottom like CleanRL's ``ddpg_continuous_action.py`` / ``td3_continuous_action.py``:
-exploration noise, networks, loss terms, the update, and the loop. ``exporter.ddpg`` and
-``exporter.td3`` are this module run with ``DDPGConfig`` or ``TD3Config``
-(``exporter.config``); TD3 differs only in ``twin_critics``, ``target_policy_noise`` /
-``target_noise_clip`` and ``policy_delay``.
+exploration noise, networks, loss terms, the update, and the loop. DDPG (Lillicrap et al. 2016)
+and TD3 (Fujimoto et al. 2018) are this module run with ``DDPGConfig`` or ``TD3Config``
+(``exporter.config``; ``exporter.algorithms`` registers both); TD3 differs only in
+``twin_critics``, ``target_policy_noise`` / ``target_noise_clip`` and ``policy_delay``.
 
 Seed 001's DDPG, on the vectorised CityLearn env of the SAC trainer (``exporter.members``):
 
@@ -33,7 +33,7 @@ import copy
 import itertools
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, cast
@@ -47,7 +47,7 @@ from exporter.bundle import StackedActorWeights
 from exporter.config import DDPGConfig
 from exporter.evaluation import MembersFn
 from exporter.member_specs import MemberSpec
-from exporter.members import OffPolicyTrainer, TrainResult, export_members, run_training
+from exporter.members import OffPolicyTrainer, TrainResult, export_members
 from exporter.networks import StackedLinear, ZScore
 from exporter.replay import Batch, ReplayBuffer
 
@@ -613,25 +613,6 @@ class DeterministicTrainer(OffPolicyTrainer):
         for key, value in self.learner.update(self.sample_batch(), self.updates).items():
             losses.setdefault(key, []).append(value)
         self.updates += 1
-
-
-def train(
-    config: DDPGConfig,
-    checkpoint_dir: Path | None = None,
-    on_pass: Callable[[dict[str, Any]], None] | None = None,
-) -> TrainResult:
-    """Train a DDPG (``DDPGConfig``) or TD3 (``TD3Config``) ensemble, resuming if possible.
-
-    Args:
-        config: hyperparameters; its class picks the algorithm.
-        checkpoint_dir: where the checkpoint is written after every pass (None: no checkpoints).
-        on_pass: called with each pass's record (progress bars, logging).
-
-    Returns:
-        The trained actors (``DeterministicActor``) and one record per pass.
-    """
-    trainer = DeterministicTrainer(config)
-    return run_training(trainer, checkpoint_dir, on_pass)
 
 
 def export(result: TrainResult, out_dir: Path, *, name: str, version: str, **kwargs: Any) -> Path:

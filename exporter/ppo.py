@@ -28,7 +28,6 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -41,7 +40,7 @@ from torch import nn
 from exporter.config import PPOConfig
 from exporter.evaluation import MembersFn
 from exporter.export import stacked_weights
-from exporter.members import MemberTrainer, TrainResult, export_members, run_training
+from exporter.members import MemberTrainer, TrainResult, export_members
 from exporter.networks import StackedActor, StackedLinear, ZScore, ensemble_members_fn
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -362,25 +361,6 @@ class PPOTrainer(MemberTrainer):
     def load_extra_state(self, state: dict[str, Any]) -> None:
         """Restore what :meth:`extra_state` saved."""
         self.exploration = [[r.numpy() for r in part] for part in state["exploration"]]
-
-
-def train(
-    config: PPOConfig,
-    checkpoint_dir: Path | None = None,
-    on_pass: Callable[[dict[str, Any]], None] | None = None,
-) -> TrainResult:
-    """Train a PPO ensemble, resuming from ``checkpoint_dir`` if it holds a checkpoint.
-
-    Args:
-        config: hyperparameters.
-        checkpoint_dir: where the checkpoint is written after every pass (None: no checkpoints).
-        on_pass: called with each pass's record (progress bars, logging).
-
-    Returns:
-        The trained policies (``networks.StackedActor``) and one record per pass.
-    """
-    trainer = PPOTrainer(config)
-    return run_training(trainer, checkpoint_dir, on_pass)
 
 
 def export(result: TrainResult, out_dir: Path, *, name: str, version: str, **kwargs: Any) -> Path:

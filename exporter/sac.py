@@ -26,7 +26,6 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, cast
 
@@ -35,13 +34,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from clients.sim.vec_env import SOC_INDEX
+from clients.sim.vec_env import SOC_INDEX, VecBatteryEnv
 from exporter import dvd
 from exporter.checkpoint import CheckpointError, load_checkpoint
 from exporter.config import SACConfig, config_from_dict
 from exporter.evaluation import MembersFn
 from exporter.export import export_bundle
-from exporter.members import OffPolicyTrainer, TrainResult, run_training
+from exporter.members import OffPolicyTrainer, TrainResult
 from exporter.networks import StackedActor, StackedLinear, ZScore, ensemble_members_fn
 from exporter.replay import Batch, ReplayBuffer
 
@@ -324,22 +323,11 @@ def actor_from_checkpoint(path: Path) -> tuple[SACConfig, StackedActor, list[dic
     return config, actor, list(state["history"])
 
 
-def train(
-    config: SACConfig,
-    checkpoint_dir: Path | None = None,
-    on_pass: Callable[[dict[str, Any]], None] | None = None,
-) -> TrainResult:
-    """Train an ensemble by the paper's procedure, resuming from ``checkpoint_dir`` if possible.
-
-    Args:
-        config: hyperparameters.
-        checkpoint_dir: where the checkpoint is written after every pass (None: no checkpoints).
-        on_pass: called with each pass's record (progress bars, logging).
-
-    Returns:
-        The trained actors (``networks.StackedActor``) and one record per pass.
-    """
-    return run_training(SACTrainer(config), checkpoint_dir, on_pass)
+def result_from_checkpoint(path: Path) -> TrainResult:
+    """A SAC checkpoint's result, read without the replay buffer (``exporter.algorithms``)."""
+    config, actor, history = actor_from_checkpoint(path)
+    names, units = VecBatteryEnv.observation_names, VecBatteryEnv.observation_units
+    return TrainResult(config, actor, history, tuple(names), tuple(units))
 
 
 def export(result: TrainResult, out_dir: Path, *, name: str, version: str, **kwargs: Any) -> Path:

@@ -31,7 +31,7 @@ share the weight among them, so that the result never depends on the order of th
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from numbers import Integral, Real
 from typing import Any
@@ -40,24 +40,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
-
-STRATEGIES: tuple[str, ...] = (
-    "sigma_weighted",
-    "mean",
-    "min_sigma",
-    "data_center",
-    "density",
-    "weighted",
-    "majority_direction",
-    "gating",
-)
-"""Strategy names; they are the HTTP API's ``strategy`` values (design §3)."""
-
-NEEDS_SIGMA: frozenset[str] = frozenset({"sigma_weighted", "min_sigma"})
-"""Strategies that need stochastic members (a ``sigma`` output)."""
-
-NEEDS_GATING: frozenset[str] = frozenset({"gating"})
-"""Strategies that need a bundle's ``gating.onnx``."""
 
 GATING_HEADS: tuple[str, ...] = ("softmax", "raw")
 """What a ``gating.onnx`` outputs: ``softmax`` weights (≥ 0, rows sum to 1; a convex combination)
@@ -85,18 +67,6 @@ _SHOWN_CHARS = 40
 
 TIE_RTOL = 1e-9
 """Scores within this relative distance of the best are ties (order invariance, see module doc)."""
-
-PARAMS: dict[str, frozenset[str]] = {
-    "sigma_weighted": frozenset(),
-    "mean": frozenset(),
-    "min_sigma": frozenset(),
-    "data_center": frozenset(),
-    "density": frozenset({"radius", "radius_scaled"}),
-    "weighted": frozenset({"weights"}),
-    "majority_direction": frozenset({"dimension"}),
-    "gating": frozenset(),
-}
-"""The ``params`` keys each strategy accepts; any other key is refused."""
 
 
 class AggregationError(ValueError):
@@ -175,7 +145,8 @@ def aggregate(
             weights), or bad ``params``.
         ValueError: Arrays of inconsistent shapes (a caller bug, not a client mistake).
     """
-    if strategy not in PARAMS:
+    entry = STRATEGY_TABLE.get(strategy)
+    if entry is None:
         raise AggregationError(
             f"unknown strategy {strategy!r}; expected one of {', '.join(STRATEGIES)}",
             field="strategy",
@@ -185,14 +156,14 @@ def aggregate(
     if s is not None and s.shape != a.shape:
         raise ValueError(f"sigma has shape {s.shape}, actions {a.shape}; they must match")
     params = {} if params is None else params
-    unknown = sorted(set(params) - PARAMS[strategy])
+    unknown = sorted(set(params) - entry.params)
     if unknown:
-        accepted = ", ".join(sorted(PARAMS[strategy])) or "none"
+        accepted = ", ".join(sorted(entry.params)) or "none"
         raise AggregationError(
             f"strategy {strategy!r} does not take params {unknown}; accepted: {accepted}",
             field=f"params.{unknown[0]}",
         )
-    if strategy in NEEDS_SIGMA and s is None:
+    if entry.needs_sigma and s is None:
         raise AggregationError(
             f"strategy {strategy!r} weighs members by their σ, but this bundle's members are "
             "deterministic and report no σ",
@@ -201,7 +172,7 @@ def aggregate(
     if strategy == "gating" and gating_head != "softmax":
         return _raw_gating(a, gating_weights, gating_head, action_bounds)
     weighed = _density_actions(a, params, action_bounds) if strategy == "density" else a
-    weights = _WEIGHERS[strategy](weighed, s, params, gating_weights)
+    weights = entry.weigh(weighed, s, params, gating_weights)
     return Aggregate(action=_combine(weights, a), weights=weights)
 
 
@@ -292,7 +263,7 @@ def _sigma_weighted(
     Source: paper 000 (Diverse σ-weighted ensemble), eq. 4, with w_i = 1/σ_i. Multi-dimensional σ
     enters through σ̃ (module doc).
     """
-    assert s is not None  # guarded by NEEDS_SIGMA in aggregate()
+    assert s is not None  # guarded by needs_sigma in aggregate()
     inverse = 1.0 / member_uncertainty(s)
     return _normalise_rows(inverse)
 
@@ -315,7 +286,7 @@ def _min_sigma(
 
     Source: paper 000, section 5 ("Min-σ"). Multi-dimensional σ enters through σ̃ (module doc).
     """
-    assert s is not None  # guarded by NEEDS_SIGMA in aggregate()
+    assert s is not None  # guarded by needs_sigma in aggregate()
     uncertainty = member_uncertainty(s)
     best = uncertainty.min(axis=1, keepdims=True)
     return _normalise_rows(uncertainty <= best * (1.0 + TIE_RTOL))
@@ -531,16 +502,48 @@ def _raw_gating(
     return Aggregate(action=np.clip(_combine(weights, a), low, high), weights=weights)
 
 
-_WEIGHERS = {
-    "sigma_weighted": _sigma_weighted,
-    "mean": _mean,
-    "min_sigma": _min_sigma,
-    "data_center": _data_center,
-    "density": _density,
-    "weighted": _weighted,
-    "majority_direction": _majority_direction,
-    "gating": _gating,
+Weigher = Callable[[FloatArray, FloatArray | None, Mapping[str, Any], ArrayLike | None], FloatArray]
+"""``(actions [B, N, D], sigma, params, gating weights) -> weights [B, N]`` of one strategy."""
+
+
+@dataclass(frozen=True)
+class Strategy:
+    """One aggregation strategy: its API name, its weigher and what it needs."""
+
+    name: str
+    """The HTTP API's ``strategy`` value (design §3)."""
+    weigh: Weigher
+    params: frozenset[str] = frozenset()
+    """The ``params`` keys it accepts; any other key is refused."""
+    needs_sigma: bool = False
+    """It weighs members by σ, so it needs stochastic members (a ``sigma`` output)."""
+    needs_gating: bool = False
+    """It needs a bundle's ``gating.onnx``."""
+
+
+STRATEGY_TABLE: dict[str, Strategy] = {
+    s.name: s
+    for s in (
+        Strategy("sigma_weighted", _sigma_weighted, needs_sigma=True),
+        Strategy("mean", _mean),
+        Strategy("min_sigma", _min_sigma, needs_sigma=True),
+        Strategy("data_center", _data_center),
+        Strategy("density", _density, params=frozenset({"radius", "radius_scaled"})),
+        Strategy("weighted", _weighted, params=frozenset({"weights"})),
+        Strategy("majority_direction", _majority_direction, params=frozenset({"dimension"})),
+        Strategy("gating", _gating, needs_gating=True),
+    )
 }
+"""Every strategy, in the order the API lists them: the one table the names below are read from."""
+
+STRATEGIES: tuple[str, ...] = tuple(STRATEGY_TABLE)
+"""Strategy names; they are the HTTP API's ``strategy`` values (design §3)."""
+
+NEEDS_SIGMA: frozenset[str] = frozenset(s.name for s in STRATEGY_TABLE.values() if s.needs_sigma)
+"""Strategies that need stochastic members (a ``sigma`` output)."""
+
+NEEDS_GATING: frozenset[str] = frozenset(s.name for s in STRATEGY_TABLE.values() if s.needs_gating)
+"""Strategies that need a bundle's ``gating.onnx``."""
 
 
 # --- helpers -----------------------------------------------------------------------------------

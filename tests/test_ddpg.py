@@ -13,13 +13,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from exporter import ddpg
+from exporter.algorithms import export, train
 from exporter.config import DDPGConfig
 from exporter.deterministic import (
     DeterministicLearner,
     DeterministicTrainer,
     OrnsteinUhlenbeck,
-    train,
 )
 from exporter.export import PARITY_ATOL, probe_observations
 from exporter.members import TrainResult
@@ -54,7 +53,7 @@ def assert_updates_learn(config: DDPGConfig) -> None:
 
 def assert_export_parity(result: TrainResult, out: Path, algorithm: str) -> None:
     """The written bundle, run by onnxruntime, reproduces the torch actors within PARITY_ATOL."""
-    bundle = ddpg.export(result, out, name=algorithm, version="t.1")
+    bundle = export(result, out, name=algorithm, version="t.1")
     manifest = read_manifest(bundle)
     assert manifest.n_members == result.config.members and not manifest.stochastic
     assert [m.algorithm for m in manifest.members] == [algorithm] * result.config.members

@@ -458,7 +458,7 @@ def test_graph_members_validation() -> None:
 
 def test_specialised_members_from_checkpoints(tmp_path: Path) -> None:
     """Seed 002 §4.3.3: one TD3 member per source building, composed with a default member."""
-    from exporter import deterministic
+    from exporter.algorithms import train
     from exporter.config import TD3Config
 
     for building in (1, 2):
@@ -472,7 +472,7 @@ def test_specialised_members_from_checkpoints(tmp_path: Path) -> None:
             critic_hidden_sizes=(16, 16),
             batch_size=16,
         )
-        result = deterministic.train(config, tmp_path / f"building{building}")
+        result = train(config, tmp_path / f"building{building}")
         assert result.history[-1]["updates"] > 0
     spec = {
         "version": "1",

@@ -10,7 +10,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from exporter import ppo
+from exporter.algorithms import export, train
 from exporter.config import PPOConfig
 from exporter.export import PARITY_ATOL, probe_observations, stacked_weights
 from exporter.ppo import PPOLearner, Rollout, gae, gaussian_kl, gaussian_log_prob
@@ -91,7 +91,7 @@ def test_kl_coefficient_adapts_per_member() -> None:
 
 
 def test_short_ppo_run_logs_stochastic_test_costs() -> None:
-    result = ppo.train(TINY)
+    result = train(TINY)
     assert [r["updates"] for r in result.history] == [0, 24, 48, 72]
     last = result.history[-1]
     for key in (
@@ -105,8 +105,8 @@ def test_short_ppo_run_logs_stochastic_test_costs() -> None:
 
 
 def test_ppo_export_is_stochastic_and_matches_onnxruntime(tmp_path: Path) -> None:
-    result = ppo.train(dataclasses.replace(TINY, episodes=4))
-    bundle = ppo.export(result, tmp_path / "p", name="ppo", version="t.1")
+    result = train(dataclasses.replace(TINY, episodes=4))
+    bundle = export(result, tmp_path / "p", name="ppo", version="t.1")
     manifest = read_manifest(bundle)
     assert manifest.stochastic and manifest.default_strategy == "sigma_weighted"
     assert [m.algorithm for m in manifest.members] == ["ppo", "ppo"]
@@ -124,7 +124,7 @@ def test_ppo_export_is_stochastic_and_matches_onnxruntime(tmp_path: Path) -> Non
 
 
 def test_ppo_resume_is_bit_exact(tmp_path: Path) -> None:
-    assert_resume_is_bit_exact(TINY, tmp_path, ppo.train)  # killed in the first learning pass
+    assert_resume_is_bit_exact(TINY, tmp_path, train)  # killed in the first learning pass
 
 
 def test_config_rejects_impossible_budgets() -> None:

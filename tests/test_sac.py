@@ -12,6 +12,7 @@ import torch
 
 from clients.sim.splits import sources
 from clients.sim.vec_env import SOC_INDEX
+from exporter.algorithms import train
 from exporter.bundle import LOG_STD_MAX, LOG_STD_MIN
 from exporter.checkpoint import CHECKPOINT_NAME, save_checkpoint
 from exporter.config import SACConfig, config_from_dict
@@ -24,7 +25,6 @@ from exporter.sac import (
     actor_from_checkpoint,
     cosine_learning_rate,
     diversity_embeddings,
-    train,
 )
 from tests.trainer_checks import (
     assert_resume_is_bit_exact,

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import torch
 
+from exporter.algorithms import train
 from exporter.config import DDPGConfig, TD3Config
-from exporter.deterministic import DeterministicActor, DeterministicLearner, target_actions, train
+from exporter.deterministic import DeterministicActor, DeterministicLearner, target_actions
 from tests.test_ddpg import (
     TINY,
     assert_export_parity,

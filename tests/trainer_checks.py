@@ -12,7 +12,7 @@ import pytest
 import torch
 from torch import nn
 
-from exporter import ppo, sac, td3
+from exporter.algorithms import train
 from exporter.checkpoint import CHECKPOINT_NAME
 from exporter.config import PPOConfig, SACConfig, TD3Config
 from exporter.replay import Batch
@@ -89,9 +89,9 @@ TINY_SAC = SACConfig(
 """A SAC run of four 24-hour passes, two of them learning (seconds on one core)."""
 
 TINY_MEMBER_RUNS: tuple[tuple[Callable[..., Finished], Any], ...] = (
-    (sac.train, TINY_SAC),
+    (train, TINY_SAC),
     (
-        td3.train,
+        train,
         TD3Config(
             members=2,
             episodes=3,
@@ -103,7 +103,7 @@ TINY_MEMBER_RUNS: tuple[tuple[Callable[..., Finished], Any], ...] = (
         ),
     ),
     (
-        ppo.train,
+        train,
         PPOConfig(
             members=2,
             episodes=6,

@@ -19,7 +19,7 @@ Methods (paper §5 and issues #11, #13), :data:`METHODS`:
 ``randomised``     ``diverse_0.4`` trained with domain randomisation: every pass scales each
                    training building's load and PV by factors drawn log-uniformly from [0.5, 2]
                    (:data:`RANDOMISED_RANGES`, issue #14.3)
-``td3``, ``ddpg``  N=4 independent deterministic members (``exporter.td3``, ``exporter.ddpg``)
+``td3``, ``ddpg``  N=4 independent deterministic members (``exporter.deterministic``)
 ``ppo``            N=4 independent stochastic PPO members (``exporter.ppo``)
 ``specialised``    one TD3 member per source building of the fold (seed 002 §4.3.3), composed
 ``heterogeneous``  the same fold and trial's ``diverse_0.4`` + ``td3`` + ``ppo`` members, composed

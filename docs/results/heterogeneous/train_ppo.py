@@ -4,7 +4,7 @@ import json
 import time
 from pathlib import Path
 
-from exporter import ppo
+from exporter import algorithms
 from exporter.config import PPOConfig
 
 run_dir = Path("/tmp/het-runs/ppo")
@@ -19,7 +19,7 @@ def on_pass(record):
     )
 
 
-result = ppo.train(config, run_dir, on_pass=on_pass)
+result = algorithms.train(config, run_dir, on_pass=on_pass)
 (run_dir / "history.json").write_text(json.dumps(result.history) + "\n")
-ppo.export(result, run_dir / "bundle", name="ppo", version="fold1-short")
+algorithms.export(result, run_dir / "bundle", name="ppo", version="fold1-short")
 print("ppo done_s", round(time.perf_counter() - start, 1), flush=True)
