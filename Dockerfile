@@ -6,7 +6,7 @@
 #   docker run --rm -p 127.0.0.1:8000:8000 -e CHORUS_API_KEYS=secret chorus:0.1.0
 #   docker build --target drive -t chorus-drive:0.1.0 .         # `chorus drive`: + simulator data
 #
-# tests/test_dockerfile.py replays the build stage below in a fresh venv (same COPY set, same RUN
+# tests/deploy/test_dockerfile.py replays the build stage below in a fresh venv (same COPY set, same RUN
 # lines), so RUN lines refer to the virtual environment only through "$VIRTUAL_ENV".
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
@@ -20,12 +20,14 @@ ENV VIRTUAL_ENV=/opt/chorus \
 ENV PATH="$VIRTUAL_ENV/bin:$PATH"
 WORKDIR /src
 RUN python -m venv "$VIRTUAL_ENV"
-# Only what the wheel is built from: the three import packages (their package data includes the
-# embedded bundle under service/models/default/) and the metadata files pyproject.toml names.
+# Only what the wheel is built from: the import packages (their package data includes the embedded
+# bundles under service/models/) and the metadata files pyproject.toml names; never research/.
 COPY pyproject.toml README.md ./
+COPY bundles/ bundles/
 COPY service/ service/
-COPY exporter/ exporter/
 COPY clients/ clients/
+COPY trainer/ trainer/
+COPY chorus/ chorus/
 # A regular (non-editable) install, so the runtime stage needs nothing from /src; then fail the
 # build if torch slipped in, because the serving image must never carry the training stack.
 # DL3013 wants pinned versions: this installs the local project, whose pyproject bounds them.
@@ -43,7 +45,7 @@ RUN data="$(python -I -c 'import clients.sim, pathlib; print(pathlib.Path(client
     && expected="$VIRTUAL_ENV/lib/python3.11/site-packages/clients/sim/data" \
     && { [ "$data" = "$expected" ] || { echo "clients.sim data is at $data, not $expected" >&2; exit 1; }; } \
     && mv "$data" "$SIM_DATA" \
-    && python -I -c "import clients.sim, exporter.cli, service.app"
+    && python -I -c "import clients.sim, chorus.cli, service.app"
 
 # --- base: the interpreter and an unprivileged user; no compilers, no sources -------------------
 FROM ${PYTHON_IMAGE} AS base

@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: serve test lint venv-serve venv-dev system-deps clean
+.PHONY: serve test test-fast lint venv-serve venv-dev system-deps clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,10 @@ system-deps:
 
 test: venv-dev system-deps
 	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q
+
+# The inner loop: everything but the tests marked slow (whole drives, trainings, image builds).
+test-fast: venv-dev
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -m "not slow"
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Install the system packages the test suite needs and pip cannot provide: Debian's `prometheus`
-# package, which ships both `prometheus` (tests/test_prometheus_live.py) and `promtool`
-# (tests/test_deploy_manifests.py), and Debian's `mosquitto` MQTT broker (tests/test_bridge_mqtt.py).
+# package, which ships both `prometheus` (tests/service/test_prometheus_live.py) and `promtool`
+# (tests/deploy/test_deploy_manifests.py), and Debian's `mosquitto` MQTT broker (tests/clients/home/test_bridge_mqtt.py).
 # Idempotent: a machine that already has all three exits at once.
 set -euo pipefail
 

@@ -5,7 +5,7 @@ What it measures (issue 4, "Must show"):
 1. **Overhead vs. an echo.** Our server and a bare FastAPI app that parses and echoes the same JSON
    body run under the same uvicorn settings (one worker each); the same client (wrk if installed,
    else an async httpx loop) loads each in turn. Printed: rps, p50, p99 and ours/echo for
-   N = 1, 4, 8, 16 members (bundles built with `exporter.bundle`, 2×128 actors as trained), and
+   N = 1, 4, 8, 16 members (bundles built with `bundles.stacked`, 2×128 actors as trained), and
    for a plain FastAPI route around onnxruntime on the N=4 graph (the model's own cost), once per
    client concurrency (8 and 32 connections by default): concurrent requests share micro-batches
    (`service/batching.py`), so our ratio grows with the number of clients.
@@ -48,7 +48,7 @@ from fastapi.responses import JSONResponse
 REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
-from exporter.bundle import StackedActorWeights, write_bundle  # noqa: E402
+from bundles.stacked import StackedActorWeights, write_bundle  # noqa: E402
 from service.cli import EVENT_LOOP, HTTP_PROTOCOL  # noqa: E402
 from service.runtime import session_options  # noqa: E402
 from service.settings import embedded_model_dir  # noqa: E402

@@ -15,7 +15,7 @@ For N = 1 and N = 4 it measures, on one thread:
 
 It then projects the wall time of a full run (``SACConfig`` defaults) from those rates.
 
-Beside SAC's, one row per member algorithm of ``exporter.config`` (TD3, DDPG, PPO at their
+Beside SAC's, one row per member algorithm of ``trainer.config`` (TD3, DDPG, PPO at their
 defaults, N = 4): env steps/s of acting (noise or sampling, and PPO's value estimate) + env step +
 storing, and gradient updates/s (DDPG/TD3: ``DeterministicLearner.update`` on buffer batches; PPO:
 one minibatch step of ``PPOLearner.update``).
@@ -40,13 +40,13 @@ from torch import nn
 
 from clients.sim.splits import targets
 from clients.sim.vec_env import VecBatteryEnv
-from exporter.config import DDPGConfig, PPOConfig, SACConfig, TD3Config
-from exporter.deterministic import DeterministicTrainer
-from exporter.evaluation import evaluate_ensemble
-from exporter.export import export_bundle
-from exporter.networks import StackedActor, ensemble_members_fn
-from exporter.ppo import PPOTrainer
-from exporter.sac import SACTrainer
+from trainer.config import DDPGConfig, PPOConfig, SACConfig, TD3Config
+from trainer.deterministic import DeterministicTrainer
+from trainer.evaluation import evaluate_ensemble
+from trainer.export import export_bundle
+from trainer.networks import StackedActor, ensemble_members_fn
+from trainer.ppo import PPOTrainer
+from trainer.sac import SACTrainer
 
 
 def rate(fn: Callable[[], Any], seconds: float) -> float:

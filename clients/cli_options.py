@@ -10,7 +10,7 @@
   (``clients.sim.splits.DEFAULT_BUILDINGS``; simulate, drive).
 
 Old spellings (``--threads``, ``--name``, ``--version``) still parse, unlisted
-(:func:`add_deprecated_alias`). Imported by ``exporter`` too, which may see ``clients``.
+(:func:`add_deprecated_alias`). Imported by ``trainer`` too, which may see ``clients``.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Why. The default ensemble discharges more than a target house uses, and the grid takes the rest:
 on fold 1's building 7 (PV ≥ load over the test split, low and spiky load) 775 kWh of discharged
-energy were exported, bought at midday and given away in the evening (docs/results/diagnosis). A
+energy were exported, bought at midday and given away in the evening (research/diagnosis). A
 discharge sized for the source buildings' evening loads overshoots a smaller house.
 
 What. For each row, with the observed row's non-shiftable load d and PV generation g (both kWh over

@@ -18,8 +18,8 @@ from weakref import WeakKeyDictionary
 
 import numpy as np
 
+from bundles.aggregation import AggregationError
 from service import metrics
-from service.aggregation import AggregationError
 from service.batching import MicroBatcher
 from service.errors import (
     INVALID_PARAMS,

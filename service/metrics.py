@@ -34,7 +34,7 @@ from prometheus_client import (
     multiprocess,
 )
 
-from service.bundle import Manifest
+from bundles.manifest import Manifest
 
 DURATION_BUCKETS_S = (
     50e-6,
@@ -218,7 +218,7 @@ def observe_many(histogram: Histogram, values: Sequence[float]) -> None:
 
     Reads prometheus-client's per-child ``_upper_bounds``, ``_buckets`` and ``_sum`` (the same in
     its in-memory and multiprocess values); should a release rename them, it falls back to one
-    ``observe`` per value, and ``tests/test_metrics.py`` compares both ways' expositions.
+    ``observe`` per value, and ``tests/service/test_metrics.py`` compares both ways' expositions.
     """
     bounds = getattr(histogram, "_upper_bounds", None)
     buckets = getattr(histogram, "_buckets", None)

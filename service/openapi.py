@@ -12,7 +12,8 @@
 * **Security**: a ``bearer`` scheme (``Authorization: Bearer <key>``), required by the admin
   routes and, when the server has API keys, by the inference routes.
 
-``tests/test_openapi.py`` generates a client from the document and drives a real server with it.
+``tests/service/test_openapi.py`` generates a client from the document and drives a real server
+with it.
 """
 
 from __future__ import annotations

@@ -20,8 +20,8 @@ import orjson
 from numpy.typing import NDArray
 from pydantic import ConfigDict
 
-from service.aggregation import STRATEGIES
-from service.bundle import Manifest, unsupported_reason
+from bundles.aggregation import STRATEGIES
+from bundles.manifest import Manifest, unsupported_reason
 from service.errors import (
     BATCH_TOO_LARGE,
     INVALID_JSON,
@@ -36,8 +36,6 @@ STRICT_BODY = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 
 NUMBER_TYPES = frozenset({int, float})
 FLOAT32_MAX = float(np.finfo(np.float32).max)
-RESPONSE_DECIMALS = 7
-"""Decimals of every number in a response (see :func:`to_json_numbers`)."""
 _PREVIEW_NAMES = 6
 """How many expected observation names an error message lists before eliding."""
 
@@ -144,22 +142,6 @@ def parse_params(value: Any, field: str) -> Mapping[str, Any]:
 
 
 # --- responses ---------------------------------------------------------------------------------
-
-
-def rounded(values: NDArray[Any]) -> NDArray[np.float64]:
-    """``values`` as a C-contiguous float64 array rounded to :data:`RESPONSE_DECIMALS` decimals.
-
-    The graphs compute in float32, whose resolution near 1 is about 1e-7, so further digits carry
-    no information; dropping them halves the size of batch responses. Float64 (not float32) so
-    that the shortest decimal form of each number is the rounded value itself.
-    """
-    # `ndarray.round` rather than `np.round`: the same operation without the dispatch wrapper.
-    return np.ascontiguousarray(np.asarray(values, dtype=np.float64).round(RESPONSE_DECIMALS))
-
-
-def to_json_numbers(values: NDArray[Any]) -> Any:
-    """The nested lists of floats a client decodes from a response field holding ``values``."""
-    return rounded(values).tolist()
 
 
 def dumps(body: Any) -> bytes:

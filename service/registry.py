@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 
-from service.bundle import (
+from bundles.manifest import (
     ENSEMBLE_FILE,
     GATING_FILE,
     MANIFEST_FILE,

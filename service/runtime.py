@@ -1,16 +1,16 @@
 """One loaded bundle: its onnxruntime sessions, the load-time checks, and `predict`.
 
 Shaped like an MLServer runtime: construct with where the model lives, `load()` it (every check of
-docs/design.md §2, raising :class:`service.bundle.BundleError` with the reason), then `predict()`,
+docs/design.md §2, raising :class:`bundles.manifest.BundleError` with the reason), then `predict()`,
 or `predict_many()` for the micro-batch of several concurrent requests (one graph run for all).
 A runtime is immutable once loaded, so a request that holds one finishes on that version even if
 the registry swaps in a new one meanwhile.
 
 **Rows do not depend on the batch.** onnxruntime's matrix products take another code path for a
 single row than for several, which changes float32 results in the last bits. `infer` therefore
-runs a lone observation as two identical rows: with the graph layout of `exporter.bundle`, every
+runs a lone observation as two identical rows: with the graph layout of `bundles.stacked`, every
 row's outputs are then bit-identical whatever the batch size or its neighbours (checked in
-``tests/test_runtime_batching.py``), so an answer never depends on which requests shared its
+``tests/service/test_runtime_batching.py``), so an answer never depends on which requests shared its
 micro-batch, and ``/act`` equals the same row of ``/act/batch``.
 """
 
@@ -26,7 +26,7 @@ import numpy as np
 import onnxruntime as ort
 from numpy.typing import NDArray
 
-from service.aggregation import (
+from bundles.aggregation import (
     NEEDS_GATING,
     Aggregate,
     AggregationError,
@@ -35,7 +35,7 @@ from service.aggregation import (
     blend_planner,
     diversity,
 )
-from service.bundle import (
+from bundles.manifest import (
     ACTION_OUTPUT,
     ENSEMBLE_FILE,
     GATING_FILE,

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.aggregation import STRATEGIES
+from bundles.aggregation import STRATEGIES
 
 LogLevel = Literal["critical", "error", "warning", "info", "debug"]
 
@@ -65,7 +65,7 @@ class Settings(BaseSettings):
     native_telemetry: bool = False
     """FastAPI's built-in OpenTelemetry (traces, metrics and logs through the global providers).
     Off by default: it adds a layer and a provider check to every request (about 15 µs of CPU per
-    `/act`, docs/results/serving). OpenTelemetry middleware added with `app.add_middleware` works
+    `/act`, research/serving). OpenTelemetry middleware added with `app.add_middleware` works
     either way."""
 
     max_header_bytes: int = Field(default=65_536, gt=0)

@@ -4,7 +4,7 @@ Opt in from a test module with ``pytest_plugins = ["tests.service_fixtures"]``. 
 (usable without pytest):
 
 * :func:`random_weights` — random stacked actor weights of a chosen shape.
-* :func:`build_test_bundle` — write a small bundle with :func:`exporter.bundle.write_bundle`.
+* :func:`build_test_bundle` — write a small bundle with :func:`bundles.stacked.write_bundle`.
 * :func:`running_server` — a context manager running real uvicorn on 127.0.0.1 (free port) in a
   background thread; yields the base URL and shuts the server down on exit.
   :func:`running_app` does the same for an app the test built (and perhaps added middleware to).
@@ -36,7 +36,7 @@ import httpx
 import numpy as np
 import pytest
 
-from exporter.bundle import GatingWeights, StackedActorWeights, write_bundle
+from bundles.stacked import GatingWeights, StackedActorWeights, write_bundle
 
 _SERVER_START_TIMEOUT_S = 30.0
 

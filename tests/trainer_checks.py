@@ -12,10 +12,10 @@ import pytest
 import torch
 from torch import nn
 
-from exporter.algorithms import train
-from exporter.checkpoint import CHECKPOINT_NAME
-from exporter.config import PPOConfig, SACConfig, TD3Config
-from exporter.replay import Batch
+from trainer.algorithms import train
+from trainer.checkpoint import CHECKPOINT_NAME
+from trainer.config import PPOConfig, SACConfig, TD3Config
+from trainer.replay import Batch
 
 
 def random_batch(members: int, size: int, obs_dim: int = 28, seed: int = 0) -> Batch:

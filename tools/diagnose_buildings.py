@@ -14,7 +14,7 @@ writes small PNGs. Then it scores, **once** on the targets, fixes whose only fre
 chosen on the source buildings' train split: a disagreement fallback (D^a threshold) and clipping
 of the inputs to the sources' train range. Looking at the targets is for the diagnosis only.
 
-    .venv/bin/python tools/diagnose_buildings.py --fold 1 --focus 7,14 --out docs/results/diagnosis
+    .venv/bin/python tools/diagnose_buildings.py --fold 1 --focus 7,14 --out research/diagnosis
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ import onnx
 from numpy.typing import NDArray
 from onnx import numpy_helper
 
+from bundles.aggregation import aggregate, diversity
+from bundles.manifest import ENSEMBLE_FILE
 from clients.guard import discharge_guard
 from clients.sim import oracle
 from clients.sim.baselines import POLICIES, BatchPolicy
@@ -37,9 +39,7 @@ from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.splits import FOLDS, targets
 from clients.sim.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
-from exporter.evaluation import MembersFn, bundle_members_fn
-from service.aggregation import aggregate, diversity
-from service.bundle import ENSEMBLE_FILE
+from trainer.evaluation import MembersFn, bundle_members_fn
 
 FloatArray = NDArray[np.float64]
 PRICE = OBSERVATION_NAMES.index("electricity_pricing")
@@ -118,7 +118,7 @@ class EnsemblePolicy:
     one per environment (inf: no guard), with `clients.guard.discharge_guard`."""
     fallback: BatchPolicy = POLICIES["rbc_chorus"]
     strategy: str = "sigma_weighted"
-    """The aggregation (`service.aggregation`) that combines the members."""
+    """The aggregation (`bundles.aggregation`) that combines the members."""
     action_std: list[FloatArray] = field(default_factory=list)
     sigma: list[FloatArray] = field(default_factory=list)
     fell_back: list[NDArray[np.bool_]] = field(default_factory=list)
@@ -569,7 +569,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--bundle", type=Path, default=DEFAULT_BUNDLE)
     parser.add_argument("--fold", type=int, default=1, help="the bundle's training fold")
     parser.add_argument("--focus", default="7,14", help="target buildings to look at closely")
-    parser.add_argument("--out", type=Path, default=Path("docs/results/diagnosis"))
+    parser.add_argument("--out", type=Path, default=Path("research/diagnosis"))
     parser.add_argument("--top", type=int, default=8, help="inputs listed per OOD table")
     args = parser.parse_args(argv)
     focus = [int(b) for b in args.focus.split(",")]

@@ -191,7 +191,7 @@ def planner_battery_warning(
         f"{planned[0]:g} kWh / {planned[1]:g} kW battery, and this home's is "
         f"{capacity_kwh:g} kWh / {power_kw:g} kW: its plan is a fraction of the other "
         "battery. Serve a bundle composed with a planner for this battery (python -m "
-        "exporter.sdp_actor --capacity-kwh C --power-kw P, then chorus compose), or use "
+        "trainer.sdp_actor --capacity-kwh C --power-kw P, then chorus compose), or use "
         "--model pooled --rule-blend 0.9 --blend-rule sdp, which plans for "
         "--capacity-kwh / --nominal-power-kw"
     )

@@ -5,7 +5,8 @@ the row's reading to the home's readings topic (what a real home's energy system
 waits for the setpoint with that reading's timestamp; it re-publishes the reading every
 `republish_seconds` until the answer comes (so a broker restart costs time, not an hour), then
 applies the answer's action to the simulator. This is the loop an integrator wires to a real home,
-run against the simulator first (examples/bridge_simulated_home.py, tests/test_bridge_mqtt.py).
+run against the simulator first (examples/bridge_simulated_home.py,
+tests/clients/home/test_bridge_mqtt.py).
 
 The data year of CityLearn 2022 runs from the hour ending 2022-08-01 00:00 (row 0, the last hour of
 Sunday 31 July: hour 24, day_type 7) to 31 July 2023 at hourly steps with no daylight saving, so

@@ -86,7 +86,7 @@ def rbc_chorus(
     train split (Aug–Dec) only; grid charging at night (cheap and low-carbon) made the score worse
     there and is not used. Re-chosen from a grid on each fold's sources' train split alone, other
     constants win by ≤ 0.1 points there and change the fold's test cost by ≤ 0.05 points
-    (``docs/results/training/rule_blend/rule_constants.py``).
+    (``research/training/rule_blend/rule_constants.py``).
     """
     hour = clock_hour(obs)
     surplus_kwh = obs[:, _SOLAR].astype(np.float64) - obs[:, _LOAD].astype(np.float64)

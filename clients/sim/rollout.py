@@ -2,8 +2,8 @@
 
 `run_policy` is the one closed-loop loop of Chorus: `chorus simulate`, the in-process reference of
 `chorus drive` (`clients.drive.simulate_policy`), the protocol's rule baselines
-(`exporter.evaluation.evaluate_policy`) and the trainers' zero-shot tests of their ensembles
-(`exporter.evaluation.evaluate_ensemble`) all call it, so a policy scores the same everywhere.
+(`trainer.evaluation.evaluate_policy`) and the trainers' zero-shot tests of their ensembles
+(`trainer.evaluation.evaluate_ensemble`) all call it, so a policy scores the same everywhere.
 `rollout` is `run_policy` with the actions given in advance (docs/design.md §4).
 
 This module sits above `clients.sim.vec_env`, which sits above the physics of `clients.sim.battery`,

@@ -2,7 +2,7 @@ r"""A stochastic dynamic-programming controller: the value of stored energy, lea
 
 Our rule (`clients.sim.baselines.rbc_chorus`) and the learned ensembles both size the next hour's
 charge from the observed hour, and the next hour's load is what they get wrong
-(``docs/results/diagnosis/``). This controller keeps the rule's information — the observed row
+(``research/diagnosis/``). This controller keeps the rule's information — the observed row
 only, no memory — but acts on the *distribution* of the next hour instead of one guess, and on
 what a kWh left in the battery is worth later.
 
@@ -75,7 +75,7 @@ SIZE_SCALES = (0.75, 1.0, 4.0 / 3.0)
 """`fit_on`'s copies of the fitted homes: every load factor × every PV factor (9 copies), so the
 chain also knows homes a third larger or a quarter smaller in each (the trainers' domain
 randomisation, for the chain). Chosen by cross-validation over the sources' train split
-(``docs/results/training/sdp/variants.md``)."""
+(``research/training/sdp/variants.md``)."""
 DEFAULT_FIT_BUILDINGS = (1, 2, 3, 4, 5)
 """`default_policy`'s buildings: fold 1's sources, the data of the embedded default bundle."""
 TIE_TOLERANCE = 1e-9
@@ -285,7 +285,7 @@ def fit(
     """Fit the policy on observation pairs (``now_obs[i]`` followed by ``next_obs[i]``, [N, 28]).
 
     ``deficit_edges_kwh`` and ``quantiles`` describe the chain (module docstring); the defaults
-    are the ones `docs/results/training/sdp/` measured.
+    are the ones `research/training/sdp/` measured.
 
     Raises:
         ValueError: for pairs that do not cover every clock hour ``MIN_SAMPLES`` times, a set

@@ -4,7 +4,7 @@ The request models (strict, no unknown fields, no NaN) state what a body may hol
 Bodies are validated by orjson and the hand checks of :mod:`service.payloads`: the model first,
 then the checks it cannot express (observation length against the bundle, float32 range,
 strategy support), measured slower than the hand checks alone, for one observation (8.5 vs
-6.9 µs) and for 1024 (2.76 vs 2.11 ms; ``docs/results/serving/README.md``).
+6.9 µs) and for 1024 (2.76 vs 2.11 ms; ``research/serving/README.md``).
 """
 
 from __future__ import annotations
@@ -14,8 +14,9 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, Field
 
-from service.aggregation import STRATEGIES
-from service.bundle import Manifest
+from bundles.aggregation import STRATEGIES
+from bundles.manifest import Manifest
+from bundles.numbers import rounded, to_json_numbers
 from service.payloads import (
     STRICT_BODY,
     InferenceCall,
@@ -26,8 +27,6 @@ from service.payloads import (
     parse_params,
     parse_rows,
     resolve_strategy,
-    rounded,
-    to_json_numbers,
 )
 from service.runtime import Prediction
 

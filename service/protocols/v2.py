@@ -36,7 +36,8 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, Field, StrictBool, StrictFloat, StrictInt, StrictStr
 from pydantic.json_schema import SkipJsonSchema
 
-from service.bundle import INPUT_NAME, Manifest
+from bundles.manifest import INPUT_NAME, Manifest
+from bundles.numbers import rounded
 from service.errors import BATCH_TOO_LARGE, INVALID_REQUEST, UNKNOWN_VERSION, ServiceError
 from service.payloads import (
     NUMBER_TYPES,
@@ -51,7 +52,6 @@ from service.payloads import (
     parse_params,
     raise_first_non_number,
     resolve_strategy,
-    rounded,
 )
 from service.runtime import Prediction
 from service.version import SERVER_NAME, version
@@ -295,7 +295,7 @@ def _strategy_params(parameters: Mapping[str, Any]) -> dict[str, Any]:
 def parse_weights(text: str) -> list[float]:
     """``parameters.weights`` as numbers: ``"0.4,0.3,0.2,0.1"`` or ``"[0.4, 0.3, 0.2, 0.1]"``.
 
-    Their count and range are the strategy's to check (:mod:`service.aggregation`).
+    Their count and range are the strategy's to check (:mod:`bundles.aggregation`).
     """
     try:
         if text.lstrip().startswith("["):

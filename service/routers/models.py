@@ -12,8 +12,8 @@ from fastapi import APIRouter, Depends, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
+from bundles.manifest import BundleError
 from service.auth import require_admin_key, require_inference_key
-from service.bundle import BundleError
 from service.deps import DataPlaneDep, RegistryDep, authorised
 from service.errors import BUNDLE_REFUSED, UNKNOWN_MODEL, ServiceError
 from service.openapi import request_body, responses

@@ -5,7 +5,8 @@ live and ready, and model metadata, ready and infer, each by name alone or by na
 (``/versions/{version}``; a bundle serves one version, its manifest's, and any other is a 404).
 What the bodies hold, the binary tensor data extension included, is the v2 codec's
 (`service.protocols.v2`). Errors are the protocol's ``{"error": "<message>"}``, with 400 for a bad
-request (`service.errors.error_response`); ``tests/test_oip_conformance.py`` checks all of it
+request (`service.errors.error_response`); ``tests/service/test_oip_conformance.py`` checks all of
+it
 against the specification's OpenAPI file and drives it with a standard client.
 """
 

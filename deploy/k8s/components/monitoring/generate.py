@@ -3,7 +3,7 @@
 kustomize refuses files outside a kustomization's directory, so the component carries generated
 copies: ``prometheusrule.yaml`` wraps ``deploy/prometheus/alerts.yml`` in a PrometheusRule, and
 ``chorus-dashboard.json`` is ``deploy/grafana/dashboards/chorus.json`` byte for byte. Run after
-editing either source; tests/test_deploy_manifests.py checks that the copies agree.
+editing either source; tests/deploy/test_deploy_manifests.py checks that the copies agree.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@
 # prometheusrule.yaml and chorus-dashboard.json are generated from deploy/prometheus/alerts.yml and
 # deploy/grafana/dashboards/chorus.json (kustomize may not read files outside this directory):
 #   python deploy/k8s/components/monitoring/generate.py
-# tests/test_deploy_manifests.py fails when they differ from their sources.
+# tests/deploy/test_deploy_manifests.py fails when they differ from their sources.
 apiVersion: kustomize.config.k8s.io/v1alpha1
 kind: Component
 resources:

@@ -1,0 +1,413 @@
+"""The model bundle on disk: its manifest schema and the file checks made before loading graphs.
+
+A bundle is a directory holding ``manifest.json``, ``ensemble.onnx`` and optionally ``gating.onnx``
+and ``planner.onnx`` (docs/design.md §2). This module knows nothing about onnxruntime;
+:mod:`service.runtime` checks the graphs themselves.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from pathlib import Path
+from typing import Any, Literal, Self
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+from bundles.aggregation import GATING_HEADS, NEEDS_GATING, NEEDS_SIGMA, STRATEGIES
+
+FORMAT_VERSION = 1
+"""Manifest format 1: one stack of members sharing shape, preprocessing and stochasticity."""
+FORMAT_VERSION_2 = 2
+"""Manifest format 2: members of their own algorithm, shape and preprocessing (design §2)."""
+FORMAT_VERSIONS = (FORMAT_VERSION, FORMAT_VERSION_2)
+"""The manifest ``format_version`` values this service reads."""
+
+MANIFEST_FILE = "manifest.json"
+ENSEMBLE_FILE = "ensemble.onnx"
+GATING_FILE = "gating.onnx"
+PLANNER_FILE = "planner.onnx"
+BUNDLE_FILES = frozenset({ENSEMBLE_FILE, GATING_FILE, PLANNER_FILE})
+"""Files a manifest may list; anything else (a path, a stray name) is refused."""
+
+INPUT_NAME = "observation"
+"""Graph input of both graphs: float32 ``[batch, obs_dim]`` raw observations."""
+ACTION_OUTPUT = "action"
+"""``ensemble.onnx`` output: float32 ``[batch, members, action_dim]`` scaled member actions."""
+SIGMA_OUTPUT = "sigma"
+"""``ensemble.onnx`` output of stochastic bundles: float32 ``[batch, members, action_dim]`` σ."""
+GATING_OUTPUT = "weights"
+"""``gating.onnx`` output: float32 ``[batch, members]``; for the ``softmax`` head (the default)
+non-negative rows summing to 1, for the ``raw`` head any finite weights (``gating.head``).
+``planner.onnx`` has the graph of a one-member deterministic bundle: input ``observation``, output
+``action`` float32 ``[batch, 1, action_dim]`` (``planner.blend``)."""
+
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+"""Bundle names: a directory name that cannot climb out of the model repository (no ``/``, no
+leading ``.``)."""
+
+_SHA256_PATTERN = r"^[0-9a-f]{64}$"
+
+
+class BundleError(Exception):
+    """A bundle failed a check; the message is the reason, fit to show an operator or a client."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ObservationSpec(_Strict):
+    """Names and units of the raw observation vector, in graph input order."""
+
+    names: list[str] = Field(min_length=1)
+    units: list[str]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        if len(self.units) != len(self.names):
+            raise ValueError(f"{len(self.names)} names but {len(self.units)} units")
+        if len(set(self.names)) != len(self.names):
+            raise ValueError("observation names must be unique")
+        return self
+
+
+class ActionSpec(_Strict):
+    """Names and bounds of each action dimension."""
+
+    names: list[str] = Field(min_length=1)
+    low: list[float]
+    high: list[float]
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        if not len(self.names) == len(self.low) == len(self.high):
+            raise ValueError("action names, low and high must have the same length")
+        if any(lo >= hi for lo, hi in zip(self.low, self.high, strict=True)):
+            raise ValueError("every action low must be below its high")
+        return self
+
+
+class MemberSpec(_Strict):
+    """Where one ensemble member came from (format 1)."""
+
+    algorithm: str
+    seed: int
+    stochastic: bool
+
+
+class MemberSpecV2(_Strict):
+    """One member of a format 2 bundle: its algorithm, shape and preprocessing (design §2)."""
+
+    algorithm: str = Field(min_length=1)
+    """What trained it (``sac``, ``td3``, ``ppo``, ``sb3_td3``…)."""
+    seed: int | None = None
+    stochastic: bool
+    """Whether the member has a σ (the graph reports σ only if every member does)."""
+    branch: int = Field(ge=0)
+    """The graph branch computing it; members of one branch are fused in one stack."""
+    architecture: Literal["mlp", "onnx"]
+    """``mlp``: a Chorus ReLU MLP of ``hidden_sizes``; ``onnx``: an embedded foreign graph."""
+    hidden_sizes: list[int] | None = None
+    """Hidden layer widths of an ``mlp`` member (``None`` for a foreign graph)."""
+    inputs: list[str] = Field(min_length=1)
+    """The observations it reads (the others are masked)."""
+    normalization: Literal["zscore", "none"]
+    """Preprocessing the graph applies before the member: its own z-score, or none."""
+    source: str = ""
+    """Where it was taken from (checkpoint, bundle or ONNX file)."""
+
+    @model_validator(mode="after")
+    def _shape(self) -> Self:
+        if self.architecture == "mlp" and (not self.hidden_sizes or min(self.hidden_sizes) < 1):
+            raise ValueError("an mlp member needs hidden_sizes, every width >= 1")
+        if len(set(self.inputs)) != len(self.inputs):
+            raise ValueError("a member's inputs must be unique")
+        return self
+
+
+class GatingSpec(_Strict):
+    """What the bundle's ``gating.onnx`` outputs, and the run that trained it."""
+
+    head: str
+    """``softmax``: weights ≥ 0, rows sum to 1; ``raw``: any finite weights, the weighted sum is
+    clipped to the action bounds (``bundles.aggregation.GATING_HEADS``)."""
+    training: dict[str, Any] = Field(default_factory=dict)
+    """Free-form provenance of the gating run (config, costs reached)."""
+
+    @field_validator("head")
+    @classmethod
+    def _known_head(cls, value: str) -> str:
+        if value not in GATING_HEADS:
+            raise ValueError(f"unknown gating head {value!r}; expected one of {list(GATING_HEADS)}")
+        return value
+
+
+class PlannerSpec(_Strict):
+    """The bundle's ``planner.onnx``: a controller every decision is blended with.
+
+    Every strategy's action a becomes ``clip((1 − blend)·a + blend·p, low, high)``, p the
+    planner's action for the same observation (``bundles.aggregation.blend_planner``): what
+    ``chorus drive --rule-blend`` does in the client, served by the bundle itself.
+    """
+
+    blend: float = Field(ge=0.0, le=1.0, allow_inf_nan=False)
+    """The planner's share of every action, in [0, 1]."""
+    algorithm: str = Field(min_length=1)
+    """What it is (``sdp``: the stochastic dynamic program of ``clients.sim.sdp``)."""
+    source: str = ""
+    """Where ``chorus compose`` took it from."""
+    training: dict[str, Any] = Field(default_factory=dict)
+    """Free-form provenance (what it was fitted on, how the blend was chosen)."""
+
+
+class Manifest(_Strict):
+    """``manifest.json``, format version 1 or 2 (design §2)."""
+
+    format_version: int
+    name: str
+    version: str = Field(min_length=1, max_length=128)
+    observation: ObservationSpec
+    action: ActionSpec
+    members: list[MemberSpec | MemberSpecV2] = Field(min_length=1)
+    default_strategy: str
+    files: dict[str, str]
+    training: dict[str, Any] = Field(default_factory=dict)
+    gating: GatingSpec | None = None
+    """The gating network's head; a bundle listing ``gating.onnx`` without it has a softmax head."""
+    planner: PlannerSpec | None = None
+    """The planner every action is blended with; required exactly when ``planner.onnx`` is
+    listed."""
+
+    @field_validator("format_version")
+    @classmethod
+    def _known_format(cls, value: int) -> int:
+        if value not in FORMAT_VERSIONS:
+            raise ValueError(
+                f"unsupported format_version {value}; this service reads {list(FORMAT_VERSIONS)}"
+            )
+        return value
+
+    @field_validator("members", mode="before")
+    @classmethod
+    def _members_of_format(cls, value: Any, info: ValidationInfo) -> Any:
+        """Each format has its own member schema; name the first entry that breaks it."""
+        spec = MemberSpecV2 if info.data.get("format_version") == FORMAT_VERSION_2 else MemberSpec
+        if not isinstance(value, list):
+            return value
+        members = []
+        for index, entry in enumerate(value):
+            try:
+                members.append(spec.model_validate(entry))
+            except ValidationError as exc:
+                raise ValueError(f"member {index}: {_describe(exc)}") from None
+        return members
+
+    @field_validator("name")
+    @classmethod
+    def _safe_name(cls, value: str) -> str:
+        if not NAME_PATTERN.match(value):
+            raise ValueError(f"bundle name {value!r} must match {NAME_PATTERN.pattern}")
+        return value
+
+    @field_validator("files")
+    @classmethod
+    def _known_files(cls, value: dict[str, str]) -> dict[str, str]:
+        if ENSEMBLE_FILE not in value:
+            raise ValueError(f"files must list {ENSEMBLE_FILE}")
+        for file_name, digest in value.items():
+            if file_name not in BUNDLE_FILES:
+                raise ValueError(f"unexpected file {file_name!r}; allowed: {sorted(BUNDLE_FILES)}")
+            if not re.match(_SHA256_PATTERN, digest):
+                raise ValueError(f"hash of {file_name} must be 64 lowercase hex digits (sha256)")
+        return value
+
+    @model_validator(mode="after")
+    def _coherent(self) -> Self:
+        if self.gating is not None and GATING_FILE not in self.files:
+            raise ValueError(f"gating describes a gating network, but files lacks {GATING_FILE}")
+        if (self.planner is None) != (PLANNER_FILE not in self.files):
+            raise ValueError(
+                f"planner and files' {PLANNER_FILE} go together: a bundle lists both or neither"
+            )
+        if self.format_version == FORMAT_VERSION and len({m.stochastic for m in self.members}) != 1:
+            raise ValueError("members must be all stochastic or all deterministic (one graph)")
+        if self.format_version == FORMAT_VERSION_2:
+            self._check_branches()
+        if self.default_strategy not in self.strategies:
+            raise ValueError(
+                f"default_strategy {self.default_strategy!r} is not supported by this bundle; "
+                f"supported: {list(self.strategies)}"
+            )
+        return self
+
+    def _check_branches(self) -> None:
+        """Format 2: inputs are observation names; each branch is a run of alike members."""
+        names = set(self.observation.names)
+        seen: list[int] = []
+        kinds: dict[int, tuple[bool, str]] = {}
+        for index, member in enumerate(self.members):
+            assert isinstance(member, MemberSpecV2)  # _members_of_format
+            unknown = sorted(set(member.inputs) - names)
+            if unknown:
+                raise ValueError(f"member {index} reads unknown observations {unknown}")
+            if not seen or seen[-1] != member.branch:
+                if member.branch != len(seen):
+                    raise ValueError(
+                        f"member {index} is in branch {member.branch}; branches must be numbered "
+                        f"0, 1, … in member order, each one run of members (expected {len(seen)})"
+                    )
+                seen.append(member.branch)
+            kind = (member.stochastic, member.architecture)
+            if kinds.setdefault(member.branch, kind) != kind:
+                raise ValueError(
+                    f"member {index} differs from its branch {member.branch} in stochastic or "
+                    "architecture"
+                )
+
+    @property
+    def deterministic_members(self) -> list[int]:
+        """Indices of the members without σ."""
+        return [index for index, m in enumerate(self.members) if not m.stochastic]
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of the observation vector."""
+        return len(self.observation.names)
+
+    @property
+    def action_dim(self) -> int:
+        """Number of action dimensions."""
+        return len(self.action.names)
+
+    @property
+    def n_members(self) -> int:
+        """Number of ensemble members."""
+        return len(self.members)
+
+    @property
+    def stochastic(self) -> bool:
+        """Whether the members report σ (the graph has a ``sigma`` output): all are stochastic.
+
+        A format 2 bundle that mixes stochastic and deterministic members has no ``sigma``.
+        """
+        return all(m.stochastic for m in self.members)
+
+    @property
+    def has_gating(self) -> bool:
+        """Whether the bundle carries ``gating.onnx``."""
+        return GATING_FILE in self.files
+
+    @property
+    def has_planner(self) -> bool:
+        """Whether the bundle carries ``planner.onnx`` (every action is blended with it)."""
+        return self.planner is not None
+
+    @property
+    def gating_head(self) -> str | None:
+        """The gating network's head (``softmax`` unless the manifest says), None without one."""
+        if not self.has_gating:
+            return None
+        return "softmax" if self.gating is None else self.gating.head
+
+    @property
+    def strategies(self) -> tuple[str, ...]:
+        """Strategy names this bundle supports, in the order of :data:`STRATEGIES`."""
+        return tuple(
+            s
+            for s in STRATEGIES
+            if (self.stochastic or s not in NEEDS_SIGMA)
+            and (self.has_gating or s not in NEEDS_GATING)
+        )
+
+
+def unsupported_reason(manifest: Manifest, strategy: str) -> str | None:
+    """Why ``strategy`` cannot run on this bundle, or ``None`` when it can."""
+    deterministic = manifest.deterministic_members
+    if strategy in NEEDS_SIGMA and 0 < len(deterministic) < manifest.n_members:
+        named = ", ".join(f"{i} ({manifest.members[i].algorithm})" for i in deterministic)
+        return (
+            f"strategy {strategy!r} weighs members by their σ, but bundle {manifest.name!r} mixes "
+            f"stochastic and deterministic members and reports no σ; deterministic members: "
+            f"{named}"
+        )
+    if strategy in NEEDS_SIGMA and not manifest.stochastic:
+        return (
+            f"strategy {strategy!r} weighs members by their σ, but the members of bundle "
+            f"{manifest.name!r} are deterministic and report no σ"
+        )
+    if strategy in NEEDS_GATING and not manifest.has_gating:
+        return f"strategy {strategy!r} needs gating.onnx, which bundle {manifest.name!r} lacks"
+    return None
+
+
+def read_manifest(bundle_dir: Path) -> Manifest:
+    """Parse and validate ``bundle_dir/manifest.json``.
+
+    Raises:
+        BundleError: Missing or unreadable manifest, invalid JSON, or a schema violation.
+    """
+    path = bundle_dir / MANIFEST_FILE
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as exc:
+        raise BundleError(f"{path} is missing") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{path} is not readable JSON: {exc}") from exc
+    try:
+        return Manifest.model_validate(raw)
+    except ValidationError as exc:
+        raise BundleError(f"{path} is invalid: {_describe(exc)}") from exc
+
+
+def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
+    """Read every file the manifest lists and check it against its sha256.
+
+    The bytes returned are the bytes that were hashed, so a file replaced after the check cannot
+    slip an unchecked graph into onnxruntime.
+
+    Returns:
+        File name → contents, for every file in ``manifest.files``.
+
+    Raises:
+        BundleError: A file is missing, its hash differs, or ``gating.onnx`` or ``planner.onnx``
+            is present unlisted (a half-written bundle, or one whose manifest forgot it).
+    """
+    contents = {}
+    for file_name, expected in manifest.files.items():
+        path = bundle_dir / file_name
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError as exc:
+            raise BundleError(f"{file_name} is listed in the manifest but missing") from exc
+        except OSError as exc:
+            raise BundleError(f"{file_name} is not readable: {exc}") from exc
+        actual = hashlib.sha256(data).hexdigest()
+        if actual != expected:
+            raise BundleError(
+                f"{file_name} has sha256 {actual}, the manifest says {expected}; "
+                "the bundle is corrupt or half-written"
+            )
+        contents[file_name] = data
+    for optional in (GATING_FILE, PLANNER_FILE):
+        if (bundle_dir / optional).exists() and optional not in manifest.files:
+            raise BundleError(f"{optional} is present but not listed in the manifest's files")
+    return contents
+
+
+def _describe(exc: ValidationError) -> str:
+    """One line per pydantic error: ``field.path: message``."""
+    parts = []
+    for error in exc.errors():
+        location = ".".join(str(p) for p in error["loc"]) or "manifest"
+        parts.append(f"{location}: {error['msg']}")
+    return "; ".join(parts)

@@ -1,0 +1,7 @@
+"""`python -m chorus` runs the `chorus` command."""
+
+import sys
+
+from chorus.cli import main
+
+sys.exit(main())

@@ -1,1 +1,0 @@
-"""Chorus exporter package."""

@@ -1,0 +1,243 @@
+"""The learned selection model (trainer.gating, seed 002 §4.3): learning, export, serving.
+
+A two-member bundle is built where member 0 charges when electricity is cheap and discharges when
+it is dear (cost < 1) and member 1 does the opposite (cost > 1). Their plain mean leaves the battery
+idle (cost 1), so a gating run that lowers its training cost must shift weight away from member 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+
+from bundles.manifest import GATING_FILE, read_manifest
+from bundles.stacked import StackedActorWeights, write_bundle
+from clients.client import ChorusClient
+from clients.controller import BatteryController, ControllerConfig, ema
+from clients.sim.citylearn_data import OBSERVATION_NAMES, OBSERVATION_UNITS, load_building
+from clients.sim.splits import FOLDS, SPLITS
+from tests.service_fixtures import running_server
+from trainer import gating
+from trainer.checkpoint import CHECKPOINT_NAME
+from trainer.config import GatingConfig
+from trainer.evaluation import bundle_gating, bundle_members_fn
+from trainer.export import ACTION_SPEC
+
+PRICE_GAIN = 5.0
+"""How sharply the members follow the price (pre-tanh gain on the z-scored price)."""
+
+TINY = GatingConfig(
+    episodes=8,
+    max_pass_steps=240,
+    rollout_hours=120,
+    epochs=8,
+    minibatch_size=60,
+    learning_rate=1e-3,
+    hidden_sizes=(16,),
+    value_hidden_sizes=(16,),
+)
+"""A budget of seconds: 1 exploration pass and 7 learning passes of 240 hours."""
+
+
+def price_following_bundle(out: Path, gain: float = PRICE_GAIN) -> Path:
+    """Member 0 charges when power is cheap and discharges when dear; member 1 does the opposite.
+
+    Both read only the z-scored electricity price p: a = 0.5·tanh(∓gain·p) through two ReLU units
+    (relu(p) − relu(−p) = p). Fold 1's buildings are the training buildings.
+    """
+    obs_dim, price = len(OBSERVATION_NAMES), OBSERVATION_NAMES.index("electricity_pricing")
+    prices = load_building(1).electricity_pricing[SPLITS["train"]]
+    mean, std = np.zeros(obs_dim), np.ones(obs_dim)
+    mean[price], std[price] = prices.mean(), prices.std()
+    first = np.zeros((2, obs_dim, 2))
+    first[:, price] = [1.0, -1.0]
+    head = np.array([[[-gain], [gain]], [[gain], [-gain]]])
+    weights = StackedActorWeights(
+        obs_mean=mean,
+        obs_std=std,
+        hidden=[(first, np.zeros((2, 2)))],
+        mean_head=(head, np.zeros((2, 1))),
+        log_std_head=None,
+        action_scale=np.array([0.5]),
+        action_bias=np.array([0.0]),
+    )
+    return write_bundle(
+        out,
+        weights,
+        name=out.name,
+        version="test.1",
+        observation={"names": list(OBSERVATION_NAMES), "units": list(OBSERVATION_UNITS)},
+        action=ACTION_SPEC,
+        members=[{"algorithm": "price_rule", "seed": s, "stochastic": False} for s in (0, 1)],
+        default_strategy="mean",
+        training={"buildings": list(FOLDS[0])},
+    )
+
+
+@pytest.fixture(scope="module")
+def two_members(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return price_following_bundle(tmp_path_factory.mktemp("bundles") / "two")
+
+
+@pytest.fixture(scope="module", params=["softmax", "raw"])
+def trained(
+    request: pytest.FixtureRequest, two_members: Path, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[gating.TrainResult, Path]:
+    run_dir = tmp_path_factory.mktemp(f"run-{request.param}")
+    config = dataclasses.replace(TINY, head=request.param)
+    return gating.train(config, two_members, run_dir), run_dir
+
+
+def _obs(rows: int = 64) -> np.ndarray:
+    """Observations of fold 1's building 1 (the training data), first ``rows`` hours."""
+    from clients.sim.vec_env import VecBatteryEnv
+
+    env = VecBatteryEnv([1], "train")
+    obs = [env.reset()[0]]
+    for _ in range(rows - 1):
+        obs.append(env.step(np.zeros(1)).obs[0])
+    return np.stack(obs)
+
+
+def test_the_fold_is_read_from_the_manifest(two_members: Path) -> None:
+    assert gating.resolve_config(TINY, two_members).fold == 1
+    assert gating.resolve_config(dataclasses.replace(TINY, fold=2), two_members).fold == 2
+
+
+def test_gating_learns_to_down_weight_the_bad_member(
+    trained: tuple[gating.TrainResult, Path],
+) -> None:
+    result, _ = trained
+    costs = [r["charts/train_cost"] for r in result.history[1:]]  # learning passes
+    config = result.config
+    assert isinstance(config, GatingConfig)
+    assert costs[-1] < costs[0] - 0.01, costs
+    # Both heads start at the mean (equal weights); the good member must now weigh more.
+    weights = gating.policy_weights_fn(result.actor, config)(_obs(TINY.max_pass_steps))  # type: ignore[arg-type]
+    margin = float(np.mean(weights[:, 0] - weights[:, 1]))
+    assert margin > 0.01, margin
+
+
+def test_a_finished_run_resumes_as_finished(
+    trained: tuple[gating.TrainResult, Path], two_members: Path
+) -> None:
+    result, run_dir = trained
+    assert (run_dir / CHECKPOINT_NAME).is_file()
+    again = gating.train(result.config, two_members, run_dir)  # type: ignore[arg-type]
+    assert again.history == result.history
+
+
+def test_a_checkpoint_over_other_members_is_refused(
+    trained: tuple[gating.TrainResult, Path], tmp_path: Path
+) -> None:
+    result, run_dir = trained
+    other = price_following_bundle(tmp_path / "other", gain=PRICE_GAIN / 2)
+    with pytest.raises(ValueError, match="other members"):
+        gating.train(result.config, other, run_dir)  # type: ignore[arg-type]
+
+
+def test_export_parity_and_manifest(
+    trained: tuple[gating.TrainResult, Path], two_members: Path, tmp_path: Path
+) -> None:
+    result, _ = trained
+    config = result.config
+    assert isinstance(config, GatingConfig)
+    out = gating.export(result, two_members, tmp_path / "gated", name="gated", version="v.1")
+    onnx.checker.check_model(str(out / GATING_FILE), full_check=True)
+    manifest = read_manifest(out)
+    assert manifest.gating is not None and manifest.gating.head == config.head
+    assert manifest.gating.training["parity_max_abs_error"] <= 1e-5
+    assert manifest.files["ensemble.onnx"] == read_manifest(two_members).files["ensemble.onnx"]
+    obs = _obs()
+    session = ort.InferenceSession(str(out / GATING_FILE), providers=["CPUExecutionProvider"])
+    (from_onnx,) = session.run(["weights"], {"observation": obs})
+    from_torch = gating.policy_weights_fn(result.actor, config)(obs)  # type: ignore[arg-type]
+    np.testing.assert_allclose(from_onnx, from_torch, atol=1e-5, rtol=0)
+    if config.head == "softmax":
+        np.testing.assert_allclose(from_onnx.sum(1), 1.0, atol=1e-6)
+    else:
+        assert np.all(np.abs(from_onnx) <= config.raw_weight_bound)
+    assert bundle_gating(out).head == config.head
+
+
+@pytest.fixture(scope="module")
+def gated_repo(
+    two_members: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[tuple[str, Path]]:
+    """A real server over a repository with one softmax and one raw gated bundle."""
+    from service.settings import Settings
+
+    repo = tmp_path_factory.mktemp("gated-models")
+    for head in ("softmax", "raw"):
+        config = dataclasses.replace(TINY, head=head, episodes=2)
+        result = gating.train(config, two_members)
+        gating.export(result, two_members, repo / head, name=head, version="v.1")
+    with running_server(Settings(model_dir=repo)) as url:
+        yield url, repo
+
+
+@pytest.mark.parametrize("head", ["softmax", "raw"])
+def test_both_heads_over_http(gated_repo: tuple[str, Path], head: str) -> None:
+    url, repo = gated_repo
+    obs = _obs(8)
+    answer = httpx.post(
+        f"{url}/v1/models/{head}/act/batch",
+        json={"observations": obs.tolist(), "strategy": "gating", "members": True},
+        timeout=10.0,
+    )
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    model = bundle_gating(repo / head)
+    expected_weights = model.weights_fn(obs)
+    np.testing.assert_allclose(body["weights"], expected_weights, rtol=1e-5, atol=1e-6)
+    actions, _ = bundle_members_fn(repo / head)(obs)
+    combined = np.einsum("bn,bnd->bd", expected_weights.astype(np.float64), actions)
+    np.testing.assert_allclose(body["actions"], np.clip(combined, -1.0, 1.0), atol=1e-5)
+    described = httpx.get(f"{url}/v1/models/{head}", timeout=10.0).json()
+    assert described["manifest"]["gating"]["head"] == head
+    assert "gating" in described["strategies"]
+
+
+def test_ema_by_hand() -> None:
+    first = ema(None, np.array([[1.0, 0.0]]), 0.125)
+    np.testing.assert_array_equal(first, [[1.0, 0.0]])
+    second = ema(first, np.array([[0.0, 1.0]]), 0.125)
+    np.testing.assert_allclose(second, [[0.875, 0.125]])
+    np.testing.assert_allclose(ema(second, np.array([[0.0, 1.0]]), 0.125), [[0.765625, 0.234375]])
+    # Another set of homes starts afresh.
+    np.testing.assert_array_equal(ema(second, np.ones((2, 2)), 0.125), np.ones((2, 2)))
+
+
+@pytest.mark.parametrize("head", ["softmax", "raw"])
+def test_controller_smooths_the_gating_weights(gated_repo: tuple[str, Path], head: str) -> None:
+    url, repo = gated_repo
+    obs = _obs(6)
+    server = bundle_gating(repo / head).weights_fn(obs).astype(np.float64)
+    actions, _ = bundle_members_fn(repo / head)(obs)
+    config = ControllerConfig(model=head, strategy="gating", smooth_gating_weights=True)
+    with ChorusClient(url) as client:
+        controller = BatteryController(client, config)
+        decisions = [controller.decide(row) for row in obs]
+    expected = server[0]
+    for hour, decision in enumerate(decisions):
+        if hour:
+            expected = 0.125 * server[hour] + 0.875 * expected
+        assert decision.source.value == "server", decision.detail
+        assert decision.weights is not None
+        np.testing.assert_allclose(decision.weights, expected, rtol=1e-5, atol=1e-6)
+        combined = np.clip(expected @ actions[hour].astype(np.float64), -1.0, 1.0)
+        np.testing.assert_allclose(decision.action, combined, atol=1e-5)
+
+
+def test_smoothing_needs_the_gating_strategy() -> None:
+    with pytest.raises(ValueError, match="strategy='gating'"):
+        ControllerConfig(smooth_gating_weights=True)
+    with pytest.raises(ValueError, match="gating_ema_alpha"):
+        ControllerConfig(strategy="gating", smooth_gating_weights=True, gating_ema_alpha=0.0)
