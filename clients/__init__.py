@@ -2,13 +2,21 @@
 
 `from clients import ChorusClient, AsyncChorusClient, BatteryController` is the public entry point
 (the `client` extra: httpx and numpy). The names are resolved on first use, so importing the
-simulator alone never imports httpx.
+simulator alone never imports httpx. `clients.__version__` is the installed distribution's.
 """
 
 from __future__ import annotations
 
 import importlib
+from importlib import metadata
 from typing import TYPE_CHECKING, Any
+
+# As `service.version`, which the clients may not import (a client install has no service).
+_DISTRIBUTION = "chorus-ensembles"
+try:
+    __version__ = metadata.version(_DISTRIBUTION)
+except metadata.PackageNotFoundError:  # a checkout that was never installed
+    __version__ = "0+unknown"
 
 if TYPE_CHECKING:
     from clients.client import AsyncChorusClient, ChorusClient
@@ -20,6 +28,7 @@ if TYPE_CHECKING:
         ChorusTimeoutError,
         InvalidResponseError,
         NotFoundError,
+        ResponseTooLargeError,
         UnavailableError,
     )
     from clients.retry import NO_RETRY, RetryPolicy
@@ -36,6 +45,7 @@ _EXPORTS = {
     "ChorusTimeoutError": "clients.errors",
     "InvalidResponseError": "clients.errors",
     "NotFoundError": "clients.errors",
+    "ResponseTooLargeError": "clients.errors",
     "UnavailableError": "clients.errors",
     "NO_RETRY": "clients.retry",
     "RetryPolicy": "clients.retry",
@@ -53,8 +63,10 @@ __all__ = [
     "Decision",
     "InvalidResponseError",
     "NotFoundError",
+    "ResponseTooLargeError",
     "RetryPolicy",
     "UnavailableError",
+    "__version__",
 ]
 
 

@@ -7,11 +7,15 @@ in how one attempt is sent and how a backoff is slept. Request bodies and parser
 Configuration falls back on the environment: `base_url` on `CHORUS_URL`, `api_key` on
 `CHORUS_API_KEY` (pass `api_key=""` to send no key even when it is set). Every call sends a fresh
 `X-Request-ID`, which the server keeps and echoes; results and errors carry it as `request_id`.
+
+Answers are read as a stream and cut off past `max_response_bytes` (`ResponseTooLargeError`), so
+a server sending an endless body costs a bounded amount of memory, never all of it.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import random
 import time
@@ -21,7 +25,7 @@ from typing import Any, TypeVar
 
 import httpx
 
-from clients.errors import ChorusError
+from clients.errors import RESPONSE_TOO_LARGE, ChorusError, ResponseTooLargeError
 from clients.results import ActResult, BatchActResult, InferResult, ModelInfo, ModelSummary
 from clients.retry import (
     Outcome,
@@ -33,6 +37,7 @@ from clients.retry import (
     late_answer_error,
     transport_error,
 )
+from clients.transport import DeadlineTransport, deadline
 from clients.wire import (
     REQUEST_ID_HEADER,
     Observation,
@@ -54,6 +59,36 @@ URL_ENV = "CHORUS_URL"
 API_KEY_ENV = "CHORUS_API_KEY"
 DEFAULT_CONNECT_TIMEOUT_SECONDS = 2.0
 DEFAULT_READ_TIMEOUT_SECONDS = 5.0
+DEFAULT_MAX_RESPONSE_BYTES = 16 * 1024 * 1024
+"""The longest answer read (16 MiB): the largest real one, a 4096-row `act/batch` with every
+member's action and σ, is a few MB."""
+
+
+def positive_seconds(value: float, name: str) -> float:
+    """`value` as a float when it is a finite number > 0; else ValueError naming `name`."""
+    # NaN and inf pass a plain `> 0`: an infinite timeout is no timeout, a NaN one breaks httpx.
+    try:
+        seconds = float(value)
+    except (TypeError, ValueError):
+        seconds = math.nan
+    if isinstance(value, bool) or not (math.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"{name} must be a finite number of seconds > 0, got {value!r}")
+    return seconds
+
+
+def _too_large(limit: int, request_id: str | None) -> ResponseTooLargeError:
+    return ResponseTooLargeError(
+        None,
+        RESPONSE_TOO_LARGE,
+        f"the answer is longer than max_response_bytes={limit}; it was cut off",
+        request_id=request_id,
+    )
+
+
+def _declared_too_long(response: httpx.Response, limit: int) -> bool:
+    """True when the answer's Content-Length already says it is too long."""
+    length = response.headers.get("content-length", "")
+    return length.isdigit() and int(length) > limit
 
 
 def _new_request_id() -> str:
@@ -72,7 +107,15 @@ class _ClientBase:
         read_timeout_seconds: float,
         retry: RetryPolicy | None,
         seed: int | None,
+        max_response_bytes: int,
     ) -> None:
+        connect_timeout_seconds = positive_seconds(
+            connect_timeout_seconds, "connect_timeout_seconds"
+        )
+        read_timeout_seconds = positive_seconds(read_timeout_seconds, "read_timeout_seconds")
+        if type(max_response_bytes) is not int or max_response_bytes < 1:
+            raise ValueError(f"max_response_bytes must be an int >= 1, got {max_response_bytes!r}")
+        self.max_response_bytes = max_response_bytes
         url = base_url if base_url is not None else os.environ.get(URL_ENV)
         if not url:
             raise ValueError(f"no server URL: pass base_url or set ${URL_ENV}")
@@ -115,7 +158,10 @@ class ChorusClient(_ClientBase):
         read_timeout_seconds: limit between bytes of the answer (and for writing / pool waits).
         retry: retry policy; `NO_RETRY` to fail on the first error.
         seed: seeds the backoff jitter, for reproducible tests.
-        transport: optional httpx transport (e.g. with connection limits).
+        transport: optional httpx transport; the default, `clients.transport.DeadlineTransport`,
+            ends every socket operation at the call's deadline (another transport keeps only
+            httpx's per-read timeouts before the body).
+        max_response_bytes: the longest answer read; a longer one raises `ResponseTooLargeError`.
 
     Every call takes `deadline_seconds`, a limit on the whole call (attempts, backoffs and the
     answer's arrival together). Failures raise subclasses of `clients.errors.ChorusError`.
@@ -131,6 +177,7 @@ class ChorusClient(_ClientBase):
         retry: RetryPolicy | None = None,
         seed: int | None = None,
         transport: httpx.BaseTransport | None = None,
+        max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
     ) -> None:
         super().__init__(
             base_url,
@@ -139,12 +186,13 @@ class ChorusClient(_ClientBase):
             read_timeout_seconds=read_timeout_seconds,
             retry=retry,
             seed=seed,
+            max_response_bytes=max_response_bytes,
         )
         self._http = httpx.Client(
             base_url=self.base_url,
             headers=self._headers,
             timeout=self._timeout,
-            transport=transport,
+            transport=DeadlineTransport() if transport is None else transport,
         )
 
     def __enter__(self) -> ChorusClient:
@@ -174,20 +222,35 @@ class ChorusClient(_ClientBase):
                 outcome = self._send(request, step, request_id)
 
     def _send(self, request: Request[Any], step: Send, request_id: str) -> Reply | ChorusError:
-        """One attempt; the body is read chunk by chunk so a trickled answer meets the deadline."""
+        """One attempt; the transport ends it at the deadline, however the server sends (a
+        trickle, endless `102 Processing`), and the body is cut off past `max_response_bytes`.
+        Leaving the `stream` block early closes the connection rather than pooling it."""
+        limit = self.max_response_bytes
         try:
-            with self._http.stream(
-                request.method,
-                request.path,
-                content=request.content,
-                headers=_headers(request, request_id),
-                timeout=step.timeout,
-            ) as response:
+            with (
+                deadline(step.expires_at),
+                self._http.stream(
+                    request.method,
+                    request.path,
+                    content=request.content,
+                    headers=_headers(request, request_id),
+                    timeout=step.timeout,
+                ) as response,
+            ):
+                echoed = response.headers.get(REQUEST_ID_HEADER, request_id)
+                if _declared_too_long(response, limit):
+                    return _too_large(limit, echoed)
                 content = bytearray()
                 for chunk in response.iter_bytes():
                     content += chunk
+                    if len(content) > limit:
+                        return _too_large(limit, echoed)
                     if step.expires_at is not None and time.monotonic() > step.expires_at:
-                        return late_answer_error(response.headers.get(REQUEST_ID_HEADER))
+                        return late_answer_error(echoed)
+        except httpx.TimeoutException as exc:
+            if step.expires_at is not None and time.monotonic() >= step.expires_at:
+                return late_answer_error(request_id)
+            return transport_error(exc, request_id)
         except httpx.TransportError as exc:
             return transport_error(exc, request_id)
         return _reply(response, bytes(content), request_id)
@@ -274,6 +337,7 @@ class AsyncChorusClient(_ClientBase):
         retry: RetryPolicy | None = None,
         seed: int | None = None,
         transport: httpx.AsyncBaseTransport | None = None,
+        max_response_bytes: int = DEFAULT_MAX_RESPONSE_BYTES,
     ) -> None:
         super().__init__(
             base_url,
@@ -282,6 +346,7 @@ class AsyncChorusClient(_ClientBase):
             read_timeout_seconds=read_timeout_seconds,
             retry=retry,
             seed=seed,
+            max_response_bytes=max_response_bytes,
         )
         self._http = httpx.AsyncClient(
             base_url=self.base_url,
@@ -319,22 +384,34 @@ class AsyncChorusClient(_ClientBase):
     async def _send(
         self, request: Request[Any], step: Send, request_id: str
     ) -> Reply | ChorusError:
-        """One attempt, cancelled outright when the call's deadline passes."""
+        """One attempt, cancelled outright (its connection closed) when the call's deadline
+        passes; the body is cut off past `max_response_bytes`."""
         left = None if step.expires_at is None else step.expires_at - time.monotonic()
+        limit = self.max_response_bytes
         try:
-            async with asyncio.timeout(left):
-                response = await self._http.request(
+            async with (
+                asyncio.timeout(left),
+                self._http.stream(
                     request.method,
                     request.path,
                     content=request.content,
                     headers=_headers(request, request_id),
                     timeout=step.timeout,
-                )
+                ) as response,
+            ):
+                echoed = response.headers.get(REQUEST_ID_HEADER, request_id)
+                if _declared_too_long(response, limit):
+                    return _too_large(limit, echoed)
+                content = bytearray()
+                async for chunk in response.aiter_bytes():
+                    content += chunk
+                    if len(content) > limit:
+                        return _too_large(limit, echoed)
         except TimeoutError:
             return late_answer_error(request_id)
         except httpx.TransportError as exc:
             return transport_error(exc, request_id)
-        return _reply(response, response.content, request_id)
+        return _reply(response, bytes(content), request_id)
 
     async def act(
         self,

@@ -11,7 +11,8 @@ rule-based policy (default RBC_ToU from `clients.baselines`) and records why:
 | `server_error`     | the server answered 5xx                                              |
 | `client_error`     | the server refused the request (4xx) — a configuration mistake       |
 | `invalid_response` | a 2xx answer that is malformed, non-numeric, non-finite, of the      |
-|                    | wrong shape, or with an action outside the bounds                    |
+|                    | wrong shape, too large, with an action outside the bounds, or for    |
+|                    | another model (or version, when `model_version` pins one)           |
 | `diversity`        | D^a or D^σ of the answer above the configured threshold              |
 | `bad_observation`  | the observation has NaN/inf or a wrong shape; nothing is sent        |
 | `circuit_open`     | recent calls failed, so the server is not asked until the next probe |
@@ -70,7 +71,7 @@ from typing import Any
 import numpy as np
 
 from clients import metrics
-from clients.client import ChorusClient
+from clients.client import ChorusClient, positive_seconds
 from clients.errors import (
     ChorusError,
     ChorusTimeoutError,
@@ -137,7 +138,7 @@ class ControllerConfig:
     """How a `BatteryController` talks to the server and when it stops trusting it.
 
     Attributes:
-        model: bundle name on the server.
+        model: bundle name on the server; an answer naming another model falls back.
         strategy: aggregation strategy; None for the bundle's default.
         params: strategy parameters (e.g. `{"radius": 0.025}` for `density`).
         deadline_seconds: the most one decision may wait for the server, retries included.
@@ -163,6 +164,11 @@ class ControllerConfig:
             (1 − α)·server + α·rule; None: the server's action as answered.
         blend_rule: that rule, a `clients.sim.blend.BLEND_RULES` name: "rbc_chorus" (the
             default) or "sdp", for the battery above (`clients.sim.blend.blend_rule`).
+        model_version: when set, an answer from another version of the model falls back
+            (`invalid_response`); None: any version.
+
+    Every number is checked finite: an infinite deadline would never time out (and overflows
+    `Thread.join`), a NaN one makes every comparison false.
     """
 
     model: str = "default"
@@ -184,14 +190,22 @@ class ControllerConfig:
     battery_power_kw: float | None = None
     rule_blend: float | None = None
     blend_rule: str = "rbc_chorus"
+    model_version: str | None = None
 
     def __post_init__(self) -> None:
-        if self.deadline_seconds <= 0:
-            raise ValueError(f"deadline_seconds must be > 0, got {self.deadline_seconds}")
+        positive_seconds(self.deadline_seconds, "deadline_seconds")
+        positive_seconds(self.reprobe_initial_seconds, "reprobe_initial_seconds")
+        positive_seconds(self.reprobe_max_seconds, "reprobe_max_seconds")
         if self.failure_threshold < 1:
             raise ValueError(f"failure_threshold must be >= 1, got {self.failure_threshold}")
-        if not 0 < self.reprobe_initial_seconds <= self.reprobe_max_seconds:
+        if not self.reprobe_initial_seconds <= self.reprobe_max_seconds:
             raise ValueError("need 0 < reprobe_initial_seconds <= reprobe_max_seconds")
+        for name in ("max_action_std", "max_sigma_cv"):
+            threshold = getattr(self, name)
+            if threshold is not None and not 0.0 <= threshold < np.inf:
+                raise ValueError(
+                    f"{name} must be finite and >= 0 (None: no check), got {threshold}"
+                )
         low, high = np.asarray(self.action_low), np.asarray(self.action_high)
         if low.shape != high.shape or low.ndim != 1 or not np.all(low <= high):
             raise ValueError(f"bad action bounds: low={self.action_low}, high={self.action_high}")
@@ -217,10 +231,14 @@ class ControllerConfig:
         if self.blend_rule not in BLEND_RULES:
             known = ", ".join(sorted(BLEND_RULES))
             raise ValueError(f"unknown blend_rule {self.blend_rule!r}; known: {known}")
-        if self.battery_power_kw is not None and not self.battery_power_kw > 0.0:
-            raise ValueError(f"battery_power_kw must be > 0, got {self.battery_power_kw}")
-        if not self.battery_capacity_kwh > 0.0:
-            raise ValueError(f"battery_capacity_kwh must be > 0, got {self.battery_capacity_kwh}")
+        if self.battery_power_kw is not None and not 0.0 < self.battery_power_kw < np.inf:
+            raise ValueError(
+                f"battery_power_kw must be finite and > 0, got {self.battery_power_kw}"
+            )
+        if not 0.0 < self.battery_capacity_kwh < np.inf:
+            raise ValueError(
+                f"battery_capacity_kwh must be finite and > 0, got {self.battery_capacity_kwh}"
+            )
         if isinstance(self.fallback, str) and self.fallback not in POLICIES:
             known = ", ".join(sorted(POLICIES))
             raise ValueError(f"unknown fallback policy {self.fallback!r}; known: {known}")
@@ -527,6 +545,12 @@ class BatteryController:
     def _check_answer(self, answer: BatchActResult, rows: int) -> str | None:
         """What makes a well-formed answer unusable, or None (the client checked the types)."""
         expected = (rows, self.action_dim)
+        pinned = self.config.model_version
+        if pinned is not None and answer.model.version != pinned:
+            return (
+                f"server answered with version {answer.model.version!r} of model "
+                f"{answer.model.name!r}, pinned {pinned!r}"
+            )
         if answer.actions.shape != expected:
             return f"server sent actions of shape {answer.actions.shape}, expected {expected}"
         if not np.all(np.isfinite(answer.actions)):

@@ -7,7 +7,10 @@
 | `BadRequestError`      | the server refused the request as sent (fix the request)  | other 4xx   |
 | `UnavailableError`     | overloaded, failing or unreachable (try again later)      | 429, 5xx, — |
 | `ChorusTimeoutError`   | no complete answer in time (a kind of `UnavailableError`) | —           |
-| `InvalidResponseError` | a 2xx answer that is malformed, non-finite or mis-shaped  | 2xx         |
+| `InvalidResponseError` | a 2xx answer that is malformed, non-finite or mis-shaped, | 2xx         |
+|                        | or names another model than the one asked                 |             |
+| `ResponseTooLargeError`| an answer longer than the client's `max_response_bytes`   | any         |
+|                        | (a kind of `InvalidResponseError`)                        |             |
 
 Catch `ChorusError` for all of them. Every error carries the `request_id` of the call: the one the
 server echoed in `x-request-id`, or, when no answer came, the one the client sent — so a failure in
@@ -19,6 +22,8 @@ from __future__ import annotations
 TIMEOUT = "timeout"
 CONNECTION_ERROR = "connection_error"
 INVALID_RESPONSE = "invalid_response"
+WRONG_MODEL = "wrong_model"
+RESPONSE_TOO_LARGE = "response_too_large"
 
 
 class ChorusError(Exception):
@@ -28,7 +33,7 @@ class ChorusError(Exception):
         status: HTTP status of the server's answer, or None when no answer came.
         code: the server's machine-readable error code (`{"error": {"code": ...}}`), or for
             failures without an error body one of `timeout`, `connection_error`,
-            `invalid_response`, `http_<status>`.
+            `invalid_response`, `wrong_model`, `response_too_large`, `http_<status>`.
         message: the server's human-readable message, or what the transport reported.
         request_id: the call's request id (the server's `x-request-id`, else the one sent).
         retry_after_seconds: the server's `Retry-After`, when it sent one.
@@ -84,7 +89,14 @@ class ChorusTimeoutError(UnavailableError):
 
 
 class InvalidResponseError(ChorusError):
-    """A success status with a body that does not follow the API (malformed, non-finite, shape)."""
+    """A success status with a body that does not follow the API (malformed, non-finite, shape),
+    or that answers for another model than the one asked (code `wrong_model`)."""
+
+
+class ResponseTooLargeError(InvalidResponseError):
+    """The answer's body is longer than the client's `max_response_bytes`: it was cut off while
+    streaming, never buffered whole (a real answer is far smaller; an endless one is a broken or
+    hostile server). Not retried: the same server would send the same again."""
 
 
 def error_for_status(status: int) -> type[ChorusError]:

@@ -30,6 +30,15 @@ class MemberOutput:
 
 
 @dataclass(frozen=True)
+class PlannerOutput:
+    """A bundle's planner (design §2, `planner`): its action `[D]` and its share `blend` in [0, 1]
+    of the answered action."""
+
+    action: np.ndarray
+    blend: float
+
+
+@dataclass(frozen=True)
 class ActResult:
     """The answer of `POST /v1/models/{name}/act`.
 
@@ -42,6 +51,8 @@ class ActResult:
             deterministic members.
         weights: member weights the strategy used `[N]`, when it has them.
         members: each member's own output, only when requested with `members=True`.
+        planner: the bundle's planner's action and blend, only with `members=True` on a bundle
+            with a planner.
         request_id: the server's `x-request-id` for the call.
     """
 
@@ -53,6 +64,7 @@ class ActResult:
     weights: np.ndarray | None = None
     members: tuple[MemberOutput, ...] | None = None
     request_id: str | None = None
+    planner: PlannerOutput | None = None
 
 
 @dataclass(frozen=True)
@@ -65,6 +77,8 @@ class BatchActResult:
         sigma_cv: `[B, D]`, or None for deterministic members.
         weights: `[B, N]`, when the strategy has them.
         members: per row, each member's output, only when requested.
+        planner: per row, the planner's output, only when members were requested and the
+            bundle has a planner.
     """
 
     actions: np.ndarray
@@ -75,6 +89,7 @@ class BatchActResult:
     weights: np.ndarray | None = None
     members: tuple[tuple[MemberOutput, ...], ...] | None = None
     request_id: str | None = None
+    planner: tuple[PlannerOutput, ...] | None = None
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -90,6 +105,7 @@ class BatchActResult:
             weights=None if self.weights is None else self.weights[index],
             members=None if self.members is None else self.members[index],
             request_id=self.request_id,
+            planner=None if self.planner is None else self.planner[index],
         )
 
 

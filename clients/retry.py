@@ -16,7 +16,8 @@ Retries are bounded and only where repeating the request cannot do harm:
 
 Backoff is exponential with full jitter (a uniform draw in [0, min(cap, base·2^attempt)]), so many
 homes that lost the server at the same moment do not come back in lockstep. A server's
-`Retry-After` is a floor on the wait; one longer than `max_retry_after_seconds` (or than what is
+`Retry-After` (delta-seconds or an HTTP-date, `clients.wire.retry_after_seconds`) is a floor on
+the wait; one longer than `max_retry_after_seconds` (or than what is
 left of the deadline) ends the call at once, with the error carrying it.
 
 The per-call deadline caps the whole call, attempts and backoffs together: no attempt or backoff
@@ -41,6 +42,7 @@ from clients.errors import (
     TIMEOUT,
     ChorusError,
     ChorusTimeoutError,
+    InvalidResponseError,
     UnavailableError,
 )
 from clients.wire import Reply, Request, decode, error_from_reply
@@ -72,10 +74,14 @@ class RetryPolicy:
     def __post_init__(self) -> None:
         if self.max_attempts < 1:
             raise ValueError(f"max_attempts must be >= 1, got {self.max_attempts}")
-        if not 0 <= self.backoff_initial_seconds <= self.backoff_max_seconds:
-            raise ValueError("need 0 <= backoff_initial_seconds <= backoff_max_seconds")
-        if self.max_retry_after_seconds < 0:
-            raise ValueError("max_retry_after_seconds must be >= 0")
+        if not 0 <= self.backoff_initial_seconds <= self.backoff_max_seconds < math.inf:
+            raise ValueError("need 0 <= backoff_initial_seconds <= backoff_max_seconds, finite")
+        # `not 0 <= x < inf` also refuses NaN, which every comparison would let through.
+        if not 0 <= self.max_retry_after_seconds < math.inf:
+            raise ValueError(
+                f"max_retry_after_seconds must be finite and >= 0, got "
+                f"{self.max_retry_after_seconds}"
+            )
 
     def backoff_seconds(self, attempt: int, rng: random.Random) -> float:
         """Full-jitter exponential backoff before attempt `attempt + 1` (counted from 0)."""
@@ -161,7 +167,10 @@ def attempts(
         else:
             assert outcome is not None, "a Send step is answered with its Reply or ChorusError"
             error = outcome
-            retry_safe = request.idempotent or _undelivered(error)
+            # An answer that arrived but is unusable (too large) would come back the same.
+            retry_safe = not isinstance(error, InvalidResponseError) and (
+                request.idempotent or _undelivered(error)
+            )
         if not retry_safe or attempt + 1 >= policy.max_attempts:
             raise error
         delay = policy.backoff_seconds(attempt, rng)

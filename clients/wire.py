@@ -15,13 +15,22 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from datetime import UTC
+from email.utils import parsedate_to_datetime
 from typing import Any, Generic, TypeVar
 
 import numpy as np
 
-from clients.errors import INVALID_RESPONSE, ChorusError, InvalidResponseError, error_for_status
+from clients.errors import (
+    INVALID_RESPONSE,
+    WRONG_MODEL,
+    ChorusError,
+    InvalidResponseError,
+    error_for_status,
+)
 from clients.results import (
     ActResult,
     BatchActResult,
@@ -30,6 +39,7 @@ from clients.results import (
     ModelInfo,
     ModelRef,
     ModelSummary,
+    PlannerOutput,
 )
 
 T = TypeVar("T")
@@ -131,7 +141,9 @@ def act_request(
         sent = _finite_matrix(observation, "observation", 1).tolist()
     body = {"observation": sent, **_options(strategy, params, members)}
     path = f"/v1/models/{model}/act"
-    return Request("POST", path, parse_act, _json_bytes(body), _json_headers())
+    return Request(
+        "POST", path, lambda reply: parse_act(reply, model), _json_bytes(body), _json_headers()
+    )
 
 
 def batch_request(
@@ -147,7 +159,11 @@ def batch_request(
     rows = len(matrix)
     path = f"/v1/models/{model}/act/batch"
     return Request(
-        "POST", path, lambda reply: parse_batch(reply, rows), _json_bytes(body), _json_headers()
+        "POST",
+        path,
+        lambda reply: parse_batch(reply, rows, model),
+        _json_bytes(body),
+        _json_headers(),
     )
 
 
@@ -176,7 +192,7 @@ def infer_request(
     rows = len(matrix)
 
     def parse(reply: Reply) -> InferResult:
-        return parse_infer(reply, rows)
+        return parse_infer(reply, rows, model)
 
     if not binary:
         tensor["data"] = matrix.ravel().tolist()
@@ -265,9 +281,35 @@ def _json_body(reply: Reply) -> Mapping[str, Any]:
     return _object(_json_value(reply), "the answer")
 
 
-def _model_ref(body: Mapping[str, Any]) -> ModelRef:
+def _model_ref(body: Mapping[str, Any], reply: Reply, asked: str | None) -> ModelRef:
     model = _object(body.get("model"), "model")
-    return ModelRef(_text(model.get("name"), "model.name"), _text(model.get("version"), "version"))
+    ref = ModelRef(_text(model.get("name"), "model.name"), _text(model.get("version"), "version"))
+    check_model(reply, ref.name, asked)
+    return ref
+
+
+def check_model(reply: Reply, answered: str, asked: str | None) -> None:
+    """Raise `InvalidResponseError` (`wrong_model`) when the answer names another model than the
+    one asked (`asked` None: no check). An answer for another bundle is never used as this one's:
+    a proxy or a server that routes wrongly must not steer the battery with the wrong policy."""
+    if asked is not None and answered != asked:
+        raise InvalidResponseError(
+            reply.status,
+            WRONG_MODEL,
+            f"asked model {asked!r}, the answer is for model {answered!r}",
+            request_id=reply.request_id,
+        )
+
+
+def _planner(value: Any, what: str, action: np.ndarray) -> PlannerOutput:
+    """A `{"action": [D], "blend": number}` planner entry."""
+    entry = _object(value, what)
+    planned = _numbers(entry.get("action"), f"{what}.action", 1)
+    _same_shape(planned, action, f"{what}.action")
+    blend = _numbers([entry.get("blend")], f"{what}.blend", 1)[0]
+    if not 0.0 <= blend <= 1.0:
+        raise ValueError(f"{what}.blend must be in [0, 1], got {blend!r}")
+    return PlannerOutput(planned, float(blend))
 
 
 def _members(value: Any, action: np.ndarray, what: str) -> tuple[MemberOutput, ...]:
@@ -285,8 +327,8 @@ def _members(value: Any, action: np.ndarray, what: str) -> tuple[MemberOutput, .
 # --- response parsers ----------------------------------------------------------------------------
 
 
-def parse_act(reply: Reply) -> ActResult:
-    """`act` answer → `ActResult`."""
+def parse_act(reply: Reply, model: str | None = None) -> ActResult:
+    """`act` answer → `ActResult`; with `model`, an answer naming another model is refused."""
     body = _json_body(reply)
     diversity = _object(body.get("diversity"), "diversity")
     action = _numbers(body.get("action"), "action", 1)
@@ -295,20 +337,22 @@ def parse_act(reply: Reply) -> ActResult:
     _same_shape(action_std, action, "diversity.action_std")
     _same_shape(sigma_cv, action, "diversity.sigma_cv")
     members = body.get("members")
+    planner = body.get("planner")
     return ActResult(
         action=action,
         strategy=_text(body.get("strategy"), "strategy"),
-        model=_model_ref(body),
+        model=_model_ref(body, reply, model),
         action_std=action_std,
         sigma_cv=sigma_cv,
         weights=_optional_numbers(body.get("weights"), "weights", 1),
         members=None if members is None else _members(members, action, "members"),
         request_id=reply.request_id,
+        planner=None if planner is None else _planner(planner, "planner", action),
     )
 
 
-def parse_batch(reply: Reply, rows: int) -> BatchActResult:
-    """`act/batch` answer for `rows` observations → `BatchActResult`."""
+def parse_batch(reply: Reply, rows: int, model: str | None = None) -> BatchActResult:
+    """`act/batch` answer for `rows` observations → `BatchActResult` (`model`: as `parse_act`)."""
     body = _json_body(reply)
     diversity = _object(body.get("diversity"), "diversity")
     actions = _numbers(body.get("actions"), "actions", 2)
@@ -328,15 +372,25 @@ def parse_batch(reply: Reply, rows: int) -> BatchActResult:
         )
         if len(per_row) != rows:
             raise ValueError(f"members has {len(per_row)} rows for {rows} observations")
+    planner = body.get("planner")
+    planned = None
+    if planner is not None:
+        planned_rows = _list(planner, "planner")
+        if len(planned_rows) != rows:
+            raise ValueError(f"planner has {len(planned_rows)} rows for {rows} observations")
+        planned = tuple(
+            _planner(entry, f"planner[{i}]", actions[i]) for i, entry in enumerate(planned_rows)
+        )
     return BatchActResult(
         actions=actions,
         strategy=_text(body.get("strategy"), "strategy"),
-        model=_model_ref(body),
+        model=_model_ref(body, reply, model),
         action_std=action_std,
         sigma_cv=sigma_cv,
         weights=weights,
         members=per_row,
         request_id=reply.request_id,
+        planner=planned,
     )
 
 
@@ -381,8 +435,9 @@ def _texts(value: Any, what: str) -> tuple[str, ...]:
     return tuple(_text(v, f"{what}[{i}]") for i, v in enumerate(_list(value, what)))
 
 
-def parse_infer(reply: Reply, rows: int) -> InferResult:
-    """OIP v2 infer answer (JSON, or JSON header + binary tensors) → `InferResult`."""
+def parse_infer(reply: Reply, rows: int, model: str | None = None) -> InferResult:
+    """OIP v2 infer answer (JSON, or JSON header + binary tensors) → `InferResult` (`model`: as
+    `parse_act`)."""
     header_length = reply.headers.get(HEADER_LENGTH)
     if header_length is None:
         header, blobs = reply.content, b""
@@ -416,8 +471,10 @@ def parse_infer(reply: Reply, rows: int) -> InferResult:
     if offset != len(blobs):
         raise ValueError(f"{len(blobs) - offset} bytes after the last binary output")
     version = body.get("model_version")
+    model_name = _text(body.get("model_name"), "model_name")
+    check_model(reply, model_name, model)
     return InferResult(
-        model_name=_text(body.get("model_name"), "model_name"),
+        model_name=model_name,
         model_version=None if version is None else _text(version, "model_version"),
         outputs=outputs,
         request_id=reply.request_id,
@@ -443,14 +500,35 @@ def decode(reply: Reply, request: Request[T]) -> T:
 # --- errors --------------------------------------------------------------------------------------
 
 
-def retry_after_seconds(headers: Mapping[str, str]) -> float | None:
-    """The `Retry-After` header in seconds, when it is a non-negative number (dates are ignored)."""
+def retry_after_seconds(headers: Mapping[str, str], now: float | None = None) -> float | None:
+    """The `Retry-After` header in seconds from `now` (Unix time; None: the clock), or None.
+
+    RFC 9110 §10.2.3 allows two forms: delta-seconds (`120`) and an HTTP-date
+    (`Fri, 31 Dec 1999 23:59:59 GMT`), which counts from the clock and is 0 once it has passed.
+    Anything else (negative, non-finite, unparseable) is no header at all.
+    """
     value = headers.get(RETRY_AFTER_HEADER)
-    try:
-        seconds = float(value) if value is not None else math.nan
-    except ValueError:
+    if value is None:
         return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        return _seconds_until(value, time.time() if now is None else now)
     return seconds if math.isfinite(seconds) and seconds >= 0 else None
+
+
+def _seconds_until(http_date: str, now: float) -> float | None:
+    """Seconds from `now` to an HTTP-date (0 when past), or None when it is not one."""
+    try:
+        when = parsedate_to_datetime(http_date)
+    except (TypeError, ValueError, IndexError, OverflowError):
+        return None
+    if when.tzinfo is None:  # the asctime form carries no zone; every HTTP-date is in GMT
+        when = when.replace(tzinfo=UTC)
+    try:
+        return max(when.timestamp() - now, 0.0)
+    except (OverflowError, OSError):
+        return None
 
 
 def error_from_reply(reply: Reply) -> ChorusError:
