@@ -76,9 +76,9 @@ def positive_seconds(value: float, name: str) -> float:
     return seconds
 
 
-def _too_large(limit: int, request_id: str | None) -> ResponseTooLargeError:
+def _too_large(limit: int, response: httpx.Response, request_id: str) -> ResponseTooLargeError:
     return ResponseTooLargeError(
-        None,
+        response.status_code,
         RESPONSE_TOO_LARGE,
         f"the answer is longer than max_response_bytes={limit}; it was cut off",
         request_id=request_id,
@@ -239,12 +239,12 @@ class ChorusClient(_ClientBase):
             ):
                 echoed = response.headers.get(REQUEST_ID_HEADER, request_id)
                 if _declared_too_long(response, limit):
-                    return _too_large(limit, echoed)
+                    return _too_large(limit, response, echoed)
                 content = bytearray()
                 for chunk in response.iter_bytes():
                     content += chunk
                     if len(content) > limit:
-                        return _too_large(limit, echoed)
+                        return _too_large(limit, response, echoed)
                     if step.expires_at is not None and time.monotonic() > step.expires_at:
                         return late_answer_error(echoed)
         except httpx.TimeoutException as exc:
@@ -401,12 +401,12 @@ class AsyncChorusClient(_ClientBase):
             ):
                 echoed = response.headers.get(REQUEST_ID_HEADER, request_id)
                 if _declared_too_long(response, limit):
-                    return _too_large(limit, echoed)
+                    return _too_large(limit, response, echoed)
                 content = bytearray()
                 async for chunk in response.aiter_bytes():
                     content += chunk
                     if len(content) > limit:
-                        return _too_large(limit, echoed)
+                        return _too_large(limit, response, echoed)
         except TimeoutError:
             return late_answer_error(request_id)
         except httpx.TransportError as exc:

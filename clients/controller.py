@@ -233,11 +233,11 @@ class ControllerConfig:
             raise ValueError(f"unknown blend_rule {self.blend_rule!r}; known: {known}")
         if self.battery_power_kw is not None and not 0.0 < self.battery_power_kw < np.inf:
             raise ValueError(
-                f"battery_power_kw must be finite and > 0, got {self.battery_power_kw}"
+                f"battery_power_kw must be > 0 and finite, got {self.battery_power_kw}"
             )
         if not 0.0 < self.battery_capacity_kwh < np.inf:
             raise ValueError(
-                f"battery_capacity_kwh must be finite and > 0, got {self.battery_capacity_kwh}"
+                f"battery_capacity_kwh must be > 0 and finite, got {self.battery_capacity_kwh}"
             )
         if isinstance(self.fallback, str) and self.fallback not in POLICIES:
             known = ", ".join(sorted(POLICIES))

@@ -17,7 +17,7 @@ import csv
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,51 +45,29 @@ _UNSENT = frozenset({FallbackReason.CIRCUIT_OPEN.value, FallbackReason.BAD_OBSER
 
 @dataclass(frozen=True)
 class DriveConfig:
-    """What to drive and how to reach the server.
+    """What to drive, how to reach the server, and the controllers' settings.
 
     Attributes:
         url: server base URL.
         buildings: building numbers (1..17).
         split: `train`, `test` or `full`.
-        model: bundle name.
-        strategy: aggregation strategy; None for the bundle's default.
-        params: strategy parameters.
         batch: one `act/batch` call per hour for all buildings instead of one `act` per building.
         api_key: bearer key, when the server requires one.
         hours: stop after this many decisions (None: the whole split).
         threads: concurrent requests in per-request mode (None: one per building, at most 16).
-        deadline_seconds: per-decision deadline of the controller.
-        max_action_std: controller's D^a threshold (None: no check).
-        max_sigma_cv: controller's D^σ threshold (None: no check).
-        fallback: fallback rule (a `clients.baselines.POLICIES` name).
-        discharge_guard: the controller's discharge guard, the allowed fraction of the observed
-            shortfall (None: no guard; `clients.guard`).
-        rule_blend: the controller's rule blend, the rule's weight α in each server action
-            (None: no blend; `clients.controller`).
-        blend_rule: the rule blended in, a `clients.sim.blend.BLEND_RULES` name.
-        reprobe_initial_seconds: the controller's first circuit-breaker probe interval.
-        reprobe_max_seconds: the controller's longest probe interval.
+        controller: every building's `BatteryController` settings (model, strategy, deadline,
+            thresholds, fallback, guard, blend, breaker); the action bounds come from the
+            server's manifest when it answers (`controller_config`).
     """
 
     url: str
     buildings: tuple[int, ...]
     split: str = "test"
-    model: str = "default"
-    strategy: str | None = None
-    params: Mapping[str, Any] | None = None
     batch: bool = False
     api_key: str | None = None
     hours: int | None = None
     threads: int | None = None
-    deadline_seconds: float = 1.0
-    max_action_std: float | None = None
-    max_sigma_cv: float | None = None
-    fallback: str = "rbc_tou"
-    discharge_guard: float | None = None
-    rule_blend: float | None = None
-    blend_rule: str = "rbc_chorus"
-    reprobe_initial_seconds: float = 1.0
-    reprobe_max_seconds: float = 30.0
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
 
 
 @dataclass(frozen=True)
@@ -231,28 +209,14 @@ def controller_config(config: DriveConfig, client: ChorusClient) -> ControllerCo
     """Controller settings for a drive; action bounds come from the server's manifest if it answers.
 
     The server may be down when the drive starts (the controller copes with that), so a failure to
-    read the manifest keeps the controller's default bounds rather than stopping the drive.
+    read the manifest keeps the configured bounds rather than stopping the drive.
     """
-    bounds: dict[str, Any] = {}
     try:
-        info = client.model(config.model)
-        bounds = {"action_low": tuple(info.action_low), "action_high": tuple(info.action_high)}
+        info = client.model(config.controller.model)
     except ChorusError:
-        pass
-    return ControllerConfig(
-        model=config.model,
-        strategy=config.strategy,
-        params=config.params,
-        deadline_seconds=config.deadline_seconds,
-        max_action_std=config.max_action_std,
-        max_sigma_cv=config.max_sigma_cv,
-        reprobe_initial_seconds=config.reprobe_initial_seconds,
-        reprobe_max_seconds=config.reprobe_max_seconds,
-        fallback=config.fallback,
-        discharge_guard=config.discharge_guard,
-        rule_blend=config.rule_blend,
-        blend_rule=config.blend_rule,
-        **bounds,
+        return config.controller
+    return replace(
+        config.controller, action_low=tuple(info.action_low), action_high=tuple(info.action_high)
     )
 
 
@@ -283,8 +247,8 @@ def drive(
         ChorusClient(
             config.url,
             api_key=config.api_key,
-            connect_timeout_seconds=config.deadline_seconds,
-            read_timeout_seconds=config.deadline_seconds,
+            connect_timeout_seconds=config.controller.deadline_seconds,
+            read_timeout_seconds=config.controller.deadline_seconds,
             retry=retry,
         ) as client,
         ThreadPoolExecutor(max_workers=threads) as pool,

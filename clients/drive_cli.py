@@ -17,7 +17,13 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from clients import metrics
-from clients.cli_options import add_deprecated_alias, add_url_option, server_url
+from clients.cli_options import (
+    add_controller_options,
+    add_deprecated_alias,
+    add_url_option,
+    controller_config,
+    server_url,
+)
 from clients.client import ChorusClient
 from clients.drive import (
     DriveConfig,
@@ -33,8 +39,6 @@ from clients.errors import AuthError, BadRequestError, ChorusError, NotFoundErro
 from clients.metrics import MetricsUnavailableError
 from clients.retry import NO_RETRY
 from clients.sim import oracle
-from clients.sim.baselines import POLICIES
-from clients.sim.blend import BLEND_RULES
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.splits import DEFAULT_BUILDINGS, SPLITS, parse_buildings
 
@@ -70,19 +74,7 @@ def register(sub: Any) -> None:
         formatter_class=_HelpFormatter,
     )
     add_url_option(parser)
-    parser.add_argument("--model", default="default", help="bundle name on the server")
-    parser.add_argument(
-        "--strategy",
-        default=None,
-        help="aggregation strategy, or several separated by commas to compare them "
-        "(default: the bundle's default strategy)",
-    )
-    parser.add_argument(
-        "--params",
-        type=_json_object,
-        default=None,
-        help="strategy params as a JSON object, e.g. '{\"radius\": 0.05}'",
-    )
+    add_controller_options(parser, several_strategies=True)
     parser.add_argument(
         "--api-key",
         default=None,
@@ -100,44 +92,6 @@ def register(sub: Any) -> None:
         "--jobs", type=int, default=None, help="concurrent requests (default: one per building)"
     )
     add_deprecated_alias(parser, "--threads", "jobs", type=int)
-    parser.add_argument(
-        "--deadline", type=float, default=1.0, help="seconds the controller waits per decision"
-    )
-    parser.add_argument(
-        "--max-action-std", type=float, default=None, help="fall back when D^a exceeds this"
-    )
-    parser.add_argument(
-        "--max-sigma-cv", type=float, default=None, help="fall back when D^σ exceeds this"
-    )
-    parser.add_argument(
-        "--fallback", default="rbc_tou", choices=sorted(POLICIES), help="fallback rule"
-    )
-    parser.add_argument(
-        "--discharge-guard",
-        type=_guard_share,
-        default=None,
-        metavar="FRACTION",
-        help="discharge at most FRACTION of the observed hour's shortfall max(load - PV, 0), so "
-        "stored energy is not exported; applied to the server's and the fallback's actions "
-        "(clients.guard; 1.0 was chosen on fold 1's sources' train split; default: no guard)",
-    )
-    parser.add_argument(
-        "--rule-blend",
-        type=_blend_weight,
-        default=None,
-        metavar="ALPHA",
-        help="act with (1 - ALPHA) x the server's action + ALPHA x the --blend-rule's "
-        "(clients.controller; for rbc_chorus 0.4 and for sdp 0.9 were chosen on each fold's "
-        "sources' train split; default: the server's action); the discharge guard, if set, "
-        "bounds the blend",
-    )
-    parser.add_argument(
-        "--blend-rule",
-        choices=sorted(BLEND_RULES),
-        default=None,
-        help="the rule --rule-blend mixes in: rbc_chorus, the hand rule (the default), or sdp, "
-        "the stochastic dynamic program fitted on fold 1's sources (clients/sim/sdp.py)",
-    )
     parser.add_argument("--out", type=Path, default=None, help="write CSV, plots and summary here")
     parser.add_argument("--week", type=int, default=0, help="week of the drive to plot (0 = first)")
     parser.add_argument(
@@ -169,38 +123,6 @@ def register(sub: Any) -> None:
     parser.set_defaults(func=run)
 
 
-def _json_object(text: str) -> dict[str, Any]:
-    """argparse type for --params: a JSON object, with a message that says what is wrong."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise argparse.ArgumentTypeError(f"not valid JSON ({exc.msg}): {text!r}") from None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"must be a JSON object, got {text!r}")
-    return value
-
-
-def _number_in(text: str, low: float, high: float, closed: bool, what: str) -> float:
-    """A float in [low, high] (``closed``) or [low, high), else argparse's error naming ``what``."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (low <= value <= high if closed else low <= value < high):
-        raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
-    return value
-
-
-def _guard_share(text: str) -> float:
-    """argparse type for --discharge-guard: a finite fraction >= 0."""
-    return _number_in(text, 0.0, float("inf"), False, "a finite fraction >= 0")
-
-
-def _blend_weight(text: str) -> float:
-    """argparse type for --rule-blend: a weight in [0, 1]."""
-    return _number_in(text, 0.0, 1.0, True, "a weight in [0, 1]")
-
-
 def run(args: argparse.Namespace) -> int:
     """Run `chorus drive`; returns the exit code (2: bad arguments, 1: see --fail-on-fallback)."""
     args.url = server_url(args.url)
@@ -208,8 +130,6 @@ def run(args: argparse.Namespace) -> int:
         buildings = tuple(parse_buildings(args.buildings))
         if args.hours is not None and args.hours < 1:
             raise ValueError(f"--hours must be >= 1, got {args.hours}")
-        if args.blend_rule is not None and args.rule_blend is None:
-            raise ValueError("--blend-rule needs --rule-blend ALPHA, the rule's weight")
         if args.bound and args.hours is not None:
             raise ValueError("--bound is the optimum of the whole split; drop --hours")
         configs = [_config(args, buildings, s) for s in _strategies(args.strategy)]
@@ -231,9 +151,11 @@ def run(args: argparse.Namespace) -> int:
             dict(
                 row.as_json(),
                 strategy=_label(r.config),
-                discharge_guard=r.config.discharge_guard,
-                rule_blend=r.config.rule_blend,
-                blend_rule=None if r.config.rule_blend is None else r.config.blend_rule,
+                discharge_guard=r.config.controller.discharge_guard,
+                rule_blend=r.config.controller.rule_blend,
+                blend_rule=None
+                if r.config.controller.rule_blend is None
+                else r.config.controller.blend_rule,
                 **_bound_fields(bounds, i, row.score),
             )
             for r in results
@@ -271,10 +193,11 @@ def _preflight(args: argparse.Namespace, configs: Sequence[DriveConfig]) -> None
             print(f"chorus drive: warning: cannot check the model ({exc})", file=sys.stderr)
             return
     for config in configs:
-        if config.strategy is not None and config.strategy not in info.strategies:
+        strategy = config.controller.strategy
+        if strategy is not None and strategy not in info.strategies:
             supported = ", ".join(info.strategies)
             raise ValueError(
-                f"model {args.model!r} does not support strategy {config.strategy!r}; "
+                f"model {args.model!r} does not support strategy {strategy!r}; "
                 f"it supports: {supported}"
             )
 
@@ -295,25 +218,16 @@ def _config(
         url=args.url,
         buildings=buildings,
         split=args.split,
-        model=args.model,
-        strategy=strategy,
-        params=args.params,
         batch=args.batch,
         api_key=args.api_key,
         hours=args.hours,
         threads=args.jobs,
-        deadline_seconds=args.deadline,
-        max_action_std=args.max_action_std,
-        max_sigma_cv=args.max_sigma_cv,
-        fallback=args.fallback,
-        discharge_guard=args.discharge_guard,
-        rule_blend=args.rule_blend,
-        blend_rule=args.blend_rule or "rbc_chorus",
+        controller=controller_config(args, strategy=strategy),
     )
 
 
 def _label(config: DriveConfig) -> str:
-    return config.strategy or DEFAULT_LABEL
+    return config.controller.strategy or DEFAULT_LABEL
 
 
 def _drive_with_progress(config: DriveConfig, *, show: bool) -> DriveResult:
@@ -384,11 +298,12 @@ def format_result(result: DriveResult, bounds: oracle.Bounds | None = None) -> s
     lines = [
         f"strategy {_label(result.config)} · split {result.config.split} · "
         f"{'batch' if result.config.batch else 'per-request'}"
-        + _guard_label(result.config.discharge_guard)
+        + _guard_label(result.config.controller.discharge_guard)
         + (
             ""
-            if result.config.rule_blend is None
-            else f" · rule blend {result.config.rule_blend:g} ({result.config.blend_rule})"
+            if result.config.controller.rule_blend is None
+            else f" · rule blend {result.config.controller.rule_blend:g} "
+            f"({result.config.controller.blend_rule})"
         ),
         header + ("" if bounds is None else f" {'bound':>6} {'share':>6}"),
     ]

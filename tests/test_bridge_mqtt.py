@@ -193,7 +193,12 @@ def test_a_week_over_mqtt_equals_the_http_drive_through_a_broker_restart(
     assert "planner made for" not in log  # the default's planner is for this 6.4 kWh battery
 
     reference = drive(
-        DriveConfig(url=chorus_url, buildings=(6,), hours=WEEK_H, deadline_seconds=DEADLINE_S)
+        DriveConfig(
+            url=chorus_url,
+            buildings=(6,),
+            hours=WEEK_H,
+            controller=ControllerConfig(deadline_seconds=DEADLINE_S),
+        )
     )
     np.testing.assert_array_equal(run.actions, reference.trajectory.action[:, 0])
     assert set(run.sources) == {"server"} and reference.buildings[0].fallbacks == 0

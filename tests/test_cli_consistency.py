@@ -130,3 +130,93 @@ def test_a_blend_rule_without_a_blend_is_refused(capsys: pytest.CaptureFixture[s
         args = parser.parse_args([*command, "--blend-rule", "sdp"])
         assert args.func(args) == 2
         assert "--blend-rule needs --rule-blend" in capsys.readouterr().err
+
+
+BRIDGE = ["bridge", "mqtt", "--home", "h", "--broker", "mqtt://127.0.0.1:1883"]
+CONTROLLER_OPTIONS = (
+    "--model",
+    "--strategy",
+    "--params",
+    "--deadline",
+    "--max-action-std",
+    "--max-sigma-cv",
+    "--fallback",
+    "--discharge-guard",
+    "--rule-blend",
+    "--blend-rule",
+)
+
+
+def _option(parser: argparse.ArgumentParser, option: str) -> argparse.Action:
+    return next(a for a in parser._actions if option in a.option_strings)
+
+
+def test_drive_and_the_bridge_declare_the_controller_options_alike() -> None:
+    drive, bridge = COMMANDS["drive"], COMMANDS["bridge mqtt"]
+    for option in CONTROLLER_OPTIONS:
+        mine, theirs = _option(drive, option), _option(bridge, option)
+        assert (mine.dest, mine.default, mine.type, mine.choices) == (
+            theirs.dest,
+            theirs.default,
+            theirs.type,
+            theirs.choices,
+        ), option
+
+
+def test_drive_and_the_bridge_build_the_same_controller_settings() -> None:
+    from clients.cli_options import controller_config
+    from clients.controller import ControllerConfig
+
+    parser = build_parser()
+    options = [
+        "--model", "pooled", "--strategy", "density", "--params", '{"radius": 0.05}',
+        "--deadline", "2.5", "--max-action-std", "0.3", "--max-sigma-cv", "0.4",
+        "--fallback", "rbc_chorus", "--discharge-guard", "1.0", "--rule-blend", "0.9",
+        "--blend-rule", "sdp",
+    ]  # fmt: skip
+    drive = controller_config(parser.parse_args(["drive", *options]))
+    bridge = controller_config(parser.parse_args([*BRIDGE, *options]))
+    assert (
+        drive
+        == bridge
+        == ControllerConfig(
+            model="pooled",
+            strategy="density",
+            params={"radius": 0.05},
+            deadline_seconds=2.5,
+            max_action_std=0.3,
+            max_sigma_cv=0.4,
+            fallback="rbc_chorus",
+            discharge_guard=1.0,
+            rule_blend=0.9,
+            blend_rule="sdp",
+        )
+    )
+    # Without options, both are the controller's own defaults.
+    assert controller_config(parser.parse_args(["drive"])) == ControllerConfig()
+    assert controller_config(parser.parse_args(BRIDGE)) == ControllerConfig()
+
+
+@pytest.mark.parametrize("value", ["inf", "nan", "-inf", "0", "-1"])
+@pytest.mark.parametrize("command", ["drive", "bridge mqtt"])
+def test_a_deadline_that_is_not_a_finite_positive_time_is_refused(
+    command: str, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["drive"] if command == "drive" else BRIDGE
+    with pytest.raises(SystemExit) as exited:
+        build_parser().parse_args([*argv, f"--deadline={value}"])
+    assert exited.value.code == 2
+    error = capsys.readouterr().err.splitlines()[-1]
+    assert "--deadline" in error and "finite number of seconds > 0" in error
+
+
+@pytest.mark.parametrize("option", ["--max-action-std", "--max-sigma-cv", "--discharge-guard"])
+@pytest.mark.parametrize("value", ["inf", "nan"])
+def test_the_bridge_refuses_non_finite_thresholds_as_drive_does(
+    option: str, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    for argv in (["drive"], BRIDGE):
+        with pytest.raises(SystemExit) as exited:
+            build_parser().parse_args([*argv, option, value])
+        assert exited.value.code == 2
+        assert option in capsys.readouterr().err.splitlines()[-1]

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from clients import drive_cli, metrics
-from clients.controller import CircuitBreaker
+from clients.controller import CircuitBreaker, ControllerConfig
 from clients.drive import DriveConfig, SimulatedClock, drive, simulate_policy
 from clients.sim.rollout import rollout
 from clients.sim.vec_env import VecBatteryEnv
@@ -94,7 +94,12 @@ def test_trajectory_matches_an_open_loop_replay(scripted_server: ScriptedServer)
 
 
 def test_a_dead_server_gives_exactly_the_fallback_rule(refused_url: str) -> None:
-    config = DriveConfig(url=refused_url, buildings=(6, 10), hours=HOURS, deadline_seconds=0.2)
+    config = DriveConfig(
+        url=refused_url,
+        buildings=(6, 10),
+        hours=HOURS,
+        controller=ControllerConfig(deadline_seconds=0.2),
+    )
     result = drive(config)
     reference = simulate_policy((6, 10), "test", "rbc_tou", HOURS)
     np.testing.assert_array_equal([b.price_cost for b in result.buildings], reference.price_cost)
@@ -172,7 +177,12 @@ def test_metrics_port_serves_the_controller_counters_during_the_drive(
         if hour == 5:
             scraped.append(httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5).text)
 
-    config = DriveConfig(url=refused_url, buildings=(6,), hours=10, deadline_seconds=0.2)
+    config = DriveConfig(
+        url=refused_url,
+        buildings=(6,),
+        hours=10,
+        controller=ControllerConfig(deadline_seconds=0.2),
+    )
     with metrics.serving_metrics(port):
         drive(config, on_hour=scrape)
     assert 'chorus_controller_fallbacks_total{reason="connection"}' in scraped[0]

@@ -26,6 +26,7 @@ import onnxruntime as ort
 import pytest
 
 from clients.client import ChorusClient
+from clients.controller import ControllerConfig
 from clients.drive import DriveConfig, DriveResult, drive
 from clients.sim.vec_env import VecBatteryEnv
 from service.aggregation import aggregate, blend_planner
@@ -107,12 +108,12 @@ EQUALITY_DEADLINE_SECONDS = 10.0
 
 
 def _drive(url: str, buildings: tuple[int, ...], strategy: str, **kwargs: object) -> DriveResult:
-    kwargs.setdefault("deadline_seconds", EQUALITY_DEADLINE_SECONDS)
+    controller = ControllerConfig(strategy=strategy, deadline_seconds=EQUALITY_DEADLINE_SECONDS)
     config = DriveConfig(
         url=url,
         buildings=buildings,
-        strategy=strategy,
         hours=WEEK_HOURS,
+        controller=controller,
         **kwargs,  # type: ignore[arg-type]
     )
     return drive(config)
@@ -226,9 +227,9 @@ def test_server_killed_and_restarted_mid_drive(tmp_path: Path) -> None:
         url=servers[0].url,
         buildings=(6,),
         hours=WEEK_HOURS,
-        deadline_seconds=0.5,
-        reprobe_initial_seconds=0.2,
-        reprobe_max_seconds=1.0,
+        controller=ControllerConfig(
+            deadline_seconds=0.5, reprobe_initial_seconds=0.2, reprobe_max_seconds=1.0
+        ),
     )
     try:
         result = drive(config, on_hour=chaos)

@@ -15,7 +15,12 @@ from collections.abc import Mapping
 from datetime import date
 from typing import Any
 
-from clients.cli_options import add_url_option, server_url
+from clients.cli_options import (
+    add_controller_options,
+    add_url_option,
+    controller_config,
+    server_url,
+)
 
 BRIDGE_EXTRA = "pip install 'chorus-ensembles[bridge]'"
 
@@ -71,38 +76,7 @@ def register(sub: Any) -> None:
         default=os.environ.get("CHORUS_API_KEY"),
         help="bearer key for the server (default: $CHORUS_API_KEY)",
     )
-    server.add_argument("--model", default="default", help="bundle name on the server")
-    server.add_argument("--strategy", default=None, help="aggregation strategy (bundle's default)")
-    server.add_argument("--deadline", type=float, default=1.0, help="seconds per decision")
-    server.add_argument("--max-action-std", type=float, default=None, help="fall back above D^a")
-    server.add_argument("--max-sigma-cv", type=float, default=None, help="fall back above D^σ")
-    server.add_argument(
-        "--fallback", default="rbc_tou", help="fallback rule (clients.sim.baselines)"
-    )
-    server.add_argument(
-        "--discharge-guard",
-        type=float,
-        default=None,
-        metavar="FRACTION",
-        help="discharge at most FRACTION of the observed hour's shortfall max(load - PV, 0), so "
-        "stored energy is not exported (clients.guard; default: no guard)",
-    )
-    server.add_argument(
-        "--rule-blend",
-        type=float,
-        default=None,
-        metavar="ALPHA",
-        help="act with (1 - ALPHA) x the server's action + ALPHA x the --blend-rule's "
-        "(clients.controller; default: the server's action)",
-    )
-    server.add_argument(
-        "--blend-rule",
-        choices=("rbc_chorus", "sdp"),  # clients.sim.blend.BLEND_RULES, without numpy
-        default=None,
-        help="the rule --rule-blend mixes in: rbc_chorus, the hand rule (default), or sdp, the "
-        "stochastic dynamic program fitted on fold 1's sources for this battery "
-        "(clients/sim/sdp.py; seconds at start)",
-    )
+    add_controller_options(server)
     home = parser.add_argument_group("home")
     home.add_argument("--capacity-kwh", type=float, default=6.4, help="battery capacity")
     home.add_argument("--nominal-power-kw", type=float, default=5.0, help="inverter power limit")
@@ -216,11 +190,9 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
     from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
     from clients.client import ChorusClient, RetryPolicy
-    from clients.controller import BatteryController, ControllerConfig
+    from clients.controller import BatteryController
     from clients.home.setpoints import HomeBattery
 
-    if args.blend_rule is not None and args.rule_blend is None:
-        raise ValueError("--blend-rule needs --rule-blend ALPHA, the rule's weight")
     try:
         zone = None if args.timezone is None else ZoneInfo(args.timezone)
     except (ZoneInfoNotFoundError, ValueError):
@@ -244,26 +216,16 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         forecasts=args.forecasts,
         max_clock_skew_seconds=None if args.no_clock_check else args.max_clock_skew,
     )
-    config = ControllerConfig(
-        model=args.model,
-        strategy=args.strategy,
-        deadline_seconds=args.deadline,
-        max_action_std=args.max_action_std,
-        max_sigma_cv=args.max_sigma_cv,
-        fallback=args.fallback,
-        discharge_guard=args.discharge_guard,
-        rule_blend=args.rule_blend,
-        blend_rule=args.blend_rule or "rbc_chorus",
-        battery_capacity_kwh=args.capacity_kwh,
-        battery_power_kw=args.nominal_power_kw,
+    config = controller_config(
+        args, battery_capacity_kwh=args.capacity_kwh, battery_power_kw=args.nominal_power_kw
     )
     # Short retries, as `chorus drive` uses: the controller's deadline bounds each decision.
     retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)
     client = ChorusClient(
         server_url(args.url),
         api_key=args.api_key,
-        connect_timeout_seconds=args.deadline,
-        read_timeout_seconds=args.deadline,
+        connect_timeout_seconds=config.deadline_seconds,
+        read_timeout_seconds=config.deadline_seconds,
         retry=retry,
     )
     return mqtt_bridge.HomeBridge(home, BatteryController(client, config)), broker
