@@ -243,6 +243,24 @@ def test_abandoned_decisions_leave_no_threads_or_sockets(endless_processing: Hos
     assert left_sockets == 0, f"{left_sockets} sockets open after {asked} calls"
 
 
+def test_the_async_client_closes_its_sockets_on_endless_processing(
+    endless_processing: HostileServer,
+) -> None:
+    async def ask_five_times() -> int:
+        timeouts = 0
+        async with AsyncChorusClient(endless_processing.url, retry=NO_RETRY) as client:
+            for _ in range(5):
+                try:
+                    await client.act("default", OBSERVATION, deadline_seconds=0.2)
+                except ChorusTimeoutError:
+                    timeouts += 1
+        return timeouts
+
+    assert asyncio.run(ask_five_times()) == 5
+    time.sleep(0.3)  # the server thread notices the closed socket at its next 102
+    assert endless_processing.accepted == 5 and endless_processing.open_connections == 0
+
+
 # --- #28.11: non-finite settings are refused ------------------------------------------------------
 
 
