@@ -355,8 +355,8 @@ def test_batch_and_v2_answers_for_another_model_are_refused(
     scripted_server.script(Reply(200, batch), Reply(200, infer))
     with ChorusClient(scripted_server.url, retry=NO_RETRY) as client:
         for call in (
-            lambda: client.act_batch("default", [OBSERVATION]),
-            lambda: client.infer("default", [OBSERVATION], binary=False),
+            lambda: client.act_batch("default", OBSERVATION[None, :]),
+            lambda: client.infer("default", OBSERVATION[None, :], binary=False),
         ):
             with pytest.raises(InvalidResponseError) as caught:
                 call()
@@ -430,7 +430,7 @@ def test_act_results_carry_the_planner(scripted_server: ScriptedServer) -> None:
     scripted_server.script(Reply(200, single), Reply(200, batch), Reply(200, bad))
     with ChorusClient(scripted_server.url, retry=NO_RETRY) as client:
         one = client.act("default", OBSERVATION, members=True)
-        many = client.act_batch("default", [OBSERVATION, OBSERVATION], members=True)
+        many = client.act_batch("default", np.stack([OBSERVATION, OBSERVATION]), members=True)
         with pytest.raises(InvalidResponseError, match="blend"):
             client.act("default", OBSERVATION, members=True)
     assert one.planner is not None
