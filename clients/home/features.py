@@ -39,12 +39,15 @@ it does not have are filled by ``forecasts="persistence"`` (the default): the fo
 current value, which for the 24 h forecasts is daily persistence (same hour tomorrow = now);
 ``forecasts="require"`` makes a missing forecast an error instead.
 
-Every missing, non-numeric, non-finite or out-of-range value raises `ReadingError` naming the field.
+Every missing, non-numeric, non-finite or out-of-range value raises `ReadingError` naming the field;
+its message shows at most `MAX_SHOWN_CHARS` of a bad value, so a hostile reading cannot make a huge
+error message or log line.
 """
 
 from __future__ import annotations
 
 import math
+import reprlib
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, date, datetime, timedelta, tzinfo
@@ -60,14 +63,48 @@ FORECAST_HORIZONS_H = (6, 12, 24)
 HOLIDAY_DAY_TYPE = 8
 HOURS_PER_DAY = 24
 ONE_HOUR = timedelta(hours=1)
+MAX_SHOWN_CHARS = 80
+"""Longest value, or field name, that an error message shows (longer ones are cut with ...)."""
+MAX_MESSAGE_CHARS = 1000
+"""Longest `ReadingError` message: the error topic and the log get at most this much of one."""
+
+
+def _make_repr() -> reprlib.Repr:
+    shown = reprlib.Repr()  # bounded by size and depth: no huge or recursive repr of a payload
+    shown.maxstring = shown.maxother = shown.maxlong = MAX_SHOWN_CHARS
+    shown.maxlevel = 3
+    return shown
+
+
+_REPR = _make_repr()
+
+
+def shown(value: Any) -> str:
+    """`repr(value)`, cut to about `MAX_SHOWN_CHARS` (for error messages about untrusted input)."""
+    try:
+        text = _REPR.repr(value)
+    except (ValueError, RecursionError):  # e.g. an int past Python's digit limit
+        text = f"<{type(value).__name__}>"
+    return clip(text, MAX_SHOWN_CHARS)
+
+
+def clip(text: str, limit: int) -> str:
+    """`text`, or its first `limit` characters followed by ``...`` and how many were left out."""
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}... ({len(text) - limit} more characters)"
 
 
 class ReadingError(ValueError):
-    """A reading is missing, malformed or out of range; `field` names it (None: the payload)."""
+    """A reading is missing, malformed or out of range; `field` names it (None: the payload).
+
+    The message is cut to `MAX_MESSAGE_CHARS` and the field name to `MAX_SHOWN_CHARS`: both go
+    out on the error topic and into the log.
+    """
 
     def __init__(self, field: str | None, message: str) -> None:
-        super().__init__(message)
-        self.field = field
+        super().__init__(clip(message, MAX_MESSAGE_CHARS))
+        self.field = None if field is None else clip(field, MAX_SHOWN_CHARS)
 
 
 @dataclass(frozen=True)
@@ -131,9 +168,19 @@ assert set(_OBSERVATION_FIELDS) | {"month", "day_type", "hour"} == set(OBSERVATI
 
 
 def local_start(end: datetime, timezone: tzinfo | None = None) -> datetime:
-    """The local start of the hour that ends at the aware datetime `end`."""
-    # Subtract in UTC: Python's aware arithmetic is wall-clock, which names the wrong hour at DST.
-    return (end.astimezone(UTC) - ONE_HOUR).astimezone(timezone or end.tzinfo)
+    """The local start of the hour that ends at the aware datetime `end`.
+
+    Raises:
+        ReadingError: when that hour lies outside the years 1..9999 datetime can hold (field
+            ``timestamp``), e.g. for ``0001-01-01T00:00:00+00:00``.
+    """
+    try:
+        # Subtract in UTC: aware arithmetic is wall-clock, which names the wrong hour at DST.
+        return (end.astimezone(UTC) - ONE_HOUR).astimezone(timezone or end.tzinfo)
+    except OverflowError:
+        raise ReadingError(
+            "timestamp", f"timestamp {end.isoformat()} is outside the years 1..9999"
+        ) from None
 
 
 def calendar(
@@ -172,7 +219,7 @@ def _column(readings: Mapping[str, ArrayLike], name: str, rows: int) -> NDArray[
     try:
         column = np.asarray(values, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
-        raise ReadingError(name, f"reading {name!r} = {values!r} is not a number") from None
+        raise ReadingError(name, f"reading {name!r} = {shown(values)} is not a number") from None
     if column.shape != (rows,):
         raise ReadingError(name, f"reading {name!r} has {column.size} values, expected {rows}")
     reading = _FIELD_READING.get(name)  # None for battery_kwh: any finite value
@@ -233,8 +280,11 @@ def _scalar(reading: Mapping[str, Any], name: str) -> float:
     """A JSON value that must be a number (not a string, bool or null)."""
     value = reading[name]
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ReadingError(name, f"reading {name!r} = {value!r} is not a number")
-    return float(value)
+        raise ReadingError(name, f"reading {shown(name)} = {shown(value)} is not a number")
+    try:
+        return float(value)
+    except OverflowError:  # an int past float's range (1e308)
+        raise ReadingError(name, f"reading {shown(name)} = {shown(value)} is too large") from None
 
 
 def parse_timestamp(value: Any) -> datetime:
@@ -247,11 +297,11 @@ def parse_timestamp(value: Any) -> datetime:
         try:
             stamp = datetime.fromisoformat(value)
         except ValueError:
-            raise ReadingError("timestamp", f"timestamp {value!r} is not ISO 8601") from None
+            raise ReadingError("timestamp", f"timestamp {shown(value)} is not ISO 8601") from None
     else:
-        raise ReadingError("timestamp", f"timestamp {value!r} is not an ISO 8601 string")
+        raise ReadingError("timestamp", f"timestamp {shown(value)} is not an ISO 8601 string")
     if stamp.tzinfo is None:
-        raise ReadingError("timestamp", f"timestamp {value!r} has no time zone offset")
+        raise ReadingError("timestamp", f"timestamp {shown(value)} has no time zone offset")
     return stamp
 
 
@@ -270,7 +320,7 @@ def build_observation(
     stamp = parse_timestamp(reading.get("timestamp"))
     holiday = reading.get("holiday", False)
     if not isinstance(holiday, bool):
-        raise ReadingError("holiday", f"reading 'holiday' = {holiday!r} is not true or false")
+        raise ReadingError("holiday", f"reading 'holiday' = {shown(holiday)} is not true or false")
     numeric = {k: _scalar(reading, k) for k in reading if k not in ("timestamp", "holiday")}
     days = set(holidays) | ({local_start(stamp, timezone).date()} if holiday else set())
     return build_observations(
