@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import socket
 import subprocess
@@ -54,14 +55,32 @@ def chorus_url() -> Iterator[str]:
 
 
 class Broker:
-    """mosquitto on 127.0.0.1:`port`, anonymous, no persistence; restartable on the same port."""
+    """mosquitto on 127.0.0.1:`port`, restartable on the same port.
 
-    def __init__(self, workdir: Path) -> None:
+    Anonymous unless a `password_file` (mosquitto_passwd's) is given; with `persistence` it keeps
+    sessions, queued messages and retained ones across a restart in `workdir`, as a production
+    broker configured with mosquitto's ``persistence true`` does.
+    """
+
+    def __init__(
+        self, workdir: Path, *, persistence: bool = False, password_file: Path | None = None
+    ) -> None:
         self.port = free_port()
         self.config = workdir / "mosquitto.conf"
-        self.config.write_text(
-            f"listener {self.port} 127.0.0.1\nallow_anonymous true\npersistence false\n"
-        )
+        lines = [f"listener {self.port} 127.0.0.1"]
+        if password_file is None:
+            lines.append("allow_anonymous true")
+        else:
+            lines += ["allow_anonymous false", f"password_file {password_file}"]
+        if os.geteuid() == 0:
+            lines.append(
+                "user root"
+            )  # as root mosquitto would switch to a user who cannot write here
+        if persistence:
+            lines += ["persistence true", f"persistence_location {workdir}/"]
+        else:
+            lines.append("persistence false")
+        self.config.write_text("\n".join(lines) + "\n")
         self.log = workdir / "mosquitto.log"
         self.proc: subprocess.Popen[bytes] | None = None
 
@@ -88,8 +107,13 @@ class Broker:
         self.proc.wait(timeout=10)
 
     def stop(self) -> None:
+        """A clean shutdown (SIGTERM): a persistent broker saves its state."""
         if self.proc is not None and self.proc.poll() is None:
             stop_process(self.proc)  # type: ignore[arg-type]
+
+    def restart(self) -> None:
+        self.stop()
+        self.start()
 
 
 @pytest.fixture

@@ -3,19 +3,25 @@
 `HomeBridge` is the transport-free half: `handle(payload)` turns one readings message into the
 messages to publish. A good reading becomes an observation (`clients.home.features`), goes to the
 server through a `BatteryController` (so its deadline, circuit breaker and RBC fallback hold), and
-the action becomes a power setpoint (`clients.home.setpoints`). A bad reading (not JSON, a missing
-or non-numeric field, NaN, out of range, a timestamp off the bridge's clock or older than the last
-hour answered) is answered with a message on the error topic and the idle fallback (0 W): with no
-trustworthy reading there is nothing safe to do but hold the battery. A repeat of the last hour's
-timestamp (QoS 1 redelivery, or a home re-publishing after a reconnect) gets the same answer again
-without a second decision.
+the action becomes a power setpoint (`clients.home.setpoints`). A bad reading (not JSON, larger than
+`MAX_PAYLOAD_BYTES`, a missing or non-numeric field, NaN, out of range, a timestamp off the bridge's
+clock) is answered with a message on the error topic and the idle fallback (0 W): with no
+trustworthy reading there is nothing safe to do but hold the battery. A *stale* reading (older than
+the last hour answered, or further behind the clock than the allowed skew: a late redelivery, a
+retained old reading) gets the error message only: its hour is over, and the retained setpoint of
+the current hour must stand. A repeat of the last hour's timestamp (QoS 1 redelivery, or a home
+re-publishing after a reconnect) gets the same answer again without a second decision.
 
-`MqttBridge` is the paho-mqtt half: it connects (TLS and credentials optional), announces the
-entities with Home Assistant's MQTT discovery (retained ``<prefix>/sensor/<id>/config``, again
+`MqttBridge` is the paho-mqtt half: it connects (MQTT 5, TLS and credentials optional), announces
+the entities with Home Assistant's MQTT discovery (retained ``<prefix>/sensor/<id>/config``, again
 whenever Home Assistant publishes ``online`` on ``<prefix>/status``), keeps an availability topic
 with a last will, and reconnects by itself. Messages are handled on the caller's thread, so a slow
-server never stalls the MQTT keepalive; with QoS ≥ 1 paho keeps outgoing messages across a broker
-loss and sends them on reconnect.
+server never stalls the MQTT keepalive, and each under a guard: no message ends the process. So
+that no reading is lost across a reconnect, the bridge keeps a persistent session (clean start off,
+a session expiry, a stable client id ``chorus-bridge-<home>``) at QoS ≥ 1: the broker queues the
+readings that arrive while the bridge is away (across a broker restart too when the broker persists
+its state, mosquitto's ``persistence true``), and paho keeps outgoing messages and sends them on
+reconnect. Credentials never appear in an error, a log line or a repr (`redact_url`).
 
 Topics, with the default prefix ``chorus`` and home ``ID`` (`Topics.for_home`):
 
@@ -45,9 +51,19 @@ from urllib.parse import unquote, urlsplit
 
 import numpy as np
 import paho.mqtt.client as mqtt
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
 
 from clients.controller import BatteryController, Decision
-from clients.home.features import ForecastFill, ReadingError, build_observation, parse_timestamp
+from clients.home.features import (
+    MAX_SHOWN_CHARS,
+    ForecastFill,
+    ReadingError,
+    build_observation,
+    clip,
+    parse_timestamp,
+    shown,
+)
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
@@ -61,7 +77,36 @@ BAD_READING = "bad_reading"
 """`reason` of the idle fallback answered to a bad reading."""
 ONLINE, OFFLINE = "online", "offline"
 MQTT_PORT, MQTTS_PORT = 1883, 8883
+MAX_PAYLOAD_BYTES = 65536
+"""Largest readings payload decoded; a full reading with every forecast is about 1 kB."""
+DEFAULT_SESSION_EXPIRY_SECONDS = 3600
+"""How long the broker keeps the bridge's session (and queues its readings) while it is away."""
+MAX_SESSION_EXPIRY_SECONDS = 2**32 - 2
+"""MQTT 5's largest finite session expiry (2**32 - 1 means never)."""
+CLIENT_ID_PREFIX = "chorus-bridge-"
+"""The default MQTT client id is this + the home id: stable, so the session survives restarts."""
 _POLL_SECONDS = 0.2
+_MAX_LOGGED_CHARS = 300
+"""Longest exception text one log line shows about a message the bridge failed on."""
+
+
+def check_topic(what: str, value: str, *, levels: bool = True) -> str:
+    """`value` if it can be (part of) an MQTT topic name; ValueError naming `what` otherwise.
+
+    A topic name must not be empty nor hold the wildcards ``+`` and ``#`` or NUL (MQTT 5 §4.7),
+    and one starting with ``$`` is the broker's (``$SYS``); with ``levels=False`` it is one level
+    (no ``/``), as the home id is.
+    """
+    forbidden = "+#\0" + ("" if levels else "/")
+    bad = [repr(c) for c in dict.fromkeys(value) if c in forbidden]
+    if not value:
+        raise ValueError(f"{what} must not be empty")
+    if bad:
+        wildcard = " (MQTT wildcards are not topic names)" if {"'+'", "'#'"} & set(bad) else ""
+        raise ValueError(f"{what} {shown(value)} must not contain {', '.join(bad)}{wildcard}")
+    if value.startswith("$"):
+        raise ValueError(f"{what} {shown(value)} must not start with '$' (the broker's topics)")
+    return value
 
 
 @dataclass(frozen=True)
@@ -78,9 +123,15 @@ class Topics:
     def for_home(
         cls, home: str, prefix: str = DEFAULT_TOPIC_PREFIX, readings: str | None = None
     ) -> Topics:
-        """``<prefix>/<home>/<name>`` for each topic; `readings` overrides the input topic."""
-        if not home or any(c in home for c in "/+#"):
-            raise ValueError(f"home id {home!r} must be non-empty without '/', '+' or '#'")
+        """``<prefix>/<home>/<name>`` for each topic; `readings` overrides the input topic.
+
+        Raises:
+            ValueError: for an empty home id or prefix, or one with a wildcard (`check_topic`).
+        """
+        check_topic("home id", home, levels=False)
+        check_topic("topic prefix", prefix)
+        if readings is not None:
+            check_topic("readings topic", readings)
         base = f"{prefix}/{home}"
         return cls(
             readings=readings or f"{base}/readings",
@@ -113,6 +164,7 @@ class HomeConfig:
         forecasts: how missing forecasts are filled (`clients.home.features`).
         max_clock_skew_seconds: largest |timestamp − now| accepted; None: no clock check (for
             replays and simulations, which run faster than the clock).
+        max_payload_bytes: a larger readings payload is refused before it is decoded.
     """
 
     home: str
@@ -122,6 +174,11 @@ class HomeConfig:
     holidays: Collection[date] = ()
     forecasts: ForecastFill = "persistence"
     max_clock_skew_seconds: float | None = DEFAULT_MAX_CLOCK_SKEW_SECONDS
+    max_payload_bytes: int = MAX_PAYLOAD_BYTES
+
+
+class StaleReading(ReadingError):
+    """A reading for an hour that is over: answered with an error only, never a setpoint."""
 
 
 def _number(value: Any) -> float | None:
@@ -156,7 +213,7 @@ class HomeBridge:
         """The messages that answer one readings payload; never raises for a bad payload."""
         stamp: datetime | None = None
         try:
-            reading = _decode(payload)
+            reading = _decode(payload, self.config.max_payload_bytes)
             stamp = parse_timestamp(reading.get("timestamp"))
             if self._last is not None and stamp == self._last[0]:
                 return self._last[1]  # the same hour again: the same answer, no second decision
@@ -167,6 +224,9 @@ class HomeBridge:
                 timezone=self.config.timezone,
                 forecasts=self.config.forecasts,
             )
+        except StaleReading as error:
+            # Its hour is over: an idle setpoint now would replace the current hour's (retained).
+            return self._refuse(stamp, error, idle=False)
         except ReadingError as error:
             return self._refuse(stamp, error)
         decision = self.controller.decide(observation)
@@ -178,21 +238,24 @@ class HomeBridge:
 
     def _check_time(self, stamp: datetime) -> None:
         if self._last is not None and stamp < self._last[0]:
-            raise ReadingError(
+            raise StaleReading(
                 "timestamp",
                 f"timestamp {stamp.isoformat()} is older than the last hour answered "
-                f"({self._last[0].isoformat()})",
+                f"({self._last[0].isoformat()}), whose setpoint stands",
             )
         skew = self.config.max_clock_skew_seconds
         if skew is not None:
             now = self._clock()
             off_seconds = (stamp - now).total_seconds()
             if abs(off_seconds) > skew:
-                raise ReadingError(
-                    "timestamp",
+                late = off_seconds < 0
+                message = (
                     f"timestamp {stamp.isoformat()} is {off_seconds / 3600:+.2f} h off the "
-                    f"bridge's clock ({now.isoformat()}); allowed ±{skew:g} s",
+                    f"bridge's clock ({now.isoformat()}); allowed ±{skew:g} s"
                 )
+                if late:  # a late redelivery or a retained old reading: its hour is over
+                    raise StaleReading("timestamp", f"{message}; no setpoint for a past hour")
+                raise ReadingError("timestamp", message)
 
     def _answer(self, stamp: datetime, decision: Decision, soc: float) -> list[Message]:
         action = float(decision.action[0])
@@ -216,24 +279,35 @@ class HomeBridge:
             Message(topics.diversity, json.dumps(diversity), retain=True),
         ]
 
-    def _refuse(self, stamp: datetime | None, error: ReadingError) -> list[Message]:
+    def _refuse(
+        self, stamp: datetime | None, error: ReadingError, *, idle: bool = True
+    ) -> list[Message]:
+        """The error message, and with `idle` the idle setpoint, for a refused reading."""
         self.errors += 1
         when = None if stamp is None else stamp.isoformat()
-        log.warning("home %s: bad reading: %s", self.config.home, error)
+        log.warning("home %s: bad reading: %s", self.config.home, error)  # bounded: ReadingError
         topics = self.config.topics
-        idle = {
-            "timestamp": when,
-            "power_w": 0.0,
-            "action": 0.0,
-            "source": "fallback",
-            "reason": BAD_READING,
-            "model": self.controller.config.model,
-        }
         problem = {"timestamp": when, "field": error.field, "message": str(error)}
-        return [
-            Message(topics.error, json.dumps(problem)),
-            Message(topics.setpoint, json.dumps(idle), retain=True),
-        ]
+        messages = [Message(topics.error, json.dumps(problem))]
+        if idle:
+            setpoint = {
+                "timestamp": when,
+                "power_w": 0.0,
+                "action": 0.0,
+                "source": "fallback",
+                "reason": BAD_READING,
+                "model": self.controller.config.model,
+            }
+            messages.append(Message(topics.setpoint, json.dumps(setpoint), retain=True))
+        return messages
+
+    def unhandled(self, error: BaseException) -> list[Message]:
+        """The error message and idle setpoint for a message the bridge failed on (a bug): what a
+        bad reading gets, so the home still hears that its reading was not used."""
+        problem = f"{type(error).__name__}: {clip(str(error), _MAX_LOGGED_CHARS)}"
+        return self._refuse(
+            None, ReadingError(None, f"the bridge failed on this message ({problem})")
+        )
 
     def discovery(self, prefix: str = DEFAULT_DISCOVERY_PREFIX) -> list[Message]:
         """Home Assistant MQTT discovery configs (retained) for this home's entities."""
@@ -278,14 +352,45 @@ _ENTITIES: tuple[tuple[str, str, str, str, Mapping[str, str]], ...] = (
 )
 
 
-def _decode(payload: bytes | str) -> dict[str, Any]:
+def _decode(payload: bytes | str, max_bytes: int = MAX_PAYLOAD_BYTES) -> dict[str, Any]:
+    """The JSON object of a readings payload; ReadingError for anything else.
+
+    JSON integers are read as floats (every reading field is one): an integer of 400 or 5000
+    digits is then infinite, which the field's check names, instead of an OverflowError or the
+    ValueError of Python's integer-digit limit.
+    """
+    if len(payload) > max_bytes:
+        raise ReadingError(
+            None, f"payload has {len(payload)} bytes; a reading has at most {max_bytes}"
+        )
     try:
-        reading = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ReadingError(None, f"payload is not JSON ({error})") from None
+        reading = json.loads(payload, parse_int=float)
+    except RecursionError:
+        raise ReadingError(None, "payload is not a reading (JSON nested too deeply)") from None
+    except ValueError as error:  # JSONDecodeError and UnicodeDecodeError among them
+        raise ReadingError(
+            None, f"payload is not JSON ({clip(str(error), MAX_SHOWN_CHARS)})"
+        ) from None
     if not isinstance(reading, dict):
         raise ReadingError(None, f"payload must be a JSON object, got {type(reading).__name__}")
     return reading
+
+
+def redact_url(url: str) -> str:
+    """`url` with the password of its user info replaced by ``***`` (for errors and logs).
+
+    Works on anything the user typed, well-formed or not: whatever lies between the first ``:``
+    after the scheme and the last ``@`` is hidden, so a password holding ``/``, ``?``, ``#`` or
+    ``@`` unencoded is hidden too (and an ``@`` in a path hides a little more than needed).
+    """
+    scheme, sep, rest = url.partition("://")
+    if not sep:
+        scheme, rest = "", url
+    userinfo, at, host = rest.rpartition("@")
+    if not at or ":" not in userinfo:
+        return url
+    user = userinfo.partition(":")[0]
+    return f"{scheme}{sep}{user}:***@{host}"
 
 
 @dataclass(frozen=True)
@@ -298,9 +403,12 @@ class BrokerConfig:
         tls: connect with TLS.
         ca_file: CA bundle for TLS (None: the system's).
         username: MQTT user (None: anonymous).
-        password: MQTT password.
-        client_id: MQTT client id ("" lets the broker choose).
-        qos: QoS of the subscription and of every published message.
+        password: MQTT password (never in the repr).
+        client_id: MQTT client id; None: ``chorus-bridge-<home>`` (`MqttBridge`). The broker keys
+            the persistent session by it, so it must be stable and one bridge's alone.
+        qos: QoS of the subscription and of every published message, 1 or 2 (at QoS 0 a reading
+            sent while the bridge reconnects is lost).
+        session_expiry_seconds: how long the broker keeps the session while the bridge is away.
         keepalive_seconds: MQTT keepalive.
         reconnect_min_seconds: first wait before reconnecting; doubles up to the max.
         reconnect_max_seconds: longest wait between reconnect attempts.
@@ -311,31 +419,55 @@ class BrokerConfig:
     tls: bool = False
     ca_file: str | None = None
     username: str | None = None
-    password: str | None = None
-    client_id: str = ""
+    password: str | None = field(default=None, repr=False)
+    client_id: str | None = None
     qos: int = 1
+    session_expiry_seconds: int = DEFAULT_SESSION_EXPIRY_SECONDS
     keepalive_seconds: int = 30
     reconnect_min_seconds: int = 1
     reconnect_max_seconds: int = 30
 
     def __post_init__(self) -> None:
-        if self.qos not in (0, 1, 2):
-            raise ValueError(f"qos must be 0, 1 or 2, got {self.qos}")
+        if self.qos not in (1, 2):
+            raise ValueError(
+                f"qos must be 1 or 2, got {self.qos} (at 0 a reading sent while away is lost)"
+            )
+        if self.client_id == "":
+            raise ValueError(
+                "client id must not be empty: the broker keys the bridge's session by it"
+            )
+        if not 0 < self.session_expiry_seconds <= MAX_SESSION_EXPIRY_SECONDS:
+            raise ValueError(
+                f"session expiry must be 1..{MAX_SESSION_EXPIRY_SECONDS} s, "
+                f"got {self.session_expiry_seconds}"
+            )
 
     @classmethod
     def from_url(cls, url: str, **options: Any) -> BrokerConfig:
-        """``mqtt://[user:pass@]host[:port]`` (``mqtts://`` for TLS, port 8883 by default)."""
-        parts = urlsplit(url)
-        if parts.scheme not in ("mqtt", "mqtts") or not parts.hostname:
-            raise ValueError(f"broker URL must be mqtt://HOST[:PORT] or mqtts://..., got {url!r}")
+        """``mqtt://[user:pass@]host[:port]`` (``mqtts://`` for TLS, port 8883 by default).
+
+        Raises:
+            ValueError: for another scheme, no host or a bad port; the message shows the URL
+                with its password redacted (`redact_url`).
+        """
+        shown_url = redact_url(url)
+        try:
+            parts = urlsplit(url)
+            hostname = parts.hostname
+        except ValueError:  # e.g. an unbalanced IPv6 bracket
+            raise ValueError(f"broker URL {shown_url!r} is not a URL") from None
+        if parts.scheme not in ("mqtt", "mqtts") or not hostname:
+            raise ValueError(
+                f"broker URL must be mqtt://HOST[:PORT] or mqtts://..., got {shown_url!r}"
+            )
         tls = parts.scheme == "mqtts" or bool(options.pop("tls", False))
         try:
             port = parts.port or (MQTTS_PORT if tls else MQTT_PORT)
         except ValueError:
-            raise ValueError(f"broker URL {url!r} has a bad port") from None
+            raise ValueError(f"broker URL {shown_url!r} has a bad port") from None
         user = options.pop("username", None) or (parts.username and unquote(parts.username))
         secret = options.pop("password", None) or (parts.password and unquote(parts.password))
-        return cls(parts.hostname, port, tls, username=user, password=secret, **options)
+        return cls(hostname, port, tls, username=user, password=secret, **options)
 
 
 class MqttBridge:
@@ -353,17 +485,25 @@ class MqttBridge:
         broker: BrokerConfig,
         discovery_prefix: str | None = DEFAULT_DISCOVERY_PREFIX,
     ) -> None:
+        if discovery_prefix is not None:
+            check_topic("discovery prefix", discovery_prefix)
         self.bridge = bridge
         self.broker = broker
         self.discovery_prefix = discovery_prefix
+        self.client_id = broker.client_id or f"{CLIENT_ID_PREFIX}{bridge.config.home}"
         self.connected = threading.Event()
+        """Set while connected with the subscriptions granted."""
+        self.sessions_resumed = 0
+        """Connects on which the broker still had the bridge's session (and its queued readings)."""
         self._stop = threading.Event()
         self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
         self._client = self._make_client()
 
     def _make_client(self) -> mqtt.Client:
         broker = self.broker
-        client = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=broker.client_id)
+        client = mqtt.Client(
+            mqtt.CallbackAPIVersion.VERSION2, client_id=self.client_id, protocol=mqtt.MQTTv5
+        )
         if broker.username is not None:
             client.username_pw_set(broker.username, broker.password)
         if broker.tls:
@@ -374,6 +514,7 @@ class MqttBridge:
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
+        client.on_subscribe = self._on_subscribe
         return client
 
     def _on_connect(
@@ -383,14 +524,34 @@ class MqttBridge:
             log.error("broker refused the connection: %s", reason)
             return
         topics, qos = self.bridge.config.topics, self.broker.qos
-        # Subscribing again on every connect: a restarted broker has forgotten the session.
-        client.subscribe(topics.readings, qos=qos)
+        if flags.session_present:
+            self.sessions_resumed += 1
+        # Subscribing on every connect, session or not: a broker without persistence has
+        # forgotten the session after a restart; on a resumed one this changes nothing.
+        subscriptions = [(topics.readings, qos)]
         if self.discovery_prefix is not None:
-            client.subscribe(f"{self.discovery_prefix}/status", qos=qos)
+            subscriptions.append((f"{self.discovery_prefix}/status", qos))
+        client.subscribe(subscriptions)
+        if self.discovery_prefix is not None:
             self._publish(self.bridge.discovery(self.discovery_prefix))
         client.publish(topics.availability, ONLINE, qos=qos, retain=True)
-        log.info("connected to %s:%d", self.broker.host, self.broker.port)
-        self.connected.set()
+        session = "resumed its session" if flags.session_present else "new session"
+        log.info(
+            "connected to %s:%d as %s (%s)",
+            self.broker.host,
+            self.broker.port,
+            self.client_id,
+            session,
+        )
+
+    def _on_subscribe(
+        self, client: mqtt.Client, userdata: Any, mid: int, reasons: Any, properties: Any
+    ) -> None:
+        refused = [reason for reason in reasons if reason.is_failure]
+        for reason in refused:
+            log.error("broker refused a subscription: %s", reason)
+        if not refused:
+            self.connected.set()  # from now on no reading is lost
 
     def _on_disconnect(
         self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
@@ -411,12 +572,43 @@ class MqttBridge:
             if payload == ONLINE.encode():  # Home Assistant restarted: announce again
                 self._publish(self.bridge.discovery(self.discovery_prefix))
             return
+        if topic != self.bridge.config.topics.readings:
+            # A subscription a resumed session kept from a run with other topics.
+            log.debug("ignoring a message on %s", clip(topic, MAX_SHOWN_CHARS))
+            return
         self._publish(self.bridge.handle(payload))
+
+    def _survive(self, topic: str, payload: bytes, error: Exception) -> None:
+        """Log one bounded line about a message `_handle` failed on and answer it as a bad one."""
+        log.error(
+            "home %s: %s on a %d-byte message on %s: %s; answered with the idle setpoint",
+            self.bridge.config.home,
+            type(error).__name__,
+            len(payload),
+            clip(topic, MAX_SHOWN_CHARS),
+            clip(str(error), _MAX_LOGGED_CHARS),
+        )
+        try:
+            self._publish(self.bridge.unhandled(error))
+        except Exception as again:  # the bridge must outlive this message too
+            log.error(
+                "home %s: could not answer it either: %s",
+                self.bridge.config.home,
+                clip(repr(again), _MAX_LOGGED_CHARS),
+            )
 
     def run(self, max_decisions: int | None = None) -> None:
         """Connect and answer readings until `stop()` (or `max_decisions` hours answered)."""
         broker = self.broker
-        self._client.connect_async(broker.host, broker.port, keepalive=broker.keepalive_seconds)
+        connect = Properties(PacketTypes.CONNECT)
+        connect.SessionExpiryInterval = broker.session_expiry_seconds
+        self._client.connect_async(
+            broker.host,
+            broker.port,
+            keepalive=broker.keepalive_seconds,
+            clean_start=False,  # resume the session: the readings queued while away arrive
+            properties=connect,
+        )
         self._client.loop_start()
         try:
             while not self._stop.is_set():
@@ -426,7 +618,10 @@ class MqttBridge:
                     topic, payload = self._inbox.get(timeout=_POLL_SECONDS)
                 except queue.Empty:
                     continue
-                self._handle(topic, payload)
+                try:
+                    self._handle(topic, payload)
+                except Exception as error:  # one message must never end the bridge
+                    self._survive(topic, payload, error)
         finally:
             self._shut_down()
 

@@ -18,6 +18,8 @@ from typing import Any
 from clients.cli_options import add_url_option, server_url
 
 BRIDGE_EXTRA = "pip install 'chorus-ensembles[bridge]'"
+MAX_PASSWORD_CHARS = 4096
+"""--password-file reads at most this much of its first line."""
 
 
 def register(sub: Any) -> None:
@@ -45,14 +47,34 @@ def register(sub: Any) -> None:
     )
     broker.add_argument("--username", default=None, help="MQTT user (overrides the URL's)")
     broker.add_argument(
+        "--password-file",
+        default=None,
+        metavar="PATH",
+        help="read the MQTT password from the first line of PATH (overrides the others)",
+    )
+    broker.add_argument(
         "--password",
-        default=os.environ.get("CHORUS_MQTT_PASSWORD"),
-        help="MQTT password (default: $CHORUS_MQTT_PASSWORD)",
+        default=None,
+        help="MQTT password (default: $CHORUS_MQTT_PASSWORD, then the URL's); other users can "
+        "see a command line: prefer the variable or --password-file",
     )
     broker.add_argument("--tls", action="store_true", help="use TLS (implied by mqtts://)")
     broker.add_argument("--ca-file", default=None, help="CA bundle for TLS (default: system's)")
-    broker.add_argument("--client-id", default="", help="MQTT client id (default: broker's)")
-    broker.add_argument("--qos", type=int, default=1, choices=(0, 1, 2), help="QoS of every topic")
+    broker.add_argument(
+        "--client-id",
+        default=None,
+        help="MQTT client id, which keys the persistent session (default: chorus-bridge-HOME)",
+    )
+    broker.add_argument(
+        "--qos", type=int, default=1, choices=(1, 2), help="QoS of every topic (at least 1)"
+    )
+    broker.add_argument(
+        "--session-expiry",
+        type=int,
+        default=3600,  # clients.home.bridge.DEFAULT_SESSION_EXPIRY_SECONDS, without paho
+        metavar="SECONDS",
+        help="how long the broker queues readings for the bridge while it is away",
+    )
     broker.add_argument(
         "--reconnect-max", type=int, default=30, help="longest wait between reconnects, seconds"
     )
@@ -230,11 +252,14 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         tls=args.tls,
         ca_file=args.ca_file,
         username=args.username,
-        password=args.password,
+        password=_password(args),
         client_id=args.client_id,
         qos=args.qos,
+        session_expiry_seconds=args.session_expiry,
         reconnect_max_seconds=args.reconnect_max,
     )
+    if not args.no_discovery:
+        mqtt_bridge.check_topic("discovery prefix", args.discovery_prefix)
     home = mqtt_bridge.HomeConfig(
         home=args.home,
         topics=mqtt_bridge.Topics.for_home(args.home, args.topic_prefix, args.readings_topic),
@@ -267,3 +292,16 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         retry=retry,
     )
     return mqtt_bridge.HomeBridge(home, BatteryController(client, config)), broker
+
+
+def _password(args: argparse.Namespace) -> str | None:
+    """The MQTT password: --password-file, else --password, else $CHORUS_MQTT_PASSWORD (None: the
+    URL's, if any). ValueError, never showing the file's content, if the file cannot be read."""
+    if args.password_file is None:
+        return args.password or os.environ.get("CHORUS_MQTT_PASSWORD") or None
+    try:
+        with open(args.password_file, encoding="utf-8") as handle:
+            return handle.readline(MAX_PASSWORD_CHARS).rstrip("\r\n")
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = (exc.strerror or type(exc).__name__) if isinstance(exc, OSError) else "not UTF-8"
+        raise ValueError(f"cannot read --password-file {args.password_file!r}: {reason}") from None
