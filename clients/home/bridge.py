@@ -94,8 +94,8 @@ def check_topic(what: str, value: str, *, levels: bool = True) -> str:
     """`value` if it can be (part of) an MQTT topic name; ValueError naming `what` otherwise.
 
     A topic name must not be empty nor hold the wildcards ``+`` and ``#`` or NUL (MQTT 5 §4.7),
-    and one starting with ``$`` is the broker's (``$SYS``); with ``levels=False`` it is one level
-    (no ``/``), as the home id is.
+    and one starting with ``$`` is the broker's (``$SYS``). With ``levels=False`` `value` is one
+    level inside a topic (no ``/``; ``$`` allowed), as the home id is.
     """
     forbidden = "+#\0" + ("" if levels else "/")
     bad = [repr(c) for c in dict.fromkeys(value) if c in forbidden]
@@ -104,7 +104,7 @@ def check_topic(what: str, value: str, *, levels: bool = True) -> str:
     if bad:
         wildcard = " (MQTT wildcards are not topic names)" if {"'+'", "'#'"} & set(bad) else ""
         raise ValueError(f"{what} {shown(value)} must not contain {', '.join(bad)}{wildcard}")
-    if value.startswith("$"):
+    if levels and value.startswith("$"):
         raise ValueError(f"{what} {shown(value)} must not start with '$' (the broker's topics)")
     return value
 
@@ -280,12 +280,15 @@ class HomeBridge:
         ]
 
     def _refuse(
-        self, stamp: datetime | None, error: ReadingError, *, idle: bool = True
+        self, stamp: datetime | None, error: ReadingError, *, idle: bool = True, logged: bool = True
     ) -> list[Message]:
         """The error message, and with `idle` the idle setpoint, for a refused reading."""
         self.errors += 1
         when = None if stamp is None else stamp.isoformat()
-        log.warning("home %s: bad reading: %s", self.config.home, error)  # bounded: ReadingError
+        if logged:
+            log.warning(
+                "home %s: bad reading: %s", self.config.home, error
+            )  # bounded: ReadingError
         topics = self.config.topics
         problem = {"timestamp": when, "field": error.field, "message": str(error)}
         messages = [Message(topics.error, json.dumps(problem))]
@@ -303,11 +306,11 @@ class HomeBridge:
 
     def unhandled(self, error: BaseException) -> list[Message]:
         """The error message and idle setpoint for a message the bridge failed on (a bug): what a
-        bad reading gets, so the home still hears that its reading was not used."""
+        bad reading gets, so the home still hears that its reading was not used. Logs nothing:
+        the caller says what failed where."""
         problem = f"{type(error).__name__}: {clip(str(error), _MAX_LOGGED_CHARS)}"
-        return self._refuse(
-            None, ReadingError(None, f"the bridge failed on this message ({problem})")
-        )
+        failed = ReadingError(None, f"the bridge failed on this message ({problem})")
+        return self._refuse(None, failed, logged=False)
 
     def discovery(self, prefix: str = DEFAULT_DISCOVERY_PREFIX) -> list[Message]:
         """Home Assistant MQTT discovery configs (retained) for this home's entities."""
