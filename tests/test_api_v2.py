@@ -100,6 +100,19 @@ def test_nested_data_and_requested_outputs(client: httpx.Client) -> None:
     assert "id" not in answer
 
 
+def test_a_body_may_name_the_model_the_path_addresses(client: httpx.Client) -> None:
+    """What KServe's and other OIP clients send: the path's model (and version) in the body."""
+    named = _infer_body(OBS, model_name="default", model_version="test.1")
+    plain = _infer_body(OBS)
+    for path in ("/v2/models/default/infer", "/v2/models/default/versions/test.1/infer"):
+        response = client.post(path, json=named)
+        assert response.status_code == 200, response.text
+        assert response.json() == client.post(path, json=plain).json()
+    stateless = {"sequence_id": 0, "sequence_start": False, "sequence_end": False}
+    response = client.post("/v2/models/default/infer", json=_infer_body(OBS, parameters=stateless))
+    assert response.status_code == 200, response.text
+
+
 def test_default_strategy_applies_without_parameters(client: httpx.Client) -> None:
     answer = client.post("/v2/models/det/infer", json=_infer_body(OBS[:1])).json()
     assert answer["parameters"] == {"strategy": "mean"}
@@ -117,6 +130,37 @@ def test_default_strategy_applies_without_parameters(client: httpx.Client) -> No
         (lambda b: b.update(outputs=[{"name": "sigma"}]), "output 'sigma' does not exist"),
         (lambda b: b.update(parameters={"strategy": "teleport"}), "strategy 'teleport' is unknown"),
         (lambda b: b.update(extra=1), "unknown field 'extra'"),
+        # Ragged rows that add up to 3 x 28 values: never reshaped into the wrong columns.
+        (
+            lambda b: b["inputs"][0].update(data=[[0.0] * 27, [0.0] * 29, [0.0] * 28]),
+            "data[0] has 27 values; shape [3, 28] needs 28 in each of its 3 rows",
+        ),
+        # Python's float() reads "1_0" as 10; a weight is a decimal number.
+        (
+            lambda b: b.update(parameters={"strategy": "weighted", "weights": "1_0,0,0,1"}),
+            "parameters.weights is '1_0,0,0,1'",
+        ),
+        (
+            lambda b: b.update(parameters={"strategy": "weighted", "weights": "inf,0,0,1"}),
+            "parameters.weights is 'inf,0,0,1'",
+        ),
+        (
+            lambda b: b.update(parameters={"sequence_id": 0, "sequence_start": True}),
+            "parameters.sequence_start is True; Chorus models are stateless",
+        ),
+        (
+            lambda b: b.update(parameters={"sequence_end": "yes"}),
+            "parameters.sequence_end is 'yes'",
+        ),
+        (
+            lambda b: b.update(model_name="det"),
+            "model_name is 'det' but this path serves 'default'",
+        ),
+        (
+            lambda b: b.update(model_version="test.2"),
+            "model_version is 'test.2' but this path serves 'test.1'",
+        ),
+        (lambda b: b.update(model_name=None), "model_name must be a string"),
     ],
 )
 def test_bad_infer_requests_are_4xx(client: httpx.Client, mutate: object, fragment: str) -> None:

@@ -11,7 +11,10 @@ Outputs ``action``, ``action_std`` and (stochastic bundles) ``sigma_cv``, each F
 ``planner_action`` ``[batch, action_dim]``: all of them unless the request's ``outputs`` names some.
 
 A model is addressed by name, or by name and version (``/versions/{version}``); the one version a
-bundle serves is its manifest's, and any other is a 404.
+bundle serves is its manifest's, and any other is a 404. The body may name the model too
+(``model_name``, ``model_version``: KServe's ``InferRequest.to_rest()`` always sends
+``model_name``); it must then be the model the path addresses, or the request is a 400 naming the
+mismatch.
 
 Binary tensor data extension: with an ``Inference-Header-Content-Length`` header, the body is that
 many bytes of JSON followed by the input's raw little-endian, row-major values (its
@@ -26,6 +29,7 @@ below document the same rules (strict, no unknown fields) in OpenAPI.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from itertools import chain
@@ -66,7 +70,8 @@ CLIENT_PARAMETERS = frozenset(
 ``headers``; Triton's ``binary_data_output``, ``priority`` and ``timeout``). Accepted and not
 strategy params; ``priority`` and ``timeout`` change nothing (one queue, millisecond answers)."""
 SEQUENCE_PARAMETERS = ("sequence_id", "sequence_start", "sequence_end")
-"""Triton's stateful-sequence parameters: accepted only as "no sequence" (id 0 or empty)."""
+"""Triton's stateful-sequence parameters: accepted only as "no sequence" (id 0 or empty, start and
+end false)."""
 PROTOCOL_PARAMETERS = frozenset({"strategy", *CLIENT_PARAMETERS, *SEQUENCE_PARAMETERS})
 """Request parameters that are not strategy params."""
 WEIGHTS_PARAMETER = "weights"
@@ -76,8 +81,11 @@ _HEADER_LENGTH_DIGITS = 18
 """Most digits a header length may have: far above any body we accept, and well below the point
 where ``int()`` refuses a string (``sys.get_int_max_str_digits()``)."""
 _SHOWN_CHARS = 40
+_DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
+"""A decimal number as a comma-separated ``weights`` item may write it."""
 """How much of a malformed header value an error message quotes."""
 _WHERE = f"inputs[{INPUT_NAME}]"
+_REQUEST_FIELDS = ("id", "model_name", "model_version", "parameters", "inputs", "outputs")
 _INPUT_FIELDS = ("name", "shape", "datatype", "parameters", "data")
 _OUTPUT_FIELDS = ("name", "parameters")
 
@@ -123,6 +131,12 @@ class InferRequest(BaseModel):
 
     # Absent or a string: null is refused, so the schema does not offer it.
     id: str | SkipJsonSchema[None] = Field(default=None, description="Echoed in the answer.")
+    model_name: str | SkipJsonSchema[None] = Field(
+        default=None, description="When present, the model the path names (else a 400)."
+    )
+    model_version: str | SkipJsonSchema[None] = Field(
+        default=None, description="When present, the version the model serves (else a 400)."
+    )
     parameters: Parameters | None = Field(
         default=None,
         description="strategy; the strategy's params (radius, dimension, weights as "
@@ -245,9 +259,10 @@ def parse_infer(
     """
     header, tensor_bytes = split_binary_body(body, header_length)
     payload = parse_json_object(header)
-    _refuse_unknown(payload, ("id", "parameters", "inputs", "outputs"), "")
+    _refuse_unknown(payload, _REQUEST_FIELDS, "")
     if "id" in payload and not isinstance(payload["id"], str):
         raise invalid("id must be a string")
+    _check_named_model(payload, manifest)
     inputs = payload.get("inputs")
     if not isinstance(inputs, list) or len(inputs) != 1 or not isinstance(inputs[0], dict):
         raise invalid(f"inputs must be a list with one tensor named {INPUT_NAME!r}")
@@ -277,14 +292,40 @@ def parse_infer(
     return V2Request(call, outputs, payload.get("id"))
 
 
+def _check_named_model(payload: Mapping[str, Any], manifest: Manifest) -> None:
+    """Refuse a body whose ``model_name`` / ``model_version`` is not the model the path addresses.
+
+    The path already chose ``manifest`` (and checked a ``/versions/{version}`` against it), so
+    both must equal the manifest's; a body naming another model is a client's mistake, never
+    answered with this one.
+    """
+    for field, served in (("model_name", manifest.name), ("model_version", manifest.version)):
+        if field not in payload:
+            continue
+        named = payload[field]
+        if not isinstance(named, str):
+            raise invalid(f"{field} must be a string")
+        if named != served:
+            raise invalid(
+                f"{field} is {named[:_SHOWN_CHARS]!r} but this path serves {served!r}; "
+                f"send the path's {field.removeprefix('model_')} or leave {field} out"
+            )
+
+
 def _strategy_params(parameters: Mapping[str, Any]) -> dict[str, Any]:
     """The strategy's params among the request ``parameters`` (``weights`` read from its string)."""
     sequence_id = parameters.get("sequence_id", 0)
-    if sequence_id not in (0, ""):
+    if sequence_id not in (0, "") or type(sequence_id) is bool:
         raise invalid(
             f"parameters.sequence_id is {sequence_id!r}; Chorus models are stateless, so "
             "sequences are not supported (send 0 or leave it out)"
         )
+    for flag in ("sequence_start", "sequence_end"):
+        if parameters.get(flag, False) is not False:
+            raise invalid(
+                f"parameters.{flag} is {parameters[flag]!r}; Chorus models are stateless, so "
+                "sequences are not supported (send false or leave it out)"
+            )
     params = {k: v for k, v in parameters.items() if k not in PROTOCOL_PARAMETERS}
     weights = params.get(WEIGHTS_PARAMETER)
     if isinstance(weights, str):
@@ -303,7 +344,11 @@ def parse_weights(text: str) -> list[float]:
             if isinstance(values, list) and set(map(type, values)) <= NUMBER_TYPES:
                 return [float(v) for v in values]
         else:
-            return [float(item) for item in text.split(",")]
+            items = text.split(",")
+            # float() also reads Python's own literals ("1_0" is 10, "inf", "nan"): only decimal
+            # numbers as JSON writes them are weights.
+            if all(_DECIMAL.fullmatch(item.strip()) for item in items):
+                return [float(item) for item in items]
     except (ValueError, OverflowError, RecursionError):  # not numbers, or beyond a float
         pass
     raise invalid(
@@ -390,6 +435,14 @@ def parse_tensor(
     nested = [type(row) is list for row in data]
     if any(nested) and not all(nested):
         raise invalid(f"{_WHERE}.data must be flat (row-major) or one list per observation")
+    if data and nested[0]:
+        # Ragged rows could add up to the right count with values in the wrong columns.
+        ragged = next((i for i, row in enumerate(data) if len(row) != shape[1]), None)
+        if ragged is not None:
+            raise invalid(
+                f"{_WHERE}.data[{ragged}] has {len(data[ragged])} values; shape {shape} needs "
+                f"{shape[1]} in each of its {len(data)} rows"
+            )
     flat = list(chain.from_iterable(data)) if data and nested[0] else data
     if len(flat) != shape[0] * shape[1]:
         raise invalid(
