@@ -284,6 +284,7 @@ def _kustomize(directory: Path) -> list[dict[str, Any]]:
 
 def _overlay(tmp_path: Path, components: list[str]) -> Path:
     """An overlay in ``tmp_path``: the base plus ``components``, by relative path."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
     base = Path(os.path.relpath(K8S, tmp_path))
     spec = {
         "apiVersion": "kustomize.config.k8s.io/v1beta1",
@@ -296,19 +297,110 @@ def _overlay(tmp_path: Path, components: list[str]) -> Path:
 
 
 @kustomize
-def test_the_base_renders_with_no_custom_resources_and_a_registry_qualified_image() -> None:
+def test_the_base_renders_with_no_custom_resources_and_an_overridable_image() -> None:
     documents = _kustomize(K8S)
     for document in documents:
         assert not document["apiVersion"].startswith("monitoring.coreos.com/"), document["kind"]
         kubernetes_validate.validate(document, KUBERNETES_VERSION, strict=True)
     (deployment,) = [d for d in documents if d["kind"] == "Deployment"]
-    image = _container(deployment)["image"]
-    registry = image.split("/")[0]
-    # A first component with a dot or a port is a registry host; otherwise Docker Hub is implied.
-    assert "/" in image and ("." in registry or ":" in registry), image
+    # The name stays `chorus` (only the tag is set) so that an overlay's `images` still finds it.
+    assert _container(deployment)["image"] == "chorus:0.1.0"
     assert {d["metadata"].get("namespace") for d in documents if d["kind"] != "Namespace"} == {
         "chorus"
     }
+
+
+def test_the_hpa_alone_sets_the_deployments_scale() -> None:
+    objs = _objects()
+    target = objs["HorizontalPodAutoscaler"]["spec"]["scaleTargetRef"]
+    assert target["name"] == objs["Deployment"]["metadata"]["name"]
+    # A `replicas` beside an HPA resets its scale on every `kubectl apply`.
+    assert "replicas" not in objs["Deployment"]["spec"]
+
+
+CLUSTER_SCOPED_KINDS = frozenset({"Namespace"})
+"""The only cluster-scoped kind the base and its components render."""
+
+
+def readme_overlay() -> tuple[str, dict[str, Any]]:
+    """The overlay deploy/README.md shows: its path (relative to the repository) and its spec."""
+    text = (DEPLOY / "README.md").read_text()
+    match = re.search(r"```yaml\n# (\S+/kustomization\.yaml)\n(.*?)```", text, re.DOTALL)
+    assert match, "deploy/README.md has no ```yaml overlay block"
+    return match.group(1), yaml.safe_load(match.group(2))
+
+
+def _in_a_copy_of_the_repo(tmp_path: Path, overlays: dict[str, dict[str, Any]]) -> Path:
+    """``deploy/k8s`` copied under ``tmp_path`` with ``overlays`` (path → spec) beside it."""
+    shutil.copytree(K8S, tmp_path / "deploy" / "k8s")
+    for path, spec in overlays.items():
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / path).write_text(yaml.safe_dump(spec))
+    return tmp_path
+
+
+def _assert_one_namespace(documents: list[dict[str, Any]], expected: str) -> None:
+    (deployment,) = [d for d in documents if d["kind"] == "Deployment"]
+    assert deployment["metadata"]["namespace"] == expected
+    for document in documents:
+        if document["kind"] not in CLUSTER_SCOPED_KINDS:
+            where = f"{document['kind']}/{document['metadata']['name']}"
+            assert document["metadata"].get("namespace") == expected, where
+
+
+@kustomize
+def test_the_readme_overlay_puts_everything_in_one_namespace_with_its_image(
+    tmp_path: Path,
+) -> None:
+    path, spec = readme_overlay()
+    assert "namespace" not in spec, "the README's overlay relies on the base's namespace"
+    documents = _kustomize((_in_a_copy_of_the_repo(tmp_path, {path: spec}) / path).parent)
+    for document in documents:
+        _validate(document)
+    _assert_one_namespace(documents, "chorus")
+    kinds = {d["kind"] for d in documents}
+    assert {"PersistentVolumeClaim", "ServiceMonitor", "PrometheusRule", "ConfigMap"} <= kinds
+    (override,) = spec["images"]
+    (deployment,) = [d for d in documents if d["kind"] == "Deployment"]
+    assert override["name"] == "chorus"
+    assert _container(deployment)["image"] == f"{override['newName']}:{override['newTag']}"
+    (claim,) = [d for d in documents if d["kind"] == "PersistentVolumeClaim"]
+    volumes = deployment["spec"]["template"]["spec"]["volumes"]
+    claims = {
+        v["persistentVolumeClaim"]["claimName"] for v in volumes if "persistentVolumeClaim" in v
+    }
+    assert claims == {claim["metadata"]["name"]}
+
+
+@kustomize
+@pytest.mark.parametrize("layout", ["own-namespace", "nested-with-prefix"])
+def test_component_objects_follow_the_deployments_namespace(tmp_path: Path, layout: str) -> None:
+    path, spec = readme_overlay()
+    parent = Path(path).parent
+    components = {"components": spec["components"]}
+    if layout == "own-namespace":
+        overlays = {path: {**spec, "namespace": "staging", "namePrefix": "s-"}}
+        expected = "staging"
+    else:  # the namespace and a prefix come from an overlay below the one with the components
+        inner = str(parent.parent / "inner" / "kustomization.yaml")
+        inner_spec = {"resources": spec["resources"], "namespace": "prod", "namePrefix": "p-"}
+        overlays = {inner: inner_spec, path: {"resources": ["../inner"], **components}}
+        expected = "prod"
+    documents = _kustomize(_in_a_copy_of_the_repo(tmp_path, overlays) / parent)
+    _assert_one_namespace(documents, expected)
+    kinds = {d["kind"] for d in documents}
+    assert {"PersistentVolumeClaim", "ServiceMonitor", "PrometheusRule", "ConfigMap"} <= kinds
+
+
+@kustomize
+def test_an_overlays_image_reaches_the_pod_spec(tmp_path: Path) -> None:
+    # What `kustomize edit set image chorus=registry.example/team/chorus:1.2.3` writes.
+    image = {"name": "chorus", "newName": "registry.example/team/chorus", "newTag": "1.2.3"}
+    overlay = _overlay(tmp_path / "overlay", [])
+    spec = _yaml(overlay / "kustomization.yaml")
+    (overlay / "kustomization.yaml").write_text(yaml.safe_dump({**spec, "images": [image]}))
+    (deployment,) = [d for d in _kustomize(overlay) if d["kind"] == "Deployment"]
+    assert _container(deployment)["image"] == "registry.example/team/chorus:1.2.3"
 
 
 @kustomize

@@ -5,7 +5,9 @@ kind: Deployment
 metadata:
   name: chorus
 spec:
-  replicas: 2
+  # No `replicas`: the HorizontalPodAutoscaler (hpa.yaml) owns the scale, and a `replicas` here
+  # would reset it to that number on every `kubectl apply`. A new Deployment starts at 1 and the
+  # HPA raises it to its minReplicas (2) within one sync period.
   revisionHistoryLimit: 5
   selector:
     matchLabels:
@@ -44,7 +46,7 @@ spec:
               app.kubernetes.io/component: server
       containers:
         - name: chorus
-          image: chorus  # registry and tag: `images` in kustomization.yaml
+          image: chorus  # the tag: `images` in kustomization.yaml; the registry: an overlay's `images`
           imagePullPolicy: IfNotPresent
           # The image's CMD (`chorus serve --host 0.0.0.0 --port 8000`) is the one process here.
           ports:

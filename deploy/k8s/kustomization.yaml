@@ -13,12 +13,13 @@ resources:
   - service.yaml
   - hpa.yaml
   - pdb.yaml
-# The Deployment names the image `chorus`; this says where to pull it from. Without a registry
-# host, `chorus:0.1.0` would mean Docker Hub's library/chorus, an image that is not ours. The
-# default is a registry on the nodes' loopback (kind's and minikube's registry recipes use
-# localhost:5000); point at yours in an overlay, or here:
-#   kustomize edit set image chorus=registry.example/chorus:0.1.0
+# The Deployment names the image `chorus`; this sets only its tag, so that an overlay's
+#   images: [{name: chorus, newName: registry.example/chorus, newTag: 0.1.0}]
+# (or `kustomize edit set image chorus=registry.example/chorus:0.1.0` in the overlay) still finds
+# the name `chorus` and points it at your registry. Renaming it here would hide it from every
+# overlay. Unqualified, `chorus:0.1.0` is what `docker build -t chorus:0.1.0 .` tags and what
+# `kind load docker-image chorus:0.1.0` / `minikube image load chorus:0.1.0` put on the nodes
+# (imagePullPolicy IfNotPresent); on any other cluster set your registry in an overlay.
 images:
   - name: chorus
-    newName: localhost:5000/chorus
     newTag: 0.1.0

@@ -8,3 +8,18 @@ resources:
   - pvc.yaml
 patches:
   - path: deployment-patch.yaml
+# The claim must live where the pod does, whatever namespace the Deployment got (the base's
+# `chorus`, or an overlay's): a component's own objects are not in the base, so the base's
+# `namespace:` never reaches them.
+replacements:
+  - source:
+      kind: Deployment
+      name: chorus
+      fieldPath: metadata.namespace
+    targets:
+      - select:
+          kind: PersistentVolumeClaim
+          name: chorus-models
+        fieldPaths: [metadata.namespace]
+        options:
+          create: true

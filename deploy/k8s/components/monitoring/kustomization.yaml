@@ -21,3 +21,30 @@ configMapGenerator:
       disableNameSuffixHash: true
       labels:
         grafana_dashboard: "1"
+# These objects must live in the Deployment's namespace, whatever it is (the base's `chorus`, or
+# an overlay's): a component's own objects are not in the base, so the base's `namespace:` never
+# reaches them, and a ServiceMonitor selects Services in its own namespace only.
+replacements:
+  - source:
+      kind: Deployment
+      name: chorus
+      fieldPath: metadata.namespace
+    targets:
+      - select:
+          kind: ServiceMonitor
+          name: chorus
+        fieldPaths: [metadata.namespace]
+        options:
+          create: true
+      - select:
+          kind: PrometheusRule
+          name: chorus
+        fieldPaths: [metadata.namespace]
+        options:
+          create: true
+      - select:
+          kind: ConfigMap
+          name: chorus-dashboard
+        fieldPaths: [metadata.namespace]
+        options:
+          create: true
