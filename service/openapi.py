@@ -10,7 +10,14 @@
   under ``/v2`` the protocol's ``{"error": "<message>"}``), for 4XX and 500, replacing the
   ``HTTPValidationError`` 422 body that FastAPI documents and this server never sends.
 * **Security**: a ``bearer`` scheme (``Authorization: Bearer <key>``), required by the admin
-  routes and, when the server has API keys, by the inference routes.
+  routes and, when the server has API keys, by the inference routes. Where a key is optional (the
+  inference routes of a server without API keys) the operations inherit the document's
+  ``security: [{}, {bearer: []}]`` and carry none of their own, since a generator reads an
+  operation's own ``security`` as "needs a key" (openapi-python-client then demands an
+  ``AuthenticatedClient``); operations that never check a key say ``security: []``.
+* **Headers**: ``X-Request-ID`` (kept when valid, else generated, on every answer),
+  ``Chorus-Error-Code`` on every error, and the binary tensor data extension's
+  ``Inference-Header-Content-Length`` on the infer routes (request and answer).
 
 ``tests/test_openapi.py`` generates a client from the document and drives a real server with it.
 """
@@ -26,7 +33,7 @@ from pydantic import BaseModel, Field
 
 from service.auth import require_admin_key, require_inference_key
 from service.errors import ERROR_CODE_HEADER, is_oip
-from service.middleware import UNMETERED_PATHS
+from service.middleware import _VALID_REQUEST_ID, UNMETERED_PATHS
 from service.protocols import v2
 from service.protocols.v1 import ActBatchRequest, ActRequest
 from service.routing import DirectRoute
@@ -35,6 +42,15 @@ _REF = "#/components/schemas/{model}"
 BEARER = "bearer"
 """Name of the security scheme."""
 _FASTAPI_VALIDATION_SCHEMAS = ("HTTPValidationError", "ValidationError")
+REQUEST_ID = "X-Request-ID"
+_REQUEST_ID_SCHEMA = {"type": "string", "pattern": _VALID_REQUEST_ID.pattern.decode()}
+_ERROR_CODE = {
+    ERROR_CODE_HEADER: {
+        "description": "The machine-readable error code (the body's error.code outside /v2).",
+        "schema": {"type": "string"},
+    }
+}
+_BINARY_LENGTH_SCHEMA = {"type": "integer", "minimum": 0}
 
 
 class ErrorDetail(BaseModel):
@@ -75,12 +91,47 @@ def request_body(model: type[BaseModel], *, binary: bool = False) -> dict[str, A
             "declares each binary input's parameters.binary_data_size, and the input tensors' "
             "raw bytes after it (little-endian, row-major)."
         )
-    return {"requestBody": body}
+    extra: dict[str, Any] = {"requestBody": body}
+    if binary:
+        extra["parameters"] = [
+            {
+                "name": v2.HEADER_LENGTH,
+                "in": "header",
+                "required": False,
+                "description": "Binary tensor data extension: the byte length of the JSON "
+                "header that starts the body; the input tensors' raw bytes follow it "
+                "(Content-Type application/octet-stream).",
+                "schema": _BINARY_LENGTH_SCHEMA,
+            }
+        ]
+    return extra
 
 
-def responses(model: type[BaseModel]) -> dict[int | str, dict[str, Any]]:
-    """``responses`` of a route answering ``model`` on success (its errors are added for all)."""
-    return {200: {"model": model}}
+def responses(model: type[BaseModel], *, binary: bool = False) -> dict[int | str, dict[str, Any]]:
+    """``responses`` of a route answering ``model`` on success (its errors are added for all).
+
+    ``binary``: the answer may follow the binary tensor data extension (described in words and
+    by its header: a second response content type would make generated clients fail, as a
+    second request content type does).
+    """
+    if not binary:
+        return {200: {"model": model}}
+    header = {
+        v2.HEADER_LENGTH: {
+            "description": "Present when outputs were asked for as binary data: the byte length "
+            "of the JSON answer that starts the body (Content-Type application/octet-stream); "
+            "each such output's raw little-endian float32 values follow, in order, its "
+            "parameters.binary_data_size bytes each.",
+            "schema": _BINARY_LENGTH_SCHEMA,
+        }
+    }
+    return {
+        200: {
+            "model": model,
+            "description": f"{model.__name__} as JSON, or that JSON then the binary outputs.",
+            "headers": header,
+        }
+    }
 
 
 def install_openapi(
@@ -118,6 +169,7 @@ def install_openapi(
             }
         }
         seen: set[str] = set()
+        optional = False
         for path, operations in document["paths"].items():
             for operation in operations.values():
                 name = operation["operationId"]
@@ -125,9 +177,19 @@ def install_openapi(
                     raise ValueError(f"operation id {name!r} is used twice (again on {path})")
                 seen.add(name)
                 _document_errors(operation, path)
+                _document_request_id(operation)
                 security = _security(keys.get(name), inference_needs_key)
-                if security is not None:
+                optional |= security == OPTIONAL_KEY
+                if security is not None and security != OPTIONAL_KEY:
                     operation["security"] = security
+        if optional:
+            # Inherited by the operations with no security of their own: the optional ones. The
+            # ones that never check a key must then say so.
+            document["security"] = OPTIONAL_KEY
+            for operations in document["paths"].values():
+                for operation in operations.values():
+                    if keys.get(operation["operationId"]) is None:
+                        operation["security"] = []
         app.openapi_schema = document
         return document
 
@@ -157,12 +219,6 @@ def _document_errors(operation: dict[str, Any], path: str) -> None:
         return  # the probes and the scrape always answer
     body = v2.OipError if is_oip(path) else ErrorBody
     content = {"application/json": {"schema": {"$ref": _REF.format(model=body.__name__)}}}
-    headers = {
-        ERROR_CODE_HEADER: {
-            "description": "The machine-readable error code.",
-            "schema": {"type": "string"},
-        }
-    }
     statuses = "400" if is_oip(path) else "400 or 422"
     answers.setdefault(
         "4XX",
@@ -170,17 +226,44 @@ def _document_errors(operation: dict[str, Any], path: str) -> None:
             "description": f"A client mistake: {statuses} (the message names the field), "
             "401/403 (key), 404 (model or version), 413 (size).",
             "content": content,
-            "headers": headers,
+            "headers": dict(_ERROR_CODE),
         },
     )
     answers.setdefault(
-        "500", {"description": "An internal error (the server log has it).", "content": content}
+        "500",
+        {
+            "description": "An internal error (the server log has it, under the X-Request-ID).",
+            "content": content,
+            "headers": dict(_ERROR_CODE),
+        },
     )
+
+
+def _document_request_id(operation: dict[str, Any]) -> None:
+    """``X-Request-ID``: an optional request header, and a header of every answer."""
+    parameter = {
+        "name": REQUEST_ID,
+        "in": "header",
+        "required": False,
+        "description": "Kept as the request's id when it matches the pattern; else one is "
+        "generated. Either way it is sent back and logged with the request.",
+        "schema": _REQUEST_ID_SCHEMA,
+    }
+    operation.setdefault("parameters", []).append(parameter)
+    for answer in operation["responses"].values():
+        answer.setdefault("headers", {})[REQUEST_ID] = {
+            "description": "The request's id (the client's, or a generated one).",
+            "schema": _REQUEST_ID_SCHEMA,
+        }
+
+
+OPTIONAL_KEY: list[dict[str, list[str]]] = [{}, {BEARER: []}]
+"""A security requirement met with no key (the empty alternative) or with a bearer key."""
 
 
 def _security(key: str | None, inference_needs_key: bool) -> list[dict[str, list[str]]] | None:
     if key == "admin" or (key == "inference" and inference_needs_key):
         return [{BEARER: []}]
     if key == "inference":
-        return [{}, {BEARER: []}]  # an empty requirement: a server without API keys
+        return OPTIONAL_KEY  # a server without API keys
     return None

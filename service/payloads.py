@@ -34,6 +34,17 @@ from service.errors import (
 STRICT_BODY = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 """Configuration of every request-body model: exact types, no unknown fields, no NaN or ±inf."""
 
+
+def absent_not_null(schema: dict[str, Any]) -> None:
+    """``json_schema_extra`` of a field that may be left out but is refused as null.
+
+    Such a field is typed ``X | SkipJsonSchema[None]`` with a ``None`` default that means
+    "absent": pydantic would still document ``default: null``, which the schema then forbids
+    (openapi-spec-validator checks defaults against their schema).
+    """
+    schema.pop("default", None)
+
+
 NUMBER_TYPES = frozenset({int, float})
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 RESPONSE_DECIMALS = 7

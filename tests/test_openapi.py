@@ -10,9 +10,11 @@ the server really sends, and typed answers.
 from __future__ import annotations
 
 import importlib
+import inspect
 import subprocess
 import sys
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -51,17 +53,16 @@ def document(secured_url: str) -> dict[str, Any]:
     return body
 
 
-@pytest.fixture(scope="module")
-def generated(secured_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ModuleType]:
-    """The client generated from the server's own document, imported as ``chorus_generated``."""
-    root = tmp_path_factory.mktemp("generated")
+@contextmanager
+def _generated_client(url: str, root: Path, package: str) -> Iterator[ModuleType]:
+    """The client generated from the document ``url`` serves, imported as ``package``."""
     spec = root / "openapi.json"
-    spec.write_bytes(httpx.get(f"{secured_url}/openapi.json").content)
+    spec.write_bytes(httpx.get(f"{url}/openapi.json").content)
     config = root / "config.yaml"
     # No post hooks: they would run ruff over the generated code, which the test does not need.
-    config.write_text(f"post_hooks: []\npackage_name_override: {PACKAGE}\n")
+    config.write_text(f"post_hooks: []\npackage_name_override: {package}\n")
     command = [str(GENERATOR), "generate", "--path", str(spec), "--meta", "none"]
-    command += ["--output-path", str(root / PACKAGE), "--config", str(config)]
+    command += ["--output-path", str(root / package), "--config", str(config)]
     done = subprocess.run(
         command, capture_output=True, text=True, timeout=_GENERATE_TIMEOUT_S, check=False
     )
@@ -70,11 +71,18 @@ def generated(secured_url: str, tmp_path_factory: pytest.TempPathFactory) -> Ite
     assert "Warning" not in done.stdout and "Error" not in done.stdout, done.stdout
     sys.path.insert(0, str(root))
     try:
-        yield importlib.import_module(PACKAGE)
+        yield importlib.import_module(package)
     finally:
         sys.path.remove(str(root))
-        for name in [m for m in sys.modules if m == PACKAGE or m.startswith(PACKAGE + ".")]:
+        for name in [m for m in sys.modules if m == package or m.startswith(package + ".")]:
             del sys.modules[name]
+
+
+@pytest.fixture(scope="module")
+def generated(secured_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[ModuleType]:
+    """The client generated from the server's own document, imported as ``chorus_generated``."""
+    with _generated_client(secured_url, tmp_path_factory.mktemp("generated"), PACKAGE) as client:
+        yield client
 
 
 def _module(generated: ModuleType, name: str) -> Any:
@@ -220,3 +228,46 @@ def test_a_generated_client_reloads_with_the_admin_key(
         answer = reload.sync(name="det", client=client)
     assert isinstance(answer, models.ReloadResponse) and answer.reloaded
     assert answer.model.name == "det"
+
+
+def test_without_api_keys_a_generated_client_needs_no_key(server_url: str, tmp_path: Path) -> None:
+    """Where a key is optional, the generated operations take a plain ``Client`` too."""
+    with _generated_client(server_url, tmp_path, "chorus_open") as open_client:
+        act = _module(open_client, "api.v1.act")
+        reload = _module(open_client, "api.v1.reload_model")
+        models = _module(open_client, "models")
+        for operation, needs_key in ((act, False), (reload, True)):
+            annotation = str(inspect.signature(operation.sync).parameters["client"].annotation)
+            assert ("Client" in annotation.replace("AuthenticatedClient", "")) != needs_key
+        with open_client.Client(base_url=server_url, raise_on_unexpected_status=True) as client:
+            answer = act.sync(
+                name="default", client=client, body=models.ActRequest(observation=OBS.tolist())
+            )
+        assert isinstance(answer, models.ActResponse) and answer.model.name == "default"
+
+
+def test_headers_are_documented_as_they_are_sent(
+    document: dict[str, Any], secured_url: str
+) -> None:
+    for path, method, operation in _operations(document):
+        names = {p["name"] for p in operation.get("parameters", []) if p["in"] == "header"}
+        assert "X-Request-ID" in names, (method, path)
+        for status, answer in operation["responses"].items():
+            assert "X-Request-ID" in answer["headers"], (method, path, status)
+            if status in ("4XX", "500"):
+                assert "Chorus-Error-Code" in answer["headers"], (method, path, status)
+    infer = document["paths"]["/v2/models/{name}/infer"]["post"]
+    length = "Inference-Header-Content-Length"
+    assert length in {p["name"] for p in infer["parameters"]}
+    assert length in infer["responses"]["200"]["headers"]
+    # ... and sent: the id back (the client's own when valid), the error code, the length.
+    auth = {"Authorization": f"Bearer {API_KEY}", "X-Request-ID": "trace-7"}
+    with httpx.Client(base_url=secured_url, headers=auth, timeout=10) as http:
+        missing = http.get("/v2/models/nope")
+        tensor = {"name": "observation", "shape": [1, 28], "datatype": "FP32"}
+        parameters = {"binary_data_output": True}
+        body = {"inputs": [{**tensor, "data": OBS.tolist()}], "parameters": parameters}
+        binary = http.post("/v2/models/default/infer", json=body)
+    assert missing.headers["X-Request-ID"] == "trace-7"
+    assert missing.headers["Chorus-Error-Code"] == "unknown_model"
+    assert binary.status_code == 200 and int(binary.headers[length]) < len(binary.content)

@@ -13,12 +13,14 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, Field
+from pydantic.json_schema import SkipJsonSchema
 
 from service.aggregation import STRATEGIES
 from service.bundle import Manifest
 from service.payloads import (
     STRICT_BODY,
     InferenceCall,
+    absent_not_null,
     dumps,
     invalid,
     parse_json_object,
@@ -31,10 +33,17 @@ from service.payloads import (
 )
 from service.runtime import Prediction
 
+
+def _strategy_schema(schema: dict[str, Any]) -> None:
+    # Absent means the default; null is refused (see _parse_payload).
+    absent_not_null(schema)
+    schema["enum"] = list(STRATEGIES)
+
+
 _STRATEGY = Field(
     default=None,
     description="Aggregation strategy; absent: the server or bundle default.",
-    json_schema_extra={"enum": list(STRATEGIES)},
+    json_schema_extra=_strategy_schema,
 )
 _PARAMS = Field(
     default=None,
@@ -53,7 +62,7 @@ class ActRequest(BaseModel):
     model_config = STRICT_BODY
 
     observation: Observation
-    strategy: str | None = _STRATEGY
+    strategy: str | SkipJsonSchema[None] = _STRATEGY
     params: dict[str, Any] | None = _PARAMS
     members: bool = _MEMBERS
 
@@ -64,7 +73,7 @@ class ActBatchRequest(BaseModel):
     model_config = STRICT_BODY
 
     observations: list[Observation] = Field(min_length=1)
-    strategy: str | None = _STRATEGY
+    strategy: str | SkipJsonSchema[None] = _STRATEGY
     params: dict[str, Any] | None = _PARAMS
     members: bool = _MEMBERS
 
@@ -204,6 +213,11 @@ def _parse_payload(
         observations = parse_rows(payload[field], manifest, field, max_batch)
     else:
         observations = parse_observation(payload[field], manifest, field)[None, :]
+    if "strategy" in payload and payload["strategy"] is None:
+        raise invalid(
+            f"strategy is null; expected one of {', '.join(STRATEGIES)}, or leave it out for "
+            "the default"
+        )
     members = payload.get("members", False)
     if not isinstance(members, bool):
         raise invalid("members must be true or false")

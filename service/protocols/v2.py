@@ -47,6 +47,7 @@ from service.payloads import (
     STRICT_BODY,
     Float32Array,
     InferenceCall,
+    absent_not_null,
     dumps,
     finite_float32,
     float64,
@@ -130,12 +131,18 @@ class InferRequest(BaseModel):
     model_config = STRICT_BODY
 
     # Absent or a string: null is refused, so the schema does not offer it.
-    id: str | SkipJsonSchema[None] = Field(default=None, description="Echoed in the answer.")
+    id: str | SkipJsonSchema[None] = Field(
+        default=None, description="Echoed in the answer.", json_schema_extra=absent_not_null
+    )
     model_name: str | SkipJsonSchema[None] = Field(
-        default=None, description="When present, the model the path names (else a 400)."
+        default=None,
+        description="When present, the model the path names (else a 400).",
+        json_schema_extra=absent_not_null,
     )
     model_version: str | SkipJsonSchema[None] = Field(
-        default=None, description="When present, the version the model serves (else a 400)."
+        default=None,
+        description="When present, the version the model serves (else a 400).",
+        json_schema_extra=absent_not_null,
     )
     parameters: Parameters | None = Field(
         default=None,

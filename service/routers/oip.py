@@ -116,7 +116,7 @@ def _model(
 
 _INFER_DOCS: dict[str, Any] = {
     "openapi_extra": request_body(v2.InferRequest, binary=True),
-    "responses": responses(v2.InferResponse),
+    "responses": responses(v2.InferResponse, binary=True),
     "response_class": Response,
 }
 
