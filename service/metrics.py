@@ -2,7 +2,8 @@
 
 Labels have bounded cardinality: ``model`` is a loaded bundle name (or ``""`` when the request named
 none that exists), ``strategy`` one of the known strategy names (or ``""``), ``endpoint`` a route
-template such as ``/v1/models/{name}/act``, ``status`` the HTTP status code.
+template such as ``/v1/models/{name}/act``, ``code`` the HTTP status code (the
+name Prometheus conventions and client libraries use for it).
 
 With several worker processes (``chorus serve --workers N``) each worker counts its own requests,
 so a scrape answered by one worker would see only its share. `chorus serve` then runs
@@ -63,7 +64,7 @@ DIVERSITY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.
 REQUESTS = Counter(
     "chorus_requests",
     "HTTP requests answered, by model, strategy, endpoint and status code.",
-    ["model", "strategy", "endpoint", "status"],
+    ["model", "strategy", "endpoint", "code"],
 )
 REQUEST_DURATION = Histogram(
     "chorus_request_duration_seconds",
@@ -115,9 +116,9 @@ RELOADS = Counter(
 
 
 @lru_cache(maxsize=4096)
-def requests_counter(model: str, strategy: str, endpoint: str, status: str) -> Counter:
+def requests_counter(model: str, strategy: str, endpoint: str, code: str) -> Counter:
     """The ``chorus_requests_total`` child for these labels."""
-    return REQUESTS.labels(model, strategy, endpoint, status)
+    return REQUESTS.labels(model, strategy, endpoint, code)
 
 
 @lru_cache(maxsize=256)

@@ -47,6 +47,9 @@ KUBERNETES_VERSION = "1.31.0"
 
 PROMETHEUS_SYNTHETIC_METRICS = frozenset({"up"})
 """Series Prometheus writes itself for each scrape target, not exported by any /metrics."""
+PROMETHEUS_TARGET_LABELS = frozenset({"job", "namespace"})
+"""Labels Prometheus adds to every scraped series (``job``; on Kubernetes the operator's
+``namespace``), not exported by any /metrics."""
 
 _PROMQL_KEYWORDS = frozenset(
     {"by", "without", "on", "ignoring", "group_left", "group_right", "bool"}
@@ -119,9 +122,11 @@ def dashboard_expressions() -> list[str]:
     dashboard = json.loads(DASHBOARD.read_text())
     exprs = [t["expr"] for p in dashboard["panels"] for t in p.get("targets", [])]
     for variable in dashboard["templating"]["list"]:
-        # `label_values(metric, label)` is Grafana's, not PromQL: keep just the selector.
+        if variable["type"] != "query":
+            continue  # the datasource picker
+        # `label_values(selector, label)` is Grafana's, not PromQL: keep just the selector.
         query = variable["query"]["query"]
-        exprs.append(re.sub(r"label_values\((\w+)\s*,.*\)", r"\1", query))
+        exprs.append(re.sub(r"label_values\((.+?)\s*,\s*\w+\)$", r"\1", query))
     return exprs
 
 
@@ -557,15 +562,58 @@ def test_compose_drive_command_is_accepted_by_the_chorus_cli() -> None:
 # --- Grafana and compose ------------------------------------------------------------------------
 
 
-def test_dashboard_panels_use_the_provisioned_datasource() -> None:
+def _dashboard_variables() -> dict[str, dict[str, Any]]:
+    dashboard = json.loads(DASHBOARD.read_text())
+    return {v["name"]: v for v in dashboard["templating"]["list"]}
+
+
+def test_dashboard_panels_use_the_datasource_variable() -> None:
     dashboard = json.loads(DASHBOARD.read_text())
     datasources = _yaml(GRAFANA / "provisioning" / "datasources" / "prometheus.yml")["datasources"]
-    uids = {d["uid"] for d in datasources}
+    variables = _dashboard_variables()
+    # A picker over every datasource of the provisioned type, so the dashboard imports into any
+    # Grafana (kube-prometheus-stack's uid is not compose's) without editing uids.
+    assert variables["datasource"]["type"] == "datasource"
+    assert variables["datasource"]["query"] in {d["type"] for d in datasources}
     ids = [p["id"] for p in dashboard["panels"]]
     assert len(ids) == len(set(ids)), "panel ids must be unique"
+    picked = {"type": "prometheus", "uid": "${datasource}"}
+    for panel in dashboard["panels"]:
+        if "datasource" in panel:
+            assert panel["datasource"] == picked, panel["title"]
+        for target in panel.get("targets", []):
+            assert target["datasource"] == picked, panel["title"]
+    for variable in variables.values():
+        if variable["type"] == "query":
+            assert variable["datasource"] == picked, variable["name"]
+
+
+def test_dashboard_series_are_filtered_by_namespace_and_job() -> None:
+    dashboard = json.loads(DASHBOARD.read_text())
+    assert {"namespace", "job", "model"} <= _dashboard_variables().keys()
     for panel in dashboard["panels"]:
         for target in panel.get("targets", []):
-            assert target["datasource"]["uid"] in uids, panel["title"]
+            for metric, matchers in _PROMQL_SELECTOR.findall(target["expr"]):
+                found = {(label, value) for label, _, value in _PROMQL_MATCHER.findall(matchers)}
+                assert ("namespace", "$namespace") in found, (panel["title"], metric)
+                # The controller's metrics come from the `chorus drive` job, not the server's.
+                if not metric.startswith("chorus_controller_"):
+                    assert ("job", "$job") in found, (panel["title"], metric)
+
+
+def test_every_alert_links_a_runbook_section() -> None:
+    headings = {
+        re.sub(r"[^a-z0-9 -]", "", line.lstrip("#").strip().lower()).replace(" ", "-")
+        for line in (DEPLOY / "README.md").read_text().splitlines()
+        if line.startswith("#")
+    }
+    alerts = [rule for group in rule_groups() for rule in group["rules"] if "alert" in rule]
+    assert alerts
+    for rule in alerts:
+        url = rule["annotations"]["runbook_url"]
+        page, anchor = url.split("#")
+        assert page == "deploy/README.md" and anchor == rule["alert"].lower(), url
+        assert anchor in headings, f"deploy/README.md has no section for {rule['alert']}"
 
 
 def test_dashboard_shows_traffic_latency_diversity_fallbacks_and_reloads() -> None:
@@ -667,8 +715,8 @@ def test_every_queried_metric_is_exported(exported_metrics: Exported) -> None:
 def test_every_label_matched_or_grouped_on_is_exported(exported_metrics: Exported) -> None:
     for expr in _all_expressions():
         for metric, label, operator, value in promql_label_matchers(expr):
-            if metric not in exported_metrics:
-                continue  # recorded or synthetic series, checked above
+            if metric not in exported_metrics or label in PROMETHEUS_TARGET_LABELS:
+                continue  # recorded or synthetic series (checked above), or a target label
             values = {labels.get(label) for labels in exported_metrics[metric]}
             assert values != {None}, f"{metric} has no label {label!r}"
             if operator == "=":
@@ -677,5 +725,6 @@ def test_every_label_matched_or_grouped_on_is_exported(exported_metrics: Exporte
         if names & recorded_names():
             continue  # a recorded series carries only the labels its rule kept
         available = {k for n in names for labels in exported_metrics.get(n, []) for k in labels}
+        available |= PROMETHEUS_TARGET_LABELS
         missing = promql_grouping_labels(expr) - available
         assert not missing, f"{expr!r} groups by labels no selected metric has: {missing}"

@@ -47,8 +47,8 @@ def _value(client: httpx.Client, name: str, **labels: str) -> float:
 
 
 def test_requests_are_counted_by_model_strategy_endpoint_status(client: httpx.Client) -> None:
-    ok = {"model": "metered", "strategy": "mean", "endpoint": ACT, "status": "200"}
-    bad = {"model": "metered", "strategy": "", "endpoint": ACT, "status": "422"}
+    ok = {"model": "metered", "strategy": "mean", "endpoint": ACT, "code": "200"}
+    bad = {"model": "metered", "strategy": "", "endpoint": ACT, "code": "422"}
     before_ok, before_bad = (
         _value(client, "chorus_requests_total", **ok),
         _value(client, "chorus_requests_total", **bad),
@@ -114,7 +114,7 @@ def test_model_info_and_reload_outcomes(client: httpx.Client, repo: Path) -> Non
 
 def test_metrics_endpoint_exposes_the_contract_names(client: httpx.Client) -> None:
     before = _value(
-        client, "chorus_requests_total", model="", strategy="", endpoint="/healthz", status="200"
+        client, "chorus_requests_total", model="", strategy="", endpoint="/healthz", code="200"
     )
     client.get("/healthz")
     client.get("/readyz")
@@ -133,7 +133,7 @@ def test_metrics_endpoint_exposes_the_contract_names(client: httpx.Client) -> No
     assert 'le="5e-05"' in text and 'le="1.0"' in text  # duration buckets span 50 µs … 1 s
     # Probes are not metered.
     after = _value(
-        client, "chorus_requests_total", model="", strategy="", endpoint="/healthz", status="200"
+        client, "chorus_requests_total", model="", strategy="", endpoint="/healthz", code="200"
     )
     assert after == before == 0.0
 

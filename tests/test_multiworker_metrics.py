@@ -50,7 +50,7 @@ def test_every_scrape_counts_every_workers_requests(repo: Path, tmp_path: Path) 
             assert response.status_code == 200
         scrapes = [httpx.get(f"{url}/metrics", timeout=10).text for _ in range(SCRAPES)]
         writers = {path.stem.rsplit("_", 1)[1] for path in metrics_dir.glob("counter_*.db")}
-    ok = {"model": "default", "endpoint": ACT, "status": "200"}
+    ok = {"model": "default", "endpoint": ACT, "code": "200"}
     counted = [_sample(text, "chorus_requests_total", **ok) for text in scrapes]
     assert counted == [REQUESTS] * SCRAPES
     durations = [_sample(t, "chorus_request_duration_seconds_count", endpoint=ACT) for t in scrapes]
@@ -68,7 +68,7 @@ def test_one_worker_keeps_the_in_memory_registry(repo: Path) -> None:
         for _ in range(3):
             assert httpx.post(f"{url}/v1/models/default/act", json=OBSERVATION).status_code == 200
         text = httpx.get(f"{url}/metrics").text
-    ok = {"model": "default", "endpoint": ACT, "status": "200"}
+    ok = {"model": "default", "endpoint": ACT, "code": "200"}
     assert _sample(text, "chorus_requests_total", **ok) == 3
     # Only the in-process registry exports the process collector's series.
     assert _sample(text, "process_cpu_seconds_total") is not None

@@ -169,7 +169,7 @@ def test_prometheus_scrapes_request_counter_and_latency_histogram(
             assert response.status_code == 200, response.text
         after = http.get("/metrics").text
 
-    ok = {"model": "default", "endpoint": endpoint, "status": "200"}
+    ok = {"model": "default", "endpoint": endpoint, "code": "200"}
     served = _server_sample(after, "chorus_requests_total", **ok)
     assert served - _server_sample(before, "chorus_requests_total", **ok) == ACT_REQUESTS
     observed = _server_sample(after, "chorus_request_duration_seconds_count", endpoint=endpoint)

@@ -3,34 +3,37 @@
 groups:
   - name: chorus
     rules:
+      # Every recorded series keeps `namespace` and `job` (target labels: the Kubernetes
+      # namespace, absent under compose), so two deployments never mix in one series or alert and
+      # the dashboard's namespace and job variables select them.
       # Share of requests answered with a server error (5xx); client mistakes (4xx) are not ours.
       - record: chorus:request_errors:ratio_rate5m
         expr: |
-          sum(rate(chorus_requests_total{status=~"5.."}[5m]))
-            / sum(rate(chorus_requests_total[5m]))
+          sum by (namespace, job) (rate(chorus_requests_total{code=~"5.."}[5m]))
+            / sum by (namespace, job) (rate(chorus_requests_total[5m]))
       - record: chorus:request_duration_seconds:p99_5m
         expr: |
           histogram_quantile(0.99,
-            sum by (le, endpoint) (rate(chorus_request_duration_seconds_bucket[5m])))
+            sum by (le, namespace, job, endpoint) (rate(chorus_request_duration_seconds_bucket[5m])))
       # Mean ensemble diversity per model: D^a (spread of the members' actions) and D^sigma
       # (coefficient of variation of their sigmas), over a short and a long window. The long
       # window is the model's own normal, so the drift alerts need no per-model threshold.
       - record: chorus:action_std:mean_15m
         expr: |
-          sum by (model) (rate(chorus_action_std_sum[15m]))
-            / sum by (model) (rate(chorus_action_std_count[15m]))
+          sum by (namespace, job, model) (rate(chorus_action_std_sum[15m]))
+            / sum by (namespace, job, model) (rate(chorus_action_std_count[15m]))
       - record: chorus:action_std:mean_1d
         expr: |
-          sum by (model) (rate(chorus_action_std_sum[1d]))
-            / sum by (model) (rate(chorus_action_std_count[1d]))
+          sum by (namespace, job, model) (rate(chorus_action_std_sum[1d]))
+            / sum by (namespace, job, model) (rate(chorus_action_std_count[1d]))
       - record: chorus:sigma_cv:mean_15m
         expr: |
-          sum by (model) (rate(chorus_sigma_cv_sum[15m]))
-            / sum by (model) (rate(chorus_sigma_cv_count[15m]))
+          sum by (namespace, job, model) (rate(chorus_sigma_cv_sum[15m]))
+            / sum by (namespace, job, model) (rate(chorus_sigma_cv_count[15m]))
       - record: chorus:sigma_cv:mean_1d
         expr: |
-          sum by (model) (rate(chorus_sigma_cv_sum[1d]))
-            / sum by (model) (rate(chorus_sigma_cv_count[1d]))
+          sum by (namespace, job, model) (rate(chorus_sigma_cv_sum[1d]))
+            / sum by (namespace, job, model) (rate(chorus_sigma_cv_count[1d]))
 
       # Alerts live in the recording rules' group on purpose: rules of one group run in order at
       # the same timestamp, so each alert reads this evaluation's recorded values, not a
@@ -43,6 +46,7 @@ groups:
         labels:
           severity: critical
         annotations:
+          runbook_url: "deploy/README.md#chorusdown"
           summary: "{{ if $labels.instance }}Chorus target {{ $labels.instance }} is not answering /metrics{{ else }}Prometheus has no Chorus target to scrape{{ end }}"
           description: "{{ if $labels.instance }}Prometheus has failed to scrape {{ $labels.instance }} for 2 minutes.{{ else }}No job=\"chorus\" target has existed for 2 minutes: no pod is running, or discovery lost them.{{ end }}"
 
@@ -52,6 +56,7 @@ groups:
         labels:
           severity: critical
         annotations:
+          runbook_url: "deploy/README.md#chorushigherrorrate"
           summary: "Chorus answers {{ $value | humanizePercentage }} of requests with a 5xx"
           description: >-
             More than 1% of requests have failed with a server error for 5 minutes. Client
@@ -63,6 +68,7 @@ groups:
         labels:
           severity: warning
         annotations:
+          runbook_url: "deploy/README.md#chorushighp99latency"
           summary: "p99 latency of {{ $labels.endpoint }} is {{ $value | humanizeDuration }}"
           description: >-
             The 99th percentile of request duration has stayed above 100 ms for 10 minutes. One
@@ -81,6 +87,7 @@ groups:
         labels:
           severity: warning
         annotations:
+          runbook_url: "deploy/README.md#chorusactiondiversitydrift"
           summary: "D^a of model {{ $labels.model }} is {{ $value | printf \"%.2f\" }}x its daily mean"
           description: >-
             The members' action spread has stayed outside [0.5x, 2x] of its 1-day mean for
@@ -95,6 +102,7 @@ groups:
         labels:
           severity: warning
         annotations:
+          runbook_url: "deploy/README.md#chorussigmadiversitydrift"
           summary: "D^sigma of model {{ $labels.model }} is {{ $value | printf \"%.2f\" }}x its daily mean"
           description: >-
             The coefficient of variation of the members' sigmas has stayed outside [0.5x, 2x] of
@@ -105,6 +113,7 @@ groups:
         labels:
           severity: warning
         annotations:
+          runbook_url: "deploy/README.md#chorusreloadfailed"
           summary: "A reload of model {{ $labels.model }} was refused"
           description: >-
             The new bundle failed a load check (hash, graph shape or finite outputs); the previous

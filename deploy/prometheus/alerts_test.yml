@@ -9,11 +9,11 @@ tests:
   # 2% of requests fail with a 500 (fires); 4xx client mistakes alone never fire.
   - interval: 1m
     input_series:
-      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",status="200"}'
+      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",code="200"}'
         values: '0+98x30'
-      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",status="500"}'
+      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",code="500"}'
         values: '0+2x30'
-      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",status="422"}'
+      - series: 'chorus_requests_total{model="default",strategy="sigma_weighted",endpoint="/v1/models/{name}/act",code="422"}'
         values: '0+50x30'
     alert_rule_test:
       - eval_time: 4m
@@ -25,19 +25,43 @@ tests:
           - exp_labels:
               severity: critical
             exp_annotations:
+              runbook_url: "deploy/README.md#chorushigherrorrate"
               summary: "Chorus answers 1.333% of requests with a 5xx"
               description: "More than 1% of requests have failed with a server error for 5 minutes. Client mistakes are 4xx and do not count; a 5xx is a bug or a broken bundle."
 
   - interval: 1m
     input_series:
-      - series: 'chorus_requests_total{model="default",strategy="mean",endpoint="/v1/models/{name}/act",status="422"}'
+      - series: 'chorus_requests_total{model="default",strategy="mean",endpoint="/v1/models/{name}/act",code="422"}'
         values: '0+100x30'
-      - series: 'chorus_requests_total{model="default",strategy="mean",endpoint="/v1/models/{name}/act",status="200"}'
+      - series: 'chorus_requests_total{model="default",strategy="mean",endpoint="/v1/models/{name}/act",code="200"}'
         values: '0+100x30'
     alert_rule_test:
       - eval_time: 20m
         alertname: ChorusHighErrorRate
         exp_alerts: []
+
+  # Two deployments: 2% of namespace a's requests fail, b's busy traffic is clean. Summed over
+  # both the ratio is 0.02% and nothing would fire; per namespace and job, a's alert fires.
+  - interval: 1m
+    input_series:
+      - series: 'chorus_requests_total{namespace="a",job="chorus",endpoint="/v1/models/{name}/act",code="200"}'
+        values: '0+98x30'
+      - series: 'chorus_requests_total{namespace="a",job="chorus",endpoint="/v1/models/{name}/act",code="500"}'
+        values: '0+2x30'
+      - series: 'chorus_requests_total{namespace="b",job="chorus",endpoint="/v1/models/{name}/act",code="200"}'
+        values: '0+10000x30'
+    alert_rule_test:
+      - eval_time: 15m
+        alertname: ChorusHighErrorRate
+        exp_alerts:
+          - exp_labels:
+              severity: critical
+              namespace: a
+              job: chorus
+            exp_annotations:
+              runbook_url: "deploy/README.md#chorushigherrorrate"
+              summary: "Chorus answers 2% of requests with a 5xx"
+              description: "More than 1% of requests have failed with a server error for 5 minutes. Client mistakes are 4xx and do not count; a 5xx is a bug or a broken bundle."
 
   # Every `act` request takes 0.25-0.5 s (fires); fast `act/batch` traffic does not.
   - interval: 1m
@@ -65,6 +89,7 @@ tests:
               severity: warning
               endpoint: /v1/models/{name}/act
             exp_annotations:
+              runbook_url: "deploy/README.md#chorushighp99latency"
               summary: "p99 latency of /v1/models/{name}/act is 496ms"
               description: "The 99th percentile of request duration has stayed above 100 ms for 10 minutes. One ensemble forward pass takes well under a millisecond, so look for CPU throttling, oversized batches or too few replicas."
 
@@ -91,6 +116,7 @@ tests:
               severity: warning
               model: default
             exp_annotations:
+              runbook_url: "deploy/README.md#chorusactiondiversitydrift"
               summary: "D^a of model default is 3.57x its daily mean"
               description: "The members' action spread has stayed outside [0.5x, 2x] of its 1-day mean for 15 minutes."
       - eval_time: 6h40m
@@ -118,6 +144,7 @@ tests:
               model: default
               outcome: failure
             exp_annotations:
+              runbook_url: "deploy/README.md#chorusreloadfailed"
               summary: "A reload of model default was refused"
               description: "The new bundle failed a load check (hash, graph shape or finite outputs); the previous version keeps serving. See the server log for the reason."
       - eval_time: 30m
@@ -152,6 +179,7 @@ tests:
               severity: critical
               job: chorus
             exp_annotations:
+              runbook_url: "deploy/README.md#chorusdown"
               summary: "Prometheus has no Chorus target to scrape"
               description: "No job=\"chorus\" target has existed for 2 minutes: no pod is running, or discovery lost them."
 
@@ -171,5 +199,6 @@ tests:
               job: chorus
               instance: chorus:8000
             exp_annotations:
+              runbook_url: "deploy/README.md#chorusdown"
               summary: "Chorus target chorus:8000 is not answering /metrics"
               description: "Prometheus has failed to scrape chorus:8000 for 2 minutes."
