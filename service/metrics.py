@@ -11,6 +11,8 @@ prometheus-client's multiprocess mode: it points ``PROMETHEUS_MULTIPROC_DIR`` at
 before the workers start (:func:`prepare_multiprocess_dir`), every worker writes its values to
 files there, and :func:`exposition` merges the files of all workers, live and exited, on every
 scrape. One worker keeps the in-memory registry: nothing to merge, and no file write per increment.
+The merge serves only the families declared here (:data:`SERVICE_METRICS`), and adds each live
+worker's ``process_*`` series, labelled ``pid`` (:class:`WorkerProcesses`).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from __future__ import annotations
 import asyncio
 import atexit
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import suppress
 from functools import lru_cache
 from pathlib import Path
@@ -31,9 +33,11 @@ from prometheus_client import (
     Counter,
     Gauge,
     Histogram,
+    ProcessCollector,
     generate_latest,
     multiprocess,
 )
+from prometheus_client.metrics_core import Metric
 
 from service.bundle import Manifest
 
@@ -244,6 +248,18 @@ def observe_many(histogram: Histogram, values: Sequence[float]) -> None:
         histogram.observe(float(value))
 
 
+SERVICE_METRICS = (
+    REQUESTS,
+    REQUEST_DURATION,
+    INFERENCE_DURATION,
+    BATCH_SIZE,
+    ACTION_STD,
+    SIGMA_CV,
+    MODEL_INFO,
+    RELOADS,
+)
+"""Every metric this module declares: what a multiprocess exposition serves."""
+
 RELOAD_OUTCOMES = ("success", "failure")
 """Values of the ``outcome`` label of ``chorus_reloads_total``."""
 
@@ -301,10 +317,80 @@ def worker_started() -> None:
         atexit.register(multiprocess.mark_process_dead, os.getpid())
 
 
+class _ServiceFamilies:
+    """The multiprocess merge of the service's own metric families only.
+
+    Every metric created in a process writes to the multiprocess directory, whichever registry
+    it belongs to: ``chorus`` imports the controller (`clients.metrics`, its own registry) for
+    its drive commands, so its ``chorus_controller_*`` counters, declared at zero and never
+    updated by a server, would otherwise be merged into the server's exposition.
+    """
+
+    def __init__(self, directory: Path) -> None:
+        self._merge = multiprocess.MultiProcessCollector(None, path=str(directory))
+
+    def collect(self) -> Iterator[Metric]:
+        names = service_family_names()
+        return (family for family in self._merge.collect() if family.name in names)
+
+
+@lru_cache(maxsize=1)
+def service_family_names() -> frozenset[str]:
+    """Names of the metric families this module declares (counters without ``_total``)."""
+    return frozenset(family.name for metric in SERVICE_METRICS for family in metric.describe())
+
+
+class WorkerProcesses:
+    """``process_*`` of every live worker of this server, labelled ``pid``.
+
+    prometheus-client's process collector reports the process it runs in, so with several
+    workers a scrape would show whichever worker answered; multiprocess mode drops it altogether.
+    The workers are the processes that wrote to the multiprocess directory and are children of
+    this worker's parent (uvicorn's supervisor): an exited worker's files stay (its counts still
+    count), and its pid may since belong to an unrelated process.
+    """
+
+    def __init__(self, directory: Path, proc: Path = Path("/proc")) -> None:
+        self._directory = directory
+        self._proc = proc
+
+    def collect(self) -> Iterator[Metric]:
+        supervisor = os.getppid()
+        families: dict[str, Metric] = {}
+        for pid in sorted(self._writers()):
+            if _parent_pid(self._proc, pid) != supervisor:
+                continue
+            reader = ProcessCollector(pid=lambda pid=pid: pid, proc=str(self._proc), registry=None)
+            for family in reader.collect():
+                merged = families.setdefault(
+                    family.name, Metric(family.name, family.documentation, family.type)
+                )
+                for sample in family.samples:
+                    merged.add_sample(sample.name, {**sample.labels, "pid": str(pid)}, sample.value)
+        return iter(families.values())
+
+    def _writers(self) -> set[int]:
+        pids = (path.stem.rsplit("_", 1)[-1] for path in self._directory.glob("*.db"))
+        return {int(pid) for pid in pids if pid.isdigit()}
+
+
+def _parent_pid(proc: Path, pid: int) -> int | None:
+    """The parent of ``pid`` from ``/proc/<pid>/stat`` (None: no such process, or no /proc)."""
+    try:
+        stat = (proc / str(pid) / "stat").read_text()
+    except OSError:
+        return None
+    # "pid (comm) state ppid ...": comm may hold spaces and parentheses, so split after the last.
+    fields = stat.rpartition(")")[2].split()
+    return int(fields[1]) if len(fields) > 1 and fields[1].isdigit() else None
+
+
 def exposition() -> tuple[bytes, str]:
     """The /metrics body and content type: every worker's values merged, or this process's."""
-    if multiprocess_dir() is None:
+    directory = multiprocess_dir()
+    if directory is None:
         return generate_latest(REGISTRY), CONTENT_TYPE_LATEST
     merged = CollectorRegistry()
-    multiprocess.MultiProcessCollector(merged)
+    merged.register(_ServiceFamilies(directory))
+    merged.register(WorkerProcesses(directory))
     return generate_latest(merged), CONTENT_TYPE_LATEST

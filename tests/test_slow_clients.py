@@ -45,11 +45,16 @@ def chorus_serve(
     *args: str,
     env: Mapping[str, str] = {},
     preexec_fn: Callable[[], None] | None = None,
+    entry: tuple[str, ...] = ("-c", SERVE),
 ) -> Iterator[str]:
-    """A real ``chorus serve --port P *args`` on 127.0.0.1; yields its URL once /healthz answers."""
+    """A real ``chorus serve --port P *args`` on 127.0.0.1; yields its URL once /healthz answers.
+
+    ``entry``: the interpreter arguments that run ``chorus serve`` (``("-m", "exporter.cli",
+    "serve")``: the whole ``chorus`` command, as its console script runs it).
+    """
     port = free_port()
     process = subprocess.Popen(
-        [sys.executable, "-c", SERVE, "--port", str(port), *args],
+        [sys.executable, *entry, "--port", str(port), *args],
         env={**os.environ, "OMP_NUM_THREADS": "1", "CHORUS_ACCESS_LOG": "false", **env},
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
