@@ -9,6 +9,9 @@
 # tests/test_dockerfile.py replays the build stage below in a fresh venv (same COPY set, same RUN
 # lines), so RUN lines refer to the virtual environment only through "$VIRTUAL_ENV".
 
+# A tag, not a digest: no digest of this tag could be verified from here. To pin the base, put the
+# digest `docker buildx imagetools inspect python:3.11-slim-bookworm` prints after the tag
+# (python:3.11-slim-bookworm@sha256:…), here or with --build-arg PYTHON_IMAGE=….
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 
 # --- build: resolve and install the serving dependencies into a self-contained venv -------------
@@ -20,17 +23,24 @@ ENV VIRTUAL_ENV=/opt/chorus \
 ENV PATH="$VIRTUAL_ENV/bin:$PATH"
 WORKDIR /src
 RUN python -m venv "$VIRTUAL_ENV"
+# The dependencies first, exactly as locked (deploy/lock.py writes the `serve` extra's closure):
+# this layer is rebuilt only when the lock changes, not on every source edit, and every build
+# installs the same versions instead of whatever was newest that day.
+COPY deploy/serve.lock.txt deploy/
+RUN pip install --no-cache-dir -r deploy/serve.lock.txt
 # Only what the wheel is built from: the three import packages (their package data includes the
 # embedded bundle under service/models/default/) and the metadata files pyproject.toml names.
 COPY pyproject.toml README.md ./
 COPY service/ service/
 COPY exporter/ exporter/
 COPY clients/ clients/
-# A regular (non-editable) install, so the runtime stage needs nothing from /src; then fail the
-# build if torch slipped in, because the serving image must never carry the training stack.
-# DL3013 wants pinned versions: this installs the local project, whose pyproject bounds them.
+# A regular (non-editable) install of the project alone (its dependencies are in place), so the
+# runtime stage needs nothing from /src; `pip check` fails the build when the lock no longer
+# satisfies the project; then fail it if torch slipped in: the serving image must never carry
+# the training stack. DL3013 wants pinned versions: this is the local project, nothing resolved.
 # hadolint ignore=DL3013
-RUN pip install --no-cache-dir '.[serve]' \
+RUN pip install --no-cache-dir --no-deps . \
+    && pip check \
     && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)"
 # The simulator's CityLearn data (clients/sim/data/, package data of clients.sim) serves only
 # `chorus drive` and `chorus simulate`, never `chorus serve`: move it out of the venv to $SIM_DATA,
@@ -48,6 +58,17 @@ RUN data="$(python -I -c 'import clients.sim, pathlib; print(pathlib.Path(client
 # --- base: the interpreter and an unprivileged user; no compilers, no sources -------------------
 FROM ${PYTHON_IMAGE} AS base
 ARG CHORUS_UID=10001
+# OCI image annotations (both targets inherit them). The version is pyproject.toml's (a test
+# checks); pass the commit with --build-arg REVISION="$(git rev-parse HEAD)".
+ARG CHORUS_VERSION=0.1.0
+ARG REVISION=""
+ARG PYTHON_IMAGE
+LABEL org.opencontainers.image.title="chorus" \
+      org.opencontainers.image.description="Serve diverse, uncertainty-weighted ensembles of RL home-battery controllers over HTTP." \
+      org.opencontainers.image.version="${CHORUS_VERSION}" \
+      org.opencontainers.image.revision="${REVISION}" \
+      org.opencontainers.image.licenses="MIT" \
+      org.opencontainers.image.base.name="${PYTHON_IMAGE}"
 RUN groupadd --system --gid "${CHORUS_UID}" chorus \
     && useradd --system --uid "${CHORUS_UID}" --gid chorus --no-create-home \
        --home-dir /nonexistent --shell /usr/sbin/nologin chorus

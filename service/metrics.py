@@ -22,7 +22,7 @@ import atexit
 import os
 from collections.abc import Iterator, Sequence
 from contextlib import suppress
-from functools import lru_cache
+from functools import lru_cache, partial
 from pathlib import Path
 
 import numpy as np
@@ -360,7 +360,7 @@ class WorkerProcesses:
         for pid in sorted(self._writers()):
             if _parent_pid(self._proc, pid) != supervisor:
                 continue
-            reader = ProcessCollector(pid=lambda pid=pid: pid, proc=str(self._proc), registry=None)
+            reader = ProcessCollector(pid=partial(int, pid), proc=str(self._proc), registry=None)
             for family in reader.collect():
                 merged = families.setdefault(
                     family.name, Metric(family.name, family.documentation, family.type)

@@ -11,6 +11,7 @@ loopback and a free port) and HEALTHCHECK must serve its embedded bundles and pa
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import re
@@ -19,13 +20,16 @@ import shutil
 import subprocess
 import sys
 import time
+import tomllib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
+from packaging.utils import canonicalize_name
 
 from tests.service_fixtures import build_test_bundle, free_port, stop_process
 
@@ -260,6 +264,61 @@ def test_every_copy_source_is_allowed_by_dockerignore() -> None:
             assert (REPO_ROOT / source).exists(), f"COPY source {source} missing from the checkout"
 
 
+LOCK = REPO_ROOT / "deploy" / "serve.lock.txt"
+
+
+def _locked() -> dict[str, str]:
+    """deploy/serve.lock.txt as canonical name → version."""
+    pins = [line for line in LOCK.read_text().splitlines() if line and not line.startswith("#")]
+    return {canonicalize_name(n): v for n, v in (line.split("==") for line in pins)}
+
+
+def test_dependencies_install_from_the_lock_in_a_layer_before_the_sources() -> None:
+    build = dockerfile_stage("build")
+    keywords = [(i.keyword, i.value) for i in build.instructions if i.keyword in ("COPY", "RUN")]
+    lock_install = keywords.index(("RUN", "pip install --no-cache-dir -r deploy/serve.lock.txt"))
+    # Only the lock is copied before it, so a source edit leaves that layer cached.
+    assert [v for k, v in keywords[:lock_install] if k == "COPY"] == [
+        "deploy/serve.lock.txt deploy/"
+    ]
+    project = next(v for k, v in keywords[lock_install + 1 :] if k == "RUN" and "pip install" in v)
+    assert "--no-deps" in project and "pip check" in project, project
+
+
+def test_the_lock_pins_every_serve_requirement_within_its_bounds() -> None:
+    lock = _load_lock_module()
+    locked = _locked()
+    for requirement in lock.serve_requirements():
+        name = canonicalize_name(requirement.name)
+        assert name in locked, f"{name} is not locked: run deploy/lock.py"
+        assert requirement.specifier.contains(locked[name]), (requirement, locked[name])
+    assert LOCK.read_text().startswith(lock.HEADER)
+
+
+def _load_lock_module() -> Any:
+    spec = importlib.util.spec_from_file_location("deploy_lock", REPO_ROOT / "deploy" / "lock.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_images_carry_oci_labels_with_the_projects_version() -> None:
+    base = dockerfile_stage("base")
+    args = _arg_defaults(base)
+    labels = dict(
+        pair.split("=", 1) for line in base.all("LABEL") for pair in shlex.split(line.value)
+    )
+    project = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
+    for key in ("title", "description", "version", "revision", "licenses", "base.name"):
+        assert f"org.opencontainers.image.{key}" in labels, key
+    assert expand(labels["org.opencontainers.image.version"], args) == project["version"]
+    assert labels["org.opencontainers.image.licenses"] == project["license"]["text"]
+    assert labels["org.opencontainers.image.description"] == project["description"]
+    for target in ("runtime", DRIVE_TARGET):
+        assert base in stage_chain(dockerfile_stage(target)), target
+
+
 def _build_env() -> dict[str, str]:
     build_env = expand(dockerfile_stage("build").all("ENV")[0].value, {})
     return dict(pair.split("=", 1) for pair in shlex.split(build_env))
@@ -482,6 +541,13 @@ def test_serve_install_has_the_serving_stack_and_no_torch(
         "prometheus-client",
     } <= installed
     assert "onnx" not in installed, "only the exporter writes ONNX graphs (train extra)"
+    # Exactly the lock: every build the same versions (plus the project, pip and setuptools).
+    versions = {
+        canonicalize_name(p["name"]): p["version"]
+        for p in json.loads(listed.stdout)
+        if canonicalize_name(p["name"]) not in ("chorus-ensembles", "pip", "setuptools")
+    }
+    assert versions == _locked()
 
 
 EMBEDDED_DEFAULT = REPO_ROOT / "service" / "models" / "default" / "manifest.json"

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import importlib.util
 from collections.abc import Iterator
+from typing import Any
 
 import httpx
 import numpy as np
@@ -51,13 +52,12 @@ def http(server_url: str) -> Iterator[httpx.Client]:
         yield client
 
 
-def _plain_answer(http: httpx.Client, strategy: str) -> dict[str, object]:
-    tensor = {"name": "observation", "shape": [1, 28], "datatype": "FP32", "data": OBS.ravel()}
-    body = {"inputs": [{**tensor, "data": tensor["data"].tolist()}]}  # type: ignore[attr-defined]
-    body["parameters"] = {"strategy": strategy}
+def _plain_answer(http: httpx.Client, strategy: str) -> dict[str, Any]:
+    tensor = {"name": "observation", "shape": [1, 28], "datatype": "FP32", "data": OBS.tolist()}
+    body = {"inputs": [tensor], "parameters": {"strategy": strategy}}
     response = http.post("/v2/models/default/infer", json=body)
     assert response.status_code == 200, response.text
-    answer: dict[str, object] = response.json()
+    answer: dict[str, Any] = response.json()
     return answer
 
 
@@ -91,7 +91,7 @@ def test_kserves_binary_body_is_answered(http: httpx.Client) -> None:
     assert output["name"] == "action" and output["parameters"] == {"binary_data_size": 4}
     action = np.frombuffer(response.content[length:], dtype="<f4")
     plain = _plain_answer(http, header["parameters"]["strategy"])
-    plain_action = next(o for o in plain["outputs"] if o["name"] == "action")  # type: ignore[attr-defined]
+    plain_action = next(o for o in plain["outputs"] if o["name"] == "action")
     np.testing.assert_allclose(action, plain_action["data"], atol=1e-6)
 
 
@@ -135,5 +135,5 @@ def test_kserves_own_rest_client_infers(http: httpx.Client, server_url: str, bin
     result = asyncio.run(infer())
     outputs = {o.name: o.as_numpy() for o in result.outputs}  # type: ignore[attr-defined]
     expected = _plain_answer(http, "mean")
-    for output in expected["outputs"]:  # type: ignore[attr-defined]
+    for output in expected["outputs"]:
         np.testing.assert_allclose(outputs[output["name"]].ravel(), output["data"], atol=1e-6)
