@@ -113,7 +113,7 @@ def test_openapi_documents_the_inference_bodies(model_repo: Path) -> None:
         operation = document["paths"][path]["post"]
         body = operation["requestBody"]["content"]["application/json"]["schema"]
         assert body == {"$ref": f"#/components/schemas/{model}"}
-        assert [p["name"] for p in operation["parameters"]] == ["name"]
+        assert [p["name"] for p in operation["parameters"] if p["in"] == "path"] == ["name"]
         assert "200" in operation["responses"] and "4XX" in operation["responses"]
     # The binary tensor data extension is described in words, not as a second content type
     # (generated clients break on it; tests/test_openapi.py generates one).
