@@ -14,7 +14,8 @@ which in the sync client is also the one that reads its answer, so calls sharing
 pool never see each other's deadlines.
 
 The one seam on httpx's internals: `HTTPTransport` keeps its httpcore pool in `_pool`; the
-constructor checks that it still does and fails loudly otherwise (tests/test_client.py builds
+constructor checks that it still does and fails loudly otherwise (tests/clients/test_client.py
+builds
 one in every run).
 """
 

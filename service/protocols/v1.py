@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, Field
+from pydantic.json_schema import SkipJsonSchema
 
 from bundles.aggregation import STRATEGIES
 from bundles.manifest import Manifest
@@ -20,6 +21,7 @@ from bundles.numbers import rounded, to_json_numbers
 from service.payloads import (
     STRICT_BODY,
     InferenceCall,
+    absent_not_null,
     dumps,
     invalid,
     parse_json_object,
@@ -30,10 +32,17 @@ from service.payloads import (
 )
 from service.runtime import Prediction
 
+
+def _strategy_schema(schema: dict[str, Any]) -> None:
+    # Absent means the default; null is refused (see _parse_payload).
+    absent_not_null(schema)
+    schema["enum"] = list(STRATEGIES)
+
+
 _STRATEGY = Field(
     default=None,
     description="Aggregation strategy; absent: the server or bundle default.",
-    json_schema_extra={"enum": list(STRATEGIES)},
+    json_schema_extra=_strategy_schema,
 )
 _PARAMS = Field(
     default=None,
@@ -52,7 +61,7 @@ class ActRequest(BaseModel):
     model_config = STRICT_BODY
 
     observation: Observation
-    strategy: str | None = _STRATEGY
+    strategy: str | SkipJsonSchema[None] = _STRATEGY
     params: dict[str, Any] | None = _PARAMS
     members: bool = _MEMBERS
 
@@ -63,7 +72,7 @@ class ActBatchRequest(BaseModel):
     model_config = STRICT_BODY
 
     observations: list[Observation] = Field(min_length=1)
-    strategy: str | None = _STRATEGY
+    strategy: str | SkipJsonSchema[None] = _STRATEGY
     params: dict[str, Any] | None = _PARAMS
     members: bool = _MEMBERS
 
@@ -203,6 +212,11 @@ def _parse_payload(
         observations = parse_rows(payload[field], manifest, field, max_batch)
     else:
         observations = parse_observation(payload[field], manifest, field)[None, :]
+    if "strategy" in payload and payload["strategy"] is None:
+        raise invalid(
+            f"strategy is null; expected one of {', '.join(STRATEGIES)}, or leave it out for "
+            "the default"
+        )
     members = payload.get("members", False)
     if not isinstance(members, bool):
         raise invalid("members must be true or false")

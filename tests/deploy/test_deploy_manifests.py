@@ -47,6 +47,9 @@ KUBERNETES_VERSION = "1.31.0"
 
 PROMETHEUS_SYNTHETIC_METRICS = frozenset({"up"})
 """Series Prometheus writes itself for each scrape target, not exported by any /metrics."""
+PROMETHEUS_TARGET_LABELS = frozenset({"job", "namespace"})
+"""Labels Prometheus adds to every scraped series (``job``; on Kubernetes the operator's
+``namespace``), not exported by any /metrics."""
 
 _PROMQL_KEYWORDS = frozenset(
     {"by", "without", "on", "ignoring", "group_left", "group_right", "bool"}
@@ -119,9 +122,11 @@ def dashboard_expressions() -> list[str]:
     dashboard = json.loads(DASHBOARD.read_text())
     exprs = [t["expr"] for p in dashboard["panels"] for t in p.get("targets", [])]
     for variable in dashboard["templating"]["list"]:
-        # `label_values(metric, label)` is Grafana's, not PromQL: keep just the selector.
+        if variable["type"] != "query":
+            continue  # the datasource picker
+        # `label_values(selector, label)` is Grafana's, not PromQL: keep just the selector.
         query = variable["query"]["query"]
-        exprs.append(re.sub(r"label_values\((\w+)\s*,.*\)", r"\1", query))
+        exprs.append(re.sub(r"label_values\((.+?)\s*,\s*\w+\)$", r"\1", query))
     return exprs
 
 
@@ -284,6 +289,7 @@ def _kustomize(directory: Path) -> list[dict[str, Any]]:
 
 def _overlay(tmp_path: Path, components: list[str]) -> Path:
     """An overlay in ``tmp_path``: the base plus ``components``, by relative path."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
     base = Path(os.path.relpath(K8S, tmp_path))
     spec = {
         "apiVersion": "kustomize.config.k8s.io/v1beta1",
@@ -296,19 +302,110 @@ def _overlay(tmp_path: Path, components: list[str]) -> Path:
 
 
 @kustomize
-def test_the_base_renders_with_no_custom_resources_and_a_registry_qualified_image() -> None:
+def test_the_base_renders_with_no_custom_resources_and_an_overridable_image() -> None:
     documents = _kustomize(K8S)
     for document in documents:
         assert not document["apiVersion"].startswith("monitoring.coreos.com/"), document["kind"]
         kubernetes_validate.validate(document, KUBERNETES_VERSION, strict=True)
     (deployment,) = [d for d in documents if d["kind"] == "Deployment"]
-    image = _container(deployment)["image"]
-    registry = image.split("/")[0]
-    # A first component with a dot or a port is a registry host; otherwise Docker Hub is implied.
-    assert "/" in image and ("." in registry or ":" in registry), image
+    # The name stays `chorus` (only the tag is set) so that an overlay's `images` still finds it.
+    assert _container(deployment)["image"] == "chorus:0.1.0"
     assert {d["metadata"].get("namespace") for d in documents if d["kind"] != "Namespace"} == {
         "chorus"
     }
+
+
+def test_the_hpa_alone_sets_the_deployments_scale() -> None:
+    objs = _objects()
+    target = objs["HorizontalPodAutoscaler"]["spec"]["scaleTargetRef"]
+    assert target["name"] == objs["Deployment"]["metadata"]["name"]
+    # A `replicas` beside an HPA resets its scale on every `kubectl apply`.
+    assert "replicas" not in objs["Deployment"]["spec"]
+
+
+CLUSTER_SCOPED_KINDS = frozenset({"Namespace"})
+"""The only cluster-scoped kind the base and its components render."""
+
+
+def readme_overlay() -> tuple[str, dict[str, Any]]:
+    """The overlay deploy/README.md shows: its path (relative to the repository) and its spec."""
+    text = (DEPLOY / "README.md").read_text()
+    match = re.search(r"```yaml\n# (\S+/kustomization\.yaml)\n(.*?)```", text, re.DOTALL)
+    assert match, "deploy/README.md has no ```yaml overlay block"
+    return match.group(1), yaml.safe_load(match.group(2))
+
+
+def _in_a_copy_of_the_repo(tmp_path: Path, overlays: dict[str, dict[str, Any]]) -> Path:
+    """``deploy/k8s`` copied under ``tmp_path`` with ``overlays`` (path → spec) beside it."""
+    shutil.copytree(K8S, tmp_path / "deploy" / "k8s")
+    for path, spec in overlays.items():
+        (tmp_path / path).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / path).write_text(yaml.safe_dump(spec))
+    return tmp_path
+
+
+def _assert_one_namespace(documents: list[dict[str, Any]], expected: str) -> None:
+    (deployment,) = [d for d in documents if d["kind"] == "Deployment"]
+    assert deployment["metadata"]["namespace"] == expected
+    for document in documents:
+        if document["kind"] not in CLUSTER_SCOPED_KINDS:
+            where = f"{document['kind']}/{document['metadata']['name']}"
+            assert document["metadata"].get("namespace") == expected, where
+
+
+@kustomize
+def test_the_readme_overlay_puts_everything_in_one_namespace_with_its_image(
+    tmp_path: Path,
+) -> None:
+    path, spec = readme_overlay()
+    assert "namespace" not in spec, "the README's overlay relies on the base's namespace"
+    documents = _kustomize((_in_a_copy_of_the_repo(tmp_path, {path: spec}) / path).parent)
+    for document in documents:
+        _validate(document)
+    _assert_one_namespace(documents, "chorus")
+    kinds = {d["kind"] for d in documents}
+    assert {"PersistentVolumeClaim", "ServiceMonitor", "PrometheusRule", "ConfigMap"} <= kinds
+    (override,) = spec["images"]
+    (deployment,) = [d for d in documents if d["kind"] == "Deployment"]
+    assert override["name"] == "chorus"
+    assert _container(deployment)["image"] == f"{override['newName']}:{override['newTag']}"
+    (claim,) = [d for d in documents if d["kind"] == "PersistentVolumeClaim"]
+    volumes = deployment["spec"]["template"]["spec"]["volumes"]
+    claims = {
+        v["persistentVolumeClaim"]["claimName"] for v in volumes if "persistentVolumeClaim" in v
+    }
+    assert claims == {claim["metadata"]["name"]}
+
+
+@kustomize
+@pytest.mark.parametrize("layout", ["own-namespace", "nested-with-prefix"])
+def test_component_objects_follow_the_deployments_namespace(tmp_path: Path, layout: str) -> None:
+    path, spec = readme_overlay()
+    parent = Path(path).parent
+    components = {"components": spec["components"]}
+    if layout == "own-namespace":
+        overlays = {path: {**spec, "namespace": "staging", "namePrefix": "s-"}}
+        expected = "staging"
+    else:  # the namespace and a prefix come from an overlay below the one with the components
+        inner = str(parent.parent / "inner" / "kustomization.yaml")
+        inner_spec = {"resources": spec["resources"], "namespace": "prod", "namePrefix": "p-"}
+        overlays = {inner: inner_spec, path: {"resources": ["../inner"], **components}}
+        expected = "prod"
+    documents = _kustomize(_in_a_copy_of_the_repo(tmp_path, overlays) / parent)
+    _assert_one_namespace(documents, expected)
+    kinds = {d["kind"] for d in documents}
+    assert {"PersistentVolumeClaim", "ServiceMonitor", "PrometheusRule", "ConfigMap"} <= kinds
+
+
+@kustomize
+def test_an_overlays_image_reaches_the_pod_spec(tmp_path: Path) -> None:
+    # What `kustomize edit set image chorus=registry.example/team/chorus:1.2.3` writes.
+    image = {"name": "chorus", "newName": "registry.example/team/chorus", "newTag": "1.2.3"}
+    overlay = _overlay(tmp_path / "overlay", [])
+    spec = _yaml(overlay / "kustomization.yaml")
+    (overlay / "kustomization.yaml").write_text(yaml.safe_dump({**spec, "images": [image]}))
+    (deployment,) = [d for d in _kustomize(overlay) if d["kind"] == "Deployment"]
+    assert _container(deployment)["image"] == "registry.example/team/chorus:1.2.3"
 
 
 @kustomize
@@ -465,15 +562,58 @@ def test_compose_drive_command_is_accepted_by_the_chorus_cli() -> None:
 # --- Grafana and compose ------------------------------------------------------------------------
 
 
-def test_dashboard_panels_use_the_provisioned_datasource() -> None:
+def _dashboard_variables() -> dict[str, dict[str, Any]]:
+    dashboard = json.loads(DASHBOARD.read_text())
+    return {v["name"]: v for v in dashboard["templating"]["list"]}
+
+
+def test_dashboard_panels_use_the_datasource_variable() -> None:
     dashboard = json.loads(DASHBOARD.read_text())
     datasources = _yaml(GRAFANA / "provisioning" / "datasources" / "prometheus.yml")["datasources"]
-    uids = {d["uid"] for d in datasources}
+    variables = _dashboard_variables()
+    # A picker over every datasource of the provisioned type, so the dashboard imports into any
+    # Grafana (kube-prometheus-stack's uid is not compose's) without editing uids.
+    assert variables["datasource"]["type"] == "datasource"
+    assert variables["datasource"]["query"] in {d["type"] for d in datasources}
     ids = [p["id"] for p in dashboard["panels"]]
     assert len(ids) == len(set(ids)), "panel ids must be unique"
+    picked = {"type": "prometheus", "uid": "${datasource}"}
+    for panel in dashboard["panels"]:
+        if "datasource" in panel:
+            assert panel["datasource"] == picked, panel["title"]
+        for target in panel.get("targets", []):
+            assert target["datasource"] == picked, panel["title"]
+    for variable in variables.values():
+        if variable["type"] == "query":
+            assert variable["datasource"] == picked, variable["name"]
+
+
+def test_dashboard_series_are_filtered_by_namespace_and_job() -> None:
+    dashboard = json.loads(DASHBOARD.read_text())
+    assert {"namespace", "job", "model"} <= _dashboard_variables().keys()
     for panel in dashboard["panels"]:
         for target in panel.get("targets", []):
-            assert target["datasource"]["uid"] in uids, panel["title"]
+            for metric, matchers in _PROMQL_SELECTOR.findall(target["expr"]):
+                found = {(label, value) for label, _, value in _PROMQL_MATCHER.findall(matchers)}
+                assert ("namespace", "$namespace") in found, (panel["title"], metric)
+                # The controller's metrics come from the `chorus drive` job, not the server's.
+                if not metric.startswith("chorus_controller_"):
+                    assert ("job", "$job") in found, (panel["title"], metric)
+
+
+def test_every_alert_links_a_runbook_section() -> None:
+    headings = {
+        re.sub(r"[^a-z0-9 -]", "", line.lstrip("#").strip().lower()).replace(" ", "-")
+        for line in (DEPLOY / "README.md").read_text().splitlines()
+        if line.startswith("#")
+    }
+    alerts = [rule for group in rule_groups() for rule in group["rules"] if "alert" in rule]
+    assert alerts
+    for rule in alerts:
+        url = rule["annotations"]["runbook_url"]
+        page, anchor = url.split("#")
+        assert page == "deploy/README.md" and anchor == rule["alert"].lower(), url
+        assert anchor in headings, f"deploy/README.md has no section for {rule['alert']}"
 
 
 def test_dashboard_shows_traffic_latency_diversity_fallbacks_and_reloads() -> None:
@@ -575,8 +715,8 @@ def test_every_queried_metric_is_exported(exported_metrics: Exported) -> None:
 def test_every_label_matched_or_grouped_on_is_exported(exported_metrics: Exported) -> None:
     for expr in _all_expressions():
         for metric, label, operator, value in promql_label_matchers(expr):
-            if metric not in exported_metrics:
-                continue  # recorded or synthetic series, checked above
+            if metric not in exported_metrics or label in PROMETHEUS_TARGET_LABELS:
+                continue  # recorded or synthetic series (checked above), or a target label
             values = {labels.get(label) for labels in exported_metrics[metric]}
             assert values != {None}, f"{metric} has no label {label!r}"
             if operator == "=":
@@ -585,5 +725,6 @@ def test_every_label_matched_or_grouped_on_is_exported(exported_metrics: Exporte
         if names & recorded_names():
             continue  # a recorded series carries only the labels its rule kept
         available = {k for n in names for labels in exported_metrics.get(n, []) for k in labels}
+        available |= PROMETHEUS_TARGET_LABELS
         missing = promql_grouping_labels(expr) - available
         assert not missing, f"{expr!r} groups by labels no selected metric has: {missing}"

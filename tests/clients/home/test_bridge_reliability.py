@@ -1,6 +1,7 @@
 """The MQTT bridge under hostile input and unreliable networks (issue #28, items 1, 6, 7, 10, 15).
 
-Real parts only: Debian's mosquitto on a free loopback port (tests/test_bridge_mqtt.py's `Broker`),
+Real parts only: Debian's mosquitto on a free loopback port
+(tests/clients/home/test_bridge_mqtt.py's `Broker`),
 a real uvicorn server with the embedded default ensemble, and the bridge itself, in a thread
 (`MqttBridge.run`) or as the `chorus bridge mqtt` process. A network outage is a real TCP relay
 between the bridge and the broker that the test cuts (every connection closed, new ones refused)
@@ -39,8 +40,8 @@ from clients.home.bridge import (
     redact_url,
 )
 from tests import test_bridge_mqtt
+from tests.clients.home.test_bridge_mqtt import DEADLINE_S, MOSQUITTO, Broker, _reading_at
 from tests.service_fixtures import stop_process
-from tests.test_bridge_mqtt import DEADLINE_S, MOSQUITTO, Broker, _reading_at
 
 chorus_url = test_bridge_mqtt.chorus_url  # the module-scoped real server fixture, shared
 
@@ -432,7 +433,7 @@ def _bridge_cli(
     *arguments: str, env: dict[str, str] | None = None
 ) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "exporter.cli", "bridge", "mqtt", *arguments],
+        [sys.executable, "-m", "chorus.cli", "bridge", "mqtt", *arguments],
         capture_output=True, text=True, timeout=60, env=env,
     )  # fmt: skip
 
@@ -488,7 +489,7 @@ def test_the_password_from_the_environment_or_a_file_logs_in(
     else:
         (tmp_path / "secret").write_text(SECRET + "\n")
     command = [
-        sys.executable, "-m", "exporter.cli", "bridge", "mqtt", "--home", HOME, *options,
+        sys.executable, "-m", "chorus.cli", "bridge", "mqtt", "--home", HOME, *options,
         "--broker", f"mqtt://alice@127.0.0.1:{broker.port}", "--url", chorus_url,
         "--deadline", str(DEADLINE_S), "--no-clock-check", "--hours", "1", "--log-level", "debug",
     ]  # fmt: skip

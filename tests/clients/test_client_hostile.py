@@ -36,8 +36,6 @@ from clients.wire import retry_after_seconds
 pytest.register_assert_rewrite("tests.client_fixtures")
 from tests.client_fixtures import Reply, ScriptedServer, act_body  # noqa: E402
 
-pytest_plugins = ["tests.client_fixtures"]
-
 OBSERVATION = np.full(28, 0.5)
 LIMIT_BYTES = 1024 * 1024
 # What a hostile server sends at most before it stops by itself: far past every limit, so a
