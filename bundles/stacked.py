@@ -348,11 +348,10 @@ def write_bundle(
 
     The graphs pass ``onnx.checker``; onnxruntime must reproduce :func:`numpy_forward` on probe
     observations; the manifest is validated by :class:`bundles.manifest.Manifest` and checked
-    against
-    the weights (dimensions, member count, stochasticity, action bounds). Each file is written under
-    a temporary name and renamed into place, the manifest last, so a watching server never loads a
-    half-written bundle (a reader that catches the new graph before the new manifest sees a hash
-    mismatch, refuses it and keeps the old bundle).
+    against the weights (dimensions, member count, stochasticity, action bounds). Each file is
+    written under a temporary name and renamed into place, the manifest last, so a watching server
+    never loads a half-written bundle (a reader that catches the new graph before the new manifest
+    sees a hash mismatch, refuses it and keeps the old bundle).
 
     Args:
         out_dir: The bundle directory (``<model repository>/<name>``); created if missing.

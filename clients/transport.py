@@ -15,8 +15,7 @@ pool never see each other's deadlines.
 
 The one seam on httpx's internals: `HTTPTransport` keeps its httpcore pool in `_pool`; the
 constructor checks that it still does and fails loudly otherwise (tests/clients/test_client.py
-builds
-one in every run).
+builds one in every run), and pyproject.toml bounds httpx below its next minor release.
 """
 
 from __future__ import annotations

@@ -11,9 +11,8 @@ virtual environment after changing the ``serve`` extra or upgrading it:
     .venv/bin/python deploy/lock.py
 
 tests/deploy/test_dockerfile.py replays the build with this file and checks that pip installs
-exactly it.
-No hashes: they would have to come from the index's files, not from an installed environment.
-"""
+exactly it. No hashes: they would have to come from the index's files, not from an installed
+environment."""
 
 from __future__ import annotations
 

@@ -101,8 +101,7 @@ def shared_action(
 
     Both the Gymnasium trainer (:class:`ActionEnsembleTrainer`) and the CityLearn one
     (``research.seed001.citylearn_ensemble``) act through this function, so the modes mean one
-    thing.
-    """
+    thing."""
     if mode == "alternately_persistent":
         return proposals[:, episode % proposals.shape[1]]
     if mode == "online":

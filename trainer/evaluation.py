@@ -231,13 +231,12 @@ def served_policy(
     Its members (onnxruntime) are combined under the manifest's default strategy by
     ``bundles.aggregation``, blended with the bundle's ``planner.onnx`` if it has one
     (``bundles.aggregation.blend_planner``), each action is rounded as the server writes it into
-    JSON (``bundles.numbers.to_json_numbers``); then, as ``clients.controller`` does, blended with
-    a rule if ``rule_blend`` is a weight α, ``(1 − α)·action + α·rule`` (``blend_rule``, a
-    ``clients.sim.blend.BLEND_RULES`` name: the hand rule or the stochastic DP), and bounded
-    by ``clients.guard`` if ``discharge_guard`` is a share, each step clipped to the bounds.
-    Driving this policy in-process gives the same scores as ``chorus drive`` over HTTP, bit for
-    bit (``tests/clients/test_guard.py``). ``strategy`` overrides the manifest's default, as a
-    request's
+    JSON (``bundles.numbers.to_json_numbers``); then, as ``clients.controller`` does, blended with a
+    rule if ``rule_blend`` is a weight α, ``(1 − α)·action + α·rule`` (``blend_rule``, a
+    ``clients.sim.blend.BLEND_RULES`` name: the hand rule or the stochastic DP), and bounded by
+    ``clients.guard`` if ``discharge_guard`` is a share, each step clipped to the bounds. Driving
+    this policy in-process gives the same scores as ``chorus drive`` over HTTP, bit for bit
+    (``tests/clients/test_guard.py``). ``strategy`` overrides the manifest's default, as a request's
     ``strategy`` does (strategies with parameters are served with their defaults).
 
     Returns:

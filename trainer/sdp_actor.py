@@ -5,22 +5,20 @@
     python -m trainer.sdp_actor --out mine.onnx --history home.csv --capacity-kwh 10  # own data
     chorus compose spec.json --out service/models/sdp    # spec: {"onnx": "sdp.onnx"}
 
-The graph computes what `clients.sim.sdp.SdpPolicy.__call__` computes, in float64 from the
-float32 observation: the same tables, candidates, battery model, tie rule and clip, so the
-served action equals the numpy policy's to float rounding (`tests/clients/sim/test_sdp.py` compares
-them).
-Non-finite rows, which the numpy policy answers with 0, never reach it: the service refuses
-them with a 4xx.
-``--history FILE`` (repeatable: one file per home, or per stretch of one) fits it on a home's own
-hourly record instead of fold 1's sources: a CSV whose header names at least
+The graph computes what `clients.sim.sdp.SdpPolicy.__call__` computes, in float64 from the float32
+observation: the same tables, candidates, battery model, tie rule and clip, so the served action
+equals the numpy policy's to float rounding (`tests/clients/sim/test_sdp.py` compares them).
+Non-finite rows, which the numpy policy answers with 0, never reach it: the service refuses them
+with a 4xx. ``--history FILE`` (repeatable: one file per home, or per stretch of one) fits it on a
+home's own hourly record instead of fold 1's sources: a CSV whose header names at least
 ``clients.sim.sdp.HISTORY_FIELDS`` — ``hour`` (1–24, CityLearn's), ``non_shiftable_load`` and
 ``solar_generation`` (kWh in the hour), ``electricity_pricing`` ($/kWh) and ``carbon_intensity``
-(kg/kWh) — one row per hour in time order; other columns are ignored, an empty cell is a gap.
-Pairs across a gap or a skipped hour are dropped (`clients.sim.sdp.history_pairs`), and every
-clock hour needs ``MIN_SAMPLES`` pairs, so about three weeks of record at the least. With
-``--fit-buildings`` too, the home's pairs are pooled with those buildings' train split:
-``research/training/sdp/own_history.md`` measured that pooled fit below both the home's own
-and the sources' alone.
+(kg/kWh) — one row per hour in time order; other columns are ignored, an empty cell is a gap. Pairs
+across a gap or a skipped hour are dropped (`clients.sim.sdp.history_pairs`), and every clock hour
+needs ``MIN_SAMPLES`` pairs, so about three weeks of record at the least. With ``--fit-buildings``
+too, the home's pairs are pooled with those buildings' train split:
+``research/training/sdp/own_history.md`` measured that pooled fit below both the home's own and the
+sources' alone.
 
 Its one input is ``[batch, 4]``: ``hour``, ``non_shiftable_load``, ``solar_generation`` and
 ``electrical_storage_soc``, declared in the file's ``chorus.*`` metadata

@@ -1,8 +1,8 @@
 """The MQTT bridge under hostile input and unreliable networks (issue #28, items 1, 6, 7, 10, 15).
 
 Real parts only: Debian's mosquitto on a free loopback port
-(tests/clients/home/test_bridge_mqtt.py's `Broker`),
-a real uvicorn server with the embedded default ensemble, and the bridge itself, in a thread
+(tests/clients/home/test_bridge_mqtt.py's `Broker`), a real uvicorn server with the embedded
+default ensemble, and the bridge itself, in a thread
 (`MqttBridge.run`) or as the `chorus bridge mqtt` process. A network outage is a real TCP relay
 between the bridge and the broker that the test cuts (every connection closed, new ones refused)
 and restores, as ``ss -K`` plus a firewall would. Every wait is bounded.
