@@ -84,8 +84,9 @@ def run(args: argparse.Namespace) -> int:
     # client-only install (httpx + numpy), which has neither uvicorn nor pydantic.
     try:
         import uvicorn
+        from pydantic import ValidationError
 
-        from service.settings import Settings
+        from service.settings import Settings, describe_invalid
     except ImportError as exc:
         print(
             f"chorus serve needs the serving extra ({exc.name} is missing): "
@@ -100,7 +101,19 @@ def run(args: argparse.Namespace) -> int:
     if args.watch:
         os.environ["CHORUS_WATCH"] = "true"
     _warn_if_no_default()
-    settings = Settings()  # a bad CHORUS_* value fails here, once, not in every worker
+    # A bad CHORUS_* value or a missing repository fails here, once, not in every worker.
+    try:
+        settings = Settings()
+    except ValidationError as exc:
+        print(f"chorus serve: {describe_invalid(exc)}", file=sys.stderr)
+        return 2
+    if not settings.model_dir.is_dir():
+        print(
+            f"chorus serve: model directory {settings.model_dir} does not exist or is not a "
+            "directory (--model-dir / CHORUS_MODEL_DIR)",
+            file=sys.stderr,
+        )
+        return 2
     own_metrics_dir = _prepare_metrics_dir(args.workers)
     try:
         uvicorn.run(

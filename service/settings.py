@@ -10,12 +10,15 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from bundles.aggregation import STRATEGIES
 
 LogLevel = Literal["critical", "error", "warning", "info", "debug"]
+
+PRINTABLE_ASCII_MIN, PRINTABLE_ASCII_MAX = 0x20, 0x7E
+"""The characters a bearer key may hold (space to tilde)."""
 
 
 def embedded_model_dir() -> Path:
@@ -32,10 +35,12 @@ class Settings(BaseSettings):
     """Model repository: one sub-directory per bundle. Defaults to the embedded repository."""
 
     api_keys: Annotated[tuple[SecretStr, ...], NoDecode] = ()
-    """Comma-separated bearer keys for ``/v1`` and ``/v2`` inference calls; empty = open."""
+    """Comma-separated bearer keys for ``/v1`` and ``/v2`` inference calls; unset or empty = open.
+    A value naming no key (``,``) or a key outside printable ASCII is refused at start."""
 
     admin_keys: Annotated[tuple[SecretStr, ...], NoDecode] = ()
-    """Comma-separated bearer keys for admin calls (reload); empty = admin calls refused."""
+    """Comma-separated bearer keys for admin calls (reload); unset or empty = admin calls refused.
+    Checked like ``api_keys``."""
 
     default_strategy: str | None = None
     """Strategy used when a request names none and the bundle supports it; unset = the bundle's
@@ -87,10 +92,35 @@ class Settings(BaseSettings):
     @field_validator("api_keys", "admin_keys", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
-        # The environment gives "k1,k2"; Python callers may pass a list or tuple.
+        # The environment gives "k1,k2"; Python callers may pass a list or tuple. Blank entries
+        # between keys are dropped, but a value that is set and names no key at all (",", " , ")
+        # is a mistake that must not leave the server open: it is refused.
         if isinstance(value, str):
-            return tuple(k.strip() for k in value.split(",") if k.strip())
+            keys = tuple(k.strip() for k in value.split(",") if k.strip())
+            if value and not keys:
+                raise ValueError(
+                    f"{value!r} names no key (comma-separated keys; leave it unset or empty "
+                    "for none)"
+                )
+            return keys
         return value
+
+    @field_validator("api_keys", "admin_keys")
+    @classmethod
+    def _usable_keys(cls, keys: tuple[SecretStr, ...]) -> tuple[SecretStr, ...]:
+        # A key that cannot travel in an `Authorization` header could never match: HTTP header
+        # values are Latin-1 bytes and clients send ASCII. Which key is at fault is said by
+        # position, never by value.
+        for position, key in enumerate(keys, start=1):
+            secret = key.get_secret_value()
+            if not secret.strip():
+                raise ValueError(f"key {position} is blank")
+            if not all(PRINTABLE_ASCII_MIN <= ord(char) <= PRINTABLE_ASCII_MAX for char in secret):
+                raise ValueError(
+                    f"key {position} has a character outside printable ASCII, which no client "
+                    "can send in an Authorization header"
+                )
+        return keys
 
     @field_validator("default_strategy")
     @classmethod
@@ -98,3 +128,16 @@ class Settings(BaseSettings):
         if value is not None and value not in STRATEGIES:
             raise ValueError(f"unknown strategy {value!r}; expected one of {', '.join(STRATEGIES)}")
         return value
+
+
+def describe_invalid(exc: ValidationError) -> str:
+    """One line naming each bad ``CHORUS_*`` variable and what is wrong, never its value.
+
+    Pydantic's own text repeats the input, which for the key variables is the secret itself.
+    """
+    problems = []
+    for error in exc.errors(include_input=False, include_url=False):
+        field = str(error["loc"][0]) if error["loc"] else ""
+        name = f"CHORUS_{field.upper()}" if field else "settings"
+        problems.append(f"{name}: {error['msg']}")
+    return "; ".join(problems)
