@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import importlib
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -41,11 +42,25 @@ from service.version import version
 
 logger = logging.getLogger(__name__)
 
-try:  # FastAPI 0.16x puts layers of its own in front of every route; older versions have neither
-    from fastapi._body_limit import AppBodyLimitMiddleware
-    from fastapi.telemetry._asgi import ExceptionTelemetryMiddleware
-except ImportError:  # pragma: no cover - depends on the installed FastAPI
-    AppBodyLimitMiddleware = ExceptionTelemetryMiddleware = None  # type: ignore[assignment,misc]
+FRAMEWORK_LAYERS = {
+    "telemetry": ("fastapi.telemetry._asgi", "ExceptionTelemetryMiddleware"),
+    "body_limit": ("fastapi._body_limit", "AppBodyLimitMiddleware"),
+}
+"""FastAPI's own per-request layers that `ChorusAPI` unlinks when idle: (module, class) each.
+
+Private modules of the FastAPI pinned in pyproject.toml (``fastapi<0.169``); older versions have
+neither. Should one move, the layer just stays in the stack (correct, a little slower) and
+tests/test_framework_seams.py fails, naming the module."""
+
+
+def _framework_layer(key: str) -> type[Any] | None:
+    module, name = FRAMEWORK_LAYERS[key]
+    try:
+        layer: type[Any] = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError):  # pragma: no cover - depends on the installed FastAPI
+        return None
+    return layer
+
 
 TELEMETRY_OFF: Any = {"tracing": False, "metrics": False, "logs": False}
 """FastAPI's native telemetry switched off (``Settings.native_telemetry`` false)."""
@@ -66,13 +81,11 @@ class ChorusAPI(FastAPI):
 
     def build_middleware_stack(self) -> ASGIApp:
         stack = super().build_middleware_stack()
+        needed = {"telemetry": self.native_telemetry, "body_limit": self.max_body_size is not None}
         idle = tuple(
             layer
-            for layer, needed in (
-                (ExceptionTelemetryMiddleware, self.native_telemetry),
-                (AppBodyLimitMiddleware, self.max_body_size is not None),
-            )
-            if layer is not None and not needed
+            for key, is_needed in needed.items()
+            if not is_needed and (layer := _framework_layer(key)) is not None
         )
         parent: Any = None
         node: Any = stack

@@ -40,6 +40,11 @@ NOT_FOUND = "not_found"
 METHOD_NOT_ALLOWED = "method_not_allowed"
 BUNDLE_REFUSED = "bundle_refused"
 INTERNAL_ERROR = "internal_error"
+INVALID_HTTP = "invalid_http"
+"""A request the HTTP parser could not read (uvicorn answers 400 and closes the connection)."""
+UNSUPPORTED_CONTENT_ENCODING = "unsupported_content_encoding"
+INVALID_CONTENT_ENCODING = "invalid_content_encoding"
+UNSUPPORTED_TRANSFER_CODING = "unsupported_transfer_coding"
 
 _FRAMEWORK_CODES = {404: NOT_FOUND, 405: METHOD_NOT_ALLOWED, 413: BODY_TOO_LARGE}
 

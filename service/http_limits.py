@@ -15,6 +15,14 @@ holds its descriptor until the client leaves, and enough of them exhaust the des
   plain close if nothing of it arrived). Idle keep-alive connections still close after uvicorn's
   ``timeout_keep_alive``, which the server's processing time never counts against.
 
+Bytes the parser refuses (a malformed request line, header or chunk size) get uvicorn's 400, here
+in the service's JSON error shape with ``Chorus-Error-Code: invalid_http`` (uvicorn's own is
+text/plain); every answer given here carries that header.
+
+This module reaches into uvicorn's httptools protocol (pinned in pyproject.toml;
+tests/test_framework_seams.py names what moved if it does): uvicorn has no public hook for a head
+bound or a request deadline, and these must act before the ASGI app sees a request.
+
 Per request this adds a length comparison per received chunk and one timer, as uvicorn's own
 keep-alive timer does. Select it by import string (``--http service.http_limits:…``), which also
 survives the pickling of uvicorn's config into worker processes.
@@ -28,9 +36,10 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
-from uvicorn._types import ASGIReceiveCallable, ASGISendCallable, Scope
+from starlette.types import Receive, Scope, Send
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
+from service.errors import ERROR_CODE_HEADER, INVALID_HTTP
 from service.settings import Settings
 
 HEADERS_TOO_LARGE = "headers_too_large"
@@ -62,11 +71,12 @@ def error_body(code: str, message: str) -> bytes:
     return json.dumps({"error": {"code": code, "message": message}}).encode()
 
 
-def error_head(body: bytes) -> list[tuple[bytes, bytes]]:
+def error_head(code: str, body: bytes) -> list[tuple[bytes, bytes]]:
     """Headers of an error answer that also ends the connection."""
     return [
         (b"content-type", b"application/json"),
         (b"content-length", str(len(body)).encode()),
+        (ERROR_CODE_HEADER.lower().encode(), code.encode()),
         (b"connection", b"close"),
     ]
 
@@ -132,7 +142,7 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
         responding = cycle is not None and cycle.response_started and not cycle.response_complete
         if self.partial and not responding:
             message = f"request not received within {self.limits.request_timeout_s:g} s"
-            self._answer_and_close(408, error_body(REQUEST_TIMEOUT, message))
+            self._answer_and_close(408, REQUEST_TIMEOUT, message)
         else:
             self.transport.close()
 
@@ -154,7 +164,7 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
                 f"request head exceeds {self.limits.max_header_bytes} bytes "
                 "(request line and headers; CHORUS_MAX_HEADER_BYTES)"
             )
-            self._answer_and_close(431, error_body(HEADERS_TOO_LARGE, message))
+            self._answer_and_close(431, HEADERS_TOO_LARGE, message)
             return
         self.data_received(data[room:])
 
@@ -170,19 +180,36 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
         finally:
             self.app = app
 
-    async def _too_many_headers(
-        self, scope: Scope, receive: ASGIReceiveCallable, send: ASGISendCallable
-    ) -> None:
+    async def _too_many_headers(self, scope: Scope, receive: Receive, send: Send) -> None:
         message = (
             f"request has {len(self.headers)} headers, more than {self.limits.max_headers} "
             "(CHORUS_MAX_HEADERS)"
         )
         body = error_body(HEADERS_TOO_LARGE, message)
-        await send({"type": "http.response.start", "status": 431, "headers": error_head(body)})
+        head = error_head(HEADERS_TOO_LARGE, body)
+        await send({"type": "http.response.start", "status": 431, "headers": head})
         await send({"type": "http.response.body", "body": body, "more_body": False})
 
-    def _answer_and_close(self, status: int, body: bytes) -> None:
+    # --- the parser's own refusals ----------------------------------------------------------------
+
+    def send_400_response(self, msg: str) -> None:
+        """uvicorn's answer to bytes the parser refuses, in the service's JSON error shape.
+
+        uvicorn calls this (in place of the app) for a malformed request line, header or chunked
+        body, with a fixed message; the app never sees the request. The shape is always
+        ``{"error": {"code", "message"}}``, even under ``/v2``: the path of an unparsable request
+        is not known.
+        """
+        message = (
+            "malformed HTTP request (request line, header or chunked body); uvicorn: "
+            + msg.rstrip(".")
+        )
+        self._answer_and_close(400, INVALID_HTTP, message)
+
+    def _answer_and_close(self, status: int, code: str, message: str) -> None:
         """Write a whole response outside any ASGI cycle, then close (the parser state is lost)."""
-        head = b"".join(name + b": " + value + b"\r\n" for name, value in error_head(body))
+        body = error_body(code, message)
+        headers = [*self.server_state.default_headers, *error_head(code, body)]
+        head = b"".join(name + b": " + value + b"\r\n" for name, value in headers)
         self.transport.write(STATUS_LINE[status] + head + b"\r\n" + body)
         self.transport.close()
