@@ -150,6 +150,7 @@ def create_app(settings: Settings) -> FastAPI:
         max_body_bytes=settings.max_body_bytes,
         access_log=settings.access_log,
         metric_buffer=metric_buffer,
+        get_routes=lambda: app.router.routes,
     )
     # The inference routes first: the router tries routes in order, and they carry the traffic.
     routers = [models.inference, oip.inference, health.router, models.router, oip.router]

@@ -1,4 +1,5 @@
-"""One pure-ASGI middleware around every request: request id, body limit, metrics, access log, 500s.
+"""One pure-ASGI middleware around every request: request id, body limit and codings, HEAD, metrics,
+access log, 500s.
 
 `service.app` adds it with ``app.add_middleware`` before anything else, so it is the innermost of
 the user middleware: it sees every route (the inference routes too) and what a deployment adds
@@ -11,23 +12,45 @@ a few counters without re-wrapping the request or the response.
   echoed in the response and tags every log line written while serving the request.
 * **Body limit**: a ``Content-Length`` above the limit is answered 413 without reading the body; a
   chunked body is counted as it arrives and cut off at the limit.
+* **Body codings**: a ``Content-Encoding`` of gzip or deflate is decoded as the body arrives, the
+  decoded body bounded by the same limit (413; `service.content_coding`); another coding is a 415
+  naming it, with ``Accept-Encoding``. A ``Transfer-Encoding`` other than ``chunked`` is a 501
+  (the parser would pass a compressed body on as if it were plain).
+* **HEAD**: served wherever a ``GET`` route matches, as that ``GET`` without its body (FastAPI's
+  routes take no ``HEAD`` of their own); elsewhere the router's 405 stands.
 * **Metrics**: ``chorus_requests_total`` and ``chorus_request_duration_seconds``, skipping the
   health and metrics endpoints. Routes put the model and strategy they served in ``request.state``.
 * **Errors**: an exception no handler answered is logged with its traceback and becomes a JSON 500
-  carrying the request id (before FastAPI's outer ``ServerErrorMiddleware`` would see it).
+  carrying the request id (before FastAPI's outer ``ServerErrorMiddleware`` would see it). A client
+  that left before its request was read is no error of ours: counted as 499
+  (:data:`CLIENT_CLOSED_REQUEST`), logged at info without a traceback.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import re
 import time
-from collections.abc import Awaitable, Callable, MutableMapping
+from collections.abc import Awaitable, Callable, MutableMapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-from service import metrics
-from service.errors import BODY_TOO_LARGE, ServiceError, error_response, internal_error_response
+from starlette.requests import ClientDisconnect
+from starlette.responses import Response
+from starlette.routing import BaseRoute, Match
+
+from service import content_coding, metrics
+from service.errors import (
+    BODY_TOO_LARGE,
+    INVALID_CONTENT_ENCODING,
+    UNSUPPORTED_CONTENT_ENCODING,
+    UNSUPPORTED_TRANSFER_CODING,
+    ServiceError,
+    error_response,
+    internal_error_response,
+)
 from service.log import request_id_var
 
 logger = logging.getLogger("service.access")
@@ -44,6 +67,10 @@ UNMETERED_PATHS = frozenset(
     {"/healthz", "/readyz", "/metrics", "/v2/health/live", "/v2/health/ready"}
 )
 """Probes and scrapes: not counted in the request metrics (they would drown the real traffic)."""
+CLIENT_CLOSED_REQUEST = 499
+"""The status recorded (``chorus_requests_total``, the access log) for a request whose client left
+before sending all of it: nginx's "client closed request". Nothing is sent; it is the client's
+doing, so it counts as a 4xx, never as a server error."""
 
 
 class RequestMiddleware:
@@ -56,19 +83,22 @@ class RequestMiddleware:
         max_body_bytes: int,
         access_log: bool,
         metric_buffer: metrics.MetricBuffer,
+        get_routes: Callable[[], Sequence[BaseRoute]] = tuple,
     ) -> None:
         """Wrap ``app``.
 
         Args:
             app: The application (the middleware stack below this one).
-            max_body_bytes: Largest request body accepted.
+            max_body_bytes: Largest request body accepted (encoded, and again decoded).
             access_log: Log one line per request.
             metric_buffer: Where the request metrics are recorded (the app's).
+            get_routes: The app's routes (for ``HEAD``: served where a ``GET`` route matches).
         """
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.access_log = access_log
         self.metric_buffer = metric_buffer
+        self.get_routes = get_routes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -80,6 +110,7 @@ class RequestMiddleware:
         header = (REQUEST_ID_HEADER, request_id.encode())
         status = 0  # of the response once it started; 0 before
         complete = False  # whether the whole response has been sent
+        head_only = scope["method"] == "HEAD"
 
         # One wrapper each around send and receive (they run twice per request).
         async def send_with_id(message: Message) -> None:
@@ -89,27 +120,49 @@ class RequestMiddleware:
                 message["headers"] = [*message.get("headers", ()), header]
             else:
                 complete = not message.get("more_body", False)
+                if head_only:  # the GET answer's head, Content-Length included, and no body
+                    message = {**message, "body": b""}
             await send(message)
 
         received = 0
+        disconnected = False
 
         async def limited_receive() -> Message:
-            nonlocal received
+            nonlocal received, disconnected
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_body_bytes:
                     raise ServiceError(413, BODY_TOO_LARGE, self._too_large())
+            elif message["type"] == "http.disconnect":
+                disconnected = True
             return message
 
         try:
-            declared = _content_length(scope)
-            if declared is not None and declared > self.max_body_bytes:
-                refusal = error_response(413, BODY_TOO_LARGE, self._too_large(), path=scope["path"])
+            framing = _Framing.of(scope)
+            refusal = self._refusal(scope["path"], framing)
+            if refusal is not None:
                 await _reply(refusal, send_with_id)
                 return
-            await self.app(scope, limited_receive, send_with_id)
-        except Exception:
+            inner_scope: Scope = scope
+            inner_receive: Receive = limited_receive
+            codings = framing.codings  # known to be valid: _refusal checked them
+            if codings:
+                inner_scope, inner_receive = self._decoding(scope, codings, limited_receive)
+            if head_only and self._get_matches(scope):
+                inner_scope = {**inner_scope, "method": "GET"}
+            await self.app(inner_scope, inner_receive, send_with_id)
+        except Exception as exc:
+            if disconnected or isinstance(exc, ClientDisconnect):
+                # The client left before sending its whole request (or sent bytes the parser
+                # refused, which uvicorn answered itself): nothing to answer, nothing of ours
+                # failed.
+                status = status or CLIENT_CLOSED_REQUEST
+                logger.info(
+                    "client disconnected before its request was read",
+                    extra={"path": scope.get("path")},
+                )
+                return
             logger.exception("unhandled error", extra={"path": scope.get("path")})
             if complete:
                 return  # the client has its whole answer; failing afterwards is ours to log
@@ -117,8 +170,65 @@ class RequestMiddleware:
                 raise  # the client already has a status line; the server will drop the connection
             await _reply(internal_error_response(scope["path"]), send_with_id)
         finally:
+            if not status and disconnected:
+                status = CLIENT_CLOSED_REQUEST
             self._record(scope, status or 500, time.perf_counter() - started)
             request_id_var.reset(token)
+
+    def _refusal(self, path: str, framing: _Framing) -> Response | None:
+        """The answer to a request refused on its head alone (before the app sees it), if any."""
+        declared = framing.content_length
+        if declared is not None and declared > self.max_body_bytes:
+            return error_response(413, BODY_TOO_LARGE, self._too_large(), path=path)
+        for value in framing.transfer_encoding:
+            codings = [t.strip().lower() for t in value.split(b",")]
+            if any(coding != b"chunked" for coding in codings):
+                # uvicorn's parser reads the chunked framing and leaves the rest to the app; a
+                # body still compressed inside it would be read as if it were not.
+                message = (
+                    f"Transfer-Encoding {value.decode('latin-1')!r} is not supported; "
+                    "only chunked is"
+                )
+                headers = {"Connection": "close"}
+                return error_response(501, UNSUPPORTED_TRANSFER_CODING, message, headers, path=path)
+        try:
+            _ = framing.codings  # parsed here so that an unknown one is refused before the app
+        except content_coding.UnsupportedCoding as exc:
+            headers = {"Accept-Encoding": content_coding.SUPPORTED}
+            return error_response(415, UNSUPPORTED_CONTENT_ENCODING, str(exc), headers, path=path)
+        return None
+
+    def _decoding(
+        self, scope: Scope, codings: list[str], receive: Receive
+    ) -> tuple[Scope, Receive]:
+        """The scope and ``receive`` an encoded body is decoded through, bounded like any body."""
+        decoder = content_coding.BodyDecoder(codings, self.max_body_bytes)
+
+        async def decoding_receive() -> Message:
+            message = await receive()
+            if message["type"] == "http.request":
+                try:
+                    body = decoder.feed(message.get("body", b""))
+                    if not message.get("more_body", False):
+                        decoder.finish()
+                except content_coding.DecodedTooLarge as exc:
+                    raise ServiceError(
+                        413, BODY_TOO_LARGE, f"{exc} (CHORUS_MAX_BODY_BYTES)"
+                    ) from None
+                except content_coding.InvalidCoding as exc:
+                    raise ServiceError(400, INVALID_CONTENT_ENCODING, str(exc)) from None
+                message = {**message, "body": body}
+            return message
+
+        # The app sees the decoded body: the encoded one's length and coding no longer apply.
+        encoded_only = (b"content-encoding", b"content-length")
+        headers = [(n, v) for n, v in scope["headers"] if n not in encoded_only]
+        return {**scope, "headers": headers}, decoding_receive
+
+    def _get_matches(self, scope: Scope) -> bool:
+        """Whether a ``GET`` route serves this ``HEAD`` request's path (then it is served so)."""
+        probe = {**scope, "method": "GET"}
+        return any(route.matches(probe)[0] is Match.FULL for route in self.get_routes())
 
     def _too_large(self) -> str:
         return (
@@ -154,14 +264,35 @@ def _request_id(scope: Scope) -> str:
     return os.urandom(16).hex()  # 128 random bits, like uuid4().hex at a third of the cost
 
 
-def _content_length(scope: Scope) -> int | None:
-    for name, value in scope.get("headers", ()):
-        if name == b"content-length":
-            try:
-                return int(value)
-            except ValueError:
-                return None
-    return None
+@dataclass(frozen=True)
+class _Framing:
+    """The headers that say how a request's body is framed and encoded, read in one pass."""
+
+    content_length: int | None
+    transfer_encoding: tuple[bytes, ...]
+    content_encoding: tuple[bytes, ...]
+
+    @classmethod
+    def of(cls, scope: Scope) -> _Framing:
+        length: int | None = None
+        transfer: list[bytes] = []
+        content: list[bytes] = []
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length" and length is None:
+                with contextlib.suppress(ValueError):  # the parser refuses those before us
+                    length = int(value)
+            elif name == b"transfer-encoding":
+                transfer.append(value)
+            elif name == b"content-encoding":
+                content.append(value)
+        return cls(length, tuple(transfer), tuple(content))
+
+    @property
+    def codings(self) -> list[str]:
+        """The content codings (:func:`service.content_coding.parse_codings`)."""
+        if not self.content_encoding:
+            return []
+        return content_coding.parse_codings(self.content_encoding)
 
 
 async def _reply(response: Any, send: Send) -> None:
