@@ -10,6 +10,7 @@ from starlette.responses import JSONResponse, Response
 
 from service import metrics
 from service.deps import RegistryDep
+from service.registry import REPOSITORY
 
 router = APIRouter(tags=["health"])
 
@@ -21,12 +22,16 @@ class Liveness(BaseModel):
 
 
 class Readiness(BaseModel):
-    """Answer of ``GET /readyz`` (200 when ready, 503 when not; docs/design.md §3)."""
+    """Answer of ``GET /readyz`` (200 when ready, 503 when not; docs/design.md §3).
+
+    Open to all, so it names bundles only: why a bundle was refused (paths, file contents,
+    hashes) is in the server log ("bundle refused"), never here; the versions are in ``/v1/models``.
+    """
 
     ready: bool
     models: list[str] = Field(description="The bundles serving now.")
     problems: list[str] = Field(
-        description="Why not ready: each bundle directory that serves nothing, and its reason."
+        description="Why not ready: each bundle directory that serves nothing, by name."
     )
 
 
@@ -48,8 +53,14 @@ async def healthz() -> dict[str, str]:
 async def readyz(registry: RegistryDep) -> JSONResponse:
     """200 when every bundle directory of the repository serves a version; 503 naming those
     that serve nothing otherwise. A refused update of a serving bundle keeps it ready."""
-    problems = registry.readiness_problems()
-    body = {"ready": not problems, "models": registry.names(), "problems": problems}
+    failures, models = registry.failures(), registry.names()
+    if REPOSITORY in failures:
+        problems = ["the model repository does not exist; the server log names it"]
+    else:
+        problems = [f"{name}: refused; the server log has the reason" for name in sorted(failures)]
+    if not models and not problems:
+        problems = ["no bundles in the model repository; pass --model-dir / CHORUS_MODEL_DIR"]
+    body = {"ready": not problems, "models": models, "problems": problems}
     return JSONResponse(body, status_code=200 if not problems else 503)
 
 
