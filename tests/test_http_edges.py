@@ -19,6 +19,8 @@ from pathlib import Path
 
 import httpx
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from service.app import create_app
 from service.settings import Settings
@@ -313,3 +315,23 @@ def test_a_missing_repository_is_not_named_by_readiness(tmp_path: Path) -> None:
     assert response.json()["problems"] == [
         "the model repository does not exist; the server log names it"
     ]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    body=st.one_of(
+        st.binary(max_size=300),
+        st.binary(max_size=300).map(gzip.compress).map(lambda b: b[: len(b) // 2]),
+        st.binary(max_size=300).map(zlib.compress),
+    ),
+    coding=st.sampled_from(["gzip", "deflate", "gzip, deflate", "x-gzip", "identity", "br", ""]),
+    path=st.sampled_from([ACT, "/v1/models/default/act/batch", "/v2/models/default/infer"]),
+)
+def test_no_encoded_body_causes_a_5xx(server: Server, body: bytes, coding: str, path: str) -> None:
+    response = httpx.post(
+        f"{server.url}{path}",
+        content=body,
+        headers={"Content-Type": "application/json", "Content-Encoding": coding},
+    )
+    assert response.status_code < 500, response.text
+    assert response.status_code == 200 or "chorus-error-code" in response.headers
