@@ -125,17 +125,19 @@ class RequestMiddleware:
             await send(message)
 
         received = 0
-        disconnected = False
+        body_complete = False
+        disconnected = False  # the client left before its whole body arrived
 
         async def limited_receive() -> Message:
-            nonlocal received, disconnected
+            nonlocal received, body_complete, disconnected
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
+                body_complete = not message.get("more_body", False)
                 if received > self.max_body_bytes:
                     raise ServiceError(413, BODY_TOO_LARGE, self._too_large())
             elif message["type"] == "http.disconnect":
-                disconnected = True
+                disconnected = not body_complete
             return message
 
         try:
