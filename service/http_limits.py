@@ -195,8 +195,9 @@ class GuardedHttpToolsProtocol(HttpToolsProtocol):
     def send_400_response(self, msg: str) -> None:
         """uvicorn's answer to bytes the parser refuses, in the service's JSON error shape.
 
-        uvicorn calls this (in place of the app) for a malformed request line, header or chunked
-        body, with a fixed message; the app never sees the request. The shape is always
+        uvicorn calls this for a malformed request line, header or chunk size, with a fixed
+        message, and closes; an app already reading the body sees a disconnect (counted 499 by
+        `service.middleware`). The shape is always
         ``{"error": {"code", "message"}}``, even under ``/v2``: the path of an unparsable request
         is not known.
         """
