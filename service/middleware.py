@@ -28,13 +28,11 @@ a few counters without re-wrapping the request or the response.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import re
 import time
 from collections.abc import Awaitable, Callable, MutableMapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from starlette.requests import ClientDisconnect
@@ -141,14 +139,18 @@ class RequestMiddleware:
             return message
 
         try:
-            framing = _Framing.of(scope)
-            refusal = self._refusal(scope["path"], framing)
+            declared, transfer_codings, content_codings = _body_headers(scope)
+            refusal: Response | None = None
+            codings: list[str] = []
+            if declared is not None and declared > self.max_body_bytes:
+                refusal = error_response(413, BODY_TOO_LARGE, self._too_large(), path=scope["path"])
+            elif transfer_codings or content_codings:
+                refusal, codings = _check_codings(scope["path"], transfer_codings, content_codings)
             if refusal is not None:
                 await _reply(refusal, send_with_id)
                 return
             inner_scope: Scope = scope
             inner_receive: Receive = limited_receive
-            codings = framing.codings  # known to be valid: _refusal checked them
             if codings:
                 inner_scope, inner_receive = self._decoding(scope, codings, limited_receive)
             if head_only and self._get_matches(scope):
@@ -176,29 +178,6 @@ class RequestMiddleware:
                 status = CLIENT_CLOSED_REQUEST
             self._record(scope, status or 500, time.perf_counter() - started)
             request_id_var.reset(token)
-
-    def _refusal(self, path: str, framing: _Framing) -> Response | None:
-        """The answer to a request refused on its head alone (before the app sees it), if any."""
-        declared = framing.content_length
-        if declared is not None and declared > self.max_body_bytes:
-            return error_response(413, BODY_TOO_LARGE, self._too_large(), path=path)
-        for value in framing.transfer_encoding:
-            codings = [t.strip().lower() for t in value.split(b",")]
-            if any(coding != b"chunked" for coding in codings):
-                # uvicorn's parser reads the chunked framing and leaves the rest to the app; a
-                # body still compressed inside it would be read as if it were not.
-                message = (
-                    f"Transfer-Encoding {value.decode('latin-1')!r} is not supported; "
-                    "only chunked is"
-                )
-                headers = {"Connection": "close"}
-                return error_response(501, UNSUPPORTED_TRANSFER_CODING, message, headers, path=path)
-        try:
-            _ = framing.codings  # parsed here so that an unknown one is refused before the app
-        except content_coding.UnsupportedCoding as exc:
-            headers = {"Accept-Encoding": content_coding.SUPPORTED}
-            return error_response(415, UNSUPPORTED_CONTENT_ENCODING, str(exc), headers, path=path)
-        return None
 
     def _decoding(
         self, scope: Scope, codings: list[str], receive: Receive
@@ -266,35 +245,47 @@ def _request_id(scope: Scope) -> str:
     return os.urandom(16).hex()  # 128 random bits, like uuid4().hex at a third of the cost
 
 
-@dataclass(frozen=True)
-class _Framing:
-    """The headers that say how a request's body is framed and encoded, read in one pass."""
+_BODY_HEADERS = frozenset({b"content-length", b"transfer-encoding", b"content-encoding"})
 
-    content_length: int | None
-    transfer_encoding: tuple[bytes, ...]
-    content_encoding: tuple[bytes, ...]
 
-    @classmethod
-    def of(cls, scope: Scope) -> _Framing:
-        length: int | None = None
-        transfer: list[bytes] = []
-        content: list[bytes] = []
-        for name, value in scope.get("headers", ()):
-            if name == b"content-length" and length is None:
-                with contextlib.suppress(ValueError):  # the parser refuses those before us
-                    length = int(value)
-            elif name == b"transfer-encoding":
-                transfer.append(value)
-            elif name == b"content-encoding":
-                content.append(value)
-        return cls(length, tuple(transfer), tuple(content))
+def _body_headers(scope: Scope) -> tuple[int | None, list[bytes], list[bytes]]:
+    """``Content-Length`` (None if absent or unreadable), and the ``Transfer-Encoding`` and
+    ``Content-Encoding`` values: the headers that say how the body is framed and encoded, read in
+    one pass over the headers (on the hot path: one set lookup per other header)."""
+    length: int | None = None
+    transfer: list[bytes] = []
+    content: list[bytes] = []
+    for name, value in scope.get("headers", ()):
+        if name not in _BODY_HEADERS:
+            continue
+        if name == b"content-length":
+            if length is None and value.isdigit():  # the parser refuses other values before us
+                length = int(value)
+        elif name == b"transfer-encoding":
+            transfer.append(value)
+        else:
+            content.append(value)
+    return length, transfer, content
 
-    @property
-    def codings(self) -> list[str]:
-        """The content codings (:func:`service.content_coding.parse_codings`)."""
-        if not self.content_encoding:
-            return []
-        return content_coding.parse_codings(self.content_encoding)
+
+def _check_codings(
+    path: str, transfer_codings: list[bytes], content_codings: list[bytes]
+) -> tuple[Response | None, list[str]]:
+    """The refusal of a body's codings, if any, and else the content codings to undo."""
+    for value in transfer_codings:
+        if any(coding.strip().lower() != b"chunked" for coding in value.split(b",")):
+            # uvicorn's parser reads the chunked framing and leaves the rest to the app; a body
+            # still compressed inside it would be read as if it were not.
+            message = (
+                f"Transfer-Encoding {value.decode('latin-1')!r} is not supported; only chunked is"
+            )
+            headers = {"Connection": "close"}
+            return error_response(501, UNSUPPORTED_TRANSFER_CODING, message, headers, path=path), []
+    try:
+        return None, content_coding.parse_codings(content_codings)
+    except content_coding.UnsupportedCoding as exc:
+        headers = {"Accept-Encoding": content_coding.SUPPORTED}
+        return error_response(415, UNSUPPORTED_CONTENT_ENCODING, str(exc), headers, path=path), []
 
 
 async def _reply(response: Any, send: Send) -> None:
