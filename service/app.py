@@ -50,7 +50,7 @@ FRAMEWORK_LAYERS = {
 
 Private modules of the FastAPI pinned in pyproject.toml (``fastapi<0.169``); older versions have
 neither. Should one move, the layer just stays in the stack (correct, a little slower) and
-tests/test_framework_seams.py fails, naming the module."""
+tests/service/test_framework_seams.py fails, naming the module."""
 
 
 def _framework_layer(key: str) -> type[Any] | None:

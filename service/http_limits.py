@@ -20,8 +20,8 @@ in the service's JSON error shape with ``Chorus-Error-Code: invalid_http`` (uvic
 text/plain); every answer given here carries that header.
 
 This module reaches into uvicorn's httptools protocol (pinned in pyproject.toml;
-tests/test_framework_seams.py names what moved if it does): uvicorn has no public hook for a head
-bound or a request deadline, and these must act before the ASGI app sees a request.
+tests/service/test_framework_seams.py names what moved if it does): uvicorn has no public hook
+for a head bound or a request deadline, and these must act before the ASGI app sees a request.
 
 Per request this adds a length comparison per received chunk and one timer, as uvicorn's own
 keep-alive timer does. Select it by import string (``--http service.http_limits:…``), which also

@@ -28,6 +28,7 @@ INTEGRATION_MODULES = frozenset(
         "test_guard",
         "test_heterogeneous",
         "test_hostile_params",
+        "test_http_edges",
         "test_metrics",
         "test_multiworker_metrics",
         "test_oip_conformance",
@@ -38,6 +39,7 @@ INTEGRATION_MODULES = frozenset(
         "test_readiness",
         "test_reload",
         "test_serve_cli",
+        "test_serve_config",
         "test_slow_clients",
     }
 )

@@ -12,8 +12,8 @@ import pytest
 from pydantic import SecretStr, ValidationError
 
 from service.settings import Settings
+from tests.service.test_slow_clients import SERVE
 from tests.service_fixtures import free_port
-from tests.test_slow_clients import SERVE
 
 
 def _serve(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:

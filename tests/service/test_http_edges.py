@@ -24,8 +24,8 @@ from hypothesis import strategies as st
 
 from service.app import create_app
 from service.settings import Settings
+from tests.service.test_slow_clients import SERVE
 from tests.service_fixtures import build_test_bundle, free_port, stop_process
-from tests.test_slow_clients import SERVE
 
 START_TIMEOUT_S = 60.0
 MAX_BODY_BYTES = 65_536
