@@ -41,11 +41,13 @@ from typing import Any
 
 import numpy as np
 import onnx
+from google.protobuf.message import DecodeError
 from numpy.typing import NDArray
 from onnx import numpy_helper
+from pydantic import Field, ValidationError, field_validator
 
 from exporter.bundle import StackedActorWeights
-from exporter.external import external_members
+from exporter.external import Declarations, external_members
 from exporter.heterogeneous import (
     GraphMembers,
     Part,
@@ -54,6 +56,7 @@ from exporter.heterogeneous import (
     parts_forward,
     write_bundle_v2,
 )
+from exporter.validation import FiniteFloat, StrictModel, describe, excerpt
 from service.bundle import (
     ACTION_OUTPUT,
     ENSEMBLE_FILE,
@@ -70,6 +73,144 @@ PARITY_ATOL = 1e-5
 """Largest |composed − source| accepted on any member output."""
 PROBE_ROWS = 256
 """Observations of the per-source parity check."""
+
+PLANNER_SHAPE = '{"bundle": path, "blend": number, "label": optional}'
+"""What a spec's ``planner`` entry looks like, for the message refusing another."""
+
+
+# --- the spec -------------------------------------------------------------------------------------
+
+
+class _Labelled(StrictModel):
+    label: str | None = None
+    """Replaces the source's path in the manifest."""
+
+    @field_validator("label")
+    @classmethod
+    def _not_blank(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
+            raise ValueError(f"a source's label must be a non-empty string, got {value!r}")
+        return value
+
+
+class BundleEntry(_Labelled):
+    """``{"bundle": dir, "members": [indices], "label": text}``: members of a bundle."""
+
+    bundle: str = Field(min_length=1)
+    members: list[int] | None = None
+
+
+class CheckpointEntry(_Labelled):
+    """``{"checkpoint": file or run dir, "members": [indices], "label": text}``."""
+
+    checkpoint: str = Field(min_length=1)
+    members: list[int] | None = None
+
+
+class OnnxEntry(_Labelled, Declarations):
+    """``{"onnx": file, "label": text, ...declarations}`` (``exporter.external``)."""
+
+    onnx: str = Field(min_length=1)
+
+
+SourceEntry = BundleEntry | CheckpointEntry | OnnxEntry
+ENTRY_KINDS: dict[str, type[BundleEntry] | type[CheckpointEntry] | type[OnnxEntry]] = {
+    "bundle": BundleEntry,
+    "checkpoint": CheckpointEntry,
+    "onnx": OnnxEntry,
+}
+"""A source's kind is the one of these keys it has."""
+
+
+class PlannerEntry(_Labelled):
+    """``{"bundle": dir, "blend": share, "label": text}``."""
+
+    bundle: str = Field(min_length=1)
+    blend: FiniteFloat
+
+    @field_validator("blend", mode="before")
+    @classmethod
+    def _share(cls, value: Any) -> Any:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value <= 1:
+            raise ValueError(f"planner blend must be a number in [0, 1], got {value!r}")
+        return value
+
+
+class ComposeSpec(StrictModel):
+    """The spec's top level (module docstring); ``sources`` are typed by :func:`source_entries`
+    so that each is named by its kind and index."""
+
+    name: str | None = None
+    version: str = Field(min_length=1)
+    default_strategy: str = "mean"
+    sources: list[Any]
+    planner: Any = None
+    training: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("sources")
+    @classmethod
+    def _some(cls, value: list[Any]) -> list[Any]:
+        if not value:
+            raise ValueError("a compose spec needs sources, one at least")
+        return value
+
+
+def parse_spec(spec: Any) -> tuple[ComposeSpec, list[SourceEntry], PlannerEntry | None]:
+    """The spec typed, every malformed field of it named in one message.
+
+    Raises:
+        ValueError: Wrong types or values, unknown keys, sources that name no or several kinds.
+    """
+    try:
+        top = ComposeSpec.model_validate(spec)
+    except ValidationError as exc:
+        raise ValueError(f"invalid compose spec: {describe(exc)}") from None
+    problems: list[str] = []
+    entries = []
+    for index, raw in enumerate(top.sources):
+        entry = _entry(raw, index, problems)
+        if entry is not None:
+            entries.append(entry)
+    planner = None
+    if top.planner is not None:
+        if not isinstance(top.planner, dict) or sorted(set(top.planner) - {"label"}) != [
+            "blend",
+            "bundle",
+        ]:
+            problems.append(f"planner must be {PLANNER_SHAPE}, got {excerpt(top.planner)}")
+        else:
+            try:
+                planner = PlannerEntry.model_validate(top.planner)
+            except ValidationError as exc:
+                problems.append(describe(exc, "planner"))
+    if problems:
+        raise ValueError(f"invalid compose spec: {'; '.join(problems)}")
+    return top, entries, planner
+
+
+def _entry(raw: Any, index: int, problems: list[str]) -> SourceEntry | None:
+    where = f"sources[{index}]"
+    if not isinstance(raw, dict):
+        problems.append(f"{where}: a source is an object naming a bundle, checkpoint or onnx file")
+        return None
+    kinds = [k for k in ENTRY_KINDS if k in raw]
+    if len(kinds) != 1:
+        problems.append(
+            f"{where}: a source names exactly one of {', '.join(ENTRY_KINDS)}; keys {sorted(raw)}"
+        )
+        return None
+    model = ENTRY_KINDS[kinds[0]]
+    unknown = sorted(set(raw) - set(model.model_fields))
+    if unknown:
+        what = "declarations" if model is OnnxEntry else "keys"
+        problems.append(f"{where}: unknown {what} {unknown}; known: {sorted(model.model_fields)}")
+        return None
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        problems.append(describe(exc, where))
+        return None
+
 
 SourceFn = Callable[[NDArray[np.float32]], tuple[NDArray[Any], NDArray[Any] | None]]
 """A source computed on its own: ``obs [B, F] → (action, sigma | None) [B, n, D]``."""
@@ -96,65 +237,65 @@ def compose(spec_path: Path | str, out_dir: Path | str) -> Path:
     """
     spec_file = Path(spec_path)
     try:
-        spec = json.loads(spec_file.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"{spec_file}: not a readable JSON compose spec: {exc}") from exc
+        if not spec_file.is_file():  # a FIFO would block the read
+            raise OSError(f"no regular file at {spec_file}")
+        text = spec_file.read_text(encoding="utf-8")
+        spec = json.loads(text, parse_constant=_refuse_constant)
+    except (OSError, UnicodeDecodeError, RecursionError, ValueError) as exc:
+        # ValueError: a JSON syntax error, NaN/Infinity, or an integer past Python's digit limit.
+        raise ValueError(f"{spec_file}: not a readable JSON compose spec: {exc}") from None
     return compose_spec(spec, out_dir, base_dir=spec_file.parent)
 
 
-def compose_spec(spec: Mapping[str, Any], out_dir: Path | str, *, base_dir: Path) -> Path:
+def compose_spec(spec: Any, out_dir: Path | str, *, base_dir: Path) -> Path:
     """:func:`compose` for a spec already parsed; relative paths resolve against ``base_dir``."""
-    keys = {"name", "version", "default_strategy", "sources", "training", "planner"}
-    unknown = sorted(set(spec) - keys)
-    if unknown or not spec.get("sources"):
-        raise ValueError(f"a compose spec needs sources; unknown keys {unknown}")
-    observation, action = _specs(spec["sources"], base_dir)
-    sources = [_source(entry, base_dir, observation, action) for entry in spec["sources"]]
+    top, entries, planner_entry = parse_spec(spec)
+    observation, action = _specs(entries, base_dir)
+    sources = [_source(entry, base_dir, observation, action) for entry in entries]
     parts = [s.part for s in sources]
     probe = _probe(parts, len(observation["names"]))
     parity = check_parity(sources, probe)
     training = {
-        **dict(spec.get("training", {})),
+        **top.training,
         "composed_from": [
             {"source": s.label, "members": len(s.members), "parity_max_abs_error": e}
             | dict(s.provenance)
             for s, e in zip(sources, parity, strict=True)
         ],
     }
-    return write_bundle_v2(
-        out_dir,
-        parts,
-        name=str(spec.get("name", Path(out_dir).name)),
-        version=str(spec["version"]),
-        observation=observation,
-        action=action,
-        members=[m for s in sources for m in s.members],
-        default_strategy=str(spec.get("default_strategy", "mean")),
-        training=training,
-        probe=probe,
-        planner=(
-            None
-            if "planner" not in spec
-            else planner_source(spec["planner"], base_dir, observation, action)
-        ),
+    planner = (
+        None
+        if planner_entry is None
+        else planner_source(planner_entry, base_dir, observation, action)
     )
+    try:
+        return write_bundle_v2(
+            out_dir,
+            parts,
+            name=top.name if top.name is not None else Path(out_dir).name,
+            version=top.version,
+            observation=observation,
+            action=action,
+            members=[m for s in sources for m in s.members],
+            default_strategy=top.default_strategy,
+            training=training,
+            probe=probe,
+            planner=planner,
+        )
+    except ValidationError as exc:  # the manifest refused the spec's name or strategy
+        raise ValueError(f"the composed manifest is invalid: {describe(exc)}") from None
 
 
 def planner_source(
-    entry: Any, base_dir: Path, observation: Mapping[str, Any], action: Mapping[str, Any]
+    entry: PlannerEntry, base_dir: Path, observation: Mapping[str, Any], action: Mapping[str, Any]
 ) -> Planner:
     """A spec's ``planner`` entry: ``{"bundle": path, "blend": share, "label": optional}``.
 
     Raises:
-        ValueError: A bad entry, a bundle that is not one deterministic member, or one whose
-            observation or action specs differ from the composed bundle's.
+        ValueError: A bundle that is not one deterministic member, or one whose observation or
+            action specs differ from the composed bundle's.
     """
-    if not isinstance(entry, Mapping) or sorted(set(entry) - {"label"}) != ["blend", "bundle"]:
-        raise ValueError('planner must be {"bundle": path, "blend": number, "label": optional}')
-    blend = entry["blend"]
-    if isinstance(blend, bool) or not isinstance(blend, int | float) or not 0 <= blend <= 1:
-        raise ValueError(f"planner blend must be a number in [0, 1], got {blend!r}")
-    path = base_dir / str(entry["bundle"])
+    path = base_dir / entry.bundle
     try:
         manifest = read_manifest(path)
         contents = read_files(path, manifest)
@@ -172,17 +313,16 @@ def planner_source(
         raise ValueError(
             f"planner bundle {path} reads other observations or acts otherwise than the sources"
         )
-    label = str(entry.get("label", entry["bundle"]))
     spec = {
-        "blend": float(blend),
+        "blend": entry.blend,
         "algorithm": manifest.members[0].algorithm,
-        "source": label,
+        "source": entry.label if entry.label is not None else entry.bundle,
         "training": {
             "bundle": {"name": manifest.name, "version": manifest.version},
             **manifest.training,
         },
     }
-    return Planner(onnx.load_from_string(contents[ENSEMBLE_FILE]), spec)
+    return Planner(_graph(contents, path), spec)
 
 
 def check_parity(sources: Sequence[Source], probe: NDArray[np.float32]) -> list[float]:
@@ -219,41 +359,35 @@ def check_parity(sources: Sequence[Source], probe: NDArray[np.float32]) -> list[
 
 
 def _source(
-    entry: Mapping[str, Any],
+    entry: SourceEntry,
     base_dir: Path,
     observation: Mapping[str, Any],
     action: Mapping[str, Any],
 ) -> Source:
-    kinds = [k for k in ("bundle", "checkpoint", "onnx") if k in entry]
-    if len(kinds) != 1:
-        raise ValueError(f"a source names exactly one of bundle, checkpoint, onnx: {dict(entry)}")
-    path = base_dir / entry[kinds[0]]
-    source = _read_source(kinds[0], path, entry, observation, action)
-    if "label" not in entry:
+    if isinstance(entry, BundleEntry):
+        path = base_dir / entry.bundle
+        source = bundle_source(path, entry.members)
+    elif isinstance(entry, CheckpointEntry):
+        path = base_dir / entry.checkpoint
+        source = checkpoint_source(path, entry.members)
+    else:
+        path = base_dir / entry.onnx
+        source = _onnx_source(path, entry, observation, action)
+    if entry.label is None:
         return source
-    label = entry["label"]
-    if not isinstance(label, str) or not label.strip():
-        raise ValueError(f"{path}: a source's label must be a non-empty string, got {label!r}")
+    label = entry.label
     members = [
         m | {"source": str(m["source"]).replace(str(path), label, 1)} for m in source.members
     ]
     return dataclasses.replace(source, label=label, members=members)
 
 
-def _read_source(
-    kind: str,
-    path: Path,
-    entry: Mapping[str, Any],
-    observation: Mapping[str, Any],
-    action: Mapping[str, Any],
+def _onnx_source(
+    path: Path, entry: OnnxEntry, observation: Mapping[str, Any], action: Mapping[str, Any]
 ) -> Source:
-    if kind == "bundle":
-        return bundle_source(path, entry.get("members"))
-    if kind == "checkpoint":
-        return checkpoint_source(path, entry.get("members"))
     actor = external_members(
         path,
-        {k: v for k, v in entry.items() if k not in ("onnx", "label")},
+        entry.model_dump(exclude_unset=True, exclude={"onnx", "label"}),
         observation_names=observation["names"],
         action_low=action["low"],
         action_high=action["high"],
@@ -265,7 +399,7 @@ def _read_source(
 def bundle_source(path: Path, members: Sequence[int] | None) -> Source:
     """Members of a bundle directory: format 1 as stacked weights, format 2 as its whole graph."""
     manifest = read_manifest(path)
-    graph = onnx.load_from_string(read_files(path, manifest)[ENSEMBLE_FILE])
+    graph = _graph(read_files(path, manifest), path)
     picked = _pick(members, manifest.n_members, str(path))
     entries = []
     for index in picked:
@@ -279,7 +413,12 @@ def bundle_source(path: Path, members: Sequence[int] | None) -> Source:
             | ({"hidden_sizes": given["hidden_sizes"]} if given.get("hidden_sizes") else {})
         )
     if manifest.format_version == FORMAT_VERSION:
-        weights = select_members(stacked_from_graph(graph, manifest), picked)
+        try:
+            weights = select_members(stacked_from_graph(graph, manifest), picked)
+        except (KeyError, ValueError, IndexError) as exc:  # a graph of another layout
+            raise ValueError(
+                f"{path}: {ENSEMBLE_FILE} is not a format 1 stacked graph ({exc!r})"
+            ) from None
         part: Part = weights
     else:
         part = GraphMembers(
@@ -382,17 +521,15 @@ def select_members(weights: StackedActorWeights, picked: Sequence[int]) -> Stack
 # --- helpers --------------------------------------------------------------------------------------
 
 
-def _specs(
-    entries: Sequence[Mapping[str, Any]], base_dir: Path
-) -> tuple[dict[str, Any], dict[str, Any]]:
+def _specs(entries: Sequence[SourceEntry], base_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """The observation and action specs of the bundle sources (they must agree) or CityLearn's."""
     from clients.sim.vec_env import VecBatteryEnv
     from exporter.export import ACTION_SPEC
 
     found = []
     for entry in entries:
-        if "bundle" in entry:
-            manifest = read_manifest(base_dir / entry["bundle"])
+        if isinstance(entry, BundleEntry):
+            manifest = read_manifest(base_dir / entry.bundle)
             found.append((manifest.observation.model_dump(), manifest.action.model_dump()))
     if not found:
         names = list(VecBatteryEnv.observation_names)
@@ -403,10 +540,24 @@ def _specs(
     return found[0]
 
 
+def _graph(contents: Mapping[str, bytes], path: Path) -> onnx.ModelProto:
+    """A bundle's ``ensemble.onnx``, its hash already checked against the manifest."""
+    try:
+        return onnx.load_from_string(contents[ENSEMBLE_FILE])
+    except DecodeError as exc:
+        raise ValueError(f"{path}: {ENSEMBLE_FILE} is not an ONNX graph: {exc}") from None
+
+
+def _refuse_constant(name: str) -> None:
+    raise ValueError(f"{name} is not a JSON number")
+
+
 def _pick(members: Sequence[int] | None, available: int, label: str) -> list[int]:
-    picked = list(range(available)) if members is None else [int(m) for m in members]
+    picked = list(range(available)) if members is None else list(members)
     if not picked or any(not 0 <= m < available for m in picked) or len(set(picked)) != len(picked):
-        raise ValueError(f"{label}: members {picked} must be distinct indices below {available}")
+        raise ValueError(
+            f"{label}: members {excerpt(picked)} must be distinct indices below {available}"
+        )
     return picked
 
 

@@ -1,7 +1,8 @@
 """``chorus compose``: build a format 2 bundle from a compose spec (``exporter.compose``).
 
 ``register`` imports nothing heavy; ``run`` imports onnx (train extra) and, for checkpoint
-sources, torch, and says which extra to install when they are missing.
+sources, torch, and says which extra to install when they are missing (torch: through
+``exporter.cli.main``'s check for missing extras).
 """
 
 from __future__ import annotations
@@ -37,12 +38,16 @@ def run(args: argparse.Namespace) -> int:
         return 2
     from exporter.checkpoint import CheckpointError
     from exporter.compose import compose
+    from exporter.validation import one_line
     from service.bundle import BundleError
 
     try:
         out = compose(args.spec, args.out)
-    except (ValueError, BundleError, CheckpointError, ModuleNotFoundError) as exc:
-        print(f"chorus compose: {exc}", file=sys.stderr)
+    except (ValueError, BundleError, CheckpointError) as exc:
+        print(f"chorus compose: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the output directory (reading sources gives ValueErrors)
+        print(f"chorus compose: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     print(f"bundle written to {out}")
     return 0

@@ -29,29 +29,37 @@ import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import onnx
+from google.protobuf.message import DecodeError
+from pydantic import Field, ValidationError
 
 from exporter.heterogeneous import GraphMembers
+from exporter.validation import FiniteFloat, StrictModel, describe
 
 METADATA_PREFIX = "chorus."
 """Prefix of the ``metadata_props`` keys an exporter may set on an actor file."""
 
-FIELDS = (
-    "observation_names",
-    "obs_mean",
-    "obs_std",
-    "obs_clip",
-    "output",
-    "action_low",
-    "action_high",
-    "algorithm",
-)
-"""Everything a declaration (or the file's metadata) may say about an external actor."""
 
-OUTPUT_KINDS = ("action", "mean_log_std")
+class Declarations(StrictModel):
+    """What a compose spec or a file's metadata may say about an external actor (the table of
+    the module docstring); the shapes are checked against the file by :func:`external_members`
+    and :class:`exporter.heterogeneous.GraphMembers`."""
+
+    observation_names: list[str] | None = None
+    obs_mean: list[FiniteFloat] | None = None
+    obs_std: list[FiniteFloat] | None = None
+    obs_clip: FiniteFloat | None = None
+    output: Literal["action", "mean_log_std"] = "action"
+    action_low: list[FiniteFloat] | None = None
+    action_high: list[FiniteFloat] | None = None
+    algorithm: str = Field(default="external", min_length=1)
+
+
+FIELDS = tuple(Declarations.model_fields)
+"""Everything a declaration (or the file's metadata) may say about an external actor."""
 
 
 @dataclass(frozen=True)
@@ -86,7 +94,7 @@ def read_metadata(model: onnx.ModelProto) -> dict[str, Any]:
             )
         try:
             found[field] = json.loads(prop.value)
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, RecursionError) as exc:
             raise ValueError(f"metadata {prop.key!r} is not JSON: {exc}") from exc
     return found
 
@@ -122,37 +130,53 @@ def external_members(
         ValueError: The file, its declarations and the bundle disagree (each message names it).
     """
     source = Path(path)
+    if not source.is_file():  # a FIFO or a device would block the read, a directory fail late
+        raise ValueError(f"{source}: not a valid ONNX file: no regular file there")
     try:
         model = onnx.load(str(source))
         onnx.checker.check_model(model, full_check=True)
-    except (OSError, onnx.checker.ValidationError, onnx.shape_inference.InferenceError) as exc:
+    except (
+        OSError,
+        DecodeError,  # not a protobuf at all (a text file, random bytes)
+        onnx.checker.ValidationError,
+        onnx.shape_inference.InferenceError,
+    ) as exc:
         raise ValueError(f"{source}: not a valid ONNX file: {exc}") from exc
     unknown = sorted(set(declared) - set(FIELDS) - {"onnx"})
     if unknown:
         raise ValueError(f"{source}: unknown declarations {unknown}; known: {list(FIELDS)}")
-    fields = read_metadata(model) | {k: v for k, v in declared.items() if k in FIELDS}
-    names = list(fields.get("observation_names", observation_names))
+    try:
+        fields = Declarations.model_validate(
+            read_metadata(model) | {k: v for k, v in declared.items() if k in FIELDS}
+        )
+    except ValidationError as exc:
+        raise ValueError(f"{source}: {describe(exc)}") from None
+    names = list(
+        observation_names if fields.observation_names is None else fields.observation_names
+    )
     missing = [n for n in names if n not in observation_names]
     if missing:
         raise ValueError(f"{source}: reads observations {missing} the bundle does not have")
-    output = fields.get("output", "action")
-    if output not in OUTPUT_KINDS:
-        raise ValueError(f"{source}: output must be one of {OUTPUT_KINDS}, got {output!r}")
-    _check_signature(model, source, len(names), 1 if output == "action" else 2)
-    low = np.asarray(fields.get("action_low", action_low), np.float64)
-    high = np.asarray(fields.get("action_high", action_high), np.float64)
-    part = GraphMembers(
-        model=model,
-        inputs=tuple(list(observation_names).index(n) for n in names),
-        kind=output,
-        action_dim=len(action_low),
-        obs_mean=_optional_array(fields, "obs_mean"),
-        obs_std=_optional_array(fields, "obs_std"),
-        obs_clip=None if fields.get("obs_clip") is None else float(fields["obs_clip"]),
-        action_scale=(high - low) / 2.0,
-        action_bias=(high + low) / 2.0,
-    )
-    return ExternalActor(part, str(fields.get("algorithm", "external")), str(source))
+    _check_signature(model, source, len(names), 1 if fields.output == "action" else 2)
+    low = np.asarray(action_low if fields.action_low is None else fields.action_low, np.float64)
+    high = np.asarray(action_high if fields.action_high is None else fields.action_high, np.float64)
+    if low.shape == high.shape and not np.all(low < high):
+        raise ValueError(f"{source}: action_low {low.tolist()} must lie below action_high")
+    try:
+        part = GraphMembers(
+            model=model,
+            inputs=tuple(list(observation_names).index(n) for n in names),
+            kind=fields.output,
+            action_dim=len(action_low),
+            obs_mean=_optional_array(fields.obs_mean),
+            obs_std=_optional_array(fields.obs_std),
+            obs_clip=fields.obs_clip,
+            action_scale=(high - low) / 2.0,
+            action_bias=(high + low) / 2.0,
+        )
+    except ValueError as exc:  # shapes or values of the declarations
+        raise ValueError(f"{source}: {exc}") from None
+    return ExternalActor(part, fields.algorithm, str(source))
 
 
 def _check_signature(model: onnx.ModelProto, source: Path, inputs: int, outputs: int) -> None:
@@ -174,5 +198,5 @@ def _check_signature(model: onnx.ModelProto, source: Path, inputs: int, outputs:
         )
 
 
-def _optional_array(fields: Mapping[str, Any], key: str) -> np.ndarray | None:
-    return None if fields.get(key) is None else np.asarray(fields[key], np.float64)
+def _optional_array(values: Sequence[float] | None) -> np.ndarray | None:
+    return None if values is None else np.asarray(values, np.float64)
