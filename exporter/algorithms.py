@@ -106,7 +106,7 @@ def checkpoint_algorithm(state: Mapping[str, Any], path: Path) -> str:
     from exporter.checkpoint import CheckpointError
 
     algorithm = state.get(ALGORITHM_KEY, DEFAULT_ALGORITHM)
-    if algorithm not in CONFIGS:
+    if not isinstance(algorithm, str) or algorithm not in CONFIGS:
         raise CheckpointError(
             f"checkpoint {path} was written by algorithm {algorithm!r}; known: {sorted(CONFIGS)}"
         )
@@ -123,6 +123,7 @@ def result_from_checkpoint(path: Path) -> TrainResult:
 
     state = load_checkpoint(path, required=("config", "learner", "history"))
     algorithm = checkpoint_algorithm(state, path)
+    _check_history(state["history"], path)
     if algorithm == "sac":
         return _sac_result(path)
     module_name, _, class_name = MEMBER_TRAINER_CLASSES[algorithm].partition(":")
@@ -134,6 +135,24 @@ def result_from_checkpoint(path: Path) -> TrainResult:
         raise CheckpointError(f"checkpoint {path} holds no {algorithm} members: {exc}") from exc
     result: TrainResult = trainer.result()
     return result
+
+
+def _check_history(history: Any, path: Path) -> None:
+    """The pass records ``chorus export`` reads the reached costs from: dicts with an integer
+    ``episodes`` (``exporter.members.MemberTrainer.run_pass``).
+
+    Raises:
+        CheckpointError: Anything else in the checkpoint's ``history``.
+    """
+    from exporter.checkpoint import CheckpointError
+
+    if not isinstance(history, list) or not all(
+        isinstance(record, dict) and type(record.get("episodes")) is int for record in history
+    ):
+        raise CheckpointError(
+            f"checkpoint {path}: history must be a list of pass records, each with its "
+            "integer 'episodes'"
+        )
 
 
 def _sac_result(path: Path) -> TrainResult:

@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from exporter.validation import one_line
+
 CHECKPOINT_NAME = "checkpoint.pt"
 """File name of the per-pass checkpoint inside a run's directory."""
 
@@ -56,12 +58,20 @@ def load_checkpoint(path: Path, required: Collection[str] = ()) -> dict[str, Any
         CheckpointError: the file is not a checkpoint, holds objects other than tensors and plain
             data (they are refused, never constructed), or lacks a ``required`` entry.
     """
+    if not path.is_file():  # a FIFO or a device would block torch.load
+        raise CheckpointError(f"cannot read checkpoint {path}: no regular file there")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         raise _refusal(path, exc) from exc
     except (RuntimeError, EOFError, OSError) as exc:
-        raise CheckpointError(f"cannot read checkpoint {path}: {_first_line(exc)}") from exc
+        raise CheckpointError(f"cannot read checkpoint {path}: {one_line(exc)}") from exc
+    except Exception as exc:
+        # Bytes that are no pickle stop torch's weights-only unpickler at whatever opcode they
+        # spell, with that opcode's error (IndexError on a text file, KeyError, struct.error…).
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: not a torch checkpoint ({type(exc).__name__})"
+        ) from exc
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint {path} holds a {type(state).__name__}, not a dict")
     missing = sorted(set(required) - set(state))
@@ -130,8 +140,3 @@ def _refusal(path: Path, exc: pickle.UnpicklingError) -> CheckpointError:
     detail = re.search(r"Unsupported [^\n]*", text)
     reason = detail.group(0).strip() if detail else "not a torch checkpoint"
     return CheckpointError(f"cannot read checkpoint {path}: {reason}")
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
