@@ -14,6 +14,7 @@ from clients import drive_cli
 from clients.home import cli as bridge_cli
 from clients.sim import cli as simulate_cli
 from exporter import compose_cli, gating_cli, train_cli
+from exporter.extras import missing_extra
 from service import cli as service_cli
 from service.version import DISTRIBUTION, version
 
@@ -45,7 +46,16 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse `argv` and run the chosen subcommand; returns the process exit code."""
     args = build_parser(argv).parse_args(argv)
-    code: int = args.func(args)
+    try:
+        code: int = args.func(args)
+    except ModuleNotFoundError as exc:
+        # The commands import their extras lazily; one that finds an extra missing where it has
+        # no check of its own is refused in one line, naming the extra (exit 2).
+        hint = missing_extra(exc)
+        if hint is None:
+            raise
+        print(f"chorus {args.command}: {hint}", file=sys.stderr)
+        return 2
     return code
 
 

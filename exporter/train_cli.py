@@ -29,9 +29,10 @@ from typing import Any
 from clients.cli_options import add_model_options
 from exporter.algorithms import CONFIGS, DEFAULT_ALGORITHM
 from exporter.config import SACConfig, field_docs
+from exporter.extras import install_hint
 from exporter.protocol.engines import CLUSTER_EXTRA_HINT, ENGINES, EngineError
 
-TRAIN_EXTRA_HINT = "pip install 'chorus-ensembles[train]'"
+TRAIN_EXTRA_HINT = install_hint("train")
 """What to install when a training command finds torch (or scipy, matplotlib, tqdm) missing."""
 
 DEFAULT_RUN_DIR = Path("runs/train")
@@ -456,6 +457,7 @@ def run_export(args: argparse.Namespace) -> int:
         return 2
     from exporter import algorithms
     from exporter.checkpoint import CheckpointError
+    from exporter.validation import one_line
 
     if not args.checkpoint.is_file():
         print(f"chorus export: no checkpoint at {args.checkpoint}", file=sys.stderr)
@@ -466,7 +468,16 @@ def run_export(args: argparse.Namespace) -> int:
         print(f"chorus export: {exc}", file=sys.stderr)
         return 2
     training = reached_costs(result.history) if result.history else {}
-    algorithms.export(result, args.out, name=args.name, version=_version(args), training=training)
+    try:
+        algorithms.export(
+            result, args.out, name=args.name, version=_version(args), training=training
+        )
+    except ValueError as exc:  # e.g. a --model name the manifest refuses
+        print(f"chorus export: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"chorus export: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(f"bundle written to {args.out}")
     return 0
 

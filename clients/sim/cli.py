@@ -245,9 +245,9 @@ def run(args: argparse.Namespace) -> int:
             costs = oracle.set_schedules(
                 args.buildings, args.split, grid_charging=grid_charging
             ).costs
-        except oracle.OracleUnavailable as error:
+        except oracle.OracleUnavailable as error:  # scipy missing: an install to fix, exit 2
             print(f"chorus simulate: {error}", file=sys.stderr)
-            return 1
+            return 2
     elif args.out is None:
         costs = simulate(args.buildings, args.split, policy)
     else:

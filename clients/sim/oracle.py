@@ -190,9 +190,9 @@ def solve(
         OracleUnavailable: without scipy.
         RuntimeError: if HiGHS does not report an optimum (it always should: idling is feasible).
     """
+    linprog = _linprog()  # first: it names the extra to install when scipy is missing
     from scipy import sparse
 
-    linprog = _linprog()
     battery = hours.battery
     n = hours.noop_net_kwh.size - 1  # controllable rows 1..T-1
     root = np.sqrt(battery.efficiency)
