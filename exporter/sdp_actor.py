@@ -38,9 +38,17 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import onnx
-import torch
-from torch import Tensor, nn
+
+try:
+    import onnx
+    import torch
+    from torch import Tensor, nn
+except ModuleNotFoundError as missing:  # run as a script in an install without the train extra
+    if __name__ != "__main__":
+        raise
+    from exporter.extras import exit_missing
+
+    exit_missing("python -m exporter.sdp_actor", missing)
 
 from clients.sim.citylearn_data import OBSERVATION_NAMES, BatterySpec, load_building
 from clients.sim.sdp import (
@@ -191,29 +199,42 @@ def read_history(path: Path) -> np.ndarray:
         ValueError: an unreadable file, a header without one of ``HISTORY_FIELDS``, or a cell
             that is not a number (named by line and column).
     """
+    if not path.is_file():  # a FIFO would block the read, a directory fail with less to say
+        raise ValueError(f"{path}: no regular file there")
+    rows = []
     try:
-        with path.open(newline="", encoding="utf-8") as handle:
+        # utf-8-sig: spreadsheet programs start their CSV exports with a byte order mark.
+        with path.open(newline="", encoding="utf-8-sig") as handle:
             reader = csv.DictReader(handle)
             missing = [name for name in HISTORY_FIELDS if name not in (reader.fieldnames or [])]
             if missing:
                 raise ValueError(f"{path}: the header lacks {', '.join(missing)}")
-            rows = []
-            for line, record in enumerate(reader, start=2):
-                row = np.full(len(OBSERVATION_NAMES), np.nan)
-                for name in HISTORY_FIELDS:
-                    text = (record[name] or "").strip()
-                    try:
-                        row[OBSERVATION_NAMES.index(name)] = float(text) if text else np.nan
-                    except ValueError:
-                        raise ValueError(
-                            f"{path}, line {line}: {name} is {text!r}, not a number"
-                        ) from None
-                rows.append(row)
+            for record in reader:
+                rows.append(_history_row(record, path, reader.line_num))
     except OSError as exc:
         raise ValueError(f"{path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except csv.Error as exc:  # a field past csv.field_size_limit(), a NUL byte...
+        raise ValueError(f"{path}, line {reader.line_num + 1}: not CSV: {exc}") from None
     if not rows:
         raise ValueError(f"{path}: no rows after the header")
     return np.stack(rows)
+
+
+def _history_row(record: dict[str, str | None], path: Path, line: int) -> np.ndarray:
+    """One CSV record as an observation row: NaN where it records nothing."""
+    row = np.full(len(OBSERVATION_NAMES), np.nan)
+    for name in HISTORY_FIELDS:
+        text = (record[name] or "").strip()
+        try:
+            value = float(text) if text else np.nan
+        except ValueError:
+            raise ValueError(
+                f"{path}, line {line}: {name} is {text[:40]!r}, not a number"
+            ) from None
+        row[OBSERVATION_NAMES.index(name)] = value
+    return row
 
 
 def fit_history(
