@@ -2,7 +2,12 @@
 
 Needs `gymnasium` (the `train` extra); nothing in the `serve` extra imports this module. The physics
 is `clients.sim.vec_env.VecBatteryEnv` with one environment, so this env and the vectorised one give
-identical trajectories.
+identical trajectories. Importing it registers the env as `ENV_ID` with Gymnasium:
+
+    import gymnasium as gym
+    import clients.sim.env  # registers chorus/Battery-v0
+    env = gym.make("chorus/Battery-v0", building=6, split="test")
+    env = gym.make("clients.sim.env:chorus/Battery-v0")  # the same, importing the module itself
 """
 
 from __future__ import annotations
@@ -141,3 +146,15 @@ class BatteryEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "soc": float(self._env.soc[0]),
             "net_kwh": float(self._env.net_kwh[0]),
         }
+
+
+ENV_ID = "chorus/Battery-v0"
+"""The Gymnasium id of :class:`BatteryEnv`; ``gym.make`` kwargs default to building 1 (a source
+building of fold 1) and its ``train`` split."""
+
+if ENV_ID not in gym.registry:  # a re-import (importlib.reload) must not re-register and warn
+    gym.register(
+        id=ENV_ID,
+        entry_point="clients.sim.env:BatteryEnv",
+        kwargs={"building": 1, "split": "train"},
+    )
