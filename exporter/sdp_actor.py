@@ -282,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         "--power-kw", type=float, default=None, help="plan for this power limit (default: 5)"
     )
     args = parser.parse_args(argv)
+    if args.out.is_dir():  # refused before the fit's seconds, not after
+        parser.error(f"--out: {args.out} is a directory; name the .onnx file to write")
     try:
         buildings = parse_buildings(args.fit_buildings or "1-5")
         for name in ("capacity_kwh", "power_kw"):
@@ -309,7 +311,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     else:
         policy = fit_on(buildings, "train", spec=spec)
-    export(policy, args.out)
+    try:
+        export(policy, args.out)
+    except OSError as exc:  # a directory, a missing or read-only parent
+        parser.error(f"--out: cannot write {args.out}: {exc.strerror or exc}")
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -394,6 +394,24 @@ def test_the_actor_command_refuses_an_unreadable_history(
     assert not (tmp_path / "x.onnx").exists()
 
 
+@pytest.mark.parametrize(
+    ("out", "fragment"),
+    [("{tmp}", "is a directory"), ("{tmp}/file/x.onnx", "cannot write")],
+    ids=["a_directory", "under_a_file"],
+)
+def test_the_actor_command_refuses_an_out_it_cannot_write(
+    out: str, fragment: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from exporter.sdp_actor import main as actor_main
+
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SystemExit) as exit_info:
+        actor_main(["--out", out.format(tmp=tmp_path)])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "--out: " in err and str(tmp_path) in err
+    assert fragment in err and "Traceback" not in err
+
+
 # --- the extras a command needs (the README's `make serve` installs `serve` only) ----------------
 
 
