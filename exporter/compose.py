@@ -32,9 +32,10 @@ invariance check and the manifest with hashes.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,7 +57,7 @@ from exporter.heterogeneous import (
     parts_forward,
     write_bundle_v2,
 )
-from exporter.validation import FiniteFloat, StrictModel, describe, excerpt
+from exporter.validation import FiniteFloat, StrictModel, describe, excerpt, one_line
 from service.bundle import (
     ACTION_OUTPUT,
     ENSEMBLE_FILE,
@@ -251,7 +252,10 @@ def compose_spec(spec: Any, out_dir: Path | str, *, base_dir: Path) -> Path:
     """:func:`compose` for a spec already parsed; relative paths resolve against ``base_dir``."""
     top, entries, planner_entry = parse_spec(spec)
     observation, action = _specs(entries, base_dir)
-    sources = [_source(entry, base_dir, observation, action) for entry in entries]
+    sources = []
+    for entry in entries:
+        with graph_errors(str(base_dir / _entry_path(entry))):
+            sources.append(_source(entry, base_dir, observation, action))
     parts = [s.part for s in sources]
     probe = _probe(parts, len(observation["names"]))
     parity = check_parity(sources, probe)
@@ -269,19 +273,20 @@ def compose_spec(spec: Any, out_dir: Path | str, *, base_dir: Path) -> Path:
         else planner_source(planner_entry, base_dir, observation, action)
     )
     try:
-        return write_bundle_v2(
-            out_dir,
-            parts,
-            name=top.name if top.name is not None else Path(out_dir).name,
-            version=top.version,
-            observation=observation,
-            action=action,
-            members=[m for s in sources for m in s.members],
-            default_strategy=top.default_strategy,
-            training=training,
-            probe=probe,
-            planner=planner,
-        )
+        with graph_errors("the composed bundle (its graph or planner)"):
+            return write_bundle_v2(
+                out_dir,
+                parts,
+                name=top.name if top.name is not None else Path(out_dir).name,
+                version=top.version,
+                observation=observation,
+                action=action,
+                members=[m for s in sources for m in s.members],
+                default_strategy=top.default_strategy,
+                training=training,
+                probe=probe,
+                planner=planner,
+            )
     except ValidationError as exc:  # the manifest refused the spec's name or strategy
         raise ValueError(f"the composed manifest is invalid: {describe(exc)}") from None
 
@@ -333,13 +338,17 @@ def check_parity(sources: Sequence[Source], probe: NDArray[np.float32]) -> list[
     """
     import onnxruntime as ort
 
-    model = build_heterogeneous_onnx([s.part for s in sources], probe.shape[1])
-    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-    composed = session.run(None, {INPUT_NAME: probe})
+    with graph_errors("the composed graph"):
+        model = build_heterogeneous_onnx([s.part for s in sources], probe.shape[1])
+        session = ort.InferenceSession(
+            model.SerializeToString(), providers=["CPUExecutionProvider"]
+        )
+        composed = session.run(None, {INPUT_NAME: probe})
     errors, start = [], 0
     for source in sources:
         stop = start + len(source.members)
-        action, sigma = source.forward(probe)
+        with graph_errors(source.label):
+            action, sigma = source.forward(probe)
         expected = [action] if len(composed) == 1 else [action, sigma]
         error = max(
             float(np.abs(got[:, start:stop] - np.asarray(ref)).max())
@@ -546,6 +555,33 @@ def _graph(contents: Mapping[str, bytes], path: Path) -> onnx.ModelProto:
         return onnx.load_from_string(contents[ENSEMBLE_FILE])
     except DecodeError as exc:
         raise ValueError(f"{path}: {ENSEMBLE_FILE} is not an ONNX graph: {exc}") from None
+
+
+@contextlib.contextmanager
+def graph_errors(what: str) -> Iterator[None]:
+    """Turn onnx's and onnxruntime's own exceptions (no ``ValueError``s: a graph the checker or
+    the runtime refuses) into a ``ValueError`` naming ``what`` failed."""
+    from onnxruntime.capi import onnxruntime_pybind11_state as ort_errors
+
+    try:
+        yield
+    except (
+        onnx.checker.ValidationError,
+        onnx.shape_inference.InferenceError,
+        ort_errors.Fail,
+        ort_errors.InvalidArgument,
+        ort_errors.InvalidGraph,
+        ort_errors.InvalidProtobuf,
+        ort_errors.NotImplemented,
+        ort_errors.RuntimeException,
+    ) as exc:
+        raise ValueError(f"{what}: {one_line(exc)}") from None
+
+
+def _entry_path(entry: SourceEntry) -> str:
+    if isinstance(entry, BundleEntry):
+        return entry.bundle
+    return entry.checkpoint if isinstance(entry, CheckpointEntry) else entry.onnx
 
 
 def _refuse_constant(name: str) -> None:

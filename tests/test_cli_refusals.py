@@ -11,6 +11,7 @@ without that package raises.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import subprocess
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from onnx import TensorProto, helper
 
 from clients.sim.sdp import HISTORY_FIELDS
 from exporter.cli import main
@@ -240,6 +242,55 @@ def test_compose_refuses_an_output_that_is_a_file(
     (tmp_path / "file").write_text("")
     code = main(["compose", str(spec), "--out", str(tmp_path / "file")])
     assert_refused(code, capsys.readouterr().err, f"cannot write {tmp_path / 'file'}")
+
+
+def _with_graph(tmp_path: Path, name: str, graph: bytes, members: int = 2) -> Path:
+    """A bundle whose ensemble.onnx is ``graph``, its manifest's hash (and member count) fitting."""
+    bundle = build_test_bundle(tmp_path / name, name, members=members, stochastic=False)
+    (bundle / "ensemble.onnx").write_bytes(graph)
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    manifest["files"]["ensemble.onnx"] = hashlib.sha256(graph).hexdigest()
+    (bundle / "manifest.json").write_text(json.dumps(manifest))
+    return bundle
+
+
+def _identity_graph(opset: int | None = None) -> bytes:
+    """observation [batch, 28] -> action [batch, 28]: no bundle's graph."""
+    graph = helper.make_graph(
+        [helper.make_node("Identity", ["observation"], ["action"])],
+        "identity",
+        [helper.make_tensor_value_info("observation", TensorProto.FLOAT, ["batch", 28])],
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", 28])],
+    )
+    opsets = None if opset is None else [helper.make_opsetid("", opset)]
+    return helper.make_model(graph, opset_imports=opsets).SerializeToString()
+
+
+@pytest.mark.parametrize(
+    ("role", "graph", "fragment"),
+    [
+        ("source", b"\x08\x01not a graph\xff", "ensemble.onnx is not an ONNX graph"),
+        ("source", _identity_graph(17), "ensemble.onnx is not a format 1 stacked graph"),
+        ("planner", _identity_graph(), "the composed bundle (its graph or planner): "),
+    ],
+    ids=["source_garbage", "source_not_stacked", "planner_onnxruntime_refuses"],
+)
+def test_compose_refuses_a_bundle_whose_graph_is_not_one(
+    role: str,
+    graph: bytes,
+    fragment: str,
+    bundle: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """The hash fits (the manifest was written for this file): the graph itself is wrong."""
+    odd = _with_graph(tmp_path, "odd", graph, members=1 if role == "planner" else 2)
+    spec: dict[str, Any] = {"version": "1", "sources": [{"bundle": str(odd)}]}
+    if role == "planner":
+        spec = {"version": "1", "sources": [{"bundle": str(bundle)}]}
+        spec["planner"] = {"bundle": str(odd), "blend": 0.5}
+    code, err = compose_exit(spec, tmp_path, capsys)
+    assert_refused(code, err, fragment)
 
 
 # --- chorus export --------------------------------------------------------------------------------
