@@ -13,9 +13,13 @@ A compose spec (JSON) lists the sources in member order::
      "planner": {"bundle": "service/models/sdp", "blend": 0.9, "label": "..."},   # optional
      "training": {"...": "free-form provenance"}}
 
-Relative paths are relative to the spec file. A source's optional ``label`` replaces its path in
-the manifest (``training.composed_from`` and each member's ``source``), for sources whose path
-means nothing to the bundle's users. A format 1 bundle's graph is read back into its
+The spec is typed strictly (``exporter.validation``): a value of the wrong type
+(``"members": "01"``, ``true`` for an index, a number for a path), an unknown key, NaN or a
+missing ``version`` is refused with every such field named by its path
+(``sources[2].members[0]: ...``), before any source is read. Relative paths are relative to the
+spec file. A source's optional ``label`` replaces its path in the manifest
+(``training.composed_from`` and each member's ``source``), for sources whose path means nothing
+to the bundle's users. A format 1 bundle's graph is read back into its
 stacked weights (so its members stay fused, and a subset can be taken); a format 2 bundle's graph is
 embedded whole and its members picked; a checkpoint's members come from its trainer
 (``exporter.algorithms``); an ONNX actor comes with its declarations (``exporter.external``).
@@ -138,8 +142,8 @@ class PlannerEntry(_Labelled):
 
 
 class ComposeSpec(StrictModel):
-    """The spec's top level (module docstring); ``sources`` are typed by :func:`source_entries`
-    so that each is named by its kind and index."""
+    """The spec's top level (module docstring); ``sources`` and ``planner`` are typed by
+    :func:`parse_spec`, so that each source is named by its index and checked by its kind."""
 
     name: str | None = None
     version: str = Field(min_length=1)

@@ -20,7 +20,8 @@ algorithm           the member's ``algorithm`` in the manifest (``external``)
 ==================  ==========================================================================
 
 :func:`external_members` turns a file and its declarations into an
-:class:`exporter.heterogeneous.GraphMembers` part.
+:class:`exporter.heterogeneous.GraphMembers` part; both sources of declarations are typed by
+:class:`Declarations` (strict: a string where numbers go, or NaN, is refused naming the field).
 """
 
 from __future__ import annotations
