@@ -16,10 +16,14 @@ import functools
 import inspect
 import math
 import textwrap
+import typing
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
+from pydantic import TypeAdapter, ValidationError
+
 from clients.sim.splits import FOLDS
+from exporter.validation import describe
 from service.aggregation import GATING_HEADS
 
 ConfigT = TypeVar("ConfigT")
@@ -63,7 +67,19 @@ def config_from_dict(cls: type[ConfigT], values: dict[str, Any]) -> ConfigT:
     unknown = sorted(set(values) - names)
     if unknown:
         raise ValueError(f"unknown {cls.__name__} fields {unknown}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    # Types first, each bad field named: the checks of __post_init__ would otherwise fail on
+    # a string where a number goes with a TypeError that names nothing.
+    hints = typing.get_type_hints(cls)
+    problems = []
+    for name, value in given.items():
+        try:
+            TypeAdapter(hints[name]).validate_python(value, strict=True)
+        except ValidationError as exc:
+            problems.append(describe(exc, name))
+    if problems:
+        raise ValueError(f"{cls.__name__}: {'; '.join(problems)}")
+    return cls(**given)
 
 
 class _PassBudget:

@@ -340,6 +340,21 @@ def test_export_refuses_a_hostile_checkpoint(
     assert not (tmp_path / "out").exists()
 
 
+def test_export_names_a_config_field_of_the_wrong_type(
+    checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    state = torch.load(checkpoint, weights_only=True)
+    state["config"] = state["config"] | {"members": "2", "hidden_sizes": ["16"]}
+    torch.save(state, tmp_path / "checkpoint.pt")
+    argv = ["export", "--checkpoint", str(tmp_path / "checkpoint.pt"), "--out", str(tmp_path / "o")]
+    assert_refused(
+        main(argv),
+        capsys.readouterr().err,
+        "TD3Config: members: Input should be a valid integer, got '2'",
+        "hidden_sizes[0]: Input should be a valid integer, got '16'",
+    )
+
+
 def test_export_refuses_a_file_that_is_no_checkpoint(
     text_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
