@@ -140,7 +140,7 @@ def checkpoint_algorithm(state: Mapping[str, Any], path: Path) -> str:
     from trainer.checkpoint import CheckpointError
 
     algorithm = state.get(ALGORITHM_KEY, DEFAULT_ALGORITHM)
-    if algorithm not in ALGORITHMS:
+    if not isinstance(algorithm, str) or algorithm not in ALGORITHMS:
         raise CheckpointError(
             f"checkpoint {path} was written by algorithm {algorithm!r}; known: {sorted(ALGORITHMS)}"
         )
@@ -157,6 +157,7 @@ def result_from_checkpoint(path: Path) -> TrainResult:
 
     state = load_checkpoint(path, required=("config", "learner", "history"))
     algorithm = ALGORITHMS[checkpoint_algorithm(state, path)]
+    _check_history(state["history"], path)
     if algorithm.read_checkpoint is not None:
         read: TrainResult = _load(algorithm.read_checkpoint)(path)
         return read
@@ -169,3 +170,21 @@ def result_from_checkpoint(path: Path) -> TrainResult:
         ) from exc
     result: TrainResult = trainer.result()
     return result
+
+
+def _check_history(history: Any, path: Path) -> None:
+    """The pass records ``chorus export`` reads the reached costs from: dicts with an integer
+    ``episodes`` (``trainer.members.MemberTrainer.run_pass``).
+
+    Raises:
+        CheckpointError: Anything else in the checkpoint's ``history``.
+    """
+    from trainer.checkpoint import CheckpointError
+
+    if not isinstance(history, list) or not all(
+        isinstance(record, dict) and type(record.get("episodes")) is int for record in history
+    ):
+        raise CheckpointError(
+            f"checkpoint {path}: history must be a list of pass records, each with its "
+            "integer 'episodes'"
+        )

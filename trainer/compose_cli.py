@@ -1,7 +1,8 @@
 """``chorus compose``: build a format 2 bundle from a compose spec (``trainer.compose``).
 
 ``register`` imports nothing heavy; ``run`` imports onnx (train extra) and, for checkpoint
-sources, torch, and says which extra to install when they are missing.
+sources, torch, and says which extra to install when they are missing (torch: through
+``chorus.cli.main``'s check for missing extras).
 """
 
 from __future__ import annotations
@@ -38,11 +39,15 @@ def run(args: argparse.Namespace) -> int:
     from bundles.manifest import BundleError
     from trainer.checkpoint import CheckpointError
     from trainer.compose import compose
+    from trainer.validation import one_line
 
     try:
         out = compose(args.spec, args.out)
-    except (ValueError, BundleError, CheckpointError, ModuleNotFoundError) as exc:
-        print(f"chorus compose: {exc}", file=sys.stderr)
+    except (ValueError, BundleError, CheckpointError) as exc:
+        print(f"chorus compose: {one_line(exc)}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the output directory (reading sources gives ValueErrors)
+        print(f"chorus compose: cannot write {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     print(f"bundle written to {out}")
     return 0
