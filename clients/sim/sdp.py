@@ -115,6 +115,11 @@ class BatteryModel:
     """[K, 2]: the power-efficiency curve, efficiency against |e| / P."""
     power_knots: FloatArray
     """[K, 2]: the capacity-power curve, the power limit / P against s / C."""
+    discharge_power_kw: float | None = None
+    """The discharge limit before the capacity-power curve (a home's inverter may discharge
+    slower or faster than it charges); None: ``power_kw`` both ways, as in CityLearn."""
+    reserve_kwh: float = 0.0
+    """Energy a discharge leaves in the battery (a home's reserve SoC × C); 0: none."""
 
     @classmethod
     def from_spec(cls, spec: BatterySpec) -> BatteryModel:
@@ -130,9 +135,13 @@ class BatteryModel:
         """The grid-side energy e the battery accepts of a request: within its power limit,
         its room when charging and its floor when discharging (broadcast)."""
         power_curve = PiecewiseLinear(self.power_knots[:, 0], self.power_knots[:, 1])
-        limit_kwh = self.power_kw * power_curve(stored_kwh / self.capacity_kwh)
+        factor = power_curve(stored_kwh / self.capacity_kwh)
+        limit_kwh = self.power_kw * factor
         charge = np.minimum(np.minimum(limit_kwh, self.capacity_kwh - stored_kwh), request_kwh)
-        floor = -np.minimum(limit_kwh, stored_kwh * np.sqrt(self.efficiency))
+        discharge_kw = self.power_kw if self.discharge_power_kw is None else self.discharge_power_kw
+        # s − 0.0 is s and the stored energy is never negative: without a reserve, CityLearn's.
+        available_kwh = np.maximum(stored_kwh - self.reserve_kwh, 0.0)
+        floor = -np.minimum(discharge_kw * factor, available_kwh * np.sqrt(self.efficiency))
         energy: FloatArray = np.where(request_kwh >= 0.0, charge, np.maximum(floor, request_kwh))
         return energy
 
