@@ -128,15 +128,20 @@ def random_chain(seed: int = 0, bins: int = 4, quantiles: int = 6) -> DeficitCha
     return DeficitChain(table, np.linspace(-1.0, 1.5, bins - 1))
 
 
-def test_a_batch_answers_what_each_row_answers_alone() -> None:
+@pytest.mark.parametrize("one_tariff", [False, True])
+def test_a_batch_answers_what_each_row_answers_alone(one_tariff: bool) -> None:
+    """Homes with their own prices, and homes on one tariff at one hour (whose plan a batch
+    solves once): each row's answer is the same bits alone."""
     planner = PricePlanner(random_chain(), flat_battery(10.0, 5.0, 4.0, 0.92, 0.1))
     rng = np.random.default_rng(1)
     homes = 12
-    hour = rng.integers(0, 24, homes)
+    hour = np.full(homes, 7) if one_tariff else rng.integers(0, 24, homes)
     deficit = rng.normal(0.3, 1.0, homes)
     stored = rng.uniform(0.0, 10.0, homes)
-    imports = rng.normal(0.25, 0.1, (homes, 50))
+    imports = rng.normal(0.25, 0.1, (1 if one_tariff else homes, 50)) * np.ones((homes, 1))
     exports = rng.uniform(0.0, 0.1, (homes, 50))
+    if one_tariff:
+        exports[:] = exports[0]
     batch = planner.act(hour, deficit, stored, imports, exports)
     alone = [
         planner.act(
@@ -149,6 +154,7 @@ def test_a_batch_answers_what_each_row_answers_alone() -> None:
         for e in range(homes)
     ]
     assert np.array_equal(batch, np.array(alone))
+    assert len(set(batch.tolist())) > 1  # the homes' own states still tell them apart
 
 
 @pytest.mark.parametrize(

@@ -14,12 +14,15 @@ problem over the prices of the next H hours:
 * **transitions on the grid**: the stored energy s lives on ``stored_points`` points 0 … C; an
   hour moves it from point i to any point j the battery reaches in an hour (its power limits,
   room, reserve and efficiency curve, from `BatteryModel.step`), with the balance b_ij that
-  takes; a point out of reach stands for the nearest one within reach (a duplicate changes no
-  minimum), so no mask is needed;
+  takes; V_k(s_i, bin) = min_j E[cost_k(b_ij)] + Σ_bin' P_h(bin → bin')·V_{k+1}(s_j, bin'), the
+  next bin that of the quantile y drawn;
 * **terminal value** of energy left after H hours: −τ·s with τ = √η₀ · max(the
   ``terminal_quantile`` of the import and of the export prices given, 0) — what a stored kWh
   saves at a cheap hour after the horizon, net of the discharge loss; τ ≥ 0 because holding
   energy costs nothing;
+* **the prices** ``import_price`` / ``export_price`` ``[E, L]``, L ≥ H, from the hour acted on:
+  what a home knows (day-ahead tariffs publish 12–36 h) padded by its caller (a declared tariff,
+  or the last known day repeated); hours beyond H count only in τ;
 * **the decision** at the home's own stored energy (off the grid) weighs what
   `SdpPolicy.__call__` weighs: ``ACTION_GRID_POINTS`` requests over the battery's limits and −y for
   each quantile y of the next deficit (the kinks of the expected cost), each through
@@ -41,7 +44,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from clients.sim.sdp import ACTION_GRID_POINTS, TIE_TOLERANCE, BatteryModel, SdpPolicy
+from clients.sim.sdp import (
+    ACTION_GRID_POINTS,
+    TIE_TOLERANCE,
+    BatteryModel,
+    SdpPolicy,
+    _interp_on_grid,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -70,7 +79,8 @@ class DeficitChain:
     def from_policy(cls, policy: SdpPolicy) -> DeficitChain:
         return cls(policy.next_deficit_kwh, policy.deficit_edges_kwh)
 
-    def bin(self, deficit_kwh: ArrayLike) -> NDArray[np.int64]:
+    def bin(self, deficit_kwh: NDArray[np.float64]) -> NDArray[np.int64]:
+        """The bin of each deficit (any shape)."""
         result: NDArray[np.int64] = np.digitize(deficit_kwh, self.deficit_edges_kwh)
         return result
 
@@ -143,12 +153,12 @@ class PlannerTables:
     stored_kwh: FloatArray
     """[S]: the stored-energy grid, 0 … C."""
     balance_kwh: FloatArray
-    """[S, S]: the grid-side balance b of the hour that moves point i to point j (or to the
-    nearest point within reach)."""
-    target: NDArray[np.int64]
-    """[S, S]: the point j stands for (itself when within reach of i)."""
+    """[S, S, 1], indexed [j, i]: the grid-side balance b of the hour that moves point i to
+    point j (finite even where j is out of reach: that of the nearest point within reach)."""
+    unreachable: FloatArray
+    """[S, S, 1], indexed [j, i]: +inf where the battery cannot move i to j in an hour, else 0."""
     expected_import_kwh: FloatArray
-    """[24, bins, S, S]: G_{h,bin}(b_ij) = E[max(y + b_ij, 0)] over the chain's quantiles."""
+    """[24, S, S, bins], indexed [h, j, i, bin]: G_{h,bin}(b_ij) = E[max(y + b_ij, 0)]."""
     mean_deficit_kwh: FloatArray
     """[24, bins]: E[y]."""
     transition: FloatArray
@@ -156,7 +166,10 @@ class PlannerTables:
 
 
 def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int) -> PlannerTables:
-    """Tabulate the grid transitions and the expected import of every (hour, bin) (tens of ms)."""
+    """Tabulate the grid transitions and the expected import of every (hour, bin) (tens of ms).
+
+    The layouts put the target point j first, so the minimum over j is a minimum of whole
+    arrays, several times faster in numpy than one along a short last axis."""
     capacity = battery.capacity_kwh
     stored = np.linspace(0.0, capacity, stored_points)
     big = 2.0 * max(battery.power_kw, battery.discharge_power_kw or battery.power_kw)
@@ -166,8 +179,8 @@ def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int)
     requests = low[:, None] + (high - low)[:, None] * fractions  # [S, R], ascending
     requests[np.arange(stored_points), np.argmin(np.abs(requests), axis=1)] = 0.0  # staying put
     after, balance = battery.step(np.broadcast_to(stored[:, None], requests.shape), requests)
-    target = np.empty((stored_points, stored_points), dtype=np.int64)
-    balance_kwh = np.empty((stored_points, stored_points))
+    balance_kwh = np.empty((stored_points, stored_points))  # [i, j] while it is built
+    unreachable = np.zeros((stored_points, stored_points))
     for i in range(stored_points):
         # After rises with the request; where a large discharge empties the battery it stays at
         # 0: the last of equal values is the smallest request that gets there.
@@ -176,20 +189,29 @@ def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int)
         within = (stored >= reached[0]) & (stored <= reached[-1])
         within[i] = True
         reachable = np.flatnonzero(within)
-        target[i] = np.clip(np.arange(stored_points), reachable[0], reachable[-1])
-        balance_kwh[i] = np.interp(stored[target[i]], reached, paid)
+        nearest = np.clip(np.arange(stored_points), reachable[0], reachable[-1])
+        balance_kwh[i] = np.interp(stored[nearest], reached, paid)
         balance_kwh[i, i] = 0.0
+        unreachable[i, ~within] = np.inf
+    balance_kwh, unreachable = balance_kwh.T[:, :, None], unreachable.T[:, :, None]
     quantiles = chain.next_deficit_kwh  # [24, bins, M]
-    expected = np.zeros((*quantiles.shape[:2], stored_points, stored_points))
-    for m in range(quantiles.shape[2]):
-        expected += np.maximum(quantiles[:, :, m, None, None] + balance_kwh, 0.0)
-    expected /= quantiles.shape[2]
     bins = quantiles.shape[1]
+    expected = np.zeros((24, stored_points, stored_points, bins))
+    for m in range(quantiles.shape[2]):
+        expected += np.maximum(quantiles[:, None, None, :, m] + balance_kwh, 0.0)
+    expected /= quantiles.shape[2]
     following = chain.bin(quantiles)  # [24, bins, M]
     transition = np.stack(
         [(following == b).mean(axis=2) for b in range(bins)], axis=2
     )  # [24, bins, bins]
-    return PlannerTables(stored, balance_kwh, target, expected, quantiles.mean(axis=2), transition)
+    return PlannerTables(
+        stored,
+        np.ascontiguousarray(balance_kwh),
+        np.ascontiguousarray(unreachable),
+        expected,
+        quantiles.mean(axis=2),
+        transition,
+    )
 
 
 def _as_rows(name: str, value: ArrayLike, homes: int) -> FloatArray:
@@ -300,12 +322,17 @@ class PricePlanner:
                 f"import_price {imports.shape} and export_price {exports.shape} must match"
             )
         bins = self.chain.bin(deficit)
-        return np.array(
-            [
-                self._act_one(int(clock[e]), int(bins[e]), float(stored[e]), imports[e], exports[e])
-                for e in range(homes)
-            ]
-        )
+        # Homes on one tariff at one hour share their plan's values: solve each once per call.
+        plans: dict[tuple[int, bytes, bytes], FloatArray] = {}
+        actions = np.empty(homes)
+        for e in range(homes):
+            key = (int(clock[e]), imports[e].tobytes(), exports[e].tobytes())
+            if key not in plans:
+                plans[key] = self.values(key[0], imports[e], exports[e])
+            actions[e] = self._act_one(
+                key[0], int(bins[e]), float(stored[e]), plans[key], imports[e], exports[e]
+            )
+        return actions
 
     def terminal_value_per_kwh(self, imports: FloatArray, exports: FloatArray) -> float:
         """τ: what a kWh left after the horizon saves (module docstring), from all prices given."""
@@ -314,28 +341,34 @@ class PricePlanner:
         return float(np.sqrt(self.battery.efficiency)) * max(worth, 0.0)
 
     def values(self, hour: int, imports: FloatArray, exports: FloatArray) -> FloatArray:
-        """[bins, S]: the expected cost to go from hour 1 of the plan, V₁, for a plan starting
-        at clock ``hour`` (backward induction from the terminal value)."""
+        """[S, bins]: the expected cost to go from hour 1 of the plan, V₁(s, bin), for a plan
+        starting at clock ``hour`` (backward induction from the terminal value)."""
         tables = self.tables
         bins = tables.transition.shape[1]
         terminal = -self.terminal_value_per_kwh(imports, exports) * tables.stored_kwh
-        value = np.broadcast_to(terminal, (bins, len(tables.stored_kwh)))
+        value = np.broadcast_to(terminal[:, None], (len(tables.stored_kwh), bins))
         for k in range(self.horizon_hours - 1, 0, -1):
             h = (hour + k) % 24
-            spread = imports[k] - exports[k]
-            future = tables.transition[h] @ value  # [bins, S]: E over the next bin
-            cost = spread * tables.expected_import_kwh[h]  # [bins, S, S]
-            cost += exports[k] * tables.balance_kwh
-            cost += future[:, tables.target]
-            value = cost.min(axis=2) + exports[k] * tables.mean_deficit_kwh[h][:, None]
+            future = value @ tables.transition[h].T  # [S_j, bins]: E over the next bin
+            cost = (imports[k] - exports[k]) * tables.expected_import_kwh[h]  # [S_j, S_i, bins]
+            cost += exports[k] * tables.balance_kwh + tables.unreachable
+            cost += future[:, None, :]
+            value = cost.min(axis=0) + exports[k] * tables.mean_deficit_kwh[h]
         return value
 
     def _act_one(
-        self, hour: int, deficit_bin: int, stored: float, imports: FloatArray, exports: FloatArray
+        self,
+        hour: int,
+        deficit_bin: int,
+        stored: float,
+        values: FloatArray,
+        imports: FloatArray,
+        exports: FloatArray,
     ) -> float:
+        """One home's decision, given its plan's `values` (module docstring, "the decision")."""
         tables, battery, chain = self.tables, self.battery, self.chain
         following = chain.next_deficit_kwh[hour, deficit_bin]  # [M]
-        next_value = tables.transition[hour, deficit_bin] @ self.values(hour, imports, exports)
+        next_value = values @ tables.transition[hour, deficit_bin]  # [S]
         discharge_kw = battery.discharge_power_kw or battery.power_kw
         requests = np.concatenate(
             [self.request_grid_kwh, np.clip(-following, -discharge_kw, battery.power_kw)]
@@ -343,11 +376,7 @@ class PricePlanner:
         after, balance = battery.step(np.full(len(requests), stored), requests)
         imported = np.maximum(following[:, None] + balance, 0.0).mean(axis=0)
         spread = imports[0] - exports[0]
-        step_kwh = tables.stored_kwh[1]
-        position = np.clip(after / step_kwh, 0.0, len(tables.stored_kwh) - 1.0)
-        low = np.minimum(np.floor(position).astype(np.int64), len(tables.stored_kwh) - 2)
-        frac = position - low
-        future = next_value[low] * (1.0 - frac) + next_value[low + 1] * frac
+        future = _interp_on_grid(next_value[None, :], after[None, :], tables.stored_kwh[1])[0]
         costs = spread * imported + exports[0] * balance + future
         best = costs.min()
         tied = costs <= best + TIE_TOLERANCE * (1.0 + abs(best))
