@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from clients.sim.price_planner import DeficitChain, PricePlanner, flat_battery
 from clients.sim.sdp import BatteryModel
+from tests.test_sdp import SPEC, fitted
 
 EDGES = np.array([0.0])
 """Two bins: a surplus (deficit < 0) and a deficit; the hand cases' chain ignores the bin."""
@@ -275,3 +276,40 @@ def test_the_2022_curves_battery_is_planned_through_its_model() -> None:
     dear[0] = 1.0  # a very dear first hour: discharge all the reserve allows
     request = act(planner, 0, 3.0, 2.0, dear)
     assert request == pytest.approx(-(2.0 - 1.0) * np.sqrt(0.9))
+
+
+def test_energy_left_after_the_horizon_is_worth_the_prices_given() -> None:
+    """A one-hour plan sees only the terminal value −τ·s. A 2 kWh surplus at noon, √η = 0.9:
+    with import prices of 0.5 ahead, τ = 0.9 · 0.5, so storing the surplus pays and importing
+    more (0.5 a kWh for 0.9 · 0.45 of value) does not: it charges exactly the surplus. With
+    prices of 0 a stored kWh is worth nothing and it leaves the battery alone."""
+    deficit = np.ones(24)
+    deficit[12] = -2.0
+    planner = PricePlanner(chain_of(deficit), flat_battery(6.4, 5.0, efficiency=0.81), 1)
+    worth = planner.terminal_value_per_kwh(np.full(24, 0.5), np.zeros(24))
+    assert worth == pytest.approx(0.45)
+    assert act(planner, 12, -2.0, 0.0, np.full(24, 0.5)) == pytest.approx(2.0)
+    assert act(planner, 12, -2.0, 0.0, np.zeros(24)) == 0.0
+
+
+def test_given_the_stationary_dps_weights_it_answers_the_stationary_dps_hand_cases() -> None:
+    """`tests/test_sdp.py`'s two hand-solved days, fitted by `clients.sim.sdp.fit`, with the
+    policy's own clock-hour weights as the prices: the same answers (0.6 kWh stored, 1 kWh
+    discharged)."""
+    surplus = np.zeros(24)
+    surplus[8:12] = -0.6
+    surplus[18:21] = 1.0
+    evening = np.zeros(24)
+    evening[8:12] = -1.2
+    evening[18:24] = 1.0
+    price = np.ones(24)
+    price[18:21] = 2.0
+    price[21:24] = 1.5
+    for deficit, prices, hour, observed, soc, expected in (
+        (surplus, np.ones(24), 9, -0.6, 0.0, 0.6),
+        (evening, price, 19, 1.0, 0.5, -1.0),
+    ):
+        policy = fitted(deficit, prices)
+        planner = PricePlanner(DeficitChain.from_policy(policy), policy.battery)
+        request = act(planner, hour, observed, soc * SPEC.capacity_kwh, policy.hour_weight)
+        assert request == pytest.approx(expected)
