@@ -55,12 +55,19 @@ from clients.sim.sdp import (
 FloatArray = NDArray[np.float64]
 
 HORIZON_HOURS = 48
-"""Hours planned ahead by default (chosen on fold 1's sources' train split, ``benchmarks/planner.py
---choose``)."""
+"""Hours planned ahead by default. Chosen with ``benchmarks/planner.py choose`` on fold 1's
+sources (buildings 1–5) over the train split only, in three worlds (the 2022 clock-hour weights;
+a synthetic day-ahead tariff known as a day-ahead home knows it, without and with an export
+credit): every (H, q) in {24, 36, 48} × {0, 0.25, 0.5} lay within 0.02 points of the others in
+each world; H = 48 was the lowest of the day-ahead world (65.52 % against 65.53 %) and tied for
+the lowest mean over the three, and covers the 36 h a day-ahead tariff may publish."""
 STORED_POINTS = 33
-"""Points of the stored-energy grid by default (the stationary DP's)."""
+"""Points of the stored-energy grid by default (the stationary DP's). Same choice: 17 points cost
+0.05–0.08 points more in every world, 49 gained at most 0.01 for about twice the time."""
 TERMINAL_QUANTILE = 0.25
-"""By default a kWh left after the horizon is worth the lower quartile of the prices given."""
+"""By default a kWh left after the horizon is worth the lower quartile of the prices given (×√η₀).
+At H = 48 the quantile 0, 0.25 or 0.5 made no difference to two decimals in any of the three
+worlds; the lower quartile is the price a battery can expect to refill at."""
 REQUEST_SAMPLES = 257
 """Requests sampled per grid point to find, by interpolation, the balance that reaches another."""
 

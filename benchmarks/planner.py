@@ -1,0 +1,370 @@
+"""The price- and battery-aware planner (`clients.sim.price_planner`): speed, knobs and score.
+
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py timing
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py choose
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py test
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py batteries
+
+``timing``: p50 / p99 of one decision (a batch of 1) and of batches of 64 and 1024 homes (per batch
+and per decision; wall clock, and the process's CPU time, which a shared machine's other load does
+not inflate by preemption), on one core, for H = 48 and the default grid, with random
+day-ahead-like prices (negative hours included) and export credits, each home its own prices (the
+worst case) or all on one tariff (one plan per call); and the cold cost of a new battery's tables.
+
+``choose --world W``: every knob (horizon, terminal quantile, then grid points at the best two)
+scored on fold 1's *sources* (buildings 1–5) over the *train* split (Aug–Dec), the data the chain
+was fitted on, in three worlds: ``2022``, the 2022 prices and carbon folded into the clock-hour
+weight as `clients.sim.sdp` does (no export credit; the stationary DP's score on the same rows is
+printed beside and chooses nothing); ``day-ahead`` and ``day-ahead-export``, a synthetic dynamic
+tariff (`day_ahead_prices`) known as a day-ahead home knows it (`known_ahead`), without and with a
+0.05 per kWh export credit, the import price the only cost.
+
+``test``: the chosen defaults against `clients.sim.sdp.default_policy()` on fold 1's targets over
+the test split (Jan–Jul) in the 2022 world: run once, after ``choose``.
+
+``batteries``: the planner and chain given a 3.3 kWh / 1.6 kW, the 2022 6.4 / 5 and a 13.5 / 5 kWh
+battery (the 2022 curves), on fold 1's sources over the train split, the 2022 import price the
+only cost, through `clients.sim.battery.step_battery` for each battery: the energy stored before
+the evening's dear hours, the largest hourly charge and the cost against no battery; beside, the
+cost when the planner was told the 2022 battery instead (a plan frozen at export).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from clients.sim.baselines import clock_hour
+from clients.sim.battery import BatteryParams, initial_state, step_battery
+from clients.sim.citylearn_data import NUM_ROWS, OBSERVATION_NAMES, load_building
+from clients.sim.costs import ratio_of_sums_score
+from clients.sim.price_planner import (
+    HORIZON_HOURS,
+    STORED_POINTS,
+    DeficitChain,
+    PricePlanner,
+    flat_battery,
+)
+from clients.sim.rollout import run_policy
+from clients.sim.sdp import BatteryModel, SdpPolicy, default_policy
+from clients.sim.splits import sources, split_rows, targets
+from clients.sim.vec_env import VecBatteryEnv
+
+FloatArray = NDArray[np.float64]
+_LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
+_SOLAR = OBSERVATION_NAMES.index("solar_generation")
+_SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
+_HOUR = OBSERVATION_NAMES.index("hour")
+
+
+def clock_weight_policy(
+    planner: PricePlanner, hour_weight: FloatArray
+) -> Callable[[NDArray[np.floating]], FloatArray]:
+    """The planner in the CityLearn 2022 world: the import price of each hour ahead is the
+    stationary DP's clock-hour weight (price and carbon folded), no export credit."""
+    capacity = planner.battery.capacity_kwh
+
+    def policy(obs: NDArray[np.floating]) -> FloatArray:
+        hour = clock_hour(obs)
+        ahead = (hour[:, None] + np.arange(planner.horizon_hours)) % 24
+        prices = hour_weight[ahead]
+        deficit = obs[:, _LOAD].astype(np.float64) - obs[:, _SOLAR].astype(np.float64)
+        stored = np.clip(obs[:, _SOC].astype(np.float64), 0.0, 1.0) * capacity
+        return planner.act(hour, deficit, stored, prices, np.zeros_like(prices))
+
+    return policy
+
+
+def _percentiles(samples: Sequence[float]) -> tuple[float, float]:
+    ordered = sorted(samples)
+    return statistics.median(ordered), ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
+
+
+def _random_inputs(
+    rng: np.random.Generator, homes: int, capacity_kwh: float, hours: int
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    hour = rng.integers(0, 24, homes).astype(np.float64)
+    deficit = rng.normal(0.4, 1.0, homes)
+    stored = rng.uniform(0.0, capacity_kwh, homes)
+    clock = (hour[:, None] + np.arange(hours)) % 24
+    daily = 0.25 + 0.12 * np.sin(2.0 * np.pi * (clock - 13.0) / 24.0)
+    imports = daily + rng.normal(0.0, 0.08, (homes, hours))  # some hours below 0
+    exports = np.where(rng.random(homes)[:, None] < 0.5, 0.0, 0.08) * np.ones((1, hours))
+    return hour, deficit, stored, imports, exports
+
+
+def timing(repeats: int) -> None:
+    policy = default_policy()
+    chain = DeficitChain.from_policy(policy)
+    batteries = {
+        "2022 6.4 kWh / 5 kW, its curves": policy.battery,
+        "13.5 kWh / 5 kW, flat 0.9": flat_battery(13.5, 5.0),
+    }
+    rng = np.random.default_rng(0)
+    print(f"H = {HORIZON_HOURS} h, {STORED_POINTS} stored points, one process, OMP_NUM_THREADS=1")
+    print(f"load average before: {os.getloadavg()[0]:.2f} (the machine is shared)")
+    print(
+        "\n| battery | tables (cold), ms | batch | prices | p50 per batch, ms | "
+        "p99 per batch, ms | p50 per decision, ms | p99 per decision, ms | "
+        "CPU p50 per decision, ms | CPU p99 per decision, ms |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for label, battery in batteries.items():
+        started = time.perf_counter()
+        planner = PricePlanner(chain, battery)
+        cold_ms = 1000.0 * (time.perf_counter() - started)
+        cases = (
+            (1, repeats, False),
+            (64, 20, False),
+            (64, 20, True),
+            (1024, 3, False),
+            (1024, 5, True),
+        )
+        for batch, runs, one_tariff in cases:
+            seconds, cpu_seconds = [], []
+            for _ in range(runs):
+                hour, deficit, stored, imports, exports = _random_inputs(
+                    rng, batch, battery.capacity_kwh, HORIZON_HOURS
+                )
+                if one_tariff:
+                    hour[:], imports[:], exports[:] = hour[0], imports[0], exports[0]
+                started, cpu_started = time.perf_counter(), time.process_time()
+                planner.act(hour, deficit, stored, imports, exports)
+                seconds.append(time.perf_counter() - started)
+                cpu_seconds.append(time.process_time() - cpu_started)
+            p50, p99 = _percentiles([1000.0 * s for s in seconds])
+            cpu50, cpu99 = _percentiles([1000.0 * s for s in cpu_seconds])
+            prices = "one tariff" if one_tariff else "own"
+            print(
+                f"| {label} | {cold_ms:.1f} | {batch} | {prices} | {p50:.2f} | {p99:.2f} | "
+                f"{p50 / batch:.3f} | {p99 / batch:.3f} | {cpu50 / batch:.3f} | "
+                f"{cpu99 / batch:.3f} |",
+                flush=True,
+            )
+    print(f"\nload average after: {os.getloadavg()[0]:.2f}")
+
+
+def _score(
+    policy: Callable[[NDArray[np.floating]], FloatArray], buildings: tuple[int, ...], split: str
+) -> float:
+    return ratio_of_sums_score(run_policy(VecBatteryEnv(list(buildings), split), policy))
+
+
+WORLDS = ("2022", "day-ahead", "day-ahead-export")
+"""`choose`'s worlds on the sources' train split: the 2022 clock-hour weights (no export); the
+synthetic `day_ahead_prices` known as `known_ahead` gives them, without and with a 0.05 per kWh
+export credit, the import price the only cost."""
+EXPORT_RATE = 0.05
+
+
+def _train_cost(
+    world: str, planner: PricePlanner | SdpPolicy, sdp: SdpPolicy, rows: tuple[int, ...]
+) -> float:
+    if world == "2022":
+        policy = (
+            planner
+            if isinstance(planner, SdpPolicy)
+            else clock_weight_policy(planner, sdp.hour_weight)
+        )
+        return _score(policy, rows, "train")
+    imports = day_ahead_prices(NUM_ROWS)
+    export = EXPORT_RATE if world == "day-ahead-export" else 0.0
+    cost, noop, _, _ = _closed_loop(
+        planner, rows, "train", sdp.battery, imports, export, day_ahead=True
+    )
+    return float(cost.sum() / noop.sum())
+
+
+def choose(world: str) -> None:
+    sdp = default_policy()
+    chain = DeficitChain.from_policy(sdp)
+    rows = sources(1)
+    print(f"world {world}: fold 1's sources {rows}, train split; cost in % of no battery\n")
+    reference = 100 * _train_cost(world, sdp, sdp, rows)
+    print(f"stationary DP (default_policy), for reference: {reference:.2f}", flush=True)
+    print("\n| horizon h | terminal quantile | stored points | train cost % |")
+    print("|---|---|---|---|")
+    results: dict[tuple[int, float, int], float] = {}
+    for horizon in (24, 36, 48):
+        for quantile in (0.0, 0.25, 0.5):
+            planner = PricePlanner(chain, sdp.battery, horizon, STORED_POINTS, quantile)
+            score = _train_cost(world, planner, sdp, rows)
+            results[(horizon, quantile, STORED_POINTS)] = score
+            print(f"| {horizon} | {quantile} | {STORED_POINTS} | {100 * score:.2f} |", flush=True)
+    horizon, quantile, _ = min(results, key=lambda k: results[k])
+    for points in (17, 49):
+        planner = PricePlanner(chain, sdp.battery, horizon, points, quantile)
+        score = _train_cost(world, planner, sdp, rows)
+        results[(horizon, quantile, points)] = score
+        print(f"| {horizon} | {quantile} | {points} | {100 * score:.2f} |", flush=True)
+    best = min(results, key=lambda k: results[k])
+    print(
+        f"\nlowest train cost: horizon {best[0]} h, terminal quantile {best[1]}, {best[2]} points"
+    )
+
+
+def test() -> None:
+    sdp = default_policy()
+    planner = PricePlanner(DeficitChain.from_policy(sdp), sdp.battery)
+    rows = targets(1)
+    points = len(planner.tables.stored_kwh)
+    knobs = f"H = {planner.horizon_hours}, q = {planner.terminal_quantile}, S = {points}"
+    score = _score(clock_weight_policy(planner, sdp.hour_weight), rows, "test")
+    print(f"fold 1's targets {rows}, test split (Jan–Jul); cost in % of no battery")
+    print(f"price planner ({knobs}): {100 * score:.2f}")
+    print(f"stationary DP (default_policy): {100 * _score(sdp, rows, 'test'):.2f}")
+
+
+def day_ahead_prices(rows: int, seed: int = 0) -> FloatArray:
+    """[rows] a synthetic dynamic hourly tariff from the data year's first row (31 July 23:00):
+    a daily level that wanders (log AR(1), σ 0.25 a day), a midday dip and an evening peak, hourly
+    noise, and a few negative midday hours. Used only to choose knobs on the sources' train split;
+    the worlds of issue #29 come from ``clients.sim.worlds``."""
+    rng = np.random.default_rng(seed)
+    days = rows // 24 + 2
+    level = np.empty(days)
+    level[0] = 0.0
+    for d in range(1, days):
+        level[d] = 0.7 * level[d - 1] + rng.normal(0.0, 0.25)
+    clock = (np.arange(rows) + 23) % 24  # row 0 covers 23:00–24:00
+    day = (np.arange(rows) + 23) // 24
+    shape = (
+        1.0
+        + 0.5 * np.exp(-(((clock - 19.0) / 2.5) ** 2))
+        - 0.9 * np.exp(-(((clock - 13.0) / 2.5) ** 2))
+    )
+    prices: FloatArray = 0.25 * np.exp(level[day]) * shape + rng.normal(0.0, 0.03, rows)
+    return prices
+
+
+def known_ahead(prices: FloatArray, t: int, clock: int, horizon: int) -> FloatArray:
+    """The prices a day-ahead home knows at the decision on row t (clock hour ``clock``) for
+    ``horizon`` hours: through the end of today, and of tomorrow once tomorrow's are published
+    at 13:00; beyond, each hour's price of the latest known day (the last day repeated)."""
+    known = (24 - clock) + (24 if clock >= 13 else 0)
+    offsets = np.arange(horizon)
+    back = 24 * np.ceil(np.maximum(offsets - known + 1, 0) / 24.0).astype(np.int64)
+    index = np.clip(t + offsets - back, 0, len(prices) - 1)
+    result: FloatArray = prices[index]
+    return result
+
+
+def _closed_loop(
+    planner: PricePlanner | SdpPolicy,
+    buildings: tuple[int, ...],
+    split: str,
+    battery: BatteryModel,
+    imports: FloatArray | None = None,
+    export_rate: float = 0.0,
+    day_ahead: bool = False,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Per building: (cost, no battery's cost, mean stored kWh at 16:00, largest hourly charge kWh)
+    of ``planner`` driving ``battery`` (through `step_battery`), the cost the import price
+    (``imports [rows]``; None: the building's 2022 price) less ``export_rate`` per kWh
+    exported. The planner sees the prices ahead as `known_ahead` gives them when ``day_ahead``,
+    else the true ones. It reads the SoC as a fraction of the capacity it was told of, and its
+    action, a fraction, acts on ``battery``: a planner told another battery plans for that one."""
+    data = [load_building(b) for b in buildings]
+    rows = split_rows(split)
+    load = np.stack([d.non_shiftable_load_kwh[rows] for d in data], axis=1).astype(np.float64)
+    pv = np.stack([d.solar_generation_kwh[rows] for d in data], axis=1).astype(np.float64)
+    homes = len(buildings)
+    if imports is None:
+        price = np.stack([d.electricity_pricing[rows] for d in data], axis=1).astype(np.float64)
+    else:
+        price = np.repeat(imports[rows, None], homes, axis=1)
+    hours = data[0].series["hour"][rows].astype(np.int64) % 24  # the clock hour a row ends at
+    spec = replace(
+        data[0].battery, capacity_kwh=battery.capacity_kwh, nominal_power_kw=battery.power_kw
+    )
+    params = BatteryParams.from_specs([spec] * homes)
+    state = initial_state(params)
+    horizon = planner.horizon_hours if isinstance(planner, PricePlanner) else HORIZON_HOURS
+    padded = np.concatenate([price, price[-24:][np.arange(horizon) % 24]])  # last day repeated
+    exports = np.full((homes, horizon), export_rate)
+    cost, noop, largest = np.zeros(homes), np.zeros(homes), np.zeros(homes)
+    before_peak = []
+    observed = np.zeros((homes, len(OBSERVATION_NAMES)))  # what the stationary DP reads
+    for t in range(1, len(load)):
+        clock = int(hours[t - 1])
+        if isinstance(planner, SdpPolicy):
+            observed[:, _HOUR], observed[:, _LOAD], observed[:, _SOLAR] = (
+                clock,
+                load[t - 1],
+                pv[t - 1],
+            )
+            observed[:, _SOC] = state.soc
+            action = planner(observed)
+        else:
+            stored = np.clip(state.soc, 0.0, 1.0) * planner.battery.capacity_kwh
+            if day_ahead:
+                ahead = np.stack(
+                    [known_ahead(price[:, e], t, clock, horizon) for e in range(homes)]
+                )
+            else:
+                ahead = padded[t : t + horizon].T
+            action = planner.act(
+                np.full(homes, clock), load[t - 1] - pv[t - 1], stored, ahead, exports
+            )
+        state, balance = step_battery(state, action, params)
+        for net, total in ((load[t] - pv[t] + balance, cost), (load[t] - pv[t], noop)):
+            total += price[t] * np.maximum(net, 0.0) - export_rate * np.maximum(-net, 0.0)
+        largest = np.maximum(largest, balance)
+        if hours[t] == 16:  # the row ending at 16:00, before the 2022 tariff's dear hours
+            before_peak.append(state.soc * battery.capacity_kwh)
+    return cost, noop, np.mean(before_peak, axis=0), largest
+
+
+def batteries() -> None:
+    sdp = default_policy()
+    chain = DeficitChain.from_policy(sdp)
+    told_2022 = PricePlanner(chain, sdp.battery)
+    rows = sources(1)
+    print(f"fold 1's sources {rows}, train split, the 2022 import price only, the 2022 curves")
+    print(
+        "\n| battery | building | price cost %, planned for it | mean stored at 16:00, kWh | "
+        "largest hourly charge, kWh | price cost %, planned for 6.4 / 5 |"
+    )
+    print("|---|---|---|---|---|---|")
+    for capacity, power in ((3.3, 1.6), (6.4, 5.0), (13.5, 5.0)):
+        battery = replace(sdp.battery, capacity_kwh=capacity, power_kw=power)
+        cost, noop, stored, largest = _closed_loop(
+            PricePlanner(chain, battery), rows, "train", battery
+        )
+        frozen, _, _, _ = _closed_loop(told_2022, rows, "train", battery)
+        ratio, frozen = cost / noop, frozen / noop
+        for i, building in enumerate(rows):
+            print(
+                f"| {capacity} kWh / {power} kW | {building} | {100 * ratio[i]:.2f} | "
+                f"{stored[i]:.2f} | {largest[i]:.2f} | {100 * frozen[i]:.2f} |",
+                flush=True,
+            )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    parser.add_argument(
+        "mode", choices=("timing", "choose", "test", "batteries"), nargs="?", default="timing"
+    )
+    parser.add_argument("--world", choices=WORLDS, default="2022", help="choose: the world")
+    parser.add_argument("--repeats", type=int, default=400, help="timing: single decisions timed")
+    args = parser.parse_args()
+    if args.mode == "timing":
+        timing(args.repeats)
+    elif args.mode == "choose":
+        choose(args.world)
+    elif args.mode == "test":
+        test()
+    else:
+        batteries()
+
+
+if __name__ == "__main__":
+    main()
