@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from clients.sim.price_planner import DeficitChain, PricePlanner, flat_battery
 from clients.sim.sdp import BatteryModel
-from tests.test_sdp import SPEC, fitted
+from tests.clients.sim.test_sdp import SPEC, fitted
 
 EDGES = np.array([0.0])
 """Two bins: a surplus (deficit < 0) and a deficit; the hand cases' chain ignores the bin."""
@@ -293,7 +293,7 @@ def test_energy_left_after_the_horizon_is_worth_the_prices_given() -> None:
 
 
 def test_given_the_stationary_dps_weights_it_answers_the_stationary_dps_hand_cases() -> None:
-    """`tests/test_sdp.py`'s two hand-solved days, fitted by `clients.sim.sdp.fit`, with the
+    """`tests/clients/sim/test_sdp.py`'s two hand-solved days, fitted by `clients.sim.sdp.fit`, with the
     policy's own clock-hour weights as the prices: the same answers (0.6 kWh stored, 1 kWh
     discharged)."""
     surplus = np.zeros(24)
