@@ -293,9 +293,9 @@ def test_energy_left_after_the_horizon_is_worth_the_prices_given() -> None:
 
 
 def test_given_the_stationary_dps_weights_it_answers_the_stationary_dps_hand_cases() -> None:
-    """`tests/clients/sim/test_sdp.py`'s two hand-solved days, fitted by `clients.sim.sdp.fit`, with the
-    policy's own clock-hour weights as the prices: the same answers (0.6 kWh stored, 1 kWh
-    discharged)."""
+    """`tests/clients/sim/test_sdp.py`'s two hand-solved days, fitted by `clients.sim.sdp.fit`,
+    with the policy's own clock-hour weights as the prices: the same answers (0.6 kWh stored,
+    1 kWh discharged)."""
     surplus = np.zeros(24)
     surplus[8:12] = -0.6
     surplus[18:21] = 1.0
