@@ -13,8 +13,13 @@ What it measures (issue 4, "Must show"):
    `/v1/models/{name}/act/batch` (JSON) and `/v2/models/{name}/infer` with the KServe binary
    tensor data extension (raw float32 in and out), vs. a raw onnxruntime call on the same graph
    with the same session options and the same observations, in this process.
-3. **Memory.** RSS of a one-worker server serving one N=4 bundle named `default` (the trained
-   default when it exists) before and after a sustained load.
+3. **Memory** (issue 28). The largest requests the server allows (``CHORUS_MAX_BATCH`` rows, a
+   body under ``CHORUS_MAX_BODY_BYTES``) to every embedded bundle, for several rounds: each round
+   sends, per bundle and per strategy it supports, one `/v1/models/{name}/act/batch` with
+   ``members: true`` (the largest answer) and one binary `/v2/models/{name}/infer`; printed is the
+   one-worker server's RSS and peak RSS after each round (deploy/README.md sets the Kubernetes
+   memory request and limit from it). Then the RSS of a server serving one N=4 bundle named
+   `default` (the trained default when it exists) before and after a sustained `/act` load.
 
 Run: ``.venv/bin/python benchmarks/serve.py`` (``--help`` for options). Servers bind 127.0.0.1.
 """
@@ -49,9 +54,10 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
 from exporter.bundle import StackedActorWeights, write_bundle  # noqa: E402
+from service.bundle import read_manifest  # noqa: E402
 from service.cli import EVENT_LOOP, HTTP_PROTOCOL  # noqa: E402
 from service.runtime import session_options  # noqa: E402
-from service.settings import embedded_model_dir  # noqa: E402
+from service.settings import Settings, embedded_model_dir  # noqa: E402
 
 OBS_DIM = 28
 BATCH_OBSERVATIONS = 1024
@@ -402,10 +408,13 @@ def _print_act_table(title: str, first: Load, second: Load, results: dict[str, L
     return echo
 
 
-def binary_infer_body(rows: np.ndarray) -> tuple[bytes, dict[str, str]]:
+def binary_infer_body(
+    rows: np.ndarray, parameters: dict[str, object] | None = None
+) -> tuple[bytes, dict[str, str]]:
     """A v2 infer request with the binary tensor data extension: JSON header, then raw float32.
 
-    All outputs are asked for as binary data too (``binary_data_output``).
+    All outputs are asked for as binary data too (``binary_data_output``), besides the request
+    ``parameters`` given (a strategy and its params).
     """
     data = np.ascontiguousarray(rows, dtype="<f4").tobytes()
     tensor = {
@@ -414,7 +423,8 @@ def binary_infer_body(rows: np.ndarray) -> tuple[bytes, dict[str, str]]:
         "datatype": "FP32",
         "parameters": {"binary_data_size": len(data)},
     }
-    header = json.dumps({"inputs": [tensor], "parameters": {"binary_data_output": True}}).encode()
+    everything = {"binary_data_output": True, **(parameters or {})}
+    header = json.dumps({"inputs": [tensor], "parameters": everything}).encode()
     headers = {
         "Content-Type": "application/octet-stream",
         "Inference-Header-Content-Length": str(len(header)),
@@ -474,6 +484,102 @@ def bench_batch(repo: Path, members: int, args: argparse.Namespace) -> None:
         )
 
 
+def rss_fields_mb(pid: int) -> tuple[float, float]:
+    """(RSS, peak RSS) of a process in MB, from ``/proc/<pid>/status``."""
+    fields = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            fields[key] = int(value.split()[0]) / 1024
+    return fields["VmRSS"], fields["VmHWM"]
+
+
+@dataclass(frozen=True)
+class LargeRequest:
+    """One of :func:`largest_requests`."""
+
+    path: str
+    body: bytes
+    headers: dict[str, str]
+    strategy: str
+
+
+def largest_requests(model_dir: Path, max_rows: int, max_body_bytes: int) -> list[LargeRequest]:
+    """Per bundle of ``model_dir`` and per strategy it supports: the biggest v1 and v2 requests.
+
+    Observations are one-decimal values in [-0.9, 0.9] so that ``max_rows`` rows of the JSON body
+    stay under ``max_body_bytes`` (the memory a request costs does not depend on the values).
+    """
+    requests = []
+    for bundle in sorted(p for p in model_dir.iterdir() if (p / "manifest.json").is_file()):
+        manifest = read_manifest(bundle)
+        rng = np.random.default_rng(28)
+        rows = rng.integers(-9, 10, size=(max_rows, manifest.obs_dim)) / 10
+        for strategy in manifest.strategies:
+            # `weighted` is the one strategy without a default for its params.
+            params = {"weights": [1.0] * manifest.n_members} if strategy == "weighted" else {}
+            body = {"observations": rows.tolist(), "strategy": strategy, "members": True}
+            if params:
+                body["params"] = params
+            json_body = json.dumps(body, separators=(",", ":")).encode()
+            if len(json_body) > max_body_bytes:
+                raise RuntimeError(f"{bundle.name}: {len(json_body)} bytes > {max_body_bytes}")
+            requests.append(
+                LargeRequest(
+                    f"/v1/models/{bundle.name}/act/batch", json_body, dict(JSON_HEADERS), strategy
+                )
+            )
+            binary_body, binary_headers = binary_infer_body(rows, {"strategy": strategy, **params})
+            requests.append(
+                LargeRequest(
+                    f"/v2/models/{bundle.name}/infer", binary_body, binary_headers, strategy
+                )
+            )
+    return requests
+
+
+def bench_largest_requests(args: argparse.Namespace) -> None:
+    """RSS of one worker serving the embedded bundles, after rounds of the largest requests."""
+    model_dir = embedded_model_dir()
+    settings = Settings(model_dir=model_dir)
+    requests = largest_requests(model_dir, settings.max_batch, settings.max_body_bytes)
+    env = {
+        "CHORUS_MODEL_DIR": str(model_dir),
+        "CHORUS_LOG_LEVEL": "warning",
+        "CHORUS_ACCESS_LOG": "false",
+    }
+    bundles = sorted({r.path.split("/")[3] for r in requests})
+    print(
+        f"\nlargest requests: {settings.max_batch} rows, members: true, to each of "
+        f"{len(bundles)} embedded bundles ({', '.join(bundles)}) and each strategy it supports, "
+        f"v1 JSON act/batch and v2 binary infer: {len(requests)} requests a round "
+        f"(bodies up to {max(len(r.body) for r in requests):,} bytes)"
+    )
+    print(f"{'after':18} {'RSS MB':>8} {'peak MB':>8} {'seconds':>8} {'non-200':>8}")
+    server = uvicorn_process("service.app:app_from_environment", env)
+    with server as (url, pid), httpx.Client(base_url=url, timeout=120.0) as client:
+        client.get("/readyz").raise_for_status()
+        rss, peak = rss_fields_mb(pid)
+        print(f"{'start (ready)':18} {rss:8.1f} {peak:8.1f}")
+        for round_index in range(args.memory_rounds):
+            start = time.perf_counter()
+            failed = 0
+            for request in requests:
+                response = client.post(request.path, content=request.body, headers=request.headers)
+                if response.status_code != 200:
+                    failed += 1
+                    print(
+                        f"  {request.path} {request.strategy}: {response.status_code} "
+                        f"{response.text[:200]}"
+                    )
+            seconds = time.perf_counter() - start
+            rss, peak = rss_fields_mb(pid)
+            print(
+                f"{'round ' + str(round_index + 1):18} {rss:8.1f} {peak:8.1f} {seconds:8.1f} "
+                f"{failed:8d}"
+            )
+
+
 def bench_memory(repo: Path, hidden: list[int], body: bytes, args: argparse.Namespace) -> None:
     """RSS of one worker serving `default` (the trained one when shipped) around a long load."""
     trained = embedded_model_dir() / "default"
@@ -530,6 +636,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="repeat each /act table this many times and print the median ratios (default 1)",
     )
     parser.add_argument("--rss-seconds", type=int, default=60, help="memory load run (default 60)")
+    parser.add_argument(
+        "--memory-rounds",
+        type=int,
+        default=5,
+        help="rounds of the largest requests to every embedded bundle (default 5)",
+    )
     parser.add_argument("--client", choices=("auto", "wrk", "httpx"), default="auto", help="load")
     parser.add_argument(
         "--access-log", action="store_true", help="keep our JSON access log on (output discarded)"
@@ -565,6 +677,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if "batch" in parts:
             bench_batch(repo, 4 if 4 in members else members[0], args)
         if "memory" in parts:
+            bench_largest_requests(args)
             memory_repo = repo / "memory"
             memory_repo.mkdir()
             bench_memory(memory_repo, hidden, body, args)
