@@ -40,6 +40,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -539,7 +540,11 @@ def largest_requests(model_dir: Path, max_rows: int, max_body_bytes: int) -> lis
 
 
 def bench_largest_requests(args: argparse.Namespace) -> None:
-    """RSS of one worker serving the embedded bundles, after rounds of the largest requests."""
+    """RSS of one worker serving the embedded bundles, after rounds of the largest requests.
+
+    One fresh server per client concurrency in ``args.memory_connections``: with C connections,
+    C of a round's requests are in flight at once (their bodies, parsed rows and answers coexist).
+    """
     model_dir = embedded_model_dir()
     settings = Settings(model_dir=model_dir)
     requests = largest_requests(model_dir, settings.max_batch, settings.max_body_bytes)
@@ -555,29 +560,41 @@ def bench_largest_requests(args: argparse.Namespace) -> None:
         f"v1 JSON act/batch and v2 binary infer: {len(requests)} requests a round "
         f"(bodies up to {max(len(r.body) for r in requests):,} bytes)"
     )
-    print(f"{'after':18} {'RSS MB':>8} {'peak MB':>8} {'seconds':>8} {'non-200':>8}")
-    server = uvicorn_process("service.app:app_from_environment", env)
-    with server as (url, pid), httpx.Client(base_url=url, timeout=120.0) as client:
-        client.get("/readyz").raise_for_status()
-        rss, peak = rss_fields_mb(pid)
-        print(f"{'start (ready)':18} {rss:8.1f} {peak:8.1f}")
-        for round_index in range(args.memory_rounds):
-            start = time.perf_counter()
-            failed = 0
-            for request in requests:
-                response = client.post(request.path, content=request.body, headers=request.headers)
-                if response.status_code != 200:
-                    failed += 1
-                    print(
-                        f"  {request.path} {request.strategy}: {response.status_code} "
-                        f"{response.text[:200]}"
-                    )
-            seconds = time.perf_counter() - start
+    print(
+        f"{'connections':>11} {'after':14} {'RSS MB':>8} {'peak MB':>8} {'seconds':>8} "
+        f"{'non-200':>8}"
+    )
+    for connections in args.memory_connections:
+        server = uvicorn_process("service.app:app_from_environment", env)
+        limits = httpx.Limits(max_connections=connections)
+        with (
+            server as (url, pid),
+            httpx.Client(base_url=url, timeout=300.0, limits=limits) as client,
+            ThreadPoolExecutor(connections) as pool,
+        ):
+            client.get("/readyz").raise_for_status()
             rss, peak = rss_fields_mb(pid)
-            print(
-                f"{'round ' + str(round_index + 1):18} {rss:8.1f} {peak:8.1f} {seconds:8.1f} "
-                f"{failed:8d}"
-            )
+            print(f"{connections:11d} {'start (ready)':14} {rss:8.1f} {peak:8.1f}")
+
+            def send(request: LargeRequest) -> bool:
+                response = client.post(request.path, content=request.body, headers=request.headers)
+                if response.status_code == 200:
+                    return True
+                print(
+                    f"  {request.path} {request.strategy}: {response.status_code} "
+                    f"{response.text[:200]}"
+                )
+                return False
+
+            for round_index in range(args.memory_rounds):
+                start = time.perf_counter()
+                failed = sum(not ok for ok in pool.map(send, requests))
+                seconds = time.perf_counter() - start
+                rss, peak = rss_fields_mb(pid)
+                print(
+                    f"{connections:11d} {'round ' + str(round_index + 1):14} {rss:8.1f} "
+                    f"{peak:8.1f} {seconds:8.1f} {failed:8d}"
+                )
 
 
 def bench_memory(repo: Path, hidden: list[int], body: bytes, args: argparse.Namespace) -> None:
@@ -641,6 +658,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         type=int,
         default=5,
         help="rounds of the largest requests to every embedded bundle (default 5)",
+    )
+    parser.add_argument(
+        "--memory-connections",
+        type=lambda text: [int(c) for c in text.split(",")],
+        default=[1, 8],
+        help="client connections sending the largest requests, one fresh server each (default 1,8)",
     )
     parser.add_argument("--client", choices=("auto", "wrk", "httpx"), default="auto", help="load")
     parser.add_argument(

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
+import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
@@ -23,6 +24,7 @@ from service.aggregation import AggregationError
 from service.batching import MicroBatcher
 from service.errors import (
     INVALID_PARAMS,
+    MODEL_ERROR,
     NON_FINITE_OUTPUT,
     UNKNOWN_MODEL,
     UNSUPPORTED_STRATEGY,
@@ -30,7 +32,15 @@ from service.errors import (
 )
 from service.payloads import InferenceCall
 from service.registry import Registry, UnknownModelError
-from service.runtime import EnsembleRuntime, NonFiniteOutputError, PredictCall, Prediction
+from service.runtime import (
+    EnsembleRuntime,
+    ModelOutputError,
+    NonFiniteOutputError,
+    PredictCall,
+    Prediction,
+)
+
+logger = logging.getLogger(__name__)
 
 INLINE_BATCH_MAX = 64
 """Batches up to this size run on the event loop (tens of µs), in a micro-batch with the other
@@ -95,7 +105,9 @@ class DataPlane:
 
         Raises:
             ServiceError: 422 for strategies or parameters the aggregation refuses, and for
-                observations that drive the graphs to non-finite outputs.
+                observations that drive the graphs to non-finite outputs; 503 when the bundle's
+                graphs fail to run or give wrongly shaped outputs (logged, without a traceback:
+                the bundle is at fault, not the server's code).
         """
         batch = call.observations.shape[0]
         buffer = self.metric_buffer
@@ -118,6 +130,14 @@ class DataPlane:
             raise ServiceError(422, code, str(exc)) from exc
         except NonFiniteOutputError as exc:
             raise ServiceError(422, NON_FINITE_OUTPUT, str(exc)) from exc
+        except ModelOutputError as exc:
+            manifest = runtime.manifest
+            logger.error(
+                "model failed to answer",
+                extra={"model": manifest.name, "version": manifest.version, "reason": str(exc)},
+            )
+            message = f"model {manifest.name!r} version {manifest.version!r} cannot answer: {exc}"
+            raise ServiceError(503, MODEL_ERROR, message) from exc
         buffer.observe(inference_duration, time.perf_counter() - started)
         # One value per response: the mean over observations and action dimensions (sum / size:
         # the same number as `.mean()` without its generic machinery).

@@ -39,6 +39,8 @@ FORBIDDEN = "forbidden"
 NOT_FOUND = "not_found"
 METHOD_NOT_ALLOWED = "method_not_allowed"
 BUNDLE_REFUSED = "bundle_refused"
+MODEL_ERROR = "model_error"
+"""503: the served bundle failed to answer (a graph run failed or gave a wrongly shaped output)."""
 INTERNAL_ERROR = "internal_error"
 
 _FRAMEWORK_CODES = {404: NOT_FOUND, 405: METHOD_NOT_ALLOWED, 413: BODY_TOO_LARGE}

@@ -12,6 +12,14 @@ runs a lone observation as two identical rows: with the graph layout of `exporte
 row's outputs are then bit-identical whatever the batch size or its neighbours (checked in
 ``tests/test_runtime_batching.py``), so an answer never depends on which requests shared its
 micro-batch, and ``/act`` equals the same row of ``/act/batch``.
+
+**Memory is bounded by the graph run, not the request.** A batch runs through the graphs in slices
+of at most :data:`RUN_MAX_ROWS` rows (identical answers, by the property above), and sessions have
+no CPU memory arena, which would otherwise keep the peak of the largest run for good (issue 28:
+1 GB after 4096-row batches to the embedded bundles; ``benchmarks/serve.py --parts memory``).
+
+**Every run's outputs are checked against the manifest's shapes** (:class:`ModelOutputError`): a
+graph whose output shape depends on the data may pass the load probe and still answer wrongly.
 """
 
 from __future__ import annotations
@@ -50,8 +58,15 @@ from service.bundle import (
     unsupported_reason,
 )
 
-_PROBE_BATCH = 3
-"""Rows of the load-time test inference (more than one, to prove the batch axis is dynamic)."""
+RUN_MAX_ROWS = 256
+"""Most observations per graph run; a bigger batch runs in slices (module docstring). Measured with
+``benchmarks/serve.py --parts memory`` (deploy/README.md): with 256 the server's RSS after the
+largest requests is within a few MB of 512's and the CPU per observation no higher, and both are
+lower than unsliced 4096-row runs, whose intermediate tensors (4096 × members × hidden float32)
+leave the caches."""
+_PROBE_BATCHES = (1, 3)
+"""Observations of the load-time test inferences: a lone one (run as two rows) and several, to
+prove the batch axis is dynamic and that every output follows it."""
 _REPORTED_ROWS = 5
 """How many offending rows an error message lists."""
 _BOUNDS_ATOL = 1e-4
@@ -62,6 +77,14 @@ Float32Array = NDArray[np.float32]
 
 class NonFiniteOutputError(ValueError):
     """The graphs gave NaN or ±inf for some observations (finite, but far outside training)."""
+
+
+class ModelOutputError(RuntimeError):
+    """A graph failed to run, or gave an output of another shape than its manifest declares.
+
+    The bundle is at fault, not the request: the load probe could not see it (a data-dependent
+    shape or failure), and no answer can be computed for these observations.
+    """
 
 
 @dataclass(frozen=True)
@@ -79,6 +102,20 @@ class MemberOutputs:
     sigma: Float32Array | None
     gating_weights: Float32Array | None
     planner_actions: Float32Array | None = None
+
+    @staticmethod
+    def concatenate(parts: Sequence[MemberOutputs]) -> MemberOutputs:
+        """The outputs of consecutive row slices, as one batch."""
+
+        def joined(values: list[Float32Array | None]) -> Float32Array | None:
+            return None if values[0] is None else np.concatenate(values)  # type: ignore[arg-type]
+
+        return MemberOutputs(
+            actions=np.concatenate([p.actions for p in parts]),
+            sigma=joined([p.sigma for p in parts]),
+            gating_weights=joined([p.gating_weights for p in parts]),
+            planner_actions=joined([p.planner_actions for p in parts]),
+        )
 
     def rows(self, start: int, stop: int) -> MemberOutputs:
         """The outputs of observations ``start:stop`` (views, no copy)."""
@@ -125,6 +162,8 @@ def session_options(threads: int) -> ort.SessionOptions:
     # Idle threads must sleep, not spin: the worker shares its core with the event loop.
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.log_severity_level = 3
+    # No arena: it keeps the peak of the largest run allocated for good (module docstring).
+    options.enable_cpu_mem_arena = False
     return options
 
 
@@ -145,6 +184,8 @@ class EnsembleRuntime:
         self._gating: ort.InferenceSession | None = None
         self._planner: ort.InferenceSession | None = None
         self._output_names: list[str] = []
+        # (members, action_dim) every run's outputs are checked against, set before the probe.
+        self._dims: tuple[int, int] = (0, 0)
         # What aggregate needs to know of the bundle: its bounds (raw gating clips to them,
         # density's radius_scaled scales by them) and its gating head.
         self._aggregate_options: dict[str, Any] = {}
@@ -167,7 +208,8 @@ class EnsembleRuntime:
 
         Checks, in order: manifest schema, manifest name = directory name, file hashes, graph
         inputs/outputs against the manifest (``planner.onnx``: one deterministic member's
-        ``action``), and a finite test inference inside the action bounds.
+        ``action``), and finite test inferences inside the action bounds, of 1 and 3
+        observations, whose every output has the shape the manifest implies.
 
         Raises:
             BundleError: The first check that failed, with its reason.
@@ -195,10 +237,14 @@ class EnsembleRuntime:
             )
         self._ensemble, self._gating, self._output_names = ensemble, gating, outputs
         self._planner = planner
+        self._dims = (manifest.n_members, manifest.action_dim)
         try:
-            _check_probe(
-                self.infer(np.zeros((_PROBE_BATCH, manifest.obs_dim), np.float32)), manifest
-            )
+            for batch in _PROBE_BATCHES:
+                try:
+                    probe = self.infer(np.zeros((batch, manifest.obs_dim), np.float32))
+                except ModelOutputError as exc:
+                    raise BundleError(f"test inference of {batch} observation(s): {exc}") from exc
+                _check_probe(probe, manifest, batch)
         except BundleError:
             self._ensemble = self._gating = self._planner = None
             raise
@@ -212,23 +258,47 @@ class EnsembleRuntime:
     def infer(self, observations: Float32Array, *, gating: bool = True) -> MemberOutputs:
         """Run the graphs on a ``[B, F]`` float32 batch of raw observations.
 
+        Batches of more than :data:`RUN_MAX_ROWS` run in slices of that many rows (module
+        docstring).
+
         Args:
             observations: ``[B, F]`` raw observations.
             gating: Also run ``gating.onnx`` when the bundle has one (only the ``gating``
                 strategy needs it, so `predict` skips it otherwise).
+
+        Raises:
+            ModelOutputError: A graph failed to run or gave an output of the wrong shape.
         """
+        rows = observations.shape[0]
+        if rows <= RUN_MAX_ROWS:
+            return self._run(observations, gating)
+        return MemberOutputs.concatenate(
+            [
+                self._run(observations[start : start + RUN_MAX_ROWS], gating)
+                for start in range(0, rows, RUN_MAX_ROWS)
+            ]
+        )
+
+    def _run(self, observations: Float32Array, gating: bool) -> MemberOutputs:
+        """One run of the graphs on at most :data:`RUN_MAX_ROWS` rows, its outputs checked."""
         if self._ensemble is None:
             raise RuntimeError(f"bundle {self.bundle_dir} is not loaded")
         lone = observations.shape[0] == 1
         # A lone row runs as two (module docstring: rows must not depend on the batch size).
         feed = {INPUT_NAME: np.concatenate((observations, observations)) if lone else observations}
-        results = self._ensemble.run(self._output_names, feed)
+        members, action_dim = self._dims
+        shape = (feed[INPUT_NAME].shape[0], members, action_dim)
+        results = _run_checked(self._ensemble, ENSEMBLE_FILE, self._output_names, feed, shape)
         weights = None
         if gating and self._gating is not None:
-            weights = self._gating.run([GATING_OUTPUT], feed)[0]
+            (weights,) = _run_checked(self._gating, GATING_FILE, [GATING_OUTPUT], feed, shape[:2])
         planner = None
         if self._planner is not None:
-            planner = self._planner.run([ACTION_OUTPUT], feed)[0][:, 0, :]
+            planner_shape = (shape[0], 1, action_dim)
+            (planned,) = _run_checked(
+                self._planner, PLANNER_FILE, [ACTION_OUTPUT], feed, planner_shape
+            )
+            planner = planned[:, 0, :]
         outputs = MemberOutputs(
             actions=results[0],
             sigma=results[1] if len(results) > 1 else None,
@@ -250,6 +320,7 @@ class EnsembleRuntime:
         Raises:
             AggregationError: Unknown strategy, one this bundle cannot support, or bad params.
             NonFiniteOutputError: Some observation drove the graphs to NaN or ±inf.
+            ModelOutputError: A graph failed to run or gave an output of the wrong shape.
         """
         (result,) = self.predict_many([PredictCall(observations, strategy, params)])
         if isinstance(result, Exception):
@@ -395,6 +466,27 @@ class EnsembleRuntime:
             raise BundleError(f"{file_name} is not a loadable ONNX graph: {exc}") from exc
 
 
+def _run_checked(
+    session: ort.InferenceSession,
+    file_name: str,
+    names: list[str],
+    feed: dict[str, Float32Array],
+    shape: tuple[int, ...],
+) -> list[Float32Array]:
+    """``session.run(names, feed)``, every output of ``shape``, or :class:`ModelOutputError`."""
+    try:
+        results: list[Float32Array] = session.run(names, feed)
+    except Exception as exc:  # onnxruntime raises several unrelated types for a failed run
+        raise ModelOutputError(f"{file_name} failed to run: {exc}") from exc
+    for name, result in zip(names, results, strict=True):
+        if result.shape != shape:
+            raise ModelOutputError(
+                f"{file_name} output {name!r} has shape {list(result.shape)} for "
+                f"{shape[0]} observations; the manifest implies {list(shape)}"
+            )
+    return results
+
+
 def _check_finite(outputs: MemberOutputs) -> None:
     """Refuse outputs that are not finite, naming the observation rows that caused them."""
     if (
@@ -476,9 +568,9 @@ def _check_tensor(file_name: str, tensor: Any, trailing: list[int]) -> None:
         )
 
 
-def _check_probe(outputs: MemberOutputs, manifest: Manifest) -> None:
+def _check_probe(outputs: MemberOutputs, manifest: Manifest, batch: int) -> None:
     """The test inference must be finite, inside the action bounds, with valid σ and weights."""
-    if outputs.actions.shape != (_PROBE_BATCH, manifest.n_members, manifest.action_dim):
+    if outputs.actions.shape != (batch, manifest.n_members, manifest.action_dim):
         raise BundleError(f"test inference gave actions of shape {outputs.actions.shape}")
     if not np.all(np.isfinite(outputs.actions)):
         raise BundleError("test inference gave non-finite actions")

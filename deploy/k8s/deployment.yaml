@@ -79,10 +79,15 @@ spec:
             preStop:
               exec:
                 command: ["python", "-c", "import time; time.sleep(5)"]
+          # Memory from `benchmarks/serve.py --parts memory` (deploy/README.md, "Memory"): one
+          # worker serving the embedded bundles peaked at 239 MiB under rounds of the largest
+          # allowed requests (4096 rows, members: true) from 8 connections; the request is that
+          # with a third more, the limit about twice it (room for a reload's second copy of a
+          # bundle and for more concurrent bodies).
           resources:
             requests:
               cpu: 250m
-              memory: 256Mi
+              memory: 320Mi
             limits:
               cpu: "1"
               memory: 512Mi
