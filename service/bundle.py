@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
+import stat
 from pathlib import Path
 from typing import Any, Literal, Self
 
@@ -50,6 +52,11 @@ GATING_OUTPUT = "weights"
 non-negative rows summing to 1, for the ``raw`` head any finite weights (``gating.head``).
 ``planner.onnx`` has the graph of a one-member deterministic bundle: input ``observation``, output
 ``action`` float32 ``[batch, 1, action_dim]`` (``planner.blend``)."""
+
+MAX_MANIFEST_BYTES = 4 * 1024 * 1024
+"""Largest ``manifest.json`` read (the embedded 20-member one is 34 kB)."""
+MAX_GRAPH_BYTES = 256 * 1024 * 1024
+"""Largest graph file read; a bundle near it needs a memory limit well above deploy/k8s's."""
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Bundle names: a directory name that cannot climb out of the model repository (no ``/``, no
@@ -358,7 +365,7 @@ def read_manifest(bundle_dir: Path) -> Manifest:
     """
     path = bundle_dir / MANIFEST_FILE
     try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
+        raw = json.loads(read_regular_file(path, MAX_MANIFEST_BYTES, str(path)).decode("utf-8"))
     except FileNotFoundError as exc:
         raise BundleError(f"{path} is missing") from exc
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -386,7 +393,7 @@ def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
     for file_name, expected in manifest.files.items():
         path = bundle_dir / file_name
         try:
-            data = path.read_bytes()
+            data = read_regular_file(path, MAX_GRAPH_BYTES, file_name)
         except FileNotFoundError as exc:
             raise BundleError(f"{file_name} is listed in the manifest but missing") from exc
         except OSError as exc:
@@ -402,6 +409,52 @@ def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
         if (bundle_dir / optional).exists() and optional not in manifest.files:
             raise BundleError(f"{optional} is present but not listed in the manifest's files")
     return contents
+
+
+def read_regular_file(path: Path, max_bytes: int, label: str) -> bytes:
+    """The contents of ``path`` (symlinks followed): a regular file of at most ``max_bytes``.
+
+    Opened non-blocking and checked with ``fstat`` on the open descriptor, so a FIFO, device or
+    directory put in a bundle never blocks the reader (it is refused at once), and what is checked
+    is what is read, even if the name is swapped meanwhile.
+
+    Args:
+        path: The file.
+        max_bytes: Larger files are refused before reading.
+        label: How messages name the file.
+
+    Raises:
+        FileNotFoundError: Nothing at ``path`` (or a dangling symlink).
+        BundleError: Not a regular file, or larger than ``max_bytes``.
+        OSError: It cannot be opened or read.
+    """
+    descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    try:
+        info = os.fstat(descriptor)
+        if not stat.S_ISREG(info.st_mode):
+            raise BundleError(f"{label} is not a regular file ({_file_kind(info.st_mode)})")
+        if info.st_size > max_bytes:
+            raise BundleError(
+                f"{label} has {info.st_size} bytes, more than the {max_bytes} allowed"
+            )
+        with open(descriptor, "rb", closefd=False) as file:
+            data = file.read(max_bytes + 1)
+    finally:
+        os.close(descriptor)
+    if len(data) > max_bytes:  # it grew after fstat
+        raise BundleError(f"{label} has more than the {max_bytes} bytes allowed")
+    return data
+
+
+def _file_kind(mode: int) -> str:
+    kinds = {
+        stat.S_ISFIFO: "a FIFO",
+        stat.S_ISDIR: "a directory",
+        stat.S_ISCHR: "a character device",
+        stat.S_ISBLK: "a block device",
+        stat.S_ISSOCK: "a socket",
+    }
+    return next((kind for test, kind in kinds.items() if test(mode)), "not a plain file")
 
 
 def _describe(exc: ValidationError) -> str:

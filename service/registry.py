@@ -6,11 +6,21 @@ started with, so an in-flight request finishes on its version. Readers never loc
 names to runtimes is replaced, never mutated. A bundle whose directory disappears keeps serving
 until restart (a half-done ``rm``/``cp`` must not take a model offline); a directory that serves
 nothing and disappears is forgotten, so its refusal stops holding readiness down.
+
+Loading reads files and builds sessions **outside** the write lock, which guards only the swap: a
+slow or stuck file (issue 28: a FIFO in a bundle) cannot hold up other reloads. When loads of one
+bundle overlap, the one that started last decides what serves; an older one finishing later
+changes nothing. The watcher's fingerprint covers every file a manifest may list, each by its
+resolved path, inode, size and mtime, and the manifest by its hash, so that a graph written after
+its manifest and a symlink swap between equal-looking trees are both seen.
 """
 
 from __future__ import annotations
 
+import hashlib
+import itertools
 import logging
+import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,12 +28,13 @@ from pathlib import Path
 from types import MappingProxyType
 
 from service.bundle import (
-    ENSEMBLE_FILE,
-    GATING_FILE,
+    BUNDLE_FILES,
     MANIFEST_FILE,
+    MAX_MANIFEST_BYTES,
     NAME_PATTERN,
     BundleError,
     Manifest,
+    read_regular_file,
 )
 from service.runtime import EnsembleRuntime
 
@@ -32,8 +43,11 @@ logger = logging.getLogger(__name__)
 REPOSITORY = "<repository>"
 """The failure key of the repository itself (its directory is missing), not of one bundle."""
 
-Fingerprint = tuple[tuple[str, int, int], ...]
-"""(file name, size, mtime_ns) of each bundle file; a change means the bundle was rewritten."""
+Fingerprint = tuple[tuple[str, str, int, int, int, int, str], ...]
+"""(file name, resolved path, device, inode, size, mtime_ns, sha256 of the manifest or "") of each
+bundle file present; a change means the bundle was rewritten or swapped."""
+_FINGERPRINTED = (MANIFEST_FILE, *sorted(BUNDLE_FILES))
+"""Every file a bundle may have: whichever of them changes, the bundle is reloaded."""
 
 
 class UnknownModelError(LookupError):
@@ -77,6 +91,10 @@ class Registry:
         self._runtimes: MappingProxyType[str, EnsembleRuntime] = MappingProxyType({})
         self._failed: dict[str, str] = {}
         self._fingerprints: dict[str, Fingerprint] = {}
+        # Loads are numbered as they start; a bundle's outcome is that of its latest-started load
+        # to finish (`_settled`: that load's number).
+        self._tickets = itertools.count(1)
+        self._settled: dict[str, int] = {}
         self._write_lock = threading.Lock()
 
     # --- reading (lock-free) ----------------------------------------------------------------------
@@ -202,30 +220,68 @@ class Registry:
         )
 
     def _fingerprint(self, name: str) -> Fingerprint:
+        """What the watcher compares; reads only the manifest, as `service.bundle` reads it."""
         entries = []
-        for file_name in (MANIFEST_FILE, ENSEMBLE_FILE, GATING_FILE):
+        for file_name in _FINGERPRINTED:
+            path = self.model_dir / name / file_name
             try:
-                stat = (self.model_dir / name / file_name).stat()
-            except FileNotFoundError:
+                info = path.stat()
+            except OSError:  # missing, a dangling symlink or a loop: absent
                 continue
-            entries.append((file_name, stat.st_size, stat.st_mtime_ns))
+            digest = ""
+            if file_name == MANIFEST_FILE:
+                try:
+                    manifest = read_regular_file(path, MAX_MANIFEST_BYTES, file_name)
+                    digest = hashlib.sha256(manifest).hexdigest()
+                except (OSError, BundleError):  # the load will say why
+                    digest = "unreadable"
+            resolved = os.path.realpath(path)
+            entries.append(
+                (
+                    file_name,
+                    resolved,
+                    info.st_dev,
+                    info.st_ino,
+                    info.st_size,
+                    info.st_mtime_ns,
+                    digest,
+                )
+            )
         return tuple(entries)
 
+    def _settle(self, name: str, ticket: int, fingerprint: Fingerprint) -> bool:
+        """Under the write lock: whether load ``ticket`` decides ``name``'s outcome (no load that
+        started later has), recording its fingerprint if so."""
+        if ticket < self._settled.get(name, 0):
+            return False
+        self._settled[name] = ticket
+        self._fingerprints[name] = fingerprint
+        return True
+
     def _load_and_swap(self, name: str, *, reload: bool = False) -> Manifest:
+        # Fingerprint before reading, so a write racing this load triggers another poll.
+        fingerprint = self._fingerprint(name)
         with self._write_lock:
-            # Fingerprint before reading, so a write racing this load triggers another poll.
-            self._fingerprints[name] = self._fingerprint(name)
+            ticket = next(self._tickets)
             self._failed.pop(REPOSITORY, None)
-            runtime = EnsembleRuntime(self.model_dir / name, threads=self._threads)
-            try:
-                runtime.load()
-            except BundleError as exc:
-                if name not in self._runtimes:
+        runtime = EnsembleRuntime(self.model_dir / name, threads=self._threads)
+        try:
+            runtime.load()  # every file read and check, outside the lock (module docstring)
+        except BundleError as exc:
+            with self._write_lock:
+                if self._settle(name, ticket, fingerprint) and name not in self._runtimes:
                     self._failed[name] = str(exc)
-                raise
+            raise
+        with self._write_lock:
+            latest = self._settle(name, ticket, fingerprint)
             previous = self._runtimes.get(name)
-            self._runtimes = MappingProxyType({**self._runtimes, name: runtime})
-            self._failed.pop(name, None)
+            if latest:
+                self._runtimes = MappingProxyType({**self._runtimes, name: runtime})
+                self._failed.pop(name, None)
+        if not latest:  # a load that started later has decided; this one changes nothing
+            logger.info("bundle load superseded", extra={"model": name})
+            serving = self._runtimes.get(name)
+            return runtime.manifest if serving is None else serving.manifest
         old = previous.manifest if previous is not None else None
         self._events.loaded(runtime.manifest, old)
         logger.info(
