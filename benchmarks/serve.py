@@ -16,10 +16,12 @@ What it measures (issue 4, "Must show"):
 3. **Memory** (issue 28). The largest requests the server allows (``CHORUS_MAX_BATCH`` rows, a
    body under ``CHORUS_MAX_BODY_BYTES``) to every embedded bundle, for several rounds: each round
    sends, per bundle and per strategy it supports, one `/v1/models/{name}/act/batch` with
-   ``members: true`` (the largest answer) and one binary `/v2/models/{name}/infer`; printed is the
-   one-worker server's RSS and peak RSS after each round (deploy/README.md sets the Kubernetes
-   memory request and limit from it). Then the RSS of a server serving one N=4 bundle named
-   `default` (the trained default when it exists) before and after a sustained `/act` load.
+   ``members: true`` (the largest answer) and one binary `/v2/models/{name}/infer`, from 1 and 8
+   client connections (a fresh server each; ``--memory-connections``); printed is the one-worker
+   server's RSS and peak RSS after each round (deploy/README.md sets the Kubernetes memory request
+   and limit from it; ``--memory-model-dir`` measures another repository). Then the RSS of a
+   server serving one N=4 bundle named `default` (the trained default when it exists) before and
+   after a sustained `/act` load.
 
 Run: ``.venv/bin/python benchmarks/serve.py`` (``--help`` for options). Servers bind 127.0.0.1.
 """
@@ -486,7 +488,7 @@ def bench_batch(repo: Path, members: int, args: argparse.Namespace) -> None:
 
 
 def rss_fields_mb(pid: int) -> tuple[float, float]:
-    """(RSS, peak RSS) of a process in MB, from ``/proc/<pid>/status``."""
+    """(RSS, peak RSS) of a process in MiB, from ``/proc/<pid>/status``."""
     fields = {}
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         key, _, value = line.partition(":")
@@ -540,12 +542,13 @@ def largest_requests(model_dir: Path, max_rows: int, max_body_bytes: int) -> lis
 
 
 def bench_largest_requests(args: argparse.Namespace) -> None:
-    """RSS of one worker serving the embedded bundles, after rounds of the largest requests.
+    """RSS of one worker serving a repository (the embedded bundles by default) after rounds of
+    the largest requests.
 
     One fresh server per client concurrency in ``args.memory_connections``: with C connections,
     C of a round's requests are in flight at once (their bodies, parsed rows and answers coexist).
     """
-    model_dir = embedded_model_dir()
+    model_dir = args.memory_model_dir or embedded_model_dir()
     settings = Settings(model_dir=model_dir)
     requests = largest_requests(model_dir, settings.max_batch, settings.max_body_bytes)
     env = {
@@ -556,12 +559,12 @@ def bench_largest_requests(args: argparse.Namespace) -> None:
     bundles = sorted({r.path.split("/")[3] for r in requests})
     print(
         f"\nlargest requests: {settings.max_batch} rows, members: true, to each of "
-        f"{len(bundles)} embedded bundles ({', '.join(bundles)}) and each strategy it supports, "
-        f"v1 JSON act/batch and v2 binary infer: {len(requests)} requests a round "
+        f"{len(bundles)} bundles of {model_dir} ({', '.join(bundles)}) and each strategy it "
+        f"supports, v1 JSON act/batch and v2 binary infer: {len(requests)} requests a round "
         f"(bodies up to {max(len(r.body) for r in requests):,} bytes)"
     )
     print(
-        f"{'connections':>11} {'after':14} {'RSS MB':>8} {'peak MB':>8} {'seconds':>8} "
+        f"{'connections':>11} {'after':14} {'RSS MiB':>8} {'peak MiB':>8} {'seconds':>8} "
         f"{'non-200':>8}"
     )
     for connections in args.memory_connections:
@@ -664,6 +667,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         type=lambda text: [int(c) for c in text.split(",")],
         default=[1, 8],
         help="client connections sending the largest requests, one fresh server each (default 1,8)",
+    )
+    parser.add_argument(
+        "--memory-model-dir",
+        type=Path,
+        default=None,
+        help="model repository of the largest-requests run (default: the embedded one)",
     )
     parser.add_argument("--client", choices=("auto", "wrk", "httpx"), default="auto", help="load")
     parser.add_argument(
