@@ -16,12 +16,12 @@ What it measures (issue 4, "Must show"):
 3. **Memory** (issue 28). The largest requests the server allows (``CHORUS_MAX_BATCH`` rows, a
    body under ``CHORUS_MAX_BODY_BYTES``) to every embedded bundle, for several rounds: each round
    sends, per bundle and per strategy it supports, one `/v1/models/{name}/act/batch` with
-   ``members: true`` (the largest answer) and one binary `/v2/models/{name}/infer`, from 1 and 8
-   client connections (a fresh server each; ``--memory-connections``); printed is the one-worker
-   server's RSS and peak RSS after each round (deploy/README.md sets the Kubernetes memory request
-   and limit from it; ``--memory-model-dir`` measures another repository). Then the RSS of a
-   server serving one N=4 bundle named `default` (the trained default when it exists) before and
-   after a sustained `/act` load.
+   ``members: true`` (the largest answer) and a JSON and a binary `/v2/models/{name}/infer`,
+   from 1, 8 and 32 client connections (a fresh server each; ``--memory-connections``); printed
+   is the one-worker server's RSS and peak RSS after each round (deploy/README.md sets the
+   Kubernetes memory request and limit from it; ``--memory-model-dir`` measures another
+   repository). Then the RSS of a server serving one N=4 bundle named `default` (the trained
+   default when it exists) before and after a sustained `/act` load.
 
 Run: ``.venv/bin/python benchmarks/serve.py`` (``--help`` for options). Servers bind 127.0.0.1.
 """
@@ -525,19 +525,36 @@ def largest_requests(model_dir: Path, max_rows: int, max_body_bytes: int) -> lis
             if params:
                 body["params"] = params
             json_body = json.dumps(body, separators=(",", ":")).encode()
-            if len(json_body) > max_body_bytes:
-                raise RuntimeError(f"{bundle.name}: {len(json_body)} bytes > {max_body_bytes}")
             requests.append(
                 LargeRequest(
                     f"/v1/models/{bundle.name}/act/batch", json_body, dict(JSON_HEADERS), strategy
                 )
             )
-            binary_body, binary_headers = binary_infer_body(rows, {"strategy": strategy, **params})
+            parameters = {"strategy": strategy, **params}
+            tensor = {"name": "observation", "shape": list(rows.shape), "datatype": "FP32"}
+            v2_json = {
+                "inputs": [{**tensor, "data": rows.ravel().tolist()}],
+                "parameters": parameters,
+            }
+            requests.append(
+                LargeRequest(
+                    f"/v2/models/{bundle.name}/infer",
+                    json.dumps(v2_json, separators=(",", ":")).encode(),
+                    dict(JSON_HEADERS),
+                    strategy,
+                )
+            )
+            binary_body, binary_headers = binary_infer_body(rows, parameters)
             requests.append(
                 LargeRequest(
                     f"/v2/models/{bundle.name}/infer", binary_body, binary_headers, strategy
                 )
             )
+    too_large = [r for r in requests if len(r.body) > max_body_bytes]
+    if too_large:
+        raise RuntimeError(
+            f"{too_large[0].path}: {len(too_large[0].body)} > {max_body_bytes} bytes"
+        )
     return requests
 
 
@@ -560,7 +577,8 @@ def bench_largest_requests(args: argparse.Namespace) -> None:
     print(
         f"\nlargest requests: {settings.max_batch} rows, members: true, to each of "
         f"{len(bundles)} bundles of {model_dir} ({', '.join(bundles)}) and each strategy it "
-        f"supports, v1 JSON act/batch and v2 binary infer: {len(requests)} requests a round "
+        f"supports, v1 JSON act/batch, v2 JSON and v2 binary infer: {len(requests)} requests a "
+        "round "
         f"(bodies up to {max(len(r.body) for r in requests):,} bytes)"
     )
     print(
@@ -665,8 +683,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--memory-connections",
         type=lambda text: [int(c) for c in text.split(",")],
-        default=[1, 8],
-        help="client connections sending the largest requests, one fresh server each (default 1,8)",
+        default=[1, 8, 32],
+        help="client connections sending the largest requests, one fresh server each "
+        "(default 1,8,32)",
     )
     parser.add_argument(
         "--memory-model-dir",

@@ -69,7 +69,7 @@ class MicroBatcher:
         for chunk in _chunks(jobs, self._max_rows):
             try:
                 results = self._runtime.predict_many([job.call for job in chunk])
-            except Exception as exc:  # a bug: every request of the chunk gets it (a logged 500)
+            except Exception as exc:  # ModelOutputError (a 503) or a bug: the whole chunk gets it
                 for job in chunk:
                     if not job.future.done():
                         job.future.set_exception(exc)

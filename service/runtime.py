@@ -59,11 +59,11 @@ from service.bundle import (
 )
 
 RUN_MAX_ROWS = 256
-"""Most observations per graph run; a bigger batch runs in slices (module docstring). Measured with
-``benchmarks/serve.py --parts memory`` (deploy/README.md): with 256 the server's RSS after the
-largest requests is within a few MB of 512's and the CPU per observation no higher, and both are
-lower than unsliced 4096-row runs, whose intermediate tensors (4096 × members × hidden float32)
-leave the caches."""
+"""Most observations per graph run; a bigger batch runs in slices (module docstring). With
+``benchmarks/serve.py --parts memory --memory-connections 1`` (no arena), the server's RSS / peak
+after 3 rounds was 189 / 220 MiB for 256 rows, 207 / 229 for 512 and 319 / 452 unsliced; a 4096-row
+batch to the default bundle took 11.3 µs of CPU per observation sliced at 256, 15.3 unsliced with
+the arena (its intermediates, 4096 × members × hidden float32, leave the caches)."""
 _PROBE_BATCHES = (1, 3)
 """Observations of the load-time test inferences: a lone one (run as two rows) and several, to
 prove the batch axis is dynamic and that every output follows it."""
@@ -334,6 +334,10 @@ class EnsembleRuntime:
         graphs, in aggregation and in diversity, and bit-identical whatever the batch: module
         docstring), or the error it would raise, so one bad call does not fail its neighbours.
         Calls with the same strategy and no params are aggregated together.
+
+        Raises:
+            ModelOutputError: A graph failed to run or gave an output of the wrong shape (the
+                bundle's fault: every call of the run fails alike).
         """
         results: list[Prediction | PredictError | None] = [None] * len(calls)
         runnable = []

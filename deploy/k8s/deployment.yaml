@@ -81,9 +81,9 @@ spec:
                 command: ["python", "-c", "import time; time.sleep(5)"]
           # Memory from `benchmarks/serve.py --parts memory` (deploy/README.md, "Memory"): one
           # worker serving the embedded bundles peaked at 222 MiB under rounds of the largest
-          # allowed requests (4096 rows, members: true) from 1 connection, 241 MiB from 8 and
-          # 261 MiB from 32; the request is that with a fifth to a half more, the limit about twice
-          # it (room for a reload's second copy of a bundle and for more concurrent bodies).
+          # allowed requests (4096 rows, members: true) from 1 connection, 240 MiB from 8 and
+          # 267 MiB from 32; the request is the last with a fifth more, the limit about twice it
+          # (room for a reload's second copy of a bundle and for more concurrent bodies).
           resources:
             requests:
               cpu: 250m
