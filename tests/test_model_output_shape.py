@@ -20,7 +20,7 @@ from onnx import TensorProto, helper
 from exporter.bundle import IR_VERSION, OPSET
 from service.bundle import BundleError
 from service.registry import Registry
-from service.runtime import EnsembleRuntime
+from service.runtime import EnsembleRuntime, ModelOutputError, PredictCall
 from tests.server_process import serve_process
 from tests.service_fixtures import build_test_bundle
 
@@ -31,8 +31,12 @@ WIDE = 500.0
 _THRESHOLD = 100.0
 
 
-def _sigma_graph(wide_when: str) -> onnx.ModelProto:
+def _sigma_graph(wide_when: str, *, fail: bool = False) -> onnx.ModelProto:
     """Ensemble graph: action ``tanh(x W)``, σ ``exp(x W)``, σ's last axis 2 wide ``wide_when``.
+
+    With ``fail``, σ is instead the product of two slices that are ``[b, N, 1]`` each normally
+    and ``[b, N, 2]`` by ``[b, N, 3]`` ``wide_when``, which onnxruntime cannot broadcast: the run
+    fails.
 
     ``wide_when``: ``"always"`` (some first observation is above −3.4e38: any finite one, but
     onnxruntime cannot fold that), ``"two_rows"`` (the batch has exactly 2 rows: a lone
@@ -57,7 +61,7 @@ def _sigma_graph(wide_when: str) -> onnx.ModelProto:
         helper.make_node("Unsqueeze", ["xw", "axis2"], ["xw3"]),
         helper.make_node("Tanh", ["xw3"], ["action"]),
         helper.make_node("Exp", ["xw3"], ["sigma1"]),
-        helper.make_node("Concat", ["sigma1", "sigma1"], ["sigma2"], axis=2),
+        helper.make_node("Concat", ["sigma1", "sigma1", "sigma1"], ["sigma3"], axis=2),
     ]
     if wide_when in ("always", "large_input"):
         nodes += [
@@ -74,8 +78,16 @@ def _sigma_graph(wide_when: str) -> onnx.ModelProto:
     nodes += [
         helper.make_node("Cast", ["wide"], ["extra"], to=TensorProto.INT64),
         helper.make_node("Add", ["one", "extra"], ["width"]),
-        helper.make_node("Slice", ["sigma2", "zero", "width", "axis2"], ["sigma"]),
+        helper.make_node("Slice", ["sigma3", "zero", "width", "axis2"], ["sliced"]),
     ]
+    if fail:
+        nodes += [
+            helper.make_node("Add", ["width", "extra"], ["width_b"]),
+            helper.make_node("Slice", ["sigma3", "zero", "width_b", "axis2"], ["sliced_b"]),
+            helper.make_node("Mul", ["sliced", "sliced_b"], ["sigma"]),
+        ]
+    else:
+        nodes.append(helper.make_node("Identity", ["sliced"], ["sigma"]))
     graph = helper.make_graph(
         nodes,
         "bad_sigma",
@@ -92,10 +104,10 @@ def _sigma_graph(wide_when: str) -> onnx.ModelProto:
     return model
 
 
-def _bad_bundle(repo: Path, name: str, wide_when: str) -> Path:
+def _bad_bundle(repo: Path, name: str, wide_when: str, *, fail: bool = False) -> Path:
     """A valid test bundle whose ensemble.onnx is :func:`_sigma_graph`, the manifest re-signed."""
     bundle = build_test_bundle(repo, name, members=MEMBERS, obs_dim=OBS_DIM)
-    model_bytes = _sigma_graph(wide_when).SerializeToString()
+    model_bytes = _sigma_graph(wide_when, fail=fail).SerializeToString()
     (bundle / "ensemble.onnx").write_bytes(model_bytes)
     manifest = json.loads((bundle / "manifest.json").read_text())
     manifest["files"]["ensemble.onnx"] = hashlib.sha256(model_bytes).hexdigest()
@@ -121,6 +133,19 @@ def test_the_probe_bundle_graph_is_right_for_ordinary_inputs(tmp_path: Path) -> 
     runtime.load()
     outputs = runtime.infer(np.ones((4, OBS_DIM), np.float32))
     assert outputs.sigma is not None and outputs.sigma.shape == (4, MEMBERS, 1)
+
+
+def test_a_graph_run_that_fails_is_a_model_output_error(tmp_path: Path) -> None:
+    runtime = EnsembleRuntime(_bad_bundle(tmp_path, "broken", "large_input", fail=True))
+    runtime.load()
+    assert (
+        runtime.predict(np.ones((2, OBS_DIM), np.float32), "mean", None).outputs.sigma is not None
+    )
+    wide = np.full((2, OBS_DIM), WIDE, np.float32)
+    with pytest.raises(ModelOutputError, match=r"^ensemble.onnx failed to run: "):
+        runtime.predict(wide, "mean", None)
+    with pytest.raises(ModelOutputError, match=r"^ensemble.onnx failed to run: "):
+        runtime.predict_many([PredictCall(wide, "mean", None)])
 
 
 def test_a_shape_that_breaks_at_serving_time_is_a_503_without_traceback(tmp_path: Path) -> None:
