@@ -161,7 +161,8 @@ def session_options(threads: int) -> ort.SessionOptions:
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     # Idle threads must sleep, not spin: the worker shares its core with the event loop.
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    options.log_severity_level = 3
+    # Fatal only: errors come back as exceptions, which the service reports in its JSON log.
+    options.log_severity_level = 4
     # No arena: it keeps the peak of the largest run allocated for good (module docstring).
     options.enable_cpu_mem_arena = False
     return options

@@ -148,41 +148,49 @@ def test_a_graph_run_that_fails_is_a_model_output_error(tmp_path: Path) -> None:
         runtime.predict_many([PredictCall(wide, "mean", None)])
 
 
-def test_a_shape_that_breaks_at_serving_time_is_a_503_without_traceback(tmp_path: Path) -> None:
+def _v2_body(observation: list[float]) -> dict[str, object]:
+    tensor = {"name": "observation", "datatype": "FP32", "shape": [1, OBS_DIM]}
+    return {"inputs": [{**tensor, "data": observation}]}
+
+
+def test_a_graph_that_breaks_at_serving_time_is_a_503_without_traceback(tmp_path: Path) -> None:
     repo = tmp_path / "models"
-    _bad_bundle(repo, "late", "large_input")
+    _bad_bundle(repo, "late", "large_input")  # a wrongly shaped σ for large inputs
+    _bad_bundle(repo, "broken", "large_input", fail=True)  # a failed run for large inputs
+    ordinary, wide = [1.0, 2.0, 3.0], [WIDE, 2.0, 3.0]
     with serve_process(tmp_path / "server.log", {"CHORUS_MODEL_DIR": str(repo)}) as server:
-        ok = httpx.post(f"{server.url}/v1/models/late/act", json={"observation": [1.0, 2.0, 3.0]})
-        assert ok.status_code == 200, ok.text
-        wide = [WIDE, 2.0, 3.0]
+        url = server.url
+        answers = {}
+        for name in ("late", "broken"):
+            answers[name] = httpx.post(
+                f"{url}/v1/models/{name}/act", json={"observation": ordinary}
+            )
+            assert answers[name].status_code == 200, answers[name].text
+        reasons = {"late": "output 'sigma' has shape [", "broken": "failed to run"}
         calls = [
-            ("/v1/models/late/act", {"observation": wide}),
-            ("/v1/models/late/act/batch", {"observations": [wide] * 3}),  # micro-batched
-            ("/v1/models/late/act/batch", {"observations": [wide] * 200}),  # inference thread
-            (
-                "/v2/models/late/infer",
-                {
-                    "inputs": [
-                        {"name": "observation", "datatype": "FP32", "shape": [1, 3], "data": wide}
-                    ]
-                },
-            ),
+            (name, path, body)
+            for name in reasons
+            for path, body in (
+                (f"/v1/models/{name}/act", {"observation": wide}),
+                (f"/v1/models/{name}/act/batch", {"observations": [wide] * 3}),  # micro-batched
+                (f"/v1/models/{name}/act/batch", {"observations": [wide] * 200}),  # big: thread
+                (f"/v2/models/{name}/infer", _v2_body(wide)),
+            )
         ]
-        for path, body in calls:
-            response = httpx.post(f"{server.url}{path}", json=body, timeout=30.0)
+        for name, path, body in calls:
+            response = httpx.post(f"{url}{path}", json=body, timeout=30.0)
             assert response.status_code == 503, (path, response.status_code, response.text)
             assert response.headers["Chorus-Error-Code"] == "model_error"
             error = response.json()["error"]
             message = error if path.startswith("/v2") else error["message"]
-            assert "output 'sigma' has shape [" in message and "the manifest implies" in message
-            assert "'late'" in message
-        # The server still answers ordinary observations, on v1 and v2.
-        again = httpx.post(
-            f"{server.url}/v1/models/late/act", json={"observation": [1.0, 2.0, 3.0]}
-        )
-        assert again.status_code == 200 and again.json() == ok.json()
+            assert f"model {name!r} version " in message and reasons[name] in message, message
+        # The server still answers ordinary observations.
+        for name in ("late", "broken"):
+            again = httpx.post(f"{url}/v1/models/{name}/act", json={"observation": ordinary})
+            assert again.status_code == 200 and again.json() == answers[name].json()
         assert server.stop(timeout_s=15.0) is not None
         log = server.log()
-    assert "Traceback" not in log
-    failures = [json.loads(line) for line in log.splitlines() if "model failed to answer" in line]
-    assert len(failures) == len(calls) and all(f["model"] == "late" for f in failures)
+    # Every line is the service's JSON (no traceback, no onnxruntime line of its own).
+    records = [json.loads(line) for line in log.splitlines()]
+    failures = [r for r in records if r.get("msg") == "model failed to answer"]
+    assert sorted(f["model"] for f in failures) == sorted(name for name, _, _ in calls)
