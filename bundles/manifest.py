@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal, Self
 
@@ -56,6 +57,14 @@ NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 leading ``.``)."""
 
 _SHA256_PATTERN = r"^[0-9a-f]{64}$"
+
+NEUTRAL_INPUT = 0.0
+"""The value the service gives an observation the bundle's graphs do not read, when a by-name
+observation leaves it out (`Manifest.inputs`). Any finite value gives the same answer: a format 2
+``onnx`` member gathers only its ``inputs`` columns, and an ``mlp`` member multiplies an unread
+column (after its z-score, finite for a finite value) by exact-zero first-layer weights. 0.0 is
+finite whatever the z-score, and is what the load-time test observation of `service.runtime`
+uses."""
 
 
 class BundleError(Exception):
@@ -170,6 +179,21 @@ class PlannerSpec(_Strict):
     """Free-form provenance (what it was fitted on, how the blend was chosen)."""
 
 
+class InputsSpec(_Strict):
+    """Which observations a bundle's graphs read (design §2, "Inputs"), derived from its manifest.
+
+    Not a field of ``manifest.json``: `Manifest.inputs` derives it from what every manifest already
+    records, so old bundles declare it too. ``GET /v1/models/{name}`` reports it as ``inputs``.
+    """
+
+    required: list[str]
+    """Names an observation must give: those some graph of the bundle reads, in graph order."""
+    unread: list[str]
+    """Names no graph reads: a by-name observation may leave them out (filled with `neutral`)."""
+    neutral: float = NEUTRAL_INPUT
+    """What a left-out unread name is filled with (`NEUTRAL_INPUT`); it cannot change the answer."""
+
+
 class Manifest(_Strict):
     """``manifest.json``, format version 1 or 2 (design §2)."""
 
@@ -273,6 +297,33 @@ class Manifest(_Strict):
                     f"member {index} differs from its branch {member.branch} in stochastic or "
                     "architecture"
                 )
+
+    @cached_property
+    def inputs(self) -> InputsSpec:
+        """The observations the graphs read (required) and those they do not (unread).
+
+        Format 1 members read every observation (their masks are not recorded). Format 2 members
+        read their recorded ``inputs``; ``gating.onnx`` and ``planner.onnx`` record none, so a
+        bundle carrying either reads every observation.
+        """
+        names = self.observation.names
+        if (
+            self.format_version == FORMAT_VERSION
+            or self.has_gating
+            or self.has_planner
+            or any(not isinstance(m, MemberSpecV2) for m in self.members)
+        ):
+            return InputsSpec(required=list(names), unread=[])
+        read = {name for m in self.members if isinstance(m, MemberSpecV2) for name in m.inputs}
+        return InputsSpec(
+            required=[n for n in names if n in read],
+            unread=[n for n in names if n not in read],
+        )
+
+    @cached_property
+    def observation_index(self) -> dict[str, int]:
+        """Observation name → its column in the graph input."""
+        return {name: index for index, name in enumerate(self.observation.names)}
 
     @property
     def deterministic_members(self) -> list[int]:

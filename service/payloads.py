@@ -49,6 +49,8 @@ NUMBER_TYPES = frozenset({int, float})
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 _PREVIEW_NAMES = 6
 """How many expected observation names an error message lists before eliding."""
+_MISSING_NAMES = 12
+"""How many missing required names an error message lists before eliding."""
 
 Float32Array = NDArray[np.float32]
 
@@ -173,20 +175,31 @@ def invalid(message: str) -> ServiceError:
 
 
 def _by_name(value: dict[str, Any], manifest: Manifest, field: str) -> Float32Array:
+    """An observation by name: every name the graphs read (`Manifest.inputs`) must be given; a
+    name they do not read may be left out and is filled with the neutral value (design §2)."""
     names = manifest.observation.names
-    unknown = [key for key in value if key not in set(names)]
+    known = manifest.observation_index
+    unknown = [key for key in value if key not in known]
     if unknown:
         preview = ", ".join(names[:_PREVIEW_NAMES]) + (", …" if len(names) > _PREVIEW_NAMES else "")
         raise invalid(f"{field} has unknown name {unknown[0]!r}; expected names: {preview}")
-    missing = [name for name in names if name not in value]
+    inputs = manifest.inputs
+    missing = [name for name in inputs.required if name not in value]
     if missing:
-        raise invalid(
-            f"{field} is missing {len(missing)} names: {', '.join(missing[:_PREVIEW_NAMES])}"
+        shown = ", ".join(missing[:_MISSING_NAMES])
+        more = (
+            f", … ({len(missing) - _MISSING_NAMES} more)" if len(missing) > _MISSING_NAMES else ""
         )
-    ordered = [value[name] for name in names]
-    for name, number in zip(names, ordered, strict=True):
+        raise invalid(
+            f"{field} is missing {len(missing)} names the model reads: {shown}{more} "
+            f"(it may leave out only names it does not read: {len(inputs.unread)} of "
+            f"{len(names)})"
+        )
+    for name, number in value.items():
         if type(number) not in NUMBER_TYPES:
             raise invalid(f"{field}.{name} must be a number, got {_describe(number)}")
+    # Unread names left out get the neutral value, which the graphs never read.
+    ordered = [value.get(name, inputs.neutral) for name in names]
     return finite_float32(float64(ordered, field), ordered, field, names)
 
 

@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field
 from pydantic.json_schema import SkipJsonSchema
 
 from bundles.aggregation import STRATEGIES
-from bundles.manifest import Manifest
+from bundles.manifest import InputsSpec, Manifest
 from bundles.numbers import rounded, to_json_numbers
 from service.payloads import (
     STRICT_BODY,
@@ -161,6 +161,10 @@ class ModelDescription(ModelSummary):
     """Answer of ``GET /v1/models/{name}``: the summary and the bundle's manifest."""
 
     manifest: dict[str, Any] = Field(description="The bundle's manifest.json (design §2).")
+    inputs: InputsSpec = Field(
+        description="The observations the bundle's graphs read (required in a by-name "
+        "observation) and those they do not (unread: may be left out), derived from the manifest."
+    )
 
 
 class ReloadResponse(BaseModel):

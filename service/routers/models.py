@@ -87,7 +87,12 @@ async def describe_model(name: str, request: Request, dataplane: DataPlaneDep) -
     """One bundle's manifest and the strategies it supports."""
     runtime = dataplane.model(name)
     request.state.model = name
-    return {**_summary(runtime), "manifest": runtime.manifest.model_dump(mode="json")}
+    manifest = runtime.manifest
+    return {
+        **_summary(runtime),
+        "manifest": manifest.model_dump(mode="json"),
+        "inputs": manifest.inputs.model_dump(mode="json"),
+    }
 
 
 @router.post("/models/{name}/reload", dependencies=ADMIN, response_model=v1.ReloadResponse)
