@@ -59,11 +59,13 @@ from clients.home.features import (
     MAX_SHOWN_CHARS,
     ForecastFill,
     ReadingError,
+    ServedInputs,
     build_observation,
     clip,
     parse_timestamp,
     shown,
 )
+from clients.home.profile import HomeProfile
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
@@ -165,6 +167,10 @@ class HomeConfig:
         max_clock_skew_seconds: largest |timestamp − now| accepted; None: no clock check (for
             replays and simulations, which run faster than the clock).
         max_payload_bytes: a larger readings payload is refused before it is decoded.
+        profile: the home's profile: readings follow the home contract (design §5.8); None: the
+            28-observation reading format.
+        inputs: what the served bundle reads (``GET /v1/models/{name}``'s ``inputs``); None: all
+            28 observations, so every reading field is needed.
     """
 
     home: str
@@ -175,6 +181,8 @@ class HomeConfig:
     forecasts: ForecastFill = "persistence"
     max_clock_skew_seconds: float | None = DEFAULT_MAX_CLOCK_SKEW_SECONDS
     max_payload_bytes: int = MAX_PAYLOAD_BYTES
+    profile: HomeProfile | None = None
+    inputs: ServedInputs | None = None
 
 
 class StaleReading(ReadingError):
@@ -223,6 +231,8 @@ class HomeBridge:
                 holidays=self.config.holidays,
                 timezone=self.config.timezone,
                 forecasts=self.config.forecasts,
+                profile=self.config.profile,
+                inputs=self.config.inputs,
             )
         except StaleReading as error:
             # Its hour is over: an idle setpoint now would replace the current hour's (retained).

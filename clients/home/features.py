@@ -51,12 +51,15 @@ import reprlib
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, date, datetime, timedelta, tzinfo
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from clients.sim.citylearn_data import OBSERVATION_NAMES
+
+if TYPE_CHECKING:  # profile imports this module
+    from clients.home.profile import HomeProfile
 
 ForecastFill = Literal["persistence", "require"]
 FORECAST_HORIZONS_H = (6, 12, 24)
@@ -245,6 +248,7 @@ def build_observations(
     holidays: Collection[date] = (),
     timezone: tzinfo | None = None,
     forecasts: ForecastFill = "persistence",
+    inputs: ServedInputs | None = None,
 ) -> NDArray[np.float32]:
     """[T, 28] observations in CityLearn's order from T hours of readings given as columns.
 
@@ -254,6 +258,8 @@ def build_observations(
         holidays: local dates with day_type 8.
         timezone: the home's zone; None keeps each timestamp's own offset.
         forecasts: how missing forecasts are filled (see the module docstring).
+        inputs: what the served bundle reads; an observation it does not read whose field is
+            absent gets its neutral value. None: it reads all 28, every field is needed.
 
     Raises:
         ReadingError: naming the first missing or bad field.
@@ -267,24 +273,41 @@ def build_observations(
     obs[:, :3] = calendar(timestamps, holidays=holidays, timezone=timezone)
     for index, name in enumerate(OBSERVATION_NAMES[3:], start=3):
         reading, field = _OBSERVATION_FIELDS[name]
+        if field not in columns and inputs is not None and name not in inputs.required:
+            obs[:, index] = inputs.neutral  # the served graphs never read it (design §2)
+            continue
         if field not in columns and field != reading.name and forecasts == "persistence":
             field = reading.name  # a forecast the home lacks: persistence of the current value
         if field not in columns:
             hint = " (or battery_kwh)" if field == "net_kwh" else ""
-            raise ReadingError(field, f"reading {field!r}{hint} is missing")
+            reads = "" if inputs is None else f"; the served model reads {name}"
+            raise ReadingError(field, f"reading {field!r}{hint} is missing{reads}")
         obs[:, index] = _column(columns, field, rows)
     return obs
 
 
-def _scalar(reading: Mapping[str, Any], name: str) -> float:
-    """A JSON value that must be a number (not a string, bool or null)."""
-    value = reading[name]
+def number(value: Any, name: str, *, strings: bool = False) -> float:
+    """A JSON value that must be a number: not a bool or null, nor a string unless `strings`
+    (then a numeric string such as ``"2.5"``, what Home Assistant states are, is read)."""
+    if strings and isinstance(value, str):
+        try:
+            if len(value) > MAX_SHOWN_CHARS:  # no number is this long; float() would still try
+                raise ValueError(value)
+            return float(value.strip())
+        except ValueError:
+            raise ReadingError(
+                name, f"reading {shown(name)} = {shown(value)} is not a number"
+            ) from None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ReadingError(name, f"reading {shown(name)} = {shown(value)} is not a number")
     try:
         return float(value)
     except OverflowError:  # an int past float's range (1e308)
         raise ReadingError(name, f"reading {shown(name)} = {shown(value)} is too large") from None
+
+
+def _scalar(reading: Mapping[str, Any], name: str, strings: bool = False) -> float:
+    return number(reading[name], name, strings=strings)
 
 
 def parse_timestamp(value: Any) -> datetime:
@@ -311,8 +334,19 @@ def build_observation(
     holidays: Collection[date] = (),
     timezone: tzinfo | None = None,
     forecasts: ForecastFill = "persistence",
+    profile: HomeProfile | None = None,
+    inputs: ServedInputs | None = None,
 ) -> NDArray[np.float32]:
     """[28] observation from one reading as decoded from JSON (see `build_observations`).
+
+    Args:
+        reading: the decoded JSON object.
+        holidays, timezone, forecasts: as for `build_observations`.
+        profile: the home's profile: readings follow the home contract (design §5.8): numeric
+            strings, ``soc`` in the profile's unit, load derived from ``net_kwh`` and
+            ``battery_kwh``, prices from the declared tariff or ``price_ahead_per_kwh``. Its zone
+            replaces `timezone`. None: the 28-observation reading format (numbers only).
+        inputs: what the served bundle reads (`ServedInputs`); None: all 28.
 
     Raises:
         ReadingError: naming the missing or bad field (a string where a number belongs included).
@@ -321,11 +355,144 @@ def build_observation(
     holiday = reading.get("holiday", False)
     if not isinstance(holiday, bool):
         raise ReadingError("holiday", f"reading 'holiday' = {shown(holiday)} is not true or false")
-    numeric = {k: _scalar(reading, k) for k in reading if k not in ("timestamp", "holiday")}
-    days = set(holidays) | ({local_start(stamp, timezone).date()} if holiday else set())
+    if profile is not None and profile.zone is not None:
+        timezone = profile.zone
+    start = local_start(stamp, timezone)
+    if profile is None:
+        numeric = {k: _scalar(reading, k) for k in reading if k not in _NOT_COLUMNS}
+    else:
+        numeric = home_columns(reading, profile, start)
+    days = set(holidays) | ({start.date()} if holiday else set())
     return build_observations(
-        numeric, [stamp], holidays=days, timezone=timezone, forecasts=forecasts
+        numeric, [stamp], holidays=days, timezone=timezone, forecasts=forecasts, inputs=inputs
     )[0]
+
+
+_NOT_COLUMNS = ("timestamp", "holiday")
+PRICE_AHEAD = "price_ahead_per_kwh"
+"""Optional: the import prices of the next hours, [0] the hour the action acts on (day-ahead)."""
+EXPORT_PRICE = "export_price_per_kwh"
+"""Optional: the feed-in price of the hour (the declared tariff's export rate when absent)."""
+EXPORT_AHEAD = "export_ahead_per_kwh"
+"""Optional: the feed-in prices of the next hours, as `PRICE_AHEAD`."""
+PV_AHEAD = "pv_ahead_kwh"
+"""Optional: forecast PV energy of the next hours, kWh each, as `PRICE_AHEAD`."""
+MAX_AHEAD_HOURS = 48
+"""Longest list of prices or forecasts ahead (day-ahead tariffs publish 12–36 h)."""
+_AHEAD_RANGES = {
+    PRICE_AHEAD: (-10.0, 10.0),
+    EXPORT_AHEAD: (-10.0, 10.0),
+    PV_AHEAD: (0.0, math.inf),
+}
+
+
+def home_columns(
+    reading: Mapping[str, Any], profile: HomeProfile, start: datetime
+) -> dict[str, float]:
+    """The reading fields of a home-contract `reading` (design §5.8), as `build_observations`
+    takes them, for the hour starting at local `start`.
+
+    Raises:
+        ReadingError: naming the missing or bad field.
+    """
+    ahead = {name: _ahead(reading, name) for name in _AHEAD_RANGES if name in reading}
+    columns = {
+        k: _scalar(reading, k, strings=True)
+        for k in reading
+        if k not in _NOT_COLUMNS and k not in _AHEAD_RANGES
+    }
+    if "soc" in columns and profile.soc_unit == "percent":
+        percent = columns["soc"]
+        if not 0.0 <= percent <= 100.0:  # NaN fails too
+            raise ReadingError("soc", f"reading 'soc' = {percent:g} is outside 0..100 % (percent)")
+        columns["soc"] = percent / 100.0
+    if "load_kwh" not in columns and {"net_kwh", BATTERY_KWH} <= set(columns):
+        # net = load − pv + battery (module docstring), so the house's own load follows.
+        load = columns["net_kwh"] + columns.get("pv_kwh", 0.0) - columns[BATTERY_KWH]
+        if load < -LOAD_TOLERANCE_KWH:
+            raise ReadingError(
+                "load_kwh",
+                f"load derived from net_kwh + pv_kwh − battery_kwh is {load:g} kWh < 0: check the "
+                "signs (net: import − export; battery: energy into it)",
+            )
+        columns["load_kwh"] = max(load, 0.0)
+    if EXPORT_PRICE in columns and not -10.0 <= columns[EXPORT_PRICE] <= 10.0:
+        raise ReadingError(
+            EXPORT_PRICE, f"reading {EXPORT_PRICE!r} = {columns[EXPORT_PRICE]:g} is outside -10..10"
+        )
+    tariff = profile.tariff
+    if "price_per_kwh" not in columns and tariff is not None:
+        columns["price_per_kwh"] = tariff.import_price(start)
+    prices = ahead.get(PRICE_AHEAD)
+    for horizon in FORECAST_HORIZONS_H:
+        name = f"price_per_kwh_{horizon}h"
+        if name in columns:
+            continue
+        if prices is not None and len(prices) >= horizon:
+            columns[name] = float(prices[horizon - 1])
+        elif tariff is not None:
+            columns[name] = tariff.import_price(_hours_later(start, horizon))
+    return columns
+
+
+LOAD_TOLERANCE_KWH = 0.01
+"""Meter rounding a derived load may fall below zero by before it is refused (then read as 0)."""
+
+
+def _hours_later(start: datetime, hours: int) -> datetime:
+    """The local start `hours` after `start` (in UTC: wall-clock arithmetic misses DST)."""
+    zone = start.tzinfo
+    return (start.astimezone(UTC) + timedelta(hours=hours)).astimezone(zone)
+
+
+def _ahead(reading: Mapping[str, Any], name: str) -> NDArray[np.float64]:
+    """A list of 1..`MAX_AHEAD_HOURS` numbers (or numeric strings), checked like a field."""
+    values = reading[name]
+    if not isinstance(values, list) or not 1 <= len(values) <= MAX_AHEAD_HOURS:
+        raise ReadingError(
+            name, f"reading {name!r} must be a list of 1..{MAX_AHEAD_HOURS} numbers, one per hour"
+        )
+    column = np.array([number(v, f"{name}[{i}]", strings=True) for i, v in enumerate(values)])
+    low, high = _AHEAD_RANGES[name]
+    bad = ~np.isfinite(column) | (column < low) | (column > high)
+    if np.any(bad):
+        row = int(np.argmax(bad))
+        raise ReadingError(
+            name, f"reading {name!r}[{row}] = {column[row]:g} is outside {low:g}..{high:g}"
+        )
+    return column
+
+
+@dataclass(frozen=True)
+class ServedInputs:
+    """What the served bundle reads: ``GET /v1/models/{name}``'s ``inputs`` (design §2).
+
+    An observation outside `required` is never read by the bundle's graphs; a home that lacks its
+    field gets `neutral` there, the value the service itself would fill in.
+    """
+
+    required: frozenset[str]
+    neutral: float = 0.0
+
+    @classmethod
+    def from_description(cls, inputs: Any) -> ServedInputs:
+        """From the description's ``inputs`` object; ValueError if it is not one."""
+        if not isinstance(inputs, Mapping):
+            raise ValueError("the model description has no inputs object")
+        required, neutral = inputs.get("required"), inputs.get("neutral", 0.0)
+        if not isinstance(required, list) or not set(map(type, required)) <= {str}:
+            raise ValueError("the model description's inputs.required is not a list of names")
+        if isinstance(neutral, bool) or not isinstance(neutral, int | float):
+            raise ValueError("the model description's inputs.neutral is not a number")
+        unknown = sorted(set(required) - set(OBSERVATION_NAMES))
+        if unknown:
+            raise ValueError(f"the served model reads observations readings cannot give: {unknown}")
+        return cls(frozenset(required), float(neutral))
+
+    def fields(self) -> list[str]:
+        """The reading fields of the observations the bundle reads (not counting forecasts,
+        which persistence fills), in table order."""
+        return [r.name for r in READINGS if r.observation in self.required]
 
 
 def observation_dict(observation: ArrayLike) -> dict[str, float]:

@@ -9,18 +9,22 @@ from zoneinfo import ZoneInfo
 import numpy as np
 import pytest
 
+from bundles.manifest import NEUTRAL_INPUT, read_manifest
 from clients.home.features import (
     OBSERVATION_FIELDS,
     ReadingError,
+    ServedInputs,
     build_observation,
     build_observations,
     calendar,
     observation_dict,
 )
+from clients.home.profile import profile_from_dict
 from clients.home.simulated import reading_from_observation, row_timestamp
 from clients.sim.baselines import rbc_tou
 from clients.sim.citylearn_data import OBSERVATION_NAMES, STATE_OBSERVATIONS, load_building
 from clients.sim.vec_env import VecBatteryEnv
+from tests import REPO_ROOT
 
 PACIFIC = timezone(timedelta(hours=-8))
 
@@ -155,3 +159,157 @@ def test_columns_report_the_bad_row() -> None:
     columns["soc"] = [0.1, 0.2, 1.5]
     with pytest.raises(ReadingError, match=r"'soc' = 1.5 \(row 2\)"):
         build_observations(columns, stamps)
+
+
+# --- the home contract: a profile-driven home (design §5.8) ---------------------------------------
+
+BERLIN = ZoneInfo("Europe/Berlin")
+HOME = profile_from_dict(
+    {
+        "capacity_kwh": 10,
+        "charge_power_kw": 5,
+        "discharge_power_kw": 5,
+        "timezone": "Europe/Berlin",
+        "soc_unit": "percent",
+        "tariff": {
+            "import_per_kwh": 0.30,
+            "export_per_kwh": 0.08,
+            "time_of_use": [{"hours": [17, 21], "import_per_kwh": 0.45}],
+        },
+    }
+)
+# What the embedded home default reads, as the server describes it.
+SDP = ServedInputs.from_description(
+    read_manifest(REPO_ROOT / "service" / "models" / "sdp").inputs.model_dump()
+)
+# Monday 2024-03-04, the hour 12:00–13:00 in Berlin: what Home Assistant sends (strings, percent).
+MINIMAL = {"timestamp": "2024-03-04T13:00:00+01:00", "load_kwh": "1.25", "pv_kwh": 2.5, "soc": "40"}
+
+
+def _obs(reading: dict, **kwargs: object) -> dict[str, float]:
+    return observation_dict(build_observation(reading, **kwargs))  # type: ignore[arg-type]
+
+
+def test_a_home_with_only_the_required_readings_is_served_by_the_home_default() -> None:
+    obs = _obs(MINIMAL, profile=HOME, inputs=SDP)
+    assert (obs["month"], obs["day_type"], obs["hour"]) == (3, 1, 13)
+    assert obs["non_shiftable_load"] == 1.25 and obs["solar_generation"] == 2.5
+    assert obs["electrical_storage_soc"] == pytest.approx(0.4)  # 40 % → 0.4
+    assert obs["electricity_pricing"] == pytest.approx(0.30)  # the declared tariff's hour
+    unread = [n for n in OBSERVATION_NAMES if n not in SDP.required]
+    assert SDP.neutral == NEUTRAL_INPUT  # the bridge fills what the service would
+    weather = [n for n in unread if "irradiance" in n or "outdoor" in n or n == "carbon_intensity"]
+    assert weather and all(obs[n] == NEUTRAL_INPUT for n in weather)
+    assert obs["net_electricity_consumption"] == NEUTRAL_INPUT  # sdp does not read it either
+
+
+def test_nothing_is_filled_for_a_bundle_that_reads_it() -> None:
+    """Without knowing what the served bundle reads, every observation is needed: a home without
+    weather is told which field is missing, never given invented weather."""
+    with pytest.raises(ReadingError) as caught:
+        build_observation(MINIMAL, profile=HOME)
+    assert caught.value.field == "outdoor_temperature_c"
+    reads_price = ServedInputs(frozenset(SDP.required | {"electricity_pricing"}))
+    no_tariff = profile_from_dict(
+        {"capacity_kwh": 10, "charge_power_kw": 5, "discharge_power_kw": 5}
+    )
+    with pytest.raises(ReadingError) as caught:
+        build_observation({**MINIMAL, "soc": 0.4}, profile=no_tariff, inputs=reads_price)
+    assert caught.value.field == "price_per_kwh"
+    assert "the served model reads electricity_pricing" in str(caught.value)
+
+
+@pytest.mark.parametrize(
+    ("changes", "field", "words"),
+    [
+        ({"soc": "140"}, "soc", "outside 0..100 % (percent)"),
+        ({"soc": "forty"}, "soc", "is not a number"),
+        ({"load_kwh": "nan"}, "load_kwh", "is not a finite number"),
+        ({"pv_kwh": -1}, "pv_kwh", "is outside 0..inf"),
+        ({"timestamp": "2024-03-04T13:00:00"}, "timestamp", "no time zone"),
+        ({"timestamp": None}, "timestamp", "is missing"),
+        ({"price_ahead_per_kwh": []}, "price_ahead_per_kwh", "list of 1..48"),
+        ({"price_ahead_per_kwh": [0.1, 12]}, "price_ahead_per_kwh", "[1] = 12 is outside"),
+        ({"export_price_per_kwh": 11}, "export_price_per_kwh", "outside -10..10"),
+        ({"pv_ahead_kwh": [0.5, "x"]}, "pv_ahead_kwh[1]", "is not a number"),
+    ],
+)
+def test_a_bad_home_reading_is_named(changes: dict, field: str, words: str) -> None:
+    reading = {k: v for k, v in {**MINIMAL, **changes}.items() if v is not None}
+    with pytest.raises(ReadingError) as caught:
+        build_observation(reading, profile=HOME, inputs=SDP)
+    assert caught.value.field == field
+    assert words in str(caught.value)
+
+
+def test_a_missing_required_reading_is_named() -> None:
+    for field in ("load_kwh", "pv_kwh", "soc"):
+        reading = {k: v for k, v in MINIMAL.items() if k != field}
+        with pytest.raises(ReadingError) as caught:
+            build_observation(reading, profile=HOME, inputs=SDP)
+        assert caught.value.field == field and "is missing" in str(caught.value)
+
+
+def test_percent_is_only_read_where_the_profile_declares_it() -> None:
+    fraction = profile_from_dict(
+        {"capacity_kwh": 10, "charge_power_kw": 5, "discharge_power_kw": 5}
+    )
+    with pytest.raises(ReadingError, match=r"'soc' = 40 .*outside 0..1"):
+        build_observation({**MINIMAL, "price_per_kwh": 0.3}, profile=fraction, inputs=SDP)
+    # The 28-observation format (no profile) stays numbers only.
+    with pytest.raises(ReadingError, match=r"'load_kwh' = '1\.25' is not a number"):
+        build_observation(MINIMAL)
+
+
+def test_the_load_follows_from_the_grid_meter_and_the_battery_flow() -> None:
+    # net = load − pv + battery: 0.5 kWh imported while PV gave 2.0 and the battery took 1.0.
+    metered = {**MINIMAL, "net_kwh": 0.5, "battery_kwh": 1.0, "pv_kwh": 2.0}
+    del metered["load_kwh"]
+    obs = _obs(metered, profile=HOME, inputs=SDP)
+    assert obs["non_shiftable_load"] == pytest.approx(1.5)
+    wrong_sign = {**metered, "net_kwh": -2.0}  # −2 + 2 − 1: export counted as import
+    with pytest.raises(ReadingError, match="is -1 kWh < 0: check the signs") as caught:
+        build_observation(wrong_sign, profile=HOME, inputs=SDP)
+    assert caught.value.field == "load_kwh"
+
+
+def test_known_prices_ahead_and_the_tariff_give_the_price_forecasts() -> None:
+    every = ServedInputs(frozenset(OBSERVATION_NAMES))
+    weather = {name: 0.0 for name in ("outdoor_temperature_c", "outdoor_humidity_pct")}
+    weather |= {"diffuse_solar_w_m2": 0.0, "direct_solar_w_m2": 0.0, "carbon_kg_per_kwh": 0.3}
+    reading = {**MINIMAL, **weather, "net_kwh": -1.25, "price_per_kwh": "0.25"}
+    # The hour starts 12:00 Berlin: +6 h = 18:00 (peak 0.45), +12 h = 00:00, +24 h = 12:00 (flat).
+    obs = _obs(reading, profile=HOME, inputs=every)
+    assert obs["electricity_pricing"] == pytest.approx(0.25)  # the reading's price wins
+    assert [obs[f"electricity_pricing_predicted_{h}h"] for h in (6, 12, 24)] == pytest.approx(
+        [0.45, 0.30, 0.30]
+    )
+    ahead = [round(0.01 * k, 2) for k in range(1, 25)]  # the next 24 hours' day-ahead prices
+    obs = _obs({**reading, "price_ahead_per_kwh": ahead}, profile=HOME, inputs=every)
+    assert [obs[f"electricity_pricing_predicted_{h}h"] for h in (6, 12, 24)] == pytest.approx(
+        [0.06, 0.12, 0.24]
+    )
+    # Twelve hours known: 6 and 12 from the list, 24 from the tariff.
+    obs = _obs({**reading, "price_ahead_per_kwh": ahead[:12]}, profile=HOME, inputs=every)
+    assert [obs[f"electricity_pricing_predicted_{h}h"] for h in (6, 12, 24)] == pytest.approx(
+        [0.06, 0.12, 0.30]
+    )
+
+
+def test_the_profiles_zone_sets_the_calendar() -> None:
+    # 23:00 UTC on Sunday 2024-03-03 is midnight in Berlin: the hour 23:00–24:00 of Sunday.
+    obs = _obs({**MINIMAL, "timestamp": "2024-03-03T23:00:00+00:00"}, profile=HOME, inputs=SDP)
+    assert (obs["day_type"], obs["hour"]) == (7, 24)
+
+
+def test_served_inputs_are_read_from_the_description_or_refused() -> None:
+    assert ServedInputs.from_description({"required": ["hour"], "neutral": 0}).fields() == []
+    assert SDP.fields() == ["load_kwh", "pv_kwh", "soc"]
+    for bad in (
+        None,
+        {"required": "hour"},
+        {"required": ["wind"]},
+        {"required": [], "neutral": "0"},
+    ):
+        with pytest.raises(ValueError):
+            ServedInputs.from_description(bad)

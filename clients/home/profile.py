@@ -1,0 +1,309 @@
+"""A home's profile: its battery, time zone, SoC unit and declared tariff (docs/design.md §5.8).
+
+A profile is JSON (`load_profile`, `profile_from_dict`), one object per home::
+
+    {"capacity_kwh": 10, "charge_power_kw": 5, "discharge_power_kw": 4.6, "reserve_soc": 0.1,
+     "timezone": "Europe/Berlin", "soc_unit": "percent",
+     "tariff": {"import_per_kwh": 0.30, "export_per_kwh": 0.08,
+                "time_of_use": [{"hours": [17, 21], "weekdays": [1, 2, 3, 4, 5],
+                                 "import_per_kwh": 0.45}]}}
+
+Numbers may be JSON numbers or numeric strings (``"10"``; what Home Assistant templates give).
+Every bad or inconsistent value raises `ProfileError` (a `ReadingError`: ``field`` names it) when
+the profile loads, so a home whose battery cannot exist (power ≤ 0, capacity ≤ 0, reserve ≥ 1,
+efficiency outside (0, 1]) is refused before its first reading.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+from clients.home.features import ReadingError, number, shown
+from clients.home.setpoints import HomeBattery
+
+SocUnit = Literal["fraction", "percent"]
+SOC_UNITS: tuple[SocUnit, ...] = ("fraction", "percent")
+DEFAULT_EFFICIENCY = 0.9
+"""Round-trip efficiency when the profile gives none: the CityLearn 2022 battery's
+(`clients.home.setpoints.HomeBattery`), typical of a home lithium battery's inverter path."""
+MAX_PRICE_PER_KWH = 10.0
+"""Largest |price| a tariff may declare, as for a reading's price (`clients.home.features`)."""
+ISO_WEEKDAYS = (1, 2, 3, 4, 5, 6, 7)
+HOURS_PER_DAY = 24
+MAX_PROFILE_BYTES = 65536
+"""Largest profile file read (a profile is a few hundred bytes)."""
+
+
+class ProfileError(ReadingError):
+    """A profile value is missing, malformed or inconsistent; `field` names it (dotted path)."""
+
+
+@dataclass(frozen=True)
+class TariffPeriod:
+    """One time-of-use period: the import price of the local hours it covers."""
+
+    start_hour: int
+    """First local clock hour covered, 0..23 (the hour starting then)."""
+    end_hour: int
+    """Hour the period ends, 1..24, after `start_hour` (24: midnight)."""
+    import_per_kwh: float
+    """Import price in the period, currency per kWh."""
+    weekdays: tuple[int, ...] = ISO_WEEKDAYS
+    """ISO weekdays it applies on (1 = Monday … 7 = Sunday)."""
+
+    def covers(self, start: datetime) -> bool:
+        """Whether the hour starting at local `start` lies in this period."""
+        return start.isoweekday() in self.weekdays and self.start_hour <= start.hour < self.end_hour
+
+
+@dataclass(frozen=True)
+class Tariff:
+    """What a home pays and is paid per kWh, for homes that send no prices.
+
+    The import price of an hour is that of the first `time_of_use` period covering it, else the
+    flat `import_per_kwh`; every hour of the week must be priced (checked when it loads).
+    """
+
+    import_per_kwh: float | None = None
+    """Flat import price (currency/kWh); None: every hour is in a `time_of_use` period."""
+    time_of_use: tuple[TariffPeriod, ...] = ()
+    """Time-of-use periods, first match wins, over the flat price."""
+    export_per_kwh: float = 0.0
+    """Feed-in price paid for exported energy (currency/kWh); 0: no export credit."""
+
+    def import_price(self, start: datetime) -> float:
+        """The import price of the hour starting at local `start`."""
+        for period in self.time_of_use:
+            if period.covers(start):
+                return period.import_per_kwh
+        assert self.import_per_kwh is not None  # _check_covered: every hour is priced
+        return self.import_per_kwh
+
+
+@dataclass(frozen=True)
+class HomeProfile:
+    """What a home declares once, beside its hourly readings (the home contract, design §5.8)."""
+
+    capacity_kwh: float
+    """Usable battery capacity in kWh (> 0)."""
+    charge_power_kw: float
+    """Largest charging power in kW (> 0)."""
+    discharge_power_kw: float
+    """Largest discharging power in kW (> 0)."""
+    efficiency: float = DEFAULT_EFFICIENCY
+    """Round-trip efficiency in (0, 1]."""
+    reserve_soc: float = 0.0
+    """SoC (fraction, 0 ≤ r < 1) the battery is never discharged below."""
+    timezone: str | None = None
+    """IANA zone of the home (``Europe/Berlin``) for the calendar; None: each timestamp's offset."""
+    soc_unit: SocUnit = "fraction"
+    """Unit of the readings' ``soc``: ``fraction`` (0..1) or ``percent`` (0..100)."""
+    tariff: Tariff | None = None
+    """Declared tariff; None: each reading sends ``price_per_kwh``."""
+    zone: ZoneInfo | None = field(default=None, repr=False, compare=False)
+    """`timezone` resolved (set by `profile_from_dict`)."""
+
+    def battery(self) -> HomeBattery:
+        """The battery for setpoints: the lower of the two power limits, the reserve as depth of
+        discharge (a setpoint never asks for more than the inverter gives either way)."""
+        return HomeBattery(
+            capacity_kwh=self.capacity_kwh,
+            nominal_power_kw=min(self.charge_power_kw, self.discharge_power_kw),
+            depth_of_discharge=1.0 - self.reserve_soc,
+            efficiency=self.efficiency,
+        )
+
+
+_PROFILE_KEYS = frozenset(
+    {"capacity_kwh", "charge_power_kw", "discharge_power_kw", "efficiency", "reserve_soc"}
+    | {"timezone", "soc_unit", "tariff"}
+)
+_TARIFF_KEYS = frozenset({"import_per_kwh", "export_per_kwh", "time_of_use"})
+_PERIOD_KEYS = frozenset({"hours", "weekdays", "import_per_kwh"})
+
+
+def load_profile(path: Path | str) -> HomeProfile:
+    """The profile in JSON file `path`.
+
+    Raises:
+        ProfileError: an unreadable file, bad JSON, or a bad value (`profile_from_dict`).
+    """
+    try:
+        with open(path, "rb") as handle:
+            raw = handle.read(MAX_PROFILE_BYTES + 1)
+    except OSError as exc:
+        raise ProfileError(
+            None, f"cannot read profile {shown(str(path))}: {exc.strerror}"
+        ) from None
+    if len(raw) > MAX_PROFILE_BYTES:
+        raise ProfileError(None, f"profile {shown(str(path))} is over {MAX_PROFILE_BYTES} bytes")
+    try:
+        data = json.loads(raw)
+    except (ValueError, RecursionError):  # JSONDecodeError and UnicodeDecodeError among them
+        raise ProfileError(None, f"profile {shown(str(path))} is not JSON") from None
+    return profile_from_dict(data)
+
+
+def profile_from_dict(data: Any) -> HomeProfile:
+    """The profile a decoded JSON object describes (see the module docstring).
+
+    Raises:
+        ProfileError: naming the first missing, unknown, malformed or inconsistent field.
+    """
+    values = _object(data, None, _PROFILE_KEYS)
+    capacity = _positive(values, "capacity_kwh")
+    charge = _positive(values, "charge_power_kw")
+    discharge = _positive(values, "discharge_power_kw")
+    efficiency = _optional(values, "efficiency", DEFAULT_EFFICIENCY)
+    if not 0.0 < efficiency <= 1.0:
+        raise ProfileError("efficiency", f"efficiency = {efficiency:g} must be in (0, 1]")
+    reserve = _optional(values, "reserve_soc", 0.0)
+    if not 0.0 <= reserve < 1.0:
+        raise ProfileError(
+            "reserve_soc", f"reserve_soc = {reserve:g} must be a fraction in [0, 1) (0.1 = 10 %)"
+        )
+    timezone, zone = _zone(values.get("timezone"))
+    soc_unit = values.get("soc_unit", "fraction")
+    if soc_unit not in SOC_UNITS:
+        raise ProfileError(
+            "soc_unit", f"soc_unit = {shown(soc_unit)} must be one of {', '.join(SOC_UNITS)}"
+        )
+    tariff = None if values.get("tariff") is None else _tariff(values["tariff"])
+    return HomeProfile(
+        capacity_kwh=capacity,
+        charge_power_kw=charge,
+        discharge_power_kw=discharge,
+        efficiency=efficiency,
+        reserve_soc=reserve,
+        timezone=timezone,
+        soc_unit=soc_unit,
+        tariff=tariff,
+        zone=zone,
+    )
+
+
+def _object(data: Any, where: str | None, keys: frozenset[str]) -> Mapping[str, Any]:
+    what = "profile" if where is None else where
+    if not isinstance(data, dict):
+        raise ProfileError(where, f"{what} must be a JSON object, got {type(data).__name__}")
+    unknown = sorted(str(k) for k in data if k not in keys)
+    if unknown:
+        name = unknown[0] if where is None else f"{where}.{unknown[0]}"
+        raise ProfileError(name, f"{what} has unknown field {shown(unknown[0])}; known: "
+                           f"{', '.join(sorted(keys))}")  # fmt: skip
+    return data
+
+
+def _value(values: Mapping[str, Any], key: str, where: str | None = None) -> float:
+    name = key if where is None else f"{where}.{key}"
+    if key not in values or values[key] is None:
+        raise ProfileError(name, f"profile field {name!r} is missing")
+    try:
+        return number(values[key], name, strings=True)
+    except ReadingError as error:
+        raise ProfileError(name, str(error).replace("reading", "profile field", 1)) from None
+
+
+def _positive(values: Mapping[str, Any], key: str) -> float:
+    value = _value(values, key)
+    if not value > 0.0:
+        raise ProfileError(key, f"{key} = {value:g} must be > 0 (a battery that can hold and move "
+                           "energy)")  # fmt: skip
+    return value
+
+
+def _optional(values: Mapping[str, Any], key: str, default: float) -> float:
+    return default if values.get(key) is None else _value(values, key)
+
+
+def _price(values: Mapping[str, Any], key: str, where: str) -> float:
+    price = _value(values, key, where)
+    if abs(price) > MAX_PRICE_PER_KWH:
+        raise ProfileError(
+            f"{where}.{key}", f"{where}.{key} = {price:g} is outside ±{MAX_PRICE_PER_KWH:g} per kWh"
+        )
+    return price
+
+
+def _zone(value: Any) -> tuple[str | None, ZoneInfo | None]:
+    if value is None:
+        return None, None
+    if not isinstance(value, str):
+        raise ProfileError("timezone", f"timezone = {shown(value)} must be an IANA zone name")
+    try:
+        return value, ZoneInfo(value)
+    except (ZoneInfoNotFoundError, ValueError):
+        raise ProfileError(
+            "timezone", f"timezone {shown(value)} is not a known IANA zone (e.g. Europe/Berlin)"
+        ) from None
+
+
+def _tariff(data: Any) -> Tariff:
+    values = _object(data, "tariff", _TARIFF_KEYS)
+    flat = (
+        None if values.get("import_per_kwh") is None else _price(values, "import_per_kwh", "tariff")
+    )
+    export = (
+        0.0 if values.get("export_per_kwh") is None else _price(values, "export_per_kwh", "tariff")
+    )
+    periods = values.get("time_of_use") or []
+    if not isinstance(periods, list):
+        raise ProfileError("tariff.time_of_use", "tariff.time_of_use must be a list of periods")
+    tariff = Tariff(
+        import_per_kwh=flat,
+        time_of_use=tuple(_period(p, f"tariff.time_of_use[{i}]") for i, p in enumerate(periods)),
+        export_per_kwh=export,
+    )
+    _check_covered(tariff)
+    return tariff
+
+
+def _period(data: Any, where: str) -> TariffPeriod:
+    values = _object(data, where, _PERIOD_KEYS)
+    hours = values.get("hours")
+    if (
+        not isinstance(hours, list)
+        or len(hours) != 2
+        or not all(isinstance(h, int) and not isinstance(h, bool) for h in hours)
+        or not 0 <= hours[0] < hours[1] <= HOURS_PER_DAY
+    ):
+        raise ProfileError(
+            f"{where}.hours",
+            f"{where}.hours = {shown(hours)} must be [start, end] local hours, "
+            "0 <= start < end <= 24 (end excluded)",
+        )
+    weekdays = values.get("weekdays", list(ISO_WEEKDAYS))
+    if (
+        not isinstance(weekdays, list)
+        or not weekdays
+        or not all(isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= 7 for d in weekdays)
+    ):
+        raise ProfileError(
+            f"{where}.weekdays",
+            f"{where}.weekdays = {shown(weekdays)} must be ISO weekdays 1 (Monday) .. 7 (Sunday)",
+        )
+    return TariffPeriod(
+        hours[0], hours[1], _price(values, "import_per_kwh", where), tuple(weekdays)
+    )
+
+
+def _check_covered(tariff: Tariff) -> None:
+    """Every hour of the week has an import price (a period or the flat rate)."""
+    if tariff.import_per_kwh is not None:
+        return
+    for day in ISO_WEEKDAYS:
+        for hour in range(HOURS_PER_DAY):
+            if not any(
+                day in p.weekdays and p.start_hour <= hour < p.end_hour for p in tariff.time_of_use
+            ):
+                raise ProfileError(
+                    "tariff.import_per_kwh",
+                    f"tariff prices no import for weekday {day} hour {hour}:00; give a flat "
+                    "import_per_kwh or periods covering the whole week",
+                )

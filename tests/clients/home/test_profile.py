@@ -1,0 +1,194 @@
+"""The home profile (clients.home.profile): what loads, what is refused and why, the tariff's
+prices by hand."""
+
+from __future__ import annotations
+
+import json
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+from zoneinfo import ZoneInfo
+
+import pytest
+
+from clients.home.features import ReadingError
+from clients.home.profile import (
+    DEFAULT_EFFICIENCY,
+    ProfileError,
+    Tariff,
+    load_profile,
+    profile_from_dict,
+)
+
+BERLIN = ZoneInfo("Europe/Berlin")
+PROFILE: dict[str, Any] = {
+    "capacity_kwh": 10,
+    "charge_power_kw": "5",  # a numeric string, as a Home Assistant template gives it
+    "discharge_power_kw": 4.6,
+    "reserve_soc": 0.1,
+    "timezone": "Europe/Berlin",
+    "soc_unit": "percent",
+    "tariff": {
+        "import_per_kwh": 0.30,
+        "export_per_kwh": "0.08",
+        "time_of_use": [
+            {"hours": [17, 21], "weekdays": [1, 2, 3, 4, 5], "import_per_kwh": 0.45},
+            {"hours": [0, 6], "import_per_kwh": 0.20},
+        ],
+    },
+}
+
+
+def test_a_full_profile_loads_with_its_values() -> None:
+    profile = profile_from_dict(PROFILE)
+    assert (profile.capacity_kwh, profile.charge_power_kw, profile.discharge_power_kw) == (
+        10.0,
+        5.0,
+        4.6,
+    )
+    assert profile.efficiency == DEFAULT_EFFICIENCY == 0.9
+    assert (profile.reserve_soc, profile.soc_unit, profile.zone) == (0.1, "percent", BERLIN)
+    battery = profile.battery()
+    assert (battery.capacity_kwh, battery.nominal_power_kw) == (10.0, 4.6)
+    assert battery.depth_of_discharge == pytest.approx(0.9)
+    assert profile.tariff is not None and profile.tariff.export_per_kwh == 0.08
+
+
+@pytest.mark.parametrize(
+    ("start", "price"),
+    [
+        (datetime(2024, 3, 4, 17, tzinfo=BERLIN), 0.45),  # Monday 17:00: peak
+        (datetime(2024, 3, 4, 20, tzinfo=BERLIN), 0.45),  # Monday 20:00: last peak hour
+        (datetime(2024, 3, 4, 21, tzinfo=BERLIN), 0.30),  # Monday 21:00: peak over (end excluded)
+        (datetime(2024, 3, 9, 18, tzinfo=BERLIN), 0.30),  # Saturday: no peak
+        (datetime(2024, 3, 9, 5, tzinfo=BERLIN), 0.20),  # Saturday 05:00: night, every day
+        (datetime(2024, 3, 4, 12, tzinfo=BERLIN), 0.30),  # flat
+    ],
+)
+def test_the_tariff_prices_each_hour_by_its_periods(start: datetime, price: float) -> None:
+    tariff = profile_from_dict(PROFILE).tariff
+    assert isinstance(tariff, Tariff) and tariff.import_price(start) == price
+
+
+def _with(**changes: Any) -> dict[str, Any]:
+    return {**PROFILE, **changes}
+
+
+@pytest.mark.parametrize(
+    ("changes", "field", "words"),
+    [
+        ({"capacity_kwh": 0}, "capacity_kwh", "must be > 0"),
+        ({"charge_power_kw": -1}, "charge_power_kw", "must be > 0"),
+        ({"discharge_power_kw": "0"}, "discharge_power_kw", "must be > 0"),
+        ({"reserve_soc": 1.0}, "reserve_soc", "[0, 1)"),
+        ({"reserve_soc": 20}, "reserve_soc", "0.1 = 10 %"),
+        ({"efficiency": 0}, "efficiency", "(0, 1]"),
+        ({"efficiency": 1.2}, "efficiency", "(0, 1]"),
+        ({"capacity_kwh": "ten"}, "capacity_kwh", "is not a number"),
+        ({"capacity_kwh": float("nan")}, "capacity_kwh", "must be > 0"),
+        ({"capacity_kwh": None}, "capacity_kwh", "is missing"),
+        ({"charge_power_kw": True}, "charge_power_kw", "is not a number"),
+        ({"timezone": "Mars/Olympus"}, "timezone", "not a known IANA zone"),
+        ({"soc_unit": "permille"}, "soc_unit", "fraction, percent"),
+        ({"capacity": 10}, "capacity", "unknown field"),
+        ({"tariff": {"export_per_kwh": 0.1}}, "tariff.import_per_kwh", "weekday 1 hour 0:00"),
+        ({"tariff": {"import_per_kwh": 99}}, "tariff.import_per_kwh", "outside ±10"),
+        ({"tariff": {"import_per_kwh": 0.3, "x": 1}}, "tariff.x", "unknown field"),
+        (
+            {"tariff": {"import_per_kwh": 0.3, "time_of_use": [{"hours": [21, 17]}]}},
+            "tariff.time_of_use[0].hours",
+            "0 <= start < end <= 24",
+        ),
+        (
+            {"tariff": {"time_of_use": [{"hours": [0, 24], "weekdays": [0], "import_per_kwh": 1}]}},
+            "tariff.time_of_use[0].weekdays",
+            "ISO weekdays",
+        ),
+    ],
+)
+def test_a_bad_or_inconsistent_profile_is_refused_naming_the_field(
+    changes: dict[str, Any], field: str, words: str
+) -> None:
+    with pytest.raises(ProfileError) as caught:
+        profile_from_dict(_with(**changes))
+    assert caught.value.field == field
+    assert words in str(caught.value)
+    assert isinstance(caught.value, ReadingError)  # the bridge's error, field and message
+
+
+def test_a_missing_required_field_is_refused() -> None:
+    without = {k: v for k, v in PROFILE.items() if k != "discharge_power_kw"}
+    with pytest.raises(ProfileError, match="'discharge_power_kw' is missing"):
+        profile_from_dict(without)
+
+
+def test_a_minimal_profile_takes_the_defaults() -> None:
+    profile = profile_from_dict(
+        {"capacity_kwh": 6.4, "charge_power_kw": 5, "discharge_power_kw": 5}
+    )
+    assert (profile.efficiency, profile.reserve_soc, profile.soc_unit) == (0.9, 0.0, "fraction")
+    assert (profile.tariff, profile.zone) == (None, None)
+
+
+def test_a_profile_file_loads_and_a_bad_one_is_named(tmp_path: Path) -> None:
+    path = tmp_path / "home.json"
+    path.write_text(json.dumps(PROFILE))
+    assert load_profile(path) == profile_from_dict(PROFILE)
+    path.write_text("{not json")
+    with pytest.raises(ProfileError, match="is not JSON"):
+        load_profile(path)
+    with pytest.raises(ProfileError, match="cannot read profile"):
+        load_profile(tmp_path / "absent.json")
+    path.write_text("[1, 2]")
+    with pytest.raises(ProfileError, match="must be a JSON object, got list"):
+        load_profile(path)
+
+
+def test_a_profile_home_is_answered_through_the_bridge_as_the_full_vector_is(
+    tmp_path: Path,
+) -> None:
+    """HomeBridge → real server serving the embedded ``sdp``: a home sending only load, PV and
+    SoC in percent (tariff declared) gets the action of the full 28-observation request."""
+    import shutil
+
+    import httpx
+
+    from clients.client import ChorusClient
+    from clients.controller import BatteryController, ControllerConfig
+    from clients.home.bridge import HomeBridge, HomeConfig, Topics
+    from clients.home.features import ServedInputs
+    from service.settings import Settings
+    from tests import REPO_ROOT
+    from tests.service_fixtures import running_server
+
+    shutil.copytree(REPO_ROOT / "service" / "models" / "sdp", tmp_path / "sdp")
+    profile = profile_from_dict(PROFILE)
+    reading = {"timestamp": "2024-03-04T19:00:00+01:00", "load_kwh": "0.8", "pv_kwh": "0"}
+    with running_server(Settings(model_dir=tmp_path)) as url, ChorusClient(url) as client:
+        inputs = ServedInputs.from_description(httpx.get(f"{url}/v1/models/sdp").json()["inputs"])
+        controller = BatteryController(client, ControllerConfig(model="sdp", strategy="mean"))
+        config = HomeConfig(
+            "h1",
+            Topics.for_home("h1"),
+            battery=profile.battery(),
+            max_clock_skew_seconds=None,
+            profile=profile,
+            inputs=inputs,
+        )
+        bridge = HomeBridge(config, controller)
+        for hour, soc in enumerate(("90", "55.5", "12")):
+            stamp = f"2024-03-04T{19 + hour}:00:00+01:00"
+            messages = bridge.handle(json.dumps({**reading, "timestamp": stamp, "soc": soc}))
+            setpoint = json.loads(messages[0].payload)
+            assert setpoint["source"] == "server", setpoint
+            # What the home means, by hand, in the four names sdp reads: the server fills the rest.
+            by_name = {
+                "hour": 19 + hour,
+                "non_shiftable_load": 0.8,
+                "solar_generation": 0.0,
+                "electrical_storage_soc": float(soc) / 100,
+            }
+            direct = httpx.post(
+                f"{url}/v1/models/sdp/act", json={"observation": by_name, "strategy": "mean"}
+            ).json()
+            assert setpoint["action"] == direct["action"][0]
