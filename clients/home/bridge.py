@@ -65,7 +65,7 @@ from clients.home.features import (
     parse_timestamp,
     shown,
 )
-from clients.home.profile import HomeProfile
+from clients.home.profile import HomeProfile, home_observation
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
@@ -226,14 +226,7 @@ class HomeBridge:
             if self._last is not None and stamp == self._last[0]:
                 return self._last[1]  # the same hour again: the same answer, no second decision
             self._check_time(stamp)
-            observation = build_observation(
-                reading,
-                holidays=self.config.holidays,
-                timezone=self.config.timezone,
-                forecasts=self.config.forecasts,
-                profile=self.config.profile,
-                inputs=self.config.inputs,
-            )
+            observation = self._observation(reading)
         except StaleReading as error:
             # Its hour is over: an idle setpoint now would replace the current hour's (retained).
             return self._refuse(stamp, error, idle=False)
@@ -245,6 +238,25 @@ class HomeBridge:
         messages = self._answer(stamp, decision, soc)
         self._last = (stamp, messages)
         return messages
+
+    def _observation(self, reading: Mapping[str, Any]) -> np.ndarray:
+        """The reading's observation: the home contract with a profile, else the 28-field format."""
+        config = self.config
+        if config.profile is not None:
+            return home_observation(
+                reading,
+                config.profile,
+                inputs=config.inputs,
+                holidays=config.holidays,
+                forecasts=config.forecasts,
+            )
+        return build_observation(
+            reading,
+            holidays=config.holidays,
+            timezone=config.timezone,
+            forecasts=config.forecasts,
+            inputs=config.inputs,
+        )
 
     def _check_time(self, stamp: datetime) -> None:
         if self._last is not None and stamp < self._last[0]:

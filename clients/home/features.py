@@ -51,15 +51,12 @@ import reprlib
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, date, datetime, timedelta, tzinfo
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from clients.sim.citylearn_data import OBSERVATION_NAMES
-
-if TYPE_CHECKING:  # profile imports this module
-    from clients.home.profile import HomeProfile
 
 ForecastFill = Literal["persistence", "require"]
 FORECAST_HORIZONS_H = (6, 12, 24)
@@ -307,6 +304,7 @@ def number(value: Any, name: str, *, strings: bool = False) -> float:
 
 
 def _scalar(reading: Mapping[str, Any], name: str, strings: bool = False) -> float:
+    """Field `name` of `reading` as a number (`number`)."""
     return number(reading[name], name, strings=strings)
 
 
@@ -334,133 +332,41 @@ def build_observation(
     holidays: Collection[date] = (),
     timezone: tzinfo | None = None,
     forecasts: ForecastFill = "persistence",
-    profile: HomeProfile | None = None,
     inputs: ServedInputs | None = None,
 ) -> NDArray[np.float32]:
     """[28] observation from one reading as decoded from JSON (see `build_observations`).
 
-    Args:
-        reading: the decoded JSON object.
-        holidays, timezone, forecasts: as for `build_observations`.
-        profile: the home's profile: readings follow the home contract (design §5.8): numeric
-            strings, ``soc`` in the profile's unit, load derived from ``net_kwh`` and
-            ``battery_kwh``, prices from the declared tariff or ``price_ahead_per_kwh``. Its zone
-            replaces `timezone`. None: the 28-observation reading format (numbers only).
-        inputs: what the served bundle reads (`ServedInputs`); None: all 28.
+    This is the 28-observation reading format (numbers only); a home with a profile sends the
+    home contract instead (`clients.home.profile.home_observation`).
 
     Raises:
         ReadingError: naming the missing or bad field (a string where a number belongs included).
     """
-    stamp = parse_timestamp(reading.get("timestamp"))
-    holiday = reading.get("holiday", False)
-    if not isinstance(holiday, bool):
-        raise ReadingError("holiday", f"reading 'holiday' = {shown(holiday)} is not true or false")
-    if profile is not None and profile.zone is not None:
-        timezone = profile.zone
-    start = local_start(stamp, timezone)
-    if profile is None:
-        numeric = {k: _scalar(reading, k) for k in reading if k not in _NOT_COLUMNS}
-    else:
-        numeric = home_columns(reading, profile, start)
-    days = set(holidays) | ({start.date()} if holiday else set())
+    stamp, days, _ = reading_hour(reading, holidays, timezone)
+    numeric = {k: _scalar(reading, k) for k in reading if k not in NOT_COLUMNS}
     return build_observations(
         numeric, [stamp], holidays=days, timezone=timezone, forecasts=forecasts, inputs=inputs
     )[0]
 
 
-_NOT_COLUMNS = ("timestamp", "holiday")
-PRICE_AHEAD = "price_ahead_per_kwh"
-"""Optional: the import prices of the next hours, [0] the hour the action acts on (day-ahead)."""
-EXPORT_PRICE = "export_price_per_kwh"
-"""Optional: the feed-in price of the hour (the declared tariff's export rate when absent)."""
-EXPORT_AHEAD = "export_ahead_per_kwh"
-"""Optional: the feed-in prices of the next hours, as `PRICE_AHEAD`."""
-PV_AHEAD = "pv_ahead_kwh"
-"""Optional: forecast PV energy of the next hours, kWh each, as `PRICE_AHEAD`."""
-MAX_AHEAD_HOURS = 48
-"""Longest list of prices or forecasts ahead (day-ahead tariffs publish 12–36 h)."""
-_AHEAD_RANGES = {
-    PRICE_AHEAD: (-10.0, 10.0),
-    EXPORT_AHEAD: (-10.0, 10.0),
-    PV_AHEAD: (0.0, math.inf),
-}
+NOT_COLUMNS = ("timestamp", "holiday")
+"""Reading fields that are not numeric columns."""
 
 
-def home_columns(
-    reading: Mapping[str, Any], profile: HomeProfile, start: datetime
-) -> dict[str, float]:
-    """The reading fields of a home-contract `reading` (design §5.8), as `build_observations`
-    takes them, for the hour starting at local `start`.
+def reading_hour(
+    reading: Mapping[str, Any], holidays: Collection[date], timezone: tzinfo | None
+) -> tuple[datetime, set[date], datetime]:
+    """A reading's timestamp, its holidays (with `holiday`'s day) and its hour's local start.
 
     Raises:
-        ReadingError: naming the missing or bad field.
+        ReadingError: for a missing or bad ``timestamp`` or ``holiday``.
     """
-    ahead = {name: _ahead(reading, name) for name in _AHEAD_RANGES if name in reading}
-    columns = {
-        k: _scalar(reading, k, strings=True)
-        for k in reading
-        if k not in _NOT_COLUMNS and k not in _AHEAD_RANGES
-    }
-    if "soc" in columns and profile.soc_unit == "percent":
-        percent = columns["soc"]
-        if not 0.0 <= percent <= 100.0:  # NaN fails too
-            raise ReadingError("soc", f"reading 'soc' = {percent:g} is outside 0..100 % (percent)")
-        columns["soc"] = percent / 100.0
-    if "load_kwh" not in columns and {"net_kwh", BATTERY_KWH} <= set(columns):
-        # net = load − pv + battery (module docstring), so the house's own load follows.
-        load = columns["net_kwh"] + columns.get("pv_kwh", 0.0) - columns[BATTERY_KWH]
-        if load < -LOAD_TOLERANCE_KWH:
-            raise ReadingError(
-                "load_kwh",
-                f"load derived from net_kwh + pv_kwh − battery_kwh is {load:g} kWh < 0: check the "
-                "signs (net: import − export; battery: energy into it)",
-            )
-        columns["load_kwh"] = max(load, 0.0)
-    if EXPORT_PRICE in columns and not -10.0 <= columns[EXPORT_PRICE] <= 10.0:
-        raise ReadingError(
-            EXPORT_PRICE, f"reading {EXPORT_PRICE!r} = {columns[EXPORT_PRICE]:g} is outside -10..10"
-        )
-    tariff = profile.tariff
-    if "price_per_kwh" not in columns and tariff is not None:
-        columns["price_per_kwh"] = tariff.import_price(start)
-    prices = ahead.get(PRICE_AHEAD)
-    for horizon in FORECAST_HORIZONS_H:
-        name = f"price_per_kwh_{horizon}h"
-        if name in columns:
-            continue
-        if prices is not None and len(prices) >= horizon:
-            columns[name] = float(prices[horizon - 1])
-        elif tariff is not None:
-            columns[name] = tariff.import_price(_hours_later(start, horizon))
-    return columns
-
-
-LOAD_TOLERANCE_KWH = 0.01
-"""Meter rounding a derived load may fall below zero by before it is refused (then read as 0)."""
-
-
-def _hours_later(start: datetime, hours: int) -> datetime:
-    """The local start `hours` after `start` (in UTC: wall-clock arithmetic misses DST)."""
-    zone = start.tzinfo
-    return (start.astimezone(UTC) + timedelta(hours=hours)).astimezone(zone)
-
-
-def _ahead(reading: Mapping[str, Any], name: str) -> NDArray[np.float64]:
-    """A list of 1..`MAX_AHEAD_HOURS` numbers (or numeric strings), checked like a field."""
-    values = reading[name]
-    if not isinstance(values, list) or not 1 <= len(values) <= MAX_AHEAD_HOURS:
-        raise ReadingError(
-            name, f"reading {name!r} must be a list of 1..{MAX_AHEAD_HOURS} numbers, one per hour"
-        )
-    column = np.array([number(v, f"{name}[{i}]", strings=True) for i, v in enumerate(values)])
-    low, high = _AHEAD_RANGES[name]
-    bad = ~np.isfinite(column) | (column < low) | (column > high)
-    if np.any(bad):
-        row = int(np.argmax(bad))
-        raise ReadingError(
-            name, f"reading {name!r}[{row}] = {column[row]:g} is outside {low:g}..{high:g}"
-        )
-    return column
+    stamp = parse_timestamp(reading.get("timestamp"))
+    holiday = reading.get("holiday", False)
+    if not isinstance(holiday, bool):
+        raise ReadingError("holiday", f"reading 'holiday' = {shown(holiday)} is not true or false")
+    start = local_start(stamp, timezone)
+    return stamp, set(holidays) | ({start.date()} if holiday else set()), start
 
 
 @dataclass(frozen=True)

@@ -17,14 +17,29 @@ efficiency outside (0, 1]) is refused before its first reading.
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+import math
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import UTC, date, datetime, timedelta
 from pathlib import Path
 from typing import Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-from clients.home.features import ReadingError, number, shown
+import numpy as np
+from numpy.typing import NDArray
+
+from clients.home.features import (
+    BATTERY_KWH,
+    FORECAST_HORIZONS_H,
+    NOT_COLUMNS,
+    ForecastFill,
+    ReadingError,
+    ServedInputs,
+    build_observations,
+    number,
+    reading_hour,
+    shown,
+)
 from clients.home.setpoints import HomeBattery
 
 SocUnit = Literal["fraction", "percent"]
@@ -307,3 +322,127 @@ def _check_covered(tariff: Tariff) -> None:
                     f"tariff prices no import for weekday {day} hour {hour}:00; give a flat "
                     "import_per_kwh or periods covering the whole week",
                 )
+
+
+# --- readings of the home contract ---------------------------------------------------------------
+
+
+def home_observation(
+    reading: Mapping[str, Any],
+    profile: HomeProfile,
+    *,
+    inputs: ServedInputs | None = None,
+    holidays: Collection[date] = (),
+    forecasts: ForecastFill = "persistence",
+) -> NDArray[np.float32]:
+    """[28] observation from one home-contract reading (design §5.8) of the home `profile` says.
+
+    Beyond the 28-observation format (`clients.home.features.build_observation`): numbers may be
+    numeric strings; ``soc`` is in the profile's unit; ``load_kwh`` may be left out when
+    ``net_kwh`` and ``battery_kwh`` are given (load = net + pv − battery); ``price_per_kwh``
+    defaults to the declared tariff's; the price forecasts come from ``price_ahead_per_kwh`` or
+    the tariff; the calendar is in the profile's zone. `inputs` says what the served bundle reads:
+    only those observations are needed, the others get its neutral value when absent.
+
+    Raises:
+        ReadingError: naming the missing or bad field.
+    """
+    stamp, days, start = reading_hour(reading, holidays, profile.zone)
+    columns = home_columns(reading, profile, start)
+    return build_observations(
+        columns, [stamp], holidays=days, timezone=profile.zone, forecasts=forecasts, inputs=inputs
+    )[0]
+
+
+PRICE_AHEAD = "price_ahead_per_kwh"
+"""Optional: the import prices of the next hours, [0] the hour the action acts on (day-ahead)."""
+EXPORT_PRICE = "export_price_per_kwh"
+"""Optional: the feed-in price of the hour (the declared tariff's export rate when absent)."""
+EXPORT_AHEAD = "export_ahead_per_kwh"
+"""Optional: the feed-in prices of the next hours, as `PRICE_AHEAD`."""
+PV_AHEAD = "pv_ahead_kwh"
+"""Optional: forecast PV energy of the next hours, kWh each, as `PRICE_AHEAD`."""
+MAX_AHEAD_HOURS = 48
+"""Longest list of prices or forecasts ahead (day-ahead tariffs publish 12–36 h)."""
+_AHEAD_RANGES = {
+    PRICE_AHEAD: (-10.0, 10.0),
+    EXPORT_AHEAD: (-10.0, 10.0),
+    PV_AHEAD: (0.0, math.inf),
+}
+
+
+def home_columns(
+    reading: Mapping[str, Any], profile: HomeProfile, start: datetime
+) -> dict[str, float]:
+    """The reading fields of a home-contract `reading` (design §5.8), as `build_observations`
+    takes them, for the hour starting at local `start`.
+
+    Raises:
+        ReadingError: naming the missing or bad field.
+    """
+    ahead = {name: _ahead(reading, name) for name in _AHEAD_RANGES if name in reading}
+    columns = {
+        k: number(reading[k], k, strings=True)
+        for k in reading
+        if k not in NOT_COLUMNS and k not in _AHEAD_RANGES
+    }
+    if "soc" in columns and profile.soc_unit == "percent":
+        percent = columns["soc"]
+        if not 0.0 <= percent <= 100.0:  # NaN fails too
+            raise ReadingError("soc", f"reading 'soc' = {percent:g} is outside 0..100 % (percent)")
+        columns["soc"] = percent / 100.0
+    if "load_kwh" not in columns and {"net_kwh", BATTERY_KWH} <= set(columns):
+        # net = load − pv + battery (module docstring), so the house's own load follows.
+        load = columns["net_kwh"] + columns.get("pv_kwh", 0.0) - columns[BATTERY_KWH]
+        if load < -LOAD_TOLERANCE_KWH:
+            raise ReadingError(
+                "load_kwh",
+                f"load derived from net_kwh + pv_kwh − battery_kwh is {load:g} kWh < 0: check the "
+                "signs (net: import − export; battery: energy into it)",
+            )
+        columns["load_kwh"] = max(load, 0.0)
+    if EXPORT_PRICE in columns and not -10.0 <= columns[EXPORT_PRICE] <= 10.0:
+        raise ReadingError(
+            EXPORT_PRICE, f"reading {EXPORT_PRICE!r} = {columns[EXPORT_PRICE]:g} is outside -10..10"
+        )
+    tariff = profile.tariff
+    if "price_per_kwh" not in columns and tariff is not None:
+        columns["price_per_kwh"] = tariff.import_price(start)
+    prices = ahead.get(PRICE_AHEAD)
+    for horizon in FORECAST_HORIZONS_H:
+        name = f"price_per_kwh_{horizon}h"
+        if name in columns:
+            continue
+        if prices is not None and len(prices) >= horizon:
+            columns[name] = float(prices[horizon - 1])
+        elif tariff is not None:
+            columns[name] = tariff.import_price(_hours_later(start, horizon))
+    return columns
+
+
+LOAD_TOLERANCE_KWH = 0.01
+"""Meter rounding a derived load may fall below zero by before it is refused (then read as 0)."""
+
+
+def _hours_later(start: datetime, hours: int) -> datetime:
+    """The local start `hours` after `start` (in UTC: wall-clock arithmetic misses DST)."""
+    zone = start.tzinfo
+    return (start.astimezone(UTC) + timedelta(hours=hours)).astimezone(zone)
+
+
+def _ahead(reading: Mapping[str, Any], name: str) -> NDArray[np.float64]:
+    """A list of 1..`MAX_AHEAD_HOURS` numbers (or numeric strings), checked like a field."""
+    values = reading[name]
+    if not isinstance(values, list) or not 1 <= len(values) <= MAX_AHEAD_HOURS:
+        raise ReadingError(
+            name, f"reading {name!r} must be a list of 1..{MAX_AHEAD_HOURS} numbers, one per hour"
+        )
+    column = np.array([number(v, f"{name}[{i}]", strings=True) for i, v in enumerate(values)])
+    low, high = _AHEAD_RANGES[name]
+    bad = ~np.isfinite(column) | (column < low) | (column > high)
+    if np.any(bad):
+        row = int(np.argmax(bad))
+        raise ReadingError(
+            name, f"reading {name!r}[{row}] = {column[row]:g} is outside {low:g}..{high:g}"
+        )
+    return column

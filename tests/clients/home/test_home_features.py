@@ -19,7 +19,7 @@ from clients.home.features import (
     calendar,
     observation_dict,
 )
-from clients.home.profile import profile_from_dict
+from clients.home.profile import home_observation, profile_from_dict
 from clients.home.simulated import reading_from_observation, row_timestamp
 from clients.sim.baselines import rbc_tou
 from clients.sim.citylearn_data import OBSERVATION_NAMES, STATE_OBSERVATIONS, load_building
@@ -186,12 +186,12 @@ SDP = ServedInputs.from_description(
 MINIMAL = {"timestamp": "2024-03-04T13:00:00+01:00", "load_kwh": "1.25", "pv_kwh": 2.5, "soc": "40"}
 
 
-def _obs(reading: dict, **kwargs: object) -> dict[str, float]:
-    return observation_dict(build_observation(reading, **kwargs))  # type: ignore[arg-type]
+def _obs(reading: dict, inputs: ServedInputs = SDP) -> dict[str, float]:
+    return observation_dict(home_observation(reading, HOME, inputs=inputs))
 
 
 def test_a_home_with_only_the_required_readings_is_served_by_the_home_default() -> None:
-    obs = _obs(MINIMAL, profile=HOME, inputs=SDP)
+    obs = _obs(MINIMAL)
     assert (obs["month"], obs["day_type"], obs["hour"]) == (3, 1, 13)
     assert obs["non_shiftable_load"] == 1.25 and obs["solar_generation"] == 2.5
     assert obs["electrical_storage_soc"] == pytest.approx(0.4)  # 40 % → 0.4
@@ -207,14 +207,14 @@ def test_nothing_is_filled_for_a_bundle_that_reads_it() -> None:
     """Without knowing what the served bundle reads, every observation is needed: a home without
     weather is told which field is missing, never given invented weather."""
     with pytest.raises(ReadingError) as caught:
-        build_observation(MINIMAL, profile=HOME)
+        home_observation(MINIMAL, HOME)
     assert caught.value.field == "outdoor_temperature_c"
     reads_price = ServedInputs(frozenset(SDP.required | {"electricity_pricing"}))
     no_tariff = profile_from_dict(
         {"capacity_kwh": 10, "charge_power_kw": 5, "discharge_power_kw": 5}
     )
     with pytest.raises(ReadingError) as caught:
-        build_observation({**MINIMAL, "soc": 0.4}, profile=no_tariff, inputs=reads_price)
+        home_observation({**MINIMAL, "soc": 0.4}, no_tariff, inputs=reads_price)
     assert caught.value.field == "price_per_kwh"
     assert "the served model reads electricity_pricing" in str(caught.value)
 
@@ -237,7 +237,7 @@ def test_nothing_is_filled_for_a_bundle_that_reads_it() -> None:
 def test_a_bad_home_reading_is_named(changes: dict, field: str, words: str) -> None:
     reading = {k: v for k, v in {**MINIMAL, **changes}.items() if v is not None}
     with pytest.raises(ReadingError) as caught:
-        build_observation(reading, profile=HOME, inputs=SDP)
+        home_observation(reading, HOME, inputs=SDP)
     assert caught.value.field == field
     assert words in str(caught.value)
 
@@ -246,7 +246,7 @@ def test_a_missing_required_reading_is_named() -> None:
     for field in ("load_kwh", "pv_kwh", "soc"):
         reading = {k: v for k, v in MINIMAL.items() if k != field}
         with pytest.raises(ReadingError) as caught:
-            build_observation(reading, profile=HOME, inputs=SDP)
+            home_observation(reading, HOME, inputs=SDP)
         assert caught.value.field == field and "is missing" in str(caught.value)
 
 
@@ -255,7 +255,7 @@ def test_percent_is_only_read_where_the_profile_declares_it() -> None:
         {"capacity_kwh": 10, "charge_power_kw": 5, "discharge_power_kw": 5}
     )
     with pytest.raises(ReadingError, match=r"'soc' = 40 .*outside 0..1"):
-        build_observation({**MINIMAL, "price_per_kwh": 0.3}, profile=fraction, inputs=SDP)
+        home_observation({**MINIMAL, "price_per_kwh": 0.3}, fraction, inputs=SDP)
     # The 28-observation format (no profile) stays numbers only.
     with pytest.raises(ReadingError, match=r"'load_kwh' = '1\.25' is not a number"):
         build_observation(MINIMAL)
@@ -265,11 +265,11 @@ def test_the_load_follows_from_the_grid_meter_and_the_battery_flow() -> None:
     # net = load − pv + battery: 0.5 kWh imported while PV gave 2.0 and the battery took 1.0.
     metered = {**MINIMAL, "net_kwh": 0.5, "battery_kwh": 1.0, "pv_kwh": 2.0}
     del metered["load_kwh"]
-    obs = _obs(metered, profile=HOME, inputs=SDP)
+    obs = _obs(metered)
     assert obs["non_shiftable_load"] == pytest.approx(1.5)
     wrong_sign = {**metered, "net_kwh": -2.0}  # −2 + 2 − 1: export counted as import
     with pytest.raises(ReadingError, match="is -1 kWh < 0: check the signs") as caught:
-        build_observation(wrong_sign, profile=HOME, inputs=SDP)
+        home_observation(wrong_sign, HOME, inputs=SDP)
     assert caught.value.field == "load_kwh"
 
 
@@ -279,18 +279,18 @@ def test_known_prices_ahead_and_the_tariff_give_the_price_forecasts() -> None:
     weather |= {"diffuse_solar_w_m2": 0.0, "direct_solar_w_m2": 0.0, "carbon_kg_per_kwh": 0.3}
     reading = {**MINIMAL, **weather, "net_kwh": -1.25, "price_per_kwh": "0.25"}
     # The hour starts 12:00 Berlin: +6 h = 18:00 (peak 0.45), +12 h = 00:00, +24 h = 12:00 (flat).
-    obs = _obs(reading, profile=HOME, inputs=every)
+    obs = _obs(reading, every)
     assert obs["electricity_pricing"] == pytest.approx(0.25)  # the reading's price wins
     assert [obs[f"electricity_pricing_predicted_{h}h"] for h in (6, 12, 24)] == pytest.approx(
         [0.45, 0.30, 0.30]
     )
     ahead = [round(0.01 * k, 2) for k in range(1, 25)]  # the next 24 hours' day-ahead prices
-    obs = _obs({**reading, "price_ahead_per_kwh": ahead}, profile=HOME, inputs=every)
+    obs = _obs({**reading, "price_ahead_per_kwh": ahead}, every)
     assert [obs[f"electricity_pricing_predicted_{h}h"] for h in (6, 12, 24)] == pytest.approx(
         [0.06, 0.12, 0.24]
     )
     # Twelve hours known: 6 and 12 from the list, 24 from the tariff.
-    obs = _obs({**reading, "price_ahead_per_kwh": ahead[:12]}, profile=HOME, inputs=every)
+    obs = _obs({**reading, "price_ahead_per_kwh": ahead[:12]}, every)
     assert [obs[f"electricity_pricing_predicted_{h}h"] for h in (6, 12, 24)] == pytest.approx(
         [0.06, 0.12, 0.30]
     )
@@ -298,7 +298,7 @@ def test_known_prices_ahead_and_the_tariff_give_the_price_forecasts() -> None:
 
 def test_the_profiles_zone_sets_the_calendar() -> None:
     # 23:00 UTC on Sunday 2024-03-03 is midnight in Berlin: the hour 23:00–24:00 of Sunday.
-    obs = _obs({**MINIMAL, "timestamp": "2024-03-03T23:00:00+00:00"}, profile=HOME, inputs=SDP)
+    obs = _obs({**MINIMAL, "timestamp": "2024-03-03T23:00:00+00:00"})
     assert (obs["day_type"], obs["hour"]) == (7, 24)
 
 
