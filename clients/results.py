@@ -126,6 +126,8 @@ class ModelInfo:
         action_low, action_high: action bounds `[D]`.
         members: number of ensemble members.
         manifest: the full manifest as the server sent it.
+        inputs: the observations the bundle reads (``required``, ``unread``, ``neutral``), as
+            the server derives them (design §2); None from a server that does not say.
     """
 
     name: str
@@ -139,6 +141,7 @@ class ModelInfo:
     strategies: tuple[str, ...]
     manifest: Mapping[str, Any] = field(repr=False)
     request_id: str | None = None
+    inputs: Mapping[str, Any] | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)

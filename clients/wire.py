@@ -428,6 +428,7 @@ def parse_model(reply: Reply) -> ModelInfo:
         strategies=_texts(body.get("strategies", []), "strategies"),
         manifest=manifest,
         request_id=reply.request_id,
+        inputs=body["inputs"] if isinstance(body.get("inputs"), dict) else None,
     )
 
 

@@ -100,6 +100,14 @@ def register(sub: Any) -> None:
     )
     add_controller_options(server)
     home = parser.add_argument_group("home")
+    home.add_argument(
+        "--profile",
+        default=None,
+        metavar="PATH",
+        help="the home's profile (JSON: battery, timezone, SoC unit, tariff; docs/design.md "
+        "§5.8): readings then follow the home contract, and only what the served model reads is "
+        "needed; it replaces --capacity-kwh, --nominal-power-kw and --timezone",
+    )
     home.add_argument("--capacity-kwh", type=float, default=6.4, help="battery capacity")
     home.add_argument("--nominal-power-kw", type=float, default=5.0, help="inverter power limit")
     home.add_argument(
@@ -147,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
         return 2
-    _warn_on_planner_battery(bridge, args)
+    _check_the_served_model(bridge, args)
     prefix = None if args.no_discovery else args.discovery_prefix
     runner = mqtt_bridge.MqttBridge(bridge, broker, prefix)
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -193,16 +201,39 @@ def planner_battery_warning(
     )
 
 
-def _warn_on_planner_battery(bridge: Any, args: argparse.Namespace) -> None:
-    """Print `planner_battery_warning` for the served model, if the server can say (best effort:
-    the controller's fallback covers a server that is not up yet)."""
+def _check_the_served_model(bridge: Any, args: argparse.Namespace) -> None:
+    """Learn what the served model reads (so a profile home needs only that) and print
+    `planner_battery_warning`, if the server can say (best effort: the controller's fallback
+    covers a server that is not up yet; without its inputs every reading field is needed)."""
+    import dataclasses
+
     from clients.errors import ChorusError
+    from clients.home.features import ServedInputs
 
     try:
         info = bridge.controller.client.model(args.model)
     except ChorusError:
+        if bridge.config.profile is not None:
+            print(
+                "chorus bridge mqtt: warning: cannot ask the server what the model reads; "
+                "every reading field is needed until a restart",
+                file=sys.stderr,
+            )
         return
-    warning = planner_battery_warning(info.manifest, args.capacity_kwh, args.nominal_power_kw)
+    if info.inputs is not None:
+        try:
+            inputs = ServedInputs.from_description(info.inputs)
+        except ValueError as exc:
+            print(f"chorus bridge mqtt: warning: {exc}; every field is needed", file=sys.stderr)
+        else:
+            bridge.config = dataclasses.replace(bridge.config, inputs=inputs)
+            logging.getLogger("chorus.bridge").info(
+                "model %r reads the reading fields %s (forecasts: persistence unless sent)",
+                info.name,
+                ", ".join(inputs.fields()),
+            )
+    battery = bridge.config.battery
+    warning = planner_battery_warning(info.manifest, battery.capacity_kwh, battery.nominal_power_kw)
     if warning is not None:
         print(f"chorus bridge mqtt: warning: {warning}", file=sys.stderr)
 
@@ -213,12 +244,22 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
 
     from clients.client import ChorusClient, RetryPolicy
     from clients.controller import BatteryController
+    from clients.home.profile import ProfileError, load_profile
     from clients.home.setpoints import HomeBattery
 
     try:
         zone = None if args.timezone is None else ZoneInfo(args.timezone)
     except (ZoneInfoNotFoundError, ValueError):
         raise ValueError(f"unknown --timezone {args.timezone!r}") from None
+    try:
+        profile = None if args.profile is None else load_profile(args.profile)
+    except ProfileError as exc:
+        raise ValueError(f"--profile {args.profile}: {exc}") from None
+    battery = (
+        HomeBattery(capacity_kwh=args.capacity_kwh, nominal_power_kw=args.nominal_power_kw)
+        if profile is None
+        else profile.battery()
+    )
     broker = mqtt_bridge.BrokerConfig.from_url(
         args.broker,
         tls=args.tls,
@@ -235,14 +276,17 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
     home = mqtt_bridge.HomeConfig(
         home=args.home,
         topics=mqtt_bridge.Topics.for_home(args.home, args.topic_prefix, args.readings_topic),
-        battery=HomeBattery(capacity_kwh=args.capacity_kwh, nominal_power_kw=args.nominal_power_kw),
-        timezone=zone,
+        battery=battery,
+        timezone=zone if profile is None else profile.zone,
         holidays=frozenset(args.holiday),
         forecasts=args.forecasts,
         max_clock_skew_seconds=None if args.no_clock_check else args.max_clock_skew,
+        profile=profile,
     )
     config = controller_config(
-        args, battery_capacity_kwh=args.capacity_kwh, battery_power_kw=args.nominal_power_kw
+        args,
+        battery_capacity_kwh=battery.capacity_kwh,
+        battery_power_kw=battery.nominal_power_kw,
     )
     # Short retries, as `chorus drive` uses: the controller's deadline bounds each decision.
     retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)

@@ -192,3 +192,35 @@ def test_a_profile_home_is_answered_through_the_bridge_as_the_full_vector_is(
                 f"{url}/v1/models/sdp/act", json={"observation": by_name, "strategy": "mean"}
             ).json()
             assert setpoint["action"] == direct["action"][0]
+
+
+@pytest.mark.parametrize(
+    ("content", "words"),
+    [
+        ({**PROFILE, "reserve_soc": 1}, "reserve_soc = 1 must be a fraction in [0, 1)"),
+        ({**PROFILE, "charge_power_kw": 0}, "charge_power_kw = 0 must be > 0"),
+        ("{", "is not JSON"),
+    ],
+)
+def test_chorus_bridge_refuses_a_bad_profile_with_exit_2(
+    tmp_path: Path, content: Any, words: str
+) -> None:
+    import subprocess
+    import sys
+
+    from tests import REPO_ROOT
+
+    path = tmp_path / "home.json"
+    path.write_text(content if isinstance(content, str) else json.dumps(content))
+    bridge = ["bridge", "mqtt", "--broker", "mqtt://127.0.0.1:9", "--home", "h1"]
+    done = subprocess.run(
+        [sys.executable, "-m", "chorus", *bridge, "--profile", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO_ROOT,
+    )
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("chorus bridge mqtt: --profile ")
+    assert words in lines[0]
