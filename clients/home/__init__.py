@@ -4,6 +4,7 @@
 module         what it holds
 =============  =========================================================================
 `features`     a home's hourly readings → the 28 CityLearn observations (the conventions)
+`profile`      a home's profile (battery, zone, SoC unit, tariff), its readings (home contract)
 `setpoints`    action (fraction of capacity) ↔ charge/discharge power in W for a battery
 `bridge`       `HomeBridge` (readings in, setpoint/diversity/error out) over MQTT (paho)
 `simulated`    the simulated battery as a home that publishes readings (examples, tests)

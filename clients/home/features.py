@@ -39,6 +39,11 @@ it does not have are filled by ``forecasts="persistence"`` (the default): the fo
 current value, which for the 24 h forecasts is daily persistence (same hour tomorrow = now);
 ``forecasts="require"`` makes a missing forecast an error instead.
 
+What a field is needed for depends on the served bundle: with `ServedInputs` (what ``GET
+/v1/models/{name}`` says the bundle reads), an observation it does not read whose field is absent
+gets the bundle's neutral value; one it reads is never filled. Homes with a profile send the home
+contract instead (`clients.home.profile`: percent SoC, numeric strings, declared tariffs).
+
 Every missing, non-numeric, non-finite or out-of-range value raises `ReadingError` naming the field;
 its message shows at most `MAX_SHOWN_CHARS` of a bad value, so a hostile reading cannot make a huge
 error message or log line.
