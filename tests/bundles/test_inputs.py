@@ -164,4 +164,8 @@ def test_the_description_reports_the_inputs(home_server: httpx.Client) -> None:
         "neutral": 0.0,
     }
     assert "inputs" not in body["manifest"]  # the manifest is the file's, unchanged
+    from clients.client import ChorusClient
+
+    with ChorusClient(str(home_server.base_url)) as client:
+        assert client.model("sdp").inputs == body["inputs"]
     assert body["manifest"] == json.loads((MODELS / "sdp" / "manifest.json").read_text())

@@ -224,3 +224,76 @@ def test_chorus_bridge_refuses_a_bad_profile_with_exit_2(
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("chorus bridge mqtt: --profile ")
     assert words in lines[0]
+
+
+def test_chorus_bridge_with_a_profile_serves_a_minimal_home_over_mqtt(tmp_path: Path) -> None:
+    """`chorus bridge mqtt --profile` between a real mosquitto and a real server serving the
+    embedded ``sdp``: a home publishing only load, PV and SoC in percent (its tariff declared) is
+    answered with the action the server gives the four names sdp reads, by name."""
+    import shutil
+    import subprocess
+    import sys
+    import time
+
+    import httpx
+
+    from clients.home.bridge import Topics
+    from service.settings import Settings
+    from tests import REPO_ROOT
+    from tests.clients.home.test_bridge_mqtt import MOSQUITTO, Broker, Probe
+    from tests.service_fixtures import running_server, stop_process
+
+    if MOSQUITTO is None:
+        pytest.skip("mosquitto not installed (Debian package `mosquitto`)")
+    (tmp_path / "models").mkdir()
+    shutil.copytree(REPO_ROOT / "service" / "models" / "sdp", tmp_path / "models" / "sdp")
+    (tmp_path / "home.json").write_text(json.dumps(PROFILE))
+    broker = Broker(tmp_path)
+    broker.start()
+    topics = Topics.for_home("h1")
+    hours = [("2024-03-04T19:00:00+01:00", "0.8", "0", "90"), ("2024-03-04T20:00:00+01:00", "1.1",
+             "0", "61.5"), ("2024-03-04T21:00:00+01:00", "0.4", "0.2", "12")]  # fmt: skip
+    log = tmp_path / "bridge.log"
+    with running_server(Settings(model_dir=tmp_path / "models")) as url:
+        command = [
+            sys.executable, "-m", "chorus.cli", "bridge", "mqtt", "--broker",
+            f"mqtt://127.0.0.1:{broker.port}", "--url", url, "--home", "h1", "--model", "sdp",
+            "--strategy", "mean", "--profile", str(tmp_path / "home.json"), "--no-clock-check",
+            "--deadline", "10", "--hours", str(len(hours)),
+        ]  # fmt: skip
+        with log.open("wb") as handle:
+            bridge = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT)
+        probe = Probe(broker.port, topics.setpoint)
+        try:
+            for stamp, load, pv, soc in hours:
+                reading = json.dumps(
+                    {"timestamp": stamp, "load_kwh": load, "pv_kwh": pv, "soc": soc}
+                )
+                deadline = time.monotonic() + 60
+                while not any(m["timestamp"] == stamp for m in probe.messages):
+                    assert time.monotonic() < deadline, log.read_text()[-3000:]
+                    assert bridge.poll() is None, log.read_text()[-3000:]
+                    probe.publish(topics.readings, reading)  # again until answered (QoS 1)
+                    time.sleep(0.5)
+                (setpoint,) = [m for m in probe.messages if m["timestamp"] == stamp][-1:]
+                assert setpoint["source"] == "server", setpoint
+                start_hour = int(stamp[11:13])
+                by_name = {
+                    "hour": start_hour,  # the hour ending at 19:00 is hour 19
+                    "non_shiftable_load": float(load),
+                    "solar_generation": float(pv),
+                    "electrical_storage_soc": float(soc) / 100,
+                }
+                direct = httpx.post(
+                    f"{url}/v1/models/sdp/act", json={"observation": by_name, "strategy": "mean"}
+                ).json()
+                assert setpoint["action"] == direct["action"][0]
+            assert bridge.wait(timeout=60) == 0
+        finally:
+            if bridge.poll() is None:
+                stop_process(bridge)  # type: ignore[arg-type]
+            probe.close()
+            broker.stop()
+    text = log.read_text()
+    assert "model 'sdp' reads the reading fields load_kwh, pv_kwh, soc" in text, text[-3000:]
+    assert "planner made for" not in text
