@@ -380,6 +380,7 @@ def home_columns(
     Raises:
         ReadingError: naming the missing or bad field.
     """
+    _check_required(reading, profile)
     ahead = {name: _ahead(reading, name) for name in _AHEAD_RANGES if name in reading}
     columns = {
         k: number(reading[k], k, strings=True)
@@ -418,6 +419,26 @@ def home_columns(
         elif tariff is not None:
             columns[name] = tariff.import_price(_hours_later(start, horizon))
     return columns
+
+
+def _check_required(reading: Mapping[str, Any], profile: HomeProfile) -> None:
+    """The home contract's required fields are there, whatever the served bundle reads: the load
+    (or net and battery flow), PV, SoC and the hour's price (or a declared tariff)."""
+    missing = None
+    if "load_kwh" not in reading and not {"net_kwh", BATTERY_KWH} <= set(reading):
+        missing = ("load_kwh", "reading 'load_kwh' (or net_kwh and battery_kwh) is missing")
+    for name in ("pv_kwh", "soc"):
+        if missing is None and name not in reading:
+            hint = " (0 for a home without PV)" if name == "pv_kwh" else ""
+            missing = (name, f"reading {name!r} is missing{hint}")
+    if missing is None and "price_per_kwh" not in reading and profile.tariff is None:
+        missing = (
+            "price_per_kwh",
+            "reading 'price_per_kwh' is missing: send the hour's import price, or declare a "
+            "tariff in the home's profile",
+        )
+    if missing is not None:
+        raise ReadingError(*missing)
 
 
 LOAD_TOLERANCE_KWH = 0.01

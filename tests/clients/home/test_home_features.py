@@ -209,14 +209,26 @@ def test_nothing_is_filled_for_a_bundle_that_reads_it() -> None:
     with pytest.raises(ReadingError) as caught:
         home_observation(MINIMAL, HOME)
     assert caught.value.field == "outdoor_temperature_c"
-    reads_price = ServedInputs(frozenset(SDP.required | {"electricity_pricing"}))
+    reads_carbon = ServedInputs(frozenset(SDP.required | {"carbon_intensity"}))
+    with pytest.raises(ReadingError) as caught:
+        home_observation(MINIMAL, HOME, inputs=reads_carbon)
+    assert caught.value.field == "carbon_kg_per_kwh"
+    assert "the served model reads carbon_intensity" in str(caught.value)
+
+
+def test_the_hours_price_is_required_unless_the_profile_declares_a_tariff() -> None:
+    """The contract's price is needed whatever the bundle reads (sdp reads no price)."""
     no_tariff = profile_from_dict(
         {"capacity_kwh": 10, "charge_power_kw": 5, "discharge_power_kw": 5}
     )
-    with pytest.raises(ReadingError) as caught:
-        home_observation({**MINIMAL, "soc": 0.4}, no_tariff, inputs=reads_price)
+    reading = {**MINIMAL, "soc": 0.4}
+    with pytest.raises(ReadingError, match="or declare a tariff") as caught:
+        home_observation(reading, no_tariff, inputs=SDP)
     assert caught.value.field == "price_per_kwh"
-    assert "the served model reads electricity_pricing" in str(caught.value)
+    obs = observation_dict(
+        home_observation({**reading, "price_per_kwh": "0.3"}, no_tariff, inputs=SDP)
+    )
+    assert obs["electricity_pricing"] == pytest.approx(0.3)
 
 
 @pytest.mark.parametrize(
@@ -243,11 +255,13 @@ def test_a_bad_home_reading_is_named(changes: dict, field: str, words: str) -> N
 
 
 def test_a_missing_required_reading_is_named() -> None:
+    every = ServedInputs(frozenset(OBSERVATION_NAMES))
     for field in ("load_kwh", "pv_kwh", "soc"):
         reading = {k: v for k, v in MINIMAL.items() if k != field}
-        with pytest.raises(ReadingError) as caught:
-            home_observation(reading, HOME, inputs=SDP)
-        assert caught.value.field == field and "is missing" in str(caught.value)
+        for inputs in (SDP, every, ServedInputs(frozenset({"hour"}))):  # whatever the bundle reads
+            with pytest.raises(ReadingError) as caught:
+                home_observation(reading, HOME, inputs=inputs)
+            assert caught.value.field == field and "is missing" in str(caught.value)
 
 
 def test_percent_is_only_read_where_the_profile_declares_it() -> None:
