@@ -204,18 +204,20 @@ def profile_from_dict(data: Any) -> HomeProfile:
 
 
 def _object(data: Any, where: str | None, keys: frozenset[str]) -> Mapping[str, Any]:
+    """`data` if it is a JSON object with only `keys` (a typo is an error, not a default)."""
     what = "profile" if where is None else where
     if not isinstance(data, dict):
         raise ProfileError(where, f"{what} must be a JSON object, got {type(data).__name__}")
     unknown = sorted(str(k) for k in data if k not in keys)
     if unknown:
         name = unknown[0] if where is None else f"{where}.{unknown[0]}"
-        raise ProfileError(name, f"{what} has unknown field {shown(unknown[0])}; known: "
-                           f"{', '.join(sorted(keys))}")  # fmt: skip
+        known = ", ".join(sorted(keys))
+        raise ProfileError(name, f"{what} has unknown field {shown(unknown[0])}; known: {known}")
     return data
 
 
 def _value(values: Mapping[str, Any], key: str, where: str | None = None) -> float:
+    """Field `key` (at `where`) as a number; numeric strings are read."""
     name = key if where is None else f"{where}.{key}"
     if key not in values or values[key] is None:
         raise ProfileError(name, f"profile field {name!r} is missing")
@@ -228,8 +230,7 @@ def _value(values: Mapping[str, Any], key: str, where: str | None = None) -> flo
 def _positive(values: Mapping[str, Any], key: str) -> float:
     value = _value(values, key)
     if not value > 0.0:
-        raise ProfileError(key, f"{key} = {value:g} must be > 0 (a battery that can hold and move "
-                           "energy)")  # fmt: skip
+        raise ProfileError(key, f"{key} = {value:g} must be > 0 (a battery holds and moves energy)")
     return value
 
 
