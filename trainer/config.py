@@ -20,11 +20,8 @@ import typing
 from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
-from pydantic import TypeAdapter, ValidationError
-
 from bundles.aggregation import GATING_HEADS
 from clients.sim.splits import FOLDS
-from trainer.validation import describe
 
 ConfigT = TypeVar("ConfigT")
 
@@ -69,7 +66,13 @@ def config_from_dict(cls: type[ConfigT], values: dict[str, Any]) -> ConfigT:
         raise ValueError(f"unknown {cls.__name__} fields {unknown}")
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     # Types first, each bad field named: the checks of __post_init__ would otherwise fail on
-    # a string where a number goes with a TypeError that names nothing.
+    # a string where a number goes with a TypeError that names nothing. pydantic is imported
+    # here, not at the top: `chorus --help` and the client commands read this module with only
+    # the `client` extra installed.
+    from pydantic import TypeAdapter, ValidationError
+
+    from trainer.validation import describe
+
     hints = typing.get_type_hints(cls)
     problems = []
     for name, value in given.items():

@@ -300,7 +300,7 @@ def test_compose_refuses_a_bundle_whose_graph_is_not_one(
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real TD3 checkpoint of one tiny member (seconds)."""
-    from trainer import deterministic
+    from trainer.algorithms import train
     from trainer.config import TD3Config
 
     config = TD3Config(
@@ -314,7 +314,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
         batch_size=16,
     )
     run_dir = tmp_path_factory.mktemp("td3")
-    deterministic.train(config, run_dir)
+    train(config, run_dir)
     return run_dir / "checkpoint.pt"
 
 
