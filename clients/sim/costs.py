@@ -10,6 +10,11 @@ one building is ½(C_price / C^noop_price + C_emission / C^noop_emission) (paper
 of buildings it is the ratio of sums
 ½(Σ_b C_price,b / Σ_b C^noop_price,b + Σ_b C_em,b / Σ_b C^noop_em,b).
 
+**Worlds with an export credit** (`clients.sim.worlds`): the bill of an hour is
+pₜ·max(netₜ, 0) − rₜ·max(−netₜ, 0), rₜ the feed-in rate (`hourly_bill`); with rₜ = 0 it is the
+price cost above. A world that does not count emissions scores the bill alone, Σ bill / Σ bill^noop
+(`world_score`, `world_scores`).
+
 Reward components are rₜ^x = C^noop_x(t) − C_x(t); `RewardNormalizer` turns them into the paper's
 training reward rₜ = ½(r̂ₜ^price + r̂ₜ^emission), each component z-scored with statistics gathered
 in the random-exploration episodes and scaled by c_r.
@@ -32,6 +37,22 @@ def hourly_costs(
     """Return (price cost [$], emission cost [kg_CO2]) of one hour; only imports are charged."""
     imported_kwh = np.maximum(net_kwh, 0.0)
     return price_per_kwh * imported_kwh, carbon_kg_per_kwh * imported_kwh
+
+
+def export_credit(net_kwh: FloatArray, export_per_kwh: FloatArray) -> FloatArray:
+    """What exports earn in an hour [$]: rₜ·max(−netₜ, 0) (negative when rₜ < 0)."""
+    result: FloatArray = export_per_kwh * np.maximum(-net_kwh, 0.0)
+    return result
+
+
+def hourly_bill(
+    net_kwh: FloatArray, import_per_kwh: FloatArray, export_per_kwh: FloatArray
+) -> FloatArray:
+    """The bill of an hour [$]: pₜ·max(netₜ, 0) − rₜ·max(−netₜ, 0)."""
+    result: FloatArray = import_per_kwh * np.maximum(net_kwh, 0.0) - export_credit(
+        net_kwh, export_per_kwh
+    )
+    return result
 
 
 @dataclass(frozen=True)
@@ -73,6 +94,31 @@ def ratio_of_sums_score(costs: Costs) -> float:
     price = float(np.sum(costs.price_cost)) / float(np.sum(costs.noop_price_cost))
     emission = float(np.sum(costs.emission_cost)) / float(np.sum(costs.noop_emission_cost))
     return 0.5 * (price + emission)
+
+
+def world_scores(costs: Costs, emissions: bool) -> FloatArray:
+    """Per-entry score of a world: `Costs.score` if emissions count, else the bill ratio
+    C_price / C^noop_price (``price_cost`` holding the bill, export credit included)."""
+    if emissions:
+        return costs.score
+    result: FloatArray = costs.price_cost / costs.noop_price_cost
+    return result
+
+
+def world_score(costs: Costs, emissions: bool) -> float:
+    """A set's score in a world: `ratio_of_sums_score` if emissions count, else
+    ΣC_price / ΣC^noop_price (the bill with its export credit, over the homes).
+
+    Raises:
+        ValueError: if the homes' bill without a battery is not positive (the ratio means
+            nothing when exports pay for all the imports).
+    """
+    if emissions:
+        return ratio_of_sums_score(costs)
+    noop = float(np.sum(costs.noop_price_cost))
+    if not noop > 0.0:
+        raise ValueError(f"the homes' bill without a battery is {noop:.4g}, not positive")
+    return float(np.sum(costs.price_cost)) / noop
 
 
 @dataclass(frozen=True)

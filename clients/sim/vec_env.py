@@ -19,6 +19,13 @@ Domain randomisation: `reset(load_scale=..., pv_scale=...)` multiplies each envi
 non-shiftable load and PV generation by its own factor for that episode, in the observations and in
 the physics and costs alike (the no-battery net d − g and its costs are recomputed from the scaled
 series). Without factors an episode is the data as recorded, bit for bit.
+
+Worlds (`clients.sim.worlds`): ``import_per_kwh`` / ``export_per_kwh`` replace the data's tariff by
+another one ([8760, buildings] over the data year, one column per entry of ``buildings``), in the
+observations (``electricity_pricing`` and its 6/12/24 h predictions, which in the 2022 data are the
+price that many hours later, wrapping at the year's end) and in the costs: the price cost is then
+the bill pₜ·max(net, 0) − rₜ·max(−net, 0) (`clients.sim.costs.hourly_bill`); ``batteries`` gives
+each entry its own battery. Without them the environment is the 2022 one, bit for bit.
 """
 
 from __future__ import annotations
@@ -36,10 +43,11 @@ from clients.sim.citylearn_data import (
     OBSERVATION_NAMES,
     OBSERVATION_UNITS,
     STATE_OBSERVATIONS,
+    BatterySpec,
     BuildingData,
     load_building,
 )
-from clients.sim.costs import Costs, hourly_costs
+from clients.sim.costs import Costs, export_credit, hourly_costs
 from clients.sim.splits import split_rows
 
 FloatArray = NDArray[np.float64]
@@ -47,6 +55,13 @@ SOC_INDEX = OBSERVATION_NAMES.index("electrical_storage_soc")
 NET_INDEX = OBSERVATION_NAMES.index("net_electricity_consumption")
 LOAD_INDEX = OBSERVATION_NAMES.index("non_shiftable_load")
 PV_INDEX = OBSERVATION_NAMES.index("solar_generation")
+PRICE_OBSERVATIONS = {
+    "electricity_pricing": 0,
+    "electricity_pricing_predicted_6h": 6,
+    "electricity_pricing_predicted_12h": 12,
+    "electricity_pricing_predicted_24h": 24,
+}
+"""The price observations and how many hours ahead each one looks."""
 
 # Per-row inputs that the step needs, stacked so that one np.repeat serves them all.
 _NOOP_NET, _PRICE, _CARBON, _NOOP_PRICE, _NOOP_EMISSION = range(5)
@@ -66,37 +81,60 @@ class VecStep:
     """True after the last row of the split; all environments end together."""
 
 
-def _exogenous_observations(data: BuildingData, rows: slice) -> NDArray[np.float32]:
-    """[T, 28] data-driven observations of one building (state columns left at 0)."""
-    columns = [
-        np.zeros(rows.stop - rows.start, np.float32)
-        if name in STATE_OBSERVATIONS
-        else data.series[name][rows].astype(np.float32)
-        for name in OBSERVATION_NAMES
-    ]
+def _exogenous_observations(
+    data: BuildingData, rows: slice, price_per_kwh: FloatArray | None = None
+) -> NDArray[np.float32]:
+    """[T, 28] data-driven observations of one building (state columns left at 0).
+
+    ``price_per_kwh`` ([8760], the data year): another tariff's prices in the price columns.
+    """
+    columns = []
+    for name in OBSERVATION_NAMES:
+        if name in STATE_OBSERVATIONS:
+            columns.append(np.zeros(rows.stop - rows.start, np.float32))
+        elif price_per_kwh is not None and name in PRICE_OBSERVATIONS:
+            ahead = np.roll(price_per_kwh, -PRICE_OBSERVATIONS[name])
+            columns.append(ahead[rows].astype(np.float32))
+        else:
+            columns.append(data.series[name][rows].astype(np.float32))
     return np.stack(columns, axis=1)
 
 
-def _row_inputs(data: BuildingData, rows: slice) -> FloatArray:
-    """[T, 5] per-row inputs of one building: d − g, price, carbon and the no-battery costs."""
+def _row_inputs(
+    data: BuildingData,
+    rows: slice,
+    price_per_kwh: FloatArray | None = None,
+    export_per_kwh: FloatArray | None = None,
+) -> FloatArray:
+    """[T, 5] per-row inputs of one building: d − g, price, carbon and the no-battery costs.
+
+    ``price_per_kwh`` / ``export_per_kwh`` ([8760]): another tariff; the no-battery price cost
+    is then its bill, exports credited.
+    """
     load = data.non_shiftable_load_kwh[rows].astype(np.float64)
     noop_net_kwh = load - data.solar_generation_kwh[rows].astype(np.float64)
-    price = data.electricity_pricing[rows].astype(np.float64)
+    if price_per_kwh is None:
+        price = data.electricity_pricing[rows].astype(np.float64)
+    else:
+        price = np.asarray(price_per_kwh[rows], dtype=np.float64)
     carbon = data.carbon_intensity[rows].astype(np.float64)
     noop_price, noop_emission = hourly_costs(noop_net_kwh, price, carbon)
+    if export_per_kwh is not None:
+        noop_price = noop_price - export_credit(noop_net_kwh, export_per_kwh[rows])
     return np.stack([noop_net_kwh, price, carbon, noop_price, noop_emission], axis=1)
 
 
-def _observation_bounds(data: BuildingData) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+def _observation_bounds(
+    data: BuildingData, power_kw: float, price_per_kwh: FloatArray | None = None
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
     """Low and high of every observation over the whole data year of one building.
 
     SoC lies in [0, 1]; the battery moves the net consumption by at most its nominal power
     (|b| ≤ |e| ≤ P, see `clients.sim.battery`), so net lies within min/max(d − g) ∓ P.
     """
-    year = _exogenous_observations(data, slice(0, NUM_ROWS))
+    year = _exogenous_observations(data, slice(0, NUM_ROWS), price_per_kwh)
     low, high = year.min(axis=0), year.max(axis=0)
     no_battery_kwh = data.non_shiftable_load_kwh.astype(np.float64) - data.solar_generation_kwh
-    power_kw = data.battery.nominal_power_kw
     low[SOC_INDEX], high[SOC_INDEX] = 0.0, 1.0
     low[NET_INDEX] = np.float32(no_battery_kwh.min() - power_kw)
     high[NET_INDEX] = np.float32(no_battery_kwh.max() + power_kw)
@@ -110,16 +148,32 @@ class VecBatteryEnv:
         buildings: building numbers (1..17); repeats are allowed.
         split: "train", "test" or "full" (`clients.sim.splits.SPLITS`).
         copies: identical environments per building.
+        import_per_kwh: [8760, len(buildings)] import prices over the data year, one column per
+            entry of `buildings`, instead of the data's tariff (module docstring); None: the
+            data's.
+        export_per_kwh: [8760, len(buildings)] feed-in rates (needs `import_per_kwh`); None:
+            exports earn nothing.
+        batteries: one battery per entry of `buildings`; None: the data's.
 
     Raises:
-        ValueError: for an empty building list, an unknown building or split, or copies < 1.
+        ValueError: for an empty building list, an unknown building or split, copies < 1, or a
+            tariff or battery list of the wrong shape or with a non-finite price.
     """
 
     observation_names: tuple[str, ...] = OBSERVATION_NAMES
     observation_units: tuple[str, ...] = OBSERVATION_UNITS
     obs_dim: int = len(OBSERVATION_NAMES)
 
-    def __init__(self, buildings: Sequence[int], split: str, copies: int = 1) -> None:
+    def __init__(
+        self,
+        buildings: Sequence[int],
+        split: str,
+        copies: int = 1,
+        *,
+        import_per_kwh: ArrayLike | None = None,
+        export_per_kwh: ArrayLike | None = None,
+        batteries: Sequence[BatterySpec] | None = None,
+    ) -> None:
         if len(buildings) == 0:
             raise ValueError("need at least one building")
         if isinstance(copies, bool) or not isinstance(copies, int) or copies < 1:
@@ -129,6 +183,15 @@ class VecBatteryEnv:
             if not isinstance(building, int | np.integer) or not 1 <= building <= NUM_BUILDINGS:
                 raise ValueError(f"unknown building {building!r}; buildings are 1..{NUM_BUILDINGS}")
         data = [load_building(int(b)) for b in buildings]
+        prices = _tariff_columns(import_per_kwh, len(buildings), "import_per_kwh")
+        exports = _tariff_columns(export_per_kwh, len(buildings), "export_per_kwh")
+        if exports is not None and prices is None:
+            raise ValueError("export_per_kwh needs import_per_kwh")
+        specs = [d.battery for d in data] if batteries is None else list(batteries)
+        if len(specs) != len(buildings):
+            raise ValueError(f"need one battery per building, got {len(specs)}")
+        price_of = [None if prices is None else prices[:, i] for i in range(len(data))]
+        export_of = [None if exports is None else exports[:, i] for i in range(len(data))]
         self.buildings: tuple[int, ...] = tuple(int(b) for b in buildings)
         self.split = split
         self.copies = copies
@@ -137,14 +200,25 @@ class VecBatteryEnv:
         """Decisions per episode: rows of the split minus the uncontrolled first one."""
         self.data_rows = np.arange(rows.start, rows.stop)
         """Data-year row of each episode row (row 0 of the episode is `data_rows[0]`)."""
-        bounds = [_observation_bounds(d) for d in data]
+        bounds = [
+            _observation_bounds(d, s.nominal_power_kw, p)
+            for d, s, p in zip(data, specs, price_of, strict=True)
+        ]
         self.observation_low = np.min([low for low, _ in bounds], axis=0)
         """[28] float32 lower bound of each observation over the data year of these buildings."""
         self.observation_high = np.max([high for _, high in bounds], axis=0)
         """[28] float32 upper bound of each observation."""
-        self._exogenous = np.stack([_exogenous_observations(d, rows) for d in data], axis=1)
+        self._exogenous = np.stack(
+            [_exogenous_observations(d, rows, p) for d, p in zip(data, price_of, strict=True)],
+            axis=1,
+        )
         # [T, 5, B]: a row's inputs repeat into contiguous [5, E] lines, fast to compute with.
-        self._inputs = np.stack([_row_inputs(d, rows) for d in data], axis=2)
+        self._inputs = np.stack(
+            [_row_inputs(d, rows, p, x) for d, p, x in zip(data, price_of, export_of, strict=True)],
+            axis=2,
+        )
+        # [T, B] feed-in rates, None: exports earn nothing (the 2022 tariff).
+        self._export = None if exports is None else np.ascontiguousarray(exports[rows])
         # [T, 2, B] load and PV [kWh], to rebuild d − g and its costs under domain randomisation.
         self._load_pv_kwh = np.stack(
             [
@@ -154,7 +228,9 @@ class VecBatteryEnv:
             axis=2,
         ).astype(np.float64)
         self._scales: FloatArray | None = None  # [2, E] load and PV factors of this episode
-        self._params = BatteryParams.from_specs([d.battery for d in data for _ in range(copies)])
+        self.batteries: tuple[BatterySpec, ...] = tuple(s for s in specs for _ in range(copies))
+        """[E] each environment's battery."""
+        self._params = BatteryParams.from_specs(self.batteries)
         self._t = -1  # episode row of the current observation; -1 before the first reset
         self._state = initial_state(self._params)
         self._net_kwh = np.zeros(self.num_envs)
@@ -194,7 +270,28 @@ class VecBatteryEnv:
             row[_NOOP_PRICE], row[_NOOP_EMISSION] = hourly_costs(
                 row[_NOOP_NET], row[_PRICE], row[_CARBON]
             )
+            if self._export is not None:
+                row[_NOOP_PRICE] -= export_credit(row[_NOOP_NET], self._export_row(t))
         return row
+
+    def _export_row(self, t: int) -> FloatArray:
+        assert self._export is not None
+        result: FloatArray = np.repeat(self._export[t], self.copies)
+        return result
+
+    @property
+    def import_per_kwh(self) -> FloatArray:
+        """[T, E] the import price of every episode row (the world's tariff, or the data's)."""
+        result: FloatArray = np.repeat(self._inputs[:, _PRICE, :], self.copies, axis=1)
+        return result
+
+    @property
+    def export_per_kwh(self) -> FloatArray:
+        """[T, E] the feed-in rate of every episode row (0 without an export credit)."""
+        if self._export is None:
+            return np.zeros((self.episode_length + 1, self.num_envs))
+        result: FloatArray = np.repeat(self._export, self.copies, axis=1)
+        return result
 
     def _observe(self) -> NDArray[np.float32]:
         obs = np.repeat(self._exogenous[self._t], self.copies, axis=0)
@@ -267,6 +364,8 @@ class VecBatteryEnv:
         self._state, balance_kwh = step_battery(self._state, action_array, self._params)
         self._net_kwh = row[_NOOP_NET] + balance_kwh
         price_cost, emission_cost = hourly_costs(self._net_kwh, row[_PRICE], row[_CARBON])
+        if self._export is not None:
+            price_cost = price_cost - export_credit(self._net_kwh, self._export_row(self._t))
         self._totals[0] += price_cost
         self._totals[1] += emission_cost
         self._totals[2:] += row[_NOOP_PRICE : _NOOP_EMISSION + 1]
@@ -286,3 +385,15 @@ class VecBatteryEnv:
     def battery_state(self) -> BatteryState:
         """The full battery state (copies of the arrays)."""
         return BatteryState(*(a.copy() for a in self._state))
+
+
+def _tariff_columns(values: ArrayLike | None, entries: int, name: str) -> FloatArray | None:
+    """[8760, entries] prices, checked; None stays None."""
+    if values is None:
+        return None
+    array = np.asarray(values, dtype=np.float64)
+    if array.shape != (NUM_ROWS, entries):
+        raise ValueError(f"{name} must have shape ({NUM_ROWS}, {entries}), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite")
+    return array
