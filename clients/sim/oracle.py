@@ -40,24 +40,39 @@ the set's optimum is one LP per building with the *set's* weights (`set_schedule
 own best score uses its own denominators instead (`building_bounds`); the two differ because the
 set weighs price against emission by the set's totals, not the building's.
 
+**Worlds** (`clients.sim.worlds`): a tariff with a feed-in rate rₜ bills
+pₜ·max(net, 0) − rₜ·max(−net, 0). With rₜ ≤ pₜ every hour (the worlds credit exports at most at
+the hour's import price, so the bill is convex in net) that is
+(pₜ − rₜ)·mₜ + rₜ·(dₜ − gₜ + cₜ − xₜ) with mₜ ≥ max(net, 0) as above: the same LP with weight
+wₜ − vₜ on the import and vₜ on the battery's grid energy, which stays bounded when prices go
+negative (`HourlyData.export_per_kwh`). Each world's bound is its own (`world_bounds`, cached per
+home under a hash of its inputs), and `solve` takes many equal-length windows at once
+(`solve_many`: one block-diagonal LP, what the hourly re-planning of `clients.sim.mpc` needs).
+
 Needs scipy (HiGHS, through `scipy.optimize.linprog`), which is in the `train` extra; it is
 imported only when an LP is solved, and its absence is reported with the extra to install.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, overload
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, overload
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from clients.sim.citylearn_data import BatterySpec, load_building
-from clients.sim.costs import Costs, hourly_costs, ratio_of_sums_score
+from clients.sim.costs import Costs, export_credit, hourly_costs, ratio_of_sums_score
 from clients.sim.rollout import run_policy
 from clients.sim.splits import split_rows
 from clients.sim.vec_env import VecBatteryEnv
+
+if TYPE_CHECKING:
+    from clients.sim.worlds import World
 
 FloatArray = NDArray[np.float64]
 
@@ -127,6 +142,8 @@ class HourlyData:
     price_per_kwh: FloatArray
     carbon_kg_per_kwh: FloatArray
     battery: RelaxedBattery
+    export_per_kwh: FloatArray | None = None
+    """The feed-in rate rₜ ≤ pₜ of each row; None: exports earn nothing (the 2022 tariff)."""
 
     @classmethod
     def load(cls, building: int, split: str) -> HourlyData:
@@ -143,14 +160,19 @@ class HourlyData:
 
     def noop_costs(self) -> tuple[float, float]:
         """(C^noop_price, C^noop_emission) over the split."""
-        price, emission = hourly_costs(
-            self.noop_net_kwh, self.price_per_kwh, self.carbon_kg_per_kwh
-        )
+        price, emission = self._hourly(self.noop_net_kwh)
         return float(price.sum()), float(emission.sum())
 
-    def costs_of(self, net_kwh: FloatArray) -> Costs:
-        """One-entry `Costs` of a net-consumption trajectory."""
+    def _hourly(self, net_kwh: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(bill, emission) of every row: `hourly_costs`, exports credited."""
         price, emission = hourly_costs(net_kwh, self.price_per_kwh, self.carbon_kg_per_kwh)
+        if self.export_per_kwh is not None:
+            price = price - export_credit(net_kwh, self.export_per_kwh)
+        return price, emission
+
+    def costs_of(self, net_kwh: FloatArray) -> Costs:
+        """One-entry `Costs` of a net-consumption trajectory (price: the bill)."""
+        price, emission = self._hourly(net_kwh)
         noop_price, noop_emission = self.noop_costs()
         return Costs(
             np.array([price.sum()]),
@@ -190,47 +212,129 @@ def solve(
         OracleUnavailable: without scipy.
         RuntimeError: if HiGHS does not report an optimum (it always should: idling is feasible).
     """
+    return solve_many([hours], [price_weight], [emission_weight], grid_charging=grid_charging)[0]
+
+
+def solve_many(
+    windows: Sequence[HourlyData],
+    price_weights: Sequence[float],
+    emission_weights: Sequence[float],
+    *,
+    grid_charging: bool = True,
+) -> list[Schedule]:
+    """`solve` for many windows of equal length at once: one block-diagonal LP, one HiGHS call.
+
+    The blocks share no variable, so each block's optimum is `solve`'s for that window; one
+    call saves the per-call overhead when hundreds of small LPs are solved every hour
+    (`clients.sim.mpc`).
+
+    Raises:
+        ValueError: for windows of different lengths, or a feed-in rate above the import price.
+        OracleUnavailable, RuntimeError: as `solve`.
+    """
     from scipy import sparse
 
     linprog = _linprog()
-    battery = hours.battery
-    n = hours.noop_net_kwh.size - 1  # controllable rows 1..T-1
-    root = np.sqrt(battery.efficiency)
-    eye = sparse.identity(n, format="csr")
-    previous = sparse.eye(n, k=-1, format="csr") * battery.retention
-    zero = sparse.csr_matrix((n, n))
-    # Variables [c | x | e | m], n each.
-    balance = sparse.hstack([-root * eye, eye / root, eye - previous, zero], format="csr")
-    balance_rhs = np.zeros(n)
-    balance_rhs[0] = battery.retention * battery.initial_kwh
-    imports = sparse.hstack([eye, -eye, zero, -eye], format="csr")
-    weights = price_weight * hours.price_per_kwh[1:] + emission_weight * hours.carbon_kg_per_kwh[1:]
-    # HiGHS's optimality tolerances are absolute (1e-7): hourly weights of ~1e-4 (½/ΣC^noop times
-    # a price) would leave the optimum ~1e-6 loose in the score, so the objective is scaled to O(1).
-    scale = weights.max() if weights.max() > 0.0 else 1.0  # all-zero weights: any plan is optimal
-    objective = np.concatenate([np.zeros(3 * n), weights / scale])
-    charge_limit = np.full(n, battery.power_kw)
-    if not grid_charging:
-        charge_limit = np.minimum(charge_limit, np.maximum(-hours.noop_net_kwh[1:], 0.0))
-    bounds = np.array(
-        [(0.0, limit) for limit in charge_limit]
-        + [(0.0, battery.power_kw)] * n
-        + [(0.0, battery.capacity_kwh)] * n
-        + [(0.0, None)] * n,
-        dtype=object,
+    lengths = {w.noop_net_kwh.size for w in windows}
+    if len(lengths) != 1:
+        raise ValueError(f"the windows must have one length, got {sorted(lengths)}")
+    n = lengths.pop() - 1  # controllable rows 1..T-1
+    blocks = len(windows)
+    size = 4 * n  # variables [c | x | e | m], n each, per block
+    root = np.array([np.sqrt(w.battery.efficiency) for w in windows])
+    retention = np.array([w.battery.retention for w in windows])
+    # Balance: eₜ − ρ·eₜ₋₁ − √η̂·cₜ + xₜ/√η̂ = 0 (ρ·e₀ on the first row), per block.
+    row = np.arange(blocks * n).reshape(blocks, n)
+    column = (np.arange(blocks) * size)[:, None] + np.arange(n)[None, :]
+    ones = np.ones((blocks, n))
+    balance_rows = [row, row, row, row[:, 1:]]
+    balance_columns = [column, column + n, column + 2 * n, column[:, 1:] + 2 * n - 1]
+    balance_values = [-root[:, None] * ones, ones / root[:, None], ones]
+    balance_values.append(-retention[:, None] * ones[:, 1:])
+    balance = sparse.csr_matrix(
+        (
+            np.concatenate([v.ravel() for v in balance_values]),
+            (
+                np.concatenate([r.ravel() for r in balance_rows]),
+                np.concatenate([c.ravel() for c in balance_columns]),
+            ),
+        ),
+        shape=(blocks * n, blocks * size),
     )
+    balance_rhs = np.zeros((blocks, n))
+    balance_rhs[:, 0] = [w.battery.retention * w.battery.initial_kwh for w in windows]
+    # Imports: cₜ − xₜ − mₜ ≤ −(dₜ − gₜ), i.e. mₜ ≥ netₜ.
+    imports = sparse.csr_matrix(
+        (
+            np.concatenate([ones.ravel(), -ones.ravel(), -ones.ravel()]),
+            (
+                np.concatenate([row.ravel()] * 3),
+                np.concatenate([column.ravel(), (column + n).ravel(), (column + 3 * n).ravel()]),
+            ),
+        ),
+        shape=(blocks * n, blocks * size),
+    )
+    objective = np.concatenate(
+        [
+            _objective(w, price_weight, emission_weight)
+            for w, price_weight, emission_weight in zip(
+                windows, price_weights, emission_weights, strict=True
+            )
+        ]
+    )
+    bounds = np.concatenate([_bounds(w, grid_charging) for w in windows])
     result = linprog(
         objective,
         A_ub=imports,
-        b_ub=-hours.noop_net_kwh[1:],
+        b_ub=np.concatenate([-w.noop_net_kwh[1:] for w in windows]),
         A_eq=balance,
-        b_eq=balance_rhs,
+        b_eq=balance_rhs.ravel(),
         bounds=bounds,
         method="highs",
     )
     if result.status != 0:
         raise RuntimeError(f"the oracle LP did not solve: {result.message}")
-    charge, discharge, stored, _ = np.split(np.asarray(result.x, dtype=np.float64), 4)
+    solution = np.asarray(result.x, dtype=np.float64).reshape(blocks, size)
+    return [_schedule(w, x) for w, x in zip(windows, solution, strict=True)]
+
+
+def _objective(hours: HourlyData, price_weight: float, emission_weight: float) -> FloatArray:
+    """One block's objective over [c | x | e | m]: wₜ on the import, and with a feed-in rate
+    wₜ − vₜ on it and ±vₜ on the battery's grid energy (module docstring)."""
+    n = hours.noop_net_kwh.size - 1
+    weights = price_weight * hours.price_per_kwh[1:] + emission_weight * hours.carbon_kg_per_kwh[1:]
+    if hours.export_per_kwh is None:
+        # HiGHS's optimality tolerances are absolute (1e-7): hourly weights of ~1e-4 (½/ΣC^noop
+        # times a price) would leave the optimum ~1e-6 loose in the score, so the objective is
+        # scaled to O(1).
+        scale = weights.max() if weights.max() > 0.0 else 1.0  # all-zero weights: any plan
+        return np.concatenate([np.zeros(3 * n), weights / scale])
+    credit = price_weight * hours.export_per_kwh[1:]
+    if np.any(weights - credit < 0.0):
+        raise ValueError("a feed-in rate exceeds the import price: the bill is not convex")
+    largest = max(float(np.abs(weights).max()), float(np.abs(credit).max()))
+    scale = largest if largest > 0.0 else 1.0
+    return np.concatenate([credit, -credit, np.zeros(n), weights - credit]) / scale
+
+
+def _bounds(hours: HourlyData, grid_charging: bool) -> FloatArray:
+    """[4n, 2] bounds of one block's [c | x | e | m]."""
+    battery = hours.battery
+    n = hours.noop_net_kwh.size - 1
+    charge_limit = np.full(n, battery.power_kw)
+    if not grid_charging:
+        charge_limit = np.minimum(charge_limit, np.maximum(-hours.noop_net_kwh[1:], 0.0))
+    low = np.zeros(4 * n)
+    high = np.concatenate(
+        [charge_limit, np.full(n, battery.power_kw), np.full(n, battery.capacity_kwh)]
+    )
+    return np.stack([low, np.concatenate([high, np.full(n, np.inf)])], axis=1)
+
+
+def _schedule(hours: HourlyData, solution: FloatArray) -> Schedule:
+    """One block's solution as a `Schedule` (row 0 idle)."""
+    battery = hours.battery
+    charge, discharge, stored, _ = np.split(solution, 4)
     # HiGHS may leave ~1e-9 of simultaneous charge and discharge or of negative round-off.
     charge, discharge = np.maximum(charge, 0.0), np.maximum(discharge, 0.0)
     idle = np.zeros(1)
@@ -337,3 +441,91 @@ def savings_share(score: ArrayLike, bound: ArrayLike) -> float | FloatArray:
         share = np.where(achievable > 0.0, (1.0 - score_array) / achievable, np.nan)
     result: FloatArray = share
     return float(result) if result.ndim == 0 else result
+
+
+ORACLE_CACHE_VERSION = 1
+"""Part of every cached bound's key: bump when the LP changes what it would compute."""
+
+
+def world_hours(world: World, building: int, split: str) -> HourlyData:
+    """The LP's data of `building` over `split` in `world`: its tariff, export credit and battery.
+
+    The CityLearn 2022 world is `HourlyData.load` itself.
+    """
+    data = HourlyData.load(building, split)
+    if world.tariff is None and world.battery.spec() == load_building(building).battery:
+        return data
+    rows = split_rows(split)
+    return replace(
+        data,
+        price_per_kwh=world.import_per_kwh()[rows],
+        export_per_kwh=world.export_per_kwh()[rows],
+        battery=RelaxedBattery.from_spec(world.battery.spec()),
+    )
+
+
+def world_bounds(
+    world: World, buildings: Sequence[int], split: str, cache_dir: Path | None = None
+) -> Bounds:
+    """The world's hindsight bounds of `buildings` over `split`: per building and of the set.
+
+    A world that counts emissions is the 2022 one (`hindsight_bounds`, 2 LPs per building). One
+    that scores the bill alone has the same weights up to a factor for a building and for the set,
+    so each building's own optimum is also its part of the set's: one LP per building (all in one
+    `solve_many` call), cached per building under ``cache_dir`` by a hash of the world and split.
+    """
+    if world.emissions:
+        if world.tariff is not None:
+            raise ValueError("only the CityLearn 2022 world counts emissions")
+        return hindsight_bounds(buildings, split)
+    costs = {b: _cached_bill(world, b, split, cache_dir) for b in buildings}
+    missing = [b for b in buildings if costs[b] is None]
+    if missing:
+        optimum = world_optimum(world, missing, split)
+        for i, building in enumerate(missing):
+            bill = (float(optimum.price_cost[i]), float(optimum.noop_price_cost[i]))
+            costs[building] = bill
+            _store_bill(world, building, split, cache_dir, bill)
+    pairs = np.array([costs[b] for b in buildings])
+    return Bounds(pairs[:, 0] / pairs[:, 1], float(pairs[:, 0].sum() / pairs[:, 1].sum()))
+
+
+def world_optimum(world: World, buildings: Sequence[int], split: str) -> Costs:
+    """Per-building costs of the world's hindsight optimum (price: the bill, exports credited);
+    for the 2022 world the set's optimum (`set_schedules`)."""
+    if world.emissions:
+        return world_bounds_2022_costs(buildings, split)
+    hours = [world_hours(world, b, split) for b in buildings]
+    schedules = solve_many(hours, [1.0] * len(hours), [0.0] * len(hours))
+    return Costs.concatenate(h.costs_of(s.net_kwh) for h, s in zip(hours, schedules, strict=True))
+
+
+def world_bounds_2022_costs(buildings: Sequence[int], split: str) -> Costs:
+    """The 2022 world's optimum: `set_schedules`' relaxed costs."""
+    return set_schedules(buildings, split).costs
+
+
+def _bill_path(world: World, building: int, split: str, cache_dir: Path) -> Path:
+    key = f"{ORACLE_CACHE_VERSION}:{world.key()}:{building}:{split}"
+    return cache_dir / f"bound-{hashlib.sha256(key.encode()).hexdigest()[:24]}.json"
+
+
+def _cached_bill(
+    world: World, building: int, split: str, cache_dir: Path | None
+) -> tuple[float, float] | None:
+    if cache_dir is None:
+        return None
+    path = _bill_path(world, building, split, cache_dir)
+    if not path.exists():
+        return None
+    bill, noop = json.loads(path.read_text(encoding="utf-8"))
+    return float(bill), float(noop)
+
+
+def _store_bill(
+    world: World, building: int, split: str, cache_dir: Path | None, bill: tuple[float, float]
+) -> None:
+    if cache_dir is None:
+        return
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    _bill_path(world, building, split, cache_dir).write_text(json.dumps(bill), encoding="utf-8")
