@@ -112,3 +112,59 @@ def for_capacity(policy: BatchPolicy, capacity_kwh: float) -> BatchPolicy:
         return result
 
     return rescaled
+
+
+PRICE_RULE_CHARGE_HOURS = (0, 2, 4)
+"""`price_rank_rule` candidates: grid-charge when the next hour is among the k cheapest of the
+next 24 (0: never charge from the grid)."""
+PRICE_RULE_DISCHARGE_HOURS = (1, 6, 24)
+"""`price_rank_rule` candidates: discharge to cover the deficit when fewer than m of the next 24
+hours are dearer (24: whenever there is a deficit, i.e. plain self-consumption)."""
+PRICE_RULE_EFFICIENCY = 0.9
+"""Round-trip efficiency a grid charge must beat: charge only if price < 0.9 · the dearest ahead."""
+
+
+def price_rank_rule(
+    obs: NDArray[np.floating],
+    prices_ahead: NDArray[np.floating],
+    capacity_kwh: NDArray[np.floating],
+    power_kw: NDArray[np.floating],
+    charge_hours: int,
+    discharge_hours: int,
+) -> NDArray[np.float64]:
+    """A tariff-aware simple rule: cheapest hours charge, dearest hours discharge, PV is stored.
+
+    ``prices_ahead [E, H]`` are the import prices of the next H rows (column 0: the row the action
+    acts on), known from the tariff. With the observed row's load d and PV g as the next row's
+    forecast, in order:
+
+    1. grid charge at full power if fewer than ``charge_hours`` of the H prices are lower than the
+       next one, and it is below `PRICE_RULE_EFFICIENCY` × the dearest ahead (worth storing);
+    2. otherwise store the PV surplus g − d if there is one;
+    3. otherwise cover the deficit d − g if fewer than ``discharge_hours`` of the H prices are
+       higher than the next one (the dear hours);
+    4. otherwise hold.
+
+    ``charge_hours=0, discharge_hours=24`` is self-consumption. Returns fractions of each
+    environment's ``capacity_kwh``.
+    """
+    prices = np.asarray(prices_ahead, dtype=np.float64)
+    upcoming = prices[:, :1]
+    cheaper = np.sum(prices < upcoming, axis=1)
+    dearer = np.sum(prices > upcoming, axis=1)
+    worth = prices[:, 0] < PRICE_RULE_EFFICIENCY * prices.max(axis=1)
+    grid_charge = (cheaper < charge_hours) & worth
+    surplus_kwh = obs[:, _SOLAR].astype(np.float64) - obs[:, _LOAD].astype(np.float64)
+    discharge = dearer < discharge_hours
+    energy_kwh = np.where(
+        grid_charge,
+        np.asarray(power_kw, dtype=np.float64),
+        np.where(surplus_kwh > 0.0, surplus_kwh, np.where(discharge, surplus_kwh, 0.0)),
+    )
+    result: NDArray[np.float64] = energy_kwh / np.asarray(capacity_kwh, dtype=np.float64)
+    return result
+
+
+def price_rule_names() -> list[str]:
+    """The `price_rank_rule` candidates as ``price_k{charge}_m{discharge}``."""
+    return [f"price_k{k}_m{m}" for k in PRICE_RULE_CHARGE_HOURS for m in PRICE_RULE_DISCHARGE_HOURS]

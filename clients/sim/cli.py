@@ -7,6 +7,8 @@
     chorus simulate --buildings 6-10 --policy oracle --no-grid-charging     # self-consumption only
     chorus simulate --buildings 6-10 --split test --bound                   # + share of savings
     chorus simulate --buildings 6-17 --policy sdp --fit-buildings 1-5       # the stochastic DP
+    chorus simulate --list-worlds                                           # the world zoo
+    chorus simulate --world dynamic_fit_10kwh --policy mpc_persistence --bound
 
 The table lists each building's costs and normalised score, the totals, then the ratio-of-sums
 score of the set (docs/design.md §4). Needs only numpy (the `serve` extra).
@@ -26,9 +28,9 @@ from typing import TYPE_CHECKING, TextIO
 import numpy as np
 from numpy.typing import NDArray
 
-from clients.sim import oracle, sdp
-from clients.sim.baselines import POLICIES, BatchPolicy, noop
-from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim import oracle, sdp, worlds
+from clients.sim.baselines import POLICIES, BatchPolicy, for_capacity, noop, price_rule_names
+from clients.sim.costs import Costs, ratio_of_sums_score, world_score, world_scores
 from clients.sim.rollout import run_policy
 from clients.sim.splits import DEFAULT_BUILDINGS, SPLITS, parse_buildings
 from clients.sim.vec_env import NET_INDEX, SOC_INDEX, VecBatteryEnv
@@ -40,6 +42,11 @@ ORACLE = "oracle"
 """The `--policy` that solves the hindsight-optimal LP instead of running a controller."""
 SDP = "sdp"
 """The `--policy` fitted first: the stochastic-DP controller of `clients.sim.sdp`."""
+MPC = "mpc_persistence"
+"""The `--policy` that re-plans the oracle's LP every hour on persistence forecasts
+(`clients.sim.mpc`), an EMHASS-style baseline."""
+WORLD_POLICIES = (MPC, *price_rule_names())
+"""Policies that read the world's tariff and battery (`clients.sim.zoo`)."""
 TRAJECTORY_FILE = "trajectory.csv"
 """What `--out DIR` holds, as `chorus drive --out` names its trajectory."""
 TRAJECTORY_COLUMNS = (
@@ -83,7 +90,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     parser.add_argument(
         "--policy",
-        choices=sorted([*POLICIES, ORACLE, SDP]),
+        choices=sorted([*POLICIES, ORACLE, SDP, *WORLD_POLICIES]),
         default="rbc_tou",
         help="controller (default: rbc_tou); 'oracle' is the hindsight-optimal LP, a lower bound "
         "for every controller (clients/sim/oracle.py; needs scipy, the train extra); 'sdp' the "
@@ -111,6 +118,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     parser.add_argument(
         "--json", action="store_true", help="print a JSON list of per-building results instead"
+    )
+    parser.add_argument(
+        "--world",
+        metavar="NAME",
+        help="run in a world of the zoo (clients/sim/worlds.py: the buildings under another "
+        "tariff, export credit and battery, scored by their bill); --list-worlds names them",
+    )
+    parser.add_argument(
+        "--list-worlds", action="store_true", help="print the names of the world zoo and exit"
     )
     parser.add_argument(
         "--out",
@@ -221,6 +237,11 @@ def results_json(
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `chorus simulate`; returns the exit code."""
+    if getattr(args, "list_worlds", False):
+        print("\n".join(worlds.world_names()))
+        return 0
+    if getattr(args, "world", None) is not None or args.policy in WORLD_POLICIES:
+        return _run_world(args)
     if args.no_grid_charging and args.policy != ORACLE:
         print(
             "chorus simulate: --no-grid-charging applies to --policy oracle only", file=sys.stderr
@@ -278,3 +299,76 @@ def _bounds(buildings: Sequence[int], split: str) -> oracle.Bounds | None:
     except oracle.OracleUnavailable as error:
         print(f"chorus simulate: no share of achievable savings: {error}", file=sys.stderr)
         return None
+
+
+def _run_world(args: argparse.Namespace) -> int:
+    """`chorus simulate --world NAME`: a policy's bill (or 2022 score) in one world."""
+    from clients.sim import zoo
+
+    try:
+        world = worlds.world(args.world or worlds.CITYLEARN_2022.name)
+    except ValueError as error:
+        print(f"chorus simulate: {error}", file=sys.stderr)
+        return 2
+    for flag, name in ((args.out, "--out"), (args.fit_buildings, "--fit-buildings")):
+        if flag is not None:
+            print(f"chorus simulate: {name} is not available with --world", file=sys.stderr)
+            return 2
+    if args.no_grid_charging:
+        print("chorus simulate: --no-grid-charging is not available with --world", file=sys.stderr)
+        return 2
+    try:
+        if args.policy == ORACLE:
+            costs = oracle.world_optimum(world, args.buildings, args.split)
+        else:
+            env = world.env(args.split, args.buildings)
+            candidates = zoo.rule_candidates()
+            if args.policy == MPC:
+                policy: BatchPolicy = zoo.MpcPersistence(env)
+            elif args.policy in candidates:
+                policy = candidates[args.policy](env)
+            elif args.policy == SDP:
+                policy = sdp.default_policy(world.battery.capacity_kwh, world.battery.power_kw)
+            else:
+                policy = for_capacity(POLICIES[args.policy], world.battery.capacity_kwh)
+            costs = simulate_env(env, policy)
+        bounds = oracle.world_bounds(world, args.buildings, args.split) if args.bound else None
+    except oracle.OracleUnavailable as error:
+        print(f"chorus simulate: {error}", file=sys.stderr)
+        return 1
+    scores = world_scores(costs, world.emissions)
+    score = world_score(costs, world.emissions)
+    rows: list[dict[str, float | int]] = []
+    for i, building in enumerate(args.buildings):
+        row: dict[str, float | int] = {"building": building}
+        row.update({name: float(getattr(costs, name)[i]) for name in COST_FIELDS})
+        row["score"] = float(scores[i])
+        if bounds is not None:
+            row["hindsight_bound"] = float(bounds.per_building[i])
+            row["savings_share"] = oracle.savings_share(row["score"], row["hindsight_bound"])
+        rows.append(row)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    unit = "½(price + emission)" if world.emissions else "bill / bill without battery"
+    print(f"policy {args.policy}, world {world.name}, split {args.split}, score = {unit}")
+    header = f"{'building':>8}  {'cost $':>10}  {'noop cost $':>11}  {'score':>6}"
+    print(header + ("" if bounds is None else f"  {'bound':>6}  {'share':>6}"))
+    for row in rows:
+        line = (
+            f"{row['building']:>8}  {row['price_cost']:>10.2f}  {row['noop_price_cost']:>11.2f}  "
+            f"{row['score']:>6.4f}"
+        )
+        if bounds is not None:
+            line += f"  {row['hindsight_bound']:>6.4f}  {row['savings_share']:>6.1%}"
+        print(line)
+    print(f"score of the {len(rows)} buildings: {score:.4f}")
+    if bounds is not None:
+        share = oracle.savings_share(score, bounds.set_score)
+        print(f"hindsight bound: {bounds.set_score:.4f}; share of achievable savings: {share:.1%}")
+    return 0
+
+
+def simulate_env(env: VecBatteryEnv, policy: BatchPolicy) -> Costs:
+    """`run_policy` on an environment built elsewhere (a world's)."""
+    return run_policy(env, policy)
