@@ -5,14 +5,15 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from clients.sim import cli as simulate_cli
-from clients.sim import oracle, worlds
+from clients.sim import oracle, worlds, zoo
 from clients.sim.baselines import POLICIES, price_rank_rule
-from clients.sim.costs import hourly_bill, ratio_of_sums_score, world_score
+from clients.sim.costs import Costs, hourly_bill, ratio_of_sums_score, world_score
 from clients.sim.mpc import MpcPersistence
 from clients.sim.oracle import HourlyData, RelaxedBattery, solve
 from clients.sim.rollout import run_policy
@@ -184,6 +185,14 @@ def test_price_rank_rule_by_hand() -> None:
     # Never from the grid; the first home holds (two hours ahead are dearer than... none lower).
     idle = price_rank_rule(obs, ahead, capacity, power, charge_hours=0, discharge_hours=1)
     np.testing.assert_allclose(idle, [0.0, 1.0 / 6.4, -1.5 / 6.4])
+    # A time-of-use day: three off-peak hours at 0.2, then the peak. k = 1 charges only in the
+    # last off-peak hour before it, k = 3 in all three.
+    tou = np.array([[0.2, 0.2, 0.2, 0.45, 0.45], [0.2, 0.45, 0.45, 0.2, 0.2]])
+    two = obs[:2]
+    late = price_rank_rule(two, tou, capacity[:2], power[:2], charge_hours=1, discharge_hours=1)
+    np.testing.assert_allclose(late, [0.0, 5.0 / 6.4])
+    early = price_rank_rule(two, tou, capacity[:2], power[:2], charge_hours=3, discharge_hours=1)
+    np.testing.assert_allclose(early, [5.0 / 6.4, 5.0 / 6.4])
     # Self-consumption discharges the first home's deficit even in its cheapest hour.
     own = price_rank_rule(obs, ahead, capacity, power, charge_hours=0, discharge_hours=24)
     np.testing.assert_allclose(own, [-1.0 / 6.4, 1.0 / 6.4, -1.5 / 6.4])
@@ -229,10 +238,55 @@ def test_simulate_lists_and_runs_worlds(capsys: pytest.CaptureFixture[str]) -> N
     assert _simulate("--list-worlds") == 0
     assert capsys.readouterr().out.split() == worlds.world_names()
     argv = ("--buildings", "7", "--split", "train", "--world", "flat_fit_10kwh", "--json")
-    assert _simulate(*argv, "--policy", "price_k0_m24") == 0
+    assert _simulate(*argv, "--policy", "cheap0_dear24") == 0
     (row,) = json.loads(capsys.readouterr().out)
     assert row["score"] == pytest.approx(row["price_cost"] / row["noop_price_cost"])
     assert _simulate(*argv[:-1], "--policy", "oracle", "--bound") == 0
     assert "share of achievable savings: 100.0%" in capsys.readouterr().out
     assert _simulate("--world", "nowhere") == 2
     assert "unknown world 'nowhere'" in capsys.readouterr().err
+
+
+def test_zoo_table_shows_score_share_and_worst_home(tmp_path: Path) -> None:
+    the_world = worlds.world("flat_fit_6.4kwh")
+    bounds = oracle.Bounds(np.array([0.5, 0.8]), 0.6)
+    results: dict[str, zoo.Result | None] = {
+        "no battery": zoo.Result(1.0, np.array([1.0, 1.0])),
+        "best rule": zoo.Result(0.8, np.array([0.7, 0.9])),
+        "mpc_persistence": None,
+    }
+    choice = zoo.Choice("cheap0_dear24", {"cheap0_dear24": 0.75, "rbc_tou": 0.9})
+    row = zoo.WorldRow(the_world, (6, 7), choice, results, bounds)
+    text = zoo.table([row])
+    # (1 − 0.8) / (1 − 0.6) = 50 %; the worst home is 7 at 90 %, (1 − 0.9)/(1 − 0.8) = 50 %.
+    assert "| flat_fit_6.4kwh | 60.00% | 80.00% (50%) | not run | cheap0_dear24 (75.00%) |" in text
+    assert "90.0% (b7, 50%)" in text
+    assert "best rule: mean share 50.0% over 1 worlds" in zoo.summary([row])
+    assert "mpc_persistence: not run" in zoo.summary([row])
+    assert "**75.00%** | 90.00%" in zoo.choices_table([row])
+
+
+def test_zoo_cache_round_trip(tmp_path: Path) -> None:
+    cache = zoo.Cache(tmp_path)
+    costs = Costs(np.array([1.0]), np.array([2.0]), np.array([3.0]), np.array([4.0]))
+    calls: list[int] = []
+
+    def compute() -> Costs:
+        calls.append(1)
+        return costs
+
+    first = cache.costs({"a": 1}, compute)
+    again = cache.costs({"a": 1}, compute)
+    assert calls == [1] and first == costs
+    np.testing.assert_array_equal(again.noop_emission_cost, [4.0])
+
+
+def test_prices_ahead_repeats_the_last_row() -> None:
+    env = worlds.world("flat_noexp_6.4kwh").env("train", [6])
+    env.reset()
+    prices = np.arange(env.episode_length + 1, dtype=np.float64)[:, None]
+    np.testing.assert_array_equal(zoo.prices_ahead(env, prices, 3), [[1.0, 2.0, 3.0]])
+    for _ in range(env.episode_length - 1):
+        env.step(np.zeros(1))
+    last = float(env.episode_length)
+    np.testing.assert_array_equal(zoo.prices_ahead(env, prices, 3), [[last, last, last]])

@@ -115,13 +115,14 @@ def for_capacity(policy: BatchPolicy, capacity_kwh: float) -> BatchPolicy:
 
 
 PRICE_RULE_CHARGE_HOURS = (0, 2, 4)
-"""`price_rank_rule` candidates: grid-charge when the next hour is among the k cheapest of the
-next 24 (0: never charge from the grid)."""
+"""`price_rank_rule` candidates k: grid-charge in the last k hours, as cheap as the next one, before
+the price rises enough to pay for storing (0: never charge from the grid)."""
 PRICE_RULE_DISCHARGE_HOURS = (1, 6, 24)
-"""`price_rank_rule` candidates: discharge to cover the deficit when fewer than m of the next 24
+"""`price_rank_rule` candidates m: discharge to cover the deficit when fewer than m of the next 24
 hours are dearer (24: whenever there is a deficit, i.e. plain self-consumption)."""
 PRICE_RULE_EFFICIENCY = 0.9
-"""Round-trip efficiency a grid charge must beat: charge only if price < 0.9 · the dearest ahead."""
+"""Round-trip efficiency a grid charge must beat: a later price p counts as a rise if 0.9·p is
+above the next hour's."""
 
 
 def price_rank_rule(
@@ -132,14 +133,17 @@ def price_rank_rule(
     charge_hours: int,
     discharge_hours: int,
 ) -> NDArray[np.float64]:
-    """A tariff-aware simple rule: cheapest hours charge, dearest hours discharge, PV is stored.
+    """A tariff-aware simple rule: charge in the cheap hours before a rise, discharge in the dear.
 
     ``prices_ahead [E, H]`` are the import prices of the next H rows (column 0: the row the action
     acts on), known from the tariff. With the observed row's load d and PV g as the next row's
     forecast, in order:
 
-    1. grid charge at full power if fewer than ``charge_hours`` of the H prices are lower than the
-       next one, and it is below `PRICE_RULE_EFFICIENCY` × the dearest ahead (worth storing);
+    1. grid charge at full power if some later price p has `PRICE_RULE_EFFICIENCY`·p above the
+       next one (storing pays) and, before the first such hour, fewer than ``charge_hours`` hours
+       are as cheap as the next one — the last cheap hours before the rise, so that a
+       time-of-use tariff's long off-peak stretch charges just before its peak, not all night
+       and through the PV hours;
     2. otherwise store the PV surplus g − d if there is one;
     3. otherwise cover the deficit d − g if fewer than ``discharge_hours`` of the H prices are
        higher than the next one (the dear hours);
@@ -150,10 +154,13 @@ def price_rank_rule(
     """
     prices = np.asarray(prices_ahead, dtype=np.float64)
     upcoming = prices[:, :1]
-    cheaper = np.sum(prices < upcoming, axis=1)
+    later = prices[:, 1:]
+    rises = PRICE_RULE_EFFICIENCY * later > upcoming
+    first_rise = np.where(rises.any(axis=1), np.argmax(rises, axis=1), later.shape[1])
+    before_rise = np.arange(later.shape[1])[None, :] < first_rise[:, None]
+    as_cheap = np.sum((later <= upcoming) & before_rise, axis=1)
+    grid_charge = rises.any(axis=1) & (as_cheap < charge_hours)
     dearer = np.sum(prices > upcoming, axis=1)
-    worth = prices[:, 0] < PRICE_RULE_EFFICIENCY * prices.max(axis=1)
-    grid_charge = (cheaper < charge_hours) & worth
     surplus_kwh = obs[:, _SOLAR].astype(np.float64) - obs[:, _LOAD].astype(np.float64)
     discharge = dearer < discharge_hours
     energy_kwh = np.where(
@@ -166,5 +173,7 @@ def price_rank_rule(
 
 
 def price_rule_names() -> list[str]:
-    """The `price_rank_rule` candidates as ``price_k{charge}_m{discharge}``."""
-    return [f"price_k{k}_m{m}" for k in PRICE_RULE_CHARGE_HOURS for m in PRICE_RULE_DISCHARGE_HOURS]
+    """The `price_rank_rule` candidates as ``cheap{k}_dear{m}`` (k charge, m discharge hours)."""
+    return [
+        f"cheap{k}_dear{m}" for k in PRICE_RULE_CHARGE_HOURS for m in PRICE_RULE_DISCHARGE_HOURS
+    ]

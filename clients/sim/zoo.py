@@ -98,7 +98,8 @@ def rule_candidates() -> dict[str, PolicyFactory]:
     """Every simple rule a world's best rule is chosen from."""
     candidates = {name: _capacity_rule(name) for name in ("rbc_tou", "rbc_chorus")}
     for name in price_rule_names():
-        charge, discharge = (int(part[1:]) for part in name.split("_")[1:])
+        cheap, dear = name.split("_")
+        charge, discharge = int(cheap.removeprefix("cheap")), int(dear.removeprefix("dear"))
         candidates[name] = price_rule_factory(charge, discharge)
     return candidates
 
@@ -263,6 +264,22 @@ def table(rows: Sequence[WorldRow]) -> str:
     return "\n".join(lines)
 
 
+def choices_table(rows: Sequence[WorldRow]) -> str:
+    """What each world's rule choice looked at: every candidate's score on the sources' train
+    split (the lowest, chosen, in bold)."""
+    names = list(rows[0].choice.scores)
+    lines = ["| world | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
+    for row in rows:
+        cells = [
+            f"**{row.choice.scores[n]:.2%}**"
+            if n == row.choice.rule
+            else f"{row.choice.scores[n]:.2%}"
+            for n in names
+        ]
+        lines.append(f"| {row.world.name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def summary(rows: Sequence[WorldRow]) -> str:
     """Mean share of achievable savings per policy over the worlds, and how often each policy is
     worse than no battery on some home."""
@@ -273,6 +290,9 @@ def summary(rows: Sequence[WorldRow]) -> str:
             continue
         ran = [(r, r.results.get(label)) for r in rows]
         done = [(r, result) for r, result in ran if result is not None]
+        if not done:
+            lines.append(f"- {label}: not run")
+            continue
         shares = [oracle.savings_share(res.score, r.bounds.set_score) for r, res in done]
         worse = sum(bool(np.any(res.per_home > 1.0)) for _, res in done)
         lines.append(
@@ -337,6 +357,10 @@ def main(
     print(table(rows))
     print()
     print(summary(rows))
+    print()
+    print(f"Rule candidates on the sources' train split (fold {args.fold}'s sources, Aug-Dec):")
+    print()
+    print(choices_table(rows))
     return 0
 
 
