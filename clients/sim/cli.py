@@ -304,6 +304,7 @@ def _bounds(buildings: Sequence[int], split: str) -> oracle.Bounds | None:
 def _run_world(args: argparse.Namespace) -> int:
     """`chorus simulate --world NAME`: a policy's bill (or 2022 score) in one world."""
     from clients.sim import zoo
+    from clients.sim.mpc import MpcPersistence
 
     try:
         world = worlds.world(args.world or worlds.CITYLEARN_2022.name)
@@ -324,14 +325,14 @@ def _run_world(args: argparse.Namespace) -> int:
             env = world.env(args.split, args.buildings)
             candidates = zoo.rule_candidates()
             if args.policy == MPC:
-                policy: BatchPolicy = zoo.MpcPersistence(env)
+                policy: BatchPolicy = MpcPersistence(env)
             elif args.policy in candidates:
                 policy = candidates[args.policy](env)
             elif args.policy == SDP:
                 policy = sdp.default_policy(world.battery.capacity_kwh, world.battery.power_kw)
             else:
                 policy = for_capacity(POLICIES[args.policy], world.battery.capacity_kwh)
-            costs = simulate_env(env, policy)
+            costs = run_policy(env, policy)
         bounds = oracle.world_bounds(world, args.buildings, args.split) if args.bound else None
     except oracle.OracleUnavailable as error:
         print(f"chorus simulate: {error}", file=sys.stderr)
@@ -367,8 +368,3 @@ def _run_world(args: argparse.Namespace) -> int:
         share = oracle.savings_share(score, bounds.set_score)
         print(f"hindsight bound: {bounds.set_score:.4f}; share of achievable savings: {share:.1%}")
     return 0
-
-
-def simulate_env(env: VecBatteryEnv, policy: BatchPolicy) -> Costs:
-    """`run_policy` on an environment built elsewhere (a world's)."""
-    return run_policy(env, policy)
