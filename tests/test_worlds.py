@@ -257,6 +257,11 @@ def test_zoo_table_shows_score_share_and_worst_home(tmp_path: Path) -> None:
     }
     choice = zoo.Choice("cheap0_dear24", {"cheap0_dear24": 0.75, "rbc_tou": 0.9})
     row = zoo.WorldRow(the_world, (6, 7), choice, results, bounds)
+    other = zoo.WorldRow(
+        the_world, (6, 7), choice, {**results, "default": results["best rule"]}, bounds
+    )
+    header = [cell.strip() for cell in zoo.table([other, other]).splitlines()[0].split("|")]
+    assert header.count("default") == 1
     text = zoo.table([row])
     # (1 − 0.8) / (1 − 0.6) = 50 %; the worst home is 7 at 90 %, (1 − 0.9)/(1 − 0.8) = 50 %.
     assert "| flat_fit_6.4kwh | 60.00% | 80.00% (50%) | not run | cheap0_dear24 (75.00%) |" in text

@@ -248,9 +248,8 @@ def _worst(result: Result | None, bounds: oracle.Bounds, homes: Sequence[int]) -
 def table(rows: Sequence[WorldRow]) -> str:
     """A markdown table: per world, each policy's score (share of achievable savings), the bound,
     the chosen rule, and per policy the worst home."""
-    labels = ["no battery", "best rule", "mpc_persistence"]
-    labels += [label for row in rows for label in row.results if label not in labels]
-    labels = [label for label in labels if any(label in row.results for row in rows)]
+    order = ["no battery", "best rule", "mpc_persistence", *(k for r in rows for k in r.results)]
+    labels = [label for label in dict.fromkeys(order) if any(label in r.results for r in rows)]
     scored = [label for label in labels if label != "no battery"]
     header = ["world", "bound", *scored, "best rule (chosen on sources' train)"]
     header += [f"worst home: {label}" for label in scored]
