@@ -56,6 +56,7 @@ from clients.sim.rollout import run_policy
 from clients.sim.sdp import BatteryModel, SdpPolicy, default_policy
 from clients.sim.splits import sources, split_rows, targets
 from clients.sim.vec_env import VecBatteryEnv
+from clients.sim.worlds import known_ahead
 
 FloatArray = NDArray[np.float64]
 _LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
@@ -242,18 +243,6 @@ def day_ahead_prices(rows: int, seed: int = 0) -> FloatArray:
     )
     prices: FloatArray = 0.25 * np.exp(level[day]) * shape + rng.normal(0.0, 0.03, rows)
     return prices
-
-
-def known_ahead(prices: FloatArray, t: int, clock: int, horizon: int) -> FloatArray:
-    """The prices a day-ahead home knows at the decision on row t (clock hour ``clock``) for
-    ``horizon`` hours: through the end of today, and of tomorrow once tomorrow's are published
-    at 13:00; beyond, each hour's price of the latest known day (the last day repeated)."""
-    known = (24 - clock) + (24 if clock >= 13 else 0)
-    offsets = np.arange(horizon)
-    back = 24 * np.ceil(np.maximum(offsets - known + 1, 0) / 24.0).astype(np.int64)
-    index = np.clip(t + offsets - back, 0, len(prices) - 1)
-    result: FloatArray = prices[index]
-    return result
 
 
 def _closed_loop(

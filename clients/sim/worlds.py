@@ -463,3 +463,15 @@ def world(name: str) -> World:
         if candidate.name == name:
             return candidate
     raise ValueError(f"unknown world {name!r}; `chorus simulate --list-worlds` lists them")
+
+
+def known_ahead(prices: FloatArray, t: int, clock: int, horizon: int) -> FloatArray:
+    """The prices a day-ahead home knows at the decision on row t (clock hour ``clock``) for
+    ``horizon`` hours: through the end of today, and of tomorrow once tomorrow's are published
+    at 13:00; beyond, each hour's price of the latest known day (the last day repeated)."""
+    known = (24 - clock) + (24 if clock >= 13 else 0)
+    offsets = np.arange(horizon)
+    back = 24 * np.ceil(np.maximum(offsets - known + 1, 0) / 24.0).astype(np.int64)
+    index = np.clip(t + offsets - back, 0, len(prices) - 1)
+    result: FloatArray = prices[index]
+    return result
