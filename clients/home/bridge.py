@@ -40,20 +40,23 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import ssl
 import threading
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
-from datetime import UTC, date, datetime, tzinfo
+from datetime import UTC, date, datetime, timedelta, tzinfo
 from typing import Any
 from urllib.parse import unquote, urlsplit
 
 import numpy as np
 import paho.mqtt.client as mqtt
+from numpy.typing import NDArray
 from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
+from clients import __version__
 from clients.controller import BatteryController, Decision
 from clients.home.features import (
     MAX_SHOWN_CHARS,
@@ -65,6 +68,7 @@ from clients.home.features import (
     shown,
 )
 from clients.home.setpoints import HomeBattery, setpoint_w
+from clients.home.store import HomeStore, StoredMessage
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
 log = logging.getLogger("chorus.bridge")
@@ -144,11 +148,42 @@ class Topics:
 
 @dataclass(frozen=True)
 class Message:
-    """One MQTT message to publish."""
+    """One MQTT message to publish.
+
+    `expires_at`: when the message stops being true; the publisher sets MQTT 5's message expiry
+    to the seconds left, so the broker drops a retained setpoint at the end of its hour and a late
+    subscriber never receives last hour's power. An empty retained payload clears the topic.
+    """
 
     topic: str
     payload: str
     retain: bool = False
+    expires_at: datetime | None = None
+
+    def stored(self) -> StoredMessage:
+        return StoredMessage(self.topic, self.payload, self.retain, self.expires_at)
+
+    @classmethod
+    def from_stored(cls, message: StoredMessage) -> Message:
+        return cls(message.topic, message.payload, message.retain, message.expires_at)
+
+
+def expiry_seconds(message: Message, now: datetime) -> int | None:
+    """MQTT 5 message expiry interval for `message` at `now` (None: it never expires; at least 1 s:
+    0 would mean "never" to some brokers)."""
+    if message.expires_at is None:
+        return None
+    return max(1, math.ceil((message.expires_at - now).total_seconds()))
+
+
+def publish_properties(message: Message, now: datetime) -> Properties | None:
+    """The PUBLISH properties carrying `message`'s expiry (None when it has none)."""
+    seconds = expiry_seconds(message, now)
+    if seconds is None:
+        return None
+    properties = Properties(PacketTypes.PUBLISH)
+    properties.MessageExpiryInterval = seconds
+    return properties
 
 
 @dataclass(frozen=True)
@@ -185,13 +220,32 @@ def _number(value: Any) -> float | None:
     return None if value is None else float(np.mean(value))
 
 
+SETPOINT_VALIDITY = timedelta(hours=1)
+"""A setpoint acts on the hour that starts at its reading's timestamp, and is valid to its end."""
+
+
+@dataclass(frozen=True)
+class Pending:
+    """A reading that passed every check and waits for its hour's decision (`HomeBridge.check`)."""
+
+    stamp: datetime
+    observation: NDArray[np.float32]
+    reading: Mapping[str, Any]
+
+
 class HomeBridge:
     """Readings → setpoint, diversity and error messages for one home (no transport).
+
+    `handle(payload)` is `check` (decode, validate, build the observation, or answer a repeat or a
+    bad reading at once), then one decision and `answer`. A fleet (`clients.home.fleet`) runs the
+    two halves itself so that many homes' checked readings share one batch decision.
 
     Args:
         config: the home.
         controller: asks the server; its fallback covers server trouble.
-        clock: aware "now" for the timestamp check.
+        clock: aware "now" for the timestamp check and the setpoints' expiry.
+        store: where the home's answered hours persist (None: memory only, lost on restart);
+            the last answered hour is read from it here.
     """
 
     def __init__(
@@ -200,17 +254,29 @@ class HomeBridge:
         controller: BatteryController,
         *,
         clock: Callable[[], datetime] = lambda: datetime.now(UTC),
+        store: HomeStore | None = None,
     ) -> None:
         self.config = config
         self.controller = controller
-        self._clock = clock
+        self.clock = clock
+        self.store = store
         self._last: tuple[datetime, list[Message]] | None = None
+        if store is not None and (answered := store.last(config.home)) is not None:
+            self._last = (answered.stamp, [Message.from_stored(m) for m in answered.messages])
         self.decisions = 0
         """Readings that reached the controller (each at most once per hour)."""
         self.errors = 0
 
     def handle(self, payload: bytes | str) -> list[Message]:
         """The messages that answer one readings payload; never raises for a bad payload."""
+        checked = self.check(payload)
+        if isinstance(checked, list):
+            return checked
+        return self.answer(checked, self.controller.decide(checked.observation))
+
+    def check(self, payload: bytes | str) -> Pending | list[Message]:
+        """The reading to decide on, or the messages that answer it without a decision (a bad or
+        stale reading, a repeat of the last hour answered); never raises for a bad payload."""
         stamp: datetime | None = None
         try:
             reading = _decode(payload, self.config.max_payload_bytes)
@@ -229,11 +295,17 @@ class HomeBridge:
             return self._refuse(stamp, error, idle=False)
         except ReadingError as error:
             return self._refuse(stamp, error)
-        decision = self.controller.decide(observation)
+        return Pending(stamp, observation, reading)
+
+    def answer(self, pending: Pending, decision: Decision) -> list[Message]:
+        """The setpoint and diversity for `pending`'s hour, recorded (and stored) as answered."""
         self.decisions += 1
-        soc = float(observation[_SOC_INDEX])
-        messages = self._answer(stamp, decision, soc)
-        self._last = (stamp, messages)
+        soc = float(pending.observation[_SOC_INDEX])
+        messages = self._answer(pending.stamp, decision, soc)
+        if self.store is not None:  # committed before anything is published (store docstring)
+            stored = tuple(m.stored() for m in messages)
+            self.store.put(self.config.home, pending.stamp, pending.reading, stored)
+        self._last = (pending.stamp, messages)
         return messages
 
     def _check_time(self, stamp: datetime) -> None:
@@ -245,7 +317,7 @@ class HomeBridge:
             )
         skew = self.config.max_clock_skew_seconds
         if skew is not None:
-            now = self._clock()
+            now = self.clock()
             off_seconds = (stamp - now).total_seconds()
             if abs(off_seconds) > skew:
                 late = off_seconds < 0
@@ -257,12 +329,19 @@ class HomeBridge:
                     raise StaleReading("timestamp", f"{message}; no setpoint for a past hour")
                 raise ReadingError("timestamp", message)
 
+    def _expires_at(self, valid_until: datetime) -> datetime | None:
+        """When the broker should drop a retained answer: at `valid_until` when timestamps follow
+        the clock; never for replays (no clock check), whose hours lie in the past."""
+        return None if self.config.max_clock_skew_seconds is None else valid_until
+
     def _answer(self, stamp: datetime, decision: Decision, soc: float) -> list[Message]:
         action = float(decision.action[0])
         power = float(setpoint_w(action, soc, self.config.battery))
         topics = self.config.topics
+        valid_until = stamp + SETPOINT_VALIDITY
         setpoint = {
             "timestamp": stamp.isoformat(),
+            "valid_until": valid_until.isoformat(),
             "power_w": power,
             "action": action,
             "source": decision.source.value,
@@ -271,12 +350,14 @@ class HomeBridge:
         }
         diversity = {
             "timestamp": stamp.isoformat(),
+            "valid_until": valid_until.isoformat(),
             "action_std": _number(decision.action_std),
             "sigma_cv": _number(decision.sigma_cv),
         }
+        expires = self._expires_at(valid_until)
         return [
-            Message(topics.setpoint, json.dumps(setpoint), retain=True),
-            Message(topics.diversity, json.dumps(diversity), retain=True),
+            Message(topics.setpoint, json.dumps(setpoint), retain=True, expires_at=expires),
+            Message(topics.diversity, json.dumps(diversity), retain=True, expires_at=expires),
         ]
 
     def _refuse(
@@ -293,15 +374,27 @@ class HomeBridge:
         problem = {"timestamp": when, "field": error.field, "message": str(error)}
         messages = [Message(topics.error, json.dumps(problem))]
         if idle:
+            # Hold the battery until the end of the clock's current hour: the next good reading
+            # replaces it, and no device holds an idle answer of unknown age.
+            now = self.clock()
+            valid_until = now.replace(minute=0, second=0, microsecond=0) + SETPOINT_VALIDITY
             setpoint = {
                 "timestamp": when,
+                "valid_until": valid_until.isoformat(),
                 "power_w": 0.0,
                 "action": 0.0,
                 "source": "fallback",
                 "reason": BAD_READING,
                 "model": self.controller.config.model,
             }
-            messages.append(Message(topics.setpoint, json.dumps(setpoint), retain=True))
+            messages.append(
+                Message(
+                    topics.setpoint,
+                    json.dumps(setpoint),
+                    retain=True,
+                    expires_at=self._expires_at(valid_until),
+                )
+            )
         return messages
 
     def unhandled(self, error: BaseException) -> list[Message]:
@@ -312,8 +405,22 @@ class HomeBridge:
         failed = ReadingError(None, f"the bridge failed on this message ({problem})")
         return self._refuse(None, failed, logged=False)
 
+    def refuse(self, error: ReadingError) -> list[Message]:
+        """The error message alone (no setpoint) for a message refused before it was read (a
+        home over its rate limit): the current hour's setpoint stands."""
+        return self._refuse(None, error, idle=False, logged=False)
+
     def discovery(self, prefix: str = DEFAULT_DISCOVERY_PREFIX) -> list[Message]:
-        """Home Assistant MQTT discovery configs (retained) for this home's entities."""
+        """Home Assistant MQTT discovery configs (retained) for this home's entities.
+
+        As HA's MQTT sensor documents them: ``default_entity_id`` (HA 2025.10 deprecated
+        ``object_id``, which stops working in 2026.4), ``state_class: measurement`` on the
+        numeric sensors (long-term statistics), the diversity and the error as diagnostics, the
+        source as an ``enum`` sensor with its options, an ``origin``, and on every entity the
+        availability of the bridge and, with ``availability_mode: all``, of the value itself:
+        a null renders as unavailable, not as the string "None". The hourly sensors expire
+        after an hour (``expire_after``); the error text is cut to HA's 255-character state.
+        """
         home, topics = self.config.home, self.config.topics
         device = {
             "identifiers": [f"chorus_{home}"],
@@ -321,37 +428,123 @@ class HomeBridge:
             "manufacturer": "Chorus",
             "model": self.controller.config.model,
         }
+        origin = {"name": "Chorus", "sw_version": __version__}
         messages = []
-        for key, name, topic, template, extra in _ENTITIES:
-            object_id = f"chorus_{home}_{key}"
-            config = {
-                "name": name,
-                "unique_id": object_id,
-                "object_id": object_id,
-                "state_topic": getattr(topics, topic),
-                "value_template": template,
-                "availability_topic": topics.availability,
-                "payload_available": ONLINE,
-                "payload_not_available": OFFLINE,
+        for entity in _ENTITIES:
+            entity_id = f"chorus_{home}_{entity.key}"
+            state_topic = getattr(topics, entity.topic)
+            availability: list[dict[str, str]] = [
+                {
+                    "topic": topics.availability,
+                    "payload_available": ONLINE,
+                    "payload_not_available": OFFLINE,
+                }
+            ]
+            if entity.nullable:
+                availability.append(
+                    {
+                        "topic": state_topic,
+                        "value_template": (
+                            f"{{{{ '{ONLINE}' if value_json.{entity.field} is not none "
+                            f"else '{OFFLINE}' }}}}"
+                        ),
+                    }
+                )
+            config: dict[str, Any] = {
+                "name": entity.name,
+                "unique_id": entity_id,
+                "default_entity_id": f"sensor.{entity_id}",
+                "state_topic": state_topic,
+                "value_template": entity.template,
+                "availability": availability,
+                "availability_mode": "all",
                 "device": device,
-                **extra,
+                "origin": origin,
+                **entity.extra,
             }
+            if entity.hourly:
+                config["expire_after"] = int(SETPOINT_VALIDITY.total_seconds())
             messages.append(
-                Message(f"{prefix}/sensor/{object_id}/config", json.dumps(config), retain=True)
+                Message(self._discovery_topic(prefix, entity.key), json.dumps(config), retain=True)
             )
         return messages
 
+    def _discovery_topic(self, prefix: str, key: str) -> str:
+        return f"{prefix}/sensor/chorus_{self.config.home}_{key}/config"
+
+    def clear(self, discovery_prefix: str | None = DEFAULT_DISCOVERY_PREFIX) -> list[Message]:
+        """Empty retained messages that delete this home's setpoint, diversity and (with a
+        prefix) its Home Assistant entities: what a home removed from the fleet leaves behind."""
+        topics = self.config.topics
+        cleared = [topics.setpoint, topics.diversity]
+        if discovery_prefix is not None:
+            cleared += [self._discovery_topic(discovery_prefix, e.key) for e in _ENTITIES]
+        return [Message(topic, "", retain=True) for topic in cleared]
+
+
+@dataclass(frozen=True)
+class _Entity:
+    """One Home Assistant sensor of a home."""
+
+    key: str
+    name: str
+    topic: str
+    """The `Topics` field of its state topic."""
+    field: str
+    """The payload field it shows."""
+    extra: Mapping[str, Any]
+    nullable: bool = False
+    """The field can be null (then the entity is unavailable)."""
+    hourly: bool = True
+    """It holds one hour's value (it expires after an hour)."""
+
+    @property
+    def template(self) -> str:
+        return f"{{{{ value_json.{self.field} }}}}"
+
 
 _SOC_INDEX = OBSERVATION_NAMES.index("electrical_storage_soc")
-_POWER = {"device_class": "power", "unit_of_measurement": "W", "state_class": "measurement"}
-_ENTITIES: tuple[tuple[str, str, str, str, Mapping[str, str]], ...] = (
-    # (key, name, topic field, value template, extra config)
-    ("setpoint", "Battery setpoint", "setpoint", "{{ value_json.power_w }}", _POWER),
-    ("action", "Battery action", "setpoint", "{{ value_json.action }}", {}),
-    ("source", "Decision source", "setpoint", "{{ value_json.source }}", {}),
-    ("action_std", "Ensemble disagreement D^a", "diversity", "{{ value_json.action_std }}", {}),
-    ("sigma_cv", "Ensemble uncertainty spread D^σ", "diversity", "{{ value_json.sigma_cv }}", {}),
-    ("error", "Last reading error", "error", "{{ value_json.message }}", {}),
+_MEASUREMENT = {"state_class": "measurement"}
+_POWER = {"device_class": "power", "unit_of_measurement": "W", **_MEASUREMENT}
+_DIAGNOSTIC = {"entity_category": "diagnostic"}
+SOURCES = ("server", "fallback")
+"""The values of a setpoint's `source` (`clients.controller.Source`)."""
+MAX_STATE_CHARS = 255
+"""Home Assistant's longest entity state."""
+_ENTITIES: tuple[_Entity, ...] = (
+    _Entity("setpoint", "Battery setpoint", "setpoint", "power_w", _POWER),
+    _Entity("action", "Battery action", "setpoint", "action", _MEASUREMENT),
+    _Entity(
+        "source",
+        "Decision source",
+        "setpoint",
+        "source",
+        {"device_class": "enum", "options": list(SOURCES)},
+    ),
+    _Entity(
+        "action_std",
+        "Ensemble disagreement D^a",
+        "diversity",
+        "action_std",
+        _MEASUREMENT | _DIAGNOSTIC,
+        nullable=True,
+    ),
+    _Entity(
+        "sigma_cv",
+        "Ensemble uncertainty spread D^σ",
+        "diversity",
+        "sigma_cv",
+        _MEASUREMENT | _DIAGNOSTIC,
+        nullable=True,
+    ),
+    _Entity(
+        "error",
+        "Last reading error",
+        "error",
+        f"message[:{MAX_STATE_CHARS}]",
+        _DIAGNOSTIC,
+        hourly=False,
+    ),
 )
 
 
@@ -473,6 +666,14 @@ class BrokerConfig:
         return cls(hostname, port, tls, username=user, password=secret, **options)
 
 
+def publish(client: mqtt.Client, messages: list[Message], qos: int, now: datetime) -> None:
+    """Publish `messages` at `qos`, each with its expiry as of `now` (`publish_properties`)."""
+    for m in messages:
+        client.publish(
+            m.topic, m.payload, qos=qos, retain=m.retain, properties=publish_properties(m, now)
+        )
+
+
 class MqttBridge:
     """Runs a `HomeBridge` on an MQTT broker until `stop()`.
 
@@ -567,8 +768,7 @@ class MqttBridge:
         self._inbox.put((message.topic, bytes(message.payload)))
 
     def _publish(self, messages: list[Message]) -> None:
-        for m in messages:
-            self._client.publish(m.topic, m.payload, qos=self.broker.qos, retain=m.retain)
+        publish(self._client, messages, self.broker.qos, self.bridge.clock())
 
     def _handle(self, topic: str, payload: bytes) -> None:
         if self.discovery_prefix is not None and topic == f"{self.discovery_prefix}/status":

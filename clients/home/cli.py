@@ -84,13 +84,51 @@ def register(sub: Any) -> None:
         "--reconnect-max", type=int, default=30, help="longest wait between reconnects, seconds"
     )
     topics = parser.add_argument_group("topics")
-    topics.add_argument("--home", required=True, help="the home's id (topics and entity ids)")
+    topics.add_argument(
+        "--home",
+        default=None,
+        help="one home's id (topics and entity ids); without it the bridge serves a fleet",
+    )
     topics.add_argument("--topic-prefix", default="chorus", help="topics are PREFIX/HOME/...")
     topics.add_argument("--readings-topic", default=None, help="input topic (PREFIX/HOME/readings)")
     topics.add_argument(
         "--discovery-prefix", default="homeassistant", help="Home Assistant discovery prefix"
     )
     topics.add_argument("--no-discovery", action="store_true", help="send no discovery messages")
+    fleet = parser.add_argument_group(
+        "fleet (many homes on one bridge: PREFIX/+/readings, homes from --homes and/or the "
+        "retained PREFIX/HOME/config topics; the home options below are their defaults)"
+    )
+    fleet.add_argument(
+        "--homes",
+        default=None,
+        metavar="FILE",
+        help='JSON list of home profiles, e.g. [{"home": "h1", "capacity_kwh": 10}]',
+    )
+    fleet.add_argument(
+        "--state-db",
+        default=None,
+        metavar="PATH",
+        help="SQLite file of every home's answered hours and history (survives restarts)",
+    )
+    fleet.add_argument(
+        "--history-hours", type=int, default=168, help="hours of history kept per home"
+    )
+    fleet.add_argument(
+        "--share-group",
+        default=None,
+        help="MQTT 5 shared subscription group: bridges of one group split the homes",
+    )
+    fleet.add_argument("--max-batch", type=int, default=256, help="most readings per batch call")
+    fleet.add_argument(
+        "--batch-wait-ms", type=float, default=50.0, help="longest wait for a batch to fill"
+    )
+    fleet.add_argument(
+        "--rate-burst", type=float, default=10.0, help="readings a home may send at once"
+    )
+    fleet.add_argument(
+        "--rate-per-hour", type=float, default=120.0, help="sustained readings per home and hour"
+    )
     server = parser.add_argument_group("Chorus server")
     add_url_option(server)
     server.add_argument(
@@ -147,16 +185,69 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
         return 2
-    _warn_on_planner_battery(bridge, args)
     prefix = None if args.no_discovery else args.discovery_prefix
-    runner = mqtt_bridge.MqttBridge(bridge, broker, prefix)
+    if args.home is None:
+        try:
+            runner: Any = _build_fleet(args, bridge, broker, prefix)
+        except ValueError as exc:
+            print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
+            bridge.controller.client.close()
+            return 2
+    else:
+        runner = mqtt_bridge.MqttBridge(bridge, broker, prefix)
+    _warn_on_planner_battery(bridge, args)
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: runner.stop())
     try:
         runner.run(max_decisions=args.hours)
     finally:
         bridge.controller.client.close()
+        if bridge.store is not None:
+            bridge.store.close()
     return 0
+
+
+def _build_fleet(args: argparse.Namespace, bridge: Any, broker: Any, prefix: str | None) -> Any:
+    """The `MqttFleet` the arguments describe, its homes added (ValueError if they are bad).
+
+    `bridge` is the single-home bridge `_build` made for the defaults: its controller's client
+    and config serve every home, and its store is the fleet's."""
+    from clients.home import fleet
+
+    if args.readings_topic is not None:
+        raise ValueError("--readings-topic is for one --home; a fleet reads PREFIX/+/readings")
+    defaults: dict[str, Any] = {
+        "capacity_kwh": args.capacity_kwh,
+        "nominal_power_kw": args.nominal_power_kw,
+        "timezone": args.timezone,
+        "holidays": [d.isoformat() for d in args.holiday],
+        "forecasts": args.forecasts,
+    }
+    homes = fleet.Fleet(
+        bridge.controller.client,
+        bridge.controller.config,
+        prefix=args.topic_prefix,
+        store=bridge.store,
+        limits=fleet.FleetLimits(args.rate_burst, args.rate_per_hour / 3600.0),
+        default_skew_seconds=None if args.no_clock_check else args.max_clock_skew,
+        defaults=defaults,
+    )
+    for home, profile in [] if args.homes is None else fleet.load_profiles(args.homes):
+        try:
+            homes.add(home, profile)
+        except fleet.ProfileError as exc:
+            raise ValueError(f"--homes: home {home!r}: {exc}") from None
+    if args.share_group is not None and broker.client_id is None:
+        # Each member's session holds the readings the broker gave it: a stable id of its own.
+        raise ValueError("--share-group needs --client-id, one stable id per bridge of the group")
+    return fleet.MqttFleet(
+        homes,
+        broker,
+        discovery_prefix=prefix,
+        share_group=args.share_group,
+        max_batch=args.max_batch,
+        batch_wait_seconds=args.batch_wait_ms / 1000.0,
+    )
 
 
 def planner_battery_warning(
@@ -232,9 +323,13 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
     )
     if not args.no_discovery:
         mqtt_bridge.check_topic("discovery prefix", args.discovery_prefix)
+    from clients.home.store import HomeStore
+
     home = mqtt_bridge.HomeConfig(
-        home=args.home,
-        topics=mqtt_bridge.Topics.for_home(args.home, args.topic_prefix, args.readings_topic),
+        home=args.home or "defaults",  # a fleet's defaults: never subscribed nor published
+        topics=mqtt_bridge.Topics.for_home(
+            args.home or "defaults", args.topic_prefix, args.readings_topic
+        ),
         battery=HomeBattery(capacity_kwh=args.capacity_kwh, nominal_power_kw=args.nominal_power_kw),
         timezone=zone,
         holidays=frozenset(args.holiday),
@@ -253,7 +348,13 @@ def _build(args: argparse.Namespace, mqtt_bridge: Any) -> tuple[Any, Any]:
         read_timeout_seconds=config.deadline_seconds,
         retry=retry,
     )
-    return mqtt_bridge.HomeBridge(home, BatteryController(client, config)), broker
+    store = (
+        None
+        if args.state_db is None
+        else HomeStore(args.state_db, max_rows_per_home=args.history_hours)
+    )
+    controller = BatteryController(client, config)
+    return mqtt_bridge.HomeBridge(home, controller, store=store), broker
 
 
 def _password(args: argparse.Namespace) -> str | None:

@@ -297,7 +297,7 @@ def test_home_assistant_discovery_messages(home_bridge: HomeBridge) -> None:
     assert setpoint["unique_id"] == f"chorus_{HOME}_setpoint"
     assert setpoint["state_topic"] == f"chorus/{HOME}/setpoint"
     assert setpoint["unit_of_measurement"] == "W" and setpoint["device_class"] == "power"
-    assert setpoint["availability_topic"] == f"chorus/{HOME}/availability"
+    assert setpoint["availability"][0]["topic"] == f"chorus/{HOME}/availability"
     assert {c["device"]["identifiers"][0] for c in configs.values()} == {f"chorus_{HOME}"}
     assert len({c["unique_id"] for c in configs.values()}) == len(configs) == 6
 

@@ -39,7 +39,7 @@ from clients.home.bridge import (
     Topics,
     redact_url,
 )
-from tests import test_bridge_mqtt
+from tests.clients.home import test_bridge_mqtt
 from tests.clients.home.test_bridge_mqtt import DEADLINE_S, MOSQUITTO, Broker, _reading_at
 from tests.service_fixtures import stop_process
 
