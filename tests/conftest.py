@@ -25,6 +25,7 @@ INTEGRATION_MODULES = frozenset(
         "test_drive",
         "test_e2e",
         "test_errors",
+        "test_fleet",
         "test_guard",
         "test_heterogeneous",
         "test_hostile_params",
@@ -54,6 +55,8 @@ SLOW_TESTS = frozenset(
         "test_bridge_mqtt::test_a_week_over_mqtt_equals_the_http_drive_through_a_broker_restart",
         "test_simulate_cli::test_sdp_is_fitted_on_the_fit_buildings",
         "test_e2e::test_ten_buildings_concurrently_equal_their_solo_runs",
+        "test_fleet::test_kill_9_mid_hour_then_restart_answers_every_hour_once",
+        "test_fleet::test_a_late_subscriber_never_gets_last_hours_setpoint_and_removal_clears_it",
     }
 )
 """``module::test`` of the tests that take several seconds each (`--durations` in CI's log)."""

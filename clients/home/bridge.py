@@ -304,7 +304,12 @@ class HomeBridge:
         messages = self._answer(pending.stamp, decision, soc)
         if self.store is not None:  # committed before anything is published (store docstring)
             stored = tuple(m.stored() for m in messages)
-            self.store.put(self.config.home, pending.stamp, pending.reading, stored)
+            if not self.store.put(self.config.home, pending.stamp, pending.reading, stored):
+                log.warning(  # another bridge on the same database answered it first
+                    "home %s: hour %s was already stored; the stored answer stands",
+                    self.config.home,
+                    pending.stamp.isoformat(),
+                )
         self._last = (pending.stamp, messages)
         return messages
 

@@ -40,6 +40,7 @@ import logging
 import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from datetime import UTC, date, datetime
@@ -298,10 +299,12 @@ class Fleet:
         self._buckets: dict[str, TokenBucket] = {}
         self._unknown = TokenBucket(UNKNOWN_BURST, UNKNOWN_RATE_PER_SECOND, monotonic)
         self._controllers: dict[HomeBattery, BatteryController] = {}
-        self.batch_sizes: list[int] = []
-        """Rows of every batch call made (for the benchmark's histogram)."""
+        self.batch_sizes: Counter[int] = Counter()
+        """Batch calls made, by their rows (bounded: at most one key per batch size)."""
         self.dropped = 0
         """Readings dropped by a rate limit or for an unknown home."""
+        self.decided = 0
+        """Hours decided (each home's each hour at most once)."""
 
     def controller_for(self, battery: HomeBattery) -> BatteryController:
         """The controller of every home with this battery (made on first use)."""
@@ -419,10 +422,11 @@ class Fleet:
         with store_writes:
             for controller, pending in groups.values():
                 observations = np.stack([p.observation for _, p in pending]).astype(np.float64)
-                self.batch_sizes.append(len(pending))
+                self.batch_sizes[len(pending)] += 1
                 decisions: list[Decision] = controller.decide_batch(observations)
                 for (bridge, checked), decision in zip(pending, decisions, strict=True):
                     messages += bridge.answer(checked, decision)
+                self.decided += len(pending)
         return messages
 
     def discovery(self, prefix: str) -> list[Message]:
@@ -632,9 +636,15 @@ class MqttFleet:
             else:
                 readings.append((item.home, item.payload))
         if readings:
-            before = sum(b.decisions for b in self.fleet.homes.values())
+            calls, decided = self.fleet.batch_sizes.total(), self.fleet.decided
             self._publish(self.fleet.handle_batch(readings))
-            self.decisions += sum(b.decisions for b in self.fleet.homes.values()) - before
+            self.decisions += self.fleet.decided - decided
+            log.info(
+                "answered %d readings: %d decided in %d batch calls",
+                len(readings),
+                self.fleet.decided - decided,
+                self.fleet.batch_sizes.total() - calls,
+            )
 
     def run(self, max_decisions: int | None = None) -> None:
         """Connect and answer readings until `stop()` (or `max_decisions` hours answered)."""

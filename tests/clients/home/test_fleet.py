@@ -1,0 +1,292 @@
+"""One bridge for many homes against a real mosquitto and a real Chorus server (issue #31).
+
+The fleet runs in a thread (`MqttFleet.run`) or as the `chorus bridge mqtt --homes` process;
+homes are plain MQTT clients of the test that publish readings (the reading of building 6 at a
+chosen timestamp, `tests.clients.home.test_bridge_mqtt._reading_at`). Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from clients.client import ChorusClient
+from clients.controller import ControllerConfig
+from clients.home.bridge import BAD_READING, BrokerConfig
+from clients.home.fleet import Fleet, FleetLimits, MqttFleet
+from clients.home.store import HomeStore, epoch_seconds
+from tests.clients.home import test_bridge_mqtt
+from tests.clients.home.test_bridge_mqtt import DEADLINE_S, MOSQUITTO, Broker, _reading_at
+from tests.clients.home.test_bridge_reliability import WAIT_S, Collector, _retained
+from tests.service_fixtures import stop_process
+
+chorus_url = test_bridge_mqtt.chorus_url  # the module-scoped real server fixture, shared
+
+NOW = datetime(2023, 1, 1, 13, tzinfo=UTC)
+REPLAY = {"max_clock_skew_seconds": None}
+"""Profile of a replayed home: any timestamp (the readings are of 2023)."""
+ON_TIME_S = 5.0
+"""A reading of a well-behaved home is answered within this, flood or not (deadline: 10 s)."""
+
+
+@pytest.fixture
+def broker(tmp_path: Path) -> Iterator[Broker]:
+    if MOSQUITTO is None:
+        pytest.skip("mosquitto not installed (Debian package `mosquitto`)")
+    running = Broker(tmp_path)
+    running.start()
+    try:
+        yield running
+    finally:
+        running.stop()
+
+
+@contextlib.contextmanager
+def fleet_thread(
+    chorus_url: str,
+    port: int,
+    homes: dict[str, dict[str, Any]],
+    *,
+    client_id: str = "fleet-test",
+    share_group: str | None = None,
+    store: HomeStore | None = None,
+    discovery_prefix: str | None = None,
+    clock: Any = None,
+    limits: FleetLimits = FleetLimits(),
+) -> Iterator[MqttFleet]:
+    """An `MqttFleet` serving `homes` in a thread, connected; stopped (bounded) on exit."""
+    with ChorusClient(chorus_url) as client:
+        options: dict[str, Any] = {} if clock is None else {"clock": clock}
+        fleet = Fleet(
+            client, ControllerConfig(deadline_seconds=DEADLINE_S), store=store, limits=limits,
+            **options,
+        )  # fmt: skip
+        for home, profile in homes.items():
+            fleet.add(home, profile)
+        broker = BrokerConfig("127.0.0.1", port, client_id=client_id, reconnect_max_seconds=1)
+        runner = MqttFleet(
+            fleet, broker, discovery_prefix=discovery_prefix, share_group=share_group
+        )
+        thread = threading.Thread(target=runner.run, name=client_id, daemon=True)
+        thread.start()
+        try:
+            assert runner.connected.wait(WAIT_S), "the fleet bridge did not connect"
+            yield runner
+        finally:
+            runner.stop()
+            thread.join(timeout=WAIT_S)
+        assert not thread.is_alive()
+
+
+def _setpoint_of(home: str, stamp: datetime) -> Any:
+    def wanted(topic: str, body: Any) -> bool:
+        return (
+            topic == f"chorus/{home}/setpoint"
+            and isinstance(body, dict)
+            and body.get("timestamp") == stamp.isoformat()
+            and body.get("reason") != BAD_READING
+        )
+
+    return wanted
+
+
+def test_three_homes_garbage_flood_and_fine_on_one_bridge(broker: Broker, chorus_url: str) -> None:
+    homes = {name: REPLAY for name in ("garbage", "flood", "fine")}
+    collector = Collector(broker.port, "chorus/+/setpoint", "chorus/+/error")
+    try:
+        with fleet_thread(chorus_url, broker.port, homes) as runner:
+            for hour in range(200):  # the flood: a new hour each time, as fast as QoS 1 goes
+                stamp = NOW + timedelta(hours=hour)
+                collector.client.publish("chorus/flood/readings", _reading_at(stamp), qos=1)
+            collector.publish("chorus/garbage/readings", "{not json")
+            sent = time.monotonic()
+            collector.publish("chorus/fine/readings", _reading_at(NOW))
+            answer = collector.wait_for(_setpoint_of("fine", NOW), WAIT_S)
+            latency_s = time.monotonic() - sent
+            assert answer is not None and answer[1]["source"] == "server"
+            assert answer[1]["valid_until"] == (NOW + timedelta(hours=1)).isoformat()
+            assert latency_s < ON_TIME_S, latency_s
+            garbage = collector.wait_for(lambda t, _: t == "chorus/garbage/error")
+            assert garbage is not None and "not JSON" in garbage[1]["message"]
+            idle = collector.wait_for(
+                lambda t, b: t == "chorus/garbage/setpoint" and b["reason"] == BAD_READING
+            )
+            assert idle is not None and idle[1]["power_w"] == 0.0
+            limited = collector.wait_for(
+                lambda t, b: t == "chorus/flood/error" and "rate limit" in b["message"]
+            )
+            assert limited is not None
+            time.sleep(0.5)  # let the flood's tail arrive
+            assert collector.count("chorus/flood/error") == 1  # one error per burst, not per message
+            flood_answers = runner.fleet.homes["flood"].decisions
+            assert 1 <= flood_answers <= FleetLimits().burst
+            assert runner.fleet.dropped >= 200 - FleetLimits().burst
+            assert runner.fleet.homes["fine"].decisions == 1
+    finally:
+        collector.close()
+
+
+def test_a_late_subscriber_never_gets_last_hours_setpoint_and_removal_clears_it(
+    broker: Broker, chorus_url: str
+) -> None:
+    """The clock stands 2 s before the end of the hour the setpoint acts on: the broker drops
+    the retained setpoint then (MQTT 5 message expiry). A home added by its retained config
+    topic and removed by clearing it leaves no retained setpoint nor discovery config."""
+    clock_now = NOW + timedelta(hours=1) - timedelta(seconds=2)
+    profile = {"max_clock_skew_seconds": 3600}
+    collector = Collector(broker.port, "chorus/+/setpoint", "chorus/+/error")
+    try:
+        with fleet_thread(
+            chorus_url, broker.port, {"a": profile}, clock=lambda: clock_now,
+            discovery_prefix="homeassistant",
+        ):  # fmt: skip
+            collector.publish("chorus/a/readings", _reading_at(NOW))
+            assert collector.wait_for(_setpoint_of("a", NOW)) is not None
+            assert _retained(broker.port, "chorus/a/setpoint") is not None
+            time.sleep(3.0)
+            assert _retained(broker.port, "chorus/a/setpoint") is None
+
+            # A home that joins by its retained config topic, then leaves.
+            collector.publish("chorus/b/config", json.dumps(profile), retain=True)
+            deadline = time.monotonic() + WAIT_S
+            while time.monotonic() < deadline:  # the config is read on the bridge's thread
+                collector.publish("chorus/b/readings", _reading_at(NOW))
+                if collector.wait_for(_setpoint_of("b", NOW), 0.5) is not None:
+                    break
+            discovery = "homeassistant/sensor/chorus_b_setpoint/config"
+            assert _retained(broker.port, discovery) is not None
+            collector.publish("chorus/b/config", "", retain=True)
+            deadline = time.monotonic() + WAIT_S
+            while time.monotonic() < deadline:
+                if _retained(broker.port, discovery) is None:
+                    break
+            assert _retained(broker.port, discovery) is None
+            assert _retained(broker.port, "chorus/b/setpoint") is None
+            assert _retained(broker.port, "chorus/b/diversity") is None
+    finally:
+        collector.close()
+
+
+def test_two_bridges_in_a_share_group_split_the_homes_answering_each_hour_once(
+    broker: Broker, chorus_url: str, tmp_path: Path
+) -> None:
+    homes = {f"h{i}": REPLAY for i in range(12)}
+    hours = [NOW + timedelta(hours=h) for h in range(3)]
+    stores = [HomeStore(tmp_path / f"bridge{i}.db") for i in range(2)]
+    collector = Collector(broker.port, "chorus/+/setpoint")
+    try:
+        with (
+            fleet_thread(chorus_url, broker.port, homes, client_id="b0", share_group="chorus",
+                         store=stores[0]) as first,
+            fleet_thread(chorus_url, broker.port, homes, client_id="b1", share_group="chorus",
+                         store=stores[1]) as second,
+        ):  # fmt: skip
+            for stamp in hours:
+                for home in homes:
+                    collector.client.publish(f"chorus/{home}/readings", _reading_at(stamp), qos=1)
+                for home in homes:
+                    assert collector.wait_for(_setpoint_of(home, stamp)) is not None, home
+            decided = (first.fleet.decided, second.fleet.decided)
+        rows = stores[0].hours() + stores[1].hours()
+        expected = sorted((h, epoch_seconds(s)) for h in homes for s in hours)
+        assert sorted(rows) == expected  # every hour answered, none twice (across both bridges)
+        assert sum(decided) == len(expected) and min(decided) > 0, decided  # both took a share
+        assert collector.count("chorus/h0/setpoint") == len(hours)
+    finally:
+        collector.close()
+        for store in stores:
+            store.close()
+
+
+# ---- kill -9 mid-hour, restart on the same --state-db --------------------------------------------
+
+FLEET_HOMES = 30
+_DECIDED = re.compile(r"answered \d+ readings: (\d+) decided")
+
+
+def _fleet_process(
+    broker_port: int, chorus_url: str, homes_file: Path, state_db: Path, log: Path
+) -> subprocess.Popen[bytes]:
+    command = [
+        sys.executable, "-m", "chorus.cli", "bridge", "mqtt", "--homes", str(homes_file),
+        "--broker", f"mqtt://127.0.0.1:{broker_port}", "--url", chorus_url,
+        "--client-id", "fleet-restart", "--state-db", str(state_db), "--no-clock-check",
+        "--deadline", str(DEADLINE_S), "--no-discovery", "--max-batch", "4",
+        "--batch-wait-ms", "20",
+    ]  # fmt: skip
+    with log.open("ab") as handle:
+        return subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT)
+
+
+def test_kill_9_mid_hour_then_restart_answers_every_hour_once(
+    broker: Broker, chorus_url: str, tmp_path: Path
+) -> None:
+    homes = [f"k{i}" for i in range(FLEET_HOMES)]
+    homes_file = tmp_path / "homes.json"
+    homes_file.write_text(json.dumps([{"home": h} for h in homes]))
+    state_db, log = tmp_path / "state.db", tmp_path / "fleet.log"
+    hours = [NOW + timedelta(hours=h) for h in range(3)]
+    collector = Collector(broker.port, "chorus/+/setpoint", "chorus/+/error")
+    bridge = _fleet_process(broker.port, chorus_url, homes_file, state_db, log)
+    try:
+        for index, stamp in enumerate(hours):
+            if index == 0:  # the bridge's session must exist before readings are queued for it
+                deadline = time.monotonic() + 3 * WAIT_S
+                while collector.wait_for(_setpoint_of(homes[0], stamp), 0.5) is None:
+                    assert time.monotonic() < deadline, log.read_text()[-2000:]
+                    collector.publish(f"chorus/{homes[0]}/readings", _reading_at(stamp))
+            for home in homes:
+                collector.client.publish(f"chorus/{home}/readings", _reading_at(stamp), qos=1)
+            if index == 1:  # mid-hour: some homes answered, the rest queued or in a batch
+                assert collector.wait_for(_setpoint_of(homes[0], stamp)) is not None
+                bridge.send_signal(signal.SIGKILL)
+                bridge.wait(timeout=WAIT_S)
+                answered_before = sum(
+                    collector.wait_for(_setpoint_of(h, stamp), 0) is not None for h in homes
+                )
+                bridge = _fleet_process(broker.port, chorus_url, homes_file, state_db, log)
+            for home in homes:
+                found = collector.wait_for(_setpoint_of(home, stamp), 3 * WAIT_S)
+                assert found is not None, (home, stamp, log.read_text()[-2000:])
+            if index == 1:  # every home sends the hour again, and one the hour before: the
+                # restarted bridge knows from the database what was answered before the kill
+                for home in homes:
+                    collector.client.publish(f"chorus/{home}/readings", _reading_at(stamp), qos=1)
+                collector.publish(f"chorus/{homes[-1]}/readings", _reading_at(hours[0]))
+                stale = collector.wait_for(
+                    lambda t, b: t == f"chorus/{homes[-1]}/error"
+                    and "older than the last hour answered" in b["message"]
+                )
+                assert stale is not None
+    finally:
+        stop_process(bridge)  # type: ignore[arg-type]
+        collector.close()
+    assert answered_before < FLEET_HOMES  # killed mid-hour: some of its homes still waited
+    store = HomeStore(state_db)
+    expected = sorted((h, epoch_seconds(s)) for h in homes for s in hours)
+    assert sorted(store.hours()) == expected  # none lost
+    text = log.read_text()
+    assert "was already stored" not in text  # no hour decided again after the restart
+    # The killed process may have decided (and stored) a batch it never got to log.
+    assert sum(int(n) for n in _DECIDED.findall(text)) <= len(expected)
+    # Every setpoint a home got for an hour is the same answer (a redelivery re-sends it).
+    for home in homes:
+        for stamp in hours:
+            bodies = {
+                json.dumps(b, sort_keys=True)
+                for t, b in collector.messages
+                if _setpoint_of(home, stamp)(t, b)
+            }
+            assert len(bodies) == 1, (home, stamp, bodies)
