@@ -37,6 +37,7 @@ chorus_url = test_bridge_mqtt.chorus_url  # the module-scoped real server fixtur
 NOW = datetime(2023, 1, 1, 13, tzinfo=UTC)
 REPLAY = {"max_clock_skew_seconds": None}
 """Profile of a replayed home: any timestamp (the readings are of 2023)."""
+LIMITS = FleetLimits()
 ON_TIME_S = 5.0
 """A reading of a well-behaved home is answered within this, flood or not (deadline: 10 s)."""
 
@@ -64,7 +65,7 @@ def fleet_thread(
     store: HomeStore | None = None,
     discovery_prefix: str | None = None,
     clock: Any = None,
-    limits: FleetLimits = FleetLimits(),
+    limits: FleetLimits = LIMITS,
 ) -> Iterator[MqttFleet]:
     """An `MqttFleet` serving `homes` in a thread, connected; stopped (bounded) on exit."""
     with ChorusClient(chorus_url) as client:
@@ -129,10 +130,10 @@ def test_three_homes_garbage_flood_and_fine_on_one_bridge(broker: Broker, chorus
             )
             assert limited is not None
             time.sleep(0.5)  # let the flood's tail arrive
-            assert collector.count("chorus/flood/error") == 1  # one error per burst, not per message
+            assert collector.count("chorus/flood/error") == 1  # one per burst, not per message
             flood_answers = runner.fleet.homes["flood"].decisions
-            assert 1 <= flood_answers <= FleetLimits().burst
-            assert runner.fleet.dropped >= 200 - FleetLimits().burst
+            assert 1 <= flood_answers <= LIMITS.burst
+            assert runner.fleet.dropped >= 200 - LIMITS.burst
             assert runner.fleet.homes["fine"].decisions == 1
     finally:
         collector.close()
@@ -266,8 +267,10 @@ def test_kill_9_mid_hour_then_restart_answers_every_hour_once(
                     collector.client.publish(f"chorus/{home}/readings", _reading_at(stamp), qos=1)
                 collector.publish(f"chorus/{homes[-1]}/readings", _reading_at(hours[0]))
                 stale = collector.wait_for(
-                    lambda t, b: t == f"chorus/{homes[-1]}/error"
-                    and "older than the last hour answered" in b["message"]
+                    lambda t, b: (
+                        t == f"chorus/{homes[-1]}/error"
+                        and "older than the last hour answered" in b["message"]
+                    )
                 )
                 assert stale is not None
     finally:

@@ -202,7 +202,7 @@ def test_a_setpoint_is_valid_until_the_end_of_its_hour_and_expires_then(
     assert expiry_seconds(setpoint, NOW + timedelta(minutes=2)) == 58 * 60
     assert expiry_seconds(setpoint, NOW + timedelta(hours=2)) == 1  # never 0 ("never expires")
     # The idle answer of a bad reading holds until the end of the clock's hour.
-    error, idle = bridge.handle("{not json")
+    _, idle = bridge.handle("{not json")
     assert json.loads(idle.payload)["valid_until"] == "2023-01-01T14:00:00+00:00"
     # Removal clears every retained topic the home had: empty retained payloads.
     cleared = bridge.clear("homeassistant")
@@ -288,13 +288,14 @@ def test_discovery_templates_render_nulls_unavailable_and_states_within_255(
         return str(environment.from_string(template).render(value_json=json.loads(payload)))
 
     sigma = configs["sigma_cv"]
-    (bridge_availability, value_availability) = sigma["availability"]
+    value_availability = sigma["availability"][1]
     assert render(value_availability["value_template"], diversity.payload) == "offline"
     spread = configs["action_std"]["availability"][1]["value_template"]
     assert render(spread, diversity.payload) == "online"
-    assert float(render(configs["setpoint"]["value_template"], setpoint.payload)) == json.loads(
-        setpoint.payload
-    )["power_w"]
+    assert (
+        float(render(configs["setpoint"]["value_template"], setpoint.payload))
+        == json.loads(setpoint.payload)["power_w"]
+    )
     assert render(configs["source"]["value_template"], setpoint.payload) == "server"
     long_error = json.dumps({"timestamp": None, "field": None, "message": "x" * 1000})
     assert len(render(configs["error"]["value_template"], long_error)) == MAX_STATE_CHARS
