@@ -29,11 +29,19 @@ Topics, with the default prefix ``chorus`` and home ``ID`` (`Topics.for_home`):
 topic                    direction  payload (JSON)
 =======================  =========  ================================================================
 chorus/ID/readings       in         a reading (`clients.home.features`)
-chorus/ID/setpoint       out, ret.  timestamp, power_w (+ charge), action, source, reason, model
-chorus/ID/diversity      out, ret.  timestamp, action_std (D^a), sigma_cv (D^σ; null if none)
+chorus/ID/setpoint       out, ret.  timestamp, valid_until, power_w (+ charge), action, source,
+                                    reason, model
+chorus/ID/diversity      out, ret.  timestamp, valid_until, action_std (D^a), sigma_cv (D^σ;
+                                    null if none)
 chorus/ID/error          out        timestamp (null if unreadable), field, message
 chorus/ID/availability   out, ret.  ``online`` / ``offline`` (last will)
 =======================  =========  ================================================================
+
+A setpoint acts on the hour that starts at its reading's timestamp, so it is ``valid_until``
+the end of that hour; the retained setpoint and diversity carry MQTT 5's message expiry to that
+instant (when the clock check is on: replays' hours lie in the past), and Home Assistant's
+entities ``expire_after`` an hour, so a device that subscribes late never acts on last hour's
+power. One bridge for many homes: `clients.home.fleet`.
 """
 
 from __future__ import annotations
@@ -297,11 +305,19 @@ class HomeBridge:
             return self._refuse(stamp, error)
         return Pending(stamp, observation, reading)
 
-    def answer(self, pending: Pending, decision: Decision) -> list[Message]:
-        """The setpoint and diversity for `pending`'s hour, recorded (and stored) as answered."""
+    def answer(
+        self, pending: Pending, decision: Decision, power_w: float | None = None
+    ) -> list[Message]:
+        """The setpoint and diversity for `pending`'s hour, recorded (and stored) as answered.
+
+        `power_w`: the setpoint of `decision` at `pending`'s SoC when the caller computed it
+        already (`setpoint_w` over a whole batch at once); None: computed here."""
         self.decisions += 1
-        soc = float(pending.observation[_SOC_INDEX])
-        messages = self._answer(pending.stamp, decision, soc)
+        if power_w is None:
+            power_w = float(
+                setpoint_w(float(decision.action[0]), self.soc(pending), self.config.battery)
+            )
+        messages = self._answer(pending.stamp, decision, power_w)
         if self.store is not None:  # committed before anything is published (store docstring)
             stored = tuple(m.stored() for m in messages)
             if not self.store.put(self.config.home, pending.stamp, pending.reading, stored):
@@ -339,9 +355,13 @@ class HomeBridge:
         the clock; never for replays (no clock check), whose hours lie in the past."""
         return None if self.config.max_clock_skew_seconds is None else valid_until
 
-    def _answer(self, stamp: datetime, decision: Decision, soc: float) -> list[Message]:
+    @staticmethod
+    def soc(pending: Pending) -> float:
+        """The battery's SoC at the end of `pending`'s hour (the setpoint's starting point)."""
+        return float(pending.observation[_SOC_INDEX])
+
+    def _answer(self, stamp: datetime, decision: Decision, power: float) -> list[Message]:
         action = float(decision.action[0])
-        power = float(setpoint_w(action, soc, self.config.battery))
         topics = self.config.topics
         valid_until = stamp + SETPOINT_VALIDITY
         setpoint = {

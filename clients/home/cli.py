@@ -186,6 +186,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
         return 2
     prefix = None if args.no_discovery else args.discovery_prefix
+    if args.home is not None and (args.homes is not None or args.share_group is not None):
+        print(
+            "chorus bridge mqtt: --home serves one home; --homes and --share-group a fleet "
+            "(leave out --home)",
+            file=sys.stderr,
+        )
+        return 2
     if args.home is None:
         try:
             runner: Any = _build_fleet(args, bridge, broker, prefix)

@@ -71,7 +71,7 @@ from clients.home.bridge import (
     publish,
 )
 from clients.home.features import MAX_SHOWN_CHARS, ReadingError, clip, shown
-from clients.home.setpoints import HomeBattery
+from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.home.store import HomeStore
 
 log = logging.getLogger("chorus.bridge.fleet")
@@ -418,15 +418,24 @@ class Fleet:
             else:
                 group = groups.setdefault(id(bridge.controller), (bridge.controller, []))
                 group[1].append((bridge, checked))
-        store_writes = self.store.transaction() if self.store is not None else _nothing()
-        with store_writes:
-            for controller, pending in groups.values():
-                observations = np.stack([p.observation for _, p in pending]).astype(np.float64)
-                self.batch_sizes[len(pending)] += 1
-                decisions: list[Decision] = controller.decide_batch(observations)
-                for (bridge, checked), decision in zip(pending, decisions, strict=True):
-                    messages += bridge.answer(checked, decision)
-                self.decided += len(pending)
+        decided: list[tuple[HomeBridge, Pending, Decision, float]] = []
+        for controller, pending in groups.values():
+            observations = np.stack([p.observation for _, p in pending]).astype(np.float64)
+            self.batch_sizes[len(pending)] += 1
+            decisions = controller.decide_batch(observations)  # bounded by its deadline
+            # Every home of a group has this battery: its setpoints in one vectorised step.
+            battery = pending[0][0].config.battery
+            actions = np.array([float(d.action[0]) for d in decisions])
+            socs = np.array([HomeBridge.soc(p) for _, p in pending])
+            powers = setpoint_w(actions, socs, battery).tolist()
+            decided += [
+                (b, p, d, w) for (b, p), d, w in zip(pending, decisions, powers, strict=True)
+            ]
+        # One commit for the whole round, after the calls (no lock held over the network).
+        with self.store.transaction() if self.store is not None else _nothing():
+            for bridge, checked, decision, power_w in decided:
+                messages += bridge.answer(checked, decision, power_w)
+        self.decided += len(decided)
         return messages
 
     def discovery(self, prefix: str) -> list[Message]:
@@ -646,6 +655,23 @@ class MqttFleet:
                 self.fleet.batch_sizes.total() - calls,
             )
 
+    def _survive(self, items: list[_Inbound], error: Exception) -> None:
+        """Log one line about a batch `_handle` failed on, and answer each of its readings as
+        the single-home bridge answers a message it failed on (error and idle setpoint)."""
+        log.error(
+            "%s on a batch of %d messages: %s",
+            type(error).__name__,
+            len(items),
+            clip(str(error), 300),
+        )
+        for item in items:
+            bridge = self.fleet.homes.get(item.home)
+            if item.kind == "readings" and bridge is not None:
+                try:
+                    self._publish(bridge.unhandled(error))
+                except Exception:  # the bridge must outlive this batch too
+                    log.exception("could not answer a reading of the failed batch")
+
     def run(self, max_decisions: int | None = None) -> None:
         """Connect and answer readings until `stop()` (or `max_decisions` hours answered)."""
         broker = self.broker
@@ -675,12 +701,7 @@ class MqttFleet:
                 try:
                     self._handle(items)
                 except Exception as error:  # one batch must never end the bridge
-                    log.error(
-                        "%s on a batch of %d messages: %s",
-                        type(error).__name__,
-                        len(items),
-                        clip(str(error), 300),
-                    )
+                    self._survive(items, error)
                 for item in items:  # stored and published (or refused): the broker may forget it
                     self._ack(item.mid, item.qos)
         finally:

@@ -15,6 +15,7 @@ inverse of the request, a = P·1 h / C, before those limits.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,9 +60,10 @@ class HomeBattery:
         if not 0 < self.depth_of_discharge <= 1 or not 0 < self.efficiency <= 1:
             raise ValueError("battery depth_of_discharge and efficiency must be in (0, 1]")
 
-    @property
+    @functools.cached_property
     def params(self) -> BatteryParams:
-        """The simulator's parameters for this battery (CityLearn defaults for the rest)."""
+        """The simulator's parameters for this battery (CityLearn defaults for the rest); made
+        once per battery (a fleet bridge asks for every home's every hour)."""
         spec = BatterySpec(
             capacity_kwh=self.capacity_kwh,
             nominal_power_kw=self.nominal_power_kw,

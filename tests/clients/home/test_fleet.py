@@ -211,7 +211,7 @@ def test_two_bridges_in_a_share_group_split_the_homes_answering_each_hour_once(
             store.close()
 
 
-# ---- kill -9 mid-hour, restart on the same --state-db --------------------------------------------
+# ---- kill -9 mid-hour, restart on the same --state-db ---------------------------------------
 
 FLEET_HOMES = 30
 _DECIDED = re.compile(r"answered \d+ readings: (\d+) decided")
@@ -293,3 +293,93 @@ def test_kill_9_mid_hour_then_restart_answers_every_hour_once(
                 if _setpoint_of(home, stamp)(t, b)
             }
             assert len(bodies) == 1, (home, stamp, bodies)
+
+
+# ---- Fleet.handle_batch without a broker ---------------------------------------------------
+
+
+def test_a_batch_decides_each_home_once_per_hour_one_call_per_battery(chorus_url: str) -> None:
+    with ChorusClient(chorus_url) as client:
+        fleet = Fleet(client, ControllerConfig(deadline_seconds=DEADLINE_S))
+        fleet.add("a", REPLAY)
+        fleet.add("b", REPLAY | {"capacity_kwh": 10.0})
+        later = NOW + timedelta(hours=1)
+        items = [
+            ("a", _reading_at(NOW)), ("a", _reading_at(NOW)), ("a", _reading_at(later)),
+            ("b", _reading_at(NOW)), ("ghost", _reading_at(NOW)),
+        ]  # fmt: skip
+        messages = fleet.handle_batch(items)
+    setpoints = [json.loads(m.payload) for m in messages if m.topic.endswith("/setpoint")]
+    assert [(m["timestamp"], m["source"]) for m in setpoints] == [
+        (NOW.isoformat(), "server"),  # a and b in round 1: one call each (two batteries)
+        (NOW.isoformat(), "server"),
+        (NOW.isoformat(), "server"),  # a's repeat in round 2: the same answer, no decision
+        (later.isoformat(), "server"),  # a's next hour in round 3
+    ]
+    assert setpoints[0] == setpoints[2]
+    assert fleet.decided == 3 and fleet.dropped == 1
+    assert fleet.homes["a"].decisions == 2 and fleet.homes["b"].decisions == 1
+    assert fleet.batch_sizes == {1: 3}
+    assert fleet.homes["a"].controller is not fleet.homes["b"].controller
+
+
+def test_a_failed_batch_falls_back_per_home_on_its_own_reading() -> None:
+    """No server (a closed port): every home of the batch gets the fallback rule's action for
+    its own observation and battery, not one answer for all."""
+    import numpy as np
+
+    from clients.home.features import build_observation
+    from clients.sim.baselines import POLICIES, for_capacity
+
+    stamps = {
+        "idle": NOW.replace(hour=3),
+        "charge": NOW.replace(hour=11),
+        "big": NOW.replace(hour=11),
+    }
+    with ChorusClient("http://127.0.0.1:9") as client:
+        fleet = Fleet(client, ControllerConfig(deadline_seconds=1.0))
+        for home in stamps:
+            fleet.add(home, REPLAY | ({"capacity_kwh": 13.5} if home == "big" else {}))
+        messages = fleet.handle_batch([(h, _reading_at(s)) for h, s in stamps.items()])
+    actions = {}
+    for message in messages:
+        body = json.loads(message.payload)
+        if message.topic.endswith("/setpoint"):
+            assert (body["source"], body["reason"]) == ("fallback", "connection")
+            actions[message.topic.split("/")[1]] = body["action"]
+    for home, stamp in stamps.items():
+        observation = build_observation(json.loads(_reading_at(stamp)))[None].astype(np.float32)
+        capacity = 13.5 if home == "big" else 6.4
+        rule = for_capacity(POLICIES["rbc_tou"], capacity)(observation).reshape(-1)[0]
+        assert actions[home] == pytest.approx(float(np.clip(rule, -1.0, 1.0)))
+    assert len(set(actions.values())) > 1  # the homes' own answers, not one broadcast
+
+
+@pytest.mark.parametrize(
+    ("arguments", "names"),
+    [
+        (["--home", "h1", "--homes", "HOMES"], "--home serves one home; --homes and --share-group"),
+        (["--homes", "HOMES", "--share-group", "g"], "--share-group needs --client-id"),
+        (["--homes", "MISSING"], "cannot read --homes"),
+        (["--homes", "BAD"], "--homes: home 'h1': unknown timezone"),
+        (["--homes", "HOMES", "--readings-topic", "x/y"], "--readings-topic is for one --home"),
+        (["--homes", "HOMES", "--state-db", "NOTADB"], "cannot open the state database"),
+    ],
+)
+def test_bad_fleet_options_exit_2_with_one_line(
+    tmp_path: Path, arguments: list[str], names: str
+) -> None:
+    (tmp_path / "homes.json").write_text(json.dumps([{"home": "h1"}]))
+    (tmp_path / "bad.json").write_text(json.dumps([{"home": "h1", "timezone": "Mars/Base"}]))
+    (tmp_path / "not.db").write_bytes(b"not SQLite at all" * 100)
+    paths = {"HOMES": "homes.json", "MISSING": "missing.json", "BAD": "bad.json",
+             "NOTADB": "not.db"}  # fmt: skip
+    arguments = [str(tmp_path / paths[a]) if a in paths else a for a in arguments]
+    run = subprocess.run(
+        [sys.executable, "-m", "chorus.cli", "bridge", "mqtt", "--broker", "mqtt://127.0.0.1:1",
+         *arguments],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.startswith("chorus bridge mqtt: ") and run.stderr.count("\n") == 1
+    assert names in run.stderr
