@@ -5,11 +5,13 @@ a window (compressed time: the top of each hour lasts `--window-s`); the bridge
 (``python -m chorus bridge mqtt --homes FILE``, its own process) answers them in ``/act/batch``
 calls to one ``python -m chorus serve`` worker. Per N it prints: setpoints received / expected,
 p50 and p99 from publishing a reading to receiving its setpoint, the share inside the deadline,
-setpoints of the server (not the fallback), the bridge's RSS (total and per home) and CPU share,
-and the batch sizes. With ``--bridges 2`` two bridges share the homes through the MQTT 5 shared
-subscription ``$share/chorus/chorus/+/readings`` (``--share-group``), each with its own state
-database; afterwards the two databases together must hold every (home, hour) exactly once, and
-every (home, hour) must have received exactly one setpoint.
+setpoints of the server (not the fallback), the bridge's RSS (total and per home), its CPU
+(share of one core over the run, and CPU milliseconds per reading: what bounds one bridge core at
+about 1000 / that readings per second, whatever else shares the machine) and the batch sizes.
+With ``--bridges 2`` two bridges share the homes through the MQTT 5 shared subscription
+``$share/chorus/chorus/+/readings`` (``--share-group``), each with its own state database;
+afterwards the two databases together must hold every (home, hour) exactly once, and every
+(home, hour) must have received exactly one setpoint.
 
 Homes are simulated by a few MQTT clients of this process (the broker's load per message is what
 a home's own connection would cost; the bridge cannot tell the difference). Every reading is
@@ -202,6 +204,7 @@ class Row:
     rss_mib: float
     rss_per_home_kib: float
     cpu_share: float
+    cpu_ms_per_reading: float
     batch_mean: float
     batch_max: int
     duplicates: int
@@ -285,6 +288,7 @@ def run_once(n: int, bridges: int, args: argparse.Namespace, chorus_url: str, wo
         rss_mib=rss / 1024,
         rss_per_home_kib=rss / n,
         cpu_share=cpu_s / wall_s,
+        cpu_ms_per_reading=1000 * cpu_s / len(keys),
         batch_mean=statistics.fmean(batches) if batches else 0.0,
         batch_max=max(batches, default=0),
         duplicates=sum(c - 1 for c in collector.count.values() if c > 1),
@@ -353,7 +357,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(
                 f"{'homes':>6} {'bridges':>7} {'answered':>13} {'p50 s':>7} {'p99 s':>7} "
                 f"{'<=deadline':>10} {'server':>7} {'RSS MiB':>8} {'KiB/home':>9} "
-                f"{'CPU':>5} {'batch mean/max':>15} {'dup':>4} {'db once':>7}",
+                f"{'CPU':>5} {'CPU ms/rd':>9} {'batch mean/max':>15} {'dup':>4} {'db once':>7}",
                 flush=True,
             )
             for bridges in args.bridges:
@@ -364,6 +368,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         f"{row.p50_s:>7.3f} {row.p99_s:>7.3f} {row.inside:>10.1%} "
                         f"{row.server_share:>7.1%} {row.rss_mib:>8.1f} "
                         f"{row.rss_per_home_kib:>9.1f} {row.cpu_share:>5.0%} "
+                        f"{row.cpu_ms_per_reading:>9.2f} "
                         f"{row.batch_mean:>8.1f}/{row.batch_max:<6} {row.duplicates:>4} "
                         f"{'-' if row.db_rows_ok is None else row.db_rows_ok!s:>7}",
                         flush=True,
