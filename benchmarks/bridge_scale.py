@@ -275,6 +275,10 @@ def run_once(n: int, bridges: int, args: argparse.Namespace, chorus_url: str, wo
             with sqlite3.connect(path) as db:
                 rows.update(db.execute("SELECT home, hour_utc FROM hours").fetchall())
         db_ok = len(rows) == len(keys) and set(rows.values()) == {1}
+        if not db_ok:
+            twice = sum(c > 1 for c in rows.values())
+            print(f"  databases: {len(rows)} of {len(keys)} (home, hour) rows, {twice} twice",
+                  file=sys.stderr)  # fmt: skip
     total = sum(collector.sources.values())
     return Row(
         homes=n,
@@ -346,9 +350,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-wait-ms", type=float, default=50.0)
     parser.add_argument("--settle-s", type=float, default=3.0, help="wait after the bridges start")
     parser.add_argument("--hour-timeout-s", type=float, default=120.0)
+    parser.add_argument("--keep", default=None, help="keep logs and databases in this folder")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="chorus-bridge-scale-") as tmp:
-        work = Path(tmp)
+        work = Path(args.keep or tmp)
+        work.mkdir(parents=True, exist_ok=True)
         port = free_port()
         serve = [sys.executable, "-m", "chorus", "serve", "--port", str(port), "--workers", "1",
                  "--log-level", "warning"]  # fmt: skip

@@ -59,6 +59,7 @@ from clients.home.bridge import (
     CLIENT_ID_PREFIX,
     DEFAULT_DISCOVERY_PREFIX,
     DEFAULT_MAX_CLOCK_SKEW_SECONDS,
+    MAX_PAYLOAD_BYTES,
     OFFLINE,
     ONLINE,
     BrokerConfig,
@@ -603,6 +604,9 @@ class MqttFleet:
                 self._publish(self.fleet.remove(home, self.discovery_prefix))
             return
         try:
+            if len(item.payload) > MAX_PAYLOAD_BYTES:
+                raise ProfileError(None, f"config has {len(item.payload)} bytes; at most "
+                                   f"{MAX_PAYLOAD_BYTES}")  # fmt: skip
             profile = json.loads(item.payload)
             bridge = self.fleet.add(home, profile)
         except (ValueError, RecursionError) as error:

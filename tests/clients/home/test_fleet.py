@@ -176,6 +176,12 @@ def test_a_late_subscriber_never_gets_last_hours_setpoint_and_removal_clears_it(
             assert _retained(broker.port, discovery) is None
             assert _retained(broker.port, "chorus/b/setpoint") is None
             assert _retained(broker.port, "chorus/b/diversity") is None
+
+            # A bad config is answered on the home's error topic, naming the key.
+            collector.publish("chorus/c/config", json.dumps({"capacity_kwh": -1}))
+            bad = collector.wait_for(lambda t, _: t == "chorus/c/error")
+            assert bad is not None and bad[1]["field"] == "capacity_kwh", bad
+            assert "bad config" in bad[1]["message"]
     finally:
         collector.close()
 
