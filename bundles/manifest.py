@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
+import stat
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal, Self
 
@@ -51,11 +54,24 @@ non-negative rows summing to 1, for the ``raw`` head any finite weights (``gatin
 ``planner.onnx`` has the graph of a one-member deterministic bundle: input ``observation``, output
 ``action`` float32 ``[batch, 1, action_dim]`` (``planner.blend``)."""
 
+MAX_MANIFEST_BYTES = 4 * 1024 * 1024
+"""Largest ``manifest.json`` read (the embedded 20-member one is 34 kB)."""
+MAX_GRAPH_BYTES = 256 * 1024 * 1024
+"""Largest graph file read; a bundle near it needs a memory limit well above deploy/k8s's."""
+
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 """Bundle names: a directory name that cannot climb out of the model repository (no ``/``, no
 leading ``.``)."""
 
 _SHA256_PATTERN = r"^[0-9a-f]{64}$"
+
+NEUTRAL_INPUT = 0.0
+"""The value the service gives an observation the bundle's graphs do not read, when a by-name
+observation leaves it out (`Manifest.inputs`). Any finite value gives the same answer: a format 2
+``onnx`` member gathers only its ``inputs`` columns, and an ``mlp`` member multiplies an unread
+column (after its z-score, finite for a finite value) by exact-zero first-layer weights. 0.0 is
+finite whatever the z-score, and is what the load-time test observation of `service.runtime`
+uses."""
 
 
 class BundleError(Exception):
@@ -170,6 +186,21 @@ class PlannerSpec(_Strict):
     """Free-form provenance (what it was fitted on, how the blend was chosen)."""
 
 
+class InputsSpec(_Strict):
+    """Which observations a bundle's graphs read (design §2, "Inputs"), derived from its manifest.
+
+    Not a field of ``manifest.json``: `Manifest.inputs` derives it from what every manifest already
+    records, so old bundles declare it too. ``GET /v1/models/{name}`` reports it as ``inputs``.
+    """
+
+    required: list[str]
+    """Names an observation must give: those some graph of the bundle reads, in graph order."""
+    unread: list[str]
+    """Names no graph reads: a by-name observation may leave them out (filled with `neutral`)."""
+    neutral: float = NEUTRAL_INPUT
+    """What a left-out unread name is filled with (`NEUTRAL_INPUT`); it cannot change the answer."""
+
+
 class Manifest(_Strict):
     """``manifest.json``, format version 1 or 2 (design §2)."""
 
@@ -274,6 +305,33 @@ class Manifest(_Strict):
                     "architecture"
                 )
 
+    @cached_property
+    def inputs(self) -> InputsSpec:
+        """The observations the graphs read (required) and those they do not (unread).
+
+        Format 1 members read every observation (their masks are not recorded). Format 2 members
+        read their recorded ``inputs``; ``gating.onnx`` and ``planner.onnx`` record none, so a
+        bundle carrying either reads every observation.
+        """
+        names = self.observation.names
+        if (
+            self.format_version == FORMAT_VERSION
+            or self.has_gating
+            or self.has_planner
+            or any(not isinstance(m, MemberSpecV2) for m in self.members)
+        ):
+            return InputsSpec(required=list(names), unread=[])
+        read = {name for m in self.members if isinstance(m, MemberSpecV2) for name in m.inputs}
+        return InputsSpec(
+            required=[n for n in names if n in read],
+            unread=[n for n in names if n not in read],
+        )
+
+    @cached_property
+    def observation_index(self) -> dict[str, int]:
+        """Observation name → its column in the graph input."""
+        return {name: index for index, name in enumerate(self.observation.names)}
+
     @property
     def deterministic_members(self) -> list[int]:
         """Indices of the members without σ."""
@@ -358,7 +416,7 @@ def read_manifest(bundle_dir: Path) -> Manifest:
     """
     path = bundle_dir / MANIFEST_FILE
     try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
+        raw = json.loads(read_regular_file(path, MAX_MANIFEST_BYTES, str(path)).decode("utf-8"))
     except FileNotFoundError as exc:
         raise BundleError(f"{path} is missing") from exc
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -386,7 +444,7 @@ def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
     for file_name, expected in manifest.files.items():
         path = bundle_dir / file_name
         try:
-            data = path.read_bytes()
+            data = read_regular_file(path, MAX_GRAPH_BYTES, file_name)
         except FileNotFoundError as exc:
             raise BundleError(f"{file_name} is listed in the manifest but missing") from exc
         except OSError as exc:
@@ -402,6 +460,52 @@ def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
         if (bundle_dir / optional).exists() and optional not in manifest.files:
             raise BundleError(f"{optional} is present but not listed in the manifest's files")
     return contents
+
+
+def read_regular_file(path: Path, max_bytes: int, label: str) -> bytes:
+    """The contents of ``path`` (symlinks followed): a regular file of at most ``max_bytes``.
+
+    Opened non-blocking and checked with ``fstat`` on the open descriptor, so a FIFO, device or
+    directory put in a bundle never blocks the reader (it is refused at once), and what is checked
+    is what is read, even if the name is swapped meanwhile.
+
+    Args:
+        path: The file.
+        max_bytes: Larger files are refused before reading.
+        label: How messages name the file.
+
+    Raises:
+        FileNotFoundError: Nothing at ``path`` (or a dangling symlink).
+        BundleError: Not a regular file, or larger than ``max_bytes``.
+        OSError: It cannot be opened or read.
+    """
+    descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    try:
+        info = os.fstat(descriptor)
+        if not stat.S_ISREG(info.st_mode):
+            raise BundleError(f"{label} is not a regular file ({_file_kind(info.st_mode)})")
+        if info.st_size > max_bytes:
+            raise BundleError(
+                f"{label} has {info.st_size} bytes, more than the {max_bytes} allowed"
+            )
+        with open(descriptor, "rb", closefd=False) as file:
+            data = file.read(max_bytes + 1)
+    finally:
+        os.close(descriptor)
+    if len(data) > max_bytes:  # it grew after fstat
+        raise BundleError(f"{label} has more than the {max_bytes} bytes allowed")
+    return data
+
+
+def _file_kind(mode: int) -> str:
+    kinds = {
+        stat.S_ISFIFO: "a FIFO",
+        stat.S_ISDIR: "a directory",
+        stat.S_ISCHR: "a character device",
+        stat.S_ISBLK: "a block device",
+        stat.S_ISSOCK: "a socket",
+    }
+    return next((kind for test, kind in kinds.items() if test(mode)), "not a plain file")
 
 
 def _describe(exc: ValidationError) -> str:

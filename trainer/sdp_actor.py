@@ -5,22 +5,20 @@
     python -m trainer.sdp_actor --out mine.onnx --history home.csv --capacity-kwh 10  # own data
     chorus compose spec.json --out service/models/sdp    # spec: {"onnx": "sdp.onnx"}
 
-The graph computes what `clients.sim.sdp.SdpPolicy.__call__` computes, in float64 from the
-float32 observation: the same tables, candidates, battery model, tie rule and clip, so the
-served action equals the numpy policy's to float rounding (`tests/clients/sim/test_sdp.py` compares
-them).
-Non-finite rows, which the numpy policy answers with 0, never reach it: the service refuses
-them with a 4xx.
-``--history FILE`` (repeatable: one file per home, or per stretch of one) fits it on a home's own
-hourly record instead of fold 1's sources: a CSV whose header names at least
+The graph computes what `clients.sim.sdp.SdpPolicy.__call__` computes, in float64 from the float32
+observation: the same tables, candidates, battery model, tie rule and clip, so the served action
+equals the numpy policy's to float rounding (`tests/clients/sim/test_sdp.py` compares them).
+Non-finite rows, which the numpy policy answers with 0, never reach it: the service refuses them
+with a 4xx. ``--history FILE`` (repeatable: one file per home, or per stretch of one) fits it on a
+home's own hourly record instead of fold 1's sources: a CSV whose header names at least
 ``clients.sim.sdp.HISTORY_FIELDS`` — ``hour`` (1–24, CityLearn's), ``non_shiftable_load`` and
 ``solar_generation`` (kWh in the hour), ``electricity_pricing`` ($/kWh) and ``carbon_intensity``
-(kg/kWh) — one row per hour in time order; other columns are ignored, an empty cell is a gap.
-Pairs across a gap or a skipped hour are dropped (`clients.sim.sdp.history_pairs`), and every
-clock hour needs ``MIN_SAMPLES`` pairs, so about three weeks of record at the least. With
-``--fit-buildings`` too, the home's pairs are pooled with those buildings' train split:
-``research/training/sdp/own_history.md`` measured that pooled fit below both the home's own
-and the sources' alone.
+(kg/kWh) — one row per hour in time order; other columns are ignored, an empty cell is a gap. Pairs
+across a gap or a skipped hour are dropped (`clients.sim.sdp.history_pairs`), and every clock hour
+needs ``MIN_SAMPLES`` pairs, so about three weeks of record at the least. With ``--fit-buildings``
+too, the home's pairs are pooled with those buildings' train split:
+``research/training/sdp/own_history.md`` measured that pooled fit below both the home's own and the
+sources' alone.
 
 Its one input is ``[batch, 4]``: ``hour``, ``non_shiftable_load``, ``solar_generation`` and
 ``electrical_storage_soc``, declared in the file's ``chorus.*`` metadata
@@ -39,9 +37,17 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import onnx
-import torch
-from torch import Tensor, nn
+
+try:
+    import onnx
+    import torch
+    from torch import Tensor, nn
+except ModuleNotFoundError as missing:  # run as a script in an install without the train extra
+    if __name__ != "__main__":
+        raise
+    from trainer.extras import exit_missing
+
+    exit_missing("python -m trainer.sdp_actor", missing)
 
 from clients.sim.citylearn_data import OBSERVATION_NAMES, BatterySpec, load_building
 from clients.sim.sdp import (
@@ -192,29 +198,42 @@ def read_history(path: Path) -> np.ndarray:
         ValueError: an unreadable file, a header without one of ``HISTORY_FIELDS``, or a cell
             that is not a number (named by line and column).
     """
+    if not path.is_file():  # a FIFO would block the read, a directory fail with less to say
+        raise ValueError(f"{path}: no regular file there")
+    rows = []
     try:
-        with path.open(newline="", encoding="utf-8") as handle:
+        # utf-8-sig: spreadsheet programs start their CSV exports with a byte order mark.
+        with path.open(newline="", encoding="utf-8-sig") as handle:
             reader = csv.DictReader(handle)
             missing = [name for name in HISTORY_FIELDS if name not in (reader.fieldnames or [])]
             if missing:
                 raise ValueError(f"{path}: the header lacks {', '.join(missing)}")
-            rows = []
-            for line, record in enumerate(reader, start=2):
-                row = np.full(len(OBSERVATION_NAMES), np.nan)
-                for name in HISTORY_FIELDS:
-                    text = (record[name] or "").strip()
-                    try:
-                        row[OBSERVATION_NAMES.index(name)] = float(text) if text else np.nan
-                    except ValueError:
-                        raise ValueError(
-                            f"{path}, line {line}: {name} is {text!r}, not a number"
-                        ) from None
-                rows.append(row)
+            for record in reader:
+                rows.append(_history_row(record, path, reader.line_num))
     except OSError as exc:
         raise ValueError(f"{path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except csv.Error as exc:  # a field past csv.field_size_limit(), a NUL byte...
+        raise ValueError(f"{path}, line {reader.line_num + 1}: not CSV: {exc}") from None
     if not rows:
         raise ValueError(f"{path}: no rows after the header")
     return np.stack(rows)
+
+
+def _history_row(record: dict[str, str | None], path: Path, line: int) -> np.ndarray:
+    """One CSV record as an observation row: NaN where it records nothing."""
+    row = np.full(len(OBSERVATION_NAMES), np.nan)
+    for name in HISTORY_FIELDS:
+        text = (record[name] or "").strip()
+        try:
+            value = float(text) if text else np.nan
+        except ValueError:
+            raise ValueError(
+                f"{path}, line {line}: {name} is {text[:40]!r}, not a number"
+            ) from None
+        row[OBSERVATION_NAMES.index(name)] = value
+    return row
 
 
 def fit_history(
@@ -262,6 +281,8 @@ def main(argv: list[str] | None = None) -> int:
         "--power-kw", type=float, default=None, help="plan for this power limit (default: 5)"
     )
     args = parser.parse_args(argv)
+    if args.out.is_dir():  # refused before the fit's seconds, not after
+        parser.error(f"--out: {args.out} is a directory; name the .onnx file to write")
     try:
         buildings = parse_buildings(args.fit_buildings or "1-5")
         for name in ("capacity_kwh", "power_kw"):
@@ -289,7 +310,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     else:
         policy = fit_on(buildings, "train", spec=spec)
-    export(policy, args.out)
+    try:
+        export(policy, args.out)
+    except OSError as exc:  # a directory, a missing or read-only parent
+        parser.error(f"--out: cannot write {args.out}: {exc.strerror or exc}")
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 
