@@ -17,9 +17,12 @@ Homes are simulated by a few MQTT clients of this process (the broker's load per
 a home's own connection would cost; the bridge cannot tell the difference). Every reading is
 building 6's first test-split reading with the hour's timestamp, replayed (no clock check).
 
-The broker gets ``max_queued_messages 0`` and ``max_inflight_messages 0``: mosquitto's defaults
-(1000 queued, 20 in flight per client) drop readings beyond 1000 waiting for one subscriber,
-which a fleet at the top of the hour exceeds. A production broker for a fleet needs the same.
+The broker gets ``max_queued_messages 1000000`` and ``max_inflight_messages 0``: mosquitto's
+defaults (1000 queued, 20 in flight per client) drop readings beyond 1000 waiting for one
+subscriber, which a fleet at the top of the hour exceeds. ``max_queued_messages 0`` ("no
+maximum") is not used: with it, mosquitto 2.0.11 lost 1372 of 20 000 readings to two bridges of
+a share group at 10 000 homes (measured with this script; 0 lost with the finite limit). A
+production broker for a fleet needs the same settings.
 
 Run: ``python benchmarks/bridge_scale.py --homes 100 1000 10000`` (``--help`` for options).
 """
@@ -211,14 +214,15 @@ class Row:
     db_rows_ok: bool | None
 
 
-def broker_config(workdir: Path, port: int) -> Path:
+def broker_config(workdir: Path, port: int, inflight: int | None) -> Path:
     lines = [
         f"listener {port} 127.0.0.1",
         "allow_anonymous true",
         "persistence false",
-        "max_queued_messages 0",
-        "max_inflight_messages 0",
+        "max_queued_messages 1000000",
     ]
+    if inflight is not None:
+        lines.append(f"max_inflight_messages {inflight}")
     if os.geteuid() == 0:
         lines.append("user root")
     path = workdir / "mosquitto.conf"
@@ -237,7 +241,12 @@ def run_once(n: int, bridges: int, args: argparse.Namespace, chorus_url: str, wo
     reading = reading_from_observation(env.reset()[0], int(env.data_rows[0]))
     port = free_port()
     broker_log = work / f"mosquitto-{n}-{bridges}.log"
-    with started([MOSQUITTO, "-c", str(broker_config(work, port))], broker_log, port, "mosquitto"):
+    with started(
+        [MOSQUITTO, "-c", str(broker_config(work, port, args.broker_inflight))],
+        broker_log,
+        port,
+        "mosquitto",
+    ):
         collector = Collector(port)
         logs = [work / f"bridge-{n}-{bridges}-{b}.log" for b in range(bridges)]
         dbs = [work / f"state-{n}-{bridges}-{b}.db" for b in range(bridges)]
@@ -350,8 +359,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--batch-wait-ms", type=float, default=50.0)
     parser.add_argument("--settle-s", type=float, default=3.0, help="wait after the bridges start")
     parser.add_argument("--hour-timeout-s", type=float, default=120.0)
+    parser.add_argument(
+        "--broker-inflight",
+        type=int,
+        default=0,
+        help="mosquitto's max_inflight_messages (0: no maximum; -1: leave mosquitto's default)",
+    )
     parser.add_argument("--keep", default=None, help="keep logs and databases in this folder")
     args = parser.parse_args(argv)
+    if args.broker_inflight < 0:
+        args.broker_inflight = None
     with tempfile.TemporaryDirectory(prefix="chorus-bridge-scale-") as tmp:
         work = Path(args.keep or tmp)
         work.mkdir(parents=True, exist_ok=True)
