@@ -19,10 +19,11 @@ building 6's first test-split reading with the hour's timestamp, replayed (no cl
 
 The broker gets ``max_queued_messages 1000000`` and ``max_inflight_messages 0``: mosquitto's
 defaults (1000 queued, 20 in flight per client) drop readings beyond 1000 waiting for one
-subscriber, which a fleet at the top of the hour exceeds. ``max_queued_messages 0`` ("no
-maximum") is not used: with it, mosquitto 2.0.11 lost 1372 of 20 000 readings to two bridges of
-a share group at 10 000 homes (measured with this script; 0 lost with the finite limit). A
-production broker for a fleet needs the same settings.
+subscriber, which a fleet at the top of the hour exceeds; a production broker for a fleet needs
+the same. Known: at 10 000 homes on two bridges of a share group, mosquitto 2.0.11 here delivered
+only part of the readings to the bridges in some runs (the bridges' logs count what reached them;
+the printed ``databases:`` line says how many rows are missing), with ``max_queued_messages`` 0
+or 1000000 alike; one run of three lost none. Single-bridge runs lost none.
 
 Run: ``python benchmarks/bridge_scale.py --homes 100 1000 10000`` (``--help`` for options).
 """
