@@ -22,10 +22,11 @@ import yaml
 from bundles.manifest import ENSEMBLE_FILE, GATING_FILE, PLANNER_FILE, read_manifest
 from service.runtime import RUN_MAX_ROWS, EnsembleRuntime, MemberOutputs, session_options
 from service.settings import Settings, embedded_model_dir
+from tests import REPO_ROOT
 from tests.server_process import serve_process
 
 EMBEDDED = sorted(p.name for p in embedded_model_dir().iterdir() if (p / "manifest.json").is_file())
-DEPLOYMENT = Path(__file__).resolve().parent.parent / "deploy" / "k8s" / "deployment.yaml"
+DEPLOYMENT = REPO_ROOT / "deploy" / "k8s" / "deployment.yaml"
 ROWS = 2 * RUN_MAX_ROWS + 1
 """Three slices, the last a lone row (which the runtime runs as two)."""
 
