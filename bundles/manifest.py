@@ -1,8 +1,8 @@
 """The model bundle on disk: its manifest schema and the file checks made before loading graphs.
 
 A bundle is a directory holding ``manifest.json``, ``ensemble.onnx`` and optionally ``gating.onnx``
-and ``planner.onnx`` (docs/design.md §2). This module knows nothing about onnxruntime;
-:mod:`service.runtime` checks the graphs themselves.
+and either ``planner.onnx`` or ``price_planner.npz`` (docs/design.md §2). This module knows
+nothing about onnxruntime; :mod:`service.runtime` checks the graphs themselves.
 """
 
 from __future__ import annotations
@@ -17,9 +17,11 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SerializerFunctionWrapHandler,
     ValidationError,
     ValidationInfo,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
@@ -36,7 +38,9 @@ MANIFEST_FILE = "manifest.json"
 ENSEMBLE_FILE = "ensemble.onnx"
 GATING_FILE = "gating.onnx"
 PLANNER_FILE = "planner.onnx"
-BUNDLE_FILES = frozenset({ENSEMBLE_FILE, GATING_FILE, PLANNER_FILE})
+PRICE_PLANNER_FILE = "price_planner.npz"
+"""The price planner's chain and knobs (``price_planner``; `bundles.planning`): numpy arrays."""
+BUNDLE_FILES = frozenset({ENSEMBLE_FILE, GATING_FILE, PLANNER_FILE, PRICE_PLANNER_FILE})
 """Files a manifest may list; anything else (a path, a stray name) is refused."""
 
 INPUT_NAME = "observation"
@@ -170,6 +174,51 @@ class PlannerSpec(_Strict):
     """Free-form provenance (what it was fitted on, how the blend was chosen)."""
 
 
+PRICE_PLANNER_INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
+"""The observations the price planner reads, in this order (its spec's ``inputs`` names them)."""
+
+
+class BatteryProfile(_Strict):
+    """A home's battery as its profile gives it (`bundles.planning.flat_battery`)."""
+
+    capacity_kwh: float = Field(gt=0.0, allow_inf_nan=False)
+    charge_kw: float = Field(gt=0.0, allow_inf_nan=False)
+    discharge_kw: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
+    """None: ``charge_kw`` both ways."""
+    reserve_soc: float = Field(default=0.0, ge=0.0, lt=1.0, allow_inf_nan=False)
+    """The SoC (a fraction) a discharge stops at."""
+    efficiency: float = Field(default=0.9, gt=0.0, le=1.0, allow_inf_nan=False)
+    """Round-trip efficiency, at every power."""
+
+
+class PricePlannerSpec(_Strict):
+    """The bundle's ``price_planner.npz``: a planner that plans with the prices and the battery a
+    request carries (`bundles.planning.PricePlanner`), blended into every action exactly as
+    ``planner.onnx`` is (``bundles.aggregation.blend_planner``)."""
+
+    file: Literal["price_planner.npz"] = PRICE_PLANNER_FILE
+    blend: float = Field(ge=0.0, le=1.0, allow_inf_nan=False)
+    """The planner's share of every action, in [0, 1]."""
+    inputs: dict[str, str]
+    """The observation each of ``PRICE_PLANNER_INPUTS`` is read from: ``hour`` (the observed
+    clock hour, CityLearn's 1–24 or 0–23; the plan starts at the next), ``non_shiftable_load`` and
+    ``solar_generation`` (kWh of the hour just past), ``electrical_storage_soc`` (a fraction)."""
+    price_observation: str | None = None
+    """The observation holding the hour's import price: a request without ``context`` plans with
+    it repeated over the horizon; None: with a flat price of 1 (plain self-consumption)."""
+    battery: BatteryProfile
+    """The battery a request plans for when its ``context`` names none."""
+    source: str = ""
+    """Where the chain was fitted."""
+
+    @field_validator("inputs")
+    @classmethod
+    def _all_inputs(cls, value: dict[str, str]) -> dict[str, str]:
+        if sorted(value) != sorted(PRICE_PLANNER_INPUTS):
+            raise ValueError(f"inputs must name exactly {list(PRICE_PLANNER_INPUTS)}")
+        return value
+
+
 class Manifest(_Strict):
     """``manifest.json``, format version 1 or 2 (design §2)."""
 
@@ -187,6 +236,17 @@ class Manifest(_Strict):
     planner: PlannerSpec | None = None
     """The planner every action is blended with; required exactly when ``planner.onnx`` is
     listed."""
+    price_planner: PricePlannerSpec | None = None
+    """The price- and battery-aware planner every action is blended with; required exactly when
+    ``price_planner.npz`` is listed; a bundle carries at most one planner."""
+
+    @model_serializer(mode="wrap")
+    def _without_absent_price_planner(self, handler: SerializerFunctionWrapHandler) -> Any:
+        # Manifests written before the price planner existed must be rewritten byte for byte.
+        fields = handler(self)
+        if isinstance(fields, dict) and fields.get("price_planner", 0) is None:
+            del fields["price_planner"]
+        return fields
 
     @field_validator("format_version")
     @classmethod
@@ -239,6 +299,18 @@ class Manifest(_Strict):
             raise ValueError(
                 f"planner and files' {PLANNER_FILE} go together: a bundle lists both or neither"
             )
+        if (self.price_planner is None) != (PRICE_PLANNER_FILE not in self.files):
+            raise ValueError(
+                f"price_planner and files' {PRICE_PLANNER_FILE} go together: a bundle lists both "
+                "or neither"
+            )
+        if self.planner is not None and self.price_planner is not None:
+            raise ValueError("a bundle carries one planner: planner or price_planner, not both")
+        if self.price_planner is not None:
+            read = [*self.price_planner.inputs.values(), self.price_planner.price_observation]
+            unknown = sorted({n for n in read if n is not None} - set(self.observation.names))
+            if unknown:
+                raise ValueError(f"price_planner reads unknown observations {unknown}")
         if self.format_version == FORMAT_VERSION and len({m.stochastic for m in self.members}) != 1:
             raise ValueError("members must be all stochastic or all deterministic (one graph)")
         if self.format_version == FORMAT_VERSION_2:
@@ -311,6 +383,13 @@ class Manifest(_Strict):
     def has_planner(self) -> bool:
         """Whether the bundle carries ``planner.onnx`` (every action is blended with it)."""
         return self.planner is not None
+
+    @property
+    def planner_blend(self) -> float | None:
+        """The share of every action the bundle's planner (either kind) holds; None without."""
+        if self.planner is not None:
+            return self.planner.blend
+        return None if self.price_planner is None else self.price_planner.blend
 
     @property
     def gating_head(self) -> str | None:
@@ -398,7 +477,7 @@ def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
                 "the bundle is corrupt or half-written"
             )
         contents[file_name] = data
-    for optional in (GATING_FILE, PLANNER_FILE):
+    for optional in (GATING_FILE, PLANNER_FILE, PRICE_PLANNER_FILE):
         if (bundle_dir / optional).exists() and optional not in manifest.files:
             raise BundleError(f"{optional} is present but not listed in the manifest's files")
     return contents

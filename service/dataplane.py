@@ -105,11 +105,13 @@ class DataPlane:
         try:
             if batch <= INLINE_BATCH_MAX:
                 prediction = await self.batcher(runtime).predict(
-                    PredictCall(call.observations, call.strategy, call.params)
+                    PredictCall(call.observations, call.strategy, call.params, call.context)
                 )
             else:
                 context = contextvars.copy_context()  # the request id tags logs written there too
-                job = partial(runtime.predict, call.observations, call.strategy, call.params)
+                job = partial(
+                    runtime.predict, call.observations, call.strategy, call.params, call.context
+                )
                 prediction = await asyncio.get_running_loop().run_in_executor(
                     self._executor, context.run, job
                 )

@@ -30,6 +30,7 @@ from service.errors import (
     UNSUPPORTED_STRATEGY,
     ServiceError,
 )
+from service.planning_runtime import HomeContext
 
 STRICT_BODY = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 """Configuration of every request-body model: exact types, no unknown fields, no NaN or ±inf."""
@@ -62,6 +63,8 @@ class InferenceCall:
     strategy: str
     params: Mapping[str, Any]
     members: bool
+    context: Sequence[HomeContext] | None = None
+    """Each row's prices and battery for a bundle's price planner (`service.planning_runtime`)."""
 
 
 def parse_json_object(body: bytes) -> dict[str, Any]:

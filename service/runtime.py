@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +42,7 @@ from bundles.manifest import (
     GATING_OUTPUT,
     INPUT_NAME,
     PLANNER_FILE,
+    PRICE_PLANNER_FILE,
     SIGMA_OUTPUT,
     BundleError,
     Manifest,
@@ -49,6 +50,7 @@ from bundles.manifest import (
     read_manifest,
     unsupported_reason,
 )
+from service.planning_runtime import HomeContext, PricePlanRuntime
 
 _PROBE_BATCH = 3
 """Rows of the load-time test inference (more than one, to prove the batch axis is dynamic)."""
@@ -109,6 +111,9 @@ class PredictCall:
     """``[B, F]`` float32 raw observations (already validated as finite)."""
     strategy: str
     params: Mapping[str, Any] | None
+    context: Sequence[HomeContext] | None = None
+    """One row's prices and battery per observation, for a bundle's price planner; None: its
+    defaults (`service.planning_runtime`)."""
 
 
 PredictError = AggregationError | NonFiniteOutputError
@@ -149,6 +154,7 @@ class EnsembleRuntime:
         # density's radius_scaled scales by them) and its gating head.
         self._aggregate_options: dict[str, Any] = {}
         self._planner_blend: float | None = None
+        self._price_planner: PricePlanRuntime | None = None
 
     @property
     def ready(self) -> bool:
@@ -202,12 +208,14 @@ class EnsembleRuntime:
         except BundleError:
             self._ensemble = self._gating = self._planner = None
             raise
+        if manifest.price_planner is not None:
+            self._price_planner = _open_price_planner(manifest, contents[PRICE_PLANNER_FILE])
         self._manifest = manifest
         self._aggregate_options = {
             "action_bounds": (np.asarray(manifest.action.low), np.asarray(manifest.action.high)),
             "gating_head": manifest.gating_head or "softmax",
         }
-        self._planner_blend = None if manifest.planner is None else manifest.planner.blend
+        self._planner_blend = manifest.planner_blend
 
     def infer(self, observations: Float32Array, *, gating: bool = True) -> MemberOutputs:
         """Run the graphs on a ``[B, F]`` float32 batch of raw observations.
@@ -238,7 +246,11 @@ class EnsembleRuntime:
         return outputs.rows(0, 1) if lone else outputs
 
     def predict(
-        self, observations: Float32Array, strategy: str, params: Mapping[str, Any] | None
+        self,
+        observations: Float32Array,
+        strategy: str,
+        params: Mapping[str, Any] | None,
+        context: Sequence[HomeContext] | None = None,
     ) -> Prediction:
         """Infer and aggregate a batch.
 
@@ -246,12 +258,13 @@ class EnsembleRuntime:
             observations: ``[B, F]`` float32 raw observations (already validated as finite).
             strategy: Strategy name.
             params: Strategy parameters.
+            context: Each row's prices and battery, for a bundle's price planner.
 
         Raises:
             AggregationError: Unknown strategy, one this bundle cannot support, or bad params.
             NonFiniteOutputError: Some observation drove the graphs to NaN or ±inf.
         """
-        (result,) = self.predict_many([PredictCall(observations, strategy, params)])
+        (result,) = self.predict_many([PredictCall(observations, strategy, params, context)])
         if isinstance(result, Exception):
             raise result
         return result
@@ -293,6 +306,10 @@ class EnsembleRuntime:
         outputs = self.infer(
             np.concatenate(batch) if len(batch) > 1 else batch[0], gating=needs_gating
         )
+        if self._price_planner is not None:  # reported and blended as planner.onnx's action
+            planner = self._price_planner
+            planned = [planner.actions(calls[i].observations, calls[i].context) for i in runnable]
+            outputs = replace(outputs, planner_actions=np.concatenate(planned))
         finite = _all_finite(outputs.actions) and _all_finite(outputs.sigma)
         finite = finite and _all_finite(outputs.gating_weights)
         finite = finite and _all_finite(outputs.planner_actions)
@@ -393,6 +410,20 @@ class EnsembleRuntime:
             )
         except Exception as exc:  # onnxruntime raises several unrelated types for bad graphs
             raise BundleError(f"{file_name} is not a loadable ONNX graph: {exc}") from exc
+
+
+def _open_price_planner(manifest: Manifest, data: bytes) -> PricePlanRuntime:
+    """The bundle's price planner, with a finite, in-bounds test plan (as planner.onnx gets)."""
+    assert manifest.price_planner is not None
+    planner = PricePlanRuntime(manifest.price_planner, data, manifest.observation.names)
+    probe = planner.actions(np.zeros((_PROBE_BATCH, manifest.obs_dim), np.float32), None)
+    low, high = manifest.action.low, manifest.action.high
+    if not (np.all(np.isfinite(probe)) and np.all(probe >= low) and np.all(probe <= high)):
+        raise BundleError(
+            f"{PRICE_PLANNER_FILE}'s test plan gave actions that are not finite or outside the "
+            "manifest's action bounds"
+        )
+    return planner
 
 
 def _check_finite(outputs: MemberOutputs) -> None:

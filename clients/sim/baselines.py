@@ -20,6 +20,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from bundles.planning import next_clock_hour
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
 BatchPolicy = Callable[[NDArray[np.floating]], NDArray[np.float64]]
@@ -48,8 +49,7 @@ def clock_hour(obs: NDArray[np.floating]) -> NDArray[np.int64]:
 
     That is the hour the action chosen on ``obs`` (``[..., 28]``) acts on.
     """
-    hours: NDArray[np.int64] = np.rint(obs[..., _HOUR]).astype(np.int64) % 24
-    return hours
+    return next_clock_hour(obs[..., _HOUR])
 
 
 def noop(obs: NDArray[np.floating]) -> NDArray[np.float64]:

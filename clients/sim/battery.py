@@ -46,61 +46,13 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from bundles.planning import PiecewiseLinear
 from clients.sim.citylearn_data import BatterySpec
 
 FloatArray = NDArray[np.float64]
 
 ZERO_DIVISION_PLACEHOLDER = 1e-6
 """CityLearn's guard against division by a zero capacity or power (`citylearn.data`)."""
-
-
-@dataclass(frozen=True)
-class PiecewiseLinear:
-    """A curve through knots ``(xs[i], ys[i])``, evaluated with CityLearn's segment choice.
-
-    Within ``x <= xs[-1]`` CityLearn's rule is ordinary linear interpolation (extrapolating the
-    first segment below ``xs[0]``), computed here as a sum of hinges, ~3x faster than a search for
-    few knots. Values beyond the last knot take CityLearn's first-segment extrapolation.
-    """
-
-    xs: FloatArray
-    ys: FloatArray
-
-    @classmethod
-    def from_knots(cls, knots: Sequence[tuple[float, float]]) -> PiecewiseLinear:
-        """Build from ``[(x0, y0), (x1, y1), ...]``: at least two knots, strictly increasing x."""
-        array = np.asarray(knots, dtype=np.float64)
-        if array.ndim != 2 or array.shape[1] != 2 or array.shape[0] < 2:
-            raise ValueError(f"a curve needs at least two (x, y) knots, got {knots!r}")
-        if np.any(np.diff(array[:, 0]) <= 0.0):
-            raise ValueError(f"curve knots must have strictly increasing x, got {knots!r}")
-        return cls(xs=array[:, 0].copy(), ys=array[:, 1].copy())
-
-    @property
-    def slopes(self) -> FloatArray:
-        """Slope of each segment."""
-        result: FloatArray = np.diff(self.ys) / np.diff(self.xs)
-        return result
-
-    def __call__(self, x: FloatArray) -> FloatArray:
-        """Evaluate at `x` (any shape)."""
-        slopes = self.slopes
-        if x.size and x.max() > self.xs[-1]:
-            return self._first_segment_beyond(x, slopes)
-        if slopes[0] == 0.0:  # both 2022 curves start flat; x is finite, so 0·(x − x0) is 0
-            y: FloatArray = np.full_like(x, self.ys[0])
-        else:
-            y = self.ys[0] + slopes[0] * (x - self.xs[0])
-        for knot, bend in zip(self.xs[1:-1], np.diff(slopes), strict=True):
-            y += bend * np.maximum(x - knot, 0.0)
-        return y
-
-    def _first_segment_beyond(self, x: FloatArray, slopes: FloatArray) -> FloatArray:
-        # CityLearn: idx = max(0, argmax(x <= xs) - 1); argmax is 0 when no knot is >= x.
-        first_at_or_above = np.searchsorted(self.xs, x, side="left")
-        idx = np.where(first_at_or_above >= self.xs.size, 0, np.maximum(first_at_or_above - 1, 0))
-        result: FloatArray = self.ys[idx] + (x - self.xs[idx]) * slopes[idx]
-        return result
 
 
 @dataclass(frozen=True)

@@ -49,8 +49,13 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from bundles.planning import (
+    ACTION_GRID_POINTS,
+    TIE_TOLERANCE,
+    BatteryModel,
+    interp_on_grid,
+)
 from clients.sim.baselines import clock_hour
-from clients.sim.battery import PiecewiseLinear
 from clients.sim.citylearn_data import OBSERVATION_NAMES, BatterySpec, load_building
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
@@ -67,8 +72,6 @@ MIN_SAMPLES = 20
 """Fewest rows a cell's quantiles are taken from before it falls back to a wider pool."""
 STORED_GRID_POINTS = 33
 """Points of the stored-energy grid, 0 … C (0.2 kWh apart for 6.4 kWh)."""
-ACTION_GRID_POINTS = 51
-"""Grid-side requests considered, −P … P (0.2 kWh apart for 5 kW)."""
 DAYS = 30
 """Days of backward value iteration (the policy no longer changes after 10 on the 2022 data)."""
 SIZE_SCALES = (0.75, 1.0, 4.0 / 3.0)
@@ -78,8 +81,6 @@ randomisation, for the chain). Chosen by cross-validation over the sources' trai
 (``research/training/sdp/variants.md``)."""
 DEFAULT_FIT_BUILDINGS = (1, 2, 3, 4, 5)
 """`default_policy`'s buildings: fold 1's sources, the data of the embedded default bundle."""
-TIE_TOLERANCE = 1e-9
-"""Relative cost difference below which two requests count as equally good."""
 
 _HOUR = OBSERVATION_NAMES.index("hour")
 _LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
@@ -96,85 +97,6 @@ def _deficit_kwh(obs: NDArray[np.floating]) -> FloatArray:
 
 def _bin(deficit_kwh: NDArray[np.floating], edges_kwh: FloatArray) -> NDArray[np.int64]:
     result: NDArray[np.int64] = np.digitize(deficit_kwh, edges_kwh)
-    return result
-
-
-@dataclass(frozen=True)
-class BatteryModel:
-    """The DP's battery: `clients.sim.battery.step_battery`'s hour from a fresh battery.
-
-    Left out: capacity degradation, float32 rounding, and the discharge limit's dependence on the
-    previous hour's efficiency (the initial efficiency stands in for it).
-    """
-
-    capacity_kwh: float
-    power_kw: float
-    efficiency: float
-    """The initial efficiency η₀, in the discharge limit s·√η₀."""
-    efficiency_knots: FloatArray
-    """[K, 2]: the power-efficiency curve, efficiency against |e| / P."""
-    power_knots: FloatArray
-    """[K, 2]: the capacity-power curve, the power limit / P against s / C."""
-    discharge_power_kw: float | None = None
-    """The discharge limit before the capacity-power curve (a home's inverter may discharge
-    slower or faster than it charges); None: ``power_kw`` both ways, as in CityLearn."""
-    reserve_kwh: float = 0.0
-    """Energy a discharge leaves in the battery (a home's reserve SoC × C); 0: none."""
-
-    @classmethod
-    def from_spec(cls, spec: BatterySpec) -> BatteryModel:
-        return cls(
-            spec.capacity_kwh,
-            spec.nominal_power_kw,
-            spec.efficiency,
-            np.array(spec.power_efficiency_curve, dtype=np.float64),
-            np.array(spec.capacity_power_curve, dtype=np.float64),
-        )
-
-    def deliverable(self, stored_kwh: FloatArray, request_kwh: FloatArray) -> FloatArray:
-        """The grid-side energy e the battery accepts of a request: within its power limit,
-        its room when charging and its floor when discharging (broadcast)."""
-        power_curve = PiecewiseLinear(self.power_knots[:, 0], self.power_knots[:, 1])
-        factor = power_curve(stored_kwh / self.capacity_kwh)
-        limit_kwh = self.power_kw * factor
-        charge = np.minimum(np.minimum(limit_kwh, self.capacity_kwh - stored_kwh), request_kwh)
-        discharge_kw = self.power_kw if self.discharge_power_kw is None else self.discharge_power_kw
-        # s − 0.0 is s and the stored energy is never negative: without a reserve, CityLearn's.
-        available_kwh = np.maximum(stored_kwh - self.reserve_kwh, 0.0)
-        floor = -np.minimum(discharge_kw * factor, available_kwh * np.sqrt(self.efficiency))
-        energy: FloatArray = np.where(request_kwh >= 0.0, charge, np.maximum(floor, request_kwh))
-        return energy
-
-    def step(
-        self, stored_kwh: FloatArray, request_kwh: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """(stored energy after the hour, grid-side balance b), for requests e (broadcast)."""
-        energy = self.deliverable(stored_kwh, request_kwh)
-        efficiency_curve = PiecewiseLinear(self.efficiency_knots[:, 0], self.efficiency_knots[:, 1])
-        root = np.sqrt(efficiency_curve(np.abs(energy) / self.power_kw))
-        after = np.where(
-            energy >= 0.0,
-            np.minimum(stored_kwh + energy * root, self.capacity_kwh),
-            np.maximum(stored_kwh + energy / root, 0.0),
-        )
-        delta = after - stored_kwh
-        balance: FloatArray = np.where(delta >= 0.0, delta / root, delta * root)
-        return after, balance
-
-
-def _interp_on_grid(values: FloatArray, stored_kwh: FloatArray, step_kwh: float) -> FloatArray:
-    """Linear interpolation of ``values[..., S]`` (a uniform grid from 0) at ``stored_kwh``.
-
-    ``values`` and ``stored_kwh`` share their leading axes; ``stored_kwh`` may add one trailing
-    axis of points (``values [E, S]``, ``stored_kwh [E, A]`` → ``[E, A]``).
-    """
-    points = values.shape[-1]
-    position = np.clip(stored_kwh / step_kwh, 0.0, points - 1.0)
-    low = np.minimum(np.floor(position).astype(np.int64), points - 2)
-    frac = position - low
-    below = np.take_along_axis(values, low, axis=-1)
-    above = np.take_along_axis(values, low + 1, axis=-1)
-    result: FloatArray = below * (1.0 - frac) + above * frac
     return result
 
 
@@ -224,7 +146,7 @@ class SdpPolicy:
             np.arange(len(hour))[:, None], _bin(following, self.deficit_edges_kwh)
         ].mean(axis=1)
         step_kwh = self.battery.capacity_kwh / (self.value.shape[-1] - 1)
-        result: FloatArray = self.hour_weight[hour][:, None] * imported + _interp_on_grid(
+        result: FloatArray = self.hour_weight[hour][:, None] * imported + interp_on_grid(
             next_value, after, step_kwh
         )
         return result
@@ -362,7 +284,7 @@ def _value_iteration(policy: SdpPolicy, days: int) -> FloatArray:
         for h in reversed(range(24)):
             next_value = value[(h + 1) % 24][following_bins[h]].mean(axis=1)  # [bins, S]
             shape = after[h].shape
-            future = _interp_on_grid(
+            future = interp_on_grid(
                 np.broadcast_to(next_value[:, None, :], (shape[0], shape[1], len(stored))),
                 after[h],
                 step_kwh,

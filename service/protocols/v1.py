@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field
 from pydantic.json_schema import SkipJsonSchema
 
 from bundles.aggregation import STRATEGIES
-from bundles.manifest import Manifest
+from bundles.manifest import BatteryProfile, Manifest
 from bundles.numbers import rounded, to_json_numbers
 from service.payloads import (
     STRICT_BODY,
@@ -30,6 +30,7 @@ from service.payloads import (
     parse_rows,
     resolve_strategy,
 )
+from service.planning_runtime import MAX_PRICE_HOURS, parse_context
 from service.runtime import Prediction
 
 
@@ -55,6 +56,39 @@ Observation = list[float] | dict[str, float]
 """Raw observation values in graph order, or an object keyed by observation name."""
 
 
+class Context(BaseModel):
+    """A home's prices and battery, for a bundle with a price planner (design §3, ``context``)."""
+
+    model_config = STRICT_BODY
+
+    import_prices: list[float] = Field(
+        min_length=1,
+        max_length=MAX_PRICE_HOURS,
+        description="Import price per kWh of the hour acted on and the hours after it; fewer "
+        "than the planner's horizon are padded by repeating the last 24 given.",
+    )
+    export_prices: list[float] | SkipJsonSchema[None] = Field(
+        default=None,
+        max_length=MAX_PRICE_HOURS,
+        min_length=1,
+        description="Export credit per kWh likewise; absent: 0.",
+        json_schema_extra=absent_not_null,
+    )
+    battery: BatteryProfile | SkipJsonSchema[None] = Field(
+        default=None,
+        description="The home's battery; absent: the bundle's price_planner.battery.",
+        json_schema_extra=absent_not_null,
+    )
+
+
+_CONTEXT = Field(
+    default=None,
+    description="The home's prices and battery (bundles with a price planner only); absent: "
+    "the bundle's defaults.",
+    json_schema_extra=absent_not_null,
+)
+
+
 class ActRequest(BaseModel):
     """Body of ``POST /v1/models/{name}/act``."""
 
@@ -64,6 +98,7 @@ class ActRequest(BaseModel):
     strategy: str | SkipJsonSchema[None] = _STRATEGY
     params: dict[str, Any] | None = _PARAMS
     members: bool = _MEMBERS
+    context: Context | SkipJsonSchema[None] = _CONTEXT
 
 
 class ActBatchRequest(BaseModel):
@@ -75,6 +110,7 @@ class ActBatchRequest(BaseModel):
     strategy: str | SkipJsonSchema[None] = _STRATEGY
     params: dict[str, Any] | None = _PARAMS
     members: bool = _MEMBERS
+    context: Context | list[Context] | SkipJsonSchema[None] = _CONTEXT
 
 
 class ModelRef(BaseModel):
@@ -201,10 +237,11 @@ def _parse_payload(
 ) -> InferenceCall:
     """The hand path: every check in order, the first failure raised with its message."""
     field = "observations" if batch else "observation"
-    unknown = set(payload) - {field, "strategy", "params", "members"}
+    unknown = set(payload) - {field, "strategy", "params", "members", "context"}
     if unknown:
         raise invalid(
-            f"unknown field {sorted(unknown)[0]!r}; expected {field}, strategy, params, members"
+            f"unknown field {sorted(unknown)[0]!r}; expected {field}, strategy, params, members, "
+            "context"
         )
     if field not in payload:
         raise invalid(f"{field} is required")
@@ -220,11 +257,14 @@ def _parse_payload(
     members = payload.get("members", False)
     if not isinstance(members, bool):
         raise invalid("members must be true or false")
+    if "context" in payload and payload["context"] is None:
+        raise invalid("context is null; give the home's prices, or leave it out for the defaults")
     return InferenceCall(
         observations=observations,
         strategy=resolve_strategy(payload.get("strategy"), manifest, default_strategy),
         params=parse_params(payload.get("params"), "params"),
         members=members,
+        context=parse_context(payload.get("context"), manifest, observations.shape[0], batch=batch),
     )
 
 
@@ -290,9 +330,9 @@ def render_batch(prediction: Prediction, manifest: Manifest, members: bool) -> b
 def _planner(prediction: Prediction, manifest: Manifest) -> list[dict[str, Any]] | None:
     """Each row's planner action and blend; ``None`` for a bundle without a planner."""
     planner = prediction.outputs.planner_actions
-    if planner is None or manifest.planner is None:
+    blend = manifest.planner_blend
+    if planner is None or blend is None:
         return None
-    blend = manifest.planner.blend
     return [{"action": row, "blend": blend} for row in to_json_numbers(planner)]
 
 

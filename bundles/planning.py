@@ -1,0 +1,635 @@
+r"""The serve-time half of planning: the battery model and the price planner (issue #29.3).
+
+Part of the bundle contract: a bundle's ``price_planner.npz`` holds a `DeficitChain` and the
+planner's knobs (docs/design.md §2), and the service (`service.planning_runtime`) plans with it and
+the prices and battery each request carries; the simulator (`clients.sim.sdp`,
+`clients.sim.price_planner`) imports the same code, so a served plan is the simulated one. It
+imports numpy and the standard library only (a layering contract).
+
+**The price planner.**
+
+`clients.sim.sdp.SdpPolicy` plans with one world's clock-hour weights and a battery fixed when it
+was fitted. This planner keeps its model of the home — the chain of the next hour's deficit
+y = load − PV (kWh), ``next_deficit_kwh[24, bins, M]`` equally weighted quantiles per (clock hour,
+observed bin), and `BatteryModel` — but solves, per decision, a finite-horizon
+problem over the prices of the next H hours:
+
+* **cost of hour k** (k = 0 the hour acted on): pₖ·max(y + b, 0) − qₖ·max(−(y + b), 0), with pₖ
+  the import price, qₖ the export credit (0: none) and b the battery's grid-side balance. Its
+  expectation over the chain's quantiles is (pₖ − qₖ)·G(b) + qₖ·(E[y] + b), where
+  G_{h,bin}(b) = E[max(y + b, 0)] depends on neither price: `PlannerTables` tabulates it once
+  per battery, and an hour of the plan is a few array operations;
+* **transitions on the grid**: the stored energy s lives on ``stored_points`` points 0 … C; an
+  hour moves it from point i to any point j the battery reaches in an hour (its power limits,
+  room, reserve and efficiency curve, from `BatteryModel.step`), with the balance b_ij that
+  takes; V_k(s_i, bin) = min_j E[cost_k(b_ij)] + Σ_bin' P_h(bin → bin')·V_{k+1}(s_j, bin'), the
+  next bin that of the quantile y drawn;
+* **terminal value** of energy left after H hours: −τ·s with τ = √η₀ · max(the
+  ``terminal_quantile`` of the import and of the export prices given, 0) — what a stored kWh
+  saves at a cheap hour after the horizon, net of the discharge loss; τ ≥ 0 because holding
+  energy costs nothing;
+* **the prices** ``import_price`` / ``export_price`` ``[E, L]``, L ≥ H, from the hour acted on:
+  what a home knows (day-ahead tariffs publish 12–36 h) padded by its caller (a declared tariff,
+  or the last known day repeated); hours beyond H count only in τ;
+* **the decision** at the home's own stored energy (off the grid) weighs what
+  `SdpPolicy.__call__` weighs: ``ACTION_GRID_POINTS`` requests over the battery's limits and −y for
+  each quantile y of the next deficit (the kinks of the expected cost), each through
+  `BatteryModel.step`, the value of the next hour read by linear interpolation; of the requests
+  as good as the best, the smallest; returned as `BatteryModel.deliverable` / C.
+
+In the CityLearn 2022 world, import prices equal to ``SdpPolicy.hour_weight`` repeated and no
+export credit ask it the question the stationary DP answers, over H hours instead of for ever.
+
+Pure numpy, no I/O. Each home of a batch is planned by the same code alone, so a batch answers
+exactly what each row answers alone; `PricePlanner` holds only tables derived from the chain and
+the battery, nothing of any home.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+class BatterySpecLike(Protocol):
+    """What `BatteryModel.from_spec` reads of a battery's specification
+    (`clients.sim.citylearn_data.BatterySpec`)."""
+
+    @property
+    def capacity_kwh(self) -> float: ...
+    @property
+    def nominal_power_kw(self) -> float: ...
+    @property
+    def efficiency(self) -> float: ...
+    @property
+    def power_efficiency_curve(self) -> Sequence[tuple[float, float]]: ...
+    @property
+    def capacity_power_curve(self) -> Sequence[tuple[float, float]]: ...
+
+
+class ChainLike(Protocol):
+    """What `DeficitChain.from_policy` reads of a fitted policy (`clients.sim.sdp.SdpPolicy`)."""
+
+    @property
+    def next_deficit_kwh(self) -> FloatArray: ...
+    @property
+    def deficit_edges_kwh(self) -> FloatArray: ...
+
+
+@dataclass(frozen=True)
+class PiecewiseLinear:
+    """A curve through knots ``(xs[i], ys[i])``, evaluated with CityLearn's segment choice.
+
+    Within ``x <= xs[-1]`` CityLearn's rule is ordinary linear interpolation (extrapolating the
+    first segment below ``xs[0]``), computed here as a sum of hinges, ~3x faster than a search for
+    few knots. Values beyond the last knot take CityLearn's first-segment extrapolation.
+    """
+
+    xs: FloatArray
+    ys: FloatArray
+
+    @classmethod
+    def from_knots(cls, knots: Sequence[tuple[float, float]]) -> PiecewiseLinear:
+        """Build from ``[(x0, y0), (x1, y1), ...]``: at least two knots, strictly increasing x."""
+        array = np.asarray(knots, dtype=np.float64)
+        if array.ndim != 2 or array.shape[1] != 2 or array.shape[0] < 2:
+            raise ValueError(f"a curve needs at least two (x, y) knots, got {knots!r}")
+        if np.any(np.diff(array[:, 0]) <= 0.0):
+            raise ValueError(f"curve knots must have strictly increasing x, got {knots!r}")
+        return cls(xs=array[:, 0].copy(), ys=array[:, 1].copy())
+
+    @property
+    def slopes(self) -> FloatArray:
+        """Slope of each segment."""
+        result: FloatArray = np.diff(self.ys) / np.diff(self.xs)
+        return result
+
+    def __call__(self, x: FloatArray) -> FloatArray:
+        """Evaluate at `x` (any shape)."""
+        slopes = self.slopes
+        if x.size and x.max() > self.xs[-1]:
+            return self._first_segment_beyond(x, slopes)
+        if slopes[0] == 0.0:  # both 2022 curves start flat; x is finite, so 0·(x − x0) is 0
+            y: FloatArray = np.full_like(x, self.ys[0])
+        else:
+            y = self.ys[0] + slopes[0] * (x - self.xs[0])
+        for knot, bend in zip(self.xs[1:-1], np.diff(slopes), strict=True):
+            y += bend * np.maximum(x - knot, 0.0)
+        return y
+
+    def _first_segment_beyond(self, x: FloatArray, slopes: FloatArray) -> FloatArray:
+        # CityLearn: idx = max(0, argmax(x <= xs) - 1); argmax is 0 when no knot is >= x.
+        first_at_or_above = np.searchsorted(self.xs, x, side="left")
+        idx = np.where(first_at_or_above >= self.xs.size, 0, np.maximum(first_at_or_above - 1, 0))
+        result: FloatArray = self.ys[idx] + (x - self.xs[idx]) * slopes[idx]
+        return result
+
+
+ACTION_GRID_POINTS = 51
+"""Grid-side requests considered, −P … P (0.2 kWh apart for 5 kW)."""
+TIE_TOLERANCE = 1e-9
+"""Relative cost difference below which two requests count as equally good."""
+
+
+@dataclass(frozen=True)
+class BatteryModel:
+    """The DP's battery: `clients.sim.battery.step_battery`'s hour from a fresh battery.
+
+    Left out: capacity degradation, float32 rounding, and the discharge limit's dependence on the
+    previous hour's efficiency (the initial efficiency stands in for it).
+    """
+
+    capacity_kwh: float
+    power_kw: float
+    efficiency: float
+    """The initial efficiency η₀, in the discharge limit s·√η₀."""
+    efficiency_knots: FloatArray
+    """[K, 2]: the power-efficiency curve, efficiency against |e| / P."""
+    power_knots: FloatArray
+    """[K, 2]: the capacity-power curve, the power limit / P against s / C."""
+    discharge_power_kw: float | None = None
+    """The discharge limit before the capacity-power curve (a home's inverter may discharge
+    slower or faster than it charges); None: ``power_kw`` both ways, as in CityLearn."""
+    reserve_kwh: float = 0.0
+    """Energy a discharge leaves in the battery (a home's reserve SoC × C); 0: none."""
+
+    @classmethod
+    def from_spec(cls, spec: BatterySpecLike) -> BatteryModel:
+        return cls(
+            spec.capacity_kwh,
+            spec.nominal_power_kw,
+            spec.efficiency,
+            np.array(spec.power_efficiency_curve, dtype=np.float64),
+            np.array(spec.capacity_power_curve, dtype=np.float64),
+        )
+
+    def deliverable(self, stored_kwh: FloatArray, request_kwh: FloatArray) -> FloatArray:
+        """The grid-side energy e the battery accepts of a request: within its power limit,
+        its room when charging and its floor when discharging (broadcast)."""
+        power_curve = PiecewiseLinear(self.power_knots[:, 0], self.power_knots[:, 1])
+        factor = power_curve(stored_kwh / self.capacity_kwh)
+        limit_kwh = self.power_kw * factor
+        charge = np.minimum(np.minimum(limit_kwh, self.capacity_kwh - stored_kwh), request_kwh)
+        discharge_kw = self.power_kw if self.discharge_power_kw is None else self.discharge_power_kw
+        # s − 0.0 is s and the stored energy is never negative: without a reserve, CityLearn's.
+        available_kwh = np.maximum(stored_kwh - self.reserve_kwh, 0.0)
+        floor = -np.minimum(discharge_kw * factor, available_kwh * np.sqrt(self.efficiency))
+        energy: FloatArray = np.where(request_kwh >= 0.0, charge, np.maximum(floor, request_kwh))
+        return energy
+
+    def step(
+        self, stored_kwh: FloatArray, request_kwh: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        """(stored energy after the hour, grid-side balance b), for requests e (broadcast)."""
+        energy = self.deliverable(stored_kwh, request_kwh)
+        efficiency_curve = PiecewiseLinear(self.efficiency_knots[:, 0], self.efficiency_knots[:, 1])
+        root = np.sqrt(efficiency_curve(np.abs(energy) / self.power_kw))
+        after = np.where(
+            energy >= 0.0,
+            np.minimum(stored_kwh + energy * root, self.capacity_kwh),
+            np.maximum(stored_kwh + energy / root, 0.0),
+        )
+        delta = after - stored_kwh
+        balance: FloatArray = np.where(delta >= 0.0, delta / root, delta * root)
+        return after, balance
+
+
+def interp_on_grid(values: FloatArray, stored_kwh: FloatArray, step_kwh: float) -> FloatArray:
+    """Linear interpolation of ``values[..., S]`` (a uniform grid from 0) at ``stored_kwh``.
+
+    ``values`` and ``stored_kwh`` share their leading axes; ``stored_kwh`` may add one trailing
+    axis of points (``values [E, S]``, ``stored_kwh [E, A]`` → ``[E, A]``).
+    """
+    points = values.shape[-1]
+    position = np.clip(stored_kwh / step_kwh, 0.0, points - 1.0)
+    low = np.minimum(np.floor(position).astype(np.int64), points - 2)
+    frac = position - low
+    below = np.take_along_axis(values, low, axis=-1)
+    above = np.take_along_axis(values, low + 1, axis=-1)
+    result: FloatArray = below * (1.0 - frac) + above * frac
+    return result
+
+
+HORIZON_HOURS = 48
+"""Hours planned ahead by default. Chosen with ``benchmarks/planner.py choose`` on fold 1's
+sources (buildings 1–5) over the train split only, in three worlds (the 2022 clock-hour weights;
+a synthetic day-ahead tariff known as a day-ahead home knows it, without and with an export
+credit): every (H, q) in {24, 36, 48} × {0, 0.25, 0.5} lay within 0.02 points of the others in
+each world; H = 48 was the lowest of the day-ahead world (65.52 % against 65.53 %) and tied for
+the lowest mean over the three, and covers the 36 h a day-ahead tariff may publish."""
+STORED_POINTS = 33
+"""Points of the stored-energy grid by default (the stationary DP's). Same choice: 17 points cost
+0.05–0.08 points more in every world, 49 gained at most 0.01 for about twice the time."""
+TERMINAL_QUANTILE = 0.25
+"""By default a kWh left after the horizon is worth the lower quartile of the prices given (×√η₀).
+At H = 48 the quantile 0, 0.25 or 0.5 made no difference to two decimals in any of the three
+worlds; the lower quartile is the price a battery can expect to refill at."""
+REQUEST_SAMPLES = 257
+"""Requests sampled per grid point to find, by interpolation, the balance that reaches another."""
+
+
+@dataclass(frozen=True)
+class DeficitChain:
+    """The home's model: the next hour's deficit (load − PV, kWh) given the clock hour it covers
+    and the bin of the deficit observed now (`clients.sim.sdp`'s chain)."""
+
+    next_deficit_kwh: FloatArray
+    """[24, bins, M]: equally weighted quantiles of the next deficit, ascending along M."""
+    deficit_edges_kwh: FloatArray
+    """[bins − 1]: the bins' edges; bin i holds edges[i − 1] ≤ D < edges[i]."""
+
+    @classmethod
+    def from_policy(cls, policy: ChainLike) -> DeficitChain:
+        return cls(policy.next_deficit_kwh, policy.deficit_edges_kwh)
+
+    def bin(self, deficit_kwh: NDArray[np.float64]) -> NDArray[np.int64]:
+        """The bin of each deficit (any shape)."""
+        result: NDArray[np.int64] = np.digitize(deficit_kwh, self.deficit_edges_kwh)
+        return result
+
+
+def _check_chain(chain: DeficitChain) -> None:
+    table, edges = chain.next_deficit_kwh, chain.deficit_edges_kwh
+    if table.ndim != 3 or table.shape[0] != 24 or table.shape[2] < 1:
+        raise ValueError(f"next_deficit_kwh must be [24, bins, M], got {table.shape}")
+    if edges.shape != (table.shape[1] - 1,) or np.any(np.diff(edges) <= 0.0):
+        raise ValueError("deficit_edges_kwh must be bins − 1 strictly increasing edges")
+    if not (np.isfinite(table).all() and np.isfinite(edges).all()):
+        raise ValueError("the chain's quantiles and edges must be finite")
+    if np.any(np.diff(table, axis=2) < 0.0):
+        raise ValueError("the chain's quantiles must ascend along their last axis")
+
+
+def _check_battery(battery: BatteryModel) -> None:
+    discharge_kw = (
+        battery.power_kw if battery.discharge_power_kw is None else battery.discharge_power_kw
+    )
+    numbers = {
+        "capacity_kwh": battery.capacity_kwh,
+        "power_kw": battery.power_kw,
+        "discharge_power_kw": discharge_kw,
+        "efficiency": battery.efficiency,
+    }
+    for name, value in numbers.items():
+        if not (np.isfinite(value) and value > 0.0):
+            raise ValueError(f"the battery's {name} must be finite and > 0, got {value}")
+    if battery.efficiency > 1.0:
+        raise ValueError(f"the battery's efficiency must be at most 1, got {battery.efficiency}")
+    if not (np.isfinite(battery.reserve_kwh) and 0.0 <= battery.reserve_kwh < battery.capacity_kwh):
+        raise ValueError(
+            f"the battery's reserve_kwh must lie in [0, capacity), got {battery.reserve_kwh}"
+        )
+    for name in ("efficiency_knots", "power_knots"):
+        knots = getattr(battery, name)
+        if knots.ndim != 2 or knots.shape[1] != 2 or not np.isfinite(knots).all():
+            raise ValueError(f"the battery's {name} must be finite [K, 2] knots")
+    if np.any(battery.efficiency_knots[:, 1] <= 0.0) or np.any(
+        battery.efficiency_knots[:, 1] > 1.0
+    ):
+        raise ValueError("the battery's efficiency curve must lie in (0, 1]")
+
+
+def flat_battery(
+    capacity_kwh: float,
+    charge_kw: float,
+    discharge_kw: float | None = None,
+    efficiency: float = 0.9,
+    reserve_soc: float = 0.0,
+) -> BatteryModel:
+    """A home's battery as its profile gives it: round-trip ``efficiency`` at every power (√η
+    each way), full power at every SoC, a discharge floor at ``reserve_soc`` (a fraction)."""
+    return BatteryModel(
+        capacity_kwh,
+        charge_kw,
+        efficiency,
+        np.array([[0.0, efficiency], [1.0, efficiency]]),
+        np.array([[0.0, 1.0], [1.0, 1.0]]),
+        discharge_power_kw=discharge_kw,
+        reserve_kwh=reserve_soc * capacity_kwh,
+    )
+
+
+@dataclass(frozen=True)
+class PlannerTables:
+    """What a plan needs that no price changes, for one chain and one battery."""
+
+    stored_kwh: FloatArray
+    """[S]: the stored-energy grid, 0 … C."""
+    balance_kwh: FloatArray
+    """[S, S, 1], indexed [j, i]: the grid-side balance b of the hour that moves point i to
+    point j (finite even where j is out of reach: that of the nearest point within reach)."""
+    unreachable: FloatArray
+    """[S, S, 1], indexed [j, i]: +inf where the battery cannot move i to j in an hour, else 0."""
+    expected_import_kwh: FloatArray
+    """[24, S, S, bins], indexed [h, j, i, bin]: G_{h,bin}(b_ij) = E[max(y + b_ij, 0)]."""
+    mean_deficit_kwh: FloatArray
+    """[24, bins]: E[y]."""
+    transition: FloatArray
+    """[24, bins, bins]: the share of the next deficit's quantiles in each bin."""
+
+
+def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int) -> PlannerTables:
+    """Tabulate the grid transitions and the expected import of every (hour, bin) (tens of ms).
+
+    The layouts put the target point j first, so the minimum over j is a minimum of whole
+    arrays, several times faster in numpy than one along a short last axis."""
+    capacity = battery.capacity_kwh
+    stored = np.linspace(0.0, capacity, stored_points)
+    big = 2.0 * max(battery.power_kw, battery.discharge_power_kw or battery.power_kw)
+    low = battery.deliverable(stored, np.full(stored_points, -big))  # [S] the largest discharge
+    high = battery.deliverable(stored, np.full(stored_points, big))
+    fractions = np.linspace(0.0, 1.0, REQUEST_SAMPLES)
+    requests = low[:, None] + (high - low)[:, None] * fractions  # [S, R], ascending
+    requests[np.arange(stored_points), np.argmin(np.abs(requests), axis=1)] = 0.0  # staying put
+    after, balance = battery.step(np.broadcast_to(stored[:, None], requests.shape), requests)
+    balance_kwh = np.empty((stored_points, stored_points))  # [i, j] while it is built
+    unreachable = np.zeros((stored_points, stored_points))
+    for i in range(stored_points):
+        # After rises with the request; where a large discharge empties the battery it stays at
+        # 0: the last of equal values is the smallest request that gets there.
+        last = np.r_[after[i, 1:] > after[i, :-1], True]
+        reached, paid = after[i, last], balance[i, last]
+        within = (stored >= reached[0]) & (stored <= reached[-1])
+        within[i] = True
+        reachable = np.flatnonzero(within)
+        nearest = np.clip(np.arange(stored_points), reachable[0], reachable[-1])
+        balance_kwh[i] = np.interp(stored[nearest], reached, paid)
+        balance_kwh[i, i] = 0.0
+        unreachable[i, ~within] = np.inf
+    balance_kwh, unreachable = balance_kwh.T[:, :, None], unreachable.T[:, :, None]
+    quantiles = chain.next_deficit_kwh  # [24, bins, M]
+    bins = quantiles.shape[1]
+    expected = np.zeros((24, stored_points, stored_points, bins))
+    for m in range(quantiles.shape[2]):
+        expected += np.maximum(quantiles[:, None, None, :, m] + balance_kwh, 0.0)
+    expected /= quantiles.shape[2]
+    following = chain.bin(quantiles)  # [24, bins, M]
+    transition = np.stack(
+        [(following == b).mean(axis=2) for b in range(bins)], axis=2
+    )  # [24, bins, bins]
+    return PlannerTables(
+        stored,
+        np.ascontiguousarray(balance_kwh),
+        np.ascontiguousarray(unreachable),
+        expected,
+        quantiles.mean(axis=2),
+        transition,
+    )
+
+
+def _as_rows(name: str, value: ArrayLike, homes: int) -> FloatArray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.ndim == 0:
+        array = np.full(homes, float(array))
+    if array.shape != (homes,):
+        raise ValueError(f"{name} must have one value per home ({homes}), got shape {array.shape}")
+    if not np.isfinite(array).all():
+        raise ValueError(f"{name} must be finite")
+    return array
+
+
+class PricePlanner:
+    """``planner.act(hour, deficit_kwh, stored_kwh, import_price, export_price) -> action [E]``
+    for homes with one battery and one chain (module docstring).
+
+    Args:
+        chain: the next-deficit model.
+        battery: the homes' battery.
+        horizon_hours: hours planned (H ≥ 1); the prices given must cover them.
+        stored_points: points of the stored-energy grid (≥ 2).
+        terminal_quantile: the price quantile (in [0, 1]) a kWh left after H hours is worth.
+
+    Raises:
+        ValueError: naming the chain's, battery's or knob's problem.
+    """
+
+    def __init__(
+        self,
+        chain: DeficitChain,
+        battery: BatteryModel,
+        horizon_hours: int = HORIZON_HOURS,
+        stored_points: int = STORED_POINTS,
+        terminal_quantile: float = TERMINAL_QUANTILE,
+    ) -> None:
+        _check_chain(chain)
+        _check_battery(battery)
+        if isinstance(horizon_hours, bool) or not isinstance(horizon_hours, int | np.integer):
+            raise ValueError(f"horizon_hours must be an integer, got {horizon_hours!r}")
+        if horizon_hours < 1:
+            raise ValueError(f"horizon_hours must be at least 1, got {horizon_hours}")
+        if isinstance(stored_points, bool) or not isinstance(stored_points, int | np.integer):
+            raise ValueError(f"stored_points must be an integer, got {stored_points!r}")
+        if stored_points < 2:
+            raise ValueError(f"stored_points must be at least 2, got {stored_points}")
+        if not 0.0 <= terminal_quantile <= 1.0:
+            raise ValueError(f"terminal_quantile must lie in [0, 1], got {terminal_quantile}")
+        self.chain = chain
+        self.battery = battery
+        self.horizon_hours = int(horizon_hours)
+        self.terminal_quantile = float(terminal_quantile)
+        self.tables = build_tables(chain, battery, int(stored_points))
+
+    @property
+    def request_grid_kwh(self) -> FloatArray:
+        discharge_kw = self.battery.discharge_power_kw or self.battery.power_kw
+        return np.linspace(-discharge_kw, self.battery.power_kw, ACTION_GRID_POINTS)
+
+    def _prices(self, name: str, value: ArrayLike, homes: int) -> FloatArray:
+        array = np.asarray(value, dtype=np.float64)
+        if array.ndim == 1 and homes == 1:
+            array = array[None, :]
+        if array.ndim != 2 or array.shape[0] != homes:
+            raise ValueError(f"{name} must be [homes ({homes}), hours], got shape {array.shape}")
+        if array.shape[1] < self.horizon_hours:
+            raise ValueError(
+                f"{name} covers {array.shape[1]} hours, fewer than the horizon of "
+                f"{self.horizon_hours}: pad it with the declared tariff or the last day repeated"
+            )
+        if not np.isfinite(array).all():
+            raise ValueError(f"{name} must be finite (a NaN or an infinite price)")
+        return array
+
+    def act(
+        self,
+        hour: ArrayLike,
+        deficit_kwh: ArrayLike,
+        stored_kwh: ArrayLike,
+        import_price: ArrayLike,
+        export_price: ArrayLike,
+    ) -> FloatArray:
+        """The action of each home, a fraction of C, within what the battery delivers.
+
+        Args:
+            hour: [E] the clock hour (0–23) of the hour acted on.
+            deficit_kwh: [E] the deficit (load − PV) observed in the hour just past.
+            stored_kwh: [E] the energy stored now, in [0, C].
+            import_price: [E, L ≥ H] the import price per kWh of the hour acted on and after.
+            export_price: [E, L ≥ H] the export credit per kWh likewise (0: none).
+
+        Raises:
+            ValueError: naming the input that is missing, of the wrong shape or not finite.
+        """
+        deficit = np.asarray(deficit_kwh, dtype=np.float64)
+        homes = 1 if deficit.ndim == 0 else len(deficit)
+        deficit = _as_rows("deficit_kwh", deficit, homes)
+        clock = _as_rows("hour", hour, homes)
+        if np.any(clock != np.round(clock)) or np.any((clock < 0) | (clock > 23)):
+            raise ValueError("hour must be a whole clock hour in 0..23")
+        stored = _as_rows("stored_kwh", stored_kwh, homes)
+        if np.any((stored < 0.0) | (stored > self.battery.capacity_kwh)):
+            raise ValueError(f"stored_kwh must lie in [0, {self.battery.capacity_kwh}]")
+        imports = self._prices("import_price", import_price, homes)
+        exports = self._prices("export_price", export_price, homes)
+        if imports.shape != exports.shape:
+            raise ValueError(
+                f"import_price {imports.shape} and export_price {exports.shape} must match"
+            )
+        bins = self.chain.bin(deficit)
+        # Homes on one tariff at one hour share their plan's values: solve each once per call.
+        plans: dict[tuple[int, bytes, bytes], FloatArray] = {}
+        actions = np.empty(homes)
+        for e in range(homes):
+            key = (int(clock[e]), imports[e].tobytes(), exports[e].tobytes())
+            if key not in plans:
+                plans[key] = self.values(key[0], imports[e], exports[e])
+            actions[e] = self._act_one(
+                key[0], int(bins[e]), float(stored[e]), plans[key], imports[e], exports[e]
+            )
+        return actions
+
+    def terminal_value_per_kwh(self, imports: FloatArray, exports: FloatArray) -> float:
+        """τ: what a kWh left after the horizon saves (module docstring), from all prices given."""
+        level = self.terminal_quantile
+        worth = max(float(np.quantile(imports, level)), float(np.quantile(exports, level)))
+        return float(np.sqrt(self.battery.efficiency)) * max(worth, 0.0)
+
+    def values(self, hour: int, imports: FloatArray, exports: FloatArray) -> FloatArray:
+        """[S, bins]: the expected cost to go from hour 1 of the plan, V₁(s, bin), for a plan
+        starting at clock ``hour`` (backward induction from the terminal value)."""
+        tables = self.tables
+        bins = tables.transition.shape[1]
+        terminal = -self.terminal_value_per_kwh(imports, exports) * tables.stored_kwh
+        value = np.broadcast_to(terminal[:, None], (len(tables.stored_kwh), bins))
+        for k in range(self.horizon_hours - 1, 0, -1):
+            h = (hour + k) % 24
+            future = value @ tables.transition[h].T  # [S_j, bins]: E over the next bin
+            cost = (imports[k] - exports[k]) * tables.expected_import_kwh[h]  # [S_j, S_i, bins]
+            cost += exports[k] * tables.balance_kwh + tables.unreachable
+            cost += future[:, None, :]
+            value = cost.min(axis=0) + exports[k] * tables.mean_deficit_kwh[h]
+        return value
+
+    def _act_one(
+        self,
+        hour: int,
+        deficit_bin: int,
+        stored: float,
+        values: FloatArray,
+        imports: FloatArray,
+        exports: FloatArray,
+    ) -> float:
+        """One home's decision, given its plan's `values` (module docstring, "the decision")."""
+        tables, battery, chain = self.tables, self.battery, self.chain
+        following = chain.next_deficit_kwh[hour, deficit_bin]  # [M]
+        next_value = values @ tables.transition[hour, deficit_bin]  # [S]
+        discharge_kw = battery.discharge_power_kw or battery.power_kw
+        requests = np.concatenate(
+            [self.request_grid_kwh, np.clip(-following, -discharge_kw, battery.power_kw)]
+        )
+        after, balance = battery.step(np.full(len(requests), stored), requests)
+        imported = np.maximum(following[:, None] + balance, 0.0).mean(axis=0)
+        spread = imports[0] - exports[0]
+        future = interp_on_grid(next_value[None, :], after[None, :], tables.stored_kwh[1])[0]
+        costs = spread * imported + exports[0] * balance + future
+        best = costs.min()
+        tied = costs <= best + TIE_TOLERANCE * (1.0 + abs(best))
+        chosen = requests[np.argmin(np.where(tied, np.abs(requests), np.inf))]
+        delivered = battery.deliverable(np.array([stored]), np.array([chosen]))[0]
+        return float(delivered / battery.capacity_kwh)
+
+
+PLANNER_ARRAYS = ("next_deficit_kwh", "deficit_edges_kwh")
+"""The chain's arrays in a bundle's ``price_planner.npz``."""
+PLANNER_KNOBS = ("horizon_hours", "stored_points", "terminal_quantile")
+"""The planner's knobs in it, beside the chain (0-d arrays)."""
+
+
+@dataclass(frozen=True)
+class PlannerFile:
+    """What a bundle's ``price_planner.npz`` holds: a chain and the knobs it is planned with."""
+
+    chain: DeficitChain
+    horizon_hours: int = HORIZON_HOURS
+    stored_points: int = STORED_POINTS
+    terminal_quantile: float = TERMINAL_QUANTILE
+
+    def to_bytes(self) -> bytes:
+        """The ``.npz`` bytes (arrays only, no pickle)."""
+        buffer = io.BytesIO()
+        np.savez(
+            buffer,
+            next_deficit_kwh=self.chain.next_deficit_kwh,
+            deficit_edges_kwh=self.chain.deficit_edges_kwh,
+            horizon_hours=np.int64(self.horizon_hours),
+            stored_points=np.int64(self.stored_points),
+            terminal_quantile=np.float64(self.terminal_quantile),
+        )
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> PlannerFile:
+        """Read `to_bytes`' output back.
+
+        Raises:
+            ValueError: naming what is missing or malformed (the planner's own checks run when a
+                `PricePlanner` is built from it).
+        """
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
+                found = {name: np.array(arrays[name]) for name in arrays.files}
+        except (OSError, ValueError, EOFError) as exc:  # not a zip, a pickled array, truncated
+            raise ValueError(f"not a readable .npz of arrays: {exc}") from exc
+        missing = [n for n in (*PLANNER_ARRAYS, *PLANNER_KNOBS) if n not in found]
+        if missing:
+            raise ValueError(f"it lacks {missing}")
+        knobs = [found[name] for name in PLANNER_KNOBS]
+        if any(k.shape != () for k in knobs) or any(
+            found[n].dtype.kind != "f" for n in (*PLANNER_ARRAYS, "terminal_quantile")
+        ):
+            raise ValueError("its knobs must be scalars and its chain and quantile floats")
+        if any(found[n].dtype.kind not in "iu" for n in ("horizon_hours", "stored_points")):
+            raise ValueError("horizon_hours and stored_points must be integers")
+        chain = DeficitChain(
+            found["next_deficit_kwh"].astype(np.float64),
+            found["deficit_edges_kwh"].astype(np.float64),
+        )
+        return cls(chain, int(knobs[0]), int(knobs[1]), float(knobs[2]))
+
+    def planner(self, battery: BatteryModel) -> PricePlanner:
+        """The planner of this chain and these knobs for ``battery`` (builds its tables)."""
+        return PricePlanner(
+            self.chain, battery, self.horizon_hours, self.stored_points, self.terminal_quantile
+        )
+
+
+def next_clock_hour(observed_hour: NDArray[np.floating]) -> NDArray[np.int64]:
+    """The clock hour (0..23) the action acts on, from the observed hour (CityLearn's 1–24 or
+    0–23): observed hour 24 is midnight, 0."""
+    hours: NDArray[np.int64] = np.rint(observed_hour).astype(np.int64) % 24
+    return hours
+
+
+def padded_prices(prices: FloatArray, hours: int) -> FloatArray:
+    """``prices`` extended to ``hours`` by repeating the last 24 given (all, if fewer)."""
+    missing = hours - len(prices)
+    if missing <= 0:
+        return prices
+    tail = prices[-min(len(prices), 24) :]
+    return np.concatenate([prices, np.resize(tail, missing)])
