@@ -26,6 +26,7 @@ from pydantic import (
 )
 
 from bundles.aggregation import GATING_HEADS, NEEDS_GATING, NEEDS_SIGMA, STRATEGIES
+from bundles.planning import PLANNED_INPUTS, HomeBattery, PlannerFile, ServedPlanner
 
 FORMAT_VERSION = 1
 """Manifest format 1: one stack of members sharing shape, preprocessing and stochasticity."""
@@ -174,8 +175,8 @@ class PlannerSpec(_Strict):
     """Free-form provenance (what it was fitted on, how the blend was chosen)."""
 
 
-PRICE_PLANNER_INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
-"""The observations the price planner reads, in this order (its spec's ``inputs`` names them)."""
+PRICE_PLANNER_INPUTS = PLANNED_INPUTS
+"""The observations the price planner reads (its spec's ``inputs`` names a column for each)."""
 
 
 class BatteryProfile(_Strict):
@@ -189,6 +190,11 @@ class BatteryProfile(_Strict):
     """The SoC (a fraction) a discharge stops at."""
     efficiency: float = Field(default=0.9, gt=0.0, le=1.0, allow_inf_nan=False)
     """Round-trip efficiency, at every power."""
+
+    def home_battery(self) -> HomeBattery:
+        return HomeBattery(
+            self.capacity_kwh, self.charge_kw, self.discharge_kw, self.reserve_soc, self.efficiency
+        )
 
 
 class PricePlannerSpec(_Strict):
@@ -481,6 +487,29 @@ def read_files(bundle_dir: Path, manifest: Manifest) -> dict[str, bytes]:
         if (bundle_dir / optional).exists() and optional not in manifest.files:
             raise BundleError(f"{optional} is present but not listed in the manifest's files")
     return contents
+
+
+def open_price_planner(manifest: Manifest, data: bytes) -> ServedPlanner:
+    """The bundle's price planner from its ``price_planner.npz`` bytes (already hash-checked).
+
+    Raises:
+        BundleError: the bundle has none, the file is unreadable, or the planner refuses its
+            chain, knobs or default battery.
+    """
+    spec = manifest.price_planner
+    if spec is None:
+        raise BundleError(f"bundle {manifest.name!r} has no price_planner")
+    names = manifest.observation.names
+    try:
+        file = PlannerFile.from_bytes(data)
+        return ServedPlanner(
+            file,
+            [names.index(spec.inputs[name]) for name in PRICE_PLANNER_INPUTS],
+            None if spec.price_observation is None else names.index(spec.price_observation),
+            spec.battery.home_battery(),
+        )
+    except ValueError as exc:
+        raise BundleError(f"{PRICE_PLANNER_FILE} is invalid: {exc}") from exc
 
 
 def _describe(exc: ValidationError) -> str:

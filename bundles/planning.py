@@ -48,6 +48,8 @@ the battery, nothing of any home.
 from __future__ import annotations
 
 import io
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -633,3 +635,154 @@ def padded_prices(prices: FloatArray, hours: int) -> FloatArray:
         return prices
     tail = prices[-min(len(prices), 24) :]
     return np.concatenate([prices, np.resize(tail, missing)])
+
+
+PLANNER_CACHE_SIZE = 16
+"""Batteries whose tables a `ServedPlanner` keeps (each ~3 MB for the 2022 chain, tens of ms to
+build)."""
+PLANNED_INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
+"""What the served planner reads of an observation, in this order."""
+
+
+@dataclass(frozen=True)
+class HomeBattery:
+    """A home's battery as its profile gives it (`flat_battery`); hashable, a cache key."""
+
+    capacity_kwh: float
+    charge_kw: float
+    discharge_kw: float | None = None
+    """None: ``charge_kw`` both ways."""
+    reserve_soc: float = 0.0
+    efficiency: float = 0.9
+    """Round-trip, at every power."""
+
+    def model(self) -> BatteryModel:
+        return flat_battery(
+            self.capacity_kwh, self.charge_kw, self.discharge_kw, self.efficiency, self.reserve_soc
+        )
+
+
+@dataclass(frozen=True)
+class HomeContext:
+    """One home's prices and battery (a request's ``context``, docs/design.md §3)."""
+
+    import_prices: FloatArray
+    """[L ≥ 1]: per kWh, from the hour acted on."""
+    export_prices: FloatArray | None = None
+    """[L' ≥ 1]: the export credit per kWh likewise; None: 0."""
+    battery: HomeBattery | None = None
+    """None: the bundle's default battery."""
+
+
+class ServedPlanner:
+    """A bundle's price planner as served: observations (and each row's context) → actions.
+
+    Nothing of any home is kept: a planner's tables depend only on the chain and the battery, so
+    they are cached per battery in a bounded LRU (`planner_for`); the prices are the request's.
+    The server (`service.planning_runtime`) and `trainer.evaluation.served_policy` both call
+    `actions`, so they give the same actions bit for bit.
+
+    Args:
+        file: the chain and knobs.
+        columns: the observation columns of `PLANNED_INPUTS`.
+        price_column: the column of the hour's import price, the prices of a row without
+            context (repeated); None: a flat price of 1 (plain self-consumption).
+        default_battery: the battery of a row whose context names none.
+        cache_size: batteries whose tables are kept (≥ 1).
+
+    Raises:
+        ValueError: the planner refuses the chain, the knobs or the default battery.
+    """
+
+    def __init__(
+        self,
+        file: PlannerFile,
+        columns: Sequence[int],
+        price_column: int | None,
+        default_battery: HomeBattery,
+        cache_size: int = PLANNER_CACHE_SIZE,
+    ) -> None:
+        self.file = file
+        self.default_battery = default_battery
+        self._columns = list(columns)
+        self._price_column = price_column
+        self._cache: OrderedDict[HomeBattery, PricePlanner] = OrderedDict()
+        self._cache_size = max(1, int(cache_size))
+        self._lock = threading.Lock()  # concurrent requests share the cache
+        self.planner_for(default_battery)
+
+    @property
+    def horizon_hours(self) -> int:
+        return self.file.horizon_hours
+
+    @property
+    def cached_batteries(self) -> tuple[HomeBattery, ...]:
+        """The batteries whose tables are held now, least recently used first."""
+        return tuple(self._cache)
+
+    def planner_for(self, battery: HomeBattery) -> PricePlanner:
+        """The planner of ``battery``, from the LRU cache or built (and cached) now."""
+        with self._lock:
+            found = self._cache.get(battery)
+            if found is not None:
+                self._cache.move_to_end(battery)
+                return found
+            planner = self.file.planner(battery.model())
+            self._cache[battery] = planner
+            while len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
+            return planner
+
+    def actions(
+        self,
+        observations: NDArray[np.floating],
+        context: Sequence[HomeContext | None] | None = None,
+    ) -> NDArray[np.float32]:
+        """``[B, 1]`` float32: each row's planned action, a fraction of its battery's capacity.
+
+        A row plans from the hour after its observed ``hour`` (`next_clock_hour`), with its
+        deficit load − PV, its SoC (clipped to [0, 1]) × its battery's capacity, and its
+        context's prices, each padded (`padded_prices`) to the longest of the horizon and the
+        series given; a row without context with the default prices and battery, no export
+        credit. Each row is planned alone (`PricePlanner.act`): it does not depend on the batch.
+        """
+        rows = observations.shape[0]
+        obs = np.asarray(observations)[:, self._columns].astype(np.float64)
+        hour = next_clock_hour(obs[:, 0])
+        deficit = obs[:, 1] - obs[:, 2]
+        soc = np.clip(obs[:, 3], 0.0, 1.0)
+        groups: dict[tuple[HomeBattery, int], list[int]] = {}
+        series: list[tuple[FloatArray, FloatArray]] = []
+        for row in range(rows):
+            home = None if context is None else context[row]
+            imports, exports = self._prices(observations, row, home)
+            battery = self.default_battery if home is None or home.battery is None else home.battery
+            groups.setdefault((battery, len(imports)), []).append(row)
+            series.append((imports, exports))
+        result = np.empty((rows, 1), dtype=np.float32)
+        for (battery, _), members in groups.items():
+            planner = self.planner_for(battery)
+            picked = np.array(members)
+            result[picked, 0] = planner.act(
+                hour[picked],
+                deficit[picked],
+                soc[picked] * planner.battery.capacity_kwh,
+                np.stack([series[r][0] for r in members]),
+                np.stack([series[r][1] for r in members]),
+            )
+        return result
+
+    def _prices(
+        self, observations: NDArray[np.floating], row: int, home: HomeContext | None
+    ) -> tuple[FloatArray, FloatArray]:
+        horizon = self.horizon_hours
+        if home is None:
+            if self._price_column is None:
+                return np.ones(horizon), np.zeros(horizon)
+            price = float(observations[row, self._price_column])
+            return np.full(horizon, price), np.zeros(horizon)
+        given = home.export_prices
+        hours = max(horizon, len(home.import_prices), 0 if given is None else len(given))
+        imports = padded_prices(np.asarray(home.import_prices, np.float64), hours)
+        exports = np.zeros(hours) if given is None else padded_prices(given, hours)
+        return imports, exports

@@ -22,6 +22,7 @@ from pydantic import ConfigDict
 
 from bundles.aggregation import STRATEGIES
 from bundles.manifest import Manifest, unsupported_reason
+from bundles.planning import HomeContext
 from service.errors import (
     BATCH_TOO_LARGE,
     INVALID_JSON,
@@ -30,7 +31,6 @@ from service.errors import (
     UNSUPPORTED_STRATEGY,
     ServiceError,
 )
-from service.planning_runtime import HomeContext
 
 STRICT_BODY = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 """Configuration of every request-body model: exact types, no unknown fields, no NaN or ±inf."""
@@ -64,7 +64,7 @@ class InferenceCall:
     params: Mapping[str, Any]
     members: bool
     context: Sequence[HomeContext] | None = None
-    """Each row's prices and battery for a bundle's price planner (`service.planning_runtime`)."""
+    """Each row's prices and battery, for a bundle's price planner (`bundles.planning`)."""
 
 
 def parse_json_object(body: bytes) -> dict[str, Any]:

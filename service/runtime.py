@@ -46,11 +46,12 @@ from bundles.manifest import (
     SIGMA_OUTPUT,
     BundleError,
     Manifest,
+    open_price_planner,
     read_files,
     read_manifest,
     unsupported_reason,
 )
-from service.planning_runtime import HomeContext, PricePlanRuntime
+from bundles.planning import HomeContext, ServedPlanner
 
 _PROBE_BATCH = 3
 """Rows of the load-time test inference (more than one, to prove the batch axis is dynamic)."""
@@ -113,7 +114,7 @@ class PredictCall:
     params: Mapping[str, Any] | None
     context: Sequence[HomeContext] | None = None
     """One row's prices and battery per observation, for a bundle's price planner; None: its
-    defaults (`service.planning_runtime`)."""
+    defaults (`bundles.planning.ServedPlanner`)."""
 
 
 PredictError = AggregationError | NonFiniteOutputError
@@ -154,7 +155,7 @@ class EnsembleRuntime:
         # density's radius_scaled scales by them) and its gating head.
         self._aggregate_options: dict[str, Any] = {}
         self._planner_blend: float | None = None
-        self._price_planner: PricePlanRuntime | None = None
+        self._price_planner: ServedPlanner | None = None
 
     @property
     def ready(self) -> bool:
@@ -412,10 +413,9 @@ class EnsembleRuntime:
             raise BundleError(f"{file_name} is not a loadable ONNX graph: {exc}") from exc
 
 
-def _open_price_planner(manifest: Manifest, data: bytes) -> PricePlanRuntime:
+def _open_price_planner(manifest: Manifest, data: bytes) -> ServedPlanner:
     """The bundle's price planner, with a finite, in-bounds test plan (as planner.onnx gets)."""
-    assert manifest.price_planner is not None
-    planner = PricePlanRuntime(manifest.price_planner, data, manifest.observation.names)
+    planner = open_price_planner(manifest, data)
     probe = planner.actions(np.zeros((_PROBE_BATCH, manifest.obs_dim), np.float32), None)
     low, high = manifest.action.low, manifest.action.high
     if not (np.all(np.isfinite(probe)) and np.all(probe >= low) and np.all(probe <= high)):

@@ -34,6 +34,7 @@ INTEGRATION_MODULES = frozenset(
         "test_oip_conformance",
         "test_openapi",
         "test_planner",
+        "test_price_planner_serving",
         "test_prometheus_live",
         "test_protocol_ray",
         "test_readiness",

@@ -31,9 +31,12 @@ from bundles.manifest import (
     GATING_OUTPUT,
     INPUT_NAME,
     PLANNER_FILE,
+    PRICE_PLANNER_FILE,
+    open_price_planner,
     read_manifest,
 )
 from bundles.numbers import to_json_numbers
+from bundles.planning import HomeContext
 from clients.guard import discharge_guard as guard_actions
 from clients.sim.baselines import BatchPolicy
 from clients.sim.blend import blend_rule as blend_rule_named
@@ -225,6 +228,7 @@ def served_policy(
     rule_blend: float | None = None,
     strategy: str | None = None,
     blend_rule: str = "rbc_chorus",
+    context: Callable[[np.ndarray], Sequence[HomeContext | None] | None] | None = None,
 ) -> tuple[str, BatchPolicy]:
     """A bundle as a client of the server acts with it: the reference for ``chorus drive``.
 
@@ -237,7 +241,10 @@ def served_policy(
     ``clients.guard`` if ``discharge_guard`` is a share, each step clipped to the bounds. Driving
     this policy in-process gives the same scores as ``chorus drive`` over HTTP, bit for bit
     (``tests/clients/test_guard.py``). ``strategy`` overrides the manifest's default, as a request's
-    ``strategy`` does (strategies with parameters are served with their defaults).
+    ``strategy`` does (strategies with parameters are served with their defaults). A bundle's
+    ``price_planner.npz`` plans with ``context(obs)``'s prices and batteries, one per row (what
+    each request's ``context`` carries; None: the defaults), through the server's own
+    `bundles.planning.ServedPlanner`, blended as ``planner.onnx`` is.
 
     Returns:
         The strategy's name and the policy ``obs [E, 28] → action [E]``.
@@ -250,7 +257,10 @@ def served_policy(
     bounds = (tuple(manifest.action.low), tuple(manifest.action.high))
     mixed_in = None if rule_blend is None else blend_rule_named(blend_rule)
     planner = None if manifest.planner is None else _session(bundle_dir / PLANNER_FILE)
-    planner_blend = None if manifest.planner is None else manifest.planner.blend
+    planner_blend = manifest.planner_blend
+    priced = None
+    if manifest.price_planner is not None:
+        priced = open_price_planner(manifest, (bundle_dir / PRICE_PLANNER_FILE).read_bytes())
 
     def policy(obs: np.ndarray) -> np.ndarray:
         actions, sigma = members(obs)
@@ -261,6 +271,11 @@ def served_policy(
         if planner is not None and planner_blend is not None:
             feed = {INPUT_NAME: np.asarray(obs, np.float32)}
             planned = planner.run([ACTION_OUTPUT], feed)[0][:, 0, :]
+            mixed = blend_planner(Aggregate(combined, None), planned, planner_blend, bounds)
+            combined = mixed.action
+        if priced is not None and planner_blend is not None:
+            homes = None if context is None else context(obs)
+            planned = priced.actions(np.asarray(obs, np.float32), homes)
             mixed = blend_planner(Aggregate(combined, None), planned, planner_blend, bounds)
             combined = mixed.action
         action = np.clip(np.asarray(to_json_numbers(np.asarray(combined)))[:, 0], low, high)

@@ -1,0 +1,49 @@
+"""bundles.planning's serving half: the planner file round trip and the bounded battery cache."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import clients.sim.price_planner
+import clients.sim.sdp
+from bundles import planning
+from bundles.planning import DeficitChain, HomeBattery, PlannerFile, ServedPlanner
+
+
+def chain() -> DeficitChain:
+    rng = np.random.default_rng(0)
+    return DeficitChain(np.sort(rng.normal(0.5, 1.0, (24, 3, 4)), axis=2), np.array([0.0, 1.0]))
+
+
+def test_the_simulator_names_the_same_objects() -> None:
+    assert clients.sim.sdp.BatteryModel is planning.BatteryModel
+    assert clients.sim.price_planner.PricePlanner is planning.PricePlanner
+
+
+def test_the_planner_file_round_trips_and_refuses_junk() -> None:
+    file = PlannerFile(chain(), 24, 17, 0.5)
+    back = PlannerFile.from_bytes(file.to_bytes())
+    assert (back.horizon_hours, back.stored_points, back.terminal_quantile) == (24, 17, 0.5)
+    np.testing.assert_array_equal(back.chain.next_deficit_kwh, file.chain.next_deficit_kwh)
+    with pytest.raises(ValueError, match=r"not a readable \.npz"):
+        PlannerFile.from_bytes(b"not a zip")
+
+
+def test_the_battery_cache_is_a_bounded_lru() -> None:
+    """Two batteries kept: a third evicts the least recently used; a reused one is not rebuilt."""
+    default = HomeBattery(6.4, 5.0)
+    served = ServedPlanner(PlannerFile(chain(), 24, 9), [0, 1, 2, 3], None, default, cache_size=2)
+    first = served.planner_for(default)
+    big, small = HomeBattery(13.5, 5.0), HomeBattery(3.3, 1.6)
+    served.planner_for(big)
+    assert served.planner_for(default) is first  # now the most recently used
+    served.planner_for(small)
+    assert served.cached_batteries == (default, small)
+    assert served.planner_for(default) is first
+
+
+def test_padding_repeats_the_last_day_given() -> None:
+    given = np.arange(30.0)
+    np.testing.assert_array_equal(planning.padded_prices(given, 33), np.r_[given, 6.0, 7.0, 8.0])
+    np.testing.assert_array_equal(planning.padded_prices(np.array([2.0]), 3), [2.0, 2.0, 2.0])
