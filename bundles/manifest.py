@@ -202,7 +202,7 @@ class PricePlannerSpec(_Strict):
     request carries (`bundles.planning.PricePlanner`), blended into every action exactly as
     ``planner.onnx`` is (``bundles.aggregation.blend_planner``)."""
 
-    file: Literal["price_planner.npz"] = PRICE_PLANNER_FILE
+    file: Literal["price_planner.npz"] = "price_planner.npz"
     blend: float = Field(ge=0.0, le=1.0, allow_inf_nan=False)
     """The planner's share of every action, in [0, 1]."""
     inputs: dict[str, str]
