@@ -4,6 +4,7 @@
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py choose
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py test
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py batteries
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py serve
 
 ``timing``: p50 / p99 of one decision (a batch of 1) and of batches of 64 and 1024 homes (per batch
 and per decision; wall clock, and the process's CPU time, which a shared machine's other load does
@@ -27,6 +28,14 @@ battery (the 2022 curves), on fold 1's sources over the train split, the 2022 im
 only cost, through `clients.sim.battery.step_battery` for each battery: the energy stored before
 the evening's dear hours, the largest hourly charge and the cost against no battery; beside, the
 cost when the planner was told the 2022 battery instead (a plan frozen at export).
+
+``serve``: the planner served (issue #29.3): the embedded ``sdp`` bundle given the default chain as
+its price planner (`trainer.price_planner_export`, blend 0.9), against the same bundle without it,
+per request through `service.runtime.EnsembleRuntime.predict` in this process (wall and CPU time)
+and over HTTP to a one-worker uvicorn server (client wall time; the server's CPU time per
+request), for one home and for batches of 64 homes, every home its own day-ahead-like prices, two
+batteries and two export credits (the batteries' tables cached: a new battery costs the cold
+tables of ``timing``).
 """
 
 from __future__ import annotations
@@ -41,6 +50,7 @@ from dataclasses import replace
 import numpy as np
 from numpy.typing import NDArray
 
+from bundles.planning import PlannerFile
 from clients.sim.baselines import clock_hour
 from clients.sim.battery import BatteryParams, initial_state, step_battery
 from clients.sim.citylearn_data import NUM_ROWS, OBSERVATION_NAMES, load_building
@@ -348,10 +358,115 @@ def batteries() -> None:
             )
 
 
+def _request_contexts(rng: np.random.Generator, homes: int) -> list[dict[str, object]]:
+    _, _, _, imports, exports = _random_inputs(rng, homes, 6.4, 36)
+    batteries = (None, {"capacity_kwh": 13.5, "charge_kw": 5.0})
+    contexts: list[dict[str, object]] = []
+    for e in range(homes):
+        context: dict[str, object] = {"import_prices": imports[e].tolist()}
+        if exports[e, 0] > 0.0:
+            context["export_prices"] = exports[e].tolist()
+        if batteries[e % 2] is not None:
+            context["battery"] = batteries[e % 2]
+        contexts.append(context)
+    return contexts
+
+
+def _request_rows(rng: np.random.Generator, homes: int) -> NDArray[np.float32]:
+    rows = np.zeros((homes, len(OBSERVATION_NAMES)), np.float32)
+    rows[:, _HOUR] = rng.integers(1, 25, homes)
+    rows[:, _LOAD] = rng.uniform(0.0, 4.0, homes)
+    rows[:, _SOLAR] = rng.uniform(0.0, 3.0, homes)
+    rows[:, _SOC] = rng.uniform(0.0, 1.0, homes)
+    return rows
+
+
+def serve(repeats: int) -> None:
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    import httpx
+
+    from benchmarks.serve import cpu_seconds, uvicorn_process
+    from service.planning_runtime import parse_context
+    from service.runtime import EnsembleRuntime
+    from trainer.price_planner_export import add_price_planner
+
+    repo = Path(tempfile.mkdtemp(prefix="chorus-planner-serve-"))
+    sdp_bundle = Path(__file__).resolve().parents[1] / "service" / "models" / "sdp"
+    chain = DeficitChain.from_policy(default_policy())
+    add_price_planner(sdp_bundle, repo / "priced", PlannerFile(chain), 0.9)
+    shutil.copytree(sdp_bundle, repo / "sdp")
+    rng = np.random.default_rng(0)
+    print(f"H = {HORIZON_HOURS} h, one process, OMP_NUM_THREADS=1, {repeats} single requests")
+    print(f"load average before: {os.getloadavg()[0]:.2f} (the machine is shared with others)")
+    print(
+        "\n| path | bundle | homes per request | p50 wall per request, ms | "
+        "p99 wall per request, ms | p50 CPU per request, ms | p99 CPU per request, ms |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    cases = ((1, repeats), (64, max(10, repeats // 20)))
+    for name in ("sdp", "priced"):
+        runtime = EnsembleRuntime(repo / name)
+        runtime.load()
+        for homes, runs in cases:
+            walls, cpus = [], []
+            for _ in range(runs):
+                rows = _request_rows(rng, homes)
+                started, cpu = time.perf_counter(), time.process_time()
+                context = None
+                if name == "priced":
+                    body = _request_contexts(rng, homes)
+                    context = parse_context(body, runtime.manifest, homes, batch=True)
+                runtime.predict(rows, "mean", None, context)
+                walls.append(1000.0 * (time.perf_counter() - started))
+                cpus.append(1000.0 * (time.process_time() - cpu))
+            (w50, w99), (c50, c99) = _percentiles(walls), _percentiles(cpus)
+            print(
+                f"| in-process | {name} | {homes} | {w50:.3f} | {w99:.3f} | {c50:.3f} | {c99:.3f} |"
+            )
+    env = {"CHORUS_MODEL_DIR": str(repo), "CHORUS_LOG_LEVEL": "warning"}
+    with (
+        uvicorn_process("service.app:app_from_environment", env) as (url, pid),
+        httpx.Client(base_url=url) as client,
+    ):
+        for name in ("sdp", "priced"):
+            for homes, runs in cases:
+                walls = []
+                bodies = []
+                for _ in range(runs):
+                    rows = _request_rows(rng, homes).tolist()
+                    body: dict[str, object] = (
+                        {"observation": rows[0]} if homes == 1 else {"observations": rows}
+                    )
+                    if name == "priced":
+                        contexts = _request_contexts(rng, homes)
+                        body["context"] = contexts[0] if homes == 1 else contexts
+                    bodies.append(body)
+                path = f"/v1/models/{name}/act" + ("" if homes == 1 else "/batch")
+                client.post(path, json=bodies[0]).raise_for_status()  # warm: tables, sessions
+                cpu_before = cpu_seconds(pid)
+                for body in bodies:
+                    started = time.perf_counter()
+                    client.post(path, json=body).raise_for_status()
+                    walls.append(1000.0 * (time.perf_counter() - started))
+                server_cpu = 1000.0 * (cpu_seconds(pid) - cpu_before) / runs
+                w50, w99 = _percentiles(walls)
+                print(
+                    f"| HTTP (server CPU: mean {server_cpu:.3f} ms) | {name} | {homes} | "
+                    f"{w50:.3f} | {w99:.3f} | – | – |"
+                )
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument(
-        "mode", choices=("timing", "choose", "test", "batteries"), nargs="?", default="timing"
+        "mode",
+        choices=("timing", "choose", "test", "batteries", "serve"),
+        nargs="?",
+        default="timing",
     )
     parser.add_argument("--world", choices=WORLDS, default="2022", help="choose: the world")
     parser.add_argument("--repeats", type=int, default=400, help="timing: single decisions timed")
@@ -362,6 +477,8 @@ def main() -> None:
         choose(args.world)
     elif args.mode == "test":
         test()
+    elif args.mode == "serve":
+        serve(args.repeats)
     else:
         batteries()
 
