@@ -92,11 +92,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--capacity-kwh", type=float, default=DEFAULT_BATTERY.capacity_kwh)
     parser.add_argument("--charge-kw", type=float, default=DEFAULT_BATTERY.charge_kw)
     args = parser.parse_args(argv)
-    from clients.sim.sdp import fit_on  # seconds of fitting, only when asked
-
-    policy = fit_on(args.fit_buildings, "train")
     try:
         battery = BatteryProfile(capacity_kwh=args.capacity_kwh, charge_kw=args.charge_kw)
+        if args.out.exists():
+            raise FileExistsError(f"{args.out} exists; give a new directory")
+        if read_manifest(args.source).price_planner or read_manifest(args.source).planner:
+            raise BundleError(f"{args.source} already has a planner; a bundle carries one")
+        from clients.sim.sdp import fit_on  # seconds of fitting, once the arguments are good
+
+        policy = fit_on(args.fit_buildings, "train")
         add_price_planner(
             args.source,
             args.out,

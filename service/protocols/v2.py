@@ -517,7 +517,7 @@ def available_outputs(manifest: Manifest) -> dict[str, int]:
     if manifest.stochastic:
         widths["sigma_cv"] = manifest.action_dim
     widths["weights"] = manifest.n_members
-    if manifest.has_planner:
+    if manifest.planner_blend is not None:  # planner.onnx or price_planner.npz
         widths["planner_action"] = manifest.action_dim
     return widths
 

@@ -258,3 +258,16 @@ def test_a_day_ahead_world_over_http_equals_in_process(client: httpx.Client, rep
                 "/v1/models/world/act", json={"observation": obs[e].tolist(), "context": homes[e]}
             )
             assert one.json()["action"][0] == served[e]
+
+
+def test_v2_plans_with_the_defaults_and_reports_the_plan(client: httpx.Client) -> None:
+    """The OIP route takes no context: its answer is v1's without context, planner included."""
+    obs = observation(5, 1.0, 0.0, 0.5, price=0.1)
+    v1 = client.post("/v1/models/hand/act", json={"observation": obs, "members": True}).json()
+    tensor = {"name": "observation", "shape": [1, 28], "datatype": "FP32", "data": obs}
+    v2 = client.post("/v2/models/hand/infer", json={"inputs": [tensor]})
+    assert v2.status_code == 200, v2.text
+    outputs = {o["name"]: o["data"] for o in v2.json()["outputs"]}
+    assert outputs["action"] == v1["action"]
+    assert outputs["planner_action"] == v1["planner"]["action"]
+    assert v1["planner"]["blend"] == 1.0
