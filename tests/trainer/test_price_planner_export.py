@@ -49,7 +49,9 @@ def test_a_manifest_listing_the_file_without_its_spec_is_refused(tmp_path: Path)
     fields = json.loads(path.read_text())
     del fields["price_planner"]
     path.write_text(json.dumps(fields))
-    with pytest.raises(BundleError, match="^.*price_planner and files"):
+    with pytest.raises(
+        BundleError, match=r"price_planner and files' price_planner\.npz go together"
+    ):
         read_manifest(tmp_path / "priced")
 
 
