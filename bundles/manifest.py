@@ -179,12 +179,18 @@ PRICE_PLANNER_INPUTS = PLANNED_INPUTS
 """The observations the price planner reads (its spec's ``inputs`` names a column for each)."""
 
 
+HOME_BATTERY_LIMIT = 1000.0
+"""The largest capacity (kWh) and power (kW) a battery profile may give: beyond, a unit mistake."""
+
+
 class BatteryProfile(_Strict):
     """A home's battery as its profile gives it (`bundles.planning.flat_battery`)."""
 
-    capacity_kwh: float = Field(gt=0.0, allow_inf_nan=False)
-    charge_kw: float = Field(gt=0.0, allow_inf_nan=False)
-    discharge_kw: float | None = Field(default=None, gt=0.0, allow_inf_nan=False)
+    capacity_kwh: float = Field(gt=0.0, le=HOME_BATTERY_LIMIT, allow_inf_nan=False)
+    charge_kw: float = Field(gt=0.0, le=HOME_BATTERY_LIMIT, allow_inf_nan=False)
+    discharge_kw: float | None = Field(
+        default=None, gt=0.0, le=HOME_BATTERY_LIMIT, allow_inf_nan=False
+    )
     """None: ``charge_kw`` both ways."""
     reserve_soc: float = Field(default=0.0, ge=0.0, lt=1.0, allow_inf_nan=False)
     """The SoC (a fraction) a discharge stops at."""

@@ -164,6 +164,14 @@ BAD_CONTEXTS: list[tuple[Any, str]] = [
         "context.battery.efficiency",
     ),
     ({"import_prices": [0.1], "battery": {"capacity_kwh": 6.4}}, "context.battery.charge_kw"),
+    (
+        {"import_prices": [0.1], "battery": {"capacity_kwh": 6.4e6, "charge_kw": 5.0}},
+        "context.battery.capacity_kwh: Input should be less than or equal to 1000",
+    ),
+    (
+        {"import_prices": [0.1], "battery": {"capacity_kwh": 6.4, "charge_kw": True}},
+        "context.battery.charge_kw",
+    ),
     ({"import_prices": [0.1], "battery": None}, "context.battery is null"),
     ([{"import_prices": [0.1]}], "context must be an object"),
 ]
