@@ -59,11 +59,13 @@ from clients.home.features import (
     MAX_SHOWN_CHARS,
     ForecastFill,
     ReadingError,
+    ServedInputs,
     build_observation,
     clip,
     parse_timestamp,
     shown,
 )
+from clients.home.profile import HomeProfile, home_observation
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 
@@ -165,6 +167,10 @@ class HomeConfig:
         max_clock_skew_seconds: largest |timestamp − now| accepted; None: no clock check (for
             replays and simulations, which run faster than the clock).
         max_payload_bytes: a larger readings payload is refused before it is decoded.
+        profile: the home's profile: readings follow the home contract (design §5.8); None: the
+            28-observation reading format.
+        inputs: what the served bundle reads (``GET /v1/models/{name}``'s ``inputs``); None: all
+            28 observations, so every reading field is needed.
     """
 
     home: str
@@ -175,6 +181,8 @@ class HomeConfig:
     forecasts: ForecastFill = "persistence"
     max_clock_skew_seconds: float | None = DEFAULT_MAX_CLOCK_SKEW_SECONDS
     max_payload_bytes: int = MAX_PAYLOAD_BYTES
+    profile: HomeProfile | None = None
+    inputs: ServedInputs | None = None
 
 
 class StaleReading(ReadingError):
@@ -218,12 +226,7 @@ class HomeBridge:
             if self._last is not None and stamp == self._last[0]:
                 return self._last[1]  # the same hour again: the same answer, no second decision
             self._check_time(stamp)
-            observation = build_observation(
-                reading,
-                holidays=self.config.holidays,
-                timezone=self.config.timezone,
-                forecasts=self.config.forecasts,
-            )
+            observation = self._observation(reading)
         except StaleReading as error:
             # Its hour is over: an idle setpoint now would replace the current hour's (retained).
             return self._refuse(stamp, error, idle=False)
@@ -235,6 +238,25 @@ class HomeBridge:
         messages = self._answer(stamp, decision, soc)
         self._last = (stamp, messages)
         return messages
+
+    def _observation(self, reading: Mapping[str, Any]) -> np.ndarray:
+        """The reading's observation: the home contract with a profile, else the 28-field format."""
+        config = self.config
+        if config.profile is not None:
+            return home_observation(
+                reading,
+                config.profile,
+                inputs=config.inputs,
+                holidays=config.holidays,
+                forecasts=config.forecasts,
+            )
+        return build_observation(
+            reading,
+            holidays=config.holidays,
+            timezone=config.timezone,
+            forecasts=config.forecasts,
+            inputs=config.inputs,
+        )
 
     def _check_time(self, stamp: datetime) -> None:
         if self._last is not None and stamp < self._last[0]:

@@ -39,6 +39,11 @@ it does not have are filled by ``forecasts="persistence"`` (the default): the fo
 current value, which for the 24 h forecasts is daily persistence (same hour tomorrow = now);
 ``forecasts="require"`` makes a missing forecast an error instead.
 
+What a field is needed for depends on the served bundle: with `ServedInputs` (what ``GET
+/v1/models/{name}`` says the bundle reads), an observation it does not read whose field is absent
+gets the bundle's neutral value; one it reads is never filled. Homes with a profile send the home
+contract instead (`clients.home.profile`: percent SoC, numeric strings, declared tariffs).
+
 Every missing, non-numeric, non-finite or out-of-range value raises `ReadingError` naming the field;
 its message shows at most `MAX_SHOWN_CHARS` of a bad value, so a hostile reading cannot make a huge
 error message or log line.
@@ -245,6 +250,7 @@ def build_observations(
     holidays: Collection[date] = (),
     timezone: tzinfo | None = None,
     forecasts: ForecastFill = "persistence",
+    inputs: ServedInputs | None = None,
 ) -> NDArray[np.float32]:
     """[T, 28] observations in CityLearn's order from T hours of readings given as columns.
 
@@ -254,6 +260,8 @@ def build_observations(
         holidays: local dates with day_type 8.
         timezone: the home's zone; None keeps each timestamp's own offset.
         forecasts: how missing forecasts are filled (see the module docstring).
+        inputs: what the served bundle reads; an observation it does not read whose field is
+            absent gets its neutral value. None: it reads all 28, every field is needed.
 
     Raises:
         ReadingError: naming the first missing or bad field.
@@ -267,24 +275,42 @@ def build_observations(
     obs[:, :3] = calendar(timestamps, holidays=holidays, timezone=timezone)
     for index, name in enumerate(OBSERVATION_NAMES[3:], start=3):
         reading, field = _OBSERVATION_FIELDS[name]
+        if field not in columns and inputs is not None and name not in inputs.required:
+            obs[:, index] = inputs.neutral  # the served graphs never read it (design §2)
+            continue
         if field not in columns and field != reading.name and forecasts == "persistence":
             field = reading.name  # a forecast the home lacks: persistence of the current value
         if field not in columns:
             hint = " (or battery_kwh)" if field == "net_kwh" else ""
-            raise ReadingError(field, f"reading {field!r}{hint} is missing")
+            reads = "" if inputs is None else f"; the served model reads {name}"
+            raise ReadingError(field, f"reading {field!r}{hint} is missing{reads}")
         obs[:, index] = _column(columns, field, rows)
     return obs
 
 
-def _scalar(reading: Mapping[str, Any], name: str) -> float:
-    """A JSON value that must be a number (not a string, bool or null)."""
-    value = reading[name]
+def number(value: Any, name: str, *, strings: bool = False) -> float:
+    """A JSON value that must be a number: not a bool or null, nor a string unless `strings`
+    (then a numeric string such as ``"2.5"``, what Home Assistant states are, is read)."""
+    if strings and isinstance(value, str):
+        try:
+            if len(value) > MAX_SHOWN_CHARS:  # no number is this long; float() would still try
+                raise ValueError(value)
+            return float(value.strip())
+        except ValueError:
+            raise ReadingError(
+                name, f"reading {shown(name)} = {shown(value)} is not a number"
+            ) from None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ReadingError(name, f"reading {shown(name)} = {shown(value)} is not a number")
     try:
         return float(value)
     except OverflowError:  # an int past float's range (1e308)
         raise ReadingError(name, f"reading {shown(name)} = {shown(value)} is too large") from None
+
+
+def _scalar(reading: Mapping[str, Any], name: str, strings: bool = False) -> float:
+    """Field `name` of `reading` as a number (`number`)."""
+    return number(reading[name], name, strings=strings)
 
 
 def parse_timestamp(value: Any) -> datetime:
@@ -311,21 +337,73 @@ def build_observation(
     holidays: Collection[date] = (),
     timezone: tzinfo | None = None,
     forecasts: ForecastFill = "persistence",
+    inputs: ServedInputs | None = None,
 ) -> NDArray[np.float32]:
     """[28] observation from one reading as decoded from JSON (see `build_observations`).
 
+    This is the 28-observation reading format (numbers only); a home with a profile sends the
+    home contract instead (`clients.home.profile.home_observation`).
+
     Raises:
         ReadingError: naming the missing or bad field (a string where a number belongs included).
+    """
+    stamp, days, _ = reading_hour(reading, holidays, timezone)
+    numeric = {k: _scalar(reading, k) for k in reading if k not in NOT_COLUMNS}
+    return build_observations(
+        numeric, [stamp], holidays=days, timezone=timezone, forecasts=forecasts, inputs=inputs
+    )[0]
+
+
+NOT_COLUMNS = ("timestamp", "holiday")
+"""Reading fields that are not numeric columns."""
+
+
+def reading_hour(
+    reading: Mapping[str, Any], holidays: Collection[date], timezone: tzinfo | None
+) -> tuple[datetime, set[date], datetime]:
+    """A reading's timestamp, its holidays (with `holiday`'s day) and its hour's local start.
+
+    Raises:
+        ReadingError: for a missing or bad ``timestamp`` or ``holiday``.
     """
     stamp = parse_timestamp(reading.get("timestamp"))
     holiday = reading.get("holiday", False)
     if not isinstance(holiday, bool):
         raise ReadingError("holiday", f"reading 'holiday' = {shown(holiday)} is not true or false")
-    numeric = {k: _scalar(reading, k) for k in reading if k not in ("timestamp", "holiday")}
-    days = set(holidays) | ({local_start(stamp, timezone).date()} if holiday else set())
-    return build_observations(
-        numeric, [stamp], holidays=days, timezone=timezone, forecasts=forecasts
-    )[0]
+    start = local_start(stamp, timezone)
+    return stamp, set(holidays) | ({start.date()} if holiday else set()), start
+
+
+@dataclass(frozen=True)
+class ServedInputs:
+    """What the served bundle reads: ``GET /v1/models/{name}``'s ``inputs`` (design §2).
+
+    An observation outside `required` is never read by the bundle's graphs; a home that lacks its
+    field gets `neutral` there, the value the service itself would fill in.
+    """
+
+    required: frozenset[str]
+    neutral: float = 0.0
+
+    @classmethod
+    def from_description(cls, inputs: Any) -> ServedInputs:
+        """From the description's ``inputs`` object; ValueError if it is not one."""
+        if not isinstance(inputs, Mapping):
+            raise ValueError("the model description has no inputs object")
+        required, neutral = inputs.get("required"), inputs.get("neutral", 0.0)
+        if not isinstance(required, list) or not set(map(type, required)) <= {str}:
+            raise ValueError("the model description's inputs.required is not a list of names")
+        if isinstance(neutral, bool) or not isinstance(neutral, int | float):
+            raise ValueError("the model description's inputs.neutral is not a number")
+        unknown = sorted(set(required) - set(OBSERVATION_NAMES))
+        if unknown:
+            raise ValueError(f"the served model reads observations readings cannot give: {unknown}")
+        return cls(frozenset(required), float(neutral))
+
+    def fields(self) -> list[str]:
+        """The reading fields of the observations the bundle reads (not counting forecasts,
+        which persistence fills), in table order."""
+        return [r.name for r in READINGS if r.observation in self.required]
 
 
 def observation_dict(observation: ArrayLike) -> dict[str, float]:
