@@ -68,3 +68,16 @@ def test_the_command_refuses_in_one_line_before_fitting(
     assert main([str(MODELS / source), str(out)]) == 2
     error = capsys.readouterr().err
     assert message in error and error.count("\n") == 1
+
+
+def test_the_price_planners_inputs_are_required_inputs(tmp_path: Path) -> None:
+    """The sdp bundle's members read four observations; its price planner also reads the price
+    a request without context plans with, so a by-name observation must give it."""
+    add_price_planner(MODELS / "sdp", tmp_path / "priced", PlannerFile(chain()), 0.5)
+    assert read_manifest(tmp_path / "priced").inputs.required == [
+        "hour",
+        "non_shiftable_load",
+        "solar_generation",
+        "electrical_storage_soc",
+        "electricity_pricing",
+    ]
