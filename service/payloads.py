@@ -22,6 +22,7 @@ from pydantic import ConfigDict
 
 from bundles.aggregation import STRATEGIES
 from bundles.manifest import Manifest, unsupported_reason
+from bundles.planning import HomeContext
 from service.errors import (
     BATCH_TOO_LARGE,
     INVALID_JSON,
@@ -64,6 +65,8 @@ class InferenceCall:
     strategy: str
     params: Mapping[str, Any]
     members: bool
+    context: Sequence[HomeContext] | None = None
+    """Each row's prices and battery, for a bundle's price planner (`bundles.planning`)."""
 
 
 def parse_json_object(body: bytes) -> dict[str, Any]:
