@@ -129,7 +129,10 @@ def test_a_fifo_neither_hangs_the_watching_server_nor_its_shutdown(tmp_path: Pat
         _wait_for(refused, "/readyz to name both new bundles")
         readiness = client.get(f"{url}/readyz")
         assert readiness.status_code == 503
-        assert all("is not a regular file (a FIFO)" in p for p in readiness.json()["problems"])
+        # The open probe names the refused bundles; their reasons are in the server's log.
+        problems = readiness.json()["problems"]
+        assert {p.split(":")[0] for p in problems} == {"piped_graph", "piped_manifest"}
+        assert server.log().count("is not a regular file (a FIFO)") >= 2
         # The old version of `steady` keeps serving; another bundle still hot-reloads.
         observation = {"observation": [0.1, 0.2, 0.3]}
         assert client.post(f"{url}/v1/models/steady/act", json=observation).status_code == 200
