@@ -12,6 +12,7 @@ sac     ``SACConfig``: SAC + DvD, one critic ``trainer.sac``
 td3     ``TD3Config``: independent members   ``trainer.deterministic``
 ddpg    ``DDPGConfig``: independent members  ``trainer.deterministic``
 ppo     ``PPOConfig``: independent members   ``trainer.ppo``
+gail    ``GAILConfig``: PPO imitating the DP ``trainer.gail`` (exported as PPO's)
 ======  ===================================  ======================================
 
 Every checkpoint names its algorithm (``"algorithm"``; SAC checkpoints written before SAC's trainer
@@ -27,7 +28,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from trainer.config import DDPGConfig, PPOConfig, SACConfig, TD3Config, config_from_dict
+from trainer.config import (
+    DDPGConfig,
+    GAILConfig,
+    PPOConfig,
+    SACConfig,
+    TD3Config,
+    config_from_dict,
+)
 
 if TYPE_CHECKING:  # the one result type of every trainer; members imports torch
     from trainer.members import TrainResult
@@ -68,6 +76,7 @@ ALGORITHMS: dict[str, Algorithm] = {
         Algorithm("td3", TD3Config, _DETERMINISTIC, "trainer.deterministic:export"),
         Algorithm("ddpg", DDPGConfig, _DETERMINISTIC, "trainer.deterministic:export"),
         Algorithm("ppo", PPOConfig, "trainer.ppo:PPOTrainer", "trainer.ppo:export"),
+        Algorithm("gail", GAILConfig, "trainer.gail:GAILTrainer", "trainer.ppo:export"),
     )
 }
 """Every ``--algorithm``, in the order ``--help`` lists them."""

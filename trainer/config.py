@@ -381,6 +381,11 @@ class PPOConfig(_TrainingEnvironment, _PassBudget):
     value learning)."""
     reward_scale: float = 10.0
     """c_r: each z-scored reward component is multiplied by this (the SAC trainer's reward)."""
+    normalize_advantage: bool = False
+    """Standardise each member's advantages over every rollout (zero mean, unit std) before the
+    SGD epochs, as RLlib's PPO does; off keeps the PPO members' runs as they were trained. The
+    selection model needs it on (research/seed002/README.md: with raw advantages of std ~10² the
+    first epochs overshoot, KL ≫ target and the adaptive β climbs until the gate cannot move)."""
     ignored_observations: tuple[str, ...] = ("month", "day_type")
     """Observations the networks do not see (as for SAC: test months never occur in training)."""
     max_pass_steps: int = 0
@@ -434,6 +439,14 @@ class GatingConfig(PPOConfig):
     """SGD passes over each rollout (RLlib: 30; 10 to fit a 25-minute run on one core)."""
     learning_rate: float = 3e-4
     """Adam learning rate (RLlib: 5e-5; larger for the short budget)."""
+    normalize_advantage: bool = True
+    """Standardise the advantages per rollout (PPOConfig: off). Without it the selection model
+    never learned: the advantages' offset (the untrained V) and scale (std ~80 at c_r = 10) made
+    each update a large step in a random direction, KL ≫ target, and the adaptive β climbed from
+    0.2 to 40–58 (research/seed002/README.md)."""
+    gae_lambda: float = 0.95
+    """λ of GAE (PPOConfig: RLlib's 1.0). The weights change the bill by little against the
+    homes' own hour-to-hour swings, so Monte-Carlo returns (λ = 1) bury their effect in noise."""
 
     def __post_init__(self) -> None:
         if self.fold == 0:  # the bundle's fold, resolved later: check the rest as for fold 1
@@ -448,3 +461,43 @@ class GatingConfig(PPOConfig):
             raise ValueError(f"head must be one of {GATING_HEADS}, got {self.head!r}")
         if self.raw_weight_bound <= 0.0:
             raise ValueError("raw_weight_bound must be > 0")
+
+
+@dataclass(frozen=True)
+class GAILConfig(PPOConfig):
+    """Hyperparameters of an N-member GAIL ensemble (``trainer.gail``, seed 002's GAIL members).
+
+    The policies are PPO's (``trainer.ppo``, ``PPOConfig``'s settings except where a field says
+    otherwise); their reward is −log(1 − D(s, a)) of a discriminator trained against the expert,
+    the stochastic DP of ``clients.sim.sdp`` run over the same source buildings and train split.
+    """
+
+    algorithm: ClassVar[str] = "gail"
+
+    buildings: tuple[int, ...] = ()
+    """Source buildings to train on (and the expert acts on), some of the fold's 5; empty: all."""
+    discriminator_hidden_sizes: tuple[int, ...] = (64, 64)
+    """Widths of each discriminator's hidden ReLU layers (smaller than the policy: it only has to
+    tell two action distributions apart)."""
+    discriminator_learning_rate: float = 3e-4
+    """Adam learning rate of the discriminators."""
+    discriminator_epochs: int = 1
+    """Passes of the discriminator over each rollout's pairs before PPO's update on it."""
+    discriminator_batch_size: int = 256
+    """Member pairs (and as many expert pairs) per discriminator step."""
+    learning_rate: float = 3e-4
+    """Adam learning rate of policies and value networks (PPOConfig: RLlib's 5e-5; larger for the
+    short budget, as the selection model's)."""
+    epochs: int = 10
+    """SGD passes over each rollout (RLlib: 30; 10 for the budget, as the selection model's)."""
+    normalize_advantage: bool = True
+    """Standardise advantages per rollout (RLlib's PPO does): the imitation reward's scale is the
+    discriminator's, not the bill's, so PPO's step should not depend on it."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_buildings(self.fold, self.buildings)
+        if min(self.discriminator_epochs, self.discriminator_batch_size) < 1:
+            raise ValueError("discriminator_epochs and discriminator_batch_size must be >= 1")
+        if not self.discriminator_learning_rate > 0.0:
+            raise ValueError("discriminator_learning_rate must be > 0")

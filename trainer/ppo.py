@@ -25,6 +25,7 @@ are those of the pre-tanh Gaussians, computed on the stored pre-tanh samples x.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -44,6 +45,8 @@ from trainer.members import MemberTrainer, TrainResult, export_members
 from trainer.networks import StackedActor, StackedLinear, ZScore, ensemble_members_fn
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+ADVANTAGE_STD_FLOOR = 1e-8
+"""Added to the advantages' std when standardising them, so a constant rollout stays finite."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -149,6 +152,15 @@ def ppo_losses(
     }
 
 
+def standardized_advantages(rollout: Rollout) -> Rollout:
+    """``rollout`` with each member's advantages shifted and scaled to mean 0, std 1 (RLlib's
+    ``standardize_fields``): the surrogate's step no longer grows with the reward's scale."""
+    advantage = rollout.advantage
+    mean = advantage.mean(-1, keepdim=True)
+    std = advantage.std(-1, keepdim=True, unbiased=False)
+    return dataclasses.replace(rollout, advantage=(advantage - mean) / (std + ADVANTAGE_STD_FLOOR))
+
+
 # ---------------------------------------------------------------------------------------------
 # One update (all epochs over a rollout)
 # ---------------------------------------------------------------------------------------------
@@ -179,6 +191,8 @@ class PPOLearner:
         cfg = self.config
         n, m = rollout.advantage.shape
         size = min(cfg.minibatch_size, m)
+        if cfg.normalize_advantage:
+            rollout = standardized_advantages(rollout)
         logs, kls = [], []
         for _ in range(cfg.epochs):
             order = torch.from_numpy(np.argsort(rng.random((n, m)), axis=1))
@@ -324,12 +338,18 @@ class PPOTrainer(MemberTrainer):
             last_value = self.env_major(value(self.member_major(obs)).unsqueeze(-1))
         return obs, steps, last_value, done
 
+    def training_reward(self, stacked: dict[str, np.ndarray]) -> np.ndarray:
+        """The reward ``[T, E]`` PPO maximises for the collected hours ``stacked`` (``[T, E, ·]``
+        each): the z-scored bill. ``trainer.gail`` overrides it with its discriminator's."""
+        assert self.rewards is not None, "learning starts only after exploration fitted them"
+        reward: np.ndarray = self.rewards(stacked["reward_price"], stacked["reward_emission"])
+        return reward
+
     def rollout(self, steps: list[dict[str, np.ndarray]], last_value: np.ndarray) -> Rollout:
         """The collected hours as member-major tensors, with GAE advantages and returns."""
         cfg = self.config
         stacked = {k: np.stack([row[k] for row in steps]) for k in steps[0]}
-        assert self.rewards is not None, "learning starts only after exploration fitted them"
-        reward = self.rewards(stacked["reward_price"], stacked["reward_emission"])
+        reward = self.training_reward(stacked)
         advantage, returns = gae(
             reward,
             stacked["value"][..., 0],
