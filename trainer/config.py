@@ -383,9 +383,11 @@ class PPOConfig(_TrainingEnvironment, _PassBudget):
     """c_r: each z-scored reward component is multiplied by this (the SAC trainer's reward)."""
     normalize_advantage: bool = False
     """Standardise each member's advantages over every rollout (zero mean, unit std) before the
-    SGD epochs, as RLlib's PPO does; off keeps the PPO members' runs as they were trained. The
-    selection model needs it on (research/seed002/README.md: with raw advantages of std ~10² the
-    first epochs overshoot, KL ≫ target and the adaptive β climbs until the gate cannot move)."""
+    SGD epochs, as RLlib's PPO does; off (the default) trains as every PPO and selection-model run
+    so far was trained. Why it exists: the KL penalty β·KL is added to a surrogate that scales
+    with the advantages, so with raw advantages (std ~80 at c_r = 10) the adaptive β climbs until
+    β·KL matches them — the selection model's 0.2 → 40–58. Standardised, β stays near 1
+    (research/seed002/README.md); on its own it did not make the gate learn."""
     ignored_observations: tuple[str, ...] = ("month", "day_type")
     """Observations the networks do not see (as for SAC: test months never occur in training)."""
     max_pass_steps: int = 0
@@ -439,14 +441,6 @@ class GatingConfig(PPOConfig):
     """SGD passes over each rollout (RLlib: 30; 10 to fit a 25-minute run on one core)."""
     learning_rate: float = 3e-4
     """Adam learning rate (RLlib: 5e-5; larger for the short budget)."""
-    normalize_advantage: bool = True
-    """Standardise the advantages per rollout (PPOConfig: off). Without it the selection model
-    never learned: the advantages' offset (the untrained V) and scale (std ~80 at c_r = 10) made
-    each update a large step in a random direction, KL ≫ target, and the adaptive β climbed from
-    0.2 to 40–58 (research/seed002/README.md)."""
-    gae_lambda: float = 0.95
-    """λ of GAE (PPOConfig: RLlib's 1.0). The weights change the bill by little against the
-    homes' own hour-to-hour swings, so Monte-Carlo returns (λ = 1) bury their effect in noise."""
 
     def __post_init__(self) -> None:
         if self.fold == 0:  # the bundle's fold, resolved later: check the rest as for fold 1

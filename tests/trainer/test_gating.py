@@ -81,6 +81,32 @@ def price_following_bundle(out: Path, gain: float = PRICE_GAIN) -> Path:
     )
 
 
+def constant_members_bundle(out: Path, level: float = 0.9) -> Path:
+    """Member 0 always charges, member 1 always discharges: a = ±0.5·tanh(atanh(level))."""
+    obs_dim = len(OBSERVATION_NAMES)
+    pre_tanh = float(np.arctanh(level))
+    weights = StackedActorWeights(
+        obs_mean=np.zeros(obs_dim),
+        obs_std=np.ones(obs_dim),
+        hidden=[(np.zeros((2, obs_dim, 1)), np.zeros((2, 1)))],
+        mean_head=(np.zeros((2, 1, 1)), np.array([[pre_tanh], [-pre_tanh]])),
+        log_std_head=None,
+        action_scale=np.array([0.5]),
+        action_bias=np.array([0.0]),
+    )
+    return write_bundle(
+        out,
+        weights,
+        name=out.name,
+        version="test.1",
+        observation={"names": list(OBSERVATION_NAMES), "units": list(OBSERVATION_UNITS)},
+        action=ACTION_SPEC,
+        members=[{"algorithm": "constant", "seed": s, "stochastic": False} for s in (0, 1)],
+        default_strategy="mean",
+        training={"buildings": list(FOLDS[0])},
+    )
+
+
 @pytest.fixture(scope="module")
 def two_members(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return price_following_bundle(tmp_path_factory.mktemp("bundles") / "two")
@@ -241,3 +267,47 @@ def test_smoothing_needs_the_gating_strategy() -> None:
         ControllerConfig(smooth_gating_weights=True)
     with pytest.raises(ValueError, match="gating_ema_alpha"):
         ControllerConfig(strategy="gating", smooth_gating_weights=True, gating_ema_alpha=0.0)
+
+
+OBSERVATION_DEPENDENT = dataclasses.replace(
+    TINY, episodes=10, max_pass_steps=480, rollout_hours=240, normalize_advantage=True
+)
+"""The toy task's budget: 1 exploration and 9 learning passes of 480 hours (20 days), with the
+advantages standardised (issue #34's fix of the KL weight's climb)."""
+
+
+def test_the_gate_learns_which_member_each_observation_needs(tmp_path: Path) -> None:
+    """Charge when power is cheap, discharge when it is dear: under a constant charger and a
+    constant discharger that is more weight on the charger at cheap hours than at dear ones (their
+    mean, w = ½ ½, leaves the battery idle). The weights must leave the mean, differ across
+    observations in that direction, and PPO's KL weight must stay near where it started: with raw
+    advantages (``normalize_advantage=False``, as before issue #34) this run's β climbs from 0.2
+    to 17.3."""
+    bundle = constant_members_bundle(tmp_path / "constant")
+    result = gating.train(OBSERVATION_DEPENDENT, bundle)
+    config = result.config
+    assert isinstance(config, GatingConfig)
+    kl_coeffs = [r["charts/kl_coeff"] for r in result.history[1:]]
+    assert max(kl_coeffs) <= 4 * config.kl_coeff, kl_coeffs
+    obs = _obs(OBSERVATION_DEPENDENT.max_pass_steps)
+    price = obs[:, OBSERVATION_NAMES.index("electricity_pricing")]
+    weights = gating.policy_weights_fn(result.actor, config)(obs)  # type: ignore[arg-type]
+    assert weights[:, 0].std() > 0.03, weights[:, 0].std()
+    cheap, dear = weights[price < 0.3, 0].mean(), weights[price > 0.3, 0].mean()
+    assert cheap - dear > 0.05, (cheap, dear)
+
+
+def test_advantages_are_standardised_per_member() -> None:
+    import torch
+
+    from trainer.ppo import Rollout, standardized_advantages
+
+    advantage = torch.tensor([[1.0, 2.0, 3.0, 6.0], [10.0, 10.0, 30.0, 30.0]])
+    zeros = torch.zeros(2, 4, 1)
+    rollout = Rollout(zeros, zeros, advantage * 0, zeros, zeros, advantage, advantage)
+    got = standardized_advantages(rollout).advantage
+    # member 0: mean 3, population std sqrt((4 + 1 + 0 + 9) / 4) = sqrt(3.5)
+    expected0 = (torch.tensor([1.0, 2.0, 3.0, 6.0]) - 3.0) / 3.5**0.5
+    torch.testing.assert_close(got[0], expected0)
+    torch.testing.assert_close(got[1], torch.tensor([-1.0, -1.0, 1.0, 1.0]))
+    torch.testing.assert_close(standardized_advantages(rollout).returns, advantage)
