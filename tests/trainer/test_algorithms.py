@@ -35,13 +35,18 @@ TINY_ARGS: dict[str, list[str]] = {
         *("--episodes", "6", "--exploration-episodes", "2", "--value-hidden-sizes", "16"),
         *("--rollout-hours", "20", "--epochs", "2", "--minibatch-size", "20"),
     ],
+    "gail": [
+        *("--episodes", "6", "--exploration-episodes", "2", "--value-hidden-sizes", "16"),
+        *("--rollout-hours", "20", "--epochs", "2", "--minibatch-size", "20"),
+        *("--discriminator-hidden-sizes", "16", "--discriminator-batch-size", "20"),
+    ],
 }
 """Per algorithm, on top of 2 members, 16-unit actors and 40-hour passes: 3 passes of 80 env-hours
 (one of them exploration), i.e. 240 hours per run."""
 
 COMMON_ARGS = ["--members", "2", "--hidden-sizes", "16", "--max-pass-steps", "40"]
 
-STOCHASTIC = {"sac": True, "td3": False, "ddpg": False, "ppo": True}
+STOCHASTIC = {"sac": True, "td3": False, "ddpg": False, "ppo": True, "gail": True}
 
 # Building 6, 1 January 13:00 (README's example observation).
 OBSERVATION = [1.0, 7.0, 13.0, 15.6, 14.4, 12.2, 12.8, 72.0, 84.0, 90.0, 100.0, 320.0, 0.0, 0.0]
