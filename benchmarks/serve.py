@@ -41,10 +41,11 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 
 import httpx
@@ -56,6 +57,7 @@ from fastapi.responses import JSONResponse
 REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
+from bundles.aggregation import aggregate, blend_planner, diversity  # noqa: E402
 from bundles.manifest import read_manifest  # noqa: E402
 from bundles.stacked import StackedActorWeights, write_bundle  # noqa: E402
 from service.cli import EVENT_LOOP, HTTP_PROTOCOL  # noqa: E402
@@ -170,39 +172,73 @@ def free_port() -> int:
 
 
 @contextmanager
-def uvicorn_process(target: str, env: dict[str, str]) -> Iterator[tuple[str, int]]:
-    """Run ``uvicorn --factory target`` (one worker) and yield (base URL, pid).
+def uvicorn_process(
+    target: str, env: dict[str, str], *, tree: Path = REPO_ROOT, workers: int = 1
+) -> Iterator[tuple[str, int]]:
+    """Run ``uvicorn --factory target`` from source tree ``tree`` and yield (base URL, pid).
 
-    Both servers get the HTTP parser and event loop that ``chorus serve`` uses.
+    Every server gets the HTTP parser and event loop that ``chorus serve`` uses; ``tree`` is
+    another checkout (``--baseline-tree``) when its code is measured beside this one's. With
+    ``workers`` > 1 the pid is uvicorn's supervisor (its CPU time excludes the workers').
     """
     port = free_port()
     command = [
         sys.executable, "-m", "uvicorn", target, "--factory", "--host", "127.0.0.1",
         "--port", str(port), "--log-level", "warning", "--no-access-log",
-        "--http", HTTP_PROTOCOL, "--loop", EVENT_LOOP, "--app-dir", str(REPO_ROOT),
+        "--http", HTTP_PROTOCOL, "--loop", EVENT_LOOP, "--app-dir", str(tree),
+        "--workers", str(workers),
     ]  # fmt: skip
+    with _process(command, env, tree) as process:
+        yield _wait_ready(port, process, target), process.pid
+
+
+@contextmanager
+def chorus_serve(model_dir: Path, workers: int, tree: Path = REPO_ROOT) -> Iterator[str]:
+    """Run the real ``python -m chorus serve --workers N`` of ``tree``; yield its base URL."""
+    port = free_port()
+    command = [
+        sys.executable, "-m", "chorus", "serve", "--host", "127.0.0.1", "--port", str(port),
+        "--model-dir", str(model_dir), "--workers", str(workers), "--log-level", "warning",
+    ]  # fmt: skip
+    env = {"CHORUS_ACCESS_LOG": "false", "PROMETHEUS_MULTIPROC_DIR": ""}
+    with _process(command, env, tree) as process:
+        yield _wait_ready(port, process, "chorus serve")
+
+
+@contextmanager
+def _process(
+    command: list[str], env: dict[str, str], tree: Path
+) -> Iterator[subprocess.Popen[bytes]]:
+    """Start ``command`` in ``tree`` importing that tree's code; terminate it on exit."""
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tree), **env}
+    if not environment.get("PROMETHEUS_MULTIPROC_DIR"):
+        environment.pop("PROMETHEUS_MULTIPROC_DIR", None)
     process = subprocess.Popen(
         command,
-        env={**os.environ, "OMP_NUM_THREADS": "1", **env},
+        cwd=tree,
+        env=environment,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
-    url = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + _START_TIMEOUT_S
-        while True:
-            try:
-                if httpx.get(f"{url}/docs", timeout=1.0).status_code < 500:
-                    break
-            except httpx.TransportError:
-                pass
-            if process.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"{target} did not start")
-            time.sleep(0.1)
-        yield url, process.pid
+        yield process
     finally:
         process.terminate()
         process.wait(timeout=30)
+
+
+def _wait_ready(port: int, process: subprocess.Popen[bytes], what: str) -> str:
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + _START_TIMEOUT_S
+    while True:
+        try:
+            if httpx.get(f"{url}/docs", timeout=1.0).status_code < 500:
+                return url
+        except httpx.TransportError:
+            pass
+        if process.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"{what} did not start")
+        time.sleep(0.1)
 
 
 # --- load generators -----------------------------------------------------------------------------
@@ -332,57 +368,88 @@ def _row(label: str, result: Load, echo: Load) -> str:
     ratio = result.rps / echo.rps
     cpu_ratio = echo.cpu_us_per_request / result.cpu_us_per_request
     numbers = f"{result.rps:8.0f} {result.p50_ms:8.2f} {result.p99_ms:8.2f} {ratio:8.2f}"
-    return f"{label:32} {numbers} {result.cpu_us_per_request:10.0f} {cpu_ratio:9.2f}{errors}"
+    return f"{label:34} {numbers} {result.cpu_us_per_request:10.0f} {cpu_ratio:9.2f}{errors}"
 
 
-def bench_act(repo: Path, members: list[int], body: bytes, args: argparse.Namespace) -> None:
-    """For every client concurrency, ``args.rounds`` times: echo, /act for every N, a plain FastAPI
-    + onnxruntime route, echo again (same client and body). Each round's ratios use the mean of its
-    two echo runs, so drift in the machine's load shows instead of hiding in one ratio; with several
-    rounds a summary gives each endpoint's median ratio and range, which a burst of other load on a
-    shared machine moves less than any single round."""
-    chorus = uvicorn_process("service.app:app_from_environment", _server_env(repo, args))
-    echo_server = uvicorn_process("benchmarks.serve:echo_app", {})
-    reference = members[len(members) // 2 - 1] if len(members) > 1 else members[0]
+def bench_act(repo: Path, bundles: dict[str, int], body: bytes, args: argparse.Namespace) -> None:
+    """For every client concurrency, ``args.rounds`` times: echo, ``/act`` of every bundle (by
+    name: its member count) on this tree's server and on the ``--baseline-tree`` one's, a plain
+    FastAPI + onnxruntime route, echo again (same client and body). Each round's ratios use the
+    mean of its two echo runs, so drift in the machine's load shows instead of hiding in one ratio;
+    with several rounds a summary gives each endpoint's median ratio and range, which a burst of
+    other load on a shared machine moves less than any single round."""
+    synthetic = sorted(n for name, n in bundles.items() if name == f"n{n}")
+    reference = synthetic[len(synthetic) // 2 - 1] if len(synthetic) > 1 else synthetic[0]
     graph = {"CHORUS_BENCH_GRAPH": str(repo / f"n{reference}" / "ensemble.onnx")}
-    onnx_server = uvicorn_process("benchmarks.serve:onnx_app", graph)
-    with echo_server as (echo_url, echo_pid), chorus as (url, pid), onnx_server as (onnx_url, opid):
+    with ExitStack() as stack:
+        echo_url, echo_pid = stack.enter_context(uvicorn_process("benchmarks.serve:echo_app", {}))
+        onnx_url, onnx_pid = stack.enter_context(
+            uvicorn_process("benchmarks.serve:onnx_app", graph)
+        )
+        servers = {
+            label: stack.enter_context(
+                uvicorn_process(
+                    "service.app:app_from_environment", _server_env(repo, args), tree=tree
+                )
+            )
+            for label, tree in _trees(args).items()
+        }
         for c in args.connections:
-            ratios: dict[str, list[tuple[float, float]]] = {}
+            rounds: list[dict[str, Load]] = []
+            echoes: list[Load] = []
             for round_index in range(args.rounds):
                 first = measured(args, echo_pid, f"{echo_url}/echo", body, c)
-                results = {
-                    f"/v1/models/n{n}/act (N={n})": measured(
-                        args, pid, f"{url}/v1/models/n{n}/act", body, c
-                    )
-                    for n in members
-                }
-                results[f"bare FastAPI + onnxruntime (N={reference})"] = measured(
-                    args, opid, f"{onnx_url}/act", body, c
+                results = {}
+                for name, n in bundles.items():
+                    for label, (url, pid) in servers.items():
+                        results[f"{label}{name} (N={n})"] = measured(
+                            args, pid, f"{url}/v1/models/{name}/act", body, c
+                        )
+                results[f"bare FastAPI + ORT (N={reference})"] = measured(
+                    args, onnx_pid, f"{onnx_url}/act", body, c
                 )
                 second = measured(args, echo_pid, f"{echo_url}/echo", body, c)
                 title = f"{c} connections" + (
                     f", round {round_index + 1} of {args.rounds}" if args.rounds > 1 else ""
                 )
-                echo = _print_act_table(title, first, second, results)
-                for label, result in results.items():
-                    ratios.setdefault(label, []).append(
-                        (result.rps / echo.rps, echo.cpu_us_per_request / result.cpu_us_per_request)
-                    )
+                echoes.append(_print_act_table(title, first, second, results))
+                rounds.append(results)
             if args.rounds > 1:
-                _print_ratio_summary(c, ratios)
+                _print_act_summary(c, echoes, rounds)
 
 
-def _print_ratio_summary(connections: int, ratios: dict[str, list[tuple[float, float]]]) -> None:
-    """Median and range over rounds of each endpoint's rps and CPU ratios to the echo."""
-    print(f"\n{connections} connections, {len(next(iter(ratios.values())))} rounds: ratio to echo")
-    print(f"{'endpoint':32} {'vs echo: median':>16} {'min-max':>11} {'CPU vs echo: median':>20}")
-    for label, values in ratios.items():
-        rps = [v[0] for v in values]
-        cpu = [v[1] for v in values]
-        spread = f"{min(rps):.2f}-{max(rps):.2f}"
+def _trees(args: argparse.Namespace) -> dict[str, Path]:
+    """Label prefix → source tree of the Chorus servers to compare (this one first)."""
+    trees = {"": REPO_ROOT}
+    if args.baseline_tree is not None:
+        trees["base:"] = args.baseline_tree.resolve()
+    return trees
+
+
+def _print_act_summary(connections: int, echoes: list[Load], rounds: list[dict[str, Load]]) -> None:
+    """Medians over rounds: the echo's rps, p50 and p99, then each endpoint's ratios to it."""
+    print(f"\n{connections} connections, medians of {len(rounds)} rounds (shared 2-core machine)")
+    print(
+        f"{'endpoint':34} {'rps':>8} {'vs echo':>8} {'min-max':>10} {'p50 ms':>7} {'p99 ms':>7} "
+        f"{'p99/echo':>8} {'CPU vs echo':>11}"
+    )
+    median = statistics.median
+    print(
+        f"{'echo (bare FastAPI)':34} {median(e.rps for e in echoes):8.0f} {1.0:8.2f} {'':10} "
+        f"{median(e.p50_ms for e in echoes):7.2f} {median(e.p99_ms for e in echoes):7.2f}"
+    )
+    for label in rounds[0]:
+        runs = [r[label] for r in rounds]
+        rps = [run.rps / echo.rps for run, echo in zip(runs, echoes, strict=True)]
+        p99 = [run.p99_ms / echo.p99_ms for run, echo in zip(runs, echoes, strict=True)]
+        cpu = [
+            echo.cpu_us_per_request / run.cpu_us_per_request
+            for run, echo in zip(runs, echoes, strict=True)
+        ]
         print(
-            f"{label:32} {statistics.median(rps):16.2f} {spread:>11} {statistics.median(cpu):20.2f}"
+            f"{label:34} {median(r.rps for r in runs):8.0f} {median(rps):8.2f} "
+            f"{min(rps):4.2f}-{max(rps):4.2f} {median(r.p50_ms for r in runs):7.2f} "
+            f"{median(r.p99_ms for r in runs):7.2f} {median(p99):8.2f} {median(cpu):11.2f}"
         )
 
 
@@ -403,7 +470,7 @@ def _print_act_table(title: str, first: Load, second: Load, results: dict[str, L
         f"{'CPU vs echo':>9}"
     )
     print(f"\n{title}")
-    print(f"{'endpoint':32} {header}")
+    print(f"{'endpoint':34} {header}")
     print(_row("echo (bare FastAPI), before", first, echo))
     for label, result in results.items():
         print(_row(label, result, echo))
@@ -639,6 +706,157 @@ def bench_memory(repo: Path, hidden: list[int], body: bytes, args: argparse.Name
     )
 
 
+SPLIT_OBSERVATIONS = 300
+"""Distinct observations of the in-process split, each predicted alone."""
+
+_PREDICT_TIMER = """
+import json, sys, time
+from pathlib import Path
+import numpy as np
+from service.runtime import EnsembleRuntime
+observations = np.load(sys.argv[1])
+result = {}
+for directory in sys.argv[2:]:
+    runtime = EnsembleRuntime(Path(directory))
+    runtime.load()
+    strategy = runtime.manifest.default_strategy
+    rows = observations[:, : runtime.manifest.obs_dim]
+    for row in rows[:20]:
+        runtime.predict(row[None, :], strategy, None)
+    start = time.process_time()
+    for row in rows:
+        runtime.predict(row[None, :], strategy, None)
+    result[directory] = (time.process_time() - start) / len(rows) * 1e6
+print(json.dumps(result))
+"""
+"""Run with a tree's ``PYTHONPATH``: CPU µs per lone observation of its `EnsembleRuntime.predict`
+(the public API, so an older tree's runtime is timed the same way)."""
+
+
+def _cpu_us_per_call(calls: Sequence[Callable[[], object]]) -> float:
+    """CPU time (this process, all threads) per call of ``calls``, after one warm-up call."""
+    calls[0]()
+    start = time.process_time()
+    for call in calls:
+        call()
+    return (time.process_time() - start) / len(calls) * 1e6
+
+
+def bench_split(bundle_dirs: dict[str, Path], args: argparse.Namespace) -> None:
+    """In-process CPU µs of one observation, per bundle: `EnsembleRuntime.predict` of each tree,
+    and its parts computed here the way the runtime does (each graph run on the observation
+    doubled, the default strategy on float64 copies, diversity, the planner blend)."""
+    rng = np.random.default_rng(3)
+    observations = rng.standard_normal((SPLIT_OBSERVATIONS, OBS_DIM)).astype(np.float32)
+    totals: dict[str, dict[str, float]] = {}
+    with tempfile.NamedTemporaryFile(suffix=".npy") as saved:
+        np.save(saved.name, observations)
+        for label, tree in _trees(args).items():
+            command = [sys.executable, "-c", _PREDICT_TIMER, saved.name]
+            command += [str(d) for d in bundle_dirs.values()]
+            environment = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tree)}
+            out = subprocess.run(
+                command, env=environment, cwd=tree, capture_output=True, text=True, check=True
+            ).stdout
+            totals[label] = json.loads(out)
+    print(
+        f"\nin-process CPU µs per lone observation (time.process_time over {SPLIT_OBSERVATIONS} "
+        "distinct ones; shared 2-core machine, so CPU not wall time)"
+    )
+    tree_columns = " ".join(f"{(label or 'this ') + 'predict':>13}" for label in totals)
+    print(
+        f"{'bundle':16} {tree_columns} {'members':>8} {'gating':>7} {'planner':>8} "
+        f"{'aggregate':>9} {'diversity':>9} {'blend':>6}"
+    )
+    for name, directory in bundle_dirs.items():
+        parts = _split_parts(directory, observations)
+        predicted = " ".join(f"{totals[label][str(directory)]:13.1f}" for label in totals)
+        cells = " ".join(
+            f"{parts[part]:{width}.1f}" if part in parts else f"{'-':>{width}}"
+            for part, width in (
+                ("members", 8), ("gating", 7), ("planner", 8), ("aggregate", 9),
+                ("diversity", 9), ("blend", 6),
+            )
+        )  # fmt: skip
+        print(f"{name:16} {predicted} {cells}")
+
+
+def _split_parts(directory: Path, observations: np.ndarray) -> dict[str, float]:
+    """CPU µs per lone observation of each part of `predict` for the bundle in ``directory``."""
+    manifest = read_manifest(directory)
+    rows = [np.concatenate((o, o))[:, : manifest.obs_dim] for o in observations[:, None, :]]
+
+    def session(file_name: str) -> ort.InferenceSession:
+        return ort.InferenceSession(
+            str(directory / file_name), session_options(1), providers=["CPUExecutionProvider"]
+        )
+
+    ensemble = session("ensemble.onnx")
+    outputs = [o.name for o in ensemble.get_outputs()]
+    parts = {
+        "members": _cpu_us_per_call(
+            [partial(ensemble.run, outputs, {"observation": r}) for r in rows]
+        )
+    }
+    gating = None
+    if manifest.has_gating:
+        g = session("gating.onnx")
+        parts["gating"] = _cpu_us_per_call([partial(g.run, None, {"observation": r}) for r in rows])
+        gating = g.run(None, {"observation": rows[0]})[0][:1]
+    results = ensemble.run(outputs, {"observation": rows[0]})
+    actions = results[0][:1].astype(np.float64)
+    sigma = results[1][:1].astype(np.float64) if len(results) > 1 else None
+    bounds = (np.asarray(manifest.action.low), np.asarray(manifest.action.high))
+    strategy = manifest.default_strategy
+    options = {"action_bounds": bounds, "gating_head": manifest.gating_head or "softmax"}
+    combine = partial(aggregate, strategy, actions, sigma, None, gating, **options)
+    parts["aggregate"] = _cpu_us_per_call([combine] * len(rows))
+    parts["diversity"] = _cpu_us_per_call([partial(diversity, actions, sigma)] * len(rows))
+    if manifest.planner is not None:
+        planner = session("planner.onnx")
+        parts["planner"] = _cpu_us_per_call(
+            [partial(planner.run, None, {"observation": r}) for r in rows]
+        )
+        planned = planner.run(None, {"observation": rows[0]})[0][:1, 0, :]
+        blend = partial(blend_planner, combine(), planned, manifest.planner.blend, bounds)
+        parts["blend"] = _cpu_us_per_call([blend] * len(rows))
+    return parts
+
+
+def bench_workers(model_dir: Path, body: bytes, args: argparse.Namespace) -> None:
+    """rps of the echo and of ``chorus serve`` (each tree) with 1 and then 2 workers, per round;
+    the gain from 1 to 2 of each, and Chorus's gain over the echo's (the physical limit here)."""
+    connections = args.worker_connections
+    print(
+        f"\nworkers: {connections} connections to /v1/models/default/act and the echo, "
+        f"{args.rounds} rounds (shared 2-core machine: the load generator competes for the cores)"
+    )
+    gains: dict[str, list[float]] = {}
+    for round_index in range(args.rounds):
+        rps: dict[str, dict[int, float]] = {}
+        for workers in (1, 2):
+            with uvicorn_process("benchmarks.serve:echo_app", {}, workers=workers) as (url, _):
+                load = args.load(f"{url}/echo", body, args.seconds, connections)
+                rps.setdefault("echo (bare FastAPI)", {})[workers] = load.rps
+            for label, tree in _trees(args).items():
+                with chorus_serve(model_dir, workers, tree) as url:
+                    load = args.load(
+                        f"{url}/v1/models/default/act", body, args.seconds, connections
+                    )
+                    rps.setdefault(f"{label}chorus serve (default)", {})[workers] = load.rps
+        echo_gain = rps["echo (bare FastAPI)"][2] / rps["echo (bare FastAPI)"][1]
+        print(f"round {round_index + 1}: " + "; ".join(
+            f"{label} {r[1]:.0f} → {r[2]:.0f} rps (×{r[2] / r[1]:.2f})" for label, r in rps.items()
+        ))  # fmt: skip
+        for label, r in rps.items():
+            gains.setdefault(label, []).append((r[2] / r[1]) / echo_gain)
+    for label, values in gains.items():
+        print(
+            f"  {label:34} gain 1→2 workers / echo's gain: median {statistics.median(values):.2f} "
+            f"({min(values):.2f}-{max(values):.2f})"
+        )
+
+
 def _server_env(repo: Path, args: argparse.Namespace) -> dict[str, str]:
     return {
         "CHORUS_MODEL_DIR": str(repo),
@@ -657,8 +875,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--connections",
         type=lambda text: [int(c) for c in text.split(",")],
-        default=[8, 32],
-        help="client connections, one /act table each (default 8,32; the memory run uses the "
+        default=[1, 8, 32],
+        help="client connections, one /act table each (default 1,8,32; the memory run uses the "
         "first): with more, more requests share a micro-batch (service/batching.py)",
     )
     parser.add_argument(
@@ -670,8 +888,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--rounds",
         type=int,
-        default=1,
-        help="repeat each /act table this many times and print the median ratios (default 1)",
+        default=3,
+        help="repeat each /act table (and the worker runs) this many times and print the median "
+        "ratios (default 3)",
     )
     parser.add_argument("--rss-seconds", type=int, default=60, help="memory load run (default 60)")
     parser.add_argument(
@@ -693,12 +912,34 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         default=None,
         help="model repository of the largest-requests run (default: the embedded one)",
     )
+    parser.add_argument(
+        "--bundle",
+        type=Path,
+        action="append",
+        default=[],
+        help="a bundle directory to measure besides the embedded ones (repeatable)",
+    )
+    parser.add_argument(
+        "--baseline-tree",
+        type=Path,
+        default=None,
+        help="another checkout (a worktree of main): its Chorus server and runtime are measured "
+        "beside this tree's, rows labelled 'base:'",
+    )
+    parser.add_argument(
+        "--worker-connections",
+        type=int,
+        default=32,
+        help="client connections of the 1- vs 2-worker runs (default 32)",
+    )
     parser.add_argument("--client", choices=("auto", "wrk", "httpx"), default="auto", help="load")
     parser.add_argument(
         "--access-log", action="store_true", help="keep our JSON access log on (output discarded)"
     )
     parser.add_argument(
-        "--parts", default="act,batch,memory", help="which measurements (default act,batch,memory)"
+        "--parts",
+        default="act,split,workers,batch,memory",
+        help="which measurements (default act,split,workers,batch,memory)",
     )
     return parser.parse_args(argv)
 
@@ -720,11 +961,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     body = act_body()
     with tempfile.TemporaryDirectory() as tmp:
         repo = Path(tmp)
+        bundles = {f"n{n}": n for n in members}
         for n in members:
             write_benchmark_bundle(repo, f"n{n}", n, hidden)
+        shipped = sorted(
+            p for p in embedded_model_dir().iterdir() if (p / "manifest.json").is_file()
+        )
+        for directory in [*shipped, *args.bundle]:
+            if directory.name in bundles:
+                raise SystemExit(f"serve.py: two bundles named {directory.name!r}")
+            shutil.copytree(directory, repo / directory.name)
+            bundles[directory.name] = read_manifest(directory).n_members
+        measured_dirs = {name: repo / name for name in bundles if name != f"n{bundles[name]}"}
         parts = set(args.parts.split(","))
         if "act" in parts:
-            bench_act(repo, members, body, args)
+            bench_act(repo, bundles, body, args)
+        if "split" in parts:
+            bench_split(measured_dirs, args)
+        if "workers" in parts:
+            bench_workers(repo, body, args)
         if "batch" in parts:
             bench_batch(repo, 4 if 4 in members else members[0], args)
         if "memory" in parts:
