@@ -972,12 +972,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise SystemExit(f"serve.py: two bundles named {directory.name!r}")
             shutil.copytree(directory, repo / directory.name)
             bundles[directory.name] = read_manifest(directory).n_members
-        measured_dirs = {name: repo / name for name in bundles if name != f"n{bundles[name]}"}
         parts = set(args.parts.split(","))
         if "act" in parts:
             bench_act(repo, bundles, body, args)
         if "split" in parts:
-            bench_split(measured_dirs, args)
+            bench_split({name: repo / name for name in bundles}, args)
         if "workers" in parts:
             bench_workers(repo, body, args)
         if "batch" in parts:

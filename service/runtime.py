@@ -191,6 +191,8 @@ class EnsembleRuntime:
         # density's radius_scaled scales by them) and its gating head.
         self._aggregate_options: dict[str, Any] = {}
         self._planner_blend: float | None = None
+        # Strategy → why this bundle cannot serve it (None: it can); the manifest never changes.
+        self._unsupported: dict[str, str | None] = {}
 
     @property
     def ready(self) -> bool:
@@ -323,7 +325,7 @@ class EnsembleRuntime:
             NonFiniteOutputError: Some observation drove the graphs to NaN or ±inf.
             ModelOutputError: A graph failed to run or gave an output of the wrong shape.
         """
-        (result,) = self.predict_many([PredictCall(observations, strategy, params)])
+        result = self._predict_alone(PredictCall(observations, strategy, params))
         if isinstance(result, Exception):
             raise result
         return result
@@ -340,10 +342,12 @@ class EnsembleRuntime:
             ModelOutputError: A graph failed to run or gave an output of the wrong shape (the
                 bundle's fault: every call of the run fails alike).
         """
+        if len(calls) == 1:
+            return [self._predict_alone(calls[0])]
         results: list[Prediction | PredictError | None] = [None] * len(calls)
         runnable = []
         for index, call in enumerate(calls):
-            reason = unsupported_reason(self.manifest, call.strategy)
+            reason = self._unsupported_reason(call.strategy)
             if reason is None:
                 runnable.append(index)
             else:
@@ -354,6 +358,44 @@ class EnsembleRuntime:
         if len(finished) != len(calls):
             raise RuntimeError("predict_many left a call without a result")  # a bug, not input
         return finished
+
+    def _unsupported_reason(self, strategy: str) -> str | None:
+        if strategy not in self._unsupported:
+            self._unsupported[strategy] = unsupported_reason(self.manifest, strategy)
+        return self._unsupported[strategy]
+
+    def _predict_alone(self, call: PredictCall) -> Prediction | PredictError:
+        """What `predict_many` gives for one call, without its bookkeeping for several (a lone
+        client's every request): the same functions on the same arrays, so the same bytes
+        (``tests/service/test_runtime_exact.py``)."""
+        reason = self._unsupported_reason(call.strategy)
+        if reason is not None:
+            return AggregationError(reason, field="strategy")
+        outputs = self.infer(call.observations, gating=call.strategy in NEEDS_GATING)
+        try:
+            _check_finite(outputs)
+        except NonFiniteOutputError as exc:
+            return exc
+        actions = outputs.actions.astype(np.float64)
+        sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
+        try:
+            combined = aggregate(
+                call.strategy,
+                actions,
+                sigma,
+                call.params or None,
+                outputs.gating_weights,
+                **self._aggregate_options,
+            )
+        except AggregationError as exc:
+            return exc
+        rows = actions.shape[0]
+        return Prediction(
+            strategy=call.strategy,
+            aggregate=self._planned(combined, outputs.planner_actions, 0, rows),
+            diversity=diversity(actions, sigma),
+            outputs=outputs,
+        )
 
     def _predict_runnable(
         self,
