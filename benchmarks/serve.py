@@ -748,20 +748,28 @@ def bench_split(bundle_dirs: dict[str, Path], args: argparse.Namespace) -> None:
     doubled, the default strategy on float64 copies, diversity, the planner blend)."""
     rng = np.random.default_rng(3)
     observations = rng.standard_normal((SPLIT_OBSERVATIONS, OBS_DIM)).astype(np.float32)
-    totals: dict[str, dict[str, float]] = {}
+    runs: dict[str, list[dict[str, float]]] = {label: [] for label in _trees(args)}
     with tempfile.NamedTemporaryFile(suffix=".npy") as saved:
         np.save(saved.name, observations)
-        for label, tree in _trees(args).items():
-            command = [sys.executable, "-c", _PREDICT_TIMER, saved.name]
-            command += [str(d) for d in bundle_dirs.values()]
-            environment = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tree)}
-            out = subprocess.run(
-                command, env=environment, cwd=tree, capture_output=True, text=True, check=True
-            ).stdout
-            totals[label] = json.loads(out)
+        for round_index in range(args.rounds):
+            trees = list(_trees(args).items())
+            # Alternate the order: a burst of other load then hits each tree as often.
+            for label, tree in trees if round_index % 2 == 0 else trees[::-1]:
+                command = [sys.executable, "-c", _PREDICT_TIMER, saved.name]
+                command += [str(d) for d in bundle_dirs.values()]
+                environment = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tree)}
+                out = subprocess.run(
+                    command, env=environment, cwd=tree, capture_output=True, text=True, check=True
+                ).stdout
+                runs[label].append(json.loads(out))
+    totals = {
+        label: {d: statistics.median(r[d] for r in results) for d in results[0]}
+        for label, results in runs.items()
+    }
     print(
         f"\nin-process CPU µs per lone observation (time.process_time over {SPLIT_OBSERVATIONS} "
-        "distinct ones; shared 2-core machine, so CPU not wall time)"
+        f"distinct ones; predict: median of {args.rounds} rounds, trees alternating; shared "
+        "2-core machine, so CPU not wall time)"
     )
     tree_columns = " ".join(f"{(label or 'this ') + 'predict':>13}" for label in totals)
     print(
