@@ -29,9 +29,9 @@ default bundle (benchmarks/serve.py settings): 1 turn gave 4 739 rps at 8 connec
 32; 2 turns 5 702 and 6 945; 3 and 4 turns no better (5 959 / 6 472, 5 410 / 7 346); 1 connection
 was the same for all (2 300–2 500). Running a call at once when nothing is pending (no turns at all;
 issue 33, ``benchmarks/serve.py --parts act --baseline-tree`` against that variant, medians of 3
-rounds on a loaded shared machine) gave a lone client nothing measurable (server CPU vs echo 0.19 /
-0.18 for the default bundle) and cut 8 connections from 0.61× to 0.24× the echo: concurrent requests
-then never share a batch."""
+rounds on a loaded shared machine) gave a lone client no gain beyond the noise (server CPU vs echo
+0.21 instead of 0.19 for the default bundle) and cut 8 connections from 0.61× to 0.24× the echo's
+rps: concurrent requests then never share a batch."""
 
 
 @dataclass
