@@ -22,6 +22,13 @@ What it measures (issue 4, "Must show"):
    Kubernetes memory request and limit from it; ``--memory-model-dir`` measures another
    repository). Then the RSS of a server serving one N=4 bundle named `default` (the trained
    default when it exists) before and after a sustained `/act` load.
+4. **What ships** (issue 33). The `/act` tables cover every embedded bundle and each ``--bundle
+   DIR`` besides the synthetic N, at 1, 8 and 32 connections by default, 3 rounds with medians;
+   ``--parts split`` prints the CPU time (``time.process_time``) of one lone observation in
+   `EnsembleRuntime.predict` and of its parts (members = ``ensemble.onnx``, gating, planner =
+   ``planner.onnx``, aggregation, diversity, planner blend); ``--parts workers`` compares ``chorus
+   serve --workers 2`` against 1 with the echo's own 1 → 2 gain. ``--baseline-tree DIR`` (a
+   worktree of main) runs that tree's server and runtime beside this one's in the same run.
 
 Run: ``.venv/bin/python benchmarks/serve.py`` (``--help`` for options). Servers bind 127.0.0.1.
 """
