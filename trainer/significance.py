@@ -22,12 +22,19 @@ What the paper states (000, §4.1, Table 1 and 2 captions, §5.1, §5.2):
 Inputs are per-trial costs, one row per column: ``[columns, trials]`` arrays. A NaN anywhere in a
 comparison (a run that did not reach that column) makes its p-value NaN, which is never
 significant.
+
+**Beyond the paper's tables** (issue #30.4): the studies under ``research/`` compare paired runs
+(the same bundle with and without a blend, the same home under two controllers). For those,
+:func:`wilcoxon_signed_rank` is the exact signed-rank test without structural zero pairs, two-sided
+unless a direction was declared before looking, and :func:`holm` corrects a family of such tests.
+The paper's own rules above stay one-sided: their direction is the paper's, declared in advance.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -37,6 +44,117 @@ BoolArray = NDArray[np.bool_]
 
 ALPHA = 0.05
 """Significance level of every claim in paper 000 (p ≤ 0.05)."""
+
+EXACT_MAX_PAIRS = 25
+"""Largest count of non-zero differences whose signed-rank distribution is enumerated exactly;
+above it the normal approximation (with the tie correction) is used, as is usual."""
+
+Alternative = Literal["two-sided", "less", "greater"]
+"""The alternative of a paired test: ``less`` means x's values tend to be below y's."""
+
+
+@dataclass(frozen=True)
+class PairedTest:
+    """One paired comparison of x against y.
+
+    Attributes:
+        p: The p-value (1.0 when every difference is zero: nothing to test).
+        pairs: How many pairs differed (the zero differences are dropped).
+        lowered: How many pairs had x < y.
+        exact: Whether ``p`` comes from the exact distribution (``pairs`` ≤ EXACT_MAX_PAIRS).
+    """
+
+    p: float
+    pairs: int
+    lowered: int
+    exact: bool
+
+
+def wilcoxon_signed_rank(
+    x: ArrayLike, y: ArrayLike, alternative: Alternative = "two-sided"
+) -> PairedTest:
+    """The Wilcoxon signed-rank test of paired x and y, exact for up to 25 non-zero differences.
+
+    Zero differences are structural here (the same run twice: a blend whose chosen weight made it
+    the part it is compared with), so they carry no evidence and are dropped (Wilcoxon's own
+    rule) before ranking. Tied |differences| get their mid-ranks, and the exact null distribution
+    is that of Σ ranks under random signs *of these mid-ranks*: counted over twice the ranks
+    (integers) by convolution, so ties keep the test exact. scipy's ``wilcoxon`` instead switches
+    to the normal approximation whenever a zero or a tie is present (its p = 0.0216 for five
+    lowered pairs beside nine zeros, where the exact one-sided p is 1/32 = 0.031).
+
+    Args:
+        x: ``[n]`` values of the first condition.
+        y: ``[n]`` values of the paired second condition.
+        alternative: ``two-sided`` (default), or ``less`` / ``greater`` when that direction was
+            declared before the data were seen.
+
+    Raises:
+        ValueError: Unequal lengths, non-finite values, or an unknown alternative.
+    """
+    from scipy.stats import norm, rankdata
+
+    a = np.asarray(x, dtype=np.float64).ravel()
+    b = np.asarray(y, dtype=np.float64).ravel()
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples must have equal lengths, got {a.size} and {b.size}")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError("paired samples must be finite")
+    if alternative not in ("two-sided", "less", "greater"):
+        raise ValueError(f"alternative must be two-sided, less or greater, got {alternative!r}")
+    d = a - b
+    d = d[d != 0.0]
+    n = int(d.size)
+    lowered = int(np.sum(d < 0))
+    if n == 0:
+        return PairedTest(p=1.0, pairs=0, lowered=0, exact=True)
+    doubled = np.rint(2.0 * rankdata(np.abs(d))).astype(np.int64)  # mid-ranks × 2: integers
+    t_plus = int(doubled[d > 0].sum())
+    total = int(doubled.sum())
+    if n <= EXACT_MAX_PAIRS:
+        counts = np.zeros(total + 1, dtype=np.float64)
+        counts[0] = 1.0
+        for r in doubled:  # each rank joins T+ or not: one shift-and-add per rank
+            counts[r:] = counts[r:] + counts[: total + 1 - r].copy()
+        pmf = counts / counts.sum()
+        below = float(pmf[: t_plus + 1].sum())  # P(T+ ≤ t): x below y is a small T+
+        above = float(pmf[t_plus:].sum())
+        exact = True
+    else:
+        _, tie_counts = np.unique(np.abs(d), return_counts=True)
+        mean = total / 2.0  # in doubled units: E[2·T+] = Σ 2r / 2
+        variance = (
+            n * (n + 1) * (2 * n + 1) / 24.0 - np.sum(tie_counts**3 - tie_counts) / 48.0
+        ) * 4
+        z = (t_plus - mean) / np.sqrt(variance)
+        below, above = float(norm.cdf(z)), float(norm.sf(z))
+        exact = False
+    if alternative == "less":
+        p = below
+    elif alternative == "greater":
+        p = above
+    else:
+        p = min(1.0, 2.0 * min(below, above))
+    return PairedTest(p=p, pairs=n, lowered=lowered, exact=exact)
+
+
+def holm(p: ArrayLike) -> FloatArray:
+    """Holm's step-down adjusted p-values for one family of tests (same order as given).
+
+    The k-th smallest of m p-values becomes max over j ≤ k of min(1, (m − j + 1)·p₍ⱼ₎); a test
+    is significant at family-wise level α when its adjusted p ≤ α. NaN stays NaN and is not
+    counted in m (a test that could not run).
+    """
+    values = np.asarray(p, dtype=np.float64).ravel()
+    result = np.full(values.shape, np.nan)
+    present = np.flatnonzero(~np.isnan(values))
+    m = present.size
+    if m == 0:
+        return result
+    order = present[np.argsort(values[present], kind="stable")]
+    scaled = np.minimum(1.0, (m - np.arange(m)) * values[order])
+    result[order] = np.maximum.accumulate(scaled)
+    return result
 
 
 def p_values(better: ArrayLike, worse: ArrayLike) -> FloatArray:
