@@ -236,6 +236,46 @@ def diversity(actions: ArrayLike, sigma: ArrayLike | None) -> Diversity:
     return Diversity(action_std=std[:, :width], sigma_cv=std[:, width:] / mean[:, width:])
 
 
+def served_diversity(members: Diversity, planner_blend: float) -> Diversity:
+    """D^a and D^σ of the *served* action, the planner's share β = ``planner_blend`` included.
+
+    A bundle with a planner serves ``a = (1 − β)·ā_w + β·p`` (:func:`blend_planner`): the members'
+    combination ā_w holds the share 1 − β, the deterministic planner p the rest. Had member i
+    alone decided, the served action would be aᵢˢ = (1 − β)·aᵢ + β·p, with σᵢˢ = (1 − β)·σᵢ (p adds
+    no uncertainty; the affine map scales a member's spread). Paper 000's eq. 5 over these
+    served member actions is
+
+        D^a_served = sqrt(Σᵢ (aᵢˢ − āˢ)² / N) = (1 − β)·D^a_members,
+
+    exactly (β·p is common to every aᵢˢ and cancels in aᵢˢ − āˢ). Eq. 7's coefficient of
+    variation of σᵢˢ would cancel (1 − β) too and stay D^σ_members whatever β, blind to the
+    members' share; the served figure therefore measures the spread of σᵢˢ in units of the
+    members' own mean σ̄ (the uncertainty the action would carry without the planner):
+
+        D^σ_served = sqrt(Σᵢ (σᵢˢ − σ̄ˢ)² / N) / σ̄ = (1 − β)·D^σ_members.
+
+    So β = 0 (no planner) gives the members' figures, β = 1 (the planner alone) gives 0: member
+    disagreement moves the served action by exactly that much. The members-only figures stay
+    what :func:`diversity` returns (design §5.3).
+
+    Args:
+        members: The members' :class:`Diversity` (:func:`diversity`).
+        planner_blend: β in [0, 1]; 0 for a bundle without a planner.
+
+    Raises:
+        ValueError: β outside [0, 1] (or NaN).
+    """
+    if not 0.0 <= planner_blend <= 1.0:
+        raise ValueError(f"planner blend must be in [0, 1], got {planner_blend!r}")
+    if planner_blend == 0.0:
+        return members
+    share = 1.0 - planner_blend
+    cv = members.sigma_cv
+    return Diversity(
+        action_std=share * members.action_std, sigma_cv=None if cv is None else share * cv
+    )
+
+
 def member_uncertainty(sigma: FloatArray) -> FloatArray:
     """One uncertainty per member: σ̃ = exp(mean_d log σ_d), the geometric mean over action dims.
 

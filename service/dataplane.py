@@ -120,13 +120,20 @@ class DataPlane:
             raise ServiceError(422, NON_FINITE_OUTPUT, str(exc)) from exc
         buffer.observe(inference_duration, time.perf_counter() - started)
         # One value per response: the mean over observations and action dimensions (sum / size:
-        # the same number as `.mean()` without its generic machinery).
-        spread = prediction.diversity
-        buffer.observe(
-            action_std, float(np.add.reduce(spread.action_std, axis=None)) / spread.action_std.size
-        )
-        if spread.sigma_cv is not None:
+        # the same number as `.mean()` without its generic machinery). The served figures and,
+        # beside them, the members' own (design §5.3).
+        member_std, member_cv = metrics.member_diversity_metrics(runtime.manifest.name)
+        for figures, std_series, cv_series in (
+            (prediction.diversity, action_std, sigma_cv),
+            (prediction.member_diversity, member_std, member_cv),
+        ):
             buffer.observe(
-                sigma_cv, float(np.add.reduce(spread.sigma_cv, axis=None)) / spread.sigma_cv.size
+                std_series,
+                float(np.add.reduce(figures.action_std, axis=None)) / figures.action_std.size,
             )
+            if figures.sigma_cv is not None:
+                buffer.observe(
+                    cv_series,
+                    float(np.add.reduce(figures.sigma_cv, axis=None)) / figures.sigma_cv.size,
+                )
         return prediction

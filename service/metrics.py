@@ -90,13 +90,27 @@ BATCH_SIZE = Histogram(
 )
 ACTION_STD = Histogram(
     "chorus_action_std",
-    "Action diversity D^a per response (mean over action dims and observations), by model.",
+    "Action diversity D^a of the served action per response, the planner's share included "
+    "(mean over action dims and observations), by model.",
     ["model"],
     buckets=DIVERSITY_BUCKETS,
 )
 SIGMA_CV = Histogram(
     "chorus_sigma_cv",
-    "Uncertainty diversity D^sigma per response (mean over action dims and observations).",
+    "Uncertainty diversity D^sigma of the served action per response, the planner's share "
+    "included (mean over action dims and observations).",
+    ["model"],
+    buckets=DIVERSITY_BUCKETS,
+)
+MEMBER_ACTION_STD = Histogram(
+    "chorus_member_action_std",
+    "Action diversity D^a of the members alone per response (the planner left out), by model.",
+    ["model"],
+    buckets=DIVERSITY_BUCKETS,
+)
+MEMBER_SIGMA_CV = Histogram(
+    "chorus_member_sigma_cv",
+    "Uncertainty diversity D^sigma of the members alone per response (the planner left out).",
     ["model"],
     buckets=DIVERSITY_BUCKETS,
 )
@@ -139,8 +153,14 @@ def batch_size(endpoint: str) -> Histogram:
 
 @lru_cache(maxsize=1024)
 def model_metrics(model: str) -> tuple[Histogram, Histogram, Histogram]:
-    """(inference duration, D^a, D^σ) children for a model."""
+    """(inference duration, served D^a, served D^σ) children for a model."""
     return INFERENCE_DURATION.labels(model), ACTION_STD.labels(model), SIGMA_CV.labels(model)
+
+
+@lru_cache(maxsize=256)
+def member_diversity_metrics(model: str) -> tuple[Histogram, Histogram]:
+    """(members' D^a, members' D^σ) children for a model."""
+    return MEMBER_ACTION_STD.labels(model), MEMBER_SIGMA_CV.labels(model)
 
 
 # --- the hot path's updates, recorded in bulk ---------------------------------------------------

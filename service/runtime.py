@@ -34,6 +34,7 @@ from bundles.aggregation import (
     aggregate,
     blend_planner,
     diversity,
+    served_diversity,
 )
 from bundles.manifest import (
     ACTION_OUTPUT,
@@ -98,7 +99,10 @@ class Prediction:
     strategy: str
     aggregate: Aggregate
     diversity: Diversity
+    """D^a, D^σ of the served action, the planner's share included (`served_diversity`)."""
     outputs: MemberOutputs
+    member_diversity: Diversity
+    """D^a, D^σ of the members alone (equal to ``diversity`` without a planner)."""
 
 
 @dataclass(frozen=True)
@@ -300,6 +304,7 @@ class EnsembleRuntime:
         actions = outputs.actions.astype(np.float64)
         sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
         spread = diversity(actions, sigma)  # the same for every strategy
+        served = served_diversity(spread, self._planner_blend or 0.0)
         # Calls that share a strategy and take no params share one aggregation.
         groups: dict[str, list[int]] = {}
         for slot, index in enumerate(runnable):
@@ -313,7 +318,7 @@ class EnsembleRuntime:
                     continue
             if call.params:
                 results[index] = self._aggregated(
-                    call, slice(start, stop), actions, sigma, spread, outputs
+                    call, slice(start, stop), actions, sigma, (served, spread), outputs
                 )
             else:
                 groups.setdefault(call.strategy, []).append(slot)
@@ -344,8 +349,9 @@ class EnsembleRuntime:
                     aggregate=self._planned(
                         _aggregate_rows(combined, offset, end), outputs.planner_actions, start, stop
                     ),
-                    diversity=_diversity_rows(spread, start, stop),
+                    diversity=_diversity_rows(served, start, stop),
                     outputs=outputs.rows(start, stop),
+                    member_diversity=_diversity_rows(spread, start, stop),
                 )
                 offset = end
 
@@ -355,9 +361,10 @@ class EnsembleRuntime:
         rows: slice,
         actions: NDArray[np.float64],
         sigma: NDArray[np.float64] | None,
-        spread: Diversity,
+        spreads: tuple[Diversity, Diversity],
         outputs: MemberOutputs,
     ) -> Prediction | AggregationError:
+        """One call with params: its own aggregation; ``spreads`` is (served, members') D."""
         mine = outputs.rows(rows.start, rows.stop)
         try:
             combined = aggregate(
@@ -373,8 +380,9 @@ class EnsembleRuntime:
         return Prediction(
             strategy=call.strategy,
             aggregate=self._planned(combined, outputs.planner_actions, rows.start, rows.stop),
-            diversity=_diversity_rows(spread, rows.start, rows.stop),
+            diversity=_diversity_rows(spreads[0], rows.start, rows.stop),
             outputs=mine,
+            member_diversity=_diversity_rows(spreads[1], rows.start, rows.stop),
         )
 
     def _planned(

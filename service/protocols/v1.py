@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 from pydantic.json_schema import SkipJsonSchema
 
-from bundles.aggregation import STRATEGIES
+from bundles.aggregation import STRATEGIES, Diversity
 from bundles.manifest import Manifest
 from bundles.numbers import rounded, to_json_numbers
 from service.payloads import (
@@ -89,6 +89,13 @@ class ActDiversity(BaseModel):
     )
 
 
+_SERVED = (
+    "D^a and D^σ of the served action: on a bundle with a planner of blend β, (1 − β) times "
+    "the members' figures (design §5.3); without a planner, the members' figures."
+)
+_MEMBERS_ONLY = "D^a and D^σ of the members alone, the planner left out (design §5.3)."
+
+
 class MemberAction(BaseModel):
     action: list[float]
     sigma: list[float] | None
@@ -107,7 +114,8 @@ class ActResponse(BaseModel):
     action: list[float]
     strategy: str
     model: ModelRef
-    diversity: ActDiversity
+    diversity: ActDiversity = Field(description=_SERVED)
+    member_diversity: ActDiversity = Field(description=_MEMBERS_ONLY)
     weights: list[float] | None = Field(
         description="Weight each member got in the action (scaled by 1 − the planner's blend "
         "when the bundle has a planner)."
@@ -129,7 +137,8 @@ class ActBatchResponse(BaseModel):
     actions: list[list[float]]
     strategy: str
     model: ModelRef
-    diversity: BatchDiversity
+    diversity: BatchDiversity = Field(description=_SERVED)
+    member_diversity: BatchDiversity = Field(description=_MEMBERS_ONLY)
     weights: list[list[float]] | None
     members: list[list[MemberAction]] | None
     planner: list[PlannerAction] | None = Field(
@@ -237,11 +246,13 @@ def render_act(prediction: Prediction, manifest: Manifest, members: bool) -> byt
     The row's numeric fields are rounded in one pass over their concatenation: on a single
     observation the number of numpy calls, not their arithmetic, is the cost.
     """
-    spread = prediction.diversity
+    spread, member_spread = prediction.diversity, prediction.member_diversity
     weights = prediction.aggregate.weights
-    fields = [prediction.aggregate.action[0], spread.action_std[0]]
-    if spread.sigma_cv is not None:
-        fields.append(spread.sigma_cv[0])
+    fields = [prediction.aggregate.action[0]]
+    for figures in (spread, member_spread):
+        fields.append(figures.action_std[0])
+        if figures.sigma_cv is not None:
+            fields.append(figures.sigma_cv[0])
     if weights is not None:
         fields.append(weights[0])
     numbers = rounded(np.concatenate(fields))
@@ -249,14 +260,17 @@ def render_act(prediction: Prediction, manifest: Manifest, members: bool) -> byt
     for values in fields:  # views of the rounded row, one per field
         rows.append(numbers[start : start + len(values)])
         start += len(values)
-    action, action_std = rows[0], rows[1]
-    sigma_cv = rows[2] if spread.sigma_cv is not None else None
+    stochastic = spread.sigma_cv is not None
+    served = {"action_std": rows[1], "sigma_cv": rows[2] if stochastic else None}
+    at = 3 if stochastic else 2
+    members_only = {"action_std": rows[at], "sigma_cv": rows[at + 1] if stochastic else None}
     return dumps(
         {
-            "action": action,
+            "action": rows[0],
             "strategy": prediction.strategy,
             "model": {"name": manifest.name, "version": manifest.version},
-            "diversity": {"action_std": action_std, "sigma_cv": sigma_cv},
+            "diversity": served,
+            "member_diversity": members_only,
             "weights": rows[-1] if weights is not None else None,
             "members": _members(prediction)[0] if members else None,
             "planner": _first(_planner(prediction, manifest)) if members else None,
@@ -269,22 +283,28 @@ def render_batch(prediction: Prediction, manifest: Manifest, members: bool) -> b
 
     ``json.loads`` of it gives the same numbers as :func:`service.payloads.to_json_numbers`.
     """
-    spread = prediction.diversity
     weights = prediction.aggregate.weights
     return dumps(
         {
             "actions": rounded(prediction.aggregate.action),
             "strategy": prediction.strategy,
             "model": {"name": manifest.name, "version": manifest.version},
-            "diversity": {
-                "action_std": rounded(spread.action_std),
-                "sigma_cv": None if spread.sigma_cv is None else rounded(spread.sigma_cv),
-            },
+            "diversity": _batch_diversity(prediction.diversity),
+            "member_diversity": _batch_diversity(prediction.member_diversity),
             "weights": None if weights is None else rounded(weights),
             "members": _members(prediction) if members else None,
             "planner": _planner(prediction, manifest) if members else None,
         }
     )
+
+
+def _batch_diversity(spread: Diversity) -> dict[str, Any]:
+    """A batch's D^a and D^σ as the response's nested lists (rounded)."""
+    cv = spread.sigma_cv
+    return {
+        "action_std": rounded(spread.action_std),
+        "sigma_cv": None if cv is None else rounded(cv),
+    }
 
 
 def _planner(prediction: Prediction, manifest: Manifest) -> list[dict[str, Any]] | None:

@@ -8,7 +8,10 @@ JSON array (``"[0.4, 0.3, 0.2, 0.1]"``); a JSON list is still read. The paramete
 clients send for themselves (:data:`CLIENT_PARAMETERS`) are accepted and are not strategy params.
 Outputs ``action``, ``action_std`` and (stochastic bundles) ``sigma_cv``, each FP32
 ``[batch, action_dim]``, ``weights`` ``[batch, members]`` and (bundles with a planner)
-``planner_action`` ``[batch, action_dim]``: all of them unless the request's ``outputs`` names some.
+``planner_action``, ``member_action_std`` and (stochastic) ``member_sigma_cv``, each
+``[batch, action_dim]``: all of them unless the request's ``outputs`` names some. ``action_std`` and
+``sigma_cv`` describe the served action (the planner's share included, design §5.3); the
+``member_*`` outputs are the members' own figures, which they equal without a planner.
 
 A model is addressed by name, or by name and version (``/versions/{version}``); the one version a
 bundle serves is its manifest's, and any other is a 404. The body may name the model too
@@ -119,7 +122,10 @@ class InferRequestedOutput(BaseModel):
 
     model_config = STRICT_BODY
 
-    name: str = Field(description="action, action_std, sigma_cv or weights.")
+    name: str = Field(
+        description="action, action_std, sigma_cv or weights; with a planner also "
+        "planner_action, member_action_std, member_sigma_cv."
+    )
     parameters: dict[str, Any] | None = Field(
         default=None, description="binary_data: true to receive this output as raw bytes."
     )
@@ -519,6 +525,9 @@ def available_outputs(manifest: Manifest) -> dict[str, int]:
     widths["weights"] = manifest.n_members
     if manifest.has_planner:
         widths["planner_action"] = manifest.action_dim
+        widths["member_action_std"] = manifest.action_dim
+        if manifest.stochastic:
+            widths["member_sigma_cv"] = manifest.action_dim
     return widths
 
 
@@ -558,6 +567,8 @@ def render_infer(prediction: Prediction, manifest: Manifest, request: V2Request)
         "sigma_cv": prediction.diversity.sigma_cv,
         "weights": prediction.aggregate.weights,
         "planner_action": prediction.outputs.planner_actions,
+        "member_action_std": prediction.member_diversity.action_std,
+        "member_sigma_cv": prediction.member_diversity.sigma_cv,
     }
     body: dict[str, Any] = {"model_name": manifest.name, "model_version": manifest.version}
     if request.id is not None:
