@@ -13,7 +13,7 @@ rule-based policy (default RBC_ToU from `clients.baselines`) and records why:
 | `invalid_response` | a 2xx answer that is malformed, non-numeric, non-finite, of the      |
 |                    | wrong shape, too large, with an action outside the bounds, or for    |
 |                    | another model (or version, when `model_version` pins one)           |
-| `diversity`        | D^a or D^σ of the answer above the configured threshold              |
+| `diversity`        | D^a or D^σ of the served action above the configured threshold       |
 | `bad_observation`  | the observation has NaN/inf or a wrong shape; nothing is sent        |
 | `circuit_open`     | recent calls failed, so the server is not asked until the next probe |
 
@@ -38,6 +38,13 @@ home, not a source: stored energy pushed into the grid is lost whichever side ch
 (RBC_ToU, the default fallback, discharges by the clock). The guard reads the CityLearn
 observation's fields by name, so with it on, a row that is not the 28-value CityLearn observation
 falls back as `bad_observation`, unsent; the guarded action is clipped to the bounds again.
+
+**Which diversity** (issue #30.2): the thresholds are checked against the figures of the action
+the home gets, not of the members alone: the server's `diversity`, which on a bundle with a
+planner of blend β is (1 − β) times the members' (design §5.3; the members' own figures are its
+`member_diversity`, not read here), times 1 − α when this controller blends a rule with weight α
+itself (the rule is deterministic, as a planner: the same derivation). Member disagreement that
+the planner or the rule outweighs does not make the hour fall back.
 
 **Rule blend** (`rule_blend`, issue #14.3): with a weight α set, every action the server answered
 becomes (1 − α)·server + α·rule(observation), then clipped to the bounds. The rule
@@ -142,8 +149,10 @@ class ControllerConfig:
         strategy: aggregation strategy; None for the bundle's default.
         params: strategy parameters (e.g. `{"radius": 0.025}` for `density`).
         deadline_seconds: the most one decision may wait for the server, retries included.
-        max_action_std: fall back when D^a (mean over action dims) exceeds this; None: never.
-        max_sigma_cv: fall back when D^σ (mean over action dims) exceeds this; None: never.
+        max_action_std: fall back when D^a of the applied action (mean over action dims; module
+            doc, "Which diversity") exceeds this; None: never.
+        max_sigma_cv: fall back when D^σ of the applied action (mean over action dims) exceeds
+            this; None: never.
         failure_threshold: consecutive server faults that open the circuit breaker.
         reprobe_initial_seconds: wait before the first probe of an open breaker.
         reprobe_max_seconds: cap on the doubling wait between probes.
@@ -619,14 +628,18 @@ class BatteryController:
         return decisions
 
     def _diversity_problem(self, result: ActResult) -> str | None:
+        """Why this row's served diversity is too high ("Which diversity" in the module doc)."""
         cfg = self.config
-        action_std = float(np.mean(result.action_std))
+        # The server's figures already hold its planner's share; a rule this controller blends
+        # in holds 1 − share of what is applied, deterministically, so it scales them likewise.
+        share = 1.0 - (cfg.rule_blend or 0.0)
+        action_std = share * float(np.mean(result.action_std))
         if cfg.max_action_std is not None and not action_std <= cfg.max_action_std:
-            return f"D^a {action_std:.4g} above threshold {cfg.max_action_std:.4g}"
+            return f"served D^a {action_std:.4g} above threshold {cfg.max_action_std:.4g}"
         if cfg.max_sigma_cv is not None and result.sigma_cv is not None:
-            sigma_cv = float(np.mean(result.sigma_cv))
+            sigma_cv = share * float(np.mean(result.sigma_cv))
             if not sigma_cv <= cfg.max_sigma_cv:
-                return f"D^σ {sigma_cv:.4g} above threshold {cfg.max_sigma_cv:.4g}"
+                return f"served D^σ {sigma_cv:.4g} above threshold {cfg.max_sigma_cv:.4g}"
         return None
 
     def _fall_back(
