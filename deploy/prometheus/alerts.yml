@@ -16,8 +16,10 @@ groups:
           histogram_quantile(0.99,
             sum by (le, namespace, job, endpoint) (rate(chorus_request_duration_seconds_bucket[5m])))
       # Mean ensemble diversity per model: D^a (spread of the members' actions) and D^sigma
-      # (coefficient of variation of their sigmas), over a short and a long window. The long
-      # window is the model's own normal, so the drift alerts need no per-model threshold.
+      # (coefficient of variation of their sigmas) of the served action, over a short and a long
+      # window (docs/design.md §5.3: on a bundle with a planner of blend beta, (1 - beta) times the
+      # members' own figures, which chorus_member_action_std / chorus_member_sigma_cv carry). The
+      # long window is the model's own normal, so the drift alerts need no per-model threshold.
       - record: chorus:action_std:mean_15m
         expr: |
           sum by (namespace, job, model) (rate(chorus_action_std_sum[15m]))
@@ -77,7 +79,11 @@ groups:
 
       # Ensemble members disagree far more (or far less) than they normally do for this model: the
       # observations have likely left the training distribution (or the members collapsed), and the
-      # sigma-weighted answer deserves less trust. Ratio of the 15-minute mean to the 1-day mean.
+      # sigma-weighted answer deserves less trust. Ratio of the 15-minute mean to the 1-day mean;
+      # a bundle's beta is fixed, so the ratio of the served figures is the members' ratio.
+      # It flags a change of inputs, not a worse controller: on held-out homes no diversity (nor a
+      # Mahalanobis score of the inputs) ranked homes by their shortfall to the hindsight bound
+      # with rho >= 0.5 (research/drift/README.md; D^a ranks them the other way, with home size).
       - alert: ChorusActionDiversityDrift
         expr: |
           (chorus:action_std:mean_15m / (chorus:action_std:mean_1d > 0) > 2)
