@@ -11,9 +11,15 @@ reports the choice among the learned ensembles, on which that bundle's members r
 
 1. **Method and strategy**: among the protocol's SAC ensembles (``assemble.gather()``: every
    committed 40-episode run of every fold) that have runs on every fold reached so far, under
-   σ-weighted and min-σ, the lowest mean of the fold means of the final test cost (each fold
-   weighed once), with its trial count per fold and the one-sided Mann–Whitney p over every run
-   that it is lower than each rival.
+   σ-weighted and min-σ, the lowest mean of the fold means of the *sources' train-split* cost
+   (each run's last noise-free cost on its own five training buildings over Aug–Dec,
+   ``RunResult.source_cost``), over the folds where every candidate has that cost logged (runs
+   logged before it was have NaN; fold 1 of ``single``, ``non_diverse`` and ``diverse_0.4``), by
+   ``trainer.selection.choose_lowest``, which refuses any test-split score. Until 2026-12-24 this
+   step ranked by the mean *test* cost on the targets (issue #30.3). The test costs are printed
+   beside the choice, with the two-sided Mann–Whitney p over every run (the runs of two methods
+   are not paired: different seeds and members) and Holm's correction over the rivals; they
+   choose nothing.
 2. **Which trial ships**: the default has always been a fold-1 model (trained on buildings 1–5),
    so the candidates are that method's fold-1 bundles; the one with the lowest cost on the
    *sources'* train split under the chosen strategy ships. No target score chooses it.
@@ -27,17 +33,20 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import mannwhitneyu
 
 from clients.sim.splits import sources, targets
 from trainer.evaluation import bundle_members_fn, evaluate_ensemble
-from trainer.significance import p_values
+from trainer.selection import Score, choose_lowest, mean_of_group_means
+from trainer.significance import holm
+from trainer.zeroshot.results import last_finite
 from trainer.zeroshot.runs import method
 
 # assemble.py sits beside this script, whose directory Python puts first on sys.path.
 from assemble import gather  # isort: skip
 
 HERE = Path(__file__).parent
-ROOT = HERE.parents[3]
+ROOT = HERE.parents[2]  # the repository (research/training/protocol_3folds)
 STRATEGIES = ("sigma_weighted", "min_sigma")
 CANDIDATE_BUNDLES = {
     "randomised": sorted((HERE.parent / "domain_randomization").glob("bundle_trial*")),
@@ -46,12 +55,11 @@ CANDIDATE_BUNDLES = {
 were not kept but for two trials of issue #11's table, so that method could not ship one)."""
 
 
-def choose_method() -> tuple[str, str]:
-    """The (method, strategy) with the lowest mean of its fold means, printed with its rivals.
+def choose_method() -> list[tuple[str, str]]:
+    """The (method, strategy) pairs by sources' train cost, lowest first, printed with the tests.
 
-    The mean of the fold means weighs every fold once: until every fold has its five trials, the
-    mean over all runs would weigh fold 1 (5 trials) above a fold with one. The p-values pool
-    every run, as the paper's tests do (its folds all have five).
+    The mean of the fold means weighs every fold once. Only the folds where every candidate has
+    a logged sources' cost count, so that no candidate is judged on a fold the others lack.
     """
     gathered = gather()
     folds = sorted({r.fold for r in gathered})
@@ -63,47 +71,75 @@ def choose_method() -> tuple[str, str]:
         if sorted({r.fold for r in gathered if r.method == m}) == folds
     }
     results = [r for r in gathered if r.method in covering and method(r.method).members > 1]
-    pooled: dict[tuple[str, str], np.ndarray] = {}
-    by_fold: dict[tuple[str, str], list[float]] = {}
+    train_rows: list[Score] = []
+    pooled_test: dict[tuple[str, str], np.ndarray] = {}
+    test_by_fold: dict[tuple[str, str], list[float]] = {}
     for name in sorted({r.method for r in results}):
         runs = [r for r in results if r.method == name]
         for strategy in STRATEGIES:
-            pooled[name, strategy] = np.array([r.final(strategy) for r in runs])
-            by_fold[name, strategy] = [
+            for r in runs:
+                cost = last_finite(r.source_cost.get(strategy))
+                if np.isfinite(cost):
+                    train_rows.append(Score((name, strategy), "train", cost, group=r.fold))
+            pooled_test[name, strategy] = np.array([r.final(strategy) for r in runs])
+            test_by_fold[name, strategy] = [
                 float(np.mean([r.final(strategy) for r in runs if r.fold == f])) for f in folds
             ]
-    ranked = sorted(by_fold, key=lambda k: float(np.mean(by_fold[k])))
-    columns = " | ".join(f"fold {f}" for f in folds)
-    print(f"| method | strategy | runs per fold | {columns} | mean of folds | mean of runs |")
-    print("|---|---|---|" + "---|" * len(folds) + "---|---|")
+    best = choose_lowest(train_rows)
+    assert isinstance(best, tuple)
+    train = mean_of_group_means(train_rows)
+    shared = sorted(
+        set.intersection(*({r.group for r in train_rows if r.candidate == k} for k in pooled_test))
+    )
+    ranked = sorted(train, key=lambda k: train[k])
+    columns = " | ".join(f"fold {f} test" for f in folds)
+    print(f"Chosen on the sources' train split, folds {shared} (the folds every candidate has).\n")
+    print(
+        f"| method | strategy | runs per fold | sources' train | {columns} | mean of folds, test |"
+    )
+    print("|---|---|---|---|" + "---|" * len(folds) + "---|")
     for key in ranked:
         counts = "/".join(
             str(sum(r.method == key[0] and r.fold == f for r in results)) for f in folds
         )
-        cells = " | ".join(f"{100 * c:.2f}" for c in by_fold[key])
+        cells = " | ".join(f"{100 * c:.2f}" for c in test_by_fold[key])
+        mark = " ← chosen" if key == best else ""
         print(
-            f"| {key[0]} | {key[1]} | {counts} | {cells} | {100 * np.mean(by_fold[key]):.2f} | "
-            f"{100 * pooled[key].mean():.2f} |"
+            f"| {key[0]} | {key[1]} | {counts} | {100 * train[key]:.2f}{mark} | {cells} | "
+            f"{100 * np.mean(test_by_fold[key]):.2f} |"
         )
-    best = ranked[0]
-    for other in ranked[1:]:
-        p = float(p_values(pooled[best], pooled[other])[0, 0])
-        print(f"one-sided Mann-Whitney U over every run, {best} < {other}: p = {p:.4f}")
-    return best
+    rivals = [k for k in ranked if k != best]
+    p = [
+        float(mannwhitneyu(pooled_test[best], pooled_test[k], alternative="two-sided").pvalue)
+        for k in rivals
+    ]
+    for other, raw, adjusted in zip(rivals, p, holm(p), strict=True):
+        print(
+            f"two-sided Mann-Whitney U over every run's test cost, {best} vs {other}: "
+            f"p = {raw:.4f}, Holm over the {len(rivals)} rivals {adjusted:.4f}"
+        )
+    return ranked
 
 
 def choose_trial(name: str, strategy: str) -> Path:
     """``name``'s fold-1 bundle with the lowest sources' train-split cost under ``strategy``."""
-    train = {}
+    rows = []
     for bundle in CANDIDATE_BUNDLES[name]:
         evaluation = evaluate_ensemble(bundle_members_fn(bundle), sources(1), "train", [strategy])
-        train[bundle] = evaluation.scores[strategy]
-        print(f"{bundle.name}: sources' train split, {strategy}: {100 * train[bundle]:.2f} %")
-    return min(train, key=lambda b: train[b])
+        rows.append(Score(bundle, "train", evaluation.scores[strategy]))
+        print(f"{bundle.name}: sources' train split, {strategy}: {100 * rows[-1].cost:.2f} %")
+    chosen = choose_lowest(rows)
+    assert isinstance(chosen, Path)
+    return chosen
 
 
 def main() -> None:
-    name, strategy = choose_method()
+    ranked = choose_method()
+    # The sources may choose a method whose fold-1 bundles were not kept (CANDIDATE_BUNDLES):
+    # then the next method on the same sources' ranking that has bundles is the one shipped.
+    name, strategy = next(k for k in ranked if k[0] in CANDIDATE_BUNDLES)
+    if (name, strategy) != ranked[0]:
+        print(f"{ranked[0]} has no kept fold-1 bundles; next by the sources: {(name, strategy)}")
     chosen = choose_trial(name, strategy)
     print(f"chosen: {name} {strategy}, {chosen.relative_to(ROOT)}")
     for guard in (None, 1.0):
