@@ -241,9 +241,7 @@ def main() -> None:
             daily = by_day(hourly[s])
             days_rho[s].append(
                 float(
-                    np.nanmedian(
-                        [rho(daily[:, i], daily_short[:, i]) for i in range(len(homes))]
-                    )
+                    np.nanmedian([rho(daily[:, i], daily_short[:, i]) for i in range(len(homes))])
                 )
             )
             print(
