@@ -15,8 +15,11 @@ cost can be read beside the others — they choose nothing.
 
 **Is the chosen blend better than the ensemble alone?** The same bundle is scored with and
 without the blend, so the comparison is paired: per (strategy, guard) the last table counts the
-bundles whose test cost the chosen α lowers, and gives the one-sided Wilcoxon signed-rank p-value
-(exact, ``scipy.stats.wilcoxon``) that it lowers them, per fold and over every fold's bundles.
+bundles whose test cost the chosen α lowers, and gives the two-sided exact Wilcoxon signed-rank
+p-value without the zero pairs (``trainer.significance.wilcoxon_signed_rank``), per fold and over
+every fold's bundles, with Holm's correction over the table's rows (one family; issue #30.4).
+Until 2026-12-24 it printed scipy's one-sided p, which is the normal approximation as soon as a
+zero or a tie is present.
 
 One rollout per bundle and split: every (strategy, guard, α) variant is a copy of each building
 (``VecBatteryEnv(copies=...)``), the members are queried once per hour for all of them.
@@ -29,7 +32,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import wilcoxon
 
 from bundles.aggregation import aggregate
 from clients.guard import discharge_guard
@@ -39,6 +41,7 @@ from clients.sim.rollout import run_policy
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
 from trainer.evaluation import MembersFn, bundle_members_fn, subset_costs
+from trainer.significance import holm, wilcoxon_signed_rank
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
 from guard import bundles  # a sibling results script: the same bundle list
@@ -88,13 +91,28 @@ def costs_by_variant(bundle: Path, buildings: tuple[int, ...], split: str) -> np
     return np.array([ratio_of_sums_score(subset_costs(costs, slice(v, None, k))) for v in range(k)])
 
 
-def paired_line(label: str, chosen: np.ndarray, alone: np.ndarray) -> str:
-    """A Markdown row: how many bundles the blend lowers, mean change, one-sided Wilcoxon p."""
-    change = 100 * (chosen - alone)
-    p = wilcoxon(chosen, alone, alternative="less").pvalue if np.any(change) else 1.0
-    return (
-        f"| {label} | {int(np.sum(change < 0))} / {len(change)} | {change.mean():+.2f} | {p:.3g} |"
-    )
+PAIRED_HEADER = (
+    "| bundles lowered | pairs that differ | mean change (points) | two-sided exact Wilcoxon p "
+    "| Holm p (this table) |"
+)
+
+
+def paired_table(rows: list[tuple[str, np.ndarray, np.ndarray]]) -> list[str]:
+    """Markdown rows, one per (label, chosen, alone): the paired test and Holm over the rows.
+
+    The rows of one table are one family (the question "does the blend change the cost?" asked
+    once per row), so their p-values are Holm-corrected together.
+    """
+    tests = [wilcoxon_signed_rank(chosen, alone) for _, chosen, alone in rows]
+    adjusted = holm([t.p for t in tests])
+    lines = []
+    for (label, chosen, alone), test, p_holm in zip(rows, tests, adjusted, strict=True):
+        change = 100 * (chosen - alone)
+        lines.append(
+            f"| {label} | {test.lowered} / {len(change)} | {test.pairs} | {change.mean():+.2f} | "
+            f"{test.p:.3g} | {p_holm:.3g} |"
+        )
+    return lines
 
 
 def main() -> None:
@@ -120,14 +138,16 @@ def main() -> None:
                     flush=True,
                 )
     print("\n## The chosen α against α = 0, bundle by bundle (test split; paired)")
-    print("\n| strategy, guard, fold | bundles lowered | mean change (points) | Wilcoxon p |")
-    print("|---|---|---|---|")
+    print(f"\n| strategy, guard, fold {PAIRED_HEADER}")
+    print("|---|---|---|---|---|---|")
+    rows = []
     for (strategy, share), by_fold in pairs.items():
         for fold, with_blend, without in by_fold:
-            print(paired_line(f"{strategy}, {share}, fold {fold}", with_blend, without))
+            rows.append((f"{strategy}, {share}, fold {fold}", with_blend, without))
         blended = np.concatenate([c for _, c, _ in by_fold])
         unblended = np.concatenate([a for _, _, a in by_fold])
-        print(paired_line(f"{strategy}, {share}, every fold", blended, unblended))
+        rows.append((f"{strategy}, {share}, every fold", blended, unblended))
+    print("\n".join(paired_table(rows)))
 
 
 if __name__ == "__main__":

@@ -24,7 +24,10 @@ the share of the savings the blend captures.
 on its own (14 over the folds), α chosen per fold and strategy by the mean over the fold's
 bundles of the sources' train cost, and compares bundle by bundle, paired, on the test split:
 the chosen blend against the bundle alone (α = 0) and against the controller alone (α = 1),
-with the one-sided Wilcoxon signed-rank p-value (exact, ``scipy.stats.wilcoxon``).
+with the two-sided exact Wilcoxon signed-rank p-value without the zero pairs (a bundle whose chosen
+α is 1 *is* the controller alone) and Holm's correction over the table (one family;
+``trainer.significance``, issue #30.4). Until 2026-12-24 this printed scipy's one-sided p, the
+normal approximation once zeros are present (0.0216 where the exact one-sided p is 1/32).
 """
 
 from __future__ import annotations
@@ -47,7 +50,11 @@ from trainer.evaluation import MembersFn, bundle_members_fn, subset_costs
 sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
 sys.path.insert(0, str(Path(__file__).parent.parent / "pooled"))
 sys.path.insert(0, str(Path(__file__).parent.parent / "rule_blend"))
-from blend import paired_line, variant_policy  # a sibling results script: the same test, policy
+from blend import (
+    PAIRED_HEADER,
+    paired_table,
+    variant_policy,
+)  # a sibling results script: the same test, policy
 from guard import bundles  # a sibling results script: the same bundle list
 from pooled import alpha_table, pooled_members  # a sibling results script: the same pool, table
 
@@ -101,13 +108,15 @@ def bundle_by_bundle(found: list[tuple[int, int, Path]], fits: dict[int, SdpPoli
                 f"{100 * test[:, rows[0]].mean():.2f}, sdp alone {100 * test[0, rows[-1]]:.2f})"
             )
             pairs[strategy].append((test[:, chosen], test[:, rows[0]], test[:, rows[-1]]))
-    print("\n| blend against | strategy | bundles lowered | mean change (points) | Wilcoxon p |")
-    print("|---|---|---|---|---|")
+    print(f"\n| blend against | strategy {PAIRED_HEADER}")
+    print("|---|---|---|---|---|---|---|")
+    rows = []
     for strategy, by_fold in pairs.items():
         blended = np.concatenate([b for b, _, _ in by_fold])
         for label, k in (("the bundle alone", 1), ("sdp alone", 2)):
             other = np.concatenate([part[k] for part in by_fold])
-            print(paired_line(f"{label} | {strategy}", blended, other))
+            rows.append((f"{label} | {strategy}", blended, other))
+    print("\n".join(paired_table(rows)))
 
 
 def main() -> None:
