@@ -20,6 +20,7 @@ INTEGRATION_MODULES = frozenset(
         "test_client_server",
         "test_controller",
         "test_controller_misbehaving",
+        "test_controller_served_diversity",
         "test_deploy_manifests",
         "test_dockerfile",
         "test_drive",
@@ -38,6 +39,7 @@ INTEGRATION_MODULES = frozenset(
         "test_readiness",
         "test_reload",
         "test_serve_cli",
+        "test_served_diversity",
         "test_slow_clients",
     }
 )
