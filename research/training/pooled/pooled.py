@@ -31,6 +31,7 @@ from clients.sim.rollout import run_policy
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
 from trainer.evaluation import MembersFn, bundle_members_fn, subset_costs
+from trainer.selection import Score, choose_lowest
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
 sys.path.insert(0, str(Path(__file__).parent.parent / "rule_blend"))
@@ -77,7 +78,10 @@ def alpha_table(
     chosen_by: dict[str, int] = {}
     for strategy in dict.fromkeys(v[0] for v in variants):
         rows = [i for i, v in enumerate(variants) if v[0] == strategy]
-        chosen = chosen_by[strategy] = rows[int(np.argmin(train[rows]))]
+        # trainer.selection refuses any test-split score: only the train costs enter the choice.
+        picked = choose_lowest(Score(i, "train", float(train[i])) for i in rows)
+        assert isinstance(picked, int)
+        chosen = chosen_by[strategy] = picked
         for i in rows:
             mark = " ← chosen" if i == chosen else ""
             print(

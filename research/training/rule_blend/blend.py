@@ -41,6 +41,7 @@ from clients.sim.rollout import run_policy
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
 from trainer.evaluation import MembersFn, bundle_members_fn, subset_costs
+from trainer.selection import Score, choose_lowest
 from trainer.significance import holm, wilcoxon_signed_rank
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
@@ -127,7 +128,13 @@ def main() -> None:
         print("|---|---|---|---|---|")
         for strategy, share in itertools.product(STRATEGIES, GUARDS):
             rows = [i for i, v in enumerate(VARIANTS) if v[:2] == (strategy, share)]
-            chosen = rows[int(np.argmin(train[:, rows].mean(axis=0)))]
+            # The mean over the fold's bundles of each variant's sources' train cost, through
+            # trainer.selection, which refuses any test-split score.
+            picked = choose_lowest(
+                Score(i, "train", float(train[b, i])) for i in rows for b in range(len(train))
+            )
+            assert isinstance(picked, int)
+            chosen = picked
             alone = rows[0]  # α = 0
             pairs.setdefault((strategy, share), []).append((fold, test[:, chosen], test[:, alone]))
             for i in rows:
