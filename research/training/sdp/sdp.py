@@ -46,6 +46,7 @@ from clients.sim.sdp import SdpPolicy, fit_on
 from clients.sim.splits import sources, targets
 from clients.sim.vec_env import VecBatteryEnv
 from trainer.evaluation import MembersFn, bundle_members_fn, subset_costs
+from trainer.selection import Score, choose_lowest
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "protocol_3folds"))
 sys.path.insert(0, str(Path(__file__).parent.parent / "pooled"))
@@ -101,7 +102,13 @@ def bundle_by_bundle(found: list[tuple[int, int, Path]], fits: dict[int, SdpPoli
         )
         for strategy in STRATEGIES:
             rows = [i for i, v in enumerate(VARIANTS) if v[0] == strategy]
-            chosen = rows[int(np.argmin(train[:, rows].mean(axis=0)))]
+            # The mean over the fold's bundles of each variant's sources' train cost, through
+            # trainer.selection, which refuses any test-split score.
+            picked = choose_lowest(
+                Score(i, "train", float(train[b, i])) for i in rows for b in range(len(train))
+            )
+            assert isinstance(picked, int)
+            chosen = picked
             print(
                 f"\nfold {fold}, {strategy}: α = {VARIANTS[chosen][1]:.1f} chosen; test "
                 f"{100 * test[:, chosen].mean():.2f} (bundles alone "
