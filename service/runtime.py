@@ -42,6 +42,7 @@ from bundles.aggregation import (
     aggregate,
     blend_planner,
     diversity,
+    served_diversity,
 )
 from bundles.manifest import (
     ACTION_OUTPUT,
@@ -138,7 +139,10 @@ class Prediction:
     strategy: str
     aggregate: Aggregate
     diversity: Diversity
+    """D^a, D^σ of the served action, the planner's share included (`served_diversity`)."""
     outputs: MemberOutputs
+    member_diversity: Diversity
+    """D^a, D^σ of the members alone (equal to ``diversity`` without a planner)."""
 
 
 @dataclass(frozen=True)
@@ -405,10 +409,12 @@ class EnsembleRuntime:
         except AggregationError as exc:
             return exc
         rows = actions.shape[0]
+        spread = diversity(actions, sigma)
         return Prediction(
             strategy=call.strategy,
             aggregate=self._planned(combined, outputs.planner_actions, 0, rows),
-            diversity=diversity(actions, sigma),
+            diversity=served_diversity(spread, self._planner_blend or 0.0),
+            member_diversity=spread,
             outputs=outputs,
         )
 
@@ -437,6 +443,7 @@ class EnsembleRuntime:
         actions = outputs.actions.astype(np.float64)
         sigma = None if outputs.sigma is None else outputs.sigma.astype(np.float64)
         spread = diversity(actions, sigma)  # the same for every strategy
+        served = served_diversity(spread, self._planner_blend or 0.0)
         # Calls that share a strategy and take no params share one aggregation.
         groups: dict[str, list[int]] = {}
         for slot, index in enumerate(runnable):
@@ -450,7 +457,7 @@ class EnsembleRuntime:
                     continue
             if call.params:
                 results[index] = self._aggregated(
-                    call, slice(start, stop), actions, sigma, spread, outputs
+                    call, slice(start, stop), actions, sigma, (served, spread), outputs
                 )
             else:
                 groups.setdefault(call.strategy, []).append(slot)
@@ -481,8 +488,9 @@ class EnsembleRuntime:
                     aggregate=self._planned(
                         _aggregate_rows(combined, offset, end), outputs.planner_actions, start, stop
                     ),
-                    diversity=_diversity_rows(spread, start, stop),
+                    diversity=_diversity_rows(served, start, stop),
                     outputs=outputs.rows(start, stop),
+                    member_diversity=_diversity_rows(spread, start, stop),
                 )
                 offset = end
 
@@ -492,9 +500,10 @@ class EnsembleRuntime:
         rows: slice,
         actions: NDArray[np.float64],
         sigma: NDArray[np.float64] | None,
-        spread: Diversity,
+        spreads: tuple[Diversity, Diversity],
         outputs: MemberOutputs,
     ) -> Prediction | AggregationError:
+        """One call with params: its own aggregation; ``spreads`` is (served, members') D."""
         mine = outputs.rows(rows.start, rows.stop)
         try:
             combined = aggregate(
@@ -510,8 +519,9 @@ class EnsembleRuntime:
         return Prediction(
             strategy=call.strategy,
             aggregate=self._planned(combined, outputs.planner_actions, rows.start, rows.stop),
-            diversity=_diversity_rows(spread, rows.start, rows.stop),
+            diversity=_diversity_rows(spreads[0], rows.start, rows.stop),
             outputs=mine,
+            member_diversity=_diversity_rows(spreads[1], rows.start, rows.stop),
         )
 
     def _planned(

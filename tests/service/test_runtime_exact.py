@@ -19,7 +19,14 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 
-from bundles.aggregation import Aggregate, Diversity, aggregate, blend_planner, diversity
+from bundles.aggregation import (
+    Aggregate,
+    Diversity,
+    aggregate,
+    blend_planner,
+    diversity,
+    served_diversity,
+)
 from bundles.manifest import ENSEMBLE_FILE, GATING_FILE, PLANNER_FILE, Manifest, read_manifest
 from service.runtime import EnsembleRuntime, PredictCall, Prediction
 from service.settings import embedded_model_dir
@@ -60,7 +67,8 @@ class Reference:
 
     def answer(
         self, observation: np.ndarray, strategy: str, params: dict[str, Any] | None
-    ) -> tuple[Aggregate, Diversity]:
+    ) -> tuple[Aggregate, Diversity, Diversity]:
+        """The combined action, the served diversity and the members' own (design §5.3)."""
         assert self.ensemble is not None
         feed = {"observation": np.concatenate((observation, observation))}
         names = ["action", "sigma"] if self.manifest.stochastic else ["action"]
@@ -73,10 +81,13 @@ class Reference:
         combined = aggregate(
             strategy, actions, sigma, params, gating, action_bounds=bounds, gating_head=head
         )
+        blend = 0.0
         if self.planner is not None and self.manifest.planner is not None:
             planned = self.planner.run(["action"], feed)[0][:1, 0, :]
-            combined = blend_planner(combined, planned, self.manifest.planner.blend, bounds)
-        return combined, diversity(actions, sigma)
+            blend = self.manifest.planner.blend
+            combined = blend_planner(combined, planned, blend, bounds)
+        members = diversity(actions, sigma)
+        return combined, served_diversity(members, blend), members
 
 
 def _params(manifest: Manifest, strategy: str) -> dict[str, Any] | None:
@@ -84,13 +95,17 @@ def _params(manifest: Manifest, strategy: str) -> dict[str, Any] | None:
     return {"weights": [1.0] * manifest.n_members} if strategy == "weighted" else None
 
 
-def _assert_same_bytes(got: Prediction, want: tuple[Aggregate, Diversity], where: str) -> None:
-    combined, spread = want
+def _assert_same_bytes(
+    got: Prediction, want: tuple[Aggregate, Diversity, Diversity], where: str
+) -> None:
+    combined, served, members = want
     pairs = {
         "action": (got.aggregate.action, combined.action),
         "weights": (got.aggregate.weights, combined.weights),
-        "action_std": (got.diversity.action_std, spread.action_std),
-        "sigma_cv": (got.diversity.sigma_cv, spread.sigma_cv),
+        "action_std": (got.diversity.action_std, served.action_std),
+        "sigma_cv": (got.diversity.sigma_cv, served.sigma_cv),
+        "member action_std": (got.member_diversity.action_std, members.action_std),
+        "member sigma_cv": (got.member_diversity.sigma_cv, members.sigma_cv),
     }
     for name, (mine, theirs) in pairs.items():
         if theirs is None:
