@@ -721,6 +721,34 @@ def publish(client: mqtt.Client, messages: list[Message], qos: int, now: datetim
         )
 
 
+def paho_client(
+    broker: BrokerConfig, client_id: str, availability: str, *, manual_ack: bool = False
+) -> mqtt.Client:
+    """A paho MQTT 5 client for `broker`: credentials, TLS, the last will marking `availability`
+    offline (retained) and the reconnect delays; the caller sets its callbacks."""
+    client = mqtt.Client(
+        mqtt.CallbackAPIVersion.VERSION2,
+        client_id=client_id,
+        protocol=mqtt.MQTTv5,
+        manual_ack=manual_ack,
+    )
+    if broker.username is not None:
+        client.username_pw_set(broker.username, broker.password)
+    if broker.tls:
+        client.tls_set(ca_certs=broker.ca_file, cert_reqs=ssl.CERT_REQUIRED)
+    client.will_set(availability, OFFLINE, qos=broker.qos, retain=True)
+    client.reconnect_delay_set(broker.reconnect_min_seconds, broker.reconnect_max_seconds)
+    return client
+
+
+def subscriptions_granted(reasons: Any) -> bool:
+    """Whether a SUBACK granted every subscription; each refusal is logged."""
+    refused = [reason for reason in reasons if reason.is_failure]
+    for reason in refused:
+        log.error("broker refused a subscription: %s", reason)
+    return not refused
+
+
 class MqttBridge:
     """Runs a `HomeBridge` on an MQTT broker until `stop()`.
 
@@ -751,17 +779,7 @@ class MqttBridge:
         self._client = self._make_client()
 
     def _make_client(self) -> mqtt.Client:
-        broker = self.broker
-        client = mqtt.Client(
-            mqtt.CallbackAPIVersion.VERSION2, client_id=self.client_id, protocol=mqtt.MQTTv5
-        )
-        if broker.username is not None:
-            client.username_pw_set(broker.username, broker.password)
-        if broker.tls:
-            client.tls_set(ca_certs=broker.ca_file, cert_reqs=ssl.CERT_REQUIRED)
-        availability = self.bridge.config.topics.availability
-        client.will_set(availability, OFFLINE, qos=broker.qos, retain=True)
-        client.reconnect_delay_set(broker.reconnect_min_seconds, broker.reconnect_max_seconds)
+        client = paho_client(self.broker, self.client_id, self.bridge.config.topics.availability)
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
@@ -798,10 +816,7 @@ class MqttBridge:
     def _on_subscribe(
         self, client: mqtt.Client, userdata: Any, mid: int, reasons: Any, properties: Any
     ) -> None:
-        refused = [reason for reason in reasons if reason.is_failure]
-        for reason in refused:
-            log.error("broker refused a subscription: %s", reason)
-        if not refused:
+        if subscriptions_granted(reasons):
             self.connected.set()  # from now on no reading is lost
 
     def _on_disconnect(

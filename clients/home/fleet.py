@@ -69,7 +69,9 @@ from clients.home.bridge import (
     Pending,
     Topics,
     check_topic,
+    paho_client,
     publish,
+    subscriptions_granted,
 )
 from clients.home.features import MAX_SHOWN_CHARS, ReadingError, clip, shown
 from clients.home.setpoints import HomeBattery, setpoint_w
@@ -508,21 +510,8 @@ class MqttFleet:
         return plain if self.share_group is None else f"$share/{self.share_group}/{plain}"
 
     def _make_client(self) -> mqtt.Client:
-        broker = self.broker
-        client = mqtt.Client(
-            mqtt.CallbackAPIVersion.VERSION2,
-            client_id=self.client_id,
-            protocol=mqtt.MQTTv5,
-            manual_ack=True,  # a reading is acknowledged once its answer is stored and sent
-        )
-        if broker.username is not None:
-            client.username_pw_set(broker.username, broker.password)
-        if broker.tls:
-            import ssl
-
-            client.tls_set(ca_certs=broker.ca_file, cert_reqs=ssl.CERT_REQUIRED)
-        client.will_set(self.fleet.availability, OFFLINE, qos=broker.qos, retain=True)
-        client.reconnect_delay_set(broker.reconnect_min_seconds, broker.reconnect_max_seconds)
+        # Manual acks: a reading is acknowledged once its answer is stored and sent.
+        client = paho_client(self.broker, self.client_id, self.fleet.availability, manual_ack=True)
         client.max_inflight_messages_set(self.max_batch * 4)  # outgoing answers in flight
         client.max_queued_messages_set(0)
         client.on_connect = self._on_connect
@@ -555,10 +544,7 @@ class MqttFleet:
     def _on_subscribe(
         self, client: mqtt.Client, userdata: Any, mid: int, reasons: Any, properties: Any
     ) -> None:
-        refused = [reason for reason in reasons if reason.is_failure]
-        for reason in refused:
-            log.error("broker refused a subscription: %s", reason)
-        if not refused:
+        if subscriptions_granted(reasons):
             self.connected.set()
 
     def _on_disconnect(
