@@ -512,7 +512,11 @@ class MqttFleet:
     def _make_client(self) -> mqtt.Client:
         # Manual acks: a reading is acknowledged once its answer is stored and sent.
         client = paho_client(self.broker, self.client_id, self.fleet.availability, manual_ack=True)
-        client.max_inflight_messages_set(self.max_batch * 4)  # outgoing answers in flight
+        # No limit on outgoing messages in flight: paho would hold an answer back past the limit
+        # while the reading's PUBACK, sent by `_ack`, goes out at once; a bridge killed then had
+        # acknowledged a reading whose answer never left. Unlimited, every answer is on the socket
+        # before its reading's PUBACK, so a broker that has the ack has the answer.
+        client.max_inflight_messages_set(0)
         client.max_queued_messages_set(0)
         client.on_connect = self._on_connect
         client.on_disconnect = self._on_disconnect
