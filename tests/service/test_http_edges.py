@@ -6,11 +6,8 @@ from __future__ import annotations
 
 import gzip
 import json
-import os
 import re
 import socket
-import subprocess
-import sys
 import time
 import zlib
 from collections.abc import Iterator
@@ -24,10 +21,9 @@ from hypothesis import strategies as st
 
 from service.app import create_app
 from service.settings import Settings
-from tests.service.test_slow_clients import SERVE
-from tests.service_fixtures import build_test_bundle, free_port, stop_process
+from tests.server_process import serve_process
+from tests.service_fixtures import build_test_bundle
 
-START_TIMEOUT_S = 60.0
 MAX_BODY_BYTES = 65_536
 OBSERVATION = {"observation": [0.25] * 28}
 ACT = "/v1/models/default/act"
@@ -60,38 +56,14 @@ def repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def server(repo: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    port = free_port()
     log = tmp_path_factory.mktemp("edge_log") / "stderr.log"
     env = {
-        **os.environ,
-        "OMP_NUM_THREADS": "1",
         "CHORUS_ACCESS_LOG": "false",
         "CHORUS_MAX_BODY_BYTES": str(MAX_BODY_BYTES),
         "CHORUS_REQUEST_TIMEOUT_S": "2",
     }
-    with log.open("w") as stderr:
-        process = subprocess.Popen(
-            [sys.executable, "-c", SERVE, "--port", str(port), "--model-dir", str(repo)],
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=stderr,
-            text=True,
-        )
-    served = Server(f"http://127.0.0.1:{port}", log)
-    try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            if process.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"server did not start: {log.read_text()[-3000:]}")
-            try:
-                if httpx.get(f"{served.url}/healthz", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        yield served
-    finally:
-        stop_process(process)  # type: ignore[arg-type]
+    with serve_process(log, env, "--model-dir", str(repo)) as running:
+        yield Server(running.url, running.log_path)
 
 
 def _exchange(server: Server, raw: bytes, *, then_close: bool = False) -> bytes:
