@@ -24,8 +24,7 @@ import httpx
 from tests.service_fixtures import free_port
 
 START_TIMEOUT_S = 60.0
-# The serve subcommand alone, as in tests/service/test_serve_cli.py (other parts register theirs).
-_SERVE = (
+SERVE = (
     "import argparse, sys\n"
     "from service import cli\n"
     "parser = argparse.ArgumentParser(prog='chorus')\n"
@@ -33,6 +32,8 @@ _SERVE = (
     "args = parser.parse_args(['serve', *sys.argv[1:]])\n"
     "sys.exit(args.func(args))\n"
 )
+"""`python -c SERVE ARGS` runs `chorus serve ARGS` without the rest of the `chorus` tree (each
+part registers its own subcommand)."""
 
 
 @dataclass
@@ -80,7 +81,7 @@ def serve_process(log_path: Path, env: dict[str, str], *args: str) -> Iterator[S
     port = free_port()
     with log_path.open("wb") as log:
         process = subprocess.Popen(
-            [sys.executable, "-c", _SERVE, "--port", str(port), *args],
+            [sys.executable, "-c", SERVE, "--port", str(port), *args],
             stdout=subprocess.DEVNULL,
             stderr=log,
             env={**os.environ, "OMP_NUM_THREADS": "1", **env},

@@ -15,18 +15,10 @@ import pytest
 
 from service import cli
 from service.settings import Settings, embedded_model_dir
+from tests.server_process import SERVE
 from tests.service_fixtures import build_test_bundle, free_port
 
 _START_TIMEOUT_S = 60.0
-# Run the serve subcommand without the rest of the `chorus` tree (other parts register theirs).
-_SERVE = (
-    "import argparse, sys\n"
-    "from service import cli\n"
-    "parser = argparse.ArgumentParser(prog='chorus')\n"
-    "cli.register(parser.add_subparsers())\n"
-    "args = parser.parse_args(['serve', *sys.argv[1:]])\n"
-    "sys.exit(args.func(args))\n"
-)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -74,7 +66,7 @@ def test_zero_workers_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
 def _serve(*args: str, env: dict[str, str] | None = None) -> tuple[subprocess.Popen[str], str]:
     port = free_port()
     process = subprocess.Popen(
-        [sys.executable, "-c", _SERVE, "--port", str(port), *args],
+        [sys.executable, "-c", SERVE, "--port", str(port), *args],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

@@ -12,7 +12,7 @@ import pytest
 from pydantic import SecretStr, ValidationError
 
 from service.settings import Settings
-from tests.service.test_slow_clients import SERVE
+from tests.server_process import SERVE
 from tests.service_fixtures import free_port
 
 

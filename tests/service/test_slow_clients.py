@@ -20,6 +20,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.server_process import SERVE
 from tests.service_fixtures import build_test_bundle, free_port, stop_process
 
 START_TIMEOUT_S = 60.0
@@ -28,16 +29,6 @@ REQUEST_TIMEOUT_S = 1.0
 MAX_HEADER_BYTES = 8192
 MAX_HEADERS = 20
 OBSERVATION = {"observation": [0.0] * 28}
-
-# `chorus serve` without the rest of the `chorus` tree (each part registers its own subcommand).
-SERVE = (
-    "import argparse, sys\n"
-    "from service import cli\n"
-    "parser = argparse.ArgumentParser(prog='chorus')\n"
-    "cli.register(parser.add_subparsers())\n"
-    "args = parser.parse_args(['serve', *sys.argv[1:]])\n"
-    "sys.exit(args.func(args))\n"
-)
 
 
 @contextmanager
