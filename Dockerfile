@@ -28,20 +28,23 @@ RUN python -m venv "$VIRTUAL_ENV"
 # installs the same versions instead of whatever was newest that day.
 COPY deploy/serve.lock.txt deploy/
 RUN pip install --no-cache-dir -r deploy/serve.lock.txt
-# Only what the wheel is built from: the import packages (their package data includes the embedded
-# bundles under service/models/) and the metadata files pyproject.toml names; never research/.
-COPY pyproject.toml README.md ./
+# Only what the wheels are built from: the import packages (their package data includes the
+# embedded bundles under service/models/), the metadata and build files of the two distributions
+# (chorus-ensembles here, chorus-ensembles-client in packaging/client/); never research/.
+COPY pyproject.toml setup.py README.md ./
+COPY packaging/ packaging/
 COPY bundles/ bundles/
 COPY service/ service/
 COPY clients/ clients/
 COPY trainer/ trainer/
 COPY chorus/ chorus/
-# A regular (non-editable) install of the project alone (its dependencies are in place), so the
-# runtime stage needs nothing from /src; `pip check` fails the build when the lock no longer
+# A regular (non-editable) install of the project's two distributions alone (the client one, which
+# the main one requires at its version, then the main one; their dependencies are in place), so
+# the runtime stage needs nothing from /src; `pip check` fails the build when the lock no longer
 # satisfies the project; then fail it if torch slipped in: the serving image must never carry
 # the training stack. DL3013 wants pinned versions: this is the local project, nothing resolved.
 # hadolint ignore=DL3013
-RUN pip install --no-cache-dir --no-deps . \
+RUN pip install --no-cache-dir --no-deps ./packaging/client . \
     && pip check \
     && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)"
 # The simulator's CityLearn data (clients/sim/data/, package data of clients.sim) serves only

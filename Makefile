@@ -12,12 +12,14 @@ $(BIN)/python:
 	$(BIN)/pip install -q --upgrade pip
 
 # Stamp files record which extra is installed, so a re-run skips pip when pyproject is unchanged.
-$(VENV)/.serve-stamp: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q -e '.[serve]'
+# The project requires its client distribution (packaging/client/), which is installed from here.
+CLIENT := packaging/client
+$(VENV)/.serve-stamp: pyproject.toml $(CLIENT)/pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e ./$(CLIENT) -e '.[serve]'
 	touch $@
 
-$(VENV)/.dev-stamp: pyproject.toml | $(BIN)/python
-	$(BIN)/pip install -q -e '.[dev]'
+$(VENV)/.dev-stamp: pyproject.toml $(CLIENT)/pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e ./$(CLIENT) -e '.[dev]'
 	touch $@ $(VENV)/.serve-stamp
 
 venv-serve: $(VENV)/.serve-stamp

@@ -2,7 +2,9 @@
 
 `from clients import ChorusClient, AsyncChorusClient, BatteryController` is the public entry point
 (the `client` extra: httpx and numpy). The names are resolved on first use, so importing the
-simulator alone never imports httpx. `clients.__version__` is the installed distribution's.
+simulator alone never imports httpx. `clients.__version__` is the installed distribution's:
+`chorus-ensembles-client` (packaging/client/), which ships these modules, or where only the main
+distribution was installed (before the two were split), `chorus-ensembles`; both have one version.
 """
 
 from __future__ import annotations
@@ -11,12 +13,20 @@ import importlib
 from importlib import metadata
 from typing import TYPE_CHECKING, Any
 
-# As `service.version`, which the clients may not import (a client install has no service).
-_DISTRIBUTION = "chorus-ensembles"
-try:
-    __version__ = metadata.version(_DISTRIBUTION)
-except metadata.PackageNotFoundError:  # a checkout that was never installed
-    __version__ = "0+unknown"
+# Not `service.version`, which the clients may not import (a client install has no service).
+_DISTRIBUTIONS = ("chorus-ensembles-client", "chorus-ensembles")
+
+
+def _installed_version() -> str:
+    for distribution in _DISTRIBUTIONS:
+        try:
+            return metadata.version(distribution)
+        except metadata.PackageNotFoundError:
+            continue
+    return "0+unknown"  # a checkout that was never installed
+
+
+__version__ = _installed_version()
 
 if TYPE_CHECKING:
     from clients.client import AsyncChorusClient, ChorusClient

@@ -32,11 +32,25 @@ HEADER = (
 )
 
 
+CLIENT_PYPROJECT = REPO_ROOT / "packaging" / "client" / "pyproject.toml"
+
+
 def serve_requirements(pyproject: Path = REPO_ROOT / "pyproject.toml") -> list[Requirement]:
-    """The project's dependencies and its ``serve`` extra's, as written in pyproject.toml."""
+    """The project's dependencies and its ``serve`` extra's, as written in pyproject.toml.
+
+    The project's own client distribution (packaging/client/) is installed from the checkout
+    beside the project, never from the index: its dependencies stand in for it."""
     project = tomllib.loads(pyproject.read_text())["project"]
+    client = tomllib.loads(CLIENT_PYPROJECT.read_text())["project"]
     lines = [*project["dependencies"], *project["optional-dependencies"][EXTRA]]
-    return [Requirement(line) for line in lines]
+    requirements: list[Requirement] = []
+    for line in lines:
+        requirement = Requirement(line)
+        if canonicalize_name(requirement.name) == canonicalize_name(client["name"]):
+            requirements.extend(Requirement(d) for d in client["dependencies"])
+        else:
+            requirements.append(requirement)
+    return requirements
 
 
 def closure(requirements: list[Requirement]) -> dict[str, str]:

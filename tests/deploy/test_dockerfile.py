@@ -535,17 +535,19 @@ def test_serve_install_has_the_serving_stack_and_no_torch(
     assert not any(name.startswith("nvidia-") for name in installed), sorted(installed)
     assert {
         "chorus-ensembles",
+        "chorus-ensembles-client",
         "fastapi",
         "uvicorn",
         "onnxruntime",
         "prometheus-client",
     } <= installed
     assert "onnx" not in installed, "only the exporter writes ONNX graphs (train extra)"
-    # Exactly the lock: every build the same versions (plus the project, pip and setuptools).
+    # Exactly the lock: every build the same versions (plus the project's two, pip and setuptools).
     versions = {
         canonicalize_name(p["name"]): p["version"]
         for p in json.loads(listed.stdout)
-        if canonicalize_name(p["name"]) not in ("chorus-ensembles", "pip", "setuptools")
+        if canonicalize_name(p["name"])
+        not in ("chorus-ensembles", "chorus-ensembles-client", "pip", "setuptools")
     }
     assert versions == _locked()
 
