@@ -9,8 +9,9 @@
 # tests/deploy/test_dockerfile.py replays the build stage below in a fresh venv (same COPY set, same RUN
 # lines), so RUN lines refer to the virtual environment only through "$VIRTUAL_ENV".
 
-# A tag, not a digest: no digest of this tag could be verified from here. To pin the base, put the
-# digest `docker buildx imagetools inspect python:3.11-slim-bookworm` prints after the tag
+# A tag, not a digest: no digest of this tag could be verified from here (no registry and no
+# Docker daemon reachable; digests quoted by other projects are no evidence). To pin the base,
+# put the digest `docker buildx imagetools inspect python:3.11-slim-bookworm` prints after the tag
 # (python:3.11-slim-bookworm@sha256:…), here or with --build-arg PYTHON_IMAGE=….
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 

@@ -1,7 +1,7 @@
 """Chorus clients: the HTTP client, the battery controller and the simulator (`clients.sim`).
 
 `from clients import ChorusClient, AsyncChorusClient, BatteryController` is the public entry point
-(the `client` extra: httpx and numpy). The names are resolved on first use, so importing the
+(`chorus-ensembles-client`: httpx and numpy). The names are resolved on first use, so importing the
 simulator alone never imports httpx. `clients.__version__` is the installed distribution's:
 `chorus-ensembles-client` (packaging/client/), which ships these modules, or where only the main
 distribution was installed (before the two were split), `chorus-ensembles`; both have one version.

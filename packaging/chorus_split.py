@@ -7,8 +7,9 @@ on the client distribution at the same version, so no file is in both (pip would
 distribution overwrite the other's files and uninstalling either would break the other).
 
 Both builds are setuptools with `build_py` filtered by `CLIENT_MODULES`, the one list of the
-split; tests/test_distribution.py checks it against the client modules' import closure.
-Editable installs map whole package directories, so a development checkout sees every module.
+split; tests/test_packaging.py checks it against the client modules' import closure.
+Editable installs see whole directories (the client's puts the checkout itself on `sys.path`,
+as `PYTHONPATH=$PWD` does), so a development checkout sees every module of both.
 """
 
 from __future__ import annotations

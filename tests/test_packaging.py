@@ -254,7 +254,8 @@ SDP_BLEND = """
 from clients import BatteryController, ChorusClient, ControllerConfig
 from clients.sim.citylearn_data import DataError
 try:
-    BatteryController(ChorusClient("http://127.0.0.1:9"), ControllerConfig(rule_blend=0.5, blend_rule="sdp"))
+    config = ControllerConfig(rule_blend=0.5, blend_rule="sdp")
+    BatteryController(ChorusClient("http://127.0.0.1:9"), config)
 except DataError as error:
     print(error)
 """
