@@ -105,6 +105,8 @@ def test_the_readme_names_the_packages_extras_and_the_client_install() -> None:
     mentioned = set(re.findall(r"`\[(\w+)\]`", paragraph))
     assert mentioned and mentioned <= extras, (mentioned, extras)
     assert CLIENT in paragraph and "packaging/client" in paragraph, paragraph
+    # From a checkout, pip must be given the client distribution's directory: no index has it.
+    assert "pip install ./packaging/client '.[serve]'" in paragraph, paragraph
     assert "pip install ./packaging/client" in readme
     import chorus
     import clients
