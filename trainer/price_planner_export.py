@@ -41,10 +41,13 @@ def add_price_planner(
     *,
     version: str | None = None,
     label: str = "",
+    price_observation: bool = True,
 ) -> Manifest:
     """Write SOURCE's bundle to ``out`` (a new directory, its name the bundle's) with a price
-    planner; the observation names of `PRICE_PLANNER_INPUTS` are read as themselves and
-    ``electricity_pricing``, if the bundle has it, gives the prices of a request without context.
+    planner; the observation names of `PRICE_PLANNER_INPUTS` are read as themselves and, with
+    ``price_observation``, ``electricity_pricing`` (if the bundle has it) gives the prices of a
+    request without context. Without it the bundle reads nothing but those four observations (a
+    home bundle: every home sends its prices as ``context``; one without plans self-consumption).
 
     Raises:
         BundleError: SOURCE is not a valid bundle, already has a planner, lacks an observation
@@ -59,7 +62,9 @@ def add_price_planner(
     spec = PricePlannerSpec(
         blend=blend,
         inputs={name: name for name in PRICE_PLANNER_INPUTS},
-        price_observation="electricity_pricing" if "electricity_pricing" in names else None,
+        price_observation=(
+            "electricity_pricing" if price_observation and "electricity_pricing" in names else None
+        ),
         battery=battery,
         source=label,
     )
@@ -91,6 +96,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--blend", type=float, default=1.0)
     parser.add_argument("--capacity-kwh", type=float, default=DEFAULT_BATTERY.capacity_kwh)
     parser.add_argument("--charge-kw", type=float, default=DEFAULT_BATTERY.charge_kw)
+    parser.add_argument(
+        "--no-price-observation",
+        action="store_true",
+        help="read no electricity_pricing observation: the bundle needs only hour, load, PV "
+        "and SoC, and plans with each request's context (a home bundle)",
+    )
+    parser.add_argument("--version", default=None, help="the written bundle's version")
     args = parser.parse_args(argv)
     try:
         battery = BatteryProfile(capacity_kwh=args.capacity_kwh, charge_kw=args.charge_kw)
@@ -107,7 +119,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             PlannerFile(DeficitChain.from_policy(policy)),
             args.blend,
             battery,
+            version=args.version,
             label=f"clients.sim.sdp.fit_on({args.fit_buildings}, 'train')",
+            price_observation=not args.no_price_observation,
         )
     except (BundleError, ValueError, FileExistsError) as exc:
         print(f"price_planner_export: {exc}".splitlines()[0], file=sys.stderr)
