@@ -40,6 +40,8 @@ from clients.retry import (
 from clients.transport import DeadlineTransport, deadline
 from clients.wire import (
     REQUEST_ID_HEADER,
+    Context,
+    Contexts,
     Observation,
     Observations,
     Reply,
@@ -263,15 +265,20 @@ class ChorusClient(_ClientBase):
         strategy: str | None = None,
         params: Mapping[str, Any] | None = None,
         members: bool = False,
+        context: Context | None = None,
         deadline_seconds: float | None = None,
     ) -> ActResult:
         """Ask bundle `model` for the action for one observation (vector or name → value map).
 
+        `context`: the home's prices and battery (`{"import_prices": [...], "export_prices":
+        [...], "battery": {...}}`, design §3), for a bundle with a price planner; the result's
+        ``planner`` (with ``members=True``) is the plan made with it.
+
         Raises:
             ChorusError: a subclass saying what failed (`clients.errors`).
-            ValueError: the observation is not a finite vector (caught before sending).
+            ValueError: the observation or context is not finite (caught before sending).
         """
-        request = act_request(model, observation, strategy, params, members)
+        request = act_request(model, observation, strategy, params, members, context)
         return self._call(request, deadline_seconds)
 
     def act_batch(
@@ -282,10 +289,12 @@ class ChorusClient(_ClientBase):
         strategy: str | None = None,
         params: Mapping[str, Any] | None = None,
         members: bool = False,
+        contexts: Contexts | None = None,
         deadline_seconds: float | None = None,
     ) -> BatchActResult:
-        """Ask for actions for many observations `[B, obs_dim]` in one call (raises like `act`)."""
-        request = batch_request(model, observations, strategy, params, members)
+        """Ask for actions for many observations `[B, obs_dim]` in one call (raises like `act`);
+        `contexts` is one context for every row or a sequence of one per row."""
+        request = batch_request(model, observations, strategy, params, members, contexts)
         return self._call(request, deadline_seconds)
 
     def infer(
@@ -421,10 +430,11 @@ class AsyncChorusClient(_ClientBase):
         strategy: str | None = None,
         params: Mapping[str, Any] | None = None,
         members: bool = False,
+        context: Context | None = None,
         deadline_seconds: float | None = None,
     ) -> ActResult:
         """See `ChorusClient.act`."""
-        request = act_request(model, observation, strategy, params, members)
+        request = act_request(model, observation, strategy, params, members, context)
         return await self._call(request, deadline_seconds)
 
     async def act_batch(
@@ -435,10 +445,11 @@ class AsyncChorusClient(_ClientBase):
         strategy: str | None = None,
         params: Mapping[str, Any] | None = None,
         members: bool = False,
+        contexts: Contexts | None = None,
         deadline_seconds: float | None = None,
     ) -> BatchActResult:
         """See `ChorusClient.act_batch`."""
-        request = batch_request(model, observations, strategy, params, members)
+        request = batch_request(model, observations, strategy, params, members, contexts)
         return await self._call(request, deadline_seconds)
 
     async def infer(

@@ -57,6 +57,11 @@ left as their rule made them. The guard, if on, bounds the blended action. Like 
 rule reads the 28-value CityLearn observation by its fields, so with a blend set any other row
 falls back as `bad_observation`, unsent.
 
+**Context** (issue #29): `decide(observation, context)` and `decide_batch(observations,
+contexts)` send the home's prices and battery (`clients.wire.Context`, design §3) with the
+request, for a bundle with a price planner to plan with; the fallback rule never reads them, and a
+context the client cannot send (NaN, a list of the wrong length) falls back as `bad_observation`.
+
 Whatever happens, the returned action is finite and inside `[action_low, action_high]`, and
 `decide` returns within `deadline_seconds` (+ `DEADLINE_GRACE_SECONDS`): the call runs on a worker
 thread that is given up at the deadline, however slowly the server sends its status line, headers
@@ -90,6 +95,7 @@ from clients.results import ActResult, BatchActResult
 from clients.sim.baselines import CAPACITY_KWH, POLICIES, for_capacity
 from clients.sim.blend import BLEND_RULES, blend_rule
 from clients.sim.citylearn_data import OBSERVATION_NAMES
+from clients.wire import Context, Contexts
 
 logger = logging.getLogger(__name__)
 
@@ -400,19 +406,29 @@ class BatteryController:
         """Number of action dimensions D."""
         return int(self._low.shape[0])
 
-    def decide(self, observation: Sequence[float] | np.ndarray) -> Decision:
-        """Return this hour's decision for one observation `[obs_dim]`."""
-        return self.decide_batch(np.asarray(observation, dtype=np.float64).reshape(1, -1))[0]
+    def decide(
+        self, observation: Sequence[float] | np.ndarray, context: Context | None = None
+    ) -> Decision:
+        """Return this hour's decision for one observation `[obs_dim]`; `context` (the home's
+        prices and battery, `clients.wire.Context`) goes with the request when given."""
+        observations = np.asarray(observation, dtype=np.float64).reshape(1, -1)
+        return self.decide_batch(observations, None if context is None else [context])[0]
 
-    def decide_batch(self, observations: np.ndarray) -> list[Decision]:
+    def decide_batch(
+        self, observations: np.ndarray, contexts: Contexts | None = None
+    ) -> list[Decision]:
         """Decide for several homes at once `[E, obs_dim]` with one batch call (one row each).
 
-        A failed call makes every row fall back; diversity thresholds are checked per row.
+        `contexts`: one context for every row or one per row, sent with the request (a bundle
+        with a price planner plans with them); the fallback rule never reads them. A failed call
+        makes every row fall back; diversity thresholds are checked per row.
         """
         observations = np.atleast_2d(np.asarray(observations, dtype=np.float64))
         unreadable = self._guard_problem(observations)
         answer = (
-            (FallbackReason.BAD_OBSERVATION, unreadable) if unreadable else self._ask(observations)
+            (FallbackReason.BAD_OBSERVATION, unreadable)
+            if unreadable
+            else self._ask(observations, contexts)
         )
         if isinstance(answer, tuple):
             reason, detail = answer
@@ -474,12 +490,14 @@ class BatteryController:
             for d, a in zip(decisions, guarded, strict=True)
         ]
 
-    def _ask(self, observations: np.ndarray) -> BatchActResult | tuple[FallbackReason, str]:
+    def _ask(
+        self, observations: np.ndarray, contexts: Contexts | None
+    ) -> BatchActResult | tuple[FallbackReason, str]:
         """Call the server (single or batch endpoint); a failure comes back as (reason, detail)."""
         if not self.breaker.allow():
             return FallbackReason.CIRCUIT_OPEN, "circuit breaker open"
         try:
-            answer = self._call_within_deadline(observations)
+            answer = self._call_within_deadline(observations, contexts)
         except ChorusError as exc:
             reason, detail = _reason_for(exc), str(exc)
         except ValueError as exc:  # refused by the client before sending: not the server's fault
@@ -499,7 +517,9 @@ class BatteryController:
             self.breaker.record_success()
         return reason, detail
 
-    def _call_within_deadline(self, observations: np.ndarray) -> BatchActResult:
+    def _call_within_deadline(
+        self, observations: np.ndarray, contexts: Contexts | None
+    ) -> BatchActResult:
         """`_call` on a worker thread, given up at the deadline.
 
         The client checks the deadline between the chunks of a body, but httpx has only per-read
@@ -511,7 +531,7 @@ class BatteryController:
 
         def work() -> None:
             try:
-                outcome.append(self._call(observations))
+                outcome.append(self._call(observations, contexts))
             except BaseException as exc:  # handed to the caller's thread, which sorts it out
                 outcome.append(exc)
 
@@ -529,16 +549,18 @@ class BatteryController:
             raise result
         return result
 
-    def _call(self, observations: np.ndarray) -> BatchActResult:
+    def _call(self, observations: np.ndarray, contexts: Contexts | None) -> BatchActResult:
         """One HTTP call: `act` for a single home, `act_batch` for several."""
         cfg = self.config
         if len(observations) == 1:
+            context = _single_context(contexts)
             single = self.client.act(
                 cfg.model,
                 observations[0],
                 strategy=cfg.strategy,
                 params=cfg.params,
                 members=cfg.smooth_gating_weights,
+                context=context,
                 deadline_seconds=cfg.deadline_seconds,
             )
             return _as_batch(single)
@@ -548,6 +570,7 @@ class BatteryController:
             strategy=cfg.strategy,
             params=cfg.params,
             members=cfg.smooth_gating_weights,
+            contexts=contexts,
             deadline_seconds=cfg.deadline_seconds,
         )
 
@@ -686,7 +709,19 @@ def _as_batch(result: ActResult) -> BatchActResult:
         weights=None if result.weights is None else result.weights[None, :],
         members=None if result.members is None else (result.members,),
         request_id=result.request_id,
+        planner=None if result.planner is None else (result.planner,),
     )
+
+
+def _single_context(contexts: Contexts | None) -> Context | None:
+    """The one row's context of a one-row decision (ValueError: a list of another length)."""
+    if contexts is None or isinstance(contexts, Mapping):
+        return contexts
+    if isinstance(contexts, str | bytes) or not isinstance(contexts, Sequence):
+        raise ValueError(f"contexts must be a mapping or a sequence of them, got {type(contexts)}")
+    if len(contexts) != 1:
+        raise ValueError(f"contexts has {len(contexts)} entries for 1 observation")
+    return contexts[0]
 
 
 def ema(previous: np.ndarray | None, current: np.ndarray, alpha: float) -> np.ndarray:

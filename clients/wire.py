@@ -45,6 +45,12 @@ from clients.results import (
 T = TypeVar("T")
 Observation = Sequence[float] | np.ndarray | Mapping[str, float]
 Observations = Sequence[Sequence[float]] | np.ndarray
+Context = Mapping[str, Any]
+"""A request's ``context`` (design §3): ``import_prices``, optionally ``export_prices`` (per kWh,
+the hour acted on first) and ``battery`` (``capacity_kwh``, ``charge_kw``, ...)."""
+Contexts = Context | Sequence[Context]
+"""A batch's ``context``: one for every row, or one per row."""
+_PRICE_SERIES = ("import_prices", "export_prices")
 
 REQUEST_ID_HEADER = "x-request-id"
 ERROR_CODE_HEADER = "chorus-error-code"
@@ -106,6 +112,57 @@ def _finite_matrix(values: Any, what: str, ndim: int) -> np.ndarray:
     return array
 
 
+def _finite_number(value: Any, what: str) -> Any:
+    """A number as JSON carries it (numpy scalars unwrapped); NaN/inf refused; anything else as
+    given, for the server to name."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        return value
+    number = value.item() if isinstance(value, np.generic) else value
+    if not math.isfinite(number):
+        raise ValueError(f"{what} is not finite: {number}")
+    return number
+
+
+def context_body(context: Context, what: str = "context") -> dict[str, Any]:
+    """A context as the JSON object the server reads: its price series as lists of finite
+    numbers, its battery's numbers finite. Values of the wrong kind and unknown fields go as
+    given, so the server's 422 names them (design §3), except what JSON cannot carry (NaN, inf).
+
+    Raises:
+        ValueError: naming the context that is not a mapping or the series or number that is not
+            finite.
+    """
+    if not isinstance(context, Mapping):
+        raise ValueError(f"{what} must be a mapping (import_prices, ...), got {type(context)}")
+    body: dict[str, Any] = {}
+    for key, value in context.items():
+        if key in _PRICE_SERIES and value is not None and not isinstance(value, str | Mapping):
+            body[key] = _finite_matrix(value, f"{what}.{key}", 1).tolist()
+        elif key == "battery" and isinstance(value, Mapping):
+            body[key] = {
+                name: _finite_number(number, f"{what}.battery.{name}")
+                for name, number in value.items()
+            }
+        else:
+            body[key] = value
+    return body
+
+
+def contexts_body(contexts: Contexts, rows: int) -> dict[str, Any] | list[dict[str, Any]]:
+    """A batch's context: one mapping for every row, or a sequence of one per row.
+
+    Raises:
+        ValueError: a sequence of the wrong length, or a context `context_body` refuses.
+    """
+    if isinstance(contexts, Mapping):
+        return context_body(contexts)
+    if isinstance(contexts, str | bytes) or not isinstance(contexts, Sequence):
+        raise ValueError(f"contexts must be a mapping or a sequence of them, got {type(contexts)}")
+    if len(contexts) != rows:
+        raise ValueError(f"contexts has {len(contexts)} entries for {rows} observations")
+    return [context_body(c, f"contexts[{i}]") for i, c in enumerate(contexts)]
+
+
 def _json_bytes(body: Any) -> bytes:
     return json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
 
@@ -131,8 +188,10 @@ def act_request(
     strategy: str | None,
     params: Mapping[str, Any] | None,
     members: bool,
+    context: Context | None = None,
 ) -> Request[ActResult]:
-    """`POST /v1/models/{model}/act` for one observation (a vector, or a name → value map)."""
+    """`POST /v1/models/{model}/act` for one observation (a vector, or a name → value map),
+    with the home's prices and battery when `context` is given (a price planner's bundle)."""
     sent: list[float] | dict[str, float]
     if isinstance(observation, Mapping):
         values = _finite_matrix(list(observation.values()), "observation", 1).tolist()
@@ -140,6 +199,8 @@ def act_request(
     else:
         sent = _finite_matrix(observation, "observation", 1).tolist()
     body = {"observation": sent, **_options(strategy, params, members)}
+    if context is not None:
+        body["context"] = context_body(context)
     path = f"/v1/models/{model}/act"
     return Request(
         "POST", path, lambda reply: parse_act(reply, model), _json_bytes(body), _json_headers()
@@ -152,11 +213,15 @@ def batch_request(
     strategy: str | None,
     params: Mapping[str, Any] | None,
     members: bool,
+    contexts: Contexts | None = None,
 ) -> Request[BatchActResult]:
-    """`POST /v1/models/{model}/act/batch` for observations `[B, obs_dim]`."""
+    """`POST /v1/models/{model}/act/batch` for observations `[B, obs_dim]`, with `contexts` (one
+    for every row, or one per row) when given."""
     matrix = _finite_matrix(observations, "observations", 2)
     body = {"observations": matrix.tolist(), **_options(strategy, params, members)}
     rows = len(matrix)
+    if contexts is not None:
+        body["context"] = contexts_body(contexts, rows)
     path = f"/v1/models/{model}/act/batch"
     return Request(
         "POST",
