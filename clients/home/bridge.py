@@ -76,7 +76,7 @@ from clients.home.features import (
     parse_timestamp,
     shown,
 )
-from clients.home.profile import HomeProfile, home_observation
+from clients.home.profile import HomeProfile, home_context, home_observation
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.home.store import HomeStore, StoredMessage
 from clients.sim.citylearn_data import OBSERVATION_NAMES
@@ -214,6 +214,9 @@ class HomeConfig:
             28-observation reading format.
         inputs: what the served bundle reads (``GET /v1/models/{name}``'s ``inputs``); None: all
             28 observations, so every reading field is needed.
+        send_context: with a profile, send each reading's prices and the profile's battery as
+            the request's ``context`` (`clients.home.profile.home_context`): for a served bundle
+            with a price planner (``chorus bridge mqtt`` sets it from the model's manifest).
     """
 
     home: str
@@ -226,6 +229,7 @@ class HomeConfig:
     max_payload_bytes: int = MAX_PAYLOAD_BYTES
     profile: HomeProfile | None = None
     inputs: ServedInputs | None = None
+    send_context: bool = False
 
 
 class StaleReading(ReadingError):
@@ -247,6 +251,8 @@ class Pending:
     stamp: datetime
     observation: NDArray[np.float32]
     reading: Mapping[str, Any]
+    context: Mapping[str, Any] | None = None
+    """The request's ``context`` (`HomeConfig.send_context`); None: none is sent."""
 
 
 class HomeBridge:
@@ -288,7 +294,7 @@ class HomeBridge:
         checked = self.check(payload)
         if isinstance(checked, list):
             return checked
-        return self.answer(checked, self.controller.decide(checked.observation))
+        return self.answer(checked, self.controller.decide(checked.observation, checked.context))
 
     def check(self, payload: bytes | str) -> Pending | list[Message]:
         """The reading to decide on, or the messages that answer it without a decision (a bad or
@@ -301,12 +307,13 @@ class HomeBridge:
                 return self._last[1]  # the same hour again: the same answer, no second decision
             self._check_time(stamp)
             observation = self._observation(reading)
+            context = self._context(reading)
         except StaleReading as error:
             # Its hour is over: an idle setpoint now would replace the current hour's (retained).
             return self._refuse(stamp, error, idle=False)
         except ReadingError as error:
             return self._refuse(stamp, error)
-        return Pending(stamp, observation, reading)
+        return Pending(stamp, observation, reading, context)
 
     def answer(
         self, pending: Pending, decision: Decision, power_w: float | None = None
@@ -350,6 +357,13 @@ class HomeBridge:
             forecasts=config.forecasts,
             inputs=config.inputs,
         )
+
+    def _context(self, reading: Mapping[str, Any]) -> dict[str, Any] | None:
+        """The request's context of a home-contract reading, when the bridge sends one."""
+        config = self.config
+        if config.profile is None or not config.send_context:
+            return None
+        return home_context(reading, config.profile)
 
     def _check_time(self, stamp: datetime) -> None:
         if self._last is not None and stamp < self._last[0]:

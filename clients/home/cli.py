@@ -217,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
     else:
         runner = mqtt_bridge.MqttBridge(bridge, broker, prefix)
-    _check_the_served_model(bridge, args)
+    _check_the_served_model(bridge, args, runner.fleet if args.home is None else None)
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: runner.stop())
     try:
@@ -306,10 +306,13 @@ def planner_battery_warning(
     )
 
 
-def _check_the_served_model(bridge: Any, args: argparse.Namespace) -> None:
-    """Learn what the served model reads (so a profile home needs only that) and print
-    `planner_battery_warning`, if the server can say (best effort: the controller's fallback
-    covers a server that is not up yet; without its inputs every reading field is needed)."""
+def _check_the_served_model(bridge: Any, args: argparse.Namespace, fleet: Any = None) -> None:
+    """Learn what the served model reads (so a profile home needs only that) and whether it
+    plans with a context (a price planner: profile homes then send their prices and battery,
+    `clients.home.profile.home_context`), and print `planner_battery_warning`, if the server can
+    say (best effort: the controller's fallback covers a server that is not up yet; without its
+    inputs every reading field is needed, and no context is sent). `fleet`: a fleet's `Fleet`,
+    told the same for all its homes."""
     import dataclasses
 
     from clients.errors import ChorusError
@@ -318,25 +321,35 @@ def _check_the_served_model(bridge: Any, args: argparse.Namespace) -> None:
     try:
         info = bridge.controller.client.model(args.model)
     except ChorusError:
-        if bridge.config.profile is not None:
+        if bridge.config.profile is not None or fleet is not None:
             print(
                 "chorus bridge mqtt: warning: cannot ask the server what the model reads; "
-                "every reading field is needed until a restart",
+                "every reading field is needed and no prices are sent until a restart",
                 file=sys.stderr,
             )
         return
+    inputs = None
     if info.inputs is not None:
         try:
             inputs = ServedInputs.from_description(info.inputs)
         except ValueError as exc:
             print(f"chorus bridge mqtt: warning: {exc}; every field is needed", file=sys.stderr)
         else:
-            bridge.config = dataclasses.replace(bridge.config, inputs=inputs)
             logging.getLogger("chorus.bridge").info(
                 "model %r reads the reading fields %s (forecasts: persistence unless sent)",
                 info.name,
                 ", ".join(inputs.fields()),
             )
+    plans = isinstance(info.manifest.get("price_planner"), Mapping)
+    bridge.config = dataclasses.replace(
+        bridge.config, inputs=inputs or bridge.config.inputs, send_context=plans
+    )
+    if fleet is not None:
+        fleet.served(inputs, plans)
+    if plans and bridge.config.profile is not None:
+        logging.getLogger("chorus.bridge").info(
+            "model %r plans with each reading's prices and the profile's battery", info.name
+        )
     battery = bridge.config.battery
     warning = planner_battery_warning(info.manifest, battery.capacity_kwh, battery.nominal_power_kw)
     if warning is not None:

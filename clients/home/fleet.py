@@ -15,7 +15,10 @@ home, ``<prefix>/<home>/config`` (`MqttFleet`), added and removed without a rest
 home's retained setpoint, diversity and discovery configs are cleared (`HomeBridge.clear`).
 
 A home's *profile* here is a minimal JSON object of the `HomeConfig` fields (`parse_profile`);
-the home contract of issue #29 (`clients.home.profile`) will replace it.
+with a ``contract`` key (a home-contract profile, `clients.home.profile`, design §5.8) the home's
+readings follow the home contract and its battery and zone are the contract's; with
+`Fleet.send_context` on (a served bundle with a price planner), each such home's request carries
+the context its reading and profile give (`clients.home.profile.home_context`).
 
 Flooding: each home has a token bucket (`TokenBucket`), checked on the network thread before a
 message is queued: a home over its rate gets one error message per burst and its readings are
@@ -73,7 +76,9 @@ from clients.home.bridge import (
     publish,
     subscriptions_granted,
 )
-from clients.home.features import MAX_SHOWN_CHARS, ReadingError, clip, shown
+from clients.home.features import MAX_SHOWN_CHARS, ReadingError, ServedInputs, clip, shown
+from clients.home.profile import ProfileError as HomeProfileError
+from clients.home.profile import profile_from_dict
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.home.store import HomeStore
 
@@ -106,9 +111,14 @@ PROFILE_FIELDS = frozenset(
         "holidays",
         "forecasts",
         "max_clock_skew_seconds",
+        "contract",
     }
 )
 """Keys of a minimal home profile (`parse_profile`)."""
+CONTRACT_GIVES = frozenset(
+    {"capacity_kwh", "nominal_power_kw", "depth_of_discharge", "efficiency", "timezone"}
+)
+"""Keys a ``contract`` replaces: its battery and its time zone."""
 
 
 class ProfileError(ValueError):
@@ -153,6 +163,18 @@ def parse_profile(
         raise ProfileError(unknown[0], f"unknown profile key {shown(unknown[0])}; known: {known}")
     if body.get("home", home) != home:
         raise ProfileError("home", f"profile of {shown(body['home'])} on home {home!r}'s topic")
+    contract = None
+    if body.get("contract") is not None:
+        given = sorted(CONTRACT_GIVES & set(map(str, body)))
+        if given:
+            raise ProfileError(
+                given[0], f"profile {given[0]!r} is the contract's: give it inside 'contract'"
+            )
+        try:
+            contract = profile_from_dict(body["contract"])
+        except HomeProfileError as error:
+            where = "contract" if error.field is None else f"contract.{error.field}"
+            raise ProfileError(where, f"profile contract: {error}") from None
     defaults = HomeBattery()
     try:
         battery = HomeBattery(
@@ -190,11 +212,12 @@ def parse_profile(
     return HomeConfig(
         home=home,
         topics=topics,
-        battery=battery,
-        timezone=zone,
+        battery=battery if contract is None else contract.battery(),
+        timezone=zone if contract is None else contract.zone,
         holidays=days,
         forecasts=forecasts,
         max_clock_skew_seconds=skew,
+        profile=contract,
     )
 
 
@@ -276,6 +299,9 @@ class Fleet:
         default_skew_seconds: clock check of homes whose profile says nothing.
         defaults: profile keys for homes whose profile lacks them (the CLI's home options).
         clock: aware now; monotonic: seconds for the rate limit.
+
+    `served(inputs, send_context)` says what the served model reads and whether it plans with
+    a context (`HomeConfig.inputs`, `.send_context`): for every home, now and added later.
     """
 
     def __init__(
@@ -308,6 +334,14 @@ class Fleet:
         """Readings dropped by a rate limit or for an unknown home."""
         self.decided = 0
         """Hours decided (each home's each hour at most once)."""
+        self.inputs: ServedInputs | None = None
+        self.send_context = False
+
+    def served(self, inputs: ServedInputs | None, send_context: bool) -> None:
+        """What the served model reads, and whether contract homes send a context with it."""
+        self.inputs, self.send_context = inputs, send_context
+        for bridge in self.homes.values():
+            bridge.config = replace(bridge.config, inputs=inputs, send_context=send_context)
 
     def controller_for(self, battery: HomeBattery) -> BatteryController:
         """The controller of every home with this battery (made on first use)."""
@@ -323,7 +357,11 @@ class Fleet:
     def add(self, home: str, profile: Any) -> HomeBridge:
         """Add `home` (or replace its profile, keeping its state); ProfileError if it is bad."""
         if isinstance(profile, Mapping):
-            profile = self.defaults | dict(profile)
+            # A contract gives the battery and zone itself; the CLI's defaults do not apply.
+            defaults = self.defaults
+            if profile.get("contract") is not None:
+                defaults = {k: v for k, v in defaults.items() if k not in CONTRACT_GIVES}
+            profile = defaults | dict(profile)
         config = parse_profile(
             home,
             profile,
@@ -331,6 +369,7 @@ class Fleet:
             availability=self.availability,
             default_skew_seconds=self.default_skew_seconds,
         )
+        config = replace(config, inputs=self.inputs, send_context=self.send_context)
         previous = self.homes.get(home)
         bridge = HomeBridge(
             config, self.controller_for(config.battery), clock=self.clock, store=self.store
@@ -407,7 +446,11 @@ class Fleet:
     def _round(self, items: Iterable[tuple[str, bytes | str]]) -> list[Message]:
         """One reading per home: check each, decide the good ones together, answer each."""
         messages: list[Message] = []
-        groups: dict[int, tuple[BatteryController, list[tuple[HomeBridge, Pending]]]] = {}
+        # One call per controller and per whether its rows carry a context (a batch's context is
+        # one object per row or none at all).
+        groups: dict[
+            tuple[int, bool], tuple[BatteryController, list[tuple[HomeBridge, Pending]]]
+        ] = {}
         for home, payload in items:
             bridge = self.homes[home]
             try:
@@ -419,13 +462,17 @@ class Fleet:
             if isinstance(checked, list):
                 messages += checked
             else:
-                group = groups.setdefault(id(bridge.controller), (bridge.controller, []))
+                key = (id(bridge.controller), checked.context is not None)
+                group = groups.setdefault(key, (bridge.controller, []))
                 group[1].append((bridge, checked))
         decided: list[tuple[HomeBridge, Pending, Decision, float]] = []
         for controller, pending in groups.values():
             observations = np.stack([p.observation for _, p in pending]).astype(np.float64)
             self.batch_sizes[len(pending)] += 1
-            decisions = controller.decide_batch(observations)  # bounded by its deadline
+            contexts = [p.context for _, p in pending if p.context is not None]
+            decisions = controller.decide_batch(  # bounded by its deadline
+                observations, contexts if len(contexts) == len(pending) else None
+            )
             # Every home of a group has this battery: its setpoints in one vectorised step.
             battery = pending[0][0].config.battery
             actions = np.array([float(d.action[0]) for d in decisions])

@@ -468,3 +468,61 @@ def _ahead(reading: Mapping[str, Any], name: str) -> NDArray[np.float64]:
             name, f"reading {name!r}[{row}] = {column[row]:g} is outside {low:g}..{high:g}"
         )
     return column
+
+
+# --- the context a price planner plans with ------------------------------------------------------
+
+CONTEXT_HOURS = 48
+"""Hours of a declared tariff sent ahead (the served price planner's horizon, design §2)."""
+
+
+def home_context(reading: Mapping[str, Any], profile: HomeProfile) -> dict[str, Any]:
+    """The request ``context`` (design §3) of a home-contract `reading`: the prices of the hour
+    the action acts on — the one that starts at the reading's timestamp — and after, and the
+    profile's battery.
+
+    Import prices: ``price_ahead_per_kwh`` when sent (its [0] is the hour acted on), else the
+    declared tariff's for the next `CONTEXT_HOURS` hours (a tariff is known ahead), else the
+    reading's ``price_per_kwh`` held (persistence; the server repeats one price over its
+    horizon). Export credit: ``export_ahead_per_kwh``, else the tariff's ``export_per_kwh``, else
+    the reading's ``export_price_per_kwh`` held, else none (no ``export_prices``: 0).
+
+    Raises:
+        ReadingError: naming the missing or bad field (as `home_observation`).
+    """
+    _check_required(reading, profile)
+    _, _, start = reading_hour(reading, (), profile.zone)
+    acted = [_hours_later(start, 1 + k) for k in range(CONTEXT_HOURS)]  # local hour starts
+    tariff = profile.tariff
+    context: dict[str, Any] = {}
+    if PRICE_AHEAD in reading:
+        context["import_prices"] = _ahead(reading, PRICE_AHEAD).tolist()
+    elif tariff is not None:
+        context["import_prices"] = [tariff.import_price(hour) for hour in acted]
+    else:
+        context["import_prices"] = [_held_price(reading, "price_per_kwh")]
+    if EXPORT_AHEAD in reading:
+        context["export_prices"] = _ahead(reading, EXPORT_AHEAD).tolist()
+    elif tariff is not None:
+        if tariff.export_per_kwh != 0.0:
+            context["export_prices"] = [tariff.export_per_kwh]
+    elif EXPORT_PRICE in reading:
+        context["export_prices"] = [_held_price(reading, EXPORT_PRICE)]
+    context["battery"] = {
+        "capacity_kwh": profile.capacity_kwh,
+        "charge_kw": profile.charge_power_kw,
+        "discharge_kw": profile.discharge_power_kw,
+        "reserve_soc": profile.reserve_soc,
+        "efficiency": profile.efficiency,
+    }
+    return context
+
+
+def _held_price(reading: Mapping[str, Any], name: str) -> float:
+    """The hour's price `name` (a number or numeric string) within ±`MAX_PRICE_PER_KWH`."""
+    price = number(reading[name], name, strings=True)
+    if not -MAX_PRICE_PER_KWH <= price <= MAX_PRICE_PER_KWH:  # NaN fails too
+        raise ReadingError(
+            name, f"reading {name!r} = {price:g} is outside ±{MAX_PRICE_PER_KWH:g} per kWh"
+        )
+    return price
