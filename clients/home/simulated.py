@@ -10,7 +10,13 @@ tests/clients/home/test_bridge_mqtt.py).
 
 The data year of CityLearn 2022 runs from the hour ending 2022-08-01 00:00 (row 0, the last hour of
 Sunday 31 July: hour 24, day_type 7) to 31 July 2023 at hourly steps with no daylight saving, so
-row r ends at `FIRST_ROW_END` + r hours in a fixed UTC−8 offset (the data are Californian).
+row r ends at `clients.home.world_home.FIRST_ROW_END` + r hours in a fixed UTC−8 offset (the data
+are Californian; `row_timestamp`).
+
+With a `world` (`clients.sim.worlds.World`) the home lives under that world's tariff, export
+credit and battery and publishes *required-only* home-contract readings
+(`clients.home.world_home.world_reading`: load, PV, SoC, the hour's price and the prices known
+ahead); its bridge needs `world_profile(world)` as the home's profile.
 """
 
 from __future__ import annotations
@@ -21,7 +27,6 @@ import queue
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
 from typing import Any
 
 import numpy as np
@@ -30,18 +35,12 @@ from numpy.typing import NDArray
 
 from clients.home.bridge import BrokerConfig, Topics
 from clients.home.features import OBSERVATION_FIELDS
+from clients.home.world_home import row_timestamp, world_reading
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 from clients.sim.vec_env import VecBatteryEnv
+from clients.sim.worlds import World
 
-DATA_TIMEZONE = timezone(timedelta(hours=-8))
-FIRST_ROW_END = datetime(2022, 8, 1, tzinfo=DATA_TIMEZONE)
-"""End of data row 0 (the hour 2022-07-31 23:00–24:00)."""
 _CALENDAR = ("month", "day_type", "hour")
-
-
-def row_timestamp(data_row: int) -> datetime:
-    """The end of data-year row `data_row` (see the module docstring)."""
-    return FIRST_ROW_END + timedelta(hours=int(data_row))
 
 
 def reading_from_observation(observation: NDArray[np.floating], data_row: int) -> dict[str, Any]:
@@ -76,6 +75,8 @@ class SimulatedHome:
         split: `train`, `test` or `full`.
         republish_seconds: wait for an answer before sending the reading again.
         hour_timeout_seconds: give up on an hour (RuntimeError) after this long.
+        world: the world the home lives in; it then publishes required-only home-contract
+            readings (module docstring). None: the 28-observation readings of the 2022 data.
     """
 
     def __init__(
@@ -87,9 +88,13 @@ class SimulatedHome:
         *,
         republish_seconds: float = 2.0,
         hour_timeout_seconds: float = 60.0,
+        world: World | None = None,
     ) -> None:
         self.broker, self.topics = broker, topics
-        self.env = VecBatteryEnv([building], split)
+        self.world = world
+        self.env = (
+            VecBatteryEnv([building], split) if world is None else world.env(split, [building])
+        )
         self.republish_seconds = republish_seconds
         self.hour_timeout_seconds = hour_timeout_seconds
         self._answers: queue.Queue[dict[str, Any]] = queue.Queue()
@@ -128,7 +133,7 @@ class SimulatedHome:
         try:
             obs = env.reset()
             for t in range(steps):
-                reading = reading_from_observation(obs[0], int(env.data_rows[t]))
+                reading = self.reading(obs[0], t)
                 answer, sends = self._exchange(reading, t, on_published)
                 republished += sends - 1
                 actions[t], power[t] = answer["action"], answer["power_w"]
@@ -138,6 +143,14 @@ class SimulatedHome:
             self._client.disconnect()
             self._client.loop_stop()
         return HomeRun(actions, power, tuple(sources), env, republished)
+
+    def reading(self, observation: NDArray[np.floating], t: int) -> dict[str, Any]:
+        """The reading published for the observation of episode row `t`."""
+        data_row = int(self.env.data_rows[t])
+        if self.world is None:
+            return reading_from_observation(observation, data_row)
+        exports = self.env.export_per_kwh[:, 0] if self.world.has_export_credit else None
+        return world_reading(observation, data_row, t, self.env.import_per_kwh[:, 0], exports)
 
     def _exchange(
         self, reading: dict[str, Any], t: int, on_published: Callable[[int], None] | None

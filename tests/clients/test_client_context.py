@@ -29,6 +29,8 @@ from tests import REPO_ROOT
 from tests.service_fixtures import free_port, running_server
 from trainer.evaluation import served_policy
 
+pytestmark = pytest.mark.integration  # a real uvicorn server
+
 HOME = REPO_ROOT / "service" / "models" / "home"
 EVENING = [0.10] * 6 + [0.25] * 11 + [0.60, 0.55, 0.50, 0.45, 0.40] + [0.25] * 2
 """24 import prices from midnight: cheap nights, a dear evening."""

@@ -162,6 +162,7 @@ def planned(url: str, observation: list[float], context: dict[str, Any]) -> floa
     return float(answer.json()["action"][0])
 
 
+@pytest.mark.integration
 def test_the_bridge_sends_the_readings_context(url: str) -> None:
     """A home on an evening tariff with an empty battery at 05:00: the bridge's setpoint is the
     server's plan for the reading's context; a bad price ahead is an error and an idle setpoint,
@@ -220,6 +221,7 @@ def test_the_bridge_sends_the_readings_context(url: str) -> None:
     assert plain["source"] == "server" and plain["action"] == 0.0
 
 
+@pytest.mark.integration
 def test_the_fleet_sends_each_contract_homes_context(url: str) -> None:
     """Three contract homes in one batch, two batteries (one call each: a controller per
     battery), two price series: each setpoint is what the server plans for that home."""
