@@ -9,6 +9,13 @@ The result holds, per building, the costs and score of docs/design.md §4 plus t
 request counts and the mean diversity D^a, D^σ of the answers, and an hourly `Trajectory`, which
 `write_trajectory_csv` and the plot functions turn into files. matplotlib is imported only inside
 the plot functions: it is in the `train` extra, and driving needs only `serve`.
+
+With a `world` (`clients.sim.worlds.World`, `chorus drive --world NAME`) the buildings live under
+that world's tariff, export credit and battery and are scored as the world scores them (the bill
+ratio unless emissions count); when the served model has a price planner, each request carries the
+context a home of that world sends (`clients.home.world_home.world_reading` →
+`clients.home.profile.home_context`: the prices a day-ahead home knows, the world's battery), so a
+drive is the bridge's path without MQTT.
 """
 
 from __future__ import annotations
@@ -27,11 +34,14 @@ from numpy.typing import NDArray
 from clients.client import ChorusClient
 from clients.controller import BatteryController, ControllerConfig, Decision, FallbackReason
 from clients.errors import ChorusError
+from clients.home.profile import home_context
+from clients.home.world_home import world_profile, world_reading
 from clients.retry import RetryPolicy
 from clients.sim.baselines import POLICIES
-from clients.sim.costs import Costs, ratio_of_sums_score
+from clients.sim.costs import Costs, world_score, world_scores
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
+from clients.sim.worlds import CITYLEARN_2022, World
 
 FloatArray = NDArray[np.float64]
 HOURS_PER_WEEK = 168
@@ -58,6 +68,8 @@ class DriveConfig:
         controller: every building's `BatteryController` settings (model, strategy, deadline,
             thresholds, fallback, guard, blend, breaker); the action bounds come from the
             server's manifest when it answers (`controller_config`).
+        world: the world the buildings live in (module docstring); None: the 2022 data as
+            recorded.
     """
 
     url: str
@@ -68,6 +80,7 @@ class DriveConfig:
     hours: int | None = None
     threads: int | None = None
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    world: World | None = None
 
 
 @dataclass(frozen=True)
@@ -123,7 +136,7 @@ class DriveResult:
     config: DriveConfig
     buildings: tuple[BuildingResult, ...]
     score: float
-    """Ratio-of-sums score over the driven buildings (design §4)."""
+    """Ratio-of-sums score over the driven buildings (design §4; in a world, its score)."""
     requests: int
     """HTTP calls made (circuit-open hours make none)."""
     wall_seconds: float
@@ -211,13 +224,45 @@ def controller_config(config: DriveConfig, client: ChorusClient) -> ControllerCo
     The server may be down when the drive starts (the controller copes with that), so a failure to
     read the manifest keeps the configured bounds rather than stopping the drive.
     """
+    return _served(config, client)[0]
+
+
+def _served(config: DriveConfig, client: ChorusClient) -> tuple[ControllerConfig, bool]:
+    """`controller_config`, and whether the served model plans with a context (a price
+    planner; False when the server does not say)."""
     try:
         info = client.model(config.controller.model)
     except ChorusError:
-        return config.controller
-    return replace(
-        config.controller, action_low=tuple(info.action_low), action_high=tuple(info.action_high)
-    )
+        return config.controller, False
+    plans = isinstance(info.manifest.get("price_planner"), Mapping)
+    bounds = {"action_low": tuple(info.action_low), "action_high": tuple(info.action_high)}
+    return replace(config.controller, **bounds), plans
+
+
+class _WorldContexts:
+    """Each hour's request contexts of a world's homes: what `SimulatedHome(world=...)` would
+    publish, turned into a context as the bridge turns it (module docstring)."""
+
+    def __init__(self, world: World, env: VecBatteryEnv) -> None:
+        self.env, self.profile = env, world_profile(world)
+        self.imports = env.import_per_kwh
+        self.exports = env.export_per_kwh if world.has_export_credit else None
+
+    def __call__(self, obs: NDArray[np.float32], t: int) -> list[dict[str, Any]]:
+        row = int(self.env.data_rows[t])
+        return [
+            home_context(
+                world_reading(
+                    obs[e],
+                    row,
+                    t,
+                    self.imports[:, e],
+                    None if self.exports is None else self.exports[:, e],
+                ),
+                self.profile,
+            )
+            for e in range(len(obs))
+        ]
 
 
 def drive(
@@ -236,7 +281,11 @@ def drive(
     The controllers' circuit breakers run on `SimulatedClock`: one simulated hour per decision.
         progress: called with the number of hours just completed (a progress bar's `update`).
     """
-    env = VecBatteryEnv(list(config.buildings), config.split)
+    world = config.world
+    if world is None:
+        env = VecBatteryEnv(list(config.buildings), config.split)
+    else:
+        env = world.env(config.split, list(config.buildings))
     hours = env.episode_length if config.hours is None else min(config.hours, env.episode_length)
     # Retries are short: the controller's deadline, not the retry policy, bounds each decision.
     retry = RetryPolicy(max_attempts=2, backoff_initial_seconds=0.02, backoff_max_seconds=0.1)
@@ -253,7 +302,8 @@ def drive(
         ) as client,
         ThreadPoolExecutor(max_workers=threads) as pool,
     ):
-        settings = controller_config(config, client)
+        settings, plans = _served(config, client)
+        contexts = _WorldContexts(world, env) if world is not None and plans else None
         controllers = [
             BatteryController(client, settings, clock=clock)
             for _ in range(1 if config.batch else env.num_envs)
@@ -263,10 +313,12 @@ def drive(
         for t in range(hours):
             if on_hour is not None:
                 on_hour(t)
+            homes = None if contexts is None else contexts(obs, t)
             if config.batch:
-                decisions = controllers[0].decide_batch(obs)
+                decisions = controllers[0].decide_batch(obs, homes)
             else:
-                decisions = list(pool.map(lambda c, o: c.decide(o), controllers, obs))
+                each = [None] * len(obs) if homes is None else homes
+                decisions = list(pool.map(lambda c, o, x: c.decide(o, x), controllers, obs, each))
             recorder.decisions(t, decisions)
             obs = env.step(np.array([d.action[0] for d in decisions])).obs
             recorder.state(t, env, obs)
@@ -280,10 +332,11 @@ def drive(
     else:
         requests = int(recorder.requests.sum())
     costs = env.costs()
+    emissions = (world or CITYLEARN_2022).emissions
     return DriveResult(
         config=config,
-        buildings=_building_results(env, costs, trajectory, recorder.requests),
-        score=ratio_of_sums_score(costs),
+        buildings=_building_results(env, costs, trajectory, recorder.requests, emissions),
+        score=world_score(costs, emissions),
         requests=requests,
         wall_seconds=wall_seconds,
         trajectory=trajectory,
@@ -296,8 +349,13 @@ def _nanmean_or_none(values: FloatArray) -> float | None:
 
 
 def _building_results(
-    env: VecBatteryEnv, costs: Costs, trajectory: Trajectory, requests: NDArray[np.int64]
+    env: VecBatteryEnv,
+    costs: Costs,
+    trajectory: Trajectory,
+    requests: NDArray[np.int64],
+    emissions: bool = True,
 ) -> tuple[BuildingResult, ...]:
+    scores = world_scores(costs, emissions)
     results = []
     for e, building in enumerate(env.buildings):
         reasons, counts = np.unique(trajectory.reason[:, e], return_counts=True)
@@ -309,7 +367,7 @@ def _building_results(
                 emission_cost=float(costs.emission_cost[e]),
                 noop_price_cost=float(costs.noop_price_cost[e]),
                 noop_emission_cost=float(costs.noop_emission_cost[e]),
-                score=float(costs.score[e]),
+                score=float(scores[e]),
                 fallbacks=int(np.count_nonzero(~trajectory.from_server[:, e])),
                 requests=int(requests[e]),
                 mean_action_std=_nanmean_or_none(trajectory.action_std[:, e]),

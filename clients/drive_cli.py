@@ -38,7 +38,7 @@ from clients.drive import (
 from clients.errors import AuthError, BadRequestError, ChorusError, NotFoundError
 from clients.metrics import MetricsUnavailableError
 from clients.retry import NO_RETRY
-from clients.sim import oracle
+from clients.sim import oracle, worlds
 from clients.sim.costs import Costs, ratio_of_sums_score
 from clients.sim.splits import DEFAULT_BUILDINGS, SPLITS, parse_buildings
 
@@ -86,6 +86,13 @@ def register(sub: Any) -> None:
         help="buildings as numbers and ranges; by default the held-out set",
     )
     parser.add_argument("--split", default="test", choices=sorted(SPLITS), help="data split")
+    parser.add_argument(
+        "--world",
+        default=None,
+        help="drive the buildings in a world of the zoo (chorus simulate --list-worlds: another "
+        "tariff, export credit and battery, scored by the bill); a model with a price planner "
+        "(home) gets each home's prices and battery as the request's context",
+    )
     parser.add_argument("--batch", action="store_true", help="one act/batch call per hour")
     parser.add_argument("--hours", type=int, default=None, help="stop after this many decisions")
     parser.add_argument(
@@ -132,7 +139,13 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--hours must be >= 1, got {args.hours}")
         if args.bound and args.hours is not None:
             raise ValueError("--bound is the optimum of the whole split; drop --hours")
-        configs = [_config(args, buildings, s) for s in _strategies(args.strategy)]
+        if args.world is not None and (args.bound or args.out is not None):
+            raise ValueError(
+                "--world drives without --bound and --out (chorus simulate --world NAME --bound "
+                "gives a world's bound)"
+            )
+        the_world = None if args.world is None else worlds.world(args.world)
+        configs = [_config(args, buildings, s, the_world) for s in _strategies(args.strategy)]
         _preflight(args, configs)
     except ValueError as exc:
         print(f"chorus drive: {exc}", file=sys.stderr)
@@ -212,9 +225,13 @@ def _strategies(text: str | None) -> list[str | None]:
 
 
 def _config(
-    args: argparse.Namespace, buildings: tuple[int, ...], strategy: str | None
+    args: argparse.Namespace,
+    buildings: tuple[int, ...],
+    strategy: str | None,
+    world: worlds.World | None = None,
 ) -> DriveConfig:
     return DriveConfig(
+        world=world,
         url=args.url,
         buildings=buildings,
         split=args.split,
@@ -298,6 +315,7 @@ def format_result(result: DriveResult, bounds: oracle.Bounds | None = None) -> s
     lines = [
         f"strategy {_label(result.config)} · split {result.config.split} · "
         f"{'batch' if result.config.batch else 'per-request'}"
+        + ("" if result.config.world is None else f" · world {result.config.world.name}")
         + _guard_label(result.config.controller.discharge_guard)
         + (
             ""

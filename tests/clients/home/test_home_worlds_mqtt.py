@@ -63,8 +63,10 @@ def profile_json(profile: HomeProfile) -> dict[str, Any]:
     }
 
 
-def in_process(the_world: World, building: int) -> tuple[np.ndarray, VecBatteryEnv]:
-    """The bundle in-process on the world's home for `HOURS`, each hour's context made from the
+def in_process(
+    the_world: World, building: int, hours: int = HOURS
+) -> tuple[np.ndarray, VecBatteryEnv]:
+    """The bundle in-process on the world's home for `hours`, each hour's context made from the
     reading the simulated home publishes, as the bridge and the server make it."""
     env = the_world.env("test", [building])
     profile = world_profile(the_world)
@@ -79,9 +81,9 @@ def in_process(the_world: World, building: int) -> tuple[np.ndarray, VecBatteryE
         return parse_context(sent, manifest, 1, batch=False)
 
     _, policy = served_policy(HOME, context=context)
-    actions = np.zeros(HOURS)
+    actions = np.zeros(hours)
     obs = env.reset()
-    for t in range(HOURS):
+    for t in range(hours):
         step["t"] = t
         actions[t] = policy(obs)[0]
         obs = env.step(actions[t : t + 1]).obs
