@@ -35,7 +35,7 @@ from clients.client import ChorusClient
 from clients.controller import BatteryController, ControllerConfig, Decision, FallbackReason
 from clients.errors import ChorusError
 from clients.home.profile import home_context
-from clients.home.world_home import world_profile, world_reading
+from clients.home.world_home import env_readings, world_profile
 from clients.retry import RetryPolicy
 from clients.sim.baselines import POLICIES
 from clients.sim.costs import Costs, world_score, world_scores
@@ -239,30 +239,15 @@ def _served(config: DriveConfig, client: ChorusClient) -> tuple[ControllerConfig
     return replace(config.controller, **bounds), plans
 
 
-class _WorldContexts:
-    """Each hour's request contexts of a world's homes: what `SimulatedHome(world=...)` would
-    publish, turned into a context as the bridge turns it (module docstring)."""
+def _world_contexts(world: World, env: VecBatteryEnv) -> Callable[[NDArray], list[dict]]:
+    """Each hour's request contexts of a world's homes, for `env`'s latest observations: what
+    `SimulatedHome(world=...)` would publish, turned into a context as the bridge turns it."""
+    profile = world_profile(world)
 
-    def __init__(self, world: World, env: VecBatteryEnv) -> None:
-        self.env, self.profile = env, world_profile(world)
-        self.imports = env.import_per_kwh
-        self.exports = env.export_per_kwh if world.has_export_credit else None
+    def contexts(obs: NDArray[np.float32]) -> list[dict[str, Any]]:
+        return [home_context(reading, profile) for reading in env_readings(env, obs)]
 
-    def __call__(self, obs: NDArray[np.float32], t: int) -> list[dict[str, Any]]:
-        row = int(self.env.data_rows[t])
-        return [
-            home_context(
-                world_reading(
-                    obs[e],
-                    row,
-                    t,
-                    self.imports[:, e],
-                    None if self.exports is None else self.exports[:, e],
-                ),
-                self.profile,
-            )
-            for e in range(len(obs))
-        ]
+    return contexts
 
 
 def drive(
@@ -303,7 +288,7 @@ def drive(
         ThreadPoolExecutor(max_workers=threads) as pool,
     ):
         settings, plans = _served(config, client)
-        contexts = _WorldContexts(world, env) if world is not None and plans else None
+        contexts = _world_contexts(world, env) if world is not None and plans else None
         controllers = [
             BatteryController(client, settings, clock=clock)
             for _ in range(1 if config.batch else env.num_envs)
@@ -313,7 +298,7 @@ def drive(
         for t in range(hours):
             if on_hour is not None:
                 on_hour(t)
-            homes = None if contexts is None else contexts(obs, t)
+            homes = None if contexts is None else contexts(obs)
             if config.batch:
                 decisions = controllers[0].decide_batch(obs, homes)
             else:

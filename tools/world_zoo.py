@@ -14,18 +14,39 @@ CityLearn observations; in a world they are the home's data with the world's imp
 ``electricity_pricing`` and its 6/12/24 h predictions (`clients.sim.vec_env`), and the SoC a
 fraction of the world's battery. Its planner was made for the 2022 battery and tariff and its
 actions are fractions of whatever battery it drives: this measures the default as it is served
-today. It lives in tools/ because `clients` may not import the trainer or onnxruntime.
+today. ``home``: ``service/models/home`` (the home default) in-process as the bridge serves it
+(`home_policy`): each hour every home's required-only reading
+(`clients.home.world_home.env_readings`, the prices a day-ahead home knows) and its battery's
+profile (`spec_profile`) become the request's context (`clients.home.profile.home_context`), read
+as the server reads it (JSON, `service.planning_runtime.parse_context`), and the bundle plans
+with it (`trainer.evaluation.served_policy`); tests/clients/home/test_home_worlds_mqtt.py gets the
+same actions over MQTT and HTTP. It lives in tools/ because `clients` may not import the trainer or
+onnxruntime.
+
+``home`` and ``price_planner`` share the chain and the knobs but not the battery model: the
+planner column plans with the world's battery as the simulator has it (its capacity-power and
+power-efficiency curves, `BatteryModel.from_spec`), the home bundle with the one a profile can
+declare (a flat round-trip efficiency at every power, full power at every SoC,
+`bundles.planning.flat_battery`), and serves float32 actions. `--check-home` says, per world,
+how far the two columns' actions lie apart, and that ``price_planner`` planned for the profile's
+flat battery gives the home column's actions.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
+from bundles.manifest import read_manifest
+from bundles.planning import HomeBattery, HomeContext
+from clients.home.profile import home_context
+from clients.home.world_home import env_readings, spec_profile
 from clients.sim import zoo
 from clients.sim.baselines import BatchPolicy, clock_hour
 from clients.sim.citylearn_data import OBSERVATION_NAMES
@@ -33,6 +54,7 @@ from clients.sim.price_planner import HORIZON_HOURS, DeficitChain, PricePlanner
 from clients.sim.sdp import BatteryModel, default_policy
 from clients.sim.vec_env import VecBatteryEnv
 from clients.sim.worlds import known_ahead
+from service.planning_runtime import parse_context
 from trainer.evaluation import served_policy
 
 _LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
@@ -42,19 +64,19 @@ PLANNER_VERSION = "1"
 """Part of the price planner column's cache key: bump when the planner or its inputs change."""
 
 DEFAULT = Path("service/models/default")
+HOME = Path(__file__).resolve().parents[1] / "service" / "models" / "home"
 
 
 def _default(env: VecBatteryEnv) -> BatchPolicy:
     return served_policy(DEFAULT)[1]
 
 
-def _price_planner(env: VecBatteryEnv) -> BatchPolicy:
-    """The price planner for `env`'s battery (a world gives every home one) and tariff."""
-    if len({(b.capacity_kwh, b.nominal_power_kw) for b in env.batteries}) != 1:
-        raise ValueError("the price planner column needs one battery for every home")
-    planner = PricePlanner(
-        DeficitChain.from_policy(default_policy()), BatteryModel.from_spec(env.batteries[0])
-    )
+def _price_planner(env: VecBatteryEnv, battery: BatteryModel | None = None) -> BatchPolicy:
+    """The price planner for `env`'s battery (a world gives every home one; `battery` another
+    model of it) and tariff."""
+    _one_battery(env)
+    model = BatteryModel.from_spec(env.batteries[0]) if battery is None else battery
+    planner = PricePlanner(DeficitChain.from_policy(default_policy()), model)
     imports, exports = env.import_per_kwh, env.export_per_kwh
 
     def policy(obs: NDArray[np.floating]) -> NDArray[np.float64]:
@@ -73,12 +95,78 @@ def _price_planner(env: VecBatteryEnv) -> BatchPolicy:
     return policy
 
 
+def _one_battery(env: VecBatteryEnv) -> None:
+    if len({(b.capacity_kwh, b.nominal_power_kw) for b in env.batteries}) != 1:
+        raise ValueError("the planner columns need one battery for every home")
+
+
+def home_contexts(env: VecBatteryEnv, obs: NDArray[np.floating]) -> tuple[HomeContext, ...]:
+    """The context of each home's latest reading, as the server reads it from the bridge."""
+    _one_battery(env)
+    profile = spec_profile(env.batteries[0])
+    manifest = read_manifest(HOME)
+    contexts: list[HomeContext] = []
+    for reading in env_readings(env, obs):
+        sent = json.loads(json.dumps(home_context(reading, profile)))  # the request's JSON
+        parsed = parse_context(sent, manifest, 1, batch=False)
+        assert parsed is not None
+        contexts.extend(parsed)
+    return tuple(contexts)
+
+
+def home_policy(env: VecBatteryEnv) -> BatchPolicy:
+    """The home bundle in-process, planning with each hour's `home_contexts`."""
+    return served_policy(HOME, context=lambda obs: home_contexts(env, obs))[1]
+
+
+def _flat_price_planner(env: VecBatteryEnv) -> BatchPolicy:
+    """`_price_planner` planned for the profile's flat battery (`--check-home`): the battery the
+    home column's contexts carry (`home_context`'s five numbers)."""
+    _one_battery(env)
+    p = spec_profile(env.batteries[0])
+    battery = HomeBattery(
+        p.capacity_kwh, p.charge_power_kw, p.discharge_power_kw, p.reserve_soc, p.efficiency
+    )
+    return _price_planner(env, battery.model())
+
+
+def check_home(names: Sequence[str], homes: Sequence[int], hours: int) -> int:
+    """Per world: the largest gap between the ``home`` and ``price_planner`` actions over
+    `hours` of the test split, and between ``home`` and the planner for the flat battery."""
+    from clients.sim.worlds import world
+
+    print("world | max |home − price_planner| | max |home − price_planner(flat battery)|")
+    for name in names:
+        gaps = []
+        for reference in (_price_planner, _flat_price_planner):
+            env = world(name).env("test", homes)
+            home_env = world(name).env("test", homes)
+            ours, theirs = home_policy(home_env), reference(env)
+            obs, home_obs, gap = env.reset(), home_env.reset(), 0.0
+            for _ in range(hours):
+                a, b = ours(home_obs), theirs(obs)
+                gap = max(gap, float(np.max(np.abs(a - b))))
+                home_obs, obs = home_env.step(a).obs, env.step(b).obs
+            gaps.append(gap)
+        print(f"{name} | {gaps[0]:.3g} | {gaps[1]:.3g}")
+    return 0
+
+
 def main() -> int:
+    argv = sys.argv[1:]
+    if argv[:1] == ["--check-home"]:
+        names = argv[1].split(",") if len(argv) > 1 else ["dynamic_fit_10kwh"]
+        return check_home(names, [6, 7], 168)
     manifest = (DEFAULT / "manifest.json").read_bytes()
     version = hashlib.sha256(manifest).hexdigest()[:16]
+    home_version = hashlib.sha256((HOME / "manifest.json").read_bytes()).hexdigest()[:16]
     return zoo.main(
-        sys.argv[1:],
-        extra={"default": (_default, version), "price_planner": (_price_planner, PLANNER_VERSION)},
+        argv,
+        extra={
+            "default": (_default, version),
+            "price_planner": (_price_planner, PLANNER_VERSION),
+            "home": (home_policy, f"{home_version}-{PLANNER_VERSION}"),
+        },
     )
 
 

@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from clients.home.bridge import BrokerConfig, Topics
 from clients.home.features import OBSERVATION_FIELDS
-from clients.home.world_home import row_timestamp, world_reading
+from clients.home.world_home import env_readings, row_timestamp
 from clients.sim.citylearn_data import OBSERVATION_NAMES
 from clients.sim.vec_env import VecBatteryEnv
 from clients.sim.worlds import World
@@ -146,11 +146,11 @@ class SimulatedHome:
 
     def reading(self, observation: NDArray[np.floating], t: int) -> dict[str, Any]:
         """The reading published for the observation of episode row `t`."""
-        data_row = int(self.env.data_rows[t])
         if self.world is None:
-            return reading_from_observation(observation, data_row)
-        exports = self.env.export_per_kwh[:, 0] if self.world.has_export_credit else None
-        return world_reading(observation, data_row, t, self.env.import_per_kwh[:, 0], exports)
+            return reading_from_observation(observation, int(self.env.data_rows[t]))
+        if t != self.env.t:
+            raise ValueError(f"the env is at row {self.env.t}, not {t}")
+        return env_readings(self.env, observation[None, :])[0]
 
     def _exchange(
         self, reading: dict[str, Any], t: int, on_published: Callable[[int], None] | None

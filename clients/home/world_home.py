@@ -23,7 +23,8 @@ from numpy.typing import NDArray
 
 from bundles.planning import next_clock_hour
 from clients.home.profile import MAX_AHEAD_HOURS, HomeProfile, profile_from_dict
-from clients.sim.citylearn_data import OBSERVATION_NAMES
+from clients.sim.citylearn_data import OBSERVATION_NAMES, BatterySpec
+from clients.sim.vec_env import VecBatteryEnv
 from clients.sim.worlds import World, known_ahead
 
 DATA_TIMEZONE = timezone(timedelta(hours=-8))
@@ -41,9 +42,14 @@ def row_timestamp(data_row: int) -> datetime:
 
 
 def world_profile(world: World) -> HomeProfile:
-    """The home-contract profile of `world`'s battery: its capacity, its power both ways and its
-    nominal efficiency (round trip, flat), SoC as a fraction, no tariff (readings send prices)."""
-    spec = world.battery.spec()
+    """The home-contract profile of `world`'s battery (`spec_profile`)."""
+    return spec_profile(world.battery.spec())
+
+
+def spec_profile(spec: BatterySpec) -> HomeProfile:
+    """The home-contract profile of a simulated battery: its capacity, its power both ways and
+    its nominal efficiency (round trip, flat), SoC as a fraction, no tariff (readings send
+    prices)."""
     return profile_from_dict(
         {
             "capacity_kwh": spec.capacity_kwh,
@@ -82,3 +88,20 @@ def world_reading(
         ahead = known_ahead(export_per_kwh, t + 1, clock, MAX_AHEAD_HOURS)
         reading["export_ahead_per_kwh"] = ahead.tolist()
     return reading
+
+
+def env_readings(env: VecBatteryEnv, obs: NDArray[np.floating]) -> list[dict[str, Any]]:
+    """Each home's `world_reading` for `env`'s latest observations `obs` (row ``env.t``), an
+    export credit sent where the env pays one."""
+    t, exports = env.t, env.export_per_kwh
+    credit = np.any(exports != 0.0, axis=0)
+    return [
+        world_reading(
+            obs[e],
+            int(env.data_rows[t]),
+            t,
+            env.import_per_kwh[:, e],
+            exports[:, e] if credit[e] else None,
+        )
+        for e in range(len(obs))
+    ]

@@ -5,8 +5,9 @@ readings; one `chorus bridge mqtt --profile` process per home turns them into re
 context. Each simulated home (`SimulatedHome(world=...)`) lives in a world other than CityLearn
 2022's and publishes only the required home-contract readings with the prices a day-ahead home
 knows. Every hour's action and the bill must equal the in-process run of the same bundle
-(`trainer.evaluation.served_policy`), its context built as the bridge builds it: the same reading
-(`world_reading`), `home_context`, the JSON the server reads, `service.planning_runtime`.
+(`tools/world_zoo.py`'s ``home`` column: `trainer.evaluation.served_policy`, its context built as
+the bridge builds it: the same reading, `home_context`, the JSON the server reads,
+`service.planning_runtime`).
 """
 
 from __future__ import annotations
@@ -24,20 +25,17 @@ import httpx
 import numpy as np
 import pytest
 
-from bundles.manifest import read_manifest
-from bundles.planning import HomeContext
 from clients.home.bridge import BrokerConfig, Topics
-from clients.home.profile import HomeProfile, home_context
+from clients.home.profile import HomeProfile
 from clients.home.simulated import HomeRun, SimulatedHome
-from clients.home.world_home import world_profile, world_reading
+from clients.home.world_home import world_profile
 from clients.sim.vec_env import VecBatteryEnv
 from clients.sim.worlds import World, world
-from service.planning_runtime import parse_context
 from tests import REPO_ROOT
 from tests.clients.home.test_bridge_mqtt import MOSQUITTO, Broker
 from tests.server_process import serve_process
 from tests.service_fixtures import stop_process
-from trainer.evaluation import served_policy
+from tools.world_zoo import home_policy
 
 pytestmark = pytest.mark.integration
 
@@ -66,25 +64,14 @@ def profile_json(profile: HomeProfile) -> dict[str, Any]:
 def in_process(
     the_world: World, building: int, hours: int = HOURS
 ) -> tuple[np.ndarray, VecBatteryEnv]:
-    """The bundle in-process on the world's home for `hours`, each hour's context made from the
-    reading the simulated home publishes, as the bridge and the server make it."""
+    """The bundle in-process on the world's home for `hours`: the ``home`` column of
+    tools/world_zoo.py, each hour's context made from the reading the simulated home publishes,
+    as the bridge and the server make it."""
     env = the_world.env("test", [building])
-    profile = world_profile(the_world)
-    manifest = read_manifest(HOME)
-    exports = env.export_per_kwh[:, 0] if the_world.has_export_credit else None
-    step = {"t": 0}
-
-    def context(obs: np.ndarray) -> tuple[HomeContext, ...] | None:
-        t = step["t"]
-        reading = world_reading(obs[0], int(env.data_rows[t]), t, env.import_per_kwh[:, 0], exports)
-        sent = json.loads(json.dumps(home_context(reading, profile)))  # what the server reads
-        return parse_context(sent, manifest, 1, batch=False)
-
-    _, policy = served_policy(HOME, context=context)
+    policy = home_policy(env)
     actions = np.zeros(hours)
     obs = env.reset()
     for t in range(hours):
-        step["t"] = t
         actions[t] = policy(obs)[0]
         obs = env.step(actions[t : t + 1]).obs
     return actions, env
