@@ -100,11 +100,13 @@ def _one_battery(env: VecBatteryEnv) -> None:
         raise ValueError("the planner columns need one battery for every home")
 
 
-def home_contexts(env: VecBatteryEnv, obs: NDArray[np.floating]) -> tuple[HomeContext, ...]:
+def home_contexts(
+    env: VecBatteryEnv, obs: NDArray[np.floating], bundle: Path = HOME
+) -> tuple[HomeContext, ...]:
     """The context of each home's latest reading, as the server reads it from the bridge."""
     _one_battery(env)
     profile = spec_profile(env.batteries[0])
-    manifest = read_manifest(HOME)
+    manifest = read_manifest(bundle)
     contexts: list[HomeContext] = []
     for reading in env_readings(env, obs):
         sent = json.loads(json.dumps(home_context(reading, profile)))  # the request's JSON
@@ -114,9 +116,10 @@ def home_contexts(env: VecBatteryEnv, obs: NDArray[np.floating]) -> tuple[HomeCo
     return tuple(contexts)
 
 
-def home_policy(env: VecBatteryEnv) -> BatchPolicy:
-    """The home bundle in-process, planning with each hour's `home_contexts`."""
-    return served_policy(HOME, context=lambda obs: home_contexts(env, obs))[1]
+def home_policy(env: VecBatteryEnv, bundle: Path = HOME) -> BatchPolicy:
+    """The home bundle (or another with a price planner) in-process, planning with each hour's
+    `home_contexts`."""
+    return served_policy(bundle, context=lambda obs: home_contexts(env, obs, bundle))[1]
 
 
 def _flat_price_planner(env: VecBatteryEnv) -> BatchPolicy:
