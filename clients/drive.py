@@ -235,8 +235,10 @@ def _served(config: DriveConfig, client: ChorusClient) -> tuple[ControllerConfig
     except ChorusError:
         return config.controller, False
     plans = isinstance(info.manifest.get("price_planner"), Mapping)
-    bounds = {"action_low": tuple(info.action_low), "action_high": tuple(info.action_high)}
-    return replace(config.controller, **bounds), plans
+    settings = replace(
+        config.controller, action_low=tuple(info.action_low), action_high=tuple(info.action_high)
+    )
+    return settings, plans
 
 
 def _world_contexts(world: World, env: VecBatteryEnv) -> Callable[[NDArray], list[dict]]:
