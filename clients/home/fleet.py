@@ -149,7 +149,9 @@ def parse_profile(
     Keys (all optional): ``capacity_kwh`` and ``nominal_power_kw`` (the battery, the CityLearn
     6.4 kWh / 5 kW by default), ``depth_of_discharge``, ``efficiency``, ``timezone`` (IANA),
     ``holidays`` (YYYY-MM-DD list), ``forecasts`` (``persistence`` / ``require``),
-    ``max_clock_skew_seconds`` (null: no clock check); ``home``, if given, must be `home`.
+    ``max_clock_skew_seconds`` (null: no clock check); ``home``, if given, must be `home`;
+    ``contract``: a home-contract profile (`clients.home.profile.profile_from_dict`), whose
+    battery and zone replace the keys of `CONTRACT_GIVES` (refused beside it).
     """
     if not isinstance(body, Mapping):
         raise ProfileError(None, f"a home profile is a JSON object, got {type(body).__name__}")
