@@ -37,6 +37,7 @@ def url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         yield base
 
 
+@pytest.mark.slow  # a month over HTTP and in-process, ~1 min
 def test_a_month_in_a_world_over_http_equals_in_process(url: str) -> None:
     the_world = world(WORLD)
     config = DriveConfig(

@@ -37,7 +37,7 @@ from tests.server_process import serve_process
 from tests.service_fixtures import stop_process
 from tools.world_zoo import home_policy
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # ~45 s: 3 bridges, 48 h each
 
 HOME = REPO_ROOT / "service" / "models" / "home"
 HOURS = 48
