@@ -17,16 +17,14 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bundles.manifest import PRICE_PLANNER_FILE, read_manifest  # noqa: E402
-from bundles.planning import PlannerFile  # noqa: E402
-from clients.sim.costs import world_score  # noqa: E402
-from clients.sim.rollout import run_policy  # noqa: E402
-from clients.sim.splits import sources  # noqa: E402
-from clients.sim.worlds import world  # noqa: E402
-from trainer.price_planner_export import add_price_planner  # noqa: E402
-from world_zoo import HOME, home_policy  # noqa: E402
+from bundles.manifest import PRICE_PLANNER_FILE, read_manifest
+from bundles.planning import PlannerFile
+from clients.sim.costs import world_score
+from clients.sim.rollout import run_policy
+from clients.sim.splits import sources
+from clients.sim.worlds import world
+from tools.world_zoo import HOME, home_policy
+from trainer.price_planner_export import add_price_planner
 
 WORLDS = "dynamic_fit_10kwh,tou_evening_noexp_6.4kwh,flat_fit_3.3kwh,tou2022_noexp_6.4kwh"
 SDP = HOME.parent / "sdp"
@@ -62,8 +60,10 @@ def main() -> int:
             costs = run_policy(env, home_policy(env, bundle_with_blend(blend, args.out)))
             score = world_score(costs, the_world.emissions)
             cells.append(f"{score:.4%}")
-            print(f"  {name} blend {blend:g}: {score:.4%} ({time.perf_counter() - started:.0f} s)",
-                  file=sys.stderr)
+            print(
+                f"  {name} blend {blend:g}: {score:.4%} ({time.perf_counter() - started:.0f} s)",
+                file=sys.stderr,
+            )
         print(f"{name} | " + " | ".join(cells), flush=True)
     return 0
 
