@@ -337,8 +337,33 @@ class PlannerTables:
     """[24, bins, bins]: the share of the next deficit's quantiles in each bin."""
 
 
+def expected_import_kwh(quantiles: FloatArray, balance_kwh: FloatArray) -> FloatArray:
+    """``[24, S, S, bins]``: G_{h,bin}(b) = E[max(y + b, 0)] at each balance ``b = balance_kwh
+    [j, i]``, over the next deficit's ``quantiles [24, bins, M]``.
+
+    G depends on b alone, and a battery's hours take few distinct balances (about 2S for a flat
+    battery against S² cells), so it is summed once per distinct value and gathered. The distinct
+    values are those of the bit patterns (a −0.0 stays itself) and each is summed over the
+    quantiles in their order, 0 + t₀ + t₁ + …, then divided by M: bit for bit the sum taken cell
+    by cell, at a twentieth of its cost."""
+    rows, points = balance_kwh.shape
+    keys, index = np.unique(np.ascontiguousarray(balance_kwh).view(np.int64), return_inverse=True)
+    distinct = keys.view(np.float64)  # [U]
+    total = np.zeros((*quantiles.shape[:2], len(distinct)))  # [24, bins, U]
+    term = np.empty_like(total)
+    for m in range(quantiles.shape[2]):
+        np.add(quantiles[:, :, m, None], distinct, out=term)
+        np.maximum(term, 0.0, out=term)
+        total += term
+    total /= quantiles.shape[2]
+    by_value = np.ascontiguousarray(total.transpose(0, 2, 1))  # [24, U, bins]
+    result: FloatArray = np.take(by_value, index.reshape(rows, points), axis=1)
+    return result
+
+
 def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int) -> PlannerTables:
-    """Tabulate the grid transitions and the expected import of every (hour, bin) (tens of ms).
+    """Tabulate the grid transitions and the expected import of every (hour, bin) (~2 ms for the
+    2022 chain and 33 points, `benchmarks/fleet.py`).
 
     The layouts put the target point j first, so the minimum over j is a minimum of whole
     arrays, several times faster in numpy than one along a short last axis."""
@@ -368,10 +393,7 @@ def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int)
     balance_kwh, unreachable = balance_kwh.T[:, :, None], unreachable.T[:, :, None]
     quantiles = chain.next_deficit_kwh  # [24, bins, M]
     bins = quantiles.shape[1]
-    expected = np.zeros((24, stored_points, stored_points, bins))
-    for m in range(quantiles.shape[2]):
-        expected += np.maximum(quantiles[:, None, None, :, m] + balance_kwh, 0.0)
-    expected /= quantiles.shape[2]
+    expected = expected_import_kwh(quantiles, balance_kwh[:, :, 0])
     following = chain.bin(quantiles)  # [24, bins, M]
     transition = np.stack(
         [(following == b).mean(axis=2) for b in range(bins)], axis=2

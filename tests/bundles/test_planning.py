@@ -1,9 +1,12 @@
-"""bundles.planning's serving half: the planner file round trip and the bounded battery cache."""
+"""bundles.planning's serving half: the planner file round trip, the tables' expected import
+(hand-computed, and bit for bit the cell-by-cell sum) and the bounded battery cache."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import clients.sim.price_planner
 import clients.sim.sdp
@@ -28,6 +31,52 @@ def test_the_planner_file_round_trips_and_refuses_junk() -> None:
     np.testing.assert_array_equal(back.chain.next_deficit_kwh, file.chain.next_deficit_kwh)
     with pytest.raises(ValueError, match=r"not a readable \.npz"):
         PlannerFile.from_bytes(b"not a zip")
+
+
+def test_expected_import_by_hand() -> None:
+    """G(b) = mean of max(y + b, 0) over quantiles (−1, 0, 2): b = 0.5 → (0 + 0.5 + 2.5) / 3,
+    b = −1 → (0 + 0 + 1) / 3, b = −3 → 0; every hour and bin alike here."""
+    quantiles = np.broadcast_to(np.array([-1.0, 0.0, 2.0]), (24, 2, 3))
+    balance = np.array([[0.5, -1.0], [-3.0, 0.5]])
+    got = planning.expected_import_kwh(quantiles, balance)
+    assert got.shape == (24, 2, 2, 2)
+    np.testing.assert_allclose(got[5, :, :, 1], [[1.0, 1.0 / 3.0], [0.0, 1.0]], rtol=0, atol=1e-15)
+
+
+def cell_by_cell_expected_import(quantiles: np.ndarray, balance: np.ndarray) -> np.ndarray:
+    """The definition summed over every (j, i) cell: 0 + t₀ + t₁ + … then / M."""
+    expected = np.zeros((24, *balance.shape, quantiles.shape[1]))
+    for m in range(quantiles.shape[2]):
+        expected += np.maximum(quantiles[:, None, None, :, m] + balance[:, :, None], 0.0)
+    expected /= quantiles.shape[2]
+    return expected
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    capacity_kwh=st.floats(0.5, 25.0),
+    charge_kw=st.floats(0.3, 12.0),
+    discharge_kw=st.none() | st.floats(0.3, 12.0),
+    reserve_soc=st.floats(0.0, 0.5),
+    efficiency=st.floats(0.7, 1.0),
+    points=st.integers(2, 40),
+)
+def test_the_tables_expected_import_is_the_cell_by_cell_sum_bit_for_bit(
+    capacity_kwh: float,
+    charge_kw: float,
+    discharge_kw: float | None,
+    reserve_soc: float,
+    efficiency: float,
+    points: int,
+) -> None:
+    """Summed once per distinct balance and gathered, G is bit for bit the sum over each cell, so
+    every plan is the one the cell-by-cell tables gave."""
+    battery = HomeBattery(capacity_kwh, charge_kw, discharge_kw, reserve_soc, efficiency)
+    tables = planning.build_tables(chain(), battery.model(), points)
+    reference = cell_by_cell_expected_import(chain().next_deficit_kwh, tables.balance_kwh[:, :, 0])
+    assert tables.expected_import_kwh.dtype == reference.dtype
+    assert tables.expected_import_kwh.shape == reference.shape
+    assert tables.expected_import_kwh.tobytes() == reference.tobytes()
 
 
 def test_the_battery_cache_is_a_bounded_lru() -> None:
