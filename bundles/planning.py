@@ -336,6 +336,12 @@ class PlannerTables:
     transition: FloatArray
     """[24, bins, bins]: the share of the next deficit's quantiles in each bin."""
 
+    @property
+    def nbytes(self) -> int:
+        """The bytes of its arrays (what a cache of tables holds)."""
+        arrays = (self.stored_kwh, self.balance_kwh, self.unreachable, self.expected_import_kwh)
+        return sum(a.nbytes for a in (*arrays, self.mean_deficit_kwh, self.transition))
+
 
 def expected_import_kwh(quantiles: FloatArray, balance_kwh: FloatArray) -> FloatArray:
     """``[24, S, S, bins]``: G_{h,bin}(b) = E[max(y + b, 0)] at each balance ``b = balance_kwh
@@ -659,9 +665,9 @@ def padded_prices(prices: FloatArray, hours: int) -> FloatArray:
     return np.concatenate([prices, np.resize(tail, missing)])
 
 
-PLANNER_CACHE_SIZE = 16
-"""Batteries whose tables a `ServedPlanner` keeps (each ~3 MB for the 2022 chain, tens of ms to
-build)."""
+PLANNER_CACHE_BYTES = 64 * 2**20
+"""Bytes of tables a `ServedPlanner` keeps for batteries other than its default: 20 batteries of
+the 2022 chain at 33 points (3.2 MB each, ~2 ms to build, `benchmarks/fleet.py`)."""
 PLANNED_INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
 """What the served planner reads of an observation, in this order."""
 
@@ -700,7 +706,9 @@ class ServedPlanner:
     """A bundle's price planner as served: observations (and each row's context) → actions.
 
     Nothing of any home is kept: a planner's tables depend only on the chain and the battery, so
-    they are cached per battery in a bounded LRU (`planner_for`); the prices are the request's.
+    the default battery's are held and the others' cached in an LRU bounded in bytes
+    (`planner_for`; a battery not held costs its cold tables, ~2 ms); the prices are the
+    request's.
     The server (`service.planning_runtime`) and `trainer.evaluation.served_policy` both call
     `actions`, so they give the same actions bit for bit.
 
@@ -710,7 +718,8 @@ class ServedPlanner:
         price_column: the column of the hour's import price, the prices of a row without
             context (repeated); None: a flat price of 1 (plain self-consumption).
         default_battery: the battery of a row whose context names none.
-        cache_size: batteries whose tables are kept (≥ 1).
+        cache_bytes: the most bytes of tables kept for batteries other than the default (0:
+            none; each is built for its rows and dropped).
 
     Raises:
         ValueError: the planner refuses the chain, the knobs or the default battery.
@@ -722,16 +731,22 @@ class ServedPlanner:
         columns: Sequence[int],
         price_column: int | None,
         default_battery: HomeBattery,
-        cache_size: int = PLANNER_CACHE_SIZE,
+        cache_bytes: int = PLANNER_CACHE_BYTES,
     ) -> None:
         self.file = file
         self.default_battery = default_battery
         self._columns = list(columns)
         self._price_column = price_column
+        self._default = file.planner(default_battery.model())
         self._cache: OrderedDict[HomeBattery, PricePlanner] = OrderedDict()
-        self._cache_size = max(1, int(cache_size))
+        self._cache_bytes = max(0, int(cache_bytes))
+        self._cached_bytes = 0
         self._lock = threading.Lock()  # concurrent requests share the cache
-        self.planner_for(default_battery)
+
+    @property
+    def cached_bytes(self) -> int:
+        """The bytes of the tables cached now (the default battery's not counted)."""
+        return self._cached_bytes
 
     @property
     def horizon_hours(self) -> int:
@@ -739,11 +754,15 @@ class ServedPlanner:
 
     @property
     def cached_batteries(self) -> tuple[HomeBattery, ...]:
-        """The batteries whose tables are held now, least recently used first."""
+        """The batteries other than the default whose tables are cached now, least recently used
+        first."""
         return tuple(self._cache)
 
     def planner_for(self, battery: HomeBattery) -> PricePlanner:
-        """The planner of ``battery``, from the LRU cache or built (and cached) now."""
+        """The planner of ``battery``: the default's, from the LRU cache, or built now (and cached,
+        the least recently used dropped while the cache holds more than its bytes)."""
+        if battery == self.default_battery:
+            return self._default
         with self._lock:
             found = self._cache.get(battery)
             if found is not None:
@@ -751,8 +770,10 @@ class ServedPlanner:
                 return found
             planner = self.file.planner(battery.model())
             self._cache[battery] = planner
-            while len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
+            self._cached_bytes += planner.tables.nbytes
+            while self._cached_bytes > self._cache_bytes:
+                _, dropped = self._cache.popitem(last=False)
+                self._cached_bytes -= dropped.tables.nbytes
             return planner
 
     def actions(

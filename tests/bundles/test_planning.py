@@ -79,17 +79,33 @@ def test_the_tables_expected_import_is_the_cell_by_cell_sum_bit_for_bit(
     assert tables.expected_import_kwh.tobytes() == reference.tobytes()
 
 
-def test_the_battery_cache_is_a_bounded_lru() -> None:
-    """Two batteries kept: a third evicts the least recently used; a reused one is not rebuilt."""
+def test_the_battery_cache_is_an_lru_bounded_in_bytes() -> None:
+    """Room for two batteries' tables: a third drops the least recently used, a reused one is not
+    rebuilt, and the default battery's are held outside the cache."""
     default = HomeBattery(6.4, 5.0)
-    served = ServedPlanner(PlannerFile(chain(), 24, 9), [0, 1, 2, 3], None, default, cache_size=2)
-    first = served.planner_for(default)
-    big, small = HomeBattery(13.5, 5.0), HomeBattery(3.3, 1.6)
-    served.planner_for(big)
-    assert served.planner_for(default) is first  # now the most recently used
+    file = PlannerFile(chain(), 24, 9)
+    one = planning.build_tables(chain(), default.model(), 9).nbytes
+    assert one == 24 * 9 * 9 * 3 * 8 + 2 * 9 * 9 * 8 + 9 * 8 + 24 * 3 * 8 + 24 * 3 * 3 * 8
+    served = ServedPlanner(file, [0, 1, 2, 3], None, default, cache_bytes=2 * one + one // 2)
+    home = served.planner_for(default)
+    big, small, third = HomeBattery(13.5, 5.0), HomeBattery(3.3, 1.6), HomeBattery(10.0, 5.0)
+    first = served.planner_for(big)
     served.planner_for(small)
-    assert served.cached_batteries == (default, small)
-    assert served.planner_for(default) is first
+    assert served.planner_for(big) is first  # now the most recently used
+    served.planner_for(third)
+    assert served.cached_batteries == (big, third)
+    assert served.cached_bytes == 2 * one
+    assert served.planner_for(big) is first
+    assert served.planner_for(default) is home
+    assert served.cached_batteries == (third, big)
+
+
+def test_a_cache_of_no_bytes_keeps_only_the_default() -> None:
+    default, other = HomeBattery(6.4, 5.0), HomeBattery(13.5, 5.0)
+    served = ServedPlanner(PlannerFile(chain(), 24, 9), [0, 1, 2, 3], None, default, cache_bytes=0)
+    assert served.planner_for(other).battery.capacity_kwh == 13.5
+    assert served.cached_batteries == () and served.cached_bytes == 0
+    assert served.planner_for(default) is served.planner_for(default)
 
 
 def test_padding_repeats_the_last_day_given() -> None:
