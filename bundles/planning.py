@@ -347,11 +347,11 @@ def expected_import_kwh(quantiles: FloatArray, balance_kwh: FloatArray) -> Float
     """``[24, S, S, bins]``: G_{h,bin}(b) = E[max(y + b, 0)] at each balance ``b = balance_kwh
     [j, i]``, over the next deficit's ``quantiles [24, bins, M]``.
 
-    G depends on b alone, and a battery's hours take few distinct balances (about 2S for a flat
-    battery against S² cells), so it is summed once per distinct value and gathered. The distinct
-    values are those of the bit patterns (a −0.0 stays itself) and each is summed over the
-    quantiles in their order, 0 + t₀ + t₁ + …, then divided by M: bit for bit the sum taken cell
-    by cell, at a twentieth of its cost."""
+    G depends on b alone, and a battery's hours take few distinct balances (a few S against S²
+    cells), so it is summed once per distinct value and gathered. The distinct values are those
+    of the bit patterns (a −0.0 stays itself) and each sum runs over the quantiles in their order,
+    0 + t₀ + t₁ + …, then is divided by M: bit for bit the sum taken cell by cell, at a tenth of
+    its cost."""
     rows, points = balance_kwh.shape
     keys, index = np.unique(np.ascontiguousarray(balance_kwh).view(np.int64), return_inverse=True)
     distinct = keys.view(np.float64)  # [U]
@@ -362,9 +362,69 @@ def expected_import_kwh(quantiles: FloatArray, balance_kwh: FloatArray) -> Float
         np.maximum(term, 0.0, out=term)
         total += term
     total /= quantiles.shape[2]
-    by_value = np.ascontiguousarray(total.transpose(0, 2, 1))  # [24, U, bins]
-    result: FloatArray = np.take(by_value, index.reshape(rows, points), axis=1)
+    result: FloatArray = np.take(total.transpose(0, 2, 1), index.reshape(rows, points), axis=1)
     return result
+
+
+def grid_balance_row(
+    stored: FloatArray, after: FloatArray, balance: FloatArray, i: int
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Point i's row of the grid's balances, by the definition: ``after [R]`` and ``balance [R]``
+    of requests sampled ascending from point i; → (b_ij of every point j, whether j is in reach).
+
+    Out of reach, the balance of the nearest point within reach; staying put pays 0."""
+    # After rises with the request; where a large discharge empties the battery it stays at 0:
+    # the last of equal values is the smallest request that gets there.
+    last = np.r_[after[1:] > after[:-1], True]
+    reached, paid = after[last], balance[last]
+    within = (stored >= reached[0]) & (stored <= reached[-1])
+    within[i] = True
+    reachable = np.flatnonzero(within)
+    nearest = np.clip(np.arange(len(stored)), reachable[0], reachable[-1])
+    row: FloatArray = np.interp(stored[nearest], reached, paid)
+    row[i] = 0.0
+    return row, within
+
+
+def grid_balances(
+    stored: FloatArray, after: FloatArray, balance: FloatArray
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """`grid_balance_row` of every point at once (``after``, ``balance`` ``[S, R]``) → ``[S, S]``
+    balances and reach, indexed [i, j].
+
+    A row whose ``after`` never falls (every battery of `flat_battery`) is interpolated for all j
+    at once with `np.interp`'s own arithmetic — between the last sample at or below x and the
+    next that rises, slope (b₁ − b₀) / (a₁ − a₀), then slope·(x − a₀) + b₀, b₀ where x = a₀, the
+    end values beyond the ends — so bit for bit the row's; any other row takes the row's code."""
+    points, samples = after.shape
+    rows = np.arange(points)
+    samples_at = np.arange(samples)
+    kept = np.ones(after.shape, dtype=bool)  # the last of each run of equal values
+    kept[:, :-1] = after[:, 1:] > after[:, :-1]
+    next_kept = np.minimum.accumulate(np.where(kept, samples_at, samples)[:, ::-1], axis=1)[:, ::-1]
+    first = next_kept[:, 0]
+    within = (stored >= after[rows, first, None]) & (stored <= after[:, -1:])
+    within[rows, rows] = True
+    low = np.argmax(within, axis=1)
+    high = points - 1 - np.argmax(within[:, ::-1], axis=1)
+    x = stored[np.clip(rows, low[:, None], high[:, None])]  # [i, j] the point interpolated at
+    at_or_below = (after[:, None, :] <= x[:, :, None]).sum(axis=2) - 1  # [i, j] a sample index
+    start = np.clip(at_or_below, 0, samples - 2)
+    stop = next_kept[rows[:, None], start + 1]
+    a0, b0 = after[rows[:, None], start], balance[rows[:, None], start]
+    a1, b1 = after[rows[:, None], stop], balance[rows[:, None], stop]
+    with np.errstate(divide="ignore", invalid="ignore"):  # rows beyond the ends use no slope
+        slope = (b1 - b0) / (a1 - a0)
+        inner = np.where(x == a0, b0, slope * (x - a0) + b0)
+    result: FloatArray = np.where(
+        at_or_below < 0,
+        balance[rows, first, None],
+        np.where(at_or_below >= samples - 1, balance[:, -1:], inner),
+    )
+    result[rows, rows] = 0.0
+    for i in np.flatnonzero(np.any(after[:, 1:] < after[:, :-1], axis=1)):
+        result[i], within[i] = grid_balance_row(stored, after[i], balance[i], int(i))
+    return result, within
 
 
 def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int) -> PlannerTables:
@@ -382,28 +442,14 @@ def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int)
     requests = low[:, None] + (high - low)[:, None] * fractions  # [S, R], ascending
     requests[np.arange(stored_points), np.argmin(np.abs(requests), axis=1)] = 0.0  # staying put
     after, balance = battery.step(np.broadcast_to(stored[:, None], requests.shape), requests)
-    balance_kwh = np.empty((stored_points, stored_points))  # [i, j] while it is built
-    unreachable = np.zeros((stored_points, stored_points))
-    for i in range(stored_points):
-        # After rises with the request; where a large discharge empties the battery it stays at
-        # 0: the last of equal values is the smallest request that gets there.
-        last = np.r_[after[i, 1:] > after[i, :-1], True]
-        reached, paid = after[i, last], balance[i, last]
-        within = (stored >= reached[0]) & (stored <= reached[-1])
-        within[i] = True
-        reachable = np.flatnonzero(within)
-        nearest = np.clip(np.arange(stored_points), reachable[0], reachable[-1])
-        balance_kwh[i] = np.interp(stored[nearest], reached, paid)
-        balance_kwh[i, i] = 0.0
-        unreachable[i, ~within] = np.inf
+    balance_kwh, within = grid_balances(stored, after, balance)  # [i, j] while it is built
+    unreachable = np.where(within, 0.0, np.inf)
     balance_kwh, unreachable = balance_kwh.T[:, :, None], unreachable.T[:, :, None]
     quantiles = chain.next_deficit_kwh  # [24, bins, M]
     bins = quantiles.shape[1]
     expected = expected_import_kwh(quantiles, balance_kwh[:, :, 0])
     following = chain.bin(quantiles)  # [24, bins, M]
-    transition = np.stack(
-        [(following == b).mean(axis=2) for b in range(bins)], axis=2
-    )  # [24, bins, bins]
+    transition = (following[..., None] == np.arange(bins)).mean(axis=2)  # [24, bins, bins]
     return PlannerTables(
         stored,
         np.ascontiguousarray(balance_kwh),

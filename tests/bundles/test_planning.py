@@ -79,6 +79,65 @@ def test_the_tables_expected_import_is_the_cell_by_cell_sum_bit_for_bit(
     assert tables.expected_import_kwh.tobytes() == reference.tobytes()
 
 
+def sampled_hour(
+    battery: planning.BatteryModel, points: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The stored grid and `build_tables`' sampled requests' (after, balance) from each point."""
+    stored = np.linspace(0.0, battery.capacity_kwh, points)
+    big = 2.0 * max(battery.power_kw, battery.discharge_power_kw or battery.power_kw)
+    low = battery.deliverable(stored, np.full(points, -big))
+    high = battery.deliverable(stored, np.full(points, big))
+    requests = low[:, None] + (high - low)[:, None] * np.linspace(0.0, 1.0, 257)
+    requests[np.arange(points), np.argmin(np.abs(requests), axis=1)] = 0.0
+    after, balance = battery.step(np.broadcast_to(stored[:, None], requests.shape), requests)
+    return stored, after, balance
+
+
+def assert_rows_match(stored: np.ndarray, after: np.ndarray, balance: np.ndarray) -> None:
+    got, within = planning.grid_balances(stored, after, balance)
+    for i in range(len(stored)):
+        row, reach = planning.grid_balance_row(stored, after[i], balance[i], i)
+        assert got[i].tobytes() == row.tobytes(), i
+        np.testing.assert_array_equal(within[i], reach)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    capacity_kwh=st.floats(0.5, 25.0),
+    charge_kw=st.floats(0.3, 12.0),
+    discharge_kw=st.none() | st.floats(0.3, 12.0),
+    reserve_soc=st.floats(0.0, 0.5),
+    efficiency=st.floats(0.7, 1.0),
+    points=st.integers(2, 40),
+)
+def test_all_rows_at_once_are_each_rows_balances_bit_for_bit(
+    capacity_kwh: float,
+    charge_kw: float,
+    discharge_kw: float | None,
+    reserve_soc: float,
+    efficiency: float,
+    points: int,
+) -> None:
+    battery = HomeBattery(capacity_kwh, charge_kw, discharge_kw, reserve_soc, efficiency)
+    assert_rows_match(*sampled_hour(battery.model(), points))
+
+
+def test_the_2022_battery_and_a_falling_row_take_the_rows_code_too() -> None:
+    """The 2022 battery's curves; and a row whose energy after the hour falls with the request
+    (not a battery's: it takes the row's code) among rows that rise, ties included."""
+    assert_rows_match(*sampled_hour(clients.sim.sdp.default_policy().battery, 33))
+    stored = np.array([0.0, 1.0, 2.0])
+    after = np.array(
+        [[0.0, 0.0, 0.5, 1.0, 1.5], [0.0, 2.0, 1.0, 1.5, 2.0], [1.0, 1.0, 2.0, 2.0, 2.0]]
+    )
+    balance = np.array([[0.0, 0.0, 0.6, 1.1, 1.7], [-1.0, 1.1, 0.0, 0.6, 1.1], [-1, -1, 0, 0, 0.0]])
+    assert_rows_match(stored, after, balance)
+    got, within = planning.grid_balances(stored, after, balance)
+    np.testing.assert_array_equal(within[0], [True, True, False])  # 2.0 is out of reach
+    assert got[0, 2] == got[0, 1] == 1.1  # out of reach: the nearest point's balance
+    assert got[2, 1] == -1.0 and got[2, 2] == 0.0
+
+
 def test_the_battery_cache_is_an_lru_bounded_in_bytes() -> None:
     """Room for two batteries' tables: a third drops the least recently used, a reused one is not
     rebuilt, and the default battery's are held outside the cache."""
