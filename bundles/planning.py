@@ -350,8 +350,7 @@ def expected_import_kwh(quantiles: FloatArray, balance_kwh: FloatArray) -> Float
     G depends on b alone, and a battery's hours take few distinct balances (a few S against S²
     cells), so it is summed once per distinct value and gathered. The distinct values are those
     of the bit patterns (a −0.0 stays itself) and each sum runs over the quantiles in their order,
-    0 + t₀ + t₁ + …, then is divided by M: bit for bit the sum taken cell by cell, at a tenth of
-    its cost."""
+    0 + t₀ + t₁ + …, then is divided by M: bit for bit the sum taken cell by cell."""
     rows, points = balance_kwh.shape
     keys, index = np.unique(np.ascontiguousarray(balance_kwh).view(np.int64), return_inverse=True)
     distinct = keys.view(np.float64)  # [U]
@@ -428,8 +427,9 @@ def grid_balances(
 
 
 def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int) -> PlannerTables:
-    """Tabulate the grid transitions and the expected import of every (hour, bin) (~2 ms for the
-    2022 chain and 33 points, `benchmarks/fleet.py`).
+    """Tabulate the grid transitions and the expected import of every (hour, bin): 1.6 ms of CPU
+    for a 10 kWh / 5 kW battery, the 2022 chain and 33 points on a quiet core (18.6 ms cell by
+    cell and row by row; research/serving/README.md, `benchmarks/fleet.py`).
 
     The layouts put the target point j first, so the minimum over j is a minimum of whole
     arrays, several times faster in numpy than one along a short last axis."""
