@@ -336,9 +336,100 @@ class PlannerTables:
     transition: FloatArray
     """[24, bins, bins]: the share of the next deficit's quantiles in each bin."""
 
+    @property
+    def nbytes(self) -> int:
+        """The bytes of its arrays (what a cache of tables holds)."""
+        arrays = (self.stored_kwh, self.balance_kwh, self.unreachable, self.expected_import_kwh)
+        return sum(a.nbytes for a in (*arrays, self.mean_deficit_kwh, self.transition))
+
+
+def expected_import_kwh(quantiles: FloatArray, balance_kwh: FloatArray) -> FloatArray:
+    """``[24, S, S, bins]``: G_{h,bin}(b) = E[max(y + b, 0)] at each balance ``b = balance_kwh
+    [j, i]``, over the next deficit's ``quantiles [24, bins, M]``.
+
+    G depends on b alone, and a battery's hours take few distinct balances (a few S against S²
+    cells), so it is summed once per distinct value and gathered. The distinct values are those
+    of the bit patterns (a −0.0 stays itself) and each sum runs over the quantiles in their order,
+    0 + t₀ + t₁ + …, then is divided by M: bit for bit the sum taken cell by cell."""
+    rows, points = balance_kwh.shape
+    keys, index = np.unique(np.ascontiguousarray(balance_kwh).view(np.int64), return_inverse=True)
+    distinct = keys.view(np.float64)  # [U]
+    total = np.zeros((*quantiles.shape[:2], len(distinct)))  # [24, bins, U]
+    term = np.empty_like(total)
+    for m in range(quantiles.shape[2]):
+        np.add(quantiles[:, :, m, None], distinct, out=term)
+        np.maximum(term, 0.0, out=term)
+        total += term
+    total /= quantiles.shape[2]
+    result: FloatArray = np.take(total.transpose(0, 2, 1), index.reshape(rows, points), axis=1)
+    return result
+
+
+def grid_balance_row(
+    stored: FloatArray, after: FloatArray, balance: FloatArray, i: int
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """Point i's row of the grid's balances, by the definition: ``after [R]`` and ``balance [R]``
+    of requests sampled ascending from point i; → (b_ij of every point j, whether j is in reach).
+
+    Out of reach, the balance of the nearest point within reach; staying put pays 0."""
+    # After rises with the request; where a large discharge empties the battery it stays at 0:
+    # the last of equal values is the smallest request that gets there.
+    last = np.r_[after[1:] > after[:-1], True]
+    reached, paid = after[last], balance[last]
+    within = (stored >= reached[0]) & (stored <= reached[-1])
+    within[i] = True
+    reachable = np.flatnonzero(within)
+    nearest = np.clip(np.arange(len(stored)), reachable[0], reachable[-1])
+    row: FloatArray = np.interp(stored[nearest], reached, paid)
+    row[i] = 0.0
+    return row, within
+
+
+def grid_balances(
+    stored: FloatArray, after: FloatArray, balance: FloatArray
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """`grid_balance_row` of every point at once (``after``, ``balance`` ``[S, R]``) → ``[S, S]``
+    balances and reach, indexed [i, j].
+
+    A row whose ``after`` never falls (every battery of `flat_battery`) is interpolated for all j
+    at once with `np.interp`'s own arithmetic — between the last sample at or below x and the
+    next that rises, slope (b₁ − b₀) / (a₁ − a₀), then slope·(x − a₀) + b₀, b₀ where x = a₀, the
+    end values beyond the ends — so bit for bit the row's; any other row takes the row's code."""
+    points, samples = after.shape
+    rows = np.arange(points)
+    samples_at = np.arange(samples)
+    kept = np.ones(after.shape, dtype=bool)  # the last of each run of equal values
+    kept[:, :-1] = after[:, 1:] > after[:, :-1]
+    next_kept = np.minimum.accumulate(np.where(kept, samples_at, samples)[:, ::-1], axis=1)[:, ::-1]
+    first = next_kept[:, 0]
+    within = (stored >= after[rows, first, None]) & (stored <= after[:, -1:])
+    within[rows, rows] = True
+    low = np.argmax(within, axis=1)
+    high = points - 1 - np.argmax(within[:, ::-1], axis=1)
+    x = stored[np.clip(rows, low[:, None], high[:, None])]  # [i, j] the point interpolated at
+    at_or_below = (after[:, None, :] <= x[:, :, None]).sum(axis=2) - 1  # [i, j] a sample index
+    start = np.clip(at_or_below, 0, samples - 2)
+    stop = next_kept[rows[:, None], start + 1]
+    a0, b0 = after[rows[:, None], start], balance[rows[:, None], start]
+    a1, b1 = after[rows[:, None], stop], balance[rows[:, None], stop]
+    with np.errstate(divide="ignore", invalid="ignore"):  # rows beyond the ends use no slope
+        slope = (b1 - b0) / (a1 - a0)
+        inner = np.where(x == a0, b0, slope * (x - a0) + b0)
+    result: FloatArray = np.where(
+        at_or_below < 0,
+        balance[rows, first, None],
+        np.where(at_or_below >= samples - 1, balance[:, -1:], inner),
+    )
+    result[rows, rows] = 0.0
+    for i in np.flatnonzero(np.any(after[:, 1:] < after[:, :-1], axis=1)):
+        result[i], within[i] = grid_balance_row(stored, after[i], balance[i], int(i))
+    return result, within
+
 
 def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int) -> PlannerTables:
-    """Tabulate the grid transitions and the expected import of every (hour, bin) (tens of ms).
+    """Tabulate the grid transitions and the expected import of every (hour, bin): 1.6 ms of CPU
+    for a 10 kWh / 5 kW battery, the 2022 chain and 33 points on a quiet core (18.6 ms cell by
+    cell and row by row; research/serving/README.md, `benchmarks/fleet.py`).
 
     The layouts put the target point j first, so the minimum over j is a minimum of whole
     arrays, several times faster in numpy than one along a short last axis."""
@@ -351,31 +442,14 @@ def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int)
     requests = low[:, None] + (high - low)[:, None] * fractions  # [S, R], ascending
     requests[np.arange(stored_points), np.argmin(np.abs(requests), axis=1)] = 0.0  # staying put
     after, balance = battery.step(np.broadcast_to(stored[:, None], requests.shape), requests)
-    balance_kwh = np.empty((stored_points, stored_points))  # [i, j] while it is built
-    unreachable = np.zeros((stored_points, stored_points))
-    for i in range(stored_points):
-        # After rises with the request; where a large discharge empties the battery it stays at
-        # 0: the last of equal values is the smallest request that gets there.
-        last = np.r_[after[i, 1:] > after[i, :-1], True]
-        reached, paid = after[i, last], balance[i, last]
-        within = (stored >= reached[0]) & (stored <= reached[-1])
-        within[i] = True
-        reachable = np.flatnonzero(within)
-        nearest = np.clip(np.arange(stored_points), reachable[0], reachable[-1])
-        balance_kwh[i] = np.interp(stored[nearest], reached, paid)
-        balance_kwh[i, i] = 0.0
-        unreachable[i, ~within] = np.inf
+    balance_kwh, within = grid_balances(stored, after, balance)  # [i, j] while it is built
+    unreachable = np.where(within, 0.0, np.inf)
     balance_kwh, unreachable = balance_kwh.T[:, :, None], unreachable.T[:, :, None]
     quantiles = chain.next_deficit_kwh  # [24, bins, M]
     bins = quantiles.shape[1]
-    expected = np.zeros((24, stored_points, stored_points, bins))
-    for m in range(quantiles.shape[2]):
-        expected += np.maximum(quantiles[:, None, None, :, m] + balance_kwh, 0.0)
-    expected /= quantiles.shape[2]
+    expected = expected_import_kwh(quantiles, balance_kwh[:, :, 0])
     following = chain.bin(quantiles)  # [24, bins, M]
-    transition = np.stack(
-        [(following == b).mean(axis=2) for b in range(bins)], axis=2
-    )  # [24, bins, bins]
+    transition = (following[..., None] == np.arange(bins)).mean(axis=2)  # [24, bins, bins]
     return PlannerTables(
         stored,
         np.ascontiguousarray(balance_kwh),
@@ -637,9 +711,9 @@ def padded_prices(prices: FloatArray, hours: int) -> FloatArray:
     return np.concatenate([prices, np.resize(tail, missing)])
 
 
-PLANNER_CACHE_SIZE = 16
-"""Batteries whose tables a `ServedPlanner` keeps (each ~3 MB for the 2022 chain, tens of ms to
-build)."""
+PLANNER_CACHE_BYTES = 64 * 2**20
+"""Bytes of tables a `ServedPlanner` keeps for batteries other than its default: 20 batteries of
+the 2022 chain at 33 points (3.2 MB each, ~2 ms to build, `benchmarks/fleet.py`)."""
 PLANNED_INPUTS = ("hour", "non_shiftable_load", "solar_generation", "electrical_storage_soc")
 """What the served planner reads of an observation, in this order."""
 
@@ -678,7 +752,9 @@ class ServedPlanner:
     """A bundle's price planner as served: observations (and each row's context) → actions.
 
     Nothing of any home is kept: a planner's tables depend only on the chain and the battery, so
-    they are cached per battery in a bounded LRU (`planner_for`); the prices are the request's.
+    the default battery's are held and the others' cached in an LRU bounded in bytes
+    (`planner_for`; a battery not held costs its cold tables, ~2 ms); the prices are the
+    request's.
     The server (`service.planning_runtime`) and `trainer.evaluation.served_policy` both call
     `actions`, so they give the same actions bit for bit.
 
@@ -688,7 +764,8 @@ class ServedPlanner:
         price_column: the column of the hour's import price, the prices of a row without
             context (repeated); None: a flat price of 1 (plain self-consumption).
         default_battery: the battery of a row whose context names none.
-        cache_size: batteries whose tables are kept (≥ 1).
+        cache_bytes: the most bytes of tables kept for batteries other than the default (0:
+            none; each is built for its rows and dropped).
 
     Raises:
         ValueError: the planner refuses the chain, the knobs or the default battery.
@@ -700,16 +777,22 @@ class ServedPlanner:
         columns: Sequence[int],
         price_column: int | None,
         default_battery: HomeBattery,
-        cache_size: int = PLANNER_CACHE_SIZE,
+        cache_bytes: int = PLANNER_CACHE_BYTES,
     ) -> None:
         self.file = file
         self.default_battery = default_battery
         self._columns = list(columns)
         self._price_column = price_column
+        self._default = file.planner(default_battery.model())
         self._cache: OrderedDict[HomeBattery, PricePlanner] = OrderedDict()
-        self._cache_size = max(1, int(cache_size))
+        self._cache_bytes = max(0, int(cache_bytes))
+        self._cached_bytes = 0
         self._lock = threading.Lock()  # concurrent requests share the cache
-        self.planner_for(default_battery)
+
+    @property
+    def cached_bytes(self) -> int:
+        """The bytes of the tables cached now (the default battery's not counted)."""
+        return self._cached_bytes
 
     @property
     def horizon_hours(self) -> int:
@@ -717,11 +800,15 @@ class ServedPlanner:
 
     @property
     def cached_batteries(self) -> tuple[HomeBattery, ...]:
-        """The batteries whose tables are held now, least recently used first."""
+        """The batteries other than the default whose tables are cached now, least recently used
+        first."""
         return tuple(self._cache)
 
     def planner_for(self, battery: HomeBattery) -> PricePlanner:
-        """The planner of ``battery``, from the LRU cache or built (and cached) now."""
+        """The planner of ``battery``: the default's, from the LRU cache, or built now (and cached,
+        the least recently used dropped while the cache holds more than its bytes)."""
+        if battery == self.default_battery:
+            return self._default
         with self._lock:
             found = self._cache.get(battery)
             if found is not None:
@@ -729,8 +816,10 @@ class ServedPlanner:
                 return found
             planner = self.file.planner(battery.model())
             self._cache[battery] = planner
-            while len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
+            self._cached_bytes += planner.tables.nbytes
+            while self._cached_bytes > self._cache_bytes:
+                _, dropped = self._cache.popitem(last=False)
+                self._cached_bytes -= dropped.tables.nbytes
             return planner
 
     def actions(

@@ -1,9 +1,12 @@
-"""bundles.planning's serving half: the planner file round trip and the bounded battery cache."""
+"""bundles.planning's serving half: the planner file round trip, the tables' expected import
+(hand-computed, and bit for bit the cell-by-cell sum) and the bounded battery cache."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import clients.sim.price_planner
 import clients.sim.sdp
@@ -30,17 +33,138 @@ def test_the_planner_file_round_trips_and_refuses_junk() -> None:
         PlannerFile.from_bytes(b"not a zip")
 
 
-def test_the_battery_cache_is_a_bounded_lru() -> None:
-    """Two batteries kept: a third evicts the least recently used; a reused one is not rebuilt."""
+def test_expected_import_by_hand() -> None:
+    """G(b) = mean of max(y + b, 0) over quantiles (−1, 0, 2): b = 0.5 → (0 + 0.5 + 2.5) / 3,
+    b = −1 → (0 + 0 + 1) / 3, b = −3 → 0; every hour and bin alike here."""
+    quantiles = np.broadcast_to(np.array([-1.0, 0.0, 2.0]), (24, 2, 3))
+    balance = np.array([[0.5, -1.0], [-3.0, 0.5]])
+    got = planning.expected_import_kwh(quantiles, balance)
+    assert got.shape == (24, 2, 2, 2)
+    np.testing.assert_allclose(got[5, :, :, 1], [[1.0, 1.0 / 3.0], [0.0, 1.0]], rtol=0, atol=1e-15)
+
+
+def cell_by_cell_expected_import(quantiles: np.ndarray, balance: np.ndarray) -> np.ndarray:
+    """The definition summed over every (j, i) cell: 0 + t₀ + t₁ + … then / M."""
+    expected = np.zeros((24, *balance.shape, quantiles.shape[1]))
+    for m in range(quantiles.shape[2]):
+        expected += np.maximum(quantiles[:, None, None, :, m] + balance[:, :, None], 0.0)
+    expected /= quantiles.shape[2]
+    return expected
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    capacity_kwh=st.floats(0.5, 25.0),
+    charge_kw=st.floats(0.3, 12.0),
+    discharge_kw=st.none() | st.floats(0.3, 12.0),
+    reserve_soc=st.floats(0.0, 0.5),
+    efficiency=st.floats(0.7, 1.0),
+    points=st.integers(2, 40),
+)
+def test_the_tables_expected_import_is_the_cell_by_cell_sum_bit_for_bit(
+    capacity_kwh: float,
+    charge_kw: float,
+    discharge_kw: float | None,
+    reserve_soc: float,
+    efficiency: float,
+    points: int,
+) -> None:
+    """Summed once per distinct balance and gathered, G is bit for bit the sum over each cell, so
+    every plan is the one the cell-by-cell tables gave."""
+    battery = HomeBattery(capacity_kwh, charge_kw, discharge_kw, reserve_soc, efficiency)
+    tables = planning.build_tables(chain(), battery.model(), points)
+    reference = cell_by_cell_expected_import(chain().next_deficit_kwh, tables.balance_kwh[:, :, 0])
+    assert tables.expected_import_kwh.dtype == reference.dtype
+    assert tables.expected_import_kwh.shape == reference.shape
+    assert tables.expected_import_kwh.tobytes() == reference.tobytes()
+
+
+def sampled_hour(
+    battery: planning.BatteryModel, points: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The stored grid and `build_tables`' sampled requests' (after, balance) from each point."""
+    stored = np.linspace(0.0, battery.capacity_kwh, points)
+    big = 2.0 * max(battery.power_kw, battery.discharge_power_kw or battery.power_kw)
+    low = battery.deliverable(stored, np.full(points, -big))
+    high = battery.deliverable(stored, np.full(points, big))
+    requests = low[:, None] + (high - low)[:, None] * np.linspace(0.0, 1.0, 257)
+    requests[np.arange(points), np.argmin(np.abs(requests), axis=1)] = 0.0
+    after, balance = battery.step(np.broadcast_to(stored[:, None], requests.shape), requests)
+    return stored, after, balance
+
+
+def assert_rows_match(stored: np.ndarray, after: np.ndarray, balance: np.ndarray) -> None:
+    got, within = planning.grid_balances(stored, after, balance)
+    for i in range(len(stored)):
+        row, reach = planning.grid_balance_row(stored, after[i], balance[i], i)
+        assert got[i].tobytes() == row.tobytes(), i
+        np.testing.assert_array_equal(within[i], reach)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    capacity_kwh=st.floats(0.5, 25.0),
+    charge_kw=st.floats(0.3, 12.0),
+    discharge_kw=st.none() | st.floats(0.3, 12.0),
+    reserve_soc=st.floats(0.0, 0.5),
+    efficiency=st.floats(0.7, 1.0),
+    points=st.integers(2, 40),
+)
+def test_all_rows_at_once_are_each_rows_balances_bit_for_bit(
+    capacity_kwh: float,
+    charge_kw: float,
+    discharge_kw: float | None,
+    reserve_soc: float,
+    efficiency: float,
+    points: int,
+) -> None:
+    battery = HomeBattery(capacity_kwh, charge_kw, discharge_kw, reserve_soc, efficiency)
+    assert_rows_match(*sampled_hour(battery.model(), points))
+
+
+def test_the_2022_battery_and_a_falling_row_take_the_rows_code_too() -> None:
+    """The 2022 battery's curves; and a row whose energy after the hour falls with the request
+    (not a battery's: it takes the row's code) among rows that rise, ties included."""
+    assert_rows_match(*sampled_hour(clients.sim.sdp.default_policy().battery, 33))
+    stored = np.array([0.0, 1.0, 2.0])
+    after = np.array(
+        [[0.0, 0.0, 0.5, 1.0, 1.5], [0.0, 2.0, 1.0, 1.5, 2.0], [1.0, 1.0, 2.0, 2.0, 2.0]]
+    )
+    balance = np.array([[0.0, 0.0, 0.6, 1.1, 1.7], [-1.0, 1.1, 0.0, 0.6, 1.1], [-1, -1, 0, 0, 0.0]])
+    assert_rows_match(stored, after, balance)
+    got, within = planning.grid_balances(stored, after, balance)
+    np.testing.assert_array_equal(within[0], [True, True, False])  # 2.0 is out of reach
+    assert got[0, 2] == got[0, 1] == 1.1  # out of reach: the nearest point's balance
+    assert got[2, 1] == -1.0 and got[2, 2] == 0.0
+
+
+def test_the_battery_cache_is_an_lru_bounded_in_bytes() -> None:
+    """Room for two batteries' tables: a third drops the least recently used, a reused one is not
+    rebuilt, and the default battery's are held outside the cache."""
     default = HomeBattery(6.4, 5.0)
-    served = ServedPlanner(PlannerFile(chain(), 24, 9), [0, 1, 2, 3], None, default, cache_size=2)
-    first = served.planner_for(default)
-    big, small = HomeBattery(13.5, 5.0), HomeBattery(3.3, 1.6)
-    served.planner_for(big)
-    assert served.planner_for(default) is first  # now the most recently used
+    file = PlannerFile(chain(), 24, 9)
+    one = planning.build_tables(chain(), default.model(), 9).nbytes
+    assert one == 24 * 9 * 9 * 3 * 8 + 2 * 9 * 9 * 8 + 9 * 8 + 24 * 3 * 8 + 24 * 3 * 3 * 8
+    served = ServedPlanner(file, [0, 1, 2, 3], None, default, cache_bytes=2 * one + one // 2)
+    home = served.planner_for(default)
+    big, small, third = HomeBattery(13.5, 5.0), HomeBattery(3.3, 1.6), HomeBattery(10.0, 5.0)
+    first = served.planner_for(big)
     served.planner_for(small)
-    assert served.cached_batteries == (default, small)
-    assert served.planner_for(default) is first
+    assert served.planner_for(big) is first  # now the most recently used
+    served.planner_for(third)
+    assert served.cached_batteries == (big, third)
+    assert served.cached_bytes == 2 * one
+    assert served.planner_for(big) is first
+    assert served.planner_for(default) is home
+    assert served.cached_batteries == (third, big)
+
+
+def test_a_cache_of_no_bytes_keeps_only_the_default() -> None:
+    default, other = HomeBattery(6.4, 5.0), HomeBattery(13.5, 5.0)
+    served = ServedPlanner(PlannerFile(chain(), 24, 9), [0, 1, 2, 3], None, default, cache_bytes=0)
+    assert served.planner_for(other).battery.capacity_kwh == 13.5
+    assert served.cached_batteries == () and served.cached_bytes == 0
+    assert served.planner_for(default) is served.planner_for(default)
 
 
 def test_padding_repeats_the_last_day_given() -> None:
