@@ -33,7 +33,7 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 
 from service.auth import require_admin_key, require_inference_key
-from service.errors import ERROR_CODE_HEADER, is_oip
+from service.errors import ERROR_CODE_HEADER, MODEL_ERROR, is_oip
 from service.middleware import _VALID_REQUEST_ID, UNMETERED_PATHS
 from service.protocols import v2
 from service.protocols.v1 import ActBatchRequest, ActRequest
@@ -177,7 +177,7 @@ def install_openapi(
                 if name in seen:
                     raise ValueError(f"operation id {name!r} is used twice (again on {path})")
                 seen.add(name)
-                _document_errors(operation, path)
+                _document_errors(operation, path, inference=keys.get(name) == "inference")
                 _document_request_id(operation)
                 security = _security(keys.get(name), inference_needs_key)
                 optional |= security == OPTIONAL_KEY
@@ -212,8 +212,9 @@ def _keys_by_operation(routers: Iterable[APIRouter]) -> dict[str, str]:
     return keys
 
 
-def _document_errors(operation: dict[str, Any], path: str) -> None:
-    """Replace FastAPI's 422 with the error bodies this server sends."""
+def _document_errors(operation: dict[str, Any], path: str, *, inference: bool) -> None:
+    """Replace FastAPI's 422 with the error bodies this server sends (and, for the operations
+    that run a bundle, its 503)."""
     answers = operation.setdefault("responses", {})
     answers.pop("422", None)
     if path in UNMETERED_PATHS:
@@ -238,6 +239,17 @@ def _document_errors(operation: dict[str, Any], path: str) -> None:
             "headers": dict(_ERROR_CODE),
         },
     )
+    if inference and operation.get("requestBody") is not None:
+        answers.setdefault(
+            "503",
+            {
+                "description": f"The served bundle could not answer (Chorus-Error-Code "
+                f"{MODEL_ERROR}: a graph run failed or gave a wrongly shaped output; the bundle "
+                "keeps serving other requests). Retry later or with another bundle.",
+                "content": content,
+                "headers": dict(_ERROR_CODE),
+            },
+        )
 
 
 def _document_request_id(operation: dict[str, Any]) -> None:

@@ -254,6 +254,12 @@ def test_headers_are_documented_as_they_are_sent(
             assert "X-Request-ID" in answer["headers"], (method, path, status)
             if status in ("4XX", "500"):
                 assert "Chorus-Error-Code" in answer["headers"], (method, path, status)
+    # The bundle-running operations document their 503 (model_error); a probe has none.
+    for path in ("/v1/models/{name}/act", "/v1/models/{name}/act/batch", "/v2/models/{name}/infer"):
+        unavailable = document["paths"][path]["post"]["responses"]["503"]
+        assert "model_error" in unavailable["description"]
+        assert "Chorus-Error-Code" in unavailable["headers"]
+    assert "503" not in document["paths"]["/v1/models"]["get"]["responses"]
     infer = document["paths"]["/v2/models/{name}/infer"]["post"]
     length = "Inference-Header-Content-Length"
     assert length in {p["name"] for p in infer["parameters"]}
