@@ -30,7 +30,6 @@ density, …) and evaluation tests mean and data center.
 from __future__ import annotations
 
 import copy
-import itertools
 import math
 import time
 from collections.abc import Sequence
@@ -48,7 +47,7 @@ from trainer.config import DDPGConfig
 from trainer.evaluation import MembersFn
 from trainer.member_specs import MemberSpec
 from trainer.members import OffPolicyTrainer, TrainResult, export_members
-from trainer.networks import StackedLinear, ZScore
+from trainer.networks import StackedLinear, ZScore, stacked_layers
 from trainer.replay import Batch, ReplayBuffer
 
 LAYER_NORM_EPS = 1e-5
@@ -129,9 +128,7 @@ class DeterministicActor(nn.Module):
         self.members = members
         self.normalize = ZScore(obs_dim)
         sizes = (obs_dim, *hidden_sizes)
-        self.hidden = nn.ModuleList(
-            StackedLinear(members, i, o) for i, o in itertools.pairwise(sizes)
-        )
+        self.hidden = stacked_layers(members, sizes)
         self.fc_mean = StackedLinear(members, sizes[-1], action_dim)
         self.masks = unit_masks(members, widths, hidden_sizes)
         # Stored on the module so that exports carry the scaling.
@@ -227,9 +224,7 @@ class MemberCritics(nn.Module):
         self.normalize = ZScore(obs_dim)
         sizes = (obs_dim + action_dim, *hidden)
         stacked = members * copies
-        self.hidden = nn.ModuleList(
-            StackedLinear(stacked, i, o) for i, o in itertools.pairwise(sizes)
-        )
+        self.hidden = stacked_layers(stacked, sizes)
         self.fc_q = StackedLinear(stacked, sizes[-1], 1)
         masks = unit_masks(members, widths, hidden)
         # Row k·N + n is copy k of member n (``repeat`` in forward).

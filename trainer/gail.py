@@ -29,7 +29,6 @@ KL and GAE); GAIL changes only the reward PPO maximises.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,7 +42,7 @@ from clients.sim.sdp import default_policy
 from clients.sim.vec_env import VecBatteryEnv
 from trainer.config import GAILConfig
 from trainer.members import training_buildings
-from trainer.networks import StackedLinear, ZScore
+from trainer.networks import StackedLinear, ZScore, stacked_layers
 from trainer.ppo import PPOTrainer
 
 
@@ -104,9 +103,7 @@ class StackedDiscriminator(nn.Module):
         self.normalize = ZScore(obs_dim)
         self.action_scale = action_scale
         sizes = (obs_dim + action_dim, *hidden_sizes)
-        self.hidden = nn.ModuleList(
-            StackedLinear(members, i, o) for i, o in itertools.pairwise(sizes)
-        )
+        self.hidden = stacked_layers(members, sizes)
         self.fc_logit = StackedLinear(members, sizes[-1], 1)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

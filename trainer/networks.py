@@ -60,6 +60,12 @@ class StackedLinear(nn.Module):
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight)
 
 
+def stacked_layers(members: int, sizes: Sequence[int]) -> nn.ModuleList:
+    """``members`` stacked MLP layers ``sizes[0] → sizes[1] → …`` (no activation: the caller's
+    forward applies it), initialised in order, so every network built from it seeds alike."""
+    return nn.ModuleList(StackedLinear(members, i, o) for i, o in itertools.pairwise(sizes))
+
+
 class ZScore(nn.Module):
     """z-score of raw observations with the exploration data's statistics; ignored ones read 0."""
 
@@ -108,9 +114,7 @@ class StackedActor(nn.Module):
         self.members = members
         self.normalize = ZScore(obs_dim)
         sizes = (obs_dim, *hidden_sizes)
-        self.hidden = nn.ModuleList(
-            StackedLinear(members, i, o) for i, o in itertools.pairwise(sizes)
-        )
+        self.hidden = stacked_layers(members, sizes)
         self.fc_mean = StackedLinear(members, sizes[-1], action_dim)
         self.fc_log_std = StackedLinear(members, sizes[-1], action_dim)
         # Stored on the module so that exports carry the scaling (action_bias is 0 for [-1, 1]).

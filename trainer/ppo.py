@@ -26,7 +26,6 @@ are those of the pre-tanh Gaussians, computed on the stored pre-tanh samples x.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import time
 from dataclasses import dataclass
@@ -42,7 +41,13 @@ from trainer.config import PPOConfig
 from trainer.evaluation import MembersFn
 from trainer.export import stacked_weights
 from trainer.members import MemberTrainer, TrainResult, export_members
-from trainer.networks import StackedActor, StackedLinear, ZScore, ensemble_members_fn
+from trainer.networks import (
+    StackedActor,
+    StackedLinear,
+    ZScore,
+    ensemble_members_fn,
+    stacked_layers,
+)
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 ADVANTAGE_STD_FLOOR = 1e-8
@@ -61,9 +66,7 @@ class StackedValue(nn.Module):
         super().__init__()
         self.normalize = ZScore(obs_dim)
         sizes = (obs_dim, *hidden_sizes)
-        self.hidden = nn.ModuleList(
-            StackedLinear(members, i, o) for i, o in itertools.pairwise(sizes)
-        )
+        self.hidden = stacked_layers(members, sizes)
         self.fc_value = StackedLinear(members, sizes[-1], 1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

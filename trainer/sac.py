@@ -23,7 +23,6 @@ adds the shared buffer and the update schedule, checkpointed as its ``extra`` st
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from pathlib import Path
@@ -41,7 +40,13 @@ from trainer.config import SACConfig, config_from_dict
 from trainer.evaluation import MembersFn
 from trainer.export import export_bundle
 from trainer.members import OffPolicyTrainer, TrainResult
-from trainer.networks import StackedActor, StackedLinear, ZScore, ensemble_members_fn
+from trainer.networks import (
+    StackedActor,
+    StackedLinear,
+    ZScore,
+    ensemble_members_fn,
+    stacked_layers,
+)
 from trainer.replay import Batch, ReplayBuffer
 
 
@@ -62,7 +67,7 @@ class TwinQCritic(nn.Module):
         super().__init__()
         self.normalize = ZScore(obs_dim)
         sizes = (obs_dim + action_dim, *hidden_sizes)
-        self.hidden = nn.ModuleList(StackedLinear(2, i, o) for i, o in itertools.pairwise(sizes))
+        self.hidden = stacked_layers(2, sizes)
         self.fc_q = StackedLinear(2, sizes[-1], 1)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
