@@ -59,25 +59,8 @@ def price_following_bundle(out: Path, gain: float = PRICE_GAIN) -> Path:
     first = np.zeros((2, obs_dim, 2))
     first[:, price] = [1.0, -1.0]
     head = np.array([[[-gain], [gain]], [[gain], [-gain]]])
-    weights = StackedActorWeights(
-        obs_mean=mean,
-        obs_std=std,
-        hidden=[(first, np.zeros((2, 2)))],
-        mean_head=(head, np.zeros((2, 1))),
-        log_std_head=None,
-        action_scale=np.array([0.5]),
-        action_bias=np.array([0.0]),
-    )
-    return write_bundle(
-        out,
-        weights,
-        name=out.name,
-        version="test.1",
-        observation={"names": list(OBSERVATION_NAMES), "units": list(OBSERVATION_UNITS)},
-        action=ACTION_SPEC,
-        members=[{"algorithm": "price_rule", "seed": s, "stochastic": False} for s in (0, 1)],
-        default_strategy="mean",
-        training={"buildings": list(FOLDS[0])},
+    return _two_member_bundle(
+        out, "price_rule", mean, std, [(first, np.zeros((2, 2)))], (head, np.zeros((2, 1)))
     )
 
 
@@ -85,11 +68,30 @@ def constant_members_bundle(out: Path, level: float = 0.9) -> Path:
     """Member 0 always charges, member 1 always discharges: a = ±0.5·tanh(atanh(level))."""
     obs_dim = len(OBSERVATION_NAMES)
     pre_tanh = float(np.arctanh(level))
+    return _two_member_bundle(
+        out,
+        "constant",
+        np.zeros(obs_dim),
+        np.ones(obs_dim),
+        [(np.zeros((2, obs_dim, 1)), np.zeros((2, 1)))],
+        (np.zeros((2, 1, 1)), np.array([[pre_tanh], [-pre_tanh]])),
+    )
+
+
+def _two_member_bundle(
+    out: Path,
+    algorithm: str,
+    obs_mean: np.ndarray,
+    obs_std: np.ndarray,
+    hidden: list[tuple[np.ndarray, np.ndarray]],
+    mean_head: tuple[np.ndarray, np.ndarray],
+) -> Path:
+    """A deterministic two-member bundle (actions ±0.5·tanh(·)) of the given hand-set weights."""
     weights = StackedActorWeights(
-        obs_mean=np.zeros(obs_dim),
-        obs_std=np.ones(obs_dim),
-        hidden=[(np.zeros((2, obs_dim, 1)), np.zeros((2, 1)))],
-        mean_head=(np.zeros((2, 1, 1)), np.array([[pre_tanh], [-pre_tanh]])),
+        obs_mean=obs_mean,
+        obs_std=obs_std,
+        hidden=hidden,
+        mean_head=mean_head,
         log_std_head=None,
         action_scale=np.array([0.5]),
         action_bias=np.array([0.0]),
@@ -101,7 +103,7 @@ def constant_members_bundle(out: Path, level: float = 0.9) -> Path:
         version="test.1",
         observation={"names": list(OBSERVATION_NAMES), "units": list(OBSERVATION_UNITS)},
         action=ACTION_SPEC,
-        members=[{"algorithm": "constant", "seed": s, "stochastic": False} for s in (0, 1)],
+        members=[{"algorithm": algorithm, "seed": s, "stochastic": False} for s in (0, 1)],
         default_strategy="mean",
         training={"buildings": list(FOLDS[0])},
     )
