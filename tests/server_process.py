@@ -14,7 +14,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,32 +73,43 @@ class ServerProcess:
 
 
 @contextmanager
-def serve_process(log_path: Path, env: dict[str, str], *args: str) -> Iterator[ServerProcess]:
+def serve_process(
+    log_path: Path,
+    env: Mapping[str, str],
+    *args: str,
+    entry: Sequence[str] = ("-c", SERVE),
+    preexec_fn: Callable[[], None] | None = None,
+    ready_path: str = "/healthz",
+) -> Iterator[ServerProcess]:
     """Run ``chorus serve --port <free> *args`` with ``CHORUS_*`` variables ``env``.
 
-    Yields once ``/healthz`` answers; on exit the process is stopped (SIGTERM, then SIGKILL).
+    ``entry``: the interpreter arguments that run ``chorus serve`` (``("-m", "chorus.cli",
+    "serve")``: the whole ``chorus`` command, as its console script runs it). Yields once
+    ``ready_path`` answers 200 (``/readyz``: once the bundles are loaded too); on exit the
+    process is stopped (SIGTERM, then SIGKILL).
     """
     port = free_port()
     with log_path.open("wb") as log:
         process = subprocess.Popen(
-            [sys.executable, "-c", SERVE, "--port", str(port), *args],
+            [sys.executable, *entry, "--port", str(port), *args],
             stdout=subprocess.DEVNULL,
             stderr=log,
             env={**os.environ, "OMP_NUM_THREADS": "1", **env},
+            preexec_fn=preexec_fn,
         )
     server = ServerProcess(process, f"http://127.0.0.1:{port}", log_path)
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
             if process.poll() is not None:
-                raise AssertionError(f"server exited during startup: {server.log()}")
+                raise AssertionError(f"server exited during startup: {server.log()[-3000:]}")
             try:
-                if httpx.get(f"{server.url}/healthz", timeout=1.0).status_code == 200:
+                if httpx.get(f"{server.url}{ready_path}", timeout=1.0).status_code == 200:
                     break
             except httpx.TransportError:
                 pass
             if time.monotonic() > deadline:
-                raise AssertionError(f"server did not answer /healthz: {server.log()}")
+                raise AssertionError(f"server did not answer {ready_path}: {server.log()[-3000:]}")
             time.sleep(0.1)
         yield server
     finally:

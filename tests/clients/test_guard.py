@@ -8,7 +8,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -25,13 +24,12 @@ from clients.sim.citylearn_data import NUM_BUILDINGS, OBSERVATION_NAMES, load_bu
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
 from tests import REPO_ROOT
+from tests.server_process import serve_process
 
 pytest.register_assert_rewrite("tests.service_fixtures")
 from tests.service_fixtures import (  # noqa: E402
     build_test_bundle,
-    free_port,
     running_server,
-    stop_process,
 )
 
 LOAD, SOLAR = OBSERVATION_NAMES.index(LOAD_NAME), OBSERVATION_NAMES.index(SOLAR_NAME)
@@ -39,7 +37,6 @@ HOUR = OBSERVATION_NAMES.index("hour")
 SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
 NO_RETRY = RetryPolicy(max_attempts=1)
 DEFAULT_REPO = REPO_ROOT / "service" / "models"
-SERVER_START_TIMEOUT_SECONDS = 60.0
 CHORUS = (sys.executable, "-m", "chorus.cli")
 """The `chorus` command (the console script's entry point), in this interpreter."""
 DRIVEN_BUILDINGS = (7, 14)
@@ -288,35 +285,16 @@ def test_controller_refuses_rows_the_guard_cannot_read(refused_url: str) -> None
 
 
 @pytest.fixture(scope="module")
-def chorus_serve() -> Iterator[str]:
+def chorus_serve(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """`chorus serve` in its own process over the embedded model repository."""
     if not (DEFAULT_REPO / "default" / "manifest.json").exists():
         pytest.skip("the embedded default bundle is not in this checkout")
-    import httpx
-
-    port = free_port()
-    argv = [*CHORUS, "serve", "--port", str(port), "--model-dir", str(DEFAULT_REPO)]
-    proc = subprocess.Popen(
-        [*argv, "--log-level", "warning"],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(int(SERVER_START_TIMEOUT_SECONDS / 0.1)):
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert proc.poll() is None, "chorus serve exited during startup"
-            time.sleep(0.1)
-        else:
-            pytest.fail("chorus serve did not become ready")
-        yield url
-    finally:
-        stop_process(proc)
+    log = tmp_path_factory.mktemp("chorus_serve") / "serve.log"
+    args = ("--model-dir", str(DEFAULT_REPO), "--log-level", "warning")
+    with serve_process(
+        log, {}, *args, entry=(*CHORUS[1:], "serve"), ready_path="/readyz"
+    ) as server:
+        yield server.url
 
 
 def _chorus_drive(url: str, *options: str) -> list[dict[str, object]]:

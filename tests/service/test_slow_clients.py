@@ -7,11 +7,9 @@ of any size and never times out a connection that has not yet been answered.
 from __future__ import annotations
 
 import json
-import os
 import resource
 import socket
-import subprocess
-import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import ExitStack, contextmanager
@@ -20,10 +18,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.server_process import SERVE
-from tests.service_fixtures import build_test_bundle, free_port, stop_process
+from tests.server_process import SERVE, serve_process
+from tests.service_fixtures import build_test_bundle
 
-START_TIMEOUT_S = 60.0
 REQUEST_TIMEOUT_S = 1.0
 """CHORUS_REQUEST_TIMEOUT_S of the servers here: short, so the tests wait little."""
 MAX_HEADER_BYTES = 8192
@@ -38,35 +35,20 @@ def chorus_serve(
     preexec_fn: Callable[[], None] | None = None,
     entry: tuple[str, ...] = ("-c", SERVE),
 ) -> Iterator[str]:
-    """A real ``chorus serve --port P *args`` on 127.0.0.1; yields its URL once /healthz answers.
-
-    ``entry``: the interpreter arguments that run ``chorus serve`` (``("-m", "chorus.cli",
-    "serve")``: the whole ``chorus`` command, as its console script runs it).
-    """
-    port = free_port()
-    process = subprocess.Popen(
-        [sys.executable, *entry, "--port", str(port), *args],
-        env={**os.environ, "OMP_NUM_THREADS": "1", "CHORUS_ACCESS_LOG": "false", **env},
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-        preexec_fn=preexec_fn,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            if process.poll() is not None or time.monotonic() > deadline:
-                raise AssertionError(f"server did not start: {process.communicate()[1][-3000:]}")
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            time.sleep(0.1)
-        yield url
-    finally:
-        stop_process(process)  # type: ignore[arg-type]
+    """A real ``chorus serve --port P *args`` on 127.0.0.1; yields its URL once /readyz answers
+    (`tests.server_process.serve_process`, its log in a temporary file)."""
+    with (
+        tempfile.TemporaryDirectory() as scratch,
+        serve_process(
+            Path(scratch) / "serve.log",
+            {"CHORUS_ACCESS_LOG": "false", **env},
+            *args,
+            entry=entry,
+            preexec_fn=preexec_fn,
+            ready_path="/readyz",
+        ) as server,
+    ):
+        yield server.url
 
 
 @pytest.fixture(scope="module")
