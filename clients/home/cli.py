@@ -21,6 +21,7 @@ from clients.cli_options import (
     controller_config,
     server_url,
 )
+from clients.controller import ControllerConfig
 
 BRIDGE_EXTRA = "pip install 'chorus-ensembles[bridge]'"
 MAX_PASSWORD_CHARS = 4096
@@ -137,6 +138,8 @@ def register(sub: Any) -> None:
         help="bearer key for the server (default: $CHORUS_API_KEY)",
     )
     add_controller_options(server)
+    # None: chosen by the readings' format once the options are read (`_default_model`).
+    server.set_defaults(model=None)
     home = parser.add_argument_group("home")
     home.add_argument(
         "--profile",
@@ -180,6 +183,16 @@ def register(sub: Any) -> None:
     parser.set_defaults(func=run)
 
 
+HOME_DEFAULT_MODEL = "home"
+"""The bundle a home-contract home is served by when ``--model`` is not given (design §5.8)."""
+
+
+def _default_model(args: argparse.Namespace) -> str:
+    """``--model``'s default: the home default for a ``--profile`` home (it sends the home
+    contract), else the controller's default, the 28-observation bundle."""
+    return HOME_DEFAULT_MODEL if args.profile is not None else ControllerConfig().model
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the bridge until SIGINT/SIGTERM (or `--hours`); 2 for bad arguments, 1 without paho."""
     try:
@@ -188,6 +201,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"chorus bridge mqtt needs paho-mqtt ({exc}): {BRIDGE_EXTRA}", file=sys.stderr)
         return 1
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr)
+    if args.model is None:
+        args.model = _default_model(args)
     try:
         bridge, broker = _build(args, mqtt_bridge)
     except ValueError as exc:

@@ -297,3 +297,23 @@ def test_chorus_bridge_with_a_profile_serves_a_minimal_home_over_mqtt(tmp_path: 
     text = log.read_text()
     assert "model 'sdp' reads the reading fields load_kwh, pv_kwh, soc" in text, text[-3000:]
     assert "planner made for" not in text
+
+
+@pytest.mark.parametrize(
+    ("options", "model"),
+    [
+        (["--profile", "home.json"], "home"),  # the home contract: the home default
+        (["--profile", "home.json", "--model", "sdp"], "sdp"),
+        ([], "default"),  # the 28-observation format: the research default
+        (["--model", "pooled"], "pooled"),
+    ],
+)
+def test_the_bridge_serves_a_profile_home_with_the_home_default_unless_told(
+    options: list[str], model: str
+) -> None:
+    from chorus.cli import build_parser
+    from clients.home.cli import _default_model
+
+    base = ["bridge", "mqtt", "--broker", "mqtt://127.0.0.1:9", "--home", "h1"]
+    args = build_parser().parse_args([*base, *options])
+    assert (args.model if args.model is not None else _default_model(args)) == model
