@@ -37,7 +37,7 @@ from clients.retry import (
     late_answer_error,
     transport_error,
 )
-from clients.transport import DeadlineTransport, deadline
+from clients.transport import DeadlineTransport, deadline, environment_mounts
 from clients.wire import (
     REQUEST_ID_HEADER,
     Context,
@@ -162,7 +162,8 @@ class ChorusClient(_ClientBase):
         seed: seeds the backoff jitter, for reproducible tests.
         transport: optional httpx transport; the default, `clients.transport.DeadlineTransport`,
             ends every socket operation at the call's deadline (another transport keeps only
-            httpx's per-read timeouts before the body).
+            httpx's per-read timeouts before the body) and goes through the proxies of
+            ``HTTP_PROXY`` / ``HTTPS_PROXY`` / ``ALL_PROXY`` but ``NO_PROXY``'s hosts, as httpx.
         max_response_bytes: the longest answer read; a longer one raises `ResponseTooLargeError`.
 
     Every call takes `deadline_seconds`, a limit on the whole call (attempts, backoffs and the
@@ -195,6 +196,8 @@ class ChorusClient(_ClientBase):
             headers=self._headers,
             timeout=self._timeout,
             transport=DeadlineTransport() if transport is None else transport,
+            # httpx reads the proxy variables only for transports it makes itself.
+            mounts=environment_mounts() if transport is None else None,
         )
 
     def __enter__(self) -> ChorusClient:

@@ -20,9 +20,11 @@ builds one in every run), and pyproject.toml bounds httpx below its next minor r
 
 from __future__ import annotations
 
+import ipaddress
 import ssl
 import time
 import typing
+import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
@@ -115,21 +117,57 @@ class _DeadlineBackend(httpcore.NetworkBackend):
 
 
 class DeadlineTransport(httpx.HTTPTransport):
-    """`httpx.HTTPTransport` (default TLS verification and connection limits) whose sockets obey
-    `deadline`. Like any transport handed to httpx, it reads no proxy variables."""
+    """`httpx.HTTPTransport` (default TLS verification and connection limits, through ``proxy``
+    when given) whose sockets obey `deadline`. Like any transport handed to httpx, it reads no
+    proxy variables itself: `environment_mounts` gives the client the proxies httpx would use."""
 
-    def __init__(self, *, limits: httpx.Limits | None = None) -> None:
+    def __init__(
+        self, *, limits: httpx.Limits | None = None, proxy: str | httpx.Proxy | None = None
+    ) -> None:
         limits = limits or httpx.Limits(max_connections=100, max_keepalive_connections=20)
-        super().__init__(limits=limits)
-        if not isinstance(getattr(self, "_pool", None), httpcore.ConnectionPool):
+        super().__init__(limits=limits, proxy=proxy)
+        pool = getattr(self, "_pool", None)
+        if not (
+            isinstance(pool, httpcore.ConnectionPool)
+            and isinstance(getattr(pool, "_network_backend", None), httpcore.NetworkBackend)
+        ):
             raise RuntimeError(
                 f"httpx {httpx.__version__}'s HTTPTransport no longer keeps its httpcore pool in "
-                "`_pool`: clients.transport must be updated for this httpx"
+                "`_pool` (or the pool its backend in `_network_backend`): clients.transport "
+                "must be updated for this httpx"
             )
-        self._pool = httpcore.ConnectionPool(
-            ssl_context=httpx.create_ssl_context(),
-            max_connections=limits.max_connections,
-            max_keepalive_connections=limits.max_keepalive_connections,
-            keepalive_expiry=limits.keepalive_expiry,
-            network_backend=_DeadlineBackend(),
-        )
+        # The pool (direct, or through an HTTP or SOCKS proxy) opens every connection with it.
+        pool._network_backend = _DeadlineBackend()
+
+
+def environment_mounts(
+    limits: httpx.Limits | None = None,
+) -> dict[str, DeadlineTransport | None]:
+    """The client's ``mounts`` for the proxy variables (``HTTP_PROXY``, ``HTTPS_PROXY``,
+    ``ALL_PROXY``, ``NO_PROXY``), as httpx reads them when it makes its own transport: a
+    `DeadlineTransport` through the proxy per scheme, None (the client's own transport) for
+    each ``NO_PROXY`` host; ``NO_PROXY=*`` turns every proxy off."""
+    found = urllib.request.getproxies()
+    mounts: dict[str, DeadlineTransport | None] = {}
+    for scheme in ("http", "https", "all"):
+        if url := found.get(scheme):
+            proxy = url if "://" in url else f"http://{url}"
+            mounts[f"{scheme}://"] = DeadlineTransport(limits=limits, proxy=proxy)
+    for host in (name.strip() for name in found.get("no", "").split(",")):
+        if host == "*":
+            return {}
+        if host:
+            mounts[_no_proxy_pattern(host)] = None
+    return mounts
+
+
+def _no_proxy_pattern(host: str) -> str:
+    """httpx's URL pattern of one ``NO_PROXY`` entry (curl's rules: a name covers its
+    subdomains, an address or ``localhost`` only itself)."""
+    if "://" in host:
+        return host
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        return f"all://{host}" if host.lower() == "localhost" else f"all://*{host}"
+    return f"all://[{host}]" if address.version == 6 else f"all://{host}"
