@@ -31,6 +31,9 @@ problem over the prices of the next H hours:
 * **the prices** ``import_price`` / ``export_price`` ``[E, L]``, L ≥ H, from the hour acted on:
   what a home knows (day-ahead tariffs publish 12–36 h) padded by its caller (a declared tariff,
   or the last known day repeated); hours beyond H count only in τ;
+* **carbon**, optional: a home that prices carbon at λ per kg and knows the grid's intensity cₖ
+  plans with pₖ + λ·cₖ as its import price (`carbon_priced`; exports do not offset carbon), τ
+  included; without an intensity the prices are used as given, bit for bit;
 * **the decision** at the home's own stored energy (off the grid) weighs what
   `SdpPolicy.__call__` weighs: ``ACTION_GRID_POINTS`` requests over the battery's limits and −y for
   each quantile y of the next deficit (the kinks of the expected cost), each through
@@ -662,6 +665,31 @@ class HomeBattery:
         )
 
 
+def carbon_priced(
+    import_price: FloatArray, carbon_kg_per_kwh: FloatArray, carbon_price_per_kg: float
+) -> FloatArray:
+    """What a kWh imported costs the home when carbon has a price: pₖ + λ·cₖ per hour.
+
+    Only imports are charged carbon (`clients.sim.costs.hourly_costs`: an export does not offset
+    the grid's emissions), so the export credit stays as it is, and the planner, linear in the
+    import price, then minimises Σ (pₖ + λ·cₖ)·import − qₖ·export exactly.
+
+    Raises:
+        ValueError: the shapes differ, or an intensity or λ is negative or not finite.
+    """
+    if carbon_kg_per_kwh.shape != import_price.shape:
+        raise ValueError(
+            f"carbon_kg_per_kwh {carbon_kg_per_kwh.shape} must match the import prices "
+            f"{import_price.shape}"
+        )
+    if not (np.isfinite(carbon_kg_per_kwh).all() and np.all(carbon_kg_per_kwh >= 0.0)):
+        raise ValueError("carbon_kg_per_kwh must be finite and >= 0")
+    if not (np.isfinite(carbon_price_per_kg) and carbon_price_per_kg >= 0.0):
+        raise ValueError(f"carbon_price_per_kg must be finite and >= 0, got {carbon_price_per_kg}")
+    result: FloatArray = import_price + carbon_price_per_kg * carbon_kg_per_kwh
+    return result
+
+
 @dataclass(frozen=True)
 class HomeContext:
     """One home's prices and battery (a request's ``context``, docs/design.md §3)."""
@@ -672,6 +700,19 @@ class HomeContext:
     """[L' ≥ 1]: the export credit per kWh likewise; None: 0."""
     battery: HomeBattery | None = None
     """None: the bundle's default battery."""
+    carbon_kg_per_kwh: FloatArray | None = None
+    """[L'' ≥ 1]: the grid's carbon intensity likewise; None: carbon is not priced."""
+    carbon_price_per_kg: float = 0.0
+    """λ, what the home values a kg of CO₂ at, in the prices' currency (with the intensity)."""
+
+    def import_cost_per_kwh(self, hours: int) -> FloatArray:
+        """[hours]: the import price padded (`padded_prices`), plus λ × the padded intensity
+        (`carbon_priced`) when an intensity is given; without one, the padded price itself."""
+        imports = padded_prices(np.asarray(self.import_prices, np.float64), hours)
+        if self.carbon_kg_per_kwh is None:
+            return imports
+        carbon = padded_prices(np.asarray(self.carbon_kg_per_kwh, np.float64), hours)
+        return carbon_priced(imports, carbon, self.carbon_price_per_kg)
 
 
 class ServedPlanner:
@@ -782,7 +823,13 @@ class ServedPlanner:
             price = float(observations[row, self._price_column])
             return np.full(horizon, price), np.zeros(horizon)
         given = home.export_prices
-        hours = max(horizon, len(home.import_prices), 0 if given is None else len(given))
-        imports = padded_prices(np.asarray(home.import_prices, np.float64), hours)
+        carbon = home.carbon_kg_per_kwh
+        hours = max(
+            horizon,
+            len(home.import_prices),
+            0 if given is None else len(given),
+            0 if carbon is None else len(carbon),
+        )
+        imports = home.import_cost_per_kwh(hours)
         exports = np.zeros(hours) if given is None else padded_prices(given, hours)
         return imports, exports

@@ -22,9 +22,17 @@ from service.errors import INVALID_REQUEST, ServiceError
 MAX_PRICE_HOURS = 72
 """Most prices a context may give per series: 48 planned hours and a day beyond (day-ahead
 tariffs publish 12–36 h)."""
-CONTEXT_FIELDS = ("import_prices", "export_prices", "battery")
+CONTEXT_FIELDS = (
+    "import_prices",
+    "export_prices",
+    "battery",
+    "carbon_kg_per_kwh",
+    "carbon_price_per_kg",
+)
 _LARGEST_PRICE = 1e12
 """A price beyond this is a unit mistake (and integers beyond a float's range are refused)."""
+_LARGEST_INTENSITY_KG = 10.0
+"""kg CO₂ per kWh: coal is about 1; beyond 10 it is g/kWh sent as kg."""
 
 
 def invalid(message: str) -> ServiceError:
@@ -73,7 +81,7 @@ def _home_context(value: Any, field: str) -> HomeContext:
             f"{field}.import_prices is required: the import price per kWh of the hour acted on "
             "and of the hours after it"
         )
-    for name in ("export_prices", "battery"):
+    for name in CONTEXT_FIELDS[1:]:
         if name in value and value[name] is None:
             raise invalid(f"{field}.{name} is null; leave it out for the default")
     imports = _prices(value["import_prices"], f"{field}.import_prices")
@@ -83,20 +91,57 @@ def _home_context(value: Any, field: str) -> HomeContext:
     battery = None
     if "battery" in value:
         battery = _battery(value["battery"], f"{field}.battery")
-    return HomeContext(imports, exports, battery)
+    carbon, carbon_price = _carbon(value, field)
+    return HomeContext(imports, exports, battery, carbon, carbon_price)
 
 
-def _prices(value: Any, field: str) -> np.ndarray:
+def _carbon(value: dict[str, Any], field: str) -> tuple[np.ndarray | None, float]:
+    """The intensity series and λ: both or neither (one alone plans nothing different)."""
+    given = [name in value for name in ("carbon_kg_per_kwh", "carbon_price_per_kg")]
+    if not any(given):
+        return None, 0.0
+    if not all(given):
+        missing = "carbon_price_per_kg" if given[0] else "carbon_kg_per_kwh"
+        raise invalid(
+            f"{field}.{missing} is required with the other carbon field: the grid's intensity "
+            "(kg per kWh, hour by hour) and what the home values a kg at come together"
+        )
+    series = value["carbon_kg_per_kwh"]
+    where = f"{field}.carbon_kg_per_kwh"
+    unit = "kg per kWh, hour by hour"
+    carbon = _numbers(series, where, unit, "intensity", _LARGEST_PRICE)
+    for index, number in enumerate(series):
+        if not 0.0 <= number <= _LARGEST_INTENSITY_KG:  # g per kWh sent as kg, or negative
+            raise invalid(
+                f"{where}[{index}] = {number!r} is not an intensity in kg per kWh "
+                f"(0 to {_LARGEST_INTENSITY_KG:g}; g per kWh / 1000)"
+            )
+    price = value["carbon_price_per_kg"]
+    where = f"{field}.carbon_price_per_kg"
+    if type(price) not in (int, float):
+        raise invalid(f"{where} must be a number (per kg of CO2, in the prices' currency)")
+    if not (0.0 <= price <= _LARGEST_PRICE and math.isfinite(price)):
+        raise invalid(f"{where} = {price!r} must be a finite price >= 0")
+    return carbon, float(price)
+
+
+def _numbers(value: Any, field: str, unit: str, noun: str, largest: float) -> np.ndarray:
+    """A non-empty list of at most `MAX_PRICE_HOURS` finite numbers, none beyond ± `largest`."""
     if not isinstance(value, list) or not value:
-        raise invalid(f"{field} must be a non-empty list of numbers (per kWh, hour by hour)")
+        raise invalid(f"{field} must be a non-empty list of numbers ({unit})")
     if len(value) > MAX_PRICE_HOURS:
         raise invalid(f"{field} has {len(value)} values; the most is {MAX_PRICE_HOURS}")
     for index, number in enumerate(value):
         if type(number) not in (int, float):
             raise invalid(f"{field}[{index}] must be a number")
-        if not (math.isfinite(number) and abs(number) <= _LARGEST_PRICE):
-            raise invalid(f"{field}[{index}] = {number!r} is not a finite price")
+        # The bound first: math.isfinite raises on an int beyond a float's range; NaN fails it.
+        if not (abs(number) <= largest and math.isfinite(number)):
+            raise invalid(f"{field}[{index}] = {number!r} is not a finite {noun}")
     return np.array(value, dtype=np.float64)
+
+
+def _prices(value: Any, field: str) -> np.ndarray:
+    return _numbers(value, field, "per kWh, hour by hour", "price", _LARGEST_PRICE)
 
 
 def _battery(value: Any, field: str) -> HomeBattery:

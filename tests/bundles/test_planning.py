@@ -47,3 +47,42 @@ def test_padding_repeats_the_last_day_given() -> None:
     given = np.arange(30.0)
     np.testing.assert_array_equal(planning.padded_prices(given, 33), np.r_[given, 6.0, 7.0, 8.0])
     np.testing.assert_array_equal(planning.padded_prices(np.array([2.0]), 3), [2.0, 2.0, 2.0])
+
+
+def test_carbon_priced_adds_lambda_times_intensity_to_imports_only() -> None:
+    """0.20 + 0.5·0.4 = 0.40 and 0.10 + 0.5·0.1 = 0.15; λ or an intensity below 0 is refused."""
+    imports, carbon = np.array([0.20, 0.10]), np.array([0.4, 0.1])
+    np.testing.assert_allclose(planning.carbon_priced(imports, carbon, 0.5), [0.40, 0.15])
+    with pytest.raises(ValueError, match="carbon_price_per_kg must be finite and >= 0"):
+        planning.carbon_priced(imports, carbon, -0.1)
+    with pytest.raises(ValueError, match="carbon_kg_per_kwh must be finite and >= 0"):
+        planning.carbon_priced(imports, -carbon, 0.5)
+    with pytest.raises(ValueError, match="must match the import prices"):
+        planning.carbon_priced(imports, carbon[:1], 0.5)
+
+
+def test_a_context_with_carbon_plans_as_one_with_the_carbon_priced_import() -> None:
+    """Served with an intensity (padded like the prices) and λ, a row's action is that of the
+    same row given p + λ·c as its import price; without carbon, the import price as given."""
+    served = ServedPlanner(PlannerFile(chain(), 24, 9), [0, 1, 2, 3], None, HomeBattery(6.4, 5.0))
+    rng = np.random.default_rng(1)
+    obs = np.column_stack(
+        [rng.integers(1, 25, 6), rng.uniform(0, 3, 6), rng.uniform(0, 2, 6), rng.uniform(0, 1, 6)]
+    )
+    prices, exports = rng.uniform(0.05, 0.4, 30), np.full(30, 0.03)
+    carbon = rng.uniform(0.1, 0.5, 20)  # shorter: padded by its own last day
+    with_carbon = planning.HomeContext(prices, exports, None, carbon, 0.3)
+    folded = planning.HomeContext(prices + 0.3 * planning.padded_prices(carbon, 30), exports, None)
+    np.testing.assert_array_equal(
+        served.actions(obs, [with_carbon] * 6), served.actions(obs, [folded] * 6)
+    )
+    assert not np.array_equal(
+        served.actions(obs, [with_carbon] * 6),
+        served.actions(obs, [planning.HomeContext(prices, exports)] * 6),
+    )
+    np.testing.assert_array_equal(
+        with_carbon.import_cost_per_kwh(30), prices + 0.3 * planning.padded_prices(carbon, 30)
+    )
+    np.testing.assert_array_equal(
+        planning.HomeContext(prices).import_cost_per_kwh(33), planning.padded_prices(prices, 33)
+    )

@@ -126,6 +126,20 @@ def test_a_bigger_battery_stores_more_over_http(client: httpx.Client) -> None:
     assert big == pytest.approx(8.0, abs=1e-5)
 
 
+def test_a_carbon_price_moves_the_charge_to_the_clean_hour_over_http(client: httpx.Client) -> None:
+    """A flat 0.25 import price, empty at 5:00: nothing to gain, so it idles. With the grid at
+    0.1 kg/kWh now and 0.5 after, priced at 1 per kg, a kWh costs 0.35 now and 0.75 later: it
+    charges all its 5 kW allow. At λ = 0 the intensity changes nothing."""
+    obs = observation(5, 1.0, 0.0, 0.0)
+    flat = [0.25] * 24
+    assert served_kwh(client, obs, {"import_prices": flat}, 6.4) == 0.0
+    carbon = [0.1] + [0.5] * 23
+    priced = {"import_prices": flat, "carbon_kg_per_kwh": carbon, "carbon_price_per_kg": 1.0}
+    assert served_kwh(client, obs, priced, 6.4) == pytest.approx(5.0, abs=1e-5)
+    free = {"import_prices": flat, "carbon_kg_per_kwh": carbon, "carbon_price_per_kg": 0}
+    assert served_kwh(client, obs, free, 6.4) == 0.0
+
+
 def test_one_price_is_padded_and_no_context_plans_with_the_observed_price(
     client: httpx.Client,
 ) -> None:
@@ -173,6 +187,43 @@ BAD_CONTEXTS: list[tuple[Any, str]] = [
         "context.battery.charge_kw",
     ),
     ({"import_prices": [0.1], "battery": None}, "context.battery is null"),
+    ({"import_prices": [10**400]}, r"context.import_prices\[0\] = \d+ is not a finite price"),
+    (
+        {"import_prices": [0.1], "carbon_kg_per_kwh": [0.2]},
+        "context.carbon_price_per_kg is required with the other carbon field",
+    ),
+    (
+        {"import_prices": [0.1], "carbon_price_per_kg": 0.1},
+        "context.carbon_kg_per_kwh is required with the other carbon field",
+    ),
+    (
+        {"import_prices": [0.1], "carbon_kg_per_kwh": [0.2, -0.1], "carbon_price_per_kg": 0.1},
+        r"context.carbon_kg_per_kwh\[1\] = -0.1 is not an intensity in kg per kWh",
+    ),
+    (
+        {"import_prices": [0.1], "carbon_kg_per_kwh": [450.0], "carbon_price_per_kg": 0.1},
+        r"context.carbon_kg_per_kwh\[0\] = 450.0 is not an intensity .*g per kWh / 1000",
+    ),
+    (
+        {"import_prices": [0.1], "carbon_kg_per_kwh": [], "carbon_price_per_kg": 0.1},
+        "context.carbon_kg_per_kwh must be a non-empty list of numbers",
+    ),
+    (
+        {"import_prices": [0.1], "carbon_kg_per_kwh": [0.2], "carbon_price_per_kg": "0.1"},
+        "context.carbon_price_per_kg must be a number",
+    ),
+    (
+        {"import_prices": [0.1], "carbon_kg_per_kwh": [0.2], "carbon_price_per_kg": -1.0},
+        "context.carbon_price_per_kg = -1.0 must be a finite price >= 0",
+    ),
+    (
+        {"import_prices": [0.1], "carbon_kg_per_kwh": [0.2], "carbon_price_per_kg": 10**400},
+        "context.carbon_price_per_kg = \\d+ must be a finite price >= 0",
+    ),
+    (
+        {"import_prices": [0.1], "carbon_kg_per_kwh": None, "carbon_price_per_kg": 0.1},
+        "context.carbon_kg_per_kwh is null",
+    ),
     ([{"import_prices": [0.1]}], "context must be an object"),
 ]
 
