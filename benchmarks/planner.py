@@ -449,11 +449,38 @@ def serve(repeats: int) -> None:
     print(f"load average after: {os.getloadavg()[0]:.2f}")
 
 
+def carbon() -> None:
+    """The price planner in `citylearn2022` on fold 1's targets over the test split, carbon
+    ignored, priced with the intensity by persistence, and priced with it known ahead."""
+    from clients.sim.costs import world_score, world_scores
+    from clients.sim.oracle import savings_share, world_bounds
+    from clients.sim.worlds import CITYLEARN_2022
+    from tools.world_zoo import CARBON_AHEAD, price_planner_factory
+
+    homes = list(targets(1))
+    price = CITYLEARN_2022.carbon_price_per_kg()
+    print(f"carbon price λ = {price:.4f} $/kg (ΣC^noop_price / ΣC^noop_emission, fold 1's sources")
+    print("1-5, train split); citylearn2022, fold 1's targets, test split\n")
+    bound = world_bounds(CITYLEARN_2022, homes, "test").set_score
+    print(
+        f"| carbon ahead | score % | share of achievable savings | worst home % | "
+        f"(bound {bound:.2%}) |"
+    )
+    print("|---|---|---|---|---|")
+    for mode in CARBON_AHEAD:
+        env = CITYLEARN_2022.env("test", homes)
+        costs = run_policy(env, price_planner_factory(mode)(env))
+        score = world_score(costs, emissions=True)
+        worst = float(world_scores(costs, emissions=True).max())
+        share = savings_share(score, bound)
+        print(f"| {mode} | {100 * score:.2f} | {share:.1%} | {100 * worst:.1f} | |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument(
         "mode",
-        choices=("timing", "choose", "test", "batteries", "serve"),
+        choices=("timing", "choose", "test", "batteries", "serve", "carbon"),
         nargs="?",
         default="timing",
     )
@@ -468,6 +495,8 @@ def main() -> None:
         test()
     elif args.mode == "serve":
         serve(args.repeats)
+    elif args.mode == "carbon":
+        carbon()
     else:
         batteries()
 

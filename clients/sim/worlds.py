@@ -64,17 +64,19 @@ import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
 from clients.sim.citylearn_data import NUM_ROWS, BatterySpec, load_building
-from clients.sim.splits import targets
+from clients.sim.splits import sources, split_rows, targets
 from clients.sim.vec_env import VecBatteryEnv
 
 FloatArray = NDArray[np.float64]
 HOURS_PER_DAY = 24
+CARBON_PRICE_SPLIT = "train"
+"""The split a world's carbon price is derived on (`World.carbon_price_per_kg`): never the test."""
 WEEKEND_DAY_TYPES = (6, 7)
 """CityLearn day types of Saturday and Sunday (the 2022 tariff's weekend peak is 0.40, not 0.50)."""
 
@@ -397,13 +399,36 @@ class World:
             return np.zeros(NUM_ROWS)
         return self.tariff.export_per_kwh()
 
-    def env(self, split: str, homes: Sequence[int] | None = None) -> VecBatteryEnv:
+    def carbon_per_kwh(self) -> FloatArray:
+        """[8760] the grid's carbon intensity, kg/kWh (the data's: every 2022 building's)."""
+        return load_building(1).carbon_intensity.astype(np.float64)
+
+    def carbon_price_per_kg(
+        self, buildings: Sequence[int] | None = None, split: str = CARBON_PRICE_SPLIT
+    ) -> float:
+        """λ, what a kg of CO₂ is worth in the world's score, in $ per kg; 0 where emissions do
+        not count.
+
+        The score ½(ΣC_price / P₀ + ΣC_emission / E₀) grows by ½(pₜ / P₀ + cₜ / E₀) per kWh
+        imported at hour t, i.e. by (pₜ + λ·cₜ) / (2·P₀) with λ = P₀ / E₀: the homes' no-battery
+        price cost over their no-battery emissions. The scored homes' P₀ and E₀ are not known
+        when acting, so λ is that ratio on ``buildings`` (default fold 1's sources) over
+        ``split`` (default train), the data the chain was fitted on. (`clients.sim.sdp` weighs
+        its clock hours with the same ratio.)
+        """
+        if not self.emissions:
+            return 0.0
+        chosen = tuple(sources(1) if buildings is None else buildings)
+        return _noop_price_per_emission(chosen, split)
+
+    def env(self, split: str, homes: Sequence[int] | None = None) -> WorldEnv:
         """The world's environments, one per home (default `homes`), over `split`."""
         buildings = list(self.homes if homes is None else homes)
         if self.tariff is None and self.battery == BATTERY_2022:
-            return VecBatteryEnv(buildings, split)  # the data as recorded, bit for bit
+            return WorldEnv(self, buildings, split)  # the data as recorded, bit for bit
         columns = len(buildings)
-        return VecBatteryEnv(
+        return WorldEnv(
+            self,
             buildings,
             split,
             import_per_kwh=np.repeat(self.import_per_kwh()[:, None], columns, axis=1),
@@ -424,6 +449,30 @@ class World:
             sort_keys=True,
         )
         return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+class WorldEnv(VecBatteryEnv):
+    """`World.env`'s environments: a `VecBatteryEnv` that names its world, for a policy that
+    plans with what the world scores (its carbon price, `World.carbon_price_per_kg`)."""
+
+    def __init__(self, world: World, buildings: Sequence[int], split: str, **kwargs: Any) -> None:
+        super().__init__(buildings, split, **kwargs)
+        self.world = world
+
+
+@functools.cache
+def _noop_price_per_emission(buildings: tuple[int, ...], split: str) -> float:
+    """ΣC^noop_price / ΣC^noop_emission of ``buildings`` over ``split`` (the data's tariff)."""
+    rows = split_rows(split)
+    price_kg, emission_kg = 0.0, 0.0
+    for building in buildings:
+        data = load_building(building)
+        imported = np.maximum(
+            (data.non_shiftable_load_kwh - data.solar_generation_kwh)[rows].astype(np.float64), 0.0
+        )
+        price_kg += float(np.sum(data.electricity_pricing[rows] * imported))
+        emission_kg += float(np.sum(data.carbon_intensity[rows] * imported))
+    return price_kg / emission_kg
 
 
 CITYLEARN_2022 = World("citylearn2022", None, BATTERY_2022, emissions=True)
@@ -463,6 +512,17 @@ def world(name: str) -> World:
         if candidate.name == name:
             return candidate
     raise ValueError(f"unknown world {name!r}; `chorus simulate --list-worlds` lists them")
+
+
+def persistence_ahead(series: FloatArray, t: int, horizon: int) -> FloatArray:
+    """What a home that sees a series only as it happens (CityLearn's carbon intensity: an
+    observation of the hour just past, never a forecast) assumes at the decision on row t for
+    ``horizon`` hours: each hour as at the same clock hour of the last 24 observed (rows < t)."""
+    offsets = np.arange(horizon)
+    back = 24 * ((offsets + 24) // 24)  # 24 for the next 24 hours, 48 for the day after, …
+    index = np.clip(t + offsets - back, 0, len(series) - 1)
+    result: FloatArray = series[index]
+    return result
 
 
 def known_ahead(prices: FloatArray, t: int, clock: int, horizon: int) -> FloatArray:
