@@ -5,6 +5,7 @@
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py test
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py batteries
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py serve
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py carbon
 
 ``timing``: p50 / p99 of one decision (a batch of 1) and of batches of 64 and 1024 homes (per batch
 and per decision; wall clock, and the process's CPU time, which a shared machine's other load does
@@ -36,6 +37,11 @@ and over HTTP to a one-worker uvicorn server (client wall time; the server's CPU
 request), for one home and for batches of 64 homes, every home its own day-ahead-like prices, two
 batteries and two export credits (the batteries' tables cached: a new battery costs the cold
 tables of ``timing``).
+
+``carbon``: the zoo's price planner column (`tools.world_zoo.price_planner_factory`) in
+``citylearn2022`` on fold 1's targets over the test split, carbon ignored, priced at the world's
+λ (`World.carbon_price_per_kg`, fold 1's sources' train split) with the intensity ahead by
+persistence, and with it known ahead: measured once, nothing chosen on it.
 """
 
 from __future__ import annotations
