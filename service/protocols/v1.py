@@ -79,6 +79,22 @@ class Context(BaseModel):
         description="The home's battery; absent: the bundle's price_planner.battery.",
         json_schema_extra=absent_not_null,
     )
+    carbon_kg_per_kwh: list[float] | SkipJsonSchema[None] = Field(
+        default=None,
+        max_length=MAX_PRICE_HOURS,
+        min_length=1,
+        description="The grid's carbon intensity (kg per kWh, 0-10) likewise, with "
+        "carbon_price_per_kg: the plan costs each kWh imported price + carbon_price_per_kg x "
+        "intensity; absent: carbon is not priced.",
+        json_schema_extra=absent_not_null,
+    )
+    carbon_price_per_kg: float | SkipJsonSchema[None] = Field(
+        default=None,
+        ge=0.0,
+        description="What the home values a kg of CO2 at, in the prices' currency (with "
+        "carbon_kg_per_kwh).",
+        json_schema_extra=absent_not_null,
+    )
 
 
 _CONTEXT = Field(

@@ -140,6 +140,13 @@ def test_a_carbon_price_moves_the_charge_to_the_clean_hour_over_http(client: htt
     assert served_kwh(client, obs, free, 6.4) == 0.0
 
 
+def test_the_documented_context_names_the_carbon_fields(client: httpx.Client) -> None:
+    """A generated client (strict bodies) can send what the server plans with."""
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    fields = set(schemas["Context"]["properties"])
+    assert {"carbon_kg_per_kwh", "carbon_price_per_kg"} <= fields
+
+
 def test_one_price_is_padded_and_no_context_plans_with_the_observed_price(
     client: httpx.Client,
 ) -> None:
