@@ -6,6 +6,7 @@
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py batteries
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py serve
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py carbon
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py worlds-train
 
 ``timing``: p50 / p99 of one decision (a batch of 1) and of batches of 64 and 1024 homes (per batch
 and per decision; wall clock, and the process's CPU time, which a shared machine's other load does
@@ -42,6 +43,10 @@ tables of ``timing``).
 ``citylearn2022`` on fold 1's targets over the test split, carbon ignored, priced at the world's
 λ (`World.carbon_price_per_kg`, fold 1's sources' train split) with the intensity ahead by
 persistence, and with it known ahead: measured once, nothing chosen on it.
+
+``worlds-train``: the planner and each candidate (`CANDIDATES`) in every world of the zoo on fold
+1's sources over the train split, and the mean world score over the worlds: what a change to the
+planner for everyone is chosen on (never the targets or the test months).
 """
 
 from __future__ import annotations
@@ -482,15 +487,74 @@ def carbon() -> None:
         print(f"| {mode} | {100 * score:.2f} | {share:.1%} | {100 * worst:.1f} | |", flush=True)
 
 
+class BinInterpolatedPlanner(PricePlanner):
+    """A candidate: the decision weighs the next deficit's quantiles interpolated linearly
+    between the two bins whose centres bracket the deficit just past (a bin's centre: the middle
+    of its edges; the outer bins' one half a neighbouring width beyond their edge), instead of
+    its own bin's alone. The plan's values are unchanged."""
+
+    def next_deficit_quantiles(self, hour: int, deficit_bin: int, deficit_kwh: float) -> FloatArray:
+        edges = self.chain.deficit_edges_kwh
+        if len(edges) < 2:
+            return super().next_deficit_quantiles(hour, deficit_bin, deficit_kwh)
+        centres = np.r_[
+            edges[0] - 0.5 * (edges[1] - edges[0]),
+            0.5 * (edges[1:] + edges[:-1]),
+            edges[-1] + 0.5 * (edges[-1] - edges[-2]),
+        ]
+        position = float(np.interp(deficit_kwh, centres, np.arange(len(centres), dtype=float)))
+        low = min(int(position), len(centres) - 2)
+        weight = position - low
+        table = self.chain.next_deficit_kwh[hour]
+        result: FloatArray = (1.0 - weight) * table[low] + weight * table[low + 1]
+        return result
+
+
+CANDIDATES: dict[str, type[PricePlanner]] = {
+    "price_planner": PricePlanner,
+    "bin_interpolated": BinInterpolatedPlanner,
+}
+
+
+def worlds_train(only: str | None = None) -> None:
+    """Every candidate (or ``only`` that one) in every world of the zoo on fold 1's sources over
+    the train split, and the mean over the worlds (results cached under runs/world_cache, so it
+    resumes, and one process per candidate can fill the cache side by side)."""
+    from clients.sim import zoo
+    from clients.sim.costs import world_score
+    from clients.sim.worlds import zoo as all_worlds
+    from tools.world_zoo import PLANNER_VERSION, price_planner_factory
+
+    cache = zoo.Cache(zoo.DEFAULT_CACHE_DIR)
+    rows = list(sources(1))
+    print(f"fold 1's sources {rows}, train split; world score % (the bill or ½(price + emission))")
+    chosen = {n: t for n, t in CANDIDATES.items() if only is None or n == only}
+    print("\n| world | " + " | ".join(chosen) + " |")
+    print("|---|" + "---|" * len(chosen))
+    scores: dict[str, list[float]] = {name: [] for name in chosen}
+    for world in all_worlds():
+        cells = []
+        for name, planner_type in chosen.items():
+            factory = price_planner_factory(planner_type=planner_type)
+            costs = zoo.run(world, factory, rows, "train", name, cache, PLANNER_VERSION)
+            score = world_score(costs, world.emissions)
+            scores[name].append(score)
+            cells.append(f"{100 * score:.2f}")
+        print(f"| {world.name} | " + " | ".join(cells) + " |", flush=True)
+    means = " | ".join(f"**{100 * np.mean(v):.3f}**" for v in scores.values())
+    print(f"| mean over {len(all_worlds())} worlds | {means} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument(
         "mode",
-        choices=("timing", "choose", "test", "batteries", "serve", "carbon"),
+        choices=("timing", "choose", "test", "batteries", "serve", "carbon", "worlds-train"),
         nargs="?",
         default="timing",
     )
     parser.add_argument("--world", choices=WORLDS, default="2022", help="choose: the world")
+    parser.add_argument("--candidate", choices=tuple(CANDIDATES), help="worlds-train: only this")
     parser.add_argument("--repeats", type=int, default=400, help="timing: single decisions timed")
     args = parser.parse_args()
     if args.mode == "timing":
@@ -503,6 +567,8 @@ def main() -> None:
         serve(args.repeats)
     elif args.mode == "carbon":
         carbon()
+    elif args.mode == "worlds-train":
+        worlds_train(args.candidate)
     else:
         batteries()
 

@@ -504,10 +504,24 @@ class PricePlanner:
             key = (int(clock[e]), imports[e].tobytes(), exports[e].tobytes())
             if key not in plans:
                 plans[key] = self.values(key[0], imports[e], exports[e])
+            following = self.next_deficit_quantiles(key[0], int(bins[e]), float(deficit[e]))
             actions[e] = self._act_one(
-                key[0], int(bins[e]), float(stored[e]), plans[key], imports[e], exports[e]
+                key[0],
+                int(bins[e]),
+                following,
+                float(stored[e]),
+                plans[key],
+                imports[e],
+                exports[e],
             )
         return actions
+
+    def next_deficit_quantiles(self, hour: int, deficit_bin: int, deficit_kwh: float) -> FloatArray:
+        """[M]: the next hour's deficit the decision weighs, for a home whose deficit just past
+        was ``deficit_kwh`` (in ``deficit_bin``): the chain's quantiles of that bin. (A seam for
+        a sharper forecast, `benchmarks/planner.py worlds-train`.)"""
+        result: FloatArray = self.chain.next_deficit_kwh[hour, deficit_bin]
+        return result
 
     def terminal_value_per_kwh(self, imports: FloatArray, exports: FloatArray) -> float:
         """τ: what a kWh left after the horizon saves (module docstring), from all prices given."""
@@ -535,14 +549,15 @@ class PricePlanner:
         self,
         hour: int,
         deficit_bin: int,
+        following: FloatArray,
         stored: float,
         values: FloatArray,
         imports: FloatArray,
         exports: FloatArray,
     ) -> float:
-        """One home's decision, given its plan's `values` (module docstring, "the decision")."""
-        tables, battery, chain = self.tables, self.battery, self.chain
-        following = chain.next_deficit_kwh[hour, deficit_bin]  # [M]
+        """One home's decision, given its plan's `values` and the next deficit's quantiles
+        ``following`` [M] (module docstring, "the decision")."""
+        tables, battery = self.tables, self.battery
         next_value = values @ tables.transition[hour, deficit_bin]  # [S]
         discharge_kw = battery.discharge_power_kw or battery.power_kw
         requests = np.concatenate(

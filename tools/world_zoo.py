@@ -59,19 +59,22 @@ grid published it like a day-ahead tariff, for comparison), ``none`` (carbon ign
 
 
 def price_planner_factory(
-    carbon_ahead: str = "persistence", chain: DeficitChain | None = None
+    carbon_ahead: str = "persistence",
+    chain: DeficitChain | None = None,
+    planner_type: type[PricePlanner] = PricePlanner,
 ) -> Callable[[VecBatteryEnv], BatchPolicy]:
     """The price planner for an env's battery (a world gives every home one) and tariff; where
     the world scores emissions (`World.carbon_price_per_kg` > 0) it prices carbon too
     (`bundles.planning.carbon_priced`, the service's code), known as ``carbon_ahead`` says.
-    ``chain``: another deficit chain than the default's (None)."""
+    ``chain``: another deficit chain than the default's (None); ``planner_type``: a candidate
+    planner (`benchmarks/planner.py worlds-train`)."""
     if carbon_ahead not in CARBON_AHEAD:
         raise ValueError(f"carbon_ahead must be one of {CARBON_AHEAD}, got {carbon_ahead!r}")
 
     def factory(env: VecBatteryEnv) -> BatchPolicy:
         if len({(b.capacity_kwh, b.nominal_power_kw) for b in env.batteries}) != 1:
             raise ValueError("the price planner column needs one battery for every home")
-        planner = PricePlanner(
+        planner = planner_type(
             DeficitChain.from_policy(default_policy()) if chain is None else chain,
             BatteryModel.from_spec(env.batteries[0]),
         )
