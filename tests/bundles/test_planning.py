@@ -86,3 +86,22 @@ def test_a_context_with_carbon_plans_as_one_with_the_carbon_priced_import() -> N
     np.testing.assert_array_equal(
         planning.HomeContext(prices).import_cost_per_kwh(33), planning.padded_prices(prices, 33)
     )
+
+
+def test_the_decision_weighs_the_bins_quantiles_and_a_candidate_interpolates() -> None:
+    """The served decision weighs its bin's quantiles; `BinInterpolatedPlanner` at a bin's centre
+    weighs the same, and halfway between two centres their mean. Edges 0, 1 → centres −0.5, 0.5,
+    1.5."""
+    from benchmarks.planner import BinInterpolatedPlanner
+
+    table = np.sort(np.random.default_rng(2).normal(0.5, 1.0, (24, 3, 4)), axis=2)
+    edges = np.array([0.0, 1.0])
+    battery = planning.flat_battery(6.4, 5.0)
+    served = planning.PricePlanner(DeficitChain(table, edges), battery, 24, 9)
+    np.testing.assert_array_equal(served.next_deficit_quantiles(7, 1, 0.9), table[7, 1])
+    candidate = BinInterpolatedPlanner(DeficitChain(table, edges), battery, 24, 9)
+    np.testing.assert_allclose(candidate.next_deficit_quantiles(7, 1, 0.5), table[7, 1])
+    np.testing.assert_allclose(
+        candidate.next_deficit_quantiles(7, 1, 1.0), 0.5 * (table[7, 1] + table[7, 2])
+    )
+    np.testing.assert_allclose(candidate.next_deficit_quantiles(7, 0, -3.0), table[7, 0])
