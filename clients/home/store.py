@@ -31,8 +31,9 @@ from typing import Any
 
 log = logging.getLogger("chorus.bridge.store")
 
-DEFAULT_MAX_ROWS_PER_HOME = 24 * 7
-"""Hours of history kept per home (a week): what a weekly refit needs, and bounded."""
+DEFAULT_MAX_ROWS_PER_HOME = 24 * 60
+"""Hours of history kept per home (60 days): the per-home adaptation's refit window
+(`clients.home.adaptation.WINDOW_DAYS`, 56 days) and a margin, and bounded (about 1 KB a row)."""
 BUSY_TIMEOUT_SECONDS = 5.0
 """How long a write waits for another process's write to the same file (two bridges, one host)."""
 
