@@ -58,9 +58,11 @@ SCALES_PER_OCTAVE = 4
 """Quantised scales per doubling: neighbours 2^(1/4) = 19 % apart."""
 OCTAVES = 1
 """Doublings on each side of 1: s ∈ {2^(k/4), |k| ≤ 4} = ½ … 2."""
-WINDOW_DAYS = 56
-"""Days of the newest history a fit reads (research/worlds/adaptation.md: chosen on fold 1's
-sources' train split)."""
+WINDOW_DAYS = 28
+"""Days of the newest history a fit reads. Chosen on fold 1's sources' train split, each source
+with the chain of the other four, scored Oct–Dec (research/worlds/adaptation.md): 28 days beat
+56 in both worlds tried (80.33 against 80.64 % in citylearn2022, 77.23 against 77.38 % in
+dynamic_noexp_6.4kwh; zero-shot 80.96 and 77.58 %)."""
 MIN_HISTORY_DAYS = 14
 """Days of consecutive-hour pairs below which a home is not adapted (s = 1)."""
 

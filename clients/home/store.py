@@ -31,9 +31,10 @@ from typing import Any
 
 log = logging.getLogger("chorus.bridge.store")
 
-DEFAULT_MAX_ROWS_PER_HOME = 24 * 60
-"""Hours of history kept per home (60 days): the per-home adaptation's refit window
-(`clients.home.adaptation.WINDOW_DAYS`, 56 days) and a margin, and bounded (about 1 KB a row)."""
+DEFAULT_MAX_ROWS_PER_HOME = 24 * 30
+"""Hours of history kept per home (30 days): the per-home adaptation's refit window
+(`clients.home.adaptation.WINDOW_DAYS`, 28 days) and a margin, and bounded (about 0.8 KB a row
+with its answer: ~0.6 MB a home)."""
 BUSY_TIMEOUT_SECONDS = 5.0
 """How long a write waits for another process's write to the same file (two bridges, one host)."""
 

@@ -260,14 +260,18 @@ def choose(world_names: Sequence[str], candidates: Sequence[Knobs]) -> str:
 
 
 def report(
-    world_names: Sequence[str], knobs: Knobs, cache_dir: Path, refit_worlds: set[str] | None
+    world_names: Sequence[str],
+    knobs: Knobs,
+    refit: Knobs,
+    cache_dir: Path,
+    refit_worlds: set[str] | None,
 ) -> str:
     """The targets' table with and without history (module docstring)."""
     homes = list(targets(1))
     served = DeficitChain.from_policy(default_policy())
     seeds = _seeds(homes)
     cache = zoo.Cache(cache_dir)
-    modes = [Knobs("zero"), knobs, Knobs("refit", knobs.window_days, knobs.min_history_days)]
+    modes = [Knobs("zero"), knobs, refit]
     out = [
         "| world | home | bound | zero-shot | scale | refit (reference) | scales (Jan..Jul) |",
         "|---|---|---|---|---|---|---|",
@@ -364,6 +368,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("command", choices=("choose", "report", "refit"))
     parser.add_argument("--worlds", default="citylearn2022,dynamic_noexp_6.4kwh")
     parser.add_argument("--window", type=int, default=WINDOW_DAYS, help="report: window days")
+    parser.add_argument("--refit-window", type=int, default=56, help="the reference's window")
     parser.add_argument("--min-days", type=int, default=MIN_HISTORY_DAYS)
     parser.add_argument("--steps", type=int, default=SCALES_PER_OCTAVE, help="scales per octave")
     parser.add_argument("--refit-worlds", help="report: run the refit reference only in these")
@@ -375,11 +380,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         candidates += [Knobs("scale", window, args.min_days) for window in (56, 28)]
         print(choose(names, candidates))
     elif args.command == "refit":  # only fill the cache with the reference (a second process)
-        refit_only(names, Knobs("refit", args.window, args.min_days), args.cache_dir)
+        refit_only(names, Knobs("refit", args.refit_window, args.min_days), args.cache_dir)
     else:
         knobs = Knobs("scale", args.window, args.min_days, args.steps)
         refit = None if args.refit_worlds is None else set(args.refit_worlds.split(","))
-        print(report(names, knobs, args.cache_dir, refit))
+        reference = Knobs("refit", args.refit_window, args.min_days)
+        print(report(names, knobs, reference, args.cache_dir, refit))
     return 0
 
 
