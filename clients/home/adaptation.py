@@ -233,6 +233,18 @@ def history_series(
     return np.array(hours, np.int64), np.array(deficits, np.float64), follows
 
 
+def planner_battery(profile: HomeProfile) -> HomeBattery:
+    """The profile's battery as the price planner reads it (a request's ``context.battery``
+    before adaptation): both power limits, the reserve and the round-trip efficiency."""
+    return HomeBattery(
+        capacity_kwh=profile.capacity_kwh,
+        charge_kw=profile.charge_power_kw,
+        discharge_kw=profile.discharge_power_kw,
+        reserve_soc=profile.reserve_soc,
+        efficiency=profile.efficiency,
+    )
+
+
 def adapted_battery(
     history: Sequence[tuple[datetime, Any]],
     profile_battery: HomeBattery,
@@ -243,9 +255,8 @@ def adapted_battery(
     """What the bridge calls at a refit: the home's scale from its own answered readings
     (`clients.home.store.HomeStore.history`) before ``now`` and the battery its requests carry.
 
-    ``profile_battery`` is the home's battery as the planner reads it (capacity, charge and
-    discharge power, reserve, efficiency: `HomeProfile`'s five numbers); ``chain`` the served
-    bundle's (`bundles.planning.PlannerFile.chain`).
+    ``profile_battery`` is the home's battery as the planner reads it (`planner_battery`);
+    ``chain`` the served bundle's (`bundles.planning.PlannerFile.chain`).
     """
     hour, deficit, follows = history_series(history, profile, now)
     scale = fit_scale(hour, deficit, follows, chain)

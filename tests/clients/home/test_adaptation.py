@@ -23,6 +23,7 @@ from clients.home.adaptation import (
     fit_scale,
     history_series,
     pinball_losses,
+    planner_battery,
     scale_grid,
     scaled_battery,
     scaled_model,
@@ -234,6 +235,7 @@ def test_the_fit_from_a_reopened_store_skips_a_corrupt_row(tmp_path: Path) -> No
     assert fitted.observed_kwh(3.0) == 1.5
     short = adapted_battery(again.history("h2"), battery, chain, profile, NOW)
     assert short.scale == 1.0 and short.battery is battery
+    assert planner_battery(profile) == HomeBattery(10.0, 5.0, 4.0, reserve_soc=0.0, efficiency=0.9)
 
 
 def test_the_store_keeps_the_window_by_default() -> None:
