@@ -301,7 +301,10 @@ def report(
             print(f"{name} {mode.name}: {time.perf_counter() - started:.0f} s", file=sys.stderr)
         for i, home in enumerate(homes):
             scales = ", ".join(f"{s:.2f}" for s in schedule[i])
-            cells = [f"{per_home[m][i]:.2%}" for m in ("zero", "scale", "refit")]
+            cells = [
+                "not run" if np.isnan(per_home[m][i]) else f"{per_home[m][i]:.2%}"
+                for m in ("zero", "scale", "refit")
+            ]
             bound = f"{bounds.per_building[i]:.2%}"
             out.append(f"| {name} | b{home} | {bound} | " + " | ".join(cells) + f" | {scales} |")
         shares = {
@@ -340,10 +343,14 @@ def report(
         share_text = " / ".join(
             f"{shares[m][0]:.1%} ({shares[m][1]:.1%})" for m in ("zero", "scale", "refit")
         )
+        ran = not np.isnan(sets["refit"])
+        refit_text = f"{sets['refit']:.2%}" if ran else "not run"
+        if not ran:
+            share_text = share_text.rsplit(" / ", 1)[0] + " / not run"
         head.append(
             f"| {name} | {bound:.2%} | {sets['zero']:.2%} | {sets['scale']:.2%} | "
-            f"{sets['refit']:.2%} | {share_text} | {lowered} / {raised} | "
-            f"{test.p:.3g} ({p_holm:.3g}) | {refit_lower} |"
+            f"{refit_text} | {share_text} | {lowered} / {raised} | "
+            f"{test.p:.3g} ({p_holm:.3g}) | {refit_lower if ran else 'not run'} |"
         )
     return "\n".join([*head, "", *out])
 
