@@ -1,9 +1,14 @@
-"""Seed 001's Table 6 and Figures 5–6 on Gymnasium Pendulum-v1, resumable, one JSON per run.
+"""Seed 001's Table 6 and Figures 5–7 on a Gymnasium env, resumable, one JSON per run.
 
     python -m research.seed001.study study --out research/seed001      # grid, ranking, every run
     python -m research.seed001.study report --out research/seed001     # table.md and figures
     python -m research.seed001.study bundle --out research/seed001     # mostly good, Online, DC
     python -m research.seed001.study play --out research/seed001       # that bundle on Pendulum-v1
+    python -m research.seed001.study study --env cartpole --out research/seed001/cartpole
+
+``--env`` picks the environment (``ENVS``: Pendulum-v1, seed 001's cart-pole swing-up of
+``research.seed001.cartpole``, HalfCheetah-v5, which needs the ``mujoco`` wheel); Pendulum-v1 is
+the default, so the committed Pendulum commands are unchanged.
 
 ``study`` first trains the grid (``member_specs.pendulum_grid``) as independent members, ranks it by
 the seed's metric, builds the groups (``member_specs.seed_groups``) and then trains, seed by seed,
@@ -23,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from research.seed001.cartpole import ENV_ID as CARTPOLE_ID
 from trainer.member_specs import (
     ActionEnsembleConfig,
     MemberSpec,
@@ -34,6 +40,10 @@ from trainer.member_specs import (
 
 STRATEGIES = ("mean", "data_center", "density")
 """Seed 001's three aggregations."""
+
+ENVS = {"pendulum": "Pendulum-v1", "cartpole": CARTPOLE_ID, "halfcheetah": "HalfCheetah-v5"}
+"""``--env`` names and their Gymnasium ids (importing ``research.seed001.cartpole`` registers
+the cart-pole)."""
 
 T_975 = {
     1: 12.706,
@@ -52,9 +62,14 @@ T_975 = {
 """Student-t 97.5 % quantiles by degrees of freedom (for the 95 % interval of a mean)."""
 
 
-def study_config(**changes: Any) -> ActionEnsembleConfig:
-    """The study's budget (README: what was cut and why)."""
-    base: dict[str, Any] = {"episodes": 20, "observation_steps": 600, "buffer_size": 100_000}
+def study_config(env_id: str = "Pendulum-v1", **changes: Any) -> ActionEnsembleConfig:
+    """The study's budget on ``env_id`` (README: what was cut and why); ``changes`` override it."""
+    base: dict[str, Any] = {
+        "env_id": env_id,
+        "episodes": 20,
+        "observation_steps": 600,
+        "buffer_size": 100_000,
+    }
     return ActionEnsembleConfig(**(base | changes))
 
 
@@ -88,14 +103,15 @@ def train_run(path: Path, config: ActionEnsembleConfig, specs: list[MemberSpec])
     return result
 
 
-def ranking(out: Path, grid_seeds: int) -> list[int]:
-    """Grid configurations ranked by their mean score over ``grid_seeds`` independent runs."""
+def ranking(out: Path, grid_seeds: int, budget: dict[str, Any] | None = None) -> list[int]:
+    """Grid configurations ranked by their mean score over ``grid_seeds`` independent runs;
+    ``budget``: ``study_config``'s arguments (env, episodes) for every run."""
     grid = pendulum_grid()
     scores = np.zeros(len(grid))
     for seed in range(grid_seeds):
         run = train_run(
             out / "grid" / f"seed{seed}.json",
-            study_config(mode="independent", seed=1000 + seed),
+            study_config(**(budget or {}), mode="independent", seed=1000 + seed),
             grid,
         )
         scores += [run["scores"][f"member_{n}"] for n in range(len(grid))]
@@ -112,25 +128,35 @@ def ranking(out: Path, grid_seeds: int) -> list[int]:
 
 
 def planned_runs(
-    order: Sequence[int], groups: Sequence[str], seeds: int
+    order: Sequence[int],
+    groups: Sequence[str],
+    seeds: int,
+    budget: dict[str, Any] | None = None,
+    online: Sequence[str] = STRATEGIES,
 ) -> Iterator[tuple[str, ActionEnsembleConfig, list[MemberSpec]]]:
-    """(name, config, specs) of every run, group by group, seed by seed."""
+    """(name, config, specs) of every run, group by group, seed by seed; ``budget`` as in
+    ``ranking``, ``online`` the aggregations trained Online (each its own run)."""
+    budget = budget or {}
     grid = pendulum_grid()
     members = seed_groups(order)
     for seed in range(seeds):
-        yield f"best_seed{seed}", study_config(mode="independent", seed=seed), [grid[order[0]]]
+        yield (
+            f"best_seed{seed}",
+            study_config(**budget, mode="independent", seed=seed),
+            [grid[order[0]]],
+        )
     for group in groups:
         specs = [grid[i] for i in members[group]]
         for seed in range(seeds):
             yield (
                 f"{group}_ap_seed{seed}",
-                study_config(mode="alternately_persistent", seed=seed),
+                study_config(**budget, mode="alternately_persistent", seed=seed),
                 specs,
             )
-            for strategy in STRATEGIES:
+            for strategy in online:
                 yield (
                     f"{group}_online_{strategy}_seed{seed}",
-                    study_config(mode="online", strategy=strategy, seed=seed),
+                    study_config(**budget, mode="online", strategy=strategy, seed=seed),
                     specs,
                 )
 
@@ -175,7 +201,7 @@ def table_lines(rows: dict[str, dict[str, list[float]]], digits: int = 0) -> lis
     return lines
 
 
-def report(out: Path) -> str:
+def report(out: Path, env_id: str = "Pendulum-v1") -> str:
     """Table 6 as markdown (``table.md``) and the learning-curve figures."""
     lines = [
         "| Row | Mode | Aggregation | Runs | Score (mean ± 95 % CI) |",
@@ -184,12 +210,13 @@ def report(out: Path) -> str:
     ]
     table = "\n".join(lines) + "\n"
     (out / "table.md").write_text(table)
-    figures(out)
+    figures(out, env_id)
     return table
 
 
-def figures(out: Path) -> None:
-    """Figures 5 and 6: mean test return per episode of *mostly good* (AP, Online) and best."""
+def figures(out: Path, env_id: str = "Pendulum-v1") -> None:
+    """Figures 5 and 6: mean test return per episode of each group (AP, Online) and best;
+    on HalfCheetah-v5, ``curves_mostly_good_ap.png`` is the seed's Figure 7."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -229,7 +256,7 @@ def figures(out: Path) -> None:
             ax.set(
                 xlabel="episode",
                 ylabel="test return (no noise)",
-                title=f"Pendulum-v1, {group}, {title}",
+                title=f"{env_id}, {group}, {title}",
             )
             ax.legend(fontsize=8)
             fig.tight_layout()
@@ -316,9 +343,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=5, help="runs per table cell")
     parser.add_argument("--grid-seeds", type=int, default=1, help="runs per grid configuration")
     parser.add_argument("--groups", nargs="+", default=["mostly_good", "3_best", "mostly_bad"])
+    parser.add_argument("--env", choices=tuple(ENVS), default="pendulum")
+    parser.add_argument("--episodes", type=int, default=20, help="training episodes per run")
+    parser.add_argument(
+        "--grid-episodes", type=int, default=0, help="episodes of a grid run (0: --episodes)"
+    )
+    parser.add_argument(
+        "--online",
+        nargs="*",
+        choices=STRATEGIES,
+        default=list(STRATEGIES),
+        help="aggregations trained Online (one run each)",
+    )
     args = parser.parse_args(argv)
+    env_id = ENVS[args.env]
     if args.command == "report":
-        print(report(args.out))
+        print(report(args.out, env_id))
         return
     if args.command == "bundle":
         bundle(args.out)
@@ -326,10 +366,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.command == "play":
         play(args.out / "pendulum-mostly-good-online")
         return
-    order = ranking(args.out, args.grid_seeds)
-    for name, config, specs in planned_runs(order, args.groups, args.seeds):
+    budget = {"env_id": env_id, "episodes": args.episodes}
+    grid_budget = budget | {"episodes": args.grid_episodes or args.episodes}
+    order = ranking(args.out, args.grid_seeds, grid_budget)
+    for name, config, specs in planned_runs(order, args.groups, args.seeds, budget, args.online):
         train_run(args.out / "runs" / f"{name}.json", config, specs)
-    print(report(args.out))
+    print(report(args.out, env_id))
 
 
 if __name__ == "__main__":
