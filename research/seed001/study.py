@@ -201,17 +201,58 @@ def table_lines(rows: dict[str, dict[str, list[float]]], digits: int = 0) -> lis
     return lines
 
 
+def versus_best_lines(rows: dict[str, dict[str, list[float]]], digits: int = 0) -> list[str]:
+    """Each ensemble row against the best single DDPG: difference of the means and Welch's
+    two-sided t-test p (``—`` where a side has fewer than 2 runs)."""
+    from scipy.stats import ttest_ind
+
+    best = rows.get("best", {}).get("member_0", [])
+    lines = [
+        "| Row | Mode | Aggregation | Runs | Δ mean vs best | Welch two-sided p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, by_key in sorted(rows.items()):
+        if name == "best" or not best:
+            continue
+        for key, values in sorted(by_key.items()):
+            mode = "AP" if "_ap" in name else "Online"
+            group = name.split("_ap")[0].split("_online")[0]
+            diff = float(np.mean(values) - np.mean(best))
+            p = (
+                f"{ttest_ind(values, best, equal_var=False).pvalue:.3f}"
+                if len(values) > 1 and len(best) > 1
+                else "—"
+            )
+            lines.append(f"| {group} | {mode} | {key} | {len(values)} | {diff:+.{digits}f} | {p} |")
+    return lines
+
+
 def report(out: Path, env_id: str = "Pendulum-v1") -> str:
-    """Table 6 as markdown (``table.md``) and the learning-curve figures."""
+    """Table 6 as markdown (``table.md``: scores, then each row against the best single DDPG)
+    and the learning-curve figures."""
+    rows = collect(out)
     lines = [
         "| Row | Mode | Aggregation | Runs | Score (mean ± 95 % CI) |",
         "|---|---|---|---|---|",
-        *table_lines(collect(out)),
+        *table_lines(rows),
+        "",
+        *versus_best_lines(rows),
     ]
     table = "\n".join(lines) + "\n"
     (out / "table.md").write_text(table)
     figures(out, env_id)
     return table
+
+
+def run_curves(out: Path, pattern: str, key: str) -> np.ndarray | None:
+    """Test return per episode, ``[runs, episodes]``, of aggregation ``key`` in the runs whose
+    file names match ``pattern`` (None if there are none)."""
+    runs = [
+        json.loads(p.read_text())["test_returns"].get(key)
+        for p in sorted((out / "runs").glob(pattern))
+    ]
+    runs = [r for r in runs if r is not None]
+    return np.asarray(runs) if runs else None
 
 
 def figures(out: Path, env_id: str = "Pendulum-v1") -> None:
@@ -223,12 +264,7 @@ def figures(out: Path, env_id: str = "Pendulum-v1") -> None:
     import matplotlib.pyplot as plt
 
     def curves(pattern: str, key: str) -> np.ndarray | None:
-        runs = [
-            json.loads(p.read_text())["test_returns"].get(key)
-            for p in sorted((out / "runs").glob(pattern))
-        ]
-        runs = [r for r in runs if r is not None]
-        return np.asarray(runs) if runs else None
+        return run_curves(out, pattern, key)
 
     for group in ("mostly_good", "3_best", "mostly_bad"):
         for mode, title in (("ap", "Alternately Persistent"), ("online", "Online")):

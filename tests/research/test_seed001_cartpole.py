@@ -24,7 +24,7 @@ from research.seed001.cartpole import (
     reward,
     step_state,
 )
-from research.seed001.study import ENVS, planned_runs
+from research.seed001.study import ENVS, planned_runs, versus_best_lines
 
 M_TOTAL_KG, M_POLE_KG, L_M, G = 1.1, 0.1, 0.5, 9.8
 
@@ -177,3 +177,13 @@ def test_the_study_runs_on_the_cart_pole() -> None:
     history = ActionEnsembleTrainer(tiny, specs).train()
     assert len(history) == 2
     assert all(math.isfinite(r["test_return"]["data_center"]) for r in history)
+
+
+def test_rows_against_the_best_use_welchs_two_sided_test() -> None:
+    # best [1, 3], row [5, 7]: Δ = +4, t = 4 / √(2/2 + 2/2) = 2√2 on df = 2, where the t CDF is
+    # ½ + t / (2√(2 + t²)), so p = 2 (½ − 2√2 / (2√10)) = 1 − 2/√5 = 0.1056
+    rows = {"best": {"member_0": [1.0, 3.0]}, "3_best_ap": {"mean": [5.0, 7.0], "density": [9.0]}}
+    assert versus_best_lines(rows)[2:] == [
+        "| 3_best | AP | density | 1 | +7 | — |",
+        f"| 3_best | AP | mean | 2 | +4 | {1 - 2 / math.sqrt(5):.3f} |",
+    ]
