@@ -139,4 +139,6 @@ class CartPoleSwingupEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
 
 if ENV_ID not in gym.registry:
-    gym.register(ENV_ID, entry_point=CartPoleSwingupEnv, max_episode_steps=EPISODE_STEPS)
+    gym.register(
+        ENV_ID, entry_point=f"{__name__}:CartPoleSwingupEnv", max_episode_steps=EPISODE_STEPS
+    )
