@@ -1,0 +1,301 @@
+"""Members beside the price planner across the world zoo: fit, choose on the sources, test (#30.1).
+
+    PYTHONPATH=. nice -n 10 env OMP_NUM_THREADS=1 .venv/bin/python research/members/study.py fit
+    PYTHONPATH=. ... research/members/study.py choose [--worlds A,B]   # sources, train split
+    PYTHONPATH=. ... research/members/study.py test [--worlds A,B]     # targets, test split
+    PYTHONPATH=. ... research/members/study.py report > research/members/results.md
+
+**fit**: from research/members/collect.py's episodes (fold 1's sources, train split, every world,
+home sizes drawn per episode), for each design (`DESIGNS`) an ensemble of `trainer.blend_members`
+members on all five sources, and one per left-out source (leave-one-source-out, LOSO) for the
+choice.
+
+**choose**: per world, on the sources' train split as recorded (no scaling), every candidate
+(design × β × strategy, plus β = 1: the planner alone) closed loop, each source driven by the
+members that never saw it (its LOSO ensemble). The candidate with the lowest mean world score over
+the worlds is chosen; the table of what it looked at is printed by ``report``.
+
+**test**: fold 1's 10 targets over the test split in each world: the chosen design's members alone
+(β = 0) and blended at the chosen β under mean / σ-weighted / min-σ, beside the planner alone read
+through `clients.sim.zoo.run` under the key of research/worlds/price_planner.md's column (the
+cache, or the same code recomputing it), checked equal to this script's own β = 1 run.
+
+All candidates of a world run in one `VecBatteryEnv` (each home repeated once per candidate; the
+homes share the world's tariff, so the planner's plan of an hour is computed once for all).
+Results go to runs/members/{choose,test}/<world>.json (resumable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from bundles.aggregation import aggregate, blend_planner
+from clients.sim import zoo as zoo_table
+from clients.sim.costs import Costs, world_score, world_scores
+from clients.sim.rollout import run_policy
+from clients.sim.splits import sources, targets
+from clients.sim.worlds import World, world, zoo
+from tools.world_zoo import PLANNER_VERSION, _price_planner
+from trainer.blend_members import FitConfig, blend_aware_targets, fit_members
+from trainer.networks import StackedActor, ensemble_members_fn
+from trainer.significance import holm, wilcoxon_signed_rank
+
+RUNS = Path("runs/members")
+DATA = RUNS / "data"
+DESIGNS = {"track": None, "correct": 0.5}
+"""Design → the β₀ its targets are made for (`trainer.blend_members`): ``track`` imitates the
+oracle's tracking action itself; ``correct`` learns the member action that, blended at β₀ = 0.5
+with the planner, serves it."""
+BETAS = (0.0, 0.5, 0.75, 0.9)
+STRATEGIES = ("mean", "sigma_weighted", "min_sigma")
+BOUNDS = (np.array([-1.0]), np.array([1.0]))
+FIT = FitConfig()
+
+
+@dataclass(frozen=True)
+class Candidate:
+    design: str
+    blend: float
+    strategy: str
+
+    @property
+    def name(self) -> str:
+        if self.blend == 1.0:
+            return "planner"
+        return f"{self.design}/b{self.blend:g}/{self.strategy}"
+
+
+PLANNER = Candidate("-", 1.0, "mean")
+
+
+def candidates() -> list[Candidate]:
+    result = [PLANNER]
+    for design in DESIGNS:
+        result += [Candidate(design, b, s) for b in BETAS for s in STRATEGIES]
+    return result
+
+
+# --- fit --------------------------------------------------------------------------------------
+
+
+def _load_data() -> dict[str, NDArray[np.generic]]:
+    paths = sorted(DATA.glob("*.npz"))
+    paths = [p for p in paths if not p.name.endswith(".tmp.npz")]
+    if len(paths) != len(zoo()):
+        raise SystemExit(f"study: {len(paths)} of {len(zoo())} worlds collected in {DATA}")
+    parts: dict[str, list[NDArray[np.generic]]] = {k: [] for k in ("obs", "y", "p", "b", "ep")}
+    for w, path in enumerate(paths):
+        with np.load(path) as d:
+            episodes, steps = d["tracking"].shape
+            parts["obs"].append(d["obs"].reshape(episodes * steps, -1))
+            parts["y"].append(d["tracking"].ravel())
+            parts["p"].append(d["planner"].ravel())
+            parts["b"].append(np.repeat(d["building"], steps))
+            parts["ep"].append(np.repeat(w * 1000 + np.arange(episodes), steps))
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def _actor_path(design: str, left_out: int | None) -> Path:
+    return RUNS / "members" / design / ("all.pt" if left_out is None else f"without_{left_out}.pt")
+
+
+def fit(_: argparse.Namespace) -> int:
+    data = _load_data()
+    for design, beta0 in DESIGNS.items():
+        target = data["y"] if beta0 is None else blend_aware_targets(data["y"], data["p"], beta0)
+        for left_out in (None, *sources(1)):
+            path = _actor_path(design, left_out)
+            if path.exists():
+                continue
+            keep = np.ones(len(target), bool) if left_out is None else data["b"] != left_out
+            started = time.perf_counter()
+            actor = fit_members(data["obs"][keep], target[keep], data["ep"][keep], FIT)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            torch.save(actor.state_dict(), path)
+            print(f"{design} without {left_out}: {time.perf_counter() - started:.0f} s", flush=True)
+    return 0
+
+
+def _actor(design: str, left_out: int | None) -> StackedActor:
+    actor = StackedActor(FIT.members, 28, 1, FIT.hidden_sizes, 1.0)
+    actor.load_state_dict(torch.load(_actor_path(design, left_out)))
+    actor.eval()
+    return actor
+
+
+# --- closed-loop evaluation of many candidates at once ----------------------------------------
+
+
+def _evaluate(
+    the_world: World, homes: Sequence[int], split: str, loso: bool
+) -> dict[str, list[float]]:
+    """Per candidate, the per-home world scores of `homes` (each driven by the members that did
+    not see it when `loso`)."""
+    chosen = candidates()
+    env = the_world.env(split, [h for _ in chosen for h in homes])
+    planner = _price_planner(env)
+    n = len(homes)
+    home_of = np.array([h for _ in chosen for h in homes])
+    design_of = np.array([c.design for c in chosen for _ in homes])
+    groups = {
+        (d, h): (
+            ensemble_members_fn(_actor(d, h if loso else None)),
+            np.flatnonzero((design_of == d) & (home_of == h)),
+        )
+        for d in DESIGNS
+        for h in homes
+    }
+
+    def policy(obs: NDArray[np.floating]) -> NDArray[np.float64]:
+        p = planner(obs)
+        actions = np.zeros((len(obs), FIT.members, 1))
+        sigma = np.ones_like(actions)
+        for members, rows in groups.values():
+            actions[rows], sigma[rows] = members(obs[rows])
+        served = np.empty(len(obs))
+        for c, cand in enumerate(chosen):
+            block = slice(c * n, (c + 1) * n)
+            if cand.blend == 1.0:  # the planner alone, its action as it planned it
+                served[block] = p[block]
+                continue
+            combined = aggregate(cand.strategy, actions[block], sigma[block])
+            blended = blend_planner(combined, p[block, None], cand.blend, BOUNDS)
+            served[block] = blended.action[:, 0]
+        return served
+
+    costs = run_policy(env, policy)
+    result = {}
+    for c, cand in enumerate(chosen):
+        block = slice(c * n, (c + 1) * n)
+        part = Costs(*(np.asarray(getattr(costs, f))[block] for f in _COST_FIELDS))
+        result[cand.name] = [world_score(part, the_world.emissions)] + list(
+            map(float, world_scores(part, the_world.emissions))
+        )
+    return result
+
+
+_COST_FIELDS = ("price_cost", "emission_cost", "noop_price_cost", "noop_emission_cost")
+
+
+def _run_worlds(args: argparse.Namespace, stage: str) -> int:
+    chosen = [world(n) for n in args.worlds.split(",")] if args.worlds else list(zoo())
+    out = RUNS / stage
+    out.mkdir(parents=True, exist_ok=True)
+    for the_world in chosen:
+        path = out / f"{the_world.name}.json"
+        if path.exists():
+            continue
+        started = time.perf_counter()
+        if stage == "choose":
+            result = _evaluate(the_world, sources(1), "train", loso=True)
+        else:
+            result = _evaluate(the_world, targets(1), "test", loso=False)
+            cached = zoo_table.run(
+                the_world,
+                _price_planner,
+                targets(1),
+                "test",
+                "price_planner",
+                zoo_table.Cache(zoo_table.DEFAULT_CACHE_DIR),
+                PLANNER_VERSION,
+            )
+            score = world_score(cached, the_world.emissions)
+            if abs(score - result["planner"][0]) > 1e-12:
+                raise SystemExit(f"{the_world.name}: planner {result['planner'][0]} != {score}")
+        path.write_text(json.dumps(result, indent=1), encoding="utf-8")
+        print(f"{stage} {the_world.name}: {time.perf_counter() - started:.0f} s", flush=True)
+    return 0
+
+
+# --- report -----------------------------------------------------------------------------------
+
+
+def _results(stage: str) -> dict[str, dict[str, list[float]]]:
+    found = {p.stem: json.loads(p.read_text()) for p in sorted((RUNS / stage).glob("*.json"))}
+    return {w.name: found[w.name] for w in zoo() if w.name in found}
+
+
+def choice(rows: dict[str, dict[str, list[float]]]) -> str:
+    """The candidate with the lowest mean world score over `rows` (the sources' train split)."""
+    names = list(next(iter(rows.values())))
+    means = {n: float(np.mean([r[n][0] for r in rows.values()])) for n in names}
+    return min(means, key=means.__getitem__)
+
+
+def report(_: argparse.Namespace) -> int:
+    chosen_rows = _results("choose")
+    picked = choice(chosen_rows)
+    names = list(next(iter(chosen_rows.values())))
+    means = {n: float(np.mean([r[n][0] for r in chosen_rows.values()])) for n in names}
+    print(f"## Choice on the sources (LOSO, train split, {len(chosen_rows)} worlds)\n")
+    print("| candidate | mean score | Δ vs planner (points) | worlds better than planner |")
+    print("|---|---|---|---|")
+    for n in sorted(names, key=means.__getitem__):
+        better = sum(r[n][0] < r["planner"][0] for r in chosen_rows.values())
+        delta = 100 * (means["planner"] - means[n])
+        mark = f"**{n}**" if n == picked else n
+        print(f"| {mark} | {means[n]:.2%} | {delta:+.2f} | {better} |")
+    print(f"\nChosen: `{picked}`.\n")
+    test_rows = _results("test")
+    if not test_rows:
+        return 0
+    design = picked.split("/")[0] if picked != "planner" else "track"
+    blend = picked.split("/")[1] if picked != "planner" else "b0.9"
+    columns = [f"{design}/b0/mean"] + [f"{design}/{blend}/{s}" for s in STRATEGIES]
+    print(f"## Targets, test split ({len(test_rows)} worlds): planner vs `{design}` members\n")
+    header = ["world", "planner", *columns, *(f"Δ {c}" for c in columns[1:])]
+    print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
+    pvals = {c: [] for c in columns[1:]}
+    cells = []
+    for name, row in test_rows.items():
+        plan = row["planner"]
+        line = [name, f"{plan[0]:.2%}", *(f"{row[c][0]:.2%}" for c in columns)]
+        for c in columns[1:]:
+            pvals[c].append(wilcoxon_signed_rank(row[c][1:], plan[1:]).p)
+        cells.append(line)
+    adjusted = {c: holm(pvals[c]) for c in pvals}
+    for i, (name, row) in enumerate(test_rows.items()):
+        plan = row["planner"][0]
+        deltas = [
+            f"{100 * (plan - row[c][0]):+.2f} (p={pvals[c][i]:.3g}, Holm {adjusted[c][i]:.2g})"
+            for c in columns[1:]
+        ]
+        print("| " + " | ".join(cells[i] + deltas) + " |")
+    print()
+    for c in columns[1:]:
+        gains = [100 * (r["planner"][0] - r[c][0]) for r in test_rows.values()]
+        print(
+            f"- `{c}`: mean gain {np.mean(gains):+.2f} points, min {np.min(gains):+.2f}, "
+            f"worlds ≥ +1.0: {sum(g >= 1.0 for g in gains)} of {len(gains)}, "
+            f"Holm-significant gains (α 0.05): {int(np.sum((adjusted[c] <= 0.05) & (np.array(gains) > 0)))}"
+        )
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("fit")
+    for stage in ("choose", "test"):
+        sub.add_parser(stage).add_argument("--worlds")
+    sub.add_parser("report")
+    args = parser.parse_args(argv)
+    if args.command == "fit":
+        return fit(args)
+    if args.command in ("choose", "test"):
+        return _run_worlds(args, args.command)
+    return report(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
