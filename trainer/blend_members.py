@@ -35,7 +35,7 @@ from trainer.networks import StackedActor, observation_mask, zscore_statistics
 
 FloatArray = NDArray[np.float64]
 TARGET_CLIP = 0.95
-"""Targets are clipped to ±0.95 before atanh, so a saturated target stays a finite pre-tanh value."""
+"""Targets are clipped to ±0.95 before atanh: a saturated target stays a finite pre-tanh value."""
 IGNORED_OBSERVATIONS = ("month", "day_type")
 """What the members do not read: the training months (Aug–Dec) never show the test months' values,
 as the pooled members (design §2)."""
@@ -98,10 +98,8 @@ def bootstrap_rows(
     episode_of_row: NDArray[np.integer], members: int, rng: np.random.Generator
 ) -> list[NDArray[np.int64]]:
     """Per member, the row indices of a resample (with replacement) of the episodes."""
-    episodes, starts = np.unique(episode_of_row, return_index=True)
-    rows_of = np.split(np.argsort(episode_of_row, kind="stable"), np.sort(starts)[1:])
-    order = np.argsort(episodes)
-    rows_of = [rows_of[i] for i in order]
+    _, counts = np.unique(episode_of_row, return_counts=True)
+    rows_of = np.split(np.argsort(episode_of_row, kind="stable"), np.cumsum(counts)[:-1])
     result = []
     for _ in range(members):
         drawn = rng.integers(0, len(rows_of), size=len(rows_of))
@@ -128,8 +126,9 @@ def fit_members(
     x = np.asarray(obs, dtype=np.float32)
     y = np.asarray(targets, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != len(OBSERVATION_NAMES) or y.shape != (len(x),):
-        raise ValueError(f"need obs [M, {len(OBSERVATION_NAMES)}] and targets [M], got "
-                         f"{x.shape} and {y.shape}")
+        raise ValueError(
+            f"need obs [M, {len(OBSERVATION_NAMES)}] and targets [M], got {x.shape} and {y.shape}"
+        )
     if episode_of_row.shape != y.shape:
         raise ValueError("episode_of_row must give one episode per row")
     if not (np.isfinite(x).all() and np.isfinite(y).all()):

@@ -1,12 +1,14 @@
 """The members' training data: the price planner in the loop, the hindsight oracle as the target.
 
     PYTHONPATH=. nice -n 10 env OMP_NUM_THREADS=1 .venv/bin/python research/members/collect.py \
-        [--out runs/members/data] [--draws 2] [--worlds A,B]
+        [--out runs/members/data] [--draws 1] [--worlds A,B]
 
-Per world of the zoo (`clients.sim.worlds.zoo()`), fold 1's SOURCES (1–5) over the TRAIN split
-(Aug–Dec) only, ``--draws`` episodes each, every episode with its own home size: the load and the
-PV of each home scaled by factors drawn log-uniformly in [0.5, 2] (seeded by world and draw). In
-each episode:
+Per training world (`TRAINING_WORLDS`, 13 of the zoo's 41: `citylearn2022` and every tariff ×
+export credit with one or two batteries, all four batteries among them; the shared 2-core machine
+had no time to collect all 41), fold 1's SOURCES (1–5) over the TRAIN split (Aug–Dec) only,
+``--draws`` episodes per source, every episode with its own home size: the load and the PV of each
+home scaled by factors drawn log-uniformly in [0.5, 2] (seeded by the world's name). In each
+episode:
 
 * the price planner alone acts closed loop (`tools.world_zoo._price_planner`, the code path of
   research/worlds/price_planner.md's column), recording every observation o_t [28] and its action
@@ -35,11 +37,27 @@ from numpy.typing import NDArray
 from clients.sim import oracle
 from clients.sim.citylearn_data import OBSERVATION_NAMES, load_building
 from clients.sim.splits import sources, split_rows
-from clients.sim.worlds import World, world, zoo
+from clients.sim.worlds import World, world
 from tools.world_zoo import _price_planner
 from trainer.blend_members import tracking_actions
 
 SPLIT = "train"
+TRAINING_WORLDS = (
+    "citylearn2022",
+    "flat_noexp_3.3kwh",
+    "flat_noexp_6.4kwh",
+    "flat_fit_6.4kwh",
+    "tou2022_noexp_10kwh",
+    "tou2022_fit_13.5kwh",
+    "tou_evening_noexp_3.3kwh",
+    "tou_evening_fit_6.4kwh",
+    "tou_twopeak_noexp_10kwh",
+    "tou_twopeak_fit_13.5kwh",
+    "dynamic_noexp_3.3kwh",
+    "dynamic_fit_10kwh",
+    "dynamic_fit_13.5kwh",
+)
+"""The worlds the members are fitted in (module docstring); every other world is new to them."""
 SCALE_RANGE = (0.5, 2.0)
 """Home size factors on load and PV (log-uniform), the range the default's members trained on."""
 _SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
@@ -108,11 +126,12 @@ def collect(the_world: World, draws: int) -> dict[str, NDArray[np.generic]]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--out", type=Path, default=Path("runs/members/data"))
-    parser.add_argument("--draws", type=int, default=2)
-    parser.add_argument("--worlds", help="comma-separated world names (default: the whole zoo)")
+    parser.add_argument("--draws", type=int, default=1)
+    parser.add_argument("--worlds", help="comma-separated world names (default: TRAINING_WORLDS)")
     args = parser.parse_args(argv)
+    names = args.worlds.split(",") if args.worlds else TRAINING_WORLDS
     try:
-        chosen = [world(n) for n in args.worlds.split(",")] if args.worlds else list(zoo())
+        chosen = [world(n) for n in names]
     except ValueError as error:
         print(f"collect: {error}", file=sys.stderr)
         return 2

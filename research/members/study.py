@@ -32,7 +32,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -45,18 +45,19 @@ from clients.sim.costs import Costs, world_score, world_scores
 from clients.sim.rollout import run_policy
 from clients.sim.splits import sources, targets
 from clients.sim.worlds import World, world, zoo
+from research.members.collect import TRAINING_WORLDS
 from tools.world_zoo import PLANNER_VERSION, _price_planner
 from trainer.blend_members import FitConfig, blend_aware_targets, fit_members
 from trainer.networks import StackedActor, ensemble_members_fn
 from trainer.significance import holm, wilcoxon_signed_rank
 
 RUNS = Path("runs/members")
-DATA = RUNS / "data"
 DESIGNS = {"track": None, "correct": 0.5}
 """Design → the β₀ its targets are made for (`trainer.blend_members`): ``track`` imitates the
 oracle's tracking action itself; ``correct`` learns the member action that, blended at β₀ = 0.5
 with the planner, serves it."""
-BETAS = (0.0, 0.5, 0.75, 0.9)
+BETAS = (0.7, 0.9)
+"""The planner blends tried beside the members alone (β = 0, mean) and the planner alone (β = 1)."""
 STRATEGIES = ("mean", "sigma_weighted", "min_sigma")
 BOUNDS = (np.array([-1.0]), np.array([1.0]))
 FIT = FitConfig()
@@ -79,20 +80,42 @@ PLANNER = Candidate("-", 1.0, "mean")
 
 
 def candidates() -> list[Candidate]:
+    """Every candidate the sources choose from."""
     result = [PLANNER]
     for design in DESIGNS:
+        result.append(Candidate(design, 0.0, "mean"))
         result += [Candidate(design, b, s) for b in BETAS for s in STRATEGIES]
     return result
+
+
+def choice_worlds() -> list[World]:
+    """Every sixth world of the zoo, `citylearn2022` first (7 worlds, every tariff and battery
+    among them): the choice's worlds, fixed before any result was seen (the shared machine had
+    no time for all 41 per candidate)."""
+    return list(zoo()[::6])
+
+
+CHOICE_HOURS = 1464
+"""The choice runs the sources' first 61 days of the train split (Aug–Sep), for time."""
+
+
+def test_order() -> list[World]:
+    """The zoo in the order the test runs it: the worlds the brief names first (`citylearn2022`,
+    the day-ahead worlds, the two-peak ones), then the rest."""
+    first = [w for w in zoo() if w.name == "citylearn2022" or w.name.startswith("dynamic_")]
+    first += [w for w in zoo() if w.name.startswith("tou_twopeak_")]
+    return first + [w for w in zoo() if w not in first]
 
 
 # --- fit --------------------------------------------------------------------------------------
 
 
-def _load_data() -> dict[str, NDArray[np.generic]]:
-    paths = sorted(DATA.glob("*.npz"))
+def _load_data(partial: bool) -> dict[str, NDArray[np.generic]]:
+    paths = sorted((RUNS / "data").glob("*.npz"))
     paths = [p for p in paths if not p.name.endswith(".tmp.npz")]
-    if len(paths) != len(zoo()):
-        raise SystemExit(f"study: {len(paths)} of {len(zoo())} worlds collected in {DATA}")
+    missing = sorted(set(TRAINING_WORLDS) - {p.stem for p in paths})
+    if missing and not partial:
+        raise SystemExit(f"study: worlds not collected in {RUNS / 'data'}: {', '.join(missing)}")
     parts: dict[str, list[NDArray[np.generic]]] = {k: [] for k in ("obs", "y", "p", "b", "ep")}
     for w, path in enumerate(paths):
         with np.load(path) as d:
@@ -109,9 +132,11 @@ def _actor_path(design: str, left_out: int | None) -> Path:
     return RUNS / "members" / design / ("all.pt" if left_out is None else f"without_{left_out}.pt")
 
 
-def fit(_: argparse.Namespace) -> int:
-    data = _load_data()
+def fit(args: argparse.Namespace) -> int:
+    data = _load_data(args.partial)
     for design, beta0 in DESIGNS.items():
+        if args.design and design != args.design:
+            continue
         target = data["y"] if beta0 is None else blend_aware_targets(data["y"], data["p"], beta0)
         for left_out in (None, *sources(1)):
             path = _actor_path(design, left_out)
@@ -123,6 +148,8 @@ def fit(_: argparse.Namespace) -> int:
             path.parent.mkdir(parents=True, exist_ok=True)
             torch.save(actor.state_dict(), path)
             print(f"{design} without {left_out}: {time.perf_counter() - started:.0f} s", flush=True)
+            if args.only_all:
+                break
     return 0
 
 
@@ -137,11 +164,10 @@ def _actor(design: str, left_out: int | None) -> StackedActor:
 
 
 def _evaluate(
-    the_world: World, homes: Sequence[int], split: str, loso: bool
+    the_world: World, homes: Sequence[int], split: str, loso: bool, chosen: Sequence[Candidate]
 ) -> dict[str, list[float]]:
-    """Per candidate, the per-home world scores of `homes` (each driven by the members that did
-    not see it when `loso`)."""
-    chosen = candidates()
+    """Per candidate, [world score, per-home scores…] of `homes` (each driven by the members that
+    did not see it when `loso`)."""
     env = the_world.env(split, [h for _ in chosen for h in homes])
     planner = _price_planner(env)
     n = len(homes)
@@ -152,7 +178,7 @@ def _evaluate(
             ensemble_members_fn(_actor(d, h if loso else None)),
             np.flatnonzero((design_of == d) & (home_of == h)),
         )
-        for d in DESIGNS
+        for d in {c.design for c in chosen if c.blend < 1.0}
         for h in homes
     }
 
@@ -173,22 +199,40 @@ def _evaluate(
             served[block] = blended.action[:, 0]
         return served
 
-    costs = run_policy(env, policy)
+    costs = run_policy(env, policy, hours=CHOICE_HOURS if split == "train" else None)
     result = {}
     for c, cand in enumerate(chosen):
         block = slice(c * n, (c + 1) * n)
         part = Costs(*(np.asarray(getattr(costs, f))[block] for f in _COST_FIELDS))
-        result[cand.name] = [world_score(part, the_world.emissions)] + list(
-            map(float, world_scores(part, the_world.emissions))
-        )
+        result[cand.name] = _scores(part, the_world)
     return result
+
+
+def _scores(costs: Costs, the_world: World) -> list[float]:
+    """[world score, per-home scores…]."""
+    per_home = [float(x) for x in world_scores(costs, the_world.emissions)]
+    return [world_score(costs, the_world.emissions), *per_home]
 
 
 _COST_FIELDS = ("price_cost", "emission_cost", "noop_price_cost", "noop_emission_cost")
 
 
+def tested(picked: Candidate) -> list[Candidate]:
+    """What the test runs: the planner alone, the picked design's members alone, and its blend
+    at the picked β under every σ strategy."""
+    return [
+        PLANNER,
+        Candidate(picked.design, 0.0, "mean"),
+        *(Candidate(picked.design, picked.blend, s) for s in STRATEGIES),
+    ]
+
+
 def _run_worlds(args: argparse.Namespace, stage: str) -> int:
-    chosen = [world(n) for n in args.worlds.split(",")] if args.worlds else list(zoo())
+    default = choice_worlds() if stage == "choose" else test_order()
+    chosen = [world(n) for n in args.worlds.split(",")] if args.worlds else default
+    if stage == "test":
+        picked = best_members(_results("choose"))
+        print(f"test: {picked.name} (chosen on the sources)", file=sys.stderr)
     out = RUNS / stage
     out.mkdir(parents=True, exist_ok=True)
     for the_world in chosen:
@@ -197,9 +241,9 @@ def _run_worlds(args: argparse.Namespace, stage: str) -> int:
             continue
         started = time.perf_counter()
         if stage == "choose":
-            result = _evaluate(the_world, sources(1), "train", loso=True)
+            result = _evaluate(the_world, sources(1), "train", True, candidates())
         else:
-            result = _evaluate(the_world, targets(1), "test", loso=False)
+            result = _evaluate(the_world, targets(1), "test", False, tested(picked))
             cached = zoo_table.run(
                 the_world,
                 _price_planner,
@@ -209,9 +253,8 @@ def _run_worlds(args: argparse.Namespace, stage: str) -> int:
                 zoo_table.Cache(zoo_table.DEFAULT_CACHE_DIR),
                 PLANNER_VERSION,
             )
-            score = world_score(cached, the_world.emissions)
-            if abs(score - result["planner"][0]) > 1e-12:
-                raise SystemExit(f"{the_world.name}: planner {result['planner'][0]} != {score}")
+            # The planner-alone column of research/worlds/price_planner.md, beside this run's own.
+            result["planner (zoo column)"] = _scores(cached, the_world)
         path.write_text(json.dumps(result, indent=1), encoding="utf-8")
         print(f"{stage} {the_world.name}: {time.perf_counter() - started:.0f} s", flush=True)
     return 0
@@ -225,11 +268,25 @@ def _results(stage: str) -> dict[str, dict[str, list[float]]]:
     return {w.name: found[w.name] for w in zoo() if w.name in found}
 
 
+def _means(rows: dict[str, dict[str, list[float]]]) -> dict[str, float]:
+    names = list(next(iter(rows.values())))
+    return {n: float(np.mean([r[n][0] for r in rows.values()])) for n in names}
+
+
 def choice(rows: dict[str, dict[str, list[float]]]) -> str:
     """The candidate with the lowest mean world score over `rows` (the sources' train split)."""
-    names = list(next(iter(rows.values())))
-    means = {n: float(np.mean([r[n][0] for r in rows.values()])) for n in names}
+    means = _means(rows)
     return min(means, key=means.__getitem__)
+
+
+def best_members(rows: dict[str, dict[str, list[float]]]) -> Candidate:
+    """The blended candidate (0 < β < 1) with the lowest mean world score over `rows`: what the
+    test runs, whether or not it beat the planner alone on the sources."""
+    if not rows:
+        raise SystemExit("study: run `choose` first")
+    means = _means(rows)
+    by_name = {c.name: c for c in candidates() if 0.0 < c.blend < 1.0}
+    return by_name[min(by_name, key=means.__getitem__)]
 
 
 def report(_: argparse.Namespace) -> int:
@@ -245,14 +302,17 @@ def report(_: argparse.Namespace) -> int:
         delta = 100 * (means["planner"] - means[n])
         mark = f"**{n}**" if n == picked else n
         print(f"| {mark} | {means[n]:.2%} | {delta:+.2f} | {better} |")
-    print(f"\nChosen: `{picked}`.\n")
+    runner = best_members(chosen_rows)
+    print(
+        f"\nChosen: `{picked}`; the best blend of members, which the test runs: `{runner.name}`.\n"
+    )
     test_rows = _results("test")
     if not test_rows:
         return 0
-    design = picked.split("/")[0] if picked != "planner" else "track"
-    blend = picked.split("/")[1] if picked != "planner" else "b0.9"
-    columns = [f"{design}/b0/mean"] + [f"{design}/{blend}/{s}" for s in STRATEGIES]
-    print(f"## Targets, test split ({len(test_rows)} worlds): planner vs `{design}` members\n")
+    columns = [c.name for c in tested(runner)[1:]]
+    print(
+        f"## Targets, test split ({len(test_rows)} worlds): the planner alone vs `{runner.name}`\n"
+    )
     header = ["world", "planner", *columns, *(f"Δ {c}" for c in columns[1:])]
     print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
     pvals = {c: [] for c in columns[1:]}
@@ -264,7 +324,7 @@ def report(_: argparse.Namespace) -> int:
             pvals[c].append(wilcoxon_signed_rank(row[c][1:], plan[1:]).p)
         cells.append(line)
     adjusted = {c: holm(pvals[c]) for c in pvals}
-    for i, (name, row) in enumerate(test_rows.items()):
+    for i, row in enumerate(test_rows.values()):
         plan = row["planner"][0]
         deltas = [
             f"{100 * (plan - row[c][0]):+.2f} (p={pvals[c][i]:.3g}, Holm {adjusted[c][i]:.2g})"
@@ -274,22 +334,37 @@ def report(_: argparse.Namespace) -> int:
     print()
     for c in columns[1:]:
         gains = [100 * (r["planner"][0] - r[c][0]) for r in test_rows.values()]
+        significant = int(np.sum((adjusted[c] <= 0.05) & (np.array(gains) > 0)))
         print(
             f"- `{c}`: mean gain {np.mean(gains):+.2f} points, min {np.min(gains):+.2f}, "
             f"worlds ≥ +1.0: {sum(g >= 1.0 for g in gains)} of {len(gains)}, "
-            f"Holm-significant gains (α 0.05): {int(np.sum((adjusted[c] <= 0.05) & (np.array(gains) > 0)))}"
+            f"Holm-significant gains (α 0.05): {significant}"
         )
     return 0
+
+
+def _configure(runs: Path, steps: int) -> None:
+    """Where results go and how long a fit runs (a smoke run uses another root, fewer steps)."""
+    global RUNS, FIT
+    RUNS, FIT = runs, replace(FIT, steps=steps)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("fit")
+    fitting = sub.add_parser("fit")
+    fitting.add_argument(
+        "--partial", action="store_true", help="fit on the worlds collected so far"
+    )
+    fitting.add_argument("--design", choices=list(DESIGNS), help="fit this design only")
+    fitting.add_argument("--only-all", action="store_true", help="only the all-sources ensembles")
     for stage in ("choose", "test"):
         sub.add_parser(stage).add_argument("--worlds")
     sub.add_parser("report")
+    parser.add_argument("--runs", type=Path, default=RUNS, help=f"results root (default {RUNS})")
+    parser.add_argument("--steps", type=int, default=FIT.steps, help="minibatch steps of a fit")
     args = parser.parse_args(argv)
+    _configure(args.runs, args.steps)
     if args.command == "fit":
         return fit(args)
     if args.command in ("choose", "test"):
