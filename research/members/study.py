@@ -138,7 +138,8 @@ def fit(args: argparse.Namespace) -> int:
         if args.design and design != args.design:
             continue
         target = data["y"] if beta0 is None else blend_aware_targets(data["y"], data["p"], beta0)
-        for left_out in (None, *sources(1)):
+        order: list[int | None] = [None, *sources(1)]
+        for left_out in reversed(order) if args.reverse else order:
             path = _actor_path(design, left_out)
             if path.exists():
                 continue
@@ -182,8 +183,15 @@ def _evaluate(
         for h in homes
     }
 
+    # The planner reads env column e's prices for row e of what it is given; every column holds
+    # the world's one tariff, so it may be given only the rows that blend it in.
+    planned = np.flatnonzero(np.repeat([c.blend > 0.0 for c in chosen], n))
+    for prices in (env.import_per_kwh, env.export_per_kwh):
+        assert np.all(prices == prices[:, :1]), "one tariff for every home of a world"
+
     def policy(obs: NDArray[np.floating]) -> NDArray[np.float64]:
-        p = planner(obs)
+        p = np.zeros(len(obs))
+        p[planned] = planner(obs[planned])
         actions = np.zeros((len(obs), FIT.members, 1))
         sigma = np.ones_like(actions)
         for members, rows in groups.values():
@@ -303,6 +311,12 @@ def report(_: argparse.Namespace) -> int:
         mark = f"**{n}**" if n == picked else n
         print(f"| {mark} | {means[n]:.2%} | {delta:+.2f} | {better} |")
     runner = best_members(chosen_rows)
+    shown = [n for n in names if n != "planner"]
+    print("\nPer world, Δ = planner − candidate in points (positive: the candidate costs less):\n")
+    print("| world | planner | " + " | ".join(shown) + " |\n|" + "---|" * (len(shown) + 2))
+    for name, row in chosen_rows.items():
+        deltas = [f"{100 * (row['planner'][0] - row[n][0]):+.2f}" for n in shown]
+        print(f"| {name} | {row['planner'][0]:.2%} | " + " | ".join(deltas) + " |")
     print(
         f"\nChosen: `{picked}`; the best blend of members, which the test runs: `{runner.name}`.\n"
     )
@@ -332,6 +346,17 @@ def report(_: argparse.Namespace) -> int:
         ]
         print("| " + " | ".join(cells[i] + deltas) + " |")
     print()
+    gaps = [abs(r["planner"][0] - r["planner (zoo column)"][0]) for r in test_rows.values()]
+    print(
+        f"- the planner column is research/worlds/price_planner.md's `price_planner` column "
+        f"(`clients.sim.zoo.run`'s cache) in {sum(g == 0.0 for g in gaps)} of {len(gaps)} worlds "
+        f"exactly (largest |difference| {max(gaps):.1e})"
+    )
+    members_alone = [100 * (r["planner"][0] - r[columns[0]][0]) for r in test_rows.values()]
+    print(
+        f"- `{columns[0]}` (members alone): mean {np.mean(members_alone):+.2f} points against "
+        f"the planner, best {np.max(members_alone):+.2f}"
+    )
     for c in columns[1:]:
         gains = [100 * (r["planner"][0] - r[c][0]) for r in test_rows.values()]
         significant = int(np.sum((adjusted[c] <= 0.05) & (np.array(gains) > 0)))
@@ -357,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
         "--partial", action="store_true", help="fit on the worlds collected so far"
     )
     fitting.add_argument("--design", choices=list(DESIGNS), help="fit this design only")
+    fitting.add_argument("--reverse", action="store_true", help="fit the ensembles last to first")
     fitting.add_argument("--only-all", action="store_true", help="only the all-sources ensembles")
     for stage in ("choose", "test"):
         sub.add_parser(stage).add_argument("--worlds")
