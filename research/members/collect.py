@@ -30,6 +30,7 @@ import time
 import zlib
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -86,7 +87,7 @@ def _oracle_plan(
     return oracle.solve(hours, 1.0, 0.0)
 
 
-def collect(the_world: World, draws: int) -> dict[str, NDArray[np.generic]]:
+def collect(the_world: World, draws: int) -> dict[str, Any]:
     """One world's episodes (module docstring) as arrays."""
     homes = [b for b in sources(1) for _ in range(draws)]
     env = the_world.env(SPLIT, homes)

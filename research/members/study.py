@@ -329,7 +329,7 @@ def report(_: argparse.Namespace) -> int:
     )
     header = ["world", "planner", *columns, *(f"Δ {c}" for c in columns[1:])]
     print("| " + " | ".join(header) + " |\n|" + "---|" * len(header))
-    pvals = {c: [] for c in columns[1:]}
+    pvals: dict[str, list[float]] = {c: [] for c in columns[1:]}
     cells = []
     for name, row in test_rows.items():
         plan = row["planner"]
@@ -339,9 +339,9 @@ def report(_: argparse.Namespace) -> int:
         cells.append(line)
     adjusted = {c: holm(pvals[c]) for c in pvals}
     for i, row in enumerate(test_rows.values()):
-        plan = row["planner"][0]
+        planned = row["planner"][0]
         deltas = [
-            f"{100 * (plan - row[c][0]):+.2f} (p={pvals[c][i]:.3g}, Holm {adjusted[c][i]:.2g})"
+            f"{100 * (planned - row[c][0]):+.2f} (p={pvals[c][i]:.3g}, Holm {adjusted[c][i]:.2g})"
             for c in columns[1:]
         ]
         print("| " + " | ".join(cells[i] + deltas) + " |")
