@@ -359,11 +359,13 @@ def report(_: argparse.Namespace) -> int:
     )
     for c in columns[1:]:
         gains = [100 * (r["planner"][0] - r[c][0]) for r in test_rows.values()]
-        significant = int(np.sum((adjusted[c] <= 0.05) & (np.array(gains) > 0)))
+        significant = adjusted[c] <= 0.05
+        better = int(np.sum(significant & (np.array(gains) > 0)))
+        worse = int(np.sum(significant & (np.array(gains) < 0)))
         print(
             f"- `{c}`: mean gain {np.mean(gains):+.2f} points, min {np.min(gains):+.2f}, "
-            f"worlds ≥ +1.0: {sum(g >= 1.0 for g in gains)} of {len(gains)}, "
-            f"Holm-significant gains (α 0.05): {significant}"
+            f"max {np.max(gains):+.2f}, worlds ≥ +1.0: {sum(g >= 1.0 for g in gains)} of "
+            f"{len(gains)}; Holm-significant (α 0.05) gains {better}, losses {worse}"
         )
     return 0
 
