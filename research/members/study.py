@@ -302,6 +302,12 @@ def report(_: argparse.Namespace) -> int:
     picked = choice(chosen_rows)
     names = list(next(iter(chosen_rows.values())))
     means = {n: float(np.mean([r[n][0] for r in chosen_rows.values()])) for n in names}
+    print("# Members beside the price planner: results (issue #30.1; see README.md)\n")
+    print(
+        "Written by `PYTHONPATH=. .venv/bin/python research/members/study.py --runs "
+        "research/members report` from the committed `choose/` and `test/` JSON. Scores: 1.0 = "
+        "no battery; Δ in points, positive when the candidate costs less than the planner.\n"
+    )
     print(f"## Choice on the sources (LOSO, train split, {len(chosen_rows)} worlds)\n")
     print("| candidate | mean score | Δ vs planner (points) | worlds better than planner |")
     print("|---|---|---|---|")
