@@ -15,7 +15,7 @@ import json
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -163,3 +163,23 @@ def act_body(action: list[float], *, action_std: float = 0.1, sigma_cv: float = 
         "weights": [0.5, 0.5],
         "members": None,
     }
+
+
+def raised_within(call: Callable[[], object], join_seconds: float) -> tuple[BaseException, float]:
+    """Run ``call`` in a daemon thread: what it raised and the seconds it took. Fails the test if
+    it is still running after ``join_seconds`` (a deadline that did not hold) or returned."""
+    outcome: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            call()
+        except BaseException as exc:
+            outcome.append(exc)
+
+    started = time.monotonic()
+    worker = threading.Thread(target=run, daemon=True)
+    worker.start()
+    worker.join(timeout=join_seconds)
+    assert not worker.is_alive(), f"the call was still running after {join_seconds} s"
+    assert len(outcome) == 1, "the call returned instead of raising"
+    return outcome[0], time.monotonic() - started

@@ -234,3 +234,29 @@ def server_url(model_repo: Path) -> Iterator[str]:
 
     with running_server(Settings(model_dir=model_repo)) as url:
         yield url
+
+
+def named_observation(**values: float) -> list[float]:
+    """A CityLearn observation (28 values in `OBSERVATION_NAMES` order) of zeros but ``values``,
+    given by observation name."""
+    from clients.sim.citylearn_data import OBSERVATION_NAMES
+
+    row = [0.0] * len(OBSERVATION_NAMES)
+    for name, value in values.items():
+        row[OBSERVATION_NAMES.index(name)] = value
+    return row
+
+
+@contextmanager
+def serving_embedded(tmp_path_factory: pytest.TempPathFactory, *names: str) -> Iterator[str]:
+    """A real server (`running_server`) of copies of the embedded bundles ``names``; its URL."""
+    import shutil
+
+    from service.settings import Settings
+    from tests import REPO_ROOT
+
+    root = tmp_path_factory.mktemp("models")
+    for name in names:
+        shutil.copytree(REPO_ROOT / "service" / "models" / name, root / name)
+    with running_server(Settings(model_dir=root)) as url:
+        yield url

@@ -52,26 +52,24 @@ def cell_by_cell_expected_import(quantiles: np.ndarray, balance: np.ndarray) -> 
     return expected
 
 
-@settings(max_examples=25, deadline=None)
-@given(
+BATTERIES = st.builds(
+    HomeBattery,
     capacity_kwh=st.floats(0.5, 25.0),
     charge_kw=st.floats(0.3, 12.0),
     discharge_kw=st.none() | st.floats(0.3, 12.0),
     reserve_soc=st.floats(0.0, 0.5),
     efficiency=st.floats(0.7, 1.0),
-    points=st.integers(2, 40),
 )
+"""Home batteries of every size and power a fleet may send (discharge power absent: charge's)."""
+
+
+@settings(max_examples=25, deadline=None)
+@given(battery=BATTERIES, points=st.integers(2, 40))
 def test_the_tables_expected_import_is_the_cell_by_cell_sum_bit_for_bit(
-    capacity_kwh: float,
-    charge_kw: float,
-    discharge_kw: float | None,
-    reserve_soc: float,
-    efficiency: float,
-    points: int,
+    battery: HomeBattery, points: int
 ) -> None:
     """Summed once per distinct balance and gathered, G is bit for bit the sum over each cell, so
     every plan is the one the cell-by-cell tables gave."""
-    battery = HomeBattery(capacity_kwh, charge_kw, discharge_kw, reserve_soc, efficiency)
     tables = planning.build_tables(chain(), battery.model(), points)
     reference = cell_by_cell_expected_import(chain().next_deficit_kwh, tables.balance_kwh[:, :, 0])
     assert tables.expected_import_kwh.dtype == reference.dtype
@@ -102,23 +100,10 @@ def assert_rows_match(stored: np.ndarray, after: np.ndarray, balance: np.ndarray
 
 
 @settings(max_examples=40, deadline=None)
-@given(
-    capacity_kwh=st.floats(0.5, 25.0),
-    charge_kw=st.floats(0.3, 12.0),
-    discharge_kw=st.none() | st.floats(0.3, 12.0),
-    reserve_soc=st.floats(0.0, 0.5),
-    efficiency=st.floats(0.7, 1.0),
-    points=st.integers(2, 40),
-)
+@given(battery=BATTERIES, points=st.integers(2, 40))
 def test_all_rows_at_once_are_each_rows_balances_bit_for_bit(
-    capacity_kwh: float,
-    charge_kw: float,
-    discharge_kw: float | None,
-    reserve_soc: float,
-    efficiency: float,
-    points: int,
+    battery: HomeBattery, points: int
 ) -> None:
-    battery = HomeBattery(capacity_kwh, charge_kw, discharge_kw, reserve_soc, efficiency)
     assert_rows_match(*sampled_hour(battery.model(), points))
 
 

@@ -23,10 +23,9 @@ from bundles.planning import HomeBattery, HomeContext
 from clients.client import AsyncChorusClient, ChorusClient
 from clients.controller import BatteryController, ControllerConfig, FallbackReason, Source
 from clients.retry import NO_RETRY
-from clients.sim.citylearn_data import OBSERVATION_NAMES
 from clients.wire import act_request, batch_request
 from tests import REPO_ROOT
-from tests.service_fixtures import free_port, running_server
+from tests.service_fixtures import free_port, named_observation, running_server
 from trainer.evaluation import served_policy
 
 pytestmark = pytest.mark.integration  # a real uvicorn server
@@ -37,15 +36,9 @@ EVENING = [0.10] * 6 + [0.25] * 11 + [0.60, 0.55, 0.50, 0.45, 0.40] + [0.25] * 2
 
 
 def observation(hour: float, load: float, solar: float, soc: float) -> list[float]:
-    row = [0.0] * len(OBSERVATION_NAMES)
-    for name, value in (
-        ("hour", hour),
-        ("non_shiftable_load", load),
-        ("solar_generation", solar),
-        ("electrical_storage_soc", soc),
-    ):
-        row[OBSERVATION_NAMES.index(name)] = value
-    return row
+    return named_observation(
+        hour=hour, non_shiftable_load=load, solar_generation=solar, electrical_storage_soc=soc
+    )
 
 
 def from_hour(prices: list[float], hour: int) -> list[float]:

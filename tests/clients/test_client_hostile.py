@@ -34,7 +34,7 @@ from clients.retry import NO_RETRY, RetryPolicy
 from clients.wire import retry_after_seconds
 
 pytest.register_assert_rewrite("tests.client_fixtures")
-from tests.client_fixtures import Reply, ScriptedServer, act_body  # noqa: E402
+from tests.client_fixtures import Reply, ScriptedServer, act_body, raised_within  # noqa: E402
 
 OBSERVATION = np.full(28, 0.5)
 LIMIT_BYTES = 1024 * 1024
@@ -200,22 +200,12 @@ def _decision_threads() -> int:
 def test_the_sync_client_ends_endless_processing_at_the_deadline(
     endless_processing: HostileServer,
 ) -> None:
-    outcome: list[BaseException] = []
-
     def ask() -> None:
         with ChorusClient(endless_processing.url, retry=NO_RETRY) as client:
-            try:
-                client.act("default", OBSERVATION, deadline_seconds=0.3)
-            except BaseException as exc:
-                outcome.append(exc)
+            client.act("default", OBSERVATION, deadline_seconds=0.3)
 
-    started = time.monotonic()
-    worker = threading.Thread(target=ask, daemon=True)
-    worker.start()
-    worker.join(timeout=10.0)
-    assert not worker.is_alive(), "the call outlived its 0.3 s deadline by 10 s"
-    assert time.monotonic() - started < 0.3 + SLACK_SECONDS
-    assert len(outcome) == 1 and isinstance(outcome[0], ChorusTimeoutError)
+    error, seconds = raised_within(ask, join_seconds=10.0)
+    assert seconds < 0.3 + SLACK_SECONDS and isinstance(error, ChorusTimeoutError)
 
 
 def test_abandoned_decisions_leave_no_threads_or_sockets(endless_processing: HostileServer) -> None:

@@ -9,8 +9,6 @@ know the request went through it (its target's host does not even resolve).
 
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -22,7 +20,7 @@ from clients.retry import NO_RETRY
 from clients.transport import environment_mounts
 
 pytest.register_assert_rewrite("tests.client_fixtures")
-from tests.client_fixtures import Reply, ScriptedServer, act_body  # noqa: E402
+from tests.client_fixtures import Reply, ScriptedServer, act_body, raised_within  # noqa: E402
 
 OBSERVATION = np.full(28, 0.5)
 TARGET = "http://chorus.invalid:8000"
@@ -66,22 +64,13 @@ def test_the_deadline_holds_through_the_proxy(
     no_proxies.setenv("HTTP_PROXY", scripted_server.url)
     # A body trickled a byte every 50 ms resets any per-read timeout: only the deadline ends it.
     scripted_server.script(Reply(200, act_body([0.25]), seconds_per_byte=0.05))
-    outcome: list[BaseException] = []
 
     def ask() -> None:
         with ChorusClient(TARGET, retry=NO_RETRY) as client:
-            try:
-                client.act("default", OBSERVATION, deadline_seconds=0.5)
-            except BaseException as exc:
-                outcome.append(exc)
+            client.act("default", OBSERVATION, deadline_seconds=0.5)
 
-    started = time.monotonic()
-    worker = threading.Thread(target=ask, daemon=True)
-    worker.start()
-    worker.join(timeout=10.0)
-    assert not worker.is_alive(), "the call outlived its 0.5 s deadline by 10 s"
-    assert time.monotonic() - started < 2.0
-    assert len(outcome) == 1 and isinstance(outcome[0], ChorusTimeoutError)
+    error, seconds = raised_within(ask, join_seconds=10.0)
+    assert seconds < 2.0 and isinstance(error, ChorusTimeoutError)
 
 
 def test_the_sync_and_async_clients_route_alike(

@@ -4,7 +4,6 @@ than 2022's equals the bundle in-process, bit for bit (issue #29, item 4)."""
 from __future__ import annotations
 
 import json
-import shutil
 from collections.abc import Iterator
 from dataclasses import astuple
 
@@ -15,9 +14,8 @@ from clients.controller import ControllerConfig
 from clients.drive import DriveConfig, drive
 from clients.sim.costs import world_score
 from clients.sim.worlds import world
-from tests import REPO_ROOT
 from tests.clients.home.test_home_worlds_mqtt import in_process
-from tests.service_fixtures import running_server
+from tests.service_fixtures import serving_embedded
 
 pytestmark = pytest.mark.integration
 
@@ -29,11 +27,7 @@ MONTH_H = 744
 
 @pytest.fixture(scope="module")
 def url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    from service.settings import Settings
-
-    root = tmp_path_factory.mktemp("models")
-    shutil.copytree(REPO_ROOT / "service" / "models" / "home", root / "home")
-    with running_server(Settings(model_dir=root)) as base:
+    with serving_embedded(tmp_path_factory, "home") as base:
         yield base
 
 

@@ -20,9 +20,8 @@ import pytest
 
 from bundles.manifest import BatteryProfile
 from bundles.planning import DeficitChain, HomeBattery, HomeContext, PlannerFile
-from clients.sim.citylearn_data import OBSERVATION_NAMES
 from tests import REPO_ROOT
-from tests.service_fixtures import running_server
+from tests.service_fixtures import named_observation, running_server
 from trainer.evaluation import served_policy
 from trainer.price_planner_export import add_price_planner
 
@@ -72,16 +71,13 @@ def client(repo: Path) -> Iterator[httpx.Client]:
 
 
 def observation(hour: float, load: float, solar: float, soc: float, price: float = 0.2) -> list:
-    row = [0.0] * len(OBSERVATION_NAMES)
-    for name, value in (
-        ("hour", hour),
-        ("non_shiftable_load", load),
-        ("solar_generation", solar),
-        ("electrical_storage_soc", soc),
-        ("electricity_pricing", price),
-    ):
-        row[OBSERVATION_NAMES.index(name)] = value
-    return row
+    return named_observation(
+        hour=hour,
+        non_shiftable_load=load,
+        solar_generation=solar,
+        electrical_storage_soc=soc,
+        electricity_pricing=price,
+    )
 
 
 def served_kwh(client: httpx.Client, obs: list, context: dict[str, Any], capacity: float) -> float:

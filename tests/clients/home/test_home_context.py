@@ -5,7 +5,6 @@ sending it to a real server of the embedded ``home`` bundle."""
 from __future__ import annotations
 
 import json
-import shutil
 from collections.abc import Iterator
 from typing import Any
 
@@ -18,7 +17,7 @@ from clients.home.profile import (
     home_observation,
     profile_from_dict,
 )
-from tests import REPO_ROOT
+from tests.service_fixtures import serving_embedded
 
 BATTERY: dict[str, Any] = {
     "capacity_kwh": 10,
@@ -135,12 +134,7 @@ def test_bad_values_are_reading_errors_naming_the_field(
 
 @pytest.fixture(scope="module")
 def url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    from service.settings import Settings
-    from tests.service_fixtures import running_server
-
-    root = tmp_path_factory.mktemp("models")
-    shutil.copytree(REPO_ROOT / "service" / "models" / "home", root / "home")
-    with running_server(Settings(model_dir=root)) as base:
+    with serving_embedded(tmp_path_factory, "home") as base:
         yield base
 
 
