@@ -194,7 +194,8 @@ def controller_config(args: argparse.Namespace, **settings: Any) -> ControllerCo
     if args.blend_rule is not None and args.rule_blend is None:
         raise ValueError("--blend-rule needs --rule-blend ALPHA, the rule's weight")
     options: dict[str, Any] = {
-        "model": args.model,
+        # None: the command picks by what it serves (the bridge: `home` for a profile home).
+        "model": ControllerConfig().model if args.model is None else args.model,
         "strategy": args.strategy,
         "params": args.params,
         "deadline_seconds": args.deadline,

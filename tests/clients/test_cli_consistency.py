@@ -155,7 +155,10 @@ def test_drive_and_the_bridge_declare_the_controller_options_alike() -> None:
     drive, bridge = COMMANDS["drive"], COMMANDS["bridge mqtt"]
     for option in CONTROLLER_OPTIONS:
         mine, theirs = _option(drive, option), _option(bridge, option)
-        assert (mine.dest, mine.default, mine.type, mine.choices) == (
+        # The bridge's --model default is chosen when it runs: `home` for a --profile home
+        # (tests/clients/home/test_profile.py), the controller's default otherwise.
+        default = None if option == "--model" else mine.default
+        assert (mine.dest, default, mine.type, mine.choices) == (
             theirs.dest,
             theirs.default,
             theirs.type,

@@ -5,8 +5,8 @@ the bytes of every answer as they were. The reference here is built from nothing
 files, onnxruntime with the options the runtime shipped with before issue 33, and
 `bundles.aggregation`: each graph run on the observation doubled (a lone row runs as two, see
 `service.runtime`), its first row taken, the strategy and diversity on float64 copies, then the
-planner blend. Checked for every embedded bundle and every strategy it supports, alone and as one
-micro-batch of lone calls.
+planner blend (`planner.onnx`'s, or the price planner's without a context). Checked for every
+embedded bundle and every strategy it supports, alone and as one micro-batch of lone calls.
 """
 
 from __future__ import annotations
@@ -27,7 +27,15 @@ from bundles.aggregation import (
     diversity,
     served_diversity,
 )
-from bundles.manifest import ENSEMBLE_FILE, GATING_FILE, PLANNER_FILE, Manifest, read_manifest
+from bundles.manifest import (
+    ENSEMBLE_FILE,
+    GATING_FILE,
+    PLANNER_FILE,
+    PRICE_PLANNER_FILE,
+    Manifest,
+    open_price_planner,
+    read_manifest,
+)
 from service.runtime import EnsembleRuntime, PredictCall, Prediction
 from service.settings import embedded_model_dir
 
@@ -64,6 +72,10 @@ class Reference:
         self.ensemble = session(ENSEMBLE_FILE)
         self.gating = session(GATING_FILE)
         self.planner = session(PLANNER_FILE)
+        priced = self.bundle / PRICE_PLANNER_FILE
+        self.price_planner = (
+            open_price_planner(self.manifest, priced.read_bytes()) if priced.is_file() else None
+        )
 
     def answer(
         self, observation: np.ndarray, strategy: str, params: dict[str, Any] | None
@@ -85,6 +97,11 @@ class Reference:
         if self.planner is not None and self.manifest.planner is not None:
             planned = self.planner.run(["action"], feed)[0][:1, 0, :]
             blend = self.manifest.planner.blend
+            combined = blend_planner(combined, planned, blend, bounds)
+        if self.price_planner is not None and self.manifest.price_planner is not None:
+            # No context: the bundle's default prices and battery (design §2).
+            planned = self.price_planner.actions(observation)
+            blend = self.manifest.price_planner.blend
             combined = blend_planner(combined, planned, blend, bounds)
         members = diversity(actions, sigma)
         return combined, served_diversity(members, blend), members
