@@ -165,7 +165,12 @@ def test_head_is_served_wherever_get_is(server: Server, path: str) -> None:
     assert head.status_code == get.status_code, (path, head.text)
     assert head.content == b""
     assert head.headers["content-type"] == get.headers["content-type"]
-    assert head.headers.get("content-length") == get.headers.get("content-length")
+    if path == "/metrics":
+        # The exposition changes between two scrapes (this test's own GET is counted, CPU seconds
+        # move), so its length may differ by a few digits; it must still be declared.
+        assert abs(int(head.headers["content-length"]) - len(get.content)) <= 64
+    else:
+        assert head.headers.get("content-length") == get.headers.get("content-length")
 
 
 def test_head_where_there_is_no_get_is_still_405(server: Server) -> None:
