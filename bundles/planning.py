@@ -51,10 +51,12 @@ the battery, nothing of any home.
 from __future__ import annotations
 
 import io
+import math
 import threading
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -110,11 +112,16 @@ class PiecewiseLinear:
             raise ValueError(f"curve knots must have strictly increasing x, got {knots!r}")
         return cls(xs=array[:, 0].copy(), ys=array[:, 1].copy())
 
-    @property
+    @cached_property
     def slopes(self) -> FloatArray:
-        """Slope of each segment."""
+        """Slope of each segment (computed once: a curve's knots do not change)."""
         result: FloatArray = np.diff(self.ys) / np.diff(self.xs)
         return result
+
+    @cached_property
+    def _hinges(self) -> list[tuple[float, float]]:
+        """(knot, change of slope) at each inner knot."""
+        return list(zip(self.xs[1:-1].tolist(), np.diff(self.slopes).tolist(), strict=True))
 
     def __call__(self, x: FloatArray) -> FloatArray:
         """Evaluate at `x` (any shape)."""
@@ -125,7 +132,7 @@ class PiecewiseLinear:
             y: FloatArray = np.full_like(x, self.ys[0])
         else:
             y = self.ys[0] + slopes[0] * (x - self.xs[0])
-        for knot, bend in zip(self.xs[1:-1], np.diff(slopes), strict=True):
+        for knot, bend in self._hinges:
             y += bend * np.maximum(x - knot, 0.0)
         return y
 
@@ -175,11 +182,20 @@ class BatteryModel:
             np.array(spec.capacity_power_curve, dtype=np.float64),
         )
 
+    @cached_property
+    def power_curve(self) -> PiecewiseLinear:
+        """The capacity-power curve (``power_knots``)."""
+        return PiecewiseLinear(self.power_knots[:, 0], self.power_knots[:, 1])
+
+    @cached_property
+    def efficiency_curve(self) -> PiecewiseLinear:
+        """The power-efficiency curve (``efficiency_knots``)."""
+        return PiecewiseLinear(self.efficiency_knots[:, 0], self.efficiency_knots[:, 1])
+
     def deliverable(self, stored_kwh: FloatArray, request_kwh: FloatArray) -> FloatArray:
         """The grid-side energy e the battery accepts of a request: within its power limit,
         its room when charging and its floor when discharging (broadcast)."""
-        power_curve = PiecewiseLinear(self.power_knots[:, 0], self.power_knots[:, 1])
-        factor = power_curve(stored_kwh / self.capacity_kwh)
+        factor = self.power_curve(stored_kwh / self.capacity_kwh)
         limit_kwh = self.power_kw * factor
         charge = np.minimum(np.minimum(limit_kwh, self.capacity_kwh - stored_kwh), request_kwh)
         discharge_kw = self.power_kw if self.discharge_power_kw is None else self.discharge_power_kw
@@ -193,9 +209,15 @@ class BatteryModel:
         self, stored_kwh: FloatArray, request_kwh: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
         """(stored energy after the hour, grid-side balance b), for requests e (broadcast)."""
+        _, after, balance = self.delivered_step(stored_kwh, request_kwh)
+        return after, balance
+
+    def delivered_step(
+        self, stored_kwh: FloatArray, request_kwh: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(`deliverable`, then `step`'s two) for requests e (broadcast), computed once."""
         energy = self.deliverable(stored_kwh, request_kwh)
-        efficiency_curve = PiecewiseLinear(self.efficiency_knots[:, 0], self.efficiency_knots[:, 1])
-        root = np.sqrt(efficiency_curve(np.abs(energy) / self.power_kw))
+        root = np.sqrt(self.efficiency_curve(np.abs(energy) / self.power_kw))
         after = np.where(
             energy >= 0.0,
             np.minimum(stored_kwh + energy * root, self.capacity_kwh),
@@ -203,7 +225,7 @@ class BatteryModel:
         )
         delta = after - stored_kwh
         balance: FloatArray = np.where(delta >= 0.0, delta / root, delta * root)
-        return after, balance
+        return energy, after, balance
 
 
 def interp_on_grid(values: FloatArray, stored_kwh: FloatArray, step_kwh: float) -> FloatArray:
@@ -216,8 +238,11 @@ def interp_on_grid(values: FloatArray, stored_kwh: FloatArray, step_kwh: float) 
     position = np.clip(stored_kwh / step_kwh, 0.0, points - 1.0)
     low = np.minimum(np.floor(position).astype(np.int64), points - 2)
     frac = position - low
-    below = np.take_along_axis(values, low, axis=-1)
-    above = np.take_along_axis(values, low + 1, axis=-1)
+    if values.ndim == 1:  # one row: plain indexing, the same values without the broadcast index
+        below, above = values[low], values[low + 1]
+    else:
+        below = np.take_along_axis(values, low, axis=-1)
+        above = np.take_along_axis(values, low + 1, axis=-1)
     result: FloatArray = below * (1.0 - frac) + above * frac
     return result
 
@@ -323,17 +348,23 @@ def flat_battery(
 
 @dataclass(frozen=True)
 class PlannerTables:
-    """What a plan needs that no price changes, for one chain and one battery."""
+    """What a plan needs that no price changes, for one chain and one battery.
+
+    The target point j comes first, so the minimum over j is a minimum of whole arrays (several
+    times faster in numpy than one along a short last axis), and the point i acted from last, so
+    the next hour's value, which depends on (j, bin), is added along contiguous rows of i."""
 
     stored_kwh: FloatArray
     """[S]: the stored-energy grid, 0 … C."""
     balance_kwh: FloatArray
-    """[S, S, 1], indexed [j, i]: the grid-side balance b of the hour that moves point i to
+    """[S, 1, S], indexed [j, 0, i]: the grid-side balance b of the hour that moves point i to
     point j (finite even where j is out of reach: that of the nearest point within reach)."""
-    unreachable: FloatArray
-    """[S, S, 1], indexed [j, i]: +inf where the battery cannot move i to j in an hour, else 0."""
+    unreachable: NDArray[np.bool_]
+    """[S, 1, S], indexed [j, 0, i]: True where the battery cannot move i to j in an hour."""
     expected_import_kwh: FloatArray
-    """[24, S, S, bins], indexed [h, j, i, bin]: G_{h,bin}(b_ij) = E[max(y + b_ij, 0)]."""
+    """[24, S, bins, S], indexed [h, j, bin, i]: G_{h,bin}(b_ij) = E[max(y + b_ij, 0)] where j is
+    within reach, +inf where it is not (so a positive price times it keeps j out of the minimum
+    with no pass of its own)."""
     mean_deficit_kwh: FloatArray
     """[24, bins]: E[y]."""
     transition: FloatArray
@@ -346,9 +377,12 @@ class PlannerTables:
         return sum(a.nbytes for a in (*arrays, self.mean_deficit_kwh, self.transition))
 
 
-def expected_import_kwh(quantiles: FloatArray, balance_kwh: FloatArray) -> FloatArray:
-    """``[24, S, S, bins]``: G_{h,bin}(b) = E[max(y + b, 0)] at each balance ``b = balance_kwh
-    [j, i]``, over the next deficit's ``quantiles [24, bins, M]``.
+def expected_import_kwh(
+    quantiles: FloatArray, balance_kwh: FloatArray, unreachable: NDArray[np.bool_]
+) -> FloatArray:
+    """``[24, S, bins, S]`` indexed [h, j, bin, i]: G_{h,bin}(b) = E[max(y + b, 0)] at each
+    balance ``b = balance_kwh [j, i]`` over the next deficit's ``quantiles [24, bins, M]``, and
+    +inf where ``unreachable [j, i]``.
 
     G depends on b alone, and a battery's hours take few distinct balances (a few S against S²
     cells), so it is summed once per distinct value and gathered. The distinct values are those
@@ -364,7 +398,12 @@ def expected_import_kwh(quantiles: FloatArray, balance_kwh: FloatArray) -> Float
         np.maximum(term, 0.0, out=term)
         total += term
     total /= quantiles.shape[2]
-    result: FloatArray = np.take(total.transpose(0, 2, 1), index.reshape(rows, points), axis=1)
+    # One more value, +inf, gathered where j is out of reach: [24, bins, U + 1] flattened.
+    padded = np.concatenate([total, np.full((*total.shape[:2], 1), np.inf)], axis=2)
+    cell = np.where(unreachable, len(distinct), index.reshape(rows, points))  # [j, i]
+    per_bin = (len(distinct) + 1) * np.arange(quantiles.shape[1])
+    flat = cell[:, None, :] + per_bin[None, :, None]  # [j, bin, i]
+    result: FloatArray = np.take(padded.reshape(len(padded), -1), flat, axis=1)
     return result
 
 
@@ -446,21 +485,38 @@ def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int)
     requests[np.arange(stored_points), np.argmin(np.abs(requests), axis=1)] = 0.0  # staying put
     after, balance = battery.step(np.broadcast_to(stored[:, None], requests.shape), requests)
     balance_kwh, within = grid_balances(stored, after, balance)  # [i, j] while it is built
-    unreachable = np.where(within, 0.0, np.inf)
-    balance_kwh, unreachable = balance_kwh.T[:, :, None], unreachable.T[:, :, None]
+    balance_kwh, unreachable = balance_kwh.T, ~within.T  # [j, i]
     quantiles = chain.next_deficit_kwh  # [24, bins, M]
     bins = quantiles.shape[1]
-    expected = expected_import_kwh(quantiles, balance_kwh[:, :, 0])
+    expected = expected_import_kwh(quantiles, balance_kwh, unreachable)
     following = chain.bin(quantiles)  # [24, bins, M]
     transition = (following[..., None] == np.arange(bins)).mean(axis=2)  # [24, bins, bins]
     return PlannerTables(
         stored,
-        np.ascontiguousarray(balance_kwh),
-        np.ascontiguousarray(unreachable),
+        np.ascontiguousarray(balance_kwh[:, None, :]),
+        np.ascontiguousarray(unreachable[:, None, :]),
         expected,
         quantiles.mean(axis=2),
         transition,
     )
+
+
+def linear_quantile(values: FloatArray, level: float) -> float:
+    """``float(np.quantile(values, level))`` (numpy's default, linear method) of a 1-D array of
+    finite values, bit for bit but without numpy's general machinery (a few µs instead of ~50):
+    the sorted values at ⌊(n − 1)·level⌋ and the next, weighted as numpy's ``_lerp`` weighs them
+    (from the upper one where the weight is at least 0.5)."""
+    ordered = sorted(values.tolist())
+    position = (len(ordered) - 1) * level
+    if position >= len(ordered) - 1:
+        return ordered[-1]
+    low = math.floor(position)
+    weight = position - low
+    below, above = ordered[low], ordered[low + 1]
+    difference = above - below
+    if weight >= 0.5:
+        return above - difference * (1.0 - weight)
+    return below + difference * weight
 
 
 def _as_rows(name: str, value: ArrayLike, homes: int) -> FloatArray:
@@ -514,11 +570,13 @@ class PricePlanner:
         self.horizon_hours = int(horizon_hours)
         self.terminal_quantile = float(terminal_quantile)
         self.tables = build_tables(chain, battery, int(stored_points))
+        discharge_kw = battery.discharge_power_kw or battery.power_kw
+        self._request_grid_kwh = np.linspace(-discharge_kw, battery.power_kw, ACTION_GRID_POINTS)
 
     @property
     def request_grid_kwh(self) -> FloatArray:
-        discharge_kw = self.battery.discharge_power_kw or self.battery.power_kw
-        return np.linspace(-discharge_kw, self.battery.power_kw, ACTION_GRID_POINTS)
+        """[`ACTION_GRID_POINTS`]: the grid-side requests every decision weighs, −P … P."""
+        return self._request_grid_kwh.copy()
 
     def _prices(self, name: str, value: ArrayLike, homes: int) -> FloatArray:
         array = np.asarray(value, dtype=np.float64)
@@ -600,23 +658,52 @@ class PricePlanner:
     def terminal_value_per_kwh(self, imports: FloatArray, exports: FloatArray) -> float:
         """τ: what a kWh left after the horizon saves (module docstring), from all prices given."""
         level = self.terminal_quantile
-        worth = max(float(np.quantile(imports, level)), float(np.quantile(exports, level)))
+        worth = max(linear_quantile(imports, level), linear_quantile(exports, level))
         return float(np.sqrt(self.battery.efficiency)) * max(worth, 0.0)
 
     def values(self, hour: int, imports: FloatArray, exports: FloatArray) -> FloatArray:
         """[S, bins]: the expected cost to go from hour 1 of the plan, V₁(s, bin), for a plan
-        starting at clock ``hour`` (backward induction from the terminal value)."""
+        starting at clock ``hour`` (backward induction from the terminal value).
+
+        An hour is E[cost] + the next hour's value, minimised over j, in as few passes over the
+        [S, bins, S] array as its prices allow (`PlannerTables` layouts): (pₖ − qₖ)·G, where G is
+        +inf out of reach (a price pₖ − qₖ ≤ 0 sets those cells to +inf again); qₖ·b where qₖ ≠ 0
+        (made whole once per distinct credit of the plan); the next value; the minimum. Each cell
+        takes the arithmetic of ``(pₖ − qₖ)·G + (qₖ·b + 0 or +inf) + V`` in that order, so the
+        values are those of that sum (a −0.0 may come out +0.0), and where qₖ = 0 the terms qₖ·b
+        and qₖ·E[y], which add only a zero, are left out."""
         tables = self.tables
-        bins = tables.transition.shape[1]
+        points, bins = len(tables.stored_kwh), tables.transition.shape[1]
         terminal = -self.terminal_value_per_kwh(imports, exports) * tables.stored_kwh
-        value = np.broadcast_to(terminal[:, None], (len(tables.stored_kwh), bins))
+        value = np.broadcast_to(terminal[:, None], (points, bins))
+        import_price, export_price = imports.tolist(), exports.tolist()
+        cost = np.empty((points, bins, points))  # [S_j, bins, S_i]
+        # qₖ·b over every bin, made once for a credit of several hours (a contiguous add then
+        # beats a broadcast one); a credit of one hour is added broadcast.
+        repeated = Counter(export_price[1 : self.horizon_hours])
+        credits: dict[float, FloatArray] = {}
         for k in range(self.horizon_hours - 1, 0, -1):
             h = (hour + k) % 24
             future = value @ tables.transition[h].T  # [S_j, bins]: E over the next bin
-            cost = (imports[k] - exports[k]) * tables.expected_import_kwh[h]  # [S_j, S_i, bins]
-            cost += exports[k] * tables.balance_kwh + tables.unreachable
-            cost += future[:, None, :]
-            value = cost.min(axis=0) + exports[k] * tables.mean_deficit_kwh[h]
+            credit = export_price[k]
+            spread = import_price[k] - credit
+            if spread > 0.0:
+                np.multiply(tables.expected_import_kwh[h], spread, out=cost)
+            else:  # 0·inf or −inf out of reach: +inf again
+                with np.errstate(invalid="ignore"):
+                    np.multiply(tables.expected_import_kwh[h], spread, out=cost)
+                np.copyto(cost, np.inf, where=tables.unreachable)
+            if credit != 0.0:
+                credited = credits.get(credit)
+                if credited is None and repeated[credit] > 1:
+                    credited = credits[credit] = np.multiply(
+                        np.broadcast_to(tables.balance_kwh, cost.shape), credit
+                    )
+                cost += credit * tables.balance_kwh if credited is None else credited
+            cost += future[:, :, None]
+            value = np.ascontiguousarray(cost.min(axis=0).T)  # [S_i, bins]
+            if credit != 0.0:
+                value += credit * tables.mean_deficit_kwh[h]
         return value
 
     def _act_one(
@@ -635,18 +722,18 @@ class PricePlanner:
         next_value = values @ tables.transition[hour, deficit_bin]  # [S]
         discharge_kw = battery.discharge_power_kw or battery.power_kw
         requests = np.concatenate(
-            [self.request_grid_kwh, np.clip(-following, -discharge_kw, battery.power_kw)]
+            [self._request_grid_kwh, np.clip(-following, -discharge_kw, battery.power_kw)]
         )
-        after, balance = battery.step(np.full(len(requests), stored), requests)
+        energy, after, balance = battery.delivered_step(np.full(len(requests), stored), requests)
         imported = np.maximum(following[:, None] + balance, 0.0).mean(axis=0)
         spread = imports[0] - exports[0]
-        future = interp_on_grid(next_value[None, :], after[None, :], tables.stored_kwh[1])[0]
+        future = interp_on_grid(next_value, after, tables.stored_kwh[1])
         costs = spread * imported + exports[0] * balance + future
         best = costs.min()
         tied = costs <= best + TIE_TOLERANCE * (1.0 + abs(best))
-        chosen = requests[np.argmin(np.where(tied, np.abs(requests), np.inf))]
-        delivered = battery.deliverable(np.array([stored]), np.array([chosen]))[0]
-        return float(delivered / battery.capacity_kwh)
+        chosen = np.argmin(np.where(tied, np.abs(requests), np.inf))
+        # `deliverable` is elementwise: the chosen request's energy is what it alone would get.
+        return float(energy[chosen] / battery.capacity_kwh)
 
 
 PLANNER_ARRAYS = ("next_deficit_kwh", "deficit_edges_kwh")

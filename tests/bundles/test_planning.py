@@ -35,12 +35,15 @@ def test_the_planner_file_round_trips_and_refuses_junk() -> None:
 
 def test_expected_import_by_hand() -> None:
     """G(b) = mean of max(y + b, 0) over quantiles (−1, 0, 2): b = 0.5 → (0 + 0.5 + 2.5) / 3,
-    b = −1 → (0 + 0 + 1) / 3, b = −3 → 0; every hour and bin alike here."""
+    b = −1 → (0 + 0 + 1) / 3, b = −3 → 0; every hour and bin alike here; +inf out of reach. The
+    layout is [h, j, bin, i]."""
     quantiles = np.broadcast_to(np.array([-1.0, 0.0, 2.0]), (24, 2, 3))
-    balance = np.array([[0.5, -1.0], [-3.0, 0.5]])
-    got = planning.expected_import_kwh(quantiles, balance)
+    balance = np.array([[0.5, -1.0], [-3.0, 0.5]])  # [j, i]
+    unreachable = np.array([[False, True], [False, False]])
+    got = planning.expected_import_kwh(quantiles, balance, unreachable)
     assert got.shape == (24, 2, 2, 2)
-    np.testing.assert_allclose(got[5, :, :, 1], [[1.0, 1.0 / 3.0], [0.0, 1.0]], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got[5, :, 1, :], [[1.0, np.inf], [0.0, 1.0]], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got[7, 1, 0, :], [0.0, 1.0], rtol=0, atol=1e-15)
 
 
 def cell_by_cell_expected_import(quantiles: np.ndarray, balance: np.ndarray) -> np.ndarray:
@@ -68,13 +71,17 @@ BATTERIES = st.builds(
 def test_the_tables_expected_import_is_the_cell_by_cell_sum_bit_for_bit(
     battery: HomeBattery, points: int
 ) -> None:
-    """Summed once per distinct balance and gathered, G is bit for bit the sum over each cell, so
-    every plan is the one the cell-by-cell tables gave."""
+    """Summed once per distinct balance and gathered, G is bit for bit the sum over each cell
+    within reach (+inf beyond), so every plan is the one the cell-by-cell tables gave."""
     tables = planning.build_tables(chain(), battery.model(), points)
-    reference = cell_by_cell_expected_import(chain().next_deficit_kwh, tables.balance_kwh[:, :, 0])
+    balance, unreachable = tables.balance_kwh[:, 0, :], tables.unreachable[:, 0, :]  # [j, i]
+    reference = cell_by_cell_expected_import(chain().next_deficit_kwh, balance)
+    reference = np.where(unreachable[None, :, :, None], np.inf, reference)
     assert tables.expected_import_kwh.dtype == reference.dtype
-    assert tables.expected_import_kwh.shape == reference.shape
-    assert tables.expected_import_kwh.tobytes() == reference.tobytes()
+    assert tables.expected_import_kwh.shape == (24, points, 3, points)
+    assert tables.expected_import_kwh.tobytes() == reference.transpose(0, 1, 3, 2).copy().tobytes()
+    _, within = planning.grid_balances(*sampled_hour(battery.model(), points))
+    np.testing.assert_array_equal(unreachable, ~within.T)
 
 
 def sampled_hour(
@@ -129,7 +136,8 @@ def test_the_battery_cache_is_an_lru_bounded_in_bytes() -> None:
     default = HomeBattery(6.4, 5.0)
     file = PlannerFile(chain(), 24, 9)
     one = planning.build_tables(chain(), default.model(), 9).nbytes
-    assert one == 24 * 9 * 9 * 3 * 8 + 2 * 9 * 9 * 8 + 9 * 8 + 24 * 3 * 8 + 24 * 3 * 3 * 8
+    # G, the balances, the reach (one byte a cell), the grid, E[y] and the transitions
+    assert one == 24 * 9 * 3 * 9 * 8 + 9 * 9 * 8 + 9 * 9 + 9 * 8 + 24 * 3 * 8 + 24 * 3 * 3 * 8
     served = ServedPlanner(file, [0, 1, 2, 3], None, default, cache_bytes=2 * one + one // 2)
     home = served.planner_for(default)
     big, small, third = HomeBattery(13.5, 5.0), HomeBattery(3.3, 1.6), HomeBattery(10.0, 5.0)
