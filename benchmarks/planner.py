@@ -52,11 +52,17 @@ planner for everyone is chosen on (never the targets or the test months).
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import replace
+from dataclasses import fields, replace
+from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import NDArray
@@ -80,6 +86,7 @@ from clients.sim.vec_env import VecBatteryEnv
 from clients.sim.worlds import known_ahead
 
 FloatArray = NDArray[np.float64]
+REPO_ROOT = Path(__file__).resolve().parents[1]
 _LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
 _SOLAR = OBSERVATION_NAMES.index("solar_generation")
 _SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
@@ -122,26 +129,30 @@ def _random_inputs(
     return hour, deficit, stored, imports, exports
 
 
-def timing(repeats: int) -> None:
+Row = dict[str, str | float]
+"""One line of a table: its key columns (str) and its measurements (float, ms)."""
+
+
+def timing(repeats: int, trees: dict[str, ModuleType] | None = None) -> dict[str, list[Row]]:
+    """The ``timing`` table's rows (module docstring) of each tree's `bundles.planning` (this
+    one's alone by default), the trees interleaved call by call in this one process, so a burst
+    of other load on a shared machine hits each alike, on the same inputs."""
+    modules: dict[str, ModuleType] = trees or {"this tree": sys.modules[PricePlanner.__module__]}
     policy = default_policy()
-    chain = DeficitChain.from_policy(policy)
     batteries = {
         "2022 6.4 kWh / 5 kW, its curves": policy.battery,
         "13.5 kWh / 5 kW, flat 0.9": flat_battery(13.5, 5.0),
     }
     rng = np.random.default_rng(0)
-    print(f"H = {HORIZON_HOURS} h, {STORED_POINTS} stored points, one process, OMP_NUM_THREADS=1")
-    print(f"load average before: {os.getloadavg()[0]:.2f} (the machine is shared)")
-    print(
-        "\n| battery | tables (cold), ms | batch | prices | p50 per batch, ms | "
-        "p99 per batch, ms | p50 per decision, ms | p99 per decision, ms | "
-        "CPU p50 per decision, ms | CPU p99 per decision, ms |"
-    )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    rows: dict[str, list[Row]] = {label: [] for label in modules}
     for label, battery in batteries.items():
-        started = time.perf_counter()
-        planner = PricePlanner(chain, battery)
-        cold_ms = 1000.0 * (time.perf_counter() - started)
+        planners, cold_ms = {}, {}
+        for tree, module in modules.items():
+            chain = module.DeficitChain.from_policy(policy)
+            model = module.BatteryModel(**{f: getattr(battery, f) for f in BATTERY_FIELDS})
+            started = time.process_time()
+            planners[tree] = module.PricePlanner(chain, model)
+            cold_ms[tree] = 1000.0 * (time.process_time() - started)
         cases = (
             (1, repeats, False),
             (64, 20, False),
@@ -150,27 +161,90 @@ def timing(repeats: int) -> None:
             (1024, 5, True),
         )
         for batch, runs, one_tariff in cases:
-            seconds, cpu_seconds = [], []
+            seconds: dict[str, list[float]] = {tree: [] for tree in modules}
+            cpu_seconds: dict[str, list[float]] = {tree: [] for tree in modules}
             for _ in range(runs):
                 hour, deficit, stored, imports, exports = _random_inputs(
                     rng, batch, battery.capacity_kwh, HORIZON_HOURS
                 )
                 if one_tariff:
                     hour[:], imports[:], exports[:] = hour[0], imports[0], exports[0]
-                started, cpu_started = time.perf_counter(), time.process_time()
-                planner.act(hour, deficit, stored, imports, exports)
-                seconds.append(time.perf_counter() - started)
-                cpu_seconds.append(time.process_time() - cpu_started)
-            p50, p99 = _percentiles([1000.0 * s for s in seconds])
-            cpu50, cpu99 = _percentiles([1000.0 * s for s in cpu_seconds])
-            prices = "one tariff" if one_tariff else "own"
-            print(
-                f"| {label} | {cold_ms:.1f} | {batch} | {prices} | {p50:.2f} | {p99:.2f} | "
-                f"{p50 / batch:.3f} | {p99 / batch:.3f} | {cpu50 / batch:.3f} | "
-                f"{cpu99 / batch:.3f} |",
-                flush=True,
-            )
-    print(f"\nload average after: {os.getloadavg()[0]:.2f}")
+                for tree, planner in planners.items():
+                    started, cpu_started = time.perf_counter(), time.process_time()
+                    planner.act(hour, deficit, stored, imports, exports)
+                    seconds[tree].append(time.perf_counter() - started)
+                    cpu_seconds[tree].append(time.process_time() - cpu_started)
+            for tree in modules:
+                p50, p99 = _percentiles([1000.0 * s for s in seconds[tree]])
+                cpu50, cpu99 = _percentiles([1000.0 * s for s in cpu_seconds[tree]])
+                rows[tree].append(
+                    {
+                        "battery": label,
+                        "batch": str(batch),
+                        "prices": "one tariff" if one_tariff else "own",
+                        "tables (cold) CPU": cold_ms[tree],
+                        "p50 per batch": p50,
+                        "p99 per batch": p99,
+                        "p50 per decision": p50 / batch,
+                        "p99 per decision": p99 / batch,
+                        "CPU p50 per decision": cpu50 / batch,
+                        "CPU p99 per decision": cpu99 / batch,
+                    }
+                )
+    return rows
+
+
+BATTERY_FIELDS = tuple(f.name for f in fields(BatteryModel))
+
+
+def planning_of(tree: Path) -> ModuleType:
+    """``tree``'s ``bundles/planning.py`` as a module of its own (`benchmarks.planner_tables`)."""
+    from benchmarks.planner_tables import planning_of as load
+
+    return load(tree)
+
+
+def print_rows(title: str, trees: dict[str, list[Row]]) -> None:
+    """A markdown table of each tree's rows; with a baseline, each measurement as baseline / this
+    tree and their ratio (this tree's over the baseline's: below 1 is faster)."""
+    print(f"\n{title}, ms")
+    first = next(iter(trees.values()))
+    keys = [k for k, v in first[0].items() if isinstance(v, str)]
+    numbers = [k for k, v in first[0].items() if not isinstance(v, str)]
+    print("| " + " | ".join([*keys, *numbers]) + " |")
+    print("|" + "---|" * (len(keys) + len(numbers)))
+    if len(trees) == 1:
+        for row in first:
+            cells = [str(row[k]) for k in keys] + [_ms(float(row[n])) for n in numbers]
+            print("| " + " | ".join(cells) + " |")
+        return
+    baseline, this = trees["baseline"], trees["this tree"]
+    for old, new in zip(baseline, this, strict=True):
+        cells = [str(new[k]) for k in keys]
+        for n in numbers:
+            before, after = float(old[n]), float(new[n])
+            if math.isnan(before) or math.isnan(after):
+                cells.append("–")
+                continue
+            ratio = f"×{after / before:.2f}" if before > 0.0 else "–"
+            cells.append(f"{_ms(before)} / {_ms(after)} ({ratio})")
+        print("| " + " | ".join(cells) + " |")
+
+
+def _median_rows(rounds: list[list[Row]]) -> list[Row]:
+    """Each measurement's median over rounds of the same rows."""
+    result: list[Row] = []
+    for lines in zip(*rounds, strict=True):
+        row: Row = dict(lines[0])
+        for name, value in lines[0].items():
+            if not isinstance(value, str):
+                row[name] = float(np.median([float(line[name]) for line in lines]))
+        result.append(row)
+    return result
+
+
+def _ms(value: float) -> str:
+    return "–" if math.isnan(value) else f"{value:.3f}"
 
 
 def _score(
@@ -381,10 +455,10 @@ def _request_rows(rng: np.random.Generator, homes: int) -> NDArray[np.float32]:
     return rows
 
 
-def serve(repeats: int) -> None:
+def serve(repeats: int) -> list[Row]:
+    """The ``serve`` table's rows (module docstring)."""
     import shutil
     import tempfile
-    from pathlib import Path
 
     import httpx
 
@@ -399,13 +473,7 @@ def serve(repeats: int) -> None:
     add_price_planner(sdp_bundle, repo / "priced", PlannerFile(chain), 0.9)
     shutil.copytree(sdp_bundle, repo / "sdp")
     rng = np.random.default_rng(0)
-    print(f"H = {HORIZON_HOURS} h, one process, OMP_NUM_THREADS=1, {repeats} single requests")
-    print(f"load average before: {os.getloadavg()[0]:.2f} (the machine is shared with others)")
-    print(
-        "\n| path | bundle | homes per request | p50 wall per request, ms | "
-        "p99 wall per request, ms | p50 CPU per request, ms | p99 CPU per request, ms |"
-    )
-    print("|---|---|---|---|---|---|---|")
+    table: list[Row] = []
     cases = ((1, repeats), (64, max(10, repeats // 20)))
     for name in ("sdp", "priced"):
         runtime = EnsembleRuntime(repo / name)
@@ -423,8 +491,17 @@ def serve(repeats: int) -> None:
                 walls.append(1000.0 * (time.perf_counter() - started))
                 cpus.append(1000.0 * (time.process_time() - cpu))
             (w50, w99), (c50, c99) = _percentiles(walls), _percentiles(cpus)
-            print(
-                f"| in-process | {name} | {homes} | {w50:.3f} | {w99:.3f} | {c50:.3f} | {c99:.3f} |"
+            table.append(
+                {
+                    "path": "in-process",
+                    "bundle": name,
+                    "homes per request": str(homes),
+                    "p50 wall": w50,
+                    "p99 wall": w99,
+                    "p50 CPU": c50,
+                    "p99 CPU": c99,
+                    "server CPU mean": float("nan"),
+                }
             )
     env = {"CHORUS_MODEL_DIR": str(repo), "CHORUS_LOG_LEVEL": "warning"}
     with (
@@ -453,11 +530,20 @@ def serve(repeats: int) -> None:
                     walls.append(1000.0 * (time.perf_counter() - started))
                 server_cpu = 1000.0 * (cpu_seconds(pid) - cpu_before) / runs
                 w50, w99 = _percentiles(walls)
-                print(
-                    f"| HTTP (server CPU: mean {server_cpu:.3f} ms) | {name} | {homes} | "
-                    f"{w50:.3f} | {w99:.3f} | – | – |"
+                table.append(
+                    {
+                        "path": "HTTP",
+                        "bundle": name,
+                        "homes per request": str(homes),
+                        "p50 wall": w50,
+                        "p99 wall": w99,
+                        "p50 CPU": float("nan"),
+                        "p99 CPU": float("nan"),
+                        "server CPU mean": server_cpu,
+                    }
                 )
-    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    shutil.rmtree(repo, ignore_errors=True)
+    return table
 
 
 def carbon() -> None:
@@ -545,6 +631,19 @@ def worlds_train(only: str | None = None) -> None:
     print(f"| mean over {len(all_worlds())} worlds | {means} |")
 
 
+def _child(tree: Path, args: argparse.Namespace) -> list[Row]:
+    """``serve``'s rows measured in a child process importing ``tree``'s code (this file's
+    own code runs), as `benchmarks.fleet` measures its trees."""
+    command = [sys.executable, str(Path(__file__).resolve()), args.mode, "--child"]
+    command += ["--repeats", str(args.repeats)]
+    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"measuring {tree} failed:\n{done.stderr[-4000:]}")
+    rows: list[Row] = json.loads(done.stdout.strip().splitlines()[-1])
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument(
@@ -556,15 +655,47 @@ def main() -> None:
     parser.add_argument("--world", choices=WORLDS, default="2022", help="choose: the world")
     parser.add_argument("--candidate", choices=tuple(CANDIDATES), help="worlds-train: only this")
     parser.add_argument("--repeats", type=int, default=400, help="timing: single decisions timed")
+    parser.add_argument(
+        "--baseline-tree", type=Path, help="timing, serve: another checkout measured first"
+    )
+    parser.add_argument("--rounds", type=int, default=3, help="with --baseline-tree: rounds")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.mode == "timing":
-        timing(args.repeats)
+        print(f"H = {HORIZON_HOURS} h, {STORED_POINTS} stored points, OMP_NUM_THREADS=1")
+        print(f"load average before: {os.getloadavg()[0]:.2f} (a shared machine)", flush=True)
+        modules = None
+        if args.baseline_tree is not None:
+            import bundles.planning
+
+            modules = {"baseline": planning_of(args.baseline_tree.resolve())}
+            modules["this tree"] = bundles.planning
+        print_rows("timing: one decision and batches", timing(args.repeats, modules))
+        print(f"\nload average after: {os.getloadavg()[0]:.2f}")
+    elif args.mode == "serve":
+        measure = serve
+        if args.child:
+            print(json.dumps(measure(args.repeats)))
+            return
+        print(f"H = {HORIZON_HOURS} h, {STORED_POINTS} stored points, OMP_NUM_THREADS=1")
+        print(f"load average before: {os.getloadavg()[0]:.2f} (a shared machine)", flush=True)
+        trees: dict[str, list[Row]] = {}
+        if args.baseline_tree is not None:
+            # Rounds alternate the trees, so a burst of other load on a shared machine hits both.
+            rounds: dict[str, list[list[Row]]] = {"baseline": [], "this tree": []}
+            for _ in range(args.rounds):
+                rounds["baseline"].append(_child(args.baseline_tree.resolve(), args))
+                rounds["this tree"].append(_child(REPO_ROOT, args))
+            trees = {label: _median_rows(measured) for label, measured in rounds.items()}
+            print(f"{args.rounds} rounds, trees alternating; each number the median of the rounds'")
+        else:
+            trees["this tree"] = measure(args.repeats)
+        print_rows("serve: per request", trees)
+        print(f"\nload average after: {os.getloadavg()[0]:.2f}")
     elif args.mode == "choose":
         choose(args.world)
     elif args.mode == "test":
         test()
-    elif args.mode == "serve":
-        serve(args.repeats)
     elif args.mode == "carbon":
         carbon()
     elif args.mode == "worlds-train":

@@ -8,7 +8,8 @@ mix, same seed) with the default chain (`clients.sim.sdp.default_policy`), built
 ``bundles/planning.py`` and by the baseline tree's (loaded from its file, so both run in this one
 process, interleaved battery by battery: a burst of other load hits both alike). Prints the CPU
 time (``time.process_time``) per build, median and p99, and checks that every table of every
-battery is the baseline's byte for byte (exit 1 naming the first that is not).
+battery is the baseline's byte for byte (exit 1 naming the first that is not), a baseline from
+before issue #29.3's faster plan put in this tree's layouts first (`in_this_layout`).
 """
 
 from __future__ import annotations
@@ -41,6 +42,22 @@ def planning_of(tree: Path) -> ModuleType:
     return module
 
 
+def in_this_layout(tables: object) -> dict[str, np.ndarray]:
+    """A tree's tables by name, those of a tree before issue #29.3's faster plan (b and +inf/0
+    [S_j, S_i, 1], G [24, S_j, S_i, bins]) put in this tree's layouts (`bundles.planning.
+    PlannerTables`: [S_j, 1, S_i], reach as booleans, G [24, S_j, bins, S_i] +inf out of reach)."""
+    arrays = {name: getattr(tables, name) for name in (*TABLES, *TABLES_OF_CHAIN)}
+    balance, unreachable = arrays["balance_kwh"], arrays["unreachable"]
+    if balance.shape[1] == 1:  # this tree's layouts already
+        return arrays
+    out_of_reach = unreachable[:, :, 0] == np.inf  # [j, i]
+    expected = np.where(out_of_reach[None, :, :, None], np.inf, arrays["expected_import_kwh"])
+    arrays["balance_kwh"] = np.ascontiguousarray(balance[:, :, 0][:, None, :])
+    arrays["unreachable"] = np.ascontiguousarray(out_of_reach[:, None, :])
+    arrays["expected_import_kwh"] = np.ascontiguousarray(expected.transpose(0, 1, 3, 2))
+    return arrays
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--baseline-tree", type=Path, required=True)
@@ -69,11 +86,9 @@ def main() -> None:
             started = time.process_time()
             built[label] = module.build_tables(chains[label], model, args.points)
             times[label].append(1000.0 * (time.process_time() - started))
+        baseline = in_this_layout(built["baseline"])
         for name in (*TABLES, *TABLES_OF_CHAIN):
-            if (
-                getattr(built["baseline"], name).tobytes()
-                != getattr(built["this tree"], name).tobytes()
-            ):
+            if baseline[name].tobytes() != getattr(built["this tree"], name).tobytes():
                 raise SystemExit(f"battery {index} {drawn}: {name} differs from the baseline's")
         nbytes = max(nbytes, sum(getattr(built["this tree"], n).nbytes for n in TABLES))
     print(f"\n{len(batteries)} batteries, {args.points} points: build_tables CPU ms")
