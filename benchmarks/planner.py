@@ -1,10 +1,10 @@
 """The price- and battery-aware planner (`clients.sim.price_planner`): speed, knobs and score.
 
-    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py timing
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py timing [--baseline-tree D]
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py choose
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py test
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py batteries
-    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py serve
+    PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py serve [--baseline-tree D]
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py carbon
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/planner.py worlds-train
 
@@ -13,6 +13,13 @@ and per decision; wall clock, and the process's CPU time, which a shared machine
 not inflate by preemption), on one core, for H = 48 and the default grid, with random
 day-ahead-like prices (negative hours included) and export credits, each home its own prices (the
 worst case) or all on one tariff (one plan per call); and the cold cost of a new battery's tables.
+
+With ``--baseline-tree D`` (another checkout, e.g. a worktree of main), ``timing`` and ``serve``
+measure that tree's code beside this one's and print each number as baseline / this tree (×
+ratio): ``timing`` loads both trees' ``bundles/planning.py`` in this one process and times them
+call by call on the same inputs; ``serve``, which needs each tree's whole service, runs
+``--rounds`` child processes per tree, the trees alternating, and prints the median of the rounds.
+In both, a burst of other load on a shared machine hits the two trees alike.
 
 ``choose --world W``: every knob (horizon, terminal quantile, then grid points at the best two)
 scored on fold 1's *sources* (buildings 1–5) over the *train* split (Aug–Dec), the data the chain

@@ -666,12 +666,12 @@ class PricePlanner:
         starting at clock ``hour`` (backward induction from the terminal value).
 
         An hour is E[cost] + the next hour's value, minimised over j, in as few passes over the
-        [S, bins, S] array as its prices allow (`PlannerTables` layouts): (pₖ − qₖ)·G, where G is
-        +inf out of reach (a price pₖ − qₖ ≤ 0 sets those cells to +inf again); qₖ·b where qₖ ≠ 0
-        (made whole once per distinct credit of the plan); the next value; the minimum. Each cell
-        takes the arithmetic of ``(pₖ − qₖ)·G + (qₖ·b + 0 or +inf) + V`` in that order, so the
-        values are those of that sum (a −0.0 may come out +0.0), and where qₖ = 0 the terms qₖ·b
-        and qₖ·E[y], which add only a zero, are left out."""
+        [S_j, bins, S_i] array as its prices allow (`PlannerTables` layouts): (pₖ − qₖ)·G, G being
+        +inf out of reach (where pₖ − qₖ ≤ 0 those cells are set to +inf again); + qₖ·b where
+        qₖ ≠ 0 (over every bin once for a credit that recurs); + the next value; the minimum.
+        Each cell takes the arithmetic of ``(pₖ − qₖ)·G + (qₖ·b + (0 or +inf)) + V`` in that
+        order; where qₖ = 0 the terms qₖ·b and qₖ·E[y], which add only a zero, are left out, so a
+        zero may change sign and nothing else (tests/bundles/test_planning_exact.py)."""
         tables = self.tables
         points, bins = len(tables.stored_kwh), tables.transition.shape[1]
         terminal = -self.terminal_value_per_kwh(imports, exports) * tables.stored_kwh
