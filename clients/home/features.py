@@ -221,13 +221,22 @@ def calendar(
 def _column(readings: Mapping[str, ArrayLike], name: str, rows: int) -> NDArray[np.float64]:
     """The float64 column of field `name`, checked to be numeric, finite and in range."""
     values = readings[name]
+    reading = _FIELD_READING.get(name)  # None for battery_kwh: any finite value
+    # One reading's number is checked without numpy's per-call cost (a fleet bridge builds
+    # thousands of observations a second); out of range, the general path says why.
+    if (
+        rows == 1
+        and type(values) is float
+        and math.isfinite(values)
+        and (reading is None or reading.low <= values <= reading.high)
+    ):
+        return np.array([values])
     try:
         column = np.asarray(values, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
         raise ReadingError(name, f"reading {name!r} = {shown(values)} is not a number") from None
     if column.shape != (rows,):
         raise ReadingError(name, f"reading {name!r} has {column.size} values, expected {rows}")
-    reading = _FIELD_READING.get(name)  # None for battery_kwh: any finite value
     bad = ~np.isfinite(column)
     if reading is not None:
         bad |= (column < reading.low) | (column > reading.high)

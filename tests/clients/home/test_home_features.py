@@ -8,6 +8,8 @@ from zoneinfo import ZoneInfo
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bundles.manifest import NEUTRAL_INPUT, read_manifest
 from clients.home.features import (
@@ -159,6 +161,36 @@ def test_columns_report_the_bad_row() -> None:
     columns["soc"] = [0.1, 0.2, 1.5]
     with pytest.raises(ReadingError, match=r"'soc' = 1.5 \(row 2\)"):
         build_observations(columns, stamps)
+
+
+_NUMBERS = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, -0.0, 1.0, 100.0, 100.0000001, 1400.0, 5.0, 10.0, -10.0, 60.0, -60.0]),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    values=st.fixed_dictionaries({k: _NUMBERS for k in _reading() if k != "timestamp"}),
+    battery_kwh=st.none() | _NUMBERS,
+)
+def test_one_readings_numbers_take_the_columns_checks(
+    values: dict[str, float], battery_kwh: float | None
+) -> None:
+    """A reading's numbers (the bridge's path, one float per field, checked without numpy) give
+    the observation, or the error, that the same values as one-row columns give; with the
+    battery flow instead of the grid meter too."""
+    if battery_kwh is not None:
+        del values["net_kwh"]
+        values["battery_kwh"] = battery_kwh
+    stamp = [datetime(2023, 1, 1, 13, tzinfo=PACIFIC)]
+    outcomes = []
+    for columns in (values, {k: [v] for k, v in values.items()}):
+        try:
+            outcomes.append(build_observations(columns, stamp).tobytes())
+        except ReadingError as error:
+            outcomes.append((error.field, str(error)))
+    assert outcomes[0] == outcomes[1]
 
 
 # --- the home contract: a profile-driven home (design §5.8) ---------------------------------------
