@@ -13,6 +13,14 @@ With ``--bridges 2`` two bridges share the homes through the MQTT 5 shared subsc
 afterwards the two databases together must hold every (home, hour) exactly once, and every
 (home, hour) must have received exactly one setpoint.
 
+With ``--contract`` every home is a home-contract home (docs/design.md §5.8): its profile carries a
+contract (a 10 kWh / 5 kW battery, SoC in percent, a time-of-use tariff with an export rate, all
+homes alike), it sends only the required readings (timestamp, load, PV, SoC), and the bridges serve
+the embedded ``home`` bundle, whose price planner plans each home with the context the bridge builds
+(`clients.home.profile.home_context`: the tariff's next 48 h and the battery). ``--contract
+day-ahead`` adds the hour's known day-ahead prices to every reading (``price_ahead_per_kwh``, 12–36
+h, the same for every home, as in one bidding zone, and other each hour).
+
 Homes are simulated by a few MQTT clients of this process (the broker's load per message is what
 a home's own connection would cost; the bridge cannot tell the difference). Every reading is
 building 6's first test-split reading with the hour's timestamp, replayed (no clock check).
@@ -32,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import shutil
@@ -44,7 +53,7 @@ import tempfile
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -64,6 +73,19 @@ START_TIMEOUT_S = 60.0
 FIRST_HOUR = datetime(2023, 1, 2, 0, tzinfo=UTC)
 PUBLISHERS = 4
 """MQTT clients that publish the homes' readings (homes are split among them)."""
+CONTRACT = {
+    "capacity_kwh": 10.0,
+    "charge_power_kw": 5.0,
+    "discharge_power_kw": 5.0,
+    "soc_unit": "percent",
+    "timezone": "America/Los_Angeles",
+    "tariff": {
+        "import_per_kwh": 0.30,
+        "export_per_kwh": 0.08,
+        "time_of_use": [{"hours": [16, 21], "import_per_kwh": 0.52}],
+    },
+}
+"""The home-contract profile of every home with ``--contract``."""
 _DECIDED = re.compile(r"answered (\d+) readings: (\d+) decided in (\d+) batch calls")
 
 
@@ -163,7 +185,9 @@ class Collector:
 class Homes:
     """`PUBLISHERS` MQTT clients publishing the readings of N homes."""
 
-    def __init__(self, port: int, homes: list[str], reading: dict[str, Any]) -> None:
+    def __init__(
+        self, port: int, homes: list[str], reading: Callable[[datetime], dict[str, Any]]
+    ) -> None:
         self.homes, self.reading = homes, reading
         self.clients = []
         for index in range(PUBLISHERS):
@@ -179,7 +203,7 @@ class Homes:
 
     def publish_hour(self, stamp: datetime, window_s: float) -> None:
         """Every home's reading for `stamp`, spread uniformly over `window_s` seconds."""
-        payload = json.dumps(self.reading | {"timestamp": stamp.isoformat()})
+        payload = json.dumps(self.reading(stamp))
         start = time.monotonic()
         n = len(self.homes)
         for index, home in enumerate(self.homes):
@@ -231,15 +255,43 @@ def broker_config(workdir: Path, port: int, inflight: int | None) -> Path:
     return path
 
 
+def readings(full: dict[str, Any], contract: str | None) -> Callable[[datetime], dict[str, Any]]:
+    """The reading every home sends for the hour ending at a timestamp: the 28-field `full`
+    reading, or (`contract`) its required readings, SoC in percent, with ``day-ahead`` prices."""
+    if contract is None:
+        return lambda stamp: full | {"timestamp": stamp.isoformat()}
+    required = {
+        "load_kwh": full["load_kwh"],
+        "pv_kwh": full["pv_kwh"],
+        "soc": 100.0 * full["soc"],
+    }
+
+    def reading(stamp: datetime) -> dict[str, Any]:
+        body: dict[str, Any] = {"timestamp": stamp.isoformat(), **required}
+        if contract == "day-ahead":
+            # Published at 13:00 for tomorrow: 12–36 h known; an evening peak, a midday dip.
+            hour = stamp.hour
+            known = 36 - (hour - 13) % 24
+            body["price_ahead_per_kwh"] = [
+                round(0.28 + 0.12 * math.sin((hour + k - 11) * math.pi / 12.0), 4)
+                for k in range(known)
+            ]
+        return body
+
+    return reading
+
+
 def run_once(n: int, bridges: int, args: argparse.Namespace, chorus_url: str, work: Path) -> Row:
     assert MOSQUITTO is not None, "mosquitto is not installed"
     home_ids = [f"home{i:05d}" for i in range(n)]
     homes_file = work / f"homes-{n}.json"
-    homes_file.write_text(
-        json.dumps([{"home": h, "max_clock_skew_seconds": None} for h in home_ids])
-    )
+    profile: dict[str, Any] = {"max_clock_skew_seconds": None}
+    if args.contract is not None:
+        profile["contract"] = CONTRACT
+    homes_file.write_text(json.dumps([{"home": h, **profile} for h in home_ids]))
     env = VecBatteryEnv([6], "test")
-    reading = reading_from_observation(env.reset()[0], int(env.data_rows[0]))
+    full = reading_from_observation(env.reset()[0], int(env.data_rows[0]))
+    reading = readings(full, args.contract)
     port = free_port()
     broker_log = work / f"mosquitto-{n}-{bridges}.log"
     with started(
@@ -336,6 +388,8 @@ def _bridges(
                 "--max-batch", str(args.max_batch), "--batch-wait-ms", str(args.batch_wait_ms),
                 "--client-id", f"bench-bridge-{index}", "--no-discovery",
             ]  # fmt: skip
+            if args.contract is not None:
+                command += ["--model", "home"]
             if len(logs) > 1:
                 command += ["--share-group", "chorus"]
             context = started(command, log, None, "bridge")
@@ -365,6 +419,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         type=int,
         default=0,
         help="mosquitto's max_inflight_messages (0: no maximum; -1: leave mosquitto's default)",
+    )
+    parser.add_argument(
+        "--contract",
+        choices=("tariff", "day-ahead"),
+        help="home-contract homes served by the home bundle (module docstring)",
     )
     parser.add_argument("--keep", default=None, help="keep logs and databases in this folder")
     args = parser.parse_args(argv)

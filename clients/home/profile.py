@@ -16,6 +16,7 @@ efficiency outside (0, 1]) is refused before its first reading.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Collection, Mapping
@@ -492,13 +493,12 @@ def home_context(reading: Mapping[str, Any], profile: HomeProfile) -> dict[str, 
     """
     _check_required(reading, profile)
     _, _, start = reading_hour(reading, (), profile.zone)
-    acted = [_hours_later(start, 1 + k) for k in range(CONTEXT_HOURS)]  # local hour starts
     tariff = profile.tariff
     context: dict[str, Any] = {}
     if PRICE_AHEAD in reading:
         context["import_prices"] = _ahead(reading, PRICE_AHEAD).tolist()
     elif tariff is not None:
-        context["import_prices"] = [tariff.import_price(hour) for hour in acted]
+        context["import_prices"] = list(_declared_ahead(tariff, start, start.tzinfo))
     else:
         context["import_prices"] = [_held_price(reading, "price_per_kwh")]
     if EXPORT_AHEAD in reading:
@@ -516,6 +516,15 @@ def home_context(reading: Mapping[str, Any], profile: HomeProfile) -> dict[str, 
         "efficiency": profile.efficiency,
     }
     return context
+
+
+@functools.lru_cache(maxsize=4096)
+def _declared_ahead(tariff: Tariff, start: datetime, zone: Any) -> tuple[float, ...]:
+    """The declared `tariff`'s import prices of the `CONTEXT_HOURS` hours after the one starting
+    at local `start`. Cached: a fleet's homes on one tariff ask for the same hours, and each hour
+    costs two zone conversions. `zone` is in the key because aware datetimes of one instant
+    compare equal whatever their zone, while the local hours (and so the prices) differ."""
+    return tuple(tariff.import_price(_hours_later(start, 1 + k)) for k in range(CONTEXT_HOURS))
 
 
 def _held_price(reading: Mapping[str, Any], name: str) -> float:

@@ -69,6 +69,22 @@ def test_a_declared_time_of_use_tariff_gives_the_next_48_hours() -> None:
     assert context["export_prices"] == [0.08]
 
 
+def test_one_instant_in_two_zones_gets_each_zones_tariff_hours() -> None:
+    """The declared prices are cached per hour for a fleet; the same instant is Monday 16:00 in
+    Berlin and 07:00 in Los Angeles, so the evening comes first in Berlin, and a home asking
+    again gets its own zone's hours, not the other's."""
+    tariff = {"import_per_kwh": 0.30, "time_of_use": [EVENING]}
+    berlin = profile(timezone="Europe/Berlin", tariff=tariff)
+    pacific = profile(timezone="America/Los_Angeles", tariff=tariff)
+    reading = {**REQUIRED, "timestamp": MONDAY_16H}
+    for _ in range(2):
+        assert home_context(reading, berlin)["import_prices"] == ([0.45] * 4 + [0.30] * 20) * 2
+        # 08:00 Monday in LA: nine flat hours, the evening 17–21, then flat to 08:00 Wednesday.
+        assert home_context(reading, pacific)["import_prices"] == (
+            [0.30] * 9 + [0.45] * 4 + [0.30] * 11 + [0.30] * 9 + [0.45] * 4 + [0.30] * 11
+        )
+
+
 def test_the_tariff_hours_are_real_hours_across_a_clock_change() -> None:
     """Berlin skips 02:00 on 2026-03-29: the hour after 01:00 is 03:00, priced 0.9."""
     tariffed = profile(
