@@ -52,10 +52,11 @@ import math
 import queue
 import ssl
 import threading
+import time
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, date, datetime, timedelta, tzinfo
-from typing import Any
+from typing import Any, ClassVar, Generic, TypeVar
 from urllib.parse import unquote, urlsplit
 
 import numpy as np
@@ -763,8 +764,200 @@ def subscriptions_granted(reasons: Any) -> bool:
     return not refused
 
 
-class MqttBridge:
-    """Runs a `HomeBridge` on an MQTT broker until `stop()`.
+Item = TypeVar("Item")
+"""What the network thread hands the handler (`MqttRunner`'s inbox)."""
+
+
+class MqttRunner(Generic[Item]):
+    """The paho wiring `MqttBridge` (one home) and `clients.home.fleet.MqttFleet` (many) share.
+
+    It makes the client (`paho_client`), subscribes on every connect (the subscriptions a
+    subclass names and, with discovery, Home Assistant's ``<prefix>/status``), says ``online``
+    on the availability topic (retained; the last will says ``offline``), publishes with each
+    message's expiry, and runs: paho's network thread puts what arrives in an inbox
+    (`_on_message`, the subclass's), and `run` answers it on the caller's thread (`_serve`), so
+    a slow server never stalls the keepalive; at the end it says ``offline`` and disconnects.
+
+    A subclass says what differs: `_filters`, `_on_message`, `_serve`, `_decided`, and where it
+    needs to `_announce`, `_idle`, `_connect_properties`, `_describe`.
+
+    Args:
+        broker: the broker.
+        client_id: MQTT client id (the broker keys the persistent session by it).
+        availability: the availability topic.
+        discovery_prefix: Home Assistant's discovery prefix; None: no discovery messages.
+        clock: aware "now" for the messages' expiry.
+        manual_ack: acknowledge each message only when the subclass calls `_ack`.
+        inbox_size: most messages waiting for the handler (0: unbounded); beyond it the network
+            thread waits (and the broker queues).
+    """
+
+    log: ClassVar[logging.Logger] = log
+
+    def __init__(
+        self,
+        broker: BrokerConfig,
+        client_id: str,
+        availability: str,
+        discovery_prefix: str | None,
+        clock: Callable[[], datetime],
+        *,
+        manual_ack: bool = False,
+        inbox_size: int = 0,
+    ) -> None:
+        self.broker = broker
+        self.client_id = client_id
+        self.availability = availability
+        self.discovery_prefix = discovery_prefix
+        self.clock = clock
+        self.connected = threading.Event()
+        """Set while connected with the subscriptions granted."""
+        self.sessions_resumed = 0
+        """Connects on which the broker still had the session (and its queued messages)."""
+        self._stop = threading.Event()
+        self._inbox: queue.Queue[Item] = queue.Queue(maxsize=inbox_size)
+        self._said_online_at = 0.0
+        self._client = self._make_client(manual_ack)
+
+    @property
+    def status_topic(self) -> str | None:
+        """Home Assistant's birth topic (``<discovery prefix>/status``); None without discovery."""
+        return None if self.discovery_prefix is None else f"{self.discovery_prefix}/status"
+
+    def _make_client(self, manual_ack: bool) -> mqtt.Client:
+        client = paho_client(self.broker, self.client_id, self.availability, manual_ack=manual_ack)
+        client.on_connect = self._on_connect
+        client.on_disconnect = self._on_disconnect
+        client.on_message = self._on_message
+        client.on_subscribe = self._on_subscribe
+        return client
+
+    # --- what a subclass says ---------------------------------------------------------------
+
+    def _filters(self) -> list[str]:
+        """The topic filters to subscribe besides Home Assistant's status."""
+        raise NotImplementedError
+
+    def _on_message(self, client: mqtt.Client, userdata: Any, message: mqtt.MQTTMessage) -> None:
+        """On paho's network thread: put what `message` asks for in the inbox (or drop it)."""
+        raise NotImplementedError
+
+    def _serve(self, item: Item) -> None:
+        """On the caller's thread: answer `item` (and what may follow it); never raises."""
+        raise NotImplementedError
+
+    def _decided(self) -> int:
+        """Hours decided so far (for `run`'s `max_decisions`)."""
+        raise NotImplementedError
+
+    def _announce(self) -> None:
+        """What is published on every connect: ``online``."""
+        self._say_online()
+
+    def _idle(self) -> None:
+        """Called between messages, at least every `_POLL_SECONDS`."""
+
+    def _connect_properties(self, connect: Properties) -> None:
+        """Adds to the CONNECT packet's properties (the session expiry is set already)."""
+
+    def _describe(self) -> str:
+        """Appended to the "connected" log line."""
+        return ""
+
+    # --- the shared wiring ------------------------------------------------------------------
+
+    def _on_connect(
+        self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
+    ) -> None:
+        if reason.is_failure:
+            self.log.error("broker refused the connection: %s", reason)
+            return
+        if flags.session_present:
+            self.sessions_resumed += 1
+        # Subscribing on every connect, session or not: a broker without persistence has
+        # forgotten the session after a restart; on a resumed one this changes nothing.
+        filters = self._filters()
+        if self.status_topic is not None:
+            filters.append(self.status_topic)
+        client.subscribe([(topic, self.broker.qos) for topic in filters])
+        self._announce()
+        self.log.info(
+            "connected to %s:%d as %s (%s)%s",
+            self.broker.host,
+            self.broker.port,
+            self.client_id,
+            "resumed its session" if flags.session_present else "new session",
+            self._describe(),
+        )
+
+    def _on_subscribe(
+        self, client: mqtt.Client, userdata: Any, mid: int, reasons: Any, properties: Any
+    ) -> None:
+        if subscriptions_granted(reasons):
+            self.connected.set()  # from now on no message is lost
+
+    def _on_disconnect(
+        self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
+    ) -> None:
+        self.connected.clear()
+        if not self._stop.is_set():
+            self.log.warning("lost the broker (%s); reconnecting", reason)
+
+    def _publish(self, messages: list[Message]) -> None:
+        publish(self._client, messages, self.broker.qos, self.clock())
+
+    def _say_online(self) -> None:
+        self._said_online_at = time.monotonic()
+        self._client.publish(self.availability, ONLINE, qos=self.broker.qos, retain=True)
+
+    def _ack(self, mid: int, qos: int) -> None:
+        """Acknowledge message `mid` (with `manual_ack`: once its answer is out)."""
+        if qos > 0:
+            self._client.ack(mid, qos)
+
+    def run(self, max_decisions: int | None = None) -> None:
+        """Connect and answer messages until `stop()` (or `max_decisions` hours decided)."""
+        broker = self.broker
+        connect = Properties(PacketTypes.CONNECT)
+        connect.SessionExpiryInterval = broker.session_expiry_seconds
+        self._connect_properties(connect)
+        self._client.connect_async(
+            broker.host,
+            broker.port,
+            keepalive=broker.keepalive_seconds,
+            clean_start=False,  # resume the session: the messages queued while away arrive
+            properties=connect,
+        )
+        self._client.loop_start()
+        try:
+            while not self._stop.is_set():
+                if max_decisions is not None and self._decided() >= max_decisions:
+                    break
+                self._idle()
+                try:
+                    item = self._inbox.get(timeout=_POLL_SECONDS)
+                except queue.Empty:
+                    continue
+                self._serve(item)
+        finally:
+            self._shut_down()
+
+    def _shut_down(self) -> None:
+        if self._client.is_connected():
+            info = self._client.publish(
+                self.availability, OFFLINE, qos=self.broker.qos, retain=True
+            )
+            info.wait_for_publish(timeout=2.0)
+        self._client.disconnect()
+        self._client.loop_stop()
+
+    def stop(self) -> None:
+        """Ask `run` to return (thread-safe; also from a signal handler)."""
+        self._stop.set()
+
+
+class MqttBridge(MqttRunner[tuple[str, bytes]]):
+    """Runs a `HomeBridge` on an MQTT broker until `stop()` (the wiring: `MqttRunner`).
 
     Args:
         bridge: the home's bridge.
@@ -781,73 +974,37 @@ class MqttBridge:
         if discovery_prefix is not None:
             check_topic("discovery prefix", discovery_prefix)
         self.bridge = bridge
-        self.broker = broker
-        self.discovery_prefix = discovery_prefix
-        self.client_id = broker.client_id or f"{CLIENT_ID_PREFIX}{bridge.config.home}"
-        self.connected = threading.Event()
-        """Set while connected with the subscriptions granted."""
-        self.sessions_resumed = 0
-        """Connects on which the broker still had the bridge's session (and its queued readings)."""
-        self._stop = threading.Event()
-        self._inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self._client = self._make_client()
-
-    def _make_client(self) -> mqtt.Client:
-        client = paho_client(self.broker, self.client_id, self.bridge.config.topics.availability)
-        client.on_connect = self._on_connect
-        client.on_disconnect = self._on_disconnect
-        client.on_message = self._on_message
-        client.on_subscribe = self._on_subscribe
-        return client
-
-    def _on_connect(
-        self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
-    ) -> None:
-        if reason.is_failure:
-            log.error("broker refused the connection: %s", reason)
-            return
-        topics, qos = self.bridge.config.topics, self.broker.qos
-        if flags.session_present:
-            self.sessions_resumed += 1
-        # Subscribing on every connect, session or not: a broker without persistence has
-        # forgotten the session after a restart; on a resumed one this changes nothing.
-        subscriptions = [(topics.readings, qos)]
-        if self.discovery_prefix is not None:
-            subscriptions.append((f"{self.discovery_prefix}/status", qos))
-        client.subscribe(subscriptions)
-        if self.discovery_prefix is not None:
-            self._publish(self.bridge.discovery(self.discovery_prefix))
-        client.publish(topics.availability, ONLINE, qos=qos, retain=True)
-        session = "resumed its session" if flags.session_present else "new session"
-        log.info(
-            "connected to %s:%d as %s (%s)",
-            self.broker.host,
-            self.broker.port,
-            self.client_id,
-            session,
+        super().__init__(
+            broker,
+            broker.client_id or f"{CLIENT_ID_PREFIX}{bridge.config.home}",
+            bridge.config.topics.availability,
+            discovery_prefix,
+            bridge.clock,
         )
 
-    def _on_subscribe(
-        self, client: mqtt.Client, userdata: Any, mid: int, reasons: Any, properties: Any
-    ) -> None:
-        if subscriptions_granted(reasons):
-            self.connected.set()  # from now on no reading is lost
+    def _filters(self) -> list[str]:
+        return [self.bridge.config.topics.readings]
 
-    def _on_disconnect(
-        self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
-    ) -> None:
-        self.connected.clear()
-        if not self._stop.is_set():
-            log.warning("lost the broker (%s); reconnecting", reason)
+    def _announce(self) -> None:
+        if self.discovery_prefix is not None:
+            self._publish(self.bridge.discovery(self.discovery_prefix))
+        self._say_online()
+
+    def _decided(self) -> int:
+        return self.bridge.decisions
 
     def _on_message(self, client: mqtt.Client, userdata: Any, message: mqtt.MQTTMessage) -> None:
         self._inbox.put((message.topic, bytes(message.payload)))
 
-    def _publish(self, messages: list[Message]) -> None:
-        publish(self._client, messages, self.broker.qos, self.bridge.clock())
+    def _serve(self, item: tuple[str, bytes]) -> None:
+        topic, payload = item
+        try:
+            self._handle(topic, payload)
+        except Exception as error:  # one message must never end the bridge
+            self._survive(topic, payload, error)
 
     def _handle(self, topic: str, payload: bytes) -> None:
-        if self.discovery_prefix is not None and topic == f"{self.discovery_prefix}/status":
+        if self.discovery_prefix is not None and topic == self.status_topic:
             if payload == ONLINE.encode():  # Home Assistant restarted: announce again
                 self._publish(self.bridge.discovery(self.discovery_prefix))
             return
@@ -875,44 +1032,3 @@ class MqttBridge:
                 self.bridge.config.home,
                 clip(repr(again), _MAX_LOGGED_CHARS),
             )
-
-    def run(self, max_decisions: int | None = None) -> None:
-        """Connect and answer readings until `stop()` (or `max_decisions` hours answered)."""
-        broker = self.broker
-        connect = Properties(PacketTypes.CONNECT)
-        connect.SessionExpiryInterval = broker.session_expiry_seconds
-        self._client.connect_async(
-            broker.host,
-            broker.port,
-            keepalive=broker.keepalive_seconds,
-            clean_start=False,  # resume the session: the readings queued while away arrive
-            properties=connect,
-        )
-        self._client.loop_start()
-        try:
-            while not self._stop.is_set():
-                if max_decisions is not None and self.bridge.decisions >= max_decisions:
-                    break
-                try:
-                    topic, payload = self._inbox.get(timeout=_POLL_SECONDS)
-                except queue.Empty:
-                    continue
-                try:
-                    self._handle(topic, payload)
-                except Exception as error:  # one message must never end the bridge
-                    self._survive(topic, payload, error)
-        finally:
-            self._shut_down()
-
-    def _shut_down(self) -> None:
-        if self._client.is_connected():
-            info = self._client.publish(
-                self.bridge.config.topics.availability, OFFLINE, qos=self.broker.qos, retain=True
-            )
-            info.wait_for_publish(timeout=2.0)
-        self._client.disconnect()
-        self._client.loop_stop()
-
-    def stop(self) -> None:
-        """Ask `run` to return (thread-safe; also from a signal handler)."""
-        self._stop.set()

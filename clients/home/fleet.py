@@ -41,7 +41,6 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -53,7 +52,6 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 import paho.mqtt.client as mqtt
-from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from clients.client import ChorusClient
@@ -63,18 +61,15 @@ from clients.home.bridge import (
     DEFAULT_DISCOVERY_PREFIX,
     DEFAULT_MAX_CLOCK_SKEW_SECONDS,
     MAX_PAYLOAD_BYTES,
-    OFFLINE,
     ONLINE,
     BrokerConfig,
     HomeBridge,
     HomeConfig,
     Message,
+    MqttRunner,
     Pending,
     Topics,
     check_topic,
-    paho_client,
-    publish,
-    subscriptions_granted,
 )
 from clients.home.features import MAX_SHOWN_CHARS, ReadingError, ServedInputs, clip, shown
 from clients.home.profile import ProfileError as HomeProfileError
@@ -99,7 +94,6 @@ MAX_INBOX = 100_000
 AVAILABILITY_REPEAT_SECONDS = 30.0
 """How often a fleet bridge says ``online`` again: in a share group one member's last will must
 not leave the fleet marked offline while another member serves it."""
-_POLL_SECONDS = 0.2
 PROFILE_FIELDS = frozenset(
     {
         "home",
@@ -514,8 +508,8 @@ class _Inbound:
     qos: int
 
 
-class MqttFleet:
-    """Runs a `Fleet` on an MQTT broker until `stop()`.
+class MqttFleet(MqttRunner[_Inbound]):
+    """Runs a `Fleet` on an MQTT broker until `stop()` (the wiring: `MqttRunner`).
 
     Args:
         fleet: the homes.
@@ -525,6 +519,8 @@ class MqttFleet:
         max_batch: most readings per batch call.
         batch_wait_seconds: longest a reading waits for its batch to fill.
     """
+
+    log = log
 
     def __init__(
         self,
@@ -542,74 +538,51 @@ class MqttFleet:
             check_topic("share group", share_group, levels=False)
         if max_batch < 1 or not 0 <= batch_wait_seconds <= 10:
             raise ValueError("need max_batch >= 1 and 0 <= batch_wait_seconds <= 10")
-        self.fleet, self.broker = fleet, broker
-        self.discovery_prefix, self.share_group = discovery_prefix, share_group
+        self.fleet, self.share_group = fleet, share_group
         self.max_batch, self.batch_wait_seconds = max_batch, batch_wait_seconds
-        self.client_id = broker.client_id or f"{CLIENT_ID_PREFIX}fleet-{fleet.prefix}"
-        self.connected = threading.Event()
         self.decisions = 0
-        self._stop = threading.Event()
-        self._inbox: queue.Queue[_Inbound] = queue.Queue(maxsize=MAX_INBOX)
-        self._said_online_at = 0.0
-        self._client = self._make_client()
+        # Manual acks: a reading is acknowledged once its answer is stored and sent.
+        super().__init__(
+            broker,
+            broker.client_id or f"{CLIENT_ID_PREFIX}fleet-{fleet.prefix}",
+            fleet.availability,
+            discovery_prefix,
+            fleet.clock,
+            manual_ack=True,
+            inbox_size=MAX_INBOX,
+        )
+        # No limit on outgoing messages in flight: paho would hold an answer back past the limit
+        # while the reading's PUBACK, sent by `_ack`, goes out at once; a bridge killed then had
+        # acknowledged a reading whose answer never left. Unlimited, every answer is on the socket
+        # before its reading's PUBACK, so a broker that has the ack has the answer.
+        self._client.max_inflight_messages_set(0)
+        self._client.max_queued_messages_set(0)
 
     @property
     def readings_filter(self) -> str:
         plain = f"{self.fleet.prefix}/+/readings"
         return plain if self.share_group is None else f"$share/{self.share_group}/{plain}"
 
-    def _make_client(self) -> mqtt.Client:
-        # Manual acks: a reading is acknowledged once its answer is stored and sent.
-        client = paho_client(self.broker, self.client_id, self.fleet.availability, manual_ack=True)
-        # No limit on outgoing messages in flight: paho would hold an answer back past the limit
-        # while the reading's PUBACK, sent by `_ack`, goes out at once; a bridge killed then had
-        # acknowledged a reading whose answer never left. Unlimited, every answer is on the socket
-        # before its reading's PUBACK, so a broker that has the ack has the answer.
-        client.max_inflight_messages_set(0)
-        client.max_queued_messages_set(0)
-        client.on_connect = self._on_connect
-        client.on_disconnect = self._on_disconnect
-        client.on_message = self._on_message
-        client.on_subscribe = self._on_subscribe
-        return client
+    def _filters(self) -> list[str]:
+        return [self.readings_filter, f"{self.fleet.prefix}/+/config"]
 
-    def _on_connect(
-        self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
-    ) -> None:
-        if reason.is_failure:
-            log.error("broker refused the connection: %s", reason)
-            return
-        qos = self.broker.qos
-        subscriptions = [(self.readings_filter, qos), (f"{self.fleet.prefix}/+/config", qos)]
-        if self.discovery_prefix is not None:
-            subscriptions.append((f"{self.discovery_prefix}/status", qos))
-        client.subscribe(subscriptions)
-        self._say_online()
-        log.info(
-            "connected to %s:%d as %s (%s), %d homes",
-            self.broker.host,
-            self.broker.port,
-            self.client_id,
-            "resumed its session" if flags.session_present else "new session",
-            len(self.fleet.homes),
-        )
+    def _describe(self) -> str:
+        return f", {len(self.fleet.homes)} homes"
 
-    def _on_subscribe(
-        self, client: mqtt.Client, userdata: Any, mid: int, reasons: Any, properties: Any
-    ) -> None:
-        if subscriptions_granted(reasons):
-            self.connected.set()
+    def _decided(self) -> int:
+        return self.decisions
 
-    def _on_disconnect(
-        self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
-    ) -> None:
-        self.connected.clear()
-        if not self._stop.is_set():
-            log.warning("lost the broker (%s); reconnecting", reason)
+    def _connect_properties(self, connect: Properties) -> None:
+        connect.ReceiveMaximum = min(65535, self.max_batch * 4)  # readings unacked at once
+
+    def _idle(self) -> None:
+        quiet_s = time.monotonic() - self._said_online_at
+        if quiet_s > AVAILABILITY_REPEAT_SECONDS and self.connected.is_set():
+            self._say_online()
 
     def _on_message(self, client: mqtt.Client, userdata: Any, message: mqtt.MQTTMessage) -> None:
         topic = message.topic
-        if self.discovery_prefix is not None and topic == f"{self.discovery_prefix}/status":
+        if topic == self.status_topic:
             kind, home = "status", ""
         else:
             home, _, kind = topic.removeprefix(f"{self.fleet.prefix}/").partition("/")
@@ -624,16 +597,14 @@ class MqttFleet:
             return
         self._inbox.put(_Inbound(kind, home, bytes(message.payload), message.mid, message.qos))
 
-    def _ack(self, mid: int, qos: int) -> None:
-        if qos > 0:
-            self._client.ack(mid, qos)
-
-    def _publish(self, messages: list[Message]) -> None:
-        publish(self._client, messages, self.broker.qos, self.fleet.clock())
-
-    def _say_online(self) -> None:
-        self._said_online_at = time.monotonic()
-        self._client.publish(self.fleet.availability, ONLINE, qos=self.broker.qos, retain=True)
+    def _serve(self, item: _Inbound) -> None:
+        items = self._gather(item)
+        try:
+            self._handle(items)
+        except Exception as error:  # one batch must never end the bridge
+            self._survive(items, error)
+        for done in items:  # stored and published (or refused): the broker may forget it
+            self._ack(done.mid, done.qos)
 
     def _configure(self, item: _Inbound) -> None:
         home = item.home
@@ -714,51 +685,3 @@ class MqttFleet:
                     self._publish(bridge.unhandled(error))
                 except Exception:  # the bridge must outlive this batch too
                     log.exception("could not answer a reading of the failed batch")
-
-    def run(self, max_decisions: int | None = None) -> None:
-        """Connect and answer readings until `stop()` (or `max_decisions` hours answered)."""
-        broker = self.broker
-        connect = Properties(PacketTypes.CONNECT)
-        connect.SessionExpiryInterval = broker.session_expiry_seconds
-        connect.ReceiveMaximum = min(65535, self.max_batch * 4)  # readings unacked at once
-        self._client.connect_async(
-            broker.host,
-            broker.port,
-            keepalive=broker.keepalive_seconds,
-            clean_start=False,
-            properties=connect,
-        )
-        self._client.loop_start()
-        try:
-            while not self._stop.is_set():
-                if max_decisions is not None and self.decisions >= max_decisions:
-                    break
-                quiet_s = time.monotonic() - self._said_online_at
-                if quiet_s > AVAILABILITY_REPEAT_SECONDS and self.connected.is_set():
-                    self._say_online()
-                try:
-                    first = self._inbox.get(timeout=_POLL_SECONDS)
-                except queue.Empty:
-                    continue
-                items = self._gather(first)
-                try:
-                    self._handle(items)
-                except Exception as error:  # one batch must never end the bridge
-                    self._survive(items, error)
-                for item in items:  # stored and published (or refused): the broker may forget it
-                    self._ack(item.mid, item.qos)
-        finally:
-            self._shut_down()
-
-    def _shut_down(self) -> None:
-        if self._client.is_connected():
-            info = self._client.publish(
-                self.fleet.availability, OFFLINE, qos=self.broker.qos, retain=True
-            )
-            info.wait_for_publish(timeout=2.0)
-        self._client.disconnect()
-        self._client.loop_stop()
-
-    def stop(self) -> None:
-        """Ask `run` to return (thread-safe; also from a signal handler)."""
-        self._stop.set()
