@@ -3,7 +3,7 @@
 A profile is JSON (`load_profile`, `profile_from_dict`), one object per home::
 
     {"capacity_kwh": 10, "charge_power_kw": 5, "discharge_power_kw": 4.6, "reserve_soc": 0.1,
-     "timezone": "Europe/Berlin", "soc_unit": "percent",
+     "timezone": "Europe/Berlin", "soc_unit": "percent", "carbon_price_per_kg": 0.1,
      "tariff": {"import_per_kwh": 0.30, "export_per_kwh": 0.08,
                 "time_of_use": [{"hours": [17, 21], "weekdays": [1, 2, 3, 4, 5],
                                  "import_per_kwh": 0.45}]}}
@@ -32,6 +32,7 @@ from clients.home.features import (
     BATTERY_KWH,
     FORECAST_HORIZONS_H,
     NOT_COLUMNS,
+    READINGS,
     ForecastFill,
     ReadingError,
     ServedInputs,
@@ -49,6 +50,9 @@ DEFAULT_EFFICIENCY = 0.9
 (`clients.home.setpoints.HomeBattery`), typical of a home lithium battery's inverter path."""
 MAX_PRICE_PER_KWH = 10.0
 """Largest |price| a tariff may declare, as for a reading's price (`clients.home.features`)."""
+MAX_CARBON_PRICE_PER_KG = 10.0
+"""Largest carbon price a profile may declare: 10 per kg is 10 000 per tonne, a hundred times any
+carbon market's; beyond it the price was given per tonne."""
 ISO_WEEKDAYS = (1, 2, 3, 4, 5, 6, 7)
 HOURS_PER_DAY = 24
 MAX_PROFILE_BYTES = 65536
@@ -121,6 +125,10 @@ class HomeProfile:
     """Unit of the readings' ``soc``: ``fraction`` (0..1) or ``percent`` (0..100)."""
     tariff: Tariff | None = None
     """Declared tariff; None: each reading sends ``price_per_kwh``."""
+    carbon_price_per_kg: float | None = None
+    """What the home values a kg of CO₂ at (≥ 0, the prices' currency); with the readings' carbon
+    intensity it plans with import price + this × intensity (`home_context`). None: carbon is not
+    priced."""
     zone: ZoneInfo | None = field(default=None, repr=False, compare=False)
     """`timezone` resolved (set by `profile_from_dict`)."""
 
@@ -137,7 +145,7 @@ class HomeProfile:
 
 _PROFILE_KEYS = frozenset(
     {"capacity_kwh", "charge_power_kw", "discharge_power_kw", "efficiency", "reserve_soc"}
-    | {"timezone", "soc_unit", "tariff"}
+    | {"timezone", "soc_unit", "tariff", "carbon_price_per_kg"}
 )
 _TARIFF_KEYS = frozenset({"import_per_kwh", "export_per_kwh", "time_of_use"})
 _PERIOD_KEYS = frozenset({"hours", "weekdays", "import_per_kwh"})
@@ -190,6 +198,15 @@ def profile_from_dict(data: Any) -> HomeProfile:
             "soc_unit", f"soc_unit = {shown(soc_unit)} must be one of {', '.join(SOC_UNITS)}"
         )
     tariff = None if values.get("tariff") is None else _tariff(values["tariff"])
+    carbon_price = None
+    if values.get("carbon_price_per_kg") is not None:
+        carbon_price = _value(values, "carbon_price_per_kg")
+        if not 0.0 <= carbon_price <= MAX_CARBON_PRICE_PER_KG:  # NaN fails too
+            raise ProfileError(
+                "carbon_price_per_kg",
+                f"carbon_price_per_kg = {carbon_price:g} must be in 0..{MAX_CARBON_PRICE_PER_KG:g} "
+                "per kg of CO2 (a price per tonne / 1000)",
+            )
     return HomeProfile(
         capacity_kwh=capacity,
         charge_power_kw=charge,
@@ -199,6 +216,7 @@ def profile_from_dict(data: Any) -> HomeProfile:
         timezone=timezone,
         soc_unit=soc_unit,
         tariff=tariff,
+        carbon_price_per_kg=carbon_price,
         zone=zone,
     )
 
@@ -363,12 +381,19 @@ EXPORT_AHEAD = "export_ahead_per_kwh"
 """Optional: the feed-in prices of the next hours, as `PRICE_AHEAD`."""
 PV_AHEAD = "pv_ahead_kwh"
 """Optional: forecast PV energy of the next hours, kWh each, as `PRICE_AHEAD`."""
+CARBON = "carbon_kg_per_kwh"
+"""Optional: the grid's carbon intensity in the hour (kg CO₂/kWh; `clients.home.features`)."""
+CARBON_AHEAD = "carbon_ahead_kg_per_kwh"
+"""Optional: the carbon intensities of the next hours, as `PRICE_AHEAD`."""
+_CARBON = next(r for r in READINGS if r.name == CARBON)
+"""Its range and unit, as the observation's (one range for the hour and the hours ahead)."""
 MAX_AHEAD_HOURS = 48
 """Longest list of prices or forecasts ahead (day-ahead tariffs publish 12–36 h)."""
 _AHEAD_RANGES = {
     PRICE_AHEAD: (-10.0, 10.0),
     EXPORT_AHEAD: (-10.0, 10.0),
     PV_AHEAD: (0.0, math.inf),
+    CARBON_AHEAD: (_CARBON.low, _CARBON.high),
 }
 
 
@@ -485,7 +510,11 @@ def home_context(reading: Mapping[str, Any], profile: HomeProfile) -> dict[str, 
     declared tariff's for the next `CONTEXT_HOURS` hours (a tariff is known ahead), else the
     reading's ``price_per_kwh`` held (persistence; the server repeats one price over its
     horizon). Export credit: ``export_ahead_per_kwh``, else the tariff's ``export_per_kwh``, else
-    the reading's ``export_price_per_kwh`` held, else none (no ``export_prices``: 0).
+    the reading's ``export_price_per_kwh`` held, else none (no ``export_prices``: 0). Carbon, when
+    the profile prices it and the reading gives an intensity: ``carbon_kg_per_kwh`` =
+    ``carbon_ahead_kg_per_kwh``, else the reading's ``carbon_kg_per_kwh`` held, and the
+    profile's ``carbon_price_per_kg``; with only one of the price and an intensity the plan has
+    no carbon in it (the context has neither field).
 
     Raises:
         ReadingError: naming the missing or bad field (as `home_observation`).
@@ -508,6 +537,11 @@ def home_context(reading: Mapping[str, Any], profile: HomeProfile) -> dict[str, 
             context["export_prices"] = [tariff.export_per_kwh]
     elif EXPORT_PRICE in reading:
         context["export_prices"] = [_held_price(reading, EXPORT_PRICE)]
+    # Checked whether priced or not: a bad intensity is the reading's error either way.
+    carbon = _carbon(reading)
+    if carbon is not None and profile.carbon_price_per_kg is not None:
+        context["carbon_kg_per_kwh"] = carbon
+        context["carbon_price_per_kg"] = profile.carbon_price_per_kg
     context["battery"] = {
         "capacity_kwh": profile.capacity_kwh,
         "charge_kw": profile.charge_power_kw,
@@ -520,9 +554,25 @@ def home_context(reading: Mapping[str, Any], profile: HomeProfile) -> dict[str, 
 
 def _held_price(reading: Mapping[str, Any], name: str) -> float:
     """The hour's price `name` (a number or numeric string) within ±`MAX_PRICE_PER_KWH`."""
-    price = number(reading[name], name, strings=True)
-    if not -MAX_PRICE_PER_KWH <= price <= MAX_PRICE_PER_KWH:  # NaN fails too
-        raise ReadingError(
-            name, f"reading {name!r} = {price:g} is outside ±{MAX_PRICE_PER_KWH:g} per kWh"
-        )
-    return price
+    limit = MAX_PRICE_PER_KWH
+    return _held(reading, name, (-limit, limit), f"±{limit:g} per kWh")
+
+
+def _held(
+    reading: Mapping[str, Any], name: str, bounds: tuple[float, float], allowed: str
+) -> float:
+    """The hour's value `name` (a number or numeric string) within `bounds` (named `allowed`)."""
+    value = number(reading[name], name, strings=True)
+    if not bounds[0] <= value <= bounds[1]:  # NaN fails too
+        raise ReadingError(name, f"reading {name!r} = {value:g} is outside {allowed}")
+    return value
+
+
+def _carbon(reading: Mapping[str, Any]) -> list[float] | None:
+    """The intensities ahead (`CARBON_AHEAD`), else the hour's (`CARBON`) held, else None."""
+    if CARBON_AHEAD in reading:
+        return list(_ahead(reading, CARBON_AHEAD).tolist())
+    if CARBON not in reading:
+        return None
+    allowed = f"{_CARBON.low:g}..{_CARBON.high:g} {_CARBON.unit}"  # as the observation says it
+    return [_held(reading, CARBON, (_CARBON.low, _CARBON.high), allowed)]
