@@ -21,6 +21,7 @@ from clients.home.profile import (
     home_observation,
     profile_from_dict,
 )
+from tests.clients.home.test_home_context import planned, served_inputs
 from tests.service_fixtures import serving_embedded
 
 BATTERY: dict[str, Any] = {"capacity_kwh": 10, "charge_power_kw": 5, "discharge_power_kw": 5}
@@ -143,24 +144,6 @@ def url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         yield base
 
 
-def _inputs(url: str) -> Any:
-    import httpx
-
-    from clients.home.features import ServedInputs
-
-    return ServedInputs.from_description(httpx.get(f"{url}/v1/models/home").json()["inputs"])
-
-
-def _served(url: str, observation: list[float], context: dict[str, Any]) -> float:
-    import httpx
-
-    answer = httpx.post(
-        f"{url}/v1/models/home/act", json={"observation": observation, "context": context}
-    )
-    assert answer.status_code == 200, answer.text
-    return float(answer.json()["action"][0])
-
-
 @pytest.mark.integration
 def test_the_server_plans_carbon_as_a_dearer_import_price(url: str) -> None:
     """Flat 0.3 per kWh, an empty battery: nothing to gain, no charge. Priced at 1 per kg, the
@@ -168,14 +151,14 @@ def test_the_server_plans_carbon_as_a_dearer_import_price(url: str) -> None:
     the action planned for those import prices without carbon (pₖ + λ·cₖ, design §2)."""
     home = profile(carbon_price_per_kg=1)
     reading = {**READING, "carbon_ahead_kg_per_kwh": CLEAN_THEN_DIRTY}
-    observation = home_observation(reading, home, inputs=_inputs(url)).tolist()
+    observation = home_observation(reading, home, inputs=served_inputs(url)).tolist()
     carbon = home_context(reading, home)
     unpriced = home_context(reading, profile())
     as_prices = {**unpriced, "import_prices": [0.3 + 1.0 * c for c in CLEAN_THEN_DIRTY]}
     assert as_prices["import_prices"][:3] == pytest.approx([0.35, 0.35, 1.2])
-    assert _served(url, observation, unpriced) == 0.0
-    assert _served(url, observation, carbon) == FULL_CHARGE
-    assert _served(url, observation, as_prices) == FULL_CHARGE
+    assert planned(url, observation, unpriced) == 0.0
+    assert planned(url, observation, carbon) == FULL_CHARGE
+    assert planned(url, observation, as_prices) == FULL_CHARGE
 
 
 @pytest.mark.integration
@@ -192,7 +175,7 @@ def test_the_fleet_sends_a_contract_homes_carbon(url: str) -> None:
         )
         fleet.add("green", {"contract": {**BATTERY, "carbon_price_per_kg": "1"}})
         fleet.add("plain", {"contract": BATTERY})
-        fleet.served(_inputs(url), True)
+        fleet.served(served_inputs(url), True)
         reading = json.dumps({**READING, "carbon_ahead_kg_per_kwh": CLEAN_THEN_DIRTY})
         messages = fleet.handle_batch([("green", reading), ("plain", reading)])
     actions = {
@@ -204,8 +187,8 @@ def test_the_fleet_sends_a_contract_homes_carbon(url: str) -> None:
     home = fleet.homes["green"].config.profile
     assert home is not None and home.carbon_price_per_kg == 1.0
     decoded = json.loads(reading)
-    observation = home_observation(decoded, home, inputs=_inputs(url)).tolist()
-    assert actions["green"] == _served(url, observation, home_context(decoded, home))
+    observation = home_observation(decoded, home, inputs=served_inputs(url)).tolist()
+    assert actions["green"] == planned(url, observation, home_context(decoded, home))
 
 
 @pytest.mark.integration
