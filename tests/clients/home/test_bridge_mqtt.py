@@ -9,6 +9,7 @@ mixed in. Every hour's action must equal `chorus drive` over HTTP bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -116,18 +117,25 @@ class Broker:
         self.start()
 
 
-@pytest.fixture
-def broker(tmp_path: Path) -> Iterator[Broker]:
+@contextlib.contextmanager
+def running_broker(workdir: Path, *, persistence: bool = False) -> Iterator[Broker]:
+    """A started `Broker` in `workdir`, stopped on exit; the test is skipped without mosquitto."""
     if MOSQUITTO is None:
         pytest.skip(
             "mosquitto not installed (Debian package `mosquitto`; .ci/install-system-deps.sh)"
         )
-    running = Broker(tmp_path)
+    running = Broker(workdir, persistence=persistence)
     running.start()
     try:
         yield running
     finally:
         running.stop()
+
+
+@pytest.fixture
+def broker(tmp_path: Path) -> Iterator[Broker]:
+    with running_broker(tmp_path) as running:
+        yield running
 
 
 class Probe:

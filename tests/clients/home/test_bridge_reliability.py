@@ -40,7 +40,13 @@ from clients.home.bridge import (
     redact_url,
 )
 from tests.clients.home import test_bridge_mqtt
-from tests.clients.home.test_bridge_mqtt import DEADLINE_S, MOSQUITTO, Broker, _reading_at
+from tests.clients.home.test_bridge_mqtt import (
+    DEADLINE_S,
+    MOSQUITTO,
+    Broker,
+    _reading_at,
+    running_broker,
+)
 from tests.service_fixtures import stop_process
 
 chorus_url = test_bridge_mqtt.chorus_url  # the module-scoped real server fixture, shared
@@ -106,14 +112,8 @@ def replay_bridge(chorus_url: str) -> Iterator[HomeBridge]:
 @pytest.fixture
 def broker(tmp_path: Path) -> Iterator[Broker]:
     """A mosquitto that persists its state (sessions, queued and retained messages)."""
-    if MOSQUITTO is None:
-        pytest.skip("mosquitto not installed (Debian package `mosquitto`)")
-    running = Broker(tmp_path, persistence=True)
-    running.start()
-    try:
+    with running_broker(tmp_path, persistence=True) as running:
         yield running
-    finally:
-        running.stop()
 
 
 # ---- item 1: no message ends the bridge; what one message logs is bounded ----------------------

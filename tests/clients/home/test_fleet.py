@@ -28,7 +28,12 @@ from clients.home.bridge import BAD_READING, BrokerConfig
 from clients.home.fleet import Fleet, FleetLimits, MqttFleet
 from clients.home.store import HomeStore, epoch_seconds
 from tests.clients.home import test_bridge_mqtt
-from tests.clients.home.test_bridge_mqtt import DEADLINE_S, MOSQUITTO, Broker, _reading_at
+from tests.clients.home.test_bridge_mqtt import (
+    DEADLINE_S,
+    Broker,
+    _reading_at,
+    running_broker,
+)
 from tests.clients.home.test_bridge_reliability import WAIT_S, Collector, _retained
 from tests.service_fixtures import stop_process
 
@@ -44,14 +49,8 @@ ON_TIME_S = 5.0
 
 @pytest.fixture
 def broker(tmp_path: Path) -> Iterator[Broker]:
-    if MOSQUITTO is None:
-        pytest.skip("mosquitto not installed (Debian package `mosquitto`)")
-    running = Broker(tmp_path)
-    running.start()
-    try:
+    with running_broker(tmp_path) as running:
         yield running
-    finally:
-        running.stop()
 
 
 @contextlib.contextmanager

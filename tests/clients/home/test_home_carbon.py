@@ -204,26 +204,33 @@ def test_chorus_bridge_plans_with_carbon_over_mqtt(tmp_path: Path) -> None:
 
     from clients.home.bridge import Topics
     from tests import REPO_ROOT
-    from tests.clients.home.test_bridge_mqtt import MOSQUITTO, Broker, Probe
+    from tests.clients.home.test_bridge_mqtt import Probe, running_broker
     from tests.server_process import serve_process
     from tests.service_fixtures import stop_process
 
-    if MOSQUITTO is None:
-        pytest.skip("mosquitto not installed (Debian package `mosquitto`)")
     shutil.copytree(REPO_ROOT / "service" / "models" / "home", tmp_path / "models" / "home")
     homes = {"green": {**BATTERY, "carbon_price_per_kg": 1.0}, "plain": BATTERY}
     good = json.dumps({**READING, "carbon_ahead_kg_per_kwh": CLEAN_THEN_DIRTY})
     bad = json.dumps(
         {**READING, "timestamp": "2026-12-21T06:00:00+01:00", "carbon_kg_per_kwh": 420}
     )
-    broker = Broker(tmp_path)
-    broker.start()
     bridges: dict[str, subprocess.Popen[bytes]] = {}
     probes: dict[str, tuple[Probe, Probe]] = {}
-    try:
-        with serve_process(tmp_path / "serve.log", {}, "--model-dir", str(tmp_path / "models")) as (
-            server
-        ):
+
+    def answered(home: str, payload: str) -> bool:
+        setpoints, errors = probes[home]
+        if payload == good:
+            return any(m["timestamp"] == READING["timestamp"] for m in setpoints.messages)
+        return bool(errors.messages) and any(
+            m["reason"] == "bad_reading" for m in setpoints.messages
+        )  # the bad one: the error and the idle setpoint both
+
+    models = str(tmp_path / "models")
+    with (
+        running_broker(tmp_path) as broker,
+        serve_process(tmp_path / "serve.log", {}, "--model-dir", models) as server,
+    ):
+        try:
             for home, body in homes.items():
                 (tmp_path / f"{home}.json").write_text(json.dumps(body))
                 command = [
@@ -241,30 +248,22 @@ def test_chorus_bridge_plans_with_carbon_over_mqtt(tmp_path: Path) -> None:
                     Probe(broker.port, topics.setpoint),
                     Probe(broker.port, topics.error),
                 )
-            for home, (setpoints, errors) in probes.items():
+            for home, (setpoints, _) in probes.items():
                 topics, log = Topics.for_home(home), tmp_path / f"{home}.log"
-                for payload, stamp in ((good, READING["timestamp"]), (bad, None)):
+                for payload in (good, bad):
                     deadline = time.monotonic() + 60
-                    # Again until answered (QoS 1; a bridge still starting): the setpoint of its
-                    # hour, and for the bad one the error and the idle setpoint both.
-                    while not (
-                        any(m["timestamp"] == stamp for m in setpoints.messages)
-                        if stamp is not None
-                        else errors.messages
-                        and any(m["reason"] == "bad_reading" for m in setpoints.messages)
-                    ):
+                    while not answered(home, payload):  # again (QoS 1; a bridge still starting)
                         assert time.monotonic() < deadline, log.read_text()[-3000:]
                         assert bridges[home].poll() is None, log.read_text()[-3000:]
                         setpoints.publish(topics.readings, payload)
                         time.sleep(0.5)
-    finally:
-        for process in bridges.values():
-            if process.poll() is None:
-                stop_process(process)  # type: ignore[arg-type]
-        for pair in probes.values():
-            for probe in pair:
-                probe.close()
-        broker.stop()
+        finally:
+            for process in bridges.values():
+                if process.poll() is None:
+                    stop_process(process)  # type: ignore[arg-type]
+            for pair in probes.values():
+                for probe in pair:
+                    probe.close()
     actions = {}
     for home, (setpoints, errors) in probes.items():
         setpoint = next(m for m in setpoints.messages if m["reason"] != "bad_reading")
