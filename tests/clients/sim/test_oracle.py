@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
 import numpy as np
 import pytest
 
-from clients.sim import cli as simulate_cli
 from clients.sim.baselines import POLICIES
 from clients.sim.citylearn_data import load_building
 from clients.sim.costs import Costs, ratio_of_sums_score
@@ -26,6 +24,7 @@ from clients.sim.oracle import (
 )
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import VecBatteryEnv
+from tests.clients.sim.test_simulate_cli import chorus
 
 BATTERY = RelaxedBattery(
     capacity_kwh=6.4, power_kw=5.0, efficiency=0.9, retention=1.0, initial_kwh=0.0
@@ -156,38 +155,30 @@ def test_missing_scipy_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
         solve(_day(), price_weight=1.0, emission_weight=0.0)
 
 
-def _simulate(*argv: str) -> int:
-    parser = argparse.ArgumentParser(prog="chorus")
-    simulate_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["simulate", *argv])
-    code: int = args.func(args)
-    return code
-
-
 def test_simulate_oracle_and_bound_columns(capsys: pytest.CaptureFixture[str]) -> None:
-    assert _simulate("--buildings", "7", "--split", "train", "--policy", "oracle", "--json") == 0
+    assert chorus("--buildings", "7", "--split", "train", "--policy", "oracle", "--json") == 0
     (oracle_row,) = json.loads(capsys.readouterr().out)
     assert oracle_row["score"] == pytest.approx(building_bounds([7], "train")[0], abs=1e-12)
-    assert _simulate("--buildings", "7", "--split", "train", "--bound", "--json") == 0
+    assert chorus("--buildings", "7", "--split", "train", "--bound", "--json") == 0
     (tou,) = json.loads(capsys.readouterr().out)
     assert tou["hindsight_bound"] == pytest.approx(oracle_row["score"], abs=1e-12)
     expected = (1 - tou["score"]) / (1 - tou["hindsight_bound"])
     assert tou["savings_share"] == pytest.approx(expected)
-    assert _simulate("--buildings", "7", "--policy", "oracle", "--out", "runs/x") == 2
+    assert chorus("--buildings", "7", "--policy", "oracle", "--out", "runs/x") == 2
     assert "--out is not available" in capsys.readouterr().err
 
 
 def test_simulate_self_consumption_oracle(capsys: pytest.CaptureFixture[str]) -> None:
     argv = ("--buildings", "7", "--split", "train", "--policy", "oracle", "--json")
-    assert _simulate(*argv, "--no-grid-charging") == 0
+    assert chorus(*argv, "--no-grid-charging") == 0
     (row,) = json.loads(capsys.readouterr().out)
     pv_only = set_schedules([7], "train", grid_charging=False).score
     assert row["score"] == pytest.approx(pv_only, abs=1e-12)
     assert row["score"] >= building_bounds([7], "train")[0] - 1e-9
-    assert _simulate("--buildings", "7", "--policy", "oracle", "--no-grid-charging") == 0
+    assert chorus("--buildings", "7", "--policy", "oracle", "--no-grid-charging") == 0
     assert "policy oracle (no grid charging)" in capsys.readouterr().out
 
 
 def test_simulate_refuses_no_grid_charging_for_a_rule(capsys: pytest.CaptureFixture[str]) -> None:
-    assert _simulate("--buildings", "7", "--policy", "rbc_chorus", "--no-grid-charging") == 2
+    assert chorus("--buildings", "7", "--policy", "rbc_chorus", "--no-grid-charging") == 2
     assert "--no-grid-charging applies to --policy oracle only" in capsys.readouterr().err

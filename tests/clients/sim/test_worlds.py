@@ -3,14 +3,12 @@ rules on hand-solved days, the zoo's names."""
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from clients.sim import cli as simulate_cli
 from clients.sim import oracle, worlds, zoo
 from clients.sim.baselines import POLICIES, price_rank_rule
 from clients.sim.costs import Costs, hourly_bill, ratio_of_sums_score, world_score
@@ -18,6 +16,7 @@ from clients.sim.mpc import MpcPersistence
 from clients.sim.oracle import HourlyData, RelaxedBattery, solve
 from clients.sim.rollout import run_policy
 from clients.sim.vec_env import LOAD_INDEX, PV_INDEX, VecBatteryEnv
+from tests.clients.sim.test_simulate_cli import chorus
 
 ROOT = np.sqrt(0.9)
 
@@ -226,24 +225,16 @@ def test_day_ahead_generator_is_seeded_and_has_negative_hours() -> None:
     assert worlds.DayAhead(seed=1).statistics() != stats
 
 
-def _simulate(*argv: str) -> int:
-    parser = argparse.ArgumentParser(prog="chorus")
-    simulate_cli.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["simulate", *argv])
-    code: int = args.func(args)
-    return code
-
-
 def test_simulate_lists_and_runs_worlds(capsys: pytest.CaptureFixture[str]) -> None:
-    assert _simulate("--list-worlds") == 0
+    assert chorus("--list-worlds") == 0
     assert capsys.readouterr().out.split() == worlds.world_names()
     argv = ("--buildings", "7", "--split", "train", "--world", "flat_fit_10kwh", "--json")
-    assert _simulate(*argv, "--policy", "cheap0_dear24") == 0
+    assert chorus(*argv, "--policy", "cheap0_dear24") == 0
     (row,) = json.loads(capsys.readouterr().out)
     assert row["score"] == pytest.approx(row["price_cost"] / row["noop_price_cost"])
-    assert _simulate(*argv[:-1], "--policy", "oracle", "--bound") == 0
+    assert chorus(*argv[:-1], "--policy", "oracle", "--bound") == 0
     assert "share of achievable savings: 100.0%" in capsys.readouterr().out
-    assert _simulate("--world", "nowhere") == 2
+    assert chorus("--world", "nowhere") == 2
     assert "unknown world 'nowhere'" in capsys.readouterr().err
 
 
