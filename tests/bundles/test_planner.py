@@ -99,15 +99,25 @@ def test_blend_properties(action: np.ndarray, planned: np.ndarray, blend: float)
 # --- bundles with a planner -----------------------------------------------------------------------
 
 
-def _compose(tmp: Path, *, blend: Any = 0.75, planner: Path | None = None, **extra: Any) -> Path:
-    members = build_test_bundle(tmp / "parts", "members", members=4, seed=1)
+def compose_planned(
+    tmp: Path,
+    *,
+    blend: Any = 0.75,
+    planner: Path | None = None,
+    default_strategy: str = "sigma_weighted",
+    seed: int = 1,
+    **extra: Any,
+) -> Path:
+    """Bundle ``planned`` in `tmp`: 4 test members (`seed`) and a one-member planner (`seed` + 1,
+    unless `planner` is given) blended at `blend`; `extra` adds to the compose spec."""
+    members = build_test_bundle(tmp / "parts", "members", members=4, seed=seed)
     planner = planner or build_test_bundle(
-        tmp / "parts", "plan", members=1, stochastic=False, seed=2
+        tmp / "parts", "plan", members=1, stochastic=False, seed=seed + 1
     )
     spec = {
         "name": "planned",
         "version": "t.1",
-        "default_strategy": "sigma_weighted",
+        "default_strategy": default_strategy,
         "sources": [{"bundle": str(members)}],
         "planner": {"bundle": str(planner), "blend": blend, "label": "a one-member test bundle"},
         **extra,
@@ -117,7 +127,7 @@ def _compose(tmp: Path, *, blend: Any = 0.75, planner: Path | None = None, **ext
 
 @pytest.fixture(scope="module")
 def planned(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _compose(tmp_path_factory.mktemp("planner"))
+    return compose_planned(tmp_path_factory.mktemp("planner"))
 
 
 def _observations(rows: int, seed: int = 0) -> np.ndarray:
@@ -195,23 +205,23 @@ def test_served_policy_is_the_runtime_rounded(planned: Path) -> None:
 )
 def test_compose_refuses_a_bad_blend(tmp_path: Path, change: dict[str, Any], message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        _compose(tmp_path, **change)
+        compose_planned(tmp_path, **change)
     assert not (tmp_path / "repo" / "planned").exists()
 
 
 def test_compose_refuses_a_planner_of_several_or_stochastic_members(tmp_path: Path) -> None:
     several = build_test_bundle(tmp_path / "p", "two", members=2, stochastic=False)
     with pytest.raises(ValueError, match="one deterministic member"):
-        _compose(tmp_path, planner=several)
+        compose_planned(tmp_path, planner=several)
     stochastic = build_test_bundle(tmp_path / "p", "sac", members=1, stochastic=True)
     with pytest.raises(ValueError, match="one deterministic member"):
-        _compose(tmp_path, planner=stochastic)
+        compose_planned(tmp_path, planner=stochastic)
 
 
 def test_compose_refuses_a_planner_of_other_observations(tmp_path: Path) -> None:
     other = build_test_bundle(tmp_path / "p", "short", members=1, stochastic=False, obs_dim=5)
     with pytest.raises(ValueError, match="other observations"):
-        _compose(tmp_path, planner=other)
+        compose_planned(tmp_path, planner=other)
 
 
 def test_compose_refuses_a_malformed_planner_entry(tmp_path: Path) -> None:

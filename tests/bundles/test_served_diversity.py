@@ -18,8 +18,8 @@ import pytest
 from bundles.aggregation import Diversity, diversity, served_diversity
 from service.runtime import EnsembleRuntime
 from service.settings import Settings
+from tests.bundles.test_planner import compose_planned
 from tests.service_fixtures import build_test_bundle, running_server
-from trainer.compose import compose_spec
 
 # Two members, one action dimension: a = (0.1, 0.5) → ā = 0.3, D^a = 0.2;
 # σ = (0.1, 0.3) → σ̄ = 0.2, std 0.1, D^σ = 0.5.
@@ -71,17 +71,7 @@ BLEND = 0.75
 
 @pytest.fixture(scope="module")
 def planned(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    tmp = tmp_path_factory.mktemp("served")
-    members = build_test_bundle(tmp / "parts", "members", members=4, seed=1)
-    planner = build_test_bundle(tmp / "parts", "plan", members=1, stochastic=False, seed=2)
-    spec = {
-        "name": "planned",
-        "version": "t.1",
-        "default_strategy": "sigma_weighted",
-        "sources": [{"bundle": str(members)}],
-        "planner": {"bundle": str(planner), "blend": BLEND, "label": "a one-member test bundle"},
-    }
-    return compose_spec(spec, tmp / "repo" / "planned", base_dir=tmp)
+    return compose_planned(tmp_path_factory.mktemp("served"), blend=BLEND)
 
 
 def _observations(rows: int, seed: int = 0) -> np.ndarray:

@@ -19,8 +19,8 @@ from clients.controller import BatteryController, ControllerConfig, FallbackReas
 from clients.retry import RetryPolicy
 from clients.sim.vec_env import VecBatteryEnv
 from service.settings import Settings
-from tests.service_fixtures import build_test_bundle, running_server
-from trainer.compose import compose_spec
+from tests.bundles.test_planner import compose_planned
+from tests.service_fixtures import running_server
 
 BLEND = 0.75
 
@@ -28,16 +28,7 @@ BLEND = 0.75
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     tmp = tmp_path_factory.mktemp("fallback")
-    members = build_test_bundle(tmp / "parts", "members", members=4, seed=11)
-    planner = build_test_bundle(tmp / "parts", "plan", members=1, stochastic=False, seed=12)
-    spec = {
-        "name": "planned",
-        "version": "t.1",
-        "default_strategy": "mean",
-        "sources": [{"bundle": str(members)}],
-        "planner": {"bundle": str(planner), "blend": BLEND, "label": "a one-member test bundle"},
-    }
-    bundle = compose_spec(spec, tmp / "repo" / "planned", base_dir=tmp)
+    bundle = compose_planned(tmp, blend=BLEND, default_strategy="mean", seed=11)
     with running_server(Settings(model_dir=bundle.parent)) as url:
         yield url
 
