@@ -76,13 +76,13 @@ from clients.sim.price_planner import (
 from clients.sim.rollout import run_policy
 from clients.sim.sdp import BatteryModel, SdpPolicy, default_policy
 from clients.sim.splits import sources, split_rows, targets
+from clients.sim.vec_env import LOAD_INDEX as _LOAD
+from clients.sim.vec_env import PV_INDEX as _SOLAR
+from clients.sim.vec_env import SOC_INDEX as _SOC
 from clients.sim.vec_env import VecBatteryEnv
 from clients.sim.worlds import known_ahead
 
 FloatArray = NDArray[np.float64]
-_LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
-_SOLAR = OBSERVATION_NAMES.index("solar_generation")
-_SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
 _HOUR = OBSERVATION_NAMES.index("hour")
 
 

@@ -58,15 +58,15 @@ from clients.sim.price_planner import HORIZON_HOURS
 from clients.sim.rollout import run_policy
 from clients.sim.sdp import default_policy, fit, fit_on, history_pairs, observation_pairs
 from clients.sim.splits import sources, targets
+from clients.sim.vec_env import LOAD_INDEX as _LOAD
+from clients.sim.vec_env import PV_INDEX as _SOLAR
+from clients.sim.vec_env import SOC_INDEX as _SOC
 from clients.sim.vec_env import VecBatteryEnv
 from clients.sim.worlds import known_ahead, world
 from trainer.significance import holm, wilcoxon_signed_rank
 
 FloatArray = NDArray[np.float64]
 _MONTH = OBSERVATION_NAMES.index("month")
-_LOAD = OBSERVATION_NAMES.index("non_shiftable_load")
-_SOLAR = OBSERVATION_NAMES.index("solar_generation")
-_SOC = OBSERVATION_NAMES.index("electrical_storage_soc")
 VERSION = "1"
 """Part of the cache key of the report's runs: bump when the modes change."""
 OCTOBER_ROW = 61 * 24
