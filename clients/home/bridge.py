@@ -41,7 +41,8 @@ A setpoint acts on the hour that starts at its reading's timestamp, so it is ``v
 the end of that hour; the retained setpoint and diversity carry MQTT 5's message expiry to that
 instant (when the clock check is on: replays' hours lie in the past), and Home Assistant's
 entities ``expire_after`` an hour, so a device that subscribes late never acts on last hour's
-power. One bridge for many homes: `clients.home.fleet`.
+power. One bridge for many homes: `clients.home.fleet`, whose `MqttFleet` shares this paho
+wiring (`MqttRunner`).
 """
 
 from __future__ import annotations

@@ -33,7 +33,8 @@ homes: the broker hands each reading to one of them) and ``<prefix>/+/config``, 
 into batches of at most `max_batch` rows or `batch_wait_seconds`, and acknowledges each reading
 only after its answer is stored and published (manual QoS 1 acks): a bridge killed mid-batch
 leaves its readings unacknowledged, and the broker delivers them again to the restarted bridge
-(or, in a share group, to another member).
+(or, in a share group, to another member). Its paho wiring is the single-home bridge's
+(`clients.home.bridge.MqttRunner`).
 """
 
 from __future__ import annotations

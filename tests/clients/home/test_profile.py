@@ -199,6 +199,7 @@ def test_a_profile_home_is_answered_through_the_bridge_as_the_full_vector_is(
     [
         ({**PROFILE, "reserve_soc": 1}, "reserve_soc = 1 must be a fraction in [0, 1)"),
         ({**PROFILE, "charge_power_kw": 0}, "charge_power_kw = 0 must be > 0"),
+        ({**PROFILE, "carbon_price_per_kg": 80}, "carbon_price_per_kg = 80 must be in 0..10"),
         ("{", "is not JSON"),
     ],
 )
