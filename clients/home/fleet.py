@@ -45,8 +45,10 @@ import queue
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from datetime import UTC, date, datetime
+from functools import partial
 from pathlib import Path
 from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
@@ -282,6 +284,32 @@ class FleetLimits:
     rate_per_second: float = DEFAULT_RATE_PER_SECOND
 
 
+Submit = Callable[[Callable[[], list[Decision]]], Future[list[Decision]]]
+"""Runs a batch call elsewhere and returns its future (`Fleet.begin`)."""
+
+
+@dataclass(frozen=True)
+class Round:
+    """One reading per home, checked, its batch calls started (`Fleet.begin`, `Fleet.finish`)."""
+
+    homes: frozenset[str]
+    """The homes whose readings it holds (none twice)."""
+    messages: list[Message]
+    """The answers that need no decision (refusals, a repeated hour's answer)."""
+    calls: list[tuple[list[tuple[HomeBridge, Pending]], Future[list[Decision]]]]
+    """Each batch call's homes and readings, and its decisions to come (one row each)."""
+
+
+def _run_here(call: Callable[[], list[Decision]]) -> Future[list[Decision]]:
+    """`call` run now, as a finished future (what `Fleet.finish` waits on)."""
+    future: Future[list[Decision]] = Future()
+    try:
+        future.set_result(call())
+    except Exception as error:  # re-raised by finish, as a call on another thread would be
+        future.set_exception(error)
+    return future
+
+
 class Fleet:
     """Many homes' readings → their messages, a batch at a time (no transport).
 
@@ -425,10 +453,7 @@ class Fleet:
         Readings of unknown homes are skipped. Never raises for a bad payload.
         """
         messages: list[Message] = []
-        rest = [(home, payload) for home, payload in items if home in self.homes]
-        if len(rest) < len(items):
-            self.dropped += len(items) - len(rest)
-            log.debug("skipped %d readings of unknown homes", len(items) - len(rest))
+        rest = list(items)
         while rest:
             round_: list[tuple[str, bytes | str]] = []
             later: list[tuple[str, bytes | str]] = []
@@ -436,20 +461,33 @@ class Fleet:
             for home, payload in rest:
                 (later if home in seen else round_).append((home, payload))
                 seen.add(home)
-            messages += self._round(round_)
+            messages += self.finish(self.begin(round_))
             rest = later
         return messages
 
-    def _round(self, items: Iterable[tuple[str, bytes | str]]) -> list[Message]:
-        """One reading per home: check each, decide the good ones together, answer each."""
+    def begin(
+        self, items: Iterable[tuple[str, bytes | str]], submit: Submit | None = None
+    ) -> Round:
+        """Check one reading per home of `items` and start the batch calls of the good ones.
+
+        `submit` runs a call elsewhere (`MqttFleet`: on its call thread, while the next readings
+        are checked); None: each call runs here, now. `finish` answers the round. Readings of
+        unknown homes are skipped; never raises for a bad payload.
+        """
         messages: list[Message] = []
         # One call per controller and per whether its rows carry a context (a batch's context is
         # one object per row or none at all).
         groups: dict[
             tuple[int, bool], tuple[BatteryController, list[tuple[HomeBridge, Pending]]]
         ] = {}
+        homes: list[str] = []
         for home, payload in items:
-            bridge = self.homes[home]
+            bridge = self.homes.get(home)
+            if bridge is None:
+                self.dropped += 1
+                log.debug("skipped a reading of unknown home %s", clip(home, MAX_SHOWN_CHARS))
+                continue
+            homes.append(home)
             try:
                 checked = bridge.check(payload)
             except Exception as error:  # a bug on one message must not cost the others
@@ -462,14 +500,26 @@ class Fleet:
                 key = (id(bridge.controller), checked.context is not None)
                 group = groups.setdefault(key, (bridge.controller, []))
                 group[1].append((bridge, checked))
-        decided: list[tuple[HomeBridge, Pending, Decision, float]] = []
+        calls: list[tuple[list[tuple[HomeBridge, Pending]], Future[list[Decision]]]] = []
         for controller, pending in groups.values():
             observations = np.stack([p.observation for _, p in pending]).astype(np.float64)
             self.batch_sizes[len(pending)] += 1
             contexts = [p.context for _, p in pending if p.context is not None]
-            decisions = controller.decide_batch(  # bounded by its deadline
-                observations, contexts if len(contexts) == len(pending) else None
+            call = partial(  # bounded by its deadline
+                controller.decide_batch,
+                observations,
+                contexts if len(contexts) == len(pending) else None,
             )
+            calls.append((pending, _run_here(call) if submit is None else submit(call)))
+        return Round(frozenset(homes), messages, calls)
+
+    def finish(self, round_: Round) -> list[Message]:
+        """The messages that answer `round_`: its refusals and, once its calls have returned,
+        each decided home's setpoint (stored first, in one transaction)."""
+        messages = list(round_.messages)
+        decided: list[tuple[HomeBridge, Pending, Decision, float]] = []
+        for pending, call in round_.calls:
+            decisions = call.result()
             # Every home of a group has this battery: its setpoints in one vectorised step.
             battery = pending[0][0].config.battery
             actions = np.array([float(d.action[0]) for d in decisions])
@@ -509,6 +559,12 @@ class _Inbound:
     qos: int
 
 
+@dataclass(frozen=True)
+class _Flight:
+    round: Round
+    readings: list[_Inbound]
+
+
 class MqttFleet(MqttRunner[_Inbound]):
     """Runs a `Fleet` on an MQTT broker until `stop()` (the wiring: `MqttRunner`).
 
@@ -542,6 +598,12 @@ class MqttFleet(MqttRunner[_Inbound]):
         self.fleet, self.share_group = fleet, share_group
         self.max_batch, self.batch_wait_seconds = max_batch, batch_wait_seconds
         self.decisions = 0
+        # One thread makes the batch calls, so the next readings are checked (and the last
+        # round answered) while a round's call waits for the server; one round in flight.
+        self._calls = ThreadPoolExecutor(1, thread_name_prefix="chorus-fleet-call")
+        self._in_flight: _Flight | None = None
+        self.overlapped = 0
+        """Rounds checked while the round before was still waiting for its calls."""
         # Manual acks: a reading is acknowledged once its answer is stored and sent.
         super().__init__(
             broker,
@@ -576,11 +638,6 @@ class MqttFleet(MqttRunner[_Inbound]):
     def _connect_properties(self, connect: Properties) -> None:
         connect.ReceiveMaximum = min(65535, self.max_batch * 4)  # readings unacked at once
 
-    def _idle(self) -> None:
-        quiet_s = time.monotonic() - self._said_online_at
-        if quiet_s > AVAILABILITY_REPEAT_SECONDS and self.connected.is_set():
-            self._say_online()
-
     def _on_message(self, client: mqtt.Client, userdata: Any, message: mqtt.MQTTMessage) -> None:
         topic = message.topic
         if topic == self.status_topic:
@@ -600,12 +657,81 @@ class MqttFleet(MqttRunner[_Inbound]):
 
     def _serve(self, item: _Inbound) -> None:
         items = self._gather(item)
+        others = [i for i in items if i.kind != "readings"]
+        if others:
+            self._land()  # a config may add or remove a home of the round in flight
+            for other in others:
+                try:
+                    self._handle_other(other)
+                except Exception as error:  # one message must never end the bridge
+                    self._survive([other], error)
+                self._ack(other.mid, other.qos)
+        self._pipeline([i for i in items if i.kind == "readings"])
+
+    def _pipeline(self, readings: list[_Inbound]) -> None:
+        """Answer `readings` in rounds of one reading per home, each round's calls made while
+        the next round is checked; a home's reading waits while its last one is in flight (its
+        answer decides whether this one repeats an hour). Returns with a round still in flight
+        only when more messages wait (the next `_serve` lands it)."""
+        while readings or self._in_flight is not None:
+            busy = frozenset() if self._in_flight is None else self._in_flight.round.homes
+            now: list[_Inbound] = []
+            later: list[_Inbound] = []
+            seen: set[str] = set()
+            for reading in readings:
+                (later if reading.home in busy or reading.home in seen else now).append(reading)
+                seen.add(reading.home)
+            started = self._take_off(now) if now else None
+            if started is not None and self._in_flight is not None:
+                self.overlapped += 1
+            self._land()
+            self._in_flight, readings = started, later
+            if not readings and not self._inbox.empty():
+                return
+
+    def _take_off(self, readings: list[_Inbound]) -> _Flight | None:
+        """`readings` checked and their calls submitted (None: answered already, as a batch
+        `Fleet.begin` failed on)."""
         try:
-            self._handle(items)
+            started = self.fleet.begin([(r.home, r.payload) for r in readings], self._calls.submit)
         except Exception as error:  # one batch must never end the bridge
-            self._survive(items, error)
-        for done in items:  # stored and published (or refused): the broker may forget it
-            self._ack(done.mid, done.qos)
+            self._survive(readings, error)
+            for reading in readings:
+                self._ack(reading.mid, reading.qos)
+            return None
+        return _Flight(started, readings)
+
+    def _land(self) -> None:
+        """Answer the round in flight, if any, then acknowledge its readings."""
+        flight, self._in_flight = self._in_flight, None
+        if flight is None:
+            return
+        try:
+            decided = self.fleet.decided
+            self._publish(self.fleet.finish(flight.round))
+            self.decisions += self.fleet.decided - decided
+            log.info(
+                "answered %d readings: %d decided in %d batch calls",
+                len(flight.readings),
+                self.fleet.decided - decided,
+                len(flight.round.calls),
+            )
+        except Exception as error:  # one batch must never end the bridge
+            self._survive(flight.readings, error)
+        for reading in flight.readings:  # stored and published: the broker may forget it
+            self._ack(reading.mid, reading.qos)
+
+    def _idle(self) -> None:
+        # No landing here: `run` calls this before every message, and a round is left in flight
+        # only when the next message is already waiting (`_pipeline`).
+        quiet_s = time.monotonic() - self._said_online_at
+        if quiet_s > AVAILABILITY_REPEAT_SECONDS and self.connected.is_set():
+            self._say_online()
+
+    def _shut_down(self) -> None:
+        self._land()
+        self._calls.shutdown(wait=True)
+        super()._shut_down()
 
     def _configure(self, item: _Inbound) -> None:
         home = item.home
@@ -649,26 +775,12 @@ class MqttFleet(MqttRunner[_Inbound]):
             readings += item.kind == "readings"
         return items
 
-    def _handle(self, items: list[_Inbound]) -> None:
-        readings: list[tuple[str, bytes]] = []
-        for item in items:
-            if item.kind == "config":
-                self._configure(item)
-            elif item.kind == "status":
-                if item.payload == ONLINE.encode() and self.discovery_prefix is not None:
-                    self._publish(self.fleet.discovery(self.discovery_prefix))
-            else:
-                readings.append((item.home, item.payload))
-        if readings:
-            calls, decided = self.fleet.batch_sizes.total(), self.fleet.decided
-            self._publish(self.fleet.handle_batch(readings))
-            self.decisions += self.fleet.decided - decided
-            log.info(
-                "answered %d readings: %d decided in %d batch calls",
-                len(readings),
-                self.fleet.decided - decided,
-                self.fleet.batch_sizes.total() - calls,
-            )
+    def _handle_other(self, item: _Inbound) -> None:
+        """A home's config, or Home Assistant's status (announce the homes again)."""
+        if item.kind == "config":
+            self._configure(item)
+        elif item.payload == ONLINE.encode() and self.discovery_prefix is not None:
+            self._publish(self.fleet.discovery(self.discovery_prefix))
 
     def _survive(self, items: list[_Inbound], error: Exception) -> None:
         """Log one line about a batch `_handle` failed on, and answer each of its readings as

@@ -191,6 +191,11 @@ class Collector:
         with self._changed:
             return sum(t == topic for t, _ in self.messages)
 
+    def count_prefix(self, prefix: str) -> int:
+        """Messages so far on topics that start with `prefix`."""
+        with self._changed:
+            return sum(t.startswith(prefix) for t, _ in self.messages)
+
     def publish(self, topic: str, payload: str, *, retain: bool = False) -> None:
         self.client.publish(topic, payload, qos=1, retain=retain).wait_for_publish(timeout=WAIT_S)
 

@@ -65,6 +65,7 @@ def fleet_thread(
     discovery_prefix: str | None = None,
     clock: Any = None,
     limits: FleetLimits = LIMITS,
+    max_batch: int = 256,
 ) -> Iterator[MqttFleet]:
     """An `MqttFleet` serving `homes` in a thread, connected; stopped (bounded) on exit."""
     with ChorusClient(chorus_url) as client:
@@ -77,7 +78,11 @@ def fleet_thread(
             fleet.add(home, profile)
         broker = BrokerConfig("127.0.0.1", port, client_id=client_id, reconnect_max_seconds=1)
         runner = MqttFleet(
-            fleet, broker, discovery_prefix=discovery_prefix, share_group=share_group
+            fleet,
+            broker,
+            discovery_prefix=discovery_prefix,
+            share_group=share_group,
+            max_batch=max_batch,
         )
         thread = threading.Thread(target=runner.run, name=client_id, daemon=True)
         thread.start()
@@ -136,6 +141,45 @@ def test_three_homes_garbage_flood_and_fine_on_one_bridge(broker: Broker, chorus
             assert runner.fleet.homes["fine"].decisions == 1
     finally:
         collector.close()
+
+
+def test_rounds_overlap_their_calls_and_each_home_is_answered_once_per_hour_in_order(
+    broker: Broker, chorus_url: str
+) -> None:
+    """Readings that queue up are checked while the round before waits for the server (batches
+    of 4 here, so 40 homes × 3 hours make many rounds); a home's repeated hour, sent while its
+    first is in flight, still gets the first answer and no second decision; every home's
+    setpoints come in hour order."""
+    homes = {f"h{i:02d}": REPLAY for i in range(40)}
+    stamps = [NOW + timedelta(hours=h) for h in range(3)]
+    collector = Collector(broker.port, "chorus/+/setpoint")
+    try:
+        with fleet_thread(chorus_url, broker.port, homes, max_batch=4) as runner:
+            for stamp in stamps:
+                for home in homes:
+                    topic = f"chorus/{home}/readings"
+                    collector.client.publish(topic, _reading_at(stamp), qos=1)
+                    if home < "h05":  # a repeat right behind it
+                        collector.client.publish(topic, _reading_at(stamp), qos=1)
+            expected = len(homes) * len(stamps) + 5 * len(stamps)
+            deadline = time.monotonic() + 60.0
+            while collector.count_prefix("chorus/") < expected and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert runner.overlapped > 0
+            assert runner.fleet.decided == len(homes) * len(stamps)
+    finally:
+        collector.close()
+    by_home: dict[str, list[Any]] = {}
+    for topic, body in collector.messages:
+        by_home.setdefault(topic.split("/")[1], []).append(body)
+    for home, bodies in by_home.items():
+        hours = [b["timestamp"] for b in bodies]
+        repeats = 2 if home < "h05" else 1
+        assert hours == [s.isoformat() for s in stamps for _ in range(repeats)], home
+        assert all(b["source"] == "server" for b in bodies), home
+        if repeats == 2:
+            assert bodies[0::2] == bodies[1::2], home  # the repeat is the first answer
+    assert len(by_home) == len(homes)
 
 
 def test_a_late_subscriber_never_gets_last_hours_setpoint_and_removal_clears_it(
