@@ -33,7 +33,8 @@ homes: the broker hands each reading to one of them) and ``<prefix>/+/config``, 
 into batches of at most `max_batch` rows or `batch_wait_seconds`, and acknowledges each reading
 only after its answer is stored and published (manual QoS 1 acks): a bridge killed mid-batch
 leaves its readings unacknowledged, and the broker delivers them again to the restarted bridge
-(or, in a share group, to another member).
+(or, in a share group, to another member). Its paho wiring is the single-home bridge's
+(`clients.home.bridge.MqttRunner`).
 """
 
 from __future__ import annotations
@@ -41,19 +42,19 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from datetime import UTC, date, datetime
+from functools import partial
 from pathlib import Path
 from typing import Any
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
 import paho.mqtt.client as mqtt
-from paho.mqtt.packettypes import PacketTypes
 from paho.mqtt.properties import Properties
 
 from clients.client import ChorusClient
@@ -63,18 +64,15 @@ from clients.home.bridge import (
     DEFAULT_DISCOVERY_PREFIX,
     DEFAULT_MAX_CLOCK_SKEW_SECONDS,
     MAX_PAYLOAD_BYTES,
-    OFFLINE,
     ONLINE,
     BrokerConfig,
     HomeBridge,
     HomeConfig,
     Message,
+    MqttRunner,
     Pending,
     Topics,
     check_topic,
-    paho_client,
-    publish,
-    subscriptions_granted,
 )
 from clients.home.features import MAX_SHOWN_CHARS, ReadingError, ServedInputs, clip, shown
 from clients.home.profile import ProfileError as HomeProfileError
@@ -99,7 +97,6 @@ MAX_INBOX = 100_000
 AVAILABILITY_REPEAT_SECONDS = 30.0
 """How often a fleet bridge says ``online`` again: in a share group one member's last will must
 not leave the fleet marked offline while another member serves it."""
-_POLL_SECONDS = 0.2
 PROFILE_FIELDS = frozenset(
     {
         "home",
@@ -287,6 +284,32 @@ class FleetLimits:
     rate_per_second: float = DEFAULT_RATE_PER_SECOND
 
 
+Submit = Callable[[Callable[[], list[Decision]]], Future[list[Decision]]]
+"""Runs a batch call elsewhere and returns its future (`Fleet.begin`)."""
+
+
+@dataclass(frozen=True)
+class Round:
+    """One reading per home, checked, its batch calls started (`Fleet.begin`, `Fleet.finish`)."""
+
+    homes: frozenset[str]
+    """The homes whose readings it holds (none twice)."""
+    messages: list[Message]
+    """The answers that need no decision (refusals, a repeated hour's answer)."""
+    calls: list[tuple[list[tuple[HomeBridge, Pending]], Future[list[Decision]]]]
+    """Each batch call's homes and readings, and its decisions to come (one row each)."""
+
+
+def _run_here(call: Callable[[], list[Decision]]) -> Future[list[Decision]]:
+    """`call` run now, as a finished future (what `Fleet.finish` waits on)."""
+    future: Future[list[Decision]] = Future()
+    try:
+        future.set_result(call())
+    except Exception as error:  # re-raised by finish, as a call on another thread would be
+        future.set_exception(error)
+    return future
+
+
 class Fleet:
     """Many homes' readings → their messages, a batch at a time (no transport).
 
@@ -430,10 +453,7 @@ class Fleet:
         Readings of unknown homes are skipped. Never raises for a bad payload.
         """
         messages: list[Message] = []
-        rest = [(home, payload) for home, payload in items if home in self.homes]
-        if len(rest) < len(items):
-            self.dropped += len(items) - len(rest)
-            log.debug("skipped %d readings of unknown homes", len(items) - len(rest))
+        rest = list(items)
         while rest:
             round_: list[tuple[str, bytes | str]] = []
             later: list[tuple[str, bytes | str]] = []
@@ -441,20 +461,33 @@ class Fleet:
             for home, payload in rest:
                 (later if home in seen else round_).append((home, payload))
                 seen.add(home)
-            messages += self._round(round_)
+            messages += self.finish(self.begin(round_))
             rest = later
         return messages
 
-    def _round(self, items: Iterable[tuple[str, bytes | str]]) -> list[Message]:
-        """One reading per home: check each, decide the good ones together, answer each."""
+    def begin(
+        self, items: Iterable[tuple[str, bytes | str]], submit: Submit | None = None
+    ) -> Round:
+        """Check one reading per home of `items` and start the batch calls of the good ones.
+
+        `submit` runs a call elsewhere (`MqttFleet`: on its call thread, while the next readings
+        are checked); None: each call runs here, now. `finish` answers the round. Readings of
+        unknown homes are skipped; never raises for a bad payload.
+        """
         messages: list[Message] = []
         # One call per controller and per whether its rows carry a context (a batch's context is
         # one object per row or none at all).
         groups: dict[
             tuple[int, bool], tuple[BatteryController, list[tuple[HomeBridge, Pending]]]
         ] = {}
+        homes: list[str] = []
         for home, payload in items:
-            bridge = self.homes[home]
+            bridge = self.homes.get(home)
+            if bridge is None:
+                self.dropped += 1
+                log.debug("skipped a reading of unknown home %s", clip(home, MAX_SHOWN_CHARS))
+                continue
+            homes.append(home)
             try:
                 checked = bridge.check(payload)
             except Exception as error:  # a bug on one message must not cost the others
@@ -467,14 +500,26 @@ class Fleet:
                 key = (id(bridge.controller), checked.context is not None)
                 group = groups.setdefault(key, (bridge.controller, []))
                 group[1].append((bridge, checked))
-        decided: list[tuple[HomeBridge, Pending, Decision, float]] = []
+        calls: list[tuple[list[tuple[HomeBridge, Pending]], Future[list[Decision]]]] = []
         for controller, pending in groups.values():
             observations = np.stack([p.observation for _, p in pending]).astype(np.float64)
             self.batch_sizes[len(pending)] += 1
             contexts = [p.context for _, p in pending if p.context is not None]
-            decisions = controller.decide_batch(  # bounded by its deadline
-                observations, contexts if len(contexts) == len(pending) else None
+            call = partial(  # bounded by its deadline
+                controller.decide_batch,
+                observations,
+                contexts if len(contexts) == len(pending) else None,
             )
+            calls.append((pending, _run_here(call) if submit is None else submit(call)))
+        return Round(frozenset(homes), messages, calls)
+
+    def finish(self, round_: Round) -> list[Message]:
+        """The messages that answer `round_`: its refusals and, once its calls have returned,
+        each decided home's setpoint (stored first, in one transaction)."""
+        messages = list(round_.messages)
+        decided: list[tuple[HomeBridge, Pending, Decision, float]] = []
+        for pending, call in round_.calls:
+            decisions = call.result()
             # Every home of a group has this battery: its setpoints in one vectorised step.
             battery = pending[0][0].config.battery
             actions = np.array([float(d.action[0]) for d in decisions])
@@ -514,8 +559,14 @@ class _Inbound:
     qos: int
 
 
-class MqttFleet:
-    """Runs a `Fleet` on an MQTT broker until `stop()`.
+@dataclass(frozen=True)
+class _Flight:
+    round: Round
+    readings: list[_Inbound]
+
+
+class MqttFleet(MqttRunner[_Inbound]):
+    """Runs a `Fleet` on an MQTT broker until `stop()` (the wiring: `MqttRunner`).
 
     Args:
         fleet: the homes.
@@ -525,6 +576,8 @@ class MqttFleet:
         max_batch: most readings per batch call.
         batch_wait_seconds: longest a reading waits for its batch to fill.
     """
+
+    log = log
 
     def __init__(
         self,
@@ -542,74 +595,52 @@ class MqttFleet:
             check_topic("share group", share_group, levels=False)
         if max_batch < 1 or not 0 <= batch_wait_seconds <= 10:
             raise ValueError("need max_batch >= 1 and 0 <= batch_wait_seconds <= 10")
-        self.fleet, self.broker = fleet, broker
-        self.discovery_prefix, self.share_group = discovery_prefix, share_group
+        self.fleet, self.share_group = fleet, share_group
         self.max_batch, self.batch_wait_seconds = max_batch, batch_wait_seconds
-        self.client_id = broker.client_id or f"{CLIENT_ID_PREFIX}fleet-{fleet.prefix}"
-        self.connected = threading.Event()
         self.decisions = 0
-        self._stop = threading.Event()
-        self._inbox: queue.Queue[_Inbound] = queue.Queue(maxsize=MAX_INBOX)
-        self._said_online_at = 0.0
-        self._client = self._make_client()
+        # One thread makes the batch calls, so the next readings are checked (and the last
+        # round answered) while a round's call waits for the server; one round in flight.
+        self._calls = ThreadPoolExecutor(1, thread_name_prefix="chorus-fleet-call")
+        self._in_flight: _Flight | None = None
+        self.overlapped = 0
+        """Rounds checked while the round before was still waiting for its calls."""
+        # Manual acks: a reading is acknowledged once its answer is stored and sent.
+        super().__init__(
+            broker,
+            broker.client_id or f"{CLIENT_ID_PREFIX}fleet-{fleet.prefix}",
+            fleet.availability,
+            discovery_prefix,
+            fleet.clock,
+            manual_ack=True,
+            inbox_size=MAX_INBOX,
+        )
+        # No limit on outgoing messages in flight: paho would hold an answer back past the limit
+        # while the reading's PUBACK, sent by `_ack`, goes out at once; a bridge killed then had
+        # acknowledged a reading whose answer never left. Unlimited, every answer is on the socket
+        # before its reading's PUBACK, so a broker that has the ack has the answer.
+        self._client.max_inflight_messages_set(0)
+        self._client.max_queued_messages_set(0)
 
     @property
     def readings_filter(self) -> str:
         plain = f"{self.fleet.prefix}/+/readings"
         return plain if self.share_group is None else f"$share/{self.share_group}/{plain}"
 
-    def _make_client(self) -> mqtt.Client:
-        # Manual acks: a reading is acknowledged once its answer is stored and sent.
-        client = paho_client(self.broker, self.client_id, self.fleet.availability, manual_ack=True)
-        # No limit on outgoing messages in flight: paho would hold an answer back past the limit
-        # while the reading's PUBACK, sent by `_ack`, goes out at once; a bridge killed then had
-        # acknowledged a reading whose answer never left. Unlimited, every answer is on the socket
-        # before its reading's PUBACK, so a broker that has the ack has the answer.
-        client.max_inflight_messages_set(0)
-        client.max_queued_messages_set(0)
-        client.on_connect = self._on_connect
-        client.on_disconnect = self._on_disconnect
-        client.on_message = self._on_message
-        client.on_subscribe = self._on_subscribe
-        return client
+    def _filters(self) -> list[str]:
+        return [self.readings_filter, f"{self.fleet.prefix}/+/config"]
 
-    def _on_connect(
-        self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
-    ) -> None:
-        if reason.is_failure:
-            log.error("broker refused the connection: %s", reason)
-            return
-        qos = self.broker.qos
-        subscriptions = [(self.readings_filter, qos), (f"{self.fleet.prefix}/+/config", qos)]
-        if self.discovery_prefix is not None:
-            subscriptions.append((f"{self.discovery_prefix}/status", qos))
-        client.subscribe(subscriptions)
-        self._say_online()
-        log.info(
-            "connected to %s:%d as %s (%s), %d homes",
-            self.broker.host,
-            self.broker.port,
-            self.client_id,
-            "resumed its session" if flags.session_present else "new session",
-            len(self.fleet.homes),
-        )
+    def _describe(self) -> str:
+        return f", {len(self.fleet.homes)} homes"
 
-    def _on_subscribe(
-        self, client: mqtt.Client, userdata: Any, mid: int, reasons: Any, properties: Any
-    ) -> None:
-        if subscriptions_granted(reasons):
-            self.connected.set()
+    def _decided(self) -> int:
+        return self.decisions
 
-    def _on_disconnect(
-        self, client: mqtt.Client, userdata: Any, flags: Any, reason: Any, properties: Any
-    ) -> None:
-        self.connected.clear()
-        if not self._stop.is_set():
-            log.warning("lost the broker (%s); reconnecting", reason)
+    def _connect_properties(self, connect: Properties) -> None:
+        connect.ReceiveMaximum = min(65535, self.max_batch * 4)  # readings unacked at once
 
     def _on_message(self, client: mqtt.Client, userdata: Any, message: mqtt.MQTTMessage) -> None:
         topic = message.topic
-        if self.discovery_prefix is not None and topic == f"{self.discovery_prefix}/status":
+        if topic == self.status_topic:
             kind, home = "status", ""
         else:
             home, _, kind = topic.removeprefix(f"{self.fleet.prefix}/").partition("/")
@@ -624,16 +655,83 @@ class MqttFleet:
             return
         self._inbox.put(_Inbound(kind, home, bytes(message.payload), message.mid, message.qos))
 
-    def _ack(self, mid: int, qos: int) -> None:
-        if qos > 0:
-            self._client.ack(mid, qos)
+    def _serve(self, item: _Inbound) -> None:
+        items = self._gather(item)
+        others = [i for i in items if i.kind != "readings"]
+        if others:
+            self._land()  # a config may add or remove a home of the round in flight
+            for other in others:
+                try:
+                    self._handle_other(other)
+                except Exception as error:  # one message must never end the bridge
+                    self._survive([other], error)
+                self._ack(other.mid, other.qos)
+        self._pipeline([i for i in items if i.kind == "readings"])
 
-    def _publish(self, messages: list[Message]) -> None:
-        publish(self._client, messages, self.broker.qos, self.fleet.clock())
+    def _pipeline(self, readings: list[_Inbound]) -> None:
+        """Answer `readings` in rounds of one reading per home, each round's calls made while
+        the next round is checked; a home's reading waits while its last one is in flight (its
+        answer decides whether this one repeats an hour). Returns with a round still in flight
+        only when more messages wait (the next `_serve` lands it)."""
+        while readings or self._in_flight is not None:
+            busy = frozenset() if self._in_flight is None else self._in_flight.round.homes
+            now: list[_Inbound] = []
+            later: list[_Inbound] = []
+            seen: set[str] = set()
+            for reading in readings:
+                (later if reading.home in busy or reading.home in seen else now).append(reading)
+                seen.add(reading.home)
+            started = self._take_off(now) if now else None
+            if started is not None and self._in_flight is not None:
+                self.overlapped += 1
+            self._land()
+            self._in_flight, readings = started, later
+            if not readings and not self._inbox.empty():
+                return
 
-    def _say_online(self) -> None:
-        self._said_online_at = time.monotonic()
-        self._client.publish(self.fleet.availability, ONLINE, qos=self.broker.qos, retain=True)
+    def _take_off(self, readings: list[_Inbound]) -> _Flight | None:
+        """`readings` checked and their calls submitted (None: answered already, as a batch
+        `Fleet.begin` failed on)."""
+        try:
+            started = self.fleet.begin([(r.home, r.payload) for r in readings], self._calls.submit)
+        except Exception as error:  # one batch must never end the bridge
+            self._survive(readings, error)
+            for reading in readings:
+                self._ack(reading.mid, reading.qos)
+            return None
+        return _Flight(started, readings)
+
+    def _land(self) -> None:
+        """Answer the round in flight, if any, then acknowledge its readings."""
+        flight, self._in_flight = self._in_flight, None
+        if flight is None:
+            return
+        try:
+            decided = self.fleet.decided
+            self._publish(self.fleet.finish(flight.round))
+            self.decisions += self.fleet.decided - decided
+            log.info(
+                "answered %d readings: %d decided in %d batch calls",
+                len(flight.readings),
+                self.fleet.decided - decided,
+                len(flight.round.calls),
+            )
+        except Exception as error:  # one batch must never end the bridge
+            self._survive(flight.readings, error)
+        for reading in flight.readings:  # stored and published: the broker may forget it
+            self._ack(reading.mid, reading.qos)
+
+    def _idle(self) -> None:
+        # No landing here: `run` calls this before every message, and a round is left in flight
+        # only when the next message is already waiting (`_pipeline`).
+        quiet_s = time.monotonic() - self._said_online_at
+        if quiet_s > AVAILABILITY_REPEAT_SECONDS and self.connected.is_set():
+            self._say_online()
+
+    def _shut_down(self) -> None:
+        self._land()
+        self._calls.shutdown(wait=True)
+        super()._shut_down()
 
     def _configure(self, item: _Inbound) -> None:
         home = item.home
@@ -677,26 +775,12 @@ class MqttFleet:
             readings += item.kind == "readings"
         return items
 
-    def _handle(self, items: list[_Inbound]) -> None:
-        readings: list[tuple[str, bytes]] = []
-        for item in items:
-            if item.kind == "config":
-                self._configure(item)
-            elif item.kind == "status":
-                if item.payload == ONLINE.encode() and self.discovery_prefix is not None:
-                    self._publish(self.fleet.discovery(self.discovery_prefix))
-            else:
-                readings.append((item.home, item.payload))
-        if readings:
-            calls, decided = self.fleet.batch_sizes.total(), self.fleet.decided
-            self._publish(self.fleet.handle_batch(readings))
-            self.decisions += self.fleet.decided - decided
-            log.info(
-                "answered %d readings: %d decided in %d batch calls",
-                len(readings),
-                self.fleet.decided - decided,
-                self.fleet.batch_sizes.total() - calls,
-            )
+    def _handle_other(self, item: _Inbound) -> None:
+        """A home's config, or Home Assistant's status (announce the homes again)."""
+        if item.kind == "config":
+            self._configure(item)
+        elif item.payload == ONLINE.encode() and self.discovery_prefix is not None:
+            self._publish(self.fleet.discovery(self.discovery_prefix))
 
     def _survive(self, items: list[_Inbound], error: Exception) -> None:
         """Log one line about a batch `_handle` failed on, and answer each of its readings as
@@ -714,51 +798,3 @@ class MqttFleet:
                     self._publish(bridge.unhandled(error))
                 except Exception:  # the bridge must outlive this batch too
                     log.exception("could not answer a reading of the failed batch")
-
-    def run(self, max_decisions: int | None = None) -> None:
-        """Connect and answer readings until `stop()` (or `max_decisions` hours answered)."""
-        broker = self.broker
-        connect = Properties(PacketTypes.CONNECT)
-        connect.SessionExpiryInterval = broker.session_expiry_seconds
-        connect.ReceiveMaximum = min(65535, self.max_batch * 4)  # readings unacked at once
-        self._client.connect_async(
-            broker.host,
-            broker.port,
-            keepalive=broker.keepalive_seconds,
-            clean_start=False,
-            properties=connect,
-        )
-        self._client.loop_start()
-        try:
-            while not self._stop.is_set():
-                if max_decisions is not None and self.decisions >= max_decisions:
-                    break
-                quiet_s = time.monotonic() - self._said_online_at
-                if quiet_s > AVAILABILITY_REPEAT_SECONDS and self.connected.is_set():
-                    self._say_online()
-                try:
-                    first = self._inbox.get(timeout=_POLL_SECONDS)
-                except queue.Empty:
-                    continue
-                items = self._gather(first)
-                try:
-                    self._handle(items)
-                except Exception as error:  # one batch must never end the bridge
-                    self._survive(items, error)
-                for item in items:  # stored and published (or refused): the broker may forget it
-                    self._ack(item.mid, item.qos)
-        finally:
-            self._shut_down()
-
-    def _shut_down(self) -> None:
-        if self._client.is_connected():
-            info = self._client.publish(
-                self.fleet.availability, OFFLINE, qos=self.broker.qos, retain=True
-            )
-            info.wait_for_publish(timeout=2.0)
-        self._client.disconnect()
-        self._client.loop_stop()
-
-    def stop(self) -> None:
-        """Ask `run` to return (thread-safe; also from a signal handler)."""
-        self._stop.set()
