@@ -119,9 +119,9 @@ class PiecewiseLinear:
         return result
 
     @cached_property
-    def _hinges(self) -> list[tuple[float, float]]:
-        """(knot, change of slope) at each inner knot."""
-        return list(zip(self.xs[1:-1].tolist(), np.diff(self.slopes).tolist(), strict=True))
+    def _hinges(self) -> list[tuple[np.float64, np.float64]]:
+        """(knot, change of slope) at each inner knot, numpy scalars as the arrays give them."""
+        return list(zip(self.xs[1:-1], np.diff(self.slopes), strict=True))
 
     def __call__(self, x: FloatArray) -> FloatArray:
         """Evaluate at `x` (any shape)."""
@@ -502,10 +502,10 @@ def build_tables(chain: DeficitChain, battery: BatteryModel, stored_points: int)
 
 
 def linear_quantile(values: FloatArray, level: float) -> float:
-    """``float(np.quantile(values, level))`` (numpy's default, linear method) of a 1-D array of
-    finite values, bit for bit but without numpy's general machinery (a few µs instead of ~50):
-    the sorted values at ⌊(n − 1)·level⌋ and the next, weighted as numpy's ``_lerp`` weighs them
-    (from the upper one where the weight is at least 0.5)."""
+    """``float(np.quantile(values, level))`` (numpy's default, linear method) of a 1-D float64
+    array of finite values, bit for bit but without numpy's general machinery (a few µs instead
+    of ~50): the sorted values at ⌊(n − 1)·level⌋ and the next, weighted as numpy's ``_lerp``
+    weighs them (from the upper one where the weight is at least 0.5)."""
     ordered = sorted(values.tolist())
     position = (len(ordered) - 1) * level
     if position >= len(ordered) - 1:
