@@ -661,16 +661,19 @@ def main() -> None:
     )
     parser.add_argument("--world", choices=WORLDS, default="2022", help="choose: the world")
     parser.add_argument("--candidate", choices=tuple(CANDIDATES), help="worlds-train: only this")
-    parser.add_argument("--repeats", type=int, default=400, help="timing: single decisions timed")
+    parser.add_argument(
+        "--repeats", type=int, default=400, help="timing, serve: single decisions timed"
+    )
     parser.add_argument(
         "--baseline-tree", type=Path, help="timing, serve: another checkout measured first"
     )
-    parser.add_argument("--rounds", type=int, default=3, help="with --baseline-tree: rounds")
+    parser.add_argument("--rounds", type=int, default=3, help="serve --baseline-tree: rounds")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.mode == "timing":
+    if args.mode in ("timing", "serve") and not args.child:
         print(f"H = {HORIZON_HOURS} h, {STORED_POINTS} stored points, OMP_NUM_THREADS=1")
         print(f"load average before: {os.getloadavg()[0]:.2f} (a shared machine)", flush=True)
+    if args.mode == "timing":
         modules = None
         if args.baseline_tree is not None:
             import bundles.planning
@@ -680,12 +683,9 @@ def main() -> None:
         print_rows("timing: one decision and batches", timing(args.repeats, modules))
         print(f"\nload average after: {os.getloadavg()[0]:.2f}")
     elif args.mode == "serve":
-        measure = serve
         if args.child:
-            print(json.dumps(measure(args.repeats)))
+            print(json.dumps(serve(args.repeats)))
             return
-        print(f"H = {HORIZON_HOURS} h, {STORED_POINTS} stored points, OMP_NUM_THREADS=1")
-        print(f"load average before: {os.getloadavg()[0]:.2f} (a shared machine)", flush=True)
         trees: dict[str, list[Row]] = {}
         if args.baseline_tree is not None:
             # Rounds alternate the trees, so a burst of other load on a shared machine hits both.
@@ -696,7 +696,7 @@ def main() -> None:
             trees = {label: _median_rows(measured) for label, measured in rounds.items()}
             print(f"{args.rounds} rounds, trees alternating; each number the median of the rounds'")
         else:
-            trees["this tree"] = measure(args.repeats)
+            trees["this tree"] = serve(args.repeats)
         print_rows("serve: per request", trees)
         print(f"\nload average after: {os.getloadavg()[0]:.2f}")
     elif args.mode == "choose":
