@@ -1,7 +1,8 @@
 """A fleet of homes served by one server: the price planner's cost per request with many batteries.
 
     PYTHONPATH=. OMP_NUM_THREADS=1 .venv/bin/python benchmarks/fleet.py [--homes 10000]
-        [--batteries 200] [--batch 64] [--baseline-tree DIR] [--parts in-process,http]
+        [--batteries 200] [--tariffs 0] [--batch 64] [--baseline-tree DIR]
+        [--parts in-process,http]
 
 Issue #29.3 asks for p99 under 5 ms per request on one core with 10 000 homes served by one server
 that keeps no state of any home. A real fleet has many batteries (every installer's product, every
@@ -17,6 +18,8 @@ day-ahead-like prices (`day_ahead_like`): a home-level price 0.15–0.40 per kWh
 an evening peak, hourly noise with a few negative hours, 12–36 hours known (a day-ahead tariff
 published at 13:00 covers the rest of today and tomorrow), and for a third of the homes a flat
 export credit of 0.05–0.10; its readings (load 0–4 kWh, PV 0–3 kWh, SoC 0–1) are drawn too.
+With ``--tariffs N`` the homes share N tariffs drawn likewise (home h has tariff h mod N), as the
+customers of a supplier's day-ahead or time-of-use tariff do; batteries and readings are unchanged.
 
 **The pattern**: an hour of the fleet, every home asking once at the same clock hour, in a
 shuffled order; as single ``/act`` requests, and as ``/act/batch`` requests of ``--batch`` homes
@@ -103,22 +106,32 @@ def day_ahead_like(rng: np.random.Generator, start_hour: int, hours: int) -> Flo
     return prices
 
 
-def draw_fleet(homes: int, battery_count: int, seed: int = SEED) -> Fleet:
-    """The seeded fleet and its hour of requests (module docstring)."""
+def _prices(rng: np.random.Generator, observed_hour: int) -> dict[str, object]:
+    """One home's (or tariff's) known prices: 12–36 h of import prices, for a third of them an
+    export credit."""
+    known = int(rng.integers(12, 37))
+    prices: dict[str, object] = {
+        "import_prices": np.round(day_ahead_like(rng, observed_hour, known), 4).tolist()
+    }
+    if rng.random() < 1.0 / 3.0:
+        prices["export_prices"] = [round(float(rng.uniform(0.05, 0.10)), 3)]
+    return prices
+
+
+def draw_fleet(homes: int, battery_count: int, seed: int = SEED, tariffs: int = 0) -> Fleet:
+    """The seeded fleet and its hour of requests (module docstring); with ``tariffs`` > 0 home h
+    has tariff h mod ``tariffs`` (drawn like a home's prices), its readings as without."""
     rng = np.random.default_rng(seed)
     batteries = draw_batteries(rng, battery_count)
     battery_of_home = rng.integers(0, len(batteries), homes)
     observed_hour = 14  # acting on 14:00–15:00, after the day-ahead auction of 13:00
+    shared = np.random.default_rng(seed + 1)
+    tariff = [_prices(shared, observed_hour) for _ in range(tariffs)]
     contexts: list[dict[str, object]] = []
     for home in range(homes):
-        known = int(rng.integers(12, 37))
-        context: dict[str, object] = {
-            "import_prices": np.round(day_ahead_like(rng, observed_hour, known), 4).tolist(),
-            "battery": batteries[battery_of_home[home]],
-        }
-        if rng.random() < 1.0 / 3.0:
-            context["export_prices"] = [round(float(rng.uniform(0.05, 0.10)), 3)]
-        contexts.append(context)
+        own = _prices(rng, observed_hour)  # drawn either way: the readings stay the same
+        prices = tariff[home % tariffs] if tariffs else own
+        contexts.append({**prices, "battery": batteries[battery_of_home[home]]})
     return Fleet(
         batteries,
         battery_of_home,
@@ -168,7 +181,9 @@ def _summary(
     return result
 
 
-def measure(homes: int, battery_count: int, batch: int, parts: Sequence[str]) -> dict[str, Any]:
+def measure(
+    homes: int, battery_count: int, batch: int, parts: Sequence[str], tariffs: int = 0
+) -> dict[str, Any]:
     """This process's tree (whatever ``bundles``/``service`` import): every part's numbers."""
     import shutil
     import tempfile
@@ -182,7 +197,7 @@ def measure(homes: int, battery_count: int, batch: int, parts: Sequence[str]) ->
     from service.runtime import EnsembleRuntime
     from trainer.price_planner_export import add_price_planner
 
-    fleet = draw_fleet(homes, battery_count)
+    fleet = draw_fleet(homes, battery_count, tariffs=tariffs)
     repo = Path(tempfile.mkdtemp(prefix="chorus-fleet-"))
     results: dict[str, Any] = {}
     try:
@@ -261,7 +276,7 @@ def _child(tree: Path, args: argparse.Namespace) -> dict[str, Any]:
     command = [
         sys.executable, str(Path(__file__).resolve()), "--child",
         "--homes", str(args.homes), "--batteries", str(args.batteries),
-        "--batch", str(args.batch), "--parts", args.parts,
+        "--batch", str(args.batch), "--parts", args.parts, "--tariffs", str(args.tariffs),
     ]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
     done = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True, check=False)
@@ -311,18 +326,25 @@ def main() -> None:
     parser.add_argument("--batteries", type=int, default=200)
     parser.add_argument("--batch", type=int, default=64, help="homes per /act/batch request")
     parser.add_argument("--parts", default=",".join(PARTS), help="in-process, http, or both")
+    parser.add_argument(
+        "--tariffs", type=int, default=0, help="homes share this many tariffs (0: each its own)"
+    )
     parser.add_argument("--baseline-tree", type=Path, help="another checkout measured first")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     parts = [p for p in args.parts.split(",") if p]
     unknown = sorted(set(parts) - set(PARTS))
-    if unknown or args.homes < 1 or args.batteries < 1 or args.batch < 1:
-        parser.error(f"--parts takes {PARTS}; --homes, --batteries, --batch at least 1")
+    if unknown or args.homes < 1 or args.batteries < 1 or args.batch < 1 or args.tariffs < 0:
+        parser.error(
+            f"--parts takes {PARTS}; --homes, --batteries, --batch at least 1, --tariffs >= 0"
+        )
     if args.child:
-        print(json.dumps(measure(args.homes, args.batteries, args.batch, parts)))
+        print(json.dumps(measure(args.homes, args.batteries, args.batch, parts, args.tariffs)))
         return
+    shared = f"{args.tariffs} tariffs" if args.tariffs else "each home its own prices"
     print(
-        f"{args.homes} homes, {args.batteries} batteries, batches of {args.batch}, seed {SEED}, "
+        f"{args.homes} homes, {args.batteries} batteries, {shared}, batches of {args.batch}, "
+        f"seed {SEED}, "
         f"OMP_NUM_THREADS=1; load average before {os.getloadavg()[0]:.2f} (a shared machine)",
         flush=True,
     )

@@ -530,6 +530,44 @@ def _as_rows(name: str, value: ArrayLike, homes: int) -> FloatArray:
     return array
 
 
+class PlanCache:
+    """A planner's most recent plans (`PricePlanner.values` by clock hour and the prices' bytes):
+    an LRU of at most `capacity` entries, safe for concurrent requests.
+
+    A plan is a function of the battery's tables, the hour and the prices alone, so a cached plan
+    is the one that would be solved, bit for bit; what it keeps is of tariffs, not of homes.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"a plan cache holds at least one plan, got {capacity}")
+        self.capacity = int(capacity)
+        self._plans: OrderedDict[tuple[int, bytes, bytes], FloatArray] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        """Plans answered from the cache."""
+
+    def __len__(self) -> int:
+        return len(self._plans)
+
+    def get(self, key: tuple[int, bytes, bytes]) -> FloatArray | None:
+        """The plan of `key` (the most recently used from now), or None."""
+        with self._lock:
+            found = self._plans.get(key)
+            if found is not None:
+                self._plans.move_to_end(key)
+                self.hits += 1
+            return found
+
+    def put(self, key: tuple[int, bytes, bytes], plan: FloatArray) -> None:
+        """Keep `plan` for `key`, dropping the least recently used beyond the capacity."""
+        with self._lock:
+            self._plans[key] = plan
+            self._plans.move_to_end(key)
+            while len(self._plans) > self.capacity:
+                self._plans.popitem(last=False)
+
+
 class PricePlanner:
     """``planner.act(hour, deficit_kwh, stored_kwh, import_price, export_price) -> action [E]``
     for homes with one battery and one chain (module docstring).
@@ -540,6 +578,7 @@ class PricePlanner:
         horizon_hours: hours planned (H ≥ 1); the prices given must cover them.
         stored_points: points of the stored-energy grid (≥ 2).
         terminal_quantile: the price quantile (in [0, 1]) a kWh left after H hours is worth.
+        plan_cache: plans kept across calls (`PlanCache`; 0: none, each call solves its own).
 
     Raises:
         ValueError: naming the chain's, battery's or knob's problem.
@@ -552,6 +591,7 @@ class PricePlanner:
         horizon_hours: int = HORIZON_HOURS,
         stored_points: int = STORED_POINTS,
         terminal_quantile: float = TERMINAL_QUANTILE,
+        plan_cache: int = 0,
     ) -> None:
         _check_chain(chain)
         _check_battery(battery)
@@ -572,6 +612,14 @@ class PricePlanner:
         self.tables = build_tables(chain, battery, int(stored_points))
         discharge_kw = battery.discharge_power_kw or battery.power_kw
         self._request_grid_kwh = np.linspace(-discharge_kw, battery.power_kw, ACTION_GRID_POINTS)
+        self.plans = PlanCache(plan_cache) if plan_cache > 0 else None
+
+    @property
+    def nbytes(self) -> int:
+        """The bytes its tables hold and its plan cache may hold (what a cache of planners
+        counts)."""
+        plan = len(self.tables.stored_kwh) * self.tables.transition.shape[1] * 8
+        return self.tables.nbytes + (0 if self.plans is None else self.plans.capacity * plan)
 
     @property
     def request_grid_kwh(self) -> FloatArray:
@@ -629,13 +677,14 @@ class PricePlanner:
                 f"import_price {imports.shape} and export_price {exports.shape} must match"
             )
         bins = self.chain.bin(deficit)
-        # Homes on one tariff at one hour share their plan's values: solve each once per call.
+        # Homes on one tariff at one hour share their plan's values: solve each once per call
+        # (and, with a plan cache, once across calls).
         plans: dict[tuple[int, bytes, bytes], FloatArray] = {}
         actions = np.empty(homes)
         for e in range(homes):
             key = (int(clock[e]), imports[e].tobytes(), exports[e].tobytes())
             if key not in plans:
-                plans[key] = self.values(key[0], imports[e], exports[e])
+                plans[key] = self._plan(key, imports[e], exports[e])
             following = self.next_deficit_quantiles(key[0], int(bins[e]), float(deficit[e]))
             actions[e] = self._act_one(
                 key[0],
@@ -647,6 +696,19 @@ class PricePlanner:
                 exports[e],
             )
         return actions
+
+    def _plan(
+        self, key: tuple[int, bytes, bytes], imports: FloatArray, exports: FloatArray
+    ) -> FloatArray:
+        """`values` of the plan `key` (hour, prices' bytes): from the plan cache or solved now."""
+        if self.plans is None:
+            return self.values(key[0], imports, exports)
+        found = self.plans.get(key)
+        if found is None:
+            found = self.values(key[0], imports, exports)
+            found.setflags(write=False)  # shared by every request that asks for it
+            self.plans.put(key, found)
+        return found
 
     def next_deficit_quantiles(self, hour: int, deficit_bin: int, deficit_kwh: float) -> FloatArray:
         """[M]: the next hour's deficit the decision weighs, for a home whose deficit just past
@@ -793,10 +855,16 @@ class PlannerFile:
         )
         return cls(chain, int(knobs[0]), int(knobs[1]), float(knobs[2]))
 
-    def planner(self, battery: BatteryModel) -> PricePlanner:
-        """The planner of this chain and these knobs for ``battery`` (builds its tables)."""
+    def planner(self, battery: BatteryModel, plan_cache: int = 0) -> PricePlanner:
+        """The planner of this chain and these knobs for ``battery`` (builds its tables), with a
+        cache of `plan_cache` plans (0: none)."""
         return PricePlanner(
-            self.chain, battery, self.horizon_hours, self.stored_points, self.terminal_quantile
+            self.chain,
+            battery,
+            self.horizon_hours,
+            self.stored_points,
+            self.terminal_quantile,
+            plan_cache,
         )
 
 
@@ -816,6 +884,9 @@ def padded_prices(prices: FloatArray, hours: int) -> FloatArray:
     return np.concatenate([prices, np.resize(tail, missing)])
 
 
+PLAN_CACHE_PLANS = 64
+"""Plans a served planner keeps per battery (`PlanCache`): homes on one tariff ask for one plan an
+hour, a fleet's homes on a few tariffs for a few (each is [S, bins] floats, 4 KB at 33 points)."""
 PLANNER_CACHE_BYTES = 64 * 2**20
 """Bytes of tables a `ServedPlanner` keeps for batteries other than its default: 20 batteries of
 the 2022 chain at 33 points (3.2 MB each, ~2 ms to build, `benchmarks/fleet.py`)."""
@@ -897,7 +968,9 @@ class ServedPlanner:
     Nothing of any home is kept: a planner's tables depend only on the chain and the battery, so
     the default battery's are held and the others' cached in an LRU bounded in bytes
     (`planner_for`; a battery not held costs its cold tables, ~2 ms); the prices are the
-    request's.
+    request's. Each planner also keeps its last `PLAN_CACHE_PLANS` plans (`PlanCache`: of an
+    hour and its prices, no home's), so the homes of one tariff and battery, asking one by one,
+    share one plan an hour.
     The server (`service.planning_runtime`) and `trainer.evaluation.served_policy` both call
     `actions`, so they give the same actions bit for bit.
 
@@ -926,7 +999,7 @@ class ServedPlanner:
         self.default_battery = default_battery
         self._columns = list(columns)
         self._price_column = price_column
-        self._default = file.planner(default_battery.model())
+        self._default = file.planner(default_battery.model(), PLAN_CACHE_PLANS)
         self._cache: OrderedDict[HomeBattery, PricePlanner] = OrderedDict()
         self._cache_bytes = max(0, int(cache_bytes))
         self._cached_bytes = 0
@@ -957,12 +1030,12 @@ class ServedPlanner:
             if found is not None:
                 self._cache.move_to_end(battery)
                 return found
-            planner = self.file.planner(battery.model())
+            planner = self.file.planner(battery.model(), PLAN_CACHE_PLANS)
             self._cache[battery] = planner
-            self._cached_bytes += planner.tables.nbytes
+            self._cached_bytes += planner.nbytes
             while self._cached_bytes > self._cache_bytes:
                 _, dropped = self._cache.popitem(last=False)
-                self._cached_bytes -= dropped.tables.nbytes
+                self._cached_bytes -= dropped.nbytes
             return planner
 
     def actions(

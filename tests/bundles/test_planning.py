@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 import clients.sim.price_planner
 import clients.sim.sdp
 from bundles import planning
-from bundles.planning import DeficitChain, HomeBattery, PlannerFile, ServedPlanner
+from bundles.planning import DeficitChain, HomeBattery, HomeContext, PlannerFile, ServedPlanner
 
 
 def chain() -> DeficitChain:
@@ -138,6 +138,7 @@ def test_the_battery_cache_is_an_lru_bounded_in_bytes() -> None:
     one = planning.build_tables(chain(), default.model(), 9).nbytes
     # G, the balances, the reach (one byte a cell), the grid, E[y] and the transitions
     assert one == 24 * 9 * 3 * 9 * 8 + 9 * 9 * 8 + 9 * 9 + 9 * 8 + 24 * 3 * 8 + 24 * 3 * 3 * 8
+    one += planning.PLAN_CACHE_PLANS * 9 * 3 * 8  # and the plans it may keep, [S, bins] each
     served = ServedPlanner(file, [0, 1, 2, 3], None, default, cache_bytes=2 * one + one // 2)
     home = served.planner_for(default)
     big, small, third = HomeBattery(13.5, 5.0), HomeBattery(3.3, 1.6), HomeBattery(10.0, 5.0)
@@ -150,6 +151,41 @@ def test_the_battery_cache_is_an_lru_bounded_in_bytes() -> None:
     assert served.planner_for(big) is first
     assert served.planner_for(default) is home
     assert served.cached_batteries == (third, big)
+
+
+def test_a_served_plan_is_solved_once_for_every_home_of_its_tariff_and_hour() -> None:
+    """Homes asking one by one on one tariff, hour and battery share one plan: the second gets
+    the first's (a hit) with its own decision, the same actions as a planner that caches
+    nothing; another tariff, hour or battery is a plan of its own; the cache keeps the most
+    recent plans up to its capacity."""
+    default = HomeBattery(6.4, 5.0)
+    served = ServedPlanner(PlannerFile(chain(), 24, 9), [0, 1, 2, 3], None, default)
+    plain = PlannerFile(chain(), 24, 9).planner(default.model())
+    rng = np.random.default_rng(7)
+    tariff = HomeContext(rng.uniform(0.1, 0.4, 24), np.zeros(1), None)
+    other = HomeContext(rng.uniform(0.1, 0.4, 24), np.zeros(1), None)
+    # the observed hour, load, PV, SoC
+    rows = np.array([[8.0, 1.0, 0.2, 0.5], [8.0, 0.1, 1.5, 0.9], [9.0, 1.0, 0.2, 0.5]])
+    cache = served.planner_for(default).plans
+    assert cache is not None and len(cache) == 0
+    got = [served.actions(rows[r : r + 1], [tariff])[0, 0] for r in range(3)]
+    assert (len(cache), cache.hits) == (2, 1)  # one hour twice, the next once
+    served.actions(rows[:1], [other])
+    assert (len(cache), cache.hits) == (3, 1)
+    hours = planning.next_clock_hour(rows[:, 0])
+    assert hours[0] != hours[2]
+    for r in range(3):
+        deficit, stored = rows[r, 1] - rows[r, 2], rows[r, 3] * 6.4
+        imports = tariff.import_prices[None]
+        want = plain.act(hours[r], deficit, stored, imports, np.zeros((1, 24)))
+        assert np.float32(want[0]) == got[r]
+    small = planning.PlanCache(2)
+    for key in ((1, b"a", b""), (2, b"b", b""), (1, b"a", b""), (3, b"c", b"")):
+        if small.get(key) is None:
+            small.put(key, np.zeros(1))
+    assert small.get((2, b"b", b"")) is None and len(small) == 2  # the least recently used went
+    with pytest.raises(ValueError, match="at least one plan"):
+        planning.PlanCache(0)
 
 
 def test_a_cache_of_no_bytes_keeps_only_the_default() -> None:
