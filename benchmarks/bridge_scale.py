@@ -15,11 +15,12 @@ afterwards the two databases together must hold every (home, hour) exactly once,
 
 With ``--contract`` every home is a home-contract home (docs/design.md §5.8): its profile carries a
 contract (a 10 kWh / 5 kW battery, SoC in percent, a time-of-use tariff with an export rate, all
-homes alike), it sends only the required readings (timestamp, load, PV, SoC), and the bridges serve
-the embedded ``home`` bundle, whose price planner plans each home with the context the bridge builds
-(`clients.home.profile.home_context`: the tariff's next 48 h and the battery). ``--contract
-day-ahead`` adds the hour's known day-ahead prices to every reading (``price_ahead_per_kwh``, 12–36
-h, the same for every home, as in one bidding zone, and other each hour).
+homes alike), it sends only the required readings (timestamp, load, PV, SoC), and the bridges
+serve the embedded ``home`` bundle (their default for a homes file with contracts), whose price
+planner plans each home with the context the bridge builds (`clients.home.profile.home_context`:
+the tariff's next 48 h and the battery). ``--contract day-ahead`` adds the hour's known day-ahead
+prices to every reading (``price_ahead_per_kwh``, 12–36 h, the same for every home, as in one
+bidding zone, and other each hour).
 
 Homes are simulated by a few MQTT clients of this process (the broker's load per message is what
 a home's own connection would cost; the bridge cannot tell the difference). Every reading is
@@ -388,8 +389,6 @@ def _bridges(
                 "--max-batch", str(args.max_batch), "--batch-wait-ms", str(args.batch_wait_ms),
                 "--client-id", f"bench-bridge-{index}", "--no-discovery",
             ]  # fmt: skip
-            if args.contract is not None:
-                command += ["--model", "home"]
             if len(logs) > 1:
                 command += ["--share-group", "chorus"]
             context = started(command, log, None, "bridge")

@@ -188,9 +188,26 @@ HOME_DEFAULT_MODEL = "home"
 
 
 def _default_model(args: argparse.Namespace) -> str:
-    """``--model``'s default: the home default for a ``--profile`` home (it sends the home
-    contract), else the controller's default, the 28-observation bundle."""
-    return HOME_DEFAULT_MODEL if args.profile is not None else ControllerConfig().model
+    """``--model``'s default: the home default for homes that send the home contract (a
+    ``--profile`` home, or a fleet whose ``--homes`` file gives a home a ``contract``), else the
+    controller's default, the 28-observation bundle."""
+    if args.profile is not None or _contract_fleet(getattr(args, "homes", None)):
+        return HOME_DEFAULT_MODEL
+    return ControllerConfig().model
+
+
+def _contract_fleet(path: str | None) -> bool:
+    """Whether the ``--homes`` file at `path` gives any home a home-contract profile (a file
+    that cannot be read counts as none: building the fleet then names its problem)."""
+    if path is None:
+        return False
+    from clients.home.fleet import load_profiles
+
+    try:
+        profiles = load_profiles(path)
+    except ValueError:
+        return False
+    return any(profile.get("contract") is not None for _, profile in profiles)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -318,3 +318,34 @@ def test_the_bridge_serves_a_profile_home_with_the_home_default_unless_told(
     base = ["bridge", "mqtt", "--broker", "mqtt://127.0.0.1:9", "--home", "h1"]
     args = build_parser().parse_args([*base, *options])
     assert (args.model if args.model is not None else _default_model(args)) == model
+
+
+@pytest.mark.parametrize(
+    ("homes", "options", "model"),
+    [
+        ([{"home": "a", "contract": {"capacity_kwh": 10, "charge_power_kw": 5}}], [], "home"),
+        (
+            [{"home": "a"}, {"home": "b", "contract": {"capacity_kwh": 5, "charge_power_kw": 2}}],
+            [],
+            "home",
+        ),
+        ([{"home": "a", "capacity_kwh": 10}], [], "default"),  # 28-observation readings
+        (
+            [{"home": "a", "contract": {"capacity_kwh": 10, "charge_power_kw": 5}}],
+            ["--model", "sdp"],
+            "sdp",
+        ),
+        ("not json", [], "default"),  # building the fleet names the problem (exit 2)
+    ],
+)
+def test_a_fleet_of_contract_homes_is_served_by_the_home_default_unless_told(
+    tmp_path: Path, homes: Any, options: list[str], model: str
+) -> None:
+    from chorus.cli import build_parser
+    from clients.home.cli import _default_model
+
+    path = tmp_path / "homes.json"
+    path.write_text(homes if isinstance(homes, str) else json.dumps(homes))
+    base = ["bridge", "mqtt", "--broker", "mqtt://127.0.0.1:9", "--homes", str(path)]
+    args = build_parser().parse_args([*base, *options])
+    assert (args.model if args.model is not None else _default_model(args)) == model
