@@ -23,7 +23,7 @@ from bundles import planning
 from bundles.manifest import PRICE_PLANNER_FILE, open_price_planner, read_manifest
 from bundles.planning import DeficitChain, HomeBattery, HomeContext, PricePlanner
 from service.settings import embedded_model_dir
-from tests.bundles.test_planning import BATTERIES, cell_by_cell_expected_import
+from tests.bundles.test_planning import BATTERIES, cell_by_cell_expected_import, sampled_hour
 
 
 @dataclass(frozen=True)
@@ -42,14 +42,7 @@ def reference_tables(
     chain: DeficitChain, battery: planning.BatteryModel, points: int
 ) -> ReferenceTables:
     """`build_tables` as first written, G summed cell by cell (the definition)."""
-    capacity = battery.capacity_kwh
-    stored = np.linspace(0.0, capacity, points)
-    big = 2.0 * max(battery.power_kw, battery.discharge_power_kw or battery.power_kw)
-    low = battery.deliverable(stored, np.full(points, -big))
-    high = battery.deliverable(stored, np.full(points, big))
-    requests = low[:, None] + (high - low)[:, None] * np.linspace(0.0, 1.0, 257)
-    requests[np.arange(points), np.argmin(np.abs(requests), axis=1)] = 0.0
-    after, balance = battery.step(np.broadcast_to(stored[:, None], requests.shape), requests)
+    stored, after, balance = sampled_hour(battery, points)
     balance_kwh, within = planning.grid_balances(stored, after, balance)  # [i, j]
     unreachable = np.where(within, 0.0, np.inf).T[:, :, None]
     balance_kwh = balance_kwh.T[:, :, None]
@@ -288,7 +281,6 @@ def test_the_embedded_home_bundle_answers_as_first_written() -> None:
         )
     got = served.actions(observations, contexts)
     planned = {}
-    horizon = served.horizon_hours
     for row, home in enumerate(contexts):
         battery = home.battery or served.default_battery
         if battery not in planned:
@@ -296,16 +288,7 @@ def test_the_embedded_home_bundle_answers_as_first_written() -> None:
             planned[battery] = (planner, reference_tables(planner.chain, planner.battery, 33))
         planner, tables = planned[battery]
         obs = observations[row, columns].astype(np.float64)
-        given = home.export_prices
-        carbon = home.carbon_kg_per_kwh
-        hours = max(
-            horizon,
-            len(home.import_prices),
-            0 if given is None else len(given),
-            0 if carbon is None else len(carbon),
-        )
-        imports = home.import_cost_per_kwh(hours)
-        exports = np.zeros(hours) if given is None else planning.padded_prices(given, hours)
+        imports, exports = served._prices(observations, row, home)  # the padding is not tested
         action, _ = reference_act(
             planner,
             tables,
