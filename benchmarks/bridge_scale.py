@@ -22,6 +22,11 @@ the tariff's next 48 h and the battery). ``--contract day-ahead`` adds the hour'
 prices to every reading (``price_ahead_per_kwh``, 12–36 h, the same for every home, as in one
 bidding zone, and other each hour).
 
+With ``--pin`` each bridge runs on a CPU of its own (CPU 1, 2, …; on 2 CPUs several bridges share
+CPU 1) and everything else this run starts — the server, the broker, the simulated homes — on CPU
+0: "one bridge core" as the issue means it, on a machine that has no other load (other processes
+are not moved).
+
 Homes are simulated by a few MQTT clients of this process (the broker's load per message is what
 a home's own connection would cost; the bridge cannot tell the difference). Every reading is
 building 6's first test-split reading with the hour's timestamp, replayed (no clock check).
@@ -121,10 +126,16 @@ def stop(process: subprocess.Popen[bytes]) -> None:
 
 
 @contextmanager
-def started(command: list[str], log: Path, port: int | None, what: str) -> Iterator[Any]:
+def started(
+    command: list[str], log: Path, port: int | None, what: str, cpus: set[int] | None = None
+) -> Iterator[Any]:
+    """`command` running (its output in `log`; on `cpus` only when given), until the block ends."""
     env = os.environ | {"PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1"}
+    pin = None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))
     with log.open("ab") as handle:
-        process = subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, env=env)
+        process = subprocess.Popen(
+            command, stdout=handle, stderr=subprocess.STDOUT, env=env, preexec_fn=pin
+        )
     try:
         if port is not None:
             wait_for_port(port, process, what)
@@ -391,7 +402,8 @@ def _bridges(
             ]  # fmt: skip
             if len(logs) > 1:
                 command += ["--share-group", "chorus"]
-            context = started(command, log, None, "bridge")
+            cpus = None if not args.pin else {1 + index % ((os.cpu_count() or 2) - 1)}
+            context = started(command, log, None, "bridge", cpus)
             processes.append(context.__enter__())
             contexts.append(context)
         yield processes
@@ -424,10 +436,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         choices=("tariff", "day-ahead"),
         help="home-contract homes served by the home bundle (module docstring)",
     )
+    parser.add_argument(
+        "--pin",
+        action="store_true",
+        help="each bridge on a CPU of its own (1, 2, ...), everything else of this run on CPU 0",
+    )
     parser.add_argument("--keep", default=None, help="keep logs and databases in this folder")
     args = parser.parse_args(argv)
     if args.broker_inflight < 0:
         args.broker_inflight = None
+    if args.pin:
+        if (os.cpu_count() or 1) < 2:
+            parser.error("--pin needs at least 2 CPUs")
+        os.sched_setaffinity(0, {0})  # the server, broker and homes inherit it
     with tempfile.TemporaryDirectory(prefix="chorus-bridge-scale-") as tmp:
         work = Path(args.keep or tmp)
         work.mkdir(parents=True, exist_ok=True)
