@@ -79,6 +79,7 @@ from clients.home.profile import ProfileError as HomeProfileError
 from clients.home.profile import profile_from_dict
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.home.store import HomeStore
+from clients.wire import Contexts
 
 log = logging.getLogger("chorus.bridge.fleet")
 
@@ -300,6 +301,17 @@ class Round:
     """Each batch call's homes and readings, and its decisions to come (one row each)."""
 
 
+def _batch_contexts(pending: Sequence[tuple[HomeBridge, Pending]]) -> Contexts | None:
+    """The ``context`` of one batch call: None without one, one object when every row's is the
+    same (homes of one tariff and battery: the request carries and the server reads it once),
+    else one per row."""
+    contexts = [p.context for _, p in pending if p.context is not None]
+    if len(contexts) != len(pending):
+        return None
+    first = contexts[0]
+    return first if all(c == first for c in contexts) else contexts
+
+
 def _run_here(call: Callable[[], list[Decision]]) -> Future[list[Decision]]:
     """`call` run now, as a finished future (what `Fleet.finish` waits on)."""
     future: Future[list[Decision]] = Future()
@@ -504,11 +516,8 @@ class Fleet:
         for controller, pending in groups.values():
             observations = np.stack([p.observation for _, p in pending]).astype(np.float64)
             self.batch_sizes[len(pending)] += 1
-            contexts = [p.context for _, p in pending if p.context is not None]
             call = partial(  # bounded by its deadline
-                controller.decide_batch,
-                observations,
-                contexts if len(contexts) == len(pending) else None,
+                controller.decide_batch, observations, _batch_contexts(pending)
             )
             calls.append((pending, _run_here(call) if submit is None else submit(call)))
         return Round(frozenset(homes), messages, calls)

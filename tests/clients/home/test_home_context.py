@@ -286,6 +286,44 @@ def test_the_fleet_sends_each_contract_homes_context(url: str) -> None:
     assert setpoints["b"]["action"] != setpoints["c"]["action"]  # same battery, other prices
 
 
+@pytest.mark.integration
+def test_homes_of_one_tariff_and_battery_send_one_context_for_their_batch(url: str) -> None:
+    """Two homes on one declared tariff and battery (their contexts equal) go in one call that
+    carries the context once; each setpoint is still what the server plans for that home."""
+    from clients.client import ChorusClient
+    from clients.controller import ControllerConfig
+    from clients.home.fleet import Fleet, _batch_contexts
+
+    tariff = {"import_per_kwh": 0.30, "time_of_use": [EVENING]}
+    contract = {**BATTERY, "timezone": "Europe/Berlin", "tariff": tariff}
+    with ChorusClient(url) as client:
+        fleet = Fleet(client, ControllerConfig(model="home", deadline_seconds=5))
+        fleet.served(served_inputs(url), True)
+        readings = {}
+        for home, soc in (("a", 0.1), ("b", 0.9)):
+            fleet.add(home, {"contract": contract, "max_clock_skew_seconds": None})
+            readings[home] = {**REQUIRED, "soc": soc, "timestamp": MONDAY_16H}
+        started = fleet.begin([(h, json.dumps(r)) for h, r in readings.items()])
+        ((pending, _),) = started.calls
+        shared = _batch_contexts(pending)
+        assert isinstance(shared, dict) and shared == home_context(
+            readings["a"], fleet.homes["a"].config.profile
+        )
+        messages = fleet.finish(started)
+    setpoints = {
+        m.topic.split("/")[1]: json.loads(m.payload)
+        for m in messages
+        if m.topic.endswith("setpoint")
+    }
+    for home, reading in readings.items():
+        profile = fleet.homes[home].config.profile
+        assert profile is not None
+        observation = home_observation(reading, profile, inputs=served_inputs(url))
+        expected = planned(url, observation.tolist(), home_context(reading, profile))
+        assert setpoints[home]["source"] == "server" and setpoints[home]["action"] == expected
+    assert setpoints["a"]["action"] != setpoints["b"]["action"]  # their own SoC
+
+
 def test_a_contract_and_a_battery_key_together_are_refused() -> None:
     from clients.home.fleet import ProfileError, parse_profile
 
