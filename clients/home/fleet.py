@@ -488,7 +488,7 @@ class Fleet:
         """
         messages: list[Message] = []
         # One call per controller and per whether its rows carry a context (a batch's context is
-        # one object per row or none at all).
+        # one object for all rows, one per row, or none at all: `_batch_contexts`).
         groups: dict[
             tuple[int, bool], tuple[BatteryController, list[tuple[HomeBridge, Pending]]]
         ] = {}
