@@ -34,10 +34,10 @@ building 6's first test-split reading with the hour's timestamp, replayed (no cl
 The broker gets ``max_queued_messages 1000000`` and ``max_inflight_messages 0``: mosquitto's
 defaults (1000 queued, 20 in flight per client) drop readings beyond 1000 waiting for one
 subscriber, which a fleet at the top of the hour exceeds; a production broker for a fleet needs
-the same. Known: at 10 000 homes on two bridges of a share group, mosquitto 2.0.11 here delivered
-only part of the readings to the bridges in some runs (the bridges' logs count what reached them;
-the printed ``databases:`` line says how many rows are missing), with ``max_queued_messages`` 0
-or 1000000 alike; one run of three lost none. Single-bridge runs lost none.
+the same. At 10 000 homes on two bridges of a share group, mosquitto 2.0.11 here once delivered
+only part of the readings to the bridges (the bridges' logs count what reached them; the printed
+``databases:`` line says how many rows are missing); since the fleet bridge's acknowledgements
+were fixed (session 13) the two such runs of session 14 lost none (research/serving/README.md).
 
 Run: ``python benchmarks/bridge_scale.py --homes 100 1000 10000`` (``--help`` for options).
 """
