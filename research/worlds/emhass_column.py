@@ -7,7 +7,9 @@ r"""EMHASS itself as a column of the world zoo (issue #29, Goals): a study scrip
 
 ``zoo`` is `clients.sim.zoo.main` with one more column, ``emhass``, so the zoo's homes, split,
 cache, bound and table are used unchanged. ``time`` solves the first hours of a world and prints
-the cost of one optimisation and the estimate for a whole world.
+the cost of one optimisation and the estimate for a whole world. ``diagnose`` (`DIAGNOSES`)
+changes one default at a time in ``citylearn2022`` on fold 1's sources over the train split, to
+see what EMHASS's score there comes from (never on the targets or the test months).
 
 **The policy.** Every hour, for every home of the world, EMHASS's own naive MPC
 (``emhass.optimization.Optimization.perform_naive_mpc_optim``, emhass 0.18.7: a mixed-integer LP
@@ -81,10 +83,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from bundles.planning import carbon_priced
 from clients.sim import zoo
 from clients.sim.citylearn_data import BatterySpec
+from clients.sim.costs import Costs, ratio_of_sums_score, world_score
+from clients.sim.rollout import run_policy
+from clients.sim.splits import sources
 from clients.sim.vec_env import LOAD_INDEX, PV_INDEX, SOC_INDEX, VecBatteryEnv
-from clients.sim.worlds import world
+from clients.sim.worlds import WorldEnv, persistence_ahead, world
 
 FloatArray = NDArray[np.float64]
 HORIZON_HOURS = 24
@@ -177,8 +183,9 @@ def emhass_version() -> str:
     return version("emhass")
 
 
-def build_optimization(spec: BatterySpec) -> Any:
-    """EMHASS's `Optimization` for one home with the world's battery `spec`."""
+def build_optimization(spec: BatterySpec, variant: Mapping[str, Any] | None = None) -> Any:
+    """EMHASS's `Optimization` for one home with the world's battery `spec` (`variant`: more
+    config changes, for the ``diagnose`` runs only)."""
     import emhass
     from emhass import utils
     from emhass.optimization import Optimization
@@ -187,6 +194,7 @@ def build_optimization(spec: BatterySpec) -> Any:
     defaults = root / "data" / "config_defaults.json"
     config = json.loads(defaults.read_text())
     config.update(config_overrides(spec))
+    config.update(variant or {})
     emhass_conf = {
         "associations_path": root / "data" / "associations.csv",
         "defaults_path": defaults,
@@ -211,10 +219,30 @@ def build_optimization(spec: BatterySpec) -> Any:
 
 class EmhassPolicy:
     """The policy ``obs [E, 28] -> action [E]`` of one `VecBatteryEnv`: EMHASS's naive MPC per
-    home every hour (build a new one for every run)."""
+    home every hour (build a new one for every run).
 
-    def __init__(self, env: VecBatteryEnv) -> None:
+    ``variant``, ``soc_final`` and ``carbon`` are for the ``diagnose`` runs only (the column uses
+    none): more config changes, another final SoC than ``battery_target_state_of_charge``, and
+    the world's carbon priced into the import cost (the intensity ahead by persistence, as the
+    price planner column knows it, `clients.sim.worlds.persistence_ahead`)."""
+
+    def __init__(
+        self,
+        env: VecBatteryEnv,
+        variant: Mapping[str, Any] | None = None,
+        soc_final: float | None = None,
+        carbon: bool = False,
+    ) -> None:
         self.env = env
+        self.variant = dict(variant or {})
+        self.soc_final = soc_final
+        self.carbon: FloatArray | None = None
+        self.carbon_price_per_kg = 0.0
+        if carbon:
+            if not isinstance(env, WorldEnv) or env.world.carbon_price_per_kg() <= 0.0:
+                raise ValueError("carbon needs a world that scores emissions")
+            self.carbon = env.world.carbon_per_kwh()[env.data_rows]
+            self.carbon_price_per_kg = env.world.carbon_price_per_kg()
         self.specs = list(env.batteries)
         self.optimizations: list[Any] = []
         self.history: list[FloatArray] = []  # per observed row: [2, E] load and PV, kWh
@@ -228,19 +256,24 @@ class EmhassPolicy:
         if t == 0:
             self.history = []
             self.statuses.clear()
-            self.optimizations = [build_optimization(spec) for spec in self.specs]
+            self.optimizations = [build_optimization(s, self.variant) for s in self.specs]
         self.history.append(np.stack([obs[:, LOAD_INDEX], obs[:, PV_INDEX]]).astype(np.float64))
         seen = np.stack(self.history)  # [t + 1, 2, E]
         load_w = persistence_forecast(seen[:, 0]) * W_PER_KW
         pv_w = persistence_forecast(seen[:, 1]) * W_PER_KW
         imports = zoo.prices_ahead(self.env, self.env.import_per_kwh)
         exports = zoo.prices_ahead(self.env, self.env.export_per_kwh)
+        if self.carbon is not None:
+            intensity = persistence_ahead(self.carbon, t + 1, HORIZON_HOURS)
+            ahead = np.broadcast_to(intensity, imports.shape)
+            imports = carbon_priced(imports, ahead, self.carbon_price_per_kg)
         soc = np.clip(obs[:, SOC_INDEX].astype(np.float64), 0.0, 1.0)
         start = pd.Timestamp(_EPOCH, tz="UTC") + pd.Timedelta(hours=t + 1)
         index = pd.date_range(start, periods=HORIZON_HOURS, freq="h")
         actions = np.zeros(len(obs))
         started = time.perf_counter()
         for e, optimization in enumerate(self.optimizations):
+            target = optimization.plant_conf["battery_target_state_of_charge"]
             frame = pd.DataFrame(
                 {_PRICE_COLUMNS[0]: imports[e], _PRICE_COLUMNS[1]: exports[e]}, index=index
             )
@@ -250,7 +283,7 @@ class EmhassPolicy:
                 pd.Series(load_w[e], index=index),
                 HORIZON_HOURS,
                 soc_init=float(soc[e]),
-                soc_final=float(optimization.plant_conf["battery_target_state_of_charge"]),
+                soc_final=float(target if self.soc_final is None else self.soc_final),
             )
             status = str(optimization.optim_status)
             power = float(result["P_batt"].iloc[0]) if "P_batt" in result else math.nan
@@ -294,14 +327,60 @@ def time_hours(name: str, hours: int) -> int:
     return 0
 
 
+_WHOLE_WINDOW = {"battery_minimum_state_of_charge": 0.0, "battery_maximum_state_of_charge": 1.0}
+DIAGNOSES: dict[str, tuple[Mapping[str, Any], float | None, bool]] = {
+    "defaults": ({}, None, False),
+    "soc_window_0_1": (_WHOLE_WINDOW, None, False),
+    "final_soc_0.3": ({}, 0.3, False),
+    "carbon_priced": ({}, None, True),
+    "all_three": (_WHOLE_WINDOW, 0.0, True),
+}
+"""What each ``diagnose`` run changes: (config changes, final SoC, carbon priced). ``all_three``:
+the whole battery, no final target (0, the window's floor) and carbon priced."""
+DIAGNOSIS_SPLIT = "train"
+
+
+def diagnose(names: Sequence[str], hours: int, fold: int = 1) -> int:
+    """Why EMHASS scores what it scores in ``citylearn2022``: each variant of `DIAGNOSES` on the
+    fold's SOURCES over the first `hours` of the train split (never the targets or the test
+    months), its score and the score's price and emission halves."""
+    the_world = world("citylearn2022")
+    homes = list(sources(fold))
+    print(f"citylearn2022, fold {fold}'s sources {homes}, first {hours} h of the train split")
+    print("variant | score | price C/C0 | emission C/C0 | statuses | s")
+    for name in names:
+        variant, soc_final, carbon = DIAGNOSES[name]
+        env = the_world.env(DIAGNOSIS_SPLIT, homes)
+        policy = EmhassPolicy(env, variant, soc_final, carbon)
+        started = time.perf_counter()
+        costs: Costs = run_policy(env, policy, hours=hours)
+        price = float(np.sum(costs.price_cost) / np.sum(costs.noop_price_cost))
+        emission = float(np.sum(costs.emission_cost) / np.sum(costs.noop_emission_cost))
+        score = ratio_of_sums_score(costs)
+        assert score == world_score(costs, the_world.emissions)
+        print(
+            f"{name} | {score:.2%} | {price:.2%} | {emission:.2%} | {dict(policy.statuses)} | "
+            f"{time.perf_counter() - started:.0f}"
+        )
+    return 0
+
+
 def main(argv: Sequence[str]) -> int:
     if argv[:1] == ["time"]:
         name = argv[1] if len(argv) > 1 else "citylearn2022"
         hours = int(argv[2]) if len(argv) > 2 else 48
         return time_hours(name, hours)
+    if argv[:1] == ["diagnose"]:
+        names = argv[1].split(",") if len(argv) > 1 else list(DIAGNOSES)
+        hours = int(argv[2]) if len(argv) > 2 else 744
+        return diagnose(names, hours)
     if argv[:1] == ["zoo"]:
         return zoo.main(argv[1:], extra=column())
-    print("usage: emhass_column.py time [WORLD [HOURS]] | zoo [zoo options]", file=sys.stderr)
+    print(
+        "usage: emhass_column.py time [WORLD [HOURS]] | diagnose [VARIANTS [HOURS]] | "
+        "zoo [zoo options]",
+        file=sys.stderr,
+    )
     return 2
 
 
