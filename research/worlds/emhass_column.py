@@ -221,10 +221,12 @@ class EmhassPolicy:
     """The policy ``obs [E, 28] -> action [E]`` of one `VecBatteryEnv`: EMHASS's naive MPC per
     home every hour (build a new one for every run).
 
-    ``variant``, ``soc_final`` and ``carbon`` are for the ``diagnose`` runs only (the column uses
-    none): more config changes, another final SoC than ``battery_target_state_of_charge``, and
-    the world's carbon priced into the import cost (the intensity ahead by persistence, as the
-    price planner column knows it, `clients.sim.worlds.persistence_ahead`)."""
+    ``variant``, ``soc_final``, ``carbon`` and ``perfect`` are for the ``diagnose`` runs only
+    (the column uses none): more config changes, another final SoC than
+    ``battery_target_state_of_charge``, the world's carbon priced into the import cost (the
+    intensity ahead by persistence, as the price planner column knows it,
+    `clients.sim.worlds.persistence_ahead`), and the actual load and PV of the rows ahead instead
+    of persistence (a hindsight reference: no home has that forecast)."""
 
     def __init__(
         self,
@@ -232,8 +234,10 @@ class EmhassPolicy:
         variant: Mapping[str, Any] | None = None,
         soc_final: float | None = None,
         carbon: bool = False,
+        perfect: bool = False,
     ) -> None:
         self.env = env
+        self.perfect = perfect
         self.variant = dict(variant or {})
         self.soc_final = soc_final
         self.carbon: FloatArray | None = None
@@ -261,6 +265,12 @@ class EmhassPolicy:
         seen = np.stack(self.history)  # [t + 1, 2, E]
         load_w = persistence_forecast(seen[:, 0]) * W_PER_KW
         pv_w = persistence_forecast(seen[:, 1]) * W_PER_KW
+        if self.perfect:
+            # The env's own rows ahead ([T, homes, 28]; copies are 1 in `diagnose`).
+            data = self.env._exogenous
+            rows = np.minimum(np.arange(t + 1, t + 1 + HORIZON_HOURS), len(data) - 1)
+            load_w = data[rows][:, :, LOAD_INDEX].T.astype(np.float64) * W_PER_KW
+            pv_w = data[rows][:, :, PV_INDEX].T.astype(np.float64) * W_PER_KW
         imports = zoo.prices_ahead(self.env, self.env.import_per_kwh)
         exports = zoo.prices_ahead(self.env, self.env.export_per_kwh)
         if self.carbon is not None:
@@ -328,15 +338,18 @@ def time_hours(name: str, hours: int) -> int:
 
 
 _WHOLE_WINDOW = {"battery_minimum_state_of_charge": 0.0, "battery_maximum_state_of_charge": 1.0}
-DIAGNOSES: dict[str, tuple[Mapping[str, Any], float | None, bool]] = {
-    "defaults": ({}, None, False),
-    "soc_window_0_1": (_WHOLE_WINDOW, None, False),
-    "final_soc_0.3": ({}, 0.3, False),
-    "carbon_priced": ({}, None, True),
-    "all_three": (_WHOLE_WINDOW, 0.0, True),
+DIAGNOSES: dict[str, tuple[Mapping[str, Any], float | None, bool, bool]] = {
+    "defaults": ({}, None, False, False),
+    "soc_window_0_1": (_WHOLE_WINDOW, None, False, False),
+    "final_soc_0.3": ({}, 0.3, False, False),
+    "carbon_priced": ({}, None, True, False),
+    "all_three": (_WHOLE_WINDOW, 0.0, True, False),
+    "perfect_forecast": ({}, None, False, True),
+    "discharge_to_grid": ({"set_nodischarge_to_grid": False}, None, False, False),
 }
-"""What each ``diagnose`` run changes: (config changes, final SoC, carbon priced). ``all_three``:
-the whole battery, no final target (0, the window's floor) and carbon priced."""
+"""What each ``diagnose`` run changes: (config changes, final SoC, carbon priced, perfect
+forecast). ``all_three``: the whole battery, no final target (0, the window's floor) and carbon
+priced; ``perfect_forecast``: the defaults with the actual load and PV ahead."""
 DIAGNOSIS_SPLIT = "train"
 
 
@@ -349,9 +362,9 @@ def diagnose(names: Sequence[str], hours: int, fold: int = 1) -> int:
     print(f"citylearn2022, fold {fold}'s sources {homes}, first {hours} h of the train split")
     print("variant | score | price C/C0 | emission C/C0 | statuses | s")
     for name in names:
-        variant, soc_final, carbon = DIAGNOSES[name]
+        variant, soc_final, carbon, perfect = DIAGNOSES[name]
         env = the_world.env(DIAGNOSIS_SPLIT, homes)
-        policy = EmhassPolicy(env, variant, soc_final, carbon)
+        policy = EmhassPolicy(env, variant, soc_final, carbon, perfect)
         started = time.perf_counter()
         costs: Costs = run_policy(env, policy, hours=hours)
         price = float(np.sum(costs.price_cost) / np.sum(costs.noop_price_cost))
