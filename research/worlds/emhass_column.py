@@ -9,7 +9,8 @@ r"""EMHASS itself as a column of the world zoo (issue #29, Goals): a study scrip
 cache, bound and table are used unchanged. ``time`` solves the first hours of a world and prints
 the cost of one optimisation and the estimate for a whole world. ``diagnose`` (`DIAGNOSES`)
 changes one default at a time in ``citylearn2022`` on fold 1's sources over the train split, to
-see what EMHASS's score there comes from (never on the targets or the test months).
+see what EMHASS's score there comes from (never on the targets or the test months); ``halves``
+prints the price and emission halves of its ``citylearn2022`` score from the zoo's cache.
 
 **The policy.** Every hour, for every home of the world, EMHASS's own naive MPC
 (``emhass.optimization.Optimization.perform_naive_mpc_optim``, emhass 0.18.7: a mixed-integer LP
@@ -88,7 +89,7 @@ from clients.sim import zoo
 from clients.sim.citylearn_data import BatterySpec
 from clients.sim.costs import Costs, ratio_of_sums_score, world_score
 from clients.sim.rollout import run_policy
-from clients.sim.splits import sources
+from clients.sim.splits import sources, targets
 from clients.sim.vec_env import LOAD_INDEX, PV_INDEX, SOC_INDEX, VecBatteryEnv
 from clients.sim.worlds import WorldEnv, persistence_ahead, world
 
@@ -378,6 +379,25 @@ def diagnose(names: Sequence[str], hours: int, fold: int = 1) -> int:
     return 0
 
 
+def halves(fold: int = 1) -> int:
+    """The price and emission halves of the ``citylearn2022`` score of the ``emhass`` column and
+    the world's best rule on the fold's targets over the test split, from the zoo's cache (the
+    runs the table reports; computed if absent)."""
+    the_world = world("citylearn2022")
+    cache = zoo.Cache(zoo.DEFAULT_CACHE_DIR)
+    fold_sources, homes = sources(fold), list(targets(fold))
+    rule = zoo.choose_rule(the_world, fold_sources, cache).rule
+    factory, version = column()["emhass"]
+    runs = {"emhass": (factory, version), rule: (zoo.rule_candidates()[rule], "")}
+    print("policy | score | price C/C0 | emission C/C0")
+    for name, (make, key) in runs.items():
+        costs = zoo.run(the_world, make, homes, zoo.TEST_SPLIT, name, cache, key)
+        price = float(np.sum(costs.price_cost) / np.sum(costs.noop_price_cost))
+        emission = float(np.sum(costs.emission_cost) / np.sum(costs.noop_emission_cost))
+        print(f"{name} | {ratio_of_sums_score(costs):.2%} | {price:.2%} | {emission:.2%}")
+    return 0
+
+
 def main(argv: Sequence[str]) -> int:
     if argv[:1] == ["time"]:
         name = argv[1] if len(argv) > 1 else "citylearn2022"
@@ -387,10 +407,12 @@ def main(argv: Sequence[str]) -> int:
         names = argv[1].split(",") if len(argv) > 1 else list(DIAGNOSES)
         hours = int(argv[2]) if len(argv) > 2 else 744
         return diagnose(names, hours)
+    if argv[:1] == ["halves"]:
+        return halves()
     if argv[:1] == ["zoo"]:
         return zoo.main(argv[1:], extra=column())
     print(
-        "usage: emhass_column.py time [WORLD [HOURS]] | diagnose [VARIANTS [HOURS]] | "
+        "usage: emhass_column.py time [WORLD [HOURS]] | diagnose [VARIANTS [HOURS]] | halves | "
         "zoo [zoo options]",
         file=sys.stderr,
     )
