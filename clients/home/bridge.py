@@ -55,7 +55,7 @@ import ssl
 import threading
 import time
 from collections.abc import Callable, Collection, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, date, datetime, timedelta, tzinfo
 from typing import Any, ClassVar, Generic, TypeVar
 from urllib.parse import unquote, urlsplit
@@ -79,6 +79,7 @@ from clients.home.features import (
     shown,
 )
 from clients.home.profile import HomeProfile, home_context, home_observation
+from clients.home.served import ServedModel
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.home.store import HomeStore, StoredMessage
 from clients.sim.citylearn_data import OBSERVATION_NAMES
@@ -290,6 +291,9 @@ class HomeBridge:
         self.decisions = 0
         """Readings that reached the controller (each at most once per hour)."""
         self.errors = 0
+        self.served_model: ServedModel | None = None
+        """Asked before each reading until it learns what the served model reads (a bridge
+        started before its server, `clients.home.served`); None: known, or not asked."""
 
     def handle(self, payload: bytes | str) -> list[Message]:
         """The messages that answer one readings payload; never raises for a bad payload."""
@@ -302,6 +306,15 @@ class HomeBridge:
         """The reading to decide on, or the messages that answer it without a decision (a bad or
         stale reading, a repeat of the last hour answered); never raises for a bad payload."""
         stamp: datetime | None = None
+        if self.served_model is not None and (served := self.served_model.poll()) is not None:
+            self.served_model = None
+            self.config = replace(
+                self.config,
+                inputs=served.inputs or self.config.inputs,
+                send_context=served.plans,
+            )
+            log.info("home %s: the server now says what model %r reads", self.config.home,
+                     served.info.name)  # fmt: skip
         try:
             reading = _decode(payload, self.config.max_payload_bytes)
             stamp = parse_timestamp(reading.get("timestamp"))

@@ -342,37 +342,35 @@ def _check_the_served_model(bridge: Any, args: argparse.Namespace, fleet: Any = 
     """Learn what the served model reads (so a profile home needs only that) and whether it
     plans with a context (a price planner: profile homes then send their prices and battery,
     `clients.home.profile.home_context`), and print `planner_battery_warning`, if the server can
-    say (best effort: the controller's fallback covers a server that is not up yet; without its
-    inputs every reading field is needed, and no context is sent). `fleet`: a fleet's `Fleet`,
+    say. A server that cannot say yet is asked again as readings come (`clients.home.served`);
+    until then every reading field is needed and no context is sent. `fleet`: a fleet's `Fleet`,
     told the same for all its homes."""
     import dataclasses
 
-    from clients.errors import ChorusError
-    from clients.home.features import ServedInputs
+    from clients.home.served import RETRY_SECONDS, ServedModel
 
-    try:
-        info = bridge.controller.client.model(args.model)
-    except ChorusError:
+    served_model = ServedModel(bridge.controller.client, args.model)
+    served = served_model.ask()
+    if served is None:
         if bridge.config.profile is not None or fleet is not None:
             print(
                 "chorus bridge mqtt: warning: cannot ask the server what the model reads; "
-                "every reading field is needed and no prices are sent until a restart",
+                "every reading field is needed and no prices are sent until it answers (asked "
+                f"again every {RETRY_SECONDS:g} s)",
                 file=sys.stderr,
             )
+            if fleet is not None:
+                fleet.served_model = served_model
+            else:
+                bridge.served_model = served_model
         return
-    inputs = None
-    if info.inputs is not None:
-        try:
-            inputs = ServedInputs.from_description(info.inputs)
-        except ValueError as exc:
-            print(f"chorus bridge mqtt: warning: {exc}; every field is needed", file=sys.stderr)
-        else:
-            logging.getLogger("chorus.bridge").info(
-                "model %r reads the reading fields %s (forecasts: persistence unless sent)",
-                info.name,
-                ", ".join(inputs.fields()),
-            )
-    plans = isinstance(info.manifest.get("price_planner"), Mapping)
+    inputs, info, plans = served.inputs, served.info, served.plans
+    if inputs is not None:
+        logging.getLogger("chorus.bridge").info(
+            "model %r reads the reading fields %s (forecasts: persistence unless sent)",
+            info.name,
+            ", ".join(inputs.fields()),
+        )
     bridge.config = dataclasses.replace(
         bridge.config, inputs=inputs or bridge.config.inputs, send_context=plans
     )

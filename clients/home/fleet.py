@@ -77,6 +77,7 @@ from clients.home.bridge import (
 from clients.home.features import MAX_SHOWN_CHARS, ReadingError, ServedInputs, clip, shown
 from clients.home.profile import ProfileError as HomeProfileError
 from clients.home.profile import profile_from_dict
+from clients.home.served import ServedModel
 from clients.home.setpoints import HomeBattery, setpoint_w
 from clients.home.store import HomeStore
 from clients.wire import Contexts
@@ -373,6 +374,9 @@ class Fleet:
         """Hours decided (each home's each hour at most once)."""
         self.inputs: ServedInputs | None = None
         self.send_context = False
+        self.served_model: ServedModel | None = None
+        """Asked before each round until it learns what the served model reads (a fleet started
+        before its server, `clients.home.served`); None: known, or not asked."""
 
     def served(self, inputs: ServedInputs | None, send_context: bool) -> None:
         """What the served model reads, and whether contract homes send a context with it."""
@@ -486,6 +490,10 @@ class Fleet:
         are checked); None: each call runs here, now. `finish` answers the round. Readings of
         unknown homes are skipped; never raises for a bad payload.
         """
+        if self.served_model is not None and (served := self.served_model.poll()) is not None:
+            self.served_model = None
+            self.served(served.inputs, served.plans)
+            log.info("the server now says what model %r reads", served.info.name)
         messages: list[Message] = []
         # One call per controller and per whether its rows carry a context (a batch's context is
         # one object for all rows, one per row, or none at all: `_batch_contexts`).

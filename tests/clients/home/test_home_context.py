@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -322,6 +323,81 @@ def test_homes_of_one_tariff_and_battery_send_one_context_for_their_batch(url: s
         expected = planned(url, observation.tolist(), home_context(reading, profile))
         assert setpoints[home]["source"] == "server" and setpoints[home]["action"] == expected
     assert setpoints["a"]["action"] != setpoints["b"]["action"]  # their own SoC
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("kind", ["fleet", "bridge"])
+def test_a_bridge_started_before_its_server_plans_with_prices_once_the_server_answers(
+    tmp_path: Path, kind: str
+) -> None:
+    """The server is not up when the fleet (or a one-home bridge) starts, so it cannot know what
+    the model reads: a required-only reading is refused (every field needed, an idle setpoint).
+    It asks again on its retry clock and, once the server answers, reads the home contract and
+    sends the home's context — the setpoint is then the one the server plans with the home's
+    prices (before this, a bridge had to be restarted)."""
+    import shutil
+
+    from clients.client import ChorusClient
+    from clients.controller import BatteryController, ControllerConfig
+    from clients.home.bridge import HomeBridge
+    from clients.home.fleet import Fleet, parse_profile
+    from clients.home.served import ServedModel
+    from service.settings import Settings
+    from tests import REPO_ROOT
+    from tests.service_fixtures import free_port, running_server
+
+    tariff = {"import_per_kwh": 0.30, "time_of_use": [EVENING]}
+    home = {"contract": {**BATTERY, "timezone": "Europe/Berlin", "tariff": tariff}}
+    home["max_clock_skew_seconds"] = None
+    reading = {**REQUIRED, "soc": 0.1, "timestamp": "2026-12-21T12:00:00+01:00"}
+    port, now = free_port(), [0.0]
+    with ChorusClient(f"http://127.0.0.1:{port}") as client:
+        config = ControllerConfig(model="home", deadline_seconds=2)
+        fleet = Fleet(client, config)
+        bridge = HomeBridge(
+            parse_profile("a", home, "chorus", default_skew_seconds=None),
+            BatteryController(client, config),
+        )
+        fleet.add("a", home)
+        served = ServedModel(client, "home", monotonic=lambda: now[0])
+        assert served.ask() is None  # what the CLI asks at start: nobody answers
+        if kind == "fleet":
+            fleet.served_model = served
+        else:
+            bridge.served_model = served
+
+        def answer(body: dict[str, Any]) -> Any:
+            payload = json.dumps(body)
+            messages = (
+                fleet.handle_batch([("a", payload)]) if kind == "fleet" else bridge.handle(payload)
+            )
+            return _setpoint(messages)
+
+        def knows() -> bool:
+            return fleet.send_context if kind == "fleet" else bridge.config.send_context
+
+        before = answer(reading)
+        assert before["reason"] == "bad_reading" and before["power_w"] == 0.0 and not knows()
+        shutil.copytree(REPO_ROOT / "service" / "models" / "home", tmp_path / "home")
+        with running_server(Settings(model_dir=tmp_path), port=port) as url:
+            early = answer({**reading, "timestamp": "2026-12-21T13:00:00+01:00"})
+            assert early["reason"] == "bad_reading" and not knows()  # the retry is not due yet
+            now[0] += 31.0
+            last = {**reading, "timestamp": "2026-12-21T14:00:00+01:00"}
+            answered = answer(last)
+            assert knows()
+            profile = fleet.homes["a"].config.profile
+            assert profile is not None
+            observation = home_observation(last, profile, inputs=served_inputs(url))
+            expected = planned(url, observation.tolist(), home_context(last, profile))
+            # 14:00–15:00 at 0.30 before the 0.45 evening: it charges (a plan without the prices
+            # would not: self-consumption, no PV)
+            assert answered["source"] == "server" and answered["action"] == expected > 0.0
+
+
+def _setpoint(messages: Any) -> Any:
+    (body,) = [json.loads(m.payload) for m in messages if m.topic.endswith("/setpoint")]
+    return body
 
 
 def test_a_contract_and_a_battery_key_together_are_refused() -> None:
