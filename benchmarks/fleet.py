@@ -271,18 +271,24 @@ def measure(
     return results
 
 
-def _child(tree: Path, args: argparse.Namespace) -> dict[str, Any]:
-    """`measure` in a child process importing ``tree``'s code (this file's own code runs)."""
-    command = [
-        sys.executable, str(Path(__file__).resolve()), "--child",
-        "--homes", str(args.homes), "--batteries", str(args.batteries),
-        "--batch", str(args.batch), "--parts", args.parts, "--tariffs", str(args.tariffs),
-    ]  # fmt: skip
+def measured_in(tree: Path, script: str, argv: Sequence[str]) -> Any:
+    """Run benchmark ``script`` (its own code) with ``argv`` in a child process importing
+    ``tree``'s code, on one core; the JSON of the last line it prints."""
+    command = [sys.executable, str(Path(script).resolve()), *argv]
     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
     done = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         raise SystemExit(f"measuring {tree} failed:\n{done.stderr[-4000:]}")
-    result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _child(tree: Path, args: argparse.Namespace) -> dict[str, Any]:
+    """`measure` in a child process importing ``tree``'s code (this file's own code runs)."""
+    argv = [
+        "--child", "--homes", str(args.homes), "--batteries", str(args.batteries),
+        "--batch", str(args.batch), "--parts", args.parts, "--tariffs", str(args.tariffs),
+    ]  # fmt: skip
+    result: dict[str, Any] = measured_in(tree, __file__, argv)
     return result
 
 

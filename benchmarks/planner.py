@@ -63,7 +63,6 @@ import json
 import math
 import os
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -641,13 +640,10 @@ def worlds_train(only: str | None = None) -> None:
 def _child(tree: Path, args: argparse.Namespace) -> list[Row]:
     """``serve``'s rows measured in a child process importing ``tree``'s code (this file's
     own code runs), as `benchmarks.fleet` measures its trees."""
-    command = [sys.executable, str(Path(__file__).resolve()), args.mode, "--child"]
-    command += ["--repeats", str(args.repeats)]
-    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": "1"}
-    done = subprocess.run(command, cwd=tree, env=env, capture_output=True, text=True, check=False)
-    if done.returncode != 0:
-        raise SystemExit(f"measuring {tree} failed:\n{done.stderr[-4000:]}")
-    rows: list[Row] = json.loads(done.stdout.strip().splitlines()[-1])
+    from benchmarks.fleet import measured_in
+
+    argv = [args.mode, "--child", "--repeats", str(args.repeats)]
+    rows: list[Row] = measured_in(tree, __file__, argv)
     return rows
 
 
