@@ -57,7 +57,7 @@ import time
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field, replace
 from datetime import UTC, date, datetime, timedelta, tzinfo
-from typing import Any, ClassVar, Generic, TypeVar
+from typing import Any, ClassVar, Generic, NamedTuple, TypeVar
 from urllib.parse import unquote, urlsplit
 
 import numpy as np
@@ -844,6 +844,13 @@ class MqttRunner(Generic[Item]):
         client.on_disconnect = self._on_disconnect
         client.on_message = self._on_message
         client.on_subscribe = self._on_subscribe
+        if manual_ack:
+            # No limit on outgoing messages in flight: paho would hold an answer back past the
+            # limit while the reading's PUBACK, sent by `_ack`, goes out at once; a bridge killed
+            # then had acknowledged a reading whose answer never left. Unlimited, every answer
+            # is on the socket before its reading's PUBACK: a broker with the ack has the answer.
+            client.max_inflight_messages_set(0)
+            client.max_queued_messages_set(0)
         return client
 
     # --- what a subclass says ---------------------------------------------------------------
@@ -970,8 +977,20 @@ class MqttRunner(Generic[Item]):
         self._stop.set()
 
 
-class MqttBridge(MqttRunner[tuple[str, bytes]]):
+class _Message(NamedTuple):
+    """A message for `MqttBridge`'s handler, with what acknowledging it needs."""
+
+    topic: str
+    payload: bytes
+    mid: int
+    qos: int
+
+
+class MqttBridge(MqttRunner[_Message]):
     """Runs a `HomeBridge` on an MQTT broker until `stop()` (the wiring: `MqttRunner`).
+
+    A reading is acknowledged only once its answer is published, so a bridge that dies while
+    deciding leaves it with the broker, which sends it again to the next bridge of the session.
 
     Args:
         bridge: the home's bridge.
@@ -994,6 +1013,7 @@ class MqttBridge(MqttRunner[tuple[str, bytes]]):
             bridge.config.topics.availability,
             discovery_prefix,
             bridge.clock,
+            manual_ack=True,
         )
 
     def _filters(self) -> list[str]:
@@ -1008,14 +1028,14 @@ class MqttBridge(MqttRunner[tuple[str, bytes]]):
         return self.bridge.decisions
 
     def _on_message(self, client: mqtt.Client, userdata: Any, message: mqtt.MQTTMessage) -> None:
-        self._inbox.put((message.topic, bytes(message.payload)))
+        self._inbox.put(_Message(message.topic, bytes(message.payload), message.mid, message.qos))
 
-    def _serve(self, item: tuple[str, bytes]) -> None:
-        topic, payload = item
+    def _serve(self, item: _Message) -> None:
         try:
-            self._handle(topic, payload)
+            self._handle(item.topic, item.payload)
         except Exception as error:  # one message must never end the bridge
-            self._survive(topic, payload, error)
+            self._survive(item.topic, item.payload, error)
+        self._ack(item.mid, item.qos)
 
     def _handle(self, topic: str, payload: bytes) -> None:
         if self.discovery_prefix is not None and topic == self.status_topic:

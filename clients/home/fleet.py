@@ -631,12 +631,6 @@ class MqttFleet(MqttRunner[_Inbound]):
             manual_ack=True,
             inbox_size=MAX_INBOX,
         )
-        # No limit on outgoing messages in flight: paho would hold an answer back past the limit
-        # while the reading's PUBACK, sent by `_ack`, goes out at once; a bridge killed then had
-        # acknowledged a reading whose answer never left. Unlimited, every answer is on the socket
-        # before its reading's PUBACK, so a broker that has the ack has the answer.
-        self._client.max_inflight_messages_set(0)
-        self._client.max_queued_messages_set(0)
 
     @property
     def readings_filter(self) -> str:

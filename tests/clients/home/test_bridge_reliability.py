@@ -424,6 +424,86 @@ def test_a_reading_sent_while_the_bridge_is_away_is_answered_after_it_reconnects
             publisher.close()
 
 
+class Blackhole:
+    """A loopback TCP server that accepts and reads requests but never answers one."""
+
+    def __init__(self) -> None:
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self._listener.getsockname()[1]
+        self.received = b""
+        self._changed = threading.Condition()
+        self._peers: list[socket.socket] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        with contextlib.suppress(OSError):
+            while True:
+                peer, _ = self._listener.accept()
+                self._peers.append(peer)
+                threading.Thread(target=self._read, args=(peer,), daemon=True).start()
+
+    def _read(self, peer: socket.socket) -> None:
+        with contextlib.suppress(OSError):
+            while chunk := peer.recv(65536):
+                with self._changed:
+                    self.received += chunk
+                    self._changed.notify_all()
+
+    def wait_for(self, wanted: bytes, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while wanted not in self.received:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._changed.wait(left)
+            return True
+
+    def close(self) -> None:
+        for held in (self._listener, *self._peers):
+            with contextlib.suppress(OSError):
+                held.close()
+
+
+def _bridge_process(
+    broker_port: int, url: str, deadline_s: float, log: Path
+) -> subprocess.Popen[str]:
+    command = [
+        sys.executable, "-m", "chorus.cli", "bridge", "mqtt", "--home", HOME,
+        "--broker", f"mqtt://127.0.0.1:{broker_port}", "--url", url, "--deadline", str(deadline_s),
+        "--no-discovery", "--no-clock-check",
+    ]  # fmt: skip
+    with log.open("a") as handle:
+        return subprocess.Popen(command, stdout=handle, stderr=subprocess.STDOUT, text=True)
+
+
+def test_a_reading_the_bridge_died_deciding_is_answered_by_the_next_bridge(
+    broker: Broker, chorus_url: str, tmp_path: Path
+) -> None:
+    """A reading is acknowledged only once answered: killed mid-decision, the broker keeps it."""
+    log = tmp_path / "bridge.log"
+    collector = Collector(broker.port, TOPICS.setpoint, TOPICS.availability)
+    server = Blackhole()
+    bridge = _bridge_process(broker.port, f"http://127.0.0.1:{server.port}", 60.0, log)
+    try:
+        online = collector.wait_for(lambda t, b: t == TOPICS.availability and b == "online")
+        assert online is not None, log.read_text()[-2000:]
+        collector.publish(TOPICS.readings, _reading_at(NOW))
+        # The bridge got the reading and is waiting for its decision: killed there.
+        assert server.wait_for(b"POST ", WAIT_S), log.read_text()[-2000:]
+        bridge.kill()
+        bridge.wait(timeout=WAIT_S)
+        assert collector.wait_for(_answer_to(NOW), QUIET_S) is None  # never answered
+        bridge = _bridge_process(broker.port, chorus_url, DEADLINE_S, log)
+        answer = collector.wait_for(_answer_to(NOW))
+        assert answer is not None, "the reading the first bridge died on was lost"
+        assert answer[1]["source"] == "server"
+    finally:
+        stop_process(bridge)
+        server.close()
+        collector.close()
+
+
 def test_qos_0_is_refused_and_the_client_id_is_the_homes() -> None:
     with pytest.raises(ValueError, match="qos must be 1 or 2"):
         BrokerConfig("127.0.0.1", qos=0)
