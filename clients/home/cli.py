@@ -187,27 +187,17 @@ HOME_DEFAULT_MODEL = "home"
 """The bundle a home-contract home is served by when ``--model`` is not given (design §5.8)."""
 
 
-def _default_model(args: argparse.Namespace) -> str:
+Profiles = list[tuple[str, dict[str, Any]]]
+"""(home id, profile) of a ``--homes`` file's homes (`clients.home.fleet.load_profiles`)."""
+
+
+def _default_model(args: argparse.Namespace, profiles: Profiles) -> str:
     """``--model``'s default: the home default for homes that send the home contract (a
     ``--profile`` home, or a fleet whose ``--homes`` file gives a home a ``contract``), else the
     controller's default, the 28-observation bundle."""
-    if args.profile is not None or _contract_fleet(getattr(args, "homes", None)):
+    if args.profile is not None or any(p.get("contract") is not None for _, p in profiles):
         return HOME_DEFAULT_MODEL
     return ControllerConfig().model
-
-
-def _contract_fleet(path: str | None) -> bool:
-    """Whether the ``--homes`` file at `path` gives any home a home-contract profile (a file
-    that cannot be read counts as none: building the fleet then names its problem)."""
-    if path is None:
-        return False
-    from clients.home.fleet import load_profiles
-
-    try:
-        profiles = load_profiles(path)
-    except ValueError:
-        return False
-    return any(profile.get("contract") is not None for _, profile in profiles)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -218,14 +208,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"chorus bridge mqtt needs paho-mqtt ({exc}): {BRIDGE_EXTRA}", file=sys.stderr)
         return 1
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr)
-    if args.model is None:
-        args.model = _default_model(args)
-    try:
-        bridge, broker = _build(args, mqtt_bridge)
-    except ValueError as exc:
-        print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
-        return 2
-    prefix = None if args.no_discovery else args.discovery_prefix
     if args.home is not None and (args.homes is not None or args.share_group is not None):
         print(
             "chorus bridge mqtt: --home serves one home; --homes and --share-group a fleet "
@@ -240,9 +222,18 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    try:
+        profiles = _homes(args)
+        if args.model is None:
+            args.model = _default_model(args, profiles)
+        bridge, broker = _build(args, mqtt_bridge)
+    except ValueError as exc:
+        print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
+        return 2
+    prefix = None if args.no_discovery else args.discovery_prefix
     if args.home is None:
         try:
-            runner: Any = _build_fleet(args, bridge, broker, prefix)
+            runner: Any = _build_fleet(args, bridge, broker, prefix, profiles)
         except ValueError as exc:
             print(f"chorus bridge mqtt: {exc}", file=sys.stderr)
             bridge.controller.client.close()
@@ -261,8 +252,21 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _build_fleet(args: argparse.Namespace, bridge: Any, broker: Any, prefix: str | None) -> Any:
-    """The `MqttFleet` the arguments describe, its homes added (ValueError if they are bad).
+def _homes(args: argparse.Namespace) -> Profiles:
+    """The ``--homes`` file's profiles, read once (none without one; ValueError naming the
+    problem)."""
+    if getattr(args, "homes", None) is None:
+        return []
+    from clients.home.fleet import load_profiles
+
+    return load_profiles(args.homes)
+
+
+def _build_fleet(
+    args: argparse.Namespace, bridge: Any, broker: Any, prefix: str | None, profiles: Profiles
+) -> Any:
+    """The `MqttFleet` the arguments describe, with `profiles`' homes (ValueError if they are
+    bad).
 
     `bridge` is the single-home bridge `_build` made for the defaults: its controller's client
     and config serve every home, and its store is the fleet's."""
@@ -286,7 +290,7 @@ def _build_fleet(args: argparse.Namespace, bridge: Any, broker: Any, prefix: str
         default_skew_seconds=None if args.no_clock_check else args.max_clock_skew,
         defaults=defaults,
     )
-    for home, profile in [] if args.homes is None else fleet.load_profiles(args.homes):
+    for home, profile in profiles:
         try:
             homes.add(home, profile)
         except fleet.ProfileError as exc:

@@ -4,6 +4,8 @@ prices by hand."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -313,11 +315,16 @@ def test_the_bridge_serves_a_profile_home_with_the_home_default_unless_told(
     options: list[str], model: str
 ) -> None:
     from chorus.cli import build_parser
-    from clients.home.cli import _default_model
 
     base = ["bridge", "mqtt", "--broker", "mqtt://127.0.0.1:9", "--home", "h1"]
-    args = build_parser().parse_args([*base, *options])
-    assert (args.model if args.model is not None else _default_model(args)) == model
+    assert _served_model(build_parser().parse_args([*base, *options])) == model
+
+
+def _served_model(args: Any) -> str:
+    """The bundle `chorus bridge mqtt` with these arguments asks for."""
+    from clients.home.cli import _default_model, _homes
+
+    return str(args.model) if args.model is not None else _default_model(args, _homes(args))
 
 
 @pytest.mark.parametrize(
@@ -335,17 +342,29 @@ def test_the_bridge_serves_a_profile_home_with_the_home_default_unless_told(
             ["--model", "sdp"],
             "sdp",
         ),
-        ("not json", [], "default"),  # building the fleet names the problem (exit 2)
     ],
 )
 def test_a_fleet_of_contract_homes_is_served_by_the_home_default_unless_told(
     tmp_path: Path, homes: Any, options: list[str], model: str
 ) -> None:
     from chorus.cli import build_parser
-    from clients.home.cli import _default_model
 
     path = tmp_path / "homes.json"
-    path.write_text(homes if isinstance(homes, str) else json.dumps(homes))
+    path.write_text(json.dumps(homes))
     base = ["bridge", "mqtt", "--broker", "mqtt://127.0.0.1:9", "--homes", str(path)]
-    args = build_parser().parse_args([*base, *options])
-    assert (args.model if args.model is not None else _default_model(args)) == model
+    assert _served_model(build_parser().parse_args([*base, *options])) == model
+
+
+def test_a_homes_file_that_is_not_json_exits_2_naming_it_before_the_model_is_chosen(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "homes.json"
+    path.write_text("not json")
+    run = subprocess.run(
+        [sys.executable, "-m", "chorus.cli", "bridge", "mqtt", "--broker", "mqtt://127.0.0.1:9",
+         "--homes", str(path)],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert run.returncode == 2
+    assert run.stderr.count("\n") == 1
+    assert f"--homes {str(path)!r} is not JSON" in run.stderr
