@@ -280,7 +280,8 @@ def choices_table(rows: Sequence[WorldRow]) -> str:
 
 
 def summary(rows: Sequence[WorldRow]) -> str:
-    """Mean share of achievable savings per policy over the worlds, and how often each policy is
+    """Per policy over the worlds: the mean share of achievable savings (of the homes together,
+    and the mean over homes of each home's share of its own bound), and how often the policy is
     worse than no battery on some home."""
     labels = list(dict.fromkeys(label for r in rows for label in r.results))
     lines = []
@@ -293,10 +294,18 @@ def summary(rows: Sequence[WorldRow]) -> str:
             lines.append(f"- {label}: not run")
             continue
         shares = [oracle.savings_share(res.score, r.bounds.set_score) for r, res in done]
+        # The issue's "on average over the target homes": each home's share of its own bound.
+        home_shares = [
+            float(np.nanmean(oracle.savings_share(res.per_home, r.bounds.per_building)))
+            for r, res in done
+        ]
         worse = sum(bool(np.any(res.per_home > 1.0)) for _, res in done)
+        below = sum(share < 0.5 for share in home_shares)
         lines.append(
             f"- {label}: mean share {np.mean(shares):.1%} over {len(done)} worlds (min "
-            f"{np.min(shares):.1%}); worlds with a home worse than no battery: {worse}"
+            f"{np.min(shares):.1%}); the homes' mean share {np.mean(home_shares):.1%} (min "
+            f"{np.min(home_shares):.1%}, below 50% in {below} worlds); worlds with a home worse "
+            f"than no battery: {worse}"
         )
     return "\n".join(lines)
 

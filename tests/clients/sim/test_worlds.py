@@ -258,6 +258,8 @@ def test_zoo_table_shows_score_share_and_worst_home(tmp_path: Path) -> None:
     assert "| flat_fit_6.4kwh | 60.00% | 80.00% (50%) | not run | cheap0_dear24 (75.00%) |" in text
     assert "90.0% (b7, 50%)" in text
     assert "best rule: mean share 50.0% over 1 worlds" in zoo.summary([row])
+    # The homes' own shares: (1 − 0.7)/(1 − 0.5) = 60 % and (1 − 0.9)/(1 − 0.8) = 50 %.
+    assert "the homes' mean share 55.0% (min 55.0%, below 50% in 0 worlds)" in zoo.summary([row])
     assert "mpc_persistence: not run" in zoo.summary([row])
     assert "**75.00%** | 90.00%" in zoo.choices_table([row])
 
