@@ -28,7 +28,8 @@ What it measures (issue 4, "Must show"):
    `EnsembleRuntime.predict` and of its parts (members = ``ensemble.onnx``, gating, planner =
    ``planner.onnx``, aggregation, diversity, planner blend); ``--parts workers`` compares ``chorus
    serve --workers 2`` against 1 with the echo's own 1 → 2 gain. ``--baseline-tree DIR`` (a
-   worktree of main) runs that tree's server and runtime beside this one's in the same run.
+   worktree of main) runs that tree's server and runtime beside this one's in the same run, each
+   on its own embedded bundles (a re-exported graph against the one it replaces).
 
 Run: ``.venv/bin/python benchmarks/serve.py`` (``--help`` for options). Servers bind 127.0.0.1.
 """
@@ -378,7 +379,9 @@ def _row(label: str, result: Load, echo: Load) -> str:
     return f"{label:34} {numbers} {result.cpu_us_per_request:10.0f} {cpu_ratio:9.2f}{errors}"
 
 
-def bench_act(repo: Path, bundles: dict[str, int], body: bytes, args: argparse.Namespace) -> None:
+def bench_act(
+    repos: dict[str, Path], bundles: dict[str, int], body: bytes, args: argparse.Namespace
+) -> None:
     """For every client concurrency, ``args.rounds`` times: echo, ``/act`` of every bundle (by
     name: its member count) on this tree's server and on the ``--baseline-tree`` one's, a plain
     FastAPI + onnxruntime route, echo again (same client and body). Each round's ratios use the
@@ -387,7 +390,7 @@ def bench_act(repo: Path, bundles: dict[str, int], body: bytes, args: argparse.N
     other load on a shared machine moves less than any single round."""
     synthetic = sorted(n for name, n in bundles.items() if name == f"n{n}")
     reference = synthetic[len(synthetic) // 2 - 1] if len(synthetic) > 1 else synthetic[0]
-    graph = {"CHORUS_BENCH_GRAPH": str(repo / f"n{reference}" / "ensemble.onnx")}
+    graph = {"CHORUS_BENCH_GRAPH": str(repos[""] / f"n{reference}" / "ensemble.onnx")}
     with ExitStack() as stack:
         echo_url, echo_pid = stack.enter_context(uvicorn_process("benchmarks.serve:echo_app", {}))
         onnx_url, onnx_pid = stack.enter_context(
@@ -396,7 +399,7 @@ def bench_act(repo: Path, bundles: dict[str, int], body: bytes, args: argparse.N
         servers = {
             label: stack.enter_context(
                 uvicorn_process(
-                    "service.app:app_from_environment", _server_env(repo, args), tree=tree
+                    "service.app:app_from_environment", _server_env(repos[label], args), tree=tree
                 )
             )
             for label, tree in _trees(args).items()
@@ -423,6 +426,28 @@ def bench_act(repo: Path, bundles: dict[str, int], body: bytes, args: argparse.N
                 rounds.append(results)
             if args.rounds > 1:
                 _print_act_summary(c, echoes, rounds)
+
+
+def model_repositories(
+    repo: Path, names: Sequence[str], args: argparse.Namespace
+) -> dict[str, Path]:
+    """Label prefix → the model repository each tree's servers and runtime are measured on.
+
+    This tree's is ``repo``. The ``--baseline-tree``'s is a copy of it whose embedded bundles are
+    that tree's own files (``service/models/<name>``, where it ships one of the name), so a
+    re-exported graph is compared with the graph it replaces, not with itself.
+    """
+    repos = {"": repo}
+    if args.baseline_tree is not None:
+        base = repo.parent / f"{repo.name}-base"
+        shutil.copytree(repo, base)
+        models = args.baseline_tree.resolve() / "service" / "models"
+        for name in names:
+            if (models / name / "manifest.json").is_file():
+                shutil.rmtree(base / name)
+                shutil.copytree(models / name, base / name)
+        repos["base:"] = base
+    return repos
 
 
 def _trees(args: argparse.Namespace) -> dict[str, Path]:
@@ -749,10 +774,11 @@ def _cpu_us_per_call(calls: Sequence[Callable[[], object]]) -> float:
     return (time.process_time() - start) / len(calls) * 1e6
 
 
-def bench_split(bundle_dirs: dict[str, Path], args: argparse.Namespace) -> None:
-    """In-process CPU µs of one observation, per bundle: `EnsembleRuntime.predict` of each tree,
-    and its parts computed here the way the runtime does (each graph run on the observation
-    doubled, the default strategy on float64 copies, diversity, the planner blend)."""
+def bench_split(names: Sequence[str], repos: dict[str, Path], args: argparse.Namespace) -> None:
+    """In-process CPU µs of one observation, per bundle: `EnsembleRuntime.predict` of each tree
+    on its own repository (`model_repositories`), and its parts computed here on this tree's
+    bundle the way the runtime does (each graph run on the observation doubled, the default
+    strategy on float64 copies, diversity, the planner blend)."""
     rng = np.random.default_rng(3)
     observations = rng.standard_normal((SPLIT_OBSERVATIONS, OBS_DIM)).astype(np.float32)
     runs: dict[str, list[dict[str, float]]] = {label: [] for label in _trees(args)}
@@ -763,14 +789,15 @@ def bench_split(bundle_dirs: dict[str, Path], args: argparse.Namespace) -> None:
             # Alternate the order: a burst of other load then hits each tree as often.
             for label, tree in trees if round_index % 2 == 0 else trees[::-1]:
                 command = [sys.executable, "-c", _PREDICT_TIMER, saved.name]
-                command += [str(d) for d in bundle_dirs.values()]
+                command += [str(repos[label] / name) for name in names]
                 environment = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(tree)}
                 out = subprocess.run(
                     command, env=environment, cwd=tree, capture_output=True, text=True, check=True
                 ).stdout
-                runs[label].append(json.loads(out))
+                timed = json.loads(out)
+                runs[label].append({n: timed[str(repos[label] / n)] for n in names})
     totals = {
-        label: {d: statistics.median(r[d] for r in results) for d in results[0]}
+        label: {n: statistics.median(r[n] for r in results) for n in names}
         for label, results in runs.items()
     }
     print(
@@ -783,9 +810,9 @@ def bench_split(bundle_dirs: dict[str, Path], args: argparse.Namespace) -> None:
         f"{'bundle':16} {tree_columns} {'members':>8} {'gating':>7} {'planner':>8} "
         f"{'aggregate':>9} {'diversity':>9} {'blend':>6}"
     )
-    for name, directory in bundle_dirs.items():
-        parts = _split_parts(directory, observations)
-        predicted = " ".join(f"{totals[label][str(directory)]:13.1f}" for label in totals)
+    for name in names:
+        parts = _split_parts(repos[""] / name, observations)
+        predicted = " ".join(f"{totals[label][name]:13.1f}" for label in totals)
         cells = " ".join(
             f"{parts[part]:{width}.1f}" if part in parts else f"{'-':>{width}}"
             for part, width in (
@@ -838,7 +865,7 @@ def _split_parts(directory: Path, observations: np.ndarray) -> dict[str, float]:
     return parts
 
 
-def bench_workers(model_dir: Path, body: bytes, args: argparse.Namespace) -> None:
+def bench_workers(repos: dict[str, Path], body: bytes, args: argparse.Namespace) -> None:
     """rps of the echo and of ``chorus serve`` (each tree) with 1 and then 2 workers, per round;
     the gain from 1 to 2 of each, and Chorus's gain over the echo's (the physical limit here)."""
     connections = args.worker_connections
@@ -854,7 +881,7 @@ def bench_workers(model_dir: Path, body: bytes, args: argparse.Namespace) -> Non
                 load = args.load(f"{url}/echo", body, args.seconds, connections)
                 rps.setdefault("echo (bare FastAPI)", {})[workers] = load.rps
             for label, tree in _trees(args).items():
-                with chorus_serve(model_dir, workers, tree) as url:
+                with chorus_serve(repos[label], workers, tree) as url:
                     load = args.load(
                         f"{url}/v1/models/default/act", body, args.seconds, connections
                     )
@@ -975,7 +1002,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     body = act_body()
     with tempfile.TemporaryDirectory() as tmp:
-        repo = Path(tmp)
+        repo = Path(tmp) / "models"  # the baseline tree's beside it (`model_repositories`)
+        repo.mkdir()
         bundles = {f"n{n}": n for n in members}
         for n in members:
             write_benchmark_bundle(repo, f"n{n}", n, hidden)
@@ -988,12 +1016,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             shutil.copytree(directory, repo / directory.name)
             bundles[directory.name] = read_manifest(directory).n_members
         parts = set(args.parts.split(","))
+        repos = model_repositories(repo, [d.name for d in shipped], args)
         if "act" in parts:
-            bench_act(repo, bundles, body, args)
+            bench_act(repos, bundles, body, args)
         if "split" in parts:
-            bench_split({name: repo / name for name in bundles}, args)
+            bench_split(list(bundles), repos, args)
         if "workers" in parts:
-            bench_workers(repo, body, args)
+            bench_workers(repos, body, args)
         if "batch" in parts:
             bench_batch(repo, 4 if 4 in members else members[0], args)
         if "memory" in parts:
