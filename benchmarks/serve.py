@@ -955,6 +955,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="model repository of the largest-requests run (default: the embedded one)",
     )
     parser.add_argument(
+        "--shipped",
+        default=None,
+        help="comma-separated embedded bundles to measure (default: every one)",
+    )
+    parser.add_argument(
         "--bundle",
         type=Path,
         action="append",
@@ -1010,6 +1015,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         shipped = sorted(
             p for p in embedded_model_dir().iterdir() if (p / "manifest.json").is_file()
         )
+        if args.shipped is not None:
+            wanted = args.shipped.split(",")
+            unknown = sorted(set(wanted) - {p.name for p in shipped})
+            if unknown:
+                raise SystemExit(f"serve.py: no embedded bundle {unknown[0]!r}")
+            shipped = [p for p in shipped if p.name in wanted]
         for directory in [*shipped, *args.bundle]:
             if directory.name in bundles:
                 raise SystemExit(f"serve.py: two bundles named {directory.name!r}")
