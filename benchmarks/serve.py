@@ -806,21 +806,49 @@ def bench_split(names: Sequence[str], repos: dict[str, Path], args: argparse.Nam
         "2-core machine, so CPU not wall time)"
     )
     tree_columns = " ".join(f"{(label or 'this ') + 'predict':>13}" for label in totals)
+    # Members: every tree's own ensemble.onnx, taking turns in this process (a re-exported
+    # graph against the one it replaces); the other parts are this tree's.
+    base_columns = "".join(f" {label + 'members':>12}" for label in totals if label)
     print(
-        f"{'bundle':16} {tree_columns} {'members':>8} {'gating':>7} {'planner':>8} "
+        f"{'bundle':16} {tree_columns} {'members':>8}{base_columns} {'gating':>7} {'planner':>8} "
         f"{'aggregate':>9} {'diversity':>9} {'blend':>6}"
     )
     for name in names:
         parts = _split_parts(repos[""] / name, observations)
+        members = _members_side_by_side(
+            [repos[label] / name for label in totals], observations, args.rounds
+        )
+        parts["members"] = members[0]
+        base_members = "".join(f" {m:12.1f}" for m in members[1:])
         predicted = " ".join(f"{totals[label][name]:13.1f}" for label in totals)
         cells = " ".join(
             f"{parts[part]:{width}.1f}" if part in parts else f"{'-':>{width}}"
             for part, width in (
-                ("members", 8), ("gating", 7), ("planner", 8), ("aggregate", 9),
-                ("diversity", 9), ("blend", 6),
+                ("gating", 7), ("planner", 8), ("aggregate", 9), ("diversity", 9), ("blend", 6),
             )
         )  # fmt: skip
-        print(f"{name:16} {predicted} {cells}")
+        print(f"{name:16} {predicted} {parts['members']:8.1f}{base_members} {cells}")
+
+
+def _members_side_by_side(
+    directories: Sequence[Path], observations: np.ndarray, rounds: int
+) -> list[float]:
+    """CPU µs per lone observation of each directory's ``ensemble.onnx``, in one process, the
+    graphs taking turns for ``rounds`` rounds: the median of each."""
+    sessions = [
+        ort.InferenceSession(
+            str(d / "ensemble.onnx"), session_options(1), providers=["CPUExecutionProvider"]
+        )
+        for d in directories
+    ]
+    obs_dim = read_manifest(directories[0]).obs_dim
+    feeds = [{"observation": np.concatenate((o, o))[:, :obs_dim]} for o in observations[:, None]]
+    times: list[list[float]] = [[] for _ in sessions]
+    for _ in range(rounds):
+        for session, timed in zip(sessions, times, strict=True):
+            names = [o.name for o in session.get_outputs()]
+            timed.append(_cpu_us_per_call([partial(session.run, names, f) for f in feeds]))
+    return [statistics.median(timed) for timed in times]
 
 
 def _split_parts(directory: Path, observations: np.ndarray) -> dict[str, float]:
