@@ -353,7 +353,10 @@ def test_pooled_bundle_drives_as_in_process(chorus_serve: str) -> None:
 def test_the_default_is_pooled_with_the_sdp_as_planner() -> None:
     """The embedded default (2026-12-24.3) is the pooled bundle's 20 members, min-σ, with the
     `sdp` bundle's graph as its planner at blend 0.9 (research/training/sdp/)."""
+    import onnx
+
     from bundles.manifest import PLANNER_FILE, read_manifest
+    from research.serving.restack_default import restack_model
 
     for name in ("default", "pooled", "sdp"):
         if not (DEFAULT_REPO / name / "manifest.json").exists():
@@ -363,9 +366,10 @@ def test_the_default_is_pooled_with_the_sdp_as_planner() -> None:
     assert default.planner.algorithm == "sdp" and default.default_strategy == "min_sigma"
     assert default.n_members == 20 and default.stochastic
     pooled, sdp = DEFAULT_REPO / "pooled", DEFAULT_REPO / "sdp"
-    assert (DEFAULT_REPO / "default" / "ensemble.onnx").read_bytes() == (
-        pooled / "ensemble.onnx"
-    ).read_bytes()
+    # Pooled's graph re-exported as one batched graph, every output byte the same (issue #33;
+    # tests/service/test_restacked_default.py holds the outputs to pooled's).
+    restacked = restack_model(onnx.load(str(pooled / "ensemble.onnx"))).SerializeToString()
+    assert (DEFAULT_REPO / "default" / "ensemble.onnx").read_bytes() == restacked
     assert (DEFAULT_REPO / "default" / PLANNER_FILE).read_bytes() == (
         sdp / "ensemble.onnx"
     ).read_bytes()
