@@ -38,11 +38,8 @@ import onnxruntime as ort
 from numpy.typing import NDArray
 from onnx import helper, numpy_helper
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO_ROOT))
-
-from bundles.manifest import ENSEMBLE_FILE, INPUT_NAME, read_manifest  # noqa: E402
-from service.runtime import session_options  # noqa: E402
+from bundles.manifest import ENSEMBLE_FILE, INPUT_NAME, BundleError, read_manifest
+from service.runtime import session_options
 
 PART_OPS = [
     "Sub", "Div", "Gemm", "Relu", "Reshape", "Transpose",
@@ -209,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         digest = restack(args.bundle)
-    except ValueError as exc:
+    except (ValueError, BundleError, OSError) as exc:
         print(f"restack_default.py: {exc}", file=sys.stderr)
         return 2
     print(f"{args.bundle / ENSEMBLE_FILE}: batched, the same bytes out; sha256 {digest}")

@@ -18,6 +18,7 @@ import pytest
 from bundles.manifest import ENSEMBLE_FILE, read_manifest
 from research.serving.restack_default import (
     dense_observations,
+    main,
     mismatches,
     restack,
     restack_model,
@@ -51,6 +52,15 @@ def test_restack_refuses_a_graph_that_is_not_stacked_parts(tmp_path: Path) -> No
     with pytest.raises(ValueError, match="layer"):  # one part, not a stacked actor
         restack_model(onnx.load(str(MODELS / "sdp" / ENSEMBLE_FILE)))
     assert {p.name: p.read_bytes() for p in bundle.iterdir()} == before
+
+
+def test_the_restack_command_refuses_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main([str(tmp_path / "nowhere")]) == 2  # no bundle: named, no traceback
+    assert main([str(MODELS / "sdp")]) == 2  # not stacked parts (the bundle is not written)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2 and "nowhere" in lines[0] and "stacked actor" in lines[1]
 
 
 def test_a_restacked_copy_of_pooled_loads_with_the_defaults_hash(tmp_path: Path) -> None:
