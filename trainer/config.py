@@ -460,6 +460,10 @@ class GatingConfig(PPOConfig):
     """SGD passes over each rollout (RLlib: 30; 10 to fit a 25-minute run on one core)."""
     learning_rate: float = 3e-4
     """Adam learning rate (RLlib: 5e-5; larger for the short budget)."""
+    worlds: tuple[str, ...] = ()
+    """Zoo worlds (``clients.sim.worlds``, bill-scored) to train and test in, side by side: every
+    source building once per world, with that world's tariff and battery, rewarded by its bill
+    alone; none = the CityLearn 2022 data as recorded."""
 
     def __post_init__(self) -> None:
         if self.fold == 0:  # the bundle's fold, resolved later: check the rest as for fold 1

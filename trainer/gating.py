@@ -18,6 +18,11 @@ buildings and train split, clipped surrogate with adaptive KL, GAE, checkpoints 
   bias that maps to 1/N under the raw head.
 * The fold is the bundle's (manifest ``training.buildings``); the policy is tested zero-shot on the
   fold's target buildings after every learning pass (``charts/test_cost/gating``).
+* ``GatingConfig.worlds`` trains it in zoo worlds instead of the 2022 data (seed 002's generalised
+  selection over scenarios): one env column per (world, source), each with its world's tariff and
+  battery (`worlds_env`), rewarded by the bill alone as those worlds score; the train and test
+  costs are then the mean over the worlds of each world's score (``charts/*_cost_worlds`` per
+  world).
 """
 
 from __future__ import annotations
@@ -35,11 +40,16 @@ import torch
 
 from bundles.manifest import ENSEMBLE_FILE, GATING_OUTPUT, Manifest, read_manifest
 from bundles.stacked import INPUT_NAME, GatingWeights, add_gating, build_gating_onnx
+from clients.sim.costs import Costs, world_score
+from clients.sim.rollout import run_policy
 from clients.sim.splits import FOLDS, sources, targets
+from clients.sim.vec_env import VecBatteryEnv, VecStep
+from clients.sim.worlds import World, world
 from trainer.config import GatingConfig
 from trainer.evaluation import (
     EnsembleEvaluation,
     Gating,
+    _EnsemblePolicy,
     bundle_members_fn,
     evaluate_ensemble,
 )
@@ -75,6 +85,53 @@ def resolve_config(config: GatingConfig, bundle_dir: Path) -> GatingConfig:
     return dataclasses.replace(config, fold=bundle_fold(read_manifest(bundle_dir)))
 
 
+def bill_worlds(names: tuple[str, ...]) -> tuple[World, ...]:
+    """The zoo's worlds called ``names``, each scored by its bill alone.
+
+    Raises:
+        ValueError: an unknown name, a repeated one, or a world where emissions count
+            (``citylearn2022``: train on the data as recorded, ``worlds`` empty).
+    """
+    chosen = tuple(world(name) for name in names)
+    if len(set(names)) != len(names):
+        raise ValueError(f"worlds must not repeat, got {list(names)}")
+    counted = [w.name for w in chosen if w.emissions]
+    if counted:
+        raise ValueError(
+            f"worlds {counted} count emissions; a gate trains in bill-scored worlds only "
+            "(leave worlds empty for the CityLearn 2022 data)"
+        )
+    return chosen
+
+
+def worlds_env(worlds: tuple[World, ...], buildings: tuple[int, ...], split: str) -> VecBatteryEnv:
+    """One env column per (world, building), world-major: column ``w·B + b`` is ``buildings[b]``
+    under ``worlds[w]``'s tariff and battery over ``split``."""
+    columns = [(w, b) for w in worlds for b in buildings]
+    return VecBatteryEnv(
+        [b for _, b in columns],
+        split,
+        import_per_kwh=np.stack([w.import_per_kwh() for w, _ in columns], axis=1),
+        export_per_kwh=np.stack([w.export_per_kwh() for w, _ in columns], axis=1),
+        batteries=[w.battery.spec() for w, _ in columns],
+    )
+
+
+def per_world_scores(costs: Costs, worlds: tuple[World, ...], buildings: int) -> dict[str, float]:
+    """Each world's bill score over its ``buildings`` columns of a `worlds_env`'s costs."""
+    scores = {}
+    for i, the_world in enumerate(worlds):
+        rows = slice(i * buildings, (i + 1) * buildings)
+        part = Costs(
+            costs.price_cost[rows],
+            costs.emission_cost[rows],
+            costs.noop_price_cost[rows],
+            costs.noop_emission_cost[rows],
+        )
+        scores[the_world.name] = world_score(part, emissions=False)
+    return scores
+
+
 def head_weights(x: torch.Tensor, config: GatingConfig) -> torch.Tensor:
     """Member weights ``[..., N]`` from member scores x ``[..., N]`` (the config's head)."""
     if config.head == "raw":
@@ -92,7 +149,11 @@ class GatingTrainer(PPOTrainer):
             raise ValueError("resolve the fold first (resolve_config)")
         self.manifest = read_manifest(bundle_dir)
         self.members_fn = bundle_members_fn(bundle_dir)
+        self.worlds = bill_worlds(config.worlds)
+        self.world_scores: dict[str, dict[str, float]] = {}
         super().__init__(config)
+        if self.worlds:  # the 2022 env MemberTrainer built is replaced by the worlds' columns
+            self.env = worlds_env(self.worlds, sources(config.fold), "train")
         bounds = (tuple(self.manifest.action.low), tuple(self.manifest.action.high))
         self.gating = Gating(policy_weights_fn(self.learner.actor, config), config.head, bounds)
         if tuple(self.manifest.observation.names) != tuple(self.env.observation_names):
@@ -128,9 +189,34 @@ class GatingTrainer(PPOTrainer):
         actions, sigma = self.members_fn(obs)
         return self.gating.combine(weights, actions, sigma)
 
+    def step_env(self, obs: np.ndarray, action: np.ndarray) -> VecStep:
+        """PPO's step; in bill-scored worlds the reward's emission part is the bill's too, so the
+        normalised reward ½(r̂ + r̂) is the z-scored bill alone, what those worlds score."""
+        step = super().step_env(obs, action)
+        if not self.worlds:
+            return step
+        return dataclasses.replace(step, reward_emission=step.reward_price)
+
+    def finish_pass(self, losses: dict[str, list[float]], start_s: float) -> dict[str, Any]:
+        """PPO's record; in worlds the train cost is the mean of the worlds' bill scores."""
+        record = super().finish_pass(losses, start_s)
+        if self.worlds:  # the record is the one just appended to the history
+            scores = per_world_scores(self.env.costs(), self.worlds, len(sources(self.config.fold)))
+            record["charts/train_cost"] = float(np.mean(list(scores.values())))
+            record["charts/train_cost_worlds"] = scores
+            for split, key in (
+                ("test", "charts/test_cost_worlds"),
+                ("train", "charts/source_cost_worlds"),
+            ):
+                if split in self.world_scores:
+                    record[key] = self.world_scores.pop(split)
+        return record
+
     def evaluate(self, split: str = "test") -> EnsembleEvaluation:
         """The gated ensemble on the fold's target buildings (``"test"``) or on its sources'
-        training data (``"train"``)."""
+        training data (``"train"``); in worlds, the mean of their bill scores."""
+        if self.worlds:
+            return self._evaluate_in_worlds(split)
         return evaluate_ensemble(
             self.members_fn,
             self.evaluation_buildings(split),
@@ -138,6 +224,23 @@ class GatingTrainer(PPOTrainer):
             strategies=("gating",),
             max_steps=self.config.max_pass_steps,
             gating=self.gating,
+        )
+
+    def _evaluate_in_worlds(self, split: str) -> EnsembleEvaluation:
+        buildings = self.evaluation_buildings(split)
+        env = worlds_env(self.worlds, buildings, split)
+        policy = _EnsemblePolicy(self.members_fn, ("gating",), self.gating)
+        hours = self.config.max_pass_steps if self.config.max_pass_steps > 0 else None
+        costs = run_policy(env, policy, hours=hours)
+        scores = per_world_scores(costs, self.worlds, len(buildings))
+        self.world_scores[split] = scores  # finish_pass logs them per world
+        bills = costs.price_cost / costs.noop_price_cost
+        return EnsembleEvaluation(
+            tuple(buildings),
+            {"gating": float(np.mean(list(scores.values())))},
+            {"gating": [float(v) for v in bills]},
+            policy.action_std_sum / max(policy.hours, 1),
+            None,
         )
 
     def extra_state(self) -> dict[str, Any]:

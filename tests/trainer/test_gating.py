@@ -313,3 +313,73 @@ def test_advantages_are_standardised_per_member() -> None:
     torch.testing.assert_close(got[0], expected0)
     torch.testing.assert_close(got[1], torch.tensor([-1.0, -1.0, 1.0, 1.0]))
     torch.testing.assert_close(standardized_advantages(rollout).returns, advantage)
+
+
+WORLDS = ("flat_noexp_6.4kwh", "tou_twopeak_fit_10kwh")
+IN_WORLDS = dataclasses.replace(TINY, episodes=2, worlds=WORLDS)
+"""One exploration and one learning pass of 240 hours in two bill-scored worlds."""
+
+
+def test_a_gate_trains_and_is_tested_in_the_worlds_it_is_given(two_members: Path) -> None:
+    """Every source once per world, with the world's tariff and battery; rewarded by the bill
+    alone; tested as each world's own env (`World.env`) scores the served gated action."""
+    from clients.sim.costs import world_score
+    from clients.sim.rollout import run_policy
+    from clients.sim.worlds import world
+
+    config = gating.resolve_config(IN_WORLDS, two_members)
+    trainer = gating.GatingTrainer(config, two_members)
+    worlds = [world(name) for name in WORLDS]
+    homes = FOLDS[0]
+    assert trainer.env.buildings == homes * 2
+    for i, the_world in enumerate(worlds):
+        columns = slice(i * len(homes), (i + 1) * len(homes))
+        rows = SPLITS["train"]
+        assert np.all(trainer.env.import_per_kwh[:, columns].T == the_world.import_per_kwh()[rows])
+        assert np.all(trainer.env.export_per_kwh[:, columns].T == the_world.export_per_kwh()[rows])
+    obs = trainer.reset_env()
+    step = trainer.step_env(obs, np.full((len(obs), 1), 0.3, np.float32))
+    assert np.array_equal(step.reward_emission, step.reward_price)
+
+    result = gating.run_training(trainer, None, None)
+    record = result.history[-1]
+    assert set(record["charts/train_cost_worlds"]) == set(WORLDS)
+    assert record["charts/train_cost"] == pytest.approx(
+        np.mean(list(record["charts/train_cost_worlds"].values()))
+    )
+    members = bundle_members_fn(two_members)
+
+    def served(obs: np.ndarray) -> np.ndarray:
+        actions, sigma = members(obs)
+        weights = trainer.gating.weights_fn(obs)
+        return trainer.gating.combine(weights, actions, sigma)[:, 0]
+
+    for split, key, buildings in (
+        ("test", "charts/test_cost_worlds", trainer.evaluation_buildings("test")),
+        ("train", "charts/source_cost_worlds", homes),
+    ):
+        for the_world in worlds:
+            costs = run_policy(the_world.env(split, buildings), served, hours=TINY.max_pass_steps)
+            expected = world_score(costs, emissions=False)
+            assert record[key][the_world.name] == pytest.approx(expected, rel=1e-6), (
+                split
+            )  # float32 batches
+    assert record["charts/test_cost/gating"] == pytest.approx(
+        np.mean(list(record["charts/test_cost_worlds"].values()))
+    )
+
+
+@pytest.mark.parametrize(
+    ("worlds", "match"),
+    [
+        (("citylearn2022",), "count emissions"),
+        (("flat_noexp_6.4kwh", "flat_noexp_6.4kwh"), "repeat"),
+        (("no_such_world",), "unknown world"),
+    ],
+)
+def test_a_gate_refuses_worlds_it_cannot_train_in(
+    two_members: Path, worlds: tuple[str, ...], match: str
+) -> None:
+    config = gating.resolve_config(dataclasses.replace(TINY, worlds=worlds), two_members)
+    with pytest.raises(ValueError, match=match):
+        gating.GatingTrainer(config, two_members)
