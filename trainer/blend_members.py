@@ -24,6 +24,7 @@ on the CPU in float32; a fit of 5 members on ~1.5 M rows takes about a minute on
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,11 +118,18 @@ def fit_members(
     targets: ArrayLike,
     episode_of_row: NDArray[np.integer],
     config: FitConfig = FitConfig(),
+    member_rows: Sequence[NDArray[np.integer]] | None = None,
 ) -> StackedActor:
     """N members fitted to ``targets [M]`` (actions in [−1, 1]) at ``obs [M, 28]``.
 
+    ``member_rows``: the rows each member is fitted on, one index array per member (specialists,
+    each made on one kind of world, stacked with a generalist made on all); None: each member's
+    bootstrap of the episodes (``config.bootstrap``) or every row. The observation z-scores are
+    always those of every row, as one stacked bundle has one normalisation.
+
     Raises:
-        ValueError: shapes that do not match, or a non-finite input.
+        ValueError: shapes that do not match, a non-finite input, or ``member_rows`` that is not
+            one non-empty set of valid rows per member.
     """
     x = np.asarray(obs, dtype=np.float32)
     y = np.asarray(targets, dtype=np.float64)
@@ -143,11 +151,18 @@ def fit_members(
         observation_mask(OBSERVATION_NAMES, IGNORED_OBSERVATIONS),
     )
     z = np.arctanh(np.clip(y, -TARGET_CLIP, TARGET_CLIP)).astype(np.float32)
-    pools = (
-        bootstrap_rows(episode_of_row, config.members, rng)
-        if config.bootstrap
-        else [np.arange(len(x))] * config.members
-    )
+    if member_rows is not None:
+        pools = [np.asarray(rows, dtype=np.int64) for rows in member_rows]
+        if len(pools) != config.members or any(
+            p.ndim != 1 or len(p) == 0 or p.min() < 0 or p.max() >= len(x) for p in pools
+        ):
+            raise ValueError(
+                f"member_rows must give {config.members} non-empty arrays of rows in [0, {len(x)})"
+            )
+    elif config.bootstrap:
+        pools = bootstrap_rows(episode_of_row, config.members, rng)
+    else:
+        pools = [np.arange(len(x))] * config.members
     x_t, z_t = torch.from_numpy(x), torch.from_numpy(z)
     optimiser = torch.optim.Adam(actor.parameters(), lr=config.learning_rate)
     for _ in range(config.steps):

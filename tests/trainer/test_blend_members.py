@@ -98,3 +98,30 @@ def test_fit_members_refuses_bad_inputs() -> None:
         fit_members(obs, np.full(10, np.nan), np.zeros(10, int))
     with pytest.raises(ValueError, match="episode"):
         fit_members(obs, np.zeros(10), np.zeros(9, int))
+
+
+def test_fit_members_on_their_own_rows_make_specialists_and_a_generalist() -> None:
+    # Two kinds of world: the right action is +0.6 in the first, −0.6 in the second, and nothing
+    # in the observation tells them apart. Member 0 sees only the first, member 1 only the
+    # second, member 2 both: the specialists learn their world's action, the generalist the mean.
+    rng = np.random.default_rng(2)
+    rows = 2000
+    obs = rng.normal(size=(rows, len(OBSERVATION_NAMES))).astype(np.float32)
+    first = np.arange(rows) < rows // 2
+    target = np.where(first, 0.6, -0.6)
+    config = FitConfig(members=3, hidden_sizes=(16,), steps=400, batch_size=128)
+    member_rows = [np.flatnonzero(first), np.flatnonzero(~first), np.arange(rows)]
+    actor = fit_members(obs, target, np.arange(rows) // 100, config, member_rows=member_rows)
+    actions, _ = ensemble_members_fn(actor)(obs)
+    means = actions[:, :, 0].mean(axis=0)
+    assert means[0] == pytest.approx(0.6, abs=0.05)
+    assert means[1] == pytest.approx(-0.6, abs=0.05)
+    assert means[2] == pytest.approx(0.0, abs=0.1)
+
+
+def test_fit_members_refuses_member_rows_that_do_not_fit() -> None:
+    obs = np.zeros((10, len(OBSERVATION_NAMES)), np.float32)
+    config = FitConfig(members=2, steps=1)
+    for member_rows in ([np.arange(5)], [np.arange(5), np.array([], int)], [np.arange(5), [10]]):
+        with pytest.raises(ValueError, match="member_rows"):
+            fit_members(obs, np.zeros(10), np.zeros(10, int), config, member_rows=member_rows)
