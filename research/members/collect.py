@@ -10,7 +10,7 @@ had no time to collect all 41), fold 1's SOURCES (1–5) over the TRAIN split (A
 home scaled by factors drawn log-uniformly in [0.5, 2] (seeded by the world's name). In each
 episode:
 
-* the price planner alone acts closed loop (`tools.world_zoo._price_planner`, the code path of
+* the price planner alone acts closed loop (`tools.world_zoo.price_planner_factory()`, the code path of
   research/worlds/price_planner.md's column), recording every observation o_t [28] and its action
   p_t (acting on row t + 1);
 * the world's hindsight LP (`clients.sim.oracle.solve`) for that scaled home gives the oracle's
@@ -39,7 +39,7 @@ from clients.sim import oracle
 from clients.sim.citylearn_data import OBSERVATION_NAMES, load_building
 from clients.sim.splits import sources, split_rows
 from clients.sim.worlds import World, world
-from tools.world_zoo import _price_planner
+from tools.world_zoo import price_planner_factory
 from trainer.blend_members import tracking_actions
 
 SPLIT = "train"
@@ -92,7 +92,7 @@ def collect(the_world: World, draws: int) -> dict[str, Any]:
     homes = [b for b in sources(1) for _ in range(draws)]
     env = the_world.env(SPLIT, homes)
     scales = _scales(the_world.name, draws, len(homes) // draws)
-    planner = _price_planner(env)
+    planner = price_planner_factory()(env)  # the price_planner column's code path
     obs_rows: list[NDArray[np.float32]] = []
     planned: list[NDArray[np.float64]] = []
     obs = env.reset(load_scale=scales[0], pv_scale=scales[1])
