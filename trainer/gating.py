@@ -203,6 +203,7 @@ class GatingTrainer(PPOTrainer):
         if self.worlds:  # the record is the one just appended to the history
             scores = per_world_scores(self.env.costs(), self.worlds, len(sources(self.config.fold)))
             record["charts/train_cost"] = float(np.mean(list(scores.values())))
+            record["charts/train_cost_members"] = [record["charts/train_cost"]]
             record["charts/train_cost_worlds"] = scores
             for split, key in (
                 ("test", "charts/test_cost_worlds"),

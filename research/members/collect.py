@@ -10,9 +10,9 @@ had no time to collect all 41), fold 1's SOURCES (1–5) over the TRAIN split (A
 home scaled by factors drawn log-uniformly in [0.5, 2] (seeded by the world's name). In each
 episode:
 
-* the price planner alone acts closed loop (`tools.world_zoo.price_planner_factory()`, the code path of
-  research/worlds/price_planner.md's column), recording every observation o_t [28] and its action
-  p_t (acting on row t + 1);
+* the price planner alone acts closed loop (`tools.world_zoo.price_planner_factory()`, the code
+  path of research/worlds/price_planner.md's column), recording every observation o_t [28] and
+  its action p_t (acting on row t + 1);
 * the world's hindsight LP (`clients.sim.oracle.solve`) for that scaled home gives the oracle's
   action a*_{t+1} and stored energy e*_{t+1}; the *tracking* action y_t = (e*_{t+1} − e_t)/C
   (`trainer.blend_members.tracking_actions`) is what would bring the battery, where it actually is

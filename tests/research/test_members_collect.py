@@ -1,4 +1,4 @@
-"""research/members/collect.py: the planner-in-the-loop episodes the imitation members learn from."""
+"""research/members/collect.py: the planner-in-the-loop episodes imitation members learn from."""
 
 from __future__ import annotations
 

@@ -122,6 +122,11 @@ def test_fit_members_on_their_own_rows_make_specialists_and_a_generalist() -> No
 def test_fit_members_refuses_member_rows_that_do_not_fit() -> None:
     obs = np.zeros((10, len(OBSERVATION_NAMES)), np.float32)
     config = FitConfig(members=2, steps=1)
-    for member_rows in ([np.arange(5)], [np.arange(5), np.array([], int)], [np.arange(5), [10]]):
+    bad: list[list[np.ndarray]] = [
+        [np.arange(5)],
+        [np.arange(5), np.array([], int)],
+        [np.arange(5), np.array([10])],
+    ]
+    for member_rows in bad:
         with pytest.raises(ValueError, match="member_rows"):
             fit_members(obs, np.zeros(10), np.zeros(10, int), config, member_rows=member_rows)

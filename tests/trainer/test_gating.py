@@ -335,8 +335,8 @@ def test_a_gate_trains_and_is_tested_in_the_worlds_it_is_given(two_members: Path
     for i, the_world in enumerate(worlds):
         columns = slice(i * len(homes), (i + 1) * len(homes))
         rows = SPLITS["train"]
-        assert np.all(trainer.env.import_per_kwh[:, columns].T == the_world.import_per_kwh()[rows])
-        assert np.all(trainer.env.export_per_kwh[:, columns].T == the_world.export_per_kwh()[rows])
+        assert np.all(the_world.import_per_kwh()[rows] == trainer.env.import_per_kwh[:, columns].T)
+        assert np.all(the_world.export_per_kwh()[rows] == trainer.env.export_per_kwh[:, columns].T)
     obs = trainer.reset_env()
     step = trainer.step_env(obs, np.full((len(obs), 1), 0.3, np.float32))
     assert np.array_equal(step.reward_emission, step.reward_price)
