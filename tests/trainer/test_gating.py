@@ -383,3 +383,14 @@ def test_a_gate_refuses_worlds_it_cannot_train_in(
     config = gating.resolve_config(dataclasses.replace(TINY, worlds=worlds), two_members)
     with pytest.raises(ValueError, match=match):
         gating.GatingTrainer(config, two_members)
+
+
+def test_train_gating_refuses_a_world_that_counts_emissions_in_one_line(
+    two_members: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from chorus.cli import main
+
+    argv = ["train-gating", "--bundle", str(two_members), "--run-dir", str(tmp_path / "run")]
+    assert main([*argv, "--worlds", "flat_noexp_6.4kwh", "citylearn2022"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "citylearn2022" in err and "count emissions" in err
