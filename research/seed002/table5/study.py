@@ -105,7 +105,11 @@ def bundle_dir(members: str) -> Path:
 
 
 def gated_dir(members: str) -> Path:
-    return RUNS / "bundles" / f"gate_{members}"
+    return RUNS / "bundles" / f"gate_{members}{_SEED['suffix']}"
+
+
+_SEED = {"suffix": ""}
+"""``_seed<S>`` for a gate trained with another seed than GATE's (its runs and results apart)."""
 
 
 # --- fit ----------------------------------------------------------------------------------------
@@ -189,8 +193,8 @@ def gate(args: argparse.Namespace) -> int:
     """Train (resuming) and keep, as the gated bundle, the pass whose deterministic gate costs
     least on the sources' train split (``charts/source_cost/gating``, mean over the worlds);
     pass 1 (exploration) is the gate as it starts, at w ≈ 1/N."""
-    config = dataclasses.replace(GATE, episodes=args.episodes or GATE.episodes)
-    run_dir = RUNS / f"gate_{args.members}"
+    config = dataclasses.replace(GATE, episodes=args.episodes or GATE.episodes, seed=args.seed)
+    run_dir = RUNS / f"gate_{args.members}{_SEED['suffix']}"
     run_dir.mkdir(parents=True, exist_ok=True)
     members = bundle_dir(args.members)
     trainer = gating.GatingTrainer(gating.resolve_config(config, members), members)
@@ -280,6 +284,7 @@ def _run(stage: str, names: Sequence[str], homes: Sequence[int], rules: Sequence
     split = "train" if stage == "choose" else "test"
     hours = args_hours(split)
     out = RUNS / (stage if hours is None else f"{stage}_first{hours}h")  # a cut run: elsewhere
+    out = out.with_name(out.name + _SEED["suffix"])
     out.mkdir(parents=True, exist_ok=True)
     for name in names:
         path = out / f"{name}.json"
@@ -340,13 +345,14 @@ def report(args: argparse.Namespace) -> int:
             "| world | " + " | ".join((*MEMBER_NAMES, *MEAN_RULES)) + " |",
             "|---|" + "---|" * (len(MEMBER_NAMES) + len(MEAN_RULES)),
         ]
-        for name in SPECIALIST_WORLDS:
+        for name in (*SPECIALIST_WORLDS, *NEW_WORLDS):
             if name in choose_rows:
                 s = choose_rows[name]["scores"]
                 cells = [_pct(s[r][0]) for r in (*MEMBER_NAMES, *MEAN_RULES)]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
-    test_rows = {p.stem: json.loads(p.read_text()) for p in sorted((root / "test").glob("*.json"))}
+    tests = root / f"test{_SEED['suffix']}"
+    test_rows = {p.stem: json.loads(p.read_text()) for p in sorted(tests.glob("*.json"))}
     order = [n for n in (*SPECIALIST_WORLDS, *NEW_WORLDS) if n in test_rows]
     if not order:
         print("\n".join(lines))
@@ -354,13 +360,23 @@ def report(args: argparse.Namespace) -> int:
     lines += [
         "## Fold 1's targets, test split",
         "",
-        "| world | made for | " + " | ".join(RULES) + " |",
-        "|---|---|" + "---|" * len(RULES),
+        "Bold: the lowest of the row's rules. *sources' pick*: the member or mean that costs least "
+        "in that world on the sources' train split (a world-aware fixed choice, what a gate that "
+        "only recognised the world could at best do), its test score beside it.",
+        "",
+        "| world | made for | " + " | ".join(RULES) + " | sources' pick |",
+        "|---|---|" + "---|" * (len(RULES) + 1),
     ]
     for name in order:
         s = test_rows[name]["scores"]
         best = min(s[r][0] for r in RULES)
         cells = [f"**{_pct(s[r][0])}**" if s[r][0] == best else _pct(s[r][0]) for r in RULES]
+        if name in choose_rows:
+            fixed = choose_rows[name]["scores"]
+            pick = min(fixed, key=lambda r: fixed[r][0])
+            cells.append(f"{pick}: {_pct(s[pick][0])}")
+        else:
+            cells.append("")
         made = (
             "specialist " + MEMBER_NAMES[SPECIALIST_WORLDS.index(name)]
             if name in SPECIALIST_WORLDS
@@ -409,7 +425,7 @@ def report(args: argparse.Namespace) -> int:
             cells += [""] * (len(MEMBER_NAMES) - len(cells))
             lines.append(f"| {name} | {rule} | " + " | ".join(cells) + " |")
     for members in GATE_RULES.values():
-        history = root / f"gate_{members}" / "history.json"
+        history = root / f"gate_{members}{_SEED['suffix']}" / "history.json"
         if not history.exists():
             continue
         records = json.loads(history.read_text())
@@ -438,6 +454,7 @@ def report(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--hours", type=int, default=None, help="cut every run (timing only)")
+    parser.add_argument("--seed", type=int, default=GATE.seed, help="the gates' seed")
     sub = parser.add_subparsers(dest="stage", required=True)
     p = sub.add_parser("fit")
     p.add_argument("--data", type=Path, default=RUNS / "data4")
@@ -455,6 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=report)
     args = parser.parse_args(argv)
     _HOURS.update(train=args.hours, test=args.hours)
+    _SEED["suffix"] = "" if args.seed == GATE.seed else f"_seed{args.seed}"
     result: int = args.func(args)
     return result
 
