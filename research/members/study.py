@@ -46,7 +46,7 @@ from clients.sim.rollout import run_policy
 from clients.sim.splits import sources, targets
 from clients.sim.worlds import World, world, zoo
 from research.members.collect import TRAINING_WORLDS
-from tools.world_zoo import PLANNER_VERSION, _price_planner
+from tools.world_zoo import PLANNER_VERSION, price_planner_factory
 from trainer.blend_members import FitConfig, blend_aware_targets, fit_members
 from trainer.networks import StackedActor, ensemble_members_fn
 from trainer.significance import holm, wilcoxon_signed_rank
@@ -170,7 +170,7 @@ def _evaluate(
     """Per candidate, [world score, per-home scores…] of `homes` (each driven by the members that
     did not see it when `loso`)."""
     env = the_world.env(split, [h for _ in chosen for h in homes])
-    planner = _price_planner(env)
+    planner = price_planner_factory()(env)
     n = len(homes)
     home_of = np.array([h for _ in chosen for h in homes])
     design_of = np.array([c.design for c in chosen for _ in homes])
@@ -254,7 +254,7 @@ def _run_worlds(args: argparse.Namespace, stage: str) -> int:
             result = _evaluate(the_world, targets(1), "test", False, tested(picked))
             cached = zoo_table.run(
                 the_world,
-                _price_planner,
+                price_planner_factory(),
                 targets(1),
                 "test",
                 "price_planner",
