@@ -117,10 +117,13 @@ def test_failures_fall_back_to_rbc_tou_with_the_reason(
     scripted_server: ScriptedServer, observations: np.ndarray, reply: Reply, reason: str
 ) -> None:
     scripted_server.script(reply)
-    controller = _controller(scripted_server.url, deadline_seconds=0.2)
+    # A short deadline only where the reply is late: an error reply must not turn into a timeout
+    # on a busy machine (a 422 once took over 0.2 s to arrive in CI).
+    deadline_s = 0.2 if reason == "timeout" else 5.0
+    controller = _controller(scripted_server.url, deadline_seconds=deadline_s)
     started = time.monotonic()
     decision = controller.decide(observations[12])
-    assert time.monotonic() - started < 0.8  # the deadline holds
+    assert time.monotonic() - started < deadline_s + 0.6  # the deadline holds
     assert decision.source is Source.FALLBACK and decision.reason == reason
     assert decision.action.tolist() == [_rbc(observations[12])]
     assert controller.fallback_counts == {FallbackReason(reason): 1}
