@@ -119,17 +119,12 @@ def worlds_env(worlds: tuple[World, ...], buildings: tuple[int, ...], split: str
 
 def per_world_scores(costs: Costs, worlds: tuple[World, ...], buildings: int) -> dict[str, float]:
     """Each world's bill score over its ``buildings`` columns of a `worlds_env`'s costs."""
-    scores = {}
-    for i, the_world in enumerate(worlds):
-        rows = slice(i * buildings, (i + 1) * buildings)
-        part = Costs(
-            costs.price_cost[rows],
-            costs.emission_cost[rows],
-            costs.noop_price_cost[rows],
-            costs.noop_emission_cost[rows],
+    return {
+        the_world.name: world_score(
+            costs.subset(np.arange(i * buildings, (i + 1) * buildings)), emissions=False
         )
-        scores[the_world.name] = world_score(part, emissions=False)
-    return scores
+        for i, the_world in enumerate(worlds)
+    }
 
 
 def head_weights(x: torch.Tensor, config: GatingConfig) -> torch.Tensor:
